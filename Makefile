@@ -1,0 +1,34 @@
+# TwinLoop: `make run` (the main job) and `make test` work on a fresh clone: both bootstrap .venv first.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
+
+.PHONY: setup run test lint bench quick clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --progress-bar off -e '.[dev]'
+	rm -f $(VENV)/.installed-* && touch $(STAMP)
+
+setup: $(STAMP)
+
+# The main job: the paper's experiment (Online vs DT k=1) on the paper scenario, in-process.
+run: setup
+	$(BIN)/twinloop experiment --scenario paper --methods online,dt-k1 --seeds 1 --out runs/main
+
+# A two-minute look at all ten methods of Table I on a 1/20-length grid.
+quick: setup
+	$(BIN)/twinloop experiment --scenario reference --methods all --time-scale 0.05 --out runs/quick
+
+lint: setup
+	$(BIN)/ruff check src tests
+
+test: setup lint
+	$(BIN)/python -m pytest -q
+
+bench: setup
+	$(BIN)/twinloop bench
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache .ruff_cache

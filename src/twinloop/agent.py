@@ -1,0 +1,455 @@
+"""The one implementation of the D3QN agent: independent per-vehicle agents, batched across vehicles.
+
+Each vehicle has its own networks, Adam state, replay buffer, temperature and random stream; nothing is
+shared. For speed the pool stores every agent's parameters as one row of a flat [agents, P] tensor, so
+the agents that act or learn in the same tick do so in one batched torch call (torch.baddbmm over the
+agent axis). The maths per agent is exactly the single-agent algorithm (MODEL.md 4.5-4.6):
+
+* network: 52 -> 256 SiLU -> LayerNorm -> 256 SiLU; V: 256 -> 64 SiLU -> 1; A: 256 -> 64 SiLU -> 17;
+  Q = V + A - mean(A); orthogonal init (gain sqrt 2), zero biases;
+* target: Double DQN, y = r + gamma * Q_target(s', argmax_a Q_online(s', a)) (done is never set);
+* loss: smooth-L1, per-agent global grad-norm clip, Adam with L2 weight decay (torch.optim.Adam maths);
+* soft target update after every gradient step; temperature *= decay after every gradient step
+  while above its floor;
+* Boltzmann action selection p(a) ~ exp((Q(a) - max Q) / tau).
+
+An agent's full state exports to plain numpy arrays (`AgentState`) and imports back atomically: that
+dict is what travels as a msgpack blob and what checkpoints hold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from twinloop.scenario import AgentConfig
+
+AgentState = dict  # {"arch", "online", "target", "adam_m", "adam_v", "adam_step", "replay", "temperature", "updates"}
+
+
+class AgentStateError(ValueError):
+    """An agent state that does not fit this pool (wrong architecture, shapes, dtypes or values)."""
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each tensor of one agent's network lives in its flat parameter row."""
+
+    state_dim: int
+    n_actions: int
+    hidden: int
+    head_hidden: int
+
+    @property
+    def shapes(self) -> dict[str, tuple[int, ...]]:
+        s, a, h, hh = self.state_dim, self.n_actions, self.hidden, self.head_hidden
+        return {
+            "trunk1.w": (s, h), "trunk1.b": (h,), "norm.w": (h,), "norm.b": (h,),
+            "trunk2.w": (h, h), "trunk2.b": (h,),
+            "value1.w": (h, hh), "value1.b": (hh,), "value2.w": (hh, 1), "value2.b": (1,),
+            "adv1.w": (h, hh), "adv1.b": (hh,), "adv2.w": (hh, a), "adv2.b": (a,),
+        }  # fmt: skip
+
+    @property
+    def offsets(self) -> dict[str, tuple[int, int]]:
+        out, pos = {}, 0
+        for name, shape in self.shapes.items():
+            n = math.prod(shape)
+            out[name] = (pos, pos + n)
+            pos += n
+        return out
+
+    @property
+    def sizes(self) -> list[int]:
+        return [math.prod(s) for s in self.shapes.values()]
+
+    @property
+    def size(self) -> int:
+        return sum(math.prod(s) for s in self.shapes.values())
+
+    @property
+    def signature(self) -> str:
+        return f"d3qn-silu-ln:{self.state_dim}-{self.hidden}-{self.head_hidden}-{self.n_actions}"
+
+    def split(self, flat: np.ndarray) -> dict[str, np.ndarray]:
+        """Named tensors (views) of one flat parameter row, in [in, out] orientation."""
+        return {k: flat[a:b].reshape(self.shapes[k]) for k, (a, b) in self.offsets.items()}
+
+
+def forward(layout: Layout, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Q-values for a batch of agents: params [n, P] (flat rows), x [n, B, S] -> [n, B, A]."""
+    n = params.shape[0]
+    # one split (not 14 slices): its backward is a single concatenation of the tensor gradients
+    parts = params.split(layout.sizes, dim=1)
+    t = {name: part.reshape(n, *shape) for (name, shape), part in zip(layout.shapes.items(), parts, strict=True)}
+
+    def linear(h: torch.Tensor, name: str) -> torch.Tensor:
+        return torch.baddbmm(t[name + ".b"].unsqueeze(1), h, t[name + ".w"])
+
+    h = F.silu(linear(x, "trunk1"))
+    h = F.layer_norm(h, (layout.hidden,)) * t["norm.w"].unsqueeze(1) + t["norm.b"].unsqueeze(1)
+    h = F.silu(linear(h, "trunk2"))
+    value = linear(F.silu(linear(h, "value1")), "value2")
+    adv = linear(F.silu(linear(h, "adv1")), "adv2")
+    return value + adv - adv.mean(dim=-1, keepdim=True)
+
+
+def init_params(layout: Layout, gain: float, seed: int) -> torch.Tensor:
+    """One agent's initial flat parameters: orthogonal weights (torch's [out, in] convention), zero biases,
+    LayerNorm weight 1."""
+    gen = torch.Generator().manual_seed(seed)
+    flat = torch.zeros(layout.size)
+    for name, (a, b) in layout.offsets.items():
+        shape = layout.shapes[name]
+        if name == "norm.w":
+            flat[a:b] = 1.0
+        elif name.endswith(".w"):
+            w = torch.empty(shape[1], shape[0])
+            torch.nn.init.orthogonal_(w, gain=gain, generator=gen)
+            flat[a:b] = w.t().reshape(-1)
+    return flat
+
+
+def boltzmann_probabilities(q: np.ndarray, temperature: float) -> np.ndarray:
+    z = (q - q.max()) / temperature
+    e = np.exp(z)
+    return e / e.sum()
+
+
+class AgentPool:
+    """All D3QN agents of one process (a vehicle host, the physical engine or the twin), one per vehicle id."""
+
+    def __init__(self, cfg: AgentConfig, state_dim: int, n_actions: int, capacity: int = 64):
+        self.cfg = cfg
+        self.layout = Layout(state_dim, n_actions, cfg.hidden, cfg.head_hidden)
+        self.temperature_decay = cfg.temperature_decay
+        self._cap = 0
+        self.slot_of: dict[str, int] = {}
+        self.ids: list[str | None] = []
+        self.rngs: list[np.random.Generator | None] = []
+        self._grow(capacity)
+
+    # ---- storage ------------------------------------------------------------------------------
+    def _grow(self, capacity: int) -> None:
+        old = self._cap
+        if capacity <= old:
+            return
+        P, S, R = self.layout.size, self.layout.state_dim, self.cfg.buffer_size
+
+        def grow_t(t: torch.Tensor | None, shape, dtype=torch.float32):
+            new = torch.zeros((capacity, *shape), dtype=dtype)
+            if t is not None:
+                new[:old] = t
+            return new
+
+        def grow_a(a: np.ndarray | None, shape, dtype):
+            new = np.zeros((capacity, *shape), dtype=dtype)
+            if a is not None:
+                new[:old] = a
+            return new
+
+        g = getattr
+        self.online = grow_t(g(self, "online", None), (P,))
+        self.target = grow_t(g(self, "target", None), (P,))
+        self.adam_m = grow_t(g(self, "adam_m", None), (P,))
+        self.adam_v = grow_t(g(self, "adam_v", None), (P,))
+        self.adam_step = grow_t(g(self, "adam_step", None), ())  # float32, as the fused Adam kernel wants
+        self.buf_s = grow_a(g(self, "buf_s", None), (R, S), np.float32)
+        self.buf_a = grow_a(g(self, "buf_a", None), (R,), np.int64)
+        self.buf_r = grow_a(g(self, "buf_r", None), (R,), np.float32)
+        self.buf_s2 = grow_a(g(self, "buf_s2", None), (R, S), np.float32)
+        self.buf_size = grow_a(g(self, "buf_size", None), (), np.int64)
+        self.buf_ptr = grow_a(g(self, "buf_ptr", None), (), np.int64)
+        self.temperature = grow_a(g(self, "temperature", None), (), np.float64)
+        self.updates = grow_a(g(self, "updates", None), (), np.int64)
+        self.ids += [None] * (capacity - old)
+        self.rngs += [None] * (capacity - old)
+        self._cap = capacity
+
+    def __len__(self) -> int:
+        return len(self.slot_of)
+
+    def __contains__(self, agent_id: str) -> bool:
+        return agent_id in self.slot_of
+
+    def slot(self, agent_id: str) -> int:
+        return self.slot_of[agent_id]
+
+    def add(self, agent_id: str, seed: int, state: AgentState | None = None) -> int:
+        """Create agent `agent_id` with its own random stream; cold (seeded init) or from `state`."""
+        if agent_id in self.slot_of:
+            raise KeyError(f"agent {agent_id} already exists")
+        if state is not None:
+            self.validate_state(state)
+        try:
+            slot = self.ids.index(None)
+        except ValueError:
+            slot = self._cap
+            self._grow(max(64, 2 * self._cap))
+        self.ids[slot] = agent_id
+        self.slot_of[agent_id] = slot
+        self.rngs[slot] = np.random.default_rng(seed)
+        if state is None:  # a state brings its own weights: skip the (QR-based) orthogonal init
+            params = init_params(self.layout, self.cfg.init_gain, seed)
+            self.online[slot] = params
+            self.target[slot] = params
+        self.adam_m[slot] = 0.0
+        self.adam_v[slot] = 0.0
+        self.adam_step[slot] = 0
+        self.buf_size[slot] = 0
+        self.buf_ptr[slot] = 0
+        self.temperature[slot] = self.cfg.temperature_start
+        self.updates[slot] = 0
+        if state is not None:
+            self._apply_state(slot, state, {"weights", "optimizer", "replay", "temperature"})
+        return slot
+
+    def remove(self, agent_id: str) -> AgentState:
+        """Delete the agent and return its final state."""
+        state = self.export_state(agent_id)
+        slot = self.slot_of.pop(agent_id)
+        self.ids[slot] = None
+        self.rngs[slot] = None
+        return state
+
+    # ---- state export / import ------------------------------------------------------------------
+    def export_state(self, agent_id: str, optimizer: bool = True, replay: bool = True) -> AgentState:
+        i = self.slot_of[agent_id]
+        state: AgentState = {
+            "arch": self.layout.signature,
+            "online": self.online[i].numpy().copy(),
+            "target": self.target[i].numpy().copy(),
+            "temperature": float(self.temperature[i]),
+            "updates": int(self.updates[i]),
+        }
+        if optimizer:
+            state["adam_m"] = self.adam_m[i].numpy().copy()
+            state["adam_v"] = self.adam_v[i].numpy().copy()
+            state["adam_step"] = int(self.adam_step[i].item())
+        if replay:
+            n, R = int(self.buf_size[i]), self.cfg.buffer_size
+            # chronological order, oldest first
+            order = (np.arange(n) + (int(self.buf_ptr[i]) if n == R else 0)) % R
+            state["replay"] = {
+                "s": self.buf_s[i, order].copy(),
+                "a": self.buf_a[i, order].copy(),
+                "r": self.buf_r[i, order].copy(),
+                "s2": self.buf_s2[i, order].copy(),
+            }
+        return state
+
+    def validate_state(self, state: AgentState) -> None:
+        """Raise AgentStateError unless `state` can be applied whole to an agent of this pool."""
+        if not isinstance(state, dict):
+            raise AgentStateError("agent state must be a mapping")
+        if state.get("arch") != self.layout.signature:
+            raise AgentStateError(f"architecture {state.get('arch')!r} != {self.layout.signature!r}")
+        P, S = self.layout.size, self.layout.state_dim
+
+        def check_array(name: str, arr, shape, dtype) -> None:
+            if not isinstance(arr, np.ndarray) or arr.shape != shape or arr.dtype != dtype:
+                got = (getattr(arr, "shape", None), getattr(arr, "dtype", type(arr).__name__))
+                raise AgentStateError(f"{name}: expected {dtype} {shape}, got {got}")
+            if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+                raise AgentStateError(f"{name}: contains NaN or infinity")
+
+        for key in ("online", "target"):
+            check_array(key, state.get(key), (P,), np.float32)
+        if "adam_m" in state or "adam_v" in state or "adam_step" in state:
+            check_array("adam_m", state.get("adam_m"), (P,), np.float32)
+            check_array("adam_v", state.get("adam_v"), (P,), np.float32)
+            if not isinstance(state.get("adam_step"), int) or state["adam_step"] < 0:
+                raise AgentStateError("adam_step must be a non-negative integer")
+            if (state["adam_v"] < 0).any():
+                raise AgentStateError("adam_v must be non-negative")
+        if "replay" in state:
+            rep = state["replay"]
+            if not isinstance(rep, dict):
+                raise AgentStateError("replay must be a mapping")
+            n = len(rep.get("a", []))
+            if n > self.cfg.buffer_size:
+                raise AgentStateError(f"replay holds {n} transitions, buffer_size is {self.cfg.buffer_size}")
+            check_array("replay.s", rep.get("s"), (n, S), np.float32)
+            check_array("replay.s2", rep.get("s2"), (n, S), np.float32)
+            check_array("replay.a", rep.get("a"), (n,), np.int64)
+            check_array("replay.r", rep.get("r"), (n,), np.float32)
+            if n and (rep["a"].min() < 0 or rep["a"].max() >= self.layout.n_actions):
+                raise AgentStateError("replay.a holds an action outside 0..n_actions-1")
+        t = state.get("temperature")
+        if not isinstance(t, float) or not math.isfinite(t) or t <= 0:
+            raise AgentStateError("temperature must be a positive finite float")
+        if not isinstance(state.get("updates"), int) or state["updates"] < 0:
+            raise AgentStateError("updates must be a non-negative integer")
+
+    def import_state(self, agent_id: str, state: AgentState, parts: set[str] | None = None) -> None:
+        """Apply `state` to an existing agent, all or nothing. parts: any of weights, optimizer, replay,
+        temperature (default: everything the state carries)."""
+        self.validate_state(state)
+        self._apply_state(self.slot_of[agent_id], state, parts or {"weights", "optimizer", "replay", "temperature"})
+
+    def _apply_state(self, i: int, state: AgentState, parts: set[str]) -> None:
+        # only called after validate_state: nothing below can fail half-way
+        if "weights" in parts:
+            self.online[i] = torch.from_numpy(state["online"])
+            self.target[i] = torch.from_numpy(state["target"])
+            self.updates[i] = state["updates"]
+        if "optimizer" in parts and "adam_m" in state:
+            self.adam_m[i] = torch.from_numpy(state["adam_m"])
+            self.adam_v[i] = torch.from_numpy(state["adam_v"])
+            self.adam_step[i] = state["adam_step"]
+        if "replay" in parts and "replay" in state:
+            rep = state["replay"]
+            n = len(rep["a"])
+            self.buf_s[i, :n], self.buf_a[i, :n] = rep["s"], rep["a"]
+            self.buf_r[i, :n], self.buf_s2[i, :n] = rep["r"], rep["s2"]
+            self.buf_size[i] = n
+            self.buf_ptr[i] = n % self.cfg.buffer_size
+        if "temperature" in parts:
+            self.temperature[i] = state["temperature"]
+
+    # ---- acting ---------------------------------------------------------------------------------
+    @torch.no_grad()
+    def q_values(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
+        idx = torch.from_numpy(np.asarray(slots, dtype=np.int64))
+        x = torch.from_numpy(np.asarray(states, dtype=np.float32)).unsqueeze(1)
+        return forward(self.layout, self.online.index_select(0, idx), x)[:, 0, :].double().numpy()
+
+    def act(self, slots: np.ndarray, states: np.ndarray, temperature: np.ndarray | None = None) -> np.ndarray:
+        """Boltzmann actions for agents `slots` observing `states` [n, S]; one forward pass for all."""
+        if len(slots) == 0:
+            return np.zeros(0, dtype=np.int64)
+        q = self.q_values(slots, states)
+        temps = self.temperature[slots] if temperature is None else temperature
+        actions = np.empty(len(slots), dtype=np.int64)
+        for k, slot in enumerate(slots):
+            p = boltzmann_probabilities(q[k], float(temps[k]))
+            # inverse-CDF draw from the agent's own stream
+            actions[k] = min(int(np.searchsorted(np.cumsum(p), self.rngs[slot].random())), len(p) - 1)
+        return actions
+
+    # ---- learning -------------------------------------------------------------------------------
+    def store(self, slot: int, s: np.ndarray, a: int, r: float, s2: np.ndarray) -> None:
+        p = int(self.buf_ptr[slot])
+        self.buf_s[slot, p], self.buf_a[slot, p], self.buf_r[slot, p], self.buf_s2[slot, p] = s, a, r, s2
+        self.buf_ptr[slot] = (p + 1) % self.cfg.buffer_size
+        self.buf_size[slot] = min(int(self.buf_size[slot]) + 1, self.cfg.buffer_size)
+
+    def learn(self, slots: np.ndarray) -> np.ndarray:
+        """One gradient step for every agent in `slots` whose buffer is ready; returns their losses."""
+        cfg = self.cfg
+        slots = np.asarray(slots, dtype=np.int64)
+        ready = slots[self.buf_size[slots] >= cfg.learning_starts]
+        if len(ready) == 0:
+            return np.zeros(0)
+        B = cfg.batch_size
+        batch = np.stack([self.rngs[s].choice(int(self.buf_size[s]), B, replace=False) for s in ready])
+        rows = ready[:, None]
+        s = torch.from_numpy(self.buf_s[rows, batch])
+        a = torch.from_numpy(self.buf_a[rows, batch])
+        r = torch.from_numpy(self.buf_r[rows, batch])
+        s2 = torch.from_numpy(self.buf_s2[rows, batch])
+        idx = torch.from_numpy(ready)
+
+        online = self.online.index_select(0, idx).requires_grad_(True)
+        with torch.no_grad():
+            a_star = forward(self.layout, online, s2).argmax(dim=-1, keepdim=True)
+            q_next = forward(self.layout, self.target.index_select(0, idx), s2).gather(-1, a_star).squeeze(-1)
+            y = r + cfg.gamma * q_next
+        q = forward(self.layout, online, s).gather(-1, a.unsqueeze(-1)).squeeze(-1)
+        loss = F.smooth_l1_loss(q, y, reduction="none").mean(dim=1)  # [n], one loss per agent
+        loss.sum().backward()  # each agent's parameters are its own row: every row gets its own gradient
+
+        with torch.no_grad():
+            grad = online.grad
+            grad.mul_((cfg.grad_clip_norm / (grad.norm(dim=1, keepdim=True) + 1e-6)).clamp(max=1.0))
+            # Adam (torch.optim.Adam maths, coupled L2 weight decay) as one fused kernel, in place on each
+            # agent's own rows: every agent keeps its own moments and step count
+            rows = ready.tolist()
+            params = [self.online[i] for i in rows]
+            steps = [self.adam_step[i] for i in rows]
+            torch._foreach_add_(steps, 1.0)
+            b1, b2 = cfg.adam_betas
+            torch._fused_adam_(
+                params, list(grad.unbind(0)), [self.adam_m[i] for i in rows], [self.adam_v[i] for i in rows],
+                [], steps, amsgrad=False, lr=cfg.lr, beta1=b1, beta2=b2, weight_decay=cfg.weight_decay,
+                eps=cfg.adam_eps, maximize=False,
+            )  # fmt: skip
+            torch._foreach_lerp_([self.target[i] for i in rows], params, cfg.target_tau)
+        self.updates[ready] += 1
+        temp = self.temperature[ready]
+        self.temperature[ready] = np.where(temp > cfg.temperature_min, temp * self.temperature_decay, temp)
+        return loss.detach().double().numpy()
+
+
+def build_states(
+    cfg: AgentConfig,
+    local_rate: np.ndarray,
+    local_load: np.ndarray,
+    data_bits: np.ndarray,
+    demand_cycles: np.ndarray,
+    server_load: np.ndarray,
+    server_rate: np.ndarray,
+    uplink_bps: np.ndarray,
+) -> np.ndarray:
+    """Eq. 7 observations for n deciding vehicles: [f_i, L_i, b, D] + per server a triple, each raw SI value
+    divided by a fixed constant (MODEL.md 4.2; no clipping). Shapes: vehicle arrays [n], server_load and
+    server_rate [N] (shared) or [n, N], uplink [n, N]. Returns float32 [n, 4 + 3N]."""
+    n, N = uplink_bps.shape
+    out = np.empty((n, 4 + 3 * N), dtype=np.float32)
+    out[:, 0] = local_rate / cfg.norm_local_rate_hz
+    out[:, 1] = local_load / cfg.norm_load_cycles
+    out[:, 2] = data_bits / cfg.norm_data_bits
+    out[:, 3] = demand_cycles / cfg.norm_demand_cycles
+    load = np.broadcast_to(server_load / cfg.norm_load_cycles, (n, N))
+    rate = np.broadcast_to(server_rate / cfg.norm_server_rate_hz, (n, N))
+    first, second = (load, rate) if cfg.server_feature_order == "load_rate_uplink" else (rate, load)
+    out[:, 4::3] = first
+    out[:, 5::3] = second
+    out[:, 6::3] = uplink_bps / cfg.norm_uplink_bps
+    return out
+
+
+def server_load_feature(cfg: AgentConfig) -> int:
+    """Offset (within a server's triple) of the backlog feature, used to build s' from s."""
+    return 0 if cfg.server_feature_order == "load_rate_uplink" else 1
+
+
+class RandomPolicy:
+    """The Random baseline: local with probability p, else a uniformly random server; per-vehicle streams."""
+
+    def __init__(self, local_probability: float, n_actions: int):
+        self.p_local = local_probability
+        self.n_actions = n_actions
+        self.slot_of: dict[str, int] = {}
+        self.rngs: list[np.random.Generator | None] = []
+
+    def __contains__(self, agent_id: str) -> bool:
+        return agent_id in self.slot_of
+
+    def __len__(self) -> int:
+        return len(self.slot_of)
+
+    def slot(self, agent_id: str) -> int:
+        return self.slot_of[agent_id]
+
+    def add(self, agent_id: str, seed: int, state: AgentState | None = None) -> int:
+        slot = self.rngs.index(None) if None in self.rngs else len(self.rngs)
+        if slot == len(self.rngs):
+            self.rngs.append(None)
+        self.rngs[slot] = np.random.default_rng(seed)
+        self.slot_of[agent_id] = slot
+        return slot
+
+    def remove(self, agent_id: str) -> None:
+        self.rngs[self.slot_of.pop(agent_id)] = None
+
+    def act(self, slots: np.ndarray, states: np.ndarray, temperature: np.ndarray | None = None) -> np.ndarray:
+        out = np.empty(len(slots), dtype=np.int64)
+        for k, slot in enumerate(slots):
+            rng = self.rngs[slot]
+            out[k] = 0 if rng.random() < self.p_local else 1 + int(rng.integers(self.n_actions - 1))
+        return out

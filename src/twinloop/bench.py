@@ -1,0 +1,86 @@
+"""`twinloop bench`: performance figures as JSON lines (one object per benchmark, with its `name`).
+
+Benchmarks measure, they do not assert: targets are printed next to the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from twinloop.engine import Engine, Snapshot
+from twinloop.scenario import load_scenario
+from twinloop.twin import train_in_twin
+
+
+def physical_snapshot(scenario: str = "reference", at_s: float = 525.5, seed: int = 1) -> Snapshot:
+    """Phi of an Online run at the paper's first phase-1 trigger (65 agents with real replay buffers)."""
+    sc = load_scenario(scenario)
+    engine = Engine(sc, seed)
+    snaps: list[Snapshot] = []
+    engine.before_tasks.append(lambda e: snaps.append(e.snapshot()) if e.t >= at_s and not snaps else None)
+    try:
+        engine.run_until(at_s)
+    finally:
+        engine.close()
+    return snaps[0]
+
+
+def bench_twin_whatif(repeats: int = 3, t_dt_s: float = 500.0, threads: tuple[int, ...] = (1, 2)) -> dict:
+    """T_DT simulated seconds of what-if training with 65 agents, learning included."""
+    sc = load_scenario("reference")
+    snap = physical_snapshot()
+    out: dict = {"name": "twin_whatif", "t_dt_s": t_dt_s, "agents": len(snap.agents), "repeats": repeats,
+                 "target_sim_s_per_wall_s": 200.0}
+    for n in threads:
+        torch.set_num_threads(n)
+        walls, tasks = [], 0
+        for r in range(repeats):
+            t0 = time.perf_counter()
+            res = train_in_twin(sc, snap, seed=100 + r, multi=False, t_dt_s=t_dt_s)
+            walls.append(time.perf_counter() - t0)
+            tasks = res.scenarios[0].tasks
+        med = statistics.median(walls)
+        out[f"threads{n}"] = {"wall_s_median": round(med, 3), "wall_s_all": [round(w, 3) for w in walls],
+                              "sim_s_per_wall_s": round(t_dt_s / med, 1), "tasks": tasks,
+                              "ms_per_task": round(1e3 * med / max(tasks, 1), 3)}
+    torch.set_num_threads(1)
+    return out
+
+
+def bench_grid_wall(time_scale: float = 1.0, jobs: int = 2) -> dict:
+    """Wall time of all ten methods, one seed, in-process; scaled runs are an estimate (wall / time_scale)."""
+    from twinloop.experiment import run_experiment
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        meta = run_experiment("reference", "all", 1, Path(tmp), time_scale=time_scale, jobs=jobs,
+                              show_progress=False)
+        wall = time.perf_counter() - t0
+    return {"name": "grid_wall", "time_scale": time_scale, "jobs": jobs, "wall_s": round(wall, 1),
+            "estimated_full_wall_s": round(wall / time_scale, 1), "measured": time_scale == 1.0,
+            "per_method_wall_s": {r["method"]: round(r["wall_s"], 1) for r in meta["runs"]},
+            "target_wall_s": 600.0}
+
+
+BENCHMARKS: dict[str, Callable[..., dict]] = {"twin_whatif": bench_twin_whatif, "grid_wall": bench_grid_wall}
+
+
+def run_benchmarks(names: list[str], **kwargs) -> list[dict]:
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        raise SystemExit(f"unknown benchmark(s) {unknown}; available: {sorted(BENCHMARKS)}")
+    results = []
+    for name in names or list(BENCHMARKS):
+        fn = BENCHMARKS[name]
+        args = {k: v for k, v in kwargs.items() if v is not None and k in fn.__code__.co_varnames}
+        res = fn(**args)
+        print(json.dumps(res), flush=True)
+        results.append(res)
+    return results

@@ -1,0 +1,152 @@
+"""The methods of Table I and how one of them runs on the physical side.
+
+Names: random, online, offline, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>] (T = T_DT in simulated
+seconds, default the scenario's). `all` is the ten rows of Table I.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from twinloop.checkpoint import load_agents, save_agents
+from twinloop.engine import STREAM_TWIN, Engine, TaskRecord, stream_seed
+from twinloop.scenario import Scenario, ScenarioError
+from twinloop.twin import TwinWorker
+
+TABLE_I = ["random", "online", "offline", "exploit-250", "exploit-500", "dt-k1", "dt-k2", "dt-k4",
+           "dt-multi-k1", "dt-multi-k2"]  # fmt: skip
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    name: str
+    policy: str = "d3qn"
+    learning: bool = True
+    k: int | None = None  # twin triggers per phase; None = no twin
+    t_dt_s: float | None = None  # None: the scenario's T_DT
+    multi: bool = False
+    exploit: bool = False
+    offline: bool = False
+
+    @property
+    def label(self) -> str:
+        """The row name used in Table I."""
+        t = f"T_DT={self.t_dt_s:g}" if self.t_dt_s is not None else "T_DT=500"
+        if self.policy == "random":
+            return "Random"
+        if self.offline:
+            return "Offline"
+        if self.exploit:
+            return f"Exploit ({t})"
+        if self.k is None:
+            return "Online"
+        return f"DT {'multi ' if self.multi else ''}k={self.k} ({t})"
+
+
+def parse_method(name: str) -> MethodSpec:
+    name = name.strip().lower()
+    if name == "random":
+        return MethodSpec(name, policy="random", learning=False)
+    if name == "online":
+        return MethodSpec(name)
+    if name == "offline":
+        return MethodSpec(name, learning=False, offline=True)
+    if m := re.fullmatch(r"exploit-(\d+(?:\.\d+)?)", name):
+        return MethodSpec(name, k=1, t_dt_s=float(m[1]), exploit=True)
+    if m := re.fullmatch(r"dt-(multi-)?k(\d+)(?:-(\d+(?:\.\d+)?))?", name):
+        return MethodSpec(name, k=int(m[2]), t_dt_s=float(m[3]) if m[3] else None, multi=bool(m[1]))
+    raise ScenarioError(
+        f"unknown method {name!r}: use random, online, offline, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>] or all"
+    )
+
+
+def parse_methods(text: str) -> list[MethodSpec]:
+    names = TABLE_I if text.strip().lower() == "all" else [n for n in text.split(",") if n.strip()]
+    specs = [parse_method(n) for n in names]
+    if len({s.name for s in specs}) != len(specs):
+        raise ScenarioError("a method is listed twice")
+    return specs
+
+
+@dataclass
+class MethodResult:
+    method: str
+    seed: int
+    records: list[TaskRecord]
+    events: list[dict] = field(default_factory=list)
+    wall_s: float = 0.0
+    twin: list[dict] = field(default_factory=list)
+
+
+def run_method(
+    sc: Scenario,
+    spec: MethodSpec,
+    seed: int,
+    time_scale: float = 1.0,
+    checkpoint_dir: Path | None = None,
+    progress=None,
+) -> MethodResult:
+    """Run one method for one seed on the physical side (in this process) from t = 0 to the end."""
+    wall = time.perf_counter()
+    engine = Engine(sc, seed, policy=spec.policy, learning=spec.learning)
+    events: list[dict] = []
+    twin_stats: list[dict] = []
+    tmin = sc.agent.temperature_min
+
+    if spec.offline:
+        if checkpoint_dir is None:
+            raise ScenarioError("offline needs the checkpoint of an online run (checkpoint_dir)")
+        agents, _ = load_agents(checkpoint_dir / f"online-seed{seed}.msgpack")
+        engine.preset_agents = agents
+        engine.temperature_override = tmin  # frozen: exploit the converged policy
+    if spec.name == "online":
+        engine.keep_removed_agents = True  # the checkpoint holds every vehicle's last weights
+
+    twin: TwinWorker | None = None
+    if spec.k is not None:
+        t_dt = (spec.t_dt_s * time_scale) if spec.t_dt_s is not None else sc.twin.t_dt_s
+        n_scen = len(sc.twin.multi_scenarios) if spec.multi else 1
+        sync_delay = n_scen * t_dt / sc.twin.speedup
+        triggers = sc.trigger_times(spec.k)
+        twin = TwinWorker()
+        state = {"sync_at": None, "trigger": 0}
+        parts = {"weights"} if sc.twin.sync_carries == "weights" else {"weights", "optimizer", "replay"}
+
+        def dt_hook(e: Engine) -> None:
+            if state["sync_at"] is not None and e.t >= state["sync_at"] - 1e-9:
+                result = twin.result()
+                synced = [vid for vid in result.agents if vid in e.agents]
+                for vid in synced:  # each agent applies its state whole or not at all (validated first)
+                    e.agents.import_state(vid, result.agents[vid], parts)
+                if spec.exploit:
+                    e.temperature_override = tmin
+                events.append({"kind": "sync", "time_s": e.t, "agents": len(synced)})
+                twin_stats.append({"trigger": state["trigger"] - 1, "sim_s": result.sim_s, "wall_s": result.wall_s,
+                                   "scenarios": [s.__dict__ for s in result.scenarios]})
+                state["sync_at"] = None
+            while triggers and e.t >= triggers[0] - 1e-9:
+                t_trig = triggers.pop(0)
+                if state["sync_at"] is not None:  # the twin is still busy: this trigger is skipped
+                    events.append({"kind": "skipped", "time_s": t_trig})
+                    continue
+                snap = e.snapshot()
+                twin.submit(sc, snap, stream_seed(seed, STREAM_TWIN, 1000 + state["trigger"]), spec.multi, t_dt)
+                events.append({"kind": "trigger", "time_s": e.t, "vehicles": len(snap.vehicles)})
+                state["sync_at"] = e.t + sync_delay
+                state["trigger"] += 1
+
+        engine.before_tasks.append(dt_hook)
+    try:
+        engine.run_until(sc.duration_s, progress)
+        if spec.name == "online" and checkpoint_dir is not None:
+            final = {**engine.removed_agents, **{v: engine.agents.export_state(v) for v in engine.agents.slot_of}}
+            save_agents(checkpoint_dir / f"online-seed{seed}.msgpack", final,
+                        {"scenario": sc.name, "seed": seed, "time_s": engine.t})
+    finally:
+        engine.close()
+        if twin is not None:
+            twin.close()
+    return MethodResult(spec.name, seed, engine.records, events, time.perf_counter() - wall, twin_stats)

@@ -1,0 +1,308 @@
+"""Scenario as data: typed, validated YAML describing servers, channel, tasks, phases, agents and the twin.
+
+Every number the simulation uses comes from here. `load_scenario("paper")` loads a shipped file,
+`load_scenario(path)` any YAML file; a bad file raises `ScenarioError` naming the field.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+
+
+class ScenarioError(ValueError):
+    """A scenario file that cannot be used; the message names the offending field."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ChannelConfig(_Strict):
+    tx_power_dbm: float = 30.0
+    noise_power_w: float = Field(1e-13, gt=0)
+    path_loss_exponent: float = Field(4.0, gt=0)
+    bandwidth_hz: float = Field(1.0e6, gt=0)
+    reference_distance_m: float = Field(1.0, gt=0)
+
+
+class ServerConfig(_Strict):
+    x: float
+    y: float
+    rate_hz: float = Field(gt=0)
+
+
+class TaskTemplate(_Strict):
+    name: str
+    demand_mean: float = Field(gt=0, description="cycles")
+    demand_std: float = Field(ge=0)
+    data_mean: float = Field(gt=0, description="bits")
+    data_std: float = Field(ge=0)
+
+
+class TaskConfig(_Strict):
+    templates: list[TaskTemplate] = Field(min_length=1)
+    demand_floor: float = Field(1e5, gt=0, description="Gaussian draws are clipped here before the multiplier")
+    data_floor: float = Field(1e3, gt=0)
+    first_task_mean_s: float | None = Field(
+        None, gt=0, description="mean wait for a vehicle's first task; null = the phase mean"
+    )
+    arrival_clock: Literal["step", "exact"] = Field(
+        "exact",
+        description="step: next arrival drawn from the step the task fired (reference, ~3 % fewer tasks); "
+        "exact: from its scheduled time (a true Poisson process, quantised only for firing)",
+    )
+
+
+class VehicleConfig(_Strict):
+    local_rate_min_hz: float = Field(gt=0)
+    local_rate_max_hz: float = Field(gt=0)
+    newcomer_init: Literal["cold", "clone"] = Field(
+        "cold", description="agent of a vehicle that joins mid-run: fresh, or a copy of a seeded-random peer"
+    )
+
+
+class Phase(_Strict):
+    name: str
+    start_s: float = Field(ge=0)
+    end_s: float
+    vehicles: int = Field(ge=1)
+    arrival_mean_s: float = Field(gt=0, description="per-vehicle mean inter-arrival time")
+    weights: list[float] = Field(description="task-template weights, one per template")
+    speed_factor: float = Field(1.0, gt=0)
+    demand_multiplier: float = Field(1.0, gt=0)
+    data_multiplier: float = Field(1.0, gt=0)
+    server_rates_hz: dict[int, float] = Field(
+        default_factory=dict, description="server index -> rate during this phase; others keep their base rate"
+    )
+    twin_triggers: bool = Field(True, description="whether the scheduled DT triggers fire in this phase")
+
+
+class NetworkConfig(_Strict):
+    grid_number: int = Field(11, ge=2)
+    grid_length_m: float = Field(200.0, gt=0)
+    lanes: int = Field(3, ge=1)
+    speed_mps: float = Field(13.0, gt=0)
+    traffic_lights: bool = True
+
+
+class MobilityConfig(_Strict):
+    backend: Literal["sumo", "grid-walk"] = Field(
+        "sumo", description="grid-walk is a numpy stand-in for unit tests only"
+    )
+    network: NetworkConfig = NetworkConfig()
+    route_waypoints: int = Field(8, ge=1, description="random way-points chained into each vehicle's route")
+    count_control_after_s: float = Field(0.0, ge=0, description="vehicle-count control starts at this time")
+
+
+class AgentConfig(_Strict):
+    """D3QN hyper-parameters (defaults: the reference's agent_pt.yaml)."""
+
+    hidden: int = 256
+    head_hidden: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-5
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-8
+    gamma: float = Field(0.95, ge=0, le=1)
+    buffer_size: int = Field(1000, ge=1)
+    batch_size: int = Field(32, ge=1)
+    learning_starts: int = Field(32, ge=1)
+    grad_clip_norm: float = Field(8.0, gt=0)
+    target_tau: float = Field(0.01, gt=0, le=1, description="Polyak factor of the soft target update per step")
+    temperature_start: float = Field(1.0, gt=0)
+    temperature_min: float = Field(0.1, gt=0)
+    temperature_decay: float = Field(0.985, gt=0, le=1, description="per gradient step, physical side")
+    init_gain: float = math.sqrt(2.0)
+    server_feature_order: Literal["load_rate_uplink", "rate_load_uplink"] = Field(
+        "load_rate_uplink", description="per-server feature order in the state (reference vs paper eq. 7)"
+    )
+    norm_local_rate_hz: float = 8e8
+    norm_load_cycles: float = 1e9
+    norm_data_bits: float = 5e7
+    norm_demand_cycles: float = 5e9
+    norm_server_rate_hz: float = 3.6e9
+    norm_uplink_bps: float = 8e6
+
+    @model_validator(mode="after")
+    def _check(self) -> AgentConfig:
+        if self.batch_size > self.buffer_size:
+            raise ValueError("batch_size must not exceed buffer_size")
+        if self.learning_starts < self.batch_size:
+            raise ValueError("learning_starts must be >= batch_size")
+        return self
+
+
+class TwinScenario(_Strict):
+    """One what-if scenario the twin runs; factors multiply the snapshot's values."""
+
+    name: str
+    speed: float = Field(1.0, gt=0)
+    demand: float = Field(1.0, gt=0)
+    data: float = Field(1.0, gt=0)
+    perturb: float = Field(
+        0.0, ge=0, lt=1, description="if > 0, each factor is additionally drawn from U[1-p, 1+p] (seeded)"
+    )
+
+
+class TwinConfig(_Strict):
+    trigger_offsets_s: dict[int, list[float]] = Field(
+        description="k -> offsets (s) after each phase start at which the twin is triggered"
+    )
+    t_dt_s: float = Field(500.0, gt=0, description="simulated seconds per twin scenario")
+    speedup: float = Field(
+        25.0, gt=0, description="twin sim-s per physical sim-s; sync lands t_dt_total / speedup after trigger"
+    )
+    temperature_decay: float = Field(0.95, gt=0, le=1)
+    sync_carries: Literal["weights", "full"] = Field(
+        "full", description="weights: online+target nets; full: also Adam state and replay buffer"
+    )
+    mirror_task_multipliers: bool = Field(True, description="copy demand/data multipliers into the twin")
+    mirror_speed_factor: bool = Field(True, description="copy the vehicles' speed factor into the twin")
+    multi_scenarios: list[TwinScenario] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _check(self) -> TwinConfig:
+        for k, offs in self.trigger_offsets_s.items():
+            if len(offs) != k:
+                raise ValueError(f"trigger_offsets_s[{k}] must list exactly {k} offsets, got {len(offs)}")
+            if any(o < 0 for o in offs) or sorted(offs) != list(offs):
+                raise ValueError(f"trigger_offsets_s[{k}] must be non-negative and ascending")
+        return self
+
+
+class RandomPolicyConfig(_Strict):
+    local_probability: float = Field(1.0 / 17.0, ge=0, le=1)
+
+
+class Scenario(_Strict):
+    name: str
+    description: str = ""
+    step_s: float = Field(0.5, gt=0)
+    channel: ChannelConfig = ChannelConfig()
+    servers: list[ServerConfig] = Field(min_length=1)
+    vehicles: VehicleConfig
+    tasks: TaskConfig
+    phases: list[Phase] = Field(min_length=1)
+    mobility: MobilityConfig = MobilityConfig()
+    agent: AgentConfig = AgentConfig()
+    twin: TwinConfig
+    random_policy: RandomPolicyConfig = RandomPolicyConfig()
+
+    @model_validator(mode="after")
+    def _check(self) -> Scenario:
+        n_templates = len(self.tasks.templates)
+        if self.vehicles.local_rate_max_hz < self.vehicles.local_rate_min_hz:
+            raise ValueError("vehicles.local_rate_max_hz must be >= local_rate_min_hz")
+        prev_end = 0.0
+        for i, ph in enumerate(self.phases):
+            where = f"phases[{i}] ({ph.name})"
+            if ph.start_s != prev_end:
+                raise ValueError(f"{where}: start_s {ph.start_s} must equal the previous phase's end {prev_end}")
+            if ph.end_s <= ph.start_s:
+                raise ValueError(f"{where}: end_s must be after start_s")
+            if len(ph.weights) != n_templates:
+                raise ValueError(f"{where}: weights has {len(ph.weights)} entries, tasks.templates has {n_templates}")
+            if any(w < 0 for w in ph.weights) or sum(ph.weights) <= 0:
+                raise ValueError(f"{where}: weights must be non-negative with a positive sum")
+            for idx in ph.server_rates_hz:
+                if not 0 <= idx < len(self.servers):
+                    raise ValueError(f"{where}: server_rates_hz names server {idx}, only 0..{len(self.servers) - 1} exist")
+            if any(r <= 0 for r in ph.server_rates_hz.values()):
+                raise ValueError(f"{where}: server rates must be positive")
+            prev_end = ph.end_s
+        if self.agent.temperature_min > self.agent.temperature_start:
+            raise ValueError("agent.temperature_min must be <= temperature_start")
+        return self
+
+    # ---- derived quantities -------------------------------------------------------------
+    @property
+    def duration_s(self) -> float:
+        return self.phases[-1].end_s
+
+    @property
+    def n_servers(self) -> int:
+        return len(self.servers)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.servers) + 1
+
+    @property
+    def state_dim(self) -> int:
+        return 4 + 3 * len(self.servers)
+
+    def phase_index(self, t: float) -> int:
+        """Phase active at time t: start <= t < end; after the last phase ends, the last stays active."""
+        for i, ph in enumerate(self.phases):
+            if t < ph.end_s:
+                return i
+        return len(self.phases) - 1
+
+    def trigger_times(self, k: int) -> list[float]:
+        """Scheduled twin trigger times for k triggers per phase (phases with twin_triggers only)."""
+        if k not in self.twin.trigger_offsets_s:
+            raise ScenarioError(f"twin.trigger_offsets_s has no entry for k={k} (have {sorted(self.twin.trigger_offsets_s)})")
+        times = []
+        for ph in self.phases:
+            if ph.twin_triggers:
+                times += [ph.start_s + o for o in self.twin.trigger_offsets_s[k] if ph.start_s + o < ph.end_s]
+        return times
+
+    def scaled(self, factor: float) -> Scenario:
+        """Shrink every phase, trigger offset and T_DT by `factor` (0 < factor <= 1) for quick runs."""
+        if not 0 < factor <= 1:
+            raise ScenarioError(f"time scale must be in (0, 1], got {factor}")
+        if factor == 1:
+            return self
+        data = self.model_dump()
+        for ph in data["phases"]:
+            ph["start_s"] *= factor
+            ph["end_s"] *= factor
+        tw = data["twin"]
+        tw["trigger_offsets_s"] = {k: [o * factor for o in v] for k, v in tw["trigger_offsets_s"].items()}
+        tw["t_dt_s"] *= factor
+        data["mobility"]["count_control_after_s"] *= factor
+        data["name"] = f"{self.name}@{factor:g}"
+        return Scenario.model_validate(data)
+
+
+def _format_error(err: ValidationError, source: str) -> str:
+    lines = [f"invalid scenario {source}:"]
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        lines.append(f"  {loc}: {e['msg']}")
+    return "\n".join(lines)
+
+
+def shipped_scenarios() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """Load a shipped scenario by name (`paper`, `reference`) or any YAML file by path."""
+    path = Path(name_or_path)
+    if not path.suffix and (SCENARIO_DIR / f"{name_or_path}.yaml").exists():
+        path = SCENARIO_DIR / f"{name_or_path}.yaml"
+    if not path.exists():
+        raise ScenarioError(f"no scenario '{name_or_path}': not a file, and shipped ones are {shipped_scenarios()}")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ScenarioError(f"invalid scenario {path}: not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ScenarioError(f"invalid scenario {path}: the top level must be a mapping")
+    return parse_scenario(data, str(path))
+
+
+def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(_format_error(exc, source)) from None

@@ -1,0 +1,152 @@
+"""The digital twin's what-if training (Algorithm 1, stage 2): rebuild the world from Phi, train all agents.
+
+`train_in_twin` is a pure function of (scenario, snapshot, seed): the in-process experiment runs it in a
+worker process (libsumo holds one simulation per process) and the digital_twin service calls it too.
+Each what-if scenario starts from the same Phi; weights carry over from one scenario to the next.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from twinloop.agent import AgentState
+from twinloop.engine import STREAM_TWIN, Engine, Snapshot, stream_seed
+from twinloop.scenario import Scenario, TwinScenario
+
+
+@dataclass
+class TwinScenarioStats:
+    name: str
+    factors: dict[str, float]
+    sim_s: float
+    wall_s: float
+    tasks: int
+    mean_latency_s: float
+
+
+@dataclass
+class TwinResult:
+    agents: dict[str, AgentState]
+    scenarios: list[TwinScenarioStats] = field(default_factory=list)
+
+    @property
+    def sim_s(self) -> float:
+        return sum(s.sim_s for s in self.scenarios)
+
+    @property
+    def wall_s(self) -> float:
+        return sum(s.wall_s for s in self.scenarios)
+
+
+def scenario_factors(ts: TwinScenario, rng: np.random.Generator) -> dict[str, float]:
+    """Speed, demand and data factors of one what-if scenario: fixed, times U[1-p, 1+p] when perturbed."""
+    out = {"speed": ts.speed, "demand": ts.demand, "data": ts.data}
+    if ts.perturb > 0:
+        out = {k: v * float(rng.uniform(1 - ts.perturb, 1 + ts.perturb)) for k, v in out.items()}
+    return out
+
+
+def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str, float]) -> Scenario:
+    """The twin's scenario: one phase of T_DT seconds holding Phi's conditions (rates, lambda, w, fleet size)."""
+    tw = base.twin
+    data = base.model_dump()
+    data["name"] = f"{base.name}:twin"
+    data["servers"] = [
+        {"x": float(x), "y": float(y), "rate_hz": float(r)}
+        for (x, y), r in zip(snap.server_xy, snap.server_rate_hz, strict=True)
+    ]
+    data["phases"] = [{
+        "name": "twin", "start_s": 0.0, "end_s": t_dt_s, "vehicles": max(1, len(snap.vehicles)),
+        "arrival_mean_s": snap.arrival_mean_s, "weights": snap.weights,
+        "speed_factor": (snap.speed_factor if tw.mirror_speed_factor else 1.0) * factors["speed"],
+        "demand_multiplier": (snap.demand_multiplier if tw.mirror_task_multipliers else 1.0) * factors["demand"],
+        "data_multiplier": (snap.data_multiplier if tw.mirror_task_multipliers else 1.0) * factors["data"],
+        "twin_triggers": False,
+    }]  # fmt: skip
+    data["tasks"]["first_task_mean_s"] = None  # Phi holds no pending arrival times: draw from lambda
+    data["mobility"]["count_control_after_s"] = 0.0
+    return Scenario.model_validate(data)
+
+
+def train_in_twin(
+    base: Scenario, snap: Snapshot, seed: int, multi: bool, t_dt_s: float, progress=None
+) -> TwinResult:
+    """Run T_DT simulated seconds per what-if scenario from Phi; return every agent's trained state."""
+    tw = base.twin
+    plan = tw.multi_scenarios if multi else [TwinScenario(name="baseline")]
+    agents = dict(snap.agents)
+    result = TwinResult(agents={})
+    for i, ts in enumerate(plan):
+        rng = np.random.default_rng(stream_seed(seed, STREAM_TWIN, i))
+        factors = scenario_factors(ts, rng)
+        world = twin_world(base, snap, t_dt_s, factors)
+        start = Snapshot(**{**snap.__dict__, "agents": agents})
+        wall = time.perf_counter()
+        engine = Engine(world, stream_seed(seed, STREAM_TWIN, i, 1), initial=start,
+                        agent_temperature_decay=tw.temperature_decay, reset_temperature=True)
+        engine.keep_removed_agents = True
+        try:
+            engine.run_until(t_dt_s, progress)
+        finally:
+            engine.close()
+        agents = {**agents, **engine.removed_agents}
+        agents.update({vid: engine.agents.export_state(vid) for vid in engine.agents.slot_of})
+        lat = np.array([r.latency_s for r in engine.records])
+        result.scenarios.append(TwinScenarioStats(
+            ts.name, factors, t_dt_s, time.perf_counter() - wall, len(lat),
+            float(lat.mean()) if len(lat) else float("nan"),
+        ))  # fmt: skip
+    result.agents = {vid: agents[vid] for vid in snap.agents if vid in agents}
+    return result
+
+
+# ---- a twin in its own process (libsumo: one simulation per process) -------------------------------
+def _worker_main(conn) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    while True:
+        request = conn.recv()
+        if request is None:
+            return
+        try:
+            conn.send(("ok", train_in_twin(*request)))
+        except Exception as exc:  # report, don't die silently: the caller raises it
+            conn.send(("error", repr(exc)))
+
+
+class TwinWorker:
+    """A long-lived twin process: submit() a training job, result() waits for it. One job at a time."""
+
+    def __init__(self) -> None:
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_worker_main, args=(child,), daemon=True, name="twinloop-twin")
+        self._proc.start()
+        child.close()
+        self.busy = False
+
+    def submit(self, base: Scenario, snap: Snapshot, seed: int, multi: bool, t_dt_s: float) -> None:
+        if self.busy:
+            raise RuntimeError("the twin is still training")
+        self._conn.send((base, snap, seed, multi, t_dt_s))
+        self.busy = True
+
+    def result(self) -> TwinResult:
+        status, payload = self._conn.recv()
+        self.busy = False
+        if status != "ok":
+            raise RuntimeError(f"twin training failed: {payload}")
+        return payload
+
+    def close(self) -> None:
+        with contextlib.suppress(BrokenPipeError, OSError):
+            self._conn.send(None)
+        self._proc.join(timeout=10)
+        if self._proc.is_alive():
+            self._proc.kill()

@@ -1,0 +1,168 @@
+"""Tests for twinloop.report: percentile rule, lossless CSV, phase statistics, tables and plots."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from twinloop import report
+from twinloop.report import (
+    TASK_COLUMNS,
+    ci95_half_width,
+    paper_table_i,
+    percentile_rank,
+    phase_table,
+    plot_phase_means,
+    plot_trajectory,
+    read_tasks_csv,
+    write_table,
+    write_tasks_csv,
+)
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+PHASES = ["Warmup", "Phase 1"]
+
+
+def _row(method, seed, t, latency, phase, task_id=0):
+    return {"method": method, "seed": seed, "sim_time": t, "vehicle": f"veh{task_id % 3}", "task_id": task_id,
+            "template": task_id % 2, "demand_cycles": 1.0e9 / 3.0, "data_bits": 8.0e6 * math.pi, "action": 1,
+            "latency_s": latency, "phase": phase, "phase_name": PHASES[phase]}
+
+
+def _as_tasks(rows):
+    return {col: np.array([r[col] for r in rows]) for col in TASK_COLUMNS}
+
+
+def test_percentile_rank_reference_rule():
+    values = np.arange(1.0, 11.0)
+    assert percentile_rank(values, 0.9) == 10.0  # int(10*0.9) = 9 -> 10
+    assert percentile_rank(values, 0.99) == 10.0  # int(9.9) = 9
+    assert percentile_rank(values, 0.5) == 6.0  # index 5
+    assert percentile_rank(values, 0.0) == 1.0
+    assert percentile_rank(values, 1.0) == 10.0  # clamped to n-1
+    assert percentile_rank(np.array([7.0, 3.0, 9.0, 1.0, 5.0]), 0.5) == 5.0  # sorted 1,3,5,7,9; index 2
+    assert percentile_rank(np.array([7.0, 3.0, 9.0, 1.0, 5.0]), 0.9) == 9.0  # index 4
+    assert percentile_rank(np.array([4.2]), 0.99) == 4.2
+    assert math.isnan(percentile_rank(np.array([]), 0.9))
+
+
+def test_csv_round_trip_is_lossless(tmp_path):
+    rng = np.random.default_rng(0)
+    rows = [_row("Online", s, float(rng.uniform(0, 3000)), float(rng.exponential(5.0)), int(rng.integers(0, 2)),
+                 task_id=i) for i, s in enumerate([0, 0, 1, 1, 2])]
+    rows[0]["latency_s"] = float("inf")
+    rows[1]["sim_time"] = np.float64(0.1) + np.float64(0.2)  # numpy scalar, not a "nice" decimal
+    path = tmp_path / "tasks.csv"
+    write_tasks_csv(path, rows)
+
+    with path.open() as fh:
+        assert next(csv.reader(fh)) == TASK_COLUMNS
+    back = read_tasks_csv(path)
+    assert back["latency_s"].dtype == np.float64 and back["seed"].dtype == np.int64
+    assert back["method"].dtype.kind == "U" and back["phase_name"].dtype.kind == "U"
+    for col in TASK_COLUMNS:
+        expected = np.array([r[col] for r in rows])
+        if col in report.FLOAT_COLUMNS:
+            assert back[col].tobytes() == expected.astype(np.float64).tobytes(), col  # bit-identical
+        else:
+            assert back[col].tolist() == expected.tolist(), col
+    assert len(path.read_text().splitlines()) == len(rows) + 1
+
+
+def test_phase_table_single_seed():
+    rows = [_row("A", 0, float(i), float(i + 1), 0, i) for i in range(10)]  # A warmup: 1..10
+    rows += [_row("A", 0, 100.0 + i, 2.0 * (i + 1), 1, i) for i in range(5)]  # A phase 1: 2,4,6,8,10
+    rows += [_row("A", 0, 200.0, float("nan"), 1, 99)]
+    rows += [_row("B", 0, float(i), 3.0, 0, i) for i in range(4)]  # B warmup only
+    table = phase_table(_as_tasks(rows), ["B", "A"], PHASES)
+
+    assert [(r["method"], r["phase"]) for r in table] == [("B", "Warmup"), ("B", "Phase 1"),
+                                                          ("A", "Warmup"), ("A", "Phase 1")]
+    b_warm, b_p1, a_warm, a_p1 = table
+    assert (a_warm["n"], a_warm["mean"], a_warm["p90"], a_warm["p99"]) == (10, 5.5, 10.0, 10.0)
+    assert (a_p1["n"], a_p1["n_nonfinite"], a_p1["mean"], a_p1["p90"]) == (5, 1, 6.0, 10.0)
+    assert (b_warm["n"], b_warm["mean"], b_warm["p90"], b_warm["seeds"]) == (4, 3.0, 3.0, 1)
+    assert b_p1["n"] == 0 and math.isnan(b_p1["mean"]) and math.isnan(b_p1["p99"])
+    assert "mean_ci95" not in a_warm
+
+
+def test_ci95_half_width_three_seeds():
+    assert ci95_half_width(np.array([1.0, 2.0, 3.0])) == pytest.approx(4.303 / math.sqrt(3), rel=1e-4)
+    assert report.t95(1) == pytest.approx(12.706, abs=1e-3)
+    assert report.t95(31) == 1.96
+    assert math.isnan(ci95_half_width(np.array([1.0])))
+
+    # per-seed means 1, 2, 3 (each seed: two tasks) -> pooled mean 2, CI half-width t(2)*1/sqrt(3)
+    rows = [_row("A", s, float(j), lat, 0, j) for s, lats in enumerate([(0.5, 1.5), (2.0, 2.0), (1.0, 5.0)])
+            for j, lat in enumerate(lats)]
+    (row,) = phase_table(_as_tasks(rows), ["A"], ["Warmup"])
+    assert row["seeds"] == 3 and row["n"] == 6
+    assert row["mean"] == pytest.approx(2.0) and row["mean_seed_mean"] == pytest.approx(2.0)
+    assert row["mean_ci95"] == pytest.approx(4.3027 / math.sqrt(3), rel=1e-6)
+    assert row["p90_seed_mean"] == pytest.approx((1.5 + 2.0 + 5.0) / 3)  # per-seed max of two values
+    assert row["p90"] == 5.0
+
+
+def _table_rows():
+    rows = []
+    for m, scale in (("random", 100.0), ("online", 1.0)):
+        for s in range(3):
+            rows += [_row(m, s, float(10 * p + j), scale * (1 + j + s), p, j) for p in range(2) for j in range(5)]
+    return phase_table(_as_tasks(rows), ["random", "online"], PHASES)
+
+
+def test_write_table(tmp_path):
+    rows = _table_rows()
+    labels = {"random": "Random", "online": "Online"}
+    write_table(rows, tmp_path, labels=labels, paper=paper_table_i())
+
+    with (tmp_path / "table.csv").open() as fh:
+        csv_rows = list(csv.DictReader(fh))
+    assert len(csv_rows) == len(rows)
+    assert {"method", "phase", "n", "mean", "p90", "p99", "seeds", "mean_ci95"} <= set(csv_rows[0])
+
+    md = (tmp_path / "table.md").read_text().splitlines()
+    assert md[2] == "| Method | Warmup Mean | P90 | P99 | Phase 1 Mean | P90 | P99 |"
+    assert any(line.startswith("| Random | ") for line in md)
+    online = next(line for line in md if line.startswith("| Online | "))
+    assert online.count("±") == 6  # 3 seeds -> mean ± ci in every cell
+    assert any("Paper Table I" in line for line in md)
+    assert "| Random | 7.404 | 15.180 | 37.575 | 113.712 |" in "\n".join(md)
+    assert any("Ratio ours / paper" in line for line in md)
+    assert "int(n*q)" in md[-1]
+
+
+def test_write_table_single_seed_no_paper(tmp_path):
+    rows = phase_table(_as_tasks([_row("A", 0, 0.0, 1.25, 0), _row("A", 0, 1.0, 2.5, 1)]), ["A"], PHASES)
+    write_table(rows, tmp_path)
+    md = (tmp_path / "table.md").read_text()
+    assert "| A | 1.250 | 1.250 | 1.250 | 2.500 | 2.500 | 2.500 |" in md
+    assert "±" not in md and "Paper" not in md
+
+
+def test_paper_table_i_shape():
+    paper = paper_table_i()
+    assert list(paper) == ["Random", "Online", "Offline", "Exploit (T_DT=250)", "Exploit (T_DT=500)",
+                           "DT k=1 (T_DT=500)", "DT k=2 (T_DT=500)", "DT k=4 (T_DT=500)",
+                           "DT multi k=1 (T_DT=500)", "DT multi k=2 (T_DT=500)"]
+    assert all(len(v) == 12 for v in paper.values())
+    assert paper["DT multi k=2 (T_DT=500)"][-1] == 18.401
+
+
+def test_plots_write_png(tmp_path):
+    rows = _table_rows()
+    bars = tmp_path / "bars.png"
+    plot_phase_means(rows, bars, labels={"random": "Random"})
+    assert bars.read_bytes()[:8] == PNG_MAGIC
+
+    rng = np.random.default_rng(1)
+    task_rows = [_row(m, s, float(t), float(rng.exponential(3.0)), int(t >= 500), i)
+                 for m in ("online", "dt") for s in range(2) for i, t in enumerate(rng.uniform(0, 1000, 200))]
+    task_rows[0]["latency_s"] = 1.0e4  # a spike that must not flatten the plot
+    events = {"dt": [{"kind": "trigger", "time_s": 520.0}, {"kind": "sync", "time_s": 250.0},
+                     {"kind": "sync", "time_s": 750.0}]}
+    traj = tmp_path / "sub" / "traj.png"
+    plot_trajectory(_as_tasks(task_rows), ["online", "dt", "missing"], traj, phase_bounds=[500.0],
+                    events=events, bin_s=50.0, labels={"dt": "DT k=1"})
+    assert traj.stat().st_size > 1000 and traj.read_bytes()[:8] == PNG_MAGIC
