@@ -20,103 +20,34 @@ Every random stream is derived from the run seed with numpy SeedSequence keys (s
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from twinloop import physics
 from twinloop.agent import AgentPool, AgentState, RandomPolicy, build_states, server_load_feature
-from twinloop.mobility import Mobility, make_mobility
+from twinloop.mobility import Mobility
 from twinloop.scenario import Scenario
-
-# keys of the independent random streams derived from one run seed
-STREAM_SUMO, STREAM_VEHICLE, STREAM_AGENT, STREAM_TWIN, STREAM_MENTOR = 1, 2, 3, 4, 5
-
-
-def stream_seed(seed: int, *key: int) -> int:
-    """A 63-bit seed for the stream `key` of run `seed` (independent of every other stream)."""
-    return int(np.random.SeedSequence([seed, *key]).generate_state(2, np.uint64)[0] >> np.uint64(1))
-
-
-@dataclass
-class TaskRecord:
-    sim_time: float
-    vehicle: str
-    task_id: int
-    template: int
-    demand_cycles: float
-    data_bits: float
-    action: int
-    latency_s: float
-    phase: int
-
-
-@dataclass
-class VehicleSnapshot:
-    vid: str
-    number: int
-    x: float
-    y: float
-    vx: float
-    vy: float
-    rate_hz: float
-    load_cycles: float
-
-
-@dataclass
-class Snapshot:
-    """Phi (eq. 9) at a tick boundary, plus what the twin needs to be faithful."""
-
-    time_s: float
-    phase: int
-    server_xy: np.ndarray
-    server_rate_hz: np.ndarray
-    server_load_cycles: np.ndarray
-    vehicles: list[VehicleSnapshot]
-    arrival_mean_s: float
-    weights: list[float]
-    demand_multiplier: float
-    data_multiplier: float
-    speed_factor: float
-    agents: dict[str, AgentState] = field(default_factory=dict)
-
-
-class Fleet:
-    """The vehicles present, as parallel arrays in join order (the deterministic processing order)."""
-
-    def __init__(self) -> None:
-        self.ids: list[str] = []
-        self.number = np.zeros(0, dtype=np.int64)
-        self.rate = np.zeros(0)
-        self.load = np.zeros(0)
-        self.next_task = np.zeros(0)
-        self.rngs: list[np.random.Generator] = []
-
-    def __len__(self) -> int:
-        return len(self.ids)
-
-    def add(self, vid: str, number: int, rate: float, load: float, next_task: float, rng) -> None:
-        self.ids.append(vid)
-        self.number = np.append(self.number, number)
-        self.rate = np.append(self.rate, rate)
-        self.load = np.append(self.load, load)
-        self.next_task = np.append(self.next_task, next_task)
-        self.rngs.append(rng)
-
-    def remove(self, vid: str) -> None:
-        k = self.ids.index(vid)
-        del self.ids[k], self.rngs[k]
-        self.number = np.delete(self.number, k)
-        self.rate = np.delete(self.rate, k)
-        self.load = np.delete(self.load, k)
-        self.next_task = np.delete(self.next_task, k)
-
+from twinloop.world import (  # noqa: F401  (re-exported: the engine's public vocabulary)
+    STREAM_AGENT,
+    STREAM_MENTOR,
+    STREAM_SUMO,
+    STREAM_TWIN,
+    STREAM_VEHICLE,
+    DueTasks,
+    Fleet,
+    Snapshot,
+    TaskRecord,
+    VehicleSnapshot,
+    World,
+    stream_seed,
+)
 
 Hook = Callable[["Engine"], None]
 
 
 class Engine:
-    """World + agents of one run. `policy` is "d3qn" or "random"; `learning` switches online updates."""
+    """World + agents of one run in one process. `policy` is "d3qn" or "random"; `learning` switches
+    online updates; `temperature_override` makes every agent act at that temperature (Exploit, Offline)."""
 
     def __init__(
         self,
@@ -132,25 +63,14 @@ class Engine:
         self.sc = scenario
         self.seed = seed
         self.learning = learning and policy == "d3qn"
-        self.step_s = scenario.step_s
-        self.t = 0.0
-        self.tick = 0
-        self.phase = -1
-        self.task_counter = 0
-        self.vehicle_counter = 0
         self.temperature_override: float | None = None
         self.before_tasks: list[Hook] = []
         self.records: list[TaskRecord] = []
         self.removed_agents: dict[str, AgentState] = {}
         self.keep_removed_agents = False
         self.preset_agents: dict[str, AgentState] = {}  # vid -> state for vehicles created later (Offline)
-
-        self.server_xy = np.array([[s.x, s.y] for s in scenario.servers], dtype=np.float64)
-        self.base_rate = np.array([s.rate_hz for s in scenario.servers], dtype=np.float64)
-        self.server_rate = self.base_rate.copy()
-        self.server_load = np.zeros(scenario.n_servers)
-        self.fleet = Fleet()
         self._mentor_rng = np.random.default_rng(stream_seed(seed, STREAM_MENTOR))
+        self._reset_temperature = reset_temperature
         if policy == "d3qn":
             self.agents: AgentPool | RandomPolicy = AgentPool(scenario.agent, scenario.state_dim, scenario.n_actions)
             if agent_temperature_decay is not None:
@@ -159,170 +79,93 @@ class Engine:
             self.agents = RandomPolicy(scenario.random_policy.local_probability, scenario.n_actions)
         else:
             raise ValueError(f"unknown policy {policy!r}")
-        # SUMO takes a 31-bit seed
-        sumo_seed = stream_seed(seed, STREAM_SUMO) % (2**31 - 1)
-        self.mobility = mobility or make_mobility(scenario.mobility, scenario.step_s, sumo_seed)
-        self.mobility.start()
-        self._apply_phase(0)
-        if initial is not None:
-            self._load_snapshot(initial, reset_temperature)
+        self.world = World(scenario, seed, initial, mobility)
+        self.world.on_join.append(self._agent_joins)
+        self.world.on_leave.append(self._agent_leaves)
+        self.world.place_initial()
 
-    # ---- vehicles -----------------------------------------------------------------------------
-    def _add_vehicle(self, vid: str | None = None, state: VehicleSnapshot | None = None,
-                     agent_state: AgentState | None = None) -> str:
-        number = self.vehicle_counter if state is None else state.number
-        self.vehicle_counter = max(self.vehicle_counter, number + 1)
-        vid = vid or f"veh{number:04d}"
-        rng = np.random.default_rng(stream_seed(self.seed, STREAM_VEHICLE, number))
-        vc = self.sc.vehicles
-        rate = float(rng.uniform(vc.local_rate_min_hz, vc.local_rate_max_hz))  # drawn even if replaced below
-        load = 0.0
-        if state is not None:
-            rate, load = state.rate_hz, state.load_cycles
-        first_mean = self.sc.tasks.first_task_mean_s or self.sc.phases[self.phase].arrival_mean_s
-        self.fleet.add(vid, number, rate, load, self.t + rng.exponential(first_mean), rng)
-        agent_seed = stream_seed(self.seed, STREAM_AGENT, number)
+    # the world's clock and state, for hooks and callers
+    @property
+    def t(self) -> float:
+        return self.world.t
+
+    @property
+    def tick(self) -> int:
+        return self.world.tick
+
+    @property
+    def phase(self) -> int:
+        return self.world.phase
+
+    @property
+    def fleet(self) -> Fleet:
+        return self.world.fleet
+
+    @property
+    def mobility(self) -> Mobility:
+        return self.world.mobility
+
+    @property
+    def server_load(self) -> np.ndarray:
+        return self.world.server_load
+
+    @property
+    def server_rate(self) -> np.ndarray:
+        return self.world.server_rate
+
+    # ---- agents follow their vehicles ------------------------------------------------------------
+    def _agent_joins(self, vid: str, number: int, state: VehicleSnapshot | None) -> None:
+        initial = self.world._initial
+        agent_state = initial.agents.get(vid) if (initial is not None and state is not None) else None
         if agent_state is None:
             agent_state = self.preset_agents.get(vid)
         if agent_state is None and self.sc.vehicles.newcomer_init == "clone" and len(self.agents) > 0 \
                 and isinstance(self.agents, AgentPool):
             mentor = sorted(self.agents.slot_of)[int(self._mentor_rng.integers(len(self.agents)))]
             agent_state = self.agents.export_state(mentor)
-        self.agents.add(vid, agent_seed, agent_state)
-        if state is None:
-            self.mobility.add_vehicle(vid)
-        else:
-            self.mobility.add_vehicle(vid, (state.x, state.y), float(np.hypot(state.vx, state.vy)))
-        return vid
+        self.agents.add(vid, stream_seed(self.seed, STREAM_AGENT, number), agent_state)
+        if self._reset_temperature and state is not None and isinstance(self.agents, AgentPool):
+            self.agents.temperature[self.agents.slot(vid)] = self.sc.agent.temperature_start
 
-    def _remove_vehicle(self, vid: str) -> None:
-        self.fleet.remove(vid)
+    def _agent_leaves(self, vid: str) -> None:
         final = self.agents.remove(vid)
         if self.keep_removed_agents and final is not None:
             self.removed_agents[vid] = final
-        self.mobility.remove_vehicle(vid)
 
-    def _control_vehicle_count(self) -> None:
-        if self.tick > 1 and self.t < self.sc.mobility.count_control_after_s:
-            return  # the initial population is placed on the first tick
-        target = self.sc.phases[self.phase].vehicles
-        while len(self.fleet) < target:
-            self._add_vehicle()
-        while len(self.fleet) > target:
-            self._remove_vehicle(self.fleet.ids[-1])  # the latest to join leaves first
-
-    # ---- phases -------------------------------------------------------------------------------
-    def _apply_phase(self, index: int) -> None:
-        self.phase = index
-        ph = self.sc.phases[index]
-        self.server_rate = self.base_rate.copy()
-        for j, rate in ph.server_rates_hz.items():
-            self.server_rate[j] = rate
-        self.mobility.set_speed_factor(ph.speed_factor)
-
-    # ---- snapshot -----------------------------------------------------------------------------
     def snapshot(self, agents: bool = True) -> Snapshot:
         """Phi at this tick boundary (call from a before_tasks hook, or between ticks)."""
-        pos = self.mobility.positions(self.fleet.ids)
-        vel = self.mobility.velocities(self.fleet.ids)
-        vehicles = []
-        for k, vid in enumerate(self.fleet.ids):
-            x, y = pos[k]
-            if np.isnan(x):
-                continue  # not on the road yet: the twin would not know where it is
-            vehicles.append(VehicleSnapshot(vid, int(self.fleet.number[k]), float(x), float(y),
-                                            float(vel[k, 0]), float(vel[k, 1]),
-                                            float(self.fleet.rate[k]), float(self.fleet.load[k])))
-        ph = self.sc.phases[self.phase]
-        snap = Snapshot(
-            time_s=self.t, phase=self.phase, server_xy=self.server_xy.copy(),
-            server_rate_hz=self.server_rate.copy(), server_load_cycles=self.server_load.copy(),
-            vehicles=vehicles, arrival_mean_s=ph.arrival_mean_s, weights=list(ph.weights),
-            demand_multiplier=ph.demand_multiplier, data_multiplier=ph.data_multiplier,
-            speed_factor=ph.speed_factor,
-        )  # fmt: skip
+        snap = self.world.snapshot()
         if agents and isinstance(self.agents, AgentPool):
-            snap.agents = {v.vid: self.agents.export_state(v.vid) for v in vehicles}
+            snap.agents = {v.vid: self.agents.export_state(v.vid) for v in snap.vehicles}
         return snap
-
-    def _load_snapshot(self, snap: Snapshot, reset_temperature: bool) -> None:
-        """Start from Phi: server rates and backlogs, every vehicle where it was with its rate, backlog
-        and agent."""
-        self.server_rate = snap.server_rate_hz.copy()
-        self.base_rate = snap.server_rate_hz.copy()
-        self.server_load = snap.server_load_cycles.copy()
-        for v in snap.vehicles:
-            agent_state = snap.agents.get(v.vid)
-            self._add_vehicle(v.vid, v, agent_state)
-            if reset_temperature and isinstance(self.agents, AgentPool):
-                self.agents.temperature[self.agents.slot(v.vid)] = self.sc.agent.temperature_start
 
     # ---- the tick -----------------------------------------------------------------------------
     def step(self) -> None:
-        sc, dt = self.sc, self.step_s
-        self.t = self.mobility.step()
-        self.tick += 1
-        phase = sc.phase_index(self.t)
-        if phase != self.phase:
-            self._apply_phase(phase)
-        self._control_vehicle_count()
-        self.server_load = physics.drain(self.server_load, self.server_rate, dt)
-        self.fleet.load = physics.drain(self.fleet.load, self.fleet.rate, dt)
+        sc, world = self.sc, self.world
+        world.advance()
         for hook in self.before_tasks:
             hook(self)
-
-        fleet = self.fleet
-        due = np.flatnonzero(fleet.next_task <= self.t + 1e-9)
+        due = world.draw_tasks()
         if len(due) == 0:
             return
-        pos = self.mobility.positions([fleet.ids[k] for k in due])
-        on_road = ~np.isnan(pos[:, 0])
-        due, pos = due[on_road], pos[on_road]
-        if len(due) == 0:
-            return  # tasks of vehicles still waiting to enter the road stay due
-
-        ph = sc.phases[self.phase]
-        tasks = sc.tasks
-        weights = np.asarray(ph.weights, dtype=np.float64)
-        weights = weights / weights.sum()
-        n = len(due)
-        template = np.empty(n, dtype=np.int64)
-        demand = np.empty(n)
-        data = np.empty(n)
-        for i, k in enumerate(due):
-            rng = fleet.rngs[k]
-            template[i] = rng.choice(len(weights), p=weights)
-            tt = tasks.templates[template[i]]
-            demand[i] = max(tasks.demand_floor, rng.normal(tt.demand_mean, tt.demand_std)) * ph.demand_multiplier
-            data[i] = max(tasks.data_floor, rng.normal(tt.data_mean, tt.data_std)) * ph.data_multiplier
-            # exact: a true Poisson process (next from the scheduled time); step: the reference's, from now
-            base = fleet.next_task[k] if tasks.arrival_clock == "exact" else self.t
-            fleet.next_task[k] = base + rng.exponential(ph.arrival_mean_s)
-
-        uplink = physics.rate_matrix(pos, self.server_xy, sc.channel)
-        states = build_states(sc.agent, fleet.rate[due], fleet.load[due], data, demand,
-                              self.server_load, self.server_rate, uplink)
-        slots = np.array([self.agents.slot(fleet.ids[k]) for k in due], dtype=np.int64)
-        temps = None
-        if self.temperature_override is not None:
-            temps = np.full(n, self.temperature_override)
+        fleet = world.fleet
+        uplink = world.uplink(due.xy)
+        states = build_states(sc.agent, fleet.rate[due.index], fleet.load[due.index], due.data, due.demand,
+                              world.server_load, world.server_rate, uplink)
+        slots = np.array([self.agents.slot(v) for v in due.vids], dtype=np.int64)
+        temps = None if self.temperature_override is None else np.full(len(due), self.temperature_override)
         actions = self.agents.act(slots, states, temps)
-
-        load_offset = 4 + server_load_feature(sc.agent)
-        next_states = states.copy()
-        for i, k in enumerate(due):
+        next_states = next_observations(sc.agent, states, actions, due.demand)
+        for i, k in enumerate(due.index):
             a = int(actions[i])
-            latency = physics.task_latency(a, demand[i], data[i], fleet.load[k], fleet.rate[k],
-                                           self.server_load, self.server_rate, uplink[i])
+            latency = physics.task_latency(a, due.demand[i], due.data[i], fleet.load[k], fleet.rate[k],
+                                           world.server_load, world.server_rate, uplink[i])
             if a == 0:
-                fleet.load[k] += demand[i]
-                next_states[i, 1] += demand[i] / sc.agent.norm_load_cycles
+                fleet.load[k] += due.demand[i]
             else:
-                self.server_load[a - 1] += demand[i]
-                next_states[i, load_offset + 3 * (a - 1)] += demand[i] / sc.agent.norm_load_cycles
-            self.records.append(TaskRecord(self.t, fleet.ids[k], self.task_counter, int(template[i]),
-                                           float(demand[i]), float(data[i]), a, latency, self.phase))
-            self.task_counter += 1
+                world.server_load[a - 1] += due.demand[i]
+            self.records.append(TaskRecord(world.t, due.vids[i], int(due.task_ids[i]), int(due.template[i]),
+                                           float(due.demand[i]), float(due.data[i]), a, latency, world.phase))
             if self.learning:
                 self.agents.store(int(slots[i]), states[i], a, -latency, next_states[i])
         if self.learning:
@@ -335,4 +178,14 @@ class Engine:
                 progress(self.t)
 
     def close(self) -> None:
-        self.mobility.close()
+        self.world.close()
+
+
+def next_observations(cfg, states: np.ndarray, actions: np.ndarray, demand: np.ndarray) -> np.ndarray:
+    """s' = s with each task's own cycles added to the queue it chose (local or server)."""
+    out = states.copy()
+    load_offset = 4 + server_load_feature(cfg)
+    for i, a in enumerate(actions):
+        col = 1 if a == 0 else load_offset + 3 * (int(a) - 1)
+        out[i, col] += demand[i] / cfg.norm_load_cycles
+    return out

@@ -1,0 +1,275 @@
+"""The physical world without its agents: SUMO mobility, servers, the fleet, phases, task generation, Phi.
+
+Import-light on purpose (numpy + libsumo, no torch): the pt_simulator service drives a World directly;
+the in-process `twinloop.engine.Engine` wraps one with the agents.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from twinloop import physics
+from twinloop.mobility import Mobility, make_mobility
+from twinloop.scenario import Scenario
+
+AgentState = dict  # see twinloop.agent (kept here so this module does not import torch)
+
+# keys of the independent random streams derived from one run seed
+STREAM_SUMO, STREAM_VEHICLE, STREAM_AGENT, STREAM_TWIN, STREAM_MENTOR = 1, 2, 3, 4, 5
+
+
+def stream_seed(seed: int, *key: int) -> int:
+    """A 63-bit seed for the stream `key` of run `seed` (independent of every other stream)."""
+    return int(np.random.SeedSequence([seed, *key]).generate_state(2, np.uint64)[0] >> np.uint64(1))
+
+
+@dataclass
+class TaskRecord:
+    sim_time: float
+    vehicle: str
+    task_id: int
+    template: int
+    demand_cycles: float
+    data_bits: float
+    action: int
+    latency_s: float
+    phase: int
+
+
+@dataclass
+class VehicleSnapshot:
+    vid: str
+    number: int
+    x: float
+    y: float
+    vx: float
+    vy: float
+    rate_hz: float
+    load_cycles: float
+
+
+@dataclass
+class Snapshot:
+    """Phi (eq. 9) at a tick boundary, plus what the twin needs to be faithful."""
+
+    time_s: float
+    phase: int
+    server_xy: np.ndarray
+    server_rate_hz: np.ndarray
+    server_load_cycles: np.ndarray
+    vehicles: list[VehicleSnapshot]
+    arrival_mean_s: float
+    weights: list[float]
+    demand_multiplier: float
+    data_multiplier: float
+    speed_factor: float
+    agents: dict[str, AgentState] = field(default_factory=dict)
+
+
+class Fleet:
+    """The vehicles present, as parallel arrays in join order (the deterministic processing order)."""
+
+    def __init__(self) -> None:
+        self.ids: list[str] = []
+        self.number = np.zeros(0, dtype=np.int64)
+        self.rate = np.zeros(0)
+        self.load = np.zeros(0)
+        self.next_task = np.zeros(0)
+        self.rngs: list[np.random.Generator] = []
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def add(self, vid: str, number: int, rate: float, load: float, next_task: float, rng) -> None:
+        self.ids.append(vid)
+        self.number = np.append(self.number, number)
+        self.rate = np.append(self.rate, rate)
+        self.load = np.append(self.load, load)
+        self.next_task = np.append(self.next_task, next_task)
+        self.rngs.append(rng)
+
+    def remove(self, vid: str) -> None:
+        k = self.ids.index(vid)
+        del self.ids[k], self.rngs[k]
+        self.number = np.delete(self.number, k)
+        self.rate = np.delete(self.rate, k)
+        self.load = np.delete(self.load, k)
+        self.next_task = np.delete(self.next_task, k)
+
+
+@dataclass
+class DueTasks:
+    """The tasks drawn in one tick, in vehicle join order (the order they execute in)."""
+
+    index: np.ndarray  # positions in the fleet arrays
+    vids: list[str]
+    numbers: np.ndarray
+    xy: np.ndarray  # [n, 2] vehicle positions
+    template: np.ndarray
+    demand: np.ndarray
+    data: np.ndarray
+    task_ids: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.vids)
+
+
+class World:
+    """The physical world of one run without its agents: SUMO mobility, servers, the fleet, phases and
+    task generation. The in-process `Engine` and the pt_simulator service both drive one of these.
+
+    `on_join(vid, number, vehicle_snapshot_or_None)` and `on_leave(vid)` callbacks let the owner create
+    and drop the vehicle's agent (locally, or on a vehicle host).
+    """
+
+    def __init__(self, scenario: Scenario, seed: int, initial: Snapshot | None = None,
+                 mobility: Mobility | None = None):
+        self.sc = scenario
+        self.seed = seed
+        self.step_s = scenario.step_s
+        self.t = 0.0
+        self.tick = 0
+        self.phase = -1
+        self.task_counter = 0
+        self.vehicle_counter = 0
+        self.on_join: list[Callable[[str, int, VehicleSnapshot | None], None]] = []
+        self.on_leave: list[Callable[[str], None]] = []
+        self.server_xy = np.array([[s.x, s.y] for s in scenario.servers], dtype=np.float64)
+        self.base_rate = np.array([s.rate_hz for s in scenario.servers], dtype=np.float64)
+        self.server_rate = self.base_rate.copy()
+        self.server_load = np.zeros(scenario.n_servers)
+        self.fleet = Fleet()
+        self._initial = initial
+        # SUMO takes a 31-bit seed
+        sumo_seed = stream_seed(seed, STREAM_SUMO) % (2**31 - 1)
+        self.mobility = mobility or make_mobility(scenario.mobility, scenario.step_s, sumo_seed)
+        self.mobility.start()
+        self._apply_phase(0)
+
+    def place_initial(self) -> None:
+        """Load Phi (server rates and backlogs, every vehicle where it was) if the world starts from one."""
+        snap = self._initial
+        if snap is None:
+            return
+        self.server_rate = snap.server_rate_hz.copy()
+        self.base_rate = snap.server_rate_hz.copy()
+        self.server_load = snap.server_load_cycles.copy()
+        for v in snap.vehicles:
+            self.add_vehicle(v.vid, v)
+
+    # ---- vehicles -----------------------------------------------------------------------------
+    def add_vehicle(self, vid: str | None = None, state: VehicleSnapshot | None = None) -> str:
+        number = self.vehicle_counter if state is None else state.number
+        self.vehicle_counter = max(self.vehicle_counter, number + 1)
+        vid = vid or f"veh{number:04d}"
+        rng = np.random.default_rng(stream_seed(self.seed, STREAM_VEHICLE, number))
+        vc = self.sc.vehicles
+        rate = float(rng.uniform(vc.local_rate_min_hz, vc.local_rate_max_hz))  # drawn even if replaced below
+        load = 0.0
+        if state is not None:
+            rate, load = state.rate_hz, state.load_cycles
+        first_mean = self.sc.tasks.first_task_mean_s or self.sc.phases[self.phase].arrival_mean_s
+        self.fleet.add(vid, number, rate, load, self.t + rng.exponential(first_mean), rng)
+        for cb in self.on_join:
+            cb(vid, number, state)
+        if state is None:
+            self.mobility.add_vehicle(vid)
+        else:
+            self.mobility.add_vehicle(vid, (state.x, state.y), float(np.hypot(state.vx, state.vy)))
+        return vid
+
+    def remove_vehicle(self, vid: str) -> None:
+        self.fleet.remove(vid)
+        for cb in self.on_leave:
+            cb(vid)
+        self.mobility.remove_vehicle(vid)
+
+    def _control_vehicle_count(self) -> None:
+        if self.tick > 1 and self.t < self.sc.mobility.count_control_after_s:
+            return  # the initial population is placed on the first tick
+        target = self.sc.phases[self.phase].vehicles
+        while len(self.fleet) < target:
+            self.add_vehicle()
+        while len(self.fleet) > target:
+            self.remove_vehicle(self.fleet.ids[-1])  # the latest to join leaves first
+
+    # ---- phases -------------------------------------------------------------------------------
+    def _apply_phase(self, index: int) -> None:
+        self.phase = index
+        ph = self.sc.phases[index]
+        self.server_rate = self.base_rate.copy()
+        for j, rate in ph.server_rates_hz.items():
+            self.server_rate[j] = rate
+        self.mobility.set_speed_factor(ph.speed_factor)
+
+    # ---- the tick, first half: time, phase, fleet, drain ----------------------------------------
+    def advance(self) -> None:
+        self.t = self.mobility.step()
+        self.tick += 1
+        phase = self.sc.phase_index(self.t)
+        if phase != self.phase:
+            self._apply_phase(phase)
+        self._control_vehicle_count()
+        self.server_load = physics.drain(self.server_load, self.server_rate, self.step_s)
+        self.fleet.load = physics.drain(self.fleet.load, self.fleet.rate, self.step_s)
+
+    # ---- the tick, second half: tasks ----------------------------------------------------------
+    def draw_tasks(self) -> DueTasks:
+        """Every on-road vehicle whose next task is due draws it from its own stream."""
+        fleet = self.fleet
+        due = np.flatnonzero(fleet.next_task <= self.t + 1e-9)
+        xy = self.mobility.positions([fleet.ids[k] for k in due]) if len(due) else np.zeros((0, 2))
+        on_road = ~np.isnan(xy[:, 0])
+        due, xy = due[on_road], xy[on_road]  # tasks of vehicles still waiting to enter the road stay due
+        ph, tasks = self.sc.phases[self.phase], self.sc.tasks
+        weights = np.asarray(ph.weights, dtype=np.float64)
+        weights = weights / weights.sum()
+        n = len(due)
+        template = np.empty(n, dtype=np.int64)
+        demand, data = np.empty(n), np.empty(n)
+        for i, k in enumerate(due):
+            rng = fleet.rngs[k]
+            template[i] = rng.choice(len(weights), p=weights)
+            tt = tasks.templates[template[i]]
+            demand[i] = max(tasks.demand_floor, rng.normal(tt.demand_mean, tt.demand_std)) * ph.demand_multiplier
+            data[i] = max(tasks.data_floor, rng.normal(tt.data_mean, tt.data_std)) * ph.data_multiplier
+            # exact: a true Poisson process (next from the scheduled time); step: the reference's, from now
+            base = fleet.next_task[k] if tasks.arrival_clock == "exact" else self.t
+            fleet.next_task[k] = base + rng.exponential(ph.arrival_mean_s)
+        task_ids = np.arange(self.task_counter, self.task_counter + n, dtype=np.int64)
+        self.task_counter += n
+        return DueTasks(due, [fleet.ids[k] for k in due], fleet.number[due].copy(), xy, template, demand, data,
+                        task_ids)
+
+    def uplink(self, xy: np.ndarray) -> np.ndarray:
+        return physics.rate_matrix(xy, self.server_xy, self.sc.channel)
+
+    # ---- snapshot -----------------------------------------------------------------------------
+    def snapshot(self) -> Snapshot:
+        """Phi of the world at this tick boundary (agents are added by whoever holds them)."""
+        pos = self.mobility.positions(self.fleet.ids)
+        vel = self.mobility.velocities(self.fleet.ids)
+        vehicles = []
+        for k, vid in enumerate(self.fleet.ids):
+            x, y = pos[k]
+            if np.isnan(x):
+                continue  # not on the road yet: the twin would not know where it is
+            vehicles.append(VehicleSnapshot(vid, int(self.fleet.number[k]), float(x), float(y),
+                                            float(vel[k, 0]), float(vel[k, 1]),
+                                            float(self.fleet.rate[k]), float(self.fleet.load[k])))
+        ph = self.sc.phases[self.phase]
+        return Snapshot(
+            time_s=self.t, phase=self.phase, server_xy=self.server_xy.copy(),
+            server_rate_hz=self.server_rate.copy(), server_load_cycles=self.server_load.copy(),
+            vehicles=vehicles, arrival_mean_s=ph.arrival_mean_s, weights=list(ph.weights),
+            demand_multiplier=ph.demand_multiplier, data_multiplier=ph.data_multiplier,
+            speed_factor=ph.speed_factor,
+        )  # fmt: skip
+
+    def close(self) -> None:
+        self.mobility.close()
+
+

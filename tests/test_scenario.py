@@ -1,0 +1,205 @@
+"""Scenario files: the shipped ones, validation errors naming the field, the phase schedule, triggers, scaling."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from twinloop.scenario import Scenario, ScenarioError, load_scenario, parse_scenario, shipped_scenarios
+
+
+@pytest.fixture(scope="module")
+def ref() -> Scenario:
+    return load_scenario("reference")
+
+
+@pytest.fixture(scope="module")
+def paper() -> Scenario:
+    return load_scenario("paper")
+
+
+def _write(tmp_path: Path, data: dict, name: str = "s.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def _ref_data() -> dict:
+    return load_scenario("reference").model_dump()
+
+
+# ---- shipped scenarios -------------------------------------------------------------------------------------
+
+
+def test_shipped_scenarios_load(ref: Scenario, paper: Scenario) -> None:
+    assert shipped_scenarios() == ["paper", "reference"]
+    for sc, name in ((ref, "reference"), (paper, "paper")):
+        assert sc.name == name
+        assert sc.n_servers == 16
+        assert sc.n_actions == 17
+        assert sc.state_dim == 4 + 3 * 16
+        assert [p.name for p in sc.phases] == ["warmup", "phase1", "phase2", "phase3"]
+        assert sc.duration_s == 3500.0
+        assert len(sc.tasks.templates) == 6
+        assert all(len(p.weights) == 6 for p in sc.phases)
+
+
+def test_load_by_path_equals_load_by_name(ref: Scenario) -> None:
+    from twinloop.scenario import SCENARIO_DIR
+
+    assert load_scenario(SCENARIO_DIR / "reference.yaml") == ref
+
+
+def test_paper_vs_reference_documented_differences(ref: Scenario, paper: Scenario) -> None:
+    assert paper.phases[0].arrival_mean_s == 8.0
+    assert ref.phases[0].arrival_mean_s == 10.0
+    assert paper.phases[2].vehicles == 65
+    assert ref.phases[2].vehicles == 60
+    assert paper.random_policy.local_probability == pytest.approx(1 / 17)
+    assert ref.random_policy.local_probability == pytest.approx(1 / 21)
+    # further documented differences of the reference
+    assert ref.tasks.first_task_mean_s == 8.0 and paper.tasks.first_task_mean_s is None
+    assert ref.tasks.arrival_clock == "step" and paper.tasks.arrival_clock == "exact"
+    assert ref.twin.sync_carries == "full" and paper.twin.sync_carries == "weights"
+    assert ref.phases[3].speed_factor == 0.85 and paper.phases[3].speed_factor == 1.0
+    # ... and what they share
+    assert ref.servers == paper.servers
+    assert ref.tasks.templates == paper.tasks.templates
+    assert ref.twin.trigger_offsets_s == paper.twin.trigger_offsets_s
+
+
+def test_parse_scenario_round_trip(ref: Scenario) -> None:
+    assert parse_scenario(ref.model_dump()) == ref
+
+
+# ---- bad files -----------------------------------------------------------------------------------------------
+
+
+def test_wrong_number_of_weights_names_weights(tmp_path: Path) -> None:
+    data = _ref_data()
+    data["phases"][1]["weights"] = [1, 2, 3]
+    with pytest.raises(ScenarioError, match="weights") as info:
+        load_scenario(_write(tmp_path, data))
+    assert "phase1" in str(info.value) or "phases[1]" in str(info.value)
+
+
+def test_negative_rate_names_rate_hz(tmp_path: Path) -> None:
+    data = _ref_data()
+    data["servers"][3]["rate_hz"] = -1.0e9
+    with pytest.raises(ScenarioError, match="rate_hz") as info:
+        load_scenario(_write(tmp_path, data))
+    assert "servers.3.rate_hz" in str(info.value)
+
+
+def test_unknown_key_is_named(tmp_path: Path) -> None:
+    data = _ref_data()
+    data["channel"]["bogus_knob_xyz"] = 3
+    with pytest.raises(ScenarioError, match="bogus_knob_xyz"):
+        load_scenario(_write(tmp_path, data))
+    data = _ref_data()
+    data["totally_unknown_top"] = 1
+    with pytest.raises(ScenarioError, match="totally_unknown_top"):
+        load_scenario(_write(tmp_path, data, "top.yaml"))
+
+
+def test_gap_between_phases(tmp_path: Path) -> None:
+    data = _ref_data()
+    data["phases"][2]["start_s"] = 1600.0  # phase1 ends at 1500
+    with pytest.raises(ScenarioError, match="start_s") as info:
+        load_scenario(_write(tmp_path, data))
+    assert "1500" in str(info.value)
+
+
+def test_invalid_yaml_syntax(tmp_path: Path) -> None:
+    path = tmp_path / "broken.yaml"
+    path.write_text("name: x\nservers: [ {x: 1, y: 2\nphases: :\n")
+    with pytest.raises(ScenarioError, match="YAML"):
+        load_scenario(path)
+
+
+def test_non_mapping_top_level(tmp_path: Path) -> None:
+    path = tmp_path / "list.yaml"
+    path.write_text("- 1\n- 2\n")
+    with pytest.raises(ScenarioError, match="mapping"):
+        load_scenario(path)
+
+
+def test_unknown_shipped_name_lists_shipped() -> None:
+    with pytest.raises(ScenarioError) as info:
+        load_scenario("no_such_scenario_name")
+    msg = str(info.value)
+    assert "no_such_scenario_name" in msg
+    assert "paper" in msg and "reference" in msg
+
+
+def test_scenario_error_is_value_error() -> None:
+    assert issubclass(ScenarioError, ValueError)
+
+
+def test_trigger_offsets_must_match_k() -> None:
+    data = _ref_data()
+    data["twin"]["trigger_offsets_s"] = {2: [25.5]}
+    with pytest.raises(ScenarioError, match="trigger_offsets_s"):
+        parse_scenario(data)
+
+
+# ---- phase schedule, triggers ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("t", "phase"),
+    [(0.0, 0), (499.5, 0), (500.0, 1), (1499.99, 1), (1500.0, 2), (2499.5, 2), (2500.0, 3), (3500.0, 3),
+     (4000.0, 3)],
+)
+def test_phase_index(ref: Scenario, t: float, phase: int) -> None:
+    assert ref.phase_index(t) == phase
+
+
+def test_trigger_times(ref: Scenario) -> None:
+    assert ref.trigger_times(1) == [525.5, 1525.5, 2525.5]
+    assert ref.trigger_times(2) == [525.5, 1000.5, 1525.5, 2000.5, 2525.5, 3000.5]
+    k4 = ref.trigger_times(4)
+    expected = [start + o for start in (500.0, 1500.0, 2500.0) for o in (25.5, 250.5, 500.5, 750.5)]
+    assert k4 == expected
+    assert len(k4) == 12
+    with pytest.raises(ScenarioError, match="k=3"):
+        ref.trigger_times(3)
+
+
+def test_trigger_times_skip_phases_without_triggers() -> None:
+    data = _ref_data()
+    data["phases"][2]["twin_triggers"] = False
+    sc = parse_scenario(data)
+    assert sc.trigger_times(1) == [525.5, 2525.5]
+
+
+# ---- scaling -----------------------------------------------------------------------------------------------
+
+
+def test_scaled(ref: Scenario) -> None:
+    sc = ref.scaled(0.05)
+    assert [(p.start_s, p.end_s) for p in sc.phases] == [
+        pytest.approx((0.05 * p.start_s, 0.05 * p.end_s)) for p in ref.phases
+    ]
+    assert sc.duration_s == pytest.approx(175.0)
+    assert sc.twin.t_dt_s == pytest.approx(25.0)
+    for k, offs in ref.twin.trigger_offsets_s.items():
+        assert sc.twin.trigger_offsets_s[k] == pytest.approx([0.05 * o for o in offs])
+    assert sc.trigger_times(1) == pytest.approx([25 + 1.275, 75 + 1.275, 125 + 1.275])
+    assert sc.mobility.count_control_after_s == pytest.approx(0.25)
+    # what is not a time stays
+    assert sc.phases[2].vehicles == ref.phases[2].vehicles
+    assert sc.phases[0].arrival_mean_s == ref.phases[0].arrival_mean_s
+    assert sc.step_s == ref.step_s
+    assert sc.name != ref.name
+    # the original is untouched (frozen model)
+    assert ref.duration_s == 3500.0 and ref.twin.t_dt_s == 500.0
+    assert ref.scaled(1) is ref or ref.scaled(1) == ref
+
+
+@pytest.mark.parametrize("factor", [0, 0.0, -0.5, 1.5])
+def test_scaled_out_of_range_raises(ref: Scenario, factor: float) -> None:
+    with pytest.raises(ScenarioError):
+        ref.scaled(factor)
