@@ -270,7 +270,9 @@ class AgentPool:
             rep = state["replay"]
             if not isinstance(rep, dict):
                 raise AgentStateError("replay must be a mapping")
-            n = len(rep.get("a", []))
+            if not isinstance(rep.get("a"), np.ndarray) or rep["a"].ndim != 1:
+                raise AgentStateError("replay.a must be a 1-D int64 array")
+            n = len(rep["a"])
             if n > self.cfg.buffer_size:
                 raise AgentStateError(f"replay holds {n} transitions, buffer_size is {self.cfg.buffer_size}")
             check_array("replay.s", rep.get("s"), (n, S), np.float32)

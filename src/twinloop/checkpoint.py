@@ -17,6 +17,8 @@ FORMAT = "twinloop-checkpoint/1"
 
 def _encode(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
+        if obj.dtype.hasobject:
+            raise TypeError("object arrays cannot be stored (only numeric arrays)")
         return {"__nd__": True, "dtype": obj.dtype.str, "shape": list(obj.shape), "data": obj.tobytes()}
     if isinstance(obj, np.generic):
         return obj.item()

@@ -1,0 +1,171 @@
+"""The msgpack envelope and the weight blob.
+
+Envelope: a msgpack map {"v": PROTO_VERSION, "type": <message class name>, "body": <fields>}. `decode`
+checks the version, the type and every field; anything wrong raises ProtoError and nothing is applied.
+
+Weight blob (an agent's state, `twinloop.agent.AgentState`): an envelope of type "AgentBlob" whose body is
+{"agent", "version", "arch", "tensors": {name: {"dtype", "shape", "data"}}, "scalars", "checksum"} with
+tensor names `online/<layer>`, `target/<layer>`, optional `adam_m/<layer>`, `adam_v/<layer>`,
+`replay/{s,a,r,s2}`; scalars temperature, updates, optional adam_step; checksum = BLAKE2b-128 over the
+tensor names, dtypes, shapes and bytes in sorted name order.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import threading
+from collections import Counter
+from typing import TypeVar
+
+import msgpack
+import numpy as np
+from pydantic import BaseModel, ValidationError
+
+PROTO_VERSION = 1
+_LIMITS = {"max_bin_len": 512 * 2**20, "max_str_len": 2**20, "max_array_len": 2**20, "max_map_len": 2**16}
+log = logging.getLogger("twinloop.proto")
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class ProtoError(ValueError):
+    """A payload that is not a valid message of the expected type."""
+
+
+def encode(msg: BaseModel) -> bytes:
+    return msgpack.packb({"v": PROTO_VERSION, "type": type(msg).__name__, "body": msg.model_dump()},
+                         use_bin_type=True)
+
+
+def _unpack(payload: bytes, expected: str) -> dict:
+    try:
+        env = msgpack.unpackb(payload, raw=False, **_LIMITS)
+    except Exception as exc:
+        raise ProtoError(f"not msgpack: {exc}") from None
+    if not isinstance(env, dict) or set(env) != {"v", "type", "body"}:
+        raise ProtoError("not a twinloop envelope {v, type, body}")
+    if env["v"] != PROTO_VERSION:
+        raise ProtoError(f"protocol version {env['v']!r}, expected {PROTO_VERSION}")
+    if env["type"] != expected:
+        raise ProtoError(f"message type {env['type']!r}, expected {expected!r}")
+    if not isinstance(env["body"], dict):
+        raise ProtoError("body must be a map")
+    return env["body"]
+
+
+def decode(payload: bytes, cls: type[M]) -> M:
+    body = _unpack(payload, cls.__name__)
+    try:
+        return cls.model_validate(body)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise ProtoError(f"{cls.__name__}.{where}: {first['msg']} ({exc.error_count()} error(s))") from None
+
+
+class RejectCounter:
+    """Per-key counts of rejected payloads, logged with their reason (thread-safe)."""
+
+    def __init__(self, service: str):
+        self.service = service
+        self.counts: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def reject(self, key: str, reason: str) -> None:
+        with self._lock:
+            self.counts[key] += 1
+            n = self.counts[key]
+        log.warning("%s rejected a payload on %s (%d so far): %s", self.service, key, n, reason)
+
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+# ---- weight blob --------------------------------------------------------------------------------
+def _tensor(arr: np.ndarray) -> dict:
+    arr = np.ascontiguousarray(arr)
+    return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes()}
+
+
+def _checksum(tensors: dict[str, dict]) -> bytes:
+    h = hashlib.blake2b(digest_size=16)
+    for name in sorted(tensors):
+        t = tensors[name]
+        h.update(name.encode())
+        h.update(t["dtype"].encode())
+        h.update(repr(tuple(t["shape"])).encode())
+        h.update(t["data"])
+    return h.digest()
+
+
+def encode_agent_blob(agent_id: str, version: int, state: dict, layout) -> bytes:
+    """Serialise an AgentState; `layout` (twinloop.agent.Layout) names the per-layer tensors."""
+    tensors: dict[str, dict] = {}
+    for part in ("online", "target", "adam_m", "adam_v"):
+        if part in state:
+            for name, arr in layout.split(state[part]).items():
+                tensors[f"{part}/{name}"] = _tensor(arr)
+    if "replay" in state:
+        for name, arr in state["replay"].items():
+            tensors[f"replay/{name}"] = _tensor(arr)
+    scalars = {"temperature": float(state["temperature"]), "updates": int(state["updates"])}
+    if "adam_step" in state:
+        scalars["adam_step"] = int(state["adam_step"])
+    body = {"agent": agent_id, "version": int(version), "arch": state["arch"], "tensors": tensors,
+            "scalars": scalars, "checksum": _checksum(tensors)}
+    return msgpack.packb({"v": PROTO_VERSION, "type": "AgentBlob", "body": body}, use_bin_type=True)
+
+
+def decode_agent_blob(payload: bytes, layout) -> tuple[str, int, dict]:
+    """Check and rebuild (agent id, version, AgentState). Shapes, dtypes and values are checked again
+    by AgentPool.validate_state before anything is applied."""
+    body = _unpack(payload, "AgentBlob")
+    try:
+        agent, version, arch = str(body["agent"]), int(body["version"]), str(body["arch"])
+        tensors, scalars, checksum = body["tensors"], body["scalars"], body["checksum"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ProtoError(f"AgentBlob: missing or bad field {exc}") from None
+    if arch != layout.signature:
+        raise ProtoError(f"AgentBlob: architecture {arch!r} != {layout.signature!r}")
+    if not isinstance(tensors, dict) or not isinstance(scalars, dict):
+        raise ProtoError("AgentBlob: tensors and scalars must be maps")
+    try:
+        if _checksum(tensors) != checksum:
+            raise ProtoError("AgentBlob: checksum mismatch")
+        arrays = {}
+        for name, t in tensors.items():
+            dtype = np.dtype(t["dtype"])
+            if dtype.kind not in "fiu" or dtype.hasobject:
+                raise ProtoError(f"AgentBlob: tensor {name} has dtype {dtype}")
+            arrays[name] = np.frombuffer(t["data"], dtype=dtype).reshape(t["shape"]).copy()
+    except ProtoError:
+        raise
+    except Exception as exc:
+        raise ProtoError(f"AgentBlob: bad tensor: {exc}") from None
+
+    state: dict = {"arch": arch}
+    try:
+        for part in ("online", "target", "adam_m", "adam_v"):
+            names = [f"{part}/{n}" for n in layout.shapes]
+            present = [n in arrays for n in names]
+            if any(present) and not all(present):
+                raise ProtoError(f"AgentBlob: {part} is incomplete")
+            if all(present):
+                state[part] = np.concatenate([arrays[n].reshape(-1) for n in names]).astype(arrays[names[0]].dtype)
+        if "online" not in state or "target" not in state:
+            raise ProtoError("AgentBlob: online and target weights are required")
+        replay = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("replay/")}
+        if replay:
+            if set(replay) != {"s", "a", "r", "s2"}:
+                raise ProtoError("AgentBlob: replay needs s, a, r, s2")
+            state["replay"] = replay
+        state["temperature"] = float(scalars["temperature"])
+        state["updates"] = int(scalars["updates"])
+        if "adam_step" in scalars:
+            state["adam_step"] = int(scalars["adam_step"])
+    except ProtoError:
+        raise
+    except Exception as exc:
+        raise ProtoError(f"AgentBlob: {exc}") from None
+    return agent, version, state

@@ -1,0 +1,112 @@
+"""Every key expression of a TwinLoop deployment (the table is in proto/README.md)."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+ROOT = "twinloop"
+_CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+def check_chunk(name: str, what: str) -> str:
+    """Ids go into key expressions: one non-empty chunk without wildcards or separators."""
+    if not _CHUNK.match(name):
+        raise ValueError(f"{what} {name!r} must match [A-Za-z0-9_.-]+")
+    return name
+
+
+@dataclass(frozen=True)
+class Keys:
+    deployment: str = "default"
+
+    def __post_init__(self) -> None:
+        check_chunk(self.deployment, "deployment")
+
+    @property
+    def root(self) -> str:
+        return f"{ROOT}/{self.deployment}"
+
+    # --- physical twin simulator ----------------------------------------------------------------
+    @property
+    def pt_scenario(self) -> str:  # queryable: the run's resolved scenario, seed and method
+        return f"{self.root}/pt/scenario"
+
+    @property
+    def pt_clock(self) -> str:  # publication, every tick
+        return f"{self.root}/pt/clock"
+
+    @property
+    def pt_phase(self) -> str:  # publication, when the scenario's phase changes (never read by the detector)
+        return f"{self.root}/pt/phase"
+
+    @property
+    def pt_control(self) -> str:  # queryable: hold_at / resume / status / stop
+        return f"{self.root}/pt/control"
+
+    @property
+    def pt_held(self) -> str:  # publication: the PT reached a hold tick and waits
+        return f"{self.root}/pt/held"
+
+    @property
+    def pt_snapshot(self) -> str:  # queryable: the world part of Phi (consistent while held)
+        return f"{self.root}/pt/snapshot"
+
+    @property
+    def pt_done(self) -> str:  # publication: the run reached its end
+        return f"{self.root}/pt/done"
+
+    @property
+    def metrics_tasks(self) -> str:  # publication: the tasks completed in one tick
+        return f"{self.root}/metrics/tasks"
+
+    # --- RSUs -----------------------------------------------------------------------------------
+    def rsu(self, server: int | str) -> str:
+        return f"{self.root}/rsu/{server}"
+
+    def rsu_status(self, server: int | str) -> str:  # queryable: (f_j, L_j) drained to a tick
+        return f"{self.rsu(server)}/status"
+
+    def rsu_offload(self, server: int | str) -> str:  # queryable: accept a tick's offloads, in order
+        return f"{self.rsu(server)}/offload"
+
+    def rsu_event(self, server: int | str) -> str:  # queryable: infrastructure change (rate) from a tick on
+        return f"{self.rsu(server)}/event"
+
+    # --- vehicle hosts and agents ---------------------------------------------------------------
+    def host(self, host: str) -> str:
+        return f"{self.root}/host/{host}"
+
+    def host_assign(self, host: str) -> str:  # queryable: take a vehicle (with its agent state)
+        return f"{self.host(host)}/assign"
+
+    def host_release(self, host: str) -> str:  # queryable: hand a vehicle back (returns its agent state)
+        return f"{self.host(host)}/release"
+
+    def host_decide(self, host: str) -> str:  # queryable: decide this tick's tasks of the host's vehicles
+        return f"{self.host(host)}/decide"
+
+    def host_outcome(self, host: str) -> str:  # queryable: latencies -> rewards -> learn
+        return f"{self.host(host)}/outcome"
+
+    def agent_state(self, vid: str) -> str:  # queryable: GET the agent blob; GET with a blob payload sets it
+        return f"{self.root}/agent/{check_chunk(vid, 'vehicle id')}/state"
+
+    @property
+    def agent_state_all(self) -> str:
+        return f"{self.root}/agent/*/state"
+
+    # --- digital twin ---------------------------------------------------------------------------
+    def twin(self, op: str) -> str:  # queryables: snapshot, train, sync, status
+        return f"{self.root}/twin/{op}"
+
+    @property
+    def twin_progress(self) -> str:  # publication: training progress
+        return f"{self.root}/twin/progress"
+
+    # --- presence (liveliness tokens) -----------------------------------------------------------
+    def alive(self, role: str, name: str) -> str:
+        return f"{self.root}/alive/{role}/{check_chunk(name, role)}"
+
+    def alive_all(self, role: str) -> str:
+        return f"{self.root}/alive/{role}/*"

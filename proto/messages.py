@@ -1,0 +1,280 @@
+"""One typed schema per message. `proto.codec.encode(msg)` / `decode(payload, Type)` put them on the wire."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+
+def _finite(x: float) -> float:
+    if not math.isfinite(x):
+        raise ValueError("must be finite")
+    return x
+
+
+Finite = Annotated[float, AfterValidator(_finite)]
+NonNeg = Annotated[float, Field(ge=0), AfterValidator(_finite)]
+Positive = Annotated[float, Field(gt=0), AfterValidator(_finite)]
+Vid = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]
+
+
+class Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# ---- run description ----------------------------------------------------------------------------
+class RunInfo(Message):
+    """pt/scenario: everything a service needs to join the run."""
+
+    deployment: str
+    scenario: dict  # the resolved twinloop Scenario (JSON)
+    seed: int
+    policy: Literal["d3qn", "random"] = "d3qn"
+    learning: bool = True
+    temperature_override: Positive | None = None
+    clock: Literal["lockstep", "realtime"] = "lockstep"
+    speed: Positive = 1.0
+    preset_agents: bool = False  # Offline: hosts load agents from the checkpoint the PT sends
+
+
+class Clock(Message):
+    tick: int = Field(ge=0)
+    t: NonNeg
+    phase: int = Field(ge=0)
+    vehicles: int = Field(ge=0)
+    hosts: int = Field(ge=0)
+    late_decisions: int = Field(0, ge=0)
+
+
+class PhaseAnnouncement(Message):
+    phase: int = Field(ge=0)
+    name: str
+    t: NonNeg
+
+
+class Control(Message):
+    op: Literal["hold_at", "resume", "status", "stop", "set_temperature"]
+    t: NonNeg | None = None  # hold_at: hold at the first tick with time >= t (before its tasks)
+    value: Positive | None = None  # set_temperature: every agent acts at this temperature from now on
+    reason: str = ""
+
+
+class ControlReply(Message):
+    ok: bool
+    tick: int
+    t: NonNeg
+    held: bool
+    done: bool = False
+    phase: int = 0
+    holds: list[float] = []
+    vehicles: dict[str, str] = {}  # vid -> host
+    hosts: list[str] = []
+    late_decisions: int = 0
+    error: str = ""
+
+
+class Held(Message):
+    tick: int
+    t: NonNeg
+    reason: str
+
+
+class Done(Message):
+    tick: int
+    t: NonNeg
+    tasks: int
+
+
+# ---- RSUs ---------------------------------------------------------------------------------------
+class RsuStatusRequest(Message):
+    tick: int = Field(ge=0)
+
+
+class RsuStatus(Message):
+    server: int = Field(ge=0)
+    tick: int = Field(ge=0)
+    rate_hz: Positive
+    load_cycles: NonNeg
+
+
+class RsuEvent(Message):
+    """Infrastructure change: the server runs at `rate_hz` from tick `tick` on (its drain included)."""
+
+    tick: int = Field(ge=0)
+    rate_hz: Positive
+    reason: str = ""
+
+
+class OffloadTask(Message):
+    vid: Vid
+    task_id: int = Field(ge=0)
+    demand_cycles: Positive
+
+
+class OffloadRequest(Message):
+    tick: int = Field(ge=0)
+    tasks: list[OffloadTask]  # in execution order
+
+
+class OffloadResult(Message):
+    task_id: int
+    compute_s: NonNeg
+
+
+class OffloadReply(Message):
+    server: int
+    tick: int
+    results: list[OffloadResult]
+    load_cycles: NonNeg
+
+
+# ---- vehicle hosts ------------------------------------------------------------------------------
+class Assign(Message):
+    vid: Vid
+    number: int = Field(ge=0)
+    rate_hz: Positive
+    load_cycles: NonNeg = 0.0
+    tick: int = Field(0, ge=0)  # the local backlog is as of this tick
+    agent_seed: int = Field(ge=0)
+    agent_blob: bytes | None = None  # None: a fresh agent from agent_seed
+
+
+class Release(Message):
+    vid: Vid
+    tick: int = Field(ge=0)
+
+
+class Released(Message):
+    vid: Vid
+    rate_hz: Positive
+    load_cycles: NonNeg
+    agent_blob: bytes | None
+
+
+class Ack(Message):
+    ok: bool
+    error: str = ""
+    version: int = 0
+
+
+class TaskIn(Message):
+    vid: Vid
+    task_id: int = Field(ge=0)
+    data_bits: Positive
+    demand_cycles: Positive
+    uplink_bps: list[NonNeg]
+
+
+class DecideRequest(Message):
+    tick: int = Field(ge=0)
+    t: NonNeg
+    server_rate_hz: list[Positive]
+    server_load_cycles: list[NonNeg]
+    tasks: list[TaskIn]
+    temperature_override: Positive | None = None
+
+
+class Decision(Message):
+    vid: Vid
+    task_id: int
+    action: int = Field(ge=0)
+    local_compute_s: NonNeg | None = None  # set for action 0: the host ran it on the vehicle
+
+
+class DecideReply(Message):
+    decisions: list[Decision]
+
+
+class Outcome(Message):
+    vid: Vid
+    task_id: int
+    action: int = Field(ge=0)
+    latency_s: NonNeg
+
+
+class OutcomeRequest(Message):
+    tick: int = Field(ge=0)
+    outcomes: list[Outcome]
+
+
+# ---- metrics ------------------------------------------------------------------------------------
+class TaskMetric(Message):
+    sim_time: NonNeg
+    vehicle: Vid
+    task_id: int
+    template: int
+    demand_cycles: Positive
+    data_bits: Positive
+    action: int
+    latency_s: NonNeg
+    phase: int
+
+
+class TickMetrics(Message):
+    tick: int
+    t: NonNeg
+    tasks: list[TaskMetric]
+    server_rate_hz: list[Positive]
+    vehicles: int
+
+
+# ---- snapshot and twin --------------------------------------------------------------------------
+class VehicleState(Message):
+    vid: Vid
+    number: int
+    x: Finite
+    y: Finite
+    vx: Finite
+    vy: Finite
+    rate_hz: Positive
+    load_cycles: NonNeg
+
+
+class WorldSnapshot(Message):
+    """The world part of Phi (eq. 9); servers' loads come from the RSUs, agents from the hosts."""
+
+    time_s: NonNeg
+    tick: int
+    phase: int
+    server_xy: list[list[Finite]]
+    server_rate_hz: list[Positive]
+    server_load_cycles: list[NonNeg]
+    vehicles: list[VehicleState]
+    arrival_mean_s: Positive
+    weights: list[NonNeg]
+    demand_multiplier: Positive
+    data_multiplier: Positive
+    speed_factor: Positive
+
+
+class TwinTrigger(Message):
+    t_dt_s: Positive | None = None
+    multi: bool = False
+    exploit: bool = False
+    reason: str = "manual"
+
+
+class TwinJob(Message):
+    job_id: str
+    state: Literal["snapshotting", "training", "trained", "syncing", "synced", "failed"]
+    reason: str = ""
+    snapshot_t: float | None = None
+    vehicles: int = 0
+    t_dt_s: float = 0.0
+    multi: bool = False
+    progress_sim_s: float = 0.0
+    train_wall_s: float = 0.0
+    synced_agents: int = 0
+    rejected_agents: int = 0
+    error: str = ""
+
+
+class TwinJobRequest(Message):
+    job_id: str
+
+
+class TwinStatus(Message):
+    busy: bool
+    jobs: list[TwinJob]

@@ -1,0 +1,219 @@
+"""What every service shares: the Zenoh session (explicit endpoints, no multicast), a serial worker that
+keeps heavy work out of Zenoh's callback threads, typed request/reply, and clean shutdown on SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import TypeVar
+
+import zenoh
+from pydantic import BaseModel
+
+from proto import Keys, ProtoError, RejectCounter, decode, encode
+
+log = logging.getLogger("twinloop.services")
+M = TypeVar("M", bound=BaseModel)
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def add_common_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--connect", default=os.environ.get("TWINLOOP_ZENOH", DEFAULT_ENDPOINT),
+                   help="Zenoh router endpoint(s), comma-separated (env TWINLOOP_ZENOH)")
+    p.add_argument("--deployment", default=os.environ.get("TWINLOOP_DEPLOYMENT", "default"),
+                   help="key-space segment under twinloop/ (env TWINLOOP_DEPLOYMENT)")
+    p.add_argument("--log-level", default=os.environ.get("TWINLOOP_LOG", "INFO"))
+
+
+def setup_logging(level: str, name: str) -> None:
+    logging.basicConfig(level=level.upper(), format=f"%(asctime)s {name} %(levelname)s %(message)s")
+
+
+def zenoh_config(mode: str, endpoints: Iterable[str], listen: bool = False) -> zenoh.Config:
+    cfg = {
+        "mode": mode,
+        # multicast scouting does not cross Docker networks and is flaky in CI: endpoints are explicit
+        "scouting": {"multicast": {"enabled": False}},
+        ("listen" if listen else "connect"): {"endpoints": list(endpoints)},
+    }
+    return zenoh.Config.from_json5(json.dumps(cfg))
+
+
+def open_session(connect: str, retries: int = 100) -> zenoh.Session:
+    """A client session to the router; waits (bounded) until the router is reachable."""
+    endpoints = [e.strip() for e in connect.split(",") if e.strip()]
+    last: Exception | None = None
+    for _ in range(retries):
+        try:
+            session = zenoh.open(zenoh_config("client", endpoints))
+            return session
+        except Exception as exc:  # router not up yet
+            last = exc
+            time.sleep(0.2)
+    raise RuntimeError(f"cannot reach the Zenoh router at {connect}: {last}")
+
+
+def open_router(listen: str) -> zenoh.Session:
+    """An embedded Zenoh router (a Python session in router mode routes between clients)."""
+    return zenoh.open(zenoh_config("router", [listen], listen=True))
+
+
+class Service:
+    """A service's Zenoh side: queryables whose handlers run one at a time on a worker thread, typed
+    replies, per-key reject counters, and a stop event set by SIGTERM/SIGINT."""
+
+    def __init__(self, name: str, connect: str, deployment: str):
+        self.name = name
+        self.keys = Keys(deployment)
+        self.session = open_session(connect)
+        self.rejects = RejectCounter(name)
+        self.stop = threading.Event()
+        self._inbox: queue.Queue = queue.Queue()
+        self._entities: list = []
+        self._worker = threading.Thread(target=self._work, name=f"{name}-worker", daemon=True)
+        self._worker.start()
+
+    # -- serving ---------------------------------------------------------------------------------
+    def serve(self, key: str, handler: Callable[[zenoh.Query], bytes | None], inline: bool = False) -> None:
+        """Answer queries on `key` with handler(query) -> reply payload. The Zenoh callback only enqueues
+        (never blocks); `inline` handlers are trivial reads answered on the callback thread."""
+        if inline:
+            cb = lambda q: self._answer(q, handler)  # noqa: E731
+        else:
+            cb = lambda q: self._inbox.put((q, handler))  # noqa: E731
+        self._entities.append(self.session.declare_queryable(key, cb))
+
+    def _answer(self, query: zenoh.Query, handler) -> None:
+        try:
+            out = handler(query)
+            if out is not None:
+                query.reply(query.key_expr, out)
+        except ProtoError as exc:
+            self.rejects.reject(str(query.key_expr), str(exc))
+            query.reply_err(f"rejected: {exc}".encode())
+        except Exception as exc:
+            log.exception("%s: handler for %s failed", self.name, query.key_expr)
+            query.reply_err(f"error: {exc!r}".encode())
+        finally:
+            query.drop()
+
+    def _work(self) -> None:
+        while True:
+            item = self._inbox.get()
+            if item is None:
+                return
+            self._answer(*item)
+
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run fn on the worker thread, serialised with the handlers."""
+        self._inbox.put((_NoQuery(), lambda _q: fn()))
+
+    def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
+        self._entities.append(self.session.declare_subscriber(key, callback))
+
+    def token(self, key: str) -> None:
+        self._entities.append(self.session.liveliness().declare_token(key))
+
+    def publisher(self, key: str):
+        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self._entities.append(pub)
+        return pub
+
+    # -- calling ---------------------------------------------------------------------------------
+    def request(self, key: str, msg: BaseModel | bytes | None, reply_type: type[M] | None,
+                timeout: float = 30.0) -> list[M] | list[bytes]:
+        """Query `key` (wildcards allowed) and decode every reply; errors and bad replies raise."""
+        return self.collect(key, self.start_request(key, msg, timeout), reply_type)
+
+    def start_request(self, key: str, msg: BaseModel | bytes | None, timeout: float = 30.0):
+        """Send a query now, collect later (several in flight at once)."""
+        payload = msg if isinstance(msg, bytes | None) else encode(msg)
+        # ALL: a wildcard key (rsu/*/status, agent/*/state) must reach every matching queryable
+        return self.session.get(key, payload=payload, timeout=timeout, target=zenoh.QueryTarget.ALL,
+                                consolidation=zenoh.ConsolidationMode.NONE)
+
+    def collect(self, key: str, replies, reply_type: type[M] | None) -> list:
+        out = []
+        for reply in replies:
+            if reply.ok is None:
+                raise RemoteError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+            data = reply.ok.payload.to_bytes()
+            out.append(data if reply_type is None else decode(data, reply_type))
+        return out
+
+    def wait_alive(self, pattern: str, n: int, timeout: float = 120.0) -> list[str]:
+        """Wait until at least n liveliness tokens match `pattern`; return their keys."""
+        deadline = time.monotonic() + timeout
+        while True:
+            keys = sorted(str(r.ok.key_expr) for r in self.session.liveliness().get(pattern, timeout=2) if r.ok)
+            if len(keys) >= n or time.monotonic() > deadline:
+                if len(keys) < n:
+                    raise TimeoutError(f"{self.name}: only {len(keys)}/{n} of {pattern} alive after {timeout:.0f} s")
+                return keys
+            time.sleep(0.1)
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def install_signal_handlers(self) -> None:
+        def handler(signum, frame):  # noqa: ARG001
+            log.info("%s: signal %d, stopping", self.name, signum)
+            self.stop.set()
+
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+
+    def close(self) -> None:
+        self._inbox.put(None)
+        self._worker.join(timeout=5)
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:
+                pass
+        self.session.close()
+
+
+class RemoteError(RuntimeError):
+    """A service answered a query with an error."""
+
+
+class _NoQuery:
+    key_expr = "(internal)"
+
+    def reply(self, *a, **k) -> None:
+        pass
+
+    def reply_err(self, *a, **k) -> None:
+        pass
+
+    def drop(self) -> None:
+        pass
+
+
+def query_payload(query: zenoh.Query) -> bytes:
+    if query.payload is None:
+        raise ProtoError("the query carries no payload")
+    return query.payload.to_bytes()
+
+
+def fetch_run_info(svc: Service, timeout: float = 120.0):
+    """The run's description from the PT (retries until the PT answers)."""
+    from proto.messages import RunInfo
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            infos = svc.request(svc.keys.pt_scenario, None, RunInfo, timeout=2.0)
+            if infos:
+                return infos[0]
+        except RemoteError:
+            pass
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{svc.name}: no answer on {svc.keys.pt_scenario} after {timeout:.0f} s")
+        time.sleep(0.2)

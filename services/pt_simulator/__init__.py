@@ -1,0 +1,1 @@
+"""The physical twin: the core World (SUMO, channel, tasks, phases) and the clock, over Zenoh."""

@@ -1,0 +1,3 @@
+from services.pt_simulator.service import main
+
+raise SystemExit(main())

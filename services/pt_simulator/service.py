@@ -1,0 +1,435 @@
+"""pt_simulator: the physical world and its clock (the core's World: SUMO, channel, tasks, phases).
+
+Each tick: advance the world (vehicles join and leave through host/<h>/assign and release; rate changes go
+to rsu/<j>/event); if tasks are due, read every RSU's (f_j, L_j) at this tick (rsu/*/status), send each
+host its vehicles' tasks (host/<h>/decide), send each RSU its offloads in vehicle order (rsu/<j>/offload),
+add the upload time, return the latencies (host/<h>/outcome), publish metrics/tasks and pt/clock.
+
+Clocks: `lockstep` (a tick advances once every reply of the previous one is in: deterministic, as fast
+as the machine allows) and `realtime` (ticks paced to the wall clock at --speed; a decision that misses
+its tick's deadline is counted as late and still applied: no task is dropped).
+Holds (pt/control hold_at) stop the clock before a tick's tasks, where the twin's snapshot is consistent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+import zenoh
+
+from proto import decode, encode, encode_agent_blob
+from proto.messages import (
+    Ack,
+    Assign,
+    Clock,
+    Control,
+    ControlReply,
+    DecideReply,
+    DecideRequest,
+    Done,
+    Held,
+    OffloadReply,
+    OffloadRequest,
+    OffloadTask,
+    Outcome,
+    OutcomeRequest,
+    PhaseAnnouncement,
+    Release,
+    Released,
+    RsuEvent,
+    RsuStatus,
+    RsuStatusRequest,
+    RunInfo,
+    TaskIn,
+    TaskMetric,
+    TickMetrics,
+    VehicleState,
+    WorldSnapshot,
+)
+from services.common import RemoteError, Service, add_common_args, query_payload, setup_logging
+from twinloop import physics
+from twinloop.scenario import load_scenario
+from twinloop.world import STREAM_AGENT, World, stream_seed
+
+log = logging.getLogger("twinloop.pt")
+
+
+class PhysicalTwin:
+    """The PT's loop around a core World; hosts and RSUs are reached over Zenoh."""
+
+    def __init__(self, svc: Service, info: RunInfo, world: World, min_hosts: int, preset: dict | None):
+        self.svc, self.info, self.world, self.keys = svc, info, world, svc.keys
+        self.sc = world.sc
+        self.n_servers = self.sc.n_servers
+        self.min_hosts = min_hosts
+        self.preset = preset or {}  # vid -> agent state (Offline)
+        self.host_of: dict[str, str] = {}
+        self.hosts: list[str] = []  # live hosts, sorted
+        self.host_events: queue.Queue = queue.Queue()
+        self.control: queue.Queue = queue.Queue()
+        self.holds: list[float] = []
+        self.held = False
+        self.done = False
+        self.temperature: float | None = info.temperature_override
+        self.late_decisions = 0
+        self.lost_states = 0
+        self.clock_pub = svc.publisher(self.keys.pt_clock)
+        self.metrics_pub = svc.publisher(self.keys.metrics_tasks)
+        self.world.on_join.append(self._join)
+        self.world.on_leave.append(self._leave)
+        self._rate_before = world.server_rate.copy()
+        self._phase_seen = -1
+        self.timeout = 60.0
+
+    # ---- hosts --------------------------------------------------------------------------------
+    def on_host_token(self, sample: zenoh.Sample) -> None:  # Zenoh callback: only enqueue
+        host = str(sample.key_expr).rsplit("/", 1)[-1]
+        self.host_events.put((host, sample.kind == zenoh.SampleKind.PUT))
+
+    def _host_changes(self) -> None:
+        while True:
+            try:
+                host, alive = self.host_events.get_nowait()
+            except queue.Empty:
+                return
+            if alive and host not in self.hosts:
+                self.hosts = sorted([*self.hosts, host])
+                log.info("host %s joined (%d hosts)", host, len(self.hosts))
+                self._rebalance()
+            elif not alive and host in self.hosts:
+                self.hosts = [h for h in self.hosts if h != host]
+                log.info("host %s left (%d hosts)", host, len(self.hosts))
+                self._rehome(host)
+
+    def _load(self) -> dict[str, int]:
+        counts = dict.fromkeys(self.hosts, 0)
+        for h in self.host_of.values():
+            if h in counts:
+                counts[h] += 1
+        return counts
+
+    def _wait_for_hosts(self, n: int) -> None:
+        deadline = time.monotonic() + self.timeout * 5
+        while len(self.hosts) < n:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no vehicle host came up (need {n})")
+            time.sleep(0.05)
+            self._host_changes()
+
+    def _place(self, vid: str, assign: Assign) -> None:
+        """Give a vehicle to the least-loaded live host that accepts it."""
+        while True:
+            self._wait_for_hosts(1)
+            for host in sorted(self.hosts, key=lambda h: (self._load()[h], h)):
+                try:
+                    ack = self.svc.request(self.keys.host_assign(host), assign, Ack, timeout=self.timeout)
+                except RemoteError as exc:
+                    log.warning("assign %s to %s failed: %s", vid, host, exc)
+                    continue
+                if ack and ack[0].ok:
+                    self.host_of[vid] = host
+                    return
+            time.sleep(0.2)  # every host is full: wait for one more
+            self._host_changes()
+
+    def _join(self, vid: str, number: int, state) -> None:
+        k = self.world.fleet.ids.index(vid)
+        blob = None
+        if vid in self.preset:
+            from twinloop.agent import Layout
+
+            sc = self.sc
+            layout = Layout(sc.state_dim, sc.n_actions, sc.agent.hidden, sc.agent.head_hidden)
+            blob = encode_agent_blob(vid, 0, self.preset[vid], layout)
+        self._place(vid, Assign(vid=vid, number=number, rate_hz=float(self.world.fleet.rate[k]),
+                                load_cycles=float(self.world.fleet.load[k]), tick=self.world.tick,
+                                agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob))
+
+    def _leave(self, vid: str) -> None:
+        host = self.host_of.pop(vid, None)
+        if host is not None:
+            try:
+                self.svc.request(self.keys.host_release(host), Release(vid=vid, tick=self.world.tick), Released,
+                                 timeout=self.timeout)
+            except RemoteError as exc:
+                log.warning("release of %s from %s failed: %s", vid, host, exc)
+
+    def _move(self, vid: str, src: str) -> bool:
+        """Release from src (with its state) and place on another host. False if src is unreachable."""
+        try:
+            rel = self.svc.request(self.keys.host_release(src), Release(vid=vid, tick=self.world.tick), Released,
+                                   timeout=5.0)
+        except RemoteError:
+            rel = []
+        if not rel:
+            return False
+        r = rel[0]
+        number = int(self.world.fleet.number[self.world.fleet.ids.index(vid)])
+        del self.host_of[vid]
+        self._place(vid, Assign(vid=vid, number=number, rate_hz=r.rate_hz, load_cycles=r.load_cycles,
+                                tick=self.world.tick, agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number),
+                                agent_blob=r.agent_blob))
+        return True
+
+    def _rebalance(self) -> None:
+        """A new host takes vehicles from the busiest ones until loads differ by at most one."""
+        while True:
+            load = self._load()
+            if not load:
+                return
+            busiest = max(load, key=lambda h: (load[h], h))
+            idlest = min(load, key=lambda h: (load[h], h))
+            if load[busiest] - load[idlest] <= 1:
+                return
+            vid = max(v for v, h in self.host_of.items() if h == busiest)
+            if not self._move(vid, busiest):
+                return
+
+    def _rehome(self, gone: str) -> None:
+        """A host left: take its vehicles back (with state if it still answers, e.g. on SIGTERM)."""
+        for vid in sorted(v for v, h in self.host_of.items() if h == gone):
+            if not self._move(vid, gone):
+                # killed: its agent state died with it; the vehicle gets a fresh agent elsewhere
+                self.lost_states += 1
+                log.warning("host %s is gone: %s restarts with a fresh agent", gone, vid)
+                number = int(self.world.fleet.number[self.world.fleet.ids.index(vid)])
+                k = self.world.fleet.ids.index(vid)
+                del self.host_of[vid]
+                self._place(vid, Assign(vid=vid, number=number, rate_hz=float(self.world.fleet.rate[k]),
+                                        load_cycles=float(self.world.fleet.load[k]), tick=self.world.tick,
+                                        agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number)))
+
+    # ---- control ------------------------------------------------------------------------------
+    def on_control(self, query: zenoh.Query) -> None:  # Zenoh callback: only enqueue
+        self.control.put(query)
+
+    def _status(self, ok: bool = True, error: str = "") -> ControlReply:
+        w = self.world
+        return ControlReply(ok=ok, tick=w.tick, t=w.t, held=self.held, done=self.done, phase=max(w.phase, 0),
+                            holds=list(self.holds), vehicles=dict(self.host_of), hosts=list(self.hosts),
+                            late_decisions=self.late_decisions, error=error)
+
+    def _handle_controls(self) -> bool:
+        """Answer queued control and snapshot queries; returns True when asked to resume."""
+        resumed = False
+        while True:
+            try:
+                query = self.control.get_nowait()
+            except queue.Empty:
+                return resumed
+            try:
+                if str(query.key_expr) == self.keys.pt_snapshot:
+                    query.reply(query.key_expr, encode(self._snapshot()))
+                    continue
+                msg = decode(query_payload(query), Control)
+                if msg.op == "hold_at":
+                    if msg.t is None:
+                        raise ValueError("hold_at needs t")
+                    self.holds = sorted({*self.holds, msg.t})
+                elif msg.op == "resume":
+                    resumed = True
+                elif msg.op == "stop":
+                    self.svc.stop.set()
+                    resumed = True
+                elif msg.op == "set_temperature":
+                    self.temperature = msg.value
+                query.reply(query.key_expr, encode(self._status()))
+            except Exception as exc:
+                self.svc.rejects.reject(str(query.key_expr), str(exc))
+                query.reply_err(f"rejected: {exc}".encode())
+            finally:
+                query.drop()
+
+    def _hold(self, reason: str) -> None:
+        self.held = True
+        self.svc.publisher(self.keys.pt_held).put(encode(Held(tick=self.world.tick, t=self.world.t, reason=reason)))
+        while not self.svc.stop.is_set():
+            if self._handle_controls():
+                break
+            self._host_changes()
+            time.sleep(0.002)
+        self.held = False
+
+    def _snapshot(self) -> WorldSnapshot:
+        s = self.world.snapshot()
+        return WorldSnapshot(
+            time_s=s.time_s, tick=self.world.tick, phase=s.phase, server_xy=s.server_xy.tolist(),
+            server_rate_hz=s.server_rate_hz.tolist(), server_load_cycles=s.server_load_cycles.tolist(),
+            vehicles=[VehicleState(**v.__dict__) for v in s.vehicles], arrival_mean_s=s.arrival_mean_s,
+            weights=s.weights, demand_multiplier=s.demand_multiplier, data_multiplier=s.data_multiplier,
+            speed_factor=s.speed_factor,
+        )  # fmt: skip
+
+    # ---- one tick ---------------------------------------------------------------------------------
+    def _announce_changes(self) -> None:
+        w = self.world
+        if w.phase != self._phase_seen:
+            self._phase_seen = w.phase
+            self.svc.session.put(self.keys.pt_phase, encode(PhaseAnnouncement(
+                phase=w.phase, name=self.sc.phases[w.phase].name, t=w.t)))
+        changed = np.flatnonzero(w.server_rate != self._rate_before)
+        if len(changed):
+            # the engine applies a phase's rates before this tick's drain: the RSUs do the same
+            pending = [(j, self.svc.start_request(self.keys.rsu_event(int(j)), RsuEvent(
+                tick=w.tick, rate_hz=float(w.server_rate[j]), reason=self.sc.phases[w.phase].name)))
+                for j in changed]  # fmt: skip
+            for j, replies in pending:
+                self.svc.collect(self.keys.rsu_event(int(j)), replies, Ack)
+            self._rate_before = w.server_rate.copy()
+
+    def tick(self) -> None:
+        w, keys, svc = self.world, self.keys, self.svc
+        w.advance()  # joins/leaves happen in here (blocking requests to the hosts)
+        self._announce_changes()
+        if self.holds and w.t >= self.holds[0] - 1e-9:
+            self.holds.pop(0)
+            self._hold(f"hold at t={w.t:g}")
+        self._host_changes()
+        due = w.draw_tasks()
+        metrics: list[TaskMetric] = []
+        if len(due):
+            status = svc.request(f"{keys.root}/rsu/*/status", RsuStatusRequest(tick=w.tick), RsuStatus,
+                                 timeout=self.timeout)
+            if len(status) != self.n_servers:
+                raise RuntimeError(f"tick {w.tick}: {len(status)}/{self.n_servers} RSUs answered")
+            status.sort(key=lambda s: s.server)
+            server_rate = [s.rate_hz for s in status]
+            server_load = [s.load_cycles for s in status]
+            uplink = w.uplink(due.xy)
+            by_host: dict[str, list[int]] = defaultdict(list)
+            for i, vid in enumerate(due.vids):
+                by_host[self.host_of[vid]].append(i)
+            deadline = time.monotonic() + (self.sc.step_s / self.info.speed if self.info.clock == "realtime" else 1e9)
+            calls = {h: svc.start_request(keys.host_decide(h), DecideRequest(
+                tick=w.tick, t=w.t, server_rate_hz=server_rate, server_load_cycles=server_load,
+                temperature_override=self.temperature,
+                tasks=[TaskIn(vid=due.vids[i], task_id=int(due.task_ids[i]), data_bits=float(due.data[i]),
+                              demand_cycles=float(due.demand[i]), uplink_bps=uplink[i].tolist()) for i in idx]),
+                timeout=self.timeout) for h, idx in by_host.items()}  # fmt: skip
+            decisions = {}
+            for h, replies in calls.items():
+                for reply in svc.collect(keys.host_decide(h), replies, DecideReply):
+                    decisions.update({d.task_id: d for d in reply.decisions})
+            if time.monotonic() > deadline:
+                self.late_decisions += 1
+            if len(decisions) != len(due):
+                raise RuntimeError(f"tick {w.tick}: {len(decisions)}/{len(due)} decisions")
+
+            # offloads go to each RSU in vehicle order; local tasks already ran on their vehicles
+            offloads: dict[int, list[OffloadTask]] = defaultdict(list)
+            latency = np.zeros(len(due))
+            actions = np.zeros(len(due), dtype=np.int64)
+            for i in range(len(due)):
+                d = decisions[int(due.task_ids[i])]
+                actions[i] = d.action
+                if d.action == 0:
+                    latency[i] = d.local_compute_s
+                    w.fleet.load[due.index[i]] += due.demand[i]  # mirror of the vehicle's queue (for Phi)
+                elif 1 <= d.action <= self.n_servers:
+                    offloads[d.action - 1].append(OffloadTask(vid=due.vids[i], task_id=int(due.task_ids[i]),
+                                                              demand_cycles=float(due.demand[i])))
+                else:
+                    raise RuntimeError(f"task {d.task_id}: action {d.action} out of range")
+            calls = {j: svc.start_request(keys.rsu_offload(j), OffloadRequest(tick=w.tick, tasks=tasks),
+                                          timeout=self.timeout) for j, tasks in offloads.items()}
+            compute = {}
+            for j, replies in calls.items():
+                for reply in svc.collect(keys.rsu_offload(j), replies, OffloadReply):
+                    compute.update({r.task_id: r.compute_s for r in reply.results})
+            for i in range(len(due)):
+                a = int(actions[i])
+                if a > 0:
+                    upload = physics.transmission_delay(due.data[i], uplink[i, a - 1])
+                    latency[i] = float(upload) + compute[int(due.task_ids[i])]
+                    w.server_load[a - 1] += due.demand[i]
+            calls = {h: svc.start_request(keys.host_outcome(h), OutcomeRequest(tick=w.tick, outcomes=[
+                Outcome(vid=due.vids[i], task_id=int(due.task_ids[i]), action=int(actions[i]),
+                        latency_s=float(latency[i])) for i in idx]), timeout=self.timeout)
+                for h, idx in by_host.items()}  # fmt: skip
+            for h, replies in calls.items():
+                svc.collect(keys.host_outcome(h), replies, Ack)
+            metrics = [TaskMetric(sim_time=w.t, vehicle=due.vids[i], task_id=int(due.task_ids[i]),
+                                  template=int(due.template[i]), demand_cycles=float(due.demand[i]),
+                                  data_bits=float(due.data[i]), action=int(actions[i]),
+                                  latency_s=float(latency[i]), phase=w.phase) for i in range(len(due))]
+        self.metrics_pub.put(encode(TickMetrics(tick=w.tick, t=w.t, tasks=metrics,
+                                                server_rate_hz=w.server_rate.tolist(), vehicles=len(w.fleet))))
+        self.clock_pub.put(encode(Clock(tick=w.tick, t=w.t, phase=w.phase, vehicles=len(w.fleet),
+                                        hosts=len(self.hosts), late_decisions=self.late_decisions)))
+        self._handle_controls()
+
+    def run(self, start_held: bool) -> None:
+        self._wait_for_hosts(self.min_hosts)
+        if start_held:
+            self._hold("start")
+        t_wall0 = time.monotonic()
+        while not self.svc.stop.is_set() and self.world.t < self.sc.duration_s - 1e-9:
+            self.tick()
+            if self.info.clock == "realtime":  # pace: tick k ends at k * step / speed of wall time
+                ahead = t_wall0 + self.world.tick * self.sc.step_s / self.info.speed - time.monotonic()
+                if ahead > 0:
+                    time.sleep(ahead)
+        self.done = True
+        n_tasks = self.world.task_counter
+        self.svc.session.put(self.keys.pt_done, encode(Done(tick=self.world.tick, t=self.world.t, tasks=n_tasks)))
+        log.info("run complete at t=%g s: %d tasks, %d late decisions, %d agent states lost",
+                 self.world.t, n_tasks, self.late_decisions, self.lost_states)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="pt_simulator", description=__doc__)
+    p.add_argument("--scenario", default="reference")
+    p.add_argument("--time-scale", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--policy", choices=["d3qn", "random"], default="d3qn")
+    p.add_argument("--no-learning", action="store_true")
+    p.add_argument("--temperature", type=float, default=None, help="every agent acts at this temperature")
+    p.add_argument("--preset-agents", default=None, help="checkpoint file: vehicles start from these agents")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    p.add_argument("--speed", type=float, default=1.0, help="realtime: simulated seconds per wall second")
+    p.add_argument("--min-hosts", type=int, default=1)
+    p.add_argument("--start-held", action="store_true", help="wait for pt/control resume before tick 1")
+    p.add_argument("--linger", action="store_true", help="keep answering queries after the run ends")
+    add_common_args(p)
+    args = p.parse_args(argv)
+    setup_logging(args.log_level, "pt")
+
+    sc = load_scenario(args.scenario).scaled(args.time_scale)
+    preset = None
+    if args.preset_agents:
+        from twinloop.checkpoint import load_agents
+
+        preset, _ = load_agents(args.preset_agents)
+    info = RunInfo(deployment=args.deployment, scenario=sc.model_dump(mode="json"), seed=args.seed,
+                   policy=args.policy, learning=not args.no_learning, temperature_override=args.temperature,
+                   clock=args.clock, speed=args.speed, preset_agents=preset is not None)
+    svc = Service("pt", args.connect, args.deployment)
+    svc.install_signal_handlers()
+    info_blob = encode(info)
+    svc.serve(svc.keys.pt_scenario, lambda q: info_blob, inline=True)
+    world = World(sc, args.seed)
+    pt = PhysicalTwin(svc, info, world, args.min_hosts, preset)
+    svc.session.declare_queryable(svc.keys.pt_control, pt.on_control)
+    svc.session.declare_queryable(svc.keys.pt_snapshot, pt.on_control)
+    svc.session.liveliness().declare_subscriber(svc.keys.alive_all("host"), pt.on_host_token, history=True)
+    svc.token(svc.keys.alive("pt", "pt"))
+    svc.wait_alive(svc.keys.alive_all("rsu"), sc.n_servers)
+    log.info("%d RSUs alive; scenario %s, seed %d, clock %s", sc.n_servers, sc.name, args.seed, args.clock)
+    try:
+        pt.run(args.start_held)
+        while args.linger and not svc.stop.is_set():
+            pt._handle_controls()
+            time.sleep(0.01)
+    finally:
+        world.close()
+        svc.close()
+    return 0
+
+
+_ = threading  # the control queue is filled from Zenoh's threads

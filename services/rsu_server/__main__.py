@@ -1,0 +1,3 @@
+from services.rsu_server.service import main
+
+raise SystemExit(main())

@@ -1,0 +1,95 @@
+"""rsu_server: one process per RSU.
+
+Keys in: rsu/<j>/status (drain to a tick, answer f_j and L_j), rsu/<j>/offload (accept a tick's tasks in
+order, answer each task's computation time), rsu/<j>/event (a rate change from a tick on).
+The backlog drains once per tick at the rate in force, exactly as the in-process engine does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+import numpy as np
+
+from proto import decode, encode
+from proto.messages import Ack, OffloadReply, OffloadRequest, OffloadResult, RsuEvent, RsuStatus, RsuStatusRequest
+from services.common import Service, add_common_args, fetch_run_info, query_payload, setup_logging
+from twinloop import physics
+from twinloop.scenario import Scenario
+
+log = logging.getLogger("twinloop.rsu")
+
+
+class RsuState:
+    """The server's queue: per-tick fluid drain at the current rate; rate changes scheduled by tick."""
+
+    def __init__(self, server: int, rate_hz: float, step_s: float):
+        self.server = server
+        self.rate = np.float64(rate_hz)
+        self.load = np.float64(0.0)
+        self.tick = 0
+        self.step_s = step_s
+        self.events: dict[int, float] = {}  # tick -> rate from that tick on
+
+    def drain_to(self, tick: int) -> None:
+        if tick < self.tick:
+            raise ValueError(f"tick {tick} is in the past (server is at tick {self.tick})")
+        for k in range(self.tick + 1, tick + 1):
+            if k in self.events:  # the engine applies a phase's rate before that tick's drain
+                self.rate = np.float64(self.events.pop(k))
+            self.load = physics.drain(self.load, self.rate, self.step_s)
+        self.tick = tick
+
+    def schedule(self, tick: int, rate_hz: float) -> None:
+        if tick <= self.tick:
+            raise ValueError(f"event for tick {tick} arrived after the server reached tick {self.tick}")
+        self.events[tick] = rate_hz
+
+    def accept(self, demand_cycles: float) -> float:
+        compute = physics.computation_delay(self.load, demand_cycles, self.rate)
+        self.load = self.load + demand_cycles
+        return float(compute)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="rsu_server", description=__doc__)
+    p.add_argument("--server", type=int, required=True, help="RSU index 0..N-1")
+    add_common_args(p)
+    args = p.parse_args(argv)
+    setup_logging(args.log_level, f"rsu{args.server}")
+
+    svc = Service(f"rsu{args.server}", args.connect, args.deployment)
+    svc.install_signal_handlers()
+    info = fetch_run_info(svc)
+    sc = Scenario.model_validate(info.scenario)
+    if not 0 <= args.server < sc.n_servers:
+        raise SystemExit(f"--server {args.server}: the scenario has servers 0..{sc.n_servers - 1}")
+    rsu = RsuState(args.server, sc.servers[args.server].rate_hz, sc.step_s)
+    keys = svc.keys
+
+    def status(q) -> bytes:
+        req = decode(query_payload(q), RsuStatusRequest)
+        rsu.drain_to(req.tick)
+        return encode(RsuStatus(server=rsu.server, tick=rsu.tick, rate_hz=float(rsu.rate), load_cycles=float(rsu.load)))
+
+    def offload(q) -> bytes:
+        req = decode(query_payload(q), OffloadRequest)
+        rsu.drain_to(req.tick)
+        results = [OffloadResult(task_id=t.task_id, compute_s=rsu.accept(t.demand_cycles)) for t in req.tasks]
+        return encode(OffloadReply(server=rsu.server, tick=rsu.tick, results=results, load_cycles=float(rsu.load)))
+
+    def event(q) -> bytes:
+        ev = decode(query_payload(q), RsuEvent)
+        rsu.schedule(ev.tick, ev.rate_hz)
+        log.info("rate %.3g Hz from tick %d (%s)", ev.rate_hz, ev.tick, ev.reason)
+        return encode(Ack(ok=True))
+
+    svc.serve(keys.rsu_status(args.server), status)
+    svc.serve(keys.rsu_offload(args.server), offload)
+    svc.serve(keys.rsu_event(args.server), event)
+    svc.token(keys.alive("rsu", str(args.server)))
+    log.info("serving %s at %.3g Hz", keys.rsu(args.server), float(rsu.rate))
+    svc.stop.wait()
+    svc.close()
+    return 0

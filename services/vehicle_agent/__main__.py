@@ -1,0 +1,3 @@
+from services.vehicle_agent.service import main
+
+raise SystemExit(main())

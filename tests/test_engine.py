@@ -1,0 +1,426 @@
+"""The discrete-time engine: determinism, vehicle count, on-road tasks, physics per tick, snapshots, the twin."""
+
+from __future__ import annotations
+
+import inspect
+import os
+import subprocess
+import sys
+import textwrap
+from dataclasses import fields
+
+import numpy as np
+import pytest
+import torch
+
+from twinloop import physics
+from twinloop.agent import AgentPool
+from twinloop.engine import Engine, Snapshot, VehicleSnapshot, stream_seed
+from twinloop.methods import parse_method, run_method
+from twinloop.mobility import GridWalkMobility
+from twinloop.scenario import Scenario, TwinScenario, load_scenario, parse_scenario
+from twinloop.twin import scenario_factors, train_in_twin, twin_world
+
+torch.set_num_threads(1)  # tiny matmuls; the machine is shared
+
+SMALL_AGENT = dict(hidden=32, head_hidden=16, buffer_size=64, batch_size=4, learning_starts=4)
+
+
+def grid_scenario(scale: float = 1.0, small_agent: bool = False, base: str = "reference", **top) -> Scenario:
+    data = load_scenario(base).scaled(scale).model_dump() if scale != 1.0 else load_scenario(base).model_dump()
+    data["mobility"]["backend"] = "grid-walk"
+    if small_agent:
+        data["agent"].update(SMALL_AGENT)
+    data.update(top)
+    return parse_scenario(data)
+
+
+def key(records) -> list[tuple]:
+    return [(r.sim_time, r.vehicle, r.action, r.latency_s) for r in records]
+
+
+def run_grid(sc: Scenario, seed: int, t_end: float, **kw) -> Engine:
+    e = Engine(sc, seed, **kw)
+    try:
+        e.run_until(t_end)
+    finally:
+        e.close()
+    return e
+
+
+# ---- seeds ----------------------------------------------------------------------------------------------
+
+
+def test_stream_seed() -> None:
+    a = stream_seed(1, 2, 3)
+    assert a == stream_seed(1, 2, 3)
+    assert 0 <= a < 2**63
+    assert len({stream_seed(1, 2, 3), stream_seed(1, 2, 4), stream_seed(2, 2, 3), stream_seed(1, 3, 3),
+                stream_seed(1, 2)}) == 5
+
+
+# ---- determinism ------------------------------------------------------------------------------------------
+
+
+def test_grid_walk_runs_are_deterministic() -> None:
+    sc = grid_scenario()
+    r1 = run_grid(sc, 7, 60.0).records
+    r2 = run_grid(sc, 7, 60.0).records
+    assert len(r1) > 100
+    assert key(r1) == key(r2)
+    assert [r.task_id for r in r1] == list(range(len(r1)))
+    r3 = run_grid(sc, 8, 60.0).records
+    assert key(r3) != key(r1)
+    assert {r.action for r in r1} - {0}  # some tasks are offloaded
+    assert all(np.isfinite(r.latency_s) and r.latency_s > 0 for r in r1)
+    assert all(r.sim_time <= 60.0 + 1e-9 for r in r1)
+
+
+def _digest(records) -> str:
+    import hashlib
+
+    rows = [(r.sim_time, r.vehicle, r.task_id, r.action, r.latency_s, r.demand_cycles) for r in records]
+    return f"{len(rows)} {hashlib.sha256(repr(rows).encode()).hexdigest()}"
+
+
+_SUMO_RUN = textwrap.dedent("""
+    import sys
+    import torch
+    torch.set_num_threads(1)
+    from twinloop.methods import parse_method, run_method
+    from twinloop.scenario import load_scenario
+    res = run_method(load_scenario("reference").scaled(0.02), parse_method("online"), int(sys.argv[1]))
+""") + inspect.getsource(_digest) + "print(_digest(res.records))\n"
+
+
+def test_sumo_online_runs_identical_in_separate_processes() -> None:
+    """Real SUMO 'online' twice, in two processes (libsumo holds one simulation per process; each process has
+    its own PYTHONHASHSEED): identical per-task records. One run is a subprocess, the other this process."""
+    proc = subprocess.Popen([sys.executable, "-c", _SUMO_RUN, "3"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONHASHSEED": "12345"})
+    try:
+        here = _digest(run_method(load_scenario("reference").scaled(0.02), parse_method("online"), 3).records)
+        out, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-3000:]
+    there = out.strip().splitlines()[-1]
+    assert int(here.split()[0]) > 100
+    assert here == there
+
+
+# ---- vehicles and the road ---------------------------------------------------------------------------------
+
+
+def test_vehicle_count_follows_phase_target() -> None:
+    sc = grid_scenario(0.02, small_agent=True)  # phases 0-10-30-50-70 s, 45 / 65 / 60 / 55 vehicles
+    e = Engine(sc, 1)
+    seen = set()
+    try:
+        while e.t < sc.duration_s - 1e-9:
+            e.step()
+            if e.t < sc.mobility.count_control_after_s and e.tick > 1:
+                continue
+            target = sc.phases[sc.phase_index(e.t)].vehicles
+            assert e.phase == sc.phase_index(e.t)
+            assert len(e.fleet) == target
+            assert len(e.agents) == target
+            assert e.mobility.on_road() == set(e.fleet.ids)
+            seen.add(target)
+    finally:
+        e.close()
+    assert seen == {45, 65, 60, 55}
+    # the latest to join leave first: veh0045..veh0064 joined in phase 1, the last five left in phase 2, ...
+    assert e.fleet.ids == [f"veh{i:04d}" for i in range(55)]
+
+
+def test_server_rates_follow_phase() -> None:
+    sc = grid_scenario(0.02, small_agent=True)
+    e = Engine(sc, 1)
+    base = np.array([s.rate_hz for s in sc.servers])
+    try:
+        np.testing.assert_array_equal(e.server_rate, base)
+        e.run_until(31.0)  # phase 2
+        expected = base.copy()
+        for j, r in sc.phases[2].server_rates_hz.items():
+            expected[j] = r
+        np.testing.assert_array_equal(e.server_rate, expected)
+        e.run_until(51.0)  # phase 3 restores capacity
+        np.testing.assert_array_equal(e.server_rate, base)
+    finally:
+        e.close()
+
+
+class HidingMobility(GridWalkMobility):
+    """Grid walk where some vehicles are 'not on the road yet' until `release_at`."""
+
+    def __init__(self, *args, hidden: set[str], release_at: float, **kw):
+        super().__init__(*args, **kw)
+        self.hidden, self.release_at = hidden, release_at
+
+    def _rows(self, vids, values):
+        out = super()._rows(vids, values)
+        if self.time < self.release_at:
+            for k, vid in enumerate(vids):
+                if vid in self.hidden:
+                    out[k] = np.nan
+        return out
+
+    def on_road(self) -> set[str]:
+        return super().on_road() - (self.hidden if self.time < self.release_at else set())
+
+    def pending(self) -> set[str]:
+        return self.hidden & super().on_road() if self.time < self.release_at else set()
+
+
+def test_tasks_only_from_vehicles_on_the_road() -> None:
+    data = grid_scenario(small_agent=True).model_dump()
+    data["phases"] = [{**data["phases"][0], "end_s": 40.0, "vehicles": 10, "arrival_mean_s": 2.0}]
+    data["tasks"]["first_task_mean_s"] = 1.0
+    sc = parse_scenario(data)
+    hidden = {"veh0002", "veh0005"}
+    mob = HidingMobility(sc.mobility, sc.step_s, 5, hidden=hidden, release_at=20.0)
+    e = Engine(sc, 5, mobility=mob)
+    try:
+        e.run_until(19.5)  # the last tick before the release at t = 20
+        assert e.records and not {r.vehicle for r in e.records} & hidden
+        # their tasks stay due meanwhile, and the snapshot leaves them out (position unknown)
+        for vid in hidden:
+            assert e.fleet.next_task[e.fleet.ids.index(vid)] <= e.t
+        assert {v.vid for v in e.snapshot().vehicles} == set(e.fleet.ids) - hidden
+        n_before = len(e.records)
+        e.step()  # released: their overdue tasks fire now
+        fired = {r.vehicle for r in e.records[n_before:]}
+        assert hidden <= fired
+        e.run_until(40.0)
+    finally:
+        e.close()
+    assert {r.vehicle for r in e.records} & hidden == hidden
+
+
+def test_sumo_tasks_only_from_vehicles_on_the_road() -> None:
+    sc = load_scenario("reference").scaled(0.02)
+    e = Engine(sc, 2, policy="random")
+    on_road_at: dict[int, set[str]] = {}
+    pending_seen = []
+    e.before_tasks.append(lambda eng: on_road_at.__setitem__(eng.tick, eng.mobility.on_road()))
+    try:
+        while e.t < 8.0:
+            n = len(e.records)
+            e.step()
+            pending_seen.append(len(e.mobility.pending()))
+            for r in e.records[n:]:
+                assert r.vehicle in on_road_at[e.tick]
+    finally:
+        e.close()
+    assert len(e.records) > 0
+    assert max(pending_seen) > 0  # SUMO really did hold some vehicles back
+
+
+# ---- one tick's physics --------------------------------------------------------------------------------------
+
+
+def test_tick_latencies_queue_in_vehicle_order() -> None:
+    sc = grid_scenario(small_agent=True)
+    e = Engine(sc, 11)
+    captured = {}
+
+    def hook(eng: Engine) -> None:
+        captured["server_load"] = eng.server_load.copy()
+        captured["fleet_load"] = eng.fleet.load.copy()
+
+    e.before_tasks.append(hook)
+    server_xy = np.array([[s.x, s.y] for s in sc.servers])
+    checked = offloaded_same_server = 0
+    try:
+        while e.t < 40.0:
+            n = len(e.records)
+            e.step()
+            new = e.records[n:]
+            if not new:
+                continue
+            server_load = captured["server_load"].copy()
+            fleet_load = captured["fleet_load"].copy()
+            used = []
+            for r in new:
+                k = e.fleet.ids.index(r.vehicle)
+                pos = e.mobility.positions([r.vehicle])
+                uplink = physics.rate_matrix(pos, server_xy, sc.channel)[0]
+                expected = physics.task_latency(r.action, r.demand_cycles, r.data_bits, fleet_load[k],
+                                                e.fleet.rate[k], server_load, e.server_rate, uplink)
+                assert r.latency_s == pytest.approx(expected, rel=1e-9)
+                if r.action == 0:
+                    fleet_load[k] += r.demand_cycles
+                else:
+                    offloaded_same_server += r.action in used
+                    used.append(r.action)
+                    server_load[r.action - 1] += r.demand_cycles
+                # the agent stored the negated latency as its reward
+                slot = e.agents.slot(r.vehicle)
+                p = (int(e.agents.buf_ptr[slot]) - 1) % sc.agent.buffer_size
+                if r is [x for x in new if x.vehicle == r.vehicle][-1]:
+                    assert e.agents.buf_r[slot, p] == pytest.approx(-r.latency_s, rel=1e-6)
+                    assert e.agents.buf_a[slot, p] == r.action
+                checked += 1
+            np.testing.assert_allclose(e.server_load, server_load, rtol=1e-12)
+            np.testing.assert_allclose(e.fleet.load, fleet_load, rtol=1e-12)
+    finally:
+        e.close()
+    assert checked > 50
+    assert offloaded_same_server > 0  # a later vehicle queued behind an earlier one at least once
+
+
+def test_random_policy_engine_does_not_learn() -> None:
+    sc = grid_scenario(small_agent=True)
+    e = run_grid(sc, 3, 30.0, policy="random")
+    assert not e.learning
+    assert not isinstance(e.agents, AgentPool)
+    acts = np.array([r.action for r in e.records])
+    assert len(acts) > 30 and len(np.unique(acts)) > 5
+
+
+# ---- snapshots -----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def phase2_snapshot() -> tuple[Scenario, Snapshot, dict]:
+    sc = grid_scenario(0.02, small_agent=True)
+    e = Engine(sc, 4)
+    try:
+        e.run_until(35.0)  # phase 2: degraded servers, 60 vehicles
+        snap = e.snapshot()
+        engine_view = {
+            "server_load": e.server_load.copy(), "server_rate": e.server_rate.copy(), "ids": list(e.fleet.ids),
+            "rate": e.fleet.rate.copy(), "load": e.fleet.load.copy(), "t": e.t, "phase": e.phase,
+            "pos": e.mobility.positions(e.fleet.ids),
+            "online": {vid: e.agents.online[e.agents.slot(vid)].numpy().copy() for vid in e.fleet.ids},
+        }
+    finally:
+        e.close()
+    return sc, snap, engine_view
+
+
+def test_snapshot_contents(phase2_snapshot) -> None:
+    sc, snap, view = phase2_snapshot
+    names = {f.name for f in fields(Snapshot)}
+    assert names == {"time_s", "phase", "server_xy", "server_rate_hz", "server_load_cycles", "vehicles",
+                     "arrival_mean_s", "weights", "demand_multiplier", "data_multiplier", "speed_factor", "agents"}
+    assert snap.time_s == view["t"] and snap.phase == view["phase"] == 2
+    np.testing.assert_array_equal(snap.server_load_cycles, view["server_load"])
+    assert snap.server_load_cycles.sum() > 0
+    np.testing.assert_array_equal(snap.server_rate_hz, view["server_rate"])
+    assert snap.server_rate_hz[0] == sc.phases[2].server_rates_hz[0]
+    np.testing.assert_array_equal(snap.server_xy, [[s.x, s.y] for s in sc.servers])
+    ph = sc.phases[2]
+    assert (snap.arrival_mean_s, snap.weights, snap.speed_factor) == (ph.arrival_mean_s, ph.weights, ph.speed_factor)
+    assert (snap.demand_multiplier, snap.data_multiplier) == (ph.demand_multiplier, ph.data_multiplier)
+    assert [v.vid for v in snap.vehicles] == view["ids"] and len(snap.vehicles) == 60
+    assert set(snap.agents) == set(view["ids"])
+    for k, v in enumerate(snap.vehicles):
+        assert v.rate_hz == view["rate"][k] and v.load_cycles == view["load"][k]
+        assert (v.x, v.y) == tuple(view["pos"][k])
+        assert v.number == int(v.vid[3:])
+        np.testing.assert_array_equal(snap.agents[v.vid]["online"], view["online"][v.vid])
+    assert sum(st["updates"] > 0 for st in snap.agents.values()) > 30  # most agents have learned
+    # a copy, not a view of the engine's arrays
+    assert snap.server_load_cycles is not view["server_load"]
+
+
+def test_engine_from_snapshot(phase2_snapshot) -> None:
+    sc, snap, _ = phase2_snapshot
+    e = Engine(sc, 99, initial=snap)
+    try:
+        np.testing.assert_array_equal(e.server_load, snap.server_load_cycles)
+        np.testing.assert_array_equal(e.server_rate, snap.server_rate_hz)
+        assert e.fleet.ids == [v.vid for v in snap.vehicles]
+        np.testing.assert_array_equal(e.fleet.rate, [v.rate_hz for v in snap.vehicles])
+        np.testing.assert_array_equal(e.fleet.load, [v.load_cycles for v in snap.vehicles])
+        np.testing.assert_allclose(e.mobility.positions(e.fleet.ids), [[v.x, v.y] for v in snap.vehicles],
+                                   atol=1e-9)
+        assert len(e.agents) == len(snap.vehicles)
+        for v in snap.vehicles:
+            st = e.agents.export_state(v.vid)
+            for part in ("online", "target", "adam_m", "adam_v"):
+                np.testing.assert_array_equal(st[part], snap.agents[v.vid][part])
+            assert st["temperature"] == snap.agents[v.vid]["temperature"]
+            np.testing.assert_array_equal(st["replay"]["r"], snap.agents[v.vid]["replay"]["r"])
+    finally:
+        e.close()
+    e2 = Engine(sc, 99, initial=snap, reset_temperature=True)
+    try:
+        assert all(e2.agents.temperature[e2.agents.slot(v.vid)] == sc.agent.temperature_start for v in snap.vehicles)
+    finally:
+        e2.close()
+
+
+def _tiny_snapshot(n: int = 6) -> tuple[Scenario, Snapshot]:
+    data = grid_scenario(0.05, small_agent=True).model_dump()
+    data["phases"][0]["vehicles"] = n
+    data["phases"][1]["vehicles"] = n
+    data["phases"][1]["arrival_mean_s"] = 1.5  # plenty of transitions in a few simulated seconds
+    sc = parse_scenario(data)
+    e = Engine(sc, 21)
+    try:
+        e.run_until(26.0)  # phase 1 (starts at 25 s)
+        return sc, e.snapshot()
+    finally:
+        e.close()
+
+
+def test_train_in_twin() -> None:
+    sc, snap = _tiny_snapshot()
+    assert len(snap.vehicles) == 6
+    res = train_in_twin(sc, snap, seed=5, multi=True, t_dt_s=8.0)
+    assert set(res.agents) == set(snap.agents)
+    assert [s.name for s in res.scenarios] == [t.name for t in sc.twin.multi_scenarios]
+    assert res.sim_s == pytest.approx(3 * 8.0)
+    assert all(s.tasks > 0 for s in res.scenarios)
+    pool = AgentPool(sc.agent, sc.state_dim, sc.n_actions)
+    for vid, st in res.agents.items():
+        pool.validate_state(st)  # fits a physical agent
+        assert st["updates"] > snap.agents[vid]["updates"]
+        assert st["adam_step"] > snap.agents[vid]["adam_step"]
+        assert not np.array_equal(st["online"], snap.agents[vid]["online"])
+    # a pure function of (scenario, snapshot, seed)
+    again = train_in_twin(sc, snap, seed=5, multi=True, t_dt_s=8.0)
+    for vid in res.agents:
+        np.testing.assert_array_equal(again.agents[vid]["online"], res.agents[vid]["online"])
+    single = train_in_twin(sc, snap, seed=5, multi=False, t_dt_s=8.0)
+    assert [s.name for s in single.scenarios] == ["baseline"]
+    # the snapshot itself is untouched
+    assert all(snap.agents[vid]["updates"] < res.agents[vid]["updates"] for vid in snap.agents)
+
+
+def test_twin_world() -> None:
+    snap = Snapshot(time_s=600.0, phase=2, server_xy=np.array([[0.0, 0.0], [100.0, 0.0]]),
+                    server_rate_hz=np.array([1e9, 2e9]), server_load_cycles=np.zeros(2),
+                    vehicles=[VehicleSnapshot(f"veh{i:04d}", i, 0.0, 0.0, 0.0, 0.0, 1e9, 0.0) for i in range(3)],
+                    arrival_mean_s=5.0, weights=[1, 1, 1, 1, 1, 1], demand_multiplier=0.8, data_multiplier=1.5,
+                    speed_factor=0.7)
+    factors = {"speed": 0.9, "demand": 1.1, "data": 1.2}
+    ref = twin_world(load_scenario("reference"), snap, 123.0, factors)  # mirrors neither
+    assert len(ref.phases) == 1
+    ph = ref.phases[0]
+    assert (ph.start_s, ph.end_s, ph.vehicles, ph.arrival_mean_s) == (0.0, 123.0, 3, 5.0)
+    assert ph.speed_factor == pytest.approx(0.9)
+    assert ph.demand_multiplier == pytest.approx(1.1) and ph.data_multiplier == pytest.approx(1.2)
+    assert [s.rate_hz for s in ref.servers] == [1e9, 2e9] and ref.n_servers == 2
+    assert ref.tasks.first_task_mean_s is None and ref.mobility.count_control_after_s == 0.0
+    pap = twin_world(load_scenario("paper"), snap, 123.0, factors)  # mirrors both
+    ph = pap.phases[0]
+    assert ph.speed_factor == pytest.approx(0.7 * 0.9)
+    assert ph.demand_multiplier == pytest.approx(0.8 * 1.1) and ph.data_multiplier == pytest.approx(1.5 * 1.2)
+
+
+def test_scenario_factors() -> None:
+    fixed = TwinScenario(name="f", speed=0.95, demand=1.05)
+    assert scenario_factors(fixed, np.random.default_rng(0)) == {"speed": 0.95, "demand": 1.05, "data": 1.0}
+    ts = TwinScenario(name="p", speed=1.0, demand=2.0, data=0.5, perturb=0.1)
+    draws = [scenario_factors(ts, np.random.default_rng(s)) for s in range(200)]
+    for d, base in (("speed", 1.0), ("demand", 2.0), ("data", 0.5)):
+        vals = np.array([x[d] for x in draws]) / base
+        assert vals.min() >= 0.9 and vals.max() <= 1.1
+        assert vals.min() < 0.92 and vals.max() > 1.08  # really spread over the range
+    assert scenario_factors(ts, np.random.default_rng(3)) == scenario_factors(ts, np.random.default_rng(3))
+    assert scenario_factors(ts, np.random.default_rng(3)) != scenario_factors(ts, np.random.default_rng(4))
