@@ -8,7 +8,15 @@
 See proto/README.md for the table of keys.
 """
 
-from proto.codec import PROTO_VERSION, ProtoError, RejectCounter, decode, decode_agent_blob, encode, encode_agent_blob
+from proto.codec import (
+           PROTO_VERSION,
+           ProtoError,
+           RejectCounter,
+           decode,
+           decode_agent_blob,
+           encode,
+           encode_agent_blob,
+)
 from proto.keys import Keys
 
 __all__ = ["PROTO_VERSION", "Keys", "ProtoError", "RejectCounter", "decode", "decode_agent_blob", "encode",

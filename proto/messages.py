@@ -250,6 +250,7 @@ class WorldSnapshot(Message):
 
 
 class TwinTrigger(Message):
+    job_id: str = Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)
     t_dt_s: Positive | None = None
     multi: bool = False
     exploit: bool = False
@@ -258,7 +259,8 @@ class TwinTrigger(Message):
 
 class TwinJob(Message):
     job_id: str
-    state: Literal["snapshotting", "training", "trained", "syncing", "synced", "failed"]
+    trigger_index: int = 0
+    state: Literal["snapshotted", "training", "trained", "syncing", "synced", "failed"]
     reason: str = ""
     snapshot_t: float | None = None
     vehicles: int = 0

@@ -4,6 +4,7 @@ keeps heavy work out of Zenoh's callback threads, typed request/reply, and clean
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import os
@@ -84,11 +85,18 @@ class Service:
     def serve(self, key: str, handler: Callable[[zenoh.Query], bytes | None], inline: bool = False) -> None:
         """Answer queries on `key` with handler(query) -> reply payload. The Zenoh callback only enqueues
         (never blocks); `inline` handlers are trivial reads answered on the callback thread."""
-        if inline:
-            cb = lambda q: self._answer(q, handler)  # noqa: E731
-        else:
-            cb = lambda q: self._inbox.put((q, handler))  # noqa: E731
-        self._entities.append(self.session.declare_queryable(key, cb))
+        self._entities.append(self.declare(key, handler, inline))
+
+    def declare(self, key: str, handler: Callable[[zenoh.Query], bytes | None], inline: bool = False):
+        """As serve(), returning the queryable (the caller undeclares it)."""
+
+        def callback(query: zenoh.Query) -> None:
+            if inline:
+                self._answer(query, handler)
+            else:
+                self._inbox.put((query, handler))
+
+        return self.session.declare_queryable(key, callback)
 
     def _answer(self, query: zenoh.Query, handler) -> None:
         try:
@@ -172,10 +180,8 @@ class Service:
         self._inbox.put(None)
         self._worker.join(timeout=5)
         for e in reversed(self._entities):
-            try:
+            with contextlib.suppress(Exception):
                 e.undeclare()
-            except Exception:
-                pass
         self.session.close()
 
 

@@ -7,6 +7,7 @@ no process is left behind.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -38,6 +39,7 @@ class StackConfig:
     learning: bool = True
     temperature: float | None = None
     preset_agents: str | None = None
+    save_agents: str | None = None
     orchestrator_mode: str = "scheduled"  # scheduled | detect | manual
     k: int | None = None  # scheduled triggers per phase (None: manual triggers only)
     t_dt_s: float | None = None
@@ -104,6 +106,8 @@ class Stack:
             pt_args += ["--temperature", str(c.temperature)]
         if c.preset_agents:
             pt_args += ["--preset-agents", c.preset_agents]
+        if c.save_agents:
+            pt_args += ["--save-agents", c.save_agents]
         if c.start_held and c.orchestrator:
             pt_args.append("--start-held")
         self._spawn("pt", "services.pt_simulator", *pt_args)
@@ -159,7 +163,5 @@ class Stack:
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
-    try:
+    with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, sig)  # the child and anything it started (the twin's workers)
-    except ProcessLookupError:
-        pass

@@ -73,12 +73,13 @@ class PhysicalTwin:
         self.hosts: list[str] = []  # live hosts, sorted
         self.host_events: queue.Queue = queue.Queue()
         self.control: queue.Queue = queue.Queue()
-        self.holds: list[float] = []
+        self.holds: list[tuple[float, str]] = []  # (time, reason), sorted
         self.held = False
         self.done = False
         self.temperature: float | None = info.temperature_override
         self.late_decisions = 0
         self.lost_states = 0
+        self.departed: dict[str, bytes] = {}
         self.clock_pub = svc.publisher(self.keys.pt_clock)
         self.metrics_pub = svc.publisher(self.keys.metrics_tasks)
         self.world.on_join.append(self._join)
@@ -155,10 +156,29 @@ class PhysicalTwin:
         host = self.host_of.pop(vid, None)
         if host is not None:
             try:
-                self.svc.request(self.keys.host_release(host), Release(vid=vid, tick=self.world.tick), Released,
-                                 timeout=self.timeout)
+                rel = self.svc.request(self.keys.host_release(host), Release(vid=vid, tick=self.world.tick),
+                                       Released, timeout=self.timeout)
+                if rel and rel[0].agent_blob is not None:
+                    self.departed[vid] = rel[0].agent_blob  # its last state, for the end-of-run checkpoint
             except RemoteError as exc:
                 log.warning("release of %s from %s failed: %s", vid, host, exc)
+
+    def save_agents(self, path: str) -> None:
+        """Every vehicle's last agent state (present ones fetched now) as a checkpoint file (Offline)."""
+        from proto import decode_agent_blob
+        from twinloop.agent import Layout
+        from twinloop.checkpoint import save_agents
+
+        sc = self.sc
+        layout = Layout(sc.state_dim, sc.n_actions, sc.agent.hidden, sc.agent.head_hidden)
+        blobs = dict(self.departed)
+        for vid in self.host_of:
+            got = self.svc.request(self.keys.agent_state(vid), None, None, timeout=self.timeout)
+            if got:
+                blobs[vid] = got[0]
+        agents = {vid: decode_agent_blob(b, layout)[2] for vid, b in blobs.items()}
+        save_agents(path, agents, {"scenario": sc.name, "seed": self.world.seed, "time_s": self.world.t})
+        log.info("saved %d agents to %s", len(agents), path)
 
     def _move(self, vid: str, src: str) -> bool:
         """Release from src (with its state) and place on another host. False if src is unreachable."""
@@ -212,7 +232,7 @@ class PhysicalTwin:
     def _status(self, ok: bool = True, error: str = "") -> ControlReply:
         w = self.world
         return ControlReply(ok=ok, tick=w.tick, t=w.t, held=self.held, done=self.done, phase=max(w.phase, 0),
-                            holds=list(self.holds), vehicles=dict(self.host_of), hosts=list(self.hosts),
+                            holds=[t for t, _ in self.holds], vehicles=dict(self.host_of), hosts=list(self.hosts),
                             late_decisions=self.late_decisions, error=error)
 
     def _handle_controls(self) -> bool:
@@ -231,7 +251,7 @@ class PhysicalTwin:
                 if msg.op == "hold_at":
                     if msg.t is None:
                         raise ValueError("hold_at needs t")
-                    self.holds = sorted({*self.holds, msg.t})
+                    self.holds = sorted([*self.holds, (msg.t, msg.reason)])
                 elif msg.op == "resume":
                     resumed = True
                 elif msg.op == "stop":
@@ -287,9 +307,10 @@ class PhysicalTwin:
         w, keys, svc = self.world, self.keys, self.svc
         w.advance()  # joins/leaves happen in here (blocking requests to the hosts)
         self._announce_changes()
-        if self.holds and w.t >= self.holds[0] - 1e-9:
-            self.holds.pop(0)
-            self._hold(f"hold at t={w.t:g}")
+        due_holds = [h for h in self.holds if w.t >= h[0] - 1e-9]
+        if due_holds:  # every hold due at this tick boundary, at once
+            self.holds = self.holds[len(due_holds):]
+            self._hold("; ".join(r for _, r in due_holds))
         self._host_changes()
         due = w.draw_tasks()
         metrics: list[TaskMetric] = []
@@ -376,10 +397,8 @@ class PhysicalTwin:
                 if ahead > 0:
                     time.sleep(ahead)
         self.done = True
-        n_tasks = self.world.task_counter
-        self.svc.session.put(self.keys.pt_done, encode(Done(tick=self.world.tick, t=self.world.t, tasks=n_tasks)))
         log.info("run complete at t=%g s: %d tasks, %d late decisions, %d agent states lost",
-                 self.world.t, n_tasks, self.late_decisions, self.lost_states)
+                 self.world.t, self.world.task_counter, self.late_decisions, self.lost_states)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -396,6 +415,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-hosts", type=int, default=1)
     p.add_argument("--start-held", action="store_true", help="wait for pt/control resume before tick 1")
     p.add_argument("--linger", action="store_true", help="keep answering queries after the run ends")
+    p.add_argument("--save-agents", default=None, help="at the end, write every agent's state to this file")
     add_common_args(p)
     args = p.parse_args(argv)
     setup_logging(args.log_level, "pt")
@@ -423,6 +443,9 @@ def main(argv: list[str] | None = None) -> int:
     log.info("%d RSUs alive; scenario %s, seed %d, clock %s", sc.n_servers, sc.name, args.seed, args.clock)
     try:
         pt.run(args.start_held)
+        if args.save_agents and not svc.stop.is_set():
+            pt.save_agents(args.save_agents)
+        svc.session.put(svc.keys.pt_done, encode(Done(tick=world.tick, t=world.t, tasks=world.task_counter)))
         while args.linger and not svc.stop.is_set():
             pt._handle_controls()
             time.sleep(0.01)

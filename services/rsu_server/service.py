@@ -13,7 +13,15 @@ import logging
 import numpy as np
 
 from proto import decode, encode
-from proto.messages import Ack, OffloadReply, OffloadRequest, OffloadResult, RsuEvent, RsuStatus, RsuStatusRequest
+from proto.messages import (
+    Ack,
+    OffloadReply,
+    OffloadRequest,
+    OffloadResult,
+    RsuEvent,
+    RsuStatus,
+    RsuStatusRequest,
+)
 from services.common import Service, add_common_args, fetch_run_info, query_payload, setup_logging
 from twinloop import physics
 from twinloop.scenario import Scenario

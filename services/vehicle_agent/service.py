@@ -19,7 +19,16 @@ import numpy as np
 import torch
 
 from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_blob
-from proto.messages import Ack, Assign, DecideReply, DecideRequest, Decision, OutcomeRequest, Release, Released
+from proto.messages import (
+    Ack,
+    Assign,
+    DecideReply,
+    DecideRequest,
+    Decision,
+    OutcomeRequest,
+    Release,
+    Released,
+)
 from services.common import Service, add_common_args, fetch_run_info, query_payload, setup_logging
 from twinloop import physics
 from twinloop.agent import AgentPool, AgentStateError, RandomPolicy, build_states
@@ -182,9 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         msg = decode(query_payload(q), Assign)
         ack = host.assign(msg)
         if ack.ok:
-            key = keys.agent_state(msg.vid)
-            agent_queryables[msg.vid] = svc.session.declare_queryable(
-                key, lambda query, h=agent_state_handler(msg.vid): svc._inbox.put((query, h)))
+            agent_queryables[msg.vid] = svc.declare(keys.agent_state(msg.vid), agent_state_handler(msg.vid))
         return encode(ack)
 
     def release(q) -> bytes:

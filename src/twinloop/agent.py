@@ -81,21 +81,73 @@ class Layout:
 
 
 def forward(layout: Layout, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Q-values for a batch of agents: params [n, P] (flat rows), x [n, B, S] -> [n, B, A]."""
+    """Q-values for a batch of agents: params [n, P] (flat rows), x [n, B, S] -> [n, B, A]. Differentiable
+    (autograd); the pool itself uses `_forward` on cached views plus the hand-written `_backward`."""
+    return _forward(param_views(layout, params), x)[0]
+
+
+def param_views(layout: Layout, params: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Named [n, *shape] views (no copies) of flat parameter rows [n, P]; biases as [n, 1, out] so they
+    broadcast over the batch axis."""
     n = params.shape[0]
-    # one split (not 14 slices): its backward is a single concatenation of the tensor gradients
-    parts = params.split(layout.sizes, dim=1)
-    t = {name: part.reshape(n, *shape) for (name, shape), part in zip(layout.shapes.items(), parts, strict=True)}
+    out = {}
+    for name, (a, b) in layout.offsets.items():
+        shape = layout.shapes[name]
+        out[name] = params[:, a:b].view(n, *shape) if len(shape) == 2 else params[:, a:b].view(n, 1, shape[0])
+    return out
 
-    def linear(h: torch.Tensor, name: str) -> torch.Tensor:
-        return torch.baddbmm(t[name + ".b"].unsqueeze(1), h, t[name + ".w"])
 
-    h = F.silu(linear(x, "trunk1"))
-    h = F.layer_norm(h, (layout.hidden,)) * t["norm.w"].unsqueeze(1) + t["norm.b"].unsqueeze(1)
-    h = F.silu(linear(h, "trunk2"))
-    value = linear(F.silu(linear(h, "value1")), "value2")
-    adv = linear(F.silu(linear(h, "adv1")), "adv2")
-    return value + adv - adv.mean(dim=-1, keepdim=True)
+def _forward(t: dict[str, torch.Tensor], x: torch.Tensor) -> tuple[torch.Tensor, tuple]:
+    """Q [n, B, A] from named views `t`, plus the activations `_backward` needs."""
+    z1 = torch.baddbmm(t["trunk1.b"], x, t["trunk1.w"])
+    h1 = F.silu(z1)
+    # LayerNorm without affine (same kernel as F.layer_norm), keeping mean/rstd for the backward
+    xhat, mu, rstd = torch.native_layer_norm(h1, [h1.shape[-1]], None, None, 1e-5)
+    h2 = xhat * t["norm.w"] + t["norm.b"]
+    z2 = torch.baddbmm(t["trunk2.b"], h2, t["trunk2.w"])
+    h3 = F.silu(z2)
+    zv = torch.baddbmm(t["value1.b"], h3, t["value1.w"])
+    hv = F.silu(zv)
+    value = torch.baddbmm(t["value2.b"], hv, t["value2.w"])
+    za = torch.baddbmm(t["adv1.b"], h3, t["adv1.w"])
+    ha = F.silu(za)
+    adv = torch.baddbmm(t["adv2.b"], ha, t["adv2.w"])
+    q = value + adv - adv.mean(dim=-1, keepdim=True)
+    return q, (x, z1, h1, xhat, mu, rstd, h2, z2, h3, zv, hv, za, ha)
+
+
+def _backward(t: dict[str, torch.Tensor], g: dict[str, torch.Tensor], saved: tuple, dq: torch.Tensor) -> None:
+    """Gradient of sum(Q * dq) w.r.t. every parameter, written straight into the gradient row views `g`
+    (the reverse of `_forward`, op by op, as autograd would compute it; no autograd graph, no concatenation)."""
+    x, z1, h1, xhat, mu, rstd, h2, z2, h3, zv, hv, za, ha = saved
+    silu_bwd, T = torch.ops.aten.silu_backward, lambda m: m.transpose(1, 2)
+    # dueling combine Q = V + A - mean(A)
+    dv = dq.sum(dim=-1, keepdim=True)
+    da = dq - dv / dq.shape[-1]
+    # value head
+    torch.bmm(T(hv), dv, out=g["value2.w"])
+    torch.sum(dv, dim=1, keepdim=True, out=g["value2.b"])
+    dzv = silu_bwd(torch.bmm(dv, T(t["value2.w"])), zv)
+    torch.bmm(T(h3), dzv, out=g["value1.w"])
+    torch.sum(dzv, dim=1, keepdim=True, out=g["value1.b"])
+    # advantage head
+    torch.bmm(T(ha), da, out=g["adv2.w"])
+    torch.sum(da, dim=1, keepdim=True, out=g["adv2.b"])
+    dza = silu_bwd(torch.bmm(da, T(t["adv2.w"])), za)
+    torch.bmm(T(h3), dza, out=g["adv1.w"])
+    torch.sum(dza, dim=1, keepdim=True, out=g["adv1.b"])
+    # trunk: both heads feed h3
+    dz2 = silu_bwd(torch.baddbmm(torch.bmm(dzv, T(t["value1.w"])), dza, T(t["adv1.w"])), z2)
+    torch.bmm(T(h2), dz2, out=g["trunk2.w"])
+    torch.sum(dz2, dim=1, keepdim=True, out=g["trunk2.b"])
+    dh2 = torch.bmm(dz2, T(t["trunk2.w"]))
+    torch.sum(dh2 * xhat, dim=1, keepdim=True, out=g["norm.w"])
+    torch.sum(dh2, dim=1, keepdim=True, out=g["norm.b"])
+    dh1 = torch.ops.aten.native_layer_norm_backward(dh2 * t["norm.w"], h1, [h1.shape[-1]], mu.contiguous(), rstd.contiguous(), None, None,
+                                                    [True, False, False])[0]  # fmt: skip
+    dz1 = silu_bwd(dh1, z1)
+    torch.bmm(T(x), dz1, out=g["trunk1.w"])
+    torch.sum(dz1, dim=1, keepdim=True, out=g["trunk1.b"])
 
 
 def init_params(layout: Layout, gain: float, seed: int) -> torch.Tensor:
@@ -131,6 +183,8 @@ class AgentPool:
         self.slot_of: dict[str, int] = {}
         self.ids: list[str | None] = []
         self.rngs: list[np.random.Generator | None] = []
+        self._scratch: dict[str, torch.Tensor] = {}  # reused gather buffers (no page faults per call)
+        self._scratch_views: dict[tuple[str, int], dict[str, torch.Tensor]] = {}
         self._grow(capacity)
 
     # ---- storage ------------------------------------------------------------------------------
@@ -169,6 +223,29 @@ class AgentPool:
         self.ids += [None] * (capacity - old)
         self.rngs += [None] * (capacity - old)
         self._cap = capacity
+        self._row_views()
+
+    def _row_views(self) -> tuple[list[torch.Tensor], ...]:
+        """Per-slot row views of the state tensors, for the foreach/fused kernels (built once, not per call)."""
+        state = (self.online, self.target, self.adam_m, self.adam_v, self.adam_step)
+        if getattr(self, "_rows_of", None) is None or any(a is not b for a, b in zip(self._rows_of, state, strict=False)):
+            self._rows_of = state
+            self._rows = tuple(list(t.unbind(0)) for t in state)
+        return self._rows
+
+    def _gather(self, role: str, source: torch.Tensor, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Rows `idx` of `source` copied into the reusable buffer `role`; returns its named parameter views."""
+        n = len(idx)
+        buf = self._scratch.get(role)
+        if buf is None or buf.shape[0] < n:
+            buf = self._scratch[role] = torch.empty(max(n, 8), self.layout.size)
+            self._scratch_views = {k: v for k, v in self._scratch_views.items() if k[0] != role}
+        if source is not None:
+            torch.index_select(source, 0, idx, out=buf[:n])
+        views = self._scratch_views.get((role, n))
+        if views is None:
+            views = self._scratch_views[(role, n)] = param_views(self.layout, buf[:n])
+        return views
 
     def __len__(self) -> int:
         return len(self.slot_of)
@@ -314,11 +391,12 @@ class AgentPool:
             self.temperature[i] = state["temperature"]
 
     # ---- acting ---------------------------------------------------------------------------------
-    @torch.no_grad()
+    @torch.inference_mode()
     def q_values(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
         idx = torch.from_numpy(np.asarray(slots, dtype=np.int64))
         x = torch.from_numpy(np.asarray(states, dtype=np.float32)).unsqueeze(1)
-        return forward(self.layout, self.online.index_select(0, idx), x)[:, 0, :].double().numpy()
+        q, _ = _forward(self._gather("online", self.online, idx), x)
+        return q[:, 0, :].double().numpy()
 
     def act(self, slots: np.ndarray, states: np.ndarray, temperature: np.ndarray | None = None) -> np.ndarray:
         """Boltzmann actions for agents `slots` observing `states` [n, S]; one forward pass for all."""
@@ -340,6 +418,7 @@ class AgentPool:
         self.buf_ptr[slot] = (p + 1) % self.cfg.buffer_size
         self.buf_size[slot] = min(int(self.buf_size[slot]) + 1, self.cfg.buffer_size)
 
+    @torch.inference_mode()  # no autograd anywhere: the backward below is written out by hand
     def learn(self, slots: np.ndarray) -> np.ndarray:
         """One gradient step for every agent in `slots` whose buffer is ready; returns their losses."""
         cfg = self.cfg
@@ -350,41 +429,47 @@ class AgentPool:
         B = cfg.batch_size
         batch = np.stack([self.rngs[s].choice(int(self.buf_size[s]), B, replace=False) for s in ready])
         rows = ready[:, None]
-        s = torch.from_numpy(self.buf_s[rows, batch])
+        # s and s' stacked on the batch axis: one online forward serves both the loss and argmax_a Q(s', a)
+        x = torch.from_numpy(np.concatenate([self.buf_s[rows, batch], self.buf_s2[rows, batch]], axis=1))
         a = torch.from_numpy(self.buf_a[rows, batch])
         r = torch.from_numpy(self.buf_r[rows, batch])
-        s2 = torch.from_numpy(self.buf_s2[rows, batch])
         idx = torch.from_numpy(ready)
 
-        online = self.online.index_select(0, idx).requires_grad_(True)
-        with torch.no_grad():
-            a_star = forward(self.layout, online, s2).argmax(dim=-1, keepdim=True)
-            q_next = forward(self.layout, self.target.index_select(0, idx), s2).gather(-1, a_star).squeeze(-1)
-            y = r + cfg.gamma * q_next
-        q = forward(self.layout, online, s).gather(-1, a.unsqueeze(-1)).squeeze(-1)
+        online = self._gather("online", self.online, idx)
+        q_all, saved = _forward(online, x)
+        a_star = q_all[:, B:].argmax(dim=-1, keepdim=True)
+        q_next = _forward(self._gather("target", self.target, idx), x[:, B:])[0].gather(-1, a_star).squeeze(-1)
+        y = r + cfg.gamma * q_next
+        q = q_all[:, :B].gather(-1, a.unsqueeze(-1)).squeeze(-1)
         loss = F.smooth_l1_loss(q, y, reduction="none").mean(dim=1)  # [n], one loss per agent
-        loss.sum().backward()  # each agent's parameters are its own row: every row gets its own gradient
 
-        with torch.no_grad():
-            grad = online.grad
-            grad.mul_((cfg.grad_clip_norm / (grad.norm(dim=1, keepdim=True) + 1e-6)).clamp(max=1.0))
-            # Adam (torch.optim.Adam maths, coupled L2 weight decay) as one fused kernel, in place on each
-            # agent's own rows: every agent keeps its own moments and step count
-            rows = ready.tolist()
-            params = [self.online[i] for i in rows]
-            steps = [self.adam_step[i] for i in rows]
-            torch._foreach_add_(steps, 1.0)
-            b1, b2 = cfg.adam_betas
-            torch._fused_adam_(
-                params, list(grad.unbind(0)), [self.adam_m[i] for i in rows], [self.adam_v[i] for i in rows],
-                [], steps, amsgrad=False, lr=cfg.lr, beta1=b1, beta2=b2, weight_decay=cfg.weight_decay,
-                eps=cfg.adam_eps, maximize=False,
-            )  # fmt: skip
-            torch._foreach_lerp_([self.target[i] for i in rows], params, cfg.target_tau)
+        # d(mean smooth-L1)/dq, scattered onto the taken actions; the s' half of the batch gets no gradient
+        dq_taken = (q - y).clamp(-1.0, 1.0) * (1.0 / B)
+        dq = torch.zeros_like(q_all[:, :B]).scatter_(-1, a.unsqueeze(-1), dq_taken.unsqueeze(-1))
+        saved = tuple(s if s.shape[:2] != q_all.shape[:2] else s[:, :B] for s in saved)
+        grads = self._gather("grad", None, idx)
+        _backward(online, grads, saved, dq)
+        grad = self._scratch["grad"][: len(ready)]  # each agent's gradient is its own row
+
+        grad.mul_((cfg.grad_clip_norm / (grad.norm(dim=1, keepdim=True) + 1e-6)).clamp(max=1.0))
+        # Adam (torch.optim.Adam maths, coupled L2 weight decay) as one fused kernel, in place on each
+        # agent's own rows: every agent keeps its own moments and step count
+        r_online, r_target, r_m, r_v, r_step = self._row_views()
+        ids = ready.tolist()
+        params = [r_online[i] for i in ids]
+        steps = [r_step[i] for i in ids]
+        torch._foreach_add_(steps, 1.0)
+        b1, b2 = cfg.adam_betas
+        torch._fused_adam_(
+            params, list(grad.unbind(0)), [r_m[i] for i in ids], [r_v[i] for i in ids], [], steps,
+            amsgrad=False, lr=cfg.lr, beta1=b1, beta2=b2, weight_decay=cfg.weight_decay, eps=cfg.adam_eps,
+            maximize=False,
+        )  # fmt: skip
+        torch._foreach_lerp_([r_target[i] for i in ids], params, cfg.target_tau)
         self.updates[ready] += 1
         temp = self.temperature[ready]
         self.temperature[ready] = np.where(temp > cfg.temperature_min, temp * self.temperature_decay, temp)
-        return loss.detach().double().numpy()
+        return loss.double().numpy()
 
 
 def build_states(

@@ -50,6 +50,50 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, time_scale: float, ckpt: Path,
+                    work: Path, vehicle_hosts: int = 2, timeout_s: float = 7200.0) -> MethodResult:
+    """One (method, seed) over the whole Zenoh stack in lockstep; the same MethodResult as in-process."""
+    from services.launcher import Stack, StackConfig
+    from twinloop.world import TaskRecord
+
+    run_dir = work / f"{spec.name}-seed{seed}"
+    cfg = StackConfig(
+        scenario=scenario, time_scale=time_scale, seed=seed, vehicle_hosts=vehicle_hosts,
+        zenoh_port=free_port(), port=free_port(), deployment=f"exp-{spec.name}-{seed}",
+        policy=spec.policy, learning=spec.learning, out_dir=str(run_dir), log_dir=str(run_dir / "logs"),
+        orchestrator_mode="scheduled" if spec.k is not None else "manual", k=spec.k,
+        t_dt_s=spec.t_dt_s * time_scale if spec.t_dt_s is not None else None, multi=spec.multi,
+        exploit=spec.exploit, twin=True,
+        temperature=sc.agent.temperature_min if spec.offline else None,
+        preset_agents=str(ckpt / f"online-seed{seed}.msgpack") if spec.offline else None,
+        save_agents=str(ckpt / f"online-seed{seed}.msgpack") if spec.name == "online" else None,
+    )  # fmt: skip
+    wall = time.perf_counter()
+    with Stack(cfg) as stack:
+        deadline = time.monotonic() + timeout_s
+        while not (run_dir / "events.json").exists():
+            dead = [n for n, ok in stack.alive().items() if not ok]
+            if dead or time.monotonic() > deadline:
+                raise RuntimeError(f"{spec.name}/seed{seed}: stack failed ({dead or 'timeout'}); logs in {run_dir}/logs")
+            time.sleep(0.2)
+    wall = time.perf_counter() - wall
+    tasks = report.read_tasks_csv(run_dir / "tasks.csv")
+    records = [TaskRecord(float(tasks["sim_time"][i]), str(tasks["vehicle"][i]), int(tasks["task_id"][i]),
+                          int(tasks["template"][i]), float(tasks["demand_cycles"][i]), float(tasks["data_bits"][i]),
+                          int(tasks["action"][i]), float(tasks["latency_s"][i]), int(tasks["phase"][i]))
+               for i in range(len(tasks["task_id"]))]
+    meta = json.loads((run_dir / "events.json").read_text())
+    return MethodResult(spec.name, seed, records, meta["events"], wall, meta["jobs"])
+
+
 def run_experiment(
     scenario: str,
     methods: str,
@@ -59,6 +103,7 @@ def run_experiment(
     first_seed: int = 1,
     jobs: int = 2,
     show_progress: bool = True,
+    engine: str = "inprocess",
 ) -> dict:
     base = load_scenario(scenario)
     sc = base.scaled(time_scale)
@@ -74,6 +119,15 @@ def run_experiment(
     jobs_todo.sort(key=lambda j: (j[0].name != "online", j[1]))  # Online first: Offline waits for it
     offline_waiting = [(s, seed) for seed in seed_list for s in specs if s.offline]
     results: dict[tuple[str, int], MethodResult] = {}
+
+    if engine == "services":  # one stack at a time: each stack uses every core
+        wall0 = time.perf_counter()
+        order = [j for j in jobs_todo] + offline_waiting
+        for spec, seed in tqdm(order, desc="services runs", disable=not show_progress, file=sys.stderr):
+            results[(spec.name, seed)] = run_on_services(scenario, sc, spec, seed, time_scale, ckpt,
+                                                         out_dir / "services")
+        return write_outputs(base, sc, specs, seed_list, results, out_dir, time_scale,
+                             time.perf_counter() - wall0, engine)
 
     ctx = mp.get_context("spawn")
     manager = ctx.Manager()
@@ -117,12 +171,12 @@ def run_experiment(
             bar.close()
         manager.shutdown()
     wall = time.perf_counter() - wall0
-    return write_outputs(base, sc, specs, seed_list, results, out_dir, time_scale, wall)
+    return write_outputs(base, sc, specs, seed_list, results, out_dir, time_scale, wall, engine)
 
 
 def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: list[int],
                   results: dict[tuple[str, int], MethodResult], out_dir: Path, time_scale: float,
-                  wall_s: float) -> dict:
+                  wall_s: float, engine: str = "inprocess") -> dict:
     phase_names = [p.name for p in sc.phases]
     rows = []
     for spec in specs:
@@ -146,6 +200,7 @@ def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: 
     meta = {
         "command": sys.argv,
         "scenario": base.name,
+        "engine": engine,
         "time_scale": time_scale,
         "resolved_scenario": json.loads(sc.model_dump_json()),
         "methods": [{"name": s.name, "label": s.label, **{k: v for k, v in s.__dict__.items() if k != "name"}}

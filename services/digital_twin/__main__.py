@@ -1,0 +1,3 @@
+from services.digital_twin.service import main
+
+raise SystemExit(main())

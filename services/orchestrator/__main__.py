@@ -1,0 +1,3 @@
+from services.orchestrator.service import main
+
+raise SystemExit(main())

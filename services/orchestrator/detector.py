@@ -1,0 +1,92 @@
+"""A change detector on the streams the orchestrator observes (never on the scenario's phase announcements).
+
+Every `window_s` simulated seconds it summarises the window: mean task demand and data size, arrival
+rate per vehicle, total RSU capacity, vehicle count, mean latency. Once a reference window is set (the
+first full window, and after every detection), a later window fires when any feature moved by more than
+its relative threshold. A cooldown keeps one shift from firing twice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FEATURES = ("demand", "data", "arrival_rate", "capacity", "vehicles", "latency")
+
+
+@dataclass
+class Detection:
+    t: float
+    feature: str
+    change: float  # relative change of the feature that fired (largest)
+    window: dict[str, float]
+    reference: dict[str, float]
+
+
+@dataclass
+class ChangeDetector:
+    window_s: float = 50.0
+    thresholds: dict[str, float] = field(default_factory=lambda: {
+        "demand": 0.12, "data": 0.2, "arrival_rate": 0.12, "capacity": 0.05, "vehicles": 0.08, "latency": 1.0})
+    cooldown_s: float = 100.0
+    min_tasks: int = 40
+    reference: dict[str, float] | None = None
+    detections: list[Detection] = field(default_factory=list)
+    _start: float | None = None
+    _demand: list[float] = field(default_factory=list)
+    _data: list[float] = field(default_factory=list)
+    _latency: list[float] = field(default_factory=list)
+    _capacity: list[float] = field(default_factory=list)
+    _vehicles: list[float] = field(default_factory=list)
+    _last_fire: float = -1e18
+    last_window: dict[str, float] | None = None
+
+    def observe(self, t: float, demands, datas, latencies, capacity_hz: float, vehicles: int) -> Detection | None:
+        """Feed one tick's observations; returns a Detection when this tick closes a window that fired."""
+        if self._start is None:
+            self._start = t
+        self._demand += list(demands)
+        self._data += list(datas)
+        self._latency += list(latencies)
+        self._capacity.append(capacity_hz)
+        self._vehicles.append(vehicles)
+        if t - self._start < self.window_s:
+            return None
+        window = self._summarise(t - self._start)
+        self._start, self._demand, self._data, self._latency, self._capacity, self._vehicles = t, [], [], [], [], []
+        if window is None:
+            return None
+        self.last_window = window
+        if self.reference is None:
+            self.reference = window
+            return None
+        changes = {f: abs(window[f] - self.reference[f]) / max(abs(self.reference[f]), 1e-12) for f in FEATURES}
+        fired = {f: c for f, c in changes.items() if c > self.thresholds.get(f, np.inf)}
+        if not fired or t - self._last_fire < self.cooldown_s:
+            return None
+        feature = max(fired, key=lambda f: fired[f] / self.thresholds[f])
+        det = Detection(t, feature, changes[feature], window, self.reference)
+        self.detections.append(det)
+        self._last_fire = t
+        self.reference = window  # the new regime is the reference from now on
+        return det
+
+    def _summarise(self, span_s: float) -> dict[str, float] | None:
+        n = len(self._demand)
+        if n < self.min_tasks:
+            return None
+        vehicles = float(np.mean(self._vehicles))
+        return {
+            "demand": float(np.mean(self._demand)),
+            "data": float(np.mean(self._data)),
+            "arrival_rate": n / (span_s * max(vehicles, 1.0)),
+            "capacity": float(np.mean(self._capacity)),
+            "vehicles": vehicles,
+            "latency": float(np.mean(self._latency)),
+        }
+
+    def state(self) -> dict:
+        return {"window_s": self.window_s, "thresholds": self.thresholds, "reference": self.reference,
+                "last_window": self.last_window,
+                "detections": [{"t": d.t, "feature": d.feature, "change": d.change} for d in self.detections]}
