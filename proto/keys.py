@@ -62,10 +62,14 @@ class Keys:
 
     # --- RSUs -----------------------------------------------------------------------------------
     def rsu(self, server: int | str) -> str:
-        return f"{self.root}/rsu/{server}"
+        return f"{self.root}/rsu/{check_chunk(str(server), 'server')}"
 
     def rsu_status(self, server: int | str) -> str:  # queryable: (f_j, L_j) drained to a tick
         return f"{self.rsu(server)}/status"
+
+    @property
+    def rsu_status_all(self) -> str:  # one query reaching every RSU (QueryTarget.ALL)
+        return f"{self.root}/rsu/*/status"
 
     def rsu_offload(self, server: int | str) -> str:  # queryable: accept a tick's offloads, in order
         return f"{self.rsu(server)}/offload"
@@ -75,7 +79,7 @@ class Keys:
 
     # --- vehicle hosts and agents ---------------------------------------------------------------
     def host(self, host: str) -> str:
-        return f"{self.root}/host/{host}"
+        return f"{self.root}/host/{check_chunk(host, 'host id')}"
 
     def host_assign(self, host: str) -> str:  # queryable: take a vehicle (with its agent state)
         return f"{self.host(host)}/assign"

@@ -268,6 +268,9 @@ class TwinJob(Message):
     multi: bool = False
     progress_sim_s: float = 0.0
     train_wall_s: float = 0.0
+    snapshot_wall_s: float = 0.0
+    sync_wall_s: float = 0.0
+    snapshot_bytes: int = 0
     synced_agents: int = 0
     rejected_agents: int = 0
     error: str = ""

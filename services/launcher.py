@@ -40,6 +40,7 @@ class StackConfig:
     temperature: float | None = None
     preset_agents: str | None = None
     save_agents: str | None = None
+    timings: str | None = None
     orchestrator_mode: str = "scheduled"  # scheduled | detect | manual
     k: int | None = None  # scheduled triggers per phase (None: manual triggers only)
     t_dt_s: float | None = None
@@ -108,7 +109,9 @@ class Stack:
             pt_args += ["--preset-agents", c.preset_agents]
         if c.save_agents:
             pt_args += ["--save-agents", c.save_agents]
-        if c.start_held and c.orchestrator:
+        if c.timings:
+            pt_args += ["--timings", c.timings]
+        if c.start_held:  # the orchestrator arms its holds, then resumes
             pt_args.append("--start-held")
         self._spawn("pt", "services.pt_simulator", *pt_args)
         for j in range(n_servers):

@@ -71,16 +71,17 @@ class DigitalTwin:
             raise ProtoError(f"job {trig.job_id} exists")
         t0 = time.perf_counter()
         world = self.svc.request(self.keys.pt_snapshot, None, WorldSnapshot, timeout=30)[0]
-        status = self.svc.request(f"{self.keys.root}/rsu/*/status", RsuStatusRequest(tick=world.tick), RsuStatus,
+        status = self.svc.request(self.keys.rsu_status_all, RsuStatusRequest(tick=world.tick), RsuStatus,
                                   timeout=30)
         if len(status) != self.sc.n_servers:
             raise RemoteError(f"{len(status)}/{self.sc.n_servers} RSUs answered")
         status.sort(key=lambda s: s.server)
         calls = {v.vid: self.svc.start_request(self.keys.agent_state(v.vid), None, timeout=30) for v in world.vehicles}
-        agents = {}
+        agents, n_bytes = {}, 0
         for vid, replies in calls.items():
             blobs = self.svc.collect(self.keys.agent_state(vid), replies, None)
             if blobs:
+                n_bytes += len(blobs[0])
                 _, _, agents[vid] = decode_agent_blob(blobs[0], self.layout)
         snap = Snapshot(
             time_s=world.time_s, phase=world.phase, server_xy=np.array(world.server_xy),
@@ -93,7 +94,8 @@ class DigitalTwin:
         )  # fmt: skip
         t_dt = trig.t_dt_s if trig.t_dt_s is not None else self.sc.twin.t_dt_s
         job = TwinJob(job_id=trig.job_id, trigger_index=self.triggers, state="snapshotted", reason=trig.reason,
-                      snapshot_t=world.time_s, vehicles=len(agents), t_dt_s=t_dt, multi=trig.multi)
+                      snapshot_t=world.time_s, vehicles=len(agents), t_dt_s=t_dt, multi=trig.multi,
+                      snapshot_wall_s=time.perf_counter() - t0, snapshot_bytes=n_bytes)
         self.triggers += 1
         with self.lock:
             self.jobs[trig.job_id] = job
@@ -141,6 +143,7 @@ class DigitalTwin:
         if job.state != "trained":
             raise ProtoError(f"job {job.job_id} is {job.state}, not trained")
         self._update(job.job_id, state="syncing")
+        t0 = time.perf_counter()
         result = self.results.pop(job.job_id)
         full = self.sc.twin.sync_carries == "full"
         calls = {}
@@ -162,7 +165,8 @@ class DigitalTwin:
                 rejected += 1
         self.snapshots.pop(job.job_id, None)
         log.info("job %s: synced %d agents (%d not applied)", job.job_id, synced, rejected)
-        return self._update(job.job_id, state="synced", synced_agents=synced, rejected_agents=rejected)
+        return self._update(job.job_id, state="synced", synced_agents=synced, rejected_agents=rejected,
+                            sync_wall_s=time.perf_counter() - t0)
 
     def _job(self, job_id: str) -> TwinJob:
         if job_id not in self.jobs:

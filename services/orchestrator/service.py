@@ -92,7 +92,7 @@ class Orchestrator:
         self.outputs_written = False
         svc.subscribe(self.keys.pt_clock, self._on_clock)
         svc.subscribe(self.keys.metrics_tasks, self._on_metrics)
-        svc.subscribe(self.keys.pt_held, lambda s: self.held.put(decode(s.payload.to_bytes(), Held)))
+        svc.subscribe(self.keys.pt_held, self._on_held_sample)
         svc.subscribe(self.keys.pt_done, self._on_done)
 
     # ---- Zenoh callbacks: decode and store only -------------------------------------------------
@@ -119,8 +119,17 @@ class Orchestrator:
                                            scenarios=len(self.sc.twin.multi_scenarios) if self.multi else 1,
                                            exploit=self.exploit, reason=f"detected {det.feature}"), "detect")
 
+    def _on_held_sample(self, sample) -> None:
+        try:
+            self.held.put(decode(sample.payload.to_bytes(), Held))
+        except Exception as exc:
+            self.svc.rejects.reject(self.keys.pt_held, str(exc))
+
     def _on_done(self, sample) -> None:
-        self.done = decode(sample.payload.to_bytes(), Done)
+        try:
+            self.done = decode(sample.payload.to_bytes(), Done)
+        except Exception as exc:
+            self.svc.rejects.reject(self.keys.pt_done, str(exc))
 
     # ---- control --------------------------------------------------------------------------------
     def pt(self, op: str, **kw) -> ControlReply:
@@ -162,7 +171,7 @@ class Orchestrator:
                 held = None
             if held is not None:
                 self._on_held(held, lockstep)
-            elif not self.requests.empty():
+            elif not self.requests.empty() and not self.pending_sync:  # REST/detector jobs wait for the twin
                 self._arm(*self.requests.get())
             elif self.pending_sync and not lockstep:  # realtime: sync as soon as training is done
                 self._sync_when_ready(*self.pending_sync.pop(0))
@@ -203,7 +212,7 @@ class Orchestrator:
 
     def _trigger(self, job_id: str, req: TriggerRequest, lockstep: bool) -> None:
         """At a hold: snapshot, start training, arm the sync."""
-        if any(p[1] for p in self.pending_sync) and lockstep:
+        if self.pending_sync:  # a scheduled trigger while the twin is busy is skipped, as in the reference
             # the twin is still busy with an earlier job (the reference skips such a trigger too)
             self._set(job_id, state="skipped", error="the twin is busy with an earlier job")
             self.events.append({"kind": "skipped", "time_s": self.clock.t if self.clock else 0.0, "job": job_id})

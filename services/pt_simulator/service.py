@@ -19,6 +19,7 @@ import queue
 import threading
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -82,11 +83,13 @@ class PhysicalTwin:
         self.departed: dict[str, bytes] = {}
         self.clock_pub = svc.publisher(self.keys.pt_clock)
         self.metrics_pub = svc.publisher(self.keys.metrics_tasks)
+        self.held_pub = svc.publisher(self.keys.pt_held)
         self.world.on_join.append(self._join)
         self.world.on_leave.append(self._leave)
         self._rate_before = world.server_rate.copy()
         self._phase_seen = -1
         self.timeout = 60.0
+        self.timings: list[tuple[int, int, float, float, float, float]] = []  # tick, tasks, status/decide/offload/outcome ms
 
     # ---- hosts --------------------------------------------------------------------------------
     def on_host_token(self, sample: zenoh.Sample) -> None:  # Zenoh callback: only enqueue
@@ -268,7 +271,7 @@ class PhysicalTwin:
 
     def _hold(self, reason: str) -> None:
         self.held = True
-        self.svc.publisher(self.keys.pt_held).put(encode(Held(tick=self.world.tick, t=self.world.t, reason=reason)))
+        self.held_pub.put(encode(Held(tick=self.world.tick, t=self.world.t, reason=reason)))
         while not self.svc.stop.is_set():
             if self._handle_controls():
                 break
@@ -315,7 +318,8 @@ class PhysicalTwin:
         due = w.draw_tasks()
         metrics: list[TaskMetric] = []
         if len(due):
-            status = svc.request(f"{keys.root}/rsu/*/status", RsuStatusRequest(tick=w.tick), RsuStatus,
+            t0 = time.perf_counter()
+            status = svc.request(keys.rsu_status_all, RsuStatusRequest(tick=w.tick), RsuStatus,
                                  timeout=self.timeout)
             if len(status) != self.n_servers:
                 raise RuntimeError(f"tick {w.tick}: {len(status)}/{self.n_servers} RSUs answered")
@@ -323,6 +327,7 @@ class PhysicalTwin:
             server_rate = [s.rate_hz for s in status]
             server_load = [s.load_cycles for s in status]
             uplink = w.uplink(due.xy)
+            t1 = time.perf_counter()
             by_host: dict[str, list[int]] = defaultdict(list)
             for i, vid in enumerate(due.vids):
                 by_host[self.host_of[vid]].append(i)
@@ -337,6 +342,7 @@ class PhysicalTwin:
             for h, replies in calls.items():
                 for reply in svc.collect(keys.host_decide(h), replies, DecideReply):
                     decisions.update({d.task_id: d for d in reply.decisions})
+            t2 = time.perf_counter()
             if time.monotonic() > deadline:
                 self.late_decisions += 1
             if len(decisions) != len(due):
@@ -363,6 +369,7 @@ class PhysicalTwin:
             for j, replies in calls.items():
                 for reply in svc.collect(keys.rsu_offload(j), replies, OffloadReply):
                     compute.update({r.task_id: r.compute_s for r in reply.results})
+            t3 = time.perf_counter()
             for i in range(len(due)):
                 a = int(actions[i])
                 if a > 0:
@@ -375,6 +382,8 @@ class PhysicalTwin:
                 for h, idx in by_host.items()}  # fmt: skip
             for h, replies in calls.items():
                 svc.collect(keys.host_outcome(h), replies, Ack)
+            t4 = time.perf_counter()
+            self.timings.append((w.tick, len(due), 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t4 - t3)))
             metrics = [TaskMetric(sim_time=w.t, vehicle=due.vids[i], task_id=int(due.task_ids[i]),
                                   template=int(due.template[i]), demand_cycles=float(due.demand[i]),
                                   data_bits=float(due.data[i]), action=int(actions[i]),
@@ -390,6 +399,7 @@ class PhysicalTwin:
         if start_held:
             self._hold("start")
         t_wall0 = time.monotonic()
+        self.run_started = time.perf_counter()
         while not self.svc.stop.is_set() and self.world.t < self.sc.duration_s - 1e-9:
             self.tick()
             if self.info.clock == "realtime":  # pace: tick k ends at k * step / speed of wall time
@@ -397,6 +407,7 @@ class PhysicalTwin:
                 if ahead > 0:
                     time.sleep(ahead)
         self.done = True
+        self.run_wall_s = time.perf_counter() - self.run_started
         log.info("run complete at t=%g s: %d tasks, %d late decisions, %d agent states lost",
                  self.world.t, self.world.task_counter, self.late_decisions, self.lost_states)
 
@@ -416,6 +427,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--start-held", action="store_true", help="wait for pt/control resume before tick 1")
     p.add_argument("--linger", action="store_true", help="keep answering queries after the run ends")
     p.add_argument("--save-agents", default=None, help="at the end, write every agent's state to this file")
+    p.add_argument("--timings", default=None, help="at the end, write per-tick round-trip times (JSON) here")
     add_common_args(p)
     args = p.parse_args(argv)
     setup_logging(args.log_level, "pt")
@@ -445,6 +457,13 @@ def main(argv: list[str] | None = None) -> int:
         pt.run(args.start_held)
         if args.save_agents and not svc.stop.is_set():
             pt.save_agents(args.save_agents)
+        if args.timings:
+            import json
+
+            Path(args.timings).write_text(json.dumps({
+                "late_decisions": pt.late_decisions, "run_wall_s": pt.run_wall_s, "sim_s": world.t,
+                "ticks": world.tick, "columns": [
+                "tick", "tasks", "status_ms", "decide_ms", "offload_ms", "outcome_ms"], "rows": pt.timings}))
         svc.session.put(svc.keys.pt_done, encode(Done(tick=world.tick, t=world.t, tasks=world.task_counter)))
         while args.linger and not svc.stop.is_set():
             pt._handle_controls()

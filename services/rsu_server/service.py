@@ -12,7 +12,7 @@ import logging
 
 import numpy as np
 
-from proto import decode, encode
+from proto import ProtoError, decode, encode
 from proto.messages import (
     Ack,
     OffloadReply,
@@ -42,7 +42,7 @@ class RsuState:
 
     def drain_to(self, tick: int) -> None:
         if tick < self.tick:
-            raise ValueError(f"tick {tick} is in the past (server is at tick {self.tick})")
+            raise ProtoError(f"tick {tick} is in the past (server is at tick {self.tick})")
         for k in range(self.tick + 1, tick + 1):
             if k in self.events:  # the engine applies a phase's rate before that tick's drain
                 self.rate = np.float64(self.events.pop(k))
@@ -51,7 +51,7 @@ class RsuState:
 
     def schedule(self, tick: int, rate_hz: float) -> None:
         if tick <= self.tick:
-            raise ValueError(f"event for tick {tick} arrived after the server reached tick {self.tick}")
+            raise ProtoError(f"event for tick {tick} arrived after the server reached tick {self.tick}")
         self.events[tick] = rate_hz
 
     def accept(self, demand_cycles: float) -> float:

@@ -75,8 +75,13 @@ class VehicleHost:
         if msg.agent_blob is not None:
             if not isinstance(self.agents, AgentPool):
                 return Ack(ok=False, error="this run's policy has no agent state")
-            _, version, state = decode_agent_blob(msg.agent_blob, self.agents.layout)
-            self.agents.validate_state(state)
+            agent, _, state = decode_agent_blob(msg.agent_blob, self.agents.layout)
+            if agent != msg.vid:
+                raise ProtoError(f"Assign: the blob is for agent {agent!r}, not {msg.vid!r}")
+            try:
+                self.agents.validate_state(state)
+            except AgentStateError as exc:
+                raise ProtoError(f"Assign: agent state rejected: {exc}") from None
         self.agents.add(msg.vid, msg.agent_seed, state)
         self.vehicles[msg.vid] = Vehicle(msg.number, np.float64(msg.rate_hz), np.float64(msg.load_cycles), msg.tick)
         return Ack(ok=True)
@@ -94,6 +99,8 @@ class VehicleHost:
         n_servers = self.sc.n_servers
         if len(req.server_rate_hz) != n_servers or len(req.server_load_cycles) != n_servers:
             raise ProtoError(f"DecideRequest: expected {n_servers} server rates and loads")
+        if len({t.vid for t in req.tasks}) != len(req.tasks):
+            raise ProtoError("DecideRequest: a vehicle has at most one task per tick")
         for t in req.tasks:
             if t.vid not in self.vehicles:
                 raise ProtoError(f"DecideRequest: vehicle {t.vid} is not on this host")

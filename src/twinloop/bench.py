@@ -69,7 +69,111 @@ def bench_grid_wall(time_scale: float = 1.0, jobs: int = 2) -> dict:
             "target_wall_s": 600.0}
 
 
-BENCHMARKS: dict[str, Callable[..., dict]] = {"twin_whatif": bench_twin_whatif, "grid_wall": bench_grid_wall}
+def _pct(values, q: float) -> float:
+    import numpy as np
+
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
+
+
+def _stack_run(out: Path, **kw) -> dict:
+    """Run one stack to the end (lockstep unless told otherwise) and return the PT's timings."""
+    from services.launcher import Stack, StackConfig
+    from twinloop.experiment import free_port
+
+    cfg = StackConfig(zenoh_port=free_port(), port=free_port(), deployment=f"bench-{int(time.time() * 1e3)}",
+                      timings=str(out / "timings.json"), log_dir=str(out / "logs"), **kw)
+    with Stack(cfg) as stack:
+        while not (out / "timings.json").exists():
+            if not all(stack.alive().values()):
+                raise RuntimeError(f"a process died; logs in {out / 'logs'}")
+            time.sleep(0.2)
+        time.sleep(0.5)
+    return json.loads((out / "timings.json").read_text())
+
+
+def bench_decision_rtt(time_scale: float = 0.1, vehicle_hosts: int = 2) -> dict:
+    """Per tick with tasks: RSU status, decisions (hosts), offloads (RSUs) and outcomes (learning) over Zenoh."""
+    with tempfile.TemporaryDirectory() as tmp:
+        t = _stack_run(Path(tmp), scenario="reference", time_scale=time_scale, vehicle_hosts=vehicle_hosts,
+                       twin=False, orchestrator=False, start_held=False)
+    rows = t["rows"]
+    rtt = [r[2] + r[3] + r[4] for r in rows]  # status + decide + offload: task issued -> decision -> RSU reply
+    out = {"name": "decision_rtt", "time_scale": time_scale, "vehicle_hosts": vehicle_hosts, "ticks_with_tasks": len(rows),
+           "rtt_ms_median": round(_pct(rtt, 50), 3), "rtt_ms_p99": round(_pct(rtt, 99), 3), "target_p99_ms": 5.0}
+    for i, name in enumerate(("status", "decide", "offload", "outcome"), start=2):
+        out[f"{name}_ms_median"] = round(_pct([r[i] for r in rows], 50), 3)
+        out[f"{name}_ms_p99"] = round(_pct([r[i] for r in rows], 99), 3)
+    return out
+
+
+def bench_snapshot_sync(time_scale: float = 0.2, vehicle_hosts: int = 2) -> dict:
+    """Twin snapshot and sync of every agent (65 in phase 1) over Zenoh, scheduled k=1."""
+    with tempfile.TemporaryDirectory() as tmp:
+        _stack_run(Path(tmp), scenario="reference", time_scale=time_scale, vehicle_hosts=vehicle_hosts,
+                   orchestrator_mode="scheduled", k=1, out_dir=str(Path(tmp) / "out"))
+        deadline = time.monotonic() + 30
+        while not (Path(tmp) / "out" / "events.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        jobs = json.loads((Path(tmp) / "out" / "events.json").read_text())["jobs"]
+    twins = [j["twin"] for j in jobs if j.get("twin")]
+    return {"name": "snapshot_sync", "time_scale": time_scale, "jobs": len(twins),
+            "agents": [t["vehicles"] for t in twins], "sync_carries": "full (reference scenario)",
+            "snapshot_MB": [round(t["snapshot_bytes"] / 1e6, 1) for t in twins],
+            "snapshot_s": [round(t["snapshot_wall_s"], 3) for t in twins],
+            "sync_s": [round(t["sync_wall_s"], 3) for t in twins], "target_s": 1.0}
+
+
+def bench_services_ratio(time_scale: float = 1.0, vehicle_hosts: int = 2) -> dict:
+    """Online over the whole stack (lockstep) against the in-process engine: wall-time ratio."""
+    from twinloop.experiment import run_on_services
+    from twinloop.methods import parse_method, run_method
+
+    sc = load_scenario("reference").scaled(time_scale)
+    spec = parse_method("online")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        run_method(sc, spec, 1, time_scale, Path(tmp))
+        inproc = time.perf_counter() - t0
+        svc = run_on_services("reference", sc, spec, 1, time_scale, Path(tmp), Path(tmp) / "svc",
+                              vehicle_hosts=vehicle_hosts)
+    return {"name": "services_ratio", "sim_s": sc.duration_s, "inprocess_wall_s": round(inproc, 1),
+            "services_wall_s": round(svc.wall_s, 1), "ratio": round(svc.wall_s / inproc, 2), "target_ratio": 3.0,
+            "note": "services wall includes starting 21 processes"}
+
+
+def bench_fleet_realtime(sizes: tuple[int, ...] = (100, 250, 500, 750), sim_s: float = 60.0,
+                         vehicle_hosts: int = 2) -> dict:
+    """Realtime clock at 1x: per fleet size, how far the stack falls behind the wall clock."""
+    import yaml
+
+    base = load_scenario("reference").model_dump(mode="json")
+    results = []
+    for n in sizes:
+        data = json.loads(json.dumps(base))
+        data["name"] = f"fleet{n}"
+        data["phases"] = [{**data["phases"][1], "name": "fleet", "start_s": 0.0, "end_s": sim_s, "vehicles": n}]
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "fleet.yaml"
+            path.write_text(yaml.safe_dump(data))
+            t = _stack_run(Path(tmp), scenario=str(path), clock="realtime", speed=1.0, vehicle_hosts=vehicle_hosts,
+                           twin=False, orchestrator=False, start_held=False)
+        rows = t["rows"]
+        tick_ms = [r[2] + r[3] + r[4] + r[5] for r in rows]
+        results.append({"vehicles": n, "sim_s": t["sim_s"], "wall_s": round(t["run_wall_s"], 1),
+                        "realtime_factor": round(t["sim_s"] / t["run_wall_s"], 3),
+                        "late_ticks": t["late_decisions"], "tick_ms_median": round(_pct(tick_ms, 50), 1),
+                        "tick_ms_p99": round(_pct(tick_ms, 99), 1)})
+        print(json.dumps({"name": "fleet_realtime.partial", **results[-1]}), flush=True)
+    keeps_up = [r["vehicles"] for r in results if r["realtime_factor"] >= 0.98]
+    return {"name": "fleet_realtime", "vehicle_hosts": vehicle_hosts, "runs": results,
+            "largest_at_1x": max(keeps_up) if keeps_up else 0, "target_vehicles": 500}
+
+
+BENCHMARKS: dict[str, Callable[..., dict]] = {
+    "twin_whatif": bench_twin_whatif, "grid_wall": bench_grid_wall, "decision_rtt": bench_decision_rtt,
+    "snapshot_sync": bench_snapshot_sync, "services_ratio": bench_services_ratio,
+    "fleet_realtime": bench_fleet_realtime,
+}  # fmt: skip
 
 
 def run_benchmarks(names: list[str], **kwargs) -> list[dict]:

@@ -1,0 +1,388 @@
+"""The wire contract (proto/): envelope codec, strict validation, the weight blob, the key space, rejects."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from proto import (
+    PROTO_VERSION,
+    Keys,
+    ProtoError,
+    RejectCounter,
+    decode,
+    decode_agent_blob,
+    encode,
+    encode_agent_blob,
+)
+from proto.codec import _checksum
+from proto.messages import (
+    Assign,
+    Clock,
+    DecideRequest,
+    Held,
+    OffloadRequest,
+    OffloadTask,
+    RsuStatus,
+    TaskIn,
+    TaskMetric,
+    TickMetrics,
+    VehicleState,
+)
+from twinloop.agent import AgentPool, Layout
+from twinloop.scenario import AgentConfig
+
+torch.set_num_threads(1)
+
+S_DIM, N_ACT = 52, 17
+
+
+def _envelope(body, type_name: str, v: int = PROTO_VERSION) -> bytes:
+    return msgpack.packb({"v": v, "type": type_name, "body": body}, use_bin_type=True)
+
+
+def _unpack(blob: bytes) -> dict:
+    return msgpack.unpackb(blob, raw=False)
+
+
+def _pack(env: dict) -> bytes:
+    return msgpack.packb(env, use_bin_type=True)
+
+
+# ---- envelope -----------------------------------------------------------------------------------
+ROUND_TRIP = [
+    Clock(tick=3, t=1.5, phase=0, vehicles=20, hosts=2, late_decisions=1),
+    RsuStatus(server=4, tick=10, rate_hz=3.5e9, load_cycles=1.25e9),
+    OffloadRequest(tick=7, tasks=[OffloadTask(vid="veh.0", task_id=1, demand_cycles=2e9),
+                                  OffloadTask(vid="veh_1-x", task_id=2, demand_cycles=3e9)]),
+    DecideRequest(tick=1, t=0.5, server_rate_hz=[2e9, 3.5e9], server_load_cycles=[0.0, 1e8],
+                  tasks=[TaskIn(vid="v1", task_id=0, data_bits=1e6, demand_cycles=1e9, uplink_bps=[1e6, 0.0])],
+                  temperature_override=0.1),
+    Assign(vid="v9", number=9, rate_hz=8e8, load_cycles=0.0, tick=4, agent_seed=123, agent_blob=b"\x00\x01\xff"),
+    TickMetrics(tick=2, t=1.0, server_rate_hz=[2e9], vehicles=3, tasks=[
+        TaskMetric(sim_time=1.0, vehicle="v1", task_id=5, template=0, demand_cycles=1e9, data_bits=2e6, action=3,
+                   latency_s=0.25, phase=0)]),
+    VehicleState(vid="v1", number=1, x=-3.5, y=10.0, vx=0.0, vy=-1e-3, rate_hz=8e8, load_cycles=0.0),
+]
+
+
+@pytest.mark.parametrize("msg", ROUND_TRIP, ids=lambda m: type(m).__name__)
+def test_round_trip(msg) -> None:
+    blob = encode(msg)
+    env = _unpack(blob)
+    assert env["v"] == PROTO_VERSION and env["type"] == type(msg).__name__
+    assert decode(blob, type(msg)) == msg
+
+
+def test_bytes_fields_travel_as_bin() -> None:
+    msg = Assign(vid="v1", number=1, rate_hz=1e9, agent_seed=0, agent_blob=bytes(range(256)))
+    assert decode(encode(msg), Assign).agent_blob == bytes(range(256))
+    assert decode(encode(msg.model_copy(update={"agent_blob": None})), Assign).agent_blob is None
+
+
+def _good_status_body() -> dict:
+    return {"server": 0, "tick": 1, "rate_hz": 2e9, "load_cycles": 0.0}
+
+
+@pytest.mark.parametrize("payload, match", [
+    (b"\xc1", "not msgpack"),  # 0xc1 is never used by msgpack
+    (b"\x93\x01", "not msgpack"),  # truncated array
+    (b"", "not msgpack"),
+    (msgpack.packb([1, 2, 3]), "envelope"),
+    (msgpack.packb({"v": 1, "type": "RsuStatus"}), "envelope"),
+    (msgpack.packb({"v": 1, "type": "RsuStatus", "body": {}, "extra": 1}), "envelope"),
+    (_envelope(_good_status_body(), "RsuStatus", v=2), "protocol version 2"),
+    (_envelope(_good_status_body(), "RsuStatus", v=0), "protocol version 0"),
+    (_envelope(_good_status_body(), "Clock"), "message type 'Clock', expected 'RsuStatus'"),
+    (_envelope([0, 1, 2e9, 0.0], "RsuStatus"), "body must be a map"),
+    (_envelope("body", "RsuStatus"), "body must be a map"),
+    (_envelope({**_good_status_body(), "spare": 1}, "RsuStatus"), r"RsuStatus\.spare: Extra inputs"),
+    (_envelope({k: v for k, v in _good_status_body().items() if k != "rate_hz"}, "RsuStatus"),
+     r"RsuStatus\.rate_hz: Field required"),
+    (_envelope({**_good_status_body(), "load_cycles": -1.0}, "RsuStatus"), r"RsuStatus\.load_cycles"),
+    (_envelope({**_good_status_body(), "rate_hz": 0.0}, "RsuStatus"), r"RsuStatus\.rate_hz"),
+    (_envelope({**_good_status_body(), "rate_hz": math.inf}, "RsuStatus"), r"RsuStatus\.rate_hz"),
+    (_envelope({**_good_status_body(), "load_cycles": math.nan}, "RsuStatus"), r"RsuStatus\.load_cycles"),
+    (_envelope({**_good_status_body(), "tick": -1}, "RsuStatus"), r"RsuStatus\.tick"),
+])
+def test_decode_rejects(payload: bytes, match: str) -> None:
+    with pytest.raises(ProtoError, match=match):
+        decode(payload, RsuStatus)
+
+
+def _vehicle_body(**kw) -> dict:
+    body = {"vid": "v1", "number": 1, "x": 0.0, "y": 0.0, "vx": 0.0, "vy": 0.0, "rate_hz": 8e8, "load_cycles": 0.0}
+    body.update(kw)
+    return body
+
+
+@pytest.mark.parametrize("field, value", [("x", math.nan), ("y", math.inf), ("vx", -math.inf)])
+def test_nan_and_inf_rejected_in_finite_fields(field: str, value: float) -> None:
+    with pytest.raises(ProtoError, match=rf"VehicleState\.{field}: .*finite"):
+        decode(_envelope(_vehicle_body(**{field: value}), "VehicleState"), VehicleState)
+
+
+def test_negative_load_rejected() -> None:
+    with pytest.raises(ProtoError, match=r"VehicleState\.load_cycles: .*greater than or equal to 0"):
+        decode(_envelope(_vehicle_body(load_cycles=-5.0), "VehicleState"), VehicleState)
+
+
+@pytest.mark.parametrize("vid", ["a/b", "v*", "**", "", "v 1", "x" * 65, "$*"])
+def test_bad_vehicle_id_rejected(vid: str) -> None:
+    with pytest.raises(ProtoError, match=r"VehicleState\.vid"):
+        decode(_envelope(_vehicle_body(vid=vid), "VehicleState"), VehicleState)
+    body = {"tick": 0, "tasks": [{"vid": vid, "task_id": 0, "demand_cycles": 1e9}]}
+    with pytest.raises(ProtoError, match=r"OffloadRequest\.tasks\.0\.vid"):
+        decode(_envelope(body, "OffloadRequest"), OffloadRequest)
+
+
+def test_error_message_counts_errors() -> None:
+    with pytest.raises(ProtoError, match=r"\(3 error\(s\)\)"):
+        decode(_envelope({"server": -1, "tick": -1, "rate_hz": -1.0, "load_cycles": 0.0}, "RsuStatus"), RsuStatus)
+
+
+def test_wrong_type_is_rejected_even_when_fields_fit() -> None:
+    held = encode(Held(tick=1, t=0.5, reason="x"))
+    with pytest.raises(ProtoError, match="message type 'Held'"):
+        decode(held, Clock)
+
+
+# ---- weight blob --------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def pool() -> AgentPool:
+    cfg = AgentConfig()
+    p = AgentPool(cfg, S_DIM, N_ACT, capacity=4)
+    p.add("v1", seed=11)
+    slot = p.slot("v1")
+    rng = np.random.default_rng(0)
+    n = cfg.learning_starts + 5
+    for _ in range(n):
+        s = rng.random(S_DIM).astype(np.float32)
+        p.store(slot, s, int(rng.integers(N_ACT)), -float(rng.random()), s + 0.01)
+    p.learn(np.array([slot]))  # so the Adam moments and step are non-trivial
+    return p
+
+
+@pytest.fixture(scope="module")
+def layout(pool: AgentPool) -> Layout:
+    return pool.layout
+
+
+def _assert_states_equal(a: dict, b: dict) -> None:
+    assert set(a) == set(b)
+    for k in a:
+        if isinstance(a[k], np.ndarray):
+            assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+            assert np.array_equal(a[k], b[k]), k
+        elif isinstance(a[k], dict):
+            assert set(a[k]) == set(b[k])
+            for kk in a[k]:
+                assert a[k][kk].dtype == b[k][kk].dtype, (k, kk)
+                assert np.array_equal(a[k][kk], b[k][kk]), (k, kk)
+        else:
+            assert type(a[k]) is type(b[k]) and a[k] == b[k], k
+
+
+def test_agent_blob_round_trip_is_exact(pool: AgentPool, layout: Layout) -> None:
+    state = pool.export_state("v1")
+    assert state["updates"] == 1 and state["adam_step"] == 1 and len(state["replay"]["a"]) == 37
+    blob = encode_agent_blob("v1", 7, state, layout)
+    agent, version, got = decode_agent_blob(blob, layout)
+    assert (agent, version) == ("v1", 7)
+    _assert_states_equal(state, got)
+    pool.validate_state(got)  # the decoded state is importable as it stands
+
+
+def test_agent_blob_tensor_naming(pool: AgentPool, layout: Layout) -> None:
+    body = _unpack(encode_agent_blob("v1", 0, pool.export_state("v1"), layout))["body"]
+    assert set(body) == {"agent", "version", "arch", "tensors", "scalars", "checksum"}
+    assert body["arch"] == layout.signature == "d3qn-silu-ln:52-256-64-17"
+    names = set(body["tensors"])
+    for part in ("online", "target", "adam_m", "adam_v"):
+        assert {f"{part}/{n}" for n in layout.shapes} <= names
+    assert {"replay/s", "replay/a", "replay/r", "replay/s2"} <= names
+    assert len(names) == 4 * len(layout.shapes) + 4
+    assert body["tensors"]["online/trunk1.w"]["shape"] == [52, 256]
+    assert body["tensors"]["online/trunk1.w"]["dtype"] == "<f4"
+    assert set(body["scalars"]) == {"temperature", "updates", "adam_step"}
+    assert len(body["checksum"]) == 16  # BLAKE2b-128
+
+
+def test_weights_only_blob(pool: AgentPool, layout: Layout) -> None:
+    state = pool.export_state("v1", optimizer=False, replay=False)
+    agent, _, got = decode_agent_blob(encode_agent_blob("v1", 0, state, layout), layout)
+    assert agent == "v1"
+    assert not {"adam_m", "adam_v", "adam_step", "replay"} & set(got)
+    _assert_states_equal(state, got)
+    pool.validate_state(got)
+
+
+def _blob_env(pool: AgentPool, layout: Layout, **export) -> dict:
+    return _unpack(encode_agent_blob("v1", 0, pool.export_state("v1", **export), layout))
+
+
+def test_checksum_mismatch_rejected(pool: AgentPool, layout: Layout) -> None:
+    env = _blob_env(pool, layout)
+    t = env["body"]["tensors"]["online/adv2.w"]
+    data = bytearray(t["data"])
+    data[len(data) // 2] ^= 0x01
+    t["data"] = bytes(data)
+    with pytest.raises(ProtoError, match="checksum mismatch"):
+        decode_agent_blob(_pack(env), layout)
+
+
+def test_checksum_covers_names_dtypes_and_shapes(pool: AgentPool, layout: Layout) -> None:
+    tensors = _blob_env(pool, layout, optimizer=False, replay=False)["body"]["tensors"]
+    base = _checksum(tensors)
+    t = tensors["online/trunk1.b"]
+    for change in ({"shape": [1, 256]}, {"dtype": "<i4"}):
+        assert _checksum({**tensors, "online/trunk1.b": {**t, **change}}) != base
+    renamed = {k.replace("online/trunk1.b", "online/trunk1.c"): v for k, v in tensors.items()}
+    assert _checksum(renamed) != base
+    assert _checksum(dict(reversed(list(tensors.items())))) == base  # sorted order: map order does not matter
+
+
+def test_wrong_arch_rejected(pool: AgentPool, layout: Layout) -> None:
+    blob = encode_agent_blob("v1", 0, pool.export_state("v1", optimizer=False, replay=False), layout)
+    with pytest.raises(ProtoError, match="architecture"):
+        decode_agent_blob(blob, Layout(S_DIM, N_ACT, 128, 64))
+    env = _unpack(blob)
+    env["body"]["arch"] = "d3qn-silu-ln:52-256-64-18"
+    with pytest.raises(ProtoError, match="architecture 'd3qn-silu-ln:52-256-64-18'"):
+        decode_agent_blob(_pack(env), layout)
+
+
+@pytest.mark.parametrize("drop, match", [
+    (["adam_m/norm.b"], "adam_m is incomplete"),
+    (["online/trunk2.w"], "online is incomplete"),
+    ([f"target/{n}" for n in Layout(S_DIM, N_ACT, 256, 64).shapes], "online and target weights are required"),
+    (["replay/s2"], "replay needs s, a, r, s2"),
+])
+def test_incomplete_tensor_set_rejected(pool: AgentPool, layout: Layout, drop: list[str], match: str) -> None:
+    env = _blob_env(pool, layout)
+    tensors = env["body"]["tensors"]
+    for name in drop:
+        del tensors[name]
+    env["body"]["checksum"] = _checksum(tensors)  # a consistent checksum: the set itself is what is wrong
+    with pytest.raises(ProtoError, match=match):
+        decode_agent_blob(_pack(env), layout)
+
+
+@pytest.mark.parametrize("dtype", ["|O", "<c8", "|b1", "<U4"])
+def test_unsupported_dtype_rejected(pool: AgentPool, layout: Layout, dtype: str) -> None:
+    env = _blob_env(pool, layout, optimizer=False, replay=False)
+    tensors = env["body"]["tensors"]
+    tensors["online/value2.b"]["dtype"] = dtype
+    env["body"]["checksum"] = _checksum(tensors)
+    with pytest.raises(ProtoError, match="online/value2.b has dtype"):
+        decode_agent_blob(_pack(env), layout)
+
+
+def test_bad_tensor_bytes_rejected(pool: AgentPool, layout: Layout) -> None:
+    env = _blob_env(pool, layout, optimizer=False, replay=False)
+    tensors = env["body"]["tensors"]
+    tensors["online/trunk1.b"]["data"] = tensors["online/trunk1.b"]["data"][:-4]  # 255 floats for shape [256]
+    env["body"]["checksum"] = _checksum(tensors)
+    with pytest.raises(ProtoError, match="bad tensor"):
+        decode_agent_blob(_pack(env), layout)
+
+
+@pytest.mark.parametrize("mutate, match", [
+    (lambda b: b.pop("checksum"), "missing or bad field"),
+    (lambda b: b.pop("scalars"), "missing or bad field"),
+    (lambda b: b.update(version="x"), "missing or bad field"),
+    (lambda b: b.update(tensors=[1, 2]), "tensors and scalars must be maps"),
+    (lambda b: b["scalars"].pop("temperature"), "AgentBlob"),
+])
+def test_malformed_blob_body_rejected(pool: AgentPool, layout: Layout, mutate, match: str) -> None:
+    env = _blob_env(pool, layout, optimizer=False, replay=False)
+    mutate(env["body"])
+    with pytest.raises(ProtoError, match=match):
+        decode_agent_blob(_pack(env), layout)
+
+
+def test_blob_envelope_rules_apply(pool: AgentPool, layout: Layout) -> None:
+    env = _blob_env(pool, layout, optimizer=False, replay=False)
+    with pytest.raises(ProtoError, match="protocol version"):
+        decode_agent_blob(_pack({**env, "v": PROTO_VERSION + 1}), layout)
+    with pytest.raises(ProtoError, match="message type"):
+        decode_agent_blob(_pack({**env, "type": "Ack"}), layout)
+    with pytest.raises(ProtoError, match="not msgpack"):
+        decode_agent_blob(b"\xc1garbage", layout)
+
+
+# ---- key space ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["a/b", "*", "**", "", "x y", "dep$", "a?b"])
+def test_deployment_segment_validated(name: str) -> None:
+    with pytest.raises(ValueError, match="deployment"):
+        Keys(name)
+
+
+def test_deployment_default_and_valid() -> None:
+    assert Keys().root == "twinloop/default"
+    assert Keys("ci-run_2.b").root == "twinloop/ci-run_2.b"
+
+
+@pytest.mark.parametrize("vid", ["a/b", "*", "v**", ""])
+def test_agent_state_rejects_bad_ids(vid: str) -> None:
+    with pytest.raises(ValueError, match="vehicle id"):
+        Keys("d").agent_state(vid)
+    with pytest.raises(ValueError):
+        Keys("d").alive("host", vid)
+
+
+def _all_keys(k: Keys) -> dict[str, str]:
+    return {
+        "pt_scenario": k.pt_scenario, "pt_clock": k.pt_clock, "pt_phase": k.pt_phase, "pt_control": k.pt_control,
+        "pt_held": k.pt_held, "pt_snapshot": k.pt_snapshot, "pt_done": k.pt_done, "metrics_tasks": k.metrics_tasks,
+        "rsu_status": k.rsu_status(3), "rsu_offload": k.rsu_offload(3), "rsu_event": k.rsu_event(3),
+        "host_assign": k.host_assign("h1"), "host_release": k.host_release("h1"),
+        "host_decide": k.host_decide("h1"), "host_outcome": k.host_outcome("h1"),
+        "agent_state": k.agent_state("v1"), "agent_state_all": k.agent_state_all,
+        "twin_snapshot": k.twin("snapshot"), "twin_progress": k.twin_progress,
+        "alive": k.alive("rsu", "3"), "alive_all": k.alive_all("host"),
+    }  # fmt: skip
+
+
+def test_every_key_is_under_the_deployment_root() -> None:
+    a, b = _all_keys(Keys("alpha")), _all_keys(Keys("beta"))
+    for name, key in a.items():
+        assert key.startswith("twinloop/alpha/"), name
+        assert b[name] == "twinloop/beta/" + key.removeprefix("twinloop/alpha/"), name
+    assert len(set(a.values())) == len(a)  # no two roles share a key
+    assert a["rsu_status"] == "twinloop/alpha/rsu/3/status"
+    assert a["agent_state"] == "twinloop/alpha/agent/v1/state"
+    assert a["alive_all"] == "twinloop/alpha/alive/host/*"
+
+
+def test_keys_match_the_table() -> None:
+    rel = {n: k.removeprefix("twinloop/d/") for n, k in _all_keys(Keys("d")).items()}
+    assert rel == {
+        "pt_scenario": "pt/scenario", "pt_clock": "pt/clock", "pt_phase": "pt/phase", "pt_control": "pt/control",
+        "pt_held": "pt/held", "pt_snapshot": "pt/snapshot", "pt_done": "pt/done", "metrics_tasks": "metrics/tasks",
+        "rsu_status": "rsu/3/status", "rsu_offload": "rsu/3/offload", "rsu_event": "rsu/3/event",
+        "host_assign": "host/h1/assign", "host_release": "host/h1/release", "host_decide": "host/h1/decide",
+        "host_outcome": "host/h1/outcome", "agent_state": "agent/v1/state", "agent_state_all": "agent/*/state",
+        "twin_snapshot": "twin/snapshot", "twin_progress": "twin/progress", "alive": "alive/rsu/3",
+        "alive_all": "alive/host/*",
+    }  # fmt: skip
+
+
+# ---- reject counter -----------------------------------------------------------------------------
+def test_reject_counter_counts_per_key(caplog: pytest.LogCaptureFixture) -> None:
+    rc = RejectCounter("host:h1")
+    with caplog.at_level(logging.WARNING, logger="twinloop.proto"):
+        rc.reject("twinloop/d/host/h1/decide", "DecideRequest.tick: bad")
+        rc.reject("twinloop/d/host/h1/decide", "again")
+        rc.reject("twinloop/d/agent/v1/state", "checksum mismatch")
+    assert rc.counts == {"twinloop/d/host/h1/decide": 2, "twinloop/d/agent/v1/state": 1}
+    assert rc.total() == 3
+    assert len(caplog.records) == 3
+    last = caplog.records[-1].getMessage()
+    assert "host:h1" in last and "twinloop/d/agent/v1/state" in last and "checksum mismatch" in last
+    assert "(2 so far)" in caplog.records[1].getMessage()

@@ -1,0 +1,373 @@
+"""The services' pure logic, without Zenoh: RsuState, VehicleHost, ChangeDetector."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from proto import ProtoError, decode_agent_blob, encode_agent_blob
+from proto.codec import _checksum
+from proto.messages import Assign, DecideRequest, Outcome, OutcomeRequest, Release, TaskIn
+from services.orchestrator.detector import ChangeDetector
+from services.rsu_server.service import RsuState
+from services.vehicle_agent.service import VehicleHost
+from twinloop import physics
+from twinloop.agent import AgentPool
+from twinloop.scenario import AgentConfig, load_scenario
+
+torch.set_num_threads(1)
+
+
+# ---- RsuState -----------------------------------------------------------------------------------
+def test_rsu_drain_per_tick_equals_the_engine_rule() -> None:
+    step = 0.5
+    rsu = RsuState(2, 2.0e9, step)
+    load, rate = np.float64(0.0), np.float64(2.0e9)
+    rng = np.random.default_rng(3)
+    tick = 0
+    for _ in range(200):
+        nxt = tick + int(rng.integers(0, 4))  # gaps of several ticks, and repeated ticks
+        rsu.drain_to(nxt)
+        for _k in range(tick, nxt):  # the in-process engine: one drain per tick
+            load = physics.drain(load, rate, step)
+        tick = nxt
+        assert rsu.tick == tick
+        assert rsu.load == load  # exact: the same operations in the same order
+        for d in rng.uniform(1e8, 3e9, size=int(rng.integers(0, 3))):
+            assert rsu.accept(d) == float(physics.computation_delay(load, d, rate))
+            load = load + d
+    assert rsu.load > 0
+
+
+def test_rsu_event_applies_from_its_tick_before_that_ticks_drain() -> None:
+    rsu = RsuState(0, 2.0e9, 0.5)
+    rsu.accept(1.0e10)
+    rsu.schedule(5, 1.0e9)
+    rsu.drain_to(4)
+    assert rsu.rate == 2.0e9  # not yet
+    assert rsu.load == 1.0e10 - 4 * 1.0e9
+    rsu.drain_to(5)
+    assert rsu.rate == 1.0e9
+    assert rsu.load == 1.0e10 - 4 * 1.0e9 - 0.5e9  # tick 5's drain already ran at the new rate
+    assert rsu.events == {}
+    # several events skipped over in one drain apply in tick order
+    rsu.schedule(7, 4.0e9)
+    rsu.schedule(9, 0.5e9)
+    load = rsu.load
+    rsu.drain_to(10)
+    for rate in (1.0e9, 4.0e9, 4.0e9, 0.5e9, 0.5e9):  # ticks 6..10
+        load = physics.drain(load, np.float64(rate), 0.5)
+    assert rsu.load == load and rsu.rate == 0.5e9
+
+
+def test_rsu_event_for_a_past_tick_raises() -> None:
+    rsu = RsuState(0, 2.0e9, 0.5)
+    rsu.drain_to(5)
+    with pytest.raises(ValueError, match="after the server reached tick 5"):
+        rsu.schedule(5, 1e9)
+    with pytest.raises(ValueError, match="after the server reached tick 5"):
+        rsu.schedule(2, 1e9)
+    with pytest.raises(ValueError, match="in the past"):
+        rsu.drain_to(4)
+    assert rsu.rate == 2.0e9 and rsu.events == {}
+
+
+def test_rsu_accept_returns_queue_plus_task_over_rate() -> None:
+    rsu = RsuState(0, 2.0e9, 0.5)
+    assert rsu.accept(1.0e9) == pytest.approx(0.5, rel=1e-15)  # (0 + 1e9) / 2e9
+    assert rsu.load == 1.0e9
+    assert rsu.accept(3.0e9) == pytest.approx((1.0e9 + 3.0e9) / 2.0e9, rel=1e-15)
+    assert rsu.load == 4.0e9
+
+
+# ---- VehicleHost --------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sc():
+    return load_scenario("reference")
+
+
+def _host(sc) -> VehicleHost:
+    return VehicleHost(sc, "d3qn", True, 2)
+
+
+def _assign(vid: str = "v1", number: int = 1, **kw) -> Assign:
+    base = {"vid": vid, "number": number, "rate_hz": 8e8, "load_cycles": 2e8, "tick": 0, "agent_seed": 100 + number}
+    base.update(kw)
+    return Assign(**base)
+
+
+def _request(sc, tick: int, vids: list[str], task0: int, rng: np.random.Generator, **kw) -> DecideRequest:
+    n = sc.n_servers
+    tasks = [TaskIn(vid=v, task_id=task0 + i, data_bits=float(rng.uniform(1e6, 2e7)),
+                    demand_cycles=float(rng.uniform(5e8, 3e9)), uplink_bps=rng.uniform(1e6, 8e6, n).tolist())
+             for i, v in enumerate(vids)]  # fmt: skip
+    return DecideRequest(tick=tick, t=tick * sc.step_s, server_rate_hz=[s.rate_hz for s in sc.servers],
+                         server_load_cycles=rng.uniform(0, 2e9, n).tolist(), tasks=tasks, **kw)
+
+
+def _online(host: VehicleHost, vid: str) -> torch.Tensor:
+    return host.agents.online[host.agents.slot(vid)].clone()
+
+
+def test_assign_release_round_trip(sc) -> None:
+    host = _host(sc)
+    assert host.assign(_assign("v1", load_cycles=4e8, tick=2)).ok
+    before = host.agents.export_state("v1")
+    rel = host.release(Release(vid="v1", tick=5))
+    assert rel.vid == "v1" and rel.rate_hz == 8e8
+    load = np.float64(4e8)
+    for _ in range(3):  # drained ticks 3, 4, 5
+        load = physics.drain(load, np.float64(8e8), sc.step_s)
+    assert rel.load_cycles == float(load)
+    assert "v1" not in host.vehicles and "v1" not in host.agents
+    agent, version, state = decode_agent_blob(rel.agent_blob, host.agents.layout)
+    assert agent == "v1" and version == 0
+    for k in ("online", "target", "adam_m", "adam_v"):
+        assert np.array_equal(state[k], before[k])
+    # the blob carries the agent to another host unchanged
+    other = _host(sc)
+    assert other.assign(_assign("v1", rate_hz=rel.rate_hz, load_cycles=rel.load_cycles, tick=5,
+                                agent_blob=rel.agent_blob)).ok
+    assert torch.equal(other.agents.online[other.agents.slot("v1")], torch.from_numpy(before["online"]))
+    assert other.vehicles["v1"].load == load and other.vehicles["v1"].tick == 5
+
+
+def test_capacity_full_and_duplicate(sc) -> None:
+    host = _host(sc)
+    assert host.assign(_assign("v1", 1)).ok and host.assign(_assign("v2", 2)).ok
+    full = host.assign(_assign("v3", 3))
+    assert not full.ok and full.error == "full"
+    assert "v3" not in host.vehicles and "v3" not in host.agents
+    host.release(Release(vid="v2", tick=0))
+    dup = host.assign(_assign("v1", 1))
+    assert not dup.ok and "already" in dup.error
+    assert host.assign(_assign("v3", 3)).ok
+
+
+def test_decide_actions_and_local_compute(sc) -> None:
+    host = _host(sc)
+    vids = ["v1", "v2"]
+    for i, v in enumerate(vids):
+        assert host.assign(_assign(v, i + 1, load_cycles=1e9 * (i + 1))).ok
+    loads = {v: np.float64(1e9 * (i + 1)) for i, v in enumerate(vids)}
+    rng = np.random.default_rng(5)
+    seen_local = 0
+    for tick in range(1, 41):
+        for v in vids:  # the engine's per-tick drain of the vehicle's own queue
+            loads[v] = physics.drain(loads[v], np.float64(8e8), sc.step_s)
+        req = _request(sc, tick, vids, 10 * tick, rng, temperature_override=50.0)  # ~uniform actions
+        reply = host.decide(req)
+        assert [(d.vid, d.task_id) for d in reply.decisions] == [(t.vid, t.task_id) for t in req.tasks]
+        for d, t in zip(reply.decisions, req.tasks, strict=True):
+            assert 0 <= d.action < sc.n_actions
+            if d.action == 0:
+                seen_local += 1
+                assert d.local_compute_s == float((loads[d.vid] + t.demand_cycles) / np.float64(8e8))
+                loads[d.vid] = loads[d.vid] + t.demand_cycles
+            else:
+                assert d.local_compute_s is None
+        for v in vids:
+            assert host.vehicles[v].load == loads[v] and host.vehicles[v].tick == tick
+    assert seen_local >= 1
+
+
+def test_decide_rejects_bad_requests(sc) -> None:
+    host = _host(sc)
+    host.assign(_assign("v1"))
+    rng = np.random.default_rng(0)
+    with pytest.raises(ProtoError, match="vehicle ghost is not on this host"):
+        host.decide(_request(sc, 1, ["ghost"], 0, rng))
+    req = _request(sc, 1, ["v1"], 0, rng)
+    with pytest.raises(ProtoError, match="server rates and loads"):
+        host.decide(req.model_copy(update={"server_rate_hz": req.server_rate_hz[:-1]}))
+    bad_task = req.tasks[0].model_copy(update={"uplink_bps": [1e6]})
+    with pytest.raises(ProtoError, match="uplink rates"):
+        host.decide(req.model_copy(update={"tasks": [bad_task]}))
+    assert host.pending == {} and host.vehicles["v1"].tick == 0  # nothing applied
+
+
+def test_outcome_stores_and_learns_from_learning_starts(sc) -> None:
+    host = _host(sc)
+    host.assign(_assign("v1"))
+    slot = host.agents.slot("v1")
+    rng = np.random.default_rng(1)
+    starts = sc.agent.learning_starts
+    w0 = _online(host, "v1")
+    for tick in range(1, starts + 3):
+        reply = host.decide(_request(sc, tick, ["v1"], tick, rng))
+        d = reply.decisions[0]
+        assert d.task_id in host.pending
+        ack = host.outcome(OutcomeRequest(tick=tick, outcomes=[
+            Outcome(vid="v1", task_id=d.task_id, action=d.action, latency_s=0.1 * tick)]))
+        assert ack.ok and d.task_id not in host.pending
+        assert host.agents.buf_size[slot] == tick
+        assert host.agents.buf_r[slot, tick - 1] == np.float32(-0.1 * tick)
+        expected_updates = max(0, tick - starts + 1)
+        assert host.agents.updates[slot] == expected_updates, tick
+        if expected_updates == 0:
+            assert torch.equal(_online(host, "v1"), w0)
+    assert not torch.equal(_online(host, "v1"), w0)
+
+
+def test_outcome_with_a_different_action_is_rejected(sc) -> None:
+    host = _host(sc)
+    host.assign(_assign("v1"))
+    d = host.decide(_request(sc, 1, ["v1"], 0, np.random.default_rng(2))).decisions[0]
+    with pytest.raises(ProtoError, match="action"):
+        host.outcome(OutcomeRequest(tick=1, outcomes=[
+            Outcome(vid="v1", task_id=d.task_id, action=(d.action + 1) % sc.n_actions, latency_s=0.1)]))
+    # unknown tasks are ignored (the vehicle moved, or the host is not learning)
+    assert host.outcome(OutcomeRequest(tick=1, outcomes=[Outcome(vid="v1", task_id=999, action=0, latency_s=1.0)])).ok
+
+
+def _donor_state(sc, **export) -> dict:
+    donor = AgentPool(sc.agent, sc.state_dim, sc.n_actions, capacity=1)
+    donor.add("other", seed=999)
+    return donor.export_state("other", **export)
+
+
+def test_set_state_applies_a_valid_blob(sc) -> None:
+    host = _host(sc)
+    host.assign(_assign("v1"))
+    state = _donor_state(sc, optimizer=False, replay=False)
+    assert not torch.equal(_online(host, "v1"), torch.from_numpy(state["online"]))
+    ack = host.set_state("v1", encode_agent_blob("v1", 0, state, host.agents.layout))
+    assert ack.ok and ack.version == 1 and host.vehicles["v1"].version == 1
+    slot = host.agents.slot("v1")
+    assert torch.equal(host.agents.online[slot], torch.from_numpy(state["online"]))
+    assert torch.equal(host.agents.target[slot], torch.from_numpy(state["target"]))
+    assert host.set_state("v1", encode_agent_blob("v1", 0, state, host.agents.layout)).version == 2
+    # get_state carries the version
+    agent, version, _ = decode_agent_blob(host.get_state("v1"), host.agents.layout)
+    assert (agent, version) == ("v1", 2)
+
+
+def _corrupt(blob: bytes) -> bytes:
+    env = msgpack.unpackb(blob, raw=False)
+    t = env["body"]["tensors"]["online/trunk2.w"]
+    t["data"] = bytes(b ^ 0xFF if i == 100 else b for i, b in enumerate(t["data"]))
+    return msgpack.packb(env, use_bin_type=True)
+
+
+def _nan_weights(blob: bytes) -> bytes:
+    """A well-formed blob (good checksum) whose weights hold a NaN: only validate_state can catch it."""
+    env = msgpack.unpackb(blob, raw=False)
+    tensors = env["body"]["tensors"]
+    arr = np.frombuffer(tensors["online/adv2.b"]["data"], dtype="<f4").copy()
+    arr[3] = np.nan
+    tensors["online/adv2.b"]["data"] = arr.tobytes()
+    env["body"]["checksum"] = _checksum(tensors)
+    return msgpack.packb(env, use_bin_type=True)
+
+
+def test_set_state_rejects_and_leaves_the_agent_unchanged(sc) -> None:
+    host = _host(sc)
+    host.assign(_assign("v1"))
+    layout = host.agents.layout
+    good = encode_agent_blob("v1", 0, _donor_state(sc), layout)
+    small = AgentPool(AgentConfig(hidden=32, head_hidden=16), sc.state_dim, sc.n_actions, capacity=1)
+    small.add("v1", seed=1)
+    cases = {
+        "checksum mismatch": _corrupt(good),
+        "not msgpack": good[: len(good) // 2],
+        "not 'v1'": encode_agent_blob("v2", 0, _donor_state(sc), layout),
+        "architecture": encode_agent_blob("v1", 0, small.export_state("v1"), small.layout),
+        "NaN": _nan_weights(good),
+    }
+    slot = host.agents.slot("v1")
+    before = {k: getattr(host.agents, k)[slot].clone() for k in ("online", "target", "adam_m", "adam_v")}
+    buf_size = int(host.agents.buf_size[slot])
+    for match, blob in cases.items():
+        with pytest.raises(ProtoError, match=match):
+            host.set_state("v1", blob)
+        for k, t in before.items():
+            assert torch.equal(getattr(host.agents, k)[slot], t), (match, k)
+        assert int(host.agents.buf_size[slot]) == buf_size
+        assert host.vehicles["v1"].version == 0, match
+
+
+# ---- ChangeDetector -----------------------------------------------------------------------------
+STEP = 0.5
+
+
+def _feed(det: ChangeDetector, rng: np.random.Generator, t0: float, t1: float, demand=1.0e9, vehicles=40,
+          arrival_mean=1.0, capacity=4.4e10, fixed_tasks: int | None = None) -> list:
+    """Ticks in (t0, t1] (t0 itself too when t0 == 0); per vehicle Poisson arrivals; returns detections."""
+    out = []
+    k0 = 0 if t0 == 0 else round(t0 / STEP) + 1
+    for k in range(k0, round(t1 / STEP) + 1):
+        t = k * STEP
+        n = fixed_tasks if fixed_tasks is not None else int(rng.poisson(vehicles * STEP / arrival_mean))
+        d = demand(t) if callable(demand) else demand
+        demands = np.maximum(1e8, rng.normal(d, 0.3 * d, n))
+        datas = np.maximum(1e3, rng.normal(5e6, 1.5e6, n))
+        latency = rng.exponential(0.4, n)
+        v = vehicles(t) if callable(vehicles) else vehicles
+        got = det.observe(t, demands, datas, latency, capacity, v)
+        if got is not None:
+            out.append(got)
+    return out
+
+
+def test_detector_stationary_input_never_fires() -> None:
+    for seed in range(3):
+        det = ChangeDetector()
+        assert _feed(det, np.random.default_rng(seed), 0.0, 1000.0) == []
+        assert det.reference is not None and det.detections == []
+
+
+def test_detector_demand_step_fires_within_two_windows() -> None:
+    det = ChangeDetector()
+    change = 500.0
+    rng = np.random.default_rng(7)
+    assert _feed(det, rng, 0.0, change) == []
+    got = _feed(det, rng, change, 1000.0, demand=1.3e9)
+    assert len(got) == 1
+    assert got[0].feature == "demand"
+    assert change < got[0].t <= change + 2 * det.window_s
+    assert got[0].change == pytest.approx(0.3, abs=0.05)
+    assert det.reference["demand"] == pytest.approx(1.3e9, rel=0.05)  # the new regime is the reference
+
+
+def test_detector_vehicle_count_change_fires() -> None:
+    det = ChangeDetector()
+    rng = np.random.default_rng(8)
+    assert _feed(det, rng, 0.0, 400.0) == []
+    got = _feed(det, rng, 400.0, 700.0, vehicles=52)  # +30 % vehicles, same per-vehicle arrival rate
+    assert len(got) == 1 and got[0].feature == "vehicles"
+    assert 400.0 < got[0].t <= 400.0 + 2 * det.window_s
+
+
+def test_detector_cooldown_suppresses_a_second_detection() -> None:
+    def run(cooldown_s: float) -> list:
+        det = ChangeDetector(cooldown_s=cooldown_s)
+        rng = np.random.default_rng(9)
+        # demand +30 % after t = 500, +30 % again right after the first detection (t = 550)
+        return _feed(det, rng, 0.0, 800.0, demand=lambda t: 1e9 if t <= 500 else (1.3e9 if t <= 550 else 1.69e9))
+
+    with_cooldown = [d.t for d in run(100.0)]
+    without = [d.t for d in run(0.0)]
+    assert without[:2] == [550.0, 600.0]  # without a cooldown the second shift fires at the next window
+    assert with_cooldown[0] == 550.0
+    assert 600.0 not in with_cooldown  # suppressed: only 50 s after the first detection
+    assert all(t - 550.0 >= 100.0 for t in with_cooldown[1:])
+
+
+def test_detector_needs_min_tasks_per_window() -> None:
+    det = ChangeDetector()
+    # one task every 4th tick = 25 tasks per 50 s window (< min_tasks = 40), with wild swings of every
+    # feature from window to window: no window is ever summarised, so nothing can fire
+    for k in range(2001):
+        t = k * STEP
+        mult = 3.0 if int(t // 50) % 2 else 0.3
+        n = 1 if k % 4 == 0 else 0
+        got = det.observe(t, [1e9 * mult] * n, [5e6 * mult] * n, [0.4 * mult] * n, 4.4e10 * mult, int(40 * mult))
+        assert got is None
+    assert det.reference is None and det.last_window is None and det.detections == []
+    # the same swings with enough tasks do fire
+    det = ChangeDetector()
+    fired = [det.observe(k * STEP, [1e9 * (3.0 if int(k * STEP // 50) % 2 else 0.3)] * 2, [5e6] * 2, [0.4] * 2,
+                         4.4e10, 40) for k in range(401)]
+    assert any(f is not None for f in fired)

@@ -1,0 +1,184 @@
+"""Integration tests of the Zenoh stack: real processes, real router, real SUMO and torch, on 2 cores."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from proto import decode_agent_blob
+from services.common import Service
+from services.launcher import Stack, StackConfig
+from twinloop.agent import Layout
+from twinloop.experiment import free_port, run_on_services
+from twinloop.methods import parse_method, run_method
+from twinloop.scenario import load_scenario
+
+pytestmark = pytest.mark.slow
+
+
+def http(port: int, path: str, body: dict | None = None) -> tuple[int, dict]:
+    req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", method="POST" if body is not None else "GET",
+                                 data=json.dumps(body).encode() if body is not None else None,
+                                 headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=15) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+def wait_for(pred, timeout: float, what: str, step: float = 0.2):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            out = pred()
+        except (urllib.error.URLError, ConnectionError, TimeoutError, OSError):
+            out = None
+        if out:
+            return out
+        time.sleep(step)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def processes_of(deployment: str) -> list[str]:
+    out = subprocess.run(["ps", "-eww", "-o", "pid,args"], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if f"--deployment {deployment}" in line]
+
+
+@pytest.mark.parametrize("method", ["random", "dt-k1"])
+def test_services_equal_inprocess(method: str, tmp_path: Path) -> None:
+    """Lockstep services and the in-process engine give identical per-task results for one seed, with a
+    seeded random policy and with learning agents and a twin trigger."""
+    scale = 0.02
+    sc = load_scenario("reference").scaled(scale)
+    spec = parse_method(method)
+    ours = run_on_services("reference", sc, spec, 3, scale, tmp_path, tmp_path / "svc", vehicle_hosts=2)
+    ref = run_method(sc, spec, 3, scale, tmp_path)
+    key = lambda r: (r.sim_time, r.vehicle, r.task_id, r.action, r.latency_s)  # noqa: E731
+    assert len(ref.records) > 300
+    assert [key(r) for r in ours.records] == [key(r) for r in ref.records]
+    if spec.k:
+        assert [e["kind"] for e in ours.events] == [e["kind"] for e in ref.events if e["kind"] != "skipped"]
+        assert [e["time_s"] for e in ours.events if e["kind"] == "trigger"] == \
+            [e["time_s"] for e in ref.events if e["kind"] == "trigger"]
+
+
+def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
+    """Realtime clock; scheduled triggers (k=1) and a manual REST trigger; every vehicle's weight version
+    advances after a sync; a host started mid-run receives vehicles; bad REST input is a 4xx."""
+    port, zport, dep = free_port(), free_port(), "it-main"
+    cfg = StackConfig(scenario="reference", time_scale=0.05, clock="realtime", speed=4.0, vehicle_hosts=1,
+                      zenoh_port=zport, port=port, deployment=dep, orchestrator_mode="scheduled", k=1,
+                      out_dir=str(tmp_path / "out"), log_dir=str(tmp_path / "logs"))
+    stack = Stack(cfg)
+    stack.start()
+    try:
+        wait_for(lambda: http(port, "/healthz")[0] == 200, 60, "the REST API")
+        status = wait_for(lambda: (s := http(port, "/api/v1/status")[1]) and s["clock"]["t"] > 5 and s, 90,
+                          "the run to start")
+        assert status["rsus"] == 16 and status["hosts"] == ["host0"]
+        # bad input: 422 with a message, and nothing queued
+        code, body = http(port, "/api/v1/twin/trigger", {"t_dt_s": -5})
+        assert code == 422 and "t_dt_s" in json.dumps(body)
+        assert http(port, "/api/v1/twin/jobs/nope")[0] == 404
+        # a host started mid-run gets vehicles
+        stack.add_host("host-late")
+        wait_for(lambda: "host-late" in http(port, "/api/v1/status")[1]["vehicles"].values(), 60,
+                 "vehicles on the late host")
+        # manual trigger through REST
+        code, acc = http(port, "/api/v1/twin/trigger", {"t_dt_s": 10, "reason": "test"})
+        assert code == 202
+        job = wait_for(lambda: (j := http(port, f"/api/v1/twin/jobs/{acc['job_id']}")[1])["state"] == "synced" and j,
+                       120, "the manual job to sync")
+        assert job["synced_agents"] > 40
+        done = wait_for(lambda: (s := http(port, "/api/v1/status")[1])["outputs_written"] and s, 240, "the run end")
+        scheduled = [j for j in done["jobs"] if j["source"] == "scheduled"]
+        assert len(scheduled) == 3 and all(j["state"] in ("synced", "skipped") for j in scheduled)
+        assert sum(j["state"] == "synced" for j in scheduled) >= 2
+        rows = http(port, "/api/v1/metrics/phases")[1]
+        assert [r["phase"] for r in rows] == ["warmup", "phase1", "phase2", "phase3"] and all(r["n"] > 0 for r in rows)
+        # every vehicle present now went through at least one sync: its weight version advanced
+        svc = Service("probe", stack.endpoint, dep)
+        try:
+            sc = load_scenario("reference")
+            layout = Layout(sc.state_dim, sc.n_actions, sc.agent.hidden, sc.agent.head_hidden)
+            blobs = svc.request(svc.keys.agent_state_all, None, None, timeout=20)
+        finally:
+            svc.close()
+        versions = [decode_agent_blob(b, layout)[1] for b in blobs]
+        assert len(versions) == 55 and min(versions) >= 1
+        events = json.loads((tmp_path / "out" / "events.json").read_text())
+        assert {e["kind"] for e in events["events"]} >= {"trigger", "sync"}
+        assert (tmp_path / "out" / "tasks.csv").stat().st_size > 10_000
+    finally:
+        stack.stop()
+    assert not any(stack.alive().values())
+    assert processes_of(dep) == []
+
+
+def test_detector_fires_on_phase_change(tmp_path: Path) -> None:
+    """Detect mode: the change detector (which never reads pt/phase) triggers the twin after phase 1 starts."""
+    port, dep = free_port(), "it-detect"
+    cfg = StackConfig(scenario="reference", time_scale=0.1, vehicle_hosts=2, zenoh_port=free_port(), port=port,
+                      deployment=dep, orchestrator_mode="detect", out_dir=str(tmp_path / "out"),
+                      log_dir=str(tmp_path / "logs"))
+    with Stack(cfg):
+        wait_for(lambda: (tmp_path / "out" / "events.json").exists(), 400, "the run end", step=1)
+    events = json.loads((tmp_path / "out" / "events.json").read_text())
+    detections = events["detector"]["detections"]
+    assert detections, "the detector never fired"
+    assert 50 < detections[0]["t"] <= 150  # phase 1 starts at 50 s at this time scale
+    assert any(j["state"] == "synced" and j["source"] == "detect" for j in events["jobs"])
+    assert processes_of(dep) == []
+
+
+def test_twinloop_up_stops_cleanly(tmp_path: Path) -> None:
+    """`twinloop up` prints its endpoints, serves REST, and SIGTERM leaves no process behind."""
+    port, dep = free_port(), "it-up"
+    proc = subprocess.Popen([sys.executable, "-m", "twinloop.cli", "up", "--time-scale", "0.05", "--port",
+                             str(port), "--zenoh-port", str(free_port()), "--deployment", dep,
+                             "--vehicle-hosts", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        first = proc.stdout.readline()
+        assert "REST http://127.0.0.1:" in first and "Zenoh tcp/127.0.0.1:" in first
+        wait_for(lambda: http(port, "/healthz")[0] == 200, 60, "REST")
+        assert len(processes_of(dep)) >= 19  # 16 RSUs, PT, host, twin, orchestrator
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, out
+    assert "no process left" in out
+    assert processes_of(dep) == []
+
+
+def test_metrics_keys_are_rejected_when_malformed(tmp_path: Path) -> None:
+    """A malformed payload on a queryable is rejected with a reason and counted; the service keeps going."""
+    zport, dep = free_port(), "it-bad"
+    cfg = StackConfig(scenario="reference", time_scale=0.02, vehicle_hosts=1, zenoh_port=zport, deployment=dep,
+                      twin=False, orchestrator=False, start_held=True, log_dir=str(tmp_path / "logs"))
+    with Stack(cfg) as stack:
+        svc = Service("probe", stack.endpoint, dep)
+        try:
+            svc.wait_alive(svc.keys.alive_all("rsu"), 16, timeout=60)
+            replies = list(svc.session.get(svc.keys.rsu_offload(0), payload=b"\x93garbage", timeout=10))
+            assert replies and replies[0].err is not None
+            assert b"rejected" in replies[0].err.payload.to_bytes()
+            # the RSU still answers valid requests
+            from proto.messages import RsuStatus, RsuStatusRequest
+
+            st = svc.request(svc.keys.rsu_status(0), RsuStatusRequest(tick=0), RsuStatus, timeout=10)
+            assert st and st[0].server == 0 and np.isfinite(st[0].load_cycles)
+        finally:
+            svc.close()
+    assert processes_of(dep) == []
