@@ -108,7 +108,10 @@ def _forward(t: dict[str, torch.Tensor], x: torch.Tensor) -> tuple[torch.Tensor,
     h3 = F.silu(z2)
     zv = torch.baddbmm(t["value1.b"], h3, t["value1.w"])
     hv = F.silu(zv)
-    value = torch.baddbmm(t["value2.b"], hv, t["value2.w"])
+    # V = hv @ w + b one agent at a time: a batched N=1 matmul takes an MKL path whose rounding depends on
+    # how many agents are in the batch, and an agent's result must not depend on who learns alongside it
+    w2, b2 = t["value2.w"].split(1), t["value2.b"].split(1)
+    value = torch.cat([torch.baddbmm(b, h, w) for h, w, b in zip(hv.split(1), w2, b2, strict=False)])
     za = torch.baddbmm(t["adv1.b"], h3, t["adv1.w"])
     ha = F.silu(za)
     adv = torch.baddbmm(t["adv2.b"], ha, t["adv2.w"])
@@ -125,9 +128,10 @@ def _backward(t: dict[str, torch.Tensor], g: dict[str, torch.Tensor], saved: tup
     dv = dq.sum(dim=-1, keepdim=True)
     da = dq - dv / dq.shape[-1]
     # value head
-    torch.bmm(T(hv), dv, out=g["value2.w"])
+    for h, d, gw in zip(hv.split(1), dv.split(1), g["value2.w"].split(1), strict=False):  # per agent: no N=1 bmm (see _forward)
+        torch.bmm(T(h), d, out=gw)
     torch.sum(dv, dim=1, keepdim=True, out=g["value2.b"])
-    dzv = silu_bwd(torch.bmm(dv, T(t["value2.w"])), zv)
+    dzv = silu_bwd(dv * T(t["value2.w"]), zv)
     torch.bmm(T(h3), dzv, out=g["value1.w"])
     torch.sum(dzv, dim=1, keepdim=True, out=g["value1.b"])
     # advantage head
@@ -143,8 +147,9 @@ def _backward(t: dict[str, torch.Tensor], g: dict[str, torch.Tensor], saved: tup
     dh2 = torch.bmm(dz2, T(t["trunk2.w"]))
     torch.sum(dh2 * xhat, dim=1, keepdim=True, out=g["norm.w"])
     torch.sum(dh2, dim=1, keepdim=True, out=g["norm.b"])
-    dh1 = torch.ops.aten.native_layer_norm_backward(dh2 * t["norm.w"], h1, [h1.shape[-1]], mu.contiguous(), rstd.contiguous(), None, None,
-                                                    [True, False, False])[0]  # fmt: skip
+    # (the LayerNorm backward kernel assumes contiguous mean/rstd)
+    dh1 = torch.ops.aten.native_layer_norm_backward(dh2 * t["norm.w"], h1, [h1.shape[-1]], mu.contiguous(),
+                                                    rstd.contiguous(), None, None, [True, False, False])[0]
     dz1 = silu_bwd(dh1, z1)
     torch.bmm(T(x), dz1, out=g["trunk1.w"])
     torch.sum(dz1, dim=1, keepdim=True, out=g["trunk1.b"])
@@ -233,15 +238,16 @@ class AgentPool:
             self._rows = tuple(list(t.unbind(0)) for t in state)
         return self._rows
 
-    def _gather(self, role: str, source: torch.Tensor, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Rows `idx` of `source` copied into the reusable buffer `role`; returns its named parameter views."""
-        n = len(idx)
+    def _gather(self, role: str, rows: list[torch.Tensor] | None, ids: list[int]) -> dict[str, torch.Tensor]:
+        """Rows `ids` (of the row views `rows`) copied into the reusable buffer `role`; returns its named
+        parameter views. torch.stack(out=) into a warm buffer is the fastest gather of a few large rows."""
+        n = len(ids)
         buf = self._scratch.get(role)
         if buf is None or buf.shape[0] < n:
             buf = self._scratch[role] = torch.empty(max(n, 8), self.layout.size)
             self._scratch_views = {k: v for k, v in self._scratch_views.items() if k[0] != role}
-        if source is not None:
-            torch.index_select(source, 0, idx, out=buf[:n])
+        if rows is not None:
+            torch.stack([rows[i] for i in ids], out=buf[:n])
         views = self._scratch_views.get((role, n))
         if views is None:
             views = self._scratch_views[(role, n)] = param_views(self.layout, buf[:n])
@@ -393,9 +399,9 @@ class AgentPool:
     # ---- acting ---------------------------------------------------------------------------------
     @torch.inference_mode()
     def q_values(self, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
-        idx = torch.from_numpy(np.asarray(slots, dtype=np.int64))
+        ids = np.asarray(slots, dtype=np.int64).tolist()
         x = torch.from_numpy(np.asarray(states, dtype=np.float32)).unsqueeze(1)
-        q, _ = _forward(self._gather("online", self.online, idx), x)
+        q, _ = _forward(self._gather("online", self._row_views()[0], ids), x)
         return q[:, 0, :].double().numpy()
 
     def act(self, slots: np.ndarray, states: np.ndarray, temperature: np.ndarray | None = None) -> np.ndarray:
@@ -429,33 +435,32 @@ class AgentPool:
         B = cfg.batch_size
         batch = np.stack([self.rngs[s].choice(int(self.buf_size[s]), B, replace=False) for s in ready])
         rows = ready[:, None]
-        # s and s' stacked on the batch axis: one online forward serves both the loss and argmax_a Q(s', a)
-        x = torch.from_numpy(np.concatenate([self.buf_s[rows, batch], self.buf_s2[rows, batch]], axis=1))
+        s = torch.from_numpy(self.buf_s[rows, batch])
         a = torch.from_numpy(self.buf_a[rows, batch])
         r = torch.from_numpy(self.buf_r[rows, batch])
-        idx = torch.from_numpy(ready)
+        s2 = torch.from_numpy(self.buf_s2[rows, batch])
+        r_online, r_target, r_m, r_v, r_step = self._row_views()
+        ids = ready.tolist()
 
-        online = self._gather("online", self.online, idx)
-        q_all, saved = _forward(online, x)
-        a_star = q_all[:, B:].argmax(dim=-1, keepdim=True)
-        q_next = _forward(self._gather("target", self.target, idx), x[:, B:])[0].gather(-1, a_star).squeeze(-1)
+        # separate forwards for s and s' (not one over [s; s']): a different batch size may round differently
+        online = self._gather("online", r_online, ids)
+        a_star = _forward(online, s2)[0].argmax(dim=-1, keepdim=True)
+        q_next = _forward(self._gather("target", r_target, ids), s2)[0].gather(-1, a_star).squeeze(-1)
         y = r + cfg.gamma * q_next
-        q = q_all[:, :B].gather(-1, a.unsqueeze(-1)).squeeze(-1)
+        q_all, saved = _forward(online, s)
+        q = q_all.gather(-1, a.unsqueeze(-1)).squeeze(-1)
         loss = F.smooth_l1_loss(q, y, reduction="none").mean(dim=1)  # [n], one loss per agent
 
-        # d(mean smooth-L1)/dq, scattered onto the taken actions; the s' half of the batch gets no gradient
+        # d(mean smooth-L1)/dq, scattered onto the taken actions
         dq_taken = (q - y).clamp(-1.0, 1.0) * (1.0 / B)
-        dq = torch.zeros_like(q_all[:, :B]).scatter_(-1, a.unsqueeze(-1), dq_taken.unsqueeze(-1))
-        saved = tuple(s if s.shape[:2] != q_all.shape[:2] else s[:, :B] for s in saved)
-        grads = self._gather("grad", None, idx)
+        dq = torch.zeros_like(q_all).scatter_(-1, a.unsqueeze(-1), dq_taken.unsqueeze(-1))
+        grads = self._gather("grad", None, ids)
         _backward(online, grads, saved, dq)
         grad = self._scratch["grad"][: len(ready)]  # each agent's gradient is its own row
 
         grad.mul_((cfg.grad_clip_norm / (grad.norm(dim=1, keepdim=True) + 1e-6)).clamp(max=1.0))
         # Adam (torch.optim.Adam maths, coupled L2 weight decay) as one fused kernel, in place on each
         # agent's own rows: every agent keeps its own moments and step count
-        r_online, r_target, r_m, r_v, r_step = self._row_views()
-        ids = ready.tolist()
         params = [r_online[i] for i in ids]
         steps = [r_step[i] for i in ids]
         torch._foreach_add_(steps, 1.0)
