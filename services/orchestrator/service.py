@@ -280,6 +280,15 @@ class Orchestrator:
         report.write_tasks_csv(self.out / "tasks.csv", [
             {"method": "services", "seed": self.info.seed, "phase_name": names[t.phase], **t.model_dump()}
             for t in tasks])  # fmt: skip
+        tasks_cols = report.read_tasks_csv(self.out / "tasks.csv")
+        if len(tasks_cols["task_id"]):
+            label = {"services": f"{self.info.policy} ({self.mode}{f', k={self.k}' if self.k else ''})"}
+            rows = report.phase_table(tasks_cols, ["services"], names)
+            report.write_table(rows, self.out, label)
+            report.plot_phase_means(rows, self.out / "phase_means.png", label)
+            report.plot_trajectory(tasks_cols, ["services"], self.out / "trajectory.png",
+                                   [p.start_s for p in self.sc.phases[1:]], {"services": self.events},
+                                   bin_s=max(self.sc.duration_s / 35, 1.0), labels=label)
         (self.out / "events.json").write_text(json.dumps({"events": self.events,
                                                           "jobs": [j.model_dump() for j in self.jobs.values()],
                                                           "detector": self.detector.state(),

@@ -93,9 +93,11 @@ def main(argv: list[str] | None = None) -> int:
         log.info("rate %.3g Hz from tick %d (%s)", ev.rate_hz, ev.tick, ev.reason)
         return encode(Ack(ok=True))
 
-    svc.serve(keys.rsu_status(args.server), status)
-    svc.serve(keys.rsu_offload(args.server), offload)
-    svc.serve(keys.rsu_event(args.server), event)
+    # microsecond handlers that never block: answered on Zenoh's callback thread, saving a thread hand-off
+    # per query on the hot path (Zenoh delivers one query at a time per queryable)
+    svc.serve(keys.rsu_status(args.server), status, inline=True)
+    svc.serve(keys.rsu_offload(args.server), offload, inline=True)
+    svc.serve(keys.rsu_event(args.server), event, inline=True)
     svc.token(keys.alive("rsu", str(args.server)))
     log.info("serving %s at %.3g Hz", keys.rsu(args.server), float(rsu.rate))
     svc.stop.wait()

@@ -75,19 +75,19 @@ def _pct(values, q: float) -> float:
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
 
 
-def _stack_run(out: Path, **kw) -> dict:
-    """Run one stack to the end (lockstep unless told otherwise) and return the PT's timings."""
+def _stack_run(out: Path, wait_for: tuple[str, ...] = (), **kw) -> dict:
+    """Run one stack to the end (lockstep unless told otherwise) and return the PT's timings; also waits
+    for the files `wait_for` (relative to out) before stopping it."""
     from services.launcher import Stack, StackConfig
     from twinloop.experiment import free_port
 
     cfg = StackConfig(zenoh_port=free_port(), port=free_port(), deployment=f"bench-{int(time.time() * 1e3)}",
                       timings=str(out / "timings.json"), log_dir=str(out / "logs"), **kw)
     with Stack(cfg) as stack:
-        while not (out / "timings.json").exists():
+        while not all((out / f).exists() for f in ("timings.json", *wait_for)):
             if not all(stack.alive().values()):
                 raise RuntimeError(f"a process died; logs in {out / 'logs'}")
             time.sleep(0.2)
-        time.sleep(0.5)
     return json.loads((out / "timings.json").read_text())
 
 
@@ -109,11 +109,8 @@ def bench_decision_rtt(time_scale: float = 0.1, vehicle_hosts: int = 2) -> dict:
 def bench_snapshot_sync(time_scale: float = 0.2, vehicle_hosts: int = 2) -> dict:
     """Twin snapshot and sync of every agent (65 in phase 1) over Zenoh, scheduled k=1."""
     with tempfile.TemporaryDirectory() as tmp:
-        _stack_run(Path(tmp), scenario="reference", time_scale=time_scale, vehicle_hosts=vehicle_hosts,
-                   orchestrator_mode="scheduled", k=1, out_dir=str(Path(tmp) / "out"))
-        deadline = time.monotonic() + 30
-        while not (Path(tmp) / "out" / "events.json").exists() and time.monotonic() < deadline:
-            time.sleep(0.2)
+        _stack_run(Path(tmp), ("out/events.json",), scenario="reference", time_scale=time_scale,
+                   vehicle_hosts=vehicle_hosts, orchestrator_mode="scheduled", k=1, out_dir=str(Path(tmp) / "out"))
         jobs = json.loads((Path(tmp) / "out" / "events.json").read_text())["jobs"]
     twins = [j["twin"] for j in jobs if j.get("twin")]
     return {"name": "snapshot_sync", "time_scale": time_scale, "jobs": len(twins),
