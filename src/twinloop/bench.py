@@ -138,7 +138,7 @@ def bench_services_ratio(time_scale: float = 1.0, vehicle_hosts: int = 2) -> dic
             "note": "services wall includes starting 21 processes"}
 
 
-def bench_fleet_realtime(sizes: tuple[int, ...] = (100, 250, 500, 750), sim_s: float = 60.0,
+def bench_fleet_realtime(sizes: tuple[int, ...] = (250, 500, 1000), sim_s: float = 60.0,
                          vehicle_hosts: int = 2) -> dict:
     """Realtime clock at 1x: per fleet size, how far the stack falls behind the wall clock."""
     import yaml
@@ -156,7 +156,10 @@ def bench_fleet_realtime(sizes: tuple[int, ...] = (100, 250, 500, 750), sim_s: f
                            twin=False, orchestrator=False, start_held=False)
         rows = t["rows"]
         tick_ms = [r[2] + r[3] + r[4] + r[5] for r in rows]
+        tasks = [r[1] for r in rows]
         results.append({"vehicles": n, "sim_s": t["sim_s"], "wall_s": round(t["run_wall_s"], 1),
+                        "tasks": int(sum(tasks)), "tasks_per_s": round(sum(tasks) / t["sim_s"], 1),
+                        "expected_tasks_per_s": round(n / data["phases"][0]["arrival_mean_s"], 1),
                         "realtime_factor": round(t["sim_s"] / t["run_wall_s"], 3),
                         "late_ticks": t["late_decisions"], "tick_ms_median": round(_pct(tick_ms, 50), 1),
                         "tick_ms_p99": round(_pct(tick_ms, 99), 1)})
