@@ -81,6 +81,8 @@ class PhysicalTwin:
         self.late_decisions = 0
         self.lost_states = 0
         self.departed: dict[str, bytes] = {}
+        self.rsu_status = "mirror"
+        self.rsu_resyncs = 0
         self.clock_pub = svc.publisher(self.keys.pt_clock)
         self.metrics_pub = svc.publisher(self.keys.metrics_tasks)
         self.held_pub = svc.publisher(self.keys.pt_held)
@@ -319,13 +321,16 @@ class PhysicalTwin:
         metrics: list[TaskMetric] = []
         if len(due):
             t0 = time.perf_counter()
-            status = svc.request(keys.rsu_status_all, RsuStatusRequest(tick=w.tick), RsuStatus,
-                                 timeout=self.timeout)
-            if len(status) != self.n_servers:
-                raise RuntimeError(f"tick {w.tick}: {len(status)}/{self.n_servers} RSUs answered")
-            status.sort(key=lambda s: s.server)
-            server_rate = [s.rate_hz for s in status]
-            server_load = [s.load_cycles for s in status]
+            if self.rsu_status == "query":  # ask every RSU (16 processes to wake up)
+                status = svc.request(keys.rsu_status_all, RsuStatusRequest(tick=w.tick), RsuStatus,
+                                     timeout=self.timeout)
+                if len(status) != self.n_servers:
+                    raise RuntimeError(f"tick {w.tick}: {len(status)}/{self.n_servers} RSUs answered")
+                status.sort(key=lambda s: s.server)
+                server_rate = [s.rate_hz for s in status]
+                server_load = [s.load_cycles for s in status]
+            else:  # the World's queues mirror the RSUs exactly (same drain, every offload); checked below
+                server_rate, server_load = w.server_rate.tolist(), w.server_load.tolist()
             uplink = w.uplink(due.xy)
             t1 = time.perf_counter()
             by_host: dict[str, list[int]] = defaultdict(list)
@@ -365,10 +370,11 @@ class PhysicalTwin:
                     raise RuntimeError(f"task {d.task_id}: action {d.action} out of range")
             calls = {j: svc.start_request(keys.rsu_offload(j), OffloadRequest(tick=w.tick, tasks=tasks),
                                           timeout=self.timeout) for j, tasks in offloads.items()}
-            compute = {}
+            compute, rsu_load = {}, {}
             for j, replies in calls.items():
                 for reply in svc.collect(keys.rsu_offload(j), replies, OffloadReply):
                     compute.update({r.task_id: r.compute_s for r in reply.results})
+                    rsu_load[j] = reply.load_cycles
             t3 = time.perf_counter()
             for i in range(len(due)):
                 a = int(actions[i])
@@ -376,6 +382,12 @@ class PhysicalTwin:
                     upload = physics.transmission_delay(due.data[i], uplink[i, a - 1])
                     latency[i] = float(upload) + compute[int(due.task_ids[i])]
                     w.server_load[a - 1] += due.demand[i]
+            for j, load in rsu_load.items():
+                if load != w.server_load[j]:  # the RSU is the authority: count, log, follow it
+                    self.rsu_resyncs += 1
+                    log.warning("tick %d: RSU %d backlog %r != mirror %r; resynced", w.tick, j, load,
+                                float(w.server_load[j]))
+                    w.server_load[j] = load
             calls = {h: svc.start_request(keys.host_outcome(h), OutcomeRequest(tick=w.tick, outcomes=[
                 Outcome(vid=due.vids[i], task_id=int(due.task_ids[i]), action=int(actions[i]),
                         latency_s=float(latency[i])) for i in idx]), timeout=self.timeout)
@@ -408,8 +420,8 @@ class PhysicalTwin:
                     time.sleep(ahead)
         self.done = True
         self.run_wall_s = time.perf_counter() - self.run_started
-        log.info("run complete at t=%g s: %d tasks, %d late decisions, %d agent states lost",
-                 self.world.t, self.world.task_counter, self.late_decisions, self.lost_states)
+        log.info("run complete at t=%g s: %d tasks, %d late decisions, %d agent states lost, %d RSU resyncs",
+                 self.world.t, self.world.task_counter, self.late_decisions, self.lost_states, self.rsu_resyncs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -427,6 +439,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--start-held", action="store_true", help="wait for pt/control resume before tick 1")
     p.add_argument("--linger", action="store_true", help="keep answering queries after the run ends")
     p.add_argument("--save-agents", default=None, help="at the end, write every agent's state to this file")
+    p.add_argument("--rsu-status", choices=["mirror", "query"], default="mirror",
+                   help="server state for observations: the exact mirror (checked on every offload) or a query")
     p.add_argument("--timings", default=None, help="at the end, write per-tick round-trip times (JSON) here")
     add_common_args(p)
     args = p.parse_args(argv)
@@ -447,6 +461,7 @@ def main(argv: list[str] | None = None) -> int:
     svc.serve(svc.keys.pt_scenario, lambda q: info_blob, inline=True)
     world = World(sc, args.seed)
     pt = PhysicalTwin(svc, info, world, args.min_hosts, preset)
+    pt.rsu_status = args.rsu_status
     svc.session.declare_queryable(svc.keys.pt_control, pt.on_control)
     svc.session.declare_queryable(svc.keys.pt_snapshot, pt.on_control)
     svc.session.liveliness().declare_subscriber(svc.keys.alive_all("host"), pt.on_host_token, history=True)
@@ -461,7 +476,7 @@ def main(argv: list[str] | None = None) -> int:
             import json
 
             Path(args.timings).write_text(json.dumps({
-                "late_decisions": pt.late_decisions, "run_wall_s": pt.run_wall_s, "sim_s": world.t,
+                "late_decisions": pt.late_decisions, "rsu_resyncs": pt.rsu_resyncs, "run_wall_s": pt.run_wall_s, "sim_s": world.t,
                 "ticks": world.tick, "columns": [
                 "tick", "tasks", "status_ms", "decide_ms", "offload_ms", "outcome_ms"], "rows": pt.timings}))
         svc.session.put(svc.keys.pt_done, encode(Done(tick=world.tick, t=world.t, tasks=world.task_counter)))

@@ -99,6 +99,7 @@ def bench_decision_rtt(time_scale: float = 0.1, vehicle_hosts: int = 2) -> dict:
     rows = t["rows"]
     rtt = [r[2] + r[3] + r[4] for r in rows]  # status + decide + offload: task issued -> decision -> RSU reply
     out = {"name": "decision_rtt", "time_scale": time_scale, "vehicle_hosts": vehicle_hosts, "ticks_with_tasks": len(rows),
+           "rsu_resyncs": t.get("rsu_resyncs"),
            "rtt_ms_median": round(_pct(rtt, 50), 3), "rtt_ms_p99": round(_pct(rtt, 99), 3), "target_p99_ms": 5.0}
     for i, name in enumerate(("status", "decide", "offload", "outcome"), start=2):
         out[f"{name}_ms_median"] = round(_pct([r[i] for r in rows], 50), 3)
