@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="twinloop", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    ex = sub.add_parser("experiment", help="run methods x seeds in-process and write tables and figures")
+    ex = sub.add_parser("experiment", help="run methods x seeds (in-process or over the services) and write tables and figures")
     ex.add_argument("--scenario", default="reference", help="shipped name (paper, reference) or a YAML file")
     ex.add_argument("--methods", default="online,dt-k1", help="comma list or 'all' (the ten rows of Table I)")
     ex.add_argument("--seeds", type=int, default=1, help="number of seeds")
