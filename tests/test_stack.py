@@ -111,7 +111,7 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
         svc = Service("probe", stack.endpoint, dep)
         try:
             sc = load_scenario("reference")
-            layout = Layout(sc.state_dim, sc.n_actions, sc.agent.hidden, sc.agent.head_hidden)
+            layout = Layout.of(sc)
             blobs = svc.request(svc.keys.agent_state_all, None, None, timeout=20)
         finally:
             svc.close()

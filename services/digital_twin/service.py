@@ -50,7 +50,7 @@ log = logging.getLogger("twinloop.twin")
 class DigitalTwin:
     def __init__(self, svc: Service, sc: Scenario, seed: int):
         self.svc, self.sc, self.seed, self.keys = svc, sc, seed, svc.keys
-        self.layout = Layout(sc.state_dim, sc.n_actions, sc.agent.hidden, sc.agent.head_hidden)
+        self.layout = Layout.of(sc)
         self.jobs: dict[str, TwinJob] = {}
         self.snapshots: dict[str, Snapshot] = {}
         self.results: dict[str, TwinResult] = {}

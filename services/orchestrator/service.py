@@ -149,9 +149,6 @@ class Orchestrator:
         with self.lock:
             self.jobs[job_id] = self.jobs[job_id].model_copy(update=kw)
 
-    def _wait_held(self, timeout: float = 600) -> Held:
-        return self.held.get(timeout=timeout)
-
     def run(self) -> None:
         """The controller loop: arm the schedule, start the run, then handle holds, triggers and syncs
         one at a time (the PT tells why it holds: "scheduled", "trigger <job>", "sync <job>")."""

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -150,9 +149,7 @@ class PhysicalTwin:
         if vid in self.preset:
             from twinloop.agent import Layout
 
-            sc = self.sc
-            layout = Layout(sc.state_dim, sc.n_actions, sc.agent.hidden, sc.agent.head_hidden)
-            blob = encode_agent_blob(vid, 0, self.preset[vid], layout)
+            blob = encode_agent_blob(vid, 0, self.preset[vid], Layout.of(self.sc))
         self._place(vid, Assign(vid=vid, number=number, rate_hz=float(self.world.fleet.rate[k]),
                                 load_cycles=float(self.world.fleet.load[k]), tick=self.world.tick,
                                 agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob))
@@ -175,7 +172,7 @@ class PhysicalTwin:
         from twinloop.checkpoint import save_agents
 
         sc = self.sc
-        layout = Layout(sc.state_dim, sc.n_actions, sc.agent.hidden, sc.agent.head_hidden)
+        layout = Layout.of(sc)
         blobs = dict(self.departed)
         for vid in self.host_of:
             got = self.svc.request(self.keys.agent_state(vid), None, None, timeout=self.timeout)
@@ -488,5 +485,3 @@ def main(argv: list[str] | None = None) -> int:
         svc.close()
     return 0
 
-
-_ = threading  # the control queue is filled from Zenoh's threads

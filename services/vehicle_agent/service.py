@@ -13,6 +13,7 @@ import argparse
 import logging
 import os
 import socket
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -215,12 +216,20 @@ def main(argv: list[str] | None = None) -> int:
     svc.serve(keys.host_release(args.host_id), release)
     svc.serve(keys.host_decide(args.host_id), lambda q: encode(host.decide(decode(query_payload(q), DecideRequest))))
     svc.serve(keys.host_outcome(args.host_id), lambda q: encode(host.outcome(decode(query_payload(q), OutcomeRequest))))
-    svc.token(keys.alive("host", args.host_id))
+    token = svc.session.liveliness().declare_token(keys.alive("host", args.host_id))
     log.info("host %s ready (capacity %s, policy %s)", args.host_id, args.capacity or "unlimited", info.policy)
     svc.stop.wait()
-    # hand every vehicle back before leaving, so no agent's learned state is lost
-    for vid in list(host.vehicles):
-        log.info("leaving: %s goes back to the PT on the next rebalance", vid)
+    # leave gracefully: drop the token so the PT re-homes our vehicles, and keep serving its release
+    # requests (they carry every agent's state) until none is left or the PT itself is gone
+    token.undeclare()
+    deadline = time.monotonic() + 20.0
+    while host.vehicles and time.monotonic() < deadline:
+        pt_alive = [r for r in svc.session.liveliness().get(keys.alive("pt", "pt"), timeout=1) if r.ok]
+        if not pt_alive:
+            break
+        time.sleep(0.1)
+    if host.vehicles:
+        log.warning("leaving with %d vehicle(s) not handed back", len(host.vehicles))
     for qbl in agent_queryables.values():
         qbl.undeclare()
     svc.close()

@@ -63,6 +63,11 @@ class Layout:
             pos += n
         return out
 
+    @classmethod
+    def of(cls, sc) -> Layout:
+        """The network layout of a scenario's agents (what every blob encoder/decoder needs)."""
+        return cls(sc.state_dim, sc.n_actions, sc.agent.hidden, sc.agent.head_hidden)
+
     @property
     def sizes(self) -> list[int]:
         return [math.prod(s) for s in self.shapes.values()]
