@@ -72,6 +72,8 @@ class ControlReply(Message):
     vehicles: dict[str, str] = {}  # vid -> host
     hosts: list[str] = []
     late_decisions: int = 0
+    lost_states: int = 0  # vehicles re-homed with a fresh agent (host killed, no backup yet)
+    restored_states: int = 0  # vehicles re-homed from their last periodic backup (host killed)
     error: str = ""
 
 

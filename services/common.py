@@ -10,9 +10,11 @@ import logging
 import os
 import queue
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import TypeVar
 
 import zenoh
@@ -47,23 +49,25 @@ def zenoh_config(mode: str, endpoints: Iterable[str], listen: bool = False) -> z
     return zenoh.Config.from_json5(json.dumps(cfg))
 
 
-def open_session(connect: str, retries: int = 100) -> zenoh.Session:
-    """A client session to the router; waits (bounded) until the router is reachable."""
+def open_session(connect: str, timeout_s: float | None = None) -> zenoh.Session:
+    """A client session to the router; waits (bounded: TWINLOOP_CONNECT_TIMEOUT, default 60 s) until the
+    router is reachable, so services may start before it (compose starts them in any order)."""
     endpoints = [e.strip() for e in connect.split(",") if e.strip()]
-    last: Exception | None = None
-    for _ in range(retries):
+    if timeout_s is None:
+        timeout_s = float(os.environ.get("TWINLOOP_CONNECT_TIMEOUT", "60"))
+    deadline = time.monotonic() + timeout_s
+    while True:
         try:
-            session = zenoh.open(zenoh_config("client", endpoints))
-            return session
+            return zenoh.open(zenoh_config("client", endpoints))
         except Exception as exc:  # router not up yet
-            last = exc
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"cannot reach the Zenoh router at {connect} after {timeout_s:.0f} s: {exc}") from exc
             time.sleep(0.2)
-    raise RuntimeError(f"cannot reach the Zenoh router at {connect}: {last}")
 
 
-def open_router(listen: str) -> zenoh.Session:
+def open_router(listen: str | list[str]) -> zenoh.Session:
     """An embedded Zenoh router (a Python session in router mode routes between clients)."""
-    return zenoh.open(zenoh_config("router", [listen], listen=True))
+    return zenoh.open(zenoh_config("router", [listen] if isinstance(listen, str) else listen, listen=True))
 
 
 class Service:
@@ -90,19 +94,22 @@ class Service:
     def declare(self, key: str, handler: Callable[[zenoh.Query], bytes | None], inline: bool = False):
         """As serve(), returning the queryable (the caller undeclares it)."""
 
+        # replies carry the queryable's own key, so a wildcard query (agent/*/state) tells who answered
+        reply_key = None if "*" in key else key
+
         def callback(query: zenoh.Query) -> None:
             if inline:
-                self._answer(query, handler)
+                self._answer(query, handler, reply_key)
             else:
-                self._inbox.put((query, handler))
+                self._inbox.put((query, handler, reply_key))
 
         return self.session.declare_queryable(key, callback)
 
-    def _answer(self, query: zenoh.Query, handler) -> None:
+    def _answer(self, query: zenoh.Query, handler, reply_key: str | None = None) -> None:
         try:
             out = handler(query)
             if out is not None:
-                query.reply(query.key_expr, out)
+                query.reply(reply_key or query.key_expr, out)
         except ProtoError as exc:
             self.rejects.reject(str(query.key_expr), str(exc))
             query.reply_err(f"rejected: {exc}".encode())
@@ -121,7 +128,7 @@ class Service:
 
     def call_soon(self, fn: Callable[[], None]) -> None:
         """Run fn on the worker thread, serialised with the handlers."""
-        self._inbox.put((_NoQuery(), lambda _q: fn()))
+        self._inbox.put((_NoQuery(), lambda _q: fn(), None))
 
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         self._entities.append(self.session.declare_subscriber(key, callback))
@@ -168,6 +175,12 @@ class Service:
             time.sleep(0.1)
 
     # -- lifecycle -------------------------------------------------------------------------------
+    def ready(self) -> None:
+        """Serving: touch $TWINLOOP_READY_FILE (the containers' health check reads it)."""
+        path = os.environ.get("TWINLOOP_READY_FILE")
+        if path:
+            Path(path).write_text(f"{self.name} {os.getpid()}\n")
+
     def install_signal_handlers(self) -> None:
         def handler(signum, frame):  # noqa: ARG001
             log.info("%s: signal %d, stopping", self.name, signum)
@@ -177,6 +190,9 @@ class Service:
         signal.signal(signal.SIGINT, handler)
 
     def close(self) -> None:
+        path = os.environ.get("TWINLOOP_READY_FILE")
+        if path:
+            Path(path).unlink(missing_ok=True)
         self._inbox.put(None)
         self._worker.join(timeout=5)
         for e in reversed(self._entities):
@@ -202,6 +218,25 @@ class _NoQuery:
         pass
 
 
+def run_main(main: Callable[[], int]) -> None:
+    """A service's entry point. A crash is logged and ends the process at once: an exception before the
+    session is closed must not leave a process (and its container) up but dead."""
+    try:
+        code = main()
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        if code and not isinstance(exc.code, int):
+            print(exc.code, file=sys.stderr)
+    except BaseException:
+        log.exception("service crashed")
+        code = 1
+    if code:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(0)
+
+
 def query_payload(query: zenoh.Query) -> bytes:
     if query.payload is None:
         raise ProtoError("the query carries no payload")
@@ -214,6 +249,8 @@ def fetch_run_info(svc: Service, timeout: float = 120.0):
 
     deadline = time.monotonic() + timeout
     while True:
+        if svc.stop.is_set():  # SIGTERM while waiting for the PT
+            raise SystemExit(0)
         try:
             infos = svc.request(svc.keys.pt_scenario, None, RunInfo, timeout=2.0)
             if infos:

@@ -41,6 +41,7 @@ class StackConfig:
     preset_agents: str | None = None
     save_agents: str | None = None
     timings: str | None = None
+    backup_every_s: float = 0.0  # periodic agent backups (a killed host's vehicles restart from them)
     orchestrator_mode: str = "scheduled"  # scheduled | detect | manual
     k: int | None = None  # scheduled triggers per phase (None: manual triggers only)
     t_dt_s: float | None = None
@@ -93,6 +94,11 @@ class Stack:
         self._spawn(name, "services.vehicle_agent", *args)
         return name
 
+    def kill(self, name: str) -> None:
+        """SIGKILL one process (a crash: no goodbye, no hand-back)."""
+        _signal_group(self.procs[name], signal.SIGKILL)
+        self.procs[name].wait(timeout=10)
+
     def start(self) -> None:
         c = self.cfg
         self.start_router()
@@ -111,6 +117,8 @@ class Stack:
             pt_args += ["--save-agents", c.save_agents]
         if c.timings:
             pt_args += ["--timings", c.timings]
+        if c.backup_every_s:
+            pt_args += ["--backup-every", str(c.backup_every_s)]
         if c.start_held:  # the orchestrator arms its holds, then resumes
             pt_args.append("--start-held")
         self._spawn("pt", "services.pt_simulator", *pt_args)

@@ -115,6 +115,7 @@ def test_assign_release_round_trip(sc) -> None:
     host = _host(sc)
     assert host.assign(_assign("v1", load_cycles=4e8, tick=2)).ok
     before = host.agents.export_state("v1")
+    host.vehicles["v1"].version = 3  # as after three twin syncs
     rel = host.release(Release(vid="v1", tick=5))
     assert rel.vid == "v1" and rel.rate_hz == 8e8
     load = np.float64(4e8)
@@ -123,7 +124,7 @@ def test_assign_release_round_trip(sc) -> None:
     assert rel.load_cycles == float(load)
     assert "v1" not in host.vehicles and "v1" not in host.agents
     agent, version, state = decode_agent_blob(rel.agent_blob, host.agents.layout)
-    assert agent == "v1" and version == 0
+    assert agent == "v1" and version == 3
     for k in ("online", "target", "adam_m", "adam_v"):
         assert np.array_equal(state[k], before[k])
     # the blob carries the agent to another host unchanged
@@ -132,6 +133,7 @@ def test_assign_release_round_trip(sc) -> None:
                                 agent_blob=rel.agent_blob)).ok
     assert torch.equal(other.agents.online[other.agents.slot("v1")], torch.from_numpy(before["online"]))
     assert other.vehicles["v1"].load == load and other.vehicles["v1"].tick == 5
+    assert other.vehicles["v1"].version == 3  # the same agent, so the same weight version
 
 
 def test_capacity_full_and_duplicate(sc) -> None:

@@ -126,6 +126,50 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
     assert processes_of(dep) == []
 
 
+def agent_states(endpoint: str, dep: str, vids: list[str]) -> dict[str, tuple[int, dict]]:
+    """(version, state) of each vehicle's agent, read over Zenoh as any client would."""
+    svc = Service("probe", endpoint, dep)
+    try:
+        layout = Layout.of(load_scenario("reference"))
+        out = {}
+        for vid in vids:
+            blob = svc.request(svc.keys.agent_state(vid), None, None, timeout=20)[0]
+            _, version, state = decode_agent_blob(blob, layout)
+            out[vid] = (version, state)
+        return out
+    finally:
+        svc.close()
+
+
+def test_killed_host_vehicles_restart_from_backups(tmp_path: Path) -> None:
+    """SIGKILL a vehicle host mid-run (no goodbye, no hand-back): its vehicles are re-homed on the survivor
+    from their last periodic backup, with the experience they had learned, and the run completes."""
+    port, zport, dep = free_port(), free_port(), "it-kill"
+    cfg = StackConfig(scenario="reference", time_scale=0.05, clock="realtime", speed=4.0, vehicle_hosts=2,
+                      zenoh_port=zport, port=port, deployment=dep, orchestrator_mode="manual", backup_every_s=5.0,
+                      out_dir=str(tmp_path / "out"), log_dir=str(tmp_path / "logs"))
+    with Stack(cfg) as stack:
+        status = wait_for(lambda: (s := http(port, "/api/v1/status")[1]) and s.get("clock", {}).get("t", 0) > 40
+                          and s, 120, "agents to have learned for a while")
+        victims = sorted(v for v, h in status["vehicles"].items() if h == "host1")
+        assert victims and status["agent_states"] == {"lost": 0, "restored_from_backup": 0}
+        experience = lambda states: sum(len(st["replay"]["a"]) for _, st in states.values())  # noqa: E731
+        before = experience(agent_states(stack.endpoint, dep, victims))
+        stack.kill("host1")
+        status = wait_for(lambda: (s := http(port, "/api/v1/status")[1]).get("hosts") == ["host0"]
+                          and set(s["vehicles"].values()) == {"host0"} and s, 60, "the victims to be re-homed")
+        assert status["agent_states"]["lost"] == 0
+        assert status["agent_states"]["restored_from_backup"] >= len(victims)
+        present = [v for v in victims if v in status["vehicles"]]
+        learned = agent_states(stack.endpoint, dep, present)
+        # not fresh agents (those would hold only the few tasks since the re-homing): the experience they had
+        # gathered up to their last backup came back
+        assert before > 20 and experience(learned) >= 0.5 * before
+        wait_for(lambda: http(port, "/api/v1/status")[1].get("outputs_written"), 240, "the run end")
+    assert (tmp_path / "out" / "tasks.csv").stat().st_size > 10_000
+    assert processes_of(dep) == []
+
+
 def test_detector_fires_on_phase_change(tmp_path: Path) -> None:
     """Detect mode: the change detector (which never reads pt/phase) triggers the twin after phase 1 starts."""
     port, dep = free_port(), "it-detect"

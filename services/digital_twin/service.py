@@ -39,7 +39,7 @@ from services.common import (
     query_payload,
     setup_logging,
 )
-from twinloop.agent import Layout
+from twinloop.layout import Layout
 from twinloop.scenario import Scenario
 from twinloop.twin import TwinResult, train_in_twin
 from twinloop.world import STREAM_TWIN, Snapshot, VehicleSnapshot, stream_seed
@@ -197,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     svc.serve(k.twin("sync"), lambda q: encode(twin.sync(decode(query_payload(q), TwinJobRequest))))
     svc.serve(k.twin("status"), lambda q: encode(twin.status()), inline=True)
     svc.token(k.alive("twin", "twin"))
+    svc.ready()
     log.info("digital twin ready")
     svc.stop.wait()
     svc.close()

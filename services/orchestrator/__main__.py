@@ -1,3 +1,4 @@
+from services.common import run_main
 from services.orchestrator.service import main
 
-raise SystemExit(main())
+run_main(main)

@@ -318,7 +318,9 @@ def make_app(orch: Orchestrator) -> FastAPI:
         return {"clock": {"tick": pt["tick"], "t": pt["t"], "held": pt["held"], "done": pt["done"]},
                 "phase": {"index": pt["phase"], "name": orch.sc.phases[pt["phase"]].name},
                 "vehicles": pt["vehicles"], "hosts": pt["hosts"], "rsus": rsus,
-                "late_decisions": pt["late_decisions"], "mode": orch.mode, "twin": twin,
+                "late_decisions": pt["late_decisions"],
+                "agent_states": {"lost": pt["lost_states"], "restored_from_backup": pt["restored_states"]},
+                "mode": orch.mode, "twin": twin,
                 "jobs": jobs, "detector": orch.detector.state(), "outputs_written": orch.outputs_written,
                 "rejected_payloads": dict(orch.svc.rejects.counts)}
 

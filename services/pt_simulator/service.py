@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
+import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -54,6 +55,7 @@ from proto.messages import (
 )
 from services.common import RemoteError, Service, add_common_args, query_payload, setup_logging
 from twinloop import physics
+from twinloop.layout import Layout
 from twinloop.scenario import load_scenario
 from twinloop.world import STREAM_AGENT, World, stream_seed
 
@@ -79,7 +81,14 @@ class PhysicalTwin:
         self.temperature: float | None = info.temperature_override
         self.late_decisions = 0
         self.lost_states = 0
+        self.restored_states = 0
         self.departed: dict[str, bytes] = {}
+        # periodic agent backups: what a killed host's vehicles restart from (0 = off)
+        self.backup_every_s = 0.0
+        self.backups: dict[str, bytes] = {}  # vid -> its agent blob at the last backup
+        self._next_backup_t = 0.0
+        self._backup_thread: threading.Thread | None = None
+        self._backups_logged = False
         self.rsu_status = "mirror"
         self.rsu_resyncs = 0
         self.clock_pub = svc.publisher(self.keys.pt_clock)
@@ -90,6 +99,7 @@ class PhysicalTwin:
         self._rate_before = world.server_rate.copy()
         self._phase_seen = -1
         self.timeout = 60.0
+        self.host_timeout = 15.0  # a host silent this long on a tick's request has failed
         self.timings: list[tuple[int, int, float, float, float, float]] = []  # tick, tasks, status/decide/offload/outcome ms
 
     # ---- hosts --------------------------------------------------------------------------------
@@ -133,7 +143,7 @@ class PhysicalTwin:
             self._wait_for_hosts(1)
             for host in sorted(self.hosts, key=lambda h: (self._load()[h], h)):
                 try:
-                    ack = self.svc.request(self.keys.host_assign(host), assign, Ack, timeout=self.timeout)
+                    ack = self.svc.request(self.keys.host_assign(host), assign, Ack, timeout=self.host_timeout)
                 except RemoteError as exc:
                     log.warning("assign %s to %s failed: %s", vid, host, exc)
                     continue
@@ -147,19 +157,18 @@ class PhysicalTwin:
         k = self.world.fleet.ids.index(vid)
         blob = None
         if vid in self.preset:
-            from twinloop.agent import Layout
-
             blob = encode_agent_blob(vid, 0, self.preset[vid], Layout.of(self.sc))
         self._place(vid, Assign(vid=vid, number=number, rate_hz=float(self.world.fleet.rate[k]),
                                 load_cycles=float(self.world.fleet.load[k]), tick=self.world.tick,
                                 agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob))
 
     def _leave(self, vid: str) -> None:
+        self.backups.pop(vid, None)
         host = self.host_of.pop(vid, None)
         if host is not None:
             try:
                 rel = self.svc.request(self.keys.host_release(host), Release(vid=vid, tick=self.world.tick),
-                                       Released, timeout=self.timeout)
+                                       Released, timeout=self.host_timeout)
                 if rel and rel[0].agent_blob is not None:
                     self.departed[vid] = rel[0].agent_blob  # its last state, for the end-of-run checkpoint
             except RemoteError as exc:
@@ -168,7 +177,6 @@ class PhysicalTwin:
     def save_agents(self, path: str) -> None:
         """Every vehicle's last agent state (present ones fetched now) as a checkpoint file (Offline)."""
         from proto import decode_agent_blob
-        from twinloop.agent import Layout
         from twinloop.checkpoint import save_agents
 
         sc = self.sc
@@ -213,19 +221,52 @@ class PhysicalTwin:
             if not self._move(vid, busiest):
                 return
 
-    def _rehome(self, gone: str) -> None:
+    def _rehome(self, gone: str, answering: bool = True) -> None:
         """A host left: take its vehicles back (with state if it still answers, e.g. on SIGTERM)."""
         for vid in sorted(v for v, h in self.host_of.items() if h == gone):
-            if not self._move(vid, gone):
-                # killed: its agent state died with it; the vehicle gets a fresh agent elsewhere
-                self.lost_states += 1
-                log.warning("host %s is gone: %s restarts with a fresh agent", gone, vid)
+            answering = answering and self._move(vid, gone)  # one unanswered release: it is gone for good
+            if not answering:
+                # killed: the agent restarts from its last periodic backup, or fresh when there is none
+                blob = self.backups.get(vid)
+                if blob is None:
+                    self.lost_states += 1
+                    log.warning("host %s is gone: %s restarts with a fresh agent (no backup)", gone, vid)
+                else:
+                    self.restored_states += 1
+                    log.warning("host %s is gone: %s restarts from its last backup", gone, vid)
                 number = int(self.world.fleet.number[self.world.fleet.ids.index(vid)])
                 k = self.world.fleet.ids.index(vid)
                 del self.host_of[vid]
                 self._place(vid, Assign(vid=vid, number=number, rate_hz=float(self.world.fleet.rate[k]),
                                         load_cycles=float(self.world.fleet.load[k]), tick=self.world.tick,
-                                        agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number)))
+                                        agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number),
+                                        agent_blob=blob))
+
+    def _maybe_backup(self) -> None:
+        """Every backup_every_s simulated seconds, fetch every present agent's state in the background (the
+        hosts answer between their tick messages, so each blob is one consistent agent)."""
+        if self.backup_every_s <= 0 or self.world.t < self._next_backup_t:
+            return
+        if self._backup_thread is not None and self._backup_thread.is_alive():
+            return  # the previous one is still arriving
+        self._next_backup_t = self.world.t + self.backup_every_s
+        # a short timeout: a vehicle moved while the query is out never answers it, and the next backup
+        # must not wait for that
+        replies = self.svc.start_request(self.keys.agent_state_all, None, timeout=10.0)
+
+        def collect() -> None:
+            got = 0
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                vid = str(reply.ok.key_expr).split("/")[-2]
+                self.backups[vid] = reply.ok.payload.to_bytes()
+                got += 1
+            log.log(logging.INFO if not self._backups_logged else logging.DEBUG, "backup: %d agent states", got)
+            self._backups_logged = True
+
+        self._backup_thread = threading.Thread(target=collect, name="backup", daemon=True)
+        self._backup_thread.start()
 
     # ---- control ------------------------------------------------------------------------------
     def on_control(self, query: zenoh.Query) -> None:  # Zenoh callback: only enqueue
@@ -235,7 +276,8 @@ class PhysicalTwin:
         w = self.world
         return ControlReply(ok=ok, tick=w.tick, t=w.t, held=self.held, done=self.done, phase=max(w.phase, 0),
                             holds=[t for t, _ in self.holds], vehicles=dict(self.host_of), hosts=list(self.hosts),
-                            late_decisions=self.late_decisions, error=error)
+                            late_decisions=self.late_decisions, lost_states=self.lost_states,
+                            restored_states=self.restored_states, error=error)
 
     def _handle_controls(self) -> bool:
         """Answer queued control and snapshot queries; returns True when asked to resume."""
@@ -289,6 +331,29 @@ class PhysicalTwin:
         )  # fmt: skip
 
     # ---- one tick ---------------------------------------------------------------------------------
+    def _decide(self, due, uplink: np.ndarray, which, request: dict) -> dict[int, object]:
+        """Ask the hosts of tasks `which` (indices into due) for their decisions, one query per host."""
+        by_host: dict[str, list[int]] = defaultdict(list)
+        for i in which:
+            by_host[self.host_of[due.vids[i]]].append(i)
+        calls = {h: self.svc.start_request(self.keys.host_decide(h), DecideRequest(**request, tasks=[
+            TaskIn(vid=due.vids[i], task_id=int(due.task_ids[i]), data_bits=float(due.data[i]),
+                   demand_cycles=float(due.demand[i]), uplink_bps=uplink[i].tolist()) for i in idx]),
+            timeout=self.host_timeout) for h, idx in by_host.items()}  # fmt: skip
+        decisions = {}
+        for h, replies in calls.items():
+            try:
+                for reply in self.svc.collect(self.keys.host_decide(h), replies, DecideReply):
+                    decisions.update({d.task_id: d for d in reply.decisions})
+            except RemoteError as exc:
+                log.warning("host %s: decide failed: %s", h, exc)
+        return decisions
+
+    def _host_failed(self, host: str) -> None:
+        if host in self.hosts:
+            self.hosts = [h for h in self.hosts if h != host]
+        self._rehome(host, answering=False)
+
     def _announce_changes(self) -> None:
         w = self.world
         if w.phase != self._phase_seen:
@@ -330,25 +395,25 @@ class PhysicalTwin:
                 server_rate, server_load = w.server_rate.tolist(), w.server_load.tolist()
             uplink = w.uplink(due.xy)
             t1 = time.perf_counter()
-            by_host: dict[str, list[int]] = defaultdict(list)
-            for i, vid in enumerate(due.vids):
-                by_host[self.host_of[vid]].append(i)
             deadline = time.monotonic() + (self.sc.step_s / self.info.speed if self.info.clock == "realtime" else 1e9)
-            calls = {h: svc.start_request(keys.host_decide(h), DecideRequest(
-                tick=w.tick, t=w.t, server_rate_hz=server_rate, server_load_cycles=server_load,
-                temperature_override=self.temperature,
-                tasks=[TaskIn(vid=due.vids[i], task_id=int(due.task_ids[i]), data_bits=float(due.data[i]),
-                              demand_cycles=float(due.demand[i]), uplink_bps=uplink[i].tolist()) for i in idx]),
-                timeout=self.timeout) for h, idx in by_host.items()}  # fmt: skip
-            decisions = {}
-            for h, replies in calls.items():
-                for reply in svc.collect(keys.host_decide(h), replies, DecideReply):
-                    decisions.update({d.task_id: d for d in reply.decisions})
+            request = dict(tick=w.tick, t=w.t, server_rate_hz=server_rate, server_load_cycles=server_load,
+                           temperature_override=self.temperature)
+            decisions = self._decide(due, uplink, range(len(due)), request)
+            if len(decisions) != len(due):
+                # a host that does not answer has failed (killed, or cut off): its vehicles restart elsewhere
+                # from their backups, and this tick's tasks of those vehicles are decided there
+                lost = [i for i in range(len(due)) if int(due.task_ids[i]) not in decisions]
+                for host in sorted({self.host_of[due.vids[i]] for i in lost}):
+                    if self.svc.stop.is_set():
+                        raise _Stopping(f"tick {w.tick}: host {host} gone while stopping")
+                    log.warning("host %s did not answer tick %d: treating it as failed", host, w.tick)
+                    self._host_failed(host)
+                decisions.update(self._decide(due, uplink, lost, request))
             t2 = time.perf_counter()
             if time.monotonic() > deadline:
                 self.late_decisions += 1
             if len(decisions) != len(due):
-                raise RuntimeError(f"tick {w.tick}: {len(decisions)}/{len(due)} decisions")
+                self._missing(f"tick {w.tick}: {len(decisions)}/{len(due)} decisions")
 
             # offloads go to each RSU in vehicle order; local tasks already ran on their vehicles
             offloads: dict[int, list[OffloadTask]] = defaultdict(list)
@@ -372,6 +437,8 @@ class PhysicalTwin:
                 for reply in svc.collect(keys.rsu_offload(j), replies, OffloadReply):
                     compute.update({r.task_id: r.compute_s for r in reply.results})
                     rsu_load[j] = reply.load_cycles
+            if missing := sorted(set(offloads) - set(rsu_load)):
+                self._missing(f"tick {w.tick}: RSU(s) {missing} did not answer their offloads")
             t3 = time.perf_counter()
             for i in range(len(due)):
                 a = int(actions[i])
@@ -385,9 +452,12 @@ class PhysicalTwin:
                     log.warning("tick %d: RSU %d backlog %r != mirror %r; resynced", w.tick, j, load,
                                 float(w.server_load[j]))
                     w.server_load[j] = load
+            by_host: dict[str, list[int]] = defaultdict(list)  # where each vehicle is now
+            for i, vid in enumerate(due.vids):
+                by_host[self.host_of[vid]].append(i)
             calls = {h: svc.start_request(keys.host_outcome(h), OutcomeRequest(tick=w.tick, outcomes=[
                 Outcome(vid=due.vids[i], task_id=int(due.task_ids[i]), action=int(actions[i]),
-                        latency_s=float(latency[i])) for i in idx]), timeout=self.timeout)
+                        latency_s=float(latency[i])) for i in idx]), timeout=self.host_timeout)
                 for h, idx in by_host.items()}  # fmt: skip
             for h, replies in calls.items():
                 svc.collect(keys.host_outcome(h), replies, Ack)
@@ -403,6 +473,13 @@ class PhysicalTwin:
                                         hosts=len(self.hosts), late_decisions=self.late_decisions)))
         self._handle_controls()
 
+    def _missing(self, what: str) -> None:
+        """A reply that never came: the end of the run when we are stopping (the stack goes down together),
+        an error otherwise (a task without its result must not be recorded)."""
+        if self.svc.stop.is_set():
+            raise _Stopping(what)
+        raise RuntimeError(what)
+
     def run(self, start_held: bool) -> None:
         self._wait_for_hosts(self.min_hosts)
         if start_held:
@@ -410,15 +487,25 @@ class PhysicalTwin:
         t_wall0 = time.monotonic()
         self.run_started = time.perf_counter()
         while not self.svc.stop.is_set() and self.world.t < self.sc.duration_s - 1e-9:
-            self.tick()
+            try:
+                self.tick()
+            except _Stopping as exc:
+                log.info("stopping mid-tick (%s)", exc)
+                break
+            self._maybe_backup()
             if self.info.clock == "realtime":  # pace: tick k ends at k * step / speed of wall time
                 ahead = t_wall0 + self.world.tick * self.sc.step_s / self.info.speed - time.monotonic()
                 if ahead > 0:
                     time.sleep(ahead)
         self.done = True
         self.run_wall_s = time.perf_counter() - self.run_started
-        log.info("run complete at t=%g s: %d tasks, %d late decisions, %d agent states lost, %d RSU resyncs",
-                 self.world.t, self.world.task_counter, self.late_decisions, self.lost_states, self.rsu_resyncs)
+        log.info("run complete at t=%g s: %d tasks, %d late decisions, %d agent states lost, %d restored from "
+                 "backups, %d RSU resyncs", self.world.t, self.world.task_counter, self.late_decisions,
+                 self.lost_states, self.restored_states, self.rsu_resyncs)
+
+
+class _Stopping(Exception):
+    """A tick cut short by shutdown."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -438,6 +525,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--save-agents", default=None, help="at the end, write every agent's state to this file")
     p.add_argument("--rsu-status", choices=["mirror", "query"], default="mirror",
                    help="server state for observations: the exact mirror (checked on every offload) or a query")
+    p.add_argument("--backup-every", type=float, default=0.0, metavar="S",
+                   help="fetch every agent's state each S simulated seconds, so a killed host's vehicles restart "
+                        "from it (0: off)")
     p.add_argument("--timings", default=None, help="at the end, write per-tick round-trip times (JSON) here")
     add_common_args(p)
     args = p.parse_args(argv)
@@ -459,10 +549,12 @@ def main(argv: list[str] | None = None) -> int:
     world = World(sc, args.seed)
     pt = PhysicalTwin(svc, info, world, args.min_hosts, preset)
     pt.rsu_status = args.rsu_status
+    pt.backup_every_s = args.backup_every
     svc.session.declare_queryable(svc.keys.pt_control, pt.on_control)
     svc.session.declare_queryable(svc.keys.pt_snapshot, pt.on_control)
     svc.session.liveliness().declare_subscriber(svc.keys.alive_all("host"), pt.on_host_token, history=True)
     svc.token(svc.keys.alive("pt", "pt"))
+    svc.ready()
     svc.wait_alive(svc.keys.alive_all("rsu"), sc.n_servers)
     log.info("%d RSUs alive; scenario %s, seed %d, clock %s", sc.n_servers, sc.name, args.seed, args.clock)
     try:

@@ -1,5 +1,7 @@
 """rsu_server: one process per RSU.
 
+`--all` runs every RSU of the scenario, each as its own process (the compose service `rsu_server`).
+
 Keys in: rsu/<j>/status (drain to a tick, answer f_j and L_j), rsu/<j>/offload (accept a tick's tasks in
 order, answer each task's computation time), rsu/<j>/event (a rate change from a tick on).
 The backlog drains once per tick at the rate in force, exactly as the in-process engine does.
@@ -9,6 +11,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import signal
+import subprocess
+import sys
 
 import numpy as np
 
@@ -60,11 +66,50 @@ class RsuState:
         return float(compute)
 
 
+def run_all(args: argparse.Namespace) -> int:
+    """Every RSU of the scenario from one command (one container): each RSU is still its own process with
+    its own session; this supervisor forwards SIGTERM, and exits (non-zero) if any RSU dies."""
+    svc = Service("rsu-supervisor", args.connect, args.deployment)
+    svc.install_signal_handlers()
+    n = Scenario.model_validate(fetch_run_info(svc, timeout=float("inf")).scenario).n_servers
+    env = {k: v for k, v in os.environ.items() if k != "TWINLOOP_READY_FILE"}  # the supervisor reports readiness
+    base = [sys.executable, "-m", "services.rsu_server", "--connect", args.connect, "--deployment", args.deployment,
+            "--log-level", args.log_level]
+    children = [subprocess.Popen([*base, "--server", str(j)], env=env) for j in range(n)]
+    rc = 0
+    try:
+        svc.wait_alive(svc.keys.alive_all("rsu"), n)
+        svc.ready()
+        log.info("all %d RSU processes serving", n)
+        while not svc.stop.wait(0.5):
+            dead = [j for j, c in enumerate(children) if c.poll() is not None]
+            if dead:
+                log.error("RSU process(es) %s exited; stopping the others", dead)
+                rc = 1
+                break
+    finally:
+        for c in children:
+            if c.poll() is None:
+                c.send_signal(signal.SIGTERM)
+        for c in children:
+            try:
+                c.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                c.kill()
+        svc.close()
+    return rc
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="rsu_server", description=__doc__)
-    p.add_argument("--server", type=int, required=True, help="RSU index 0..N-1")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--server", type=int, help="RSU index 0..N-1")
+    which.add_argument("--all", action="store_true", help="one process per RSU of the run's scenario")
     add_common_args(p)
     args = p.parse_args(argv)
+    if args.all:
+        setup_logging(args.log_level, "rsu-supervisor")
+        return run_all(args)
     setup_logging(args.log_level, f"rsu{args.server}")
 
     svc = Service(f"rsu{args.server}", args.connect, args.deployment)
@@ -99,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     svc.serve(keys.rsu_offload(args.server), offload, inline=True)
     svc.serve(keys.rsu_event(args.server), event, inline=True)
     svc.token(keys.alive("rsu", str(args.server)))
+    svc.ready()
     log.info("serving %s at %.3g Hz", keys.rsu(args.server), float(rsu.rate))
     svc.stop.wait()
     svc.close()

@@ -72,11 +72,11 @@ class VehicleHost:
             return Ack(ok=False, error=f"{msg.vid} is already here")
         if self.capacity and len(self.vehicles) >= self.capacity:
             return Ack(ok=False, error="full")
-        state = None
+        state, version = None, 0
         if msg.agent_blob is not None:
             if not isinstance(self.agents, AgentPool):
                 return Ack(ok=False, error="this run's policy has no agent state")
-            agent, _, state = decode_agent_blob(msg.agent_blob, self.agents.layout)
+            agent, version, state = decode_agent_blob(msg.agent_blob, self.agents.layout)
             if agent != msg.vid:
                 raise ProtoError(f"Assign: the blob is for agent {agent!r}, not {msg.vid!r}")
             try:
@@ -84,7 +84,9 @@ class VehicleHost:
             except AgentStateError as exc:
                 raise ProtoError(f"Assign: agent state rejected: {exc}") from None
         self.agents.add(msg.vid, msg.agent_seed, state)
-        self.vehicles[msg.vid] = Vehicle(msg.number, np.float64(msg.rate_hz), np.float64(msg.load_cycles), msg.tick)
+        # a moved agent keeps its weight version: it is the same agent on another host
+        self.vehicles[msg.vid] = Vehicle(msg.number, np.float64(msg.rate_hz), np.float64(msg.load_cycles), msg.tick,
+                                         version=version)
         return Ack(ok=True)
 
     def release(self, msg: Release) -> Released:
@@ -218,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     svc.serve(keys.host_outcome(args.host_id), lambda q: encode(host.outcome(decode(query_payload(q), OutcomeRequest))))
     token = svc.session.liveliness().declare_token(keys.alive("host", args.host_id))
     log.info("host %s ready (capacity %s, policy %s)", args.host_id, args.capacity or "unlimited", info.policy)
+    svc.ready()
     svc.stop.wait()
     # leave gracefully: drop the token so the PT re-homes our vehicles, and keep serving its release
     # requests (they carry every agent's state) until none is left or the PT itself is gone

@@ -170,10 +170,56 @@ def bench_fleet_realtime(sizes: tuple[int, ...] = (250, 500, 1000), sim_s: float
             "largest_at_1x": max(keeps_up) if keeps_up else 0, "target_vehicles": 500}
 
 
+def bench_compose(repeats: int = 3, vehicle_agents: int = 3) -> dict:
+    """`docker compose up` on the real engine: seconds to ready (every health check passing: `--wait`)
+    and to the first simulated second (REST status), `down -v` time, and the image sizes. Needs
+    `make images` first (it measures the stack, not the build)."""
+    import os
+    import subprocess
+    import urllib.request
+
+    from twinloop import __version__
+    from twinloop.experiment import free_port
+
+    root = Path(__file__).resolve().parents[2]
+    sizes = {}
+    for image in ("core", "agent", "router"):
+        tag = f"twinloop/{image}:{__version__}"
+        out = subprocess.run(["docker", "image", "inspect", "-f", "{{.Size}}", tag], capture_output=True, text=True)
+        if out.returncode != 0:
+            raise SystemExit(f"bench compose: no image {tag}; run `make images` first")
+        sizes[image] = round(int(out.stdout) / 1e9, 2)
+    ready, first_tick, down = [], [], []
+    for _ in range(repeats):
+        port = free_port()
+        env = {**os.environ, "TWINLOOP_PROJECT": "twinloop-bench", "TWINLOOP_PORT": str(port),
+               "TWINLOOP_ZENOH_PORT": str(free_port()), "TWINLOOP_MODE": "manual"}
+        compose = ["docker", "compose", "--project-directory", str(root)]
+        t0 = time.perf_counter()
+        subprocess.run([*compose, "up", "-d", "--scale", f"vehicle_agent={vehicle_agents}", "--wait"],
+                       env=env, check=True, capture_output=True)
+        ready.append(time.perf_counter() - t0)
+        while time.perf_counter() - t0 < 300:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/status", timeout=5) as r:
+                    if json.loads(r.read())["clock"]["t"] > 0:
+                        break
+            except Exception:  # not answering yet
+                pass
+            time.sleep(0.1)
+        first_tick.append(time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        subprocess.run([*compose, "down", "-v"], env=env, check=True, capture_output=True)
+        down.append(time.perf_counter() - t1)
+    return {"name": "compose", "vehicle_agents": vehicle_agents, "repeats": repeats,
+            "up_to_ready_s": round(statistics.median(ready), 1), "up_to_first_tick_s": round(statistics.median(first_tick), 1),
+            "down_s": round(statistics.median(down), 1), "image_size_gb": sizes}
+
+
 BENCHMARKS: dict[str, Callable[..., dict]] = {
     "twin_whatif": bench_twin_whatif, "grid_wall": bench_grid_wall, "decision_rtt": bench_decision_rtt,
     "snapshot_sync": bench_snapshot_sync, "services_ratio": bench_services_ratio,
-    "fleet_realtime": bench_fleet_realtime,
+    "fleet_realtime": bench_fleet_realtime, "compose": bench_compose,
 }  # fmt: skip
 
 

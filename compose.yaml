@@ -1,0 +1,103 @@
+# TwinLoop on Docker Compose: the same system as `twinloop up`, one container per service.
+#
+#   make images                                   # build (online, or offline where nothing can be pulled)
+#   docker compose up -d --scale vehicle_agent=3  # run; REST on http://127.0.0.1:8080 (docs at /docs)
+#   docker compose up -d --scale vehicle_agent=5  # rescale mid-run: vehicles move with their agent state
+#   docker compose down                           # stop; the results volume stays (down -v removes it too)
+#
+# Every setting is an environment variable (shell or .env): see "Docker Compose" in README.md.
+name: ${TWINLOOP_PROJECT:-twinloop}
+
+x-core: &core
+  image: twinloop/core:${TWINLOOP_VERSION:-0.1.0}
+  pull_policy: never          # built by `make images` (or by the pt_simulator service's build below)
+  init: true                  # reaps the twin's worker processes; forwards SIGTERM
+  restart: on-failure
+  environment: &env
+    TWINLOOP_ZENOH: tcp/router:7447   # explicit endpoint: multicast scouting does not cross Docker networks
+    TWINLOOP_DEPLOYMENT: ${TWINLOOP_DEPLOYMENT:-default}
+    TWINLOOP_LOG: ${TWINLOOP_LOG:-INFO}
+  healthcheck: &ready         # each service touches this file once it serves (Service.ready)
+    test: ["CMD", "test", "-f", "/tmp/twinloop.ready"]
+    interval: 2s
+    timeout: 2s
+    retries: 150
+  depends_on:
+    router:
+      condition: service_started   # clients retry until the router answers (TWINLOOP_CONNECT_TIMEOUT)
+
+x-agent: &agent
+  <<: *core
+  image: twinloop/agent:${TWINLOOP_VERSION:-0.1.0}
+
+services:
+  router:
+    image: twinloop/router:${TWINLOOP_VERSION:-0.1.0}
+    build: {context: ., dockerfile: docker/router.Dockerfile}   # eclipse/zenoh; offline: the Python router
+    init: true
+    restart: on-failure
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    ports:
+      - "${TWINLOOP_ZENOH_BIND:-127.0.0.1}:${TWINLOOP_ZENOH_PORT:-7447}:7447"   # for tools on the host
+
+  rsu_server:                 # one container, one process per RSU of the scenario
+    <<: *core
+    command: ["services.rsu_server", "--all"]
+
+  pt_simulator:
+    <<: *core
+    build: {context: ., dockerfile: docker/Dockerfile, target: core}
+    pull_policy: missing
+    command:
+      - services.pt_simulator
+      - --scenario=${TWINLOOP_SCENARIO:-paper}
+      - --time-scale=${TWINLOOP_TIME_SCALE:-1.0}
+      - --seed=${TWINLOOP_SEED:-1}
+      - --clock=${TWINLOOP_CLOCK:-realtime}
+      - --speed=${TWINLOOP_SPEED:-1.0}
+      - --min-hosts=${TWINLOOP_MIN_HOSTS:-1}
+      - --backup-every=${TWINLOOP_BACKUP_EVERY_S:-30}
+      - --start-held
+      - --linger
+    volumes:
+      - ${TWINLOOP_SCENARIO_DIR:-./scenarios}:/scenarios:ro   # TWINLOOP_SCENARIO=/scenarios/<file>.yaml
+
+  vehicle_agent:              # scalable: docker compose up --scale vehicle_agent=N
+    <<: *agent
+    command: ["services.vehicle_agent"]
+    environment:
+      <<: *env
+      TWINLOOP_CAPACITY: ${TWINLOOP_HOST_CAPACITY:-0}   # vehicles per container (0: no limit)
+    stop_grace_period: 30s    # SIGTERM: hand every vehicle back with its agent state first
+    deploy:
+      replicas: ${TWINLOOP_VEHICLE_AGENTS:-2}
+
+  digital_twin:
+    <<: *agent
+    build: {context: ., dockerfile: docker/Dockerfile, target: agent}
+    pull_policy: missing
+    command: ["services.digital_twin"]
+
+  orchestrator:
+    <<: *core
+    command:
+      - services.orchestrator
+      - --host=0.0.0.0
+      - --port=8080
+      - --mode=${TWINLOOP_MODE:-scheduled}
+      - --k=${TWINLOOP_K:-1}
+      - --out=/results
+    ports:
+      - "${TWINLOOP_HTTP_BIND:-127.0.0.1}:${TWINLOOP_PORT:-8080}:8080"
+    volumes:
+      - results:/results
+    healthcheck:
+      <<: *ready
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/healthz', timeout=2)"]
+    depends_on:
+      pt_simulator: {condition: service_healthy}
+      rsu_server: {condition: service_healthy}
+      digital_twin: {condition: service_healthy}
+
+volumes:
+  results:                    # tasks.csv, table.md, plots, events.json of the run

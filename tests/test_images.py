@@ -1,0 +1,48 @@
+"""Static checks of the container build inputs (fast, no Docker needed): the images' pins agree with
+pyproject.toml, and compose.yaml has the shape the user asked for."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def pins(path: Path) -> dict[str, str]:
+    out = {}
+    for line in path.read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, version = line.split("==")
+            out[re.sub(r"[-_.]+", "-", name).lower()] = version.strip()
+    return out
+
+
+def test_image_pins_match_pyproject() -> None:
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    core, agent = pins(ROOT / "docker/requirements-core.txt"), pins(ROOT / "docker/requirements-agent.txt")
+    for dep in deps:
+        name, version = dep.split("==")
+        name = re.sub(r"[-_.]+", "-", name).lower()
+        where = agent if name == "torch" else core
+        assert where.get(name) == version, f"{name}: pyproject.toml pins {version}, the image {where.get(name)}"
+    assert "torch" not in core  # the core image stays torch-free
+    assert not [n for n in agent if n.startswith(("nvidia-", "triton"))]  # torch's own metadata pins those
+
+
+def test_compose_file_shape() -> None:
+    spec = yaml.safe_load((ROOT / "compose.yaml").read_text())
+    services = spec["services"]
+    assert set(services) == {"router", "pt_simulator", "rsu_server", "vehicle_agent", "digital_twin", "orchestrator"}
+    assert any(p.endswith(":8080") for p in services["orchestrator"]["ports"])
+    for name, svc in services.items():
+        if name != "router":
+            assert svc["environment"]["TWINLOOP_ZENOH"] == "tcp/router:7447", name  # explicit endpoint
+            assert svc["healthcheck"]["test"], name
+            assert svc["image"].startswith(("twinloop/core:", "twinloop/agent:")), name
+    assert services["vehicle_agent"]["image"].startswith("twinloop/agent:")
+    assert services["digital_twin"]["image"].startswith("twinloop/agent:")
+    assert "results" in spec["volumes"]
