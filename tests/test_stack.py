@@ -62,7 +62,9 @@ def test_services_equal_inprocess(method: str, tmp_path: Path) -> None:
     scale = 0.02
     sc = load_scenario("reference").scaled(scale)
     spec = parse_method(method)
-    ours = run_on_services("reference", sc, spec, 3, scale, tmp_path, tmp_path / "svc", vehicle_hosts=2)
+    # agent backups on (dt-k1): they only read agent state, so they must not change a single result
+    ours = run_on_services("reference", sc, spec, 3, scale, tmp_path, tmp_path / "svc", vehicle_hosts=2,
+                           backup_every_s=2.0 if spec.k else 0.0)
     ref = run_method(sc, spec, 3, scale, tmp_path)
     key = lambda r: (r.sim_time, r.vehicle, r.task_id, r.action, r.latency_s)  # noqa: E731
     assert len(ref.records) > 300

@@ -90,6 +90,7 @@ class Orchestrator:
         self.pending_sync: list[tuple[float, str, TriggerRequest]] = []  # (sync time, job id, request)
         self._requests_armed: dict[str, TriggerRequest] = {}
         self.outputs_written = False
+        self._write_lock = threading.Lock()
         svc.subscribe(self.keys.pt_clock, self._on_clock)
         svc.subscribe(self.keys.metrics_tasks, self._on_metrics)
         svc.subscribe(self.keys.pt_held, self._on_held_sample)
@@ -267,7 +268,13 @@ class Orchestrator:
         return report.phase_table(self.records(), ["services"], [p.name for p in self.sc.phases])
 
     def write_outputs(self) -> None:
-        self.outputs_written = True
+        """Write the run's outputs once; `outputs_written` turns true only when every file is complete."""
+        with self._write_lock:
+            if not self.outputs_written:
+                self._write_outputs()
+                self.outputs_written = True
+
+    def _write_outputs(self) -> None:
         if self.out is None:
             return
         self.out.mkdir(parents=True, exist_ok=True)
@@ -286,11 +293,11 @@ class Orchestrator:
             report.plot_trajectory(tasks_cols, ["services"], self.out / "trajectory.png",
                                    [p.start_s for p in self.sc.phases[1:]], {"services": self.events},
                                    bin_s=max(self.sc.duration_s / 35, 1.0), labels=label)
-        (self.out / "events.json").write_text(json.dumps({"events": self.events,
-                                                          "jobs": [j.model_dump() for j in self.jobs.values()],
-                                                          "detector": self.detector.state(),
-                                                          "rejected_payloads": dict(self.svc.rejects.counts)},
-                                                         indent=1))
+        events = {"events": self.events, "jobs": [j.model_dump() for j in self.jobs.values()],
+                  "detector": self.detector.state(), "rejected_payloads": dict(self.svc.rejects.counts)}
+        tmp = self.out / "events.json.tmp"  # written last and renamed: its presence means the outputs are whole
+        tmp.write_text(json.dumps(events, indent=1))
+        tmp.replace(self.out / "events.json")
         log.info("wrote %d tasks to %s", len(tasks), self.out)
 
 

@@ -108,19 +108,26 @@ class PhysicalTwin:
         self.host_events.put((host, sample.kind == zenoh.SampleKind.PUT))
 
     def _host_changes(self) -> None:
+        """Apply every pending join/leave first, then move vehicles: when several hosts leave at once
+        (a scale-down), none of them is chosen as the new home of another's vehicles."""
+        joined, left = False, []
         while True:
             try:
                 host, alive = self.host_events.get_nowait()
             except queue.Empty:
-                return
+                break
             if alive and host not in self.hosts:
                 self.hosts = sorted([*self.hosts, host])
+                joined = True
                 log.info("host %s joined (%d hosts)", host, len(self.hosts))
-                self._rebalance()
             elif not alive and host in self.hosts:
                 self.hosts = [h for h in self.hosts if h != host]
+                left.append(host)
                 log.info("host %s left (%d hosts)", host, len(self.hosts))
-                self._rehome(host)
+        for host in left:
+            self._rehome(host)
+        if joined:
+            self._rebalance()
 
     def _load(self) -> dict[str, int]:
         counts = dict.fromkeys(self.hosts, 0)
@@ -222,25 +229,43 @@ class PhysicalTwin:
                 return
 
     def _rehome(self, gone: str, answering: bool = True) -> None:
-        """A host left: take its vehicles back (with state if it still answers, e.g. on SIGTERM)."""
-        for vid in sorted(v for v, h in self.host_of.items() if h == gone):
-            answering = answering and self._move(vid, gone)  # one unanswered release: it is gone for good
-            if not answering:
-                # killed: the agent restarts from its last periodic backup, or fresh when there is none
-                blob = self.backups.get(vid)
+        """A host left: take its vehicles back and place them on the other hosts. A host leaving gracefully
+        (SIGTERM) still answers: every release is sent at once, so it hands its agents back in one go and
+        may exit. A host that does not answer (killed) loses its agents: each restarts from its last
+        periodic backup, or fresh when there is none."""
+        vids = sorted(v for v, h in self.host_of.items() if h == gone)
+        released: dict[str, Released] = {}
+        if answering and vids:
+            key = self.keys.host_release(gone)
+            calls = {vid: self.svc.start_request(key, Release(vid=vid, tick=self.world.tick), timeout=5.0)
+                     for vid in vids}
+            for vid, replies in calls.items():
+                try:
+                    got = self.svc.collect(key, replies, Released)
+                except RemoteError as exc:
+                    log.warning("release of %s from %s failed: %s", vid, gone, exc)
+                    got = []
+                if got:
+                    released[vid] = got[0]
+        for vid in vids:
+            k = self.world.fleet.ids.index(vid)
+            number = int(self.world.fleet.number[k])
+            del self.host_of[vid]
+            if vid in released:
+                r = released[vid]
+                blob, rate, load = r.agent_blob, r.rate_hz, r.load_cycles
+            else:
+                blob, rate, load = self.backups.get(vid), float(self.world.fleet.rate[k]), float(self.world.fleet.load[k])
                 if blob is None:
                     self.lost_states += 1
                     log.warning("host %s is gone: %s restarts with a fresh agent (no backup)", gone, vid)
                 else:
                     self.restored_states += 1
                     log.warning("host %s is gone: %s restarts from its last backup", gone, vid)
-                number = int(self.world.fleet.number[self.world.fleet.ids.index(vid)])
-                k = self.world.fleet.ids.index(vid)
-                del self.host_of[vid]
-                self._place(vid, Assign(vid=vid, number=number, rate_hz=float(self.world.fleet.rate[k]),
-                                        load_cycles=float(self.world.fleet.load[k]), tick=self.world.tick,
-                                        agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number),
-                                        agent_blob=blob))
+            self._place(vid, Assign(vid=vid, number=number, rate_hz=rate, load_cycles=load, tick=self.world.tick,
+                                    agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob))
+        if released:
+            log.info("host %s handed back %d vehicle(s) with their agents", gone, len(released))
 
     def _maybe_backup(self) -> None:
         """Every backup_every_s simulated seconds, fetch every present agent's state in the background (the

@@ -59,7 +59,8 @@ def free_port() -> int:
 
 
 def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, time_scale: float, ckpt: Path,
-                    work: Path, vehicle_hosts: int = 2, timeout_s: float = 7200.0) -> MethodResult:
+                    work: Path, vehicle_hosts: int = 2, timeout_s: float = 7200.0,
+                    backup_every_s: float = 0.0) -> MethodResult:
     """One (method, seed) over the whole Zenoh stack in lockstep; the same MethodResult as in-process."""
     from services.launcher import Stack, StackConfig
     from twinloop.world import TaskRecord
@@ -71,7 +72,7 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
         policy=spec.policy, learning=spec.learning, out_dir=str(run_dir), log_dir=str(run_dir / "logs"),
         orchestrator_mode="scheduled" if spec.k is not None else "manual", k=spec.k,
         t_dt_s=spec.t_dt_s * time_scale if spec.t_dt_s is not None else None, multi=spec.multi,
-        exploit=spec.exploit, twin=True,
+        exploit=spec.exploit, twin=True, backup_every_s=backup_every_s,
         temperature=sc.agent.temperature_min if spec.offline else None,
         preset_agents=str(ckpt / f"online-seed{seed}.msgpack") if spec.offline else None,
         save_agents=str(ckpt / f"online-seed{seed}.msgpack") if spec.name == "online" else None,
