@@ -13,11 +13,10 @@ import os
 import shutil
 import subprocess
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import pytest
+from helpers import http, status, wait_for
 
 from proto import decode_agent_blob
 from services.common import Service
@@ -54,34 +53,6 @@ def compose(*args: str, env: dict, timeout: float = 600, check: bool = True) -> 
     if check and out.returncode != 0:
         raise AssertionError(f"docker compose {' '.join(args)} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}")
     return out
-
-
-def http(port: int, path: str, body: dict | None = None) -> tuple[int, dict]:
-    req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", method="POST" if body is not None else "GET",
-                                 data=json.dumps(body).encode() if body is not None else None,
-                                 headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=15) as r:
-            return r.status, json.loads(r.read())
-    except urllib.error.HTTPError as e:
-        return e.code, json.loads(e.read())
-    except (urllib.error.URLError, ConnectionError, TimeoutError, OSError):
-        return 0, {}
-
-
-def wait_for(pred, timeout: float, what: str, step: float = 0.5):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        out = pred()
-        if out:
-            return out
-        time.sleep(step)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-
-
-def status(port: int) -> dict:
-    code, body = http(port, "/api/v1/status")
-    return body if code == 200 else {}
 
 
 def containers(env: dict, service: str) -> list[str]:

@@ -7,13 +7,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import http, status, wait_for
 
 from proto import decode_agent_blob
 from services.common import Service
@@ -24,30 +22,6 @@ from twinloop.methods import parse_method, run_method
 from twinloop.scenario import load_scenario
 
 pytestmark = pytest.mark.slow
-
-
-def http(port: int, path: str, body: dict | None = None) -> tuple[int, dict]:
-    req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", method="POST" if body is not None else "GET",
-                                 data=json.dumps(body).encode() if body is not None else None,
-                                 headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=15) as r:
-            return r.status, json.loads(r.read())
-    except urllib.error.HTTPError as e:
-        return e.code, json.loads(e.read())
-
-
-def wait_for(pred, timeout: float, what: str, step: float = 0.2):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            out = pred()
-        except (urllib.error.URLError, ConnectionError, TimeoutError, OSError):
-            out = None
-        if out:
-            return out
-        time.sleep(step)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def processes_of(deployment: str) -> list[str]:
@@ -86,24 +60,24 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
     stack.start()
     try:
         wait_for(lambda: http(port, "/healthz")[0] == 200, 60, "the REST API")
-        status = wait_for(lambda: (s := http(port, "/api/v1/status")[1]) and s["clock"]["t"] > 5 and s, 90,
+        now = wait_for(lambda: (s := status(port)) and s["clock"]["t"] > 5 and s, 90,
                           "the run to start")
-        assert status["rsus"] == 16 and status["hosts"] == ["host0"]
+        assert now["rsus"] == 16 and now["hosts"] == ["host0"]
         # bad input: 422 with a message, and nothing queued
         code, body = http(port, "/api/v1/twin/trigger", {"t_dt_s": -5})
         assert code == 422 and "t_dt_s" in json.dumps(body)
         assert http(port, "/api/v1/twin/jobs/nope")[0] == 404
         # a host started mid-run gets vehicles
         stack.add_host("host-late")
-        wait_for(lambda: "host-late" in http(port, "/api/v1/status")[1]["vehicles"].values(), 60,
+        wait_for(lambda: "host-late" in status(port).get("vehicles", {}).values(), 60,
                  "vehicles on the late host")
         # manual trigger through REST
         code, acc = http(port, "/api/v1/twin/trigger", {"t_dt_s": 10, "reason": "test"})
         assert code == 202
-        job = wait_for(lambda: (j := http(port, f"/api/v1/twin/jobs/{acc['job_id']}")[1])["state"] == "synced" and j,
+        job = wait_for(lambda: (j := http(port, f"/api/v1/twin/jobs/{acc['job_id']}")[1]).get("state") == "synced" and j,
                        120, "the manual job to sync")
         assert job["synced_agents"] > 40
-        done = wait_for(lambda: (s := http(port, "/api/v1/status")[1])["outputs_written"] and s, 240, "the run end")
+        done = wait_for(lambda: (s := status(port)).get("outputs_written") and s, 240, "the run end")
         scheduled = [j for j in done["jobs"] if j["source"] == "scheduled"]
         assert len(scheduled) == 3 and all(j["state"] in ("synced", "skipped") for j in scheduled)
         assert sum(j["state"] == "synced" for j in scheduled) >= 2
@@ -151,23 +125,23 @@ def test_killed_host_vehicles_restart_from_backups(tmp_path: Path) -> None:
                       zenoh_port=zport, port=port, deployment=dep, orchestrator_mode="manual", backup_every_s=5.0,
                       out_dir=str(tmp_path / "out"), log_dir=str(tmp_path / "logs"))
     with Stack(cfg) as stack:
-        status = wait_for(lambda: (s := http(port, "/api/v1/status")[1]) and s.get("clock", {}).get("t", 0) > 40
+        now = wait_for(lambda: (s := status(port)) and s["clock"]["t"] > 40
                           and s, 120, "agents to have learned for a while")
-        victims = sorted(v for v, h in status["vehicles"].items() if h == "host1")
-        assert victims and status["agent_states"] == {"lost": 0, "restored_from_backup": 0}
+        victims = sorted(v for v, h in now["vehicles"].items() if h == "host1")
+        assert victims and now["agent_states"] == {"lost": 0, "restored_from_backup": 0}
         experience = lambda states: sum(len(st["replay"]["a"]) for _, st in states.values())  # noqa: E731
         before = experience(agent_states(stack.endpoint, dep, victims))
         stack.kill("host1")
-        status = wait_for(lambda: (s := http(port, "/api/v1/status")[1]).get("hosts") == ["host0"]
+        now = wait_for(lambda: (s := status(port)).get("hosts") == ["host0"]
                           and set(s["vehicles"].values()) == {"host0"} and s, 60, "the victims to be re-homed")
-        assert status["agent_states"]["lost"] == 0
-        assert status["agent_states"]["restored_from_backup"] >= len(victims)
-        present = [v for v in victims if v in status["vehicles"]]
+        assert now["agent_states"]["lost"] == 0
+        assert now["agent_states"]["restored_from_backup"] >= len(victims)
+        present = [v for v in victims if v in now["vehicles"]]
         learned = agent_states(stack.endpoint, dep, present)
         # not fresh agents (those would hold only the few tasks since the re-homing): the experience they had
         # gathered up to their last backup came back
         assert before > 20 and experience(learned) >= 0.5 * before
-        wait_for(lambda: http(port, "/api/v1/status")[1].get("outputs_written"), 240, "the run end")
+        wait_for(lambda: status(port).get("outputs_written"), 240, "the run end")
     assert (tmp_path / "out" / "tasks.csv").stat().st_size > 10_000
     assert processes_of(dep) == []
 
