@@ -19,6 +19,7 @@ import pytest
 from helpers import http, status, wait_for
 
 from proto import decode_agent_blob
+from proto.messages import RunInfo
 from services.common import Service
 from twinloop.experiment import free_port
 from twinloop.layout import Layout
@@ -64,6 +65,13 @@ class Deployment:
         self.port, self.zenoh_port, self.env = port, zenoh_port, env
         self.layout = Layout.of(load_scenario(SCENARIO))
 
+    def run_info(self) -> RunInfo:
+        svc = Service("probe", f"tcp/127.0.0.1:{self.zenoh_port}", "default")
+        try:
+            return svc.request(svc.keys.pt_scenario, None, RunInfo, timeout=10)[0]
+        finally:
+            svc.close()
+
     def versions(self) -> dict[str, tuple[int, int]]:
         """Every present vehicle's (weight version, replay size), read over Zenoh from the host through
         the router's published port, as any client of the deployment would."""
@@ -85,8 +93,16 @@ def deployment():
     build = subprocess.run(["bash", "docker/build-images.sh"], cwd=ROOT, capture_output=True, text=True, timeout=3600)
     assert build.returncode == 0, f"make images failed:\n{build.stdout[-3000:]}\n{build.stderr[-3000:]}"
     port, zenoh_port = free_port(), free_port()
+    # the run's scenario is a user file mounted into the PT (the shipped paper scenario under another name)
+    scenarios = ROOT / "build" / "compose-test-scenarios"
+    scenarios.mkdir(parents=True, exist_ok=True)
+    scenarios.chmod(0o755)  # the containers run as an unprivileged user
+    text = (ROOT / "src/twinloop/scenarios" / f"{SCENARIO}.yaml").read_text()
+    (scenarios / "mine.yaml").write_text(text.replace(f"name: {SCENARIO}\n", "name: compose-test\n", 1))
+    (scenarios / "mine.yaml").chmod(0o644)
     env = {**os.environ, "TWINLOOP_PROJECT": PROJECT, "TWINLOOP_PORT": str(port), "TWINLOOP_ZENOH_PORT": str(zenoh_port),
-           "TWINLOOP_SCENARIO": SCENARIO, "TWINLOOP_TIME_SCALE": "0.1", "TWINLOOP_CLOCK": "realtime",
+           "TWINLOOP_SCENARIO_DIR": str(scenarios), "TWINLOOP_SCENARIO": "/scenarios/mine.yaml",
+           "TWINLOOP_TIME_SCALE": "0.1", "TWINLOOP_CLOCK": "realtime",
            "TWINLOOP_SPEED": "2", "TWINLOOP_MODE": "manual", "TWINLOOP_BACKUP_EVERY_S": "5"}
     start = time.monotonic()
     compose("up", "-d", "--scale", "vehicle_agent=3", "--wait", "--wait-timeout", "300", env=env)
@@ -103,6 +119,7 @@ def test_up_serves_rest_and_places_vehicles(deployment: Deployment) -> None:
     s = wait_for(lambda: (s := status(deployment.port)) and s["clock"]["t"] > 5 and len(s["hosts"]) == 3 and s,
                  120, "the run to start on 3 vehicle containers")
     assert s["rsus"] == 16 and not s["clock"]["held"]
+    assert deployment.run_info().scenario["name"] == "compose-test@0.1"  # the mounted file, not a shipped one
     assert set(s["vehicles"].values()) == set(s["hosts"])  # every container holds vehicles
     assert len(containers(deployment.env, "vehicle_agent")) == 3
 
