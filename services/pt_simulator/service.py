@@ -160,14 +160,22 @@ class PhysicalTwin:
             time.sleep(0.2)  # every host is full: wait for one more
             self._host_changes()
 
+    def _home(self, vid: str, blob: bytes | None, rate_hz: float | None = None, load_cycles: float | None = None) -> None:
+        """Place a vehicle on a live host with this agent (None: a fresh one from its seeded stream); its
+        CPU rate and backlog default to the PT's mirror of the vehicle."""
+        fleet = self.world.fleet
+        k = fleet.ids.index(vid)
+        number = int(fleet.number[k])
+        self._place(vid, Assign(vid=vid, number=number, tick=self.world.tick,
+                                rate_hz=float(fleet.rate[k]) if rate_hz is None else rate_hz,
+                                load_cycles=float(fleet.load[k]) if load_cycles is None else load_cycles,
+                                agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob))
+
     def _join(self, vid: str, number: int, state) -> None:
-        k = self.world.fleet.ids.index(vid)
         blob = None
         if vid in self.preset:
             blob = encode_agent_blob(vid, 0, self.preset[vid], Layout.of(self.sc))
-        self._place(vid, Assign(vid=vid, number=number, rate_hz=float(self.world.fleet.rate[k]),
-                                load_cycles=float(self.world.fleet.load[k]), tick=self.world.tick,
-                                agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob))
+        self._home(vid, blob)
 
     def _leave(self, vid: str) -> None:
         self.backups.pop(vid, None)
@@ -207,11 +215,8 @@ class PhysicalTwin:
         if not rel:
             return False
         r = rel[0]
-        number = int(self.world.fleet.number[self.world.fleet.ids.index(vid)])
         del self.host_of[vid]
-        self._place(vid, Assign(vid=vid, number=number, rate_hz=r.rate_hz, load_cycles=r.load_cycles,
-                                tick=self.world.tick, agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number),
-                                agent_blob=r.agent_blob))
+        self._home(vid, r.agent_blob, r.rate_hz, r.load_cycles)
         return True
 
     def _rebalance(self) -> None:
@@ -248,22 +253,19 @@ class PhysicalTwin:
                 if got:
                     released[vid] = got[0]
         for vid in vids:
-            k = self.world.fleet.ids.index(vid)
-            number = int(self.world.fleet.number[k])
             del self.host_of[vid]
             if vid in released:
                 r = released[vid]
-                blob, rate, load = r.agent_blob, r.rate_hz, r.load_cycles
+                self._home(vid, r.agent_blob, r.rate_hz, r.load_cycles)
+                continue
+            blob = self.backups.get(vid)
+            if blob is None:
+                self.lost_states += 1
+                log.warning("host %s is gone: %s restarts with a fresh agent (no backup)", gone, vid)
             else:
-                blob, rate, load = self.backups.get(vid), float(self.world.fleet.rate[k]), float(self.world.fleet.load[k])
-                if blob is None:
-                    self.lost_states += 1
-                    log.warning("host %s is gone: %s restarts with a fresh agent (no backup)", gone, vid)
-                else:
-                    self.restored_states += 1
-                    log.warning("host %s is gone: %s restarts from its last backup", gone, vid)
-            self._place(vid, Assign(vid=vid, number=number, rate_hz=rate, load_cycles=load, tick=self.world.tick,
-                                    agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob))
+                self.restored_states += 1
+                log.warning("host %s is gone: %s restarts from its last backup", gone, vid)
+            self._home(vid, blob)
         if released:
             log.info("host %s handed back %d vehicle(s) with their agents", gone, len(released))
 
@@ -285,7 +287,8 @@ class PhysicalTwin:
                 if reply.ok is None:
                     continue
                 vid = str(reply.ok.key_expr).split("/")[-2]
-                self.backups[vid] = reply.ok.payload.to_bytes()
+                if vid in self.host_of:  # not one that left the world while the backup was out
+                    self.backups[vid] = reply.ok.payload.to_bytes()
                 got += 1
             log.log(logging.INFO if not self._backups_logged else logging.DEBUG, "backup: %d agent states", got)
             self._backups_logged = True
