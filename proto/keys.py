@@ -108,6 +108,10 @@ class Keys:
     def twin_progress(self) -> str:  # publication: training progress
         return f"{self.root}/twin/progress"
 
+    # --- benchmarks -------------------------------------------------------------------------------
+    def bench_echo(self, index: int) -> str:  # queryable: replies with its query's payload (`twinloop bench zenoh_floor`)
+        return f"{self.root}/bench/echo/{index}"
+
     # --- presence (liveliness tokens) -----------------------------------------------------------
     def alive(self, role: str, name: str) -> str:
         return f"{self.root}/alive/{role}/{check_chunk(name, role)}"

@@ -107,6 +107,70 @@ def bench_decision_rtt(time_scale: float = 0.1, vehicle_hosts: int = 2) -> dict:
     return out
 
 
+def _echo_leg(client, which, payload: bytes) -> list[bytes]:  # client: services.common.Service
+    """One leg: query every echo process in `which` at once, then collect their answers."""
+    calls = [(client.keys.bench_echo(int(j)), client.start_request(client.keys.bench_echo(int(j)), payload))
+             for j in which]
+    return [b for key, replies in calls for b in client.collect(key, replies, None)]
+
+
+def bench_zenoh_floor(rounds: int = 2000, processes: int = 18, cadence_ms: float = 10.0) -> dict:
+    """The messaging floor under `decision_rtt`: the same two legs per tick with handlers that do nothing.
+    An embedded router (as `twinloop up`) and `processes` idle echo processes (services/echo.py, standing
+    for the stack's RSUs and hosts); per round, leg 1 queries 2 of them at once with 1 kB (the hosts' DecideRequests), then leg 2 queries 3
+    others at once with 100 B (the RSUs' offloads); rounds are `cadence_ms` apart, so every process sleeps
+    between them as in the stack. Whatever `decision_rtt` measures above this is the services' own work."""
+    import os
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from services.common import Service, open_router
+    from twinloop.experiment import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    deployment = f"floor-{os.getpid()}"
+    router = open_router(endpoint)
+    procs = [subprocess.Popen([sys.executable, "-m", "services.echo", "--index", str(i), "--connect", endpoint,
+                               "--deployment", deployment, "--log-level", "WARNING"]) for i in range(processes)]
+    client = None
+    try:
+        client = Service("bench", endpoint, deployment)
+        client.wait_alive(client.keys.alive_all("echo"), processes)
+        rng = np.random.default_rng(0)
+        decide, offload = b"d" * 1000, b"o" * 100
+        legs: list[tuple[float, float]] = []
+        for r in range(rounds + 100):  # the first 100 rounds warm up
+            first, second = np.split(rng.choice(processes, 5, replace=False), [2])
+            t0 = time.perf_counter()
+            got = _echo_leg(client, first, decide)
+            t1 = time.perf_counter()
+            got += _echo_leg(client, second, offload)
+            t2 = time.perf_counter()
+            if got != [decide] * 2 + [offload] * 3:
+                raise RuntimeError(f"zenoh_floor: round {r}: wrong or missing echoes")
+            if r >= 100:
+                legs.append((1e3 * (t1 - t0), 1e3 * (t2 - t1)))
+            time.sleep(cadence_ms / 1e3)
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=10)
+        if client is not None:
+            client.close()
+        router.close()
+    one, two = np.array(legs).T
+    both = one + two
+    out = {"name": "zenoh_floor", "processes": processes, "rounds": rounds, "cadence_ms": cadence_ms,
+           "decision_rtt_target_p99_ms": 5.0}
+    for name, v in (("leg1_2x1kB", one), ("leg2_3x100B", two), ("both_legs", both)):
+        out[f"{name}_ms_median"] = round(_pct(v, 50), 3)
+        out[f"{name}_ms_p99"] = round(_pct(v, 99), 3)
+    return out
+
+
 def bench_snapshot_sync(time_scale: float = 0.2, vehicle_hosts: int = 2) -> dict:
     """Twin snapshot and sync of every agent (65 in phase 1) over Zenoh, scheduled k=1."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -218,6 +282,7 @@ def bench_compose(repeats: int = 3, vehicle_agents: int = 3) -> dict:
 
 BENCHMARKS: dict[str, Callable[..., dict]] = {
     "twin_whatif": bench_twin_whatif, "grid_wall": bench_grid_wall, "decision_rtt": bench_decision_rtt,
+    "zenoh_floor": bench_zenoh_floor,
     "snapshot_sync": bench_snapshot_sync, "services_ratio": bench_services_ratio,
     "fleet_realtime": bench_fleet_realtime, "compose": bench_compose,
 }  # fmt: skip

@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     ex.set_defaults(fn=_experiment)
 
     be = sub.add_parser("bench", help="run benchmarks; prints one JSON object per line")
-    be.add_argument("names", nargs="*", help="twin_whatif, grid_wall, decision_rtt, snapshot_sync, services_ratio, "
+    be.add_argument("names", nargs="*", help="twin_whatif, grid_wall, decision_rtt, zenoh_floor, snapshot_sync, services_ratio, "
                     "fleet_realtime, compose (default: all)")
     be.add_argument("--repeats", type=int)
     be.add_argument("--time-scale", type=float, help="grid_wall: estimate from a scaled grid")
