@@ -205,21 +205,21 @@ class OutcomeRequest(Message):
 class TaskMetric(Message):
     sim_time: NonNeg
     vehicle: Vid
-    task_id: int
-    template: int
+    task_id: int = Field(ge=0)
+    template: int = Field(ge=0)
     demand_cycles: Positive
     data_bits: Positive
-    action: int
+    action: int = Field(ge=0)
     latency_s: NonNeg
-    phase: int
+    phase: int = Field(ge=0)  # the receiver also checks it against its scenario's phases
 
 
 class TickMetrics(Message):
-    tick: int
+    tick: int = Field(ge=0)
     t: NonNeg
     tasks: list[TaskMetric]
     server_rate_hz: list[Positive]
-    vehicles: int
+    vehicles: int = Field(ge=0)
 
 
 # ---- snapshot and twin --------------------------------------------------------------------------

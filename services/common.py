@@ -155,13 +155,26 @@ class Service:
                                 consolidation=zenoh.ConsolidationMode.NONE)
 
     def collect(self, key: str, replies, reply_type: type[M] | None) -> list:
+        """Every reply, decoded. An error reply raises RemoteError; a malformed one is counted under the
+        replier's key and raises BadReply (a RemoteError: callers handle both as "that service failed")."""
         out = []
         for reply in replies:
             if reply.ok is None:
                 raise RemoteError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
             data = reply.ok.payload.to_bytes()
-            out.append(data if reply_type is None else decode(data, reply_type))
+            if reply_type is None:
+                out.append(data)
+                continue
+            try:
+                out.append(decode(data, reply_type))
+            except ProtoError as exc:
+                self.bad_reply(str(reply.ok.key_expr), exc)
         return out
+
+    def bad_reply(self, key: str, exc: ProtoError):
+        """Count and log a malformed reply from `key`, then raise BadReply."""
+        self.rejects.reject(key, f"reply: {exc}")
+        raise BadReply(f"{key}: malformed reply: {exc}") from None
 
     def wait_alive(self, pattern: str, n: int, timeout: float = 120.0) -> list[str]:
         """Wait until at least n liveliness tokens match `pattern`; return their keys."""
@@ -203,6 +216,10 @@ class Service:
 
 class RemoteError(RuntimeError):
     """A service answered a query with an error."""
+
+
+class BadReply(RemoteError):
+    """A service answered with a payload that is not the expected message (counted and logged)."""
 
 
 class _NoQuery:

@@ -23,7 +23,7 @@ torch.set_num_threads(1)
 # ---- RsuState -----------------------------------------------------------------------------------
 def test_rsu_drain_per_tick_equals_the_engine_rule() -> None:
     step = 0.5
-    rsu = RsuState(2, 2.0e9, step)
+    rsu = RsuState(2, 2.0e9, step, last_tick=10_000)
     load, rate = np.float64(0.0), np.float64(2.0e9)
     rng = np.random.default_rng(3)
     tick = 0
@@ -42,7 +42,7 @@ def test_rsu_drain_per_tick_equals_the_engine_rule() -> None:
 
 
 def test_rsu_event_applies_from_its_tick_before_that_ticks_drain() -> None:
-    rsu = RsuState(0, 2.0e9, 0.5)
+    rsu = RsuState(0, 2.0e9, 0.5, last_tick=100)
     rsu.accept(1.0e10)
     rsu.schedule(5, 1.0e9)
     rsu.drain_to(4)
@@ -63,7 +63,7 @@ def test_rsu_event_applies_from_its_tick_before_that_ticks_drain() -> None:
 
 
 def test_rsu_event_for_a_past_tick_raises() -> None:
-    rsu = RsuState(0, 2.0e9, 0.5)
+    rsu = RsuState(0, 2.0e9, 0.5, last_tick=100)
     rsu.drain_to(5)
     with pytest.raises(ValueError, match="after the server reached tick 5"):
         rsu.schedule(5, 1e9)
@@ -74,8 +74,23 @@ def test_rsu_event_for_a_past_tick_raises() -> None:
     assert rsu.rate == 2.0e9 and rsu.events == {}
 
 
+def test_rsu_rejects_ticks_after_the_run_and_stays_as_it_was() -> None:
+    rsu = RsuState(0, 2.0e9, 0.5, last_tick=100)
+    rsu.accept(1.0e10)
+    rsu.drain_to(3)
+    load = rsu.load
+    for bad in (101, 2**63 - 1):  # a huge tick would drain tick by tick on the callback thread for ever
+        with pytest.raises(ProtoError, match="after the run's last tick 100"):
+            rsu.drain_to(bad)
+        with pytest.raises(ProtoError, match="after the run's last tick 100"):
+            rsu.schedule(bad, 1e9)
+    assert rsu.tick == 3 and rsu.load == load and rsu.events == {}
+    rsu.drain_to(100)  # the last tick itself is fine
+    assert rsu.tick == 100
+
+
 def test_rsu_accept_returns_queue_plus_task_over_rate() -> None:
-    rsu = RsuState(0, 2.0e9, 0.5)
+    rsu = RsuState(0, 2.0e9, 0.5, last_tick=100)
     assert rsu.accept(1.0e9) == pytest.approx(0.5, rel=1e-15)  # (0 + 1e9) / 2e9
     assert rsu.load == 1.0e9
     assert rsu.accept(3.0e9) == pytest.approx((1.0e9 + 3.0e9) / 2.0e9, rel=1e-15)
@@ -187,7 +202,13 @@ def test_decide_rejects_bad_requests(sc) -> None:
     bad_task = req.tasks[0].model_copy(update={"uplink_bps": [1e6]})
     with pytest.raises(ProtoError, match="uplink rates"):
         host.decide(req.model_copy(update={"tasks": [bad_task]}))
-    assert host.pending == {} and host.vehicles["v1"].tick == 0  # nothing applied
+    with pytest.raises(ProtoError, match="after the run's last tick"):
+        host.decide(req.model_copy(update={"tick": sc.last_tick + 1}))
+    with pytest.raises(ProtoError, match="after the run's last tick"):
+        host.release(Release(vid="v1", tick=2**62))
+    with pytest.raises(ProtoError, match="after the run's last tick"):
+        host.assign(_assign("v2", tick=sc.last_tick + 1))
+    assert host.pending == {} and host.vehicles["v1"].tick == 0 and set(host.vehicles) == {"v1"}  # nothing applied
 
 
 def test_outcome_stores_and_learns_from_learning_starts(sc) -> None:
@@ -222,6 +243,24 @@ def test_outcome_with_a_different_action_is_rejected(sc) -> None:
             Outcome(vid="v1", task_id=d.task_id, action=(d.action + 1) % sc.n_actions, latency_s=0.1)]))
     # unknown tasks are ignored (the vehicle moved, or the host is not learning)
     assert host.outcome(OutcomeRequest(tick=1, outcomes=[Outcome(vid="v1", task_id=999, action=0, latency_s=1.0)])).ok
+
+
+def test_a_rejected_outcome_request_stores_nothing(sc) -> None:
+    host = _host(sc)
+    host.assign(_assign("v1"))
+    host.assign(_assign("v2", number=2))
+    reply = host.decide(_request(sc, 1, ["v1", "v2"], 0, np.random.default_rng(4)))
+    good, bad = reply.decisions
+    slots = [host.agents.slot("v1"), host.agents.slot("v2")]
+    pending = dict(host.pending)
+    with pytest.raises(ProtoError, match="action"):  # the second outcome is wrong: the first is not stored either
+        host.outcome(OutcomeRequest(tick=1, outcomes=[
+            Outcome(vid="v1", task_id=good.task_id, action=good.action, latency_s=0.2),
+            Outcome(vid="v2", task_id=bad.task_id, action=(bad.action + 1) % sc.n_actions, latency_s=0.2)]))
+    with pytest.raises(ProtoError, match="twice"):
+        host.outcome(OutcomeRequest(tick=1, outcomes=[
+            Outcome(vid="v1", task_id=good.task_id, action=good.action, latency_s=0.2)] * 2))
+    assert host.pending == pending and list(host.agents.buf_size[slots]) == [0, 0]
 
 
 def _donor_state(sc, **export) -> dict:

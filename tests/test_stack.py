@@ -194,11 +194,99 @@ def test_metrics_keys_are_rejected_when_malformed(tmp_path: Path) -> None:
             replies = list(svc.session.get(svc.keys.rsu_offload(0), payload=b"\x93garbage", timeout=10))
             assert replies and replies[0].err is not None
             assert b"rejected" in replies[0].err.payload.to_bytes()
+            # a tick after the run's end is refused at once (draining to it would block the RSU for ever)
+            from proto import encode
+            from proto.messages import OffloadRequest, OffloadTask, RsuStatus, RsuStatusRequest
+
+            far = OffloadRequest(tick=2**62, tasks=[OffloadTask(vid="v1", task_id=1, demand_cycles=1e9)])
+            replies = list(svc.session.get(svc.keys.rsu_offload(0), payload=encode(far), timeout=10))
+            assert replies and b"after the run's last tick" in replies[0].err.payload.to_bytes()
             # the RSU still answers valid requests
-            from proto.messages import RsuStatus, RsuStatusRequest
 
             st = svc.request(svc.keys.rsu_status(0), RsuStatusRequest(tick=0), RsuStatus, timeout=10)
             assert st and st[0].server == 0 and np.isfinite(st[0].load_cycles)
         finally:
             svc.close()
+    assert processes_of(dep) == []
+
+
+def test_a_host_answering_garbage_is_treated_as_failed(tmp_path: Path) -> None:
+    """A host whose decide replies are malformed: the PT counts and logs them, treats the host as failed,
+    tells it to drop its vehicles, decides that tick again on the other host, and runs to the end."""
+    from proto import decode, encode
+    from proto.messages import Ack, Control, ControlReply, Release
+    from services.common import query_payload
+
+    zport, dep = free_port(), "it-garbage"
+    cfg = StackConfig(scenario="reference", time_scale=0.02, vehicle_hosts=1, zenoh_port=zport, deployment=dep,
+                      twin=False, orchestrator=False, start_held=True, log_dir=str(tmp_path / "logs"))
+    seen: dict = {"decide": 0, "released": []}
+
+    def decide(q) -> bytes:
+        seen["decide"] += 1
+        return b"\x93garbage"
+
+    def release(q) -> None:  # the PT does not wait for these answers
+        seen["released"].append(decode(query_payload(q), Release).vid)
+
+    with Stack(cfg) as stack:
+        fake = Service("fake-host", stack.endpoint, dep)
+        try:
+            fake.serve(fake.keys.host_assign("fake"), lambda q: encode(Ack(ok=True)))
+            fake.serve(fake.keys.host_release("fake"), release)
+            fake.serve(fake.keys.host_decide("fake"), decide)
+            fake.token(fake.keys.alive("host", "fake"))
+
+            def pt(op: str) -> ControlReply | None:  # None while the PT is not up yet
+                replies = fake.request(fake.keys.pt_control, Control(op=op), ControlReply, timeout=30)
+                return replies[0] if replies else None
+
+            wait_for(lambda: (s := pt("status")) and sorted(s.hosts) == ["fake", "host0"], 90, "both hosts at the PT")
+            pt("resume")
+            end = wait_for(lambda: (s := pt("status")) and s.done and s, 180, "the run end", step=0.5)
+        finally:
+            fake.close()
+    assert seen["decide"] >= 1
+    assert seen["released"], "the failed host was never told to drop its vehicles"
+    assert end.hosts == ["host0"] and set(end.vehicles.values()) == {"host0"}
+    assert end.lost_states >= len(set(seen["released"]))  # no backups in this run: they restarted fresh
+    log = (tmp_path / "logs" / "pt.log").read_text()
+    assert "malformed reply" in log and "host fake did not answer tick" in log
+    assert "run complete" in log
+    assert processes_of(dep) == []
+
+
+def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_path: Path) -> None:
+    """Lockstep, manual mode: a hold for a job nobody knows and a metrics sample with an unknown phase are
+    logged and counted, not fatal; two REST triggers sent at once both run (the second waits, not skipped)."""
+    from proto import encode
+    from proto.messages import Held, TaskMetric, TickMetrics
+
+    port, dep = free_port(), "it-orch"
+    cfg = StackConfig(scenario="reference", time_scale=0.05, vehicle_hosts=1, zenoh_port=free_port(), port=port,
+                      deployment=dep, orchestrator_mode="manual", out_dir=str(tmp_path / "out"),
+                      log_dir=str(tmp_path / "logs"))
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 2, 90, "the run to start")
+        probe = Service("probe", stack.endpoint, dep)
+        try:
+            probe.session.put(probe.keys.pt_held, encode(Held(tick=1, t=0.5, reason="trigger ghost; sync ghost")))
+            bad = TaskMetric(sim_time=1.0, vehicle="v1", task_id=1, template=0, demand_cycles=1e9, data_bits=1e6,
+                             action=0, latency_s=0.5, phase=99)
+            probe.session.put(probe.keys.metrics_tasks, encode(TickMetrics(
+                tick=1, t=0.5, tasks=[bad], server_rate_hz=[1e9] * 16, vehicles=1)))
+            jobs = [http(port, "/api/v1/twin/trigger", {"t_dt_s": 5, "reason": f"rest {i}"}) for i in range(2)]
+            assert [code for code, _ in jobs] == [202, 202]
+            for _, acc in jobs:
+                wait_for(lambda acc=acc: http(port, f"/api/v1/twin/jobs/{acc['job_id']}")[1].get("state") == "synced",
+                         180, f"job {acc['job_id']} to sync")
+            wait_for(lambda: (tmp_path / "out" / "events.json").exists(), 240, "the run end", step=1)
+        finally:
+            probe.close()
+        rows = http(port, "/api/v1/metrics/phases")[1]
+        assert [r["phase"] for r in rows] == ["warmup", "phase1", "phase2", "phase3"]
+    events = json.loads((tmp_path / "out" / "events.json").read_text())
+    assert [j["state"] for j in events["jobs"]] == ["synced", "synced"]
+    assert events["rejected_payloads"].get(f"twinloop/{dep}/metrics/tasks", 0) >= 1
+    assert "unknown job ghost" in (tmp_path / "logs" / "orchestrator.log").read_text()
     assert processes_of(dep) == []

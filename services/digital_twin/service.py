@@ -79,10 +79,16 @@ class DigitalTwin:
         calls = {v.vid: self.svc.start_request(self.keys.agent_state(v.vid), None, timeout=30) for v in world.vehicles}
         agents, n_bytes = {}, 0
         for vid, replies in calls.items():
-            blobs = self.svc.collect(self.keys.agent_state(vid), replies, None)
+            key = self.keys.agent_state(vid)
+            blobs = self.svc.collect(key, replies, None)
             if blobs:
                 n_bytes += len(blobs[0])
-                _, _, agents[vid] = decode_agent_blob(blobs[0], self.layout)
+                try:
+                    agent, _, agents[vid] = decode_agent_blob(blobs[0], self.layout)
+                    if agent != vid:
+                        raise ProtoError(f"the blob is for agent {agent!r}")
+                except ProtoError as exc:  # counted under the agent's key; no job is created
+                    self.svc.bad_reply(key, exc)
         snap = Snapshot(
             time_s=world.time_s, phase=world.phase, server_xy=np.array(world.server_xy),
             server_rate_hz=np.array([s.rate_hz for s in status]),
@@ -131,6 +137,8 @@ class DigitalTwin:
             log.exception("job %s failed", job.job_id)
             self._update(job.job_id, state="failed", error=repr(exc))
             return
+        finally:
+            del self.snapshots[job.job_id]  # Phi holds every agent's full state: freed once training ends
         self.results[job.job_id] = result
         done = self._update(job.job_id, state="trained", train_wall_s=time.perf_counter() - t0,
                             progress_sim_s=result.sim_s)
@@ -143,6 +151,14 @@ class DigitalTwin:
         if job.state != "trained":
             raise ProtoError(f"job {job.job_id} is {job.state}, not trained")
         self._update(job.job_id, state="syncing")
+        try:
+            return self._sync(job)
+        except Exception as exc:  # recorded on the job (its blobs may be partly sent: no retry)
+            log.exception("job %s: sync failed", job.job_id)
+            self._update(job.job_id, state="failed", error=f"sync: {exc!r}")
+            raise
+
+    def _sync(self, job: TwinJob) -> TwinJob:
         t0 = time.perf_counter()
         result = self.results.pop(job.job_id)
         full = self.sc.twin.sync_carries == "full"
@@ -163,7 +179,6 @@ class DigitalTwin:
                 synced += 1
             else:  # the vehicle left since the snapshot: nobody answers
                 rejected += 1
-        self.snapshots.pop(job.job_id, None)
         log.info("job %s: synced %d agents (%d not applied)", job.job_id, synced, rejected)
         return self._update(job.job_id, state="synced", synced_agents=synced, rejected_agents=rejected,
                             sync_wall_s=time.perf_counter() - t0)

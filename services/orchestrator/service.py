@@ -24,7 +24,7 @@ import uvicorn
 from fastapi import FastAPI, HTTPException
 from pydantic import BaseModel, Field
 
-from proto import decode
+from proto import ProtoError, decode
 from proto.messages import (
     Clock,
     Control,
@@ -106,6 +106,10 @@ class Orchestrator:
     def _on_metrics(self, sample) -> None:
         try:
             m = decode(sample.payload.to_bytes(), TickMetrics)
+            if any(t.phase >= len(self.sc.phases) for t in m.tasks):  # it indexes the phase table
+                raise ProtoError(f"TickMetrics: a task's phase is not one of the scenario's {len(self.sc.phases)}")
+            if len(m.server_rate_hz) != self.sc.n_servers:
+                raise ProtoError(f"TickMetrics: {len(m.server_rate_hz)} server rates, expected {self.sc.n_servers}")
         except Exception as exc:
             self.svc.rejects.reject(self.keys.metrics_tasks, str(exc))
             return
@@ -168,9 +172,13 @@ class Orchestrator:
             except queue.Empty:
                 held = None
             if held is not None:
-                self._on_held(held, lockstep)
-            elif not self.requests.empty() and not self.pending_sync:  # REST/detector jobs wait for the twin
-                self._arm(*self.requests.get())
+                try:
+                    self._on_held(held, lockstep)
+                except Exception:  # the controller must live on: the PT waits for its resume
+                    log.exception("handling the hold at t=%g (%s) failed", held.t, held.reason)
+                    self._resume_after_failure()
+            elif not self.requests.empty() and not self.pending_sync and not self._requests_armed:
+                self._arm(*self.requests.get())  # REST/detector jobs wait for the twin, one armed at a time
             elif self.pending_sync and not lockstep:  # realtime: sync as soon as training is done
                 self._sync_when_ready(*self.pending_sync.pop(0))
             if self.done is not None and not self.pending_sync and not self.outputs_written:
@@ -186,14 +194,24 @@ class Orchestrator:
             self.pt("hold_at", t=now.t, reason=f"trigger {job_id}")
             self._set(job_id, state="waiting for a tick boundary")
         except Exception as exc:
+            self._requests_armed.pop(job_id, None)
             self._set(job_id, state="failed", error=repr(exc))
+
+    def _resume_after_failure(self) -> None:
+        try:
+            self.pt("resume")
+        except Exception:
+            log.exception("resume failed; the PT stays held until a resume reaches it")
 
     def _on_held(self, held: Held, lockstep: bool) -> None:
         reasons = [r.strip() for r in held.reason.split(";")]
         for r in reasons:
             if r.startswith("sync "):
                 job_id = r.split(" ", 1)[1]
-                i = next(i for i, p in enumerate(self.pending_sync) if p[1] == job_id)
+                i = next((i for i, p in enumerate(self.pending_sync) if p[1] == job_id), None)
+                if i is None:
+                    log.warning("hold for the sync of unknown job %s: ignored", job_id)
+                    continue
                 self._sync_when_ready(*self.pending_sync.pop(i))
         for r in reasons:
             if r == "scheduled":
@@ -205,6 +223,9 @@ class Orchestrator:
                 self._trigger(job_id, req, lockstep)
             elif r.startswith("trigger "):
                 job_id = r.split(" ", 1)[1]
+                if job_id not in self._requests_armed:
+                    log.warning("hold for the trigger of unknown job %s: ignored", job_id)
+                    continue
                 self._trigger(job_id, self._requests_armed.pop(job_id), lockstep)
         self.pt("resume")
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from proto import decode, encode, encode_agent_blob
+from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_blob
 from proto.messages import (
     Ack,
     Assign,
@@ -281,14 +281,25 @@ class PhysicalTwin:
         # must not wait for that
         replies = self.svc.start_request(self.keys.agent_state_all, None, timeout=10.0)
 
+        layout = Layout.of(self.sc)
+
         def collect() -> None:
             got = 0
             for reply in replies:
                 if reply.ok is None:
                     continue
-                vid = str(reply.ok.key_expr).split("/")[-2]
+                key = str(reply.ok.key_expr)
+                vid = key.split("/")[-2]
+                blob = reply.ok.payload.to_bytes()
+                try:  # a blob that would not restore must not replace the last good one
+                    agent, _, _ = decode_agent_blob(blob, layout)
+                    if agent != vid:
+                        raise ProtoError(f"the blob is for agent {agent!r}")
+                except ProtoError as exc:
+                    self.svc.rejects.reject(key, f"backup: {exc}")
+                    continue
                 if vid in self.host_of:  # not one that left the world while the backup was out
-                    self.backups[vid] = reply.ok.payload.to_bytes()
+                    self.backups[vid] = blob
                 got += 1
             log.log(logging.INFO if not self._backups_logged else logging.DEBUG, "backup: %d agent states", got)
             self._backups_logged = True
@@ -330,6 +341,8 @@ class PhysicalTwin:
                     self.svc.stop.set()
                     resumed = True
                 elif msg.op == "set_temperature":
+                    if msg.value is None:
+                        raise ValueError("set_temperature needs value")
                     self.temperature = msg.value
                 query.reply(query.key_expr, encode(self._status()))
             except Exception as exc:
@@ -370,16 +383,32 @@ class PhysicalTwin:
             timeout=self.host_timeout) for h, idx in by_host.items()}  # fmt: skip
         decisions = {}
         for h, replies in calls.items():
+            key = self.keys.host_decide(h)
             try:
-                for reply in self.svc.collect(self.keys.host_decide(h), replies, DecideReply):
+                for reply in self.svc.collect(key, replies, DecideReply):
+                    self._check_decisions(key, reply, [int(due.task_ids[i]) for i in by_host[h]])
                     decisions.update({d.task_id: d for d in reply.decisions})
             except RemoteError as exc:
                 log.warning("host %s: decide failed: %s", h, exc)
         return decisions
 
+    def _check_decisions(self, key: str, reply: DecideReply, task_ids: list[int]) -> None:
+        """A reply applies whole or not at all: exactly the tasks asked, each a valid action."""
+        if sorted(d.task_id for d in reply.decisions) != sorted(task_ids):
+            self.svc.bad_reply(key, ProtoError("decisions are not this request's tasks"))
+        for d in reply.decisions:
+            if d.action > self.n_servers or (d.action == 0) != (d.local_compute_s is not None):
+                self.svc.bad_reply(key, ProtoError(f"task {d.task_id}: action {d.action} with local time "
+                                                   f"{d.local_compute_s}"))
+
     def _host_failed(self, host: str) -> None:
         if host in self.hosts:
             self.hosts = [h for h in self.hosts if h != host]
+        # a host that is only stalled must not keep serving these vehicles when it wakes up (two copies of
+        # an agent on the bus): it finds their releases queued. Nobody waits for the answers.
+        for vid in sorted(v for v, h in self.host_of.items() if h == host):
+            self.svc.start_request(self.keys.host_release(host), Release(vid=vid, tick=self.world.tick),
+                                   timeout=self.host_timeout)
         self._rehome(host, answering=False)
 
     def _announce_changes(self) -> None:
@@ -453,18 +482,21 @@ class PhysicalTwin:
                 if d.action == 0:
                     latency[i] = d.local_compute_s
                     w.fleet.load[due.index[i]] += due.demand[i]  # mirror of the vehicle's queue (for Phi)
-                elif 1 <= d.action <= self.n_servers:
+                else:  # 1..n_servers (checked on arrival)
                     offloads[d.action - 1].append(OffloadTask(vid=due.vids[i], task_id=int(due.task_ids[i]),
                                                               demand_cycles=float(due.demand[i])))
-                else:
-                    raise RuntimeError(f"task {d.task_id}: action {d.action} out of range")
             calls = {j: svc.start_request(keys.rsu_offload(j), OffloadRequest(tick=w.tick, tasks=tasks),
                                           timeout=self.timeout) for j, tasks in offloads.items()}
             compute, rsu_load = {}, {}
             for j, replies in calls.items():
-                for reply in svc.collect(keys.rsu_offload(j), replies, OffloadReply):
-                    compute.update({r.task_id: r.compute_s for r in reply.results})
-                    rsu_load[j] = reply.load_cycles
+                try:
+                    for reply in svc.collect(keys.rsu_offload(j), replies, OffloadReply):
+                        if {r.task_id for r in reply.results} != {t.task_id for t in offloads[j]}:
+                            svc.bad_reply(keys.rsu_offload(j), ProtoError("results are not this request's tasks"))
+                        compute.update({r.task_id: r.compute_s for r in reply.results})
+                        rsu_load[j] = reply.load_cycles
+                except RemoteError as exc:
+                    log.error("tick %d: RSU %d: %s", w.tick, j, exc)
             if missing := sorted(set(offloads) - set(rsu_load)):
                 self._missing(f"tick {w.tick}: RSU(s) {missing} did not answer their offloads")
             t3 = time.perf_counter()
@@ -488,7 +520,15 @@ class PhysicalTwin:
                         latency_s=float(latency[i])) for i in idx]), timeout=self.host_timeout)
                 for h, idx in by_host.items()}  # fmt: skip
             for h, replies in calls.items():
-                svc.collect(keys.host_outcome(h), replies, Ack)
+                try:
+                    if not svc.collect(keys.host_outcome(h), replies, Ack):
+                        raise RemoteError("no answer")
+                except RemoteError as exc:
+                    if self.svc.stop.is_set():
+                        raise _Stopping(f"tick {w.tick}: host {h} gone while stopping") from None
+                    log.warning("host %s did not acknowledge tick %d's outcomes (%s): treating it as failed",
+                                h, w.tick, exc)
+                    self._host_failed(h)
             t4 = time.perf_counter()
             self.timings.append((w.tick, len(due), 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2), 1e3 * (t4 - t3)))
             metrics = [TaskMetric(sim_time=w.t, vehicle=due.vids[i], task_id=int(due.task_ids[i]),

@@ -38,17 +38,23 @@ log = logging.getLogger("twinloop.rsu")
 class RsuState:
     """The server's queue: per-tick fluid drain at the current rate; rate changes scheduled by tick."""
 
-    def __init__(self, server: int, rate_hz: float, step_s: float):
+    def __init__(self, server: int, rate_hz: float, step_s: float, last_tick: int):
         self.server = server
+        self.last_tick = last_tick  # a later tick is malformed (and would drain for ever on the callback thread)
         self.rate = np.float64(rate_hz)
         self.load = np.float64(0.0)
         self.tick = 0
         self.step_s = step_s
         self.events: dict[int, float] = {}  # tick -> rate from that tick on
 
-    def drain_to(self, tick: int) -> None:
+    def check_tick(self, tick: int) -> None:
         if tick < self.tick:
             raise ProtoError(f"tick {tick} is in the past (server is at tick {self.tick})")
+        if tick > self.last_tick:
+            raise ProtoError(f"tick {tick} is after the run's last tick {self.last_tick}")
+
+    def drain_to(self, tick: int) -> None:
+        self.check_tick(tick)
         for k in range(self.tick + 1, tick + 1):
             if k in self.events:  # the engine applies a phase's rate before that tick's drain
                 self.rate = np.float64(self.events.pop(k))
@@ -58,6 +64,7 @@ class RsuState:
     def schedule(self, tick: int, rate_hz: float) -> None:
         if tick <= self.tick:
             raise ProtoError(f"event for tick {tick} arrived after the server reached tick {self.tick}")
+        self.check_tick(tick)
         self.events[tick] = rate_hz
 
     def accept(self, demand_cycles: float) -> float:
@@ -118,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     sc = Scenario.model_validate(info.scenario)
     if not 0 <= args.server < sc.n_servers:
         raise SystemExit(f"--server {args.server}: the scenario has servers 0..{sc.n_servers - 1}")
-    rsu = RsuState(args.server, sc.servers[args.server].rate_hz, sc.step_s)
+    rsu = RsuState(args.server, sc.servers[args.server].rate_hz, sc.step_s, sc.last_tick)
     keys = svc.keys
 
     def status(q) -> bytes:

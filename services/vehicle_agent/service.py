@@ -62,12 +62,18 @@ class VehicleHost:
             self.agents = RandomPolicy(sc.random_policy.local_probability, sc.n_actions)
         self.pending: dict[int, tuple[int, np.ndarray, int, np.ndarray]] = {}  # task -> (slot, s, a, s')
 
+    def check_tick(self, what: str, tick: int) -> None:
+        """Before anything changes: a tick after the run's end is malformed (draining to it would never end)."""
+        if tick > self.sc.last_tick:
+            raise ProtoError(f"{what}: tick {tick} is after the run's last tick {self.sc.last_tick}")
+
     def drain(self, v: Vehicle, tick: int) -> None:
         for _ in range(v.tick, tick):  # once per tick, as the engine does
             v.load = physics.drain(v.load, v.rate, self.sc.step_s)
         v.tick = max(v.tick, tick)
 
     def assign(self, msg: Assign) -> Ack:
+        self.check_tick("Assign", msg.tick)
         if msg.vid in self.vehicles:
             return Ack(ok=False, error=f"{msg.vid} is already here")
         if self.capacity and len(self.vehicles) >= self.capacity:
@@ -90,6 +96,7 @@ class VehicleHost:
         return Ack(ok=True)
 
     def release(self, msg: Release) -> Released:
+        self.check_tick("Release", msg.tick)
         v = self.vehicles.pop(msg.vid)
         self.drain(v, msg.tick)
         blob = None
@@ -100,6 +107,7 @@ class VehicleHost:
 
     def decide(self, req: DecideRequest) -> DecideReply:
         n_servers = self.sc.n_servers
+        self.check_tick("DecideRequest", req.tick)
         if len(req.server_rate_hz) != n_servers or len(req.server_load_cycles) != n_servers:
             raise ProtoError(f"DecideRequest: expected {n_servers} server rates and loads")
         if len({t.vid for t in req.tasks}) != len(req.tasks):
@@ -136,14 +144,19 @@ class VehicleHost:
         return DecideReply(decisions=decisions)
 
     def outcome(self, req: OutcomeRequest) -> Ack:
+        # check every outcome before storing any: a rejected request changes nothing
+        for o in req.outcomes:
+            entry = self.pending.get(o.task_id)
+            if entry is not None and entry[2] != o.action:
+                raise ProtoError(f"outcome for task {o.task_id}: action {o.action} != decided {entry[2]}")
+        if len({o.task_id for o in req.outcomes}) != len(req.outcomes):
+            raise ProtoError("OutcomeRequest: a task appears twice")
         slots = []
         for o in req.outcomes:
             entry = self.pending.pop(o.task_id, None)
             if entry is None:
                 continue  # vehicle moved or not learning: nothing to learn from
             slot, s, a, s2 = entry
-            if a != o.action:
-                raise ProtoError(f"outcome for task {o.task_id}: action {o.action} != decided {a}")
             if o.vid in self.vehicles:
                 self.agents.store(slot, s, a, -o.latency_s, s2)
                 slots.append(slot)

@@ -227,6 +227,11 @@ class Scenario(_Strict):
         return self.phases[-1].end_s
 
     @property
+    def last_tick(self) -> int:
+        """The last tick a run reaches (one tick per step_s); services reject messages for later ticks."""
+        return math.ceil(self.duration_s / self.step_s - 1e-9) + 1
+
+    @property
     def n_servers(self) -> int:
         return len(self.servers)
 

@@ -1,0 +1,57 @@
+"""services.common over a real embedded Zenoh router, in one process: typed replies and their failures."""
+
+from __future__ import annotations
+
+import pytest
+
+from proto import encode
+from proto.messages import Ack
+from services.common import BadReply, RemoteError, Service, open_router
+from twinloop.experiment import free_port
+
+
+@pytest.fixture()
+def pair():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    server, client = Service("server", endpoint, "unit"), Service("client", endpoint, "unit")
+    yield server, client
+    client.close()
+    server.close()
+    router.close()
+
+
+def ready(server: Service, client: Service) -> None:
+    """Declarations travel in order: once the client sees the token declared after the queryables, the router
+    knows the queryables too (the services announce themselves the same way)."""
+    server.token(server.keys.alive("unit", "server"))
+    client.wait_alive(client.keys.alive_all("unit"), 1, timeout=10)
+
+
+def test_a_malformed_reply_is_counted_under_the_repliers_key_and_raised(pair) -> None:
+    server, client = pair
+    good, bad = server.keys.bench_echo(1), server.keys.bench_echo(2)
+    server.serve(good, lambda q: encode(Ack(ok=True)))
+    server.serve(bad, lambda q: b"\x93not an Ack")
+    ready(server, client)
+    assert client.request(good, None, Ack, timeout=10) == [Ack(ok=True)]
+    with pytest.raises(BadReply, match="malformed reply") as err:
+        client.request(bad, None, Ack, timeout=10)
+    assert isinstance(err.value, RemoteError)  # callers treat it as "that service failed"
+    assert dict(client.rejects.counts) == {bad: 1}
+    # raw replies (reply_type None) are the caller's to check
+    assert client.request(bad, None, None, timeout=10) == [b"\x93not an Ack"]
+
+
+def test_an_error_reply_raises_remote_error_with_its_text(pair) -> None:
+    server, client = pair
+    key = server.keys.bench_echo(3)
+
+    def fails(q):
+        raise ValueError("no such thing")
+
+    server.serve(key, fails)
+    ready(server, client)
+    with pytest.raises(RemoteError, match="no such thing"):
+        client.request(key, None, Ack, timeout=10)
+    assert not client.rejects.counts
