@@ -290,3 +290,68 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
     assert events["rejected_payloads"].get(f"twinloop/{dep}/metrics/tasks", 0) >= 1
     assert "unknown job ghost" in (tmp_path / "logs" / "orchestrator.log").read_text()
     assert processes_of(dep) == []
+
+
+def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_path: Path) -> None:
+    """A host hands back a vehicle with an agent blob that does not validate (rebalance onto a new host):
+    every host rejects it, so the vehicle restarts with a fresh agent, counted as lost; the run goes on."""
+    from proto import ProtoError, decode, encode
+    from proto.messages import (
+        Ack,
+        Assign,
+        Control,
+        ControlReply,
+        DecideReply,
+        DecideRequest,
+        Decision,
+        Release,
+        Released,
+    )
+    from services.common import query_payload
+
+    zport, dep = free_port(), "it-badblob"
+    cfg = StackConfig(scenario="reference", time_scale=0.02, vehicle_hosts=0, zenoh_port=zport, deployment=dep,
+                      twin=False, orchestrator=False, start_held=True, log_dir=str(tmp_path / "logs"))
+
+    def assign(q) -> bytes:  # takes fresh vehicles only
+        if decode(query_payload(q), Assign).agent_blob is not None:
+            raise ProtoError("this host takes fresh agents only")
+        return encode(Ack(ok=True))
+
+    def decide(q) -> bytes:  # every task runs locally in 0.1 s
+        req = decode(query_payload(q), DecideRequest)
+        return encode(DecideReply(decisions=[Decision(vid=t.vid, task_id=t.task_id, action=0, local_compute_s=0.1)
+                                             for t in req.tasks]))
+
+    def release(q) -> bytes:  # hands the vehicle back with a blob that is not an agent state
+        return encode(Released(vid=decode(query_payload(q), Release).vid, rate_hz=1e9, load_cycles=0.0,
+                               agent_blob=b"\x93not an agent"))
+
+    with Stack(cfg) as stack:
+        fake = Service("fake-host", stack.endpoint, dep)
+        try:
+            fake.serve(fake.keys.host_assign("fake"), assign)
+            fake.serve(fake.keys.host_decide("fake"), decide)
+            fake.serve(fake.keys.host_outcome("fake"), lambda q: encode(Ack(ok=True)))
+            fake.serve(fake.keys.host_release("fake"), release)
+            fake.token(fake.keys.alive("host", "fake"))
+
+            def pt(op: str, **kw) -> ControlReply | None:
+                replies = fake.request(fake.keys.pt_control, Control(op=op, **kw), ControlReply, timeout=30)
+                return replies[0] if replies else None
+
+            wait_for(lambda: (s := pt("status")) and s.hosts == ["fake"], 90, "the fake host at the PT")
+            pt("hold_at", t=20.0, reason="test")
+            pt("resume")
+            wait_for(lambda: (s := pt("status")) and s.held and s.t >= 20, 60, "the hold at t = 20 s")
+            stack.add_host("host0")  # the rebalance (applied while held) moves half of them: release -> assign
+            moved = wait_for(lambda: (s := pt("status")) and "host0" in s.vehicles.values() and s, 90,
+                             "vehicles on host0")
+            pt("resume")
+            end = wait_for(lambda: (s := pt("status")) and s.done and s, 180, "the run end", step=0.5)
+        finally:
+            fake.close()
+    assert moved.lost_states >= 1 and end.lost_states >= moved.lost_states
+    log = (tmp_path / "logs" / "pt.log").read_text()
+    assert "every host rejected the agent state" in log and "run complete" in log
+    assert processes_of(dep) == []

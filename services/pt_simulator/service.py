@@ -144,19 +144,24 @@ class PhysicalTwin:
             time.sleep(0.05)
             self._host_changes()
 
-    def _place(self, vid: str, assign: Assign) -> None:
-        """Give a vehicle to the least-loaded live host that accepts it."""
+    def _place(self, vid: str, assign: Assign) -> bool:
+        """Give a vehicle to the least-loaded live host that accepts it; False when every host rejected the
+        Assign itself (its agent blob does not validate), so no host ever will."""
         while True:
             self._wait_for_hosts(1)
+            rejected = 0
             for host in sorted(self.hosts, key=lambda h: (self._load()[h], h)):
                 try:
                     ack = self.svc.request(self.keys.host_assign(host), assign, Ack, timeout=self.host_timeout)
                 except RemoteError as exc:
                     log.warning("assign %s to %s failed: %s", vid, host, exc)
+                    rejected += "rejected:" in str(exc)
                     continue
                 if ack and ack[0].ok:
                     self.host_of[vid] = host
-                    return
+                    return True
+            if rejected == len(self.hosts):
+                return False
             time.sleep(0.2)  # every host is full: wait for one more
             self._host_changes()
 
@@ -166,10 +171,19 @@ class PhysicalTwin:
         fleet = self.world.fleet
         k = fleet.ids.index(vid)
         number = int(fleet.number[k])
-        self._place(vid, Assign(vid=vid, number=number, tick=self.world.tick,
-                                rate_hz=float(fleet.rate[k]) if rate_hz is None else rate_hz,
-                                load_cycles=float(fleet.load[k]) if load_cycles is None else load_cycles,
-                                agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob))
+        assign = Assign(vid=vid, number=number, tick=self.world.tick,
+                        rate_hz=float(fleet.rate[k]) if rate_hz is None else rate_hz,
+                        load_cycles=float(fleet.load[k]) if load_cycles is None else load_cycles,
+                        agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob)
+        if self._place(vid, assign):
+            return
+        if blob is None:
+            raise RuntimeError(f"every host rejected the Assign of {vid} (see the hosts' logs)")
+        # an agent state no host accepts (say, weights gone non-finite): counted and logged, never a hang
+        self.lost_states += 1
+        log.error("every host rejected the agent state of %s: it restarts with a fresh agent", vid)
+        if not self._place(vid, assign.model_copy(update={"agent_blob": None})):
+            raise RuntimeError(f"every host rejected the Assign of {vid} (see the hosts' logs)")
 
     def _join(self, vid: str, number: int, state) -> None:
         blob = None
