@@ -63,12 +63,12 @@ class Control(Message):
 
 class ControlReply(Message):
     ok: bool
-    tick: int
+    tick: int = Field(ge=0)
     t: NonNeg
     held: bool
     done: bool = False
-    phase: int = 0
-    holds: list[float] = []
+    phase: int = Field(0, ge=0)
+    holds: list[NonNeg] = []
     vehicles: dict[str, str] = {}  # vid -> host
     hosts: list[str] = []
     late_decisions: int = 0
@@ -78,15 +78,15 @@ class ControlReply(Message):
 
 
 class Held(Message):
-    tick: int
+    tick: int = Field(ge=0)
     t: NonNeg
     reason: str
 
 
 class Done(Message):
-    tick: int
+    tick: int = Field(ge=0)
     t: NonNeg
-    tasks: int
+    tasks: int = Field(ge=0)
 
 
 # ---- RSUs ---------------------------------------------------------------------------------------
@@ -126,8 +126,8 @@ class OffloadResult(Message):
 
 
 class OffloadReply(Message):
-    server: int
-    tick: int
+    server: int = Field(ge=0)
+    tick: int = Field(ge=0)
     results: list[OffloadResult]
     load_cycles: NonNeg
 
@@ -238,8 +238,8 @@ class WorldSnapshot(Message):
     """The world part of Phi (eq. 9); servers' loads come from the RSUs, agents from the hosts."""
 
     time_s: NonNeg
-    tick: int
-    phase: int
+    tick: int = Field(ge=0)
+    phase: int = Field(ge=0)
     server_xy: list[list[Finite]]
     server_rate_hz: list[Positive]
     server_load_cycles: list[NonNeg]
@@ -264,14 +264,14 @@ class TwinJob(Message):
     trigger_index: int = 0
     state: Literal["snapshotted", "training", "trained", "syncing", "synced", "failed"]
     reason: str = ""
-    snapshot_t: float | None = None
+    snapshot_t: NonNeg | None = None
     vehicles: int = 0
-    t_dt_s: float = 0.0
+    t_dt_s: NonNeg = 0.0
     multi: bool = False
-    progress_sim_s: float = 0.0
-    train_wall_s: float = 0.0
-    snapshot_wall_s: float = 0.0
-    sync_wall_s: float = 0.0
+    progress_sim_s: NonNeg = 0.0
+    train_wall_s: NonNeg = 0.0
+    snapshot_wall_s: NonNeg = 0.0
+    sync_wall_s: NonNeg = 0.0
     snapshot_bytes: int = 0
     synced_agents: int = 0
     rejected_agents: int = 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import shutil
 import signal
@@ -55,11 +56,20 @@ class StackConfig:
     extra_env: dict = field(default_factory=dict)
 
 
+def hosts_needed(peak_vehicles: int, vehicle_hosts: int, capacity: int) -> int:
+    """Hosts to start: `vehicle_hosts`, or with a capacity enough for the largest fleet plus one spare (the
+    PT waits for a host with room, so a fleet that does not fit would stall the run)."""
+    if capacity <= 0:
+        return vehicle_hosts
+    return max(vehicle_hosts, math.ceil(peak_vehicles / capacity) + 1)
+
+
 class Stack:
     def __init__(self, cfg: StackConfig):
         self.cfg = cfg
         self.endpoint = f"tcp/127.0.0.1:{cfg.zenoh_port}"
         self.procs: dict[str, subprocess.Popen] = {}
+        self.n_hosts = cfg.vehicle_hosts  # vehicle hosts started (more with a host capacity)
         self.router = None
         self.zenohd: subprocess.Popen | None = None
         self._logs: list = []
@@ -104,7 +114,9 @@ class Stack:
         self.start_router()
         from twinloop.scenario import load_scenario
 
-        n_servers = load_scenario(c.scenario).n_servers
+        sc = load_scenario(c.scenario)
+        n_servers = sc.n_servers
+        self.n_hosts = hosts_needed(max(p.vehicles for p in sc.phases), c.vehicle_hosts, c.host_capacity)
         pt_args = ["--scenario", c.scenario, "--time-scale", str(c.time_scale), "--seed", str(c.seed),
                    "--clock", c.clock, "--speed", str(c.speed), "--policy", c.policy, "--linger"]
         if not c.learning:
@@ -124,7 +136,7 @@ class Stack:
         self._spawn("pt", "services.pt_simulator", *pt_args)
         for j in range(n_servers):
             self._spawn(f"rsu{j}", "services.rsu_server", "--server", str(j))
-        for _ in range(c.vehicle_hosts):
+        for _ in range(self.n_hosts):
             self.add_host()
         if c.twin:
             self._spawn("twin", "services.digital_twin")

@@ -10,6 +10,7 @@ import torch
 from proto import ProtoError, decode_agent_blob, encode_agent_blob
 from proto.codec import _checksum
 from proto.messages import Assign, DecideRequest, Outcome, OutcomeRequest, Release, TaskIn
+from services.launcher import hosts_needed
 from services.orchestrator.detector import ChangeDetector
 from services.rsu_server.service import RsuState
 from services.vehicle_agent.service import VehicleHost
@@ -95,6 +96,13 @@ def test_rsu_accept_returns_queue_plus_task_over_rate() -> None:
     assert rsu.load == 1.0e9
     assert rsu.accept(3.0e9) == pytest.approx((1.0e9 + 3.0e9) / 2.0e9, rel=1e-15)
     assert rsu.load == 4.0e9
+
+
+def test_a_host_capacity_starts_enough_hosts_for_the_largest_fleet() -> None:
+    assert hosts_needed(65, 2, 0) == 2  # no limit: as asked
+    assert hosts_needed(65, 2, 1) == 66  # one process per vehicle, plus a spare
+    assert hosts_needed(65, 2, 40) == 3
+    assert hosts_needed(10, 8, 5) == 8  # never fewer than asked
 
 
 # ---- VehicleHost --------------------------------------------------------------------------------

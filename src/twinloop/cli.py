@@ -47,7 +47,7 @@ def _up(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     stack.start()
     print(f"TwinLoop is up: REST http://127.0.0.1:{args.port} (docs at /docs), Zenoh {stack.endpoint}, "
-          f"deployment {args.deployment}, {args.vehicle_hosts} vehicle host(s), clock {args.clock}", flush=True)
+          f"deployment {args.deployment}, {stack.n_hosts} vehicle host(s), clock {args.clock}", flush=True)
     try:
         while not stopping["now"]:
             dead = [n for n, ok in stack.alive().items() if not ok]
@@ -104,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     up.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     up.add_argument("--speed", type=float, default=1.0, help="realtime: simulated seconds per wall second")
     up.add_argument("--vehicle-hosts", type=int, default=2)
-    up.add_argument("--host-capacity", type=int, default=0, help="vehicles per host (0: no limit)")
+    up.add_argument("--host-capacity", type=int, default=0,
+                    help="vehicles per host (0: no limit); with C > 0, enough hosts for the largest fleet start")
     up.add_argument("--mode", choices=["scheduled", "detect", "manual"], default="manual")
     up.add_argument("--k", type=int, default=None, help="scheduled mode: triggers per phase")
     up.add_argument("--port", type=int, default=8080, help="REST port of the orchestrator")
