@@ -355,3 +355,44 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
     log = (tmp_path / "logs" / "pt.log").read_text()
     assert "every host rejected the agent state" in log and "run complete" in log
     assert processes_of(dep) == []
+
+
+def test_host_capacity_one_runs_every_vehicle_in_its_own_process(tmp_path: Path) -> None:
+    """`host_capacity=1`: the launcher starts a host per vehicle of the largest fleet (plus a spare), no host
+    ever holds two vehicles, and the fleet grows and shrinks across phases to the run's end."""
+    import yaml
+
+    from proto.messages import Control, ControlReply
+    from services.launcher import hosts_needed
+
+    data = load_scenario("reference").model_dump(mode="json")
+    data["name"] = "capacity-one"
+    for phase, n in zip(data["phases"], (3, 5, 4, 2), strict=True):
+        phase["vehicles"] = n
+    path = tmp_path / "small.yaml"
+    path.write_text(yaml.safe_dump(data))
+    dep = "it-cap1"
+    cfg = StackConfig(scenario=str(path), time_scale=0.02, vehicle_hosts=1, host_capacity=1, zenoh_port=free_port(),
+                      deployment=dep, twin=False, orchestrator=False, start_held=False, log_dir=str(tmp_path / "logs"))
+    assert hosts_needed(5, 1, 1) == 6
+    seen_counts = set()
+    with Stack(cfg) as stack:
+        assert stack.n_hosts == 6
+        probe = Service("probe", stack.endpoint, dep)
+        try:
+            def poll() -> ControlReply | None:
+                replies = probe.request(probe.keys.pt_control, Control(op="status"), ControlReply, timeout=30)
+                if not replies:
+                    return None
+                s = replies[0]
+                hosts = list(s.vehicles.values())
+                assert len(hosts) == len(set(hosts)), f"a host holds two vehicles: {s.vehicles}"
+                seen_counts.add(len(hosts))
+                return s if s.done else None
+
+            end = wait_for(poll, 240, "the run end", step=0.05)
+        finally:
+            probe.close()
+        assert len(end.hosts) == 6
+    assert {2, 5} <= seen_counts  # the largest and the smallest fleet were both seen
+    assert processes_of(dep) == []
