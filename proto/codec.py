@@ -117,15 +117,18 @@ def encode_agent_blob(agent_id: str, version: int, state: dict, layout) -> bytes
     return msgpack.packb({"v": PROTO_VERSION, "type": "AgentBlob", "body": body}, use_bin_type=True)
 
 
-def decode_agent_blob(payload: bytes, layout) -> tuple[str, int, dict]:
-    """Check and rebuild (agent id, version, AgentState). Shapes, dtypes and values are checked again
-    by AgentPool.validate_state before anything is applied."""
+def decode_agent_blob(payload: bytes, layout, expect_agent: str | None = None) -> tuple[str, int, dict]:
+    """Check and rebuild (agent id, version, AgentState); with `expect_agent`, a blob for another agent is
+    refused too. Shapes, dtypes and values are checked again by AgentPool.validate_state before anything
+    is applied."""
     body = _unpack(payload, "AgentBlob")
     try:
         agent, version, arch = str(body["agent"]), int(body["version"]), str(body["arch"])
         tensors, scalars, checksum = body["tensors"], body["scalars"], body["checksum"]
     except (KeyError, TypeError, ValueError) as exc:
         raise ProtoError(f"AgentBlob: missing or bad field {exc}") from None
+    if expect_agent is not None and agent != expect_agent:
+        raise ProtoError(f"AgentBlob: the blob is for agent {agent!r}, not {expect_agent!r}")
     if arch != layout.signature:
         raise ProtoError(f"AgentBlob: architecture {arch!r} != {layout.signature!r}")
     if not isinstance(tensors, dict) or not isinstance(scalars, dict):

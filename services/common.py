@@ -25,6 +25,7 @@ from proto import Keys, ProtoError, RejectCounter, decode, encode
 log = logging.getLogger("twinloop.services")
 M = TypeVar("M", bound=BaseModel)
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+REJECTED = "rejected: "  # how an error reply to a malformed request begins (Service._answer)
 
 
 def add_common_args(p: argparse.ArgumentParser) -> None:
@@ -112,7 +113,7 @@ class Service:
                 query.reply(reply_key or query.key_expr, out)
         except ProtoError as exc:
             self.rejects.reject(str(query.key_expr), str(exc))
-            query.reply_err(f"rejected: {exc}".encode())
+            query.reply_err(f"{REJECTED}{exc}".encode())
         except Exception as exc:
             log.exception("%s: handler for %s failed", self.name, query.key_expr)
             query.reply_err(f"error: {exc!r}".encode())
@@ -155,12 +156,14 @@ class Service:
                                 consolidation=zenoh.ConsolidationMode.NONE)
 
     def collect(self, key: str, replies, reply_type: type[M] | None) -> list:
-        """Every reply, decoded. An error reply raises RemoteError; a malformed one is counted under the
-        replier's key and raises BadReply (a RemoteError: callers handle both as "that service failed")."""
+        """Every reply, decoded. An error reply raises RemoteError (Rejected when the service refused the
+        request as malformed); a malformed reply is counted under the replier's key and raises BadReply.
+        Both are RemoteErrors: callers that only care handle them as "that service failed"."""
         out = []
         for reply in replies:
             if reply.ok is None:
-                raise RemoteError(f"{key}: {reply.err.payload.to_bytes().decode(errors='replace')}")
+                text = reply.err.payload.to_bytes().decode(errors="replace")
+                raise (Rejected if text.startswith(REJECTED) else RemoteError)(f"{key}: {text}")
             data = reply.ok.payload.to_bytes()
             if reply_type is None:
                 out.append(data)
@@ -216,6 +219,10 @@ class Service:
 
 class RemoteError(RuntimeError):
     """A service answered a query with an error."""
+
+
+class Rejected(RemoteError):
+    """The service refused the request itself as malformed (its `reply_err` starts with REJECTED)."""
 
 
 class BadReply(RemoteError):

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from proto import encode
+from proto import ProtoError, encode
 from proto.messages import Ack
-from services.common import BadReply, RemoteError, Service, open_router
+from services.common import BadReply, Rejected, RemoteError, Service, open_router
 from twinloop.experiment import free_port
 
 
@@ -50,8 +50,16 @@ def test_an_error_reply_raises_remote_error_with_its_text(pair) -> None:
     def fails(q):
         raise ValueError("no such thing")
 
+    def refuses(q):
+        raise ProtoError("bad request")
+
     server.serve(key, fails)
+    server.serve(server.keys.bench_echo(4), refuses)
     ready(server, client)
-    with pytest.raises(RemoteError, match="no such thing"):
+    with pytest.raises(RemoteError, match="no such thing") as err:
         client.request(key, None, Ack, timeout=10)
-    assert not client.rejects.counts
+    assert not isinstance(err.value, Rejected)
+    # a request the service refuses as malformed is told apart (the PT stops offering a refused agent state)
+    with pytest.raises(Rejected, match="rejected: bad request"):
+        client.request(server.keys.bench_echo(4), None, Ack, timeout=10)
+    assert not client.rejects.counts and dict(server.rejects.counts) == {server.keys.bench_echo(4): 1}

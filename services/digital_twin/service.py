@@ -84,9 +84,7 @@ class DigitalTwin:
             if blobs:
                 n_bytes += len(blobs[0])
                 try:
-                    agent, _, agents[vid] = decode_agent_blob(blobs[0], self.layout)
-                    if agent != vid:
-                        raise ProtoError(f"the blob is for agent {agent!r}")
+                    agents[vid] = decode_agent_blob(blobs[0], self.layout, expect_agent=vid)[2]
                 except ProtoError as exc:  # counted under the agent's key; no job is created
                     self.svc.bad_reply(key, exc)
         snap = Snapshot(

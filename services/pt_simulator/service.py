@@ -53,7 +53,15 @@ from proto.messages import (
     VehicleState,
     WorldSnapshot,
 )
-from services.common import RemoteError, Service, add_common_args, query_payload, setup_logging
+from services.common import (
+    REJECTED,
+    Rejected,
+    RemoteError,
+    Service,
+    add_common_args,
+    query_payload,
+    setup_logging,
+)
 from twinloop import physics
 from twinloop.layout import Layout
 from twinloop.scenario import load_scenario
@@ -155,7 +163,7 @@ class PhysicalTwin:
                     ack = self.svc.request(self.keys.host_assign(host), assign, Ack, timeout=self.host_timeout)
                 except RemoteError as exc:
                     log.warning("assign %s to %s failed: %s", vid, host, exc)
-                    rejected += "rejected:" in str(exc)
+                    rejected += isinstance(exc, Rejected)
                     continue
                 if ack and ack[0].ok:
                     self.host_of[vid] = host
@@ -306,9 +314,7 @@ class PhysicalTwin:
                 vid = key.split("/")[-2]
                 blob = reply.ok.payload.to_bytes()
                 try:  # a blob that would not restore must not replace the last good one
-                    agent, _, _ = decode_agent_blob(blob, layout)
-                    if agent != vid:
-                        raise ProtoError(f"the blob is for agent {agent!r}")
+                    decode_agent_blob(blob, layout, expect_agent=vid)
                 except ProtoError as exc:
                     self.svc.rejects.reject(key, f"backup: {exc}")
                     continue
@@ -361,7 +367,7 @@ class PhysicalTwin:
                 query.reply(query.key_expr, encode(self._status()))
             except Exception as exc:
                 self.svc.rejects.reject(str(query.key_expr), str(exc))
-                query.reply_err(f"rejected: {exc}".encode())
+                query.reply_err(f"{REJECTED}{exc}".encode())
             finally:
                 query.drop()
 

@@ -82,9 +82,7 @@ class VehicleHost:
         if msg.agent_blob is not None:
             if not isinstance(self.agents, AgentPool):
                 return Ack(ok=False, error="this run's policy has no agent state")
-            agent, version, state = decode_agent_blob(msg.agent_blob, self.agents.layout)
-            if agent != msg.vid:
-                raise ProtoError(f"Assign: the blob is for agent {agent!r}, not {msg.vid!r}")
+            _, version, state = decode_agent_blob(msg.agent_blob, self.agents.layout, expect_agent=msg.vid)
             try:
                 self.agents.validate_state(state)
             except AgentStateError as exc:
@@ -171,9 +169,7 @@ class VehicleHost:
         """A twin sync: apply the blob whole (weights, plus optimizer/replay if it carries them) or reject it."""
         if not isinstance(self.agents, AgentPool):
             return Ack(ok=False, error="this run's policy has no agent state")
-        agent, _, state = decode_agent_blob(blob, self.agents.layout)
-        if agent != vid:
-            raise ProtoError(f"blob is for agent {agent!r}, not {vid!r}")
+        _, _, state = decode_agent_blob(blob, self.agents.layout, expect_agent=vid)
         parts = {"weights"} | ({"optimizer"} if "adam_m" in state else set()) | ({"replay"} if "replay" in state else set())
         try:
             self.agents.import_state(vid, state, parts)  # validates first: all or nothing

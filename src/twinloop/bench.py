@@ -117,9 +117,10 @@ def _echo_leg(client, which, payload: bytes) -> list[bytes]:  # client: services
 def bench_zenoh_floor(rounds: int = 2000, processes: int = 18, cadence_ms: float = 10.0) -> dict:
     """The messaging floor under `decision_rtt`: the same two legs per tick with handlers that do nothing.
     An embedded router (as `twinloop up`) and `processes` idle echo processes (services/echo.py, standing
-    for the stack's RSUs and hosts); per round, leg 1 queries 2 of them at once with 1 kB (the hosts' DecideRequests), then leg 2 queries 3
-    others at once with 100 B (the RSUs' offloads); rounds are `cadence_ms` apart, so every process sleeps
-    between them as in the stack. Whatever `decision_rtt` measures above this is the services' own work."""
+    for the stack's RSUs and hosts); per round, leg 1 queries 2 of them at once with 1 kB (the hosts'
+    DecideRequests), then leg 2 queries 3 others at once with 100 B (the RSUs' offloads); rounds are
+    `cadence_ms` apart, so every process sleeps between them as in the stack. Whatever `decision_rtt`
+    measures above this is the services' own work."""
     import os
     import subprocess
     import sys
