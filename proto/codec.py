@@ -6,7 +6,7 @@ checks the version, the type and every field; anything wrong raises ProtoError a
 Weight blob (an agent's state, `twinloop.agent.AgentState`): an envelope of type "AgentBlob" whose body is
 {"agent", "version", "arch", "tensors": {name: {"dtype", "shape", "data"}}, "scalars", "checksum"} with
 tensor names `online/<layer>`, `target/<layer>`, optional `adam_m/<layer>`, `adam_v/<layer>`,
-`replay/{s,a,r,s2}`; scalars temperature, updates, optional adam_step; checksum = BLAKE2b-128 over the
+`replay/{s,a,r,s2}`; scalars temperature, updates, optional adam_step and replay_ptr; checksum = BLAKE2b-128 over the
 tensor names, dtypes, shapes and bytes in sorted name order.
 """
 
@@ -110,8 +110,9 @@ def encode_agent_blob(agent_id: str, version: int, state: dict, layout) -> bytes
         for name, arr in state["replay"].items():
             tensors[f"replay/{name}"] = _tensor(arr)
     scalars = {"temperature": float(state["temperature"]), "updates": int(state["updates"])}
-    if "adam_step" in state:
-        scalars["adam_step"] = int(state["adam_step"])
+    for name in ("adam_step", "replay_ptr"):
+        if name in state:
+            scalars[name] = int(state[name])
     body = {"agent": agent_id, "version": int(version), "arch": state["arch"], "tensors": tensors,
             "scalars": scalars, "checksum": _checksum(tensors)}
     return msgpack.packb({"v": PROTO_VERSION, "type": "AgentBlob", "body": body}, use_bin_type=True)
@@ -165,8 +166,9 @@ def decode_agent_blob(payload: bytes, layout, expect_agent: str | None = None) -
             state["replay"] = replay
         state["temperature"] = float(scalars["temperature"])
         state["updates"] = int(scalars["updates"])
-        if "adam_step" in scalars:
-            state["adam_step"] = int(scalars["adam_step"])
+        for name in ("adam_step", "replay_ptr"):
+            if name in scalars:
+                state[name] = int(scalars[name])
     except ProtoError:
         raise
     except Exception as exc:

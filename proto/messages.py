@@ -18,6 +18,8 @@ Finite = Annotated[float, AfterValidator(_finite)]
 NonNeg = Annotated[float, Field(ge=0), AfterValidator(_finite)]
 Positive = Annotated[float, Field(gt=0), AfterValidator(_finite)]
 Vid = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]
+# a PCG64 random stream position (twinloop.agent.export_stream): six uint64 words
+Stream = Annotated[list[Annotated[int, Field(ge=0, lt=2**64)]], Field(min_length=6, max_length=6)]
 
 
 class Message(BaseModel):
@@ -141,6 +143,7 @@ class Assign(Message):
     tick: int = Field(0, ge=0)  # the local backlog is as of this tick
     agent_seed: int = Field(ge=0)
     agent_blob: bytes | None = None  # None: a fresh agent from agent_seed
+    stream: Stream | None = None  # a moved agent's random stream (None: it starts from agent_seed)
 
 
 class Release(Message):
@@ -153,6 +156,7 @@ class Released(Message):
     rate_hz: Positive
     load_cycles: NonNeg
     agent_blob: bytes | None
+    stream: Stream | None = None  # where the agent's random stream stands, for the next host
 
 
 class Ack(Message):

@@ -96,9 +96,12 @@ class Stack:
         else:
             self.router = open_router(self.endpoint)  # embedded: a Python session in router mode
 
-    def add_host(self, name: str | None = None) -> str:
+    def add_host(self, name: str | None = None, join_at_s: float | None = None) -> str:
+        """Start one more vehicle host; with join_at_s it offers itself only once the clock passes that time."""
         name = name or f"host{len([n for n in self.procs if n.startswith('host')])}"
         args = ["--host-id", name]
+        if join_at_s is not None:
+            args += ["--join-at", str(join_at_s)]
         if self.cfg.host_capacity:
             args += ["--capacity", str(self.cfg.host_capacity)]
         self._spawn(name, "services.vehicle_agent", *args)
@@ -118,7 +121,8 @@ class Stack:
         n_servers = sc.n_servers
         self.n_hosts = hosts_needed(max(p.vehicles for p in sc.phases), c.vehicle_hosts, c.host_capacity)
         pt_args = ["--scenario", c.scenario, "--time-scale", str(c.time_scale), "--seed", str(c.seed),
-                   "--clock", c.clock, "--speed", str(c.speed), "--policy", c.policy, "--linger"]
+                   "--clock", c.clock, "--speed", str(c.speed), "--policy", c.policy, "--linger",
+                   "--min-hosts", str(max(1, c.vehicle_hosts))]  # the run starts once the hosts asked for are up
         if not c.learning:
             pt_args.append("--no-learning")
         if c.temperature is not None:

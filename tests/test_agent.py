@@ -16,8 +16,10 @@ from twinloop.agent import (
     RandomPolicy,
     boltzmann_probabilities,
     build_states,
+    export_stream,
     forward,
     server_load_feature,
+    stream_from,
 )
 from twinloop.scenario import AgentConfig
 
@@ -514,3 +516,89 @@ def test_malformed_replay_raises_agent_state_error(replay_a) -> None:
     state["replay"] = {**state["replay"], "a": replay_a}
     with pytest.raises(AgentStateError):
         pool.validate_state(state)
+
+
+# ---- moving an agent between pools (hosts) --------------------------------------------------------------------
+def _live(pool: AgentPool, vid: str, rng: np.random.Generator, steps: int) -> list[int]:
+    """Act, store and learn `steps` times (the host's loop); returns the actions drawn."""
+    slot, actions = pool.slot(vid), []
+    for _ in range(steps):
+        s, _, r = bandit(rng, 1)
+        a = int(pool.act(np.array([slot]), s)[0])
+        pool.store(slot, s[0], a, float(r[0]), s[0])
+        pool.learn(np.array([slot]))
+        actions.append(a)
+    return actions
+
+
+def test_a_moved_agent_continues_exactly_as_if_it_had_stayed() -> None:
+    """State plus stream is the whole agent: a full (wrapped) buffer, its sampling and its action draws."""
+    cfg = small_cfg(buffer_size=30, batch_size=8, learning_starts=8)
+    src = AgentPool(cfg, S_DIM, N_ACT)
+    src.add("v", 3)
+    _live(src, "v", np.random.default_rng(0), 47)  # the buffer wraps: ptr != 0
+    assert src.buf_size[src.slot("v")] == 30 and src.buf_ptr[src.slot("v")] == 17
+    state, stream = src.export_state("v"), src.export_stream("v")
+    dst = AgentPool(cfg, S_DIM, N_ACT)
+    dst.add("other", 1)  # the moved agent lands in another slot
+    dst.add("v", 999, state, stream)  # a different seed: the stream, not the seed, must win
+    stayed = _live(src, "v", np.random.default_rng(5), 40)
+    moved = _live(dst, "v", np.random.default_rng(5), 40)
+    assert moved == stayed
+    full_state_equal(dst.export_state("v"), src.export_state("v"))
+    assert dst.export_stream("v") == src.export_stream("v")
+
+
+def test_without_the_stream_or_the_replay_ptr_a_moved_agent_drifts() -> None:
+    """Why both travel: drop either and the agent's future differs (so the test above can fail)."""
+    cfg = small_cfg(buffer_size=30, batch_size=8, learning_starts=8)
+    src = AgentPool(cfg, S_DIM, N_ACT)
+    src.add("v", 3)
+    _live(src, "v", np.random.default_rng(0), 47)
+    state, stream = src.export_state("v"), src.export_stream("v")
+    no_ptr = {k: v for k, v in state.items() if k != "replay_ptr"}
+    reseeded, unrotated = AgentPool(cfg, S_DIM, N_ACT), AgentPool(cfg, S_DIM, N_ACT)
+    reseeded.add("v", 3, state)
+    unrotated.add("v", 3, no_ptr, stream)
+    stayed = _live(src, "v", np.random.default_rng(5), 40)
+    assert _live(reseeded, "v", np.random.default_rng(5), 40) != stayed
+    _live(unrotated, "v", np.random.default_rng(5), 40)
+    assert not np.array_equal(unrotated.export_state("v")["online"], src.export_state("v")["online"])
+
+
+def test_stream_round_trip_and_rejects() -> None:
+    rng = np.random.default_rng(42)
+    rng.random(3)
+    rng.integers(10, size=5, dtype=np.uint32)  # leaves a buffered half word (has_uint32)
+    words = export_stream(rng)
+    assert len(words) == 6 and all(0 <= w < 2**64 for w in words)
+    copy_ = stream_from(words)
+    np.testing.assert_array_equal(copy_.random(10), rng.random(10))
+    good = export_stream(rng)
+    bad = [good[:5], [*good[:3], good[3] - 1, *good[4:]], [*good[:4], 2, good[5]], [-1, *good[1:]],
+           [2**64, *good[1:]], [float(good[0]), *good[1:]], "abc"]
+    pool = AgentPool(small_cfg(), S_DIM, N_ACT)
+    for words in bad:
+        with pytest.raises(AgentStateError):
+            stream_from(words)  # type: ignore[arg-type]
+        with pytest.raises(AgentStateError):
+            pool.add("v", 1, None, words)  # type: ignore[arg-type]
+        assert "v" not in pool and len(pool) == 0
+
+
+@pytest.mark.parametrize("ptr", [-1, 30, 7, 3.0])
+def test_replay_ptr_that_does_not_fit_is_rejected(ptr) -> None:
+    pool = AgentPool(small_cfg(buffer_size=30, batch_size=8, learning_starts=8), S_DIM, N_ACT)
+    pool.add("v", 3)
+    fill(pool, 0, np.random.default_rng(0), 12)  # 12 of 30: ptr must be 12
+    state = {**pool.export_state("v"), "replay_ptr": ptr}
+    with pytest.raises(AgentStateError, match="replay_ptr"):
+        pool.validate_state(state)
+
+
+def test_random_policy_moves_with_its_stream() -> None:
+    src, dst = RandomPolicy(0.25, 17), RandomPolicy(0.25, 17)
+    slot = src.add("v", 7)
+    src.act(np.full(13, slot), np.zeros((13, 1)))
+    moved = dst.add("v", 0, None, src.export_stream("v"))
+    np.testing.assert_array_equal(dst.act(np.full(50, moved), np.zeros((50, 1))), src.act(np.full(50, slot), np.zeros((50, 1))))

@@ -28,6 +28,7 @@ from proto.messages import (
     Held,
     OffloadRequest,
     OffloadTask,
+    Released,
     RsuStatus,
     TaskIn,
     TaskMetric,
@@ -64,6 +65,7 @@ ROUND_TRIP = [
                   tasks=[TaskIn(vid="v1", task_id=0, data_bits=1e6, demand_cycles=1e9, uplink_bps=[1e6, 0.0])],
                   temperature_override=0.1),
     Assign(vid="v9", number=9, rate_hz=8e8, load_cycles=0.0, tick=4, agent_seed=123, agent_blob=b"\x00\x01\xff"),
+    Released(vid="v9", rate_hz=8e8, load_cycles=1e8, agent_blob=None, stream=[2**64 - 1, 0, 5, 2**63 + 1, 1, 2**32 - 1]),
     TickMetrics(tick=2, t=1.0, server_rate_hz=[2e9], vehicles=3, tasks=[
         TaskMetric(sim_time=1.0, vehicle="v1", task_id=5, template=0, demand_cycles=1e9, data_bits=2e6, action=3,
                    latency_s=0.25, phase=0)]),
@@ -209,7 +211,7 @@ def test_agent_blob_tensor_naming(pool: AgentPool, layout: Layout) -> None:
     assert len(names) == 4 * len(layout.shapes) + 4
     assert body["tensors"]["online/trunk1.w"]["shape"] == [52, 256]
     assert body["tensors"]["online/trunk1.w"]["dtype"] == "<f4"
-    assert set(body["scalars"]) == {"temperature", "updates", "adam_step"}
+    assert set(body["scalars"]) == {"temperature", "updates", "adam_step", "replay_ptr"}
     assert len(body["checksum"]) == 16  # BLAKE2b-128
 
 
@@ -217,7 +219,7 @@ def test_weights_only_blob(pool: AgentPool, layout: Layout) -> None:
     state = pool.export_state("v1", optimizer=False, replay=False)
     agent, _, got = decode_agent_blob(encode_agent_blob("v1", 0, state, layout), layout)
     assert agent == "v1"
-    assert not {"adam_m", "adam_v", "adam_step", "replay"} & set(got)
+    assert not {"adam_m", "adam_v", "adam_step", "replay", "replay_ptr"} & set(got)
     _assert_states_equal(state, got)
     pool.validate_state(got)
 
@@ -386,3 +388,13 @@ def test_reject_counter_counts_per_key(caplog: pytest.LogCaptureFixture) -> None
     last = caplog.records[-1].getMessage()
     assert "host:h1" in last and "twinloop/d/agent/v1/state" in last and "checksum mismatch" in last
     assert "(2 so far)" in caplog.records[1].getMessage()
+
+
+@pytest.mark.parametrize("stream", [[1, 2, 3, 4, 5], [1, 2, 3, 4, 5, 6, 7], [-1, 0, 0, 1, 0, 0], [1.5, 0, 0, 1, 0, 0],
+                                    ["a", 0, 0, 1, 0, 0]])
+def test_a_stream_is_six_uint64_words(stream) -> None:
+    good = encode(Assign(vid="v1", number=1, rate_hz=8e8, agent_seed=1, stream=[0, 0, 0, 1, 0, 0]))
+    env = _unpack(good)
+    env["body"]["stream"] = stream
+    with pytest.raises(ProtoError, match="stream"):
+        decode(_pack(env), Assign)

@@ -159,6 +159,31 @@ def test_assign_release_round_trip(sc) -> None:
     assert other.vehicles["v1"].version == 3  # the same agent, so the same weight version
 
 
+def test_a_moved_vehicle_draws_what_it_would_have_drawn(sc) -> None:
+    """Release hands over the agent's random stream; the next host continues it (for the D3QN pool and
+    the Random baseline alike), so where a vehicle runs never changes its actions."""
+    for policy in ("d3qn", "random"):
+        stay, leave, arrive = (VehicleHost(sc, policy, False, 0) for _ in range(3))
+        for host in (stay, leave):
+            assert host.assign(_assign("v1")).ok
+            host.decide(_request(sc, 1, ["v1"], 0, np.random.default_rng(1)))
+        rel = leave.release(Release(vid="v1", tick=1))
+        assert rel.stream is not None and len(rel.stream) == 6
+        assert arrive.assign(_assign("v1", tick=1, agent_blob=rel.agent_blob, stream=rel.stream)).ok
+        for tick in range(2, 40):
+            a = stay.decide(_request(sc, tick, ["v1"], tick, np.random.default_rng(tick), temperature_override=5.0))
+            b = arrive.decide(_request(sc, tick, ["v1"], tick, np.random.default_rng(tick), temperature_override=5.0))
+            assert a == b, (policy, tick)
+
+
+def test_an_assign_with_a_bad_stream_changes_nothing(sc) -> None:
+    host = _host(sc)
+    even_increment = [0, 1, 0, 2, 0, 0]
+    with pytest.raises(ProtoError, match="stream"):
+        host.assign(_assign("v1", stream=even_increment))
+    assert "v1" not in host.vehicles and "v1" not in host.agents
+
+
 def test_capacity_full_and_duplicate(sc) -> None:
     host = _host(sc)
     assert host.assign(_assign("v1", 1)).ok and host.assign(_assign("v2", 2)).ok

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -32,13 +33,17 @@ def processes_of(deployment: str) -> list[str]:
 @pytest.mark.parametrize("method", ["random", "dt-k1"])
 def test_services_equal_inprocess(method: str, tmp_path: Path) -> None:
     """Lockstep services and the in-process engine give identical per-task results for one seed, with a
-    seeded random policy and with learning agents and a twin trigger."""
+    seeded random policy and with learning agents and a twin trigger, while a host joining mid-run takes
+    half the vehicles (each moves with its weights, optimizer, replay buffer and random stream)."""
     scale = 0.02
     sc = load_scenario("reference").scaled(scale)
     spec = parse_method(method)
     # agent backups on (dt-k1): they only read agent state, so they must not change a single result
     ours = run_on_services("reference", sc, spec, 3, scale, tmp_path, tmp_path / "svc", vehicle_hosts=2,
-                           backup_every_s=2.0 if spec.k else 0.0)
+                           backup_every_s=2.0 if spec.k else 0.0, late_host_at_s=8.0)
+    pt_log = (tmp_path / "svc" / f"{spec.name}-seed3" / "logs" / "pt.log").read_text()
+    moved = [int(m) for m in re.findall(r"rebalanced at tick \d+: moved (\d+) vehicle", pt_log)]
+    assert sum(moved) >= 5, pt_log[-2000:]
     ref = run_method(sc, spec, 3, scale, tmp_path)
     key = lambda r: (r.sim_time, r.vehicle, r.task_id, r.action, r.latency_s)  # noqa: E731
     assert len(ref.records) > 300

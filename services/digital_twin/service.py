@@ -162,7 +162,7 @@ class DigitalTwin:
         full = self.sc.twin.sync_carries == "full"
         calls = {}
         for vid, state in result.agents.items():
-            carried = {k: v for k, v in state.items() if full or k not in ("adam_m", "adam_v", "adam_step", "replay")}
+            carried = {k: v for k, v in state.items() if full or k not in ("adam_m", "adam_v", "adam_step", "replay", "replay_ptr")}
             blob = encode_agent_blob(vid, 0, carried, self.layout)
             calls[vid] = self.svc.start_request(self.keys.agent_state(vid), blob, timeout=30)
         synced = rejected = 0

@@ -106,6 +106,7 @@ class PhysicalTwin:
         self.world.on_leave.append(self._leave)
         self._rate_before = world.server_rate.copy()
         self._phase_seen = -1
+        self._rebalance_due = False  # a host joined during a hold
         self.timeout = 60.0
         self.host_timeout = 15.0  # a host silent this long on a tick's request has failed
         self.timings: list[tuple[int, int, float, float, float, float]] = []  # tick, tasks, status/decide/offload/outcome ms
@@ -115,10 +116,12 @@ class PhysicalTwin:
         host = str(sample.key_expr).rsplit("/", 1)[-1]
         self.host_events.put((host, sample.kind == zenoh.SampleKind.PUT))
 
-    def _host_changes(self) -> None:
+    def _host_changes(self, rebalance: bool = True) -> None:
         """Apply every pending join/leave first, then move vehicles: when several hosts leave at once
-        (a scale-down), none of them is chosen as the new home of another's vehicles."""
-        joined, left = False, []
+        (a scale-down), none of them is chosen as the new home of another's vehicles. rebalance=False (in
+        a hold, while the twin may be reading or writing agents by vehicle key) takes a leaving host's
+        vehicles back, so none is lost, but leaves a new host's share for after the hold."""
+        joined, left = self._rebalance_due, []
         while True:
             try:
                 host, alive = self.host_events.get_nowait()
@@ -134,7 +137,8 @@ class PhysicalTwin:
                 log.info("host %s left (%d hosts)", host, len(self.hosts))
         for host in left:
             self._rehome(host)
-        if joined:
+        self._rebalance_due = joined and not rebalance
+        if joined and rebalance:
             self._rebalance()
 
     def _load(self) -> dict[str, int]:
@@ -150,7 +154,7 @@ class PhysicalTwin:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no vehicle host came up (need {n})")
             time.sleep(0.05)
-            self._host_changes()
+            self._host_changes(rebalance=False)  # placing a vehicle: no moves nested in it
 
     def _place(self, vid: str, assign: Assign) -> bool:
         """Give a vehicle to the least-loaded live host that accepts it; False when every host rejected the
@@ -171,18 +175,21 @@ class PhysicalTwin:
             if rejected == len(self.hosts):
                 return False
             time.sleep(0.2)  # every host is full: wait for one more
-            self._host_changes()
+            self._host_changes(rebalance=False)
 
-    def _home(self, vid: str, blob: bytes | None, rate_hz: float | None = None, load_cycles: float | None = None) -> None:
+    def _home(self, vid: str, blob: bytes | None, rate_hz: float | None = None, load_cycles: float | None = None,
+              stream: list[int] | None = None) -> None:
         """Place a vehicle on a live host with this agent (None: a fresh one from its seeded stream); its
-        CPU rate and backlog default to the PT's mirror of the vehicle."""
+        CPU rate and backlog default to the PT's mirror of the vehicle. A moved vehicle brings its random
+        stream, so where it runs never changes what it draws."""
         fleet = self.world.fleet
         k = fleet.ids.index(vid)
         number = int(fleet.number[k])
         assign = Assign(vid=vid, number=number, tick=self.world.tick,
                         rate_hz=float(fleet.rate[k]) if rate_hz is None else rate_hz,
                         load_cycles=float(fleet.load[k]) if load_cycles is None else load_cycles,
-                        agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob)
+                        agent_seed=stream_seed(self.world.seed, STREAM_AGENT, number), agent_blob=blob,
+                        stream=stream)
         if self._place(vid, assign):
             return
         if blob is None:
@@ -190,7 +197,7 @@ class PhysicalTwin:
         # an agent state no host accepts (say, weights gone non-finite): counted and logged, never a hang
         self.lost_states += 1
         log.error("every host rejected the agent state of %s: it restarts with a fresh agent", vid)
-        if not self._place(vid, assign.model_copy(update={"agent_blob": None})):
+        if not self._place(vid, assign.model_copy(update={"agent_blob": None, "stream": None})):
             raise RuntimeError(f"every host rejected the Assign of {vid} (see the hosts' logs)")
 
     def _join(self, vid: str, number: int, state) -> None:
@@ -238,22 +245,24 @@ class PhysicalTwin:
             return False
         r = rel[0]
         del self.host_of[vid]
-        self._home(vid, r.agent_blob, r.rate_hz, r.load_cycles)
+        self._home(vid, r.agent_blob, r.rate_hz, r.load_cycles, r.stream)
         return True
 
     def _rebalance(self) -> None:
         """A new host takes vehicles from the busiest ones until loads differ by at most one."""
+        moved = 0
         while True:
             load = self._load()
-            if not load:
-                return
-            busiest = max(load, key=lambda h: (load[h], h))
-            idlest = min(load, key=lambda h: (load[h], h))
-            if load[busiest] - load[idlest] <= 1:
-                return
+            busiest = max(load, key=lambda h: (load[h], h), default=None)
+            idlest = min(load, key=lambda h: (load[h], h), default=None)
+            if busiest is None or load[busiest] - load[idlest] <= 1:
+                break
             vid = max(v for v, h in self.host_of.items() if h == busiest)
             if not self._move(vid, busiest):
-                return
+                break
+            moved += 1
+        if moved:
+            log.info("rebalanced at tick %d: moved %d vehicle(s) over %d hosts", self.world.tick, moved, len(self.hosts))
 
     def _rehome(self, gone: str, answering: bool = True) -> None:
         """A host left: take its vehicles back and place them on the other hosts. A host leaving gracefully
@@ -278,7 +287,7 @@ class PhysicalTwin:
             del self.host_of[vid]
             if vid in released:
                 r = released[vid]
-                self._home(vid, r.agent_blob, r.rate_hz, r.load_cycles)
+                self._home(vid, r.agent_blob, r.rate_hz, r.load_cycles, r.stream)
                 continue
             blob = self.backups.get(vid)
             if blob is None:
@@ -377,7 +386,7 @@ class PhysicalTwin:
         while not self.svc.stop.is_set():
             if self._handle_controls():
                 break
-            self._host_changes()
+            self._host_changes(rebalance=False)
             time.sleep(0.002)
         self.held = False
 

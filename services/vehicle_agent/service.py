@@ -13,6 +13,7 @@ import argparse
 import logging
 import os
 import socket
+import threading
 import time
 from dataclasses import dataclass
 
@@ -23,6 +24,7 @@ from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_bl
 from proto.messages import (
     Ack,
     Assign,
+    Clock,
     DecideReply,
     DecideRequest,
     Decision,
@@ -83,11 +85,10 @@ class VehicleHost:
             if not isinstance(self.agents, AgentPool):
                 return Ack(ok=False, error="this run's policy has no agent state")
             _, version, state = decode_agent_blob(msg.agent_blob, self.agents.layout, expect_agent=msg.vid)
-            try:
-                self.agents.validate_state(state)
-            except AgentStateError as exc:
-                raise ProtoError(f"Assign: agent state rejected: {exc}") from None
-        self.agents.add(msg.vid, msg.agent_seed, state)
+        try:  # validates the state and the stream before anything changes
+            self.agents.add(msg.vid, msg.agent_seed, state, msg.stream)
+        except AgentStateError as exc:
+            raise ProtoError(f"Assign: agent state rejected: {exc}") from None
         # a moved agent keeps its weight version: it is the same agent on another host
         self.vehicles[msg.vid] = Vehicle(msg.number, np.float64(msg.rate_hz), np.float64(msg.load_cycles), msg.tick,
                                          version=version)
@@ -100,8 +101,10 @@ class VehicleHost:
         blob = None
         if isinstance(self.agents, AgentPool):
             blob = encode_agent_blob(msg.vid, v.version, self.agents.export_state(msg.vid), self.agents.layout)
+        stream = self.agents.export_stream(msg.vid)  # the next host continues its draws where they stand
         self.agents.remove(msg.vid)
-        return Released(vid=msg.vid, rate_hz=float(v.rate), load_cycles=float(v.load), agent_blob=blob)
+        return Released(vid=msg.vid, rate_hz=float(v.rate), load_cycles=float(v.load), agent_blob=blob,
+                        stream=stream)
 
     def decide(self, req: DecideRequest) -> DecideReply:
         n_servers = self.sc.n_servers
@@ -180,11 +183,37 @@ class VehicleHost:
         return Ack(ok=True, version=v.version)
 
 
+def _env_float(name: str) -> float | None:
+    value = os.environ.get(name, "")
+    return float(value) if value else None
+
+
+def wait_for_clock(svc: Service, t_s: float) -> None:
+    """Block until the PT's clock reaches t_s (or we are stopped); the callback only sets an event."""
+    reached = threading.Event()
+
+    def on_clock(sample) -> None:
+        try:
+            if decode(sample.payload.to_bytes(), Clock).t >= t_s:
+                reached.set()
+        except ProtoError as exc:
+            svc.rejects.reject(svc.keys.pt_clock, str(exc))
+
+    sub = svc.session.declare_subscriber(svc.keys.pt_clock, on_clock)
+    log.info("waiting for the clock to pass t=%g s before joining", t_s)
+    while not reached.wait(0.1) and not svc.stop.is_set():
+        pass
+    sub.undeclare()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vehicle_agent", description=__doc__)
     p.add_argument("--host-id", default=os.environ.get("TWINLOOP_HOST_ID") or f"{socket.gethostname()}-{os.getpid()}")
     p.add_argument("--capacity", type=int, default=int(os.environ.get("TWINLOOP_CAPACITY", "0")),
                    help="most vehicles this host takes (0: no limit; 1: one process per vehicle)")
+    p.add_argument("--join-at", type=float, default=_env_float("TWINLOOP_JOIN_AT"), metavar="T_S",
+                   help="come up ready but offer itself to the PT only once the run's clock passes T_S simulated "
+                        "seconds (a scripted scale-out)")
     add_common_args(p)
     args = p.parse_args(argv)
     setup_logging(args.log_level, f"host:{args.host_id}")
@@ -227,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     svc.serve(keys.host_release(args.host_id), release)
     svc.serve(keys.host_decide(args.host_id), lambda q: encode(host.decide(decode(query_payload(q), DecideRequest))))
     svc.serve(keys.host_outcome(args.host_id), lambda q: encode(host.outcome(decode(query_payload(q), OutcomeRequest))))
+    if args.join_at is not None:
+        wait_for_clock(svc, args.join_at)
     token = svc.session.liveliness().declare_token(keys.alive("host", args.host_id))
     log.info("host %s ready (capacity %s, policy %s)", args.host_id, args.capacity or "unlimited", info.policy)
     svc.ready()

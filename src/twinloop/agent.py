@@ -28,11 +28,40 @@ import torch.nn.functional as F
 from twinloop.layout import Layout
 from twinloop.scenario import AgentConfig
 
-AgentState = dict  # {"arch", "online", "target", "adam_m", "adam_v", "adam_step", "replay", "temperature", "updates"}
+AgentState = dict  # {"arch", "online", "target", "adam_m", "adam_v", "adam_step", "replay", "replay_ptr",
+#                     "temperature", "updates"}
+Stream = list[int]  # an agent's random stream position: PCG64 state hi/lo, inc hi/lo, has_uint32, uinteger
 
 
 class AgentStateError(ValueError):
     """An agent state that does not fit this pool (wrong architecture, shapes, dtypes or values)."""
+
+
+_U64 = 2**64 - 1
+
+
+def export_stream(rng: np.random.Generator) -> Stream:
+    """Where `rng` (a default_rng, PCG64) stands, as six uint64 words: what a moved agent takes along so
+    that it draws exactly what it would have drawn on its old host."""
+    s = rng.bit_generator.state
+    if s["bit_generator"] != "PCG64":
+        raise AgentStateError(f"only PCG64 streams travel, not {s['bit_generator']}")
+    state, inc = s["state"]["state"], s["state"]["inc"]
+    return [state >> 64, state & _U64, inc >> 64, inc & _U64, int(s["has_uint32"]), int(s["uinteger"])]
+
+
+def stream_from(words: Stream) -> np.random.Generator:
+    """The generator `export_stream` described; AgentStateError (nothing built) for malformed words."""
+    if not isinstance(words, (list, tuple)) or len(words) != 6 or \
+            not all(isinstance(w, int) and 0 <= w <= _U64 for w in words):
+        raise AgentStateError("a stream is six integers in 0..2**64-1")
+    inc = (words[2] << 64) | words[3]
+    if inc % 2 == 0 or words[4] not in (0, 1) or words[5] >= 2**32:
+        raise AgentStateError("not a PCG64 stream (the increment is odd, has_uint32 0/1, uinteger 32 bits)")
+    bg = np.random.PCG64()
+    bg.state = {"bit_generator": "PCG64", "state": {"state": (words[0] << 64) | words[1], "inc": inc},
+                "has_uint32": words[4], "uinteger": words[5]}
+    return np.random.Generator(bg)
 
 
 def forward(layout: Layout, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -217,12 +246,14 @@ class AgentPool:
     def slot(self, agent_id: str) -> int:
         return self.slot_of[agent_id]
 
-    def add(self, agent_id: str, seed: int, state: AgentState | None = None) -> int:
-        """Create agent `agent_id` with its own random stream; cold (seeded init) or from `state`."""
+    def add(self, agent_id: str, seed: int, state: AgentState | None = None, stream: Stream | None = None) -> int:
+        """Create agent `agent_id`; cold (seeded init) or from `state`. Its random stream starts from `seed`,
+        or continues from `stream` (an agent moved from another pool). Nothing changes if either is bad."""
         if agent_id in self.slot_of:
             raise KeyError(f"agent {agent_id} already exists")
         if state is not None:
             self.validate_state(state)
+        rng = np.random.default_rng(seed) if stream is None else stream_from(stream)
         try:
             slot = self.ids.index(None)
         except ValueError:
@@ -230,7 +261,7 @@ class AgentPool:
             self._grow(max(64, 2 * self._cap))
         self.ids[slot] = agent_id
         self.slot_of[agent_id] = slot
-        self.rngs[slot] = np.random.default_rng(seed)
+        self.rngs[slot] = rng
         if state is None:  # a state brings its own weights: skip the (QR-based) orthogonal init
             params = init_params(self.layout, self.cfg.init_gain, seed)
             self.online[slot] = params
@@ -255,6 +286,9 @@ class AgentPool:
         return state
 
     # ---- state export / import ------------------------------------------------------------------
+    def export_stream(self, agent_id: str) -> Stream:
+        return export_stream(self.rngs[self.slot_of[agent_id]])
+
     def export_state(self, agent_id: str, optimizer: bool = True, replay: bool = True) -> AgentState:
         i = self.slot_of[agent_id]
         state: AgentState = {
@@ -278,6 +312,8 @@ class AgentPool:
                 "r": self.buf_r[i, order].copy(),
                 "s2": self.buf_s2[i, order].copy(),
             }
+            # where the next transition goes: with a full buffer, sampling indices and overwrites depend on it
+            state["replay_ptr"] = int(self.buf_ptr[i])
         return state
 
     def validate_state(self, state: AgentState) -> None:
@@ -319,6 +355,10 @@ class AgentPool:
             check_array("replay.r", rep.get("r"), (n,), np.float32)
             if n and (rep["a"].min() < 0 or rep["a"].max() >= self.layout.n_actions):
                 raise AgentStateError("replay.a holds an action outside 0..n_actions-1")
+            if "replay_ptr" in state:
+                ptr, R = state["replay_ptr"], self.cfg.buffer_size
+                if not isinstance(ptr, int) or not (0 <= ptr < R) or (n < R and ptr != n):
+                    raise AgentStateError(f"replay_ptr {ptr!r} does not fit {n} transitions in a buffer of {R}")
         t = state.get("temperature")
         if not isinstance(t, float) or not math.isfinite(t) or t <= 0:
             raise AgentStateError("temperature must be a positive finite float")
@@ -342,12 +382,15 @@ class AgentPool:
             self.adam_v[i] = torch.from_numpy(state["adam_v"])
             self.adam_step[i] = state["adam_step"]
         if "replay" in parts and "replay" in state:
-            rep = state["replay"]
+            rep, R = state["replay"], self.cfg.buffer_size
             n = len(rep["a"])
-            self.buf_s[i, :n], self.buf_a[i, :n] = rep["s"], rep["a"]
-            self.buf_r[i, :n], self.buf_s2[i, :n] = rep["r"], rep["s2"]
+            # chronological in the state; a full buffer goes back to its old storage order (oldest at ptr)
+            ptr = state.get("replay_ptr", n % R)
+            at = (np.arange(n) + (ptr if n == R else 0)) % R
+            self.buf_s[i, at], self.buf_a[i, at] = rep["s"], rep["a"]
+            self.buf_r[i, at], self.buf_s2[i, at] = rep["r"], rep["s2"]
             self.buf_size[i] = n
-            self.buf_ptr[i] = n % self.cfg.buffer_size
+            self.buf_ptr[i] = ptr
         if "temperature" in parts:
             self.temperature[i] = state["temperature"]
 
@@ -483,16 +526,20 @@ class RandomPolicy:
     def slot(self, agent_id: str) -> int:
         return self.slot_of[agent_id]
 
-    def add(self, agent_id: str, seed: int, state: AgentState | None = None) -> int:
+    def add(self, agent_id: str, seed: int, state: AgentState | None = None, stream: Stream | None = None) -> int:
+        rng = np.random.default_rng(seed) if stream is None else stream_from(stream)
         slot = self.rngs.index(None) if None in self.rngs else len(self.rngs)
         if slot == len(self.rngs):
             self.rngs.append(None)
-        self.rngs[slot] = np.random.default_rng(seed)
+        self.rngs[slot] = rng
         self.slot_of[agent_id] = slot
         return slot
 
     def remove(self, agent_id: str) -> None:
         self.rngs[self.slot_of.pop(agent_id)] = None
+
+    def export_stream(self, agent_id: str) -> Stream:
+        return export_stream(self.rngs[self.slot_of[agent_id]])
 
     def act(self, slots: np.ndarray, states: np.ndarray, temperature: np.ndarray | None = None) -> np.ndarray:
         out = np.empty(len(slots), dtype=np.int64)

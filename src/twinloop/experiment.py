@@ -60,8 +60,10 @@ def free_port() -> int:
 
 def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, time_scale: float, ckpt: Path,
                     work: Path, vehicle_hosts: int = 2, timeout_s: float = 7200.0,
-                    backup_every_s: float = 0.0) -> MethodResult:
-    """One (method, seed) over the whole Zenoh stack in lockstep; the same MethodResult as in-process."""
+                    backup_every_s: float = 0.0, late_host_at_s: float | None = None) -> MethodResult:
+    """One (method, seed) over the whole Zenoh stack in lockstep; the same MethodResult as in-process.
+    late_host_at_s: one more vehicle host joins once the run's clock passes this simulated time, so that
+    vehicles move between hosts mid-run (which must not change a single result)."""
     from services.launcher import Stack, StackConfig
     from twinloop.world import TaskRecord
 
@@ -79,6 +81,8 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
     )  # fmt: skip
     wall = time.perf_counter()
     with Stack(cfg) as stack:
+        if late_host_at_s is not None:
+            stack.add_host("host-late", join_at_s=late_host_at_s)
         deadline = time.monotonic() + timeout_s
         while not (run_dir / "events.json").exists():
             dead = [n for n, ok in stack.alive().items() if not ok]
