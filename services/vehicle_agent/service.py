@@ -258,6 +258,9 @@ def main(argv: list[str] | None = None) -> int:
     svc.serve(keys.host_outcome(args.host_id), lambda q: encode(host.outcome(decode(query_payload(q), OutcomeRequest))))
     if args.join_at is not None:
         wait_for_clock(svc, args.join_at)
+        if svc.stop.is_set():  # stopped before its time came: it never joined, so there is nothing to hand back
+            svc.close()
+            return 0
     token = svc.session.liveliness().declare_token(keys.alive("host", args.host_id))
     log.info("host %s ready (capacity %s, policy %s)", args.host_id, args.capacity or "unlimited", info.policy)
     svc.ready()
