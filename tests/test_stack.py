@@ -8,6 +8,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -349,10 +350,14 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
             pt("hold_at", t=20.0, reason="test")
             pt("resume")
             wait_for(lambda: (s := pt("status")) and s.held and s.t >= 20, 60, "the hold at t = 20 s")
-            stack.add_host("host0")  # the rebalance (applied while held) moves half of them: release -> assign
+            stack.add_host("host0")
+            joined = wait_for(lambda: (s := pt("status")) and "host0" in s.hosts and s, 90, "host0 at the PT")
+            # a hold is where the twin reads and writes agents by vehicle key: nothing moves until it ends
+            time.sleep(1.0)
+            assert "host0" not in pt("status").vehicles.values() and joined.held
+            pt("resume")  # now the rebalance moves half of them: release -> assign
             moved = wait_for(lambda: (s := pt("status")) and "host0" in s.vehicles.values() and s, 90,
                              "vehicles on host0")
-            pt("resume")
             end = wait_for(lambda: (s := pt("status")) and s.done and s, 180, "the run end", step=0.5)
         finally:
             fake.close()
