@@ -38,6 +38,14 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
 
 def setup_logging(level: str, name: str) -> None:
     logging.basicConfig(level=level.upper(), format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    init_zenoh_log()
+
+
+def init_zenoh_log() -> None:
+    """Zenoh's own errors (a transport it closes, a push it cannot make) into this process's output, plain
+    text; RUST_LOG overrides the level. Without this the Zenoh runtime is silent when it wedges."""
+    os.environ.setdefault("NO_COLOR", "1")
+    zenoh.init_log_from_env_or("error")
 
 
 def zenoh_config(mode: str, endpoints: Iterable[str], listen: bool = False) -> zenoh.Config:
@@ -68,6 +76,7 @@ def open_session(connect: str, timeout_s: float | None = None) -> zenoh.Session:
 
 def open_router(listen: str | list[str]) -> zenoh.Session:
     """An embedded Zenoh router (a Python session in router mode routes between clients)."""
+    init_zenoh_log()
     return zenoh.open(zenoh_config("router", [listen] if isinstance(listen, str) else listen, listen=True))
 
 
