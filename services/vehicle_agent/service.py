@@ -268,14 +268,16 @@ def main(argv: list[str] | None = None) -> int:
     # leave gracefully: drop the token so the PT re-homes our vehicles, and keep serving its release
     # requests (they carry every agent's state) until none is left or the PT itself is gone
     token.undeclare()
-    deadline = time.monotonic() + 20.0
+    deadline, pt_alive = time.monotonic() + 20.0, True
     while host.vehicles and time.monotonic() < deadline:
-        pt_alive = [r for r in svc.session.liveliness().get(keys.alive("pt", "pt"), timeout=1) if r.ok]
+        pt_alive = any(r.ok for r in svc.session.liveliness().get(keys.alive("pt", "pt"), timeout=1))
         if not pt_alive:
             break
         time.sleep(0.1)
-    if host.vehicles:
+    if host.vehicles and pt_alive:
         log.warning("leaving with %d vehicle(s) not handed back", len(host.vehicles))
+    elif host.vehicles:  # the whole stack is going down (or the PT died): nobody to hand them to
+        log.info("the PT is gone: leaving with %d vehicle(s)", len(host.vehicles))
     for qbl in agent_queryables.values():
         qbl.undeclare()
     svc.close()
