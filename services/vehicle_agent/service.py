@@ -183,11 +183,6 @@ class VehicleHost:
         return Ack(ok=True, version=v.version)
 
 
-def _env_float(name: str) -> float | None:
-    value = os.environ.get(name, "")
-    return float(value) if value else None
-
-
 def wait_for_clock(svc: Service, t_s: float) -> None:
     """Block until the PT's clock reaches t_s (or we are stopped); the callback only sets an event."""
     reached = threading.Event()
@@ -211,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--host-id", default=os.environ.get("TWINLOOP_HOST_ID") or f"{socket.gethostname()}-{os.getpid()}")
     p.add_argument("--capacity", type=int, default=int(os.environ.get("TWINLOOP_CAPACITY", "0")),
                    help="most vehicles this host takes (0: no limit; 1: one process per vehicle)")
-    p.add_argument("--join-at", type=float, default=_env_float("TWINLOOP_JOIN_AT"), metavar="T_S",
+    # a string default goes through type=float too, so a bad TWINLOOP_JOIN_AT is argparse's clear error
+    p.add_argument("--join-at", type=float, default=os.environ.get("TWINLOOP_JOIN_AT") or None, metavar="T_S",
                    help="come up ready but offer itself to the PT only once the run's clock passes T_S simulated "
                         "seconds (a scripted scale-out)")
     add_common_args(p)
