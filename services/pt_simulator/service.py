@@ -253,9 +253,11 @@ class PhysicalTwin:
         moved = 0
         while True:
             load = self._load()
-            busiest = max(load, key=lambda h: (load[h], h), default=None)
-            idlest = min(load, key=lambda h: (load[h], h), default=None)
-            if busiest is None or load[busiest] - load[idlest] <= 1:
+            if not load:
+                break
+            busiest = max(load, key=lambda h: (load[h], h))
+            idlest = min(load, key=lambda h: (load[h], h))
+            if load[busiest] - load[idlest] <= 1:
                 break
             vid = max(v for v, h in self.host_of.items() if h == busiest)
             if not self._move(vid, busiest):
