@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 
-.PHONY: setup compose-plugin images run run-inprocess test lint bench quick clean
+.PHONY: setup compose-plugin images run run-inprocess test test-fast lint bench quick clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -39,12 +39,18 @@ run-inprocess: setup
 quick: setup
 	$(BIN)/twinloop experiment --scenario reference --methods all --time-scale 0.05 --out runs/quick
 
+# ruff, then the layers (pyproject.toml [tool.importlinter]): services > proto > twinloop, imports only point down.
 lint: setup
 	$(BIN)/ruff check src tests services proto docker
+	$(BIN)/lint-imports --no-cache --no-logo
 
 # Unit and stack tests, and the container tests wherever a Docker engine answers (they build the images).
 test: setup lint
 	$(BIN)/python -m pytest -q
+
+# The inner loop (under two minutes on 2 cores): everything but the `slow` (stack, end-to-end) and `docker` tests.
+test-fast: setup lint
+	$(BIN)/python -m pytest -q -m "not slow and not docker"
 
 bench: setup
 	$(BIN)/twinloop bench

@@ -100,4 +100,4 @@ services:
       digital_twin: {condition: service_healthy}
 
 volumes:
-  results:                    # tasks.csv, table.md, plots, events.json of the run
+  results:                    # tasks.csv, table.md, plots, run.json of the run

@@ -22,6 +22,8 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
+from twinloop.errors import InputError
+
 PROTO_VERSION = 1
 _LIMITS = {"max_bin_len": 512 * 2**20, "max_str_len": 2**20, "max_array_len": 2**20, "max_map_len": 2**16}
 log = logging.getLogger("twinloop.proto")
@@ -29,8 +31,8 @@ log = logging.getLogger("twinloop.proto")
 M = TypeVar("M", bound=BaseModel)
 
 
-class ProtoError(ValueError):
-    """A payload that is not a valid message of the expected type."""
+class ProtoError(InputError):
+    """A payload that is not a valid message of the expected type (an input refused before anything changes)."""
 
 
 def encode(msg: BaseModel) -> bytes:

@@ -56,11 +56,21 @@ class PhaseAnnouncement(Message):
     t: NonNeg
 
 
+JobId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]
+
+
+class Hold(Message):
+    """Why the PT holds at a tick boundary: the run's start, a scheduled trigger, or a job's trigger or sync."""
+
+    kind: Literal["start", "scheduled", "trigger", "sync"]
+    job_id: JobId | None = None  # set for trigger and sync
+
+
 class Control(Message):
     op: Literal["hold_at", "resume", "status", "stop", "set_temperature"]
     t: NonNeg | None = None  # hold_at: hold at the first tick with time >= t (before its tasks)
+    hold: Hold | None = None  # hold_at: why
     value: Positive | None = None  # set_temperature: every agent acts at this temperature from now on
-    reason: str = ""
 
 
 class ControlReply(Message):
@@ -80,9 +90,11 @@ class ControlReply(Message):
 
 
 class Held(Message):
+    """The PT reached a hold and waits for resume; every hold due at this tick boundary, in arming order."""
+
     tick: int = Field(ge=0)
     t: NonNeg
-    reason: str
+    holds: list[Hold]
 
 
 class Done(Message):
@@ -256,10 +268,9 @@ class WorldSnapshot(Message):
 
 
 class TwinTrigger(Message):
-    job_id: str = Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)
+    job_id: JobId
     t_dt_s: Positive | None = None
     multi: bool = False
-    exploit: bool = False
     reason: str = "manual"
 
 

@@ -21,6 +21,7 @@ import zenoh
 from pydantic import BaseModel
 
 from proto import Keys, ProtoError, RejectCounter, decode, encode
+from twinloop.errors import InputError
 
 log = logging.getLogger("twinloop.services")
 M = TypeVar("M", bound=BaseModel)
@@ -120,7 +121,7 @@ class Service:
             out = handler(query)
             if out is not None:
                 query.reply(reply_key or query.key_expr, out)
-        except ProtoError as exc:
+        except InputError as exc:  # refused as malformed (a ProtoError too): nothing changed
             self.rejects.reject(str(query.key_expr), str(exc))
             query.reply_err(f"{REJECTED}{exc}".encode())
         except Exception as exc:
@@ -135,10 +136,6 @@ class Service:
             if item is None:
                 return
             self._answer(*item)
-
-    def call_soon(self, fn: Callable[[], None]) -> None:
-        """Run fn on the worker thread, serialised with the handlers."""
-        self._inbox.put((_NoQuery(), lambda _q: fn(), None))
 
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         self._entities.append(self.session.declare_subscriber(key, callback))
@@ -236,19 +233,6 @@ class Rejected(RemoteError):
 
 class BadReply(RemoteError):
     """A service answered with a payload that is not the expected message (counted and logged)."""
-
-
-class _NoQuery:
-    key_expr = "(internal)"
-
-    def reply(self, *a, **k) -> None:
-        pass
-
-    def reply_err(self, *a, **k) -> None:
-        pass
-
-    def drop(self) -> None:
-        pass
 
 
 def run_main(main: Callable[[], int]) -> None:

@@ -2,26 +2,39 @@
 
 Every RSU, vehicle host, the PT, the twin and the orchestrator is its own process (`python -m services.X`).
 Stopping (Ctrl-C, SIGTERM, or `Stack.stop()`) sends SIGTERM to every child, waits, then kills what is left:
-no process is left behind.
+no process is left behind. The `up` subcommand is registered under the `twinloop.commands` entry-point group
+(pyproject.toml): the core's CLI finds it there and never imports this package.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import json
 import logging
 import math
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
+import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from services.common import open_router
 
 log = logging.getLogger("twinloop.launcher")
+
+
+def free_port() -> int:
+    """A TCP port free on loopback right now (the OS picks it), for a stack's REST or Zenoh endpoint."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 @dataclass
@@ -161,6 +174,22 @@ class Stack:
     def alive(self) -> dict[str, bool]:
         return {n: p.poll() is None for n, p in self.procs.items()}
 
+    def wait_for(self, *paths: Path, timeout_s: float = 7200.0) -> None:
+        """Block until every path exists; a process of the stack exiting first, or the timeout, is an error."""
+        deadline = time.monotonic() + timeout_s
+        while not all(p.exists() for p in paths):
+            dead = [n for n, ok in self.alive().items() if not ok]
+            if dead or time.monotonic() > deadline:
+                missing = ", ".join(str(p) for p in paths if not p.exists())
+                why = f"process(es) exited: {', '.join(dead)}" if dead else f"no {missing} after {timeout_s:g} s"
+                raise RuntimeError(f"stack {self.cfg.deployment} failed ({why}); logs in {self.cfg.log_dir}")
+            time.sleep(0.2)
+
+    def rest(self, path: str, timeout_s: float = 60.0) -> Any:
+        """GET `path` (e.g. /api/v1/tasks) from the orchestrator's REST API and decode its JSON body."""
+        with urllib.request.urlopen(f"http://127.0.0.1:{self.cfg.port}{path}", timeout=timeout_s) as r:
+            return json.loads(r.read())
+
     def stop(self, timeout: float = 15.0) -> None:
         for proc in self.procs.values():
             if proc.poll() is None:
@@ -192,3 +221,53 @@ class Stack:
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:
     with contextlib.suppress(ProcessLookupError):
         os.killpg(proc.pid, sig)  # the child and anything it started (the twin's workers)
+
+
+def _up(args: argparse.Namespace) -> int:
+    cfg = StackConfig(scenario=args.scenario, time_scale=args.time_scale, seed=args.seed, clock=args.clock,
+                      speed=args.speed, vehicle_hosts=args.vehicle_hosts, host_capacity=args.host_capacity,
+                      zenoh_port=args.zenoh_port, port=args.port, deployment=args.deployment,
+                      orchestrator_mode=args.mode, k=args.k, out_dir=args.out, log_dir=args.log_dir)
+    stack = Stack(cfg)
+    stopping = {"now": False}
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        stopping["now"] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    stack.start()
+    print(f"TwinLoop is up: REST http://127.0.0.1:{args.port} (docs at /docs), Zenoh {stack.endpoint}, "
+          f"deployment {args.deployment}, {stack.n_hosts} vehicle host(s), clock {args.clock}", flush=True)
+    try:
+        while not stopping["now"]:
+            dead = [n for n, ok in stack.alive().items() if not ok]
+            if dead:
+                print(f"process(es) exited: {', '.join(dead)}; stopping", file=sys.stderr)
+                break
+            time.sleep(0.5)
+    finally:
+        stack.stop()
+        print("stopped; no process left", flush=True)
+    return 0
+
+
+def add_up_command(sub: argparse._SubParsersAction) -> None:
+    """`twinloop up` (registered as `up` under twinloop.commands)."""
+    up = sub.add_parser("up", help="run the whole stack as local processes (Ctrl-C stops everything)")
+    up.add_argument("--scenario", default="reference")
+    up.add_argument("--time-scale", type=float, default=1.0)
+    up.add_argument("--seed", type=int, default=1)
+    up.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    up.add_argument("--speed", type=float, default=1.0, help="realtime: simulated seconds per wall second")
+    up.add_argument("--vehicle-hosts", type=int, default=2)
+    up.add_argument("--host-capacity", type=int, default=0,
+                    help="vehicles per host (0: no limit); with C > 0, enough hosts for the largest fleet start")
+    up.add_argument("--mode", choices=["scheduled", "detect", "manual"], default="manual")
+    up.add_argument("--k", type=int, default=None, help="scheduled mode: triggers per phase")
+    up.add_argument("--port", type=int, default=8080, help="REST port of the orchestrator")
+    up.add_argument("--zenoh-port", type=int, default=7447)
+    up.add_argument("--deployment", default="default")
+    up.add_argument("--out", default=None, help="the orchestrator writes the run's outputs here at the end (run.json last)")
+    up.add_argument("--log-dir", default=None, help="one log file per process")
+    up.set_defaults(fn=_up)

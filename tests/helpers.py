@@ -1,4 +1,6 @@
-"""Helpers shared by the stack and container tests: REST calls and bounded waits."""
+"""Helpers shared by several test modules: REST calls and bounded waits (the stack and container tests), small
+grid-walk scenarios (engine, twin), a SUMO trace (mobility, also in a subprocess), the wire envelope (proto), the
+readiness of a Zenoh service pair (services), and stand-in plugins (plugins, experiment, bench)."""
 
 from __future__ import annotations
 
@@ -6,6 +8,22 @@ import json
 import time
 import urllib.error
 import urllib.request
+from typing import TYPE_CHECKING
+
+import msgpack
+import numpy as np
+
+from twinloop import plugins
+from twinloop.plugins import RunEngine, RunRequest
+from twinloop.records import TaskRecord
+from twinloop.scenario import Scenario, load_scenario, parse_scenario
+
+if TYPE_CHECKING:
+    import pytest
+
+    from services.common import Service
+    from twinloop.methods import MethodResult
+    from twinloop.mobility import SumoMobility
 
 
 def http(port: int, path: str, body: dict | None = None) -> tuple[int, dict]:
@@ -37,3 +55,90 @@ def status(port: int) -> dict:
     """The orchestrator's /api/v1/status, or {} while it (or the PT behind it) does not answer."""
     code, body = http(port, "/api/v1/status")
     return body if code == 200 else {}
+
+
+# ---- scenarios (tests/core/test_engine.py, test_twin.py) ----------------------------------------------------
+SMALL_AGENT = dict(hidden=32, head_hidden=16, buffer_size=64, batch_size=4, learning_starts=4)
+
+
+def grid_scenario(scale: float = 1.0, small_agent: bool = False, base: str = "reference", **top) -> Scenario:
+    data = load_scenario(base).scaled(scale).model_dump() if scale != 1.0 else load_scenario(base).model_dump()
+    data["mobility"]["backend"] = "grid-walk"
+    if small_agent:
+        data["agent"].update(SMALL_AGENT)
+    data.update(top)
+    return parse_scenario(data)
+
+
+# ---- SUMO (tests/core/test_mobility.py; a subprocess imports it too) -------------------------------------
+def _trace(m: SumoMobility) -> np.ndarray:
+    ids = [f"v{i}" for i in range(12)]
+    out = []
+    for i, vid in enumerate(ids):
+        m.add_vehicle(vid, position=(170.0 * i, 2000.0 - 150.0 * i) if i % 2 else None, speed=5.0)
+    for k in range(300):
+        m.step()
+        if k == 100:
+            m.remove_vehicle("v3")
+            m.set_speed_factor(0.8)
+        out.append(m.positions(ids))
+    return np.stack(out)
+
+
+# ---- the wire envelope (tests/proto/) ----------------------------------------------------------------------
+def _envelope(body, type_name: str, v: int | None = None) -> bytes:
+    """An envelope as msgpack, of protocol version `v` (default: the current one)."""
+    # proto is imported here, not at the top: test_mobility's subprocess, with tests/ first on sys.path, imports
+    # this module, and there tests/proto would be taken for the proto package
+    from proto import PROTO_VERSION
+
+    return msgpack.packb({"v": PROTO_VERSION if v is None else v, "type": type_name, "body": body}, use_bin_type=True)
+
+
+def _unpack(blob: bytes) -> dict:
+    return msgpack.unpackb(blob, raw=False)
+
+
+def _pack(env: dict) -> bytes:
+    return msgpack.packb(env, use_bin_type=True)
+
+
+# ---- a Zenoh service pair (tests/services/) ----------------------------------------------------------------
+def ready(server: Service, client: Service) -> None:
+    """Declarations travel in order: once the client sees the token declared after the queryables, the router
+    knows the queryables too (the services announce themselves the same way)."""
+    server.token(server.keys.alive("unit", "server"))
+    client.wait_alive(client.keys.alive_all("unit"), 1, timeout=10)
+
+
+# ---- stand-in plugins (tests/core/test_plugins.py, test_experiment.py, test_bench.py) ----------------------
+def with_plugins(monkeypatch: pytest.MonkeyPatch, group: str, **targets: str) -> None:
+    """Register more entry points in `group` (name -> "module:attribute") next to the installed ones."""
+    from importlib.metadata import EntryPoint
+
+    installed = plugins.entry_points
+    extra = [EntryPoint(name, value, group) for name, value in targets.items()]
+    monkeypatch.setattr(plugins, "entry_points",
+                        lambda group: [*installed(group=group), *(ep for ep in extra if ep.group == group)])
+
+
+def fake_run(req: RunRequest) -> MethodResult:
+    """One task per phase; appends what it was asked, and when it ran, to work_dir/runs.jsonl."""
+    from twinloop.methods import MethodResult  # not at the top: it imports torch
+
+    start = time.time()
+    records = [TaskRecord(p.start_s, "v0", i, 0, 1e9, 1e6, 0, 0.1 * (i + 1), i) for i, p in enumerate(req.sc.phases)]
+    time.sleep(0.3)  # long enough for two runs at once to overlap visibly
+    req.work_dir.mkdir(parents=True, exist_ok=True)
+    with (req.work_dir / "runs.jsonl").open("a") as fh:
+        fh.write(json.dumps({"method": req.spec.name, "seed": req.seed, "scenario": req.scenario,
+                             "time_scale": req.time_scale, "checkpoint_dir": str(req.checkpoint_dir),
+                             "start": start, "end": time.time()}) + "\n")
+    return MethodResult(req.spec.name, req.seed, records, [], time.time() - start)
+
+
+FAKE_ENGINE = RunEngine(fake_run, parallel=False)
+
+
+def fake_bench(repeats: int = 1) -> dict:
+    return {"name": "fake", "repeats": repeats}

@@ -8,7 +8,10 @@ Keys in:
   twin/sync (TwinJobRequest)     push every trained agent back (agent/<vid>/state with a blob); each agent
                                  validates and applies it whole, then acknowledges
   twin/status                    the jobs
-The twin's SUMO runs in this process (libsumo: one simulation per process); one training at a time.
+The twin's SUMO runs in this process (libsumo: one simulation per process); one training at a time. The seed
+of the n-th job and what a sync carries are the core's rules (`twinloop.schedule`), as in the in-process
+methods. `DigitalTwin` holds no Zenoh: it reaches the PT, the RSUs and the agents through a `TwinTransport`
+(`ZenohTwinTransport`, or a fake in the unit tests).
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ import argparse
 import logging
 import threading
 import time
+from dataclasses import dataclass
+from typing import NoReturn, Protocol
 
 import numpy as np
 
@@ -32,6 +37,7 @@ from proto.messages import (
     WorldSnapshot,
 )
 from services.common import (
+    DEFAULT_ENDPOINT,
     RemoteError,
     Service,
     add_common_args,
@@ -41,22 +47,111 @@ from services.common import (
 )
 from twinloop.layout import Layout
 from twinloop.scenario import Scenario
+from twinloop.schedule import sync_content, twin_seed
 from twinloop.twin import TwinResult, train_in_twin
-from twinloop.world import STREAM_TWIN, Snapshot, VehicleSnapshot, stream_seed
+from twinloop.world import Snapshot, VehicleSnapshot
 
 log = logging.getLogger("twinloop.twin")
 
 
+@dataclass(frozen=True)
+class TwinSettings:
+    """Everything the twin is told; `parse` fills it from the flags (and the environment)."""
+
+    connect: str = DEFAULT_ENDPOINT
+    deployment: str = "default"
+    log_level: str = "INFO"
+    world_timeout_s: float = 30.0  # pt/snapshot, and every RSU's status at the snapshot's tick
+    agent_timeout_s: float = 30.0  # one agent/<vid>/state GET (snapshot) or SET (sync)
+
+    @classmethod
+    def parse(cls, argv: list[str] | None = None) -> TwinSettings:
+        p = argparse.ArgumentParser(prog="digital_twin", description=__doc__,
+                                    formatter_class=argparse.RawDescriptionHelpFormatter)
+        p.add_argument("--world-timeout", type=float, default=cls.world_timeout_s, metavar="S")
+        p.add_argument("--agent-timeout", type=float, default=cls.agent_timeout_s, metavar="S")
+        add_common_args(p)
+        a = p.parse_args(argv)
+        return cls(connect=a.connect, deployment=a.deployment, log_level=a.log_level,
+                   world_timeout_s=a.world_timeout, agent_timeout_s=a.agent_timeout)
+
+
+class TwinTransport(Protocol):
+    """How the twin reaches the PT, the RSUs and the agents. Every call is bounded and raises RemoteError."""
+
+    def world(self) -> WorldSnapshot:
+        """The PT's world at the tick it holds."""
+
+    def rsu_status(self, tick: int) -> list[RsuStatus]:
+        """Every RSU that answered, drained to `tick`."""
+
+    def agent_blobs(self, vids: list[str]) -> dict[str, bytes]:
+        """Each vehicle's agent blob, asked for all at once; a vehicle nobody answers for is left out."""
+
+    def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
+        """Count a malformed blob under the vehicle's key and raise a RemoteError: the snapshot fails."""
+
+    def push_blobs(self, blobs: dict[str, bytes]) -> dict[str, bool]:
+        """Send every blob at once; per vehicle, whether its agent applied it."""
+
+    def progress(self, job: TwinJob) -> None:
+        """Publish a job's progress (monitoring)."""
+
+
+class ZenohTwinTransport:
+    def __init__(self, svc: Service, settings: TwinSettings):
+        self.svc, self.settings, self.keys = svc, settings, svc.keys
+        self.progress_pub = svc.publisher(self.keys.twin_progress)
+
+    def world(self) -> WorldSnapshot:
+        replies = self.svc.request(self.keys.pt_snapshot, None, WorldSnapshot, timeout=self.settings.world_timeout_s)
+        if not replies:
+            raise RemoteError(f"{self.keys.pt_snapshot}: no answer")
+        return replies[0]
+
+    def rsu_status(self, tick: int) -> list[RsuStatus]:
+        return self.svc.request(self.keys.rsu_status_all, RsuStatusRequest(tick=tick), RsuStatus,
+                                timeout=self.settings.world_timeout_s)
+
+    def agent_blobs(self, vids: list[str]) -> dict[str, bytes]:
+        calls = {vid: self.svc.start_request(self.keys.agent_state(vid), None, timeout=self.settings.agent_timeout_s)
+                 for vid in vids}
+        out = {}
+        for vid, replies in calls.items():
+            blobs = self.svc.collect(self.keys.agent_state(vid), replies, None)
+            if blobs:
+                out[vid] = blobs[0]
+        return out
+
+    def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
+        self.svc.bad_reply(self.keys.agent_state(vid), exc)  # raises BadReply
+
+    def push_blobs(self, blobs: dict[str, bytes]) -> dict[str, bool]:
+        calls = {vid: self.svc.start_request(self.keys.agent_state(vid), blob, timeout=self.settings.agent_timeout_s)
+                 for vid, blob in blobs.items()}
+        applied = {}
+        for vid, replies in calls.items():
+            try:
+                acks = self.svc.collect(self.keys.agent_state(vid), replies, Ack)
+            except RemoteError as exc:
+                log.warning("sync of %s rejected: %s", vid, exc)
+                acks = []
+            applied[vid] = bool(acks) and acks[0].ok  # nobody answers: the vehicle left since the snapshot
+        return applied
+
+    def progress(self, job: TwinJob) -> None:
+        self.progress_pub.put(encode(job))
+
+
 class DigitalTwin:
-    def __init__(self, svc: Service, sc: Scenario, seed: int):
-        self.svc, self.sc, self.seed, self.keys = svc, sc, seed, svc.keys
+    def __init__(self, transport: TwinTransport, sc: Scenario, seed: int):
+        self.transport, self.sc, self.seed = transport, sc, seed
         self.layout = Layout.of(sc)
         self.jobs: dict[str, TwinJob] = {}
         self.snapshots: dict[str, Snapshot] = {}
         self.results: dict[str, TwinResult] = {}
         self.triggers = 0
         self.training: threading.Thread | None = None
-        self.progress_pub = svc.publisher(self.keys.twin_progress)
         self.lock = threading.Lock()
 
     def _update(self, job_id: str, **changes) -> TwinJob:
@@ -70,23 +165,18 @@ class DigitalTwin:
         if trig.job_id in self.jobs:
             raise ProtoError(f"job {trig.job_id} exists")
         t0 = time.perf_counter()
-        world = self.svc.request(self.keys.pt_snapshot, None, WorldSnapshot, timeout=30)[0]
-        status = self.svc.request(self.keys.rsu_status_all, RsuStatusRequest(tick=world.tick), RsuStatus,
-                                  timeout=30)
+        world = self.transport.world()
+        status = self.transport.rsu_status(world.tick)
         if len(status) != self.sc.n_servers:
             raise RemoteError(f"{len(status)}/{self.sc.n_servers} RSUs answered")
         status.sort(key=lambda s: s.server)
-        calls = {v.vid: self.svc.start_request(self.keys.agent_state(v.vid), None, timeout=30) for v in world.vehicles}
-        agents, n_bytes = {}, 0
-        for vid, replies in calls.items():
-            key = self.keys.agent_state(vid)
-            blobs = self.svc.collect(key, replies, None)
-            if blobs:
-                n_bytes += len(blobs[0])
-                try:
-                    agents[vid] = decode_agent_blob(blobs[0], self.layout, expect_agent=vid)[2]
-                except ProtoError as exc:  # counted under the agent's key; no job is created
-                    self.svc.bad_reply(key, exc)
+        blobs = self.transport.agent_blobs([v.vid for v in world.vehicles])
+        agents = {}
+        for vid, blob in blobs.items():
+            try:
+                agents[vid] = decode_agent_blob(blob, self.layout, expect_agent=vid)[2]
+            except ProtoError as exc:  # counted under the agent's key; no job is created
+                self.transport.bad_blob(vid, exc)
         snap = Snapshot(
             time_s=world.time_s, phase=world.phase, server_xy=np.array(world.server_xy),
             server_rate_hz=np.array([s.rate_hz for s in status]),
@@ -99,7 +189,7 @@ class DigitalTwin:
         t_dt = trig.t_dt_s if trig.t_dt_s is not None else self.sc.twin.t_dt_s
         job = TwinJob(job_id=trig.job_id, trigger_index=self.triggers, state="snapshotted", reason=trig.reason,
                       snapshot_t=world.time_s, vehicles=len(agents), t_dt_s=t_dt, multi=trig.multi,
-                      snapshot_wall_s=time.perf_counter() - t0, snapshot_bytes=n_bytes)
+                      snapshot_wall_s=time.perf_counter() - t0, snapshot_bytes=sum(len(b) for b in blobs.values()))
         self.triggers += 1
         with self.lock:
             self.jobs[trig.job_id] = job
@@ -122,15 +212,14 @@ class DigitalTwin:
 
     def _train(self, job: TwinJob) -> None:
         snap = self.snapshots[job.job_id]
-        seed = stream_seed(self.seed, STREAM_TWIN, 1000 + job.trigger_index)  # as the in-process methods
 
         def progress(t: float) -> None:
-            self._update(job.job_id, progress_sim_s=t)
-            self.progress_pub.put(encode(self.jobs[job.job_id]))
+            self.transport.progress(self._update(job.job_id, progress_sim_s=t))
 
         t0 = time.perf_counter()
         try:
-            result = train_in_twin(self.sc, snap, seed, job.multi, job.t_dt_s, progress)
+            result = train_in_twin(self.sc, snap, twin_seed(self.seed, job.trigger_index), job.multi, job.t_dt_s,
+                                   progress)
         except Exception as exc:
             log.exception("job %s failed", job.job_id)
             self._update(job.job_id, state="failed", error=repr(exc))
@@ -140,7 +229,7 @@ class DigitalTwin:
         self.results[job.job_id] = result
         done = self._update(job.job_id, state="trained", train_wall_s=time.perf_counter() - t0,
                             progress_sim_s=result.sim_s)
-        self.progress_pub.put(encode(done))
+        self.transport.progress(done)
         log.info("job %s: trained %g sim-s in %.1f s", job.job_id, result.sim_s, done.train_wall_s)
 
     # ---- stage 3 --------------------------------------------------------------------------------
@@ -156,29 +245,17 @@ class DigitalTwin:
             self._update(job.job_id, state="failed", error=f"sync: {exc!r}")
             raise
 
+    def sync_blobs(self, result: TwinResult) -> dict[str, bytes]:
+        """Per trained agent, the blob a sync sends: what the scenario's `twin.sync_carries` says it carries."""
+        return {vid: encode_agent_blob(vid, 0, sync_content(state, self.sc.twin.sync_carries), self.layout)
+                for vid, state in result.agents.items()}
+
     def _sync(self, job: TwinJob) -> TwinJob:
         t0 = time.perf_counter()
-        result = self.results.pop(job.job_id)
-        full = self.sc.twin.sync_carries == "full"
-        calls = {}
-        for vid, state in result.agents.items():
-            carried = {k: v for k, v in state.items() if full or k not in ("adam_m", "adam_v", "adam_step", "replay", "replay_ptr")}
-            blob = encode_agent_blob(vid, 0, carried, self.layout)
-            calls[vid] = self.svc.start_request(self.keys.agent_state(vid), blob, timeout=30)
-        synced = rejected = 0
-        for vid, replies in calls.items():
-            try:
-                acks = self.svc.collect(self.keys.agent_state(vid), replies, Ack)
-            except RemoteError as exc:
-                log.warning("sync of %s rejected: %s", vid, exc)
-                rejected += 1
-                continue
-            if acks and acks[0].ok:
-                synced += 1
-            else:  # the vehicle left since the snapshot: nobody answers
-                rejected += 1
-        log.info("job %s: synced %d agents (%d not applied)", job.job_id, synced, rejected)
-        return self._update(job.job_id, state="synced", synced_agents=synced, rejected_agents=rejected,
+        applied = self.transport.push_blobs(self.sync_blobs(self.results.pop(job.job_id)))
+        synced = sum(applied.values())
+        log.info("job %s: synced %d agents (%d not applied)", job.job_id, synced, len(applied) - synced)
+        return self._update(job.job_id, state="synced", synced_agents=synced, rejected_agents=len(applied) - synced,
                             sync_wall_s=time.perf_counter() - t0)
 
     def _job(self, job_id: str) -> TwinJob:
@@ -193,17 +270,15 @@ class DigitalTwin:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="digital_twin", description=__doc__)
-    add_common_args(p)
-    args = p.parse_args(argv)
-    setup_logging(args.log_level, "twin")
+    settings = TwinSettings.parse(argv)
+    setup_logging(settings.log_level, "twin")
     import torch
 
-    torch.set_num_threads(1)
-    svc = Service("twin", args.connect, args.deployment)
+    torch.set_num_threads(1)  # tiny per-agent matmuls: one thread is fastest and leaves the cores to the PT
+    svc = Service("twin", settings.connect, settings.deployment)
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
-    twin = DigitalTwin(svc, Scenario.model_validate(info.scenario), info.seed)
+    twin = DigitalTwin(ZenohTwinTransport(svc, settings), Scenario.model_validate(info.scenario), info.seed)
     k = svc.keys
     svc.serve(k.twin("snapshot"), lambda q: encode(twin.snapshot(decode(query_payload(q), TwinTrigger))))
     svc.serve(k.twin("train"), lambda q: encode(twin.train(decode(query_payload(q), TwinJobRequest))))

@@ -3,7 +3,8 @@
 Every `window_s` simulated seconds it summarises the window: mean task demand and data size, arrival
 rate per vehicle, total RSU capacity, vehicle count, mean latency. Once a reference window is set (the
 first full window, and after every detection), a later window fires when any feature moved by more than
-its relative threshold. A cooldown keeps one shift from firing twice.
+its relative threshold. A cooldown keeps one shift from firing twice. The numbers are the scenario's
+`detector` section (`twinloop.scenario.DetectorConfig`).
 """
 
 from __future__ import annotations
@@ -12,7 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-FEATURES = ("demand", "data", "arrival_rate", "capacity", "vehicles", "latency")
+from twinloop.scenario import DetectorConfig, DetectorThresholds
+
+FEATURES = tuple(DetectorThresholds.model_fields)
 
 
 @dataclass
@@ -26,11 +29,7 @@ class Detection:
 
 @dataclass
 class ChangeDetector:
-    window_s: float = 50.0
-    thresholds: dict[str, float] = field(default_factory=lambda: {
-        "demand": 0.12, "data": 0.2, "arrival_rate": 0.12, "capacity": 0.05, "vehicles": 0.08, "latency": 1.0})
-    cooldown_s: float = 100.0
-    min_tasks: int = 40
+    config: DetectorConfig = field(default_factory=DetectorConfig)
     reference: dict[str, float] | None = None
     detections: list[Detection] = field(default_factory=list)
     _start: float | None = None
@@ -51,7 +50,7 @@ class ChangeDetector:
         self._latency += list(latencies)
         self._capacity.append(capacity_hz)
         self._vehicles.append(vehicles)
-        if t - self._start < self.window_s:
+        if t - self._start < self.config.window_s:
             return None
         window = self._summarise(t - self._start)
         self._start, self._demand, self._data, self._latency, self._capacity, self._vehicles = t, [], [], [], [], []
@@ -61,11 +60,12 @@ class ChangeDetector:
         if self.reference is None:
             self.reference = window
             return None
+        thresholds = self.config.thresholds.model_dump()
         changes = {f: abs(window[f] - self.reference[f]) / max(abs(self.reference[f]), 1e-12) for f in FEATURES}
-        fired = {f: c for f, c in changes.items() if c > self.thresholds.get(f, np.inf)}
-        if not fired or t - self._last_fire < self.cooldown_s:
+        fired = {f: c for f, c in changes.items() if c > thresholds[f]}
+        if not fired or t - self._last_fire < self.config.cooldown_s:
             return None
-        feature = max(fired, key=lambda f: fired[f] / self.thresholds[f])
+        feature = max(fired, key=lambda f: fired[f] / thresholds[f])
         det = Detection(t, feature, changes[feature], window, self.reference)
         self.detections.append(det)
         self._last_fire = t
@@ -74,7 +74,7 @@ class ChangeDetector:
 
     def _summarise(self, span_s: float) -> dict[str, float] | None:
         n = len(self._demand)
-        if n < self.min_tasks:
+        if n < self.config.min_tasks:
             return None
         vehicles = float(np.mean(self._vehicles))
         return {
@@ -87,6 +87,6 @@ class ChangeDetector:
         }
 
     def state(self) -> dict:
-        return {"window_s": self.window_s, "thresholds": self.thresholds, "reference": self.reference,
-                "last_window": self.last_window,
+        return {"window_s": self.config.window_s, "thresholds": self.config.thresholds.model_dump(),
+                "reference": self.reference, "last_window": self.last_window,
                 "detections": [{"t": d.t, "feature": d.feature, "change": d.change} for d in self.detections]}

@@ -2,47 +2,121 @@
 
 Modes: `scheduled` (k triggers per phase at the scenario's offsets: the paper's protocol), `detect` (the
 change detector on observed streams; never reads pt/phase), `manual` (REST only). Every trigger, whatever
-its source, runs the same job: hold the PT at a tick boundary, twin snapshot, resume, twin train; the sync
-lands n_scenarios x T_DT / speedup simulated seconds later (lockstep: the PT holds there until it is done;
-realtime: as soon as training ends). It collects every task from metrics/tasks and, when the run ends,
-writes the same outputs as `twinloop experiment` (tasks.csv, table.md/csv, figures, run.json).
+its source, runs the same job on the run's `twinloop.schedule.TwinSchedule` (the one the in-process DT
+methods drive): hold the PT at a tick boundary, twin snapshot, resume, twin train; a trigger while the twin
+is busy is skipped; the sync lands n_scenarios x T_DT / speedup simulated seconds after the trigger
+(lockstep: the PT holds there until it is done; realtime: as soon as training ends). It collects every task
+from metrics/tasks, serves the tasks and the trigger/sync events over REST and, when the run ends, writes
+them through `twinloop.report.write_run_outputs` (tasks.csv, table.md/csv, figures, run.json last).
+
+`Orchestrator` holds no Zenoh: it reaches the PT and the twin through a `Link` (`ZenohLink`, or a fake in
+the unit tests).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
+import math
 import queue
 import threading
-import time
 import uuid
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal, Protocol, TypeVar
 
-import numpy as np
 import uvicorn
 from fastapi import FastAPI, HTTPException
+from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, Field
 
-from proto import ProtoError, decode
+from proto import Keys, ProtoError, RejectCounter, decode
 from proto.messages import (
-    Clock,
     Control,
     ControlReply,
     Done,
     Held,
+    Hold,
+    Message,
+    RunInfo,
+    TaskMetric,
     TickMetrics,
     TwinJob,
     TwinJobRequest,
     TwinStatus,
     TwinTrigger,
 )
-from services.common import RemoteError, Service, add_common_args, fetch_run_info, setup_logging
+from services.common import (
+    DEFAULT_ENDPOINT,
+    RemoteError,
+    Service,
+    add_common_args,
+    fetch_run_info,
+    setup_logging,
+)
 from services.orchestrator.detector import ChangeDetector
 from twinloop import report
+from twinloop.records import RunRecords, TaskRecord
 from twinloop.scenario import Scenario
+from twinloop.schedule import TwinJobSlot, TwinPlan, TwinSchedule
 
 log = logging.getLogger("twinloop.orchestrator")
+M = TypeVar("M", bound=Message)
+Mode = Literal["scheduled", "detect", "manual"]
+JobState = Literal["queued", "waiting for a tick boundary", "training", "synced", "skipped", "failed"]
+Source = Literal["scheduled", "rest", "detect"]
+EventKind = Literal["trigger", "sync", "skipped"]
+
+
+# ---- settings -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class OrchestratorSettings:
+    """Everything the orchestrator is told; `parse` fills it from the flags (and the environment)."""
+
+    mode: Mode = "scheduled"
+    k: int | None = None  # scheduled: triggers per phase (None: no scheduled trigger)
+    t_dt: float | None = None  # T_DT of scheduled and detected jobs (simulated s); None: the scenario's
+    multi: bool = False
+    exploit: bool = False
+    host: str = "127.0.0.1"
+    port: int = 8080
+    out: Path | None = None
+    connect: str = DEFAULT_ENDPOINT
+    deployment: str = "default"
+    log_level: str = "INFO"
+    pt_timeout_s: float = 30.0  # one pt/control query
+    twin_timeout_s: float = 120.0  # one twin/* query (a snapshot reads every agent)
+    twin_wait_s: float = 120.0  # the twin must be up this soon before the run starts
+    rsu_count_timeout_s: float = 2.0  # the liveliness query behind /api/v1/status's RSU count
+    sync_poll_s: float = 0.05  # how often the controller looks at the twin's training and its queued jobs
+
+    @classmethod
+    def parse(cls, argv: list[str] | None = None) -> OrchestratorSettings:
+        p = argparse.ArgumentParser(prog="orchestrator", description=__doc__,
+                                    formatter_class=argparse.RawDescriptionHelpFormatter)
+        p.add_argument("--mode", choices=["scheduled", "detect", "manual"], default=cls.mode)
+        p.add_argument("--k", type=int, default=None, help="scheduled: triggers per phase")
+        p.add_argument("--t-dt", type=float, default=None, help="T_DT per trigger (simulated s)")
+        p.add_argument("--multi", action="store_true", help="scheduled and detected jobs: every what-if scenario")
+        p.add_argument("--exploit", action="store_true", help="after a sync every agent acts at tau_min")
+        p.add_argument("--host", default=cls.host, help="REST bind address")
+        p.add_argument("--port", type=int, default=cls.port, help="REST port")
+        p.add_argument("--out", default=None, help="write the run's outputs here when it ends (run.json last)")
+        p.add_argument("--pt-timeout", type=float, default=cls.pt_timeout_s, metavar="S")
+        p.add_argument("--twin-timeout", type=float, default=cls.twin_timeout_s, metavar="S")
+        p.add_argument("--twin-wait", type=float, default=cls.twin_wait_s, metavar="S",
+                       help="how long to wait for the twin before the run")
+        p.add_argument("--sync-poll", type=float, default=cls.sync_poll_s, metavar="S")
+        add_common_args(p)
+        a = p.parse_args(argv)
+        if a.k is not None and a.k < 1:
+            p.error("--k must be >= 1")
+        if a.t_dt is not None and not (a.t_dt > 0 and math.isfinite(a.t_dt)):
+            p.error("--t-dt must be a positive number of simulated seconds")
+        return cls(mode=a.mode, k=a.k, t_dt=a.t_dt, multi=a.multi, exploit=a.exploit, host=a.host, port=a.port,
+                   out=Path(a.out) if a.out else None, connect=a.connect, deployment=a.deployment,
+                   log_level=a.log_level, pt_timeout_s=a.pt_timeout, twin_timeout_s=a.twin_timeout,
+                   twin_wait_s=a.twin_wait, sync_poll_s=a.sync_poll)
 
 
 # ---- REST contract ------------------------------------------------------------------------------
@@ -55,318 +129,472 @@ class TriggerRequest(BaseModel):
 
 class TriggerAccepted(BaseModel):
     job_id: str
-    state: str
+    state: JobState
 
 
 class JobView(BaseModel):
     job_id: str
-    source: str
+    source: Source
     reason: str
-    state: str
+    state: JobState
     trigger_t: float | None = None
     sync_t: float | None = None
     synced_agents: int = 0
-    twin: dict | None = None
+    twin: TwinJob | None = Field(None, description="the twin's record of the job (after its snapshot)")
     error: str = ""
 
 
+class EventView(BaseModel):
+    """A twin trigger, sync or skipped trigger, at the simulated time it happened."""
+
+    kind: EventKind
+    time_s: float
+    job: str
+    agents: int | None = Field(None, description="trigger: agents in the snapshot; sync: agents synced")
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class ClockView(BaseModel):
+    tick: int
+    t: float
+    held: bool
+    done: bool
+
+
+class PhaseView(BaseModel):
+    index: int
+    name: str
+
+
+class AgentStatesView(BaseModel):
+    lost: int = Field(description="vehicles of failed hosts restarted with a fresh agent")
+    restored_from_backup: int = Field(description="vehicles of failed hosts restarted from their last backup")
+
+
+class TwinUnavailable(BaseModel):
+    error: str
+
+
+class DetectionView(BaseModel):
+    t: float
+    feature: str
+    change: float
+
+
+class DetectorView(BaseModel):
+    window_s: float
+    thresholds: dict[str, float]
+    reference: dict[str, float] | None
+    last_window: dict[str, float] | None
+    detections: list[DetectionView]
+
+
+class StatusView(BaseModel):
+    clock: ClockView
+    phase: PhaseView
+    vehicles: dict[str, str] = Field(description="vehicle id -> its host")
+    hosts: list[str]
+    rsus: int = Field(description="RSU processes alive")
+    late_decisions: int
+    agent_states: AgentStatesView
+    mode: Mode
+    twin: TwinStatus | TwinUnavailable
+    jobs: list[JobView]
+    detector: DetectorView
+    outputs_written: bool = Field(description="the run's output files are complete")
+    rejected_payloads: dict[str, int] = Field(description="per key, payloads refused as malformed")
+
+
+class PhaseRow(BaseModel):
+    """One row of the live phase table; a statistic of a phase without tasks is null."""
+
+    method: str
+    phase: str
+    n: int
+    n_nonfinite: int
+    seeds: int
+    mean: float | None
+    p90: float | None
+    p99: float | None
+
+
+class Problem(BaseModel):
+    detail: str
+
+
+class FieldProblem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationProblem(BaseModel):
+    detail: list[FieldProblem]
+
+
+# ---- the Zenoh side -----------------------------------------------------------------------------
+class Link(Protocol):
+    """What the orchestrator needs of Zenoh. Every call is bounded and raises RemoteError on failure."""
+
+    keys: Keys
+    rejects: RejectCounter
+
+    def pt(self, msg: Control) -> ControlReply: ...
+
+    def twin(self, op: str, msg: Message | None, reply: type[M]) -> M: ...
+
+    def rsus_alive(self) -> int: ...
+
+
+class ZenohLink:
+    def __init__(self, svc: Service, settings: OrchestratorSettings):
+        self.svc, self.settings = svc, settings
+        self.keys, self.rejects = svc.keys, svc.rejects
+
+    def pt(self, msg: Control) -> ControlReply:
+        return self._one(self.keys.pt_control, msg, ControlReply, self.settings.pt_timeout_s)
+
+    def twin(self, op: str, msg: Message | None, reply: type[M]) -> M:
+        return self._one(self.keys.twin(op), msg, reply, self.settings.twin_timeout_s)
+
+    def rsus_alive(self) -> int:
+        replies = self.svc.session.liveliness().get(self.keys.alive_all("rsu"),
+                                                    timeout=self.settings.rsu_count_timeout_s)
+        return sum(1 for r in replies if r.ok)
+
+    def _one(self, key: str, msg: Message | None, reply: type[M], timeout: float) -> M:
+        replies = self.svc.request(key, msg, reply, timeout=timeout)
+        if not replies:
+            raise RemoteError(f"{key}: no answer within {timeout:g} s")
+        return replies[0]
+
+
+# ---- the controller -----------------------------------------------------------------------------
 class Orchestrator:
-    def __init__(self, svc: Service, mode: str, k: int | None, t_dt: float | None, multi: bool, exploit: bool,
-                 out: Path | None):
-        self.svc, self.keys = svc, svc.keys
-        self.info = fetch_run_info(svc)
-        self.sc = Scenario.model_validate(self.info.scenario)
-        self.mode, self.k, self.t_dt, self.multi, self.exploit = mode, k, t_dt, multi, exploit
-        self.out = out
-        self.clock: Clock | None = None
+    def __init__(self, link: Link, info: RunInfo, settings: OrchestratorSettings):
+        self.link, self.keys, self.settings = link, link.keys, settings
+        self.info = info
+        self.sc = Scenario.model_validate(info.scenario)
+        self.lockstep = info.clock == "lockstep"
+        self.schedule = TwinSchedule(self.sc, info.seed, settings.k if settings.mode == "scheduled" else None)
+        self.plan = self.schedule.plan(settings.t_dt, settings.multi, settings.exploit)  # scheduled, detected
+        self.detector = ChangeDetector(self.sc.detector)
         self.done: Done | None = None
-        self.tasks: list = []
-        self.events: list[dict] = []
+        self.tasks: list[TaskRecord] = []
+        self.events: list[EventView] = []
         self.jobs: dict[str, JobView] = {}
-        self.lock = threading.Lock()
+        self.lock = threading.Lock()  # tasks, events, jobs: read by REST, written by callbacks and the loop
+        self.stop = threading.Event()
         self.held: queue.Queue[Held] = queue.Queue()
-        self.requests: queue.Queue[tuple[str, TriggerRequest, str]] = queue.Queue()
-        self.detector = ChangeDetector()
-        self.pending_sync: list[tuple[float, str, TriggerRequest]] = []  # (sync time, job id, request)
-        self._requests_armed: dict[str, TriggerRequest] = {}
+        self.requests: queue.Queue[tuple[str, TwinPlan]] = queue.Queue()  # REST and detector jobs, in order
+        self.armed: dict[str, TwinPlan] = {}  # the queued job whose trigger hold is armed (one at most)
+        self.started = False  # resumed from the PT's start hold
         self.outputs_written = False
         self._write_lock = threading.Lock()
-        svc.subscribe(self.keys.pt_clock, self._on_clock)
-        svc.subscribe(self.keys.metrics_tasks, self._on_metrics)
-        svc.subscribe(self.keys.pt_held, self._on_held_sample)
-        svc.subscribe(self.keys.pt_done, self._on_done)
 
     # ---- Zenoh callbacks: decode and store only -------------------------------------------------
-    def _on_clock(self, sample) -> None:
+    def on_metrics(self, payload: bytes) -> None:
         try:
-            self.clock = decode(sample.payload.to_bytes(), Clock)
-        except Exception as exc:
-            self.svc.rejects.reject(self.keys.pt_clock, str(exc))
-
-    def _on_metrics(self, sample) -> None:
-        try:
-            m = decode(sample.payload.to_bytes(), TickMetrics)
+            m = decode(payload, TickMetrics)
             if any(t.phase >= len(self.sc.phases) for t in m.tasks):  # it indexes the phase table
                 raise ProtoError(f"TickMetrics: a task's phase is not one of the scenario's {len(self.sc.phases)}")
             if len(m.server_rate_hz) != self.sc.n_servers:
                 raise ProtoError(f"TickMetrics: {len(m.server_rate_hz)} server rates, expected {self.sc.n_servers}")
-        except Exception as exc:
-            self.svc.rejects.reject(self.keys.metrics_tasks, str(exc))
+        except ProtoError as exc:
+            self.link.rejects.reject(self.keys.metrics_tasks, str(exc))
             return
         with self.lock:
-            self.tasks.extend(m.tasks)
-        if self.mode == "detect":
+            self.tasks.extend(TaskRecord(**t.model_dump()) for t in m.tasks)
+        if self.settings.mode == "detect":
             det = self.detector.observe(m.t, [x.demand_cycles for x in m.tasks], [x.data_bits for x in m.tasks],
                                         [x.latency_s for x in m.tasks], float(sum(m.server_rate_hz)), m.vehicles)
             if det is not None:
                 log.info("detector fired at t=%g on %s (%+.0f %%)", det.t, det.feature, 100 * det.change)
-                self.submit(TriggerRequest(t_dt_s=self.t_dt,
-                                           scenarios=len(self.sc.twin.multi_scenarios) if self.multi else 1,
-                                           exploit=self.exploit, reason=f"detected {det.feature}"), "detect")
+                self.submit(self.plan, "detect", f"detected {det.feature}")
 
-    def _on_held_sample(self, sample) -> None:
+    def on_held(self, payload: bytes) -> None:
         try:
-            self.held.put(decode(sample.payload.to_bytes(), Held))
-        except Exception as exc:
-            self.svc.rejects.reject(self.keys.pt_held, str(exc))
+            self.held.put(decode(payload, Held))
+        except ProtoError as exc:
+            self.link.rejects.reject(self.keys.pt_held, str(exc))
 
-    def _on_done(self, sample) -> None:
+    def on_done(self, payload: bytes) -> None:
         try:
-            self.done = decode(sample.payload.to_bytes(), Done)
-        except Exception as exc:
-            self.svc.rejects.reject(self.keys.pt_done, str(exc))
+            self.done = decode(payload, Done)
+        except ProtoError as exc:
+            self.link.rejects.reject(self.keys.pt_done, str(exc))
 
-    # ---- control --------------------------------------------------------------------------------
-    def pt(self, op: str, **kw) -> ControlReply:
-        return self.svc.request(self.keys.pt_control, Control(op=op, **kw), ControlReply, timeout=30)[0]
-
-    def twin(self, op: str, msg, reply=TwinJob):
-        return self.svc.request(self.keys.twin(op), msg, reply, timeout=120)[0]
-
-    def submit(self, req: TriggerRequest, source: str) -> str:
+    # ---- jobs -----------------------------------------------------------------------------------
+    def _new_job(self, source: Source, reason: str) -> str:
         job_id = f"{source}-{uuid.uuid4().hex[:8]}"
         with self.lock:
-            self.jobs[job_id] = JobView(job_id=job_id, source=source, reason=req.reason, state="queued")
-        self.requests.put((job_id, req, source))
+            self.jobs[job_id] = JobView(job_id=job_id, source=source, reason=reason, state="queued")
         return job_id
 
-    def _set(self, job_id: str, **kw) -> None:
+    def submit(self, plan: TwinPlan, source: Source, reason: str) -> str:
+        """Queue a REST or detector job; the controller arms one at a time, while the twin is free."""
+        job_id = self._new_job(source, reason)
+        self.requests.put((job_id, plan))
+        return job_id
+
+    def _set(self, job_id: str, **changes) -> None:
         with self.lock:
-            self.jobs[job_id] = self.jobs[job_id].model_copy(update=kw)
+            self.jobs[job_id] = self.jobs[job_id].model_copy(update=changes)
 
+    def _fail(self, job_id: str, error: str) -> None:
+        self._set(job_id, state="failed", error=error)
+        self.schedule.end(job_id)
+
+    def _event(self, kind: EventKind, t: float, job_id: str, agents: int | None = None) -> None:
+        with self.lock:
+            self.events.append(EventView(kind=kind, time_s=t, job=job_id, agents=agents))
+
+    def job_list(self) -> list[JobView]:
+        with self.lock:
+            return list(self.jobs.values())
+
+    def event_list(self) -> list[EventView]:
+        with self.lock:
+            return list(self.events)
+
+    # ---- the controller loop --------------------------------------------------------------------
     def run(self) -> None:
-        """The controller loop: arm the schedule, start the run, then handle holds, triggers and syncs
-        one at a time (the PT tells why it holds: "scheduled", "trigger <job>", "sync <job>")."""
-        self.svc.wait_alive(self.keys.alive_all("twin"), 1)
-        lockstep = self.info.clock == "lockstep"
-        if self.mode == "scheduled" and self.k is not None:
-            for t in self.sc.trigger_times(self.k):
-                self.pt("hold_at", t=t, reason="scheduled")
-        if self.pt("status").held:  # started held, so the holds above are armed before tick 1
-            while not self.held.empty():
-                self.held.get()
-            self.pt("resume")
-        while not self.svc.stop.is_set():
-            try:
-                held = self.held.get(timeout=0.05)
-            except queue.Empty:
-                held = None
-            if held is not None:
-                try:
-                    self._on_held(held, lockstep)
-                except Exception:  # the controller must live on: the PT waits for its resume
-                    log.exception("handling the hold at t=%g (%s) failed", held.t, held.reason)
-                    self._resume_after_failure()
-            elif not self.requests.empty() and not self.pending_sync and not self._requests_armed:
-                self._arm(*self.requests.get())  # REST/detector jobs wait for the twin, one armed at a time
-            elif self.pending_sync and not lockstep:  # realtime: sync as soon as training is done
-                self._sync_when_ready(*self.pending_sync.pop(0))
-            if self.done is not None and not self.pending_sync and not self.outputs_written:
-                self.write_outputs()
+        self.start()
+        while not self.stop.is_set():
+            self.step()
 
-    def _arm(self, job_id: str, req: TriggerRequest, source: str) -> None:
-        """A REST or detector trigger: hold the PT at its next tick boundary, where Phi is consistent."""
+    def start(self) -> None:
+        """Arm the scheduled holds, then let the run start (the PT starts held, so they precede tick 1)."""
+        for t in self.schedule.pending_triggers:
+            self.link.pt(Control(op="hold_at", t=t, hold=Hold(kind="scheduled")))
+        if self.link.pt(Control(op="status")).held:
+            self.started = True
+            self.link.pt(Control(op="resume"))
+
+    def step(self) -> None:
+        """One pass: a hold first; else (realtime) the busy job's sync once trained, or the next queued job."""
         try:
-            now = self.pt("status")
-            if now.done:
-                raise RemoteError("the run is over")
-            self._requests_armed[job_id] = req
-            self.pt("hold_at", t=now.t, reason=f"trigger {job_id}")
-            self._set(job_id, state="waiting for a tick boundary")
-        except Exception as exc:
-            self._requests_armed.pop(job_id, None)
-            self._set(job_id, state="failed", error=repr(exc))
+            held = self.held.get(timeout=self.settings.sync_poll_s)
+        except queue.Empty:
+            held = None
+        if held is not None:
+            try:
+                self.handle_hold(held)
+            except Exception:  # the controller must live on: the PT waits for its resume
+                log.exception("handling the hold at t=%g (%s) failed", held.t, held.holds)
+                self._resume_after_failure()
+        elif (slot := self.schedule.busy) is not None:
+            if not self.lockstep:
+                self._sync_when_trained(slot)
+        elif not self.armed and not self.requests.empty():
+            self._arm(*self.requests.get())
+        if self.done is not None and self.held.empty() and not self.outputs_written:
+            self.finish()
+
+    def handle_hold(self, held: Held) -> None:
+        """Every sync first (a sync lands before a trigger due at the same tick), then the triggers in arming
+        order, then resume. A hold for a job this controller does not know is logged and ignored."""
+        if {h.kind for h in held.holds} == {"start"} and self.started:
+            return  # the start hold start() already resumed from, seen late
+        self.started = True
+        for h in held.holds:
+            if h.kind == "sync":
+                slot = self.schedule.busy
+                if slot is None or slot.job_id != h.job_id:
+                    log.warning("hold for the sync of unknown job %s: ignored", h.job_id)
+                    continue
+                self._sync(slot, held.t)
+        for h in held.holds:
+            if h.kind == "scheduled":  # the schedule says how many are due (none after the first such hold)
+                for _ in self.schedule.triggers_due(held.t):
+                    self._trigger(self._new_job("scheduled", "scheduled"), self.plan, held.t)
+            elif h.kind == "trigger":
+                plan = self.armed.pop(h.job_id, None)
+                if plan is None:
+                    log.warning("hold for the trigger of unknown job %s: ignored", h.job_id)
+                    continue
+                self._trigger(h.job_id, plan, held.t)
+        self.link.pt(Control(op="resume"))
 
     def _resume_after_failure(self) -> None:
         try:
-            self.pt("resume")
+            self.link.pt(Control(op="resume"))
         except Exception:
             log.exception("resume failed; the PT stays held until a resume reaches it")
 
-    def _on_held(self, held: Held, lockstep: bool) -> None:
-        reasons = [r.strip() for r in held.reason.split(";")]
-        for r in reasons:
-            if r.startswith("sync "):
-                job_id = r.split(" ", 1)[1]
-                i = next((i for i, p in enumerate(self.pending_sync) if p[1] == job_id), None)
-                if i is None:
-                    log.warning("hold for the sync of unknown job %s: ignored", job_id)
-                    continue
-                self._sync_when_ready(*self.pending_sync.pop(i))
-        for r in reasons:
-            if r == "scheduled":
-                req = TriggerRequest(t_dt_s=self.t_dt, scenarios=len(self.sc.twin.multi_scenarios) if self.multi else 1,
-                                     exploit=self.exploit, reason="scheduled")
-                job_id = f"scheduled-{uuid.uuid4().hex[:8]}"
-                with self.lock:
-                    self.jobs[job_id] = JobView(job_id=job_id, source="scheduled", reason="scheduled", state="queued")
-                self._trigger(job_id, req, lockstep)
-            elif r.startswith("trigger "):
-                job_id = r.split(" ", 1)[1]
-                if job_id not in self._requests_armed:
-                    log.warning("hold for the trigger of unknown job %s: ignored", job_id)
-                    continue
-                self._trigger(job_id, self._requests_armed.pop(job_id), lockstep)
-        self.pt("resume")
+    def _arm(self, job_id: str, plan: TwinPlan) -> None:
+        """A REST or detector job: hold the PT at its next tick boundary, where Phi is consistent."""
+        try:
+            now = self.link.pt(Control(op="status"))
+            if now.done:
+                raise RemoteError("the run is over")
+            self.armed[job_id] = plan
+            self.link.pt(Control(op="hold_at", t=now.t, hold=Hold(kind="trigger", job_id=job_id)))
+            self._set(job_id, state="waiting for a tick boundary")
+        except Exception as exc:
+            self.armed.pop(job_id, None)
+            self._set(job_id, state="failed", error=repr(exc))
 
-    def _trigger(self, job_id: str, req: TriggerRequest, lockstep: bool) -> None:
-        """At a hold: snapshot, start training, arm the sync."""
-        if self.pending_sync:  # a scheduled trigger while the twin is busy is skipped, as in the reference
-            # the twin is still busy with an earlier job (the reference skips such a trigger too)
+    def _trigger(self, job_id: str, plan: TwinPlan, t: float) -> None:
+        """At a hold: the twin snapshots and starts training (lockstep: the sync's hold is armed), or the
+        trigger is skipped because the twin is still busy with an earlier job (as in the reference)."""
+        slot = self.schedule.begin(job_id, t, plan)
+        if slot is None:
             self._set(job_id, state="skipped", error="the twin is busy with an earlier job")
-            self.events.append({"kind": "skipped", "time_s": self.clock.t if self.clock else 0.0, "job": job_id})
+            self._event("skipped", t, job_id)
             return
         try:
-            multi = req.scenarios > 1
-            snap = self.twin("snapshot", TwinTrigger(job_id=job_id, t_dt_s=req.t_dt_s, multi=multi,
-                                                    reason=req.reason))
-            self.twin("train", TwinJobRequest(job_id=job_id))
-            n_scen = len(self.sc.twin.multi_scenarios) if multi else 1
-            sync_t = snap.snapshot_t + n_scen * snap.t_dt_s / self.sc.twin.speedup
-            self._set(job_id, state="training", trigger_t=snap.snapshot_t, sync_t=sync_t, twin=snap.model_dump())
-            self.events.append({"kind": "trigger", "time_s": snap.snapshot_t, "job": job_id})
-            self.pending_sync.append((sync_t, job_id, req))
-            if lockstep:
-                self.pt("hold_at", t=sync_t, reason=f"sync {job_id}")
+            with self.lock:
+                reason = self.jobs[job_id].reason
+            snap = self.link.twin("snapshot", TwinTrigger(job_id=job_id, t_dt_s=plan.t_dt_s, multi=plan.multi,
+                                                          reason=reason), TwinJob)
+            if snap.snapshot_t != t:  # the sync time counts from the hold's time
+                raise RemoteError(f"the twin's snapshot is at t={snap.snapshot_t}, the hold at t={t}")
+            self.link.twin("train", TwinJobRequest(job_id=job_id), TwinJob)
+            self._set(job_id, state="training", trigger_t=t, sync_t=slot.sync_t, twin=snap)
+            self._event("trigger", t, job_id, snap.vehicles)
+            if self.lockstep:
+                self.link.pt(Control(op="hold_at", t=slot.sync_t, hold=Hold(kind="sync", job_id=job_id)))
         except Exception as exc:
             log.exception("trigger %s failed", job_id)
-            self._set(job_id, state="failed", error=repr(exc))
+            self._fail(job_id, repr(exc))
 
-    def _sync_when_ready(self, sync_t: float, job_id: str, req: TriggerRequest) -> None:
+    def _training_over(self, job_id: str) -> bool:
+        """Whether the twin has trained job_id; raises when the job failed there."""
+        job = next((j for j in self.link.twin("status", None, TwinStatus).jobs if j.job_id == job_id), None)
+        if job is None or job.state == "failed":
+            raise RemoteError(job.error if job is not None else f"the twin has no job {job_id}")
+        return job.state == "trained"
+
+    def _sync_when_trained(self, slot: TwinJobSlot) -> None:
+        """Realtime: the sync lands as soon as the twin has trained (the clock does not wait for it)."""
         try:
-            while True:
-                st = self.twin("status", None, TwinStatus)
-                job = next(j for j in st.jobs if j.job_id == job_id)
-                if job.state in ("trained", "failed"):
-                    break
-                time.sleep(0.05)
-            if job.state == "failed":
-                raise RemoteError(job.error)
-            done = self.twin("sync", TwinJobRequest(job_id=job_id))
-            if req.exploit:
-                self.pt("set_temperature", value=self.sc.agent.temperature_min)
-            t_now = self.clock.t if self.clock else sync_t
-            self.events.append({"kind": "sync", "time_s": max(sync_t, t_now), "job": job_id,
-                                "agents": done.synced_agents})
-            self._set(job_id, state="synced", synced_agents=done.synced_agents, twin=done.model_dump())
+            if not self._training_over(slot.job_id):
+                return
         except Exception as exc:
-            log.exception("sync %s failed", job_id)
-            self._set(job_id, state="failed", error=repr(exc))
+            log.exception("job %s failed", slot.job_id)
+            self._fail(slot.job_id, repr(exc))
+            return
+        self._sync(slot, None)
 
-    # ---- metrics and outputs ------------------------------------------------------------------
-    def records(self) -> dict[str, np.ndarray]:
+    def _sync(self, slot: TwinJobSlot, t: float | None) -> None:
+        """Push the trained agents back once training is over, then exploit if asked; frees the schedule.
+        t: the hold's time (lockstep), or None: whenever the PT is now (realtime)."""
+        try:
+            while not self._training_over(slot.job_id):
+                if self.stop.wait(self.settings.sync_poll_s):
+                    raise RemoteError("stopping")
+            done = self.link.twin("sync", TwinJobRequest(job_id=slot.job_id), TwinJob)
+            if slot.plan.exploit:
+                self.link.pt(Control(op="set_temperature", value=self.sc.agent.temperature_min))
+            landed = t if t is not None else self.link.pt(Control(op="status")).t
+            self._event("sync", landed, slot.job_id, done.synced_agents)
+            self._set(slot.job_id, state="synced", synced_agents=done.synced_agents, twin=done)
+        except Exception as exc:
+            log.exception("sync %s failed", slot.job_id)
+            self._set(slot.job_id, state="failed", error=repr(exc))
+        finally:
+            self.schedule.end(slot.job_id)
+
+    def finish(self) -> None:
+        """The run ended: a job whose sync can no longer land and every job not yet triggered fail; then the
+        outputs are written."""
+        if (slot := self.schedule.busy) is not None:
+            self._fail(slot.job_id, "the run ended before its sync")
+        waiting = list(self.armed)
+        self.armed.clear()
+        while not self.requests.empty():
+            waiting.append(self.requests.get()[0])
+        for job_id in waiting:
+            self._set(job_id, state="failed", error="the run ended before its trigger")
+        self.write_outputs()
+
+    # ---- records and outputs ------------------------------------------------------------------
+    @property
+    def label(self) -> str:
+        k = self.settings.k
+        return f"{self.info.policy} ({self.settings.mode}{f', k={k}' if k else ''})"
+
+    def run_records(self) -> RunRecords:
+        """Every task recorded so far (in task_id order) and every event: what the output writer takes."""
         with self.lock:
-            tasks = list(self.tasks)
-        names = [p.name for p in self.sc.phases]
-        cols = {c: [] for c in report.TASK_COLUMNS}
-        for t in tasks:
-            row = {"method": "services", "seed": self.info.seed, "phase_name": names[t.phase], **t.model_dump()}
-            for c in cols:
-                cols[c].append(row[c])
-        return {c: np.array(v) for c, v in cols.items()}
+            tasks = sorted(self.tasks, key=lambda r: r.task_id)
+            events = [e.model_dump(exclude_none=True) for e in self.events]
+        return RunRecords("services", self.info.seed, tasks, events)
 
     def phase_rows(self) -> list[dict]:
-        return report.phase_table(self.records(), ["services"], [p.name for p in self.sc.phases])
+        names = [p.name for p in self.sc.phases]
+        return report.phase_table(report.task_columns([self.run_records()], names), ["services"], names)
 
     def write_outputs(self) -> None:
         """Write the run's outputs once; `outputs_written` turns true only when every file is complete."""
         with self._write_lock:
-            if not self.outputs_written:
-                self._write_outputs()
-                self.outputs_written = True
-
-    def _write_outputs(self) -> None:
-        if self.out is None:
-            return
-        self.out.mkdir(parents=True, exist_ok=True)
-        with self.lock:
-            tasks = sorted(self.tasks, key=lambda t: t.task_id)
-        names = [p.name for p in self.sc.phases]
-        report.write_tasks_csv(self.out / "tasks.csv", [
-            {"method": "services", "seed": self.info.seed, "phase_name": names[t.phase], **t.model_dump()}
-            for t in tasks])  # fmt: skip
-        tasks_cols = report.read_tasks_csv(self.out / "tasks.csv")
-        if len(tasks_cols["task_id"]):
-            label = {"services": f"{self.info.policy} ({self.mode}{f', k={self.k}' if self.k else ''})"}
-            rows = report.phase_table(tasks_cols, ["services"], names)
-            report.write_table(rows, self.out, label)
-            report.plot_phase_means(rows, self.out / "phase_means.png", label)
-            report.plot_trajectory(tasks_cols, ["services"], self.out / "trajectory.png",
-                                   [p.start_s for p in self.sc.phases[1:]], {"services": self.events},
-                                   bin_s=max(self.sc.duration_s / 35, 1.0), labels=label)
-        events = {"events": self.events, "jobs": [j.model_dump() for j in self.jobs.values()],
-                  "detector": self.detector.state(), "rejected_payloads": dict(self.svc.rejects.counts)}
-        tmp = self.out / "events.json.tmp"  # written last and renamed: its presence means the outputs are whole
-        tmp.write_text(json.dumps(events, indent=1))
-        tmp.replace(self.out / "events.json")
-        log.info("wrote %d tasks to %s", len(tasks), self.out)
+            if self.outputs_written:
+                return
+            if self.settings.out is not None:
+                run = self.run_records()
+                meta = {"scenario": self.sc.name, "seed": self.info.seed, "mode": self.settings.mode,
+                        "k": self.settings.k, "events": run.events,
+                        "jobs": [j.model_dump(mode="json") for j in self.job_list()],
+                        "detector": self.detector.state(), "rejected_payloads": dict(self.link.rejects.counts)}
+                report.write_run_outputs(self.settings.out, [p.name for p in self.sc.phases],
+                                         [p.start_s for p in self.sc.phases[1:]], self.sc.duration_s, [run],
+                                         {"services": self.label}, meta)
+                log.info("wrote %d tasks to %s", len(run.records), self.settings.out)
+            self.outputs_written = True
 
 
+# ---- REST ---------------------------------------------------------------------------------------
 def make_app(orch: Orchestrator) -> FastAPI:
     app = FastAPI(title="TwinLoop orchestrator", version="1",
-                  description="Digital-twin triggers, jobs and live metrics of a TwinLoop deployment.")
+                  description="Digital-twin triggers, jobs, live metrics and results of a TwinLoop deployment.")
 
     @app.get("/healthz")
-    def healthz() -> dict:
-        return {"status": "ok"}
+    def healthz() -> Health:
+        return Health()
 
-    @app.get("/api/v1/status")
-    def status() -> dict:
+    @app.get("/api/v1/status", responses={503: {"model": Problem, "description": "the PT does not answer"}})
+    def status() -> StatusView:
         try:
-            pt = orch.pt("status").model_dump()
+            pt = orch.link.pt(Control(op="status"))
         except Exception as exc:
             raise HTTPException(503, f"the PT does not answer: {exc}") from None
-        rsus = len([r for r in orch.svc.session.liveliness().get(orch.keys.alive_all("rsu"), timeout=2) if r.ok])
         try:
-            twin = orch.twin("status", None, TwinStatus).model_dump()
+            twin: TwinStatus | TwinUnavailable = orch.link.twin("status", None, TwinStatus)
         except Exception as exc:
-            twin = {"error": str(exc)}
-        with orch.lock:
-            jobs = [j.model_dump() for j in orch.jobs.values()]
-        return {"clock": {"tick": pt["tick"], "t": pt["t"], "held": pt["held"], "done": pt["done"]},
-                "phase": {"index": pt["phase"], "name": orch.sc.phases[pt["phase"]].name},
-                "vehicles": pt["vehicles"], "hosts": pt["hosts"], "rsus": rsus,
-                "late_decisions": pt["late_decisions"],
-                "agent_states": {"lost": pt["lost_states"], "restored_from_backup": pt["restored_states"]},
-                "mode": orch.mode, "twin": twin,
-                "jobs": jobs, "detector": orch.detector.state(), "outputs_written": orch.outputs_written,
-                "rejected_payloads": dict(orch.svc.rejects.counts)}
+            twin = TwinUnavailable(error=str(exc))
+        return StatusView(
+            clock=ClockView(tick=pt.tick, t=pt.t, held=pt.held, done=pt.done),
+            phase=PhaseView(index=pt.phase, name=orch.sc.phases[pt.phase].name),
+            vehicles=pt.vehicles, hosts=pt.hosts, rsus=orch.link.rsus_alive(), late_decisions=pt.late_decisions,
+            agent_states=AgentStatesView(lost=pt.lost_states, restored_from_backup=pt.restored_states),
+            mode=orch.settings.mode, twin=twin, jobs=orch.job_list(),
+            detector=DetectorView.model_validate(orch.detector.state()), outputs_written=orch.outputs_written,
+            rejected_payloads=dict(orch.link.rejects.counts),
+        )  # fmt: skip
 
-    @app.post("/api/v1/twin/trigger", status_code=202)
+    @app.post("/api/v1/twin/trigger", status_code=202, responses={
+        409: {"model": Problem, "description": "the run has ended"},
+        422: {"model": ValidationProblem, "description": "a field out of range, or `scenarios` neither 1 nor the "
+                                                         "length of the scenario's what-if list"}})  # fmt: skip
     def trigger(req: TriggerRequest) -> TriggerAccepted:
         if orch.done is not None:
             raise HTTPException(409, "the run has ended; no more twin jobs")
-        if req.scenarios > 1 and req.scenarios != len(orch.sc.twin.multi_scenarios):
-            raise HTTPException(422, f"scenarios must be 1 or {len(orch.sc.twin.multi_scenarios)} (the scenario's list)")
-        job_id = orch.submit(req, "rest")
-        return TriggerAccepted(job_id=job_id, state="queued")
+        n_multi = len(orch.sc.twin.multi_scenarios)
+        if req.scenarios not in (1, n_multi):
+            raise RequestValidationError([{"type": "value_error", "loc": ("body", "scenarios"), "input": req.scenarios,
+                                           "msg": f"scenarios must be 1 or {n_multi} (the scenario's list)"}])
+        plan = orch.schedule.plan(req.t_dt_s, multi=req.scenarios > 1, exploit=req.exploit)
+        return TriggerAccepted(job_id=orch.submit(plan, "rest", req.reason), state="queued")
 
     @app.get("/api/v1/twin/jobs")
     def jobs() -> list[JobView]:
-        with orch.lock:
-            return list(orch.jobs.values())
+        return orch.job_list()
 
-    @app.get("/api/v1/twin/jobs/{job_id}")
+    @app.get("/api/v1/twin/jobs/{job_id}", responses={404: {"model": Problem, "description": "no such job"}})
     def job(job_id: str) -> JobView:
         with orch.lock:
             if job_id not in orch.jobs:
@@ -374,32 +602,42 @@ def make_app(orch: Orchestrator) -> FastAPI:
             return orch.jobs[job_id]
 
     @app.get("/api/v1/metrics/phases")
-    def phases() -> list[dict]:
-        rows = orch.phase_rows()
-        return [{k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in r.items()} for r in rows]
+    def phases() -> list[PhaseRow]:
+        return [PhaseRow.model_validate({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                                         for k, v in row.items()}) for row in orch.phase_rows()]
+
+    @app.get("/api/v1/tasks")
+    def tasks() -> list[TaskMetric]:
+        """Every task recorded so far, in task_id order."""
+        return [TaskMetric(**asdict(r)) for r in orch.run_records().records]  # the wire form of a TaskRecord
+
+    @app.get("/api/v1/events")
+    def events() -> list[EventView]:
+        """Every twin trigger, sync and skipped trigger so far, in the order they happened."""
+        return orch.event_list()
 
     return app
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="orchestrator", description=__doc__)
-    p.add_argument("--mode", choices=["scheduled", "detect", "manual"], default="scheduled")
-    p.add_argument("--k", type=int, default=None, help="scheduled: triggers per phase")
-    p.add_argument("--t-dt", type=float, default=None, help="T_DT per trigger (simulated s)")
-    p.add_argument("--multi", action="store_true")
-    p.add_argument("--exploit", action="store_true")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8080)
-    p.add_argument("--out", default=None, help="write tasks.csv and events.json here when the run ends")
-    add_common_args(p)
-    args = p.parse_args(argv)
-    setup_logging(args.log_level, "orchestrator")
-    svc = Service("orchestrator", args.connect, args.deployment)
-    orch = Orchestrator(svc, args.mode, args.k, args.t_dt, args.multi, args.exploit,
-                        Path(args.out) if args.out else None)
-    server = uvicorn.Server(uvicorn.Config(make_app(orch), host=args.host, port=args.port, log_level="warning"))
-    threading.Thread(target=orch.run, name="controller", daemon=True).start()
+    settings = OrchestratorSettings.parse(argv)
+    setup_logging(settings.log_level, "orchestrator")
+    svc = Service("orchestrator", settings.connect, settings.deployment)
+    orch = Orchestrator(ZenohLink(svc, settings), fetch_run_info(svc), settings)
+    keys = svc.keys
+    for key, callback in ((keys.metrics_tasks, orch.on_metrics), (keys.pt_held, orch.on_held),
+                          (keys.pt_done, orch.on_done)):
+        svc.subscribe(key, lambda sample, callback=callback: callback(sample.payload.to_bytes()))
+
+    def control() -> None:  # REST answers while the twin is still starting
+        svc.wait_alive(keys.alive_all("twin"), 1, timeout=settings.twin_wait_s)
+        orch.run()
+
+    server = uvicorn.Server(uvicorn.Config(make_app(orch), host=settings.host, port=settings.port,
+                                           log_level="warning"))
+    threading.Thread(target=control, name="controller", daemon=True).start()
     server.run()  # handles SIGTERM/SIGINT itself
+    orch.stop.set()
     svc.stop.set()
     if orch.done is not None and not orch.outputs_written:
         orch.write_outputs()

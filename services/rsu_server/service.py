@@ -4,7 +4,7 @@
 
 Keys in: rsu/<j>/status (drain to a tick, answer f_j and L_j), rsu/<j>/offload (accept a tick's tasks in
 order, answer each task's computation time), rsu/<j>/event (a rate change from a tick on).
-The backlog drains once per tick at the rate in force, exactly as the in-process engine does.
+The queue is the core's ServerQueue, the same one the in-process engine runs.
 """
 
 from __future__ import annotations
@@ -16,9 +16,7 @@ import signal
 import subprocess
 import sys
 
-import numpy as np
-
-from proto import ProtoError, decode, encode
+from proto import decode, encode
 from proto.messages import (
     Ack,
     OffloadReply,
@@ -29,48 +27,10 @@ from proto.messages import (
     RsuStatusRequest,
 )
 from services.common import Service, add_common_args, fetch_run_info, query_payload, setup_logging
-from twinloop import physics
 from twinloop.scenario import Scenario
+from twinloop.servers import Offload, ServerQueue
 
 log = logging.getLogger("twinloop.rsu")
-
-
-class RsuState:
-    """The server's queue: per-tick fluid drain at the current rate; rate changes scheduled by tick."""
-
-    def __init__(self, server: int, rate_hz: float, step_s: float, last_tick: int):
-        self.server = server
-        self.last_tick = last_tick  # a later tick is malformed (and would drain for ever on the callback thread)
-        self.rate = np.float64(rate_hz)
-        self.load = np.float64(0.0)
-        self.tick = 0
-        self.step_s = step_s
-        self.events: dict[int, float] = {}  # tick -> rate from that tick on
-
-    def check_tick(self, tick: int) -> None:
-        if tick < self.tick:
-            raise ProtoError(f"tick {tick} is in the past (server is at tick {self.tick})")
-        if tick > self.last_tick:
-            raise ProtoError(f"tick {tick} is after the run's last tick {self.last_tick}")
-
-    def drain_to(self, tick: int) -> None:
-        self.check_tick(tick)
-        for k in range(self.tick + 1, tick + 1):
-            if k in self.events:  # the engine applies a phase's rate before that tick's drain
-                self.rate = np.float64(self.events.pop(k))
-            self.load = physics.drain(self.load, self.rate, self.step_s)
-        self.tick = tick
-
-    def schedule(self, tick: int, rate_hz: float) -> None:
-        if tick <= self.tick:
-            raise ProtoError(f"event for tick {tick} arrived after the server reached tick {self.tick}")
-        self.check_tick(tick)
-        self.events[tick] = rate_hz
-
-    def accept(self, demand_cycles: float) -> float:
-        compute = physics.computation_delay(self.load, demand_cycles, self.rate)
-        self.load = self.load + demand_cycles
-        return float(compute)
 
 
 def run_all(args: argparse.Namespace) -> int:
@@ -125,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     sc = Scenario.model_validate(info.scenario)
     if not 0 <= args.server < sc.n_servers:
         raise SystemExit(f"--server {args.server}: the scenario has servers 0..{sc.n_servers - 1}")
-    rsu = RsuState(args.server, sc.servers[args.server].rate_hz, sc.step_s, sc.last_tick)
+    rsu = ServerQueue(args.server, sc.servers[args.server].rate_hz, sc.step_s, sc.last_tick)
     keys = svc.keys
 
     def status(q) -> bytes:
@@ -135,9 +95,9 @@ def main(argv: list[str] | None = None) -> int:
 
     def offload(q) -> bytes:
         req = decode(query_payload(q), OffloadRequest)
-        rsu.drain_to(req.tick)
-        results = [OffloadResult(task_id=t.task_id, compute_s=rsu.accept(t.demand_cycles)) for t in req.tasks]
-        return encode(OffloadReply(server=rsu.server, tick=rsu.tick, results=results, load_cycles=float(rsu.load)))
+        reply = rsu.offload(req.tick, [Offload(t.vid, t.task_id, t.demand_cycles) for t in req.tasks])
+        results = [OffloadResult(task_id=task, compute_s=c) for task, c in reply.compute_s.items()]
+        return encode(OffloadReply(server=rsu.server, tick=rsu.tick, results=results, load_cycles=reply.load_cycles))
 
     def event(q) -> bytes:
         ev = decode(query_payload(q), RsuEvent)

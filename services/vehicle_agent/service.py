@@ -15,7 +15,6 @@ import os
 import socket
 import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -33,154 +32,93 @@ from proto.messages import (
     Released,
 )
 from services.common import Service, add_common_args, fetch_run_info, query_payload, setup_logging
-from twinloop import physics
-from twinloop.agent import AgentPool, AgentStateError, RandomPolicy, build_states
-from twinloop.engine import next_observations
+from twinloop.agent import AgentStateError, Policy
+from twinloop.host import AgentHost, LocalQueue
+from twinloop.layout import Layout
 from twinloop.scenario import Scenario
+from twinloop.schedule import sync_parts
 
 log = logging.getLogger("twinloop.vehicle")
 
 
-@dataclass
-class Vehicle:
-    number: int
-    rate: np.float64
-    load: np.float64
-    tick: int  # the local backlog is drained up to this tick
-    version: int = 0  # bumped by every accepted agent-state set (a twin sync)
-
-
 class VehicleHost:
-    """The core-side state of a host: vehicles, their agents and pending transitions."""
+    """A core AgentHost behind the host's messages: each message is checked, turned into the core call, and
+    the answer turned back into a message. Agent states travel as versioned blobs."""
 
     def __init__(self, sc: Scenario, policy: str, learning: bool, capacity: int):
         self.sc = sc
-        self.learning = learning and policy == "d3qn"
-        self.capacity = capacity
-        self.vehicles: dict[str, Vehicle] = {}
-        if policy == "d3qn":
-            self.agents: AgentPool | RandomPolicy = AgentPool(sc.agent, sc.state_dim, sc.n_actions)
-        else:
-            self.agents = RandomPolicy(sc.random_policy.local_probability, sc.n_actions)
-        self.pending: dict[int, tuple[int, np.ndarray, int, np.ndarray]] = {}  # task -> (slot, s, a, s')
+        self.core = AgentHost(sc, policy, learning, capacity)
+        self.layout = Layout.of(sc)
+        self.versions: dict[str, int] = {}  # vid -> its weight version, bumped by every accepted twin sync
 
-    def check_tick(self, what: str, tick: int) -> None:
-        """Before anything changes: a tick after the run's end is malformed (draining to it would never end)."""
-        if tick > self.sc.last_tick:
-            raise ProtoError(f"{what}: tick {tick} is after the run's last tick {self.sc.last_tick}")
+    @property
+    def vehicles(self) -> dict[str, LocalQueue]:
+        return self.core.queues
 
-    def drain(self, v: Vehicle, tick: int) -> None:
-        for _ in range(v.tick, tick):  # once per tick, as the engine does
-            v.load = physics.drain(v.load, v.rate, self.sc.step_s)
-        v.tick = max(v.tick, tick)
+    @property
+    def agents(self) -> Policy:
+        return self.core.policy
 
     def assign(self, msg: Assign) -> Ack:
-        self.check_tick("Assign", msg.tick)
-        if msg.vid in self.vehicles:
+        self.core.check_tick("Assign", msg.tick)
+        if msg.vid in self.core:
             return Ack(ok=False, error=f"{msg.vid} is already here")
-        if self.capacity and len(self.vehicles) >= self.capacity:
+        if self.core.full:
             return Ack(ok=False, error="full")
         state, version = None, 0
         if msg.agent_blob is not None:
-            if not isinstance(self.agents, AgentPool):
+            if not self.core.policy.learns:
                 return Ack(ok=False, error="this run's policy has no agent state")
-            _, version, state = decode_agent_blob(msg.agent_blob, self.agents.layout, expect_agent=msg.vid)
+            _, version, state = decode_agent_blob(msg.agent_blob, self.layout, expect_agent=msg.vid)
         try:  # validates the state and the stream before anything changes
-            self.agents.add(msg.vid, msg.agent_seed, state, msg.stream)
+            self.core.add(msg.vid, msg.agent_seed, msg.rate_hz, msg.load_cycles, msg.tick, state, msg.stream)
         except AgentStateError as exc:
             raise ProtoError(f"Assign: agent state rejected: {exc}") from None
-        # a moved agent keeps its weight version: it is the same agent on another host
-        self.vehicles[msg.vid] = Vehicle(msg.number, np.float64(msg.rate_hz), np.float64(msg.load_cycles), msg.tick,
-                                         version=version)
+        self.versions[msg.vid] = version  # a moved agent keeps its weight version: it is the same agent
         return Ack(ok=True)
 
     def release(self, msg: Release) -> Released:
-        self.check_tick("Release", msg.tick)
-        v = self.vehicles.pop(msg.vid)
-        self.drain(v, msg.tick)
-        blob = None
-        if isinstance(self.agents, AgentPool):
-            blob = encode_agent_blob(msg.vid, v.version, self.agents.export_state(msg.vid), self.agents.layout)
-        stream = self.agents.export_stream(msg.vid)  # the next host continues its draws where they stand
-        self.agents.remove(msg.vid)
-        return Released(vid=msg.vid, rate_hz=float(v.rate), load_cycles=float(v.load), agent_blob=blob,
-                        stream=stream)
+        gone = self.core.remove(msg.vid, msg.tick)
+        version = self.versions.pop(msg.vid)
+        blob = None if gone.state is None else encode_agent_blob(msg.vid, version, gone.state, self.layout)
+        return Released(vid=msg.vid, rate_hz=gone.rate_hz, load_cycles=gone.load_cycles, agent_blob=blob,
+                        stream=gone.stream)
 
     def decide(self, req: DecideRequest) -> DecideReply:
-        n_servers = self.sc.n_servers
-        self.check_tick("DecideRequest", req.tick)
-        if len(req.server_rate_hz) != n_servers or len(req.server_load_cycles) != n_servers:
-            raise ProtoError(f"DecideRequest: expected {n_servers} server rates and loads")
-        if len({t.vid for t in req.tasks}) != len(req.tasks):
-            raise ProtoError("DecideRequest: a vehicle has at most one task per tick")
-        for t in req.tasks:
-            if t.vid not in self.vehicles:
-                raise ProtoError(f"DecideRequest: vehicle {t.vid} is not on this host")
-            if len(t.uplink_bps) != n_servers:
-                raise ProtoError(f"DecideRequest: task {t.task_id} has {len(t.uplink_bps)} uplink rates")
-        vs = [self.vehicles[t.vid] for t in req.tasks]
-        for v in vs:
-            self.drain(v, req.tick)
-        demand = np.array([t.demand_cycles for t in req.tasks])
-        states = build_states(
-            self.sc.agent, np.array([v.rate for v in vs]), np.array([v.load for v in vs]),
-            np.array([t.data_bits for t in req.tasks]), demand,
-            np.array(req.server_load_cycles), np.array(req.server_rate_hz),
-            np.array([t.uplink_bps for t in req.tasks]).reshape(len(vs), n_servers),
+        n, n_servers = len(req.tasks), self.sc.n_servers
+        if any(len(t.uplink_bps) != n_servers for t in req.tasks):
+            raise ProtoError(f"DecideRequest: every task needs {n_servers} uplink rates")
+        out = self.core.decide(
+            req.tick, [t.vid for t in req.tasks], np.array([t.task_id for t in req.tasks], dtype=np.int64),
+            np.array([t.demand_cycles for t in req.tasks]), np.array([t.data_bits for t in req.tasks]),
+            np.array(req.server_rate_hz), np.array(req.server_load_cycles),
+            np.array([t.uplink_bps for t in req.tasks]).reshape(n, n_servers), req.temperature_override,
         )  # fmt: skip
-        slots = np.array([self.agents.slot(t.vid) for t in req.tasks], dtype=np.int64)
-        temps = None if req.temperature_override is None else np.full(len(vs), req.temperature_override)
-        actions = self.agents.act(slots, states, temps)
-        next_states = next_observations(self.sc.agent, states, actions, demand)
-        decisions = []
-        for i, (t, v) in enumerate(zip(req.tasks, vs, strict=True)):
-            a = int(actions[i])
-            local = None
-            if a == 0:  # run on the vehicle's own CPU, behind its backlog
-                local = float(physics.computation_delay(v.load, t.demand_cycles, v.rate))
-                v.load = v.load + t.demand_cycles
-            if self.learning:
-                self.pending[t.task_id] = (int(slots[i]), states[i], a, next_states[i])
-            decisions.append(Decision(vid=t.vid, task_id=t.task_id, action=a, local_compute_s=local))
-        return DecideReply(decisions=decisions)
+        return DecideReply(decisions=[
+            Decision(vid=t.vid, task_id=t.task_id, action=int(a), local_compute_s=None if a else float(local))
+            for t, a, local in zip(req.tasks, out.actions, out.local_compute_s, strict=True)])  # fmt: skip
 
     def outcome(self, req: OutcomeRequest) -> Ack:
-        # check every outcome before storing any: a rejected request changes nothing
-        for o in req.outcomes:
-            entry = self.pending.get(o.task_id)
-            if entry is not None and entry[2] != o.action:
-                raise ProtoError(f"outcome for task {o.task_id}: action {o.action} != decided {entry[2]}")
-        if len({o.task_id for o in req.outcomes}) != len(req.outcomes):
-            raise ProtoError("OutcomeRequest: a task appears twice")
-        slots = []
-        for o in req.outcomes:
-            entry = self.pending.pop(o.task_id, None)
-            if entry is None:
-                continue  # vehicle moved or not learning: nothing to learn from
-            slot, s, a, s2 = entry
-            if o.vid in self.vehicles:
-                self.agents.store(slot, s, a, -o.latency_s, s2)
-                slots.append(slot)
-        if self.learning and slots:
-            self.agents.learn(np.array(slots, dtype=np.int64))
+        o = req.outcomes
+        self.core.outcome([x.vid for x in o], [x.task_id for x in o], [x.action for x in o], [x.latency_s for x in o])
         return Ack(ok=True)
 
     def get_state(self, vid: str) -> bytes:
-        return encode_agent_blob(vid, self.vehicles[vid].version, self.agents.export_state(vid), self.agents.layout)
+        if not self.core.policy.learns:
+            raise ProtoError("this run's policy has no agent state")
+        return encode_agent_blob(vid, self.versions[vid], self.core.policy.export_state(vid), self.layout)
 
     def set_state(self, vid: str, blob: bytes) -> Ack:
         """A twin sync: apply the blob whole (weights, plus optimizer/replay if it carries them) or reject it."""
-        if not isinstance(self.agents, AgentPool):
+        if not self.core.policy.learns:
             return Ack(ok=False, error="this run's policy has no agent state")
-        _, _, state = decode_agent_blob(blob, self.agents.layout, expect_agent=vid)
-        parts = {"weights"} | ({"optimizer"} if "adam_m" in state else set()) | ({"replay"} if "replay" in state else set())
+        _, _, state = decode_agent_blob(blob, self.layout, expect_agent=vid)
         try:
-            self.agents.import_state(vid, state, parts)  # validates first: all or nothing
+            self.core.policy.import_state(vid, state, sync_parts(state))  # validates first: all or nothing
         except AgentStateError as exc:
             raise ProtoError(f"agent state rejected: {exc}") from None
-        v = self.vehicles[vid]
-        v.version += 1
-        return Ack(ok=True, version=v.version)
+        self.versions[vid] += 1
+        return Ack(ok=True, version=self.versions[vid])
 
 
 def wait_for_clock(svc: Service, t_s: float) -> None:

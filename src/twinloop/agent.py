@@ -3,7 +3,7 @@
 Each vehicle has its own networks, Adam state, replay buffer, temperature and random stream; nothing is
 shared. For speed the pool stores every agent's parameters as one row of a flat [agents, P] tensor, so
 the agents that act or learn in the same tick do so in one batched torch call (torch.baddbmm over the
-agent axis). The maths per agent is exactly the single-agent algorithm (MODEL.md 4.5-4.6):
+agent axis). The maths per agent is exactly the single-agent algorithm (docs/model.md, "D3QN"):
 
 * network: 52 -> 256 SiLU -> LayerNorm -> 256 SiLU; V: 256 -> 64 SiLU -> 1; A: 256 -> 64 SiLU -> 17;
   Q = V + A - mean(A); orthogonal init (gain sqrt 2), zero biases;
@@ -20,20 +20,22 @@ dict is what travels as a msgpack blob and what checkpoints hold.
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from twinloop.errors import InputError
 from twinloop.layout import Layout
-from twinloop.scenario import AgentConfig
+from twinloop.scenario import AgentConfig, Scenario
 
 AgentState = dict  # {"arch", "online", "target", "adam_m", "adam_v", "adam_step", "replay", "replay_ptr",
 #                     "temperature", "updates"}
 Stream = list[int]  # an agent's random stream position: PCG64 state hi/lo, inc hi/lo, has_uint32, uinteger
 
 
-class AgentStateError(ValueError):
+class AgentStateError(InputError):
     """An agent state that does not fit this pool (wrong architecture, shapes, dtypes or values)."""
 
 
@@ -163,6 +165,8 @@ def boltzmann_probabilities(q: np.ndarray, temperature: float) -> np.ndarray:
 
 class AgentPool:
     """All D3QN agents of one process (a vehicle host, the physical engine or the twin), one per vehicle id."""
+
+    learns = True
 
     def __init__(self, cfg: AgentConfig, state_dim: int, n_actions: int, capacity: int = 64):
         self.cfg = cfg
@@ -486,7 +490,7 @@ def build_states(
     uplink_bps: np.ndarray,
 ) -> np.ndarray:
     """Eq. 7 observations for n deciding vehicles: [f_i, L_i, b, D] + per server a triple, each raw SI value
-    divided by a fixed constant (MODEL.md 4.2; no clipping). Shapes: vehicle arrays [n], server_load and
+    divided by a fixed constant (docs/model.md, "State, action, reward"; no clipping). Shapes: vehicle arrays [n], server_load and
     server_rate [N] (shared) or [n, N], uplink [n, N]. Returns float32 [n, 4 + 3N]."""
     n, N = uplink_bps.shape
     out = np.empty((n, 4 + 3 * N), dtype=np.float32)
@@ -509,7 +513,10 @@ def server_load_feature(cfg: AgentConfig) -> int:
 
 
 class RandomPolicy:
-    """The Random baseline: local with probability p, else a uniformly random server; per-vehicle streams."""
+    """The Random baseline: local with probability p, else a uniformly random server; per-vehicle streams.
+    It has no state beyond its streams and never learns."""
+
+    learns = False
 
     def __init__(self, local_probability: float, n_actions: int):
         self.p_local = local_probability
@@ -538,6 +545,15 @@ class RandomPolicy:
     def remove(self, agent_id: str) -> None:
         self.rngs[self.slot_of.pop(agent_id)] = None
 
+    def export_state(self, agent_id: str) -> None:
+        return None
+
+    def store(self, slot: int, s: np.ndarray, a: int, r: float, s2: np.ndarray) -> None:
+        raise TypeError("the Random policy does not learn")
+
+    def learn(self, slots: np.ndarray) -> np.ndarray:
+        raise TypeError("the Random policy does not learn")
+
     def export_stream(self, agent_id: str) -> Stream:
         return export_stream(self.rngs[self.slot_of[agent_id]])
 
@@ -547,3 +563,39 @@ class RandomPolicy:
             rng = self.rngs[slot]
             out[k] = 0 if rng.random() < self.p_local else 1 + int(rng.integers(self.n_actions - 1))
         return out
+
+
+class Policy(Protocol):
+    """What the agent side needs of a set of per-vehicle policies (AgentPool, RandomPolicy)."""
+
+    learns: bool  # has a state (weights, optimiser, replay) that learns, exports and imports
+
+    def __contains__(self, agent_id: str) -> bool: ...
+    def __len__(self) -> int: ...
+    def slot(self, agent_id: str) -> int: ...
+    def add(self, agent_id: str, seed: int, state: AgentState | None = None, stream: Stream | None = None) -> int: ...
+    def remove(self, agent_id: str) -> AgentState | None: ...
+    def export_stream(self, agent_id: str) -> Stream: ...
+    def export_state(self, agent_id: str) -> AgentState | None: ...
+    def act(self, slots: np.ndarray, states: np.ndarray, temperature: np.ndarray | None = None) -> np.ndarray: ...
+    def store(self, slot: int, s: np.ndarray, a: int, r: float, s2: np.ndarray) -> None: ...
+    def learn(self, slots: np.ndarray) -> np.ndarray: ...
+
+
+def make_policy(sc: Scenario, policy: str) -> Policy:
+    """The agents of a run: "d3qn" (learning D3QN agents) or "random" (the Random baseline)."""
+    if policy == "d3qn":
+        return AgentPool(sc.agent, sc.state_dim, sc.n_actions)
+    if policy == "random":
+        return RandomPolicy(sc.random_policy.local_probability, sc.n_actions)
+    raise ValueError(f"unknown policy {policy!r}")
+
+
+def next_observations(cfg: AgentConfig, states: np.ndarray, actions: np.ndarray, demand: np.ndarray) -> np.ndarray:
+    """s' = s with each task's own cycles added to the queue it chose (local or server)."""
+    out = states.copy()
+    load_offset = 4 + server_load_feature(cfg)
+    for i, a in enumerate(actions):
+        col = 1 if a == 0 else load_offset + 3 * (int(a) - 1)
+        out[i, col] += demand[i] / cfg.norm_load_cycles
+    return out

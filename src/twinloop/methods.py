@@ -12,8 +12,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from twinloop.checkpoint import load_agents, save_agents
-from twinloop.engine import STREAM_TWIN, Engine, TaskRecord, stream_seed
+from twinloop.engine import Engine, TaskRecord
 from twinloop.scenario import Scenario, ScenarioError
+from twinloop.schedule import TwinSchedule, sync_content, sync_parts, twin_seed
 from twinloop.twin import TwinWorker
 
 TABLE_I = ["random", "online", "offline", "exploit-250", "exploit-500", "dt-k1", "dt-k2", "dt-k4",
@@ -107,36 +108,31 @@ def run_method(
 
     twin: TwinWorker | None = None
     if spec.k is not None:
-        t_dt = (spec.t_dt_s * time_scale) if spec.t_dt_s is not None else sc.twin.t_dt_s
-        n_scen = len(sc.twin.multi_scenarios) if spec.multi else 1
-        sync_delay = n_scen * t_dt / sc.twin.speedup
-        triggers = sc.trigger_times(spec.k)
+        schedule = TwinSchedule(sc, seed, spec.k)
+        plan = schedule.plan(spec.t_dt_s * time_scale if spec.t_dt_s is not None else None, spec.multi, spec.exploit)
         twin = TwinWorker()
-        state = {"sync_at": None, "trigger": 0}
-        parts = {"weights"} if sc.twin.sync_carries == "weights" else {"weights", "optimizer", "replay"}
 
         def dt_hook(e: Engine) -> None:
-            if state["sync_at"] is not None and e.t >= state["sync_at"] - 1e-9:
+            if (job := schedule.sync_due(e.t)) is not None:
                 result = twin.result()
                 synced = [vid for vid in result.agents if vid in e.agents]
                 for vid in synced:  # each agent applies its state whole or not at all (validated first)
-                    e.agents.import_state(vid, result.agents[vid], parts)
-                if spec.exploit:
+                    carried = sync_content(result.agents[vid], sc.twin.sync_carries)
+                    e.agents.import_state(vid, carried, sync_parts(carried))
+                if job.plan.exploit:
                     e.temperature_override = tmin
                 events.append({"kind": "sync", "time_s": e.t, "agents": len(synced)})
-                twin_stats.append({"trigger": state["trigger"] - 1, "sim_s": result.sim_s, "wall_s": result.wall_s,
+                twin_stats.append({"trigger": job.index, "sim_s": result.sim_s, "wall_s": result.wall_s,
                                    "scenarios": [s.__dict__ for s in result.scenarios]})
-                state["sync_at"] = None
-            while triggers and e.t >= triggers[0] - 1e-9:
-                t_trig = triggers.pop(0)
-                if state["sync_at"] is not None:  # the twin is still busy: this trigger is skipped
+                schedule.end(job.job_id)
+            for t_trig in schedule.triggers_due(e.t):
+                job = schedule.begin(f"trigger-{schedule.accepted}", e.t, plan)
+                if job is None:  # the twin is still busy: this trigger is skipped
                     events.append({"kind": "skipped", "time_s": t_trig})
                     continue
                 snap = e.snapshot()
-                twin.submit(sc, snap, stream_seed(seed, STREAM_TWIN, 1000 + state["trigger"]), spec.multi, t_dt)
+                twin.submit(sc, snap, twin_seed(seed, job.index), plan.multi, plan.t_dt_s)
                 events.append({"kind": "trigger", "time_s": e.t, "vehicles": len(snap.vehicles)})
-                state["sync_at"] = e.t + sync_delay
-                state["trigger"] += 1
 
         engine.before_tasks.append(dt_hook)
     try:

@@ -3,7 +3,8 @@
 Everything is a pure function over numpy arrays so the physical side and the twin share it exactly.
 Backlogs are fluid: a queue of L cycles at rate f drains by f * dt per elapsed dt, and a task of D
 cycles accepted now finishes after (L + D) / f. Latency is the decision-time estimate of eq. 5
-(MODEL.md 1.4): it is both the metric and the (negated) reward.
+(docs/model.md, "Physics"): it is both the metric and the (negated) reward. `enqueue` is the one queue rule:
+every queue in the system (a vehicle's CPU, an RSU, the PT's mirror of both) accepts a task through it.
 """
 
 from __future__ import annotations
@@ -47,9 +48,20 @@ def computation_delay(load_cycles: float | np.ndarray, demand_cycles: float, rat
     return (load_cycles + demand_cycles) / rate_hz
 
 
+def enqueue(load_cycles, rate_hz, demand_cycles):
+    """A task of D cycles joins a fluid queue of L cycles at rate f: it finishes after (L + D) / f (eqs. 3-4)
+    and the backlog becomes L + D. Returns (computation time, new backlog)."""
+    return computation_delay(load_cycles, demand_cycles, rate_hz), load_cycles + demand_cycles
+
+
 def drain(load_cycles: np.ndarray, rate_hz: np.ndarray, dt_s: float) -> np.ndarray:
     """Backlog after dt seconds of processing at the current rate (never negative)."""
     return np.maximum(0.0, load_cycles - rate_hz * dt_s)
+
+
+def offload_latency(data_bits: float, uplink_bps: float, compute_s: float) -> float:
+    """Eq. 5 for an offloaded task: upload time b / r_ij plus the server's computation time."""
+    return float(transmission_delay(data_bits, uplink_bps) + compute_s)
 
 
 def task_latency(
@@ -66,6 +78,4 @@ def task_latency(
     if action == 0:
         return float(computation_delay(local_load, demand_cycles, local_rate))
     j = action - 1
-    return float(
-        transmission_delay(data_bits, uplink_bps[j]) + computation_delay(server_load[j], demand_cycles, server_rate[j])
-    )
+    return offload_latency(data_bits, uplink_bps[j], computation_delay(server_load[j], demand_cycles, server_rate[j]))

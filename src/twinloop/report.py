@@ -7,14 +7,18 @@ paper's Table I was computed.
 from __future__ import annotations
 
 import csv
+import json
 import math
 from collections.abc import Iterable
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
+
+from twinloop.records import RunRecords
 
 TASK_COLUMNS = ["method", "seed", "sim_time", "vehicle", "task_id", "template", "demand_cycles", "data_bits",
                 "action", "latency_s", "phase", "phase_name"]
@@ -84,6 +88,22 @@ def write_tasks_csv(path: Path, rows: Iterable[dict]) -> None:
         writer.writerow(TASK_COLUMNS)
         for row in rows:
             writer.writerow([_format_cell(col, row[col]) for col in TASK_COLUMNS])
+
+
+def task_columns(runs: Iterable[RunRecords], phase_names: list[str]) -> dict[str, np.ndarray]:
+    """The tasks of every run as TASK_COLUMNS arrays (what tasks.csv holds), in run order."""
+    cols: dict[str, list] = {c: [] for c in TASK_COLUMNS}
+    for run in runs:
+        for r in run.records:
+            for name, value in (("method", run.method), ("seed", run.seed), *asdict(r).items(),
+                                ("phase_name", phase_names[r.phase])):
+                cols[name].append(value)
+    return {c: np.array(v, dtype=str if c in STR_COLUMNS else np.int64 if c in INT_COLUMNS else np.float64)
+            for c, v in cols.items()}
+
+
+def write_tasks_csv_columns(path: Path, cols: dict[str, np.ndarray]) -> None:
+    write_tasks_csv(path, ({c: cols[c][i] for c in TASK_COLUMNS} for i in range(len(cols["task_id"]))))
 
 
 def read_tasks_csv(path: Path) -> dict[str, np.ndarray]:
@@ -357,3 +377,41 @@ def plot_trajectory(tasks: dict[str, np.ndarray], methods: list[str], out_path: 
     if handles:
         ax.legend(handles, names, fontsize="small", ncols=2)
     _save(fig, out_path)
+
+
+# ---------------------------------------------------------------------------------------- a run's outputs
+OUTPUTS = ["tasks.csv", "table.csv", "table.md", "phase_means.png", "trajectory.png", "run.json"]
+
+
+def write_run_outputs(out_dir: Path, phase_names: list[str], phase_starts: list[float], duration_s: float,
+                      runs: list[RunRecords], labels: dict[str, str], meta: dict,
+                      paper: dict[str, list[float]] | None = None) -> None:
+    """The one writer of a run's outputs, for both engines: tasks.csv, table.md/csv, phase_means.png,
+    trajectory.png and run.json (`meta`, written last and renamed into place: its presence means every
+    file is whole). `runs` in output order; methods are labelled by `labels` in their first-seen order."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cols = task_columns(runs, phase_names)
+    write_tasks_csv_columns(out_dir / "tasks.csv", cols)
+    methods = _ordered(run.method for run in runs)
+    if len(cols["task_id"]):
+        table = phase_table(cols, methods, phase_names)
+        write_table(table, out_dir, labels, paper)
+        plot_phase_means(table, out_dir / "phase_means.png", labels)
+        first_seed = {}
+        for run in runs:
+            first_seed.setdefault(run.method, run.events)
+        traj = [m for m in methods if m == "online" or m.startswith("dt-")] or methods
+        plot_trajectory(cols, traj, out_dir / "trajectory.png", phase_starts, first_seed,
+                        bin_s=max(duration_s / 35, 1.0), labels=labels)
+    tmp = out_dir / "run.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=1, default=_json_default))
+    tmp.replace(out_dir / "run.json")
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(type(obj).__name__)

@@ -177,6 +177,28 @@ class TwinConfig(_Strict):
         return self
 
 
+class DetectorThresholds(_Strict):
+    """Per feature, the relative change of a window against the reference window that fires the detector."""
+
+    demand: float = Field(0.12, gt=0, description="mean task demand (cycles)")
+    data: float = Field(0.2, gt=0, description="mean task size (bits)")
+    arrival_rate: float = Field(0.12, gt=0, description="tasks per second per vehicle")
+    capacity: float = Field(0.05, gt=0, description="total RSU rate")
+    vehicles: float = Field(0.08, gt=0, description="mean vehicle count")
+    latency: float = Field(1.0, gt=0, description="mean task latency")
+
+
+class DetectorConfig(_Strict):
+    """The orchestrator's change detector (`--mode detect`): windows of the observed task streams only."""
+
+    window_s: float = Field(
+        50.0, gt=0, description="simulated seconds summarised per window (a time scale leaves it as it is)"
+    )
+    thresholds: DetectorThresholds = DetectorThresholds()
+    cooldown_s: float = Field(100.0, ge=0, description="no detection within this long after the last one")
+    min_tasks: int = Field(40, ge=1, description="a window with fewer tasks is not summarised (too noisy)")
+
+
 class RandomPolicyConfig(_Strict):
     local_probability: float = Field(1.0 / 17.0, ge=0, le=1)
 
@@ -193,6 +215,7 @@ class Scenario(_Strict):
     mobility: MobilityConfig = MobilityConfig()
     agent: AgentConfig = AgentConfig()
     twin: TwinConfig
+    detector: DetectorConfig = DetectorConfig()
     random_policy: RandomPolicyConfig = RandomPolicyConfig()
 
     @model_validator(mode="after")

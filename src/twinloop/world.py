@@ -27,19 +27,6 @@ def stream_seed(seed: int, *key: int) -> int:
 
 
 @dataclass
-class TaskRecord:
-    sim_time: float
-    vehicle: str
-    task_id: int
-    template: int
-    demand_cycles: float
-    data_bits: float
-    action: int
-    latency_s: float
-    phase: int
-
-
-@dataclass
 class VehicleSnapshot:
     vid: str
     number: int

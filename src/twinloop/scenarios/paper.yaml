@@ -74,4 +74,9 @@ twin:
     - {name: perturbed_1, perturb: 0.05}
     - {name: perturbed_2, perturb: 0.05}
     - {name: baseline}
+detector:   # --mode detect: relative change of a window's feature against the reference window that fires
+  window_s: 50.0
+  thresholds: {demand: 0.12, data: 0.2, arrival_rate: 0.12, capacity: 0.05, vehicles: 0.08, latency: 1.0}
+  cooldown_s: 100.0
+  min_tasks: 40
 random_policy: {local_probability: 0.058823529411764705}   # 1/17: uniform over local + 16 servers

@@ -74,4 +74,9 @@ twin:
     - {name: slight_traffic, speed: 0.95, demand: 1.05}
     - {name: compute_surge, data: 1.05}
     - {name: baseline}
+detector:   # --mode detect: relative change of a window's feature against the reference window that fires
+  window_s: 50.0
+  thresholds: {demand: 0.12, data: 0.2, arrival_rate: 0.12, capacity: 0.05, vehicles: 0.08, latency: 1.0}
+  cooldown_s: 100.0
+  min_tasks: 40
 random_policy: {local_probability: 0.047619047619047616}   # 1/21

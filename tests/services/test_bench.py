@@ -1,4 +1,4 @@
-"""`twinloop bench zenoh_floor` on a small scale: real router, real echo processes, none left behind."""
+"""services/bench.py: `zenoh_floor` on a small scale (real router, real echo processes, none left behind)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,10 @@ import subprocess
 
 import pytest
 
-from twinloop.bench import bench_zenoh_floor
-
-pytestmark = pytest.mark.slow
+from services.bench import bench_zenoh_floor
 
 
+@pytest.mark.slow
 def test_zenoh_floor_measures_both_legs_and_stops_its_processes() -> None:
     out = bench_zenoh_floor(rounds=40, processes=5, cadence_ms=1.0)
     assert out["name"] == "zenoh_floor" and out["rounds"] == 40

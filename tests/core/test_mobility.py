@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import _trace
 
 from twinloop import mobility
 from twinloop.mobility import GridWalkMobility, SumoMobility, make_mobility, network_path
@@ -250,20 +251,6 @@ def test_second_simulation_guard(cache_dir: Path) -> None:
     m2.close()  # idempotent
 
 
-def _trace(m: SumoMobility) -> np.ndarray:
-    ids = [f"v{i}" for i in range(12)]
-    out = []
-    for i, vid in enumerate(ids):
-        m.add_vehicle(vid, position=(170.0 * i, 2000.0 - 150.0 * i) if i % 2 else None, speed=5.0)
-    for k in range(300):
-        m.step()
-        if k == 100:
-            m.remove_vehicle("v3")
-            m.set_speed_factor(0.8)
-        out.append(m.positions(ids))
-    return np.stack(out)
-
-
 def test_restart_same_object_repeats(cache_dir: Path) -> None:
     m = SumoMobility(CFG, step_s=0.5, seed=5, cache_dir=cache_dir)
     m.start()
@@ -281,7 +268,7 @@ _RUN = textwrap.dedent(
     import numpy as np
     from pathlib import Path
     sys.path.insert(0, sys.argv[4])
-    from test_mobility import _trace
+    from helpers import _trace
     from twinloop.mobility import SumoMobility
     from twinloop.scenario import MobilityConfig
     seed, cache, out = int(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
@@ -292,7 +279,7 @@ _RUN = textwrap.dedent(
 
 
 def test_deterministic_across_processes(cache_dir: Path, tmp_path: Path) -> None:
-    here = Path(__file__).resolve().parent
+    here = Path(__file__).resolve().parent.parent  # tests/, where helpers.py is
     runs = {name: (seed, tmp_path / f"{name}.npy") for name, seed in [("a", 7), ("b", 7), ("c", 8)]}
     procs = [
         subprocess.Popen([sys.executable, "-c", _RUN, str(seed), str(cache_dir), str(out), str(here)])

@@ -1,4 +1,5 @@
-"""The services' pure logic, without Zenoh: RsuState, VehicleHost, ChangeDetector."""
+"""services.vehicle_agent.service: the VehicleHost logic without Zenoh (assign, release, decide, outcome, agent
+state), and a host waiting for its join time on a real embedded router."""
 
 from __future__ import annotations
 
@@ -6,103 +7,18 @@ import msgpack
 import numpy as np
 import pytest
 import torch
+from helpers import ready
 
-from proto import ProtoError, decode_agent_blob, encode_agent_blob
+from proto import decode_agent_blob, encode, encode_agent_blob
 from proto.codec import _checksum
 from proto.messages import Assign, DecideRequest, Outcome, OutcomeRequest, Release, TaskIn
-from services.launcher import hosts_needed
-from services.orchestrator.detector import ChangeDetector
-from services.rsu_server.service import RsuState
 from services.vehicle_agent.service import VehicleHost
 from twinloop import physics
 from twinloop.agent import AgentPool
+from twinloop.errors import InputError
 from twinloop.scenario import AgentConfig, load_scenario
 
 torch.set_num_threads(1)
-
-
-# ---- RsuState -----------------------------------------------------------------------------------
-def test_rsu_drain_per_tick_equals_the_engine_rule() -> None:
-    step = 0.5
-    rsu = RsuState(2, 2.0e9, step, last_tick=10_000)
-    load, rate = np.float64(0.0), np.float64(2.0e9)
-    rng = np.random.default_rng(3)
-    tick = 0
-    for _ in range(200):
-        nxt = tick + int(rng.integers(0, 4))  # gaps of several ticks, and repeated ticks
-        rsu.drain_to(nxt)
-        for _k in range(tick, nxt):  # the in-process engine: one drain per tick
-            load = physics.drain(load, rate, step)
-        tick = nxt
-        assert rsu.tick == tick
-        assert rsu.load == load  # exact: the same operations in the same order
-        for d in rng.uniform(1e8, 3e9, size=int(rng.integers(0, 3))):
-            assert rsu.accept(d) == float(physics.computation_delay(load, d, rate))
-            load = load + d
-    assert rsu.load > 0
-
-
-def test_rsu_event_applies_from_its_tick_before_that_ticks_drain() -> None:
-    rsu = RsuState(0, 2.0e9, 0.5, last_tick=100)
-    rsu.accept(1.0e10)
-    rsu.schedule(5, 1.0e9)
-    rsu.drain_to(4)
-    assert rsu.rate == 2.0e9  # not yet
-    assert rsu.load == 1.0e10 - 4 * 1.0e9
-    rsu.drain_to(5)
-    assert rsu.rate == 1.0e9
-    assert rsu.load == 1.0e10 - 4 * 1.0e9 - 0.5e9  # tick 5's drain already ran at the new rate
-    assert rsu.events == {}
-    # several events skipped over in one drain apply in tick order
-    rsu.schedule(7, 4.0e9)
-    rsu.schedule(9, 0.5e9)
-    load = rsu.load
-    rsu.drain_to(10)
-    for rate in (1.0e9, 4.0e9, 4.0e9, 0.5e9, 0.5e9):  # ticks 6..10
-        load = physics.drain(load, np.float64(rate), 0.5)
-    assert rsu.load == load and rsu.rate == 0.5e9
-
-
-def test_rsu_event_for_a_past_tick_raises() -> None:
-    rsu = RsuState(0, 2.0e9, 0.5, last_tick=100)
-    rsu.drain_to(5)
-    with pytest.raises(ValueError, match="after the server reached tick 5"):
-        rsu.schedule(5, 1e9)
-    with pytest.raises(ValueError, match="after the server reached tick 5"):
-        rsu.schedule(2, 1e9)
-    with pytest.raises(ValueError, match="in the past"):
-        rsu.drain_to(4)
-    assert rsu.rate == 2.0e9 and rsu.events == {}
-
-
-def test_rsu_rejects_ticks_after_the_run_and_stays_as_it_was() -> None:
-    rsu = RsuState(0, 2.0e9, 0.5, last_tick=100)
-    rsu.accept(1.0e10)
-    rsu.drain_to(3)
-    load = rsu.load
-    for bad in (101, 2**63 - 1):  # a huge tick would drain tick by tick on the callback thread for ever
-        with pytest.raises(ProtoError, match="after the run's last tick 100"):
-            rsu.drain_to(bad)
-        with pytest.raises(ProtoError, match="after the run's last tick 100"):
-            rsu.schedule(bad, 1e9)
-    assert rsu.tick == 3 and rsu.load == load and rsu.events == {}
-    rsu.drain_to(100)  # the last tick itself is fine
-    assert rsu.tick == 100
-
-
-def test_rsu_accept_returns_queue_plus_task_over_rate() -> None:
-    rsu = RsuState(0, 2.0e9, 0.5, last_tick=100)
-    assert rsu.accept(1.0e9) == pytest.approx(0.5, rel=1e-15)  # (0 + 1e9) / 2e9
-    assert rsu.load == 1.0e9
-    assert rsu.accept(3.0e9) == pytest.approx((1.0e9 + 3.0e9) / 2.0e9, rel=1e-15)
-    assert rsu.load == 4.0e9
-
-
-def test_a_host_capacity_starts_enough_hosts_for_the_largest_fleet() -> None:
-    assert hosts_needed(65, 2, 0) == 2  # no limit: as asked
-    assert hosts_needed(65, 2, 1) == 66  # one process per vehicle, plus a spare
-    assert hosts_needed(65, 2, 40) == 3
-    assert hosts_needed(10, 8, 5) == 8  # never fewer than asked
 
 
 # ---- VehicleHost --------------------------------------------------------------------------------
@@ -138,7 +54,7 @@ def test_assign_release_round_trip(sc) -> None:
     host = _host(sc)
     assert host.assign(_assign("v1", load_cycles=4e8, tick=2)).ok
     before = host.agents.export_state("v1")
-    host.vehicles["v1"].version = 3  # as after three twin syncs
+    host.versions["v1"] = 3  # as after three twin syncs
     rel = host.release(Release(vid="v1", tick=5))
     assert rel.vid == "v1" and rel.rate_hz == 8e8
     load = np.float64(4e8)
@@ -156,7 +72,7 @@ def test_assign_release_round_trip(sc) -> None:
                                 agent_blob=rel.agent_blob)).ok
     assert torch.equal(other.agents.online[other.agents.slot("v1")], torch.from_numpy(before["online"]))
     assert other.vehicles["v1"].load == load and other.vehicles["v1"].tick == 5
-    assert other.vehicles["v1"].version == 3  # the same agent, so the same weight version
+    assert other.versions["v1"] == 3  # the same agent, so the same weight version
 
 
 def test_a_moved_vehicle_draws_what_it_would_have_drawn(sc) -> None:
@@ -179,7 +95,7 @@ def test_a_moved_vehicle_draws_what_it_would_have_drawn(sc) -> None:
 def test_an_assign_with_a_bad_stream_changes_nothing(sc) -> None:
     host = _host(sc)
     even_increment = [0, 1, 0, 2, 0, 0]
-    with pytest.raises(ProtoError, match="stream"):
+    with pytest.raises(InputError, match="stream"):
         host.assign(_assign("v1", stream=even_increment))
     assert "v1" not in host.vehicles and "v1" not in host.agents
 
@@ -227,21 +143,21 @@ def test_decide_rejects_bad_requests(sc) -> None:
     host = _host(sc)
     host.assign(_assign("v1"))
     rng = np.random.default_rng(0)
-    with pytest.raises(ProtoError, match="vehicle ghost is not on this host"):
+    with pytest.raises(InputError, match="vehicle ghost is not on this host"):
         host.decide(_request(sc, 1, ["ghost"], 0, rng))
     req = _request(sc, 1, ["v1"], 0, rng)
-    with pytest.raises(ProtoError, match="server rates and loads"):
+    with pytest.raises(InputError, match="server rates, loads"):
         host.decide(req.model_copy(update={"server_rate_hz": req.server_rate_hz[:-1]}))
     bad_task = req.tasks[0].model_copy(update={"uplink_bps": [1e6]})
-    with pytest.raises(ProtoError, match="uplink rates"):
+    with pytest.raises(InputError, match="uplink rates"):
         host.decide(req.model_copy(update={"tasks": [bad_task]}))
-    with pytest.raises(ProtoError, match="after the run's last tick"):
+    with pytest.raises(InputError, match="after the run's last tick"):
         host.decide(req.model_copy(update={"tick": sc.last_tick + 1}))
-    with pytest.raises(ProtoError, match="after the run's last tick"):
+    with pytest.raises(InputError, match="after the run's last tick"):
         host.release(Release(vid="v1", tick=2**62))
-    with pytest.raises(ProtoError, match="after the run's last tick"):
+    with pytest.raises(InputError, match="after the run's last tick"):
         host.assign(_assign("v2", tick=sc.last_tick + 1))
-    assert host.pending == {} and host.vehicles["v1"].tick == 0 and set(host.vehicles) == {"v1"}  # nothing applied
+    assert host.core.pending == {} and host.vehicles["v1"].tick == 0 and set(host.vehicles) == {"v1"}  # nothing applied
 
 
 def test_outcome_stores_and_learns_from_learning_starts(sc) -> None:
@@ -254,10 +170,10 @@ def test_outcome_stores_and_learns_from_learning_starts(sc) -> None:
     for tick in range(1, starts + 3):
         reply = host.decide(_request(sc, tick, ["v1"], tick, rng))
         d = reply.decisions[0]
-        assert d.task_id in host.pending
+        assert d.task_id in host.core.pending
         ack = host.outcome(OutcomeRequest(tick=tick, outcomes=[
             Outcome(vid="v1", task_id=d.task_id, action=d.action, latency_s=0.1 * tick)]))
-        assert ack.ok and d.task_id not in host.pending
+        assert ack.ok and d.task_id not in host.core.pending
         assert host.agents.buf_size[slot] == tick
         assert host.agents.buf_r[slot, tick - 1] == np.float32(-0.1 * tick)
         expected_updates = max(0, tick - starts + 1)
@@ -271,7 +187,7 @@ def test_outcome_with_a_different_action_is_rejected(sc) -> None:
     host = _host(sc)
     host.assign(_assign("v1"))
     d = host.decide(_request(sc, 1, ["v1"], 0, np.random.default_rng(2))).decisions[0]
-    with pytest.raises(ProtoError, match="action"):
+    with pytest.raises(InputError, match="action"):
         host.outcome(OutcomeRequest(tick=1, outcomes=[
             Outcome(vid="v1", task_id=d.task_id, action=(d.action + 1) % sc.n_actions, latency_s=0.1)]))
     # unknown tasks are ignored (the vehicle moved, or the host is not learning)
@@ -285,15 +201,15 @@ def test_a_rejected_outcome_request_stores_nothing(sc) -> None:
     reply = host.decide(_request(sc, 1, ["v1", "v2"], 0, np.random.default_rng(4)))
     good, bad = reply.decisions
     slots = [host.agents.slot("v1"), host.agents.slot("v2")]
-    pending = dict(host.pending)
-    with pytest.raises(ProtoError, match="action"):  # the second outcome is wrong: the first is not stored either
+    pending = dict(host.core.pending)
+    with pytest.raises(InputError, match="action"):  # the second outcome is wrong: the first is not stored either
         host.outcome(OutcomeRequest(tick=1, outcomes=[
             Outcome(vid="v1", task_id=good.task_id, action=good.action, latency_s=0.2),
             Outcome(vid="v2", task_id=bad.task_id, action=(bad.action + 1) % sc.n_actions, latency_s=0.2)]))
-    with pytest.raises(ProtoError, match="twice"):
+    with pytest.raises(InputError, match="twice"):
         host.outcome(OutcomeRequest(tick=1, outcomes=[
             Outcome(vid="v1", task_id=good.task_id, action=good.action, latency_s=0.2)] * 2))
-    assert host.pending == pending and list(host.agents.buf_size[slots]) == [0, 0]
+    assert host.core.pending == pending and list(host.agents.buf_size[slots]) == [0, 0]
 
 
 def _donor_state(sc, **export) -> dict:
@@ -308,7 +224,7 @@ def test_set_state_applies_a_valid_blob(sc) -> None:
     state = _donor_state(sc, optimizer=False, replay=False)
     assert not torch.equal(_online(host, "v1"), torch.from_numpy(state["online"]))
     ack = host.set_state("v1", encode_agent_blob("v1", 0, state, host.agents.layout))
-    assert ack.ok and ack.version == 1 and host.vehicles["v1"].version == 1
+    assert ack.ok and ack.version == 1 and host.versions["v1"] == 1
     slot = host.agents.slot("v1")
     assert torch.equal(host.agents.online[slot], torch.from_numpy(state["online"]))
     assert torch.equal(host.agents.target[slot], torch.from_numpy(state["target"]))
@@ -354,94 +270,37 @@ def test_set_state_rejects_and_leaves_the_agent_unchanged(sc) -> None:
     before = {k: getattr(host.agents, k)[slot].clone() for k in ("online", "target", "adam_m", "adam_v")}
     buf_size = int(host.agents.buf_size[slot])
     for match, blob in cases.items():
-        with pytest.raises(ProtoError, match=match):
+        with pytest.raises(InputError, match=match):
             host.set_state("v1", blob)
         for k, t in before.items():
             assert torch.equal(getattr(host.agents, k)[slot], t), (match, k)
         assert int(host.agents.buf_size[slot]) == buf_size
-        assert host.vehicles["v1"].version == 0, match
+        assert host.versions["v1"] == 0, match
 
 
-# ---- ChangeDetector -----------------------------------------------------------------------------
-STEP = 0.5
 
+# ---- waiting for the join time (--join-at), over a real embedded router --------------------------
+def test_a_host_waiting_for_its_join_time_counts_a_malformed_clock_and_waits_on(pair) -> None:
+    """vehicle_agent --join-at: a bad pt/clock sample is counted, not taken for the time; the right time is."""
+    import threading
 
-def _feed(det: ChangeDetector, rng: np.random.Generator, t0: float, t1: float, demand=1.0e9, vehicles=40,
-          arrival_mean=1.0, capacity=4.4e10, fixed_tasks: int | None = None) -> list:
-    """Ticks in (t0, t1] (t0 itself too when t0 == 0); per vehicle Poisson arrivals; returns detections."""
-    out = []
-    k0 = 0 if t0 == 0 else round(t0 / STEP) + 1
-    for k in range(k0, round(t1 / STEP) + 1):
-        t = k * STEP
-        n = fixed_tasks if fixed_tasks is not None else int(rng.poisson(vehicles * STEP / arrival_mean))
-        d = demand(t) if callable(demand) else demand
-        demands = np.maximum(1e8, rng.normal(d, 0.3 * d, n))
-        datas = np.maximum(1e3, rng.normal(5e6, 1.5e6, n))
-        latency = rng.exponential(0.4, n)
-        v = vehicles(t) if callable(vehicles) else vehicles
-        got = det.observe(t, demands, datas, latency, capacity, v)
-        if got is not None:
-            out.append(got)
-    return out
+    from proto.messages import Clock
+    from services.vehicle_agent.service import wait_for_clock
 
-
-def test_detector_stationary_input_never_fires() -> None:
-    for seed in range(3):
-        det = ChangeDetector()
-        assert _feed(det, np.random.default_rng(seed), 0.0, 1000.0) == []
-        assert det.reference is not None and det.detections == []
-
-
-def test_detector_demand_step_fires_within_two_windows() -> None:
-    det = ChangeDetector()
-    change = 500.0
-    rng = np.random.default_rng(7)
-    assert _feed(det, rng, 0.0, change) == []
-    got = _feed(det, rng, change, 1000.0, demand=1.3e9)
-    assert len(got) == 1
-    assert got[0].feature == "demand"
-    assert change < got[0].t <= change + 2 * det.window_s
-    assert got[0].change == pytest.approx(0.3, abs=0.05)
-    assert det.reference["demand"] == pytest.approx(1.3e9, rel=0.05)  # the new regime is the reference
-
-
-def test_detector_vehicle_count_change_fires() -> None:
-    det = ChangeDetector()
-    rng = np.random.default_rng(8)
-    assert _feed(det, rng, 0.0, 400.0) == []
-    got = _feed(det, rng, 400.0, 700.0, vehicles=52)  # +30 % vehicles, same per-vehicle arrival rate
-    assert len(got) == 1 and got[0].feature == "vehicles"
-    assert 400.0 < got[0].t <= 400.0 + 2 * det.window_s
-
-
-def test_detector_cooldown_suppresses_a_second_detection() -> None:
-    def run(cooldown_s: float) -> list:
-        det = ChangeDetector(cooldown_s=cooldown_s)
-        rng = np.random.default_rng(9)
-        # demand +30 % after t = 500, +30 % again right after the first detection (t = 550)
-        return _feed(det, rng, 0.0, 800.0, demand=lambda t: 1e9 if t <= 500 else (1.3e9 if t <= 550 else 1.69e9))
-
-    with_cooldown = [d.t for d in run(100.0)]
-    without = [d.t for d in run(0.0)]
-    assert without[:2] == [550.0, 600.0]  # without a cooldown the second shift fires at the next window
-    assert with_cooldown[0] == 550.0
-    assert 600.0 not in with_cooldown  # suppressed: only 50 s after the first detection
-    assert all(t - 550.0 >= 100.0 for t in with_cooldown[1:])
-
-
-def test_detector_needs_min_tasks_per_window() -> None:
-    det = ChangeDetector()
-    # one task every 4th tick = 25 tasks per 50 s window (< min_tasks = 40), with wild swings of every
-    # feature from window to window: no window is ever summarised, so nothing can fire
-    for k in range(2001):
-        t = k * STEP
-        mult = 3.0 if int(t // 50) % 2 else 0.3
-        n = 1 if k % 4 == 0 else 0
-        got = det.observe(t, [1e9 * mult] * n, [5e6 * mult] * n, [0.4 * mult] * n, 4.4e10 * mult, int(40 * mult))
-        assert got is None
-    assert det.reference is None and det.last_window is None and det.detections == []
-    # the same swings with enough tasks do fire
-    det = ChangeDetector()
-    fired = [det.observe(k * STEP, [1e9 * (3.0 if int(k * STEP // 50) % 2 else 0.3)] * 2, [5e6] * 2, [0.4] * 2,
-                         4.4e10, 40) for k in range(401)]
-    assert any(f is not None for f in fired)
+    pt, host = pair
+    ready(host, pt)
+    done = threading.Event()
+    waiter = threading.Thread(target=lambda: (wait_for_clock(host, 8.0), done.set()), daemon=True)
+    waiter.start()
+    pub = pt.publisher(pt.keys.pt_clock)
+    clock = lambda t: encode(Clock(tick=int(t * 2), t=t, phase=0, vehicles=1, hosts=1))  # noqa: E731
+    for _ in range(50):  # until the subscriber is declared and sees samples
+        pub.put(b"\x93garbage")
+        pub.put(clock(7.5))
+        if host.rejects.counts:
+            break
+        done.wait(0.1)
+    assert dict(host.rejects.counts).get(host.keys.pt_clock, 0) >= 1
+    assert not done.is_set()  # 7.5 s and garbage are not 8 s
+    pub.put(clock(8.0))
+    assert done.wait(5)

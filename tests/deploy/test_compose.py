@@ -21,12 +21,12 @@ from helpers import http, status, wait_for
 from proto import decode_agent_blob
 from proto.messages import RunInfo
 from services.common import Service
-from twinloop.experiment import free_port
+from services.launcher import free_port
 from twinloop.layout import Layout
 from twinloop.scenario import load_scenario
 
 pytestmark = [pytest.mark.slow, pytest.mark.docker]
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 PROJECT = f"tltest{os.getpid()}"
 SCENARIO = "paper"
 

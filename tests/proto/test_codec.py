@@ -1,4 +1,4 @@
-"""The wire contract (proto/): envelope codec, strict validation, the weight blob, the key space, rejects."""
+"""proto.codec: the versioned envelope, strict decoding, the weight blob, the per-key reject counter."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import msgpack
 import numpy as np
 import pytest
 import torch
+from helpers import _envelope, _pack, _unpack
 
 from proto import (
     PROTO_VERSION,
-    Keys,
     ProtoError,
     RejectCounter,
     decode,
@@ -26,6 +26,7 @@ from proto.messages import (
     Clock,
     DecideRequest,
     Held,
+    Hold,
     OffloadRequest,
     OffloadTask,
     Released,
@@ -41,18 +42,6 @@ from twinloop.scenario import AgentConfig
 torch.set_num_threads(1)
 
 S_DIM, N_ACT = 52, 17
-
-
-def _envelope(body, type_name: str, v: int = PROTO_VERSION) -> bytes:
-    return msgpack.packb({"v": v, "type": type_name, "body": body}, use_bin_type=True)
-
-
-def _unpack(blob: bytes) -> dict:
-    return msgpack.unpackb(blob, raw=False)
-
-
-def _pack(env: dict) -> bytes:
-    return msgpack.packb(env, use_bin_type=True)
 
 
 # ---- envelope -----------------------------------------------------------------------------------
@@ -117,41 +106,17 @@ def test_decode_rejects(payload: bytes, match: str) -> None:
         decode(payload, RsuStatus)
 
 
-def _vehicle_body(**kw) -> dict:
-    body = {"vid": "v1", "number": 1, "x": 0.0, "y": 0.0, "vx": 0.0, "vy": 0.0, "rate_hz": 8e8, "load_cycles": 0.0}
-    body.update(kw)
-    return body
-
-
-@pytest.mark.parametrize("field, value", [("x", math.nan), ("y", math.inf), ("vx", -math.inf)])
-def test_nan_and_inf_rejected_in_finite_fields(field: str, value: float) -> None:
-    with pytest.raises(ProtoError, match=rf"VehicleState\.{field}: .*finite"):
-        decode(_envelope(_vehicle_body(**{field: value}), "VehicleState"), VehicleState)
-
-
-def test_negative_load_rejected() -> None:
-    with pytest.raises(ProtoError, match=r"VehicleState\.load_cycles: .*greater than or equal to 0"):
-        decode(_envelope(_vehicle_body(load_cycles=-5.0), "VehicleState"), VehicleState)
-
-
-@pytest.mark.parametrize("vid", ["a/b", "v*", "**", "", "v 1", "x" * 65, "$*"])
-def test_bad_vehicle_id_rejected(vid: str) -> None:
-    with pytest.raises(ProtoError, match=r"VehicleState\.vid"):
-        decode(_envelope(_vehicle_body(vid=vid), "VehicleState"), VehicleState)
-    body = {"tick": 0, "tasks": [{"vid": vid, "task_id": 0, "demand_cycles": 1e9}]}
-    with pytest.raises(ProtoError, match=r"OffloadRequest\.tasks\.0\.vid"):
-        decode(_envelope(body, "OffloadRequest"), OffloadRequest)
-
-
 def test_error_message_counts_errors() -> None:
     with pytest.raises(ProtoError, match=r"\(3 error\(s\)\)"):
         decode(_envelope({"server": -1, "tick": -1, "rate_hz": -1.0, "load_cycles": 0.0}, "RsuStatus"), RsuStatus)
 
 
 def test_wrong_type_is_rejected_even_when_fields_fit() -> None:
-    held = encode(Held(tick=1, t=0.5, reason="x"))
+    held = encode(Held(tick=1, t=0.5, holds=[Hold(kind="start")]))
     with pytest.raises(ProtoError, match="message type 'Held'"):
         decode(held, Clock)
+
+
 
 
 # ---- weight blob --------------------------------------------------------------------------------
@@ -318,61 +283,6 @@ def test_blob_envelope_rules_apply(pool: AgentPool, layout: Layout) -> None:
         decode_agent_blob(b"\xc1garbage", layout)
 
 
-# ---- key space ----------------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ["a/b", "*", "**", "", "x y", "dep$", "a?b"])
-def test_deployment_segment_validated(name: str) -> None:
-    with pytest.raises(ValueError, match="deployment"):
-        Keys(name)
-
-
-def test_deployment_default_and_valid() -> None:
-    assert Keys().root == "twinloop/default"
-    assert Keys("ci-run_2.b").root == "twinloop/ci-run_2.b"
-
-
-@pytest.mark.parametrize("vid", ["a/b", "*", "v**", ""])
-def test_agent_state_rejects_bad_ids(vid: str) -> None:
-    with pytest.raises(ValueError, match="vehicle id"):
-        Keys("d").agent_state(vid)
-    with pytest.raises(ValueError):
-        Keys("d").alive("host", vid)
-
-
-def _all_keys(k: Keys) -> dict[str, str]:
-    return {
-        "pt_scenario": k.pt_scenario, "pt_clock": k.pt_clock, "pt_phase": k.pt_phase, "pt_control": k.pt_control,
-        "pt_held": k.pt_held, "pt_snapshot": k.pt_snapshot, "pt_done": k.pt_done, "metrics_tasks": k.metrics_tasks,
-        "rsu_status": k.rsu_status(3), "rsu_offload": k.rsu_offload(3), "rsu_event": k.rsu_event(3),
-        "host_assign": k.host_assign("h1"), "host_release": k.host_release("h1"),
-        "host_decide": k.host_decide("h1"), "host_outcome": k.host_outcome("h1"),
-        "agent_state": k.agent_state("v1"), "agent_state_all": k.agent_state_all,
-        "twin_snapshot": k.twin("snapshot"), "twin_progress": k.twin_progress,
-        "alive": k.alive("rsu", "3"), "alive_all": k.alive_all("host"),
-    }  # fmt: skip
-
-
-def test_every_key_is_under_the_deployment_root() -> None:
-    a, b = _all_keys(Keys("alpha")), _all_keys(Keys("beta"))
-    for name, key in a.items():
-        assert key.startswith("twinloop/alpha/"), name
-        assert b[name] == "twinloop/beta/" + key.removeprefix("twinloop/alpha/"), name
-    assert len(set(a.values())) == len(a)  # no two roles share a key
-    assert a["rsu_status"] == "twinloop/alpha/rsu/3/status"
-    assert a["agent_state"] == "twinloop/alpha/agent/v1/state"
-    assert a["alive_all"] == "twinloop/alpha/alive/host/*"
-
-
-def test_keys_match_the_table() -> None:
-    rel = {n: k.removeprefix("twinloop/d/") for n, k in _all_keys(Keys("d")).items()}
-    assert rel == {
-        "pt_scenario": "pt/scenario", "pt_clock": "pt/clock", "pt_phase": "pt/phase", "pt_control": "pt/control",
-        "pt_held": "pt/held", "pt_snapshot": "pt/snapshot", "pt_done": "pt/done", "metrics_tasks": "metrics/tasks",
-        "rsu_status": "rsu/3/status", "rsu_offload": "rsu/3/offload", "rsu_event": "rsu/3/event",
-        "host_assign": "host/h1/assign", "host_release": "host/h1/release", "host_decide": "host/h1/decide",
-        "host_outcome": "host/h1/outcome", "agent_state": "agent/v1/state", "agent_state_all": "agent/*/state",
-        "twin_snapshot": "twin/snapshot", "twin_progress": "twin/progress", "alive": "alive/rsu/3",
-        "alive_all": "alive/host/*",
-    }  # fmt: skip
 
 
 # ---- reject counter -----------------------------------------------------------------------------
@@ -388,13 +298,3 @@ def test_reject_counter_counts_per_key(caplog: pytest.LogCaptureFixture) -> None
     last = caplog.records[-1].getMessage()
     assert "host:h1" in last and "twinloop/d/agent/v1/state" in last and "checksum mismatch" in last
     assert "(2 so far)" in caplog.records[1].getMessage()
-
-
-@pytest.mark.parametrize("stream", [[1, 2, 3, 4, 5], [1, 2, 3, 4, 5, 6, 7], [-1, 0, 0, 1, 0, 0], [1.5, 0, 0, 1, 0, 0],
-                                    ["a", 0, 0, 1, 0, 0]])
-def test_a_stream_is_six_uint64_words(stream) -> None:
-    good = encode(Assign(vid="v1", number=1, rate_hz=8e8, agent_seed=1, stream=[0, 0, 0, 1, 0, 0]))
-    env = _unpack(good)
-    env["body"]["stream"] = stream
-    with pytest.raises(ProtoError, match="stream"):
-        decode(_pack(env), Assign)

@@ -17,9 +17,9 @@ from helpers import http, status, wait_for
 
 from proto import decode_agent_blob
 from services.common import Service
-from services.launcher import Stack, StackConfig
+from services.engine import run_on_services
+from services.launcher import Stack, StackConfig, free_port
 from twinloop.agent import Layout
-from twinloop.experiment import free_port, run_on_services
 from twinloop.methods import parse_method, run_method
 from twinloop.scenario import load_scenario
 
@@ -99,7 +99,7 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
             svc.close()
         versions = [decode_agent_blob(b, layout)[1] for b in blobs]
         assert len(versions) == 55 and min(versions) >= 1
-        events = json.loads((tmp_path / "out" / "events.json").read_text())
+        events = json.loads((tmp_path / "out" / "run.json").read_text())
         assert {e["kind"] for e in events["events"]} >= {"trigger", "sync"}
         assert (tmp_path / "out" / "tasks.csv").stat().st_size > 10_000
     finally:
@@ -159,8 +159,8 @@ def test_detector_fires_on_phase_change(tmp_path: Path) -> None:
                       deployment=dep, orchestrator_mode="detect", out_dir=str(tmp_path / "out"),
                       log_dir=str(tmp_path / "logs"))
     with Stack(cfg):
-        wait_for(lambda: (tmp_path / "out" / "events.json").exists(), 400, "the run end", step=1)
-    events = json.loads((tmp_path / "out" / "events.json").read_text())
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 400, "the run end", step=1)
+    events = json.loads((tmp_path / "out" / "run.json").read_text())
     detections = events["detector"]["detections"]
     assert detections, "the detector never fired"
     assert 50 < detections[0]["t"] <= 150  # phase 1 starts at 50 s at this time scale
@@ -266,7 +266,7 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
     """Lockstep, manual mode: a hold for a job nobody knows and a metrics sample with an unknown phase are
     logged and counted, not fatal; two REST triggers sent at once both run (the second waits, not skipped)."""
     from proto import encode
-    from proto.messages import Held, TaskMetric, TickMetrics
+    from proto.messages import Held, Hold, TaskMetric, TickMetrics
 
     port, dep = free_port(), "it-orch"
     cfg = StackConfig(scenario="reference", time_scale=0.05, vehicle_hosts=1, zenoh_port=free_port(), port=port,
@@ -276,7 +276,8 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 2, 90, "the run to start")
         probe = Service("probe", stack.endpoint, dep)
         try:
-            probe.session.put(probe.keys.pt_held, encode(Held(tick=1, t=0.5, reason="trigger ghost; sync ghost")))
+            probe.session.put(probe.keys.pt_held, encode(Held(tick=1, t=0.5, holds=[
+                Hold(kind="trigger", job_id="ghost"), Hold(kind="sync", job_id="ghost")])))
             bad = TaskMetric(sim_time=1.0, vehicle="v1", task_id=1, template=0, demand_cycles=1e9, data_bits=1e6,
                              action=0, latency_s=0.5, phase=99)
             probe.session.put(probe.keys.metrics_tasks, encode(TickMetrics(
@@ -286,12 +287,12 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
             for _, acc in jobs:
                 wait_for(lambda acc=acc: http(port, f"/api/v1/twin/jobs/{acc['job_id']}")[1].get("state") == "synced",
                          180, f"job {acc['job_id']} to sync")
-            wait_for(lambda: (tmp_path / "out" / "events.json").exists(), 240, "the run end", step=1)
+            wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
         finally:
             probe.close()
         rows = http(port, "/api/v1/metrics/phases")[1]
         assert [r["phase"] for r in rows] == ["warmup", "phase1", "phase2", "phase3"]
-    events = json.loads((tmp_path / "out" / "events.json").read_text())
+    events = json.loads((tmp_path / "out" / "run.json").read_text())
     assert [j["state"] for j in events["jobs"]] == ["synced", "synced"]
     assert events["rejected_payloads"].get(f"twinloop/{dep}/metrics/tasks", 0) >= 1
     assert "unknown job ghost" in (tmp_path / "logs" / "orchestrator.log").read_text()
@@ -310,6 +311,7 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
         DecideReply,
         DecideRequest,
         Decision,
+        Hold,
         Release,
         Released,
     )
@@ -347,7 +349,7 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
                 return replies[0] if replies else None
 
             wait_for(lambda: (s := pt("status")) and s.hosts == ["fake"], 90, "the fake host at the PT")
-            pt("hold_at", t=20.0, reason="test")
+            pt("hold_at", t=20.0, hold=Hold(kind="scheduled"))
             pt("resume")
             wait_for(lambda: (s := pt("status")) and s.held and s.t >= 20, 60, "the hold at t = 20 s")
             stack.add_host("host0")

@@ -1,0 +1,221 @@
+"""The benchmarks that start services (a stack, a router, echo processes or the Compose deployment).
+
+Registered under the `twinloop.benchmarks` entry-point group (pyproject.toml), so `twinloop bench` runs them
+next to the core's own (twinloop/bench.py); each returns one JSON-able dict with its `name`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from services.common import Service, open_router
+from services.engine import run_on_services
+from services.launcher import Stack, StackConfig, free_port
+from twinloop import __version__
+from twinloop.methods import parse_method, run_method
+from twinloop.scenario import load_scenario
+
+
+def _pct(values, q: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
+
+
+def _config(out: Path, **kw) -> StackConfig:
+    """A benchmark's stack: its own ports and deployment, the PT's timings and the logs under out."""
+    return StackConfig(zenoh_port=free_port(), port=free_port(), deployment=f"bench-{int(time.time() * 1e3)}",
+                       timings=str(out / "timings.json"), log_dir=str(out / "logs"), **kw)
+
+
+def _stack_run(out: Path, **kw) -> dict:
+    """Run one stack to the end (lockstep unless told otherwise) and return the PT's timings."""
+    with Stack(_config(out, **kw)) as stack:
+        stack.wait_for(out / "timings.json")
+    return json.loads((out / "timings.json").read_text())
+
+
+def bench_decision_rtt(time_scale: float = 0.1, vehicle_hosts: int = 2) -> dict:
+    """Per tick with tasks: decisions (hosts), offloads (RSUs) and outcomes (learning) over Zenoh."""
+    with tempfile.TemporaryDirectory() as tmp:
+        t = _stack_run(Path(tmp), scenario="reference", time_scale=time_scale, vehicle_hosts=vehicle_hosts,
+                       twin=False, orchestrator=False, start_held=False)
+    rows = [dict(zip(t["columns"], r, strict=True)) for r in t["rows"]]
+    rtt = [r["decide_ms"] + r["offload_ms"] for r in rows]  # task issued -> decision -> RSU reply
+    out = {"name": "decision_rtt", "time_scale": time_scale, "vehicle_hosts": vehicle_hosts, "ticks_with_tasks": len(rows),
+           "rsu_resyncs": t.get("rsu_resyncs"),
+           "rtt_ms_median": round(_pct(rtt, 50), 3), "rtt_ms_p99": round(_pct(rtt, 99), 3), "target_p99_ms": 5.0}
+    for name in ("decide", "offload", "outcome"):
+        out[f"{name}_ms_median"] = round(_pct([r[f"{name}_ms"] for r in rows], 50), 3)
+        out[f"{name}_ms_p99"] = round(_pct([r[f"{name}_ms"] for r in rows], 99), 3)
+    return out
+
+
+def _echo_leg(client: Service, which, payload: bytes) -> list[bytes]:
+    """One leg: query every echo process in `which` at once, then collect their answers."""
+    calls = [(client.keys.bench_echo(int(j)), client.start_request(client.keys.bench_echo(int(j)), payload))
+             for j in which]
+    return [b for key, replies in calls for b in client.collect(key, replies, None)]
+
+
+def bench_zenoh_floor(rounds: int = 2000, processes: int = 18, cadence_ms: float = 10.0) -> dict:
+    """The messaging floor under `decision_rtt`: the same two legs per tick with handlers that do nothing.
+    An embedded router (as `twinloop up`) and `processes` idle echo processes (services/echo.py, standing
+    for the stack's RSUs and hosts); per round, leg 1 queries 2 of them at once with 1 kB (the hosts'
+    DecideRequests), then leg 2 queries 3 others at once with 100 B (the RSUs' offloads); rounds are
+    `cadence_ms` apart, so every process sleeps between them as in the stack. Whatever `decision_rtt`
+    measures above this is the services' own work."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    deployment = f"floor-{os.getpid()}"
+    router = open_router(endpoint)
+    procs = [subprocess.Popen([sys.executable, "-m", "services.echo", "--index", str(i), "--connect", endpoint,
+                               "--deployment", deployment, "--log-level", "WARNING"]) for i in range(processes)]
+    client = None
+    try:
+        client = Service("bench", endpoint, deployment)
+        client.wait_alive(client.keys.alive_all("echo"), processes)
+        rng = np.random.default_rng(0)
+        decide, offload = b"d" * 1000, b"o" * 100
+        legs: list[tuple[float, float]] = []
+        for r in range(rounds + 100):  # the first 100 rounds warm up
+            first, second = np.split(rng.choice(processes, 5, replace=False), [2])
+            t0 = time.perf_counter()
+            got = _echo_leg(client, first, decide)
+            t1 = time.perf_counter()
+            got += _echo_leg(client, second, offload)
+            t2 = time.perf_counter()
+            if got != [decide] * 2 + [offload] * 3:
+                raise RuntimeError(f"zenoh_floor: round {r}: wrong or missing echoes")
+            if r >= 100:
+                legs.append((1e3 * (t1 - t0), 1e3 * (t2 - t1)))
+            time.sleep(cadence_ms / 1e3)
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=10)
+        if client is not None:
+            client.close()
+        router.close()
+    one, two = np.array(legs).T
+    both = one + two
+    out = {"name": "zenoh_floor", "processes": processes, "rounds": rounds, "cadence_ms": cadence_ms,
+           "decision_rtt_target_p99_ms": 5.0}
+    for name, v in (("leg1_2x1kB", one), ("leg2_3x100B", two), ("both_legs", both)):
+        out[f"{name}_ms_median"] = round(_pct(v, 50), 3)
+        out[f"{name}_ms_p99"] = round(_pct(v, 99), 3)
+    return out
+
+
+def bench_snapshot_sync(time_scale: float = 0.2, vehicle_hosts: int = 2) -> dict:
+    """Twin snapshot and sync of every agent (65 in phase 1) over Zenoh, scheduled k=1."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "out"
+        with Stack(_config(Path(tmp), scenario="reference", time_scale=time_scale, vehicle_hosts=vehicle_hosts,
+                           orchestrator_mode="scheduled", k=1, out_dir=str(out))) as stack:
+            stack.wait_for(out / "run.json")  # the orchestrator writes it last, once the run is over
+            jobs = stack.rest("/api/v1/twin/jobs")
+    twins = [j["twin"] for j in jobs if j.get("twin")]
+    return {"name": "snapshot_sync", "time_scale": time_scale, "jobs": len(twins),
+            "agents": [t["vehicles"] for t in twins], "sync_carries": "full (reference scenario)",
+            "snapshot_MB": [round(t["snapshot_bytes"] / 1e6, 1) for t in twins],
+            "snapshot_s": [round(t["snapshot_wall_s"], 3) for t in twins],
+            "sync_s": [round(t["sync_wall_s"], 3) for t in twins], "target_s": 1.0}
+
+
+def bench_services_ratio(time_scale: float = 1.0, vehicle_hosts: int = 2) -> dict:
+    """Online over the whole stack (lockstep) against the in-process engine: wall-time ratio."""
+    sc = load_scenario("reference").scaled(time_scale)
+    spec = parse_method("online")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        run_method(sc, spec, 1, time_scale, Path(tmp))
+        inproc = time.perf_counter() - t0
+        svc = run_on_services("reference", sc, spec, 1, time_scale, Path(tmp), Path(tmp) / "svc",
+                              vehicle_hosts=vehicle_hosts)
+    return {"name": "services_ratio", "sim_s": sc.duration_s, "inprocess_wall_s": round(inproc, 1),
+            "services_wall_s": round(svc.wall_s, 1), "ratio": round(svc.wall_s / inproc, 2), "target_ratio": 3.0,
+            "note": "services wall includes starting 21 processes"}
+
+
+def bench_fleet_realtime(sizes: tuple[int, ...] = (250, 500, 1000), sim_s: float = 60.0,
+                         vehicle_hosts: int = 2) -> dict:
+    """Realtime clock at 1x: per fleet size, how far the stack falls behind the wall clock."""
+    base = load_scenario("reference").model_dump(mode="json")
+    results = []
+    for n in sizes:
+        data = json.loads(json.dumps(base))
+        data["name"] = f"fleet{n}"
+        data["phases"] = [{**data["phases"][1], "name": "fleet", "start_s": 0.0, "end_s": sim_s, "vehicles": n}]
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "fleet.yaml"
+            path.write_text(yaml.safe_dump(data))
+            t = _stack_run(Path(tmp), scenario=str(path), clock="realtime", speed=1.0, vehicle_hosts=vehicle_hosts,
+                           twin=False, orchestrator=False, start_held=False)
+        rows = [dict(zip(t["columns"], r, strict=True)) for r in t["rows"]]
+        tick_ms = [r["decide_ms"] + r["offload_ms"] + r["outcome_ms"] for r in rows]
+        tasks = [r["tasks"] for r in rows]
+        results.append({"vehicles": n, "sim_s": t["sim_s"], "wall_s": round(t["run_wall_s"], 1),
+                        "tasks": int(sum(tasks)), "tasks_per_s": round(sum(tasks) / t["sim_s"], 1),
+                        "expected_tasks_per_s": round(n / data["phases"][0]["arrival_mean_s"], 1),
+                        "realtime_factor": round(t["sim_s"] / t["run_wall_s"], 3),
+                        "late_ticks": t["late_decisions"], "tick_ms_median": round(_pct(tick_ms, 50), 1),
+                        "tick_ms_p99": round(_pct(tick_ms, 99), 1)})
+        print(json.dumps({"name": "fleet_realtime.partial", **results[-1]}), flush=True)
+    keeps_up = [r["vehicles"] for r in results if r["realtime_factor"] >= 0.98]
+    return {"name": "fleet_realtime", "vehicle_hosts": vehicle_hosts, "runs": results,
+            "largest_at_1x": max(keeps_up) if keeps_up else 0, "target_vehicles": 500}
+
+
+def bench_compose(repeats: int = 3, vehicle_agents: int = 3) -> dict:
+    """`docker compose up` on the real engine: seconds to ready (every health check passing: `--wait`)
+    and to the first simulated second (REST status), `down -v` time, and the image sizes. Needs
+    `make images` first (it measures the stack, not the build); without them it reports itself skipped, so
+    that `twinloop bench` (all, in name order: compose comes first) goes on to the others."""
+    if shutil.which("docker") is None:
+        return {"name": "compose", "skipped": "no docker CLI"}
+    root = Path(__file__).resolve().parents[1]
+    sizes = {}
+    for image in ("core", "agent", "router"):
+        tag = f"twinloop/{image}:{__version__}"
+        out = subprocess.run(["docker", "image", "inspect", "-f", "{{.Size}}", tag], capture_output=True, text=True)
+        if out.returncode != 0:
+            return {"name": "compose", "skipped": f"no image {tag}; run `make images` first"}
+        sizes[image] = round(int(out.stdout) / 1e9, 2)
+    ready, first_tick, down = [], [], []
+    for _ in range(repeats):
+        port = free_port()
+        env = {**os.environ, "TWINLOOP_PROJECT": "twinloop-bench", "TWINLOOP_PORT": str(port),
+               "TWINLOOP_ZENOH_PORT": str(free_port()), "TWINLOOP_MODE": "manual"}
+        compose = ["docker", "compose", "--project-directory", str(root)]
+        t0 = time.perf_counter()
+        subprocess.run([*compose, "up", "-d", "--scale", f"vehicle_agent={vehicle_agents}", "--wait"],
+                       env=env, check=True, capture_output=True)
+        ready.append(time.perf_counter() - t0)
+        while time.perf_counter() - t0 < 300:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/status", timeout=5) as r:
+                    if json.loads(r.read())["clock"]["t"] > 0:
+                        break
+            except Exception:  # not answering yet
+                pass
+            time.sleep(0.1)
+        first_tick.append(time.perf_counter() - t0)
+        t1 = time.perf_counter()
+        subprocess.run([*compose, "down", "-v"], env=env, check=True, capture_output=True)
+        down.append(time.perf_counter() - t1)
+    return {"name": "compose", "vehicle_agents": vehicle_agents, "repeats": repeats,
+            "up_to_ready_s": round(statistics.median(ready), 1), "up_to_first_tick_s": round(statistics.median(first_tick), 1),
+            "down_s": round(statistics.median(down), 1), "image_size_gb": sizes}
+
+

@@ -1,0 +1,61 @@
+"""`twinloop experiment --engine services`: each (method, seed) on a fresh lockstep stack of processes.
+
+Registered as `services` under the `twinloop.engines` entry-point group (pyproject.toml). The run's records come
+from the orchestrator's REST API while the stack is still up, as the same MethodResult the in-process engine
+returns (a test checks them task by task).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from services.launcher import Stack, StackConfig, free_port
+from twinloop.methods import MethodResult, MethodSpec
+from twinloop.plugins import RunEngine, RunRequest
+from twinloop.records import TaskRecord
+from twinloop.scenario import Scenario
+
+
+def _record(row: dict) -> TaskRecord:
+    return TaskRecord(float(row["sim_time"]), str(row["vehicle"]), int(row["task_id"]), int(row["template"]),
+                      float(row["demand_cycles"]), float(row["data_bits"]), int(row["action"]),
+                      float(row["latency_s"]), int(row["phase"]))
+
+
+def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, time_scale: float, ckpt: Path,
+                    work: Path, vehicle_hosts: int = 2, timeout_s: float = 7200.0,
+                    backup_every_s: float = 0.0, late_host_at_s: float | None = None) -> MethodResult:
+    """One (method, seed) over the whole Zenoh stack in lockstep; the same MethodResult as in-process.
+    late_host_at_s: one more vehicle host joins once the run's clock passes this simulated time, so that
+    vehicles move between hosts mid-run (which must not change a single result)."""
+    run_dir = work / f"{spec.name}-seed{seed}"
+    cfg = StackConfig(
+        scenario=scenario, time_scale=time_scale, seed=seed, vehicle_hosts=vehicle_hosts,
+        zenoh_port=free_port(), port=free_port(), deployment=f"exp-{spec.name}-{seed}",
+        policy=spec.policy, learning=spec.learning, out_dir=str(run_dir), log_dir=str(run_dir / "logs"),
+        orchestrator_mode="scheduled" if spec.k is not None else "manual", k=spec.k,
+        t_dt_s=spec.t_dt_s * time_scale if spec.t_dt_s is not None else None, multi=spec.multi,
+        exploit=spec.exploit, twin=True, backup_every_s=backup_every_s,
+        temperature=sc.agent.temperature_min if spec.offline else None,
+        preset_agents=str(ckpt / f"online-seed{seed}.msgpack") if spec.offline else None,
+        save_agents=str(ckpt / f"online-seed{seed}.msgpack") if spec.name == "online" else None,
+    )  # fmt: skip
+    wall = time.perf_counter()
+    with Stack(cfg) as stack:
+        if late_host_at_s is not None:
+            stack.add_host("host-late", join_at_s=late_host_at_s)
+        stack.wait_for(run_dir / "run.json", timeout_s=timeout_s)  # the orchestrator writes it last, at the end
+        tasks = stack.rest("/api/v1/tasks")  # in task_id order
+        events = stack.rest("/api/v1/events")
+        jobs = stack.rest("/api/v1/twin/jobs")
+    wall = time.perf_counter() - wall
+    return MethodResult(spec.name, seed, [_record(t) for t in tasks], events, wall, jobs)
+
+
+def run(req: RunRequest) -> MethodResult:
+    return run_on_services(req.scenario, req.sc, req.spec, req.seed, req.time_scale, req.checkpoint_dir,
+                           req.work_dir)
+
+
+SERVICES = RunEngine(run, parallel=False)  # each stack is 21+ processes: it uses every core by itself

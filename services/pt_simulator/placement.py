@@ -1,0 +1,238 @@
+"""Where each vehicle runs: hosts joining and leaving, the least-loaded placement, rebalancing, re-homing
+a failed host's vehicles (from their last backup), and the agents' periodic backups.
+
+`Placement` holds no Zenoh: it talks to hosts through a `HostTransport` (the PT's Zenoh adapter, or a fake
+in the unit tests). A moved vehicle brings its agent state, its CPU queue and its random stream, so where
+it runs never changes what it does.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+from proto.messages import Ack, Assign, Release, Released
+from services.common import Rejected, RemoteError
+from twinloop.world import STREAM_AGENT, World, stream_seed
+
+log = logging.getLogger("twinloop.pt")
+
+
+class HostTransport(Protocol):
+    """How the PT reaches the vehicle hosts. Every call has a bound and raises RemoteError on failure."""
+
+    def assign(self, host: str, msg: Assign) -> Ack: ...
+
+    def release(self, host: str, msg: Release) -> Released | None:
+        """The vehicle's state back from the host, or None when the host does not answer."""
+
+    def release_many(self, host: str, msgs: list[Release]) -> dict[str, Released]:
+        """Releases sent at once (a host leaving gracefully hands everything back in one go)."""
+
+    def fence(self, host: str, msgs: list[Release]) -> None:
+        """Releases nobody waits for: a stalled host that wakes up finds its vehicles gone."""
+
+
+@dataclass(frozen=True)
+class PlacementSettings:
+    host_wait_s: float = 300.0  # the run waits this long for its first vehicle hosts
+    full_retry_s: float = 0.2  # every host is full: look again after this long
+
+
+class Placement:
+    """The vehicles' homes on the live hosts of one run."""
+
+    def __init__(self, world: World, transport: HostTransport, settings: PlacementSettings = PlacementSettings(),
+                 stopping: Callable[[], bool] = lambda: False):
+        self.world = world
+        self.transport = transport
+        self.settings = settings
+        self.stopping = stopping
+        self.host_of: dict[str, str] = {}
+        self.hosts: list[str] = []  # live hosts, sorted
+        self.events: queue.Queue[tuple[str, bool]] = queue.Queue()  # (host, alive), from liveliness callbacks
+        self.backups: dict[str, bytes] = {}  # vid -> its agent blob at the last backup
+        self.departed: dict[str, bytes] = {}  # vid -> its last agent blob after it left the world
+        self.lost_states = 0  # vehicles restarted with a fresh agent (no backup, or a state no host accepts)
+        self.restored_states = 0  # vehicles restarted from their last backup (their host died)
+        self.rebalance_due = False  # a host joined during a hold: its share moves after the hold
+
+    # ---- hosts come and go --------------------------------------------------------------------------
+    def host_event(self, host: str, alive: bool) -> None:
+        """A liveliness change (Zenoh callback thread: only enqueue)."""
+        self.events.put((host, alive))
+
+    def apply_host_changes(self, rebalance: bool = True) -> None:
+        """Apply every pending join and leave first, then move vehicles: when several hosts leave at once (a
+        scale-down), none of them is chosen as the new home of another's vehicles. rebalance=False (in a
+        hold, while the twin may read or write agents by vehicle key) still takes a leaving host's vehicles
+        back, so none is lost, but leaves a new host's share for after the hold."""
+        joined, left = self.rebalance_due, []
+        while True:
+            try:
+                host, alive = self.events.get_nowait()
+            except queue.Empty:
+                break
+            if alive and host not in self.hosts:
+                self.hosts = sorted([*self.hosts, host])
+                joined = True
+                log.info("host %s joined (%d hosts)", host, len(self.hosts))
+            elif not alive and host in self.hosts:
+                self.hosts = [h for h in self.hosts if h != host]
+                left.append(host)
+                log.info("host %s left (%d hosts)", host, len(self.hosts))
+        for host in left:
+            self.rehome(host)
+        self.rebalance_due = joined and not rebalance
+        if joined and rebalance:
+            self.rebalance()
+
+    def load(self) -> dict[str, int]:
+        counts = dict.fromkeys(self.hosts, 0)
+        for h in self.host_of.values():
+            if h in counts:
+                counts[h] += 1
+        return counts
+
+    def wait_for_hosts(self, n: int) -> None:
+        deadline = time.monotonic() + self.settings.host_wait_s
+        while len(self.hosts) < n:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no vehicle host came up within {self.settings.host_wait_s:g} s (need {n})")
+            if self.stopping():
+                raise InterruptedError("stopped while waiting for vehicle hosts")
+            time.sleep(0.05)
+            self.apply_host_changes(rebalance=False)  # placing a vehicle: no moves nested in it
+
+    # ---- placing one vehicle ------------------------------------------------------------------------
+    def _place(self, vid: str, assign: Assign) -> bool:
+        """Give a vehicle to the least-loaded live host that accepts it; False when every host rejected the
+        Assign itself (its agent blob does not validate), so no host ever will."""
+        while True:
+            self.wait_for_hosts(1)
+            rejected = 0
+            for host in sorted(self.hosts, key=lambda h: (self.load()[h], h)):
+                try:
+                    ack = self.transport.assign(host, assign)
+                except RemoteError as exc:
+                    log.warning("assign %s to %s failed: %s", vid, host, exc)
+                    rejected += isinstance(exc, Rejected)
+                    continue
+                if ack.ok:
+                    self.host_of[vid] = host
+                    return True
+            if rejected == len(self.hosts):
+                return False
+            time.sleep(self.settings.full_retry_s)  # every host is full: wait for one more
+            self.apply_host_changes(rebalance=False)
+
+    def home(self, vid: str, blob: bytes | None, rate_hz: float | None = None, load_cycles: float | None = None,
+             stream: list[int] | None = None) -> None:
+        """Place a vehicle on a live host with this agent (None: a fresh one from its seeded stream); its CPU
+        rate and backlog default to the PT's mirror of the vehicle."""
+        w = self.world
+        k = w.fleet.ids.index(vid)
+        number = int(w.fleet.number[k])
+        assign = Assign(vid=vid, number=number, tick=w.tick,
+                        rate_hz=float(w.fleet.rate[k]) if rate_hz is None else rate_hz,
+                        load_cycles=float(w.fleet.load[k]) if load_cycles is None else load_cycles,
+                        agent_seed=stream_seed(w.seed, STREAM_AGENT, number), agent_blob=blob, stream=stream)
+        if self._place(vid, assign):
+            return
+        if blob is None:
+            raise RuntimeError(f"every host rejected the Assign of {vid} (see the hosts' logs)")
+        # an agent state no host accepts (say, weights gone non-finite): counted and logged, never a hang
+        self.lost_states += 1
+        log.error("every host rejected the agent state of %s: it restarts with a fresh agent", vid)
+        if not self._place(vid, assign.model_copy(update={"agent_blob": None, "stream": None})):
+            raise RuntimeError(f"every host rejected the Assign of {vid} (see the hosts' logs)")
+
+    def leave(self, vid: str) -> None:
+        """The vehicle left the world: take its last state back from its host (for the end-of-run checkpoint)."""
+        self.backups.pop(vid, None)
+        host = self.host_of.pop(vid, None)
+        if host is None:
+            return
+        try:
+            rel = self.transport.release(host, Release(vid=vid, tick=self.world.tick))
+        except RemoteError as exc:
+            log.warning("release of %s from %s failed: %s", vid, host, exc)
+            return
+        if rel is not None and rel.agent_blob is not None:
+            self.departed[vid] = rel.agent_blob
+
+    # ---- moving vehicles ------------------------------------------------------------------------------
+    def _move(self, vid: str, src: str) -> bool:
+        """Release from src (with its state) and place on another host. False if src does not answer."""
+        try:
+            rel = self.transport.release(src, Release(vid=vid, tick=self.world.tick))
+        except RemoteError:
+            rel = None
+        if rel is None:
+            return False
+        del self.host_of[vid]
+        self.home(vid, rel.agent_blob, rel.rate_hz, rel.load_cycles, rel.stream)
+        return True
+
+    def rebalance(self) -> None:
+        """A new host takes vehicles from the busiest ones until loads differ by at most one."""
+        moved = 0
+        while True:
+            load = self.load()
+            if not load:
+                break
+            busiest = max(load, key=lambda h: (load[h], h))
+            idlest = min(load, key=lambda h: (load[h], h))
+            if load[busiest] - load[idlest] <= 1:
+                break
+            vid = max(v for v, h in self.host_of.items() if h == busiest)
+            if not self._move(vid, busiest):
+                break
+            moved += 1
+        if moved:
+            log.info("rebalanced at tick %d: moved %d vehicle(s) over %d hosts", self.world.tick, moved, len(self.hosts))
+
+    def rehome(self, gone: str, answering: bool = True) -> None:
+        """A host left: take its vehicles back and place them on the other hosts. A host leaving gracefully
+        (SIGTERM) still answers: every release is sent at once, so it hands its agents back in one go and
+        may exit. A host that does not answer (killed) loses its agents: each restarts from its last
+        periodic backup, or fresh when there is none."""
+        vids = sorted(v for v, h in self.host_of.items() if h == gone)
+        released: dict[str, Released] = {}
+        if answering and vids:
+            released = self.transport.release_many(gone, [Release(vid=v, tick=self.world.tick) for v in vids])
+        for vid in vids:
+            del self.host_of[vid]
+            if vid in released:
+                r = released[vid]
+                self.home(vid, r.agent_blob, r.rate_hz, r.load_cycles, r.stream)
+                continue
+            blob = self.backups.get(vid)
+            if blob is None:
+                self.lost_states += 1
+                log.warning("host %s is gone: %s restarts with a fresh agent (no backup)", gone, vid)
+            else:
+                self.restored_states += 1
+                log.warning("host %s is gone: %s restarts from its last backup", gone, vid)
+            self.home(vid, blob)
+        if released:
+            log.info("host %s handed back %d vehicle(s) with their agents", gone, len(released))
+
+    def host_failed(self, host: str) -> None:
+        """A host that did not answer a tick's request: its vehicles restart elsewhere. A host that is only
+        stalled must not keep serving them when it wakes up (two copies of an agent on the bus): it finds
+        their releases queued."""
+        if host in self.hosts:
+            self.hosts = [h for h in self.hosts if h != host]
+        vids = sorted(v for v, h in self.host_of.items() if h == host)
+        self.transport.fence(host, [Release(vid=v, tick=self.world.tick) for v in vids])
+        self.rehome(host, answering=False)
+
+    def keep_backup(self, vid: str, blob: bytes) -> None:
+        """A validated periodic backup: kept unless the vehicle left the world while it was on its way."""
+        if vid in self.host_of:
+            self.backups[vid] = blob

@@ -1,0 +1,205 @@
+"""The PT's adapters: the core tick's two sides and the placement's host transport, carried over Zenoh.
+
+`ZenohAgents` is the agent side (host/<h>/decide and outcome, one query per host, all in flight at once),
+`ZenohServers` the server side (rsu/<j>/event and offload), `ZenohHosts` the placement's transport
+(host/<h>/assign and release). Each reply is checked before it is used: a reply applies whole or not at all.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+
+import numpy as np
+
+from proto import ProtoError
+from proto.messages import (
+    Ack,
+    Assign,
+    DecideReply,
+    DecideRequest,
+    Decision,
+    OffloadReply,
+    OffloadRequest,
+    OffloadTask,
+    Outcome,
+    OutcomeRequest,
+    Release,
+    Released,
+    RsuEvent,
+    TaskIn,
+)
+from services.common import RemoteError, Service
+from services.pt_simulator.placement import Placement
+from twinloop.host import Decisions
+from twinloop.servers import Offload, ServerReply
+from twinloop.tick import MissingReply, TaskBatch
+
+log = logging.getLogger("twinloop.pt")
+
+
+@dataclass(frozen=True)
+class SideTimeouts:
+    host_s: float = 15.0  # a host silent this long on a tick's request has failed
+    release_s: float = 5.0  # a release (move, hand-back) not answered by then: the host is gone
+    rsu_s: float = 60.0  # an RSU's offload or rate change
+
+
+class Stopping(Exception):
+    """A tick cut short by shutdown (a host or RSU gone while the stack goes down together)."""
+
+
+class ZenohHosts:
+    """HostTransport over Zenoh."""
+
+    def __init__(self, svc: Service, timeouts: SideTimeouts):
+        self.svc, self.keys, self.timeouts = svc, svc.keys, timeouts
+
+    def assign(self, host: str, msg: Assign) -> Ack:
+        acks = self.svc.request(self.keys.host_assign(host), msg, Ack, timeout=self.timeouts.host_s)
+        if not acks:
+            raise RemoteError(f"{self.keys.host_assign(host)}: no answer")
+        return acks[0]
+
+    def release(self, host: str, msg: Release) -> Released | None:
+        got = self.svc.request(self.keys.host_release(host), msg, Released, timeout=self.timeouts.release_s)
+        return got[0] if got else None
+
+    def release_many(self, host: str, msgs: list[Release]) -> dict[str, Released]:
+        key = self.keys.host_release(host)
+        calls = {m.vid: self.svc.start_request(key, m, timeout=self.timeouts.release_s) for m in msgs}
+        out = {}
+        for vid, replies in calls.items():
+            try:
+                got = self.svc.collect(key, replies, Released)
+            except RemoteError as exc:
+                log.warning("release of %s from %s failed: %s", vid, host, exc)
+                continue
+            if got:
+                out[vid] = got[0]
+        return out
+
+    def fence(self, host: str, msgs: list[Release]) -> None:
+        for m in msgs:
+            self.svc.start_request(self.keys.host_release(host), m, timeout=self.timeouts.host_s)
+
+
+class ZenohAgents:
+    """The agent side of the core tick: each host decides and learns for the vehicles it holds."""
+
+    def __init__(self, svc: Service, placement: Placement, n_servers: int, timeouts: SideTimeouts,
+                 decide_deadline_s: float | None):
+        self.svc, self.keys, self.placement = svc, svc.keys, placement
+        self.n_servers = n_servers
+        self.timeouts = timeouts
+        self.decide_deadline_s = decide_deadline_s  # realtime: a decision later than this is counted late
+        self.late_decisions = 0
+
+    def decide(self, batch: TaskBatch) -> Decisions:
+        deadline = None if self.decide_deadline_s is None else time.monotonic() + self.decide_deadline_s
+        due = batch.due
+        decisions = self._decide(batch, range(len(due)))
+        if len(decisions) != len(due):
+            # a host that does not answer has failed (killed, or cut off): its vehicles restart elsewhere from
+            # their backups, and this tick's tasks of those vehicles are decided there
+            lost = [i for i in range(len(due)) if int(due.task_ids[i]) not in decisions]
+            for host in sorted({self.placement.host_of[due.vids[i]] for i in lost}):
+                if self.svc.stop.is_set():
+                    raise Stopping(f"tick {batch.tick}: host {host} gone while stopping")
+                log.warning("host %s did not answer tick %d: treating it as failed", host, batch.tick)
+                self.placement.host_failed(host)
+            decisions.update(self._decide(batch, lost))
+        if deadline is not None and time.monotonic() > deadline:
+            self.late_decisions += 1
+        if len(decisions) != len(due):
+            raise MissingReply(f"tick {batch.tick}: {len(decisions)}/{len(due)} decisions")
+        ordered = [decisions[int(task)] for task in due.task_ids]
+        return Decisions(np.array([d.action for d in ordered], dtype=np.int64),
+                         np.array([np.nan if d.local_compute_s is None else d.local_compute_s for d in ordered]))
+
+    def _decide(self, batch: TaskBatch, which) -> dict[int, Decision]:
+        """Ask the hosts of tasks `which` (indices into the batch) for their decisions, one query per host."""
+        due = batch.due
+        by_host: dict[str, list[int]] = defaultdict(list)
+        for i in which:
+            by_host[self.placement.host_of[due.vids[i]]].append(i)
+        server_rate, server_load = batch.server_rate.tolist(), batch.server_load.tolist()
+        calls = {h: self.svc.start_request(self.keys.host_decide(h), DecideRequest(
+            tick=batch.tick, t=batch.t, server_rate_hz=server_rate, server_load_cycles=server_load,
+            temperature_override=batch.temperature, tasks=[
+                TaskIn(vid=due.vids[i], task_id=int(due.task_ids[i]), data_bits=float(due.data[i]),
+                       demand_cycles=float(due.demand[i]), uplink_bps=batch.uplink[i].tolist()) for i in idx]),
+            timeout=self.timeouts.host_s) for h, idx in by_host.items()}  # fmt: skip
+        decisions: dict[int, Decision] = {}
+        for h, replies in calls.items():
+            key = self.keys.host_decide(h)
+            try:
+                for reply in self.svc.collect(key, replies, DecideReply):
+                    self._check(key, reply, [int(due.task_ids[i]) for i in by_host[h]])
+                    decisions.update({d.task_id: d for d in reply.decisions})
+            except RemoteError as exc:
+                log.warning("host %s: decide failed: %s", h, exc)
+        return decisions
+
+    def _check(self, key: str, reply: DecideReply, task_ids: list[int]) -> None:
+        """A reply applies whole or not at all: exactly the tasks asked, each a valid action."""
+        if sorted(d.task_id for d in reply.decisions) != sorted(task_ids):
+            self.svc.bad_reply(key, ProtoError("decisions are not this request's tasks"))
+        for d in reply.decisions:
+            if d.action > self.n_servers or (d.action == 0) != (d.local_compute_s is not None):
+                self.svc.bad_reply(key, ProtoError(f"task {d.task_id}: action {d.action} with local time "
+                                                   f"{d.local_compute_s}"))
+
+    def outcome(self, batch: TaskBatch, actions: np.ndarray, latency_s: np.ndarray) -> None:
+        """Each host learns from its vehicles' latencies (sent to where each vehicle is now)."""
+        due = batch.due
+        by_host: dict[str, list[int]] = defaultdict(list)
+        for i, vid in enumerate(due.vids):
+            by_host[self.placement.host_of[vid]].append(i)
+        calls = {h: self.svc.start_request(self.keys.host_outcome(h), OutcomeRequest(tick=batch.tick, outcomes=[
+            Outcome(vid=due.vids[i], task_id=int(due.task_ids[i]), action=int(actions[i]),
+                    latency_s=float(latency_s[i])) for i in idx]), timeout=self.timeouts.host_s)
+            for h, idx in by_host.items()}  # fmt: skip
+        for h, replies in calls.items():
+            try:
+                if not self.svc.collect(self.keys.host_outcome(h), replies, Ack):
+                    raise RemoteError("no answer")
+            except RemoteError as exc:
+                if self.svc.stop.is_set():
+                    raise Stopping(f"tick {batch.tick}: host {h} gone while stopping") from None
+                log.warning("host %s did not acknowledge tick %d's outcomes (%s): treating it as failed",
+                            h, batch.tick, exc)
+                self.placement.host_failed(h)
+
+
+class ZenohServers:
+    """The server side of the core tick: one process per RSU."""
+
+    def __init__(self, svc: Service, timeouts: SideTimeouts, phase_name):
+        self.svc, self.keys, self.timeouts = svc, svc.keys, timeouts
+        self.phase_name = phase_name  # () -> the current phase's name, the reason logged by the RSU
+
+    def rate_change(self, tick: int, server: int, rate_hz: float) -> None:
+        key = self.keys.rsu_event(server)
+        self.svc.request(key, RsuEvent(tick=tick, rate_hz=rate_hz, reason=self.phase_name()), Ack,
+                         timeout=self.timeouts.rsu_s)
+
+    def offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]:
+        calls = {j: self.svc.start_request(self.keys.rsu_offload(j), OffloadRequest(tick=tick, tasks=[
+            OffloadTask(vid=t.vid, task_id=t.task_id, demand_cycles=t.demand_cycles) for t in batch]),
+            timeout=self.timeouts.rsu_s) for j, batch in tasks.items()}  # fmt: skip
+        out = {}
+        for j, replies in calls.items():
+            key = self.keys.rsu_offload(j)
+            try:
+                for reply in self.svc.collect(key, replies, OffloadReply):
+                    if {r.task_id for r in reply.results} != {t.task_id for t in tasks[j]}:
+                        self.svc.bad_reply(key, ProtoError("results are not this request's tasks"))
+                    out[j] = ServerReply({r.task_id: r.compute_s for r in reply.results}, reply.load_cycles)
+            except RemoteError as exc:
+                log.error("tick %d: RSU %d: %s", tick, j, exc)
+        if len(out) != len(tasks) and self.svc.stop.is_set():
+            raise Stopping(f"tick {tick}: an RSU did not answer while stopping")
+        return out

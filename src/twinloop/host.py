@@ -1,0 +1,162 @@
+"""The agent side of a tick: vehicles, their local CPU queues and their policies, in one process.
+
+An `AgentHost` is what decides and learns for the vehicles it holds. The in-process engine holds every
+vehicle in one; the vehicle_agent service wraps one per process and carries its calls over Zenoh
+(host/<h>/decide, outcome, assign, release). Both run exactly this code, so where a vehicle runs never
+changes a result.
+
+Per task: the vehicle observes (eq. 7), acts, and a local task joins its own CPU queue at once (eq. 3);
+the latency comes back in `outcome`, which stores (s, a, -latency, s') and takes one batched learning
+step for the agents that got a transition.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from twinloop import physics
+from twinloop.agent import AgentState, Policy, Stream, build_states, make_policy, next_observations
+from twinloop.errors import InputError
+from twinloop.scenario import Scenario
+
+
+class HostInputError(InputError):
+    """A request the host refuses as malformed; nothing changed."""
+
+
+@dataclass
+class LocalQueue:
+    """A vehicle's own CPU: its rate and backlog, drained once per tick up to `tick` (as the world does)."""
+
+    rate: np.float64
+    load: np.float64
+    tick: int
+
+    def drain_to(self, tick: int, step_s: float) -> None:
+        for _ in range(self.tick, tick):
+            self.load = physics.drain(self.load, self.rate, step_s)
+        self.tick = max(self.tick, tick)
+
+
+@dataclass
+class Departure:
+    """What a vehicle takes with it when it leaves a host: its queue, agent state and random stream."""
+
+    rate_hz: float
+    load_cycles: float
+    state: AgentState | None
+    stream: Stream
+
+
+@dataclass
+class Decisions:
+    actions: np.ndarray  # int64 [n]: 0 local, j = server j-1
+    local_compute_s: np.ndarray  # float64 [n]: eq. 3 for local tasks, NaN for offloaded ones
+
+
+class AgentHost:
+    """Vehicles with their agents; `decide` and `outcome` are the two halves of the agent side of a tick."""
+
+    def __init__(self, sc: Scenario, policy: str, learning: bool, capacity: int = 0):
+        self.sc = sc
+        self.policy: Policy = make_policy(sc, policy)
+        self.learning = learning and self.policy.learns
+        self.capacity = capacity  # most vehicles held (0: no limit)
+        self.queues: dict[str, LocalQueue] = {}
+        self.pending: dict[int, tuple[int, np.ndarray, int, np.ndarray]] = {}  # task -> (slot, s, a, s')
+
+    def __contains__(self, vid: str) -> bool:
+        return vid in self.queues
+
+    def __len__(self) -> int:
+        return len(self.queues)
+
+    @property
+    def full(self) -> bool:
+        return bool(self.capacity) and len(self.queues) >= self.capacity
+
+    def check_tick(self, what: str, tick: int) -> None:
+        """A tick after the run's end is malformed (draining up to it would never end)."""
+        if tick > self.sc.last_tick:
+            raise HostInputError(f"{what}: tick {tick} is after the run's last tick {self.sc.last_tick}")
+
+    # ---- vehicles arrive and leave ---------------------------------------------------------------
+    def add(self, vid: str, seed: int, rate_hz: float, load_cycles: float, tick: int,
+            state: AgentState | None = None, stream: Stream | None = None) -> None:
+        """Take a vehicle: a fresh agent from `seed`, or `state`; its draws start from `seed` or continue
+        from `stream`. Nothing changes when the state or the stream is bad (AgentStateError)."""
+        self.check_tick("add", tick)
+        if vid in self.queues:
+            raise HostInputError(f"{vid} is already here")
+        self.policy.add(vid, seed, state, stream)
+        self.queues[vid] = LocalQueue(np.float64(rate_hz), np.float64(load_cycles), tick)
+
+    def remove(self, vid: str, tick: int) -> Departure:
+        self.check_tick("remove", tick)
+        if vid not in self.queues:
+            raise HostInputError(f"{vid} is not on this host")
+        q = self.queues.pop(vid)
+        q.drain_to(tick, self.sc.step_s)
+        stream = self.policy.export_stream(vid)  # the next host continues its draws where they stand
+        state = self.policy.remove(vid)
+        return Departure(float(q.rate), float(q.load), state, stream)
+
+    # ---- the tick ----------------------------------------------------------------------------------
+    def decide(self, tick: int, vids: list[str], task_ids: np.ndarray, demand: np.ndarray, data: np.ndarray,
+               server_rate: np.ndarray, server_load: np.ndarray, uplink: np.ndarray,
+               temperature: float | None) -> Decisions:
+        """Each vehicle's action for its task of this tick (observations at the tick's start)."""
+        n, n_servers = len(vids), self.sc.n_servers
+        self.check_tick("decide", tick)
+        if len(server_rate) != n_servers or len(server_load) != n_servers or uplink.shape != (n, n_servers):
+            raise HostInputError(f"decide: expected {n_servers} server rates, loads and uplink rates per task")
+        if len(set(vids)) != n:
+            raise HostInputError("decide: a vehicle has at most one task per tick")
+        if missing := [v for v in vids if v not in self.queues]:
+            raise HostInputError(f"decide: vehicle {missing[0]} is not on this host")
+        queues = [self.queues[v] for v in vids]
+        for q in queues:
+            q.drain_to(tick, self.sc.step_s)
+        states = build_states(self.sc.agent, np.array([q.rate for q in queues]), np.array([q.load for q in queues]),
+                              data, demand, server_load, server_rate, uplink)
+        slots = np.array([self.policy.slot(v) for v in vids], dtype=np.int64)
+        temps = None if temperature is None else np.full(n, temperature)
+        actions = self.policy.act(slots, states, temps)
+        next_states = next_observations(self.sc.agent, states, actions, demand)
+        local = np.full(n, np.nan)
+        for i, q in enumerate(queues):
+            a = int(actions[i])
+            if a == 0:  # runs on the vehicle's own CPU, behind its backlog
+                local[i], q.load = physics.enqueue(q.load, q.rate, demand[i])
+            if self.learning:
+                self.pending[int(task_ids[i])] = (int(slots[i]), states[i], a, next_states[i])
+        return Decisions(actions, local)
+
+    def check_outcomes(self, task_ids: list[int], actions: list[int]) -> None:
+        """Before anything is stored: a task at most once, each with the action it was decided with."""
+        if len(set(task_ids)) != len(task_ids):
+            raise HostInputError("outcome: a task appears twice")
+        for task, a in zip(task_ids, actions, strict=True):
+            entry = self.pending.get(task)
+            if entry is not None and entry[2] != a:
+                raise HostInputError(f"outcome for task {task}: action {a} != decided {entry[2]}")
+
+    def outcome(self, vids: list[str], task_ids: list[int], actions: list[int], latency_s: list[float]) -> None:
+        """Rewards (-latency) for decided tasks: store each transition, then one batched learning step."""
+        self.check_outcomes(task_ids, actions)
+        slots = []
+        for vid, task, lat in zip(vids, task_ids, latency_s, strict=True):
+            entry = self.pending.pop(task, None)
+            if entry is None or vid not in self.queues:
+                continue  # not learning, or the vehicle moved away since it decided: nothing to learn from
+            slot, s, a, s2 = entry
+            self.policy.store(slot, s, a, -lat, s2)
+            slots.append(slot)
+        if self.learning and slots:
+            self.policy.learn(np.array(slots, dtype=np.int64))
+
+    def forget_tasks(self) -> None:
+        """Drop transitions whose outcome will never come (a tick that was decided again elsewhere)."""
+        self.pending.clear()

@@ -1,0 +1,103 @@
+"""The twin's schedule, written once for both engines: when it triggers, when a trigger is skipped, when
+its weights land, which seed it trains with and what a sync carries.
+
+The in-process DT methods (`twinloop.methods`) and the orchestrator service both drive a `TwinSchedule`:
+a trigger while the twin is still busy with an earlier job is skipped (as in the reference); a job's sync
+lands n_scenarios x T_DT / speedup simulated seconds after its trigger (the twin is `speedup` times faster
+than the physical world); a sync lands before a trigger due at the same tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from twinloop.agent import AgentState
+from twinloop.scenario import Scenario
+from twinloop.world import STREAM_TWIN, stream_seed
+
+OPTIMIZER_KEYS = ("adam_m", "adam_v", "adam_step")
+REPLAY_KEYS = ("replay", "replay_ptr")
+
+
+@dataclass(frozen=True)
+class TwinPlan:
+    """What one twin job trains: T_DT simulated seconds per what-if scenario."""
+
+    t_dt_s: float
+    multi: bool = False
+    exploit: bool = False  # after the sync every agent acts at tau_min
+
+
+@dataclass
+class TwinJobSlot:
+    """The job the twin is busy with, from its trigger to its sync."""
+
+    job_id: str
+    index: int  # the run's n-th accepted trigger: it picks the twin's seed
+    plan: TwinPlan
+    trigger_t: float
+    sync_t: float
+
+
+class TwinSchedule:
+    """One run's twin schedule: scheduled trigger times, one job at a time, sync times and seeds."""
+
+    def __init__(self, sc: Scenario, run_seed: int, k: int | None = None):
+        self.sc = sc
+        self.run_seed = run_seed
+        self.pending_triggers: list[float] = sc.trigger_times(k) if k is not None else []
+        self.busy: TwinJobSlot | None = None
+        self.accepted = 0
+
+    def plan(self, t_dt_s: float | None = None, multi: bool = False, exploit: bool = False) -> TwinPlan:
+        """A job's plan; T_DT defaults to the scenario's."""
+        return TwinPlan(self.sc.twin.t_dt_s if t_dt_s is None else t_dt_s, multi, exploit)
+
+    def n_scenarios(self, plan: TwinPlan) -> int:
+        return len(self.sc.twin.multi_scenarios) if plan.multi else 1
+
+    def sync_delay(self, plan: TwinPlan) -> float:
+        return self.n_scenarios(plan) * plan.t_dt_s / self.sc.twin.speedup
+
+    def triggers_due(self, t: float) -> list[float]:
+        """Scheduled trigger times reached at t (removed from the schedule)."""
+        due = [x for x in self.pending_triggers if t >= x - 1e-9]
+        self.pending_triggers = self.pending_triggers[len(due):]
+        return due
+
+    def begin(self, job_id: str, trigger_t: float, plan: TwinPlan) -> TwinJobSlot | None:
+        """Accept a trigger at trigger_t, or None when the twin is busy (the trigger is skipped)."""
+        if self.busy is not None:
+            return None
+        self.busy = TwinJobSlot(job_id, self.accepted, plan, trigger_t, trigger_t + self.sync_delay(plan))
+        self.accepted += 1
+        return self.busy
+
+    def sync_due(self, t: float) -> TwinJobSlot | None:
+        """The busy job if its sync time has come at t."""
+        if self.busy is not None and t >= self.busy.sync_t - 1e-9:
+            return self.busy
+        return None
+
+    def end(self, job_id: str) -> None:
+        """The job synced (or failed): the twin is free again."""
+        if self.busy is not None and self.busy.job_id == job_id:
+            self.busy = None
+
+
+def twin_seed(run_seed: int, trigger_index: int) -> int:
+    """The seed of the run's n-th accepted twin job (each what-if scenario derives its own from it)."""
+    return stream_seed(run_seed, STREAM_TWIN, 1000 + trigger_index)
+
+
+def sync_content(state: AgentState, carries: str) -> AgentState:
+    """What a sync carries of a trained agent: "weights" (online, target, update count) or "full" (plus the
+    optimiser moments and the replay buffer). A sync never applies the temperature: each agent keeps its own."""
+    if carries == "full":
+        return state
+    return {k: v for k, v in state.items() if k not in OPTIMIZER_KEYS + REPLAY_KEYS}
+
+
+def sync_parts(state: AgentState) -> set[str]:
+    """The parts a received sync applies: weights always, optimiser and replay when it carries them."""
+    return {"weights"} | ({"optimizer"} if "adam_m" in state else set()) | ({"replay"} if "replay" in state else set())

@@ -1,0 +1,139 @@
+"""One tick of the physical side, written once for both engines.
+
+A tick of `step_s` seconds, in this order:
+
+1. the world advances (`World.advance`: SUMO step -> t, the phase at t, vehicles join and leave, every
+   backlog drains over the step); server rate changes are told to the server side;
+2. `before_tasks` hooks run (twin triggers take their snapshot here, syncs land here, the PT holds here);
+3. every vehicle whose next task is due draws it from its own random stream (`World.draw_tasks`);
+4. the agent side decides all of them from the same tick-start observations (eq. 7); a local task joins
+   its vehicle's CPU queue at once;
+5. the server side accepts each server's offloads in vehicle order, so a later vehicle in the same tick
+   queues behind an earlier one;
+6. latency (eq. 5) = the local computation time, or upload + the server's computation time;
+7. the agent side gets the latencies: each agent stores (s, a, -latency, s') and learns.
+
+The two sides are ports. In-process they are a core `AgentHost` and `LocalServers`; in the services they
+are the PT's adapters that carry the same calls to the vehicle hosts and RSUs over Zenoh. The world keeps
+an exact mirror of every queue (for observations and Phi), updated with the same rule (`physics.enqueue`)
+and checked against each server's reported backlog.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from twinloop import physics
+from twinloop.host import Decisions
+from twinloop.records import TaskRecord
+from twinloop.servers import Offload, ServerReply
+from twinloop.world import DueTasks, World
+
+
+@dataclass
+class TaskBatch:
+    """This tick's tasks and the observations every deciding vehicle shares."""
+
+    tick: int
+    t: float
+    due: DueTasks
+    uplink: np.ndarray  # [n, servers] bits/s
+    server_rate: np.ndarray  # [servers] at the tick's start
+    server_load: np.ndarray
+    temperature: float | None  # every agent acts at this temperature (Exploit, Offline); None: its own
+
+
+class AgentSide(Protocol):
+    def decide(self, batch: TaskBatch) -> Decisions: ...
+
+    def outcome(self, batch: TaskBatch, actions: np.ndarray, latency_s: np.ndarray) -> None: ...
+
+
+class ServerSide(Protocol):
+    def rate_change(self, tick: int, server: int, rate_hz: float) -> None: ...
+
+    def offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]: ...
+
+
+class MissingReply(RuntimeError):
+    """A side did not answer for some of this tick's tasks: they have no result, so the tick cannot finish."""
+
+
+@dataclass
+class TickTiming:
+    tick: int
+    tasks: int
+    decide_ms: float
+    offload_ms: float
+    outcome_ms: float
+
+
+class PhysicalLoop:
+    """Drives a World tick by tick against an agent side and a server side."""
+
+    def __init__(self, world: World, agents: AgentSide, servers: ServerSide, record_timings: bool = False):
+        self.world, self.agents, self.servers = world, agents, servers
+        self.temperature: float | None = None
+        self.before_tasks: list[Callable[[], None]] = []
+        self.resyncs = 0  # a server's backlog differed from the mirror (it is followed; never expected)
+        self.timings: list[TickTiming] | None = [] if record_timings else None
+        self._rates_told = world.base_rate.copy()  # what the server side was created with
+
+    def step(self) -> list[TaskRecord]:
+        """One tick; returns its task records in execution order."""
+        w = self.world
+        w.advance()
+        self._tell_rate_changes()
+        for hook in self.before_tasks:
+            hook()
+        due = w.draw_tasks()
+        if len(due) == 0:
+            return []
+        t0 = time.perf_counter()
+        batch = TaskBatch(w.tick, w.t, due, w.uplink(due.xy), w.server_rate.copy(), w.server_load.copy(),
+                          self.temperature)
+        decided = self.agents.decide(batch)
+        t1 = time.perf_counter()
+        actions = decided.actions
+        latency = np.empty(len(due))
+        offloads: dict[int, list[Offload]] = defaultdict(list)
+        fleet = w.fleet
+        for i, k in enumerate(due.index):
+            a = int(actions[i])
+            if a == 0:
+                latency[i] = decided.local_compute_s[i]
+                _, fleet.load[k] = physics.enqueue(fleet.load[k], fleet.rate[k], due.demand[i])
+            else:
+                offloads[a - 1].append(Offload(due.vids[i], int(due.task_ids[i]), float(due.demand[i])))
+        replies = self.servers.offload(w.tick, offloads)
+        if missing := sorted(set(offloads) - set(replies)):
+            raise MissingReply(f"tick {w.tick}: server(s) {missing} did not answer their offloads")
+        for i in range(len(due)):
+            a = int(actions[i])
+            if a > 0:
+                compute = replies[a - 1].compute_s[int(due.task_ids[i])]
+                latency[i] = physics.offload_latency(due.data[i], batch.uplink[i, a - 1], compute)
+                _, w.server_load[a - 1] = physics.enqueue(w.server_load[a - 1], w.server_rate[a - 1], due.demand[i])
+        for j, reply in replies.items():
+            if reply.load_cycles != w.server_load[j]:  # the server is the authority: count and follow it
+                self.resyncs += 1
+                w.server_load[j] = reply.load_cycles
+        t2 = time.perf_counter()
+        self.agents.outcome(batch, actions, latency)
+        if self.timings is not None:
+            t3 = time.perf_counter()
+            self.timings.append(TickTiming(w.tick, len(due), 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2)))
+        return [TaskRecord(w.t, due.vids[i], int(due.task_ids[i]), int(due.template[i]), float(due.demand[i]),
+                           float(due.data[i]), int(actions[i]), float(latency[i]), w.phase) for i in range(len(due))]
+
+    def _tell_rate_changes(self) -> None:
+        w = self.world
+        for j in np.flatnonzero(w.server_rate != self._rates_told):
+            self.servers.rate_change(w.tick, int(j), float(w.server_rate[j]))
+        self._rates_told = w.server_rate.copy()

@@ -1,0 +1,60 @@
+"""The command line (twinloop.cli): subcommands from the registry, the scenario commands, argument errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from twinloop import cli, plugins
+
+
+def _help(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
+    with pytest.raises(SystemExit) as exc:
+        cli.main([*argv, "--help"])
+    assert exc.value.code == 0
+    return capsys.readouterr().out
+
+
+def test_cli_subcommands_and_their_choices_come_from_the_registry(capsys) -> None:
+    top = _help(capsys)
+    for command in ("experiment", "bench", "scenario", "up"):
+        assert command in top
+    assert "--engine {inprocess,services}" in " ".join(_help(capsys, "experiment").split())
+    bench_help = " ".join(_help(capsys, "bench").split())
+    assert all(name in bench_help for name in plugins.benchmark_names())
+    assert "--vehicle-hosts" in _help(capsys, "up")  # registered by the services package
+
+
+def test_cli_scenario_commands(capsys) -> None:
+    assert cli.main(["scenario"]) == 0
+    assert capsys.readouterr().out.split() == ["paper", "reference"]
+    assert cli.main(["scenario", "paper"]) == 0
+    assert "paper: valid (4 phases, 16 servers, 3500 s)" in capsys.readouterr().out
+    assert cli.main(["scenario", "reference", "--show"]) == 0
+    assert json.loads(capsys.readouterr().out)["name"] == "reference"
+    assert cli.main(["scenario", "nope_nothing"]) == 2
+    assert "shipped ones" in capsys.readouterr().err
+
+
+def test_cli_experiment_argument_errors(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "o"
+    assert cli.main(["experiment", "--methods", "bogus", "--out", str(out), "--no-progress"]) == 2
+    assert "unknown method" in capsys.readouterr().err
+    assert cli.main(["experiment", "--time-scale", "2", "--out", str(out), "--no-progress"]) == 2
+    assert "time scale" in capsys.readouterr().err
+    assert not out.exists()
+    with pytest.raises(SystemExit):
+        cli.main(["experiment", "--seeds", "0", "--out", str(out)])
+    assert "--seeds: must be >= 1, not 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["experiment", "--engine", "warp", "--out", str(out)])
+    assert "invalid choice: 'warp'" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_cli_bench_unknown_name_lists_the_registered_ones(capsys) -> None:
+    assert cli.main(["bench", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown benchmark 'nope'" in err and "twin_whatif" in err and "zenoh_floor" in err

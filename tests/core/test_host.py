@@ -1,0 +1,80 @@
+"""src/twinloop/host.py: the agent side of a tick (local queues, decide, outcome), without any transport."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from helpers import grid_scenario
+
+from twinloop import physics
+from twinloop.host import AgentHost, HostInputError
+
+torch.set_num_threads(1)
+
+
+def _decide(host: AgentHost, tick: int, vids: list[str], demand: float = 2e9, temperature: float | None = None):
+    n, N = len(vids), host.sc.n_servers
+    return host.decide(tick, vids, np.arange(n, dtype=np.int64) + 100 * tick, np.full(n, demand), np.full(n, 1e6),
+                       np.full(N, 3e9), np.zeros(N), np.full((n, N), 5e6), temperature)
+
+
+def test_a_local_task_joins_the_vehicles_queue_behind_its_drained_backlog() -> None:
+    sc = grid_scenario()
+    host = AgentHost(sc, "random", learning=False)
+    host.add("v", 1, 1e9, 3e9, tick=0)
+    out = None
+    for tick in range(1, 200):  # the Random policy picks local now and then
+        out = _decide(host, tick, ["v"])
+        if out.actions[0] == 0:
+            break
+    assert out is not None and out.actions[0] == 0
+    load = np.float64(3e9)
+    for _ in range(tick):
+        load = physics.drain(load, np.float64(1e9), sc.step_s)
+    expected, _ = physics.enqueue(load, np.float64(1e9), 2e9)
+    assert out.local_compute_s[0] == expected and host.queues["v"].load == load + 2e9
+
+
+def test_outcomes_store_and_learn_only_decided_tasks() -> None:
+    sc = grid_scenario(small_agent=True)
+    host = AgentHost(sc, "d3qn", learning=True)
+    host.add("v", 1, 1e9, 0.0, tick=0)
+    slot = host.policy.slot("v")
+    for tick in range(1, sc.agent.learning_starts + 3):
+        d = _decide(host, tick, ["v"])
+        host.outcome(["v"], [100 * tick], d.actions.tolist(), [1.0])
+    assert int(host.policy.buf_size[slot]) == sc.agent.learning_starts + 2
+    assert int(host.policy.updates[slot]) == 3  # a step once the buffer reached learning_starts
+    host.outcome(["v"], [999_999], [0], [1.0])  # never decided here: ignored
+    assert int(host.policy.buf_size[slot]) == sc.agent.learning_starts + 2
+
+
+def test_bad_requests_change_nothing() -> None:
+    sc = grid_scenario()
+    host = AgentHost(sc, "d3qn", learning=True)
+    host.add("v", 1, 1e9, 0.0, tick=0)
+    with pytest.raises(HostInputError, match="already here"):
+        host.add("v", 1, 1e9, 0.0, tick=0)
+    with pytest.raises(HostInputError, match="not on this host"):
+        _decide(host, 1, ["ghost"])
+    with pytest.raises(HostInputError, match="at most one task"):
+        _decide(host, 1, ["v", "v"])
+    with pytest.raises(HostInputError, match="after the run's last tick"):
+        _decide(host, sc.last_tick + 1, ["v"])
+    d = _decide(host, 1, ["v"])
+    with pytest.raises(HostInputError, match="action"):
+        host.outcome(["v"], [100], [int(d.actions[0]) + 1], [1.0])
+    assert host.queues["v"].tick == 1 and 100 in host.pending
+
+
+def test_a_departure_carries_the_drained_queue_state_and_stream() -> None:
+    sc = grid_scenario()
+    host = AgentHost(sc, "d3qn", learning=True, capacity=1)
+    host.add("v", 1, 1e9, 2e9, tick=0)
+    assert host.full
+    gone = host.remove("v", tick=2)
+    assert "v" not in host and gone.state is not None and len(gone.stream) == 6
+    assert gone.load_cycles == float(physics.drain(physics.drain(np.float64(2e9), 1e9, sc.step_s), 1e9, sc.step_s))
+    assert AgentHost(sc, "random", True).remove if True else None  # Random hosts never learn:
+    assert not AgentHost(sc, "random", learning=True).learning

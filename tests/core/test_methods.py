@@ -1,0 +1,107 @@
+"""Table I methods: names, labels, parsing, and run_method (online checkpoint, then offline)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from twinloop.checkpoint import load_agents
+from twinloop.methods import TABLE_I, MethodSpec, parse_method, parse_methods, run_method
+from twinloop.scenario import ScenarioError, load_scenario, parse_scenario
+
+torch.set_num_threads(1)  # tiny matmuls; the machine is shared
+
+
+# ---- method names and labels ---------------------------------------------------------------------------------
+
+
+def test_table_i_names() -> None:
+    assert TABLE_I == ["random", "online", "offline", "exploit-250", "exploit-500", "dt-k1", "dt-k2", "dt-k4",
+                       "dt-multi-k1", "dt-multi-k2"]
+    specs = parse_methods("all")
+    assert [s.name for s in specs] == TABLE_I
+    assert [s.label for s in specs] == [
+        "Random", "Online", "Offline", "Exploit (T_DT=250)", "Exploit (T_DT=500)", "DT k=1 (T_DT=500)",
+        "DT k=2 (T_DT=500)", "DT k=4 (T_DT=500)", "DT multi k=1 (T_DT=500)", "DT multi k=2 (T_DT=500)",
+    ]
+    assert len({s.label for s in specs}) == 10
+
+
+@pytest.mark.parametrize(
+    ("name", "expected"),
+    [
+        ("random", MethodSpec("random", policy="random", learning=False)),
+        ("online", MethodSpec("online")),
+        ("offline", MethodSpec("offline", learning=False, offline=True)),
+        ("exploit-250", MethodSpec("exploit-250", k=1, t_dt_s=250.0, exploit=True)),
+        ("exploit-500", MethodSpec("exploit-500", k=1, t_dt_s=500.0, exploit=True)),
+        ("dt-k1", MethodSpec("dt-k1", k=1)),
+        ("dt-k2", MethodSpec("dt-k2", k=2)),
+        ("dt-k4", MethodSpec("dt-k4", k=4)),
+        ("dt-multi-k1", MethodSpec("dt-multi-k1", k=1, multi=True)),
+        ("dt-multi-k2", MethodSpec("dt-multi-k2", k=2, multi=True)),
+        ("dt-k2-250", MethodSpec("dt-k2-250", k=2, t_dt_s=250.0)),
+        ("dt-multi-k4-100.5", MethodSpec("dt-multi-k4-100.5", k=4, t_dt_s=100.5, multi=True)),
+        ("  Online ", MethodSpec("online")),
+    ],
+)
+def test_parse_method(name: str, expected: MethodSpec) -> None:
+    assert parse_method(name) == expected
+
+
+@pytest.mark.parametrize(
+    ("name", "label"),
+    [("dt-k1", "DT k=1 (T_DT=500)"), ("exploit-250", "Exploit (T_DT=250)"), ("random", "Random"),
+     ("online", "Online"), ("offline", "Offline"), ("dt-multi-k2", "DT multi k=2 (T_DT=500)"),
+     ("dt-k2-250", "DT k=2 (T_DT=250)"), ("dt-multi-k4-100.5", "DT multi k=4 (T_DT=100.5)")],
+)
+def test_labels(name: str, label: str) -> None:
+    assert parse_method(name).label == label
+
+
+@pytest.mark.parametrize("bad", ["", "bogus", "dt", "dt-k", "dt-kx", "exploit", "exploit-", "dt-k1-", "online2",
+                                 "random-1", "dt-single-k1"])
+def test_unknown_method_raises(bad: str) -> None:
+    with pytest.raises(ScenarioError, match="unknown method"):
+        parse_method(bad)
+
+
+def test_parse_methods_list() -> None:
+    assert [s.name for s in parse_methods("online, dt-k1,random,")] == ["online", "dt-k1", "random"]
+    assert [s.name for s in parse_methods(" ALL ")] == TABLE_I
+    with pytest.raises(ScenarioError, match="twice"):
+        parse_methods("online,dt-k1,online")
+    with pytest.raises(ScenarioError, match="unknown method"):
+        parse_methods("online,nope")
+
+
+# ---- run_method on the grid-walk stand-in -------------------------------------------------------------------
+
+
+def _grid_scenario(scale: float):
+    data = load_scenario("reference").scaled(scale).model_dump()
+    data["mobility"]["backend"] = "grid-walk"
+    data["agent"].update(hidden=32, head_hidden=16, buffer_size=64, batch_size=4, learning_starts=4)
+    return parse_scenario(data)
+
+
+def test_online_checkpoint_then_offline(tmp_path: Path) -> None:
+    sc = _grid_scenario(0.02)  # 70 simulated seconds, up to 65 vehicles
+    with pytest.raises(ScenarioError, match="checkpoint"):
+        run_method(sc, parse_method("offline"), 1)
+    online = run_method(sc, parse_method("online"), 1, checkpoint_dir=tmp_path)
+    assert online.events == [] and online.twin == [] and online.wall_s > 0
+    agents, meta = load_agents(tmp_path / "online-seed1.msgpack")
+    assert meta["seed"] == 1 and meta["time_s"] == pytest.approx(sc.duration_s)
+    assert set(agents) == {f"veh{i:04d}" for i in range(65)}  # every vehicle ever, also those that left
+    assert max(st["updates"] for st in agents.values()) > 0
+
+    offline = run_method(sc, parse_method("offline"), 1, checkpoint_dir=tmp_path)
+    assert len(offline.records) == len(online.records)  # same tasks (vehicle streams do not depend on actions)
+    assert [(r.sim_time, r.vehicle, r.demand_cycles) for r in offline.records] == \
+        [(r.sim_time, r.vehicle, r.demand_cycles) for r in online.records]
+    assert [r.action for r in offline.records] != [r.action for r in online.records]
+    again = run_method(sc, parse_method("offline"), 1, checkpoint_dir=tmp_path)
+    assert [r.action for r in again.records] == [r.action for r in offline.records]

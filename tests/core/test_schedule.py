@@ -1,0 +1,54 @@
+"""src/twinloop/schedule.py: the one twin schedule (triggers, skip-while-busy, sync times, seeds, content)."""
+
+from __future__ import annotations
+
+import numpy as np
+from helpers import grid_scenario
+
+from twinloop.schedule import TwinSchedule, sync_content, sync_parts, twin_seed
+
+
+def test_triggers_come_due_once_at_the_scenarios_times() -> None:
+    sc = grid_scenario()
+    s = TwinSchedule(sc, 1, k=2)
+    times = sc.trigger_times(2)
+    assert s.pending_triggers == times and len(times) >= 2
+    assert s.triggers_due(times[0] - 1.0) == []
+    assert s.triggers_due(times[0]) == [times[0]]
+    assert s.triggers_due(times[0]) == []
+    assert TwinSchedule(sc, 1).pending_triggers == []  # no k: manual triggers only
+
+
+def test_a_trigger_while_busy_is_skipped_and_the_sync_frees_the_twin() -> None:
+    sc = grid_scenario()
+    s = TwinSchedule(sc, 1)
+    plan = s.plan(t_dt_s=100.0)
+    job = s.begin("a", 50.0, plan)
+    assert job is not None and job.index == 0
+    assert job.sync_t == 50.0 + 100.0 / sc.twin.speedup
+    assert s.begin("b", 51.0, plan) is None  # skipped
+    assert s.sync_due(job.sync_t - 0.1) is None and s.sync_due(job.sync_t) is job
+    s.end("a")
+    assert s.begin("c", 60.0, plan).index == 1  # skipped triggers do not count
+
+
+def test_multi_scenario_jobs_take_longer_and_t_dt_defaults_to_the_scenarios() -> None:
+    sc = grid_scenario()
+    s = TwinSchedule(sc, 1)
+    multi = s.plan(multi=True)
+    assert multi.t_dt_s == sc.twin.t_dt_s
+    assert s.sync_delay(multi) == len(sc.twin.multi_scenarios) * sc.twin.t_dt_s / sc.twin.speedup
+
+
+def test_twin_seeds_differ_per_trigger_and_run() -> None:
+    assert len({twin_seed(1, 0), twin_seed(1, 1), twin_seed(2, 0)}) == 3
+    assert twin_seed(1, 0) == twin_seed(1, 0)
+
+
+def test_sync_content_weights_or_full() -> None:
+    state = {"arch": "x", "online": np.zeros(2), "target": np.zeros(2), "adam_m": np.zeros(2), "adam_v": np.zeros(2),
+             "adam_step": 3, "replay": {}, "replay_ptr": 0, "temperature": 0.5, "updates": 4}
+    weights = sync_content(state, "weights")
+    assert set(weights) == {"arch", "online", "target", "temperature", "updates"}
+    assert sync_parts(weights) == {"weights"}
+    assert sync_content(state, "full") is state and sync_parts(state) == {"weights", "optimizer", "replay"}

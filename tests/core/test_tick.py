@@ -1,0 +1,151 @@
+"""src/twinloop/tick.py: the one tick, with its sides swapped for others that must give the same results."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from helpers import grid_scenario
+
+from twinloop.engine import Engine, LocalAgents
+from twinloop.host import AgentHost, Decisions
+from twinloop.servers import LocalServers, Offload, ServerReply
+from twinloop.tick import MissingReply, PhysicalLoop, TaskBatch
+from twinloop.world import STREAM_AGENT, DueTasks, World, stream_seed
+
+torch.set_num_threads(1)
+
+
+class SplitAgents:
+    """The agent side as two hosts: even-numbered vehicles on one, odd on the other (as over the services)."""
+
+    def __init__(self, world: World, sc) -> None:
+        self.hosts = [AgentHost(sc, "d3qn", True), AgentHost(sc, "d3qn", True)]
+        self.world = world
+        world.on_join.append(self.join)
+        world.on_leave.append(lambda vid: self.host_of(vid).remove(vid, world.tick))
+
+    def host_of(self, vid: str) -> AgentHost:
+        return self.hosts[int(vid[-4:]) % 2]
+
+    def join(self, vid: str, number: int, state) -> None:
+        f = self.world.fleet
+        k = f.ids.index(vid)
+        self.host_of(vid).add(vid, stream_seed(self.world.seed, STREAM_AGENT, number), float(f.rate[k]),
+                              float(f.load[k]), self.world.tick)
+
+    def _parts(self, batch: TaskBatch):
+        for h, host in enumerate(self.hosts):
+            idx = [i for i, v in enumerate(batch.due.vids) if self.hosts.index(self.host_of(v)) == h]
+            yield host, np.array(idx, dtype=np.int64)
+
+    def decide(self, batch: TaskBatch) -> Decisions:
+        d, n = batch.due, len(batch.due)
+        actions, local = np.zeros(n, dtype=np.int64), np.full(n, np.nan)
+        for host, idx in self._parts(batch):
+            if len(idx):
+                out = host.decide(batch.tick, [d.vids[i] for i in idx], d.task_ids[idx], d.demand[idx], d.data[idx],
+                                  batch.server_rate, batch.server_load, batch.uplink[idx], batch.temperature)
+                actions[idx], local[idx] = out.actions, out.local_compute_s
+        return Decisions(actions, local)
+
+    def outcome(self, batch: TaskBatch, actions: np.ndarray, latency_s: np.ndarray) -> None:
+        for host, idx in self._parts(batch):
+            host.outcome([batch.due.vids[i] for i in idx], batch.due.task_ids[idx].tolist(), actions[idx].tolist(),
+                         latency_s[idx].tolist())
+
+
+def key(records) -> list[tuple]:
+    return [(r.task_id, r.vehicle, r.action, r.latency_s) for r in records]
+
+
+def test_two_hosts_give_the_results_of_one() -> None:
+    sc = grid_scenario()
+    e = Engine(sc, 3)
+    e.run_until(60.0)
+    e.close()
+    world = World(sc, 3)
+    agents = SplitAgents(world, sc)
+    loop = PhysicalLoop(world, agents, LocalServers(world.base_rate, sc.step_s, sc.last_tick))
+    records = []
+    while world.t < 60.0 - 1e-9:
+        records += loop.step()
+    world.close()
+    assert len(records) > 100 and key(records) == key(e.records)
+    assert all(len(h) > 0 for h in agents.hosts) and loop.resyncs == 0
+
+
+class LyingServers(LocalServers):
+    """Reports one cycle more backlog than it has: the mirror must follow it and count the resync."""
+
+    def offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]:
+        return {j: ServerReply(r.compute_s, r.load_cycles + 1.0) for j, r in super().offload(tick, tasks).items()}
+
+
+class SilentServers(LocalServers):
+    def offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]:
+        return {}
+
+
+def _loop(servers_cls) -> tuple[PhysicalLoop, World]:
+    sc = grid_scenario()
+    e = Engine(sc, 3)  # its host and world, with another server side
+    servers = servers_cls(e.world.base_rate, sc.step_s, sc.last_tick)
+    return PhysicalLoop(e.world, LocalAgents(e.host), servers), e.world
+
+
+def test_a_server_backlog_other_than_the_mirror_is_followed_and_counted() -> None:
+    loop, world = _loop(LyingServers)
+    offloaded = 0
+    while world.t < 30.0:
+        offloaded += sum(r.action > 0 for r in loop.step())
+    world.close()
+    assert offloaded > 0 and loop.resyncs > 0
+
+
+def test_offloads_without_a_reply_stop_the_tick() -> None:
+    loop, world = _loop(SilentServers)
+    with pytest.raises(MissingReply, match="did not answer"):
+        while world.t < 30.0:
+            loop.step()
+    world.close()
+
+
+def test_a_rate_change_reaches_the_server_side_before_that_ticks_drain() -> None:
+    told = []
+
+    class Recording(LocalServers):
+        def rate_change(self, tick: int, server: int, rate_hz: float) -> None:
+            told.append((tick, server, rate_hz))
+            super().rate_change(tick, server, rate_hz)
+
+    sc = grid_scenario()
+    e = Engine(sc, 3)
+    loop = PhysicalLoop(e.world, LocalAgents(e.host), Recording(e.world.base_rate, sc.step_s, sc.last_tick))
+    e.world.server_rate[0] *= 0.5  # as a phase change does in World.advance
+    loop.step()
+    loop.step()
+    e.close()
+    assert told == [(1, 0, float(e.world.base_rate[0] * 0.5))]  # once, for the tick it applies from
+
+
+def test_timings_are_recorded_per_tick_with_tasks() -> None:
+    sc = grid_scenario()
+    e = Engine(sc, 3)
+    loop = PhysicalLoop(e.world, LocalAgents(e.host), LocalServers(e.world.base_rate, sc.step_s, sc.last_tick),
+                        record_timings=True)
+    n = sum(len(loop.step()) > 0 for _ in range(40))
+    e.close()
+    assert len(loop.timings) == n > 0 and all(t.decide_ms >= 0 and t.tasks > 0 for t in loop.timings)
+
+
+def test_an_empty_tick_asks_nobody() -> None:
+    class Nobody:
+        def decide(self, batch):
+            raise AssertionError("asked")
+
+    sc = grid_scenario()
+    world = World(sc, 3)
+    loop = PhysicalLoop(world, Nobody(), SilentServers(world.base_rate, sc.step_s, sc.last_tick))
+    assert loop.step() == [] and isinstance(world.draw_tasks(), DueTasks)
+    world.close()

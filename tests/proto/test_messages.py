@@ -1,0 +1,47 @@
+"""proto.messages: the schemas' field rules (finite and non-negative numbers, vehicle ids, random streams)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from helpers import _envelope, _pack, _unpack
+
+from proto import ProtoError, decode, encode
+from proto.messages import Assign, OffloadRequest, VehicleState
+
+
+def _vehicle_body(**kw) -> dict:
+    body = {"vid": "v1", "number": 1, "x": 0.0, "y": 0.0, "vx": 0.0, "vy": 0.0, "rate_hz": 8e8, "load_cycles": 0.0}
+    body.update(kw)
+    return body
+
+
+@pytest.mark.parametrize("field, value", [("x", math.nan), ("y", math.inf), ("vx", -math.inf)])
+def test_nan_and_inf_rejected_in_finite_fields(field: str, value: float) -> None:
+    with pytest.raises(ProtoError, match=rf"VehicleState\.{field}: .*finite"):
+        decode(_envelope(_vehicle_body(**{field: value}), "VehicleState"), VehicleState)
+
+
+def test_negative_load_rejected() -> None:
+    with pytest.raises(ProtoError, match=r"VehicleState\.load_cycles: .*greater than or equal to 0"):
+        decode(_envelope(_vehicle_body(load_cycles=-5.0), "VehicleState"), VehicleState)
+
+
+@pytest.mark.parametrize("vid", ["a/b", "v*", "**", "", "v 1", "x" * 65, "$*"])
+def test_bad_vehicle_id_rejected(vid: str) -> None:
+    with pytest.raises(ProtoError, match=r"VehicleState\.vid"):
+        decode(_envelope(_vehicle_body(vid=vid), "VehicleState"), VehicleState)
+    body = {"tick": 0, "tasks": [{"vid": vid, "task_id": 0, "demand_cycles": 1e9}]}
+    with pytest.raises(ProtoError, match=r"OffloadRequest\.tasks\.0\.vid"):
+        decode(_envelope(body, "OffloadRequest"), OffloadRequest)
+
+
+@pytest.mark.parametrize("stream", [[1, 2, 3, 4, 5], [1, 2, 3, 4, 5, 6, 7], [-1, 0, 0, 1, 0, 0], [1.5, 0, 0, 1, 0, 0],
+                                    ["a", 0, 0, 1, 0, 0]])
+def test_a_stream_is_six_uint64_words(stream) -> None:
+    good = encode(Assign(vid="v1", number=1, rate_hz=8e8, agent_seed=1, stream=[0, 0, 0, 1, 0, 0]))
+    env = _unpack(good)
+    env["body"]["stream"] = stream
+    with pytest.raises(ProtoError, match="stream"):
+        decode(_pack(env), Assign)

@@ -1,0 +1,173 @@
+"""services.digital_twin.service without Zenoh: the DigitalTwin against a fake transport holding a real engine's
+Phi (snapshot, train with the core's twin seed, sync with the core's sync content), its refusals, the settings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from helpers import grid_scenario
+
+from proto import ProtoError, decode_agent_blob, encode_agent_blob
+from proto.messages import RsuStatus, TwinJob, TwinJobRequest, TwinTrigger, VehicleState, WorldSnapshot
+from services.common import RemoteError
+from services.digital_twin.service import DigitalTwin, TwinSettings
+from twinloop.engine import Engine, Snapshot
+from twinloop.layout import Layout
+from twinloop.scenario import Scenario, parse_scenario
+from twinloop.schedule import OPTIMIZER_KEYS, REPLAY_KEYS, twin_seed
+from twinloop.twin import TwinResult, train_in_twin
+
+torch.set_num_threads(1)
+SEED = 11
+T_DT = 4.0
+
+
+def _scenario(carries: str = "weights") -> Scenario:
+    data = grid_scenario(0.05, small_agent=True).model_dump()
+    for ph in data["phases"][:2]:
+        ph["vehicles"] = 5
+    data["phases"][1]["arrival_mean_s"] = 1.5  # plenty of transitions in a few simulated seconds
+    data["twin"]["sync_carries"] = carries
+    return parse_scenario(data)
+
+
+@pytest.fixture(scope="module")
+def phi() -> tuple[Scenario, Snapshot]:
+    sc = _scenario()
+    e = Engine(sc, 21)
+    try:
+        e.run_until(26.0)  # phase 1 (starts at 25 s)
+        snap = e.snapshot()
+    finally:
+        e.close()
+    assert len(snap.agents) == 5 and all("replay" in st for st in snap.agents.values())
+    return sc, snap
+
+
+class FakeTransport:
+    """The PT, the RSUs and the hosts of one engine snapshot; pushed blobs are decoded and kept."""
+
+    def __init__(self, sc: Scenario, snap: Snapshot):
+        self.sc, self.snap, self.layout = sc, snap, Layout.of(sc)
+        self.blobs = {vid: encode_agent_blob(vid, 3, st, self.layout) for vid, st in snap.agents.items()}
+        self.gone: set[str] = set()  # vehicles that left after the snapshot: nobody applies their sync
+        self.pushed: dict[str, dict] = {}
+        self.progress_seen: list[TwinJob] = []
+        self.bad: list[str] = []
+
+    def world(self) -> WorldSnapshot:
+        s = self.snap
+        return WorldSnapshot(
+            time_s=s.time_s, tick=round(s.time_s / self.sc.step_s), phase=s.phase, server_xy=s.server_xy.tolist(),
+            server_rate_hz=[1.0] * self.sc.n_servers, server_load_cycles=[0.0] * self.sc.n_servers,  # the RSUs say
+            vehicles=[VehicleState(**v.__dict__) for v in s.vehicles], arrival_mean_s=s.arrival_mean_s,
+            weights=s.weights, demand_multiplier=s.demand_multiplier, data_multiplier=s.data_multiplier,
+            speed_factor=s.speed_factor,
+        )  # fmt: skip
+
+    def rsu_status(self, tick: int) -> list[RsuStatus]:
+        return [RsuStatus(server=j, tick=tick, rate_hz=float(self.snap.server_rate_hz[j]),
+                          load_cycles=float(self.snap.server_load_cycles[j])) for j in reversed(range(self.sc.n_servers))]
+
+    def agent_blobs(self, vids: list[str]) -> dict[str, bytes]:
+        return {vid: self.blobs[vid] for vid in vids if vid in self.blobs}
+
+    def bad_blob(self, vid: str, exc: ProtoError):
+        self.bad.append(vid)
+        raise RemoteError(f"{vid}: malformed reply: {exc}")
+
+    def push_blobs(self, blobs: dict[str, bytes]) -> dict[str, bool]:
+        for vid, blob in blobs.items():
+            self.pushed[vid] = decode_agent_blob(blob, self.layout, expect_agent=vid)[2]
+        return {vid: vid not in self.gone for vid in blobs}
+
+    def progress(self, job: TwinJob) -> None:
+        self.progress_seen.append(job)
+
+
+def _same_state(a: dict, b: dict) -> bool:
+    if set(a) != set(b):
+        return False
+    return all(_same_state(a[k], b[k]) if isinstance(a[k], dict) else np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_snapshot_train_sync_as_the_in_process_twin(phi) -> None:
+    sc, snap = phi
+    fake = FakeTransport(sc, snap)
+    twin = DigitalTwin(fake, sc, SEED)
+    job = twin.snapshot(TwinTrigger(job_id="j0", t_dt_s=T_DT, reason="test"))
+    assert (job.state, job.trigger_index, job.snapshot_t, job.vehicles, job.t_dt_s) == \
+        ("snapshotted", 0, snap.time_s, 5, T_DT)
+    assert job.snapshot_bytes == sum(len(b) for b in fake.blobs.values())
+    rebuilt = twin.snapshots["j0"]  # Phi as the engine took it: servers from the RSUs (sorted), agents whole
+    np.testing.assert_array_equal(rebuilt.server_rate_hz, snap.server_rate_hz)
+    np.testing.assert_array_equal(rebuilt.server_load_cycles, snap.server_load_cycles)
+    assert rebuilt.vehicles == snap.vehicles
+    assert all(_same_state(rebuilt.agents[v], snap.agents[v]) for v in snap.agents)
+    with pytest.raises(ProtoError, match="not trained"):
+        twin.sync(TwinJobRequest(job_id="j0"))
+    twin.train(TwinJobRequest(job_id="j0"))
+    twin.training.join(timeout=300)
+    assert twin.jobs["j0"].state == "trained" and twin.status().jobs[0].progress_sim_s == T_DT
+    assert fake.progress_seen[-1].state == "trained" and "j0" not in twin.snapshots
+    # the core's seed of the run's first twin job: the same weights as the in-process twin trains
+    ref = train_in_twin(sc, snap, twin_seed(SEED, 0), False, T_DT)
+    result = twin.results["j0"]
+    assert all(_same_state(result.agents[v], ref.agents[v]) for v in ref.agents)
+    assert any(result.agents[v]["updates"] > snap.agents[v]["updates"] for v in snap.agents)  # it did learn
+    fake.gone = {sorted(snap.agents)[0]}
+    done = twin.sync(TwinJobRequest(job_id="j0"))
+    assert (done.state, done.synced_agents, done.rejected_agents) == ("synced", 4, 1)
+    # weights only (this scenario's sync_carries): no optimiser, no replay; the temperature is the twin's
+    for vid, state in fake.pushed.items():
+        assert not set(OPTIMIZER_KEYS + REPLAY_KEYS) & set(state)
+        np.testing.assert_array_equal(state["online"], ref.agents[vid]["online"])
+    with pytest.raises(ProtoError, match="not trained"):
+        twin.sync(TwinJobRequest(job_id="j0"))
+    second = twin.snapshot(TwinTrigger(job_id="j1", t_dt_s=T_DT))
+    assert second.trigger_index == 1  # the next job's seed is twin_seed(SEED, 1)
+
+
+@pytest.mark.parametrize("carries", ["weights", "full"])
+def test_sync_blobs_carry_what_the_scenario_says(phi, carries: str) -> None:
+    _, snap = phi
+    sc = _scenario(carries)
+    twin = DigitalTwin(FakeTransport(sc, snap), sc, SEED)
+    blobs = twin.sync_blobs(TwinResult(agents=snap.agents))
+    assert set(blobs) == set(snap.agents)
+    for vid, blob in blobs.items():
+        agent, version, state = decode_agent_blob(blob, twin.layout, expect_agent=vid)
+        assert (agent, version) == (vid, 0)
+        if carries == "full":
+            assert _same_state(state, snap.agents[vid])
+        else:
+            assert not set(OPTIMIZER_KEYS + REPLAY_KEYS) & set(state)
+            assert _same_state(state, {k: v for k, v in snap.agents[vid].items() if k in state})
+
+
+def test_refusals_change_nothing(phi) -> None:
+    sc, snap = phi
+    fake = FakeTransport(sc, snap)
+    twin = DigitalTwin(fake, sc, SEED)
+    with pytest.raises(ProtoError, match="no job"):
+        twin.train(TwinJobRequest(job_id="nope"))
+    victim = sorted(fake.blobs)[1]
+    fake.blobs[victim] = fake.blobs[sorted(fake.blobs)[0]]  # another agent's blob under this vehicle's key
+    with pytest.raises(RemoteError):
+        twin.snapshot(TwinTrigger(job_id="j0"))
+    assert fake.bad == [victim] and twin.jobs == {} and twin.triggers == 0
+    fake.blobs[victim] = encode_agent_blob(victim, 0, snap.agents[victim], fake.layout)
+    fake.rsu_status = lambda tick: []  # no RSU answers
+    with pytest.raises(RemoteError, match="RSUs answered"):
+        twin.snapshot(TwinTrigger(job_id="j0"))
+    del fake.rsu_status
+    job = twin.snapshot(TwinTrigger(job_id="j0"))
+    assert job.t_dt_s == sc.twin.t_dt_s  # no T_DT given: the scenario's
+    with pytest.raises(ProtoError, match="exists"):
+        twin.snapshot(TwinTrigger(job_id="j0"))
+
+
+def test_settings_from_flags() -> None:
+    s = TwinSettings.parse(["--connect", "tcp/h:1", "--deployment", "d1", "--agent-timeout", "5"])
+    assert (s.connect, s.deployment, s.agent_timeout_s, s.world_timeout_s) == ("tcp/h:1", "d1", 5.0, 30.0)

@@ -1,0 +1,92 @@
+"""services.orchestrator.detector: the ChangeDetector on synthetic per-tick task streams."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.orchestrator.detector import ChangeDetector
+from twinloop.scenario import DetectorConfig
+
+STEP = 0.5
+
+
+def _feed(det: ChangeDetector, rng: np.random.Generator, t0: float, t1: float, demand=1.0e9, vehicles=40,
+          arrival_mean=1.0, capacity=4.4e10, fixed_tasks: int | None = None) -> list:
+    """Ticks in (t0, t1] (t0 itself too when t0 == 0); per vehicle Poisson arrivals; returns detections."""
+    out = []
+    k0 = 0 if t0 == 0 else round(t0 / STEP) + 1
+    for k in range(k0, round(t1 / STEP) + 1):
+        t = k * STEP
+        n = fixed_tasks if fixed_tasks is not None else int(rng.poisson(vehicles * STEP / arrival_mean))
+        d = demand(t) if callable(demand) else demand
+        demands = np.maximum(1e8, rng.normal(d, 0.3 * d, n))
+        datas = np.maximum(1e3, rng.normal(5e6, 1.5e6, n))
+        latency = rng.exponential(0.4, n)
+        v = vehicles(t) if callable(vehicles) else vehicles
+        got = det.observe(t, demands, datas, latency, capacity, v)
+        if got is not None:
+            out.append(got)
+    return out
+
+
+def test_detector_stationary_input_never_fires() -> None:
+    for seed in range(3):
+        det = ChangeDetector()
+        assert _feed(det, np.random.default_rng(seed), 0.0, 1000.0) == []
+        assert det.reference is not None and det.detections == []
+
+
+def test_detector_demand_step_fires_within_two_windows() -> None:
+    det = ChangeDetector()
+    change = 500.0
+    rng = np.random.default_rng(7)
+    assert _feed(det, rng, 0.0, change) == []
+    got = _feed(det, rng, change, 1000.0, demand=1.3e9)
+    assert len(got) == 1
+    assert got[0].feature == "demand"
+    assert change < got[0].t <= change + 2 * det.config.window_s
+    assert got[0].change == pytest.approx(0.3, abs=0.05)
+    assert det.reference["demand"] == pytest.approx(1.3e9, rel=0.05)  # the new regime is the reference
+
+
+def test_detector_vehicle_count_change_fires() -> None:
+    det = ChangeDetector()
+    rng = np.random.default_rng(8)
+    assert _feed(det, rng, 0.0, 400.0) == []
+    got = _feed(det, rng, 400.0, 700.0, vehicles=52)  # +30 % vehicles, same per-vehicle arrival rate
+    assert len(got) == 1 and got[0].feature == "vehicles"
+    assert 400.0 < got[0].t <= 400.0 + 2 * det.config.window_s
+
+
+def test_detector_cooldown_suppresses_a_second_detection() -> None:
+    def run(cooldown_s: float) -> list:
+        det = ChangeDetector(DetectorConfig(cooldown_s=cooldown_s))
+        rng = np.random.default_rng(9)
+        # demand +30 % after t = 500, +30 % again right after the first detection (t = 550)
+        return _feed(det, rng, 0.0, 800.0, demand=lambda t: 1e9 if t <= 500 else (1.3e9 if t <= 550 else 1.69e9))
+
+    with_cooldown = [d.t for d in run(100.0)]
+    without = [d.t for d in run(0.0)]
+    assert without[:2] == [550.0, 600.0]  # without a cooldown the second shift fires at the next window
+    assert with_cooldown[0] == 550.0
+    assert 600.0 not in with_cooldown  # suppressed: only 50 s after the first detection
+    assert all(t - 550.0 >= 100.0 for t in with_cooldown[1:])
+
+
+def test_detector_needs_min_tasks_per_window() -> None:
+    det = ChangeDetector()
+    # one task every 4th tick = 25 tasks per 50 s window (< min_tasks = 40), with wild swings of every
+    # feature from window to window: no window is ever summarised, so nothing can fire
+    for k in range(2001):
+        t = k * STEP
+        mult = 3.0 if int(t // 50) % 2 else 0.3
+        n = 1 if k % 4 == 0 else 0
+        got = det.observe(t, [1e9 * mult] * n, [5e6 * mult] * n, [0.4 * mult] * n, 4.4e10 * mult, int(40 * mult))
+        assert got is None
+    assert det.reference is None and det.last_window is None and det.detections == []
+    # the same swings with enough tasks do fire
+    det = ChangeDetector()
+    fired = [det.observe(k * STEP, [1e9 * (3.0 if int(k * STEP // 50) % 2 else 0.3)] * 2, [5e6] * 2, [0.4] * 2,
+                         4.4e10, 40) for k in range(401)]
+    assert any(f is not None for f in fired)

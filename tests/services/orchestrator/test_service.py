@@ -1,0 +1,454 @@
+"""services.orchestrator.service without Zenoh: the controller on the run's TwinSchedule against a fake PT and
+twin (holds, triggers, skips, syncs, queued REST jobs, exploit, the run's end and its outputs), the settings,
+and the REST app through FastAPI's TestClient (every route's response against its model)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from fastapi.testclient import TestClient
+
+from proto import Keys, RejectCounter, encode
+from proto.messages import (
+    Control,
+    ControlReply,
+    Done,
+    Held,
+    Hold,
+    RunInfo,
+    TaskMetric,
+    TickMetrics,
+    TwinJob,
+    TwinStatus,
+)
+from services.common import RemoteError
+from services.orchestrator.service import (
+    EventView,
+    Health,
+    JobView,
+    Orchestrator,
+    OrchestratorSettings,
+    PhaseRow,
+    Problem,
+    StatusView,
+    TriggerAccepted,
+    ValidationProblem,
+    make_app,
+)
+from twinloop import report
+from twinloop.scenario import Scenario, load_scenario, parse_scenario
+from twinloop.schedule import TwinSchedule
+
+SEED = 3
+
+
+class FakeLink:
+    """The PT and the twin as the controller sees them: every call recorded, answers set by the test."""
+
+    def __init__(self) -> None:
+        self.keys = Keys("unit")
+        self.rejects = RejectCounter("fake")
+        self.now = ControlReply(ok=True, tick=0, t=0.0, held=True)
+        self.controls: list[Control] = []
+        self.twin_calls: list[tuple[str, str | None]] = []
+        self.twin_jobs: dict[str, TwinJob] = {}
+        self.after_train = "trained"  # the state twin/status reports once a job trains
+        self.failing: set[str] = set()  # pt ops / twin ops that raise
+
+    def pt(self, msg: Control) -> ControlReply:
+        if msg.op in self.failing:
+            raise RemoteError(f"pt {msg.op} failed")
+        self.controls.append(msg)
+        if msg.op == "resume":
+            self.now = self.now.model_copy(update={"held": False})
+        return self.now
+
+    def twin(self, op: str, msg, reply):
+        if op in self.failing:
+            raise RemoteError(f"twin {op} failed")
+        job_id = getattr(msg, "job_id", None)
+        self.twin_calls.append((op, job_id))
+        if op == "snapshot":
+            self.twin_jobs[job_id] = TwinJob(job_id=job_id, trigger_index=len(self.twin_jobs), state="snapshotted",
+                                             snapshot_t=self.now.t, vehicles=7, t_dt_s=msg.t_dt_s, multi=msg.multi)
+        elif op == "train":
+            self.twin_jobs[job_id] = self.twin_jobs[job_id].model_copy(update={"state": self.after_train})
+        elif op == "sync":
+            self.twin_jobs[job_id] = self.twin_jobs[job_id].model_copy(update={"state": "synced", "synced_agents": 5})
+        elif op == "status":
+            return TwinStatus(busy=False, jobs=list(self.twin_jobs.values()))
+        return self.twin_jobs[job_id]
+
+    def rsus_alive(self) -> int:
+        return 16
+
+    def at(self, t: float) -> None:
+        """The PT's clock is at t (and held there)."""
+        self.now = self.now.model_copy(update={"t": t, "tick": round(t / 0.5), "held": True})
+
+    def ops(self) -> list[str]:
+        return [c.op for c in self.controls]
+
+
+@pytest.fixture(scope="module")
+def sc() -> Scenario:
+    return load_scenario("reference").scaled(0.02)
+
+
+def _orch(sc: Scenario, clock: str = "lockstep", **settings) -> tuple[Orchestrator, FakeLink]:
+    link = FakeLink()
+    info = RunInfo(deployment="unit", scenario=sc.model_dump(mode="json"), seed=SEED, clock=clock)
+    orch = Orchestrator(link, info, OrchestratorSettings(**{"sync_poll_s": 0.001, **settings}))
+    return orch, link
+
+
+def _held(link: FakeLink, t: float, *holds: Hold) -> Held:
+    link.at(t)
+    return Held(tick=round(t / 0.5), t=t, holds=list(holds))
+
+
+def _sync_hold(link: FakeLink) -> Control:
+    return next(c for c in reversed(link.controls) if c.op == "hold_at" and c.hold.kind == "sync")
+
+
+def _job(orch: Orchestrator, source: str) -> JobView:
+    return next(j for j in orch.job_list() if j.source == source)
+
+
+# ---- the controller -----------------------------------------------------------------------------
+def test_scheduled_holds_are_armed_at_the_schedule_times_then_the_run_starts(sc) -> None:
+    orch, link = _orch(sc, mode="scheduled", k=2)
+    orch.start()
+    holds = [c for c in link.controls if c.op == "hold_at"]
+    assert [c.t for c in holds] == sc.trigger_times(2) == TwinSchedule(sc, SEED, 2).pending_triggers
+    assert all(c.hold == Hold(kind="scheduled") for c in holds)
+    assert link.ops()[-1] == "resume"  # the PT started held: resumed once the holds are in
+    # the start hold's own sample, arriving late, is not resumed again (it could resume a later hold)
+    orch.handle_hold(Held(tick=0, t=0.0, holds=[Hold(kind="start")]))
+    assert link.ops().count("resume") == 1
+    manual, link = _orch(sc, mode="manual", k=2)  # k only counts in scheduled mode
+    manual.start()
+    assert "hold_at" not in link.ops()
+
+
+def test_a_start_hold_seen_first_is_resumed(sc) -> None:
+    orch, link = _orch(sc, mode="manual")
+    link.now = link.now.model_copy(update={"held": False})  # the PT was still waiting for its hosts
+    orch.start()
+    assert link.ops() == ["status"]
+    orch.handle_hold(Held(tick=0, t=0.0, holds=[Hold(kind="start")]))
+    assert link.ops() == ["status", "resume"]
+
+
+def test_scheduled_trigger_snapshots_trains_and_arms_the_sync_at_the_schedules_time(sc) -> None:
+    orch, link = _orch(sc, mode="scheduled", k=1)
+    t0 = sc.trigger_times(1)[0]
+    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    job = _job(orch, "scheduled")
+    ref = TwinSchedule(sc, SEED, 1)
+    expected_sync = ref.begin("x", t0, ref.plan()).sync_t
+    assert expected_sync == t0 + sc.twin.t_dt_s / sc.twin.speedup
+    assert (job.state, job.trigger_t, job.sync_t) == ("training", t0, expected_sync)
+    assert link.twin_calls == [("snapshot", job.job_id), ("train", job.job_id)]
+    assert link.twin_jobs[job.job_id].t_dt_s == sc.twin.t_dt_s and not link.twin_jobs[job.job_id].multi
+    sync = _sync_hold(link)
+    assert (sync.t, sync.hold) == (expected_sync, Hold(kind="sync", job_id=job.job_id))
+    assert link.ops()[-1] == "resume"
+    assert orch.schedule.busy.job_id == job.job_id and orch.schedule.pending_triggers == sc.trigger_times(1)[1:]
+    # the sync hold: the agents go back, the schedule is free, the PT resumes
+    t_sync = expected_sync + 0.1  # the first tick at or after the sync time
+    orch.handle_hold(_held(link, t_sync, Hold(kind="sync", job_id=job.job_id)))
+    job = orch.jobs[job.job_id]
+    assert (job.state, job.synced_agents, job.twin.state) == ("synced", 5, "synced")
+    assert orch.schedule.busy is None
+    assert link.twin_calls[-2:] == [("status", None), ("sync", job.job_id)]
+    assert link.ops()[-1] == "resume" and "set_temperature" not in link.ops()
+    assert orch.event_list() == [EventView(kind="trigger", time_s=t0, job=job.job_id, agents=7),
+                                 EventView(kind="sync", time_s=t_sync, job=job.job_id, agents=5)]
+
+
+def test_a_trigger_while_the_twin_is_busy_is_skipped(sc) -> None:
+    orch, link = _orch(sc, mode="scheduled", k=1, t_dt=2000.0)  # the sync lands 80 s later: after the next trigger
+    first, second = sc.trigger_times(1)[:2]
+    assert second < first + 2000.0 / sc.twin.speedup
+    orch.handle_hold(_held(link, first, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, second, Hold(kind="scheduled")))
+    jobs = orch.job_list()
+    assert [j.state for j in jobs] == ["training", "skipped"]
+    assert [op for op, _ in link.twin_calls] == ["snapshot", "train"]  # no second snapshot
+    assert [(e.kind, e.time_s) for e in orch.event_list()] == [("trigger", first), ("skipped", second)]
+    assert link.ops()[-1] == "resume" and orch.schedule.busy.job_id == jobs[0].job_id
+
+
+def test_a_sync_lands_before_a_trigger_due_at_the_same_tick(sc) -> None:
+    orch, link = _orch(sc, mode="scheduled", k=1)
+    first, second = sc.trigger_times(1)[:2]
+    orch.handle_hold(_held(link, first, Hold(kind="scheduled")))
+    job = _job(orch, "scheduled").job_id
+    # both holds due at one boundary, the trigger armed first: the sync still goes first, so nothing is skipped
+    orch.handle_hold(_held(link, second, Hold(kind="scheduled"), Hold(kind="sync", job_id=job)))
+    assert [j.state for j in orch.job_list()] == ["synced", "training"]
+    assert [e.kind for e in orch.event_list()] == ["trigger", "sync", "trigger"]
+
+
+def test_rest_jobs_queue_while_the_twin_is_busy_and_are_armed_one_at_a_time(sc) -> None:
+    orch, link = _orch(sc, mode="manual")
+    a = orch.submit(orch.schedule.plan(5.0), "rest", "first")
+    b = orch.submit(orch.schedule.plan(5.0, multi=True), "rest", "second")
+    link.at(3.0)
+    orch.step()
+    assert orch.jobs[a].state == "waiting for a tick boundary" and orch.jobs[b].state == "queued"
+    assert link.controls[-1] == Control(op="hold_at", t=3.0, hold=Hold(kind="trigger", job_id=a))
+    orch.step()  # a is armed: b waits
+    assert orch.jobs[b].state == "queued"
+    orch.handle_hold(_held(link, 3.5, Hold(kind="trigger", job_id=a)))
+    assert orch.jobs[a].state == "training" and orch.jobs[a].sync_t == 3.5 + 5.0 / sc.twin.speedup
+    orch.step()  # the twin is busy: b still waits (and is not skipped)
+    assert orch.jobs[b].state == "queued"
+    orch.handle_hold(_held(link, 4.0, Hold(kind="sync", job_id=a)))
+    assert orch.jobs[a].state == "synced"
+    orch.step()
+    assert orch.jobs[b].state == "waiting for a tick boundary"
+    orch.handle_hold(_held(link, 4.5, Hold(kind="trigger", job_id=b)))
+    n_multi = len(sc.twin.multi_scenarios)
+    assert orch.jobs[b].state == "training" and orch.jobs[b].sync_t == 4.5 + n_multi * 5.0 / sc.twin.speedup
+    assert link.twin_jobs[b].multi
+
+
+def test_exploit_sets_tau_min_after_the_sync(sc) -> None:
+    orch, link = _orch(sc, mode="scheduled", k=1, exploit=True)
+    t0 = sc.trigger_times(1)[0]
+    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    assert "set_temperature" not in link.ops()
+    orch.handle_hold(_held(link, t0 + 1.0, Hold(kind="sync", job_id=_job(orch, "scheduled").job_id)))
+    assert link.ops()[-2:] == ["set_temperature", "resume"]
+    assert link.controls[-2].value == sc.agent.temperature_min
+
+
+def test_a_hold_for_an_unknown_job_is_ignored_and_the_pt_resumed(sc) -> None:
+    orch, link = _orch(sc, mode="manual")
+    orch.handle_hold(_held(link, 1.0, Hold(kind="trigger", job_id="ghost"), Hold(kind="sync", job_id="ghost")))
+    assert link.twin_calls == [] and orch.jobs == {} and orch.events == []
+    assert link.ops() == ["resume"]
+
+
+def test_a_failed_hold_still_resumes_the_pt(sc) -> None:
+    orch, link = _orch(sc, mode="scheduled", k=1)
+    link.failing = {"snapshot"}
+    orch.held.put(_held(link, sc.trigger_times(1)[0], Hold(kind="scheduled")))
+    orch.step()
+    job = _job(orch, "scheduled")
+    assert job.state == "failed" and "snapshot failed" in job.error
+    assert orch.schedule.busy is None and link.ops()[-1] == "resume"
+
+
+def test_a_failed_training_fails_the_job_and_frees_the_schedule(sc) -> None:
+    orch, link = _orch(sc, mode="scheduled", k=1)
+    link.after_train = "failed"
+    t0 = sc.trigger_times(1)[0]
+    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, _sync_hold(link).t, Hold(kind="sync", job_id=_job(orch, "scheduled").job_id)))
+    assert _job(orch, "scheduled").state == "failed"
+    assert orch.schedule.busy is None and ("sync", _job(orch, "scheduled").job_id) not in link.twin_calls
+
+
+def test_realtime_syncs_as_soon_as_the_twin_has_trained(sc) -> None:
+    orch, link = _orch(sc, clock="realtime", mode="scheduled", k=1)
+    link.after_train = "training"
+    t0 = sc.trigger_times(1)[0]
+    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    assert not any(c.op == "hold_at" for c in link.controls)  # realtime: no sync hold
+    job = _job(orch, "scheduled").job_id
+    link.at(t0 + 0.2)
+    orch.step()
+    assert orch.jobs[job].state == "training"
+    link.twin_jobs[job] = link.twin_jobs[job].model_copy(update={"state": "trained"})
+    link.at(t0 + 0.3)
+    orch.step()
+    assert orch.jobs[job].state == "synced" and orch.schedule.busy is None
+    assert orch.event_list()[-1] == EventView(kind="sync", time_s=t0 + 0.3, job=job, agents=5)
+
+
+def test_metrics_are_recorded_as_task_records_and_bad_ones_counted(sc) -> None:
+    orch, link = _orch(sc, mode="manual")
+    tasks = [TaskMetric(sim_time=1.0, vehicle="veh0001", task_id=i, template=0, demand_cycles=1e9,
+                        data_bits=1e6, action=1, latency_s=0.1 + 0.2, phase=0) for i in (2, 1)]
+    orch.on_metrics(encode(TickMetrics(tick=2, t=1.0, tasks=tasks, server_rate_hz=[1e9] * 16, vehicles=1)))
+    bad = tasks[0].model_copy(update={"phase": 99})
+    orch.on_metrics(encode(TickMetrics(tick=3, t=1.5, tasks=[bad], server_rate_hz=[1e9] * 16, vehicles=1)))
+    orch.on_metrics(encode(TickMetrics(tick=3, t=1.5, tasks=[], server_rate_hz=[1e9] * 3, vehicles=1)))
+    orch.on_held(b"\x93garbage")
+    assert link.rejects.counts == {link.keys.metrics_tasks: 2, link.keys.pt_held: 1}
+    records = orch.run_records().records
+    assert [r.task_id for r in records] == [1, 2] and records[0].latency_s == 0.1 + 0.2
+    assert orch.held.empty()
+
+
+def test_detect_mode_uses_the_scenarios_detector_section(sc) -> None:
+    data = sc.model_dump()
+    # one task per tick: 3 tasks in the first 1 s window, 2 in the later ones (their arrival rate moves by 1/3)
+    data["detector"] = {"window_s": 1.0, "min_tasks": 1, "cooldown_s": 0.0, "thresholds": {"arrival_rate": 0.5}}
+    orch, link = _orch(parse_scenario(data), mode="detect", t_dt=7.0)
+    assert orch.detector.config.window_s == 1.0
+
+    def tick(k: int, demand: float) -> bytes:
+        task = TaskMetric(sim_time=k * 0.5, vehicle="veh0001", task_id=k, template=0, demand_cycles=demand,
+                          data_bits=1e6, action=0, latency_s=0.5, phase=0)
+        return encode(TickMetrics(tick=k, t=k * 0.5, tasks=[task], server_rate_hz=[1e9] * 16, vehicles=1))
+
+    for k in range(6):
+        orch.on_metrics(tick(k, 1e9))
+    assert orch.jobs == {}
+    for k in range(6, 12):
+        orch.on_metrics(tick(k, 2e9))
+    job = _job(orch, "detect")
+    assert (job.state, job.reason) == ("queued", "detected demand")
+    assert orch.requests.get_nowait()[1] == orch.schedule.plan(7.0)
+
+
+def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) -> None:
+    orch, link = _orch(sc, mode="scheduled", k=1, t_dt=2000.0, out=tmp_path)
+    t0 = sc.trigger_times(1)[0]
+    metric = TaskMetric(sim_time=t0, vehicle="veh0001", task_id=1, template=0, demand_cycles=1e9, data_bits=1e6,
+                        action=0, latency_s=0.1 + 0.2, phase=1)
+    orch.on_metrics(encode(TickMetrics(tick=1, t=t0, tasks=[metric], server_rate_hz=[1e9] * 16, vehicles=1)))
+    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    queued = orch.submit(orch.schedule.plan(), "rest", "late")
+    orch.on_done(encode(Done(tick=99, t=sc.duration_s, tasks=1)))
+    link.now = link.now.model_copy(update={"done": True})
+    orch.step()
+    assert orch.outputs_written
+    assert [j.state for j in orch.job_list()] == ["failed", "failed"]
+    assert orch.jobs[queued].error == "the run ended before its trigger" and orch.schedule.busy is None
+    meta = json.loads((tmp_path / "run.json").read_text())
+    assert set(meta) == {"scenario", "seed", "mode", "k", "events", "jobs", "detector", "rejected_payloads"}
+    assert (meta["scenario"], meta["seed"], meta["mode"], meta["k"]) == (sc.name, SEED, "scheduled", 1)
+    assert meta["events"] == [{"kind": "trigger", "time_s": t0, "job": orch.job_list()[0].job_id, "agents": 7}]
+    assert [JobView.model_validate(j) for j in meta["jobs"]] == orch.job_list()
+    tasks = report.read_tasks_csv(tmp_path / "tasks.csv")
+    assert list(tasks["method"]) == ["services"] and tasks["latency_s"][0] == 0.1 + 0.2
+    assert "d3qn (scheduled, k=1)" in (tmp_path / "table.md").read_text()
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_settings_keep_every_flag_the_launcher_passes() -> None:
+    s = OrchestratorSettings.parse(["--port", "9000", "--mode", "detect", "--k", "2", "--t-dt", "250", "--multi",
+                                    "--exploit", "--out", "/tmp/x", "--host", "0.0.0.0", "--connect", "tcp/h:1",
+                                    "--deployment", "d1", "--twin-timeout", "5"])
+    assert (s.port, s.mode, s.k, s.t_dt, s.multi, s.exploit, str(s.out), s.host) == \
+        (9000, "detect", 2, 250.0, True, True, "/tmp/x", "0.0.0.0")
+    assert (s.connect, s.deployment, s.twin_timeout_s, s.pt_timeout_s) == ("tcp/h:1", "d1", 5.0, 30.0)
+    base = OrchestratorSettings.parse([])  # the environment may set the common three
+    assert base == OrchestratorSettings(connect=base.connect, deployment=base.deployment, log_level=base.log_level)
+    for bad in (["--k", "0"], ["--t-dt", "-1"], ["--mode", "other"]):
+        with pytest.raises(SystemExit):
+            OrchestratorSettings.parse(bad)
+
+
+# ---- REST ---------------------------------------------------------------------------------------
+@pytest.fixture()
+def api(sc):
+    orch, link = _orch(sc, mode="scheduled", k=1)
+    return orch, link, TestClient(make_app(orch))
+
+
+def test_healthz_and_status_validate_against_their_models(api, sc) -> None:
+    orch, link, client = api
+    r = client.get("/healthz")
+    assert r.status_code == 200 and Health.model_validate(r.json()) == Health()
+    link.now = link.now.model_copy(update={"tick": 4, "t": 2.0, "phase": 0, "vehicles": {"veh0001": "host0"},
+                                           "hosts": ["host0"], "lost_states": 1, "restored_states": 2})
+    body = client.get("/api/v1/status").json()
+    view = StatusView.model_validate(body)
+    assert view.clock.model_dump() == {"tick": 4, "t": 2.0, "held": True, "done": False}
+    assert (view.phase.index, view.phase.name) == (0, sc.phases[0].name)
+    assert (view.vehicles, view.hosts, view.rsus, view.mode) == ({"veh0001": "host0"}, ["host0"], 16, "scheduled")
+    assert view.agent_states.model_dump() == {"lost": 1, "restored_from_backup": 2}
+    assert isinstance(view.twin, TwinStatus) and view.detector.window_s == sc.detector.window_s
+    assert set(body) == set(StatusView.model_fields) and not view.outputs_written
+    link.failing = {"status"}  # the twin's (and the PT's) status calls fail
+    r = client.get("/api/v1/status")
+    assert r.status_code == 503 and Problem.model_validate(r.json())
+    link.failing = set()
+
+    def twin_down(op, msg, reply):
+        raise RemoteError("the twin is gone")
+
+    link.twin = twin_down
+    assert StatusView.model_validate(client.get("/api/v1/status").json()).twin.error == "the twin is gone"
+
+
+def test_trigger_and_jobs(api, sc) -> None:
+    orch, link, client = api
+    r = client.post("/api/v1/twin/trigger", json={"t_dt_s": 250, "reason": "test"})
+    assert r.status_code == 202
+    acc = TriggerAccepted.model_validate(r.json())
+    assert acc.state == "queued" and orch.requests.get_nowait() == (acc.job_id, orch.schedule.plan(250.0))
+    jobs = [JobView.model_validate(j) for j in client.get("/api/v1/twin/jobs").json()]
+    assert [(j.job_id, j.source, j.reason, j.state) for j in jobs] == [(acc.job_id, "rest", "test", "queued")]
+    assert JobView.model_validate(client.get(f"/api/v1/twin/jobs/{acc.job_id}").json()) == jobs[0]
+    r = client.get("/api/v1/twin/jobs/nope")
+    assert r.status_code == 404 and "nope" in Problem.model_validate(r.json()).detail
+    for bad, field in (({"t_dt_s": -5}, "t_dt_s"), ({"scenarios": 2}, "scenarios"), ({"reason": "x" * 201}, "reason")):
+        r = client.post("/api/v1/twin/trigger", json=bad)
+        assert r.status_code == 422, bad
+        assert ValidationProblem.model_validate(r.json()).detail[0].loc == ["body", field]
+    multi = client.post("/api/v1/twin/trigger", json={"scenarios": len(sc.twin.multi_scenarios), "exploit": True})
+    assert multi.status_code == 202 and orch.requests.get_nowait()[1] == orch.schedule.plan(multi=True, exploit=True)
+    orch.done = Done(tick=9, t=sc.duration_s, tasks=0)
+    r = client.post("/api/v1/twin/trigger", json={})
+    assert r.status_code == 409 and Problem.model_validate(r.json())
+    assert orch.requests.empty()
+
+
+def test_phases_tasks_and_events(api, sc) -> None:
+    orch, link, client = api
+    assert [PhaseRow.model_validate(r) for r in client.get("/api/v1/metrics/phases").json()] == [
+        PhaseRow(method="services", phase=p.name, n=0, n_nonfinite=0, seeds=0, mean=None, p90=None, p99=None)
+        for p in sc.phases]  # fmt: skip
+    tricky = [0.1 + 0.2, 1 / 3, 5e-324, 1.7976931348623157e308, 123456789.12345679]
+    metrics = [TaskMetric(sim_time=0.5 * i, vehicle=f"veh{i:04d}", task_id=10 - i, template=i % 6,
+                          demand_cycles=1e9 + x, data_bits=1e6 + x, action=i, latency_s=x, phase=1)
+               for i, x in enumerate(tricky)]  # fmt: skip
+    orch.on_metrics(encode(TickMetrics(tick=1, t=0.5, tasks=metrics, server_rate_hz=[1e9] * 16, vehicles=5)))
+    got = [TaskMetric.model_validate(t) for t in client.get("/api/v1/tasks").json()]
+    assert [t.task_id for t in got] == sorted(m.task_id for m in metrics)
+    by_id = {m.task_id: m for m in metrics}
+    assert all(t.model_dump() == by_id[t.task_id].model_dump() for t in got)  # every float exact
+    assert client.get("/api/v1/tasks").json()[-1]["latency_s"] == 0.30000000000000004
+    rows = [PhaseRow.model_validate(r) for r in client.get("/api/v1/metrics/phases").json()]
+    assert rows[1].n == len(tricky) and rows[1].mean == pytest.approx(sum(tricky) / len(tricky))
+    assert rows[0].mean is None and math.isfinite(rows[1].p99)
+    # events, in order
+    t0 = sc.trigger_times(1)[0]
+    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, 0.1 + 0.2 + t0, Hold(kind="sync", job_id=_job(orch, "scheduled").job_id)))
+    events = [EventView.model_validate(e) for e in client.get("/api/v1/events").json()]
+    assert events == orch.event_list() and [e.kind for e in events] == ["trigger", "sync"]
+    assert events[1].time_s == 0.1 + 0.2 + t0
+
+
+def test_openapi_documents_every_response(api) -> None:
+    _, _, client = api
+    paths = client.get("/openapi.json").json()["paths"]
+    expected = {
+        ("get", "/healthz"): {"200"},
+        ("get", "/api/v1/status"): {"200", "503"},
+        ("post", "/api/v1/twin/trigger"): {"202", "409", "422"},
+        ("get", "/api/v1/twin/jobs"): {"200"},
+        ("get", "/api/v1/twin/jobs/{job_id}"): {"200", "404", "422"},
+        ("get", "/api/v1/metrics/phases"): {"200"},
+        ("get", "/api/v1/tasks"): {"200"},
+        ("get", "/api/v1/events"): {"200"},
+    }
+    assert {(m, p) for p, ops in paths.items() for m in ops} == set(expected)
+    for (method, path), codes in expected.items():
+        responses = paths[path][method]["responses"]
+        assert set(responses) == codes, path
+        for code in codes:  # every response has a schema, not an untyped body
+            assert responses[code]["content"]["application/json"]["schema"], (path, code)
+    job_state = client.get("/openapi.json").json()["components"]["schemas"]["JobView"]["properties"]["state"]
+    assert set(job_state["enum"]) == {"queued", "waiting for a tick boundary", "training", "synced", "skipped",
+                                      "failed"}

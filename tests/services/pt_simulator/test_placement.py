@@ -1,0 +1,179 @@
+"""services/pt_simulator/placement.py against a fake host transport: no Zenoh, no SUMO."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+
+import pytest
+
+from proto.messages import Ack, Assign, Release, Released
+from services.common import Rejected, RemoteError
+from services.pt_simulator.placement import Placement, PlacementSettings
+from twinloop.world import Fleet
+
+
+@dataclass
+class FakeHost:
+    capacity: int = 0
+    answering: bool = True  # False: a killed or stalled host (every request times out)
+    rejects_blobs: bool = False  # refuses every Assign that carries an agent state (as for a bad blob)
+    vehicles: dict[str, Assign] = field(default_factory=dict)
+    fenced: list[str] = field(default_factory=list)
+
+
+class FakeTransport:
+    def __init__(self, hosts: dict[str, FakeHost]):
+        self.hosts = hosts
+        self.assigns: list[tuple[str, Assign]] = []
+
+    def assign(self, host: str, msg: Assign) -> Ack:
+        h = self.hosts[host]
+        if not h.answering:
+            raise RemoteError("timeout")
+        if h.rejects_blobs and msg.agent_blob is not None:
+            raise Rejected("agent state rejected")
+        if h.capacity and len(h.vehicles) >= h.capacity:
+            return Ack(ok=False, error="full")
+        h.vehicles[msg.vid] = msg
+        self.assigns.append((host, msg))
+        return Ack(ok=True)
+
+    def release(self, host: str, msg: Release) -> Released | None:
+        h = self.hosts[host]
+        if not h.answering:
+            return None
+        a = h.vehicles.pop(msg.vid)
+        return Released(vid=msg.vid, rate_hz=a.rate_hz, load_cycles=a.load_cycles + 1.0,
+                        agent_blob=b"state-of-" + msg.vid.encode(), stream=[1, 2, 3, 5, 0, 0])
+
+    def release_many(self, host: str, msgs: list[Release]) -> dict[str, Released]:
+        out = {m.vid: self.release(host, m) for m in msgs}
+        return {v: r for v, r in out.items() if r is not None}
+
+    def fence(self, host: str, msgs: list[Release]) -> None:
+        self.hosts[host].fenced += [m.vid for m in msgs]
+
+
+def _world(n_vehicles: int) -> SimpleNamespace:
+    fleet = Fleet()
+    for k in range(n_vehicles):
+        fleet.add(f"veh{k:04d}", k, 1e9, 0.0, 1.0, None)
+    return SimpleNamespace(fleet=fleet, tick=7, seed=1)
+
+
+def _placement(hosts: dict[str, FakeHost], n_vehicles: int, **settings) -> tuple[Placement, FakeTransport]:
+    transport = FakeTransport(hosts)
+    p = Placement(_world(n_vehicles), transport, PlacementSettings(**{"host_wait_s": 0.5, "full_retry_s": 0.01,
+                                                                     **settings}))
+    for h in hosts:
+        p.host_event(h, True)
+    p.apply_host_changes()
+    return p, transport
+
+
+def _home_all(p: Placement) -> None:
+    for vid in p.world.fleet.ids:
+        p.home(vid, None)
+
+
+def test_least_loaded_host_takes_each_vehicle() -> None:
+    p, transport = _placement({"a": FakeHost(), "b": FakeHost()}, 5)
+    _home_all(p)
+    assert p.load() == {"a": 3, "b": 2}
+    first = transport.assigns[0][1]
+    assert first.tick == 7 and first.rate_hz == 1e9 and first.agent_blob is None and first.stream is None
+
+
+def test_a_joining_host_takes_a_share_with_state_and_stream() -> None:
+    p, transport = _placement({"a": FakeHost(), "b": FakeHost()}, 6)
+    _home_all(p)
+    transport.hosts["c"] = FakeHost()
+    p.host_event("c", True)
+    p.apply_host_changes()
+    assert sorted(p.load().values()) == [2, 2, 2]
+    moved = [m for h, m in transport.assigns if h == "c"]
+    assert len(moved) == 2
+    for m in moved:
+        assert m.agent_blob == b"state-of-" + m.vid.encode() and m.stream == [1, 2, 3, 5, 0, 0]
+        assert m.load_cycles == 1.0  # the host's own backlog, not the PT's mirror
+
+
+def test_a_join_during_a_hold_moves_nothing_until_after_it() -> None:
+    p, transport = _placement({"a": FakeHost()}, 4)
+    _home_all(p)
+    transport.hosts["b"] = FakeHost()
+    p.host_event("b", True)
+    p.apply_host_changes(rebalance=False)
+    assert p.load() == {"a": 4, "b": 0} and p.rebalance_due
+    p.apply_host_changes()
+    assert p.load() == {"a": 2, "b": 2} and not p.rebalance_due
+
+
+def test_a_leaving_host_hands_its_vehicles_back_with_their_state() -> None:
+    p, transport = _placement({"a": FakeHost(), "b": FakeHost()}, 4)
+    _home_all(p)
+    p.host_event("a", False)
+    p.apply_host_changes()
+    assert p.load() == {"b": 4}
+    assert p.lost_states == 0 and p.restored_states == 0
+    assert all(m.agent_blob is not None for h, m in transport.assigns if h == "b" and m.vid in ("veh0000", "veh0002"))
+
+
+def test_a_failed_host_is_fenced_and_its_vehicles_restart_from_backups() -> None:
+    p, transport = _placement({"a": FakeHost(), "b": FakeHost()}, 4)
+    _home_all(p)
+    on_a = sorted(v for v, h in p.host_of.items() if h == "a")
+    p.keep_backup(on_a[0], b"backup")
+    transport.hosts["a"].answering = False
+    p.host_failed("a")
+    assert p.hosts == ["b"] and p.load() == {"b": 4}
+    assert transport.hosts["a"].fenced == on_a  # if it wakes up, it finds its vehicles released
+    assert p.restored_states == 1 and p.lost_states == len(on_a) - 1
+    restarted = {m.vid: m for h, m in transport.assigns if h == "b" and m.vid in on_a}
+    assert restarted[on_a[0]].agent_blob == b"backup" and restarted[on_a[1]].agent_blob is None
+
+
+def test_a_state_no_host_accepts_restarts_fresh_and_is_counted() -> None:
+    p, transport = _placement({"a": FakeHost(rejects_blobs=True)}, 1)
+    p.home("veh0000", b"bad-blob")
+    assert p.host_of == {"veh0000": "a"} and p.lost_states == 1
+    assert transport.assigns[-1][1].agent_blob is None
+
+
+def test_rebalance_ends_when_the_busiest_host_does_not_answer() -> None:
+    p, transport = _placement({"a": FakeHost()}, 4)
+    _home_all(p)
+    transport.hosts["a"].answering = False
+    transport.hosts["b"] = FakeHost()
+    p.host_event("b", True)
+    p.apply_host_changes()  # must return: the release of the first move is never answered
+    assert p.load() == {"a": 4, "b": 0}
+
+
+def test_full_hosts_spill_to_one_with_room() -> None:
+    p, _ = _placement({"a": FakeHost(capacity=1), "b": FakeHost(capacity=1), "c": FakeHost(capacity=1)}, 3)
+    _home_all(p)
+    assert p.load() == {"a": 1, "b": 1, "c": 1}
+
+
+def test_no_host_is_a_bounded_wait_with_a_clear_error() -> None:
+    p, _ = _placement({}, 1, host_wait_s=0.1)
+    with pytest.raises(TimeoutError, match="no vehicle host came up"):
+        p.home("veh0000", None)
+
+
+def test_a_stop_ends_the_wait_for_hosts() -> None:
+    p = Placement(_world(1), FakeTransport({}), PlacementSettings(host_wait_s=60), stopping=lambda: True)
+    with pytest.raises(InterruptedError):
+        p.wait_for_hosts(1)
+
+
+def test_a_vehicle_that_left_keeps_its_last_state_and_no_backup() -> None:
+    p, _ = _placement({"a": FakeHost()}, 2)
+    _home_all(p)
+    p.keep_backup("veh0001", b"b1")
+    p.leave("veh0001")
+    assert p.departed == {"veh0001": b"state-of-veh0001"} and "veh0001" not in p.backups
+    p.keep_backup("veh0001", b"late")  # a backup reply that arrives after the vehicle left is dropped
+    assert "veh0001" not in p.backups
