@@ -86,6 +86,9 @@ class ControlReply(Message):
     late_decisions: int = 0
     lost_states: int = 0  # vehicles re-homed with a fresh agent (host killed, no backup yet)
     restored_states: int = 0  # vehicles re-homed from their last periodic backup (host killed)
+    moved_vehicles: int = 0  # vehicles moved to a new host by rebalancing (each with its whole agent)
+    rsu_resyncs: int = 0  # offload replies whose backlog differed from the PT's mirror (never expected)
+    rejected_payloads: dict[str, int] = {}  # the PT's own count of refused requests and replies, per key
     error: str = ""
 
 
@@ -101,6 +104,7 @@ class Done(Message):
     tick: int = Field(ge=0)
     t: NonNeg
     tasks: int = Field(ge=0)
+    status: ControlReply | None = None  # the PT's counters at the end of the run
 
 
 # ---- RSUs ---------------------------------------------------------------------------------------

@@ -132,7 +132,7 @@ class Stack:
 
         sc = load_scenario(c.scenario)
         n_servers = sc.n_servers
-        self.n_hosts = hosts_needed(max(p.vehicles for p in sc.phases), c.vehicle_hosts, c.host_capacity)
+        self.n_hosts = hosts_needed(sc.peak_vehicles, c.vehicle_hosts, c.host_capacity)
         pt_args = ["--scenario", c.scenario, "--time-scale", str(c.time_scale), "--seed", str(c.seed),
                    "--clock", c.clock, "--speed", str(c.speed), "--policy", c.policy, "--linger",
                    "--min-hosts", str(max(1, c.vehicle_hosts))]  # the run starts once the hosts asked for are up

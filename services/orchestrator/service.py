@@ -396,7 +396,7 @@ class Orchestrator:
 
     def handle_hold(self, held: Held) -> None:
         """Every sync first (a sync lands before a trigger due at the same tick), then the triggers in arming
-        order, then resume. A hold for a job this controller does not know is logged and ignored."""
+        order, then resume. A hold for a job this controller does not know is counted (under pt/held) and ignored."""
         if {h.kind for h in held.holds} == {"start"} and self.started:
             return  # the start hold start() already resumed from, seen late
         self.started = True
@@ -404,7 +404,7 @@ class Orchestrator:
             if h.kind == "sync":
                 slot = self.schedule.busy
                 if slot is None or slot.job_id != h.job_id:
-                    log.warning("hold for the sync of unknown job %s: ignored", h.job_id)
+                    self.link.rejects.reject(self.link.keys.pt_held, f"sync of unknown job {h.job_id}: ignored")
                     continue
                 self._sync(slot, held.t)
         for h in held.holds:
@@ -414,7 +414,7 @@ class Orchestrator:
             elif h.kind == "trigger":
                 plan = self.armed.pop(h.job_id, None)
                 if plan is None:
-                    log.warning("hold for the trigger of unknown job %s: ignored", h.job_id)
+                    self.link.rejects.reject(self.link.keys.pt_held, f"trigger of unknown job {h.job_id}: ignored")
                     continue
                 self._trigger(h.job_id, plan, held.t)
         self.link.pt(Control(op="resume"))
@@ -539,7 +539,9 @@ class Orchestrator:
                 meta = {"scenario": self.sc.name, "seed": self.info.seed, "mode": self.settings.mode,
                         "k": self.settings.k, "events": run.events,
                         "jobs": [j.model_dump(mode="json") for j in self.job_list()],
-                        "detector": self.detector.state(), "rejected_payloads": dict(self.link.rejects.counts)}
+                        "detector": self.detector.state(), "rejected_payloads": dict(self.link.rejects.counts),
+                        "pt": None if self.done is None or self.done.status is None
+                        else self.done.status.model_dump(mode="json", exclude={"vehicles"})}
                 report.write_run_outputs(self.settings.out, [p.name for p in self.sc.phases],
                                          [p.start_s for p in self.sc.phases[1:]], self.sc.duration_s, [run],
                                          {"services": self.label}, meta)

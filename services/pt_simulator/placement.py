@@ -60,6 +60,7 @@ class Placement:
         self.lost_states = 0  # vehicles restarted with a fresh agent (no backup, or a state no host accepts)
         self.restored_states = 0  # vehicles restarted from their last backup (their host died)
         self.rebalance_due = False  # a host joined during a hold: its share moves after the hold
+        self.moved = 0  # vehicles moved by rebalancing
 
     # ---- hosts come and go --------------------------------------------------------------------------
     def host_event(self, host: str, alive: bool) -> None:
@@ -193,6 +194,7 @@ class Placement:
             if not self._move(vid, busiest):
                 break
             moved += 1
+        self.moved += moved
         if moved:
             log.info("rebalanced at tick %d: moved %d vehicle(s) over %d hosts", self.world.tick, moved, len(self.hosts))
 

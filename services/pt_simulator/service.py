@@ -180,7 +180,8 @@ class PhysicalTwin:
         return ControlReply(ok=ok, tick=w.tick, t=w.t, held=self.held, done=self.done, phase=max(w.phase, 0),
                             holds=[t for t, _ in self.holds], vehicles=dict(p.host_of), hosts=list(p.hosts),
                             late_decisions=self.agents.late_decisions, lost_states=p.lost_states,
-                            restored_states=p.restored_states, error=error)
+                            restored_states=p.restored_states, moved_vehicles=p.moved, rsu_resyncs=self.loop.resyncs,
+                            rejected_payloads=dict(self.svc.rejects.counts), error=error)
 
     def _apply_control(self, msg: Control) -> bool:
         """One control request; True when it resumes the clock."""
@@ -356,7 +357,8 @@ def main(argv: list[str] | None = None) -> int:
             pt.save_agents(settings.save_agents)
         if settings.timings:
             pt.write_timings(settings.timings)
-        svc.session.put(svc.keys.pt_done, encode(Done(tick=world.tick, t=world.t, tasks=world.task_counter)))
+        svc.session.put(svc.keys.pt_done, encode(Done(tick=world.tick, t=world.t, tasks=world.task_counter,
+                                                            status=pt._status())))
         while settings.linger and not svc.stop.is_set():
             pt._handle_controls()
             time.sleep(0.01)

@@ -15,6 +15,7 @@ import os
 import signal
 import subprocess
 import sys
+from dataclasses import dataclass
 
 from proto import decode, encode
 from proto.messages import (
@@ -26,14 +27,44 @@ from proto.messages import (
     RsuStatus,
     RsuStatusRequest,
 )
-from services.common import Service, add_common_args, fetch_run_info, query_payload, setup_logging
+from services.common import (
+    DEFAULT_ENDPOINT,
+    Service,
+    add_common_args,
+    fetch_run_info,
+    query_payload,
+    setup_logging,
+)
 from twinloop.scenario import Scenario
 from twinloop.servers import Offload, ServerQueue
 
 log = logging.getLogger("twinloop.rsu")
 
 
-def run_all(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class RsuSettings:
+    """An RSU process's (or the supervisor's) settings, from its flags."""
+
+    server: int | None  # None: the supervisor of every RSU (--all)
+    connect: str = DEFAULT_ENDPOINT
+    deployment: str = "default"
+    log_level: str = "INFO"
+    watch_s: float = 0.5  # the supervisor looks at its children this often
+    child_stop_s: float = 10.0  # a child still running this long after SIGTERM is killed
+
+    @classmethod
+    def parse(cls, argv: list[str] | None = None) -> RsuSettings:
+        p = argparse.ArgumentParser(prog="rsu_server", description=__doc__)
+        which = p.add_mutually_exclusive_group(required=True)
+        which.add_argument("--server", type=int, help="RSU index 0..N-1")
+        which.add_argument("--all", action="store_true", help="one process per RSU of the run's scenario")
+        add_common_args(p)
+        a = p.parse_args(argv)
+        return cls(server=None if a.all else a.server, connect=a.connect, deployment=a.deployment,
+                   log_level=a.log_level)
+
+
+def run_all(args: RsuSettings) -> int:
     """Every RSU of the scenario from one command (one container): each RSU is still its own process with
     its own session; this supervisor forwards SIGTERM, and exits (non-zero) if any RSU dies."""
     svc = Service("rsu-supervisor", args.connect, args.deployment)
@@ -48,7 +79,7 @@ def run_all(args: argparse.Namespace) -> int:
         svc.wait_alive(svc.keys.alive_all("rsu"), n)
         svc.ready()
         log.info("all %d RSU processes serving", n)
-        while not svc.stop.wait(0.5):
+        while not svc.stop.wait(args.watch_s):
             dead = [j for j, c in enumerate(children) if c.poll() is not None]
             if dead:
                 log.error("RSU process(es) %s exited; stopping the others", dead)
@@ -60,7 +91,7 @@ def run_all(args: argparse.Namespace) -> int:
                 c.send_signal(signal.SIGTERM)
         for c in children:
             try:
-                c.wait(timeout=10)
+                c.wait(timeout=args.child_stop_s)
             except subprocess.TimeoutExpired:
                 c.kill()
         svc.close()
@@ -68,13 +99,8 @@ def run_all(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="rsu_server", description=__doc__)
-    which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--server", type=int, help="RSU index 0..N-1")
-    which.add_argument("--all", action="store_true", help="one process per RSU of the run's scenario")
-    add_common_args(p)
-    args = p.parse_args(argv)
-    if args.all:
+    args = RsuSettings.parse(argv)
+    if args.server is None:
         setup_logging(args.log_level, "rsu-supervisor")
         return run_all(args)
     setup_logging(args.log_level, f"rsu{args.server}")

@@ -15,6 +15,7 @@ import os
 import socket
 import threading
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -31,7 +32,14 @@ from proto.messages import (
     Release,
     Released,
 )
-from services.common import Service, add_common_args, fetch_run_info, query_payload, setup_logging
+from services.common import (
+    DEFAULT_ENDPOINT,
+    Service,
+    add_common_args,
+    fetch_run_info,
+    query_payload,
+    setup_logging,
+)
 from twinloop.agent import AgentStateError, Policy
 from twinloop.host import AgentHost, LocalQueue
 from twinloop.layout import Layout
@@ -139,17 +147,41 @@ def wait_for_clock(svc: Service, t_s: float) -> None:
     sub.undeclare()
 
 
+@dataclass(frozen=True)
+class HostSettings:
+    """A vehicle host's settings, from its flags (the environment fills their defaults)."""
+
+    host_id: str
+    capacity: int = 0
+    join_at: float | None = None
+    connect: str = DEFAULT_ENDPOINT
+    deployment: str = "default"
+    log_level: str = "INFO"
+    hand_back_s: float = 20.0  # leaving: how long the PT has to take every vehicle back
+    pt_probe_s: float = 1.0  # leaving: one liveliness look for the PT
+
+    @classmethod
+    def parse(cls, argv: list[str] | None = None) -> HostSettings:
+        p = argparse.ArgumentParser(prog="vehicle_agent", description=__doc__)
+        p.add_argument("--host-id", default=os.environ.get("TWINLOOP_HOST_ID") or f"{socket.gethostname()}-{os.getpid()}")
+        p.add_argument("--capacity", type=int, default=int(os.environ.get("TWINLOOP_CAPACITY", "0")),
+                       help="most vehicles this host takes (0: no limit; 1: one process per vehicle)")
+        # a string default goes through type=float too, so a bad TWINLOOP_JOIN_AT is argparse's clear error
+        p.add_argument("--join-at", type=float, default=os.environ.get("TWINLOOP_JOIN_AT") or None, metavar="T_S",
+                       help="come up ready but offer itself to the PT only once the run's clock passes T_S "
+                            "simulated seconds (a scripted scale-out)")
+        p.add_argument("--hand-back", type=float, default=cls.hand_back_s, metavar="S",
+                       help="on SIGTERM, wait at most S seconds for the PT to take every vehicle back")
+        add_common_args(p)
+        a = p.parse_args(argv)
+        if a.capacity < 0:
+            p.error("--capacity must be >= 0")
+        return cls(host_id=a.host_id, capacity=a.capacity, join_at=a.join_at, connect=a.connect,
+                   deployment=a.deployment, log_level=a.log_level, hand_back_s=a.hand_back)
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="vehicle_agent", description=__doc__)
-    p.add_argument("--host-id", default=os.environ.get("TWINLOOP_HOST_ID") or f"{socket.gethostname()}-{os.getpid()}")
-    p.add_argument("--capacity", type=int, default=int(os.environ.get("TWINLOOP_CAPACITY", "0")),
-                   help="most vehicles this host takes (0: no limit; 1: one process per vehicle)")
-    # a string default goes through type=float too, so a bad TWINLOOP_JOIN_AT is argparse's clear error
-    p.add_argument("--join-at", type=float, default=os.environ.get("TWINLOOP_JOIN_AT") or None, metavar="T_S",
-                   help="come up ready but offer itself to the PT only once the run's clock passes T_S simulated "
-                        "seconds (a scripted scale-out)")
-    add_common_args(p)
-    args = p.parse_args(argv)
+    args = HostSettings.parse(argv)
     setup_logging(args.log_level, f"host:{args.host_id}")
     torch.set_num_threads(1)
 
@@ -202,9 +234,9 @@ def main(argv: list[str] | None = None) -> int:
     # leave gracefully: drop the token so the PT re-homes our vehicles, and keep serving its release
     # requests (they carry every agent's state) until none is left or the PT itself is gone
     token.undeclare()
-    deadline, pt_alive = time.monotonic() + 20.0, True
+    deadline, pt_alive = time.monotonic() + args.hand_back_s, True
     while host.vehicles and time.monotonic() < deadline:
-        pt_alive = any(r.ok for r in svc.session.liveliness().get(keys.alive("pt", "pt"), timeout=1))
+        pt_alive = any(r.ok for r in svc.session.liveliness().get(keys.alive("pt", "pt"), timeout=args.pt_probe_s))
         if not pt_alive:
             break
         time.sleep(0.1)

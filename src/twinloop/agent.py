@@ -169,6 +169,7 @@ class AgentPool:
     learns = True
 
     def __init__(self, cfg: AgentConfig, state_dim: int, n_actions: int, capacity: int = 64):
+        capacity = max(1, capacity)
         self.cfg = cfg
         self.layout = Layout(state_dim, n_actions, cfg.hidden, cfg.head_hidden)
         self.temperature_decay = cfg.temperature_decay
@@ -188,7 +189,9 @@ class AgentPool:
         P, S, R = self.layout.size, self.layout.state_dim, self.cfg.buffer_size
 
         def grow_t(t: torch.Tensor | None, shape, dtype=torch.float32):
-            new = torch.zeros((capacity, *shape), dtype=dtype)
+            # uninitialised: `add` writes every row it hands out (zeroing 4 x agents x P floats up front costs
+            # more than a twin run's first second)
+            new = torch.empty((capacity, *shape), dtype=dtype)
             if t is not None:
                 new[:old] = t
             return new
@@ -582,10 +585,11 @@ class Policy(Protocol):
     def learn(self, slots: np.ndarray) -> np.ndarray: ...
 
 
-def make_policy(sc: Scenario, policy: str) -> Policy:
-    """The agents of a run: "d3qn" (learning D3QN agents) or "random" (the Random baseline)."""
+def make_policy(sc: Scenario, policy: str, capacity: int) -> Policy:
+    """The agents of a run: "d3qn" (learning D3QN agents) or "random" (the Random baseline), with room for
+    `capacity` agents before the pool grows (growing copies every agent's tensors)."""
     if policy == "d3qn":
-        return AgentPool(sc.agent, sc.state_dim, sc.n_actions)
+        return AgentPool(sc.agent, sc.state_dim, sc.n_actions, capacity)
     if policy == "random":
         return RandomPolicy(sc.random_policy.local_probability, sc.n_actions)
     raise ValueError(f"unknown policy {policy!r}")

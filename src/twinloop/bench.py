@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import inspect
 import json
+import os
+import platform
 import statistics
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -82,3 +85,53 @@ def run_benchmarks(names: list[str], **kwargs) -> list[dict]:
         print(json.dumps(res), flush=True)
         results.append(res)
     return results
+
+
+# ---- baselines ------------------------------------------------------------------------------------
+def save_results(path: Path, results: list[dict]) -> None:
+    """Results with where they were measured (date, commit, machine): the baseline for a later --compare."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                                cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    except (OSError, subprocess.TimeoutExpired):
+        commit = "unknown"
+    meta = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "commit": commit, "platform": platform.platform(),
+            "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()}
+    Path(path).write_text(json.dumps({"measured": meta, "results": results}, indent=1))
+
+
+def numeric_figures(result: dict, prefix: str = "") -> dict[str, float]:
+    """Every number in a result, by its dotted path (lists of results are keyed by position)."""
+    out: dict[str, float] = {}
+    items = result.items() if isinstance(result, dict) else enumerate(result)
+    for key, value in items:
+        path = f"{prefix}{key}"
+        if isinstance(value, bool):
+            continue
+        if isinstance(value, int | float):
+            out[path] = float(value)
+        elif isinstance(value, dict | list):
+            out.update(numeric_figures(value, f"{path}."))
+    return out
+
+
+def compare(results: list[dict], baseline_path: Path) -> list[dict]:
+    """Each figure of `results` next to the same figure of a saved baseline, as now / baseline."""
+    saved = json.loads(Path(baseline_path).read_text())
+    before = {r["name"]: numeric_figures(r) for r in saved["results"]}
+    rows = []
+    for r in results:
+        old = before.get(r["name"], {})
+        for key, now in numeric_figures(r).items():
+            if key in old:
+                ratio = now / old[key] if old[key] else None
+                rows.append({"name": r["name"], "figure": key, "baseline": old[key], "now": now,
+                             "ratio": None if ratio is None else round(ratio, 3)})
+    return rows
+
+
+def print_comparison(rows: list[dict], baseline_path: Path) -> None:
+    print(f"# against {baseline_path} (ratio = now / baseline)")
+    for row in rows:
+        ratio = "-" if row["ratio"] is None else f"{row['ratio']:.3f}"
+        print(f"{row['name']:<16} {row['figure']:<44} {row['baseline']:>12.4g} {row['now']:>12.4g} {ratio:>8}")

@@ -48,9 +48,15 @@ def add_experiment(sub: argparse._SubParsersAction) -> None:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from twinloop.bench import run_benchmarks
+    from twinloop.bench import compare, print_comparison, run_benchmarks, save_results
 
-    run_benchmarks(args.names, repeats=args.repeats, time_scale=args.time_scale)
+    if args.compare and not Path(args.compare).is_file():
+        raise ScenarioError(f"--compare: no baseline file {args.compare}")
+    results = run_benchmarks(args.names, repeats=args.repeats, time_scale=args.time_scale)
+    if args.save:
+        save_results(Path(args.save), results)
+    if args.compare:
+        print_comparison(compare(results, Path(args.compare)), Path(args.compare))
     return 0
 
 
@@ -59,6 +65,8 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
     be.add_argument("names", nargs="*", help=f"{', '.join(plugins.benchmark_names())} (default: all)")
     be.add_argument("--repeats", type=int)
     be.add_argument("--time-scale", type=float, help="grid_wall: estimate from a scaled grid")
+    be.add_argument("--save", metavar="FILE", help="write the results, with date, commit and machine, as a baseline")
+    be.add_argument("--compare", metavar="FILE", help="print every figure against a saved baseline, as a ratio")
     be.set_defaults(fn=_bench)
 
 

@@ -61,7 +61,8 @@ class AgentHost:
 
     def __init__(self, sc: Scenario, policy: str, learning: bool, capacity: int = 0):
         self.sc = sc
-        self.policy: Policy = make_policy(sc, policy)
+        # room for every vehicle it may hold: the host's capacity, or the scenario's largest fleet
+        self.policy: Policy = make_policy(sc, policy, capacity or sc.peak_vehicles)
         self.learning = learning and self.policy.learns
         self.capacity = capacity  # most vehicles held (0: no limit)
         self.queues: dict[str, LocalQueue] = {}

@@ -273,6 +273,11 @@ class Scenario(_Strict):
                 return i
         return len(self.phases) - 1
 
+    @property
+    def peak_vehicles(self) -> int:
+        """The largest fleet of any phase."""
+        return max(p.vehicles for p in self.phases)
+
     def trigger_times(self, k: int) -> list[float]:
         """Scheduled twin trigger times for k triggers per phase (phases with twin_triggers only)."""
         if k not in self.twin.trigger_offsets_s:

@@ -18,3 +18,27 @@ def test_run_benchmarks_prints_one_json_line_each_and_passes_only_what_a_benchma
     assert results == [{"name": "fake", "repeats": 3}]
     assert [json.loads(line) for line in capsys.readouterr().out.splitlines()] == results
     assert run_benchmarks(["fake"], repeats=None) == [{"name": "fake", "repeats": 1}]  # None: its default
+
+
+def test_a_saved_baseline_compares_each_figure_as_a_ratio(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from twinloop.bench import compare, numeric_figures, save_results
+
+    base = tmp_path / "base.json"
+    save_results(base, [{"name": "fake", "repeats": 2, "runs": [{"wall_s": 4.0}], "ok": True, "label": "x"}])
+    saved = json.loads(base.read_text())
+    assert {"date", "commit", "platform", "cpus"} <= set(saved["measured"])
+    assert numeric_figures(saved["results"][0]) == {"repeats": 2.0, "runs.0.wall_s": 4.0}  # no bools, no text
+    rows = compare([{"name": "fake", "repeats": 3, "runs": [{"wall_s": 2.0}]}, {"name": "other", "x": 1}], base)
+    assert rows == [{"name": "fake", "figure": "repeats", "baseline": 2.0, "now": 3.0, "ratio": 1.5},
+                    {"name": "fake", "figure": "runs.0.wall_s", "baseline": 4.0, "now": 2.0, "ratio": 0.5}]
+
+
+def test_bench_cli_saves_and_compares(tmp_path, monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    from twinloop import cli
+
+    with_plugins(monkeypatch, plugins.BENCHMARKS, fake="helpers:fake_bench")
+    assert cli.main(["bench", "fake", "--repeats", "2", "--save", str(tmp_path / "b.json")]) == 0
+    assert cli.main(["bench", "fake", "--repeats", "4", "--compare", str(tmp_path / "b.json")]) == 0
+    out = capsys.readouterr().out
+    assert "repeats" in out and "2.000" in out
+    assert cli.main(["bench", "fake", "--compare", str(tmp_path / "missing.json")]) == 2  # checked before running

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -42,9 +41,8 @@ def test_services_equal_inprocess(method: str, tmp_path: Path) -> None:
     # agent backups on (dt-k1): they only read agent state, so they must not change a single result
     ours = run_on_services("reference", sc, spec, 3, scale, tmp_path, tmp_path / "svc", vehicle_hosts=2,
                            backup_every_s=2.0 if spec.k else 0.0, late_host_at_s=8.0)
-    pt_log = (tmp_path / "svc" / f"{spec.name}-seed3" / "logs" / "pt.log").read_text()
-    moved = [int(m) for m in re.findall(r"rebalanced at tick \d+: moved (\d+) vehicle", pt_log)]
-    assert sum(moved) >= 5, pt_log[-2000:]
+    pt = json.loads((tmp_path / "svc" / f"{spec.name}-seed3" / "run.json").read_text())["pt"]
+    assert pt["moved_vehicles"] >= 5 and pt["rsu_resyncs"] == 0
     ref = run_method(sc, spec, 3, scale, tmp_path)
     key = lambda r: (r.sim_time, r.vehicle, r.task_id, r.action, r.latency_s)  # noqa: E731
     assert len(ref.records) > 300
@@ -256,9 +254,7 @@ def test_a_host_answering_garbage_is_treated_as_failed(tmp_path: Path) -> None:
     assert seen["released"], "the failed host was never told to drop its vehicles"
     assert end.hosts == ["host0"] and set(end.vehicles.values()) == {"host0"}
     assert end.lost_states >= len(set(seen["released"]))  # no backups in this run: they restarted fresh
-    log = (tmp_path / "logs" / "pt.log").read_text()
-    assert "malformed reply" in log and "host fake did not answer tick" in log
-    assert "run complete" in log
+    assert end.rejected_payloads.get(f"twinloop/{dep}/host/fake/decide", 0) >= 1  # counted as malformed
     assert processes_of(dep) == []
 
 
@@ -295,7 +291,7 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
     events = json.loads((tmp_path / "out" / "run.json").read_text())
     assert [j["state"] for j in events["jobs"]] == ["synced", "synced"]
     assert events["rejected_payloads"].get(f"twinloop/{dep}/metrics/tasks", 0) >= 1
-    assert "unknown job ghost" in (tmp_path / "logs" / "orchestrator.log").read_text()
+    assert events["rejected_payloads"].get(f"twinloop/{dep}/pt/held", 0) == 2  # the ghost's trigger and sync
     assert processes_of(dep) == []
 
 
@@ -363,9 +359,8 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
             end = wait_for(lambda: (s := pt("status")) and s.done and s, 180, "the run end", step=0.5)
         finally:
             fake.close()
-    assert moved.lost_states >= 1 and end.lost_states >= moved.lost_states
-    log = (tmp_path / "logs" / "pt.log").read_text()
-    assert "every host rejected the agent state" in log and "run complete" in log
+    # the moved vehicle's state was refused by every host: it restarted fresh (lost), and the run went on
+    assert moved.lost_states >= 1 and end.lost_states >= moved.lost_states and moved.moved_vehicles >= 1
     assert processes_of(dep) == []
 
 

@@ -304,3 +304,19 @@ def test_a_host_waiting_for_its_join_time_counts_a_malformed_clock_and_waits_on(
     assert not done.is_set()  # 7.5 s and garbage are not 8 s
     pub.put(clock(8.0))
     assert done.wait(5)
+
+
+def test_host_settings_from_flags_and_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    from services.vehicle_agent.service import HostSettings
+
+    monkeypatch.setenv("TWINLOOP_CAPACITY", "3")
+    monkeypatch.setenv("TWINLOOP_JOIN_AT", "12.5")
+    s = HostSettings.parse(["--host-id", "h1"])
+    assert (s.host_id, s.capacity, s.join_at, s.hand_back_s) == ("h1", 3, 12.5, 20.0)
+    assert HostSettings.parse(["--host-id", "h1", "--capacity", "0", "--hand-back", "5"]).hand_back_s == 5.0
+    monkeypatch.setenv("TWINLOOP_JOIN_AT", "soon")
+    with pytest.raises(SystemExit):  # a bad TWINLOOP_JOIN_AT is argparse's clear error
+        HostSettings.parse(["--host-id", "h1"])
+    monkeypatch.delenv("TWINLOOP_JOIN_AT")
+    with pytest.raises(SystemExit):
+        HostSettings.parse(["--host-id", "h1", "--capacity", "-1"])
