@@ -13,6 +13,9 @@ agent axis). The maths per agent is exactly the single-agent algorithm (docs/mod
   while above its floor;
 * Boltzmann action selection p(a) ~ exp((Q(a) - max Q) / tau).
 
+The same learning step written plainly, top to bottom, with autograd and torch.optim.Adam (CleanRL style), is
+the reference this pool is tested against: tests/core/test_agent.py::test_fused_update_matches_torch_adam.
+
 An agent's full state exports to plain numpy arrays (`AgentState`) and imports back atomically: that
 dict is what travels as a msgpack blob and what checkpoints hold.
 """

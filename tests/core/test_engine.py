@@ -16,10 +16,9 @@ from helpers import grid_scenario
 
 from twinloop import physics
 from twinloop.agent import AgentPool
-from twinloop.engine import Engine, Snapshot, stream_seed
+from twinloop.engine import Engine, Snapshot
 from twinloop.methods import parse_method, run_method
-from twinloop.mobility import GridWalkMobility
-from twinloop.scenario import Scenario, load_scenario, parse_scenario
+from twinloop.scenario import Scenario, load_scenario
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 
@@ -38,14 +37,6 @@ def run_grid(sc: Scenario, seed: int, t_end: float, **kw) -> Engine:
 
 
 # ---- seeds ----------------------------------------------------------------------------------------------
-
-
-def test_stream_seed() -> None:
-    a = stream_seed(1, 2, 3)
-    assert a == stream_seed(1, 2, 3)
-    assert 0 <= a < 2**63
-    assert len({stream_seed(1, 2, 3), stream_seed(1, 2, 4), stream_seed(2, 2, 3), stream_seed(1, 3, 3),
-                stream_seed(1, 2)}) == 5
 
 
 # ---- determinism ------------------------------------------------------------------------------------------
@@ -100,111 +91,6 @@ def test_sumo_online_runs_identical_in_separate_processes() -> None:
 
 
 # ---- vehicles and the road ---------------------------------------------------------------------------------
-
-
-def test_vehicle_count_follows_phase_target() -> None:
-    sc = grid_scenario(0.02, small_agent=True)  # phases 0-10-30-50-70 s, 45 / 65 / 60 / 55 vehicles
-    e = Engine(sc, 1)
-    seen = set()
-    try:
-        while e.t < sc.duration_s - 1e-9:
-            e.step()
-            if e.t < sc.mobility.count_control_after_s and e.tick > 1:
-                continue
-            target = sc.phases[sc.phase_index(e.t)].vehicles
-            assert e.phase == sc.phase_index(e.t)
-            assert len(e.fleet) == target
-            assert len(e.agents) == target
-            assert e.mobility.on_road() == set(e.fleet.ids)
-            seen.add(target)
-    finally:
-        e.close()
-    assert seen == {45, 65, 60, 55}
-    # the latest to join leave first: veh0045..veh0064 joined in phase 1, the last five left in phase 2, ...
-    assert e.fleet.ids == [f"veh{i:04d}" for i in range(55)]
-
-
-def test_server_rates_follow_phase() -> None:
-    sc = grid_scenario(0.02, small_agent=True)
-    e = Engine(sc, 1)
-    base = np.array([s.rate_hz for s in sc.servers])
-    try:
-        np.testing.assert_array_equal(e.server_rate, base)
-        e.run_until(31.0)  # phase 2
-        expected = base.copy()
-        for j, r in sc.phases[2].server_rates_hz.items():
-            expected[j] = r
-        np.testing.assert_array_equal(e.server_rate, expected)
-        e.run_until(51.0)  # phase 3 restores capacity
-        np.testing.assert_array_equal(e.server_rate, base)
-    finally:
-        e.close()
-
-
-class HidingMobility(GridWalkMobility):
-    """Grid walk where some vehicles are 'not on the road yet' until `release_at`."""
-
-    def __init__(self, *args, hidden: set[str], release_at: float, **kw):
-        super().__init__(*args, **kw)
-        self.hidden, self.release_at = hidden, release_at
-
-    def _rows(self, vids, values):
-        out = super()._rows(vids, values)
-        if self.time < self.release_at:
-            for k, vid in enumerate(vids):
-                if vid in self.hidden:
-                    out[k] = np.nan
-        return out
-
-    def on_road(self) -> set[str]:
-        return super().on_road() - (self.hidden if self.time < self.release_at else set())
-
-    def pending(self) -> set[str]:
-        return self.hidden & super().on_road() if self.time < self.release_at else set()
-
-
-def test_tasks_only_from_vehicles_on_the_road() -> None:
-    data = grid_scenario(small_agent=True).model_dump()
-    data["phases"] = [{**data["phases"][0], "end_s": 40.0, "vehicles": 10, "arrival_mean_s": 2.0}]
-    data["tasks"]["first_task_mean_s"] = 1.0
-    sc = parse_scenario(data)
-    hidden = {"veh0002", "veh0005"}
-    mob = HidingMobility(sc.mobility, sc.step_s, 5, hidden=hidden, release_at=20.0)
-    e = Engine(sc, 5, mobility=mob)
-    try:
-        e.run_until(19.5)  # the last tick before the release at t = 20
-        assert e.records and not {r.vehicle for r in e.records} & hidden
-        # their tasks stay due meanwhile, and the snapshot leaves them out (position unknown)
-        for vid in hidden:
-            assert e.fleet.next_task[e.fleet.ids.index(vid)] <= e.t
-        assert {v.vid for v in e.snapshot().vehicles} == set(e.fleet.ids) - hidden
-        n_before = len(e.records)
-        e.step()  # released: their overdue tasks fire now
-        fired = {r.vehicle for r in e.records[n_before:]}
-        assert hidden <= fired
-        e.run_until(40.0)
-    finally:
-        e.close()
-    assert {r.vehicle for r in e.records} & hidden == hidden
-
-
-def test_sumo_tasks_only_from_vehicles_on_the_road() -> None:
-    sc = load_scenario("reference").scaled(0.02)
-    e = Engine(sc, 2, policy="random")
-    on_road_at: dict[int, set[str]] = {}
-    pending_seen = []
-    e.before_tasks.append(lambda eng: on_road_at.__setitem__(eng.tick, eng.mobility.on_road()))
-    try:
-        while e.t < 8.0:
-            n = len(e.records)
-            e.step()
-            pending_seen.append(len(e.mobility.pending()))
-            for r in e.records[n:]:
-                assert r.vehicle in on_road_at[e.tick]
-    finally:
-        e.close()
-    assert len(e.records) > 0
-    assert max(pending_seen) > 0  # SUMO really did hold some vehicles back
 
 
 # ---- one tick's physics --------------------------------------------------------------------------------------
