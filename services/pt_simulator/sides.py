@@ -33,9 +33,8 @@ from proto.messages import (
 )
 from services.common import RemoteError, Service
 from services.pt_simulator.placement import Placement
-from twinloop.host import Decisions
 from twinloop.servers import Offload, ServerReply
-from twinloop.tick import MissingReply, TaskBatch
+from twinloop.tick import Decisions, MissingReply, TaskBatch
 
 log = logging.getLogger("twinloop.pt")
 

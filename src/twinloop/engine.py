@@ -15,12 +15,12 @@ from collections.abc import Callable
 import numpy as np
 
 from twinloop.agent import AgentState, Policy
-from twinloop.host import AgentHost, Decisions
+from twinloop.host import AgentHost
 from twinloop.mobility import Mobility
 from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario
 from twinloop.servers import LocalServers
-from twinloop.tick import PhysicalLoop, TaskBatch
+from twinloop.tick import Decisions, PhysicalLoop, TaskBatch
 from twinloop.world import (  # noqa: F401  (re-exported: the engine's public vocabulary)
     STREAM_AGENT,
     STREAM_MENTOR,

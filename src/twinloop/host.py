@@ -20,6 +20,7 @@ from twinloop import physics
 from twinloop.agent import AgentState, Policy, Stream, build_states, make_policy, next_observations
 from twinloop.errors import InputError
 from twinloop.scenario import Scenario
+from twinloop.tick import Decisions
 
 
 class HostInputError(InputError):
@@ -48,12 +49,6 @@ class Departure:
     load_cycles: float
     state: AgentState | None
     stream: Stream
-
-
-@dataclass
-class Decisions:
-    actions: np.ndarray  # int64 [n]: 0 local, j = server j-1
-    local_compute_s: np.ndarray  # float64 [n]: eq. 3 for local tasks, NaN for offloaded ones
 
 
 class AgentHost:

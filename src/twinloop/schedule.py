@@ -11,9 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from twinloop.agent import AgentState
 from twinloop.scenario import Scenario
-from twinloop.world import STREAM_TWIN, stream_seed
+from twinloop.world import STREAM_TWIN, AgentState, stream_seed
 
 OPTIMIZER_KEYS = ("adam_m", "adam_v", "adam_step")
 REPLAY_KEYS = ("replay", "replay_ptr")

@@ -1,4 +1,4 @@
-"""One tick of the physical side, written once for both engines.
+"""One tick of the physical side, written once for both engines (numpy only: the PT imports it without torch).
 
 A tick of `step_s` seconds, in this order:
 
@@ -30,10 +30,17 @@ from typing import Protocol
 import numpy as np
 
 from twinloop import physics
-from twinloop.host import Decisions
 from twinloop.records import TaskRecord
 from twinloop.servers import Offload, ServerReply
 from twinloop.world import DueTasks, World
+
+
+@dataclass
+class Decisions:
+    """The agent side's answer for a TaskBatch, in its order."""
+
+    actions: np.ndarray  # int64 [n]: 0 local, j = server j-1
+    local_compute_s: np.ndarray  # float64 [n]: eq. 3 for local tasks, NaN for offloaded ones
 
 
 @dataclass

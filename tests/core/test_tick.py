@@ -8,9 +8,9 @@ import torch
 from helpers import grid_scenario
 
 from twinloop.engine import Engine, LocalAgents
-from twinloop.host import AgentHost, Decisions
+from twinloop.host import AgentHost
 from twinloop.servers import LocalServers, Offload, ServerReply
-from twinloop.tick import MissingReply, PhysicalLoop, TaskBatch
+from twinloop.tick import Decisions, MissingReply, PhysicalLoop, TaskBatch
 from twinloop.world import STREAM_AGENT, DueTasks, World, stream_seed
 
 torch.set_num_threads(1)

@@ -46,3 +46,18 @@ def test_compose_file_shape() -> None:
     assert services["vehicle_agent"]["image"].startswith("twinloop/agent:")
     assert services["digital_twin"]["image"].startswith("twinloop/agent:")
     assert "results" in spec["volumes"]
+
+
+def test_the_core_images_services_start_without_torch() -> None:
+    """The core image has no torch: every service compose runs on it must import without it (a core module that
+    pulled in twinloop.agent once made the PT container crash-loop)."""
+    import subprocess
+    import sys
+
+    spec = yaml.safe_load((ROOT / "compose.yaml").read_text())["services"]
+    modules = sorted(svc["command"][0] for svc in spec.values()
+                     if svc["image"].startswith("twinloop/core:") and svc["command"][0].startswith("services."))
+    assert {"services.pt_simulator", "services.rsu_server", "services.orchestrator"} <= set(modules)
+    code = "import sys; sys.modules['torch'] = None\n" + "".join(f"import {m}.service\n" for m in modules)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
