@@ -45,8 +45,10 @@ def _stack_run(out: Path, **kw) -> dict:
     return json.loads((out / "timings.json").read_text())
 
 
-def bench_decision_rtt(time_scale: float = 0.1, vehicle_hosts: int = 2) -> dict:
-    """Per tick with tasks: decisions (hosts), offloads (RSUs) and outcomes (learning) over Zenoh."""
+def bench_decision_rtt(time_scale: float = 0.1, vehicle_hosts: int = 2, floor: bool = True) -> dict:
+    """Per tick with tasks: decisions (hosts), offloads (RSUs) and outcomes (learning) over Zenoh; with `floor`,
+    `zenoh_floor` is measured right after in the same run and the round trip is reported as a ratio to it (on a
+    shared 2-core machine an absolute figure moves with the load, the ratio much less)."""
     with tempfile.TemporaryDirectory() as tmp:
         t = _stack_run(Path(tmp), scenario="reference", time_scale=time_scale, vehicle_hosts=vehicle_hosts,
                        twin=False, orchestrator=False, start_held=False)
@@ -54,10 +56,16 @@ def bench_decision_rtt(time_scale: float = 0.1, vehicle_hosts: int = 2) -> dict:
     rtt = [r["decide_ms"] + r["offload_ms"] for r in rows]  # task issued -> decision -> RSU reply
     out = {"name": "decision_rtt", "time_scale": time_scale, "vehicle_hosts": vehicle_hosts, "ticks_with_tasks": len(rows),
            "rsu_resyncs": t.get("rsu_resyncs"),
-           "rtt_ms_median": round(_pct(rtt, 50), 3), "rtt_ms_p99": round(_pct(rtt, 99), 3), "target_p99_ms": 5.0}
+           "rtt_ms_median": round(_pct(rtt, 50), 3), "rtt_ms_p99": round(_pct(rtt, 99), 3)}
     for name in ("decide", "offload", "outcome"):
         out[f"{name}_ms_median"] = round(_pct([r[f"{name}_ms"] for r in rows], 50), 3)
         out[f"{name}_ms_p99"] = round(_pct([r[f"{name}_ms"] for r in rows], 99), 3)
+    if floor:
+        f = bench_zenoh_floor()
+        out["floor_ms_median"], out["floor_ms_p99"] = f["both_legs_ms_median"], f["both_legs_ms_p99"]
+        out["ratio_to_floor_median"] = round(out["rtt_ms_median"] / f["both_legs_ms_median"], 3)
+        out["ratio_to_floor_p99"] = round(out["rtt_ms_p99"] / f["both_legs_ms_p99"], 3)
+        out["target_ratio_p99"] = 1.5
     return out
 
 
@@ -109,8 +117,7 @@ def bench_zenoh_floor(rounds: int = 2000, processes: int = 18, cadence_ms: float
         router.close()
     one, two = np.array(legs).T
     both = one + two
-    out = {"name": "zenoh_floor", "processes": processes, "rounds": rounds, "cadence_ms": cadence_ms,
-           "decision_rtt_target_p99_ms": 5.0}
+    out = {"name": "zenoh_floor", "processes": processes, "rounds": rounds, "cadence_ms": cadence_ms}
     for name, v in (("leg1_2x1kB", one), ("leg2_3x100B", two), ("both_legs", both)):
         out[f"{name}_ms_median"] = round(_pct(v, 50), 3)
         out[f"{name}_ms_p99"] = round(_pct(v, 99), 3)

@@ -192,9 +192,7 @@ class AgentPool:
         P, S, R = self.layout.size, self.layout.state_dim, self.cfg.buffer_size
 
         def grow_t(t: torch.Tensor | None, shape, dtype=torch.float32):
-            # uninitialised: `add` writes every row it hands out (zeroing 4 x agents x P floats up front costs
-            # more than a twin run's first second)
-            new = torch.empty((capacity, *shape), dtype=dtype)
+            new = torch.zeros((capacity, *shape), dtype=dtype)
             if t is not None:
                 new[:old] = t
             return new

@@ -43,10 +43,6 @@ class Layout:
         return cls(sc.state_dim, sc.n_actions, sc.agent.hidden, sc.agent.head_hidden)
 
     @property
-    def sizes(self) -> list[int]:
-        return [math.prod(s) for s in self.shapes.values()]
-
-    @property
     def size(self) -> int:
         return sum(math.prod(s) for s in self.shapes.values())
 
