@@ -87,7 +87,7 @@ class Engine:
         self.world.place_initial()
         servers = LocalServers(self.world.base_rate, scenario.step_s, scenario.last_tick, self.world.server_load)
         self.loop = PhysicalLoop(self.world, LocalAgents(self.host), servers)
-        self.loop.before_tasks.append(lambda: [hook(self) for hook in self.before_tasks])
+        self.loop.before_tasks.append(self._run_hooks)
 
     # the world's clock and state, for hooks and callers
     @property
@@ -164,6 +164,10 @@ class Engine:
         return snap
 
     # ---- the tick -----------------------------------------------------------------------------
+    def _run_hooks(self) -> None:
+        for hook in self.before_tasks:
+            hook(self)
+
     def step(self) -> None:
         self.records.extend(self.loop.step())
 

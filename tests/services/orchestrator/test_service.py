@@ -316,14 +316,16 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     orch.on_metrics(encode(TickMetrics(tick=1, t=t0, tasks=[metric], server_rate_hz=[1e9] * 16, vehicles=1)))
     orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
     queued = orch.submit(orch.schedule.plan(), "rest", "late")
-    orch.on_done(encode(Done(tick=99, t=sc.duration_s, tasks=1)))
+    orch.on_done(encode(Done(tick=99, t=sc.duration_s, tasks=1, status=ControlReply(
+        ok=True, tick=99, t=sc.duration_s, held=False, done=True, moved_vehicles=3, vehicles={"veh0001": "h0"}))))
     link.now = link.now.model_copy(update={"done": True})
     orch.step()
     assert orch.outputs_written
     assert [j.state for j in orch.job_list()] == ["failed", "failed"]
     assert orch.jobs[queued].error == "the run ended before its trigger" and orch.schedule.busy is None
     meta = json.loads((tmp_path / "run.json").read_text())
-    assert set(meta) == {"scenario", "seed", "mode", "k", "events", "jobs", "detector", "rejected_payloads"}
+    assert set(meta) == {"scenario", "seed", "mode", "k", "events", "jobs", "detector", "rejected_payloads", "pt"}
+    assert meta["pt"]["moved_vehicles"] == 3 and "vehicles" not in meta["pt"]  # the PT's counters, not its map
     assert (meta["scenario"], meta["seed"], meta["mode"], meta["k"]) == (sc.name, SEED, "scheduled", 1)
     assert meta["events"] == [{"kind": "trigger", "time_s": t0, "job": orch.job_list()[0].job_id, "agents": 7}]
     assert [JobView.model_validate(j) for j in meta["jobs"]] == orch.job_list()
