@@ -72,7 +72,7 @@ def bench_grid_wall(time_scale: float = 1.0, jobs: int = 2) -> dict:
     return {"name": "grid_wall", "time_scale": time_scale, "jobs": jobs, "wall_s": round(wall, 1),
             "estimated_full_wall_s": round(wall / time_scale, 1), "measured": time_scale == 1.0,
             "per_method_wall_s": {r["method"]: round(r["wall_s"], 1) for r in meta["runs"]},
-            "target_wall_s": 600.0}
+            "target_wall_s": 240.0}
 
 
 def run_benchmarks(names: list[str], **kwargs) -> list[dict]:
