@@ -24,8 +24,9 @@ from services.common import Service, open_router
 from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
 from twinloop import __version__
+from twinloop.layout import Layout
 from twinloop.methods import parse_method, run_method
-from twinloop.scenario import load_scenario
+from twinloop.scenario import load_scenario, parse_scenario
 
 
 def _pct(values, q: float) -> float:
@@ -155,18 +156,25 @@ def bench_services_ratio(time_scale: float = 1.0, vehicle_hosts: int = 2) -> dic
             "note": "services wall includes starting 21 processes"}
 
 
+def _fleet_scenario(folder: Path, n: int, phases: list[tuple[str, float, float, bool]]) -> tuple[Path, dict]:
+    """The reference scenario with phase 1's conditions, N vehicles and the given (name, start, end, twin
+    triggers) phases, written as a scenario file in `folder`."""
+    data = load_scenario("reference").model_dump(mode="json")
+    data["name"] = f"fleet{n}"
+    data["phases"] = [{**data["phases"][1], "name": name, "start_s": start, "end_s": end, "vehicles": n,
+                       "twin_triggers": triggers} for name, start, end, triggers in phases]
+    path = folder / "fleet.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path, data
+
+
 def bench_fleet_realtime(sizes: tuple[int, ...] = (250, 500, 1000), sim_s: float = 60.0,
                          vehicle_hosts: int = 2) -> dict:
     """Realtime clock at 1x: per fleet size, how far the stack falls behind the wall clock."""
-    base = load_scenario("reference").model_dump(mode="json")
     results = []
     for n in sizes:
-        data = json.loads(json.dumps(base))
-        data["name"] = f"fleet{n}"
-        data["phases"] = [{**data["phases"][1], "name": "fleet", "start_s": 0.0, "end_s": sim_s, "vehicles": n}]
         with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / "fleet.yaml"
-            path.write_text(yaml.safe_dump(data))
+            path, data = _fleet_scenario(Path(tmp), n, [("fleet", 0.0, sim_s, False)])
             t = _stack_run(Path(tmp), scenario=str(path), clock="realtime", speed=1.0, vehicle_hosts=vehicle_hosts,
                            twin=False, orchestrator=False, start_held=False)
         rows = [dict(zip(t["columns"], r, strict=True)) for r in t["rows"]]
@@ -182,6 +190,36 @@ def bench_fleet_realtime(sizes: tuple[int, ...] = (250, 500, 1000), sim_s: float
     keeps_up = [r["vehicles"] for r in results if r["realtime_factor"] >= 0.98]
     return {"name": "fleet_realtime", "vehicle_hosts": vehicle_hosts, "runs": results,
             "largest_at_1x": max(keeps_up) if keeps_up else 0, "target_vehicles": 500}
+
+
+def bench_twin_cycle(sizes: tuple[int, ...] = (250, 500, 1000), warm_s: float = 400.0, t_dt_s: float = 500.0,
+                     vehicle_hosts: int = 2) -> dict:
+    """One full twin cycle (snapshot, T_DT of training, sync) over the lockstep stack per fleet size: N vehicles
+    learn for `warm_s` (past learning_starts), one scheduled trigger 25.5 s into the next phase; the time of each
+    part and the bytes moved (the snapshot's full states; a sync carries the scenario's `sync_carries`)."""
+    results = []
+    for n in sizes:
+        with tempfile.TemporaryDirectory() as tmp:
+            end = warm_s + 25.5 + t_dt_s / 25.0 + 10.0  # the sync lands T_DT / speedup after the trigger
+            path, data = _fleet_scenario(Path(tmp), n, [("warm", 0.0, warm_s, False), ("cycle", warm_s, end, True)])
+            out = Path(tmp) / "out"
+            t0 = time.perf_counter()
+            with Stack(_config(Path(tmp), scenario=str(path), vehicle_hosts=vehicle_hosts, orchestrator_mode="scheduled",
+                               k=1, t_dt_s=t_dt_s, out_dir=str(out))) as stack:
+                stack.wait_for(out / "run.json")
+                jobs = stack.rest("/api/v1/twin/jobs")
+            wall = time.perf_counter() - t0
+        twin = next(j["twin"] for j in jobs if j.get("twin"))
+        weights_mb = 2 * Layout.of(parse_scenario(data)).size * 4 / 1e6  # online + target, float32: what a weights-only sync carries
+        results.append({"vehicles": n, "agents_snapshotted": twin["vehicles"], "synced": twin["synced_agents"],
+                        "snapshot_s": round(twin["snapshot_wall_s"], 2), "train_s": round(twin["train_wall_s"], 1),
+                        "sync_s": round(twin["sync_wall_s"], 2), "snapshot_MB": round(twin["snapshot_bytes"] / 1e6, 1),
+                        "weights_only_MB": round(twin["vehicles"] * weights_mb, 1),
+                        "train_sim_s_per_wall_s": round(t_dt_s / max(twin["train_wall_s"], 1e-9), 1),
+                        "run_wall_s": round(wall, 1)})
+        print(json.dumps({"name": "twin_cycle.partial", **results[-1]}), flush=True)
+    return {"name": "twin_cycle", "t_dt_s": t_dt_s, "warm_s": warm_s, "sync_carries": data["twin"]["sync_carries"],
+            "runs": results}
 
 
 def bench_compose(repeats: int = 3, vehicle_agents: int = 3) -> dict:
