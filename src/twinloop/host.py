@@ -152,7 +152,3 @@ class AgentHost:
             slots.append(slot)
         if self.learning and slots:
             self.policy.learn(np.array(slots, dtype=np.int64))
-
-    def forget_tasks(self) -> None:
-        """Drop transitions whose outcome will never come (a tick that was decided again elsewhere)."""
-        self.pending.clear()

@@ -14,7 +14,7 @@ from pathlib import Path
 from twinloop.checkpoint import load_agents, save_agents
 from twinloop.engine import Engine, TaskRecord
 from twinloop.scenario import Scenario, ScenarioError
-from twinloop.schedule import TwinSchedule, sync_content, sync_parts, twin_seed
+from twinloop.schedule import TwinSchedule, sync_content, sync_parts
 from twinloop.twin import TwinWorker
 
 TABLE_I = ["random", "online", "offline", "exploit-250", "exploit-500", "dt-k1", "dt-k2", "dt-k4",
@@ -131,7 +131,7 @@ def run_method(
                     events.append({"kind": "skipped", "time_s": t_trig})
                     continue
                 snap = e.snapshot()
-                twin.submit(sc, snap, twin_seed(seed, job.index), plan.multi, plan.t_dt_s)
+                twin.submit(sc, snap, job.seed, plan.multi, plan.t_dt_s)
                 events.append({"kind": "trigger", "time_s": e.t, "vehicles": len(snap.vehicles)})
 
         engine.before_tasks.append(dt_hook)

@@ -32,7 +32,8 @@ class TwinJobSlot:
     """The job the twin is busy with, from its trigger to its sync."""
 
     job_id: str
-    index: int  # the run's n-th accepted trigger: it picks the twin's seed
+    index: int  # the run's n-th accepted trigger
+    seed: int  # the twin's training seed for this job (`twin_seed(run, index)`)
     plan: TwinPlan
     trigger_t: float
     sync_t: float
@@ -68,7 +69,8 @@ class TwinSchedule:
         """Accept a trigger at trigger_t, or None when the twin is busy (the trigger is skipped)."""
         if self.busy is not None:
             return None
-        self.busy = TwinJobSlot(job_id, self.accepted, plan, trigger_t, trigger_t + self.sync_delay(plan))
+        self.busy = TwinJobSlot(job_id, self.accepted, twin_seed(self.run_seed, self.accepted), plan, trigger_t,
+                                trigger_t + self.sync_delay(plan))
         self.accepted += 1
         return self.busy
 

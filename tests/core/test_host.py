@@ -76,5 +76,4 @@ def test_a_departure_carries_the_drained_queue_state_and_stream() -> None:
     gone = host.remove("v", tick=2)
     assert "v" not in host and gone.state is not None and len(gone.stream) == 6
     assert gone.load_cycles == float(physics.drain(physics.drain(np.float64(2e9), 1e9, sc.step_s), 1e9, sc.step_s))
-    assert AgentHost(sc, "random", True).remove if True else None  # Random hosts never learn:
-    assert not AgentHost(sc, "random", learning=True).learning
+    assert not AgentHost(sc, "random", learning=True).learning  # a Random host never learns

@@ -24,7 +24,7 @@ def test_a_trigger_while_busy_is_skipped_and_the_sync_frees_the_twin() -> None:
     s = TwinSchedule(sc, 1)
     plan = s.plan(t_dt_s=100.0)
     job = s.begin("a", 50.0, plan)
-    assert job is not None and job.index == 0
+    assert job is not None and job.index == 0 and job.seed == twin_seed(1, 0)
     assert job.sync_t == 50.0 + 100.0 / sc.twin.speedup
     assert s.begin("b", 51.0, plan) is None  # skipped
     assert s.sync_due(job.sync_t - 0.1) is None and s.sync_due(job.sync_t) is job
