@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 
-.PHONY: setup compose-plugin images run run-inprocess test test-fast lint bench quick clean
+.PHONY: setup compose-plugin images run run-inprocess test test-fast lint bench quick reproduce report clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -38,6 +38,19 @@ run-inprocess: setup
 # A two-minute look at all ten methods of Table I on a 1/20-length grid.
 quick: setup
 	$(BIN)/twinloop experiment --scenario reference --methods all --time-scale 0.05 --out runs/quick
+
+# Every experiment behind docs/RESULTS.md (docs/RESULTS.md says how long on 2 cores; runs are independent
+# processes: --jobs N uses N cores), kept compactly under results/, then the report regenerated from results/.
+REFERENCE_DATA ?= ../shared/reference/data/results
+reproduce: setup
+	$(BIN)/twinloop experiment --scenario reference --methods all,offline-reference --seeds 10 --no-progress \
+		--out runs/reproduce/reference
+	$(BIN)/twinloop keep runs/reproduce/reference results/reference-inprocess
+	$(MAKE) report
+
+# docs/RESULTS.md and its figures from results/ alone (seconds).
+report: setup
+	$(BIN)/twinloop report results --out docs/RESULTS.md --reference-data $(REFERENCE_DATA)
 
 # ruff, then the layers (pyproject.toml [tool.importlinter]): services > proto > twinloop, imports only point down.
 lint: setup

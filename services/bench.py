@@ -7,6 +7,7 @@ next to the core's own (twinloop/bench.py); each returns one JSON-able dict with
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import statistics
@@ -168,13 +169,44 @@ def _fleet_scenario(folder: Path, n: int, phases: list[tuple[str, float, float, 
     return path, data
 
 
+def all_learning_by(sc_data: dict, n: int, quantile: float = 0.99, draws: int = 400) -> float:
+    """Simulated seconds by which all `n` vehicles of phase 0 have had learning_starts tasks (so every agent
+    learns from each task), at `quantile` over seeded draws of the Poisson arrivals (first task, then one per
+    arrival mean)."""
+    phase, tasks, k = sc_data["phases"][0], sc_data["tasks"], sc_data["agent"]["learning_starts"]
+    first = tasks.get("first_task_mean_s") or phase["arrival_mean_s"]
+    rng = np.random.default_rng(0)
+    t = rng.exponential(first, (draws, n)) + rng.gamma(k - 1, phase["arrival_mean_s"], (draws, n)) if k > 1 else \
+        rng.exponential(first, (draws, n))
+    return float(np.quantile(t.max(axis=1), quantile))
+
+
+def _steady_window(t: dict, n: int) -> dict:
+    """The ticks after every one of the `n` vehicles passed learning_starts (the PT's `learners` column)."""
+    rows = [dict(zip(t["columns"], r, strict=True)) for r in t["rows"]]
+    first = next((r["tick"] for r in rows if r["learners"] >= n), None)
+    if first is None:
+        return {"all_learning_at_s": None, "steady_s": 0.0}
+    steady = [r for r in rows if r["tick"] >= first]
+    tick_ms = [r["decide_ms"] + r["offload_ms"] + r["outcome_ms"] for r in steady]
+    return {"all_learning_at_s": round(first * t["step_s"], 1), "steady_s": round(t["sim_s"] - first * t["step_s"], 1),
+            "steady_tasks_per_s": round(sum(r["tasks"] for r in steady) / max(t["sim_s"] - first * t["step_s"], 1e-9), 1),
+            "steady_late_ticks": sum(r["behind_ms"] > 0 for r in steady),
+            "steady_tick_ms_median": round(_pct(tick_ms, 50), 1), "steady_tick_ms_p99": round(_pct(tick_ms, 99), 1),
+            "steady_outcome_ms_p99": round(_pct([r["outcome_ms"] for r in steady], 99), 1)}
+
+
 def bench_fleet_realtime(sizes: tuple[int, ...] = (250, 500, 1000), sim_s: float = 60.0,
-                         vehicle_hosts: int = 2) -> dict:
-    """Realtime clock at 1x: per fleet size, how far the stack falls behind the wall clock."""
+                         vehicle_hosts: int = 2, steady_s: float = 0.0) -> dict:
+    """Realtime clock at 1x: per fleet size, how far the stack falls behind the wall clock. With `steady_s`, each
+    run lasts until every agent learns from each task (`all_learning_by`) plus `steady_s`, and the figures of that
+    steady window are reported next to the whole run's."""
     results = []
     for n in sizes:
         with tempfile.TemporaryDirectory() as tmp:
-            path, data = _fleet_scenario(Path(tmp), n, [("fleet", 0.0, sim_s, False)])
+            probe = _fleet_scenario(Path(tmp), n, [("fleet", 0.0, 1.0, False)])[1]
+            length = math.ceil(all_learning_by(probe, n)) + steady_s if steady_s > 0 else sim_s
+            path, data = _fleet_scenario(Path(tmp), n, [("fleet", 0.0, length, False)])
             t = _stack_run(Path(tmp), scenario=str(path), clock="realtime", speed=1.0, vehicle_hosts=vehicle_hosts,
                            twin=False, orchestrator=False, start_held=False)
         rows = [dict(zip(t["columns"], r, strict=True)) for r in t["rows"]]
@@ -183,12 +215,13 @@ def bench_fleet_realtime(sizes: tuple[int, ...] = (250, 500, 1000), sim_s: float
         results.append({"vehicles": n, "sim_s": t["sim_s"], "wall_s": round(t["run_wall_s"], 1),
                         "tasks": int(sum(tasks)), "tasks_per_s": round(sum(tasks) / t["sim_s"], 1),
                         "expected_tasks_per_s": round(n / data["phases"][0]["arrival_mean_s"], 1),
-                        "realtime_factor": round(t["sim_s"] / t["run_wall_s"], 3),
-                        "late_ticks": t["late_decisions"], "tick_ms_median": round(_pct(tick_ms, 50), 1),
-                        "tick_ms_p99": round(_pct(tick_ms, 99), 1)})
+                        "realtime_factor": round(t["sim_s"] / t["run_wall_s"], 3), "late_ticks": t["late_ticks"],
+                        "late_decisions": t["late_decisions"], "tick_ms_median": round(_pct(tick_ms, 50), 1),
+                        "tick_ms_p99": round(_pct(tick_ms, 99), 1), "tick_budget_ms": 1e3 * t["step_s"],
+                        **(_steady_window(t, n) if steady_s > 0 else {})})
         print(json.dumps({"name": "fleet_realtime.partial", **results[-1]}), flush=True)
     keeps_up = [r["vehicles"] for r in results if r["realtime_factor"] >= 0.98]
-    return {"name": "fleet_realtime", "vehicle_hosts": vehicle_hosts, "runs": results,
+    return {"name": "fleet_realtime", "vehicle_hosts": vehicle_hosts, "steady_s": steady_s, "runs": results,
             "largest_at_1x": max(keeps_up) if keeps_up else 0, "target_vehicles": 500}
 
 

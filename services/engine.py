@@ -12,6 +12,7 @@ from pathlib import Path
 
 from services.launcher import Stack, StackConfig, free_port
 from twinloop.methods import MethodResult, MethodSpec
+from twinloop.offline import online_checkpoint, source_seed
 from twinloop.plugins import RunEngine, RunRequest
 from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario
@@ -37,9 +38,10 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
         orchestrator_mode="scheduled" if spec.k is not None else "manual", k=spec.k,
         t_dt_s=spec.t_dt_s * time_scale if spec.t_dt_s is not None else None, multi=spec.multi,
         exploit=spec.exploit, twin=True, backup_every_s=backup_every_s,
-        temperature=sc.agent.temperature_min if spec.offline else None,
-        preset_agents=str(ckpt / f"online-seed{seed}.msgpack") if spec.offline else None,
-        save_agents=str(ckpt / f"online-seed{seed}.msgpack") if spec.name == "online" else None,
+        temperature=sc.agent.temperature_min if spec.offline == "paired" else None,
+        preset_agents=str(online_checkpoint(ckpt, source_seed(seed))) if spec.offline else None,
+        preset_as_reference=spec.offline == "reference",
+        save_agents=str(online_checkpoint(ckpt, seed)) if spec.name == "online" else None,
     )  # fmt: skip
     wall = time.perf_counter()
     with Stack(cfg) as stack:

@@ -53,6 +53,7 @@ class StackConfig:
     learning: bool = True
     temperature: float | None = None
     preset_agents: str | None = None
+    preset_as_reference: bool = False  # the reference's Offline: clones for missing ids, tau_start (twinloop.offline)
     save_agents: str | None = None
     timings: str | None = None
     backup_every_s: float = 0.0  # periodic agent backups (a killed host's vehicles restart from them)
@@ -142,6 +143,8 @@ class Stack:
             pt_args += ["--temperature", str(c.temperature)]
         if c.preset_agents:
             pt_args += ["--preset-agents", c.preset_agents]
+        if c.preset_as_reference:
+            pt_args.append("--preset-as-reference")
         if c.save_agents:
             pt_args += ["--save-agents", c.save_agents]
         if c.timings:

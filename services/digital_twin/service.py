@@ -20,6 +20,8 @@ import argparse
 import logging
 import threading
 import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NoReturn, Protocol
 
@@ -63,6 +65,9 @@ class TwinSettings:
     log_level: str = "INFO"
     world_timeout_s: float = 30.0  # pt/snapshot, and every RSU's status at the snapshot's tick
     agent_timeout_s: float = 30.0  # one agent/<vid>/state GET (snapshot) or SET (sync)
+    # agent states in flight at once (snapshot GETs, sync SETs), a sliding window: each is ~1-2 MB, and a whole fleet
+    # in flight through the router made both grow faster than the fleet (docs/benchmarks.md, twin_cycle)
+    agent_window: int = 64
 
     @classmethod
     def parse(cls, argv: list[str] | None = None) -> TwinSettings:
@@ -70,10 +75,14 @@ class TwinSettings:
                                     formatter_class=argparse.RawDescriptionHelpFormatter)
         p.add_argument("--world-timeout", type=float, default=cls.world_timeout_s, metavar="S")
         p.add_argument("--agent-timeout", type=float, default=cls.agent_timeout_s, metavar="S")
+        p.add_argument("--agent-window", type=int, default=cls.agent_window, metavar="N",
+                       help="agent states in flight at once during a snapshot or a sync (default %(default)s)")
         add_common_args(p)
         a = p.parse_args(argv)
+        if a.agent_window < 1:
+            p.error("--agent-window must be at least 1")
         return cls(connect=a.connect, deployment=a.deployment, log_level=a.log_level,
-                   world_timeout_s=a.world_timeout, agent_timeout_s=a.agent_timeout)
+                   world_timeout_s=a.world_timeout, agent_timeout_s=a.agent_timeout, agent_window=a.agent_window)
 
 
 class TwinTransport(Protocol):
@@ -86,13 +95,13 @@ class TwinTransport(Protocol):
         """Every RSU that answered, drained to `tick`."""
 
     def agent_blobs(self, vids: list[str]) -> dict[str, bytes]:
-        """Each vehicle's agent blob, asked for all at once; a vehicle nobody answers for is left out."""
+        """Each vehicle's agent blob; a vehicle nobody answers for is left out."""
 
     def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
         """Count a malformed blob under the vehicle's key and raise a RemoteError: the snapshot fails."""
 
     def push_blobs(self, blobs: dict[str, bytes]) -> dict[str, bool]:
-        """Send every blob at once; per vehicle, whether its agent applied it."""
+        """Send every blob; per vehicle, whether its agent applied it."""
 
     def progress(self, job: TwinJob) -> None:
         """Publish a job's progress (monitoring)."""
@@ -114,30 +123,43 @@ class ZenohTwinTransport:
                                 timeout=self.settings.world_timeout_s)
 
     def agent_blobs(self, vids: list[str]) -> dict[str, bytes]:
-        calls = {vid: self.svc.start_request(self.keys.agent_state(vid), None, timeout=self.settings.agent_timeout_s)
-                 for vid in vids}
         out = {}
-        for vid, replies in calls.items():
-            blobs = self.svc.collect(self.keys.agent_state(vid), replies, None)
-            if blobs:
+
+        def got(vid: str, replies) -> None:
+            if blobs := self.svc.collect(self.keys.agent_state(vid), replies, None):
                 out[vid] = blobs[0]
+
+        self._windowed({vid: None for vid in vids}, got)
         return out
 
     def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
         self.svc.bad_reply(self.keys.agent_state(vid), exc)  # raises BadReply
 
     def push_blobs(self, blobs: dict[str, bytes]) -> dict[str, bool]:
-        calls = {vid: self.svc.start_request(self.keys.agent_state(vid), blob, timeout=self.settings.agent_timeout_s)
-                 for vid, blob in blobs.items()}
         applied = {}
-        for vid, replies in calls.items():
+
+        def acked(vid: str, replies) -> None:
             try:
                 acks = self.svc.collect(self.keys.agent_state(vid), replies, Ack)
             except RemoteError as exc:
                 log.warning("sync of %s rejected: %s", vid, exc)
                 acks = []
             applied[vid] = bool(acks) and acks[0].ok  # nobody answers: the vehicle left since the snapshot
+
+        self._windowed(blobs, acked)
         return applied
+
+    def _windowed(self, payloads: dict[str, bytes | None], finish: Callable[[str, object], None]) -> None:
+        """GET agent/<vid>/state for each vehicle (with its payload: a SET), at most `agent_window` in flight: the
+        oldest is finished before the next is sent, so the window stays full without holding a fleet of blobs."""
+        in_flight: deque = deque()
+        for vid, payload in payloads.items():
+            if len(in_flight) == self.settings.agent_window:
+                finish(*in_flight.popleft())
+            in_flight.append((vid, self.svc.start_request(self.keys.agent_state(vid), payload,
+                                                          timeout=self.settings.agent_timeout_s)))
+        while in_flight:
+            finish(*in_flight.popleft())
 
     def progress(self, job: TwinJob) -> None:
         self.progress_pub.put(encode(job))

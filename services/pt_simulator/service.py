@@ -43,7 +43,9 @@ from proto.messages import (
 from services.common import REJECTED, Service, add_common_args, query_payload, setup_logging
 from services.pt_simulator.placement import Placement, PlacementSettings
 from services.pt_simulator.sides import SideTimeouts, Stopping, ZenohAgents, ZenohHosts, ZenohServers
+from twinloop.checkpoint import load_agents
 from twinloop.layout import Layout
+from twinloop.offline import OfflineAgents
 from twinloop.scenario import load_scenario
 from twinloop.tick import MissingReply, PhysicalLoop
 from twinloop.world import World
@@ -62,6 +64,7 @@ class PtSettings:
     learning: bool = True
     temperature: float | None = None
     preset_agents: str | None = None
+    preset_as_reference: bool = False  # twinloop.offline: the reference's Offline (clones, tau_start)
     clock: str = "lockstep"
     speed: float = 1.0
     min_hosts: int = 1
@@ -79,7 +82,7 @@ class PtSettings:
     def from_args(cls, args: argparse.Namespace) -> PtSettings:
         return cls(scenario=args.scenario, time_scale=args.time_scale, seed=args.seed, policy=args.policy,
                    learning=not args.no_learning, temperature=args.temperature, preset_agents=args.preset_agents,
-                   clock=args.clock, speed=args.speed, min_hosts=args.min_hosts, start_held=args.start_held,
+                   preset_as_reference=args.preset_as_reference, clock=args.clock, speed=args.speed, min_hosts=args.min_hosts, start_held=args.start_held,
                    linger=args.linger, save_agents=args.save_agents, backup_every_s=args.backup_every,
                    timings=args.timings)
 
@@ -87,10 +90,11 @@ class PtSettings:
 class PhysicalTwin:
     """The PT: the core tick over Zenoh, holds and control, Phi for the twin, agent backups."""
 
-    def __init__(self, svc: Service, settings: PtSettings, info: RunInfo, world: World, preset: dict | None):
+    def __init__(self, svc: Service, settings: PtSettings, info: RunInfo, world: World,
+                 preset: OfflineAgents | None):
         self.svc, self.settings, self.info, self.world, self.keys = svc, settings, info, world, svc.keys
         self.sc = world.sc
-        self.preset = preset or {}  # vid -> agent state (Offline)
+        self.preset = preset  # the agents vehicles start from as they join (Offline)
         self.placement = Placement(world, ZenohHosts(svc, settings.sides), settings.placement, svc.stop.is_set)
         realtime = settings.clock == "realtime"
         self.agents = ZenohAgents(svc, self.placement, self.sc.n_servers, settings.sides,
@@ -104,6 +108,7 @@ class PhysicalTwin:
         self.held = False
         self.done = False
         self.run_wall_s = 0.0
+        self.behind_ms: dict[int, float] = {}  # realtime: tick -> how long after its wall deadline it ended
         self._phase_seen = -1
         self._next_backup_t = 0.0
         self._backup_thread: threading.Thread | None = None
@@ -119,10 +124,8 @@ class PhysicalTwin:
         self.placement.host_event(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
 
     def _join(self, vid: str, number: int, state) -> None:
-        blob = None
-        if vid in self.preset:
-            blob = encode_agent_blob(vid, 0, self.preset[vid], Layout.of(self.sc))
-        self.placement.home(vid, blob)
+        state = self.preset.state_for(vid, number) if self.preset is not None else None
+        self.placement.home(vid, None if state is None else encode_agent_blob(vid, 0, state, Layout.of(self.sc)))
 
     def save_agents(self, path: str) -> None:
         """Every vehicle's last agent state (present ones fetched now) as a checkpoint file (Offline)."""
@@ -282,6 +285,8 @@ class PhysicalTwin:
                 ahead = t_wall0 + self.world.tick * self.sc.step_s / self.settings.speed - time.monotonic()
                 if ahead > 0:
                     time.sleep(ahead)
+                else:
+                    self.behind_ms[self.world.tick] = -1e3 * ahead
         self.done = True
         self.run_wall_s = time.perf_counter() - started
         p = self.placement
@@ -291,11 +296,14 @@ class PhysicalTwin:
 
     def write_timings(self, path: str) -> None:
         """Per-tick round-trip times of the run (JSON), for `twinloop bench`."""
-        rows = [[t.tick, t.tasks, t.decide_ms, t.offload_ms, t.outcome_ms] for t in self.loop.timings or []]
+        rows = [[t.tick, t.tasks, t.decide_ms, t.offload_ms, t.outcome_ms, t.learners, self.behind_ms.get(t.tick, 0.0)]
+                for t in self.loop.timings or []]
         Path(path).write_text(json.dumps({
             "late_decisions": self.agents.late_decisions, "rsu_resyncs": self.loop.resyncs,
-            "run_wall_s": self.run_wall_s, "sim_s": self.world.t, "ticks": self.world.tick,
-            "columns": ["tick", "tasks", "decide_ms", "offload_ms", "outcome_ms"], "rows": rows}))
+            "late_ticks": len(self.behind_ms), "run_wall_s": self.run_wall_s, "sim_s": self.world.t,
+            "ticks": self.world.tick, "step_s": self.sc.step_s,
+            "columns": ["tick", "tasks", "decide_ms", "offload_ms", "outcome_ms", "learners", "behind_ms"],
+            "rows": rows}))
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -307,6 +315,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-learning", action="store_true")
     p.add_argument("--temperature", type=float, default=None, help="every agent acts at this temperature")
     p.add_argument("--preset-agents", default=None, help="checkpoint file: vehicles start from these agents")
+    p.add_argument("--preset-as-reference", action="store_true",
+                   help="with --preset-agents: the reference's Offline (missing ids clone an agent, all at tau_start)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--speed", type=float, default=1.0, help="realtime: simulated seconds per wall second")
     p.add_argument("--min-hosts", type=int, default=1)
@@ -329,9 +339,8 @@ def main(argv: list[str] | None = None) -> int:
     sc = load_scenario(settings.scenario).scaled(settings.time_scale)
     preset = None
     if settings.preset_agents:
-        from twinloop.checkpoint import load_agents
-
-        preset, _ = load_agents(settings.preset_agents)
+        agents, _ = load_agents(settings.preset_agents)
+        preset = OfflineAgents(agents, settings.seed, settings.preset_as_reference, sc.agent.temperature_start)
     info = RunInfo(deployment=args.deployment, scenario=sc.model_dump(mode="json"), seed=settings.seed,
                    policy=settings.policy, learning=settings.learning, temperature_override=settings.temperature,
                    clock=settings.clock, speed=settings.speed, preset_agents=preset is not None)

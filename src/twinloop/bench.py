@@ -12,7 +12,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -21,6 +20,7 @@ import torch
 
 from twinloop import plugins
 from twinloop.engine import Engine, Snapshot
+from twinloop.experiment import source_commit
 from twinloop.scenario import load_scenario
 from twinloop.twin import train_in_twin
 
@@ -90,11 +90,7 @@ def run_benchmarks(names: list[str], **kwargs) -> list[dict]:
 # ---- baselines ------------------------------------------------------------------------------------
 def save_results(path: Path, results: list[dict]) -> None:
     """Results with where they were measured (date, commit, machine): the baseline for a later --compare."""
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
-                                cwd=Path(__file__).parent).stdout.strip() or "unknown"
-    except (OSError, subprocess.TimeoutExpired):
-        commit = "unknown"
+    commit = source_commit()
     meta = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "commit": commit, "platform": platform.platform(),
             "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()}
     Path(path).write_text(json.dumps({"measured": meta, "results": results}, indent=1))

@@ -1,7 +1,7 @@
 """The `twinloop` command line.
 
 Its subcommands come from the `twinloop.commands` registry (twinloop.plugins): the core registers experiment,
-bench and scenario (below), the services package registers `up`.
+bench, scenario, keep and report (below), the services package registers `up`.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 from twinloop import plugins
+from twinloop.errors import InputError
 from twinloop.scenario import ScenarioError
 
 
@@ -52,7 +53,8 @@ def _bench(args: argparse.Namespace) -> int:
 
     if args.compare and not Path(args.compare).is_file():
         raise ScenarioError(f"--compare: no baseline file {args.compare}")
-    results = run_benchmarks(args.names, repeats=args.repeats, time_scale=args.time_scale)
+    results = run_benchmarks(args.names, repeats=args.repeats, time_scale=args.time_scale, sizes=args.sizes,
+                             steady_s=args.steady_s)
     if args.save:
         save_results(Path(args.save), results)
     if args.compare:
@@ -60,11 +62,24 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sizes(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of fleet sizes: {text!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError("fleet sizes are positive integers")
+    return sizes
+
+
 def add_bench(sub: argparse._SubParsersAction) -> None:
     be = sub.add_parser("bench", help="run benchmarks; prints one JSON object per line")
     be.add_argument("names", nargs="*", help=f"{', '.join(plugins.benchmark_names())} (default: all)")
     be.add_argument("--repeats", type=int)
     be.add_argument("--time-scale", type=float, help="grid_wall: estimate from a scaled grid")
+    be.add_argument("--sizes", type=_sizes, metavar="N,N", help="fleet_realtime, twin_cycle: fleet sizes")
+    be.add_argument("--steady-s", type=float, metavar="S",
+                    help="fleet_realtime: run until every agent learns, then S more simulated seconds")
     be.add_argument("--save", metavar="FILE", help="write the results, with date, commit and machine, as a baseline")
     be.add_argument("--compare", metavar="FILE", help="print every figure against a saved baseline, as a ratio")
     be.set_defaults(fn=_bench)
@@ -89,6 +104,39 @@ def add_scenario(sub: argparse._SubParsersAction) -> None:
     scn.set_defaults(fn=_scenario)
 
 
+def _keep(args: argparse.Namespace) -> int:
+    from twinloop.results import keep
+
+    kept = keep([Path(d) for d in args.run_dirs], Path(args.dest))
+    print(f"kept {len(kept['kept']['runs'])} runs (seeds {kept['seeds']}) in {args.dest}")
+    return 0
+
+
+def add_keep(sub: argparse._SubParsersAction) -> None:
+    kp = sub.add_parser("keep", help="pack finished experiments of one grid (tasks, metadata) into a results/ folder")
+    kp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
+                    help="experiments' --out folders (tasks.csv, run.json): the same grid, other seeds")
+    kp.add_argument("dest", help="e.g. results/reference-inprocess")
+    kp.set_defaults(fn=_keep)
+
+
+def _report(args: argparse.Namespace) -> int:
+    from twinloop.results import write_results_md
+
+    written = write_results_md(Path(args.root), Path(args.out), Path(args.reference_data) if args.reference_data else None)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def add_report(sub: argparse._SubParsersAction) -> None:
+    rp = sub.add_parser("report", help="regenerate docs/RESULTS.md and its figures from the kept results alone")
+    rp.add_argument("root", nargs="?", default="results", help="the folder of kept experiments (default: results)")
+    rp.add_argument("--out", default="docs/RESULTS.md")
+    rp.add_argument("--reference-data", metavar="DIR",
+                    help="the reference's result files (online.csv, 1_500.csv), drawn next to ours where present")
+    rp.set_defaults(fn=_report)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="twinloop", description="The TwinLoop command line.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -97,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.fn(args)
-    except (ScenarioError, plugins.PluginError) as exc:
+    except (ScenarioError, plugins.PluginError, InputError) as exc:
         print(f"twinloop: {exc}", file=sys.stderr)
         return 2
 

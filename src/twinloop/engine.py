@@ -17,6 +17,7 @@ import numpy as np
 from twinloop.agent import AgentState, Policy
 from twinloop.host import AgentHost
 from twinloop.mobility import Mobility
+from twinloop.offline import OfflineAgents
 from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario
 from twinloop.servers import LocalServers
@@ -75,7 +76,7 @@ class Engine:
         self.records: list[TaskRecord] = []
         self.removed_agents: dict[str, AgentState] = {}
         self.keep_removed_agents = False
-        self.preset_agents: dict[str, AgentState] = {}  # vid -> state for vehicles created later (Offline)
+        self.preset: OfflineAgents | None = None  # the agents vehicles start from as they join (Offline)
         self._mentor_rng = np.random.default_rng(stream_seed(seed, STREAM_MENTOR))
         self._reset_temperature = reset_temperature
         self.host = AgentHost(scenario, policy, learning)
@@ -138,8 +139,8 @@ class Engine:
     def _agent_joins(self, vid: str, number: int, state: VehicleSnapshot | None) -> None:
         initial = self.world._initial
         agent_state = initial.agents.get(vid) if (initial is not None and state is not None) else None
-        if agent_state is None:
-            agent_state = self.preset_agents.get(vid)
+        if agent_state is None and self.preset is not None:
+            agent_state = self.preset.state_for(vid, number)
         policy = self.host.policy
         if agent_state is None and self.sc.vehicles.newcomer_init == "clone" and len(policy) > 0 and policy.learns:
             mentor = sorted(policy.slot_of)[int(self._mentor_rng.integers(len(policy)))]

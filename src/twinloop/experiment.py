@@ -3,8 +3,9 @@
 The engine is looked up by name in the `twinloop.engines` registry (twinloop.plugins): `inprocess` (below) runs
 each (method, seed) in this package; other layers register theirs (`services`: the whole Zenoh stack per run).
 Each run goes to its own worker process (libsumo: one simulation per process; DT methods start one more
-process for the twin), `jobs` at a time for a parallel engine, one at a time otherwise. Offline needs the
-checkpoint of the Online run with the same seed, so it starts once that run has finished.
+process for the twin), `jobs` at a time for a parallel engine, one at a time otherwise. Offline of seed s deploys
+the agents of the Online run of seed s + 1 (twinloop.offline), so it starts once that run has finished; where the
+seeds asked for do not include s + 1, that Online run is added as Offline's source and not reported.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import dataclasses
 import json
 import multiprocessing as mp
 import platform
+import subprocess
 import sys
 import threading
 import time
@@ -25,6 +27,7 @@ from tqdm import tqdm
 from twinloop import __version__, plugins, report
 from twinloop.engine import STREAM_AGENT, STREAM_MENTOR, STREAM_SUMO, STREAM_TWIN, STREAM_VEHICLE
 from twinloop.methods import MethodResult, MethodSpec, parse_methods, run_method
+from twinloop.offline import source_seed
 from twinloop.plugins import RunEngine, RunRequest
 from twinloop.records import RunRecords
 from twinloop.scenario import Scenario, load_scenario
@@ -52,6 +55,16 @@ def _run_one(engine: RunEngine, req: RunRequest, queue) -> MethodResult:
     return result
 
 
+def source_commit() -> str:
+    """The git commit of this checkout (short), or "unknown" outside a git checkout."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=Path(__file__).parent)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+
+
 def package_versions() -> dict[str, str]:
     out = {"python": platform.python_version(), "twinloop": __version__}
     for name in ("numpy", "torch", "eclipse-sumo", "libsumo", "eclipse-zenoh", "msgpack", "pydantic"):
@@ -77,8 +90,9 @@ def run_experiment(
     base = load_scenario(scenario)
     sc = base.scaled(time_scale)
     specs = parse_methods(methods)
+    online = parse_methods("online")[0]
     if any(s.offline for s in specs) and not any(s.name == "online" for s in specs):
-        specs = [parse_methods("online")[0], *specs]  # offline deploys the converged Online weights
+        specs = [online, *specs]  # offline deploys the converged Online weights
     seed_list = list(range(first_seed, first_seed + seeds))
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt = out_dir / "checkpoints"
@@ -87,9 +101,10 @@ def run_experiment(
     def request(spec: MethodSpec, seed: int) -> RunRequest:
         return RunRequest(scenario, sc, spec, seed, time_scale, ckpt, out_dir / engine)
 
-    jobs_todo = [(s, seed) for seed in seed_list for s in specs if not s.offline]
-    jobs_todo.sort(key=lambda j: (j[0].name != "online", j[1]))  # Online first: Offline waits for it
     offline_waiting = [(s, seed) for seed in seed_list for s in specs if s.offline]
+    sources = sorted({source_seed(seed) for _, seed in offline_waiting} - set(seed_list))
+    jobs_todo = [(s, seed) for seed in seed_list for s in specs if not s.offline] + [(online, s) for s in sources]
+    jobs_todo.sort(key=lambda j: (j[0].name != "online", j[1]))  # Online first: Offline waits for it
     results: dict[tuple[str, int], MethodResult] = {}
 
     ctx = mp.get_context("spawn")
@@ -124,7 +139,7 @@ def run_experiment(
                 for fut in done:
                     spec, seed = running.pop(fut)
                     results[(spec.name, seed)] = fut.result()
-                    for off in [o for o in offline_waiting if o[1] == seed and spec.name == "online"]:
+                    for off in [o for o in offline_waiting if source_seed(o[1]) == seed and spec.name == "online"]:
                         offline_waiting.remove(off)
                         running[pool.submit(_run_one, runner, request(*off), queue)] = off
     finally:
@@ -151,6 +166,7 @@ def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: 
         "methods": [{"name": s.name, "label": s.label, **{k: v for k, v in s.__dict__.items() if k != "name"}}
                     for s in specs],
         "seeds": seeds,
+        "offline_sources": {str(seed): source_seed(seed) for seed in seeds} if any(s.offline for s in specs) else {},
         "random_streams": {
             "derivation": "numpy SeedSequence([seed, stream, *key]) -> 63-bit seed (twinloop.world.stream_seed)",
             "streams": {"sumo": STREAM_SUMO, "vehicle (local rate + tasks), key = vehicle number": STREAM_VEHICLE,
@@ -158,10 +174,12 @@ def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: 
                         "twin, key = trigger / scenario": STREAM_TWIN, "newcomer mentor": STREAM_MENTOR},
         },
         "versions": package_versions(),
+        "commit": source_commit(),
         "platform": platform.platform(),
         "wall_s_total": wall_s,
         "runs": [{"method": m, "seed": s, "wall_s": r.wall_s, "tasks": len(r.records), "events": r.events,
-                  "twin": r.twin} for (m, s), r in sorted(results.items())],
+                  "twin": r.twin, **({} if s in seeds else {"reported": False, "why": "an Offline run's source"})}
+                 for (m, s), r in sorted(results.items())],
         "outputs": [*report.OUTPUTS, "checkpoints/"],
     }
     report.write_run_outputs(out_dir, [p.name for p in sc.phases], [p.start_s for p in sc.phases[1:]], sc.duration_s,

@@ -1,7 +1,7 @@
 """The methods of Table I and how one of them runs on the physical side.
 
-Names: random, online, offline, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>] (T = T_DT in simulated
-seconds, default the scenario's). `all` is the ten rows of Table I.
+Names: random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>] (T = T_DT in
+simulated seconds, default the scenario's). `all` is the ten rows of Table I.
 """
 
 from __future__ import annotations
@@ -11,8 +11,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from twinloop.checkpoint import load_agents, save_agents
+from twinloop.checkpoint import save_agents
 from twinloop.engine import Engine, TaskRecord
+from twinloop.offline import OfflineAgents, online_checkpoint
 from twinloop.scenario import Scenario, ScenarioError
 from twinloop.schedule import TwinSchedule, sync_content, sync_parts
 from twinloop.twin import TwinWorker
@@ -30,7 +31,7 @@ class MethodSpec:
     t_dt_s: float | None = None  # None: the scenario's T_DT
     multi: bool = False
     exploit: bool = False
-    offline: bool = False
+    offline: str = ""  # "paired" (frozen at tau_min) or "reference" (as the reference code): twinloop.offline
 
     @property
     def label(self) -> str:
@@ -39,7 +40,7 @@ class MethodSpec:
         if self.policy == "random":
             return "Random"
         if self.offline:
-            return "Offline"
+            return "Offline" if self.offline == "paired" else "Offline (reference)"
         if self.exploit:
             return f"Exploit ({t})"
         if self.k is None:
@@ -53,19 +54,20 @@ def parse_method(name: str) -> MethodSpec:
         return MethodSpec(name, policy="random", learning=False)
     if name == "online":
         return MethodSpec(name)
-    if name == "offline":
-        return MethodSpec(name, learning=False, offline=True)
+    if name in ("offline", "offline-reference"):
+        return MethodSpec(name, learning=False, offline="paired" if name == "offline" else "reference")
     if m := re.fullmatch(r"exploit-(\d+(?:\.\d+)?)", name):
         return MethodSpec(name, k=1, t_dt_s=float(m[1]), exploit=True)
     if m := re.fullmatch(r"dt-(multi-)?k(\d+)(?:-(\d+(?:\.\d+)?))?", name):
         return MethodSpec(name, k=int(m[2]), t_dt_s=float(m[3]) if m[3] else None, multi=bool(m[1]))
     raise ScenarioError(
-        f"unknown method {name!r}: use random, online, offline, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>] or all"
+        f"unknown method {name!r}: use random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], "
+        "dt-multi-k<k>[-<T>] or all"
     )
 
 
 def parse_methods(text: str) -> list[MethodSpec]:
-    names = TABLE_I if text.strip().lower() == "all" else [n for n in text.split(",") if n.strip()]
+    names = [m for n in text.split(",") if n.strip() for m in (TABLE_I if n.strip().lower() == "all" else [n])]
     specs = [parse_method(n) for n in names]
     if len({s.name for s in specs}) != len(specs):
         raise ScenarioError("a method is listed twice")
@@ -100,9 +102,9 @@ def run_method(
     if spec.offline:
         if checkpoint_dir is None:
             raise ScenarioError("offline needs the checkpoint of an online run (checkpoint_dir)")
-        agents, _ = load_agents(checkpoint_dir / f"online-seed{seed}.msgpack")
-        engine.preset_agents = agents
-        engine.temperature_override = tmin  # frozen: exploit the converged policy
+        engine.preset = OfflineAgents.load(checkpoint_dir, seed, spec.offline == "reference", sc.agent.temperature_start)
+        if spec.offline == "paired":
+            engine.temperature_override = tmin  # frozen: exploit the converged policy
     if spec.name == "online":
         engine.keep_removed_agents = True  # the checkpoint holds every vehicle's last weights
 
@@ -139,7 +141,7 @@ def run_method(
         engine.run_until(sc.duration_s, progress)
         if spec.name == "online" and checkpoint_dir is not None:
             final = {**engine.removed_agents, **{v: engine.agents.export_state(v) for v in engine.agents.slot_of}}
-            save_agents(checkpoint_dir / f"online-seed{seed}.msgpack", final,
+            save_agents(online_checkpoint(checkpoint_dir, seed), final,
                         {"scenario": sc.name, "seed": seed, "time_s": engine.t})
     finally:
         engine.close()

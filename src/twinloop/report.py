@@ -128,7 +128,8 @@ def read_tasks_csv(path: Path) -> dict[str, np.ndarray]:
 # ------------------------------------------------------------------------------------------- statistics
 
 
-def _stats(latencies: np.ndarray) -> dict[str, float]:
+def latency_stats(latencies: np.ndarray) -> dict[str, float]:
+    """Mean, P90 and P99 (the reference's percentile rule) of finite latencies; NaN where there are none."""
     mean = float(np.mean(latencies)) if latencies.size else math.nan
     return {"mean": mean, "p90": percentile_rank(latencies, 0.90), "p99": percentile_rank(latencies, 0.99)}
 
@@ -155,9 +156,9 @@ def phase_table(tasks: dict[str, np.ndarray], methods: list[str], phase_names: l
             finite = cell & np.isfinite(latency)
             row = {"method": method, "phase": phase_name, "n": int(finite.sum()),
                    "n_nonfinite": int(cell.sum() - finite.sum()), "seeds": int(np.unique(seed_col[cell]).size)}
-            row.update(_stats(latency[finite]))
+            row.update(latency_stats(latency[finite]))
             if multi_seed:
-                per_seed = [_stats(latency[finite & (seed_col == s)]) for s in np.unique(seed_col[finite])]
+                per_seed = [latency_stats(latency[finite & (seed_col == s)]) for s in np.unique(seed_col[finite])]
                 for stat in STATS:
                     values = np.array([ps[stat] for ps in per_seed], dtype=np.float64)
                     row[f"{stat}_seed_mean"] = float(np.mean(values)) if values.size else math.nan
@@ -213,9 +214,10 @@ def _fmt(value: float) -> str:
 
 
 def _cell(row: dict, stat: str) -> str:
+    """One seed: the statistic; several: the mean of the per-seed statistics ± its 95 % half-width."""
     ci = row.get(f"{stat}_ci95")
     if row.get("seeds", 1) > 1 and ci is not None and math.isfinite(ci):
-        return f"{_fmt(row[stat])} ± {_fmt(ci)}"
+        return f"{_fmt(row[f'{stat}_seed_mean'])} ± {_fmt(ci)}"
     return _fmt(row[stat])
 
 
@@ -223,8 +225,8 @@ def write_table(rows: list[dict], out_dir: Path, labels: dict[str, str] | None =
                 paper: dict[str, list[float]] | None = None) -> None:
     """Write ``out_dir/table.csv`` (every field of every row) and ``out_dir/table.md``.
 
-    The markdown has one line per method with Mean/P90/P99 per phase (3 decimals, "mean ± ci95" when a row
-    pools several seeds). With ``paper`` ({label: 12 numbers}), a "Paper Table I" table and a table of the
+    The markdown has one line per method with Mean/P90/P99 per phase (3 decimals; over several seeds the mean
+    of the per-seed statistics ± its 95 % half-width). With ``paper`` ({label: 12 numbers}), a "Paper Table I" table and a table of the
     ratio ours/paper per cell (for methods whose display label is in ``paper``) follow. A final line states
     the percentile rule.
     """
@@ -274,32 +276,33 @@ def write_table(rows: list[dict], out_dir: Path, labels: dict[str, str] | None =
 # ----------------------------------------------------------------------------------------------- plots
 
 
-def _new_figure(width: float, height: float) -> Figure:
+def new_figure(width: float, height: float) -> Figure:
     fig = Figure(figsize=(width, height), layout="constrained")
     FigureCanvasAgg(fig)
     return fig
 
 
-def _save(fig: Figure, out_path: Path) -> None:
+def save_figure(fig: Figure, out_path: Path) -> None:
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_path, dpi=150)
 
 
 def plot_phase_means(rows: list[dict], out_path: Path, labels: dict[str, str] | None = None) -> None:
-    """Grouped bar chart of mean latency per phase (x = phases, one bar per method), log y, CI error bars."""
+    """Grouped bar chart of mean latency per phase (x = phases, one bar per method), log y; over several seeds
+    each bar is the mean of the per-seed means with its 95 % interval as whiskers."""
     labels = labels or {}
     methods = _ordered(row["method"] for row in rows)
     phases = _ordered(row["phase"] for row in rows)
     by_key = {(row["method"], row["phase"]): row for row in rows}
 
-    fig = _new_figure(max(6.0, 1.6 * len(phases) + 0.3 * len(methods)), 4.5)
+    fig = new_figure(max(6.0, 1.6 * len(phases) + 0.3 * len(methods)), 4.5)
     ax = fig.add_subplot()
     x = np.arange(len(phases))
     width = 0.8 / max(len(methods), 1)
     for i, method in enumerate(methods):
         cells = [by_key.get((method, phase), {}) for phase in phases]
-        means = np.array([c.get("mean", math.nan) for c in cells], dtype=np.float64)
+        means = np.array([c.get("mean_seed_mean", c.get("mean", math.nan)) for c in cells], dtype=np.float64)
         ci = np.array([c.get("mean_ci95", math.nan) for c in cells], dtype=np.float64)
         yerr = None
         if np.isfinite(ci).any():
@@ -312,7 +315,7 @@ def plot_phase_means(rows: list[dict], out_path: Path, labels: dict[str, str] | 
     ax.set_ylabel("mean latency (s)")
     ax.grid(axis="y", which="both", alpha=0.3)
     ax.legend(fontsize="small", ncols=2)
-    _save(fig, out_path)
+    save_figure(fig, out_path)
 
 
 def plot_trajectory(tasks: dict[str, np.ndarray], methods: list[str], out_path: Path,
@@ -331,7 +334,7 @@ def plot_trajectory(tasks: dict[str, np.ndarray], methods: list[str], out_path: 
     sim_time = np.asarray(tasks["sim_time"], dtype=np.float64)
     latency = np.asarray(tasks["latency_s"], dtype=np.float64)
 
-    fig = _new_figure(10.0, 4.5)
+    fig = new_figure(10.0, 4.5)
     ax = fig.add_subplot()
     all_means = []
     for i, method in enumerate(methods):
@@ -376,7 +379,7 @@ def plot_trajectory(tasks: dict[str, np.ndarray], methods: list[str], out_path: 
         names += ["DT trigger", "twin sync"]
     if handles:
         ax.legend(handles, names, fontsize="small", ncols=2)
-    _save(fig, out_path)
+    save_figure(fig, out_path)
 
 
 # ---------------------------------------------------------------------------------------- a run's outputs

@@ -79,6 +79,7 @@ class TickTiming:
     decide_ms: float
     offload_ms: float
     outcome_ms: float
+    learners: int  # vehicles with at least learning_starts outcomes so far: past it, every task is a gradient step
 
 
 class PhysicalLoop:
@@ -90,6 +91,8 @@ class PhysicalLoop:
         self.before_tasks: list[Callable[[], None]] = []
         self.resyncs = 0  # a server's backlog differed from the mirror (it is followed; never expected)
         self.timings: list[TickTiming] | None = [] if record_timings else None
+        self._outcomes: dict[str, int] = defaultdict(int)  # per vehicle, for TickTiming.learners
+        self._learners = 0
         self._rates_told = world.base_rate.copy()  # what the server side was created with
 
     def step(self) -> list[TaskRecord]:
@@ -135,9 +138,17 @@ class PhysicalLoop:
         self.agents.outcome(batch, actions, latency)
         if self.timings is not None:
             t3 = time.perf_counter()
-            self.timings.append(TickTiming(w.tick, len(due), 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2)))
+            self._count_learners(due.vids)
+            self.timings.append(TickTiming(w.tick, len(due), 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2),
+                                           self._learners))
         return [TaskRecord(w.t, due.vids[i], int(due.task_ids[i]), int(due.template[i]), float(due.demand[i]),
                            float(due.data[i]), int(actions[i]), float(latency[i]), w.phase) for i in range(len(due))]
+
+    def _count_learners(self, vids: list[str]) -> None:
+        starts = self.world.sc.agent.learning_starts
+        for vid in vids:
+            self._outcomes[vid] += 1
+            self._learners += self._outcomes[vid] == starts
 
     def _tell_rate_changes(self) -> None:
         w = self.world

@@ -58,3 +58,10 @@ def test_cli_bench_unknown_name_lists_the_registered_ones(capsys) -> None:
     assert cli.main(["bench", "nope"]) == 2
     err = capsys.readouterr().err
     assert "unknown benchmark 'nope'" in err and "twin_whatif" in err and "zenoh_floor" in err
+
+
+def test_cli_bench_fleet_sizes_must_be_positive_integers(capsys) -> None:
+    for bad in ("10,x", "0", ""):
+        with pytest.raises(SystemExit):
+            cli.main(["bench", "fleet_realtime", "--sizes", bad])
+        assert "--sizes" in capsys.readouterr().err

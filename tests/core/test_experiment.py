@@ -27,14 +27,16 @@ def test_run_experiment_hands_each_run_to_the_engine_named(tmp_path: Path, monke
     meta = run_experiment("reference", "random,offline", 1, tmp_path, time_scale=0.02, jobs=2, show_progress=False,
                           engine="fake")
     runs = [json.loads(line) for line in (tmp_path / "fake" / "runs.jsonl").read_text().splitlines()]
-    assert [r["method"] for r in runs] == ["online", "random", "offline"]  # Online added, and first: Offline waits
-    assert {(r["scenario"], r["seed"], r["time_scale"], r["checkpoint_dir"]) for r in runs} == {
-        ("reference", 1, 0.02, str(tmp_path / "checkpoints"))}
+    # Online added, and first: Offline of seed 1 waits for the Online run of seed 2, its source
+    assert [(r["method"], r["seed"]) for r in runs] == [("online", 1), ("online", 2), ("random", 1), ("offline", 1)]
+    assert {(r["scenario"], r["time_scale"], r["checkpoint_dir"]) for r in runs} == {
+        ("reference", 0.02, str(tmp_path / "checkpoints"))}
     assert all(a["end"] <= b["start"] for a, b in pairwise(runs))  # one at a time although jobs=2
-    assert meta["engine"] == "fake"
-    assert {r["method"]: r["tasks"] for r in meta["runs"]} == {"online": 4, "random": 4, "offline": 4}
+    assert meta["engine"] == "fake" and meta["offline_sources"] == {"1": 2}
+    assert [(r["method"], r["seed"], r.get("reported", True)) for r in meta["runs"]] == [
+        ("offline", 1, True), ("online", 1, True), ("online", 2, False), ("random", 1, True)]
     with (tmp_path / "tasks.csv").open() as fh:
-        assert len(list(csv.DictReader(fh))) == 12
+        assert {(r["method"], r["seed"]) for r in csv.DictReader(fh)} == {("online", "1"), ("random", "1"), ("offline", "1")}
 
 
 def test_an_unknown_engine_fails_before_anything_is_written(tmp_path: Path) -> None:
@@ -101,8 +103,9 @@ def test_experiment_all_methods_end_to_end(tmp_path: Path) -> None:
     assert meta["versions"]["numpy"] == np.__version__
     resolved = parse_scenario(meta["resolved_scenario"])
     assert resolved == sc
-    runs = {r["method"]: r for r in meta["runs"]}
+    runs = {r["method"]: r for r in meta["runs"] if r.get("reported", True)}
     assert set(runs) == set(TABLE_I)
+    assert [(r["method"], r["seed"]) for r in meta["runs"] if not r.get("reported", True)] == [("online", 2)]
     for m, r in runs.items():
         assert r["seed"] == 1 and r["wall_s"] > 0
         assert r["tasks"] == len(by_method[m])

@@ -27,6 +27,9 @@ def test_table_i_names() -> None:
         "DT k=2 (T_DT=500)", "DT k=4 (T_DT=500)", "DT multi k=1 (T_DT=500)", "DT multi k=2 (T_DT=500)",
     ]
     assert len({s.label for s in specs}) == 10
+    assert [s.name for s in parse_methods("all, offline-reference")] == [*TABLE_I, "offline-reference"]
+    with pytest.raises(ScenarioError, match="twice"):
+        parse_methods("online,all")
 
 
 @pytest.mark.parametrize(
@@ -34,7 +37,8 @@ def test_table_i_names() -> None:
     [
         ("random", MethodSpec("random", policy="random", learning=False)),
         ("online", MethodSpec("online")),
-        ("offline", MethodSpec("offline", learning=False, offline=True)),
+        ("offline", MethodSpec("offline", learning=False, offline="paired")),
+        ("offline-reference", MethodSpec("offline-reference", learning=False, offline="reference")),
         ("exploit-250", MethodSpec("exploit-250", k=1, t_dt_s=250.0, exploit=True)),
         ("exploit-500", MethodSpec("exploit-500", k=1, t_dt_s=500.0, exploit=True)),
         ("dt-k1", MethodSpec("dt-k1", k=1)),
@@ -54,7 +58,7 @@ def test_parse_method(name: str, expected: MethodSpec) -> None:
 @pytest.mark.parametrize(
     ("name", "label"),
     [("dt-k1", "DT k=1 (T_DT=500)"), ("exploit-250", "Exploit (T_DT=250)"), ("random", "Random"),
-     ("online", "Online"), ("offline", "Offline"), ("dt-multi-k2", "DT multi k=2 (T_DT=500)"),
+     ("online", "Online"), ("offline", "Offline"), ("offline-reference", "Offline (reference)"), ("dt-multi-k2", "DT multi k=2 (T_DT=500)"),
      ("dt-k2-250", "DT k=2 (T_DT=250)"), ("dt-multi-k4-100.5", "DT multi k=4 (T_DT=100.5)")],
 )
 def test_labels(name: str, label: str) -> None:
@@ -87,7 +91,7 @@ def _grid_scenario(scale: float):
     return parse_scenario(data)
 
 
-def test_online_checkpoint_then_offline(tmp_path: Path) -> None:
+def test_online_checkpoint_then_offline_from_the_next_seed(tmp_path: Path) -> None:
     sc = _grid_scenario(0.02)  # 70 simulated seconds, up to 65 vehicles
     with pytest.raises(ScenarioError, match="checkpoint"):
         run_method(sc, parse_method("offline"), 1)
@@ -97,6 +101,9 @@ def test_online_checkpoint_then_offline(tmp_path: Path) -> None:
     assert meta["seed"] == 1 and meta["time_s"] == pytest.approx(sc.duration_s)
     assert set(agents) == {f"veh{i:04d}" for i in range(65)}  # every vehicle ever, also those that left
     assert max(st["updates"] for st in agents.values()) > 0
+    with pytest.raises(FileNotFoundError, match="online-seed2"):
+        run_method(sc, parse_method("offline"), 1, checkpoint_dir=tmp_path)  # seed 1 deploys seed 2's agents
+    run_method(sc, parse_method("online"), 2, checkpoint_dir=tmp_path)
 
     offline = run_method(sc, parse_method("offline"), 1, checkpoint_dir=tmp_path)
     assert len(offline.records) == len(online.records)  # same tasks (vehicle streams do not depend on actions)
@@ -105,3 +112,6 @@ def test_online_checkpoint_then_offline(tmp_path: Path) -> None:
     assert [r.action for r in offline.records] != [r.action for r in online.records]
     again = run_method(sc, parse_method("offline"), 1, checkpoint_dir=tmp_path)
     assert [r.action for r in again.records] == [r.action for r in offline.records]
+    reference = run_method(sc, parse_method("offline-reference"), 1, checkpoint_dir=tmp_path)
+    assert [r.task_id for r in reference.records] == [r.task_id for r in offline.records]
+    assert [r.action for r in reference.records] != [r.action for r in offline.records]  # at tau_start, not tau_min

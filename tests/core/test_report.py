@@ -127,6 +127,8 @@ def test_write_table(tmp_path):
     assert any(line.startswith("| Random | ") for line in md)
     online = next(line for line in md if line.startswith("| Online | "))
     assert online.count("±") == 6  # 3 seeds -> mean ± ci in every cell
+    # warm-up P99: per seed 5, 6, 7 -> their mean 6 (the pooled P99 of all 15 tasks would be 7)
+    assert online.split(" | ")[3].startswith("6.000 ± ")
     assert any("Paper Table I" in line for line in md)
     assert "| Random | 7.404 | 15.180 | 37.575 | 113.712 |" in "\n".join(md)
     assert any("Ratio ours / paper" in line for line in md)

@@ -130,13 +130,20 @@ def test_a_rate_change_reaches_the_server_side_before_that_ticks_drain() -> None
 
 
 def test_timings_are_recorded_per_tick_with_tasks() -> None:
-    sc = grid_scenario()
+    sc = grid_scenario(small_agent=True)  # learning_starts 4: some vehicles pass it within 200 s
     e = Engine(sc, 3)
     loop = PhysicalLoop(e.world, LocalAgents(e.host), LocalServers(e.world.base_rate, sc.step_s, sc.last_tick),
                         record_timings=True)
-    n = sum(len(loop.step()) > 0 for _ in range(40))
+    outcomes: dict[str, int] = {}
+    learners = []  # vehicles past learning_starts after each tick with tasks, counted from the records
+    for _ in range(400):
+        if records := loop.step():
+            for r in records:
+                outcomes[r.vehicle] = outcomes.get(r.vehicle, 0) + 1
+            learners.append(sum(n >= sc.agent.learning_starts for n in outcomes.values()))
     e.close()
-    assert len(loop.timings) == n > 0 and all(t.decide_ms >= 0 and t.tasks > 0 for t in loop.timings)
+    assert len(loop.timings) == len(learners) > 0 and all(t.decide_ms >= 0 and t.tasks > 0 for t in loop.timings)
+    assert [t.learners for t in loop.timings] == learners and learners[-1] > 0
 
 
 def test_an_empty_tick_asks_nobody() -> None:

@@ -1,12 +1,14 @@
-"""services/bench.py: `zenoh_floor` on a small scale (real router, real echo processes, none left behind)."""
+"""services/bench.py: `zenoh_floor` on a small scale (real router, real echo processes, none left behind), and
+how `fleet_realtime` finds its steady window (every agent learning)."""
 
 from __future__ import annotations
 
+import math
 import subprocess
 
 import pytest
 
-from services.bench import bench_zenoh_floor
+from services.bench import _steady_window, all_learning_by, bench_zenoh_floor
 
 
 @pytest.mark.slow
@@ -19,3 +21,22 @@ def test_zenoh_floor_measures_both_legs_and_stops_its_processes() -> None:
     assert out["both_legs_ms_median"] >= max(out["leg1_2x1kB_ms_median"], out["leg2_3x100B_ms_median"])
     ps = subprocess.run(["ps", "-eww", "-o", "args"], capture_output=True, text=True).stdout
     assert "services.echo" not in ps
+
+
+def test_all_learning_by_is_the_quantile_of_the_last_vehicles_learning_starts() -> None:
+    data = {"phases": [{"arrival_mean_s": 8.0}], "tasks": {"first_task_mean_s": 4.0}, "agent": {"learning_starts": 1}}
+    # one task each: the last of n exponential first tasks; its q-quantile is -mean * ln(1 - q ** (1 / n))
+    exact = -4.0 * math.log(1 - 0.9 ** (1 / 50))
+    assert all_learning_by(data, 50, quantile=0.9, draws=4000) == pytest.approx(exact, rel=0.05)
+    data["agent"]["learning_starts"] = 32
+    by = [all_learning_by(data, n) for n in (10, 100, 1000)]
+    assert 4.0 + 31 * 8.0 < by[0] < by[1] < by[2]  # past the mean of the 32nd task, later for a larger fleet
+
+
+def test_the_steady_window_starts_when_every_vehicle_learns() -> None:
+    cols = ["tick", "tasks", "decide_ms", "offload_ms", "outcome_ms", "learners", "behind_ms"]
+    rows = [[1, 2, 1, 1, 1, 0, 0.0], [4, 3, 2, 2, 2, 2, 5.0], [6, 1, 9, 9, 9, 3, 0.0], [8, 2, 3, 3, 3, 3, 7.0]]
+    out = _steady_window({"columns": cols, "rows": rows, "step_s": 0.5, "sim_s": 5.0}, 3)
+    assert (out["all_learning_at_s"], out["steady_s"], out["steady_late_ticks"]) == (3.0, 2.0, 1)
+    assert out["steady_tasks_per_s"] == 1.5 and out["steady_tick_ms_median"] == 18.0
+    assert _steady_window({"columns": cols, "rows": rows, "step_s": 0.5, "sim_s": 5.0}, 4)["all_learning_at_s"] is None

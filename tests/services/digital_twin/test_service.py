@@ -9,9 +9,10 @@ import torch
 from helpers import grid_scenario
 
 from proto import ProtoError, decode_agent_blob, encode_agent_blob
-from proto.messages import RsuStatus, TwinJob, TwinJobRequest, TwinTrigger, VehicleState, WorldSnapshot
+from proto.keys import Keys
+from proto.messages import Ack, RsuStatus, TwinJob, TwinJobRequest, TwinTrigger, VehicleState, WorldSnapshot
 from services.common import RemoteError
-from services.digital_twin.service import DigitalTwin, TwinSettings
+from services.digital_twin.service import DigitalTwin, TwinSettings, ZenohTwinTransport
 from twinloop.engine import Engine, Snapshot
 from twinloop.layout import Layout
 from twinloop.scenario import Scenario, parse_scenario
@@ -169,5 +170,42 @@ def test_refusals_change_nothing(phi) -> None:
 
 
 def test_settings_from_flags() -> None:
-    s = TwinSettings.parse(["--connect", "tcp/h:1", "--deployment", "d1", "--agent-timeout", "5"])
-    assert (s.connect, s.deployment, s.agent_timeout_s, s.world_timeout_s) == ("tcp/h:1", "d1", 5.0, 30.0)
+    s = TwinSettings.parse(["--connect", "tcp/h:1", "--deployment", "d1", "--agent-timeout", "5", "--agent-window", "8"])
+    assert (s.connect, s.deployment, s.agent_timeout_s, s.world_timeout_s, s.agent_window) == ("tcp/h:1", "d1", 5.0, 30.0, 8)
+    with pytest.raises(SystemExit):
+        TwinSettings.parse(["--agent-window", "0"])
+
+
+class WindowedService:
+    """The parts of a Service the twin's transport uses: requests answered at collect, the most in flight kept."""
+
+    def __init__(self) -> None:
+        self.keys = Keys("d")
+        self.in_flight = self.most_in_flight = 0
+        self.sent: list[str] = []
+
+    def publisher(self, key: str):
+        return None
+
+    def start_request(self, key: str, msg, timeout: float):
+        assert timeout == 30.0  # each request bounded by the agent timeout
+        self.in_flight += 1
+        self.most_in_flight = max(self.most_in_flight, self.in_flight)
+        self.sent.append(key)
+        return key, msg
+
+    def collect(self, key: str, call, reply_type) -> list:
+        self.in_flight -= 1
+        return [b"blob:" + key.encode()] if reply_type is None else [Ack(ok=True)]
+
+
+def test_snapshot_and_sync_keep_at_most_a_window_of_agents_in_flight() -> None:
+    vids = [f"v{i}" for i in range(10)]
+    svc = WindowedService()
+    transport = ZenohTwinTransport(svc, TwinSettings(agent_window=4))
+    blobs = transport.agent_blobs(vids)
+    assert list(blobs) == vids and blobs["v3"] == b"blob:" + svc.keys.agent_state("v3").encode()
+    assert svc.most_in_flight == 4 and svc.in_flight == 0
+    svc.most_in_flight = 0
+    assert transport.push_blobs(blobs) == {vid: True for vid in vids}
+    assert svc.most_in_flight == 4 and len(svc.sent) == 20

@@ -3,6 +3,7 @@ core's: tests/core/test_tick.py; the PT on the bus: tests/services/test_stack.py
 
 from __future__ import annotations
 
+import json
 import threading
 from types import SimpleNamespace
 
@@ -10,6 +11,7 @@ import pytest
 
 from proto.messages import Control, Hold
 from services.pt_simulator.service import PhysicalTwin, PtSettings, parse_args
+from twinloop.tick import TickTiming
 
 
 def _pt() -> SimpleNamespace:
@@ -44,3 +46,15 @@ def test_control_requests() -> None:
     assert PhysicalTwin._apply_control(pt, Control(op="resume"))
     assert not PhysicalTwin._apply_control(pt, Control(op="status"))
     assert PhysicalTwin._apply_control(pt, Control(op="stop")) and pt.svc.stop.is_set()
+
+
+def test_timings_carry_learners_and_how_late_each_tick_ended(tmp_path) -> None:
+    timings = [TickTiming(3, 2, 1.0, 2.0, 3.0, 0), TickTiming(9, 1, 1.5, 2.5, 3.5, 4)]
+    pt = SimpleNamespace(loop=SimpleNamespace(timings=timings, resyncs=0), agents=SimpleNamespace(late_decisions=1),
+                         behind_ms={9: 12.5, 10: 3.0}, run_wall_s=5.0, world=SimpleNamespace(t=5.0, tick=10),
+                         sc=SimpleNamespace(step_s=0.5))
+    PhysicalTwin.write_timings(pt, str(tmp_path / "t.json"))
+    out = json.loads((tmp_path / "t.json").read_text())
+    rows = [dict(zip(out["columns"], r, strict=True)) for r in out["rows"]]
+    assert [(r["tick"], r["learners"], r["behind_ms"]) for r in rows] == [(3, 0, 0.0), (9, 4, 12.5)]
+    assert (out["late_ticks"], out["late_decisions"], out["step_s"]) == (2, 1, 0.5)  # a late tick without tasks too

@@ -1,0 +1,62 @@
+"""What an Offline run deploys: the final agents of an Online run of another seed, frozen.
+
+A vehicle's tasks and mobility do not depend on the actions taken, so the Online run of the same seed trains each
+agent on exactly the trajectory an Offline run of that seed would be evaluated on: an in-sample evaluation. An
+Offline run of seed s therefore deploys the agents of the Online run of seed s + 1 (`source_seed`); vehicle ids
+are the same across seeds (`veh0000`, ... in order of arrival), their routes and tasks are not.
+
+Two variants (docs/model.md, "Offline"):
+
+* `offline`: every agent acts at tau_min (the experiment's temperature override) and never learns;
+* `offline-reference`: as the reference code behaved (../shared/reference/MODEL.md 5.8): its temperature is not
+  part of what it loads, so every agent is back at tau_start, and with no gradient step it stays there; a
+  vehicle id the checkpoint does not hold gets a clone of a randomly chosen agent of it.
+
+Torch-free, so that the PT (which presets agents for the services engine) uses this same rule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from twinloop.checkpoint import load_agents
+from twinloop.world import STREAM_MENTOR, stream_seed
+
+
+def source_seed(seed: int) -> int:
+    """The seed of the Online run whose agents an Offline run of `seed` deploys: never its own."""
+    return seed + 1
+
+
+def online_checkpoint(folder: Path, seed: int) -> Path:
+    """Where the Online run of `seed` leaves every vehicle's last agent."""
+    return Path(folder) / f"online-seed{seed}.msgpack"
+
+
+@dataclass(frozen=True)
+class OfflineAgents:
+    """The agents one Offline run deploys, per vehicle as it joins."""
+
+    agents: dict[str, dict]  # vid -> agent state, from the source seed's checkpoint
+    seed: int  # the Offline run's own seed: it draws the reference variant's clones
+    reference: bool
+    temperature_start: float
+
+    @classmethod
+    def load(cls, folder: Path, seed: int, reference: bool, temperature_start: float) -> OfflineAgents:
+        agents, _ = load_agents(online_checkpoint(folder, source_seed(seed)))
+        return cls(agents, seed, reference, temperature_start)
+
+    def state_for(self, vid: str, number: int) -> dict | None:
+        """The state vehicle `vid` (arrival number `number`) starts from; None: a fresh agent."""
+        state = self.agents.get(vid)
+        if not self.reference:
+            return state
+        if state is None and self.agents:
+            ids = sorted(self.agents)
+            state = self.agents[ids[int(np.random.default_rng(stream_seed(self.seed, STREAM_MENTOR, number))
+                                        .integers(len(ids)))]]
+        return None if state is None else {**state, "temperature": self.temperature_start}

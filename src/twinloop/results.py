@@ -1,0 +1,237 @@
+"""The kept results: compact per-task files under results/, and docs/RESULTS.md regenerated from them alone.
+
+`twinloop keep RUN_DIR [RUN_DIR ...] results/NAME` packs one grid, run as one or several experiments (other
+seeds in each), into `results/NAME/`: per run (method, seed) the tick of each task (uint16), its phase (uint8)
+and its latency (float32, the tables' and figures' only input), compressed; and the metadata of every
+experiment (command, commit, versions, seeds, the resolved scenario).
+`twinloop report results/ --out docs/RESULTS.md` rebuilds every table and figure from those folders, in
+seconds, and appends `results/NOTES.md` (the discussion, written by hand) verbatim.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from twinloop import claims, report
+from twinloop.errors import InputError
+from twinloop.scenario import parse_scenario
+
+TASKS_FILE = "tasks.npz"
+META_FILE = "run.json"
+NOTES_FILE = "NOTES.md"
+
+
+class ResultsError(InputError):
+    """A results folder that is missing a file or does not hold what it should; nothing was written."""
+
+
+REFERENCE_TRACES = {"online": "online.csv", "dt-k1": "1_500.csv"}  # the reference's own runs (one each)
+
+
+def keep(run_dirs: list[Path], dest: Path) -> dict:
+    """Pack finished experiments (each a tasks.csv + run.json) into `dest` as one: the same scenario, engine, time
+    scale and methods, each seed from one of them (several invocations of one grid, on one machine or many).
+    Returns the kept metadata; nothing is written unless every folder fits."""
+    metas, tables = [], []
+    for run_dir in map(Path, run_dirs):
+        for name in ("tasks.csv", "run.json"):
+            if not (run_dir / name).is_file():
+                raise ResultsError(f"{run_dir} has no {name}: not a finished experiment")
+        metas.append(json.loads((run_dir / "run.json").read_text()))
+        tables.append(report.read_tasks_csv(run_dir / "tasks.csv"))
+    if not metas:
+        raise ResultsError("keep needs at least one experiment folder")
+    first = metas[0]
+    for meta, run_dir in zip(metas[1:], run_dirs[1:], strict=True):
+        for key in ("scenario", "engine", "time_scale", "methods", "resolved_scenario"):
+            if meta[key] != first[key]:
+                raise ResultsError(f"{run_dir}: its {key} differs from {run_dirs[0]}'s: not one grid")
+    seeds = [s for meta in metas for s in meta["seeds"]]
+    if len(set(seeds)) != len(seeds):
+        raise ResultsError(f"a seed is in more than one folder: {sorted(seeds)}")
+    step = parse_scenario(first["resolved_scenario"]).step_s
+    arrays: dict[str, np.ndarray] = {}
+    runs = []
+    for tasks in tables:
+        for method in dict.fromkeys(tasks["method"].tolist()):
+            for seed in sorted(set(tasks["seed"][tasks["method"] == method].tolist())):
+                sel = (tasks["method"] == method) & (tasks["seed"] == seed)
+                key = f"{method}/{seed}"
+                arrays[f"{key}/tick"] = np.rint(tasks["sim_time"][sel] / step).astype(np.uint16)
+                arrays[f"{key}/phase"] = tasks["phase"][sel].astype(np.uint8)
+                arrays[f"{key}/latency_s"] = tasks["latency_s"][sel].astype(np.float32)
+                runs.append({"method": method, "seed": int(seed)})
+    kept = {**{k: v for k, v in first.items() if k not in ("runs", "command")}, "seeds": sorted(seeds),
+            "wall_s_total": sum(m["wall_s_total"] for m in metas),
+            "runs": [r for m in metas for r in m["runs"]],
+            "kept": {"from": [{"folder": str(d), "command": m["command"], "commit": m.get("commit", "unknown"),
+                               "seeds": m["seeds"], "versions": m["versions"]} for d, m in zip(run_dirs, metas, strict=True)],
+                     "runs": runs, "step_s": step,
+                     "phase_names": [p["name"] for p in first["resolved_scenario"]["phases"]]}}
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(dest / TASKS_FILE, **arrays)
+    (dest / META_FILE).write_text(json.dumps(kept, indent=1))
+    return kept
+
+
+def load(folder: Path) -> tuple[dict[str, np.ndarray], dict]:
+    """The kept tasks of `folder` as columns (method, seed, sim_time, latency_s, phase, phase_name) and its metadata."""
+    folder = Path(folder)
+    for name in (TASKS_FILE, META_FILE):
+        if not (folder / name).is_file():
+            raise ResultsError(f"{folder} has no {name}: keep an experiment there first (twinloop keep)")
+    meta = json.loads((folder / META_FILE).read_text())
+    kept = meta["kept"]
+    names = np.array(kept["phase_names"])
+    cols: dict[str, list[np.ndarray]] = {c: [] for c in ("method", "seed", "sim_time", "latency_s", "phase")}
+    with np.load(folder / TASKS_FILE) as data:
+        for run in kept["runs"]:
+            key = f"{run['method']}/{run['seed']}"
+            latency = data[f"{key}/latency_s"].astype(np.float64)
+            cols["method"].append(np.full(latency.size, run["method"]))
+            cols["seed"].append(np.full(latency.size, run["seed"], dtype=np.int64))
+            cols["sim_time"].append(data[f"{key}/tick"].astype(np.float64) * kept["step_s"])
+            cols["latency_s"].append(latency)
+            cols["phase"].append(data[f"{key}/phase"].astype(np.int64))
+    out = {c: np.concatenate(v) if v else np.zeros(0) for c, v in cols.items()}
+    out["phase_name"] = names[out["phase"]] if out["phase"].size else np.zeros(0, dtype=str)
+    return out, meta
+
+
+# ---- docs/RESULTS.md ------------------------------------------------------------------------------------
+def _cell(stats: dict, method: str, phase: str, stat: str, seeds: list[int]) -> tuple[float, float]:
+    values = np.array([stats[(method, s, phase)][stat] for s in seeds if (method, s, phase) in stats])
+    return (float(values.mean()) if values.size else math.nan), report.ci95_half_width(values)
+
+
+def table_lines(stats: dict, methods: list[str], phases: list[str], labels: dict[str, str],
+                paper: dict[str, list[float]] | None) -> list[str]:
+    """Table I as markdown: each cell the mean over seeds of the per-seed statistic +- its 95 % half-width, with
+    the paper's value in brackets; then the tasks per phase (mean over seeds)."""
+    seeds = sorted({s for _, s, _ in stats})
+    head = ["Method", *[f"{p} {s}" for p in phases for s in ("mean", "P90", "P99")]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for method in methods:
+        cells = []
+        for i, phase in enumerate(phases):
+            for j, stat in enumerate(report.STATS):
+                mean, half = _cell(stats, method, phase, stat, seeds)
+                text = "-" if not math.isfinite(mean) else f"{mean:.2f}" + (f" ± {half:.2f}" if math.isfinite(half) else "")
+                ref = paper.get(labels.get(method, method)) if paper else None
+                cells.append(text + (f" ({ref[3 * i + j]:.2f})" if ref and i < 4 else ""))
+        lines.append("| " + " | ".join([labels.get(method, method), *cells]) + " |")
+    lines += ["", "Tasks per phase (mean over seeds): " + ", ".join(
+        f"{p} {np.mean([stats[(methods[0], s, p)]['n'] for s in seeds if (methods[0], s, p) in stats]):.0f}"
+        for p in phases) + "."]
+    return lines
+
+
+def claim_lines(stats: dict) -> list[str]:
+    lines = ["| claim | seeds | baseline | difference (95 % CI) | relative | verdict |", "|---|---|---|---|---|---|"]
+    for c in claims.PAPER_CLAIMS:
+        v = claims.judge(stats, c)
+        lines.append(f"| {c.text} ({c.stat}; {c.method} - {c.baseline}) | {v.seeds} | {v.baseline_mean:.2f} s | "
+                     f"{v.diff_mean:+.2f} ± {v.diff_ci95:.2f} s | {100 * v.relative:+.1f} % | **{v.verdict}** |")
+    return lines
+
+
+def binned_means(sim_time: np.ndarray, latency: np.ndarray, bin_s: float, n_bins: int) -> np.ndarray:
+    """Mean latency per `bin_s` bin of sim_time (NaN for an empty bin)."""
+    ok = np.isfinite(latency)
+    bins = np.minimum((sim_time[ok] // bin_s).astype(np.int64), n_bins - 1)
+    counts = np.bincount(bins, minlength=n_bins)
+    sums = np.bincount(bins, weights=latency[ok], minlength=n_bins)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+
+
+def plot_over_time(tasks: dict[str, np.ndarray], methods: list[str], out_path: Path, phase_starts: list[float],
+                   labels: dict[str, str], reference_dir: Path | None = None, bin_s: float = 100.0) -> str:
+    """Per method: the per-seed means of each `bin_s` bin, averaged over seeds, with a 95 % band; the reference's
+    own runs binned the same way (dashed) where `reference_dir` holds them. Returns what was drawn, in words."""
+    duration = float(np.max(tasks["sim_time"])) if len(tasks["sim_time"]) else 0.0
+    n_bins = max(1, math.ceil(duration / bin_s))
+    centres = (np.arange(n_bins) + 0.5) * bin_s
+    fig = report.new_figure(10.0, 4.5)
+    ax = fig.add_subplot()
+    for i, method in enumerate(methods):
+        sel = tasks["method"] == method
+        seeds = sorted(set(tasks["seed"][sel].tolist()))
+        per_seed = np.array([binned_means(tasks["sim_time"][sel & (tasks["seed"] == s)],
+                                          tasks["latency_s"][sel & (tasks["seed"] == s)], bin_s, n_bins) for s in seeds])
+        mean = np.nanmean(per_seed, axis=0)
+        half = np.array([report.ci95_half_width(col[np.isfinite(col)]) for col in per_seed.T])
+        ax.plot(centres, mean, color=f"C{i}", lw=1.4, label=f"{labels.get(method, method)} ({len(seeds)} seeds)")
+        if np.isfinite(half).any():
+            ax.fill_between(centres, mean - half, mean + half, color=f"C{i}", alpha=0.25, lw=0)
+    drawn = "no reference traces (pass --reference-data to draw them)"
+    if reference_dir is not None:
+        found = [(m, Path(reference_dir) / f) for m, f in REFERENCE_TRACES.items() if m in methods]
+        found = [(m, f) for m, f in found if f.is_file()]
+        for m, path in found:
+            ref = np.genfromtxt(path, delimiter=",", names=True, usecols=("sim_time", "latency_s"))
+            ax.plot(centres, binned_means(ref["sim_time"], ref["latency_s"], bin_s, n_bins), ls="--", lw=1.0,
+                    color=f"C{methods.index(m)}", label=f"{labels.get(m, m)}, the reference's run")
+        if found:
+            drawn = "dashed: the reference's own runs (" + ", ".join(p.name for _, p in found) + "), binned the same way"
+    for start in phase_starts:
+        ax.axvline(start, color="grey", ls=":", lw=0.8)
+    ax.set_xlabel("simulation time (s)")
+    ax.set_ylabel(f"mean latency per {bin_s:g} s (s)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize="small")
+    report.save_figure(fig, out_path)
+    return drawn
+
+
+def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -> list[Path]:
+    """docs/RESULTS.md (and its figures, next to it under results/) from every kept folder under `root`;
+    `reference_dir`: the reference's result files, drawn next to ours where present."""
+    root, out = Path(root), Path(out)
+    folders = sorted(p.parent for p in root.glob(f"*/{META_FILE}"))
+    if not folders:
+        raise ResultsError(f"no kept results under {root} (twinloop keep RUN_DIR {root}/NAME)")
+    lines = ["# Results", "", f"Regenerated by `twinloop report {root} --out {out}` from the kept runs under "
+             f"`{root}/` alone; do not edit by hand (the discussion comes from `{root}/{NOTES_FILE}`).", ""]
+    loaded = [(folder, *load(folder)) for folder in folders]  # every folder readable before anything is written
+    figures = out.parent / "results"
+    figures.mkdir(parents=True, exist_ok=True)
+    written = []
+    for folder, tasks, meta in loaded:
+        stats = claims.per_seed_stats(tasks)
+        methods = [m["name"] for m in meta["methods"]]
+        labels = {m["name"]: m["label"] for m in meta["methods"]}
+        phases = meta["kept"]["phase_names"]
+        seeds = meta["seeds"]
+        lines += [f"## {folder.name}", "",
+                  f"Scenario `{meta['scenario']}`, engine `{meta['engine']}`, time scale {meta['time_scale']:g}, "
+                  f"seeds {seeds[0]}-{seeds[-1]} ({len(seeds)}), commit(s) "
+                  f"{', '.join(sorted({f['commit'] for f in meta['kept']['from']}))}, "
+                  f"{meta['versions'].get('torch', '?')} torch, {meta['wall_s_total'] / 60:.0f} min on the machine "
+                  "that ran it.", "",
+                  "Latency (s): mean over seeds ± 95 % CI half-width (Student t); the paper's Table I in brackets.", "",
+                  *table_lines(stats, methods, phases, labels, report.paper_table_i()), "",
+                  "### The paper's claims (paired per-seed differences)", "", *claim_lines(stats), ""]
+        rows = report.phase_table(tasks, methods, phases)
+        bars = figures / f"{folder.name}-phase-means.png"
+        report.plot_phase_means(rows, bars, labels)
+        over_time = figures / f"{folder.name}-over-time.png"
+        starts = [p["start_s"] for p in meta["resolved_scenario"]["phases"][1:]]
+        shown = plot_over_time(tasks, [m for m in ("online", "dt-k1") if m in methods], over_time, starts, labels,
+                               reference_dir)
+        written += [bars, over_time]
+        lines += [f"![phase means]({bars.relative_to(out.parent)})", "",
+                  f"Mean latency per 100 s over time, mean over seeds with its 95 % band; {shown}.", "",
+                  f"![over time]({over_time.relative_to(out.parent)})", ""]
+    notes = root / NOTES_FILE
+    if notes.is_file():
+        lines += [notes.read_text().rstrip(), ""]
+    lines += [report.PERCENTILE_RULE, ""]
+    out.write_text("\n".join(lines))
+    return [out, *written]

@@ -1,0 +1,111 @@
+"""twinloop.results: keeping an experiment compactly under results/ and regenerating RESULTS.md from it alone."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from twinloop import cli, report
+from twinloop.experiment import write_outputs
+from twinloop.methods import MethodResult, parse_methods
+from twinloop.records import TaskRecord
+from twinloop.results import ResultsError, binned_means, keep, load, write_results_md
+from twinloop.scenario import load_scenario
+
+
+def _experiment(out: Path, seeds: list[int], methods: str = "online,dt-k1,random") -> Path:
+    """Online, DT k=1 and Random: DT 1 s below Online in phase 1 on every seed's common draws."""
+    base = load_scenario("reference")
+    sc = base.scaled(0.1)
+    specs = parse_methods(methods)
+    results = {}
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        times = np.sort(rng.uniform(0, sc.duration_s, 400))
+        common = rng.exponential(4.0 * seed, times.size)
+        for spec in specs:
+            shift = {"online": 0.0, "dt-k1": -1.0, "random": 20.0}[spec.name]
+            records = []
+            for i, t in enumerate(times):
+                phase = max(p for p, ph in enumerate(sc.phases) if ph.start_s <= t)
+                t = round(t / sc.step_s) * sc.step_s
+                latency = common[i] + 5.0 + (shift if phase == 1 or spec.name == "random" else 0.0)
+                records.append(TaskRecord(t, f"veh{i % 7:04d}", i, 0, 1e9, 1e6, 1, float(latency), phase))
+            results[(spec.name, seed)] = MethodResult(spec.name, seed, records, [], 1.0)
+    write_outputs(base, sc, specs, seeds, results, out, 0.1, 60.0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory) -> Path:
+    return _experiment(tmp_path_factory.mktemp("exp"), [1, 2, 3])
+
+
+def test_kept_results_hold_every_task_and_the_runs_metadata(experiment: Path, tmp_path: Path) -> None:
+    kept = keep([experiment], tmp_path / "exp")
+    tasks, meta = load(tmp_path / "exp")
+    full = report.read_tasks_csv(experiment / "tasks.csv")
+    assert len(tasks["latency_s"]) == len(full["latency_s"]) == 3 * 3 * 400
+    order = np.lexsort((full["task_id"], full["seed"], [["online", "dt-k1", "random"].index(m) for m in full["method"]]))
+    for col in ("method", "seed", "phase", "phase_name"):
+        assert (tasks[col] == full[col][order]).all(), col
+    assert np.allclose(tasks["sim_time"], full["sim_time"][order])
+    assert np.allclose(tasks["latency_s"], full["latency_s"][order], rtol=1e-7)  # float32 is what is kept
+    assert meta["seeds"] == [1, 2, 3] and meta["kept"]["from"][0]["commit"] == meta["commit"]
+    assert kept["kept"]["runs"][0] == {"method": "online", "seed": 1}
+    assert (tmp_path / "exp" / "tasks.npz").stat().st_size < 40_000
+
+
+def test_report_regenerates_tables_claims_and_figures_from_results_alone(experiment: Path, tmp_path: Path) -> None:
+    root = tmp_path / "results"
+    keep([experiment], root / "reference-inprocess")
+    (root / "NOTES.md").write_text("## Discussion\n\nWritten by hand.\n")
+    out = tmp_path / "docs" / "RESULTS.md"
+    assert cli.main(["report", str(root), "--out", str(out)]) == 0
+    md = out.read_text()
+    online = next(line for line in md.splitlines() if line.startswith("| Online |"))
+    assert online.count("±") == 12 and "(18.29)" in online  # 4 phases x 3 statistics, the paper's phase-1 mean
+    assert "Tasks per phase (mean over seeds):" in md
+    dt = next(line for line in md.splitlines() if line.startswith("| DT (k=1) lowers the phase-1 mean"))
+    assert "**holds**" in dt and "-1.00 ± 0.00 s" in dt  # the same 1 s on every seed's common draws
+    assert "**cannot tell**" in next(line for line in md.splitlines() if "phase-2 mean against Online" in line)
+    assert "Written by hand." in md and "int(n*q)" in md
+    for fig in ("reference-inprocess-phase-means.png", "reference-inprocess-over-time.png"):
+        assert (tmp_path / "docs" / "results" / fig).stat().st_size > 10_000
+
+
+def test_report_refuses_a_folder_without_kept_results_and_writes_nothing(tmp_path: Path, capsys) -> None:
+    (tmp_path / "results" / "broken").mkdir(parents=True)
+    (tmp_path / "results" / "broken" / "run.json").write_text(json.dumps({}))
+    out = tmp_path / "docs" / "RESULTS.md"
+    with pytest.raises(ResultsError, match="tasks.npz"):
+        write_results_md(tmp_path / "results", out)
+    assert not (tmp_path / "docs").exists()
+    assert cli.main(["report", str(tmp_path / "empty"), "--out", str(out)]) == 2
+    assert "no kept results" in capsys.readouterr().err
+    with pytest.raises(ResultsError, match="not a finished experiment"):
+        keep([tmp_path], tmp_path / "kept")
+    assert not (tmp_path / "kept").exists()
+
+
+def test_experiments_of_one_grid_are_kept_as_one(experiment: Path, tmp_path: Path) -> None:
+    more = _experiment(tmp_path / "more", [4, 5])
+    kept = keep([experiment, more], tmp_path / "both")
+    tasks, meta = load(tmp_path / "both")
+    assert meta["seeds"] == [1, 2, 3, 4, 5] and sorted(set(tasks["seed"].tolist())) == [1, 2, 3, 4, 5]
+    assert [f["seeds"] for f in kept["kept"]["from"]] == [[1, 2, 3], [4, 5]] and meta["wall_s_total"] == 120.0
+    with pytest.raises(ResultsError, match="more than one folder"):
+        keep([experiment, more, experiment], tmp_path / "twice")
+    other = _experiment(tmp_path / "other", [6], methods="online,random")
+    with pytest.raises(ResultsError, match="methods differs"):
+        keep([experiment, other], tmp_path / "mixed")
+    assert not (tmp_path / "twice").exists() and not (tmp_path / "mixed").exists()
+
+
+def test_binned_means() -> None:
+    t = np.array([10.0, 20.0, 150.0, 999.0])
+    means = binned_means(t, np.array([1.0, 3.0, 5.0, np.nan]), 100.0, 3)
+    assert means[0] == 2.0 and means[1] == 5.0 and np.isnan(means[2])
