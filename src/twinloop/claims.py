@@ -49,8 +49,9 @@ PAPER_CLAIMS = [
     Claim("DT (k=1) lowers the phase-1 mean against Online", "dt-k1", "online", "phase1", "mean"),
     Claim("DT (k=1) lowers the phase-2 mean against Online", "dt-k1", "online", "phase2", "mean"),
     Claim("DT (k=1) lowers the phase-2 P99 against Online", "dt-k1", "online", "phase2", "p99"),
-    *[Claim(f"Offline is worse than Online in {p}", "online", "offline", p, "mean") for p in
-      ("phase1", "phase2", "phase3")],
+    *[Claim(f"{name} is worse than Online in {p}", "online", method, p, "mean")
+      for method, name in (("offline", "Offline"), ("offline-reference", "Offline (reference)"))
+      for p in ("phase1", "phase2", "phase3")],
     *[Claim(f"Exploit with T_DT=500 is lower than with T_DT=250 in {p}", "exploit-500", "exploit-250", p, "mean")
       for p in ("phase1", "phase2")],
     Claim("k=2 lowers the phase-1 mean against k=1", "dt-k2", "dt-k1", "phase1", "mean"),

@@ -10,6 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import yaml
+
 from twinloop import plugins
 from twinloop.errors import InputError
 from twinloop.scenario import ScenarioError
@@ -22,11 +24,21 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _override(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"not KEY=VALUE: {text!r}")
+    try:
+        return key.strip(), yaml.safe_load(value)
+    except yaml.YAMLError as exc:
+        raise argparse.ArgumentTypeError(f"{key}: not a YAML value: {value!r} ({exc})") from None
+
+
 def _experiment(args: argparse.Namespace) -> int:
     from twinloop.experiment import run_experiment
 
     meta = run_experiment(args.scenario, args.methods, args.seeds, Path(args.out), args.time_scale,
-                          args.first_seed, args.jobs, not args.no_progress, args.engine)
+                          args.first_seed, args.jobs, not args.no_progress, args.engine, dict(args.set))
     print(f"wrote {args.out}/tasks.csv, table.md, table.csv, phase_means.png, trajectory.png, run.json "
           f"({meta['wall_s_total']:.0f} s)")
     print((Path(args.out) / "table.md").read_text())
@@ -43,6 +55,8 @@ def add_experiment(sub: argparse._SubParsersAction) -> None:
     ex.add_argument("--time-scale", type=float, default=1.0, help="shrink every phase and T_DT by F (0 < F <= 1)")
     ex.add_argument("--jobs", type=int, default=2, help="runs in parallel (processes; one at a time for services)")
     ex.add_argument("--no-progress", action="store_true")
+    ex.add_argument("--set", action="append", type=_override, default=[], metavar="KEY=VALUE",
+                    help="override a scenario value by its dotted key (YAML value), e.g. twin.sync_carries=weights")
     ex.add_argument("--engine", choices=plugins.engine_names(), default="inprocess",
                     help="inprocess: one process per run; services: the whole Zenoh stack per run (lockstep)")
     ex.set_defaults(fn=_experiment)

@@ -22,6 +22,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from importlib import metadata
 from pathlib import Path
 
+import yaml
 from tqdm import tqdm
 
 from twinloop import __version__, plugins, report
@@ -30,7 +31,7 @@ from twinloop.methods import MethodResult, MethodSpec, parse_methods, run_method
 from twinloop.offline import source_seed
 from twinloop.plugins import RunEngine, RunRequest
 from twinloop.records import RunRecords
-from twinloop.scenario import Scenario, load_scenario
+from twinloop.scenario import Scenario, load_scenario, with_overrides
 
 
 def run_inprocess(req: RunRequest) -> MethodResult:
@@ -85,9 +86,12 @@ def run_experiment(
     jobs: int = 2,
     show_progress: bool = True,
     engine: str = "inprocess",
+    overrides: dict[str, object] | None = None,
 ) -> dict:
     runner = plugins.load_engine(engine)  # an unknown engine fails before anything is written
     base = load_scenario(scenario)
+    if overrides:  # every run (and every process of a services run) loads the same file
+        base = with_overrides(base, overrides)
     sc = base.scaled(time_scale)
     specs = parse_methods(methods)
     online = parse_methods("online")[0]
@@ -95,6 +99,9 @@ def run_experiment(
         specs = [online, *specs]  # offline deploys the converged Online weights
     seed_list = list(range(first_seed, first_seed + seeds))
     out_dir.mkdir(parents=True, exist_ok=True)
+    if overrides:
+        scenario = str((out_dir / "scenario.yaml").resolve())
+        Path(scenario).write_text(yaml.safe_dump(base.model_dump(mode="json"), sort_keys=False))
     ckpt = out_dir / "checkpoints"
     ckpt.mkdir(exist_ok=True)
 
@@ -149,12 +156,12 @@ def run_experiment(
             bar.close()
         manager.shutdown()
     wall = time.perf_counter() - wall0
-    return write_outputs(base, sc, specs, seed_list, results, out_dir, time_scale, wall, engine)
+    return write_outputs(base, sc, specs, seed_list, results, out_dir, time_scale, wall, engine, overrides or {})
 
 
 def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: list[int],
                   results: dict[tuple[str, int], MethodResult], out_dir: Path, time_scale: float,
-                  wall_s: float, engine: str = "inprocess") -> dict:
+                  wall_s: float, engine: str = "inprocess", overrides: dict | None = None) -> dict:
     runs = [RunRecords(spec.name, seed, results[(spec.name, seed)].records, results[(spec.name, seed)].events)
             for spec in specs for seed in seeds]
     meta = {
@@ -162,6 +169,7 @@ def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: 
         "scenario": base.name,
         "engine": engine,
         "time_scale": time_scale,
+        "overrides": overrides or {},
         "resolved_scenario": json.loads(sc.model_dump_json()),
         "methods": [{"name": s.name, "label": s.label, **{k: v for k, v in s.__dict__.items() if k != "name"}}
                     for s in specs],

@@ -30,6 +30,7 @@ class ResultsError(InputError):
 
 
 REFERENCE_TRACES = {"online": "online.csv", "dt-k1": "1_500.csv"}  # the reference's own runs (one each)
+PAPER_ROW = {"offline-reference": "Offline"}  # methods compared with a paper row of another label
 
 
 def keep(run_dirs: list[Path], dest: Path) -> dict:
@@ -122,7 +123,7 @@ def table_lines(stats: dict, methods: list[str], phases: list[str], labels: dict
             for j, stat in enumerate(report.STATS):
                 mean, half = _cell(stats, method, phase, stat, seeds)
                 text = "-" if not math.isfinite(mean) else f"{mean:.2f}" + (f" ± {half:.2f}" if math.isfinite(half) else "")
-                ref = paper.get(labels.get(method, method)) if paper else None
+                ref = paper.get(PAPER_ROW.get(method, labels.get(method, method))) if paper else None
                 cells.append(text + (f" ({ref[3 * i + j]:.2f})" if ref and i < 4 else ""))
         lines.append("| " + " | ".join([labels.get(method, method), *cells]) + " |")
     lines += ["", "Tasks per phase (mean over seeds): " + ", ".join(
@@ -135,8 +136,11 @@ def claim_lines(stats: dict) -> list[str]:
     lines = ["| claim | seeds | baseline | difference (95 % CI) | relative | verdict |", "|---|---|---|---|---|---|"]
     for c in claims.PAPER_CLAIMS:
         v = claims.judge(stats, c)
+        if v.seeds == 0:  # a method this grid did not run
+            continue
         lines.append(f"| {c.text} ({c.stat}; {c.method} - {c.baseline}) | {v.seeds} | {v.baseline_mean:.2f} s | "
-                     f"{v.diff_mean:+.2f} ± {v.diff_ci95:.2f} s | {100 * v.relative:+.1f} % | **{v.verdict}** |")
+                     f"{v.diff_mean:+.2f} ± {v.diff_ci95:.2f} s | {100 * v.relative:+.1f} % | **{v.verdict}** |"
+                     .replace("± nan s", "s (one seed: no interval)"))
     return lines
 
 
@@ -166,10 +170,10 @@ def plot_over_time(tasks: dict[str, np.ndarray], methods: list[str], out_path: P
                                           tasks["latency_s"][sel & (tasks["seed"] == s)], bin_s, n_bins) for s in seeds])
         mean = np.nanmean(per_seed, axis=0)
         half = np.array([report.ci95_half_width(col[np.isfinite(col)]) for col in per_seed.T])
-        ax.plot(centres, mean, color=f"C{i}", lw=1.4, label=f"{labels.get(method, method)} ({len(seeds)} seeds)")
+        ax.plot(centres, mean, color=f"C{i}", lw=1.4, label=f"{labels.get(method, method)} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
         if np.isfinite(half).any():
             ax.fill_between(centres, mean - half, mean + half, color=f"C{i}", alpha=0.25, lw=0)
-    drawn = "no reference traces (pass --reference-data to draw them)"
+    drawn = "no reference traces (they are drawn next to full-length runs with --reference-data)"
     if reference_dir is not None:
         found = [(m, Path(reference_dir) / f) for m, f in REFERENCE_TRACES.items() if m in methods]
         found = [(m, f) for m, f in found if f.is_file()]
@@ -223,11 +227,12 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
         report.plot_phase_means(rows, bars, labels)
         over_time = figures / f"{folder.name}-over-time.png"
         starts = [p["start_s"] for p in meta["resolved_scenario"]["phases"][1:]]
+        scale = meta["time_scale"]  # the reference ran at full length: its traces only next to full-length runs
         shown = plot_over_time(tasks, [m for m in ("online", "dt-k1") if m in methods], over_time, starts, labels,
-                               reference_dir)
+                               reference_dir if scale == 1 else None, bin_s=100.0 * scale)
         written += [bars, over_time]
         lines += [f"![phase means]({bars.relative_to(out.parent)})", "",
-                  f"Mean latency per 100 s over time, mean over seeds with its 95 % band; {shown}.", "",
+                  f"Mean latency per {100 * scale:g} s over time, mean over seeds with its 95 % band; {shown}.", "",
                   f"![over time]({over_time.relative_to(out.parent)})", ""]
     notes = root / NOTES_FILE
     if notes.is_file():

@@ -334,6 +334,25 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     return parse_scenario(data, str(path))
 
 
+def with_overrides(sc: Scenario, overrides: dict[str, object]) -> Scenario:
+    """`sc` with dotted keys set (`twin.sync_carries` -> "weights", `phases.1.vehicles` -> 80): the ablations and
+    sensitivities of an experiment without a scenario file. ScenarioError (nothing changed) for a key the
+    scenario does not have or a value it refuses."""
+    data = sc.model_dump(mode="json")
+    for key, value in overrides.items():
+        node, parts = data, key.split(".")
+        for depth, part in enumerate(parts):
+            index = int(part) if isinstance(node, list) and part.isdigit() else part
+            if (isinstance(node, dict) and index not in node) or (isinstance(node, list) and not (
+                    isinstance(index, int) and index < len(node))):
+                raise ScenarioError(f"--set {key}: the scenario has no {'.'.join(parts[:depth + 1])}")
+            if depth == len(parts) - 1:
+                node[index] = value
+            else:
+                node = node[index]
+    return parse_scenario(data, f"{sc.name} with --set {', '.join(overrides)}")
+
+
 def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
     try:
         return Scenario.model_validate(data)

@@ -50,6 +50,6 @@ def test_a_paired_difference_is_judged_by_its_interval() -> None:
 
 
 def test_the_paper_claims_name_table_i_methods_and_the_scenario_phases() -> None:
-    assert {c.method for c in PAPER_CLAIMS} | {c.baseline for c in PAPER_CLAIMS} <= set(TABLE_I)
+    assert {c.method for c in PAPER_CLAIMS} | {c.baseline for c in PAPER_CLAIMS} <= {*TABLE_I, "offline-reference"}
     assert {c.phase for c in PAPER_CLAIMS} <= {"phase1", "phase2", "phase3"}
     assert {c.stat for c in PAPER_CLAIMS} <= {"mean", "p90", "p99"} and {c.kind for c in PAPER_CLAIMS} == {"lower", "similar"}

@@ -51,6 +51,11 @@ def test_cli_experiment_argument_errors(tmp_path: Path, capsys) -> None:
     with pytest.raises(SystemExit):
         cli.main(["experiment", "--engine", "warp", "--out", str(out)])
     assert "invalid choice: 'warp'" in capsys.readouterr().err
+    assert cli.main(["experiment", "--set", "twin.nope=1", "--out", str(out), "--no-progress"]) == 2
+    assert "--set twin.nope: the scenario has no twin.nope" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["experiment", "--set", "twin.t_dt_s", "--out", str(out)])
+    assert "not KEY=VALUE" in capsys.readouterr().err
     assert not out.exists()
 
 

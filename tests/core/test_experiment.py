@@ -39,6 +39,18 @@ def test_run_experiment_hands_each_run_to_the_engine_named(tmp_path: Path, monke
         assert {(r["method"], r["seed"]) for r in csv.DictReader(fh)} == {("online", "1"), ("random", "1"), ("offline", "1")}
 
 
+def test_overrides_reach_every_run_as_one_scenario_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    with_plugins(monkeypatch, plugins.ENGINES, fake="helpers:FAKE_ENGINE")
+    meta = run_experiment("reference", "online", 1, tmp_path, time_scale=0.02, show_progress=False, engine="fake",
+                          overrides={"twin.sync_carries": "weights", "phases.1.vehicles": 70})
+    runs = [json.loads(line) for line in (tmp_path / "fake" / "runs.jsonl").read_text().splitlines()]
+    assert {r["scenario"] for r in runs} == {str((tmp_path / "scenario.yaml").resolve())}
+    written = load_scenario(tmp_path / "scenario.yaml")
+    assert (written.twin.sync_carries, written.phases[1].vehicles) == ("weights", 70)
+    assert meta["overrides"] == {"twin.sync_carries": "weights", "phases.1.vehicles": 70}
+    assert meta["resolved_scenario"]["phases"][1]["vehicles"] == 70
+
+
 def test_an_unknown_engine_fails_before_anything_is_written(tmp_path: Path) -> None:
     with pytest.raises(plugins.PluginError, match="unknown engine 'warp'"):
         run_experiment("reference", "online", 1, tmp_path / "o", engine="warp")

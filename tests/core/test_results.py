@@ -16,10 +16,10 @@ from twinloop.results import ResultsError, binned_means, keep, load, write_resul
 from twinloop.scenario import load_scenario
 
 
-def _experiment(out: Path, seeds: list[int], methods: str = "online,dt-k1,random") -> Path:
+def _experiment(out: Path, seeds: list[int], methods: str = "online,dt-k1,random", scale: float = 0.1) -> Path:
     """Online, DT k=1 and Random: DT 1 s below Online in phase 1 on every seed's common draws."""
     base = load_scenario("reference")
-    sc = base.scaled(0.1)
+    sc = base.scaled(scale)
     specs = parse_methods(methods)
     results = {}
     for seed in seeds:
@@ -35,7 +35,7 @@ def _experiment(out: Path, seeds: list[int], methods: str = "online,dt-k1,random
                 latency = common[i] + 5.0 + (shift if phase == 1 or spec.name == "random" else 0.0)
                 records.append(TaskRecord(t, f"veh{i % 7:04d}", i, 0, 1e9, 1e6, 1, float(latency), phase))
             results[(spec.name, seed)] = MethodResult(spec.name, seed, records, [], 1.0)
-    write_outputs(base, sc, specs, seeds, results, out, 0.1, 60.0)
+    write_outputs(base, sc, specs, seeds, results, out, scale, 60.0)
     return out
 
 
@@ -72,6 +72,7 @@ def test_report_regenerates_tables_claims_and_figures_from_results_alone(experim
     dt = next(line for line in md.splitlines() if line.startswith("| DT (k=1) lowers the phase-1 mean"))
     assert "**holds**" in dt and "-1.00 ± 0.00 s" in dt  # the same 1 s on every seed's common draws
     assert "**cannot tell**" in next(line for line in md.splitlines() if "phase-2 mean against Online" in line)
+    assert "Offline is worse" not in md  # a claim about a method this grid did not run is left out
     assert "Written by hand." in md and "int(n*q)" in md
     for fig in ("reference-inprocess-phase-means.png", "reference-inprocess-over-time.png"):
         assert (tmp_path / "docs" / "results" / fig).stat().st_size > 10_000
@@ -103,6 +104,18 @@ def test_experiments_of_one_grid_are_kept_as_one(experiment: Path, tmp_path: Pat
     with pytest.raises(ResultsError, match="methods differs"):
         keep([experiment, other], tmp_path / "mixed")
     assert not (tmp_path / "twice").exists() and not (tmp_path / "mixed").exists()
+
+
+def test_the_references_traces_are_drawn_next_to_full_length_runs_only(experiment: Path, tmp_path: Path) -> None:
+    ref = tmp_path / "reference"
+    ref.mkdir()
+    (ref / "online.csv").write_text("sim_time,vid,latency_s\n1.0,init_1,3.5\n700.0,init_2,9.0\n")
+    keep([experiment], tmp_path / "scaled" / "a")
+    write_results_md(tmp_path / "scaled", tmp_path / "d1" / "RESULTS.md", ref)
+    assert "no reference traces" in (tmp_path / "d1" / "RESULTS.md").read_text()  # a 0.1-length grid
+    keep([_experiment(tmp_path / "full", [1, 2], scale=1.0)], tmp_path / "long" / "a")
+    write_results_md(tmp_path / "long", tmp_path / "d2" / "RESULTS.md", ref)
+    assert "dashed: the reference's own runs (online.csv)" in (tmp_path / "d2" / "RESULTS.md").read_text()
 
 
 def test_binned_means() -> None:

@@ -7,7 +7,14 @@ from pathlib import Path
 import pytest
 import yaml
 
-from twinloop.scenario import Scenario, ScenarioError, load_scenario, parse_scenario, shipped_scenarios
+from twinloop.scenario import (
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    parse_scenario,
+    shipped_scenarios,
+    with_overrides,
+)
 
 
 @pytest.fixture(scope="module")
@@ -203,3 +210,16 @@ def test_scaled(ref: Scenario) -> None:
 def test_scaled_out_of_range_raises(ref: Scenario, factor: float) -> None:
     with pytest.raises(ScenarioError):
         ref.scaled(factor)
+
+
+def test_overrides_set_dotted_keys_and_refuse_what_the_scenario_lacks(ref: Scenario) -> None:
+    sc = with_overrides(ref, {"twin.sync_carries": "weights", "phases.1.vehicles": 80,
+                              "vehicles.newcomer_init": "clone"})
+    assert (sc.twin.sync_carries, sc.phases[1].vehicles, sc.vehicles.newcomer_init) == ("weights", 80, "clone")
+    assert ref.twin.sync_carries == "full" and ref.phases[1].vehicles == 65  # the original is unchanged
+    with pytest.raises(ScenarioError, match="no twin.sync_carrie"):
+        with_overrides(ref, {"twin.sync_carrie": "weights"})
+    with pytest.raises(ScenarioError, match="no phases.9"):
+        with_overrides(ref, {"phases.9.vehicles": 3})
+    with pytest.raises(ScenarioError, match="sync_carries"):
+        with_overrides(ref, {"twin.sync_carries": "everything"})  # the model's own validation names the key
