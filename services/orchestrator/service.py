@@ -54,8 +54,8 @@ from services.common import (
     fetch_run_info,
     setup_logging,
 )
-from services.orchestrator.detector import ChangeDetector
 from twinloop import report
+from twinloop.detector import ChangeDetector
 from twinloop.records import RunRecords, TaskRecord
 from twinloop.scenario import Scenario
 from twinloop.schedule import TwinJobSlot, TwinPlan, TwinSchedule

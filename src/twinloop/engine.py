@@ -37,6 +37,7 @@ from twinloop.world import (  # noqa: F401  (re-exported: the engine's public vo
 )
 
 Hook = Callable[["Engine"], None]
+TickHook = Callable[["Engine", list[TaskRecord]], None]  # after a tick, with its task records
 
 
 class LocalAgents:
@@ -73,6 +74,7 @@ class Engine:
         self.sc = scenario
         self.seed = seed
         self.before_tasks: list[Hook] = []
+        self.after_tick: list[TickHook] = []
         self.records: list[TaskRecord] = []
         self.removed_agents: dict[str, AgentState] = {}
         self.keep_removed_agents = False
@@ -170,7 +172,10 @@ class Engine:
             hook(self)
 
     def step(self) -> None:
-        self.records.extend(self.loop.step())
+        records = self.loop.step()
+        self.records.extend(records)
+        for hook in self.after_tick:  # what the PT publishes after each tick (TickMetrics), for observers
+            hook(self, records)
 
     def run_until(self, t_end: float, progress: Callable[[float], None] | None = None) -> None:
         while self.t < t_end - 1e-9:

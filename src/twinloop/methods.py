@@ -1,7 +1,7 @@
 """The methods of Table I and how one of them runs on the physical side.
 
-Names: random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>] (T = T_DT in
-simulated seconds, default the scenario's). `all` is the ten rows of Table I.
+Names: random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>],
+dt-detect[-<T>] (T = T_DT in simulated seconds, default the scenario's). `all` is the ten rows of Table I.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from twinloop.checkpoint import save_agents
+from twinloop.detector import ChangeDetector
 from twinloop.engine import Engine, TaskRecord
 from twinloop.offline import OfflineAgents, online_checkpoint
 from twinloop.scenario import Scenario, ScenarioError
@@ -32,6 +33,7 @@ class MethodSpec:
     multi: bool = False
     exploit: bool = False
     offline: str = ""  # "paired" (frozen at tau_min) or "reference" (as the reference code): twinloop.offline
+    detect: bool = False  # the twin triggers when the change detector fires (twinloop.detector), not on a schedule
 
     @property
     def label(self) -> str:
@@ -43,6 +45,8 @@ class MethodSpec:
             return "Offline" if self.offline == "paired" else "Offline (reference)"
         if self.exploit:
             return f"Exploit ({t})"
+        if self.detect:
+            return f"DT detect ({t})"
         if self.k is None:
             return "Online"
         return f"DT {'multi ' if self.multi else ''}k={self.k} ({t})"
@@ -58,11 +62,13 @@ def parse_method(name: str) -> MethodSpec:
         return MethodSpec(name, learning=False, offline="paired" if name == "offline" else "reference")
     if m := re.fullmatch(r"exploit-(\d+(?:\.\d+)?)", name):
         return MethodSpec(name, k=1, t_dt_s=float(m[1]), exploit=True)
+    if m := re.fullmatch(r"dt-detect(?:-(\d+(?:\.\d+)?))?", name):
+        return MethodSpec(name, t_dt_s=float(m[1]) if m[1] else None, detect=True)
     if m := re.fullmatch(r"dt-(multi-)?k(\d+)(?:-(\d+(?:\.\d+)?))?", name):
         return MethodSpec(name, k=int(m[2]), t_dt_s=float(m[3]) if m[3] else None, multi=bool(m[1]))
     raise ScenarioError(
         f"unknown method {name!r}: use random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], "
-        "dt-multi-k<k>[-<T>] or all"
+        "dt-multi-k<k>[-<T>], dt-detect[-<T>] or all"
     )
 
 
@@ -109,10 +115,20 @@ def run_method(
         engine.keep_removed_agents = True  # the checkpoint holds every vehicle's last weights
 
     twin: TwinWorker | None = None
-    if spec.k is not None:
-        schedule = TwinSchedule(sc, seed, spec.k)
+    if spec.k is not None or spec.detect:
+        schedule = TwinSchedule(sc, seed, spec.k)  # detect: no scheduled triggers
         plan = schedule.plan(spec.t_dt_s * time_scale if spec.t_dt_s is not None else None, spec.multi, spec.exploit)
         twin = TwinWorker()
+        detected: list[float] = []  # detection times not yet triggered (they trigger at the next tick boundary)
+
+        def trigger(e: Engine, t_trig: float) -> None:
+            job = schedule.begin(f"trigger-{schedule.accepted}", e.t, plan)
+            if job is None:  # the twin is still busy: this trigger is skipped
+                events.append({"kind": "skipped", "time_s": t_trig})
+                return
+            snap = e.snapshot()
+            twin.submit(sc, snap, job.seed, plan.multi, plan.t_dt_s)
+            events.append({"kind": "trigger", "time_s": e.t, "vehicles": len(snap.vehicles)})
 
         def dt_hook(e: Engine) -> None:
             if (job := schedule.sync_due(e.t)) is not None:
@@ -127,14 +143,21 @@ def run_method(
                 twin_stats.append({"trigger": job.index, "sim_s": result.sim_s, "wall_s": result.wall_s,
                                    "scenarios": [s.__dict__ for s in result.scenarios]})
                 schedule.end(job.job_id)
-            for t_trig in schedule.triggers_due(e.t):
-                job = schedule.begin(f"trigger-{schedule.accepted}", e.t, plan)
-                if job is None:  # the twin is still busy: this trigger is skipped
-                    events.append({"kind": "skipped", "time_s": t_trig})
-                    continue
-                snap = e.snapshot()
-                twin.submit(sc, snap, job.seed, plan.multi, plan.t_dt_s)
-                events.append({"kind": "trigger", "time_s": e.t, "vehicles": len(snap.vehicles)})
+            for t_trig in [*schedule.triggers_due(e.t), *detected]:
+                trigger(e, t_trig)
+            detected.clear()
+
+        if spec.detect:
+            detector = ChangeDetector(sc.detector)
+
+            def observe(e: Engine, records: list[TaskRecord]) -> None:  # what the orchestrator sees of a tick
+                det = detector.observe(e.t, [r.demand_cycles for r in records], [r.data_bits for r in records],
+                                       [r.latency_s for r in records], float(e.server_rate.sum()), len(e.fleet))
+                if det is not None:
+                    detected.append(det.t)
+                    events.append({"kind": "detected", "time_s": det.t, "feature": det.feature, "change": det.change})
+
+            engine.after_tick.append(observe)
 
         engine.before_tasks.append(dt_hook)
     try:

@@ -199,6 +199,24 @@ class DetectorConfig(_Strict):
     min_tasks: int = Field(40, ge=1, description="a window with fewer tasks is not summarised (too noisy)")
 
 
+class OutageConfig(_Strict):
+    """Unannounced RSU outages: no phase marks them, so a trigger schedule cannot know when they come. Each run
+    draws them from its own seeded stream: `count` outages, each of one RSU drawn uniformly, starting uniformly in
+    [earliest_s, latest_s - duration_s]; during one the RSU works at `rate_factor` of its phase's rate."""
+
+    count: int = Field(ge=1)
+    duration_s: float = Field(gt=0)
+    rate_factor: float = Field(gt=0, le=1, description="the RSU's rate during an outage, as a fraction")
+    earliest_s: float = Field(ge=0)
+    latest_s: float
+
+    @model_validator(mode="after")
+    def _window(self) -> OutageConfig:
+        if self.latest_s - self.duration_s < self.earliest_s:
+            raise ValueError("an outage must fit between earliest_s and latest_s")
+        return self
+
+
 class RandomPolicyConfig(_Strict):
     local_probability: float = Field(1.0 / 17.0, ge=0, le=1)
 
@@ -216,6 +234,7 @@ class Scenario(_Strict):
     agent: AgentConfig = AgentConfig()
     twin: TwinConfig
     detector: DetectorConfig = DetectorConfig()
+    outages: OutageConfig | None = None
     random_policy: RandomPolicyConfig = RandomPolicyConfig()
 
     @model_validator(mode="after")
@@ -289,7 +308,7 @@ class Scenario(_Strict):
         return times
 
     def scaled(self, factor: float) -> Scenario:
-        """Shrink every phase, trigger offset and T_DT by `factor` (0 < factor <= 1) for quick runs."""
+        """Shrink every phase, trigger offset, outage and T_DT by `factor` (0 < factor <= 1) for quick runs."""
         if not 0 < factor <= 1:
             raise ScenarioError(f"time scale must be in (0, 1], got {factor}")
         if factor == 1:
@@ -302,6 +321,9 @@ class Scenario(_Strict):
         tw["trigger_offsets_s"] = {k: [o * factor for o in v] for k, v in tw["trigger_offsets_s"].items()}
         tw["t_dt_s"] *= factor
         data["mobility"]["count_control_after_s"] *= factor
+        if data["outages"] is not None:
+            for key in ("duration_s", "earliest_s", "latest_s"):
+                data["outages"][key] *= factor
         data["name"] = f"{self.name}@{factor:g}"
         return Scenario.model_validate(data)
 

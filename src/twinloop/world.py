@@ -18,7 +18,7 @@ from twinloop.scenario import Scenario
 AgentState = dict  # see twinloop.agent (kept here so this module does not import torch)
 
 # keys of the independent random streams derived from one run seed
-STREAM_SUMO, STREAM_VEHICLE, STREAM_AGENT, STREAM_TWIN, STREAM_MENTOR = 1, 2, 3, 4, 5
+STREAM_SUMO, STREAM_VEHICLE, STREAM_AGENT, STREAM_TWIN, STREAM_MENTOR, STREAM_OUTAGE = 1, 2, 3, 4, 5, 6
 
 
 def stream_seed(seed: int, *key: int) -> int:
@@ -104,6 +104,27 @@ class DueTasks:
         return len(self.vids)
 
 
+@dataclass(frozen=True)
+class Outage:
+    server: int
+    start_s: float
+    end_s: float
+
+
+def draw_outages(sc: Scenario, seed: int) -> list[Outage]:
+    """The run's unannounced RSU outages (scenario `outages`), drawn from its own stream: none without them."""
+    cfg = sc.outages
+    if cfg is None:
+        return []
+    rng = np.random.default_rng(stream_seed(seed, STREAM_OUTAGE))
+    out = []
+    for _ in range(cfg.count):
+        server = int(rng.integers(sc.n_servers))
+        start = float(rng.uniform(cfg.earliest_s, cfg.latest_s - cfg.duration_s))
+        out.append(Outage(server, start, start + cfg.duration_s))
+    return sorted(out, key=lambda o: o.start_s)
+
+
 class World:
     """The physical world of one run without its agents: SUMO mobility, servers, the fleet, phases and
     task generation. The in-process `Engine` and the pt_simulator service both drive one of these.
@@ -134,6 +155,7 @@ class World:
         sumo_seed = stream_seed(seed, STREAM_SUMO) % (2**31 - 1)
         self.mobility = mobility or make_mobility(scenario.mobility, scenario.step_s, sumo_seed)
         self.mobility.start()
+        self.outages = draw_outages(scenario, seed)
         self._apply_phase(0)
 
     def place_initial(self) -> None:
@@ -143,6 +165,7 @@ class World:
             return
         self.server_rate = snap.server_rate_hz.copy()
         self.base_rate = snap.server_rate_hz.copy()
+        self.phase_rate = snap.server_rate_hz.copy()
         self.server_load = snap.server_load_cycles.copy()
         for v in snap.vehicles:
             self.add_vehicle(v.vid, v)
@@ -187,10 +210,19 @@ class World:
     def _apply_phase(self, index: int) -> None:
         self.phase = index
         ph = self.sc.phases[index]
-        self.server_rate = self.base_rate.copy()
+        self.phase_rate = self.base_rate.copy()
         for j, rate in ph.server_rates_hz.items():
-            self.server_rate[j] = rate
+            self.phase_rate[j] = rate
+        self.server_rate = self.phase_rate.copy()
         self.mobility.set_speed_factor(ph.speed_factor)
+
+    def _apply_outages(self) -> None:
+        """Each RSU in an outage at t works at the outage's fraction of its phase rate (scenario `outages`)."""
+        rate = self.phase_rate.copy()
+        for out in self.outages:
+            if out.start_s <= self.t < out.end_s:
+                rate[out.server] = self.phase_rate[out.server] * self.sc.outages.rate_factor
+        self.server_rate = rate
 
     # ---- the tick, first half: time, phase, fleet, drain ----------------------------------------
     def advance(self) -> None:
@@ -199,6 +231,8 @@ class World:
         phase = self.sc.phase_index(self.t)
         if phase != self.phase:
             self._apply_phase(phase)
+        if self.outages:
+            self._apply_outages()
         self._control_vehicle_count()
         self.server_load = physics.drain(self.server_load, self.server_rate, self.step_s)
         self.fleet.load = physics.drain(self.fleet.load, self.fleet.rate, self.step_s)

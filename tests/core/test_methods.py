@@ -39,6 +39,7 @@ def test_table_i_names() -> None:
         ("online", MethodSpec("online")),
         ("offline", MethodSpec("offline", learning=False, offline="paired")),
         ("offline-reference", MethodSpec("offline-reference", learning=False, offline="reference")),
+        ("dt-detect-100", MethodSpec("dt-detect-100", t_dt_s=100.0, detect=True)),
         ("exploit-250", MethodSpec("exploit-250", k=1, t_dt_s=250.0, exploit=True)),
         ("exploit-500", MethodSpec("exploit-500", k=1, t_dt_s=500.0, exploit=True)),
         ("dt-k1", MethodSpec("dt-k1", k=1)),
@@ -59,7 +60,8 @@ def test_parse_method(name: str, expected: MethodSpec) -> None:
     ("name", "label"),
     [("dt-k1", "DT k=1 (T_DT=500)"), ("exploit-250", "Exploit (T_DT=250)"), ("random", "Random"),
      ("online", "Online"), ("offline", "Offline"), ("offline-reference", "Offline (reference)"), ("dt-multi-k2", "DT multi k=2 (T_DT=500)"),
-     ("dt-k2-250", "DT k=2 (T_DT=250)"), ("dt-multi-k4-100.5", "DT multi k=4 (T_DT=100.5)")],
+     ("dt-k2-250", "DT k=2 (T_DT=250)"), ("dt-multi-k4-100.5", "DT multi k=4 (T_DT=100.5)"),
+     ("dt-detect", "DT detect (T_DT=500)"), ("dt-detect-250", "DT detect (T_DT=250)")],
 )
 def test_labels(name: str, label: str) -> None:
     assert parse_method(name).label == label
@@ -115,3 +117,19 @@ def test_online_checkpoint_then_offline_from_the_next_seed(tmp_path: Path) -> No
     reference = run_method(sc, parse_method("offline-reference"), 1, checkpoint_dir=tmp_path)
     assert [r.task_id for r in reference.records] == [r.task_id for r in offline.records]
     assert [r.action for r in reference.records] != [r.action for r in offline.records]  # at tau_start, not tau_min
+
+
+def test_dt_detect_triggers_the_twin_at_the_tick_after_each_detection() -> None:
+    data = _grid_scenario(0.1).model_dump()  # 350 simulated seconds: phases at 50, 150, 250 s
+    data["detector"].update(window_s=10.0, cooldown_s=30.0, min_tasks=10)
+    sc = parse_scenario(data)
+    out = run_method(sc, parse_method("dt-detect"), 1, time_scale=0.1)
+    detected = [e for e in out.events if e["kind"] == "detected"]
+    triggers = [e for e in out.events if e["kind"] in ("trigger", "skipped")]
+    assert detected and len(triggers) == len(detected)
+    for det, trig in zip(detected, triggers, strict=True):
+        assert trig["time_s"] == pytest.approx(det["time_s"] + sc.step_s) or trig["kind"] == "skipped"
+    assert any(50.0 <= d["time_s"] < 70.0 for d in detected)  # phase 1 (more vehicles, other tasks) is seen
+    assert [e["kind"] for e in out.events].count("sync") == len(out.twin) > 0
+    again = run_method(sc, parse_method("dt-detect"), 1, time_scale=0.1)
+    assert again.events == out.events and [r.action for r in again.records] == [r.action for r in out.records]

@@ -41,7 +41,7 @@ def _ref_data() -> dict:
 
 
 def test_shipped_scenarios_load(ref: Scenario, paper: Scenario) -> None:
-    assert shipped_scenarios() == ["paper", "reference"]
+    assert shipped_scenarios() == ["outages", "paper", "reference"]
     for sc, name in ((ref, "reference"), (paper, "paper")):
         assert sc.name == name
         assert sc.n_servers == 16
@@ -223,3 +223,11 @@ def test_overrides_set_dotted_keys_and_refuse_what_the_scenario_lacks(ref: Scena
         with_overrides(ref, {"phases.9.vehicles": 3})
     with pytest.raises(ScenarioError, match="sync_carries"):
         with_overrides(ref, {"twin.sync_carries": "everything"})  # the model's own validation names the key
+
+
+def test_outages_must_fit_their_window(ref: Scenario) -> None:
+    data = ref.model_dump()
+    data["outages"] = {"count": 2, "duration_s": 300.0, "rate_factor": 0.05, "earliest_s": 600.0, "latest_s": 800.0}
+    with pytest.raises(ScenarioError, match="outages: .*fit between earliest_s and latest_s"):
+        parse_scenario(data)
+    assert load_scenario("outages").outages.count == 4 and load_scenario("reference").outages is None

@@ -9,6 +9,7 @@ from helpers import grid_scenario
 from twinloop.engine import Engine, stream_seed
 from twinloop.mobility import GridWalkMobility
 from twinloop.scenario import load_scenario, parse_scenario
+from twinloop.world import draw_outages
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 
@@ -58,6 +59,35 @@ def test_server_rates_follow_phase() -> None:
         np.testing.assert_array_equal(e.server_rate, base)
     finally:
         e.close()
+
+
+def test_outages_slow_one_rsu_for_their_duration_and_differ_by_seed() -> None:
+    data = grid_scenario(0.02, small_agent=True).model_dump()  # phases 0-10-30-50-70 s
+    data["outages"] = {"count": 2, "duration_s": 6.0, "rate_factor": 0.1, "earliest_s": 32.0, "latest_s": 68.0}
+    sc = parse_scenario(data)
+    assert draw_outages(sc, 1) != draw_outages(sc, 2) and draw_outages(sc, 1) == draw_outages(sc, 1)
+    e = Engine(sc, 1)
+    try:
+        outages = e.world.outages
+        assert len(outages) == 2 and all(o.start_s >= 32.0 and o.end_s <= 68.0 for o in outages)
+        base = np.array([s.rate_hz for s in sc.servers])
+        slowed = 0
+        while e.t < sc.duration_s - 1e-9:
+            e.step()
+            expected = base.copy()  # the phase's rates (phase 2 degrades eight RSUs) ...
+            for j, rate in sc.phases[e.phase].server_rates_hz.items():
+                expected[j] = rate
+            for o in outages:  # ... and a tenth of them for an RSU in an outage
+                if o.start_s <= e.t < o.end_s:
+                    expected[o.server] *= 0.1
+                    slowed += 1
+            np.testing.assert_array_equal(e.server_rate, expected)
+            assert e.phase == sc.phase_index(e.t)  # unannounced: the phases do not change for them
+    finally:
+        e.close()
+    assert slowed == 2 * 12  # two outages of 6 s, 12 ticks each
+    assert sc.scaled(0.5).outages.latest_s == 34.0  # a time scale shrinks them with everything else
+    assert draw_outages(grid_scenario(0.02), 1) == []
 
 
 class HidingMobility(GridWalkMobility):

@@ -1,11 +1,11 @@
-"""services.orchestrator.detector: the ChangeDetector on synthetic per-tick task streams."""
+"""twinloop.detector: the ChangeDetector on synthetic per-tick task streams."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.orchestrator.detector import ChangeDetector
+from twinloop.detector import ChangeDetector
 from twinloop.scenario import DetectorConfig
 
 STEP = 0.5

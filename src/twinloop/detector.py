@@ -1,4 +1,5 @@
-"""A change detector on the streams the orchestrator observes (never on the scenario's phase announcements).
+"""A change detector on the streams the orchestrator (and an in-process `dt-detect` run) observes, never on the
+scenario's phase announcements.
 
 Every `window_s` simulated seconds it summarises the window: mean task demand and data size, arrival
 rate per vehicle, total RSU capacity, vehicle count, mean latency. Once a reference window is set (the
