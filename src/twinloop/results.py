@@ -187,8 +187,8 @@ def plot_over_time(tasks: dict[str, np.ndarray], methods: list[str], out_path: P
         ax.axvline(start, color="grey", ls=":", lw=0.8)
     ax.set_xlabel("simulation time (s)")
     ax.set_ylabel(f"mean latency per {bin_s:g} s (s)")
-    ax.set_yscale("log")
-    ax.grid(alpha=0.3, which="both")
+    ax.set_ylim(bottom=0)  # linear: an interval's lower end may reach below zero with few seeds
+    ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
     report.save_figure(fig, out_path)
     return drawn
