@@ -192,7 +192,9 @@ class DigitalTwin:
         if len(status) != self.sc.n_servers:
             raise RemoteError(f"{len(status)}/{self.sc.n_servers} RSUs answered")
         status.sort(key=lambda s: s.server)
+        t_world = time.perf_counter()
         blobs = self.transport.agent_blobs([v.vid for v in world.vehicles])
+        t_blobs = time.perf_counter()
         agents = {}
         for vid, blob in blobs.items():
             try:
@@ -216,8 +218,9 @@ class DigitalTwin:
         with self.lock:
             self.jobs[trig.job_id] = job
         self.snapshots[trig.job_id] = snap
-        log.info("job %s: snapshot at t=%g s, %d agents, %.3f s", trig.job_id, world.time_s, len(agents),
-                 time.perf_counter() - t0)
+        log.info("job %s: snapshot at t=%g s, %d agents, %.3f s (world and RSUs %.3f s, agent states %.3f s, "
+                 "decoding %.3f s)", trig.job_id, world.time_s, len(agents), time.perf_counter() - t0, t_world - t0,
+                 t_blobs - t_world, time.perf_counter() - t_blobs)
         return job
 
     # ---- stage 2 --------------------------------------------------------------------------------
