@@ -2,7 +2,7 @@
 
 `twinloop keep RUN_DIR [RUN_DIR ...] results/NAME` packs one grid, run as one or several experiments (other
 seeds in each), into `results/NAME/`: per run (method, seed) the tick of each task (uint16), its phase (uint8)
-and its latency (float32, the tables' and figures' only input), compressed; and the metadata of every
+and its latency (float32, the tables' and figures' only input), compressed, one file per seed; and the metadata of every
 experiment (command, commit, versions, seeds, the resolved scenario).
 `twinloop report results/ --out docs/RESULTS.md` rebuilds every table and figure from those folders, in
 seconds, and appends `results/NOTES.md` (the discussion, written by hand) verbatim.
@@ -20,7 +20,7 @@ from twinloop import claims, report
 from twinloop.errors import InputError
 from twinloop.scenario import parse_scenario
 
-TASKS_FILE = "tasks.npz"
+TASKS_FILE = "seed{seed}.tasks.npz"  # one per seed: each stays small (~1.1 MB for the 11-row grid)
 META_FILE = "run.json"
 NOTES_FILE = "NOTES.md"
 
@@ -55,16 +55,16 @@ def keep(run_dirs: list[Path], dest: Path) -> dict:
     if len(set(seeds)) != len(seeds):
         raise ResultsError(f"a seed is in more than one folder: {sorted(seeds)}")
     step = parse_scenario(first["resolved_scenario"]).step_s
-    arrays: dict[str, np.ndarray] = {}
+    arrays: dict[int, dict[str, np.ndarray]] = {}  # seed -> that seed's runs
     runs = []
     for tasks in tables:
         for method in dict.fromkeys(tasks["method"].tolist()):
             for seed in sorted(set(tasks["seed"][tasks["method"] == method].tolist())):
                 sel = (tasks["method"] == method) & (tasks["seed"] == seed)
-                key = f"{method}/{seed}"
-                arrays[f"{key}/tick"] = np.rint(tasks["sim_time"][sel] / step).astype(np.uint16)
-                arrays[f"{key}/phase"] = tasks["phase"][sel].astype(np.uint8)
-                arrays[f"{key}/latency_s"] = tasks["latency_s"][sel].astype(np.float32)
+                run = arrays.setdefault(int(seed), {})
+                run[f"{method}/tick"] = np.rint(tasks["sim_time"][sel] / step).astype(np.uint16)
+                run[f"{method}/phase"] = tasks["phase"][sel].astype(np.uint8)
+                run[f"{method}/latency_s"] = tasks["latency_s"][sel].astype(np.float32)
                 runs.append({"method": method, "seed": int(seed)})
     kept = {**{k: v for k, v in first.items() if k not in ("runs", "command")}, "seeds": sorted(seeds),
             "wall_s_total": sum(m["wall_s_total"] for m in metas),
@@ -75,7 +75,8 @@ def keep(run_dirs: list[Path], dest: Path) -> dict:
                      "phase_names": [p["name"] for p in first["resolved_scenario"]["phases"]]}}
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(dest / TASKS_FILE, **arrays)
+    for seed, seed_arrays in arrays.items():
+        np.savez_compressed(dest / TASKS_FILE.format(seed=seed), **seed_arrays)
     (dest / META_FILE).write_text(json.dumps(kept, indent=1))
     return kept
 
@@ -83,22 +84,29 @@ def keep(run_dirs: list[Path], dest: Path) -> dict:
 def load(folder: Path) -> tuple[dict[str, np.ndarray], dict]:
     """The kept tasks of `folder` as columns (method, seed, sim_time, latency_s, phase, phase_name) and its metadata."""
     folder = Path(folder)
-    for name in (TASKS_FILE, META_FILE):
-        if not (folder / name).is_file():
-            raise ResultsError(f"{folder} has no {name}: keep an experiment there first (twinloop keep)")
+    if not (folder / META_FILE).is_file():
+        raise ResultsError(f"{folder} has no {META_FILE}: keep an experiment there first (twinloop keep)")
     meta = json.loads((folder / META_FILE).read_text())
-    kept = meta["kept"]
+    kept = meta.get("kept")
+    missing = sorted({TASKS_FILE.format(seed=r["seed"]) for r in kept["runs"]} - {p.name for p in folder.iterdir()}) \
+        if kept else ["its *.tasks.npz"]
+    if missing:
+        raise ResultsError(f"{folder} has no {', '.join(missing)}: keep an experiment there first (twinloop keep)")
     names = np.array(kept["phase_names"])
     cols: dict[str, list[np.ndarray]] = {c: [] for c in ("method", "seed", "sim_time", "latency_s", "phase")}
-    with np.load(folder / TASKS_FILE) as data:
-        for run in kept["runs"]:
-            key = f"{run['method']}/{run['seed']}"
-            latency = data[f"{key}/latency_s"].astype(np.float64)
-            cols["method"].append(np.full(latency.size, run["method"]))
+    files = {seed: np.load(folder / TASKS_FILE.format(seed=seed)) for seed in {r["seed"] for r in kept["runs"]}}
+    try:
+        for run in kept["runs"]:  # in the order kept
+            data, m = files[run["seed"]], run["method"]
+            latency = data[f"{m}/latency_s"].astype(np.float64)
+            cols["method"].append(np.full(latency.size, m))
             cols["seed"].append(np.full(latency.size, run["seed"], dtype=np.int64))
-            cols["sim_time"].append(data[f"{key}/tick"].astype(np.float64) * kept["step_s"])
+            cols["sim_time"].append(data[f"{m}/tick"].astype(np.float64) * kept["step_s"])
             cols["latency_s"].append(latency)
-            cols["phase"].append(data[f"{key}/phase"].astype(np.int64))
+            cols["phase"].append(data[f"{m}/phase"].astype(np.int64))
+    finally:
+        for data in files.values():
+            data.close()
     out = {c: np.concatenate(v) if v else np.zeros(0) for c, v in cols.items()}
     out["phase_name"] = names[out["phase"]] if out["phase"].size else np.zeros(0, dtype=str)
     return out, meta

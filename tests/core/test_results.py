@@ -56,7 +56,7 @@ def test_kept_results_hold_every_task_and_the_runs_metadata(experiment: Path, tm
     assert np.allclose(tasks["latency_s"], full["latency_s"][order], rtol=1e-7)  # float32 is what is kept
     assert meta["seeds"] == [1, 2, 3] and meta["kept"]["from"][0]["commit"] == meta["commit"]
     assert kept["kept"]["runs"][0] == {"method": "online", "seed": 1}
-    assert (tmp_path / "exp" / "tasks.npz").stat().st_size < 40_000
+    assert sum(f.stat().st_size for f in (tmp_path / "exp").glob("*.tasks.npz")) < 40_000
 
 
 def test_report_regenerates_tables_claims_and_figures_from_results_alone(experiment: Path, tmp_path: Path) -> None:
