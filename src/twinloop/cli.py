@@ -121,7 +121,8 @@ def add_scenario(sub: argparse._SubParsersAction) -> None:
 def _keep(args: argparse.Namespace) -> int:
     from twinloop.results import keep
 
-    kept = keep([Path(d) for d in args.run_dirs], Path(args.dest))
+    kept = keep([Path(d) for d in args.run_dirs], Path(args.dest), add=args.add,
+                against=Path(args.against) if args.against else None)
     print(f"kept {len(kept['kept']['runs'])} runs (seeds {kept['seeds']}) in {args.dest}")
     return 0
 
@@ -131,6 +132,10 @@ def add_keep(sub: argparse._SubParsersAction) -> None:
     kp.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
                     help="experiments' --out folders (tasks.csv, run.json): the same grid, other seeds")
     kp.add_argument("dest", help="e.g. results/reference-inprocess")
+    kp.add_argument("--add", action="store_true", help="DEST already keeps seeds of this grid: add these to them")
+    kp.add_argument("--against", metavar="FOLDER",
+                    help="a kept grid (same scenario, engine, time scale) the report pairs these runs with, seed by "
+                         "seed: an ablation's or an extra method's baseline, e.g. results/reference-inprocess")
     kp.set_defaults(fn=_keep)
 
 

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twinloop.scenario import DetectorConfig, DetectorThresholds
+from twinloop.scenario import DetectorConfig, DetectorThresholds, Scenario
+from twinloop.world import draw_outages
 
 FEATURES = tuple(DetectorThresholds.model_fields)
 
@@ -91,3 +92,39 @@ class ChangeDetector:
         return {"window_s": self.config.window_s, "thresholds": self.config.thresholds.model_dump(),
                 "reference": self.reference, "last_window": self.last_window,
                 "detections": [{"t": d.t, "feature": d.feature, "change": d.change} for d in self.detections]}
+
+
+# ---- judged against what really changed (docs/RESULTS.md) -----------------------------------------
+@dataclass(frozen=True)
+class Change:
+    kind: str  # "phase change" | "outage start" | "outage end"
+    t: float
+
+
+@dataclass(frozen=True)
+class Judged:
+    delays: dict[Change, float | None]  # each change: detection delay (s), None when missed
+    false_alarms: list[float]  # detection times no change explains (or a second one for the same change)
+
+
+def true_changes(sc: Scenario, seed: int) -> list[Change]:
+    """What shifted in a run of `sc` with `seed`, in time order: each phase after the first starts, and each
+    unannounced outage (drawn from the run's own stream) starts and ends."""
+    out = [Change("phase change", p.start_s) for p in sc.phases[1:]]
+    for o in draw_outages(sc, seed):
+        out += [Change("outage start", o.start_s), Change("outage end", o.end_s)]
+    return sorted(out, key=lambda c: c.t)
+
+
+def judge_detections(changes: list[Change], detected_at: list[float], horizon_s: float) -> Judged:
+    """Each detection explains the latest change at most `horizon_s` before it; the first detection of a change
+    gives its delay, any other detection is a false alarm."""
+    delays: dict[Change, float | None] = dict.fromkeys(changes)
+    false_alarms = []
+    for t in sorted(detected_at):
+        before = [c for c in changes if c.t <= t <= c.t + horizon_s]
+        if before and delays[before[-1]] is None:
+            delays[before[-1]] = t - before[-1].t
+        else:
+            false_alarms.append(t)
+    return Judged(delays, false_alarms)

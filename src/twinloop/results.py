@@ -16,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from twinloop import claims, report
+from twinloop import claims, detector, report
 from twinloop.errors import InputError
+from twinloop.methods import parse_method
 from twinloop.scenario import parse_scenario
 
 TASKS_FILE = "seed{seed}.tasks.npz"  # one per seed: each stays small (~1.1 MB for the 11-row grid)
@@ -29,16 +30,25 @@ class ResultsError(InputError):
     """A results folder that is missing a file or does not hold what it should; nothing was written."""
 
 
+TABLE_I_PHASES = ["warmup", "phase1", "phase2", "phase3"]  # the paper's values are shown next to these only
+DETECTION_HORIZON_WINDOWS = 3  # a detection explains a change at most this many detector windows before it
 REFERENCE_TRACES = {"online": "online.csv", "dt-k1": "1_500.csv"}  # the reference's own runs (one each)
 PAPER_ROW = {"offline-reference": "Offline"}  # methods compared with a paper row of another label
 
 
-def keep(run_dirs: list[Path], dest: Path) -> dict:
+GRID_KEYS = ("scenario", "engine", "time_scale", "methods", "resolved_scenario")  # what makes experiments one grid
+
+
+def keep(run_dirs: list[Path], dest: Path, add: bool = False, against: Path | None = None) -> dict:
     """Pack finished experiments (each a tasks.csv + run.json) into `dest` as one: the same scenario, engine, time
     scale and methods, each seed from one of them (several invocations of one grid, on one machine or many).
+    `add`: `dest` already holds kept seeds of this grid and the new ones join them. `against`: another kept folder
+    of the same scenario, engine and time scale (an ablation's or an extra method's baseline grid), recorded by its
+    name so the report pairs this folder's runs with that one's, seed by seed.
     Returns the kept metadata; nothing is written unless every folder fits."""
+    run_dirs, dest = [Path(d) for d in run_dirs], Path(dest)
     metas, tables = [], []
-    for run_dir in map(Path, run_dirs):
+    for run_dir in run_dirs:
         for name in ("tasks.csv", "run.json"):
             if not (run_dir / name).is_file():
                 raise ResultsError(f"{run_dir} has no {name}: not a finished experiment")
@@ -46,14 +56,17 @@ def keep(run_dirs: list[Path], dest: Path) -> dict:
         tables.append(report.read_tasks_csv(run_dir / "tasks.csv"))
     if not metas:
         raise ResultsError("keep needs at least one experiment folder")
-    first = metas[0]
-    for meta, run_dir in zip(metas[1:], run_dirs[1:], strict=True):
-        for key in ("scenario", "engine", "time_scale", "methods", "resolved_scenario"):
+    previous = _previous(dest, add)
+    first, first_dir = (previous, dest) if previous else (metas[0], run_dirs[0])
+    for meta, run_dir in zip(metas, run_dirs, strict=True):
+        for key in GRID_KEYS:
             if meta[key] != first[key]:
-                raise ResultsError(f"{run_dir}: its {key} differs from {run_dirs[0]}'s: not one grid")
-    seeds = [s for meta in metas for s in meta["seeds"]]
+                raise ResultsError(f"{run_dir}: its {key} differs from {first_dir}'s: not one grid")
+    old_seeds = previous["seeds"] if previous else []
+    seeds = [*old_seeds, *(s for meta in metas for s in meta["seeds"])]
     if len(set(seeds)) != len(seeds):
         raise ResultsError(f"a seed is in more than one folder: {sorted(seeds)}")
+    against_name = _against(first, against, previous)
     step = parse_scenario(first["resolved_scenario"]).step_s
     arrays: dict[int, dict[str, np.ndarray]] = {}  # seed -> that seed's runs
     runs = []
@@ -66,19 +79,51 @@ def keep(run_dirs: list[Path], dest: Path) -> dict:
                 run[f"{method}/phase"] = tasks["phase"][sel].astype(np.uint8)
                 run[f"{method}/latency_s"] = tasks["latency_s"][sel].astype(np.float32)
                 runs.append({"method": method, "seed": int(seed)})
-    kept = {**{k: v for k, v in first.items() if k not in ("runs", "command")}, "seeds": sorted(seeds),
-            "wall_s_total": sum(m["wall_s_total"] for m in metas),
-            "runs": [r for m in metas for r in m["runs"]],
-            "kept": {"from": [{"folder": str(d), "command": m["command"], "commit": m.get("commit", "unknown"),
-                               "seeds": m["seeds"], "versions": m["versions"]} for d, m in zip(run_dirs, metas, strict=True)],
-                     "runs": runs, "step_s": step,
-                     "phase_names": [p["name"] for p in first["resolved_scenario"]["phases"]]}}
-    dest = Path(dest)
+    sources = [{"folder": str(d), "command": m["command"], "commit": m.get("commit", "unknown"),
+                "seeds": m["seeds"], "versions": m["versions"]} for d, m in zip(run_dirs, metas, strict=True)]
+    base = previous or {k: v for k, v in metas[0].items() if k not in ("runs", "command")}
+    kept = {**base, "seeds": sorted(seeds),
+            "wall_s_total": (previous["wall_s_total"] if previous else 0.0) + sum(m["wall_s_total"] for m in metas),
+            "runs": [*(previous["runs"] if previous else []), *(r for m in metas for r in m["runs"])],
+            "kept": {"from": [*(previous["kept"]["from"] if previous else []), *sources],
+                     "runs": [*(previous["kept"]["runs"] if previous else []), *runs], "step_s": step,
+                     "phase_names": [p["name"] for p in first["resolved_scenario"]["phases"]],
+                     **({"against": against_name} if against_name else {})}}
     dest.mkdir(parents=True, exist_ok=True)
     for seed, seed_arrays in arrays.items():
         np.savez_compressed(dest / TASKS_FILE.format(seed=seed), **seed_arrays)
     (dest / META_FILE).write_text(json.dumps(kept, indent=1))
     return kept
+
+
+def _previous(dest: Path, add: bool) -> dict | None:
+    """What `dest` already keeps (with `add`), checked; None for a new folder."""
+    exists = (dest / META_FILE).is_file()
+    if exists and not add:
+        raise ResultsError(f"{dest} already keeps a grid: pass --add to add seeds to it, or keep into a new folder")
+    if not exists:
+        if add:
+            raise ResultsError(f"{dest} keeps nothing yet: --add adds seeds to a kept grid")
+        if dest.exists() and any(dest.glob("*.tasks.npz")):
+            raise ResultsError(f"{dest} holds kept tasks without its {META_FILE}: remove them first")
+        return None
+    load(dest)  # every seed file it names is there
+    return json.loads((dest / META_FILE).read_text())
+
+
+def _against(meta: dict, against: Path | None, previous: dict | None) -> str | None:
+    """The baseline folder's name, checked against `meta`'s grid; an added grid keeps the one it had."""
+    had = previous["kept"].get("against") if previous else None
+    if against is None:
+        return had
+    against = Path(against)
+    if had is not None and had != against.name:
+        raise ResultsError(f"this grid is kept against {had}, not {against.name}")
+    _, base = load(against)
+    for key in ("scenario", "engine", "time_scale"):
+        if base[key] != meta[key]:
+            raise ResultsError(f"{against}: its {key} {base[key]!r} is not this grid's {meta[key]!r}")
+    return against.name
 
 
 def load(folder: Path) -> tuple[dict[str, np.ndarray], dict]:
@@ -152,6 +197,76 @@ def claim_lines(stats: dict) -> list[str]:
     return lines
 
 
+def _vs(stats_a: dict, method_a: str, stats_b: dict, method_b: str, phase: str, stat: str) -> claims.Verdict:
+    """`method_a` of one grid against `method_b` of the same or another grid, paired by seed."""
+    both = {("a", s, p): v for (m, s, p), v in stats_a.items() if m == method_a}
+    both |= {("b", s, p): v for (m, s, p), v in stats_b.items() if m == method_b}
+    return claims.judge(both, claims.Claim("", "a", "b", phase, stat))
+
+
+def paired_lines(pairs: list[tuple[str, dict, str, dict, str]], phases: list[str]) -> list[str]:
+    """One row per (text, stats, method, baseline stats, baseline): the paired per-seed difference of the mean and
+    the P99 in each phase, ± its 95 % half-width, relative to the baseline; **lower** / **higher** where the
+    interval excludes 0."""
+    head = ["comparison", "seeds", *[f"{p} {s}" for p in phases for s in ("mean", "P99")]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for text, stats_a, method_a, stats_b, method_b in pairs:
+        cells, seeds = [], 0
+        for phase in phases:
+            for stat in ("mean", "p99"):
+                v = _vs(stats_a, method_a, stats_b, method_b, phase, stat)
+                seeds = max(seeds, v.seeds)
+                word = {"holds": " **lower**", "does not hold": " **higher**"}.get(v.verdict, "")
+                cells.append("-" if not v.seeds else f"{v.diff_mean:+.2f} ± {v.diff_ci95:.2f} "
+                             f"({100 * v.relative:+.0f} %){word}".replace("± nan ", ""))
+        lines.append("| " + " | ".join([text, str(seeds), *cells]) + " |")
+    return lines
+
+
+def detection_lines(meta: dict, method: str, figure: Path) -> list[str]:
+    """How the change detector of `method` did on each seed against what really changed (phase starts, outage
+    starts and ends): detection rate and delay per kind of change, false alarms, the features that fired; and a
+    figure of the delays."""
+    sc = parse_scenario(meta["resolved_scenario"])
+    horizon = DETECTION_HORIZON_WINDOWS * sc.detector.window_s
+    delays: dict[str, list[float | None]] = {}
+    false_alarms, runs, features = [], 0, {}
+    for run in meta["runs"]:
+        if run["method"] != method:
+            continue
+        runs += 1
+        detected = [e for e in run["events"] if e["kind"] == "detected"]
+        for e in detected:
+            features[e["feature"]] = features.get(e["feature"], 0) + 1
+        judged = detector.judge_detections(detector.true_changes(sc, run["seed"]), [e["time_s"] for e in detected],
+                                           horizon)
+        for change, delay in judged.delays.items():
+            delays.setdefault(change.kind, []).append(delay)
+        false_alarms += judged.false_alarms
+    lines = [f"A detection explains the latest change at most {horizon:g} s ({DETECTION_HORIZON_WINDOWS} windows of "
+             f"{sc.detector.window_s:g} s) before it; any other detection is a false alarm. {runs} runs.", "",
+             "| change | changes | detected | delay median (s) | delay mean ± 95 % CI (s) |", "|---|---|---|---|---|"]
+    for kind, values in delays.items():
+        found = np.array([d for d in values if d is not None])
+        stats = (f"{np.median(found):.1f} | {found.mean():.1f} ± {report.ci95_half_width(found):.1f}"
+                 .replace("± nan", "(one)") if found.size else "- | -")
+        lines.append(f"| {kind} | {len(values)} | {found.size} ({100 * found.size / len(values):.0f} %) | {stats} |")
+    lines += ["", f"False alarms: {len(false_alarms)} in {runs} runs ({len(false_alarms) / max(runs, 1):.1f} per run)"
+              + (f", at {', '.join(f'{t:g}' for t in sorted(false_alarms)[:12])}"
+                 + (" ..." if len(false_alarms) > 12 else "") + " s" if false_alarms else "")
+              + ". Features that fired: " + (", ".join(f"{f} {n}" for f, n in sorted(features.items())) or "none") + "."]
+    fig = report.new_figure(6.0, 3.5)
+    ax = fig.add_subplot()
+    for i, values in enumerate(delays.values()):
+        found = [d for d in values if d is not None]
+        ax.scatter(found, np.full(len(found), i) + np.linspace(-0.2, 0.2, len(found)), s=12, color=f"C{i}")
+    ax.set_yticks(range(len(delays)), list(delays))
+    ax.set_xlabel("detection delay (s)")
+    ax.grid(axis="x", alpha=0.3)
+    report.save_figure(fig, figure)
+    return lines
+
+
 def binned_means(sim_time: np.ndarray, latency: np.ndarray, bin_s: float, n_bins: int) -> np.ndarray:
     """Mean latency per `bin_s` bin of sim_time (NaN for an empty bin)."""
     ok = np.isfinite(latency)
@@ -202,6 +317,18 @@ def plot_over_time(tasks: dict[str, np.ndarray], methods: list[str], out_path: P
     return drawn
 
 
+def _own_pairs(stats: dict, methods: list[str], labels: dict[str, str], table_i: bool) -> list[tuple]:
+    """Comparisons within one grid that the paper's claims do not make: each change-detecting method against every
+    fixed schedule and Online; outside Table I's phases, every method against Online too."""
+    out = []
+    for m in methods:
+        spec = parse_method(m)
+        baselines = [b for b in methods if b != m and (b == "online" or spec.detect and parse_method(b).k is not None)]
+        if spec.detect or not table_i:
+            out += [(f"{labels[m]} - {labels[b]}", stats, m, stats, b) for b in baselines]
+    return out
+
+
 def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -> list[Path]:
     """docs/RESULTS.md (and its figures, next to it under results/) from every kept folder under `root`;
     `reference_dir`: the reference's result files, drawn next to ours where present."""
@@ -214,30 +341,51 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
     loaded = [(folder, *load(folder)) for folder in folders]  # every folder readable before anything is written
     figures = out.parent / "results"
     figures.mkdir(parents=True, exist_ok=True)
+    by_name = {folder.name: (claims.per_seed_stats(tasks), meta) for folder, tasks, meta in loaded}
     written = []
     for folder, tasks, meta in loaded:
-        stats = claims.per_seed_stats(tasks)
+        stats = by_name[folder.name][0]
         methods = [m["name"] for m in meta["methods"]]
         labels = {m["name"]: m["label"] for m in meta["methods"]}
         phases = meta["kept"]["phase_names"]
         seeds = meta["seeds"]
+        table_i = phases == TABLE_I_PHASES
+        overrides = ", ".join(f"`{k}={v}`" for k, v in meta.get("overrides", {}).items())
         lines += [f"## {folder.name}", "",
-                  f"Scenario `{meta['scenario']}`, engine `{meta['engine']}`, time scale {meta['time_scale']:g}, "
-                  f"seeds {seeds[0]}-{seeds[-1]} ({len(seeds)}), commit(s) "
-                  f"{', '.join(sorted({f['commit'] for f in meta['kept']['from']}))}, "
+                  f"Scenario `{meta['scenario']}`{f' with {overrides}' if overrides else ''}, engine "
+                  f"`{meta['engine']}`, time scale {meta['time_scale']:g}, seeds {seeds[0]}-{seeds[-1]} ({len(seeds)}), "
+                  f"commit(s) {', '.join(sorted({f['commit'] for f in meta['kept']['from']}))}, "
                   f"{meta['versions'].get('torch', '?')} torch, {meta['wall_s_total'] / 60:.0f} min on the machine "
                   "that ran it.", "",
-                  "Latency (s): mean over seeds ± 95 % CI half-width (Student t); the paper's Table I in brackets.", "",
-                  *table_lines(stats, methods, phases, labels, report.paper_table_i()), "",
-                  "### The paper's claims (paired per-seed differences)", "", *claim_lines(stats), ""]
+                  "Latency (s): mean over seeds ± 95 % CI half-width (Student t)"
+                  + ("; the paper's Table I in brackets." if table_i else "."), "",
+                  *table_lines(stats, methods, phases, labels, report.paper_table_i() if table_i else None), ""]
+        if len(found := claim_lines(stats)) > 2:
+            lines += ["### The paper's claims (paired per-seed differences)", "", *found, ""]
+        pairs = _own_pairs(stats, methods, labels, table_i)
+        if against := meta["kept"].get("against"):
+            if against not in by_name:
+                raise ResultsError(f"{folder} is kept against {against}, which is not under {root}")
+            base_stats, base_meta = by_name[against]
+            base_labels = {m["name"]: m["label"] for m in base_meta["methods"]}
+            pairs += [(f"{labels[m]} ({folder.name}) - {base_labels[b]} ({against})", stats, m, base_stats, b)
+                      for m in methods for b in dict.fromkeys([m, "online", "dt-k1", "dt-k2"]) if b in base_labels]
+        if pairs:
+            lines += ["### Paired per-seed differences (s)", "", *paired_lines(pairs, phases[1:]), ""]
+        for method in (m for m in methods if parse_method(m).detect):
+            delays = figures / f"{folder.name}-{method}-delays.png"
+            lines += [f"### Change detection ({labels[method]})", "", *detection_lines(meta, method, delays), "",
+                      f"![detection delays]({delays.relative_to(out.parent)})", ""]
+            written.append(delays)
         rows = report.phase_table(tasks, methods, phases)
         bars = figures / f"{folder.name}-phase-means.png"
         report.plot_phase_means(rows, bars, labels)
         over_time = figures / f"{folder.name}-over-time.png"
         starts = [p["start_s"] for p in meta["resolved_scenario"]["phases"][1:]]
         scale = meta["time_scale"]  # the reference ran at full length: its traces only next to full-length runs
-        shown = plot_over_time(tasks, [m for m in ("online", "dt-k1") if m in methods], over_time, starts, labels,
-                               reference_dir if scale == 1 else None, bin_s=100.0 * scale)
+        shown = plot_over_time(tasks, [m for m in ("online", "dt-k1", "dt-detect") if m in methods] or methods[:2],
+                               over_time, starts, labels, reference_dir if scale == 1 and table_i else None,
+                               bin_s=100.0 * scale)
         written += [bars, over_time]
         lines += [f"![phase means]({bars.relative_to(out.parent)})", "",
                   f"Mean latency per {100 * scale:g} s over time, mean over seeds with its 95 % band; {shown}.", "",

@@ -1,12 +1,14 @@
-"""twinloop.detector: the ChangeDetector on synthetic per-tick task streams."""
+"""twinloop.detector: the ChangeDetector on synthetic per-tick task streams, and how its detections are judged
+against what really changed."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from twinloop.detector import ChangeDetector
-from twinloop.scenario import DetectorConfig
+from twinloop.detector import Change, ChangeDetector, judge_detections, true_changes
+from twinloop.scenario import DetectorConfig, load_scenario
+from twinloop.world import draw_outages
 
 STEP = 0.5
 
@@ -90,3 +92,24 @@ def test_detector_needs_min_tasks_per_window() -> None:
     fired = [det.observe(k * STEP, [1e9 * (3.0 if int(k * STEP // 50) % 2 else 0.3)] * 2, [5e6] * 2, [0.4] * 2,
                          4.4e10, 40) for k in range(401)]
     assert any(f is not None for f in fired)
+
+
+def test_true_changes_are_the_phase_starts_and_each_outages_start_and_end() -> None:
+    sc = load_scenario("outages")
+    changes = true_changes(sc, seed=3)
+    outages = draw_outages(sc, 3)
+    assert [c.t for c in changes] == sorted(c.t for c in changes)
+    assert [c for c in changes if c.kind == "phase change"] == [Change("phase change", 500.0)]
+    assert sorted(c.t for c in changes if c.kind == "outage start") == [o.start_s for o in outages]
+    assert sorted(c.t for c in changes if c.kind == "outage end") == sorted(o.end_s for o in outages)
+    assert len(outages) == 4 and true_changes(sc, seed=4) != changes  # drawn per seed
+    assert [c.kind for c in true_changes(load_scenario("reference"), seed=3)] == ["phase change"] * 3
+
+
+def test_a_detection_explains_the_latest_change_within_the_horizon_once() -> None:
+    a, b, c = Change("phase change", 500.0), Change("outage start", 900.0), Change("outage end", 1200.0)
+    judged = judge_detections([a, b, c], [560.0, 610.0, 1000.0, 1400.0, 1349.0], horizon_s=150.0)
+    assert judged.delays == {a: 60.0, b: 100.0, c: 149.0}
+    assert judged.false_alarms == [610.0, 1400.0]  # a second detection of a; nothing within 150 s before 1400
+    missed = judge_detections([a, b], [], horizon_s=150.0)
+    assert missed.delays == {a: None, b: None} and missed.false_alarms == []

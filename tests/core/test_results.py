@@ -16,8 +16,10 @@ from twinloop.results import ResultsError, binned_means, keep, load, write_resul
 from twinloop.scenario import load_scenario
 
 
-def _experiment(out: Path, seeds: list[int], methods: str = "online,dt-k1,random", scale: float = 0.1) -> Path:
-    """Online, DT k=1 and Random: DT 1 s below Online in phase 1 on every seed's common draws."""
+def _experiment(out: Path, seeds: list[int], methods: str = "online,dt-k1,random", scale: float = 0.1,
+                shifts: dict[str, float] | None = None, overrides: dict | None = None) -> Path:
+    """Online, DT k=1 and Random: DT 1 s below Online in phase 1 on every seed's common draws (`shifts`: other
+    offsets); `dt-detect` detects each phase change 20 s late and raises one false alarm at 10 s."""
     base = load_scenario("reference")
     sc = base.scaled(scale)
     specs = parse_methods(methods)
@@ -27,15 +29,17 @@ def _experiment(out: Path, seeds: list[int], methods: str = "online,dt-k1,random
         times = np.sort(rng.uniform(0, sc.duration_s, 400))
         common = rng.exponential(4.0 * seed, times.size)
         for spec in specs:
-            shift = {"online": 0.0, "dt-k1": -1.0, "random": 20.0}[spec.name]
+            shift = ({"online": 0.0, "dt-k1": -1.0, "random": 20.0, "dt-detect": -0.5} | (shifts or {}))[spec.name]
             records = []
             for i, t in enumerate(times):
                 phase = max(p for p, ph in enumerate(sc.phases) if ph.start_s <= t)
                 t = round(t / sc.step_s) * sc.step_s
                 latency = common[i] + 5.0 + (shift if phase == 1 or spec.name == "random" else 0.0)
                 records.append(TaskRecord(t, f"veh{i % 7:04d}", i, 0, 1e9, 1e6, 1, float(latency), phase))
-            results[(spec.name, seed)] = MethodResult(spec.name, seed, records, [], 1.0)
-    write_outputs(base, sc, specs, seeds, results, out, scale, 60.0)
+            events = [{"kind": "detected", "time_s": t, "feature": "demand", "change": 0.5}
+                      for t in [10.0, *(p.start_s + 20.0 for p in sc.phases[1:])]] if spec.detect else []
+            results[(spec.name, seed)] = MethodResult(spec.name, seed, records, events, 1.0)
+    write_outputs(base, sc, specs, seeds, results, out, scale, 60.0, overrides=overrides)
     return out
 
 
@@ -122,3 +126,64 @@ def test_binned_means() -> None:
     t = np.array([10.0, 20.0, 150.0, 999.0])
     means = binned_means(t, np.array([1.0, 3.0, 5.0, np.nan]), 100.0, 3)
     assert means[0] == 2.0 and means[1] == 5.0 and np.isnan(means[2])
+
+
+def test_seeds_are_added_to_a_kept_grid_only_when_asked(experiment: Path, tmp_path: Path) -> None:
+    dest = tmp_path / "grid"
+    keep([experiment], dest)
+    more = _experiment(tmp_path / "more", [4, 5])
+    before = (dest / "seed1.tasks.npz").read_bytes()
+    with pytest.raises(ResultsError, match="pass --add"):
+        keep([more], dest)
+    with pytest.raises(ResultsError, match="more than one folder"):
+        keep([experiment], dest, add=True)
+    with pytest.raises(ResultsError, match="methods differs"):
+        keep([_experiment(tmp_path / "other", [6], methods="online,random")], dest, add=True)
+    with pytest.raises(ResultsError, match="keeps nothing yet"):
+        keep([more], tmp_path / "new", add=True)
+    assert json.loads((dest / "run.json").read_text())["seeds"] == [1, 2, 3] and not (dest / "seed4.tasks.npz").exists()
+    assert cli.main(["keep", str(more), str(dest), "--add"]) == 0
+    tasks, meta = load(dest)
+    assert meta["seeds"] == [1, 2, 3, 4, 5] and sorted(set(tasks["seed"].tolist())) == [1, 2, 3, 4, 5]
+    assert [f["seeds"] for f in meta["kept"]["from"]] == [[1, 2, 3], [4, 5]] and meta["wall_s_total"] == 120.0
+    assert len(tasks["latency_s"]) == 5 * 3 * 400 and (dest / "seed1.tasks.npz").read_bytes() == before
+
+
+def test_an_ablation_is_paired_seed_by_seed_with_the_grid_it_is_kept_against(experiment: Path, tmp_path: Path) -> None:
+    root = tmp_path / "results"
+    keep([experiment], root / "reference-inprocess")
+    clone = _experiment(tmp_path / "clone", [1, 2, 3], methods="online", shifts={"online": -0.25},
+                        overrides={"vehicles.newcomer_init": "clone"})
+    with pytest.raises(ResultsError, match="time_scale"):
+        keep([clone], root / "x", against=_kept(tmp_path / "full", scale=1.0))
+    keep([clone], root / "ablation-clone", against=root / "reference-inprocess")
+    out = tmp_path / "RESULTS.md"
+    write_results_md(root, out)
+    md = out.read_text()
+    assert "Scenario `reference` with `vehicles.newcomer_init=clone`" in md
+    vs_online = next(line for line in md.splitlines() if line.startswith("| Online (ablation-clone) - Online ("))
+    assert vs_online.split(" | ")[1:4] == ["3", "-0.25 ± 0.00 (-2 %) **lower**", "-0.25 ± 0.00 (-1 %) **lower**"]
+    vs_dt = next(line for line in md.splitlines() if line.startswith("| Online (ablation-clone) - DT k=1"))
+    assert "+0.75 ± 0.00" in vs_dt and "**higher**" in vs_dt  # DT k=1 is 1 s lower in phase 1
+    (root / "reference-inprocess" / "run.json").unlink()
+    (root / "reference-inprocess" / "seed1.tasks.npz").unlink()
+    with pytest.raises(ResultsError, match="not under"):
+        write_results_md(root, out)
+
+
+def _kept(folder: Path, scale: float) -> Path:
+    keep([_experiment(folder.with_name(folder.name + "-run"), [1], scale=scale)], folder)
+    return folder
+
+
+def test_the_detector_is_judged_against_the_phase_changes(tmp_path: Path) -> None:
+    root = tmp_path / "results"
+    keep([_experiment(tmp_path / "exp", [1, 2], methods="online,dt-k1,dt-detect")], root / "detect")
+    out = tmp_path / "RESULTS.md"
+    written = write_results_md(root, out)
+    md = out.read_text()
+    assert "| phase change | 6 | 6 (100 %) | 20.0 | 20.0 ± 0.0 |" in md  # 3 changes x 2 seeds, 20 s late
+    assert "False alarms: 2 in 2 runs (1.0 per run), at 10, 10 s. Features that fired: demand 8." in md
+    vs_k1 = next(line for line in md.splitlines() if line.startswith("| DT detect (T_DT=500) - DT k=1"))
+    assert vs_k1.split(" | ")[1:3] == ["2", "+0.50 ± 0.00 (+5 %) **higher**"]  # phase 1: -0.5 against -1
+    assert tmp_path / "results" / "detect-dt-detect-delays.png" in written
