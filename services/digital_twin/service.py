@@ -21,7 +21,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import NoReturn, Protocol
 
@@ -94,14 +94,15 @@ class TwinTransport(Protocol):
     def rsu_status(self, tick: int) -> list[RsuStatus]:
         """Every RSU that answered, drained to `tick`."""
 
-    def agent_blobs(self, vids: list[str]) -> dict[str, bytes]:
-        """Each vehicle's agent blob; a vehicle nobody answers for is left out."""
+    def agent_blobs(self, vids: list[str]) -> Iterator[tuple[str, bytes]]:
+        """(vehicle, its agent blob) as each arrives; a vehicle nobody answers for is left out."""
 
     def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
         """Count a malformed blob under the vehicle's key and raise a RemoteError: the snapshot fails."""
 
-    def push_blobs(self, blobs: dict[str, bytes]) -> dict[str, bool]:
-        """Send every blob; per vehicle, whether its agent applied it."""
+    def push_blobs(self, blobs: Iterable[tuple[str, bytes]]) -> dict[str, bool]:
+        """Send each (vehicle, blob), taken from `blobs` only as it is sent; per vehicle, whether its agent applied
+        it."""
 
     def progress(self, job: TwinJob) -> None:
         """Publish a job's progress (monitoring)."""
@@ -122,44 +123,38 @@ class ZenohTwinTransport:
         return self.svc.request(self.keys.rsu_status_all, RsuStatusRequest(tick=tick), RsuStatus,
                                 timeout=self.settings.world_timeout_s)
 
-    def agent_blobs(self, vids: list[str]) -> dict[str, bytes]:
-        out = {}
-
-        def got(vid: str, replies) -> None:
+    def agent_blobs(self, vids: list[str]) -> Iterator[tuple[str, bytes]]:
+        for vid, replies in self._windowed((vid, None) for vid in vids):
             if blobs := self.svc.collect(self.keys.agent_state(vid), replies, None):
-                out[vid] = blobs[0]
-
-        self._windowed({vid: None for vid in vids}, got)
-        return out
+                yield vid, blobs[0]
 
     def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
         self.svc.bad_reply(self.keys.agent_state(vid), exc)  # raises BadReply
 
-    def push_blobs(self, blobs: dict[str, bytes]) -> dict[str, bool]:
+    def push_blobs(self, blobs: Iterable[tuple[str, bytes]]) -> dict[str, bool]:
         applied = {}
-
-        def acked(vid: str, replies) -> None:
+        for vid, replies in self._windowed(blobs):
             try:
                 acks = self.svc.collect(self.keys.agent_state(vid), replies, Ack)
             except RemoteError as exc:
                 log.warning("sync of %s rejected: %s", vid, exc)
                 acks = []
             applied[vid] = bool(acks) and acks[0].ok  # nobody answers: the vehicle left since the snapshot
-
-        self._windowed(blobs, acked)
         return applied
 
-    def _windowed(self, payloads: dict[str, bytes | None], finish: Callable[[str, object], None]) -> None:
-        """GET agent/<vid>/state for each vehicle (with its payload: a SET), at most `agent_window` in flight: the
-        oldest is finished before the next is sent, so the window stays full without holding a fleet of blobs."""
+    def _windowed(self, payloads: Iterable[tuple[str, bytes | None]]) -> Iterator[tuple[str, object]]:
+        """GET agent/<vid>/state for each (vehicle, payload) (with a payload: a SET), at most `agent_window` in
+        flight; yields (vehicle, its pending replies) oldest first, and sends the next only once one is taken. The
+        window stays full while neither side holds a fleet of blobs: on this machine's VM, memory a process has
+        not used before costs ~10x more to touch (docs/benchmarks.md, first_touch)."""
         in_flight: deque = deque()
-        for vid, payload in payloads.items():
+        for vid, payload in payloads:
             if len(in_flight) == self.settings.agent_window:
-                finish(*in_flight.popleft())
+                yield in_flight.popleft()
             in_flight.append((vid, self.svc.start_request(self.keys.agent_state(vid), payload,
                                                           timeout=self.settings.agent_timeout_s)))
         while in_flight:
-            finish(*in_flight.popleft())
+            yield in_flight.popleft()
 
     def progress(self, job: TwinJob) -> None:
         self.progress_pub.put(encode(job))
@@ -193,14 +188,15 @@ class DigitalTwin:
             raise RemoteError(f"{len(status)}/{self.sc.n_servers} RSUs answered")
         status.sort(key=lambda s: s.server)
         t_world = time.perf_counter()
-        blobs = self.transport.agent_blobs([v.vid for v in world.vehicles])
-        t_blobs = time.perf_counter()
-        agents = {}
-        for vid, blob in blobs.items():
+        agents, snapshot_bytes, decoding_s = {}, 0, 0.0
+        for vid, blob in self.transport.agent_blobs([v.vid for v in world.vehicles]):  # decoded as each arrives
+            t_decode = time.perf_counter()
+            snapshot_bytes += len(blob)
             try:
                 agents[vid] = decode_agent_blob(blob, self.layout, expect_agent=vid)[2]
             except ProtoError as exc:  # counted under the agent's key; no job is created
                 self.transport.bad_blob(vid, exc)
+            decoding_s += time.perf_counter() - t_decode
         snap = Snapshot(
             time_s=world.time_s, phase=world.phase, server_xy=np.array(world.server_xy),
             server_rate_hz=np.array([s.rate_hz for s in status]),
@@ -213,14 +209,14 @@ class DigitalTwin:
         t_dt = trig.t_dt_s if trig.t_dt_s is not None else self.sc.twin.t_dt_s
         job = TwinJob(job_id=trig.job_id, trigger_index=self.triggers, state="snapshotted", reason=trig.reason,
                       snapshot_t=world.time_s, vehicles=len(agents), t_dt_s=t_dt, multi=trig.multi,
-                      snapshot_wall_s=time.perf_counter() - t0, snapshot_bytes=sum(len(b) for b in blobs.values()))
+                      snapshot_wall_s=time.perf_counter() - t0, snapshot_bytes=snapshot_bytes)
         self.triggers += 1
         with self.lock:
             self.jobs[trig.job_id] = job
         self.snapshots[trig.job_id] = snap
-        log.info("job %s: snapshot at t=%g s, %d agents, %.3f s (world and RSUs %.3f s, agent states %.3f s, "
-                 "decoding %.3f s)", trig.job_id, world.time_s, len(agents), time.perf_counter() - t0, t_world - t0,
-                 t_blobs - t_world, time.perf_counter() - t_blobs)
+        log.info("job %s: snapshot at t=%g s, %d agents, %.3f s (world and RSUs %.3f s, agent states %.3f s of "
+                 "which decoding %.3f s)", trig.job_id, world.time_s, len(agents), time.perf_counter() - t0,
+                 t_world - t0, time.perf_counter() - t_world, decoding_s)
         return job
 
     # ---- stage 2 --------------------------------------------------------------------------------
@@ -270,10 +266,11 @@ class DigitalTwin:
             self._update(job.job_id, state="failed", error=f"sync: {exc!r}")
             raise
 
-    def sync_blobs(self, result: TwinResult) -> dict[str, bytes]:
-        """Per trained agent, the blob a sync sends: what the scenario's `twin.sync_carries` says it carries."""
-        return {vid: encode_agent_blob(vid, 0, sync_content(state, self.sc.twin.sync_carries), self.layout)
-                for vid, state in result.agents.items()}
+    def sync_blobs(self, result: TwinResult) -> Iterator[tuple[str, bytes]]:
+        """Per trained agent, the blob a sync sends (what the scenario's `twin.sync_carries` says it carries),
+        encoded only when the window has room for it."""
+        for vid, state in result.agents.items():
+            yield vid, encode_agent_blob(vid, 0, sync_content(state, self.sc.twin.sync_carries), self.layout)
 
     def _sync(self, job: TwinJob) -> TwinJob:
         t0 = time.perf_counter()

@@ -75,6 +75,40 @@ def bench_grid_wall(time_scale: float = 1.0, jobs: int = 2) -> dict:
             "target_wall_s": 240.0}
 
 
+TOUCH_PASS = """
+import sys, time
+import numpy as np
+chunk = int(float(sys.argv[2]) * 1e6)
+held, times = [], []
+for _ in range(int(float(sys.argv[1]) * 1e9 / chunk)):
+    t = time.perf_counter()
+    block = np.empty(chunk, dtype=np.uint8)
+    block[::4096] = 1  # one write per page: the first touch is what is timed
+    held.append(block)
+    times.append(time.perf_counter() - t)
+print(" ".join(map(repr, times)))
+"""
+
+
+def bench_first_touch(gb: float = 6.0, chunk_mb: float = 1.83, passes: int = 2) -> dict:
+    """What touching memory costs the first time, in a fresh process per pass: `gb` GB in agent-blob-sized chunks
+    (1.83 MB), all held, as a snapshot of 1000 agents holds them. On a VM whose memory the host backs on first use
+    (this project's 2-core machines), guest memory no process has used yet costs ~10x more than memory used
+    before, so a pass slows down once it runs past what earlier processes touched; the next pass is fast there."""
+    import subprocess
+    import sys
+
+    runs = []
+    for _ in range(passes):
+        out = subprocess.run([sys.executable, "-c", TOUCH_PASS, str(gb), str(chunk_mb)], check=True,
+                             capture_output=True, text=True, timeout=600).stdout
+        times = [float(x) for x in out.split()]
+        q = max(1, len(times) // 4)
+        runs.append({"ms_per_GB_by_quarter": [round(1e3 * statistics.median(times[k:k + q]) * 1e3 / chunk_mb, 1)
+                                              for k in range(0, 4 * q, q)], "wall_s": round(sum(times), 2)})
+    return {"name": "first_touch", "gb": gb, "chunk_mb": chunk_mb, "passes": runs}
+
+
 def run_benchmarks(names: list[str], **kwargs) -> list[dict]:
     """Run the benchmarks named (all for none), printing each result as it comes; a keyword goes to those
     benchmarks that take it, None means each one's default."""

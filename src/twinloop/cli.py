@@ -68,7 +68,7 @@ def _bench(args: argparse.Namespace) -> int:
     if args.compare and not Path(args.compare).is_file():
         raise ScenarioError(f"--compare: no baseline file {args.compare}")
     results = run_benchmarks(args.names, repeats=args.repeats, time_scale=args.time_scale, sizes=args.sizes,
-                             steady_s=args.steady_s)
+                             steady_s=args.steady_s, gb=args.gb)
     if args.save:
         save_results(Path(args.save), results)
     if args.compare:
@@ -94,6 +94,7 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
     be.add_argument("--sizes", type=_sizes, metavar="N,N", help="fleet_realtime, twin_cycle: fleet sizes")
     be.add_argument("--steady-s", type=float, metavar="S",
                     help="fleet_realtime: run until every agent learns, then S more simulated seconds")
+    be.add_argument("--gb", type=float, help="first_touch: GB each pass touches")
     be.add_argument("--save", metavar="FILE", help="write the results, with date, commit and machine, as a baseline")
     be.add_argument("--compare", metavar="FILE", help="print every figure against a saved baseline, as a ratio")
     be.set_defaults(fn=_bench)

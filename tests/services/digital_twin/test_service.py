@@ -3,6 +3,8 @@ Phi (snapshot, train with the core's twin seed, sync with the core's sync conten
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
+
 import numpy as np
 import pytest
 import torch
@@ -71,17 +73,19 @@ class FakeTransport:
         return [RsuStatus(server=j, tick=tick, rate_hz=float(self.snap.server_rate_hz[j]),
                           load_cycles=float(self.snap.server_load_cycles[j])) for j in reversed(range(self.sc.n_servers))]
 
-    def agent_blobs(self, vids: list[str]) -> dict[str, bytes]:
-        return {vid: self.blobs[vid] for vid in vids if vid in self.blobs}
+    def agent_blobs(self, vids: list[str]) -> Iterator[tuple[str, bytes]]:
+        return ((vid, self.blobs[vid]) for vid in vids if vid in self.blobs)
 
     def bad_blob(self, vid: str, exc: ProtoError):
         self.bad.append(vid)
         raise RemoteError(f"{vid}: malformed reply: {exc}")
 
-    def push_blobs(self, blobs: dict[str, bytes]) -> dict[str, bool]:
-        for vid, blob in blobs.items():
+    def push_blobs(self, blobs: Iterable[tuple[str, bytes]]) -> dict[str, bool]:
+        applied = {}
+        for vid, blob in blobs:
             self.pushed[vid] = decode_agent_blob(blob, self.layout, expect_agent=vid)[2]
-        return {vid: vid not in self.gone for vid in blobs}
+            applied[vid] = vid not in self.gone
+        return applied
 
     def progress(self, job: TwinJob) -> None:
         self.progress_seen.append(job)
@@ -135,7 +139,7 @@ def test_sync_blobs_carry_what_the_scenario_says(phi, carries: str) -> None:
     _, snap = phi
     sc = _scenario(carries)
     twin = DigitalTwin(FakeTransport(sc, snap), sc, SEED)
-    blobs = twin.sync_blobs(TwinResult(agents=snap.agents))
+    blobs = dict(twin.sync_blobs(TwinResult(agents=snap.agents)))
     assert set(blobs) == set(snap.agents)
     for vid, blob in blobs.items():
         agent, version, state = decode_agent_blob(blob, twin.layout, expect_agent=vid)
@@ -203,9 +207,12 @@ def test_snapshot_and_sync_keep_at_most_a_window_of_agents_in_flight() -> None:
     vids = [f"v{i}" for i in range(10)]
     svc = WindowedService()
     transport = ZenohTwinTransport(svc, TwinSettings(agent_window=4))
-    blobs = transport.agent_blobs(vids)
-    assert list(blobs) == vids and blobs["v3"] == b"blob:" + svc.keys.agent_state("v3").encode()
-    assert svc.most_in_flight == 4 and svc.in_flight == 0
+    arrived = transport.agent_blobs(vids)
+    assert svc.most_in_flight == 0  # nothing is asked before the first blob is wanted
+    first = next(arrived)
+    assert first == ("v0", b"blob:" + svc.keys.agent_state("v0").encode()) and svc.in_flight == 3  # v1-v3 pending: v4 goes out when the next blob is wanted
+    blobs = [first, *arrived]
+    assert [vid for vid, _ in blobs] == vids and svc.most_in_flight == 4 and svc.in_flight == 0
     svc.most_in_flight = 0
-    assert transport.push_blobs(blobs) == {vid: True for vid in vids}
+    assert transport.push_blobs(iter(blobs)) == {vid: True for vid in vids}
     assert svc.most_in_flight == 4 and len(svc.sent) == 20
