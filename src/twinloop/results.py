@@ -120,7 +120,7 @@ def _against(meta: dict, against: Path | None, previous: dict | None) -> str | N
     if had is not None and had != against.name:
         raise ResultsError(f"this grid is kept against {had}, not {against.name}")
     _, base = load(against)
-    for key in ("scenario", "engine", "time_scale"):
+    for key in ("scenario", "time_scale"):  # another engine: the report compares the two task by task
         if base[key] != meta[key]:
             raise ResultsError(f"{against}: its {key} {base[key]!r} is not this grid's {meta[key]!r}")
     return against.name
@@ -221,6 +221,32 @@ def paired_lines(pairs: list[tuple[str, dict, str, dict, str]], phases: list[str
                              f"({100 * v.relative:+.0f} %){word}".replace("± nan ", ""))
         lines.append("| " + " | ".join([text, str(seeds), *cells]) + " |")
     return lines
+
+
+def identity_lines(tasks: dict[str, np.ndarray], other: dict[str, np.ndarray], labels: dict[str, str]) -> list[str]:
+    """Per run (method, seed) in both: whether every tick holds the same tasks with the same latencies (the kept
+    float32 values, each tick's sorted: the kept files have no vehicle ids) and the largest latency difference."""
+    lines = ["| method | seed | tasks (here / there) | identical | largest latency difference (s) |",
+             "|---|---|---|---|---|"]
+    for method in dict.fromkeys(tasks["method"].tolist()):
+        for seed in sorted(set(tasks["seed"][tasks["method"] == method].tolist())):
+            a, b = (_run_tasks(t, method, seed) for t in (tasks, other))
+            if b is None:
+                continue
+            same = np.array_equal(a, b, equal_nan=True)  # a lost task's NaN latency matches only another NaN
+            gap = float(np.nanmax(np.abs(a[:, 2] - b[:, 2]), initial=0.0)) if a.shape == b.shape else math.nan
+            lines.append(f"| {labels.get(method, method)} | {seed} | {len(a)} / {len(b)} | "
+                         f"{'**yes**' if same else '**no**'} | {gap:.3g} |")
+    return lines
+
+
+def _run_tasks(tasks: dict[str, np.ndarray], method: str, seed: int) -> np.ndarray | None:
+    """(tick, phase, latency) of one run, ordered by tick then latency; None when the run is not there."""
+    sel = (tasks["method"] == method) & (tasks["seed"] == seed)
+    if not sel.any():
+        return None
+    rows = np.column_stack([tasks["sim_time"][sel], tasks["phase"][sel], tasks["latency_s"][sel]])
+    return rows[np.lexsort((rows[:, 2], rows[:, 0]))]
 
 
 def detection_lines(meta: dict, method: str, figure: Path) -> list[str]:
@@ -342,6 +368,7 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
     figures = out.parent / "results"
     figures.mkdir(parents=True, exist_ok=True)
     by_name = {folder.name: (claims.per_seed_stats(tasks), meta) for folder, tasks, meta in loaded}
+    tasks_of = {folder.name: tasks for folder, tasks, _ in loaded}
     written = []
     for folder, tasks, meta in loaded:
         stats = by_name[folder.name][0]
@@ -368,10 +395,14 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
                 raise ResultsError(f"{folder} is kept against {against}, which is not under {root}")
             base_stats, base_meta = by_name[against]
             base_labels = {m["name"]: m["label"] for m in base_meta["methods"]}
-            pairs += [(f"{labels[m]} ({folder.name}) - {base_labels[b]} ({against})", stats, m, base_stats, b)
-                      for m in methods for b in dict.fromkeys([m, "online", "dt-k1", "dt-k2"]) if b in base_labels]
+            if base_meta["engine"] == meta["engine"]:  # across engines: compared task by task below
+                pairs += [(f"{labels[m]} ({folder.name}) - {base_labels[b]} ({against})", stats, m, base_stats, b)
+                          for m in methods for b in dict.fromkeys([m, "online", "dt-k1", "dt-k2"]) if b in base_labels]
         if pairs:
             lines += ["### Paired per-seed differences (s)", "", *paired_lines(pairs, phases[1:]), ""]
+        if against and by_name[against][1]["engine"] != meta["engine"]:
+            lines += [f"### Task by task against {against} (engine `{by_name[against][1]['engine']}`)", "",
+                      *identity_lines(tasks, tasks_of[against], labels), ""]
         for method in (m for m in methods if parse_method(m).detect):
             delays = figures / f"{folder.name}-{method}-delays.png"
             lines += [f"### Change detection ({labels[method]})", "", *detection_lines(meta, method, delays), "",

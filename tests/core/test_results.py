@@ -187,3 +187,19 @@ def test_the_detector_is_judged_against_the_phase_changes(tmp_path: Path) -> Non
     vs_k1 = next(line for line in md.splitlines() if line.startswith("| DT detect (T_DT=500) - DT k=1"))
     assert vs_k1.split(" | ")[1:3] == ["2", "+0.50 ± 0.00 (+5 %) **higher**"]  # phase 1: -0.5 against -1
     assert tmp_path / "results" / "detect-dt-detect-delays.png" in written
+
+
+def test_a_grid_of_another_engine_is_compared_task_by_task(experiment: Path, tmp_path: Path) -> None:
+    root = tmp_path / "results"
+    keep([experiment], root / "reference-inprocess")
+    services = _experiment(tmp_path / "services", [1], methods="online,dt-k1,random", shifts={"dt-k1": -0.75})
+    meta = json.loads((services / "run.json").read_text())
+    (services / "run.json").write_text(json.dumps({**meta, "engine": "services"}))
+    keep([services], root / "reference-services", against=root / "reference-inprocess")
+    out = tmp_path / "RESULTS.md"
+    write_results_md(root, out)
+    md = out.read_text()
+    assert "### Task by task against reference-inprocess (engine `inprocess`)" in md
+    assert "| Online | 1 | 400 / 400 | **yes** | 0 |" in md and "| Random | 1 | 400 / 400 | **yes** | 0 |" in md
+    assert "| DT k=1 (T_DT=500) | 1 | 400 / 400 | **no** | 0.25 |" in md  # phase 1 differs by 0.25 s
+    assert "Paired per-seed differences" not in md.split("## reference-services")[1]  # not across engines
