@@ -456,7 +456,9 @@ class Orchestrator:
             self.link.twin("train", TwinJobRequest(job_id=job_id), TwinJob)
             self._set(job_id, state="training", trigger_t=t, sync_t=slot.sync_t, twin=snap)
             self._event("trigger", t, job_id, snap.vehicles)
-            if self.lockstep:
+            if slot.sync_t <= t:  # the physical side pauses while the twin trains: the PT stays in this hold
+                self._sync(slot, t)
+            elif self.lockstep:
                 self.link.pt(Control(op="hold_at", t=slot.sync_t, hold=Hold(kind="sync", job_id=job_id)))
         except Exception as exc:
             log.exception("trigger %s failed", job_id)

@@ -130,7 +130,7 @@ def run_method(
             twin.submit(sc, snap, job.seed, plan.multi, plan.t_dt_s)
             events.append({"kind": "trigger", "time_s": e.t, "vehicles": len(snap.vehicles)})
 
-        def dt_hook(e: Engine) -> None:
+        def land_due_sync(e: Engine) -> None:
             if (job := schedule.sync_due(e.t)) is not None:
                 result = twin.result()
                 synced = [vid for vid in result.agents if vid in e.agents]
@@ -143,9 +143,13 @@ def run_method(
                 twin_stats.append({"trigger": job.index, "sim_s": result.sim_s, "wall_s": result.wall_s,
                                    "scenarios": [s.__dict__ for s in result.scenarios]})
                 schedule.end(job.job_id)
+
+        def dt_hook(e: Engine) -> None:
+            land_due_sync(e)
             for t_trig in [*schedule.triggers_due(e.t), *detected]:
                 trigger(e, t_trig)
             detected.clear()
+            land_due_sync(e)  # a paused physical side: the sync lands at its trigger's tick, before its tasks
 
         if spec.detect:
             detector = ChangeDetector(sc.detector)

@@ -159,6 +159,10 @@ class TwinConfig(_Strict):
     speedup: float = Field(
         25.0, gt=0, description="twin sim-s per physical sim-s; sync lands t_dt_total / speedup after trigger"
     )
+    physical_while_training: Literal["runs", "paused"] = Field(
+        "runs", description="runs: the physical side goes on learning online while the twin trains (the paper); "
+        "paused: it stops at the trigger until the sync lands (an ablation: the sync then costs no physical time)"
+    )
     temperature_decay: float = Field(0.95, gt=0, le=1)
     sync_carries: Literal["weights", "full"] = Field(
         "full", description="weights: online+target nets; full: also Adam state and replay buffer"

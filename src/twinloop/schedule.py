@@ -4,7 +4,8 @@ its weights land, which seed it trains with and what a sync carries.
 The in-process DT methods (`twinloop.methods`) and the orchestrator service both drive a `TwinSchedule`:
 a trigger while the twin is still busy with an earlier job is skipped (as in the reference); a job's sync
 lands n_scenarios x T_DT / speedup simulated seconds after its trigger (the twin is `speedup` times faster
-than the physical world); a sync lands before a trigger due at the same tick.
+than the physical world), or at the trigger's own tick when the physical side pauses while the twin trains
+(`twin.physical_while_training: paused`); a sync lands before a trigger due at the same tick.
 """
 
 from __future__ import annotations
@@ -57,6 +58,9 @@ class TwinSchedule:
         return len(self.sc.twin.multi_scenarios) if plan.multi else 1
 
     def sync_delay(self, plan: TwinPlan) -> float:
+        """Simulated seconds from a trigger to its sync: none when the physical side pauses while the twin trains."""
+        if self.sc.twin.physical_while_training == "paused":
+            return 0.0
         return self.n_scenarios(plan) * plan.t_dt_s / self.sc.twin.speedup
 
     def triggers_due(self, t: float) -> list[float]:

@@ -7,7 +7,7 @@ import json
 import pytest
 from helpers import with_plugins
 
-from twinloop import plugins
+from twinloop import bench, plugins
 from twinloop.bench import run_benchmarks
 
 
@@ -42,3 +42,11 @@ def test_bench_cli_saves_and_compares(tmp_path, monkeypatch: pytest.MonkeyPatch,
     out = capsys.readouterr().out
     assert "repeats" in out and "2.000" in out
     assert cli.main(["bench", "fake", "--compare", str(tmp_path / "missing.json")]) == 2  # checked before running
+
+
+def test_first_touch_times_each_pass_in_a_fresh_process_by_quarter() -> None:
+    res = bench.bench_first_touch(gb=0.02, chunk_mb=1.0, passes=2)
+    assert (res["name"], res["gb"], res["chunk_mb"]) == ("first_touch", 0.02, 1.0) and len(res["passes"]) == 2
+    for run in res["passes"]:
+        assert len(run["ms_per_GB_by_quarter"]) == 4 and all(v > 0 for v in run["ms_per_GB_by_quarter"])
+        assert run["wall_s"] > 0

@@ -9,7 +9,7 @@ import torch
 
 from twinloop.checkpoint import load_agents
 from twinloop.methods import TABLE_I, MethodSpec, parse_method, parse_methods, run_method
-from twinloop.scenario import ScenarioError, load_scenario, parse_scenario
+from twinloop.scenario import ScenarioError, load_scenario, parse_scenario, with_overrides
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 
@@ -133,3 +133,18 @@ def test_dt_detect_triggers_the_twin_at_the_tick_after_each_detection() -> None:
     assert [e["kind"] for e in out.events].count("sync") == len(out.twin) > 0
     again = run_method(sc, parse_method("dt-detect"), 1, time_scale=0.1)
     assert again.events == out.events and [r.action for r in again.records] == [r.action for r in out.records]
+
+
+def test_a_paused_physical_side_takes_each_sync_at_its_triggers_tick() -> None:
+    sc = _grid_scenario(0.02)
+    runs = {mode: run_method(with_overrides(sc, {"twin.physical_while_training": mode}), parse_method("dt-k1"), 1,
+                             time_scale=0.02) for mode in ("runs", "paused")}
+    paused = [(e["kind"], e["time_s"]) for e in runs["paused"].events]
+    triggers = [t for kind, t in paused if kind == "trigger"]
+    assert triggers and paused == [(kind, t) for t in triggers for kind in ("trigger", "sync")]
+    delay = 500.0 * 0.02 / sc.twin.speedup  # T_DT scaled, over the speedup
+    ran = [(e["kind"], e["time_s"]) for e in runs["runs"].events]
+    assert ran[:2] == [("trigger", triggers[0]), ("sync", pytest.approx(triggers[0] + delay, abs=sc.step_s))]
+    first_sync = [r for r in runs["paused"].records if r.sim_time >= triggers[0]]
+    assert first_sync and [r.action for r in first_sync] != \
+        [r.action for r in runs["runs"].records if r.sim_time >= triggers[0]]  # the trained agents act at once

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from helpers import grid_scenario
 
+from twinloop.scenario import load_scenario, with_overrides
 from twinloop.schedule import TwinSchedule, sync_content, sync_parts, twin_seed
 
 
@@ -52,3 +53,10 @@ def test_sync_content_weights_or_full() -> None:
     assert set(weights) == {"arch", "online", "target", "temperature", "updates"}
     assert sync_parts(weights) == {"weights"}
     assert sync_content(state, "full") is state and sync_parts(state) == {"weights", "optimizer", "replay"}
+
+
+def test_a_paused_physical_side_syncs_at_the_triggers_own_time() -> None:
+    sc = with_overrides(load_scenario("reference"), {"twin.physical_while_training": "paused"})
+    schedule = TwinSchedule(sc, 1, k=1)
+    job = schedule.begin("j", 525.5, schedule.plan(multi=True))
+    assert schedule.sync_delay(job.plan) == 0.0 and job.sync_t == 525.5 and schedule.sync_due(525.5) is job

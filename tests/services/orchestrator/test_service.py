@@ -38,7 +38,7 @@ from services.orchestrator.service import (
     make_app,
 )
 from twinloop import report
-from twinloop.scenario import Scenario, load_scenario, parse_scenario
+from twinloop.scenario import Scenario, load_scenario, parse_scenario, with_overrides
 from twinloop.schedule import TwinSchedule
 
 SEED = 3
@@ -167,6 +167,34 @@ def test_scheduled_trigger_snapshots_trains_and_arms_the_sync_at_the_schedules_t
     assert link.ops()[-1] == "resume" and "set_temperature" not in link.ops()
     assert orch.event_list() == [EventView(kind="trigger", time_s=t0, job=job.job_id, agents=7),
                                  EventView(kind="sync", time_s=t_sync, job=job.job_id, agents=5)]
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_a_paused_physical_side_takes_the_sync_in_the_triggers_own_hold(sc, clock: str) -> None:
+    paused = with_overrides(sc, {"twin.physical_while_training": "paused"})
+    orch, link = _orch(paused, clock, mode="scheduled", k=1)
+    t0 = paused.trigger_times(1)[0]
+    link.after_train = "training"  # the twin reports training at first: the PT stays held while it polls
+    polls: list[str | None] = []  # the PT's last control at each status poll
+    real_twin = link.twin
+
+    def twin(op, msg, reply):
+        if op == "status" and len(polls) == 2:
+            for job_id, job in link.twin_jobs.items():
+                link.twin_jobs[job_id] = job.model_copy(update={"state": "trained"})
+        if op == "status":
+            polls.append(link.ops()[-1] if link.controls else None)
+        return real_twin(op, msg, reply)
+
+    link.twin = twin
+    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    job = _job(orch, "scheduled")
+    assert (job.state, job.trigger_t, job.sync_t) == ("synced", t0, t0)
+    assert [op for op, _ in link.twin_calls] == ["snapshot", "train", "status", "status", "status", "sync"]
+    assert "resume" not in polls and link.ops()[-1] == "resume"  # held through training, resumed after the sync
+    assert not any(c.op == "hold_at" and c.hold.kind == "sync" for c in link.controls)
+    assert [(e.kind, e.time_s) for e in orch.event_list()] == [("trigger", t0), ("sync", t0)]
+    assert orch.schedule.busy is None
 
 
 def test_a_trigger_while_the_twin_is_busy_is_skipped(sc) -> None:
