@@ -60,7 +60,7 @@ def keep(run_dirs: list[Path], dest: Path, add: bool = False, against: Path | No
     first, first_dir = (previous, dest) if previous else (metas[0], run_dirs[0])
     for meta, run_dir in zip(metas, run_dirs, strict=True):
         for key in GRID_KEYS:
-            if meta[key] != first[key]:
+            if _grid_value(meta, key) != _grid_value(first, key):
                 raise ResultsError(f"{run_dir}: its {key} differs from {first_dir}'s: not one grid")
     old_seeds = previous["seeds"] if previous else []
     seeds = [*old_seeds, *(s for meta in metas for s in meta["seeds"])]
@@ -94,6 +94,12 @@ def keep(run_dirs: list[Path], dest: Path, add: bool = False, against: Path | No
         np.savez_compressed(dest / TASKS_FILE.format(seed=seed), **seed_arrays)
     (dest / META_FILE).write_text(json.dumps(kept, indent=1))
     return kept
+
+
+def _grid_value(meta: dict, key: str):
+    """A grid key as compared: the scenario as this version reads it, so a field added since (at its default, which
+    keeps the old behaviour) does not split one grid in two."""
+    return parse_scenario(meta[key]) if key == "resolved_scenario" else meta[key]
 
 
 def _previous(dest: Path, add: bool) -> dict | None:

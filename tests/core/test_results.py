@@ -203,3 +203,15 @@ def test_a_grid_of_another_engine_is_compared_task_by_task(experiment: Path, tmp
     assert "| Online | 1 | 400 / 400 | **yes** | 0 |" in md and "| Random | 1 | 400 / 400 | **yes** | 0 |" in md
     assert "| DT k=1 (T_DT=500) | 1 | 400 / 400 | **no** | 0.25 |" in md  # phase 1 differs by 0.25 s
     assert "Paired per-seed differences" not in md.split("## reference-services")[1]  # not across engines
+
+
+def test_a_scenario_field_added_at_its_default_keeps_one_grid(experiment: Path, tmp_path: Path) -> None:
+    more = _experiment(tmp_path / "more", [4])
+    meta = json.loads((more / "run.json").read_text())
+    del meta["resolved_scenario"]["twin"]["physical_while_training"]  # as an older version wrote it
+    (more / "run.json").write_text(json.dumps(meta))
+    assert keep([experiment, more], tmp_path / "both")["seeds"] == [1, 2, 3, 4]
+    meta["resolved_scenario"]["twin"]["speedup"] = 50.0
+    (more / "run.json").write_text(json.dumps(meta))
+    with pytest.raises(ResultsError, match="resolved_scenario differs"):
+        keep([experiment, more], tmp_path / "other")
