@@ -40,12 +40,29 @@ quick: setup
 	$(BIN)/twinloop experiment --scenario reference --methods all --time-scale 0.05 --out runs/quick
 
 # Every experiment behind docs/RESULTS.md (docs/RESULTS.md says how long on 2 cores; runs are independent
-# processes: --jobs N uses N cores), kept compactly under results/, then the report regenerated from results/.
+# processes: JOBS=N uses N cores), kept compactly under results/ (each folder replaced), then the report.
 REFERENCE_DATA ?= ../shared/reference/data/results
+JOBS ?= 2
+EXPERIMENT = $(BIN)/twinloop experiment --no-progress --jobs $(JOBS)
+BASE = results/reference-inprocess
 reproduce: setup
-	$(BIN)/twinloop experiment --scenario reference --methods all,offline-reference --seeds 10 --no-progress \
-		--out runs/reproduce/reference
-	$(BIN)/twinloop keep runs/reproduce/reference results/reference-inprocess
+	$(EXPERIMENT) --scenario reference --methods all,offline-reference --seeds 10 --out runs/reproduce/reference
+	$(EXPERIMENT) --scenario paper --methods all,offline-reference --seeds 5 --out runs/reproduce/paper
+	$(EXPERIMENT) --scenario outages --methods online,dt-k1,dt-k2,dt-detect --seeds 6 --out runs/reproduce/outages
+	$(EXPERIMENT) --scenario reference --methods dt-detect --seeds 10 --out runs/reproduce/reference-detect
+	$(EXPERIMENT) --scenario reference --methods online --set vehicles.newcomer_init=clone --seeds 10 \
+		--out runs/reproduce/ablation-clone
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.sync_carries=weights --seeds 6 \
+		--out runs/reproduce/ablation-weights
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.physical_while_training=paused --seeds 6 \
+		--out runs/reproduce/ablation-paused
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.speedup=75 --seeds 6 \
+		--out runs/reproduce/ablation-speedup
+	for grid in reference:reference-inprocess paper:paper-inprocess outages:outages-inprocess; do \
+		rm -rf results/$${grid#*:} && $(BIN)/twinloop keep runs/reproduce/$${grid%%:*} results/$${grid#*:} || exit 1; done
+	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup; do \
+		rm -rf results/$$extra && $(BIN)/twinloop keep runs/reproduce/$$extra results/$$extra --against $(BASE) \
+		|| exit 1; done
 	$(MAKE) report
 
 # docs/RESULTS.md and its figures from results/ alone (seconds).
