@@ -70,3 +70,38 @@ def test_cli_bench_fleet_sizes_must_be_positive_integers(capsys) -> None:
         with pytest.raises(SystemExit):
             cli.main(["bench", "fleet_realtime", "--sizes", bad])
         assert "--sizes" in capsys.readouterr().err
+
+
+def test_every_experiment_of_make_reproduce_names_valid_methods_and_overrides(tmp_path, monkeypatch) -> None:
+    """`make reproduce` runs for hours: a typo in a method or a --set key must fail here, not after an hour."""
+    import shlex
+    import subprocess
+
+    from twinloop import experiment
+    from twinloop.methods import parse_methods
+    from twinloop.scenario import load_scenario, with_overrides
+
+    root = Path(__file__).resolve().parents[2]
+    dry = subprocess.run(["make", "-n", "-s", "reproduce"], cwd=root, capture_output=True, text=True, check=True)
+    commands = [shlex.split(line)[1:] for line in dry.stdout.replace("\\\n", " ").splitlines()
+                if "twinloop experiment" in line]
+    asked = []
+
+    def validate(scenario, methods, seeds, out, *args) -> dict:
+        overrides = args[-1]
+        with_overrides(load_scenario(scenario), overrides)  # raises on a bad key or value
+        asked.append((scenario, [m.name for m in parse_methods(methods)], seeds, out.name, overrides))
+        out.mkdir(parents=True)
+        (out / "table.md").write_text("")
+        return {"wall_s_total": 0.0}
+
+    monkeypatch.setattr(experiment, "run_experiment", validate)
+    monkeypatch.chdir(tmp_path)
+    for argv in commands:
+        assert cli.main(argv) == 0, argv
+    assert len(asked) == 8 and len({out for *_, out, _ in asked}) == 8
+    table_i = [m.name for m in parse_methods("all")]
+    assert ("reference", [*table_i, "offline-reference"], 10, "reference", {}) in asked
+    assert ("paper", [*table_i, "offline-reference"], 5, "paper", {}) in asked
+    assert {key for *_, overrides in asked for key in overrides} == {
+        "vehicles.newcomer_init", "twin.sync_carries", "twin.physical_while_training", "twin.speedup"}
