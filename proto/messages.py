@@ -31,6 +31,7 @@ class RunInfo(Message):
     """pt/scenario: everything a service needs to join the run."""
 
     deployment: str
+    run_id: str = Field(min_length=1)  # drawn by the PT at start: every ledger record carries it
     scenario: dict  # the resolved twinloop Scenario (JSON)
     seed: int
     policy: Literal["d3qn", "random"] = "d3qn"
@@ -238,6 +239,7 @@ class TickMetrics(Message):
     tick: int = Field(ge=0)
     t: NonNeg
     tasks: list[TaskMetric]
+    generated_total: int = Field(ge=0)  # tasks the run has generated up to this tick: the ledger's check
     server_rate_hz: list[Positive]
     vehicles: int = Field(ge=0)
 

@@ -5,9 +5,10 @@ change detector on observed streams; never reads pt/phase), `manual` (REST only)
 its source, runs the same job on the run's `twinloop.schedule.TwinSchedule` (the one the in-process DT
 methods drive): hold the PT at a tick boundary, twin snapshot, resume, twin train; a trigger while the twin
 is busy is skipped; the sync lands n_scenarios x T_DT / speedup simulated seconds after the trigger
-(lockstep: the PT holds there until it is done; realtime: as soon as training ends). It collects every task
-from metrics/tasks, serves the tasks and the trigger/sync events over REST and, when the run ends, writes
-them through `twinloop.report.write_run_outputs` (tasks.csv, table.md/csv, figures, run.json last).
+(lockstep: the PT holds there until it is done; realtime: as soon as training ends). It records every task
+from metrics/tasks, every job and every event in its ledger (`services.orchestrator.ledger`, SQLite in the
+output directory, as they arrive), serves them over REST and, when the run ends, writes them through
+`twinloop.report.write_run_outputs` (tasks.csv from the ledger, table.md/csv, figures, run.json last).
 
 `Orchestrator` holds no Zenoh: it reaches the PT and the twin through a `Link` (`ZenohLink`, or a fake in
 the unit tests).
@@ -54,6 +55,8 @@ from services.common import (
     fetch_run_info,
     setup_logging,
 )
+from services.orchestrator.ledger import FILE as LEDGER_FILE
+from services.orchestrator.ledger import Ledger, LedgerView
 from twinloop import report
 from twinloop.detector import ChangeDetector
 from twinloop.records import RunRecords, TaskRecord
@@ -206,6 +209,7 @@ class StatusView(BaseModel):
     detector: DetectorView
     outputs_written: bool = Field(description="the run's output files are complete")
     rejected_payloads: dict[str, int] = Field(description="per key, payloads refused as malformed")
+    ledger: LedgerView
 
 
 class PhaseRow(BaseModel):
@@ -283,10 +287,11 @@ class Orchestrator:
         self.plan = self.schedule.plan(settings.t_dt, settings.multi, settings.exploit)  # scheduled, detected
         self.detector = ChangeDetector(self.sc.detector)
         self.done: Done | None = None
-        self.tasks: list[TaskRecord] = []
+        # every task, job and event, persisted as it arrives; tasks.csv is exported from it
+        self.ledger = Ledger(settings.out / LEDGER_FILE if settings.out is not None else ":memory:", info.run_id)
         self.events: list[EventView] = []
         self.jobs: dict[str, JobView] = {}
-        self.lock = threading.Lock()  # tasks, events, jobs: read by REST, written by callbacks and the loop
+        self.lock = threading.Lock()  # events, jobs: read by REST, written by callbacks and the loop
         self.stop = threading.Event()
         self.held: queue.Queue[Held] = queue.Queue()
         self.requests: queue.Queue[tuple[str, TwinPlan]] = queue.Queue()  # REST and detector jobs, in order
@@ -306,8 +311,9 @@ class Orchestrator:
         except ProtoError as exc:
             self.link.rejects.reject(self.keys.metrics_tasks, str(exc))
             return
-        with self.lock:
-            self.tasks.extend(TaskRecord(**t.model_dump()) for t in m.tasks)
+        refused = self.ledger.record_tick(m.tick, m.t, m.generated_total, [TaskRecord(**t.model_dump()) for t in m.tasks])
+        if refused:
+            self.link.rejects.reject(self.keys.metrics_tasks, f"tasks {refused[:5]} are recorded already: not again")
         if self.settings.mode == "detect":
             det = self.detector.observe(m.t, [x.demand_cycles for x in m.tasks], [x.data_bits for x in m.tasks],
                                         [x.latency_s for x in m.tasks], float(sum(m.server_rate_hz)), m.vehicles)
@@ -330,8 +336,10 @@ class Orchestrator:
     # ---- jobs -----------------------------------------------------------------------------------
     def _new_job(self, source: Source, reason: str) -> str:
         job_id = f"{source}-{uuid.uuid4().hex[:8]}"
+        job = JobView(job_id=job_id, source=source, reason=reason, state="queued")
         with self.lock:
-            self.jobs[job_id] = JobView(job_id=job_id, source=source, reason=reason, state="queued")
+            self.jobs[job_id] = job
+        self.ledger.save_job(job_id, job.model_dump(mode="json"))
         return job_id
 
     def submit(self, plan: TwinPlan, source: Source, reason: str) -> str:
@@ -342,15 +350,18 @@ class Orchestrator:
 
     def _set(self, job_id: str, **changes) -> None:
         with self.lock:
-            self.jobs[job_id] = self.jobs[job_id].model_copy(update=changes)
+            job = self.jobs[job_id] = self.jobs[job_id].model_copy(update=changes)
+        self.ledger.save_job(job_id, job.model_dump(mode="json"))
 
     def _fail(self, job_id: str, error: str) -> None:
         self._set(job_id, state="failed", error=error)
         self.schedule.end(job_id)
 
     def _event(self, kind: EventKind, t: float, job_id: str, agents: int | None = None) -> None:
+        event = EventView(kind=kind, time_s=t, job=job_id, agents=agents)
         with self.lock:
-            self.events.append(EventView(kind=kind, time_s=t, job=job_id, agents=agents))
+            self.events.append(event)
+        self.ledger.add_event(event.model_dump(mode="json"))
 
     def job_list(self) -> list[JobView]:
         with self.lock:
@@ -521,11 +532,11 @@ class Orchestrator:
         return f"{self.info.policy} ({self.settings.mode}{f', k={k}' if k else ''})"
 
     def run_records(self) -> RunRecords:
-        """Every task recorded so far (in task_id order) and every event: what the output writer takes."""
+        """Every task recorded so far (the ledger's, in task_id order) and every event: what the output writer
+        takes."""
         with self.lock:
-            tasks = sorted(self.tasks, key=lambda r: r.task_id)
             events = [e.model_dump(exclude_none=True) for e in self.events]
-        return RunRecords("services", self.info.seed, tasks, events)
+        return RunRecords("services", self.info.seed, self.ledger.tasks(), events)
 
     def phase_rows(self) -> list[dict]:
         names = [p.name for p in self.sc.phases]
@@ -542,6 +553,7 @@ class Orchestrator:
                         "k": self.settings.k, "events": run.events,
                         "jobs": [j.model_dump(mode="json") for j in self.job_list()],
                         "detector": self.detector.state(), "rejected_payloads": dict(self.link.rejects.counts),
+                        "ledger": self.ledger.view().model_dump(),
                         "pt": None if self.done is None or self.done.status is None
                         else self.done.status.model_dump(mode="json", exclude={"vehicles"})}
                 report.write_run_outputs(self.settings.out, [p.name for p in self.sc.phases],
@@ -577,7 +589,7 @@ def make_app(orch: Orchestrator) -> FastAPI:
             agent_states=AgentStatesView(lost=pt.lost_states, restored_from_backup=pt.restored_states),
             mode=orch.settings.mode, twin=twin, jobs=orch.job_list(),
             detector=DetectorView.model_validate(orch.detector.state()), outputs_written=orch.outputs_written,
-            rejected_payloads=dict(orch.link.rejects.counts),
+            rejected_payloads=dict(orch.link.rejects.counts), ledger=orch.ledger.view(),
         )  # fmt: skip
 
     @app.post("/api/v1/twin/trigger", status_code=202, responses={
@@ -645,5 +657,6 @@ def main(argv: list[str] | None = None) -> int:
     svc.stop.set()
     if orch.done is not None and not orch.outputs_written:
         orch.write_outputs()
+    orch.ledger.close()
     svc.close()
     return 0

@@ -20,6 +20,7 @@ import logging
 import queue
 import threading
 import time
+import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -261,7 +262,8 @@ class PhysicalTwin:
         w = self.world
         records = self.loop.step()
         self.metrics_pub.put(encode(TickMetrics(tick=w.tick, t=w.t, tasks=[TaskMetric(**asdict(r)) for r in records],
-                                                server_rate_hz=w.server_rate.tolist(), vehicles=len(w.fleet))))
+                                                generated_total=w.task_counter, server_rate_hz=w.server_rate.tolist(),
+                                                vehicles=len(w.fleet))))
         self.clock_pub.put(encode(Clock(tick=w.tick, t=w.t, phase=w.phase, vehicles=len(w.fleet),
                                         hosts=len(self.placement.hosts), late_decisions=self.agents.late_decisions)))
         self._handle_controls()
@@ -341,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     if settings.preset_agents:
         agents, _ = load_agents(settings.preset_agents)
         preset = OfflineAgents(agents, settings.seed, settings.preset_as_reference, sc.agent.temperature_start)
-    info = RunInfo(deployment=args.deployment, scenario=sc.model_dump(mode="json"), seed=settings.seed,
+    info = RunInfo(deployment=args.deployment, run_id=uuid.uuid4().hex, scenario=sc.model_dump(mode="json"),
+                   seed=settings.seed,
                    policy=settings.policy, learning=settings.learning, temperature_override=settings.temperature,
                    clock=settings.clock, speed=settings.speed, preset_agents=preset is not None)
     svc = Service("pt", args.connect, args.deployment)

@@ -55,7 +55,7 @@ ROUND_TRIP = [
                   temperature_override=0.1),
     Assign(vid="v9", number=9, rate_hz=8e8, load_cycles=0.0, tick=4, agent_seed=123, agent_blob=b"\x00\x01\xff"),
     Released(vid="v9", rate_hz=8e8, load_cycles=1e8, agent_blob=None, stream=[2**64 - 1, 0, 5, 2**63 + 1, 1, 2**32 - 1]),
-    TickMetrics(tick=2, t=1.0, server_rate_hz=[2e9], vehicles=3, tasks=[
+    TickMetrics(tick=2, t=1.0, server_rate_hz=[2e9], vehicles=3, generated_total=6, tasks=[
         TaskMetric(sim_time=1.0, vehicle="v1", task_id=5, template=0, demand_cycles=1e9, data_bits=2e6, action=3,
                    latency_s=0.25, phase=0)]),
     VehicleState(vid="v1", number=1, x=-3.5, y=10.0, vx=0.0, vy=-1e-3, rate_hz=8e8, load_cycles=0.0),
@@ -87,8 +87,8 @@ def _good_status_body() -> dict:
     (msgpack.packb([1, 2, 3]), "envelope"),
     (msgpack.packb({"v": 1, "type": "RsuStatus"}), "envelope"),
     (msgpack.packb({"v": 1, "type": "RsuStatus", "body": {}, "extra": 1}), "envelope"),
-    (_envelope(_good_status_body(), "RsuStatus", v=2), "protocol version 2"),
-    (_envelope(_good_status_body(), "RsuStatus", v=0), "protocol version 0"),
+    (_envelope(_good_status_body(), "RsuStatus", v=PROTO_VERSION + 1), f"protocol version {PROTO_VERSION + 1}"),
+    (_envelope(_good_status_body(), "RsuStatus", v=PROTO_VERSION - 1), f"protocol version {PROTO_VERSION - 1}"),
     (_envelope(_good_status_body(), "Clock"), "message type 'Clock', expected 'RsuStatus'"),
     (_envelope([0, 1, 2e9, 0.0], "RsuStatus"), "body must be a map"),
     (_envelope("body", "RsuStatus"), "body must be a map"),

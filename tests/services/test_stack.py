@@ -18,6 +18,7 @@ from proto import decode_agent_blob
 from services.common import Service
 from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
+from twinloop import report
 from twinloop.agent import Layout
 from twinloop.methods import parse_method, run_method
 from twinloop.scenario import load_scenario
@@ -41,8 +42,10 @@ def test_services_equal_inprocess(method: str, tmp_path: Path) -> None:
     # agent backups on (dt-k1): they only read agent state, so they must not change a single result
     ours = run_on_services("reference", sc, spec, 3, scale, tmp_path, tmp_path / "svc", vehicle_hosts=2,
                            backup_every_s=2.0 if spec.k else 0.0, late_host_at_s=8.0)
-    pt = json.loads((tmp_path / "svc" / f"{spec.name}-seed3" / "run.json").read_text())["pt"]
+    meta = json.loads((tmp_path / "svc" / f"{spec.name}-seed3" / "run.json").read_text())
+    pt, ledger = meta["pt"], meta["ledger"]
     assert pt["moved_vehicles"] >= 5 and pt["rsu_resyncs"] == 0
+    assert ledger["generated"] == ledger["completed"] == len(ours.records) and ledger["unaccounted"] == 0
     ref = run_method(sc, spec, 3, scale, tmp_path)
     key = lambda r: (r.sim_time, r.vehicle, r.task_id, r.action, r.latency_s)  # noqa: E731
     assert len(ref.records) > 300
@@ -100,6 +103,9 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
         events = json.loads((tmp_path / "out" / "run.json").read_text())
         assert {e["kind"] for e in events["events"]} >= {"trigger", "sync"}
         assert (tmp_path / "out" / "tasks.csv").stat().st_size > 10_000
+        ledger = events["ledger"]  # realtime, a host joining mid-run: still every task exactly once
+        assert ledger["generated"] > 300 and ledger["unaccounted"] == 0 and ledger["duplicates_refused"] == 0
+        assert ledger["completed"] == len(report.read_tasks_csv(tmp_path / "out" / "tasks.csv")["task_id"])
     finally:
         stack.stop()
     assert not any(stack.alive().values())
@@ -277,7 +283,7 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
             bad = TaskMetric(sim_time=1.0, vehicle="v1", task_id=1, template=0, demand_cycles=1e9, data_bits=1e6,
                              action=0, latency_s=0.5, phase=99)
             probe.session.put(probe.keys.metrics_tasks, encode(TickMetrics(
-                tick=1, t=0.5, tasks=[bad], server_rate_hz=[1e9] * 16, vehicles=1)))
+                tick=1, t=0.5, tasks=[bad], generated_total=2, server_rate_hz=[1e9] * 16, vehicles=1)))
             jobs = [http(port, "/api/v1/twin/trigger", {"t_dt_s": 5, "reason": f"rest {i}"}) for i in range(2)]
             assert [code for code, _ in jobs] == [202, 202]
             for _, acc in jobs:

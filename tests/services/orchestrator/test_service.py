@@ -99,7 +99,7 @@ def sc() -> Scenario:
 
 def _orch(sc: Scenario, clock: str = "lockstep", **settings) -> tuple[Orchestrator, FakeLink]:
     link = FakeLink()
-    info = RunInfo(deployment="unit", scenario=sc.model_dump(mode="json"), seed=SEED, clock=clock)
+    info = RunInfo(deployment="unit", run_id="run-1", scenario=sc.model_dump(mode="json"), seed=SEED, clock=clock)
     orch = Orchestrator(link, info, OrchestratorSettings(**{"sync_poll_s": 0.001, **settings}))
     return orch, link
 
@@ -303,15 +303,24 @@ def test_metrics_are_recorded_as_task_records_and_bad_ones_counted(sc) -> None:
     orch, link = _orch(sc, mode="manual")
     tasks = [TaskMetric(sim_time=1.0, vehicle="veh0001", task_id=i, template=0, demand_cycles=1e9,
                         data_bits=1e6, action=1, latency_s=0.1 + 0.2, phase=0) for i in (2, 1)]
-    orch.on_metrics(encode(TickMetrics(tick=2, t=1.0, tasks=tasks, server_rate_hz=[1e9] * 16, vehicles=1)))
+    orch.on_metrics(encode(TickMetrics(tick=2, t=1.0, tasks=tasks, generated_total=3, server_rate_hz=[1e9] * 16,
+                                       vehicles=1)))
     bad = tasks[0].model_copy(update={"phase": 99})
-    orch.on_metrics(encode(TickMetrics(tick=3, t=1.5, tasks=[bad], server_rate_hz=[1e9] * 16, vehicles=1)))
-    orch.on_metrics(encode(TickMetrics(tick=3, t=1.5, tasks=[], server_rate_hz=[1e9] * 3, vehicles=1)))
+    orch.on_metrics(encode(TickMetrics(tick=3, t=1.5, tasks=[bad], generated_total=4, server_rate_hz=[1e9] * 16,
+                                       vehicles=1)))
+    orch.on_metrics(encode(TickMetrics(tick=3, t=1.5, tasks=[], generated_total=4, server_rate_hz=[1e9] * 3,
+                                       vehicles=1)))
     orch.on_held(b"\x93garbage")
     assert link.rejects.counts == {link.keys.metrics_tasks: 2, link.keys.pt_held: 1}
     records = orch.run_records().records
     assert [r.task_id for r in records] == [1, 2] and records[0].latency_s == 0.1 + 0.2
     assert orch.held.empty()
+    late = tasks[1].model_copy(update={"latency_s": 5.0})  # task 1 again: refused, counted, not recorded twice
+    orch.on_metrics(encode(TickMetrics(tick=4, t=2.0, tasks=[late], generated_total=4, server_rate_hz=[1e9] * 16,
+                                       vehicles=1)))
+    assert link.rejects.counts[link.keys.metrics_tasks] == 3 and len(orch.run_records().records) == 2
+    assert orch.ledger.view().model_dump(exclude={"run_id"}) == {
+        "generated": 4, "completed": 2, "failed": 0, "in_flight": 0, "unaccounted": 2, "duplicates_refused": 1}
 
 
 def test_detect_mode_uses_the_scenarios_detector_section(sc) -> None:
@@ -324,7 +333,8 @@ def test_detect_mode_uses_the_scenarios_detector_section(sc) -> None:
     def tick(k: int, demand: float) -> bytes:
         task = TaskMetric(sim_time=k * 0.5, vehicle="veh0001", task_id=k, template=0, demand_cycles=demand,
                           data_bits=1e6, action=0, latency_s=0.5, phase=0)
-        return encode(TickMetrics(tick=k, t=k * 0.5, tasks=[task], server_rate_hz=[1e9] * 16, vehicles=1))
+        return encode(TickMetrics(tick=k, t=k * 0.5, tasks=[task], generated_total=k + 1, server_rate_hz=[1e9] * 16,
+                                  vehicles=1))
 
     for k in range(6):
         orch.on_metrics(tick(k, 1e9))
@@ -341,7 +351,8 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     t0 = sc.trigger_times(1)[0]
     metric = TaskMetric(sim_time=t0, vehicle="veh0001", task_id=1, template=0, demand_cycles=1e9, data_bits=1e6,
                         action=0, latency_s=0.1 + 0.2, phase=1)
-    orch.on_metrics(encode(TickMetrics(tick=1, t=t0, tasks=[metric], server_rate_hz=[1e9] * 16, vehicles=1)))
+    orch.on_metrics(encode(TickMetrics(tick=1, t=t0, tasks=[metric], generated_total=2, server_rate_hz=[1e9] * 16,
+                                       vehicles=1)))
     orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
     queued = orch.submit(orch.schedule.plan(), "rest", "late")
     orch.on_done(encode(Done(tick=99, t=sc.duration_s, tasks=1, status=ControlReply(
@@ -352,7 +363,10 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     assert [j.state for j in orch.job_list()] == ["failed", "failed"]
     assert orch.jobs[queued].error == "the run ended before its trigger" and orch.schedule.busy is None
     meta = json.loads((tmp_path / "run.json").read_text())
-    assert set(meta) == {"scenario", "seed", "mode", "k", "events", "jobs", "detector", "rejected_payloads", "pt"}
+    assert set(meta) == {"scenario", "seed", "mode", "k", "events", "jobs", "detector", "rejected_payloads", "pt",
+                         "ledger"}
+    assert meta["ledger"] == {"run_id": "run-1", "generated": 2, "completed": 1, "failed": 0, "in_flight": 0,
+                              "unaccounted": 1, "duplicates_refused": 0}  # task 0 was never reported
     assert meta["pt"]["moved_vehicles"] == 3 and "vehicles" not in meta["pt"]  # the PT's counters, not its map
     assert (meta["scenario"], meta["seed"], meta["mode"], meta["k"]) == (sc.name, SEED, "scheduled", 1)
     assert meta["events"] == [{"kind": "trigger", "time_s": t0, "job": orch.job_list()[0].job_id, "agents": 7}]
@@ -398,6 +412,7 @@ def test_healthz_and_status_validate_against_their_models(api, sc) -> None:
     assert view.agent_states.model_dump() == {"lost": 1, "restored_from_backup": 2}
     assert isinstance(view.twin, TwinStatus) and view.detector.window_s == sc.detector.window_s
     assert set(body) == set(StatusView.model_fields) and not view.outputs_written
+    assert (view.ledger.run_id, view.ledger.generated, view.ledger.unaccounted) == ("run-1", 0, 0)
     link.failing = {"status"}  # the twin's (and the PT's) status calls fail
     r = client.get("/api/v1/status")
     assert r.status_code == 503 and Problem.model_validate(r.json())
@@ -442,7 +457,8 @@ def test_phases_tasks_and_events(api, sc) -> None:
     metrics = [TaskMetric(sim_time=0.5 * i, vehicle=f"veh{i:04d}", task_id=10 - i, template=i % 6,
                           demand_cycles=1e9 + x, data_bits=1e6 + x, action=i, latency_s=x, phase=1)
                for i, x in enumerate(tricky)]  # fmt: skip
-    orch.on_metrics(encode(TickMetrics(tick=1, t=0.5, tasks=metrics, server_rate_hz=[1e9] * 16, vehicles=5)))
+    orch.on_metrics(encode(TickMetrics(tick=1, t=0.5, tasks=metrics, generated_total=11, server_rate_hz=[1e9] * 16,
+                                       vehicles=5)))
     got = [TaskMetric.model_validate(t) for t in client.get("/api/v1/tasks").json()]
     assert [t.task_id for t in got] == sorted(m.task_id for m in metrics)
     by_id = {m.task_id: m for m in metrics}

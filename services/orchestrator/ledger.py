@@ -1,0 +1,138 @@
+"""The orchestrator's task ledger: every task the world generates, its one recorded outcome, the twin's jobs and
+events, kept in SQLite (standard library, WAL journal) as they arrive, so what was recorded survives the process.
+
+A task is recorded once (its run id and task id are the key; a second report of it is refused and counted). The
+PT says in every tick's metrics how many tasks the run has generated so far, so the ledger can tell tasks it never
+heard of (a lost metrics message) from tasks it has: `unaccounted` = generated - completed - failed - in flight.
+Each tick's tasks are resolved within the tick that generated them, so nothing is in flight between ticks.
+`tasks.csv` is exported from here (through the one writer, `twinloop.report`).
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+from pathlib import Path
+
+from pydantic import BaseModel, Field
+
+from twinloop.records import TaskRecord
+
+FILE = "ledger.sqlite"
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS tasks (
+    run_id TEXT NOT NULL, task_id INTEGER NOT NULL, sim_time REAL NOT NULL, vehicle TEXT NOT NULL,
+    template INTEGER NOT NULL, demand_cycles REAL NOT NULL, data_bits REAL NOT NULL, action INTEGER NOT NULL,
+    latency_s REAL NOT NULL, phase INTEGER NOT NULL, outcome TEXT NOT NULL DEFAULT 'completed', reason TEXT,
+    PRIMARY KEY (run_id, task_id));
+CREATE TABLE IF NOT EXISTS ticks (
+    run_id TEXT NOT NULL, tick INTEGER NOT NULL, t REAL NOT NULL, generated_total INTEGER NOT NULL,
+    PRIMARY KEY (run_id, tick));
+CREATE TABLE IF NOT EXISTS jobs (run_id TEXT NOT NULL, job_id TEXT NOT NULL, job TEXT NOT NULL,
+    PRIMARY KEY (run_id, job_id));
+CREATE TABLE IF NOT EXISTS events (run_id TEXT NOT NULL, seq INTEGER NOT NULL, event TEXT NOT NULL,
+    PRIMARY KEY (run_id, seq));
+"""
+TASK_COLUMNS = ("task_id", "sim_time", "vehicle", "template", "demand_cycles", "data_bits", "action", "latency_s",
+                "phase")
+
+
+class LedgerView(BaseModel):
+    """Where every task of the run stands; `unaccounted` is 0 unless a report of tasks was lost."""
+
+    run_id: str
+    generated: int = Field(ge=0, description="tasks the world has generated so far (the PT's count)")
+    completed: int = Field(ge=0, description="tasks recorded with their latency")
+    failed: int = Field(ge=0, description="tasks recorded as failed, with a reason")
+    in_flight: int = Field(ge=0, description="tasks generated and not yet resolved (none between ticks)")
+    unaccounted: int = Field(description="generated - completed - failed - in flight: tasks the ledger never got")
+    duplicates_refused: int = Field(ge=0, description="reports of a task already recorded (not counted again)")
+
+
+class Ledger:
+    """One run's ledger in `path` (":memory:" when the run writes no outputs). Thread-safe: the metrics callback,
+    the controller and the REST handlers share it."""
+
+    def __init__(self, path: Path | str, run_id: str):
+        self.run_id = run_id
+        self.path = str(path)
+        if self.path != ":memory:":
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._lock = threading.Lock()
+        with self._lock:
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")  # WAL: a commit survives a killed process
+            self._db.executescript(SCHEMA)
+        self.duplicates_refused = 0
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def record_tick(self, tick: int, t: float, generated_total: int, tasks: list[TaskRecord]) -> list[int]:
+        """One tick's resolved tasks and the run's generated count, in one transaction. Returns the ids of tasks
+        already recorded (refused, not counted twice)."""
+        ids = sorted({r.task_id for r in tasks})
+        with self._lock:
+            self._db.execute("BEGIN")
+            try:
+                seen = {i for (i,) in self._db.execute(
+                    f"SELECT task_id FROM tasks WHERE run_id = ? AND task_id IN ({', '.join('?' * len(ids))})",
+                    (self.run_id, *ids))}
+                fresh, refused = [], []
+                for r in tasks:  # a second copy, in this report or an earlier one, is refused
+                    if r.task_id in seen:
+                        refused.append(r.task_id)
+                    else:
+                        fresh.append(r)
+                        seen.add(r.task_id)
+                self._db.executemany(f"INSERT INTO tasks ({', '.join(('run_id', *TASK_COLUMNS))}) VALUES "
+                                     f"({', '.join('?' * (len(TASK_COLUMNS) + 1))})",
+                                     [(self.run_id, *(getattr(r, c) for c in TASK_COLUMNS)) for r in fresh])
+                self._db.execute("INSERT OR REPLACE INTO ticks VALUES (?, ?, ?, ?)",
+                                 (self.run_id, tick, t, generated_total))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self.duplicates_refused += len(refused)
+        return refused
+
+    def tasks(self) -> list[TaskRecord]:
+        """Every completed task, in task_id order."""
+        with self._lock:
+            rows = self._db.execute(f"SELECT {', '.join(TASK_COLUMNS)} FROM tasks WHERE run_id = ? AND "
+                                    "outcome = 'completed' ORDER BY task_id", (self.run_id,)).fetchall()
+        return [TaskRecord(**dict(zip(TASK_COLUMNS, row, strict=True))) for row in rows]
+
+    def save_job(self, job_id: str, job: dict) -> None:
+        with self._lock:
+            self._db.execute("INSERT OR REPLACE INTO jobs VALUES (?, ?, ?)", (self.run_id, job_id, json.dumps(job)))
+
+    def jobs(self) -> dict[str, dict]:
+        with self._lock:
+            rows = self._db.execute("SELECT job_id, job FROM jobs WHERE run_id = ? ORDER BY rowid",
+                                    (self.run_id,)).fetchall()
+        return {job_id: json.loads(job) for job_id, job in rows}
+
+    def add_event(self, event: dict) -> None:
+        with self._lock:
+            seq = self._db.execute("SELECT COUNT(*) FROM events WHERE run_id = ?", (self.run_id,)).fetchone()[0]
+            self._db.execute("INSERT INTO events VALUES (?, ?, ?)", (self.run_id, seq, json.dumps(event)))
+
+    def events(self) -> list[dict]:
+        with self._lock:
+            rows = self._db.execute("SELECT event FROM events WHERE run_id = ? ORDER BY seq", (self.run_id,)).fetchall()
+        return [json.loads(e) for (e,) in rows]
+
+    def view(self) -> LedgerView:
+        with self._lock:
+            generated = self._db.execute("SELECT COALESCE(MAX(generated_total), 0) FROM ticks WHERE run_id = ?",
+                                         (self.run_id,)).fetchone()[0]
+            counts = dict(self._db.execute("SELECT outcome, COUNT(*) FROM tasks WHERE run_id = ? GROUP BY outcome",
+                                           (self.run_id,)).fetchall())
+        completed, failed = counts.get("completed", 0), counts.get("failed", 0)
+        return LedgerView(run_id=self.run_id, generated=generated, completed=completed, failed=failed, in_flight=0,
+                          unaccounted=generated - completed - failed, duplicates_refused=self.duplicates_refused)
