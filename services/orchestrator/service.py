@@ -22,6 +22,7 @@ import math
 import queue
 import threading
 import uuid
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal, Protocol, TypeVar
@@ -298,6 +299,7 @@ class Orchestrator:
         self.armed: dict[str, TwinPlan] = {}  # the queued job whose trigger hold is armed (one at most)
         self.started = False  # resumed from the PT's start hold
         self.outputs_written = False
+        self.controller_error: str | None = None  # set if the controller loop died: the process is not live
         self._write_lock = threading.Lock()
 
     # ---- Zenoh callbacks: decode and store only -------------------------------------------------
@@ -372,10 +374,17 @@ class Orchestrator:
             return list(self.events)
 
     # ---- the controller loop --------------------------------------------------------------------
-    def run(self) -> None:
-        self.start()
-        while not self.stop.is_set():
-            self.step()
+    def run(self, wait_for_twin: Callable[[], object] = lambda: None) -> None:
+        """The controller: wait for the twin, start the run, then step until stopped. It never ends quietly: if
+        anything escapes it, `controller_error` says what, and /healthz answers 503 from then on."""
+        try:
+            wait_for_twin()
+            self.start()
+            while not self.stop.is_set():
+                self.step()
+        except Exception as exc:
+            self.controller_error = repr(exc)
+            log.exception("the controller stopped")
 
     def start(self) -> None:
         """Arm the scheduled holds, then let the run start (the PT starts held, so they precede tick 1)."""
@@ -568,8 +577,10 @@ def make_app(orch: Orchestrator) -> FastAPI:
     app = FastAPI(title="TwinLoop orchestrator", version="1",
                   description="Digital-twin triggers, jobs, live metrics and results of a TwinLoop deployment.")
 
-    @app.get("/healthz")
+    @app.get("/healthz", responses={503: {"model": Problem, "description": "the controller loop has stopped"}})
     def healthz() -> Health:
+        if orch.controller_error is not None:
+            raise HTTPException(503, f"the controller stopped: {orch.controller_error}")
         return Health()
 
     @app.get("/api/v1/status", responses={503: {"model": Problem, "description": "the PT does not answer"}})
@@ -645,13 +656,12 @@ def main(argv: list[str] | None = None) -> int:
                           (keys.pt_done, orch.on_done)):
         svc.subscribe(key, lambda sample, callback=callback: callback(sample.payload.to_bytes()))
 
-    def control() -> None:  # REST answers while the twin is still starting
+    def wait_for_twin() -> None:  # REST answers while the twin is still starting
         svc.wait_alive(keys.alive_all("twin"), 1, timeout=settings.twin_wait_s)
-        orch.run()
 
     server = uvicorn.Server(uvicorn.Config(make_app(orch), host=settings.host, port=settings.port,
                                            log_level="warning"))
-    threading.Thread(target=control, name="controller", daemon=True).start()
+    threading.Thread(target=orch.run, args=(wait_for_twin,), name="controller", daemon=True).start()
     server.run()  # handles SIGTERM/SIGINT itself
     orch.stop.set()
     svc.stop.set()

@@ -425,6 +425,15 @@ def test_healthz_and_status_validate_against_their_models(api, sc) -> None:
     assert StatusView.model_validate(client.get("/api/v1/status").json()).twin.error == "the twin is gone"
 
 
+def test_a_controller_that_dies_makes_healthz_unhealthy(api, sc) -> None:
+    orch, link, client = api
+    link.failing = {"hold_at"}  # the PT refuses the scheduled holds (k = 1): start() raises
+    orch.run()  # returns: it does not hang, and does not die quietly
+    assert orch.controller_error == "RemoteError('pt hold_at failed')"
+    r = client.get("/healthz")
+    assert r.status_code == 503 and "the controller stopped: RemoteError" in Problem.model_validate(r.json()).detail
+
+
 def test_trigger_and_jobs(api, sc) -> None:
     orch, link, client = api
     r = client.post("/api/v1/twin/trigger", json={"t_dt_s": 250, "reason": "test"})
@@ -480,7 +489,7 @@ def test_openapi_documents_every_response(api) -> None:
     _, _, client = api
     paths = client.get("/openapi.json").json()["paths"]
     expected = {
-        ("get", "/healthz"): {"200"},
+        ("get", "/healthz"): {"200", "503"},
         ("get", "/api/v1/status"): {"200", "503"},
         ("post", "/api/v1/twin/trigger"): {"202", "409", "422"},
         ("get", "/api/v1/twin/jobs"): {"200"},
