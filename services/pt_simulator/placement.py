@@ -41,6 +41,7 @@ class HostTransport(Protocol):
 class PlacementSettings:
     host_wait_s: float = 300.0  # the run waits this long for its first vehicle hosts
     full_retry_s: float = 0.2  # every host is full: look again after this long
+    keep_departed: bool = False  # keep each departed vehicle's last agent state (~1.8 MB): only to save agents
 
 
 class Placement:
@@ -56,7 +57,7 @@ class Placement:
         self.hosts: list[str] = []  # live hosts, sorted
         self.events: queue.Queue[tuple[str, bool]] = queue.Queue()  # (host, alive), from liveliness callbacks
         self.backups: dict[str, bytes] = {}  # vid -> its agent blob at the last backup
-        self.departed: dict[str, bytes] = {}  # vid -> its last agent blob after it left the world
+        self.departed: dict[str, bytes] = {}  # vid -> its last agent blob after it left (`keep_departed`)
         self.lost_states = 0  # vehicles restarted with a fresh agent (no backup, or a state no host accepts)
         self.restored_states = 0  # vehicles restarted from their last backup (their host died)
         self.rebalance_due = False  # a host joined during a hold: its share moves after the hold
@@ -153,7 +154,8 @@ class Placement:
             raise RuntimeError(f"every host rejected the Assign of {vid} (see the hosts' logs)")
 
     def leave(self, vid: str) -> None:
-        """The vehicle left the world: take its last state back from its host (for the end-of-run checkpoint)."""
+        """The vehicle left the world: its host lets it go; its last state is kept for the end-of-run checkpoint
+        only when the run saves its agents (otherwise a long run would hold every departed agent)."""
         self.backups.pop(vid, None)
         host = self.host_of.pop(vid, None)
         if host is None:
@@ -163,7 +165,7 @@ class Placement:
         except RemoteError as exc:
             log.warning("release of %s from %s failed: %s", vid, host, exc)
             return
-        if rel is not None and rel.agent_blob is not None:
+        if rel is not None and rel.agent_blob is not None and self.settings.keep_departed:
             self.departed[vid] = rel.agent_blob
 
     # ---- moving vehicles ------------------------------------------------------------------------------

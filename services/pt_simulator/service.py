@@ -85,7 +85,7 @@ class PtSettings:
                    learning=not args.no_learning, temperature=args.temperature, preset_agents=args.preset_agents,
                    preset_as_reference=args.preset_as_reference, clock=args.clock, speed=args.speed, min_hosts=args.min_hosts, start_held=args.start_held,
                    linger=args.linger, save_agents=args.save_agents, backup_every_s=args.backup_every,
-                   timings=args.timings)
+                   timings=args.timings, placement=PlacementSettings(keep_departed=args.save_agents is not None))
 
 
 class PhysicalTwin:

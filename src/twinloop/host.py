@@ -13,6 +13,7 @@ step for the agents that got a transition.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,6 +52,16 @@ class Departure:
     stream: Stream
 
 
+class Pending(NamedTuple):
+    """A decided task waiting for its outcome: the transition it will store, and the tick it belongs to."""
+
+    tick: int
+    slot: int
+    state: np.ndarray
+    action: int
+    next_state: np.ndarray
+
+
 class AgentHost:
     """Vehicles with their agents; `decide` and `outcome` are the two halves of the agent side of a tick."""
 
@@ -61,7 +72,7 @@ class AgentHost:
         self.learning = learning and self.policy.learns
         self.capacity = capacity  # most vehicles held (0: no limit)
         self.queues: dict[str, LocalQueue] = {}
-        self.pending: dict[int, tuple[int, np.ndarray, int, np.ndarray]] = {}  # task -> (slot, s, a, s')
+        self.pending: dict[int, Pending] = {}  # task -> its decision, until its outcome (within its tick)
 
     def __contains__(self, vid: str) -> bool:
         return vid in self.queues
@@ -113,6 +124,9 @@ class AgentHost:
         if missing := [v for v in vids if v not in self.queues]:
             raise HostInputError(f"decide: vehicle {missing[0]} is not on this host")
         queues = [self.queues[v] for v in vids]
+        # an outcome comes within its own tick: a decision still pending from an earlier one never gets its outcome
+        # (the vehicle moved, or its tick was decided again elsewhere after a host failed): drop it, do not hoard it
+        self.pending = {task: p for task, p in self.pending.items() if p.tick >= tick}
         for q in queues:
             q.drain_to(tick, self.sc.step_s)
         states = build_states(self.sc.agent, np.array([q.rate for q in queues]), np.array([q.load for q in queues]),
@@ -127,7 +141,7 @@ class AgentHost:
             if a == 0:  # runs on the vehicle's own CPU, behind its backlog
                 local[i], q.load = physics.enqueue(q.load, q.rate, demand[i])
             if self.learning:
-                self.pending[int(task_ids[i])] = (int(slots[i]), states[i], a, next_states[i])
+                self.pending[int(task_ids[i])] = Pending(tick, int(slots[i]), states[i], a, next_states[i])
         return Decisions(actions, local)
 
     def check_outcomes(self, task_ids: list[int], actions: list[int]) -> None:
@@ -136,8 +150,8 @@ class AgentHost:
             raise HostInputError("outcome: a task appears twice")
         for task, a in zip(task_ids, actions, strict=True):
             entry = self.pending.get(task)
-            if entry is not None and entry[2] != a:
-                raise HostInputError(f"outcome for task {task}: action {a} != decided {entry[2]}")
+            if entry is not None and entry.action != a:
+                raise HostInputError(f"outcome for task {task}: action {a} != decided {entry.action}")
 
     def outcome(self, vids: list[str], task_ids: list[int], actions: list[int], latency_s: list[float]) -> None:
         """Rewards (-latency) for decided tasks: store each transition, then one batched learning step."""
@@ -147,8 +161,7 @@ class AgentHost:
             entry = self.pending.pop(task, None)
             if entry is None or vid not in self.queues:
                 continue  # not learning, or the vehicle moved away since it decided: nothing to learn from
-            slot, s, a, s2 = entry
-            self.policy.store(slot, s, a, -lat, s2)
-            slots.append(slot)
+            self.policy.store(entry.slot, entry.state, entry.action, -lat, entry.next_state)
+            slots.append(entry.slot)
         if self.learning and slots:
             self.policy.learn(np.array(slots, dtype=np.int64))

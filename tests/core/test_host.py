@@ -77,3 +77,21 @@ def test_a_departure_carries_the_drained_queue_state_and_stream() -> None:
     assert "v" not in host and gone.state is not None and len(gone.stream) == 6
     assert gone.load_cycles == float(physics.drain(physics.drain(np.float64(2e9), 1e9, sc.step_s), 1e9, sc.step_s))
     assert not AgentHost(sc, "random", learning=True).learning  # a Random host never learns
+
+
+def test_a_decision_whose_outcome_never_came_is_dropped_at_the_next_tick() -> None:
+    sc = grid_scenario()
+    host = AgentHost(sc, "d3qn", learning=True)
+    host.add("v", 1, 1e9, 0.0, tick=0)
+    host.add("w", 2, 1e9, 0.0, tick=0)
+    first = _decide(host, 1, ["v", "w"])  # tasks 100, 101: their outcomes never come (decided again elsewhere)
+    assert set(host.pending) == {100, 101}
+    with pytest.raises(HostInputError):
+        _decide(host, 2, ["v", "v"])  # a refused decide drops nothing
+    assert set(host.pending) == {100, 101}
+    second = _decide(host, 2, ["w"])  # task 200
+    assert set(host.pending) == {200} and host.pending[200].tick == 2
+    late = [int(a) for a in first.actions]
+    host.outcome(["v", "w", "w"], [100, 101, 200], [*late, int(second.actions[0])], [1.0, 1.5, 2.0])
+    assert host.pending == {}
+    assert [int(host.policy.buf_size[host.policy.slot(v)]) for v in ("v", "w")] == [0, 1]  # only task 200 stored

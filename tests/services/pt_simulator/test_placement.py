@@ -170,10 +170,17 @@ def test_a_stop_ends_the_wait_for_hosts() -> None:
 
 
 def test_a_vehicle_that_left_keeps_its_last_state_and_no_backup() -> None:
-    p, _ = _placement({"a": FakeHost()}, 2)
+    p, _ = _placement({"a": FakeHost()}, 2, keep_departed=True)
     _home_all(p)
     p.keep_backup("veh0001", b"b1")
     p.leave("veh0001")
     assert p.departed == {"veh0001": b"state-of-veh0001"} and "veh0001" not in p.backups
     p.keep_backup("veh0001", b"late")  # a backup reply that arrives after the vehicle left is dropped
     assert "veh0001" not in p.backups
+
+
+def test_a_run_that_saves_no_agents_holds_no_departed_state() -> None:
+    p, transport = _placement({"a": FakeHost()}, 2)
+    _home_all(p)
+    p.leave("veh0001")
+    assert p.departed == {} and "veh0001" not in p.host_of and "veh0001" not in transport.hosts["a"].vehicles

@@ -24,6 +24,8 @@ def test_settings_from_flags() -> None:
                                          "--backup-every", "30", "--min-hosts", "3"]))
     assert (s.seed, s.clock, s.speed, s.learning, s.backup_every_s, s.min_hosts) == (4, "realtime", 2.0, False, 30.0, 3)
     assert s.sides.host_s > s.sides.release_s > 0 and s.placement.host_wait_s > 0
+    assert not s.placement.keep_departed  # departed agents' states are kept only to be saved
+    assert PtSettings.from_args(parse_args(["--save-agents", "/tmp/a.msgpack"])).placement.keep_departed
 
 
 def test_holds_are_kept_in_time_then_arming_order() -> None:
