@@ -101,7 +101,7 @@ class Keys:
         return f"{self.root}/agent/*/state"
 
     # --- digital twin ---------------------------------------------------------------------------
-    def twin(self, op: str) -> str:  # queryables: snapshot, train, sync, status
+    def twin(self, op: str) -> str:  # queryables: snapshot, train, sync, cancel, status
         return f"{self.root}/twin/{op}"
 
     @property

@@ -62,6 +62,7 @@ class StackConfig:
     t_dt_s: float | None = None
     multi: bool = False
     exploit: bool = False
+    train_deadline_s: float | None = None  # the orchestrator's default when None
     out_dir: str | None = None
     twin: bool = True
     orchestrator: bool = True
@@ -170,6 +171,8 @@ class Stack:
                 o_args.append("--multi")
             if c.exploit:
                 o_args.append("--exploit")
+            if c.train_deadline_s is not None:
+                o_args += ["--train-deadline", str(c.train_deadline_s)]
             if c.out_dir:
                 o_args += ["--out", c.out_dir]
             self._spawn("orchestrator", "services.orchestrator", *o_args)

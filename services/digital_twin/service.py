@@ -65,9 +65,10 @@ class TwinSettings:
     log_level: str = "INFO"
     world_timeout_s: float = 30.0  # pt/snapshot, and every RSU's status at the snapshot's tick
     agent_timeout_s: float = 30.0  # one agent/<vid>/state GET (snapshot) or SET (sync)
-    # agent states in flight at once (snapshot GETs, sync SETs), a sliding window: each is ~1-2 MB, and a whole fleet
-    # in flight through the router made both grow faster than the fleet (docs/benchmarks.md, twin_cycle)
+    # agent states in flight at once (snapshot GETs, sync SETs), a sliding window: each is ~1-2 MB, and a whole
+    # fleet at once is GBs held in the router and the twin (docs/benchmarks.md, twin_cycle and first_touch)
     agent_window: int = 64
+    cancel_wait_s: float = 30.0  # a cancelled job's training stops at its next progress report: wait this long
 
     @classmethod
     def parse(cls, argv: list[str] | None = None) -> TwinSettings:
@@ -77,12 +78,15 @@ class TwinSettings:
         p.add_argument("--agent-timeout", type=float, default=cls.agent_timeout_s, metavar="S")
         p.add_argument("--agent-window", type=int, default=cls.agent_window, metavar="N",
                        help="agent states in flight at once during a snapshot or a sync (default %(default)s)")
+        p.add_argument("--cancel-wait", type=float, default=cls.cancel_wait_s, metavar="S",
+                       help="how long a cancel waits for the job's training to stop (default %(default)s)")
         add_common_args(p)
         a = p.parse_args(argv)
         if a.agent_window < 1:
             p.error("--agent-window must be at least 1")
         return cls(connect=a.connect, deployment=a.deployment, log_level=a.log_level,
-                   world_timeout_s=a.world_timeout, agent_timeout_s=a.agent_timeout, agent_window=a.agent_window)
+                   world_timeout_s=a.world_timeout, agent_timeout_s=a.agent_timeout, agent_window=a.agent_window,
+                   cancel_wait_s=a.cancel_wait)
 
 
 class TwinTransport(Protocol):
@@ -160,9 +164,15 @@ class ZenohTwinTransport:
         self.progress_pub.put(encode(job))
 
 
+class JobCancelled(Exception):
+    """The orchestrator cancelled the job (its training passed its deadline, or the run ended)."""
+
+
 class DigitalTwin:
-    def __init__(self, transport: TwinTransport, sc: Scenario, seed: int):
+    def __init__(self, transport: TwinTransport, sc: Scenario, seed: int, cancel_wait_s: float = 30.0):
         self.transport, self.sc, self.seed = transport, sc, seed
+        self.cancel_wait_s = cancel_wait_s
+        self.cancelled: set[str] = set()
         self.layout = Layout.of(sc)
         self.jobs: dict[str, TwinJob] = {}
         self.snapshots: dict[str, Snapshot] = {}
@@ -235,18 +245,27 @@ class DigitalTwin:
         snap = self.snapshots[job.job_id]
 
         def progress(t: float) -> None:
+            if job.job_id in self.cancelled:
+                raise JobCancelled(f"job {job.job_id} cancelled at {t:g} simulated s")
             self.transport.progress(self._update(job.job_id, progress_sim_s=t))
 
         t0 = time.perf_counter()
         try:
             result = train_in_twin(self.sc, snap, twin_seed(self.seed, job.trigger_index), job.multi, job.t_dt_s,
                                    progress)
+        except JobCancelled as exc:
+            log.warning("%s", exc)
+            self._update(job.job_id, state="failed", error=f"cancelled: {exc}")
+            return
         except Exception as exc:
             log.exception("job %s failed", job.job_id)
             self._update(job.job_id, state="failed", error=repr(exc))
             return
         finally:
-            del self.snapshots[job.job_id]  # Phi holds every agent's full state: freed once training ends
+            self.snapshots.pop(job.job_id, None)  # Phi holds every agent's full state: freed once training ends
+        if job.job_id in self.cancelled:  # cancelled after its last progress report: its agents are not kept
+            self._update(job.job_id, state="failed", error="cancelled after training")
+            return
         self.results[job.job_id] = result
         done = self._update(job.job_id, state="trained", train_wall_s=time.perf_counter() - t0,
                             progress_sim_s=result.sim_s)
@@ -280,6 +299,25 @@ class DigitalTwin:
         return self._update(job.job_id, state="synced", synced_agents=synced, rejected_agents=len(applied) - synced,
                             sync_wall_s=time.perf_counter() - t0)
 
+    # ---- cancel -----------------------------------------------------------------------------------
+    def cancel(self, req: TwinJobRequest) -> TwinJob:
+        """Stop a job that is no longer wanted and free what it holds (Phi, trained agents): its training stops at
+        its next progress report (waited for up to `cancel_wait_s`). A syncing job ends on its own; a finished one
+        is left as it is."""
+        job = self._job(req.job_id)
+        if job.state in ("synced", "failed"):
+            return job
+        if job.state == "syncing":
+            raise ProtoError(f"job {job.job_id} is syncing: it ends on its own")
+        self.cancelled.add(job.job_id)
+        if job.state == "training" and self.training is not None:
+            self.training.join(self.cancel_wait_s)
+        self.snapshots.pop(job.job_id, None)
+        self.results.pop(job.job_id, None)
+        if self._job(job.job_id).state != "failed":
+            self._update(job.job_id, state="failed", error="cancelled")
+        return self._job(job.job_id)
+
     def _job(self, job_id: str) -> TwinJob:
         if job_id not in self.jobs:
             raise ProtoError(f"no job {job_id}")
@@ -300,11 +338,13 @@ def main(argv: list[str] | None = None) -> int:
     svc = Service("twin", settings.connect, settings.deployment)
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
-    twin = DigitalTwin(ZenohTwinTransport(svc, settings), Scenario.model_validate(info.scenario), info.seed)
+    twin = DigitalTwin(ZenohTwinTransport(svc, settings), Scenario.model_validate(info.scenario), info.seed,
+                       settings.cancel_wait_s)
     k = svc.keys
     svc.serve(k.twin("snapshot"), lambda q: encode(twin.snapshot(decode(query_payload(q), TwinTrigger))))
     svc.serve(k.twin("train"), lambda q: encode(twin.train(decode(query_payload(q), TwinJobRequest))))
     svc.serve(k.twin("sync"), lambda q: encode(twin.sync(decode(query_payload(q), TwinJobRequest))))
+    svc.serve(k.twin("cancel"), lambda q: encode(twin.cancel(decode(query_payload(q), TwinJobRequest))))
     svc.serve(k.twin("status"), lambda q: encode(twin.status()), inline=True)
     svc.token(k.alive("twin", "twin"))
     svc.ready()

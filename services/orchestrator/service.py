@@ -21,6 +21,7 @@ import logging
 import math
 import queue
 import threading
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -93,6 +94,7 @@ class OrchestratorSettings:
     twin_wait_s: float = 120.0  # the twin must be up this soon before the run starts
     rsu_count_timeout_s: float = 2.0  # the liveliness query behind /api/v1/status's RSU count
     sync_poll_s: float = 0.05  # how often the controller looks at the twin's training and its queued jobs
+    train_deadline_s: float = 1800.0  # wall seconds a job may train; past it the twin cancels it and it fails
 
     @classmethod
     def parse(cls, argv: list[str] | None = None) -> OrchestratorSettings:
@@ -111,16 +113,20 @@ class OrchestratorSettings:
         p.add_argument("--twin-wait", type=float, default=cls.twin_wait_s, metavar="S",
                        help="how long to wait for the twin before the run")
         p.add_argument("--sync-poll", type=float, default=cls.sync_poll_s, metavar="S")
+        p.add_argument("--train-deadline", type=float, default=cls.train_deadline_s, metavar="S",
+                       help="wall seconds a twin job may train before it is cancelled and fails (default %(default)s)")
         add_common_args(p)
         a = p.parse_args(argv)
         if a.k is not None and a.k < 1:
             p.error("--k must be >= 1")
         if a.t_dt is not None and not (a.t_dt > 0 and math.isfinite(a.t_dt)):
             p.error("--t-dt must be a positive number of simulated seconds")
+        if not a.train_deadline > 0:
+            p.error("--train-deadline must be positive")
         return cls(mode=a.mode, k=a.k, t_dt=a.t_dt, multi=a.multi, exploit=a.exploit, host=a.host, port=a.port,
                    out=Path(a.out) if a.out else None, connect=a.connect, deployment=a.deployment,
                    log_level=a.log_level, pt_timeout_s=a.pt_timeout, twin_timeout_s=a.twin_timeout,
-                   twin_wait_s=a.twin_wait, sync_poll_s=a.sync_poll)
+                   twin_wait_s=a.twin_wait, sync_poll_s=a.sync_poll, train_deadline_s=a.train_deadline)
 
 
 # ---- REST contract ------------------------------------------------------------------------------
@@ -297,6 +303,7 @@ class Orchestrator:
         self.held: queue.Queue[Held] = queue.Queue()
         self.requests: queue.Queue[tuple[str, TwinPlan]] = queue.Queue()  # REST and detector jobs, in order
         self.armed: dict[str, TwinPlan] = {}  # the queued job whose trigger hold is armed (one at most)
+        self.train_deadlines: dict[str, float] = {}  # job -> time.monotonic() by which it must have trained
         self.started = False  # resumed from the PT's start hold
         self.outputs_written = False
         self.controller_error: str | None = None  # set if the controller loop died: the process is not live
@@ -474,6 +481,7 @@ class Orchestrator:
             if snap.snapshot_t != t:  # the sync time counts from the hold's time
                 raise RemoteError(f"the twin's snapshot is at t={snap.snapshot_t}, the hold at t={t}")
             self.link.twin("train", TwinJobRequest(job_id=job_id), TwinJob)
+            self.train_deadlines[job_id] = time.monotonic() + self.settings.train_deadline_s
             self._set(job_id, state="training", trigger_t=t, sync_t=slot.sync_t, twin=snap)
             self._event("trigger", t, job_id, snap.vehicles)
             if slot.sync_t <= t:  # the physical side pauses while the twin trains: the PT stays in this hold
@@ -485,11 +493,24 @@ class Orchestrator:
             self._fail(job_id, repr(exc))
 
     def _training_over(self, job_id: str) -> bool:
-        """Whether the twin has trained job_id; raises when the job failed there."""
+        """Whether the twin has trained job_id; raises when the job failed there, or when its training passed
+        its deadline (the twin is told to cancel it, so its memory is freed and the next job can train)."""
         job = next((j for j in self.link.twin("status", None, TwinStatus).jobs if j.job_id == job_id), None)
         if job is None or job.state == "failed":
             raise RemoteError(job.error if job is not None else f"the twin has no job {job_id}")
-        return job.state == "trained"
+        if job.state == "trained":
+            return True
+        if time.monotonic() > self.train_deadlines.get(job_id, math.inf):
+            self._cancel(job_id)
+            raise RemoteError(f"training passed its deadline ({self.settings.train_deadline_s:g} s): cancelled")
+        return False
+
+    def _cancel(self, job_id: str) -> None:
+        """Ask the twin to drop a job that will not sync (bounded by the twin timeout; a failure is logged)."""
+        try:
+            self.link.twin("cancel", TwinJobRequest(job_id=job_id), TwinJob)
+        except Exception:
+            log.exception("the twin did not cancel job %s", job_id)
 
     def _sync_when_trained(self, slot: TwinJobSlot) -> None:
         """Realtime: the sync lands as soon as the twin has trained (the clock does not wait for it)."""
@@ -526,6 +547,7 @@ class Orchestrator:
         outputs are written."""
         if (slot := self.schedule.busy) is not None:
             self._fail(slot.job_id, "the run ended before its sync")
+            self._cancel(slot.job_id)
         waiting = list(self.armed)
         self.armed.clear()
         while not self.requests.empty():

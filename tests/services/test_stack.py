@@ -156,6 +156,34 @@ def test_killed_host_vehicles_restart_from_backups(tmp_path: Path) -> None:
     assert processes_of(dep) == []
 
 
+def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syncs(tmp_path: Path) -> None:
+    """A twin that would train for hours (a REST job of T_DT = 100000 s) against a 3 s training deadline: the
+    orchestrator fails the job, the twin cancels it and frees it, the next job syncs, and the run ends with
+    every task in the ledger."""
+    port, dep = free_port(), "it-deadline"
+    cfg = StackConfig(scenario="reference", time_scale=0.05, clock="realtime", speed=2.0, vehicle_hosts=1,
+                      zenoh_port=free_port(), port=port, deployment=dep, orchestrator_mode="manual",
+                      train_deadline_s=3.0, out_dir=str(tmp_path / "out"), log_dir=str(tmp_path / "logs"))
+    with Stack(cfg):
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
+        code, hung = http(port, "/api/v1/twin/trigger", {"t_dt_s": 100000, "reason": "hangs"})
+        assert code == 202
+        failed = wait_for(lambda: (j := http(port, f"/api/v1/twin/jobs/{hung['job_id']}")[1]).get("state") == "failed"
+                          and j, 60, "the job past its deadline to fail")
+        assert "training passed its deadline (3 s): cancelled" in failed["error"]
+        in_twin = next(j for j in status(port)["twin"]["jobs"] if j["job_id"] == hung["job_id"])
+        assert in_twin["state"] == "failed" and in_twin["error"].startswith("cancelled")
+        code, ok = http(port, "/api/v1/twin/trigger", {"t_dt_s": 5, "reason": "after"})
+        assert code == 202
+        wait_for(lambda: http(port, f"/api/v1/twin/jobs/{ok['job_id']}")[1].get("state") == "synced", 90,
+                 "the next job to sync")
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert [j["state"] for j in meta["jobs"]] == ["failed", "synced"]
+    assert meta["ledger"]["unaccounted"] == 0 and meta["ledger"]["generated"] > 300
+    assert processes_of(dep) == []
+
+
 def test_detector_fires_on_phase_change(tmp_path: Path) -> None:
     """Detect mode: the change detector (which never reads pt/phase) triggers the twin after phase 1 starts."""
     port, dep = free_port(), "it-detect"

@@ -3,6 +3,7 @@ Phi (snapshot, train with the core's twin seed, sync with the core's sync conten
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterable, Iterator
 
 import numpy as np
@@ -174,8 +175,10 @@ def test_refusals_change_nothing(phi) -> None:
 
 
 def test_settings_from_flags() -> None:
-    s = TwinSettings.parse(["--connect", "tcp/h:1", "--deployment", "d1", "--agent-timeout", "5", "--agent-window", "8"])
+    s = TwinSettings.parse(["--connect", "tcp/h:1", "--deployment", "d1", "--agent-timeout", "5", "--agent-window", "8",
+                            "--cancel-wait", "9"])
     assert (s.connect, s.deployment, s.agent_timeout_s, s.world_timeout_s, s.agent_window) == ("tcp/h:1", "d1", 5.0, 30.0, 8)
+    assert s.cancel_wait_s == 9.0
     with pytest.raises(SystemExit):
         TwinSettings.parse(["--agent-window", "0"])
 
@@ -216,3 +219,26 @@ def test_snapshot_and_sync_keep_at_most_a_window_of_agents_in_flight() -> None:
     svc.most_in_flight = 0
     assert transport.push_blobs(iter(blobs)) == {vid: True for vid in vids}
     assert svc.most_in_flight == 4 and len(svc.sent) == 20
+
+
+def test_a_cancelled_job_stops_training_frees_its_state_and_the_next_job_runs(phi) -> None:
+    sc, snap = phi
+    fake = FakeTransport(sc, snap)
+    twin = DigitalTwin(fake, sc, SEED, cancel_wait_s=60.0)
+    twin.snapshot(TwinTrigger(job_id="long", t_dt_s=100 * T_DT))
+    twin.train(TwinJobRequest(job_id="long"))
+    deadline = time.monotonic() + 120
+    while not fake.progress_seen and time.monotonic() < deadline:  # it is training (its first progress report)
+        time.sleep(0.05)
+    job = twin.cancel(TwinJobRequest(job_id="long"))
+    assert job.state == "failed" and job.error.startswith("cancelled") and 0 < job.progress_sim_s < 100 * T_DT
+    assert not twin.training.is_alive() and twin.snapshots == {} and twin.results == {}
+    assert twin.cancel(TwinJobRequest(job_id="long")) == job  # a finished job is left as it is
+    twin.snapshot(TwinTrigger(job_id="next", t_dt_s=T_DT))
+    twin.train(TwinJobRequest(job_id="next"))
+    twin.training.join(timeout=300)
+    assert twin.jobs["next"].state == "trained" and "next" in twin.results
+    assert twin.cancel(TwinJobRequest(job_id="next")).error == "cancelled"  # trained, never synced: freed
+    assert twin.results == {}
+    with pytest.raises(ProtoError, match="no job"):
+        twin.cancel(TwinJobRequest(job_id="nope"))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import pytest
 from fastapi.testclient import TestClient
@@ -77,6 +78,8 @@ class FakeLink:
             self.twin_jobs[job_id] = self.twin_jobs[job_id].model_copy(update={"state": self.after_train})
         elif op == "sync":
             self.twin_jobs[job_id] = self.twin_jobs[job_id].model_copy(update={"state": "synced", "synced_agents": 5})
+        elif op == "cancel":
+            self.twin_jobs[job_id] = self.twin_jobs[job_id].model_copy(update={"state": "failed", "error": "cancelled"})
         elif op == "status":
             return TwinStatus(busy=False, jobs=list(self.twin_jobs.values()))
         return self.twin_jobs[job_id]
@@ -195,6 +198,26 @@ def test_a_paused_physical_side_takes_the_sync_in_the_triggers_own_hold(sc, cloc
     assert not any(c.op == "hold_at" and c.hold.kind == "sync" for c in link.controls)
     assert [(e.kind, e.time_s) for e in orch.event_list()] == [("trigger", t0), ("sync", t0)]
     assert orch.schedule.busy is None
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_training_past_its_deadline_is_cancelled_the_pt_resumed_and_the_next_trigger_works(sc, clock: str) -> None:
+    orch, link = _orch(sc, clock, mode="scheduled", k=1, train_deadline_s=0.05)
+    first, second = sc.trigger_times(1)[:2]
+    link.after_train = "training"  # a twin that never finishes
+    orch.handle_hold(_held(link, first, Hold(kind="scheduled")))
+    job = _job(orch, "scheduled").job_id
+    time.sleep(0.1)
+    if clock == "lockstep":  # the PT is held at the sync time until the job is settled
+        orch.handle_hold(_held(link, first + 20.0, Hold(kind="sync", job_id=job)))
+    else:
+        orch.step()
+    assert orch.jobs[job].state == "failed" and "deadline (0.05 s): cancelled" in orch.jobs[job].error
+    assert ("cancel", job) in link.twin_calls and link.twin_jobs[job].state == "failed"
+    assert orch.schedule.busy is None and link.ops()[-1] == "resume"
+    link.after_train = "trained"
+    orch.handle_hold(_held(link, second, Hold(kind="scheduled")))
+    assert [j.state for j in orch.job_list()] == ["failed", "training"]
 
 
 def test_a_trigger_while_the_twin_is_busy_is_skipped(sc) -> None:
@@ -380,13 +403,14 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
 def test_settings_keep_every_flag_the_launcher_passes() -> None:
     s = OrchestratorSettings.parse(["--port", "9000", "--mode", "detect", "--k", "2", "--t-dt", "250", "--multi",
                                     "--exploit", "--out", "/tmp/x", "--host", "0.0.0.0", "--connect", "tcp/h:1",
-                                    "--deployment", "d1", "--twin-timeout", "5"])
+                                    "--deployment", "d1", "--twin-timeout", "5", "--train-deadline", "60"])
     assert (s.port, s.mode, s.k, s.t_dt, s.multi, s.exploit, str(s.out), s.host) == \
         (9000, "detect", 2, 250.0, True, True, "/tmp/x", "0.0.0.0")
     assert (s.connect, s.deployment, s.twin_timeout_s, s.pt_timeout_s) == ("tcp/h:1", "d1", 5.0, 30.0)
+    assert s.train_deadline_s == 60.0
     base = OrchestratorSettings.parse([])  # the environment may set the common three
     assert base == OrchestratorSettings(connect=base.connect, deployment=base.deployment, log_level=base.log_level)
-    for bad in (["--k", "0"], ["--t-dt", "-1"], ["--mode", "other"]):
+    for bad in (["--k", "0"], ["--t-dt", "-1"], ["--mode", "other"], ["--train-deadline", "0"]):
         with pytest.raises(SystemExit):
             OrchestratorSettings.parse(bad)
 
