@@ -296,6 +296,8 @@ class TwinJob(Message):
     snapshot_bytes: int = 0
     synced_agents: int = 0
     rejected_agents: int = 0
+    applied_agents: list[Vid] = []  # the agents this job's sync changed (their hosts acknowledged the state)
+    unconfirmed_agents: list[Vid] = []  # sent, never acknowledged: the sync was cut (each may or may not hold it)
     error: str = ""
 
 

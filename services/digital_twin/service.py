@@ -104,9 +104,9 @@ class TwinTransport(Protocol):
     def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
         """Count a malformed blob under the vehicle's key and raise a RemoteError: the snapshot fails."""
 
-    def push_blobs(self, blobs: Iterable[tuple[str, bytes]]) -> dict[str, bool]:
-        """Send each (vehicle, blob), taken from `blobs` only as it is sent; per vehicle, whether its agent applied
-        it."""
+    def push_blobs(self, blobs: Iterable[tuple[str, bytes]], applied: dict[str, bool]) -> None:
+        """Send each (vehicle, blob), taken from `blobs` only as it is sent; `applied` gets, per vehicle as its
+        answer comes, whether its agent applied it (what it holds when a send fails half-way is exact)."""
 
     def progress(self, job: TwinJob) -> None:
         """Publish a job's progress (monitoring)."""
@@ -135,8 +135,7 @@ class ZenohTwinTransport:
     def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
         self.svc.bad_reply(self.keys.agent_state(vid), exc)  # raises BadReply
 
-    def push_blobs(self, blobs: Iterable[tuple[str, bytes]]) -> dict[str, bool]:
-        applied = {}
+    def push_blobs(self, blobs: Iterable[tuple[str, bytes]], applied: dict[str, bool]) -> None:
         for vid, replies in self._windowed(blobs):
             try:
                 acks = self.svc.collect(self.keys.agent_state(vid), replies, Ack)
@@ -144,7 +143,6 @@ class ZenohTwinTransport:
                 log.warning("sync of %s rejected: %s", vid, exc)
                 acks = []
             applied[vid] = bool(acks) and acks[0].ok  # nobody answers: the vehicle left since the snapshot
-        return applied
 
     def _windowed(self, payloads: Iterable[tuple[str, bytes | None]]) -> Iterator[tuple[str, object]]:
         """GET agent/<vid>/state for each (vehicle, payload) (with a payload: a SET), at most `agent_window` in
@@ -278,26 +276,35 @@ class DigitalTwin:
         if job.state != "trained":
             raise ProtoError(f"job {job.job_id} is {job.state}, not trained")
         self._update(job.job_id, state="syncing")
+        t0, sent, applied = time.perf_counter(), [], {}
+
+        def sending() -> Iterator[tuple[str, bytes]]:  # the transport takes a blob only to send it
+            for vid, blob in self.sync_blobs(self.results.pop(job.job_id)):
+                sent.append(vid)
+                yield vid, blob
+
         try:
-            return self._sync(job)
-        except Exception as exc:  # recorded on the job (its blobs may be partly sent: no retry)
+            self.transport.push_blobs(sending(), applied)
+        except Exception as exc:  # no retry: the job records exactly which agents hold its state and which may
             log.exception("job %s: sync failed", job.job_id)
-            self._update(job.job_id, state="failed", error=f"sync: {exc!r}")
+            self._update(job.job_id, state="failed", error=f"sync: {exc!r}", **self._sync_record(sent, applied))
             raise
+        record = self._sync_record(sent, applied)
+        log.info("job %s: synced %d agents (%d not applied)", job.job_id, record["synced_agents"],
+                 record["rejected_agents"])
+        return self._update(job.job_id, state="synced", sync_wall_s=time.perf_counter() - t0, **record)
+
+    @staticmethod
+    def _sync_record(sent: list[str], applied: dict[str, bool]) -> dict:
+        return {"synced_agents": sum(applied.values()), "rejected_agents": len(applied) - sum(applied.values()),
+                "applied_agents": sorted(v for v, ok in applied.items() if ok),
+                "unconfirmed_agents": sorted(v for v in sent if v not in applied)}
 
     def sync_blobs(self, result: TwinResult) -> Iterator[tuple[str, bytes]]:
         """Per trained agent, the blob a sync sends (what the scenario's `twin.sync_carries` says it carries),
         encoded only when the window has room for it."""
         for vid, state in result.agents.items():
             yield vid, encode_agent_blob(vid, 0, sync_content(state, self.sc.twin.sync_carries), self.layout)
-
-    def _sync(self, job: TwinJob) -> TwinJob:
-        t0 = time.perf_counter()
-        applied = self.transport.push_blobs(self.sync_blobs(self.results.pop(job.job_id)))
-        synced = sum(applied.values())
-        log.info("job %s: synced %d agents (%d not applied)", job.job_id, synced, len(applied) - synced)
-        return self._update(job.job_id, state="synced", synced_agents=synced, rejected_agents=len(applied) - synced,
-                            sync_wall_s=time.perf_counter() - t0)
 
     # ---- cancel -----------------------------------------------------------------------------------
     def cancel(self, req: TwinJobRequest) -> TwinJob:

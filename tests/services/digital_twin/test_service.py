@@ -56,6 +56,7 @@ class FakeTransport:
         self.sc, self.snap, self.layout = sc, snap, Layout.of(sc)
         self.blobs = {vid: encode_agent_blob(vid, 3, st, self.layout) for vid, st in snap.agents.items()}
         self.gone: set[str] = set()  # vehicles that left after the snapshot: nobody applies their sync
+        self.cut_after: int | None = None  # the sync's transport fails after this many blobs
         self.pushed: dict[str, dict] = {}
         self.progress_seen: list[TwinJob] = []
         self.bad: list[str] = []
@@ -81,12 +82,12 @@ class FakeTransport:
         self.bad.append(vid)
         raise RemoteError(f"{vid}: malformed reply: {exc}")
 
-    def push_blobs(self, blobs: Iterable[tuple[str, bytes]]) -> dict[str, bool]:
-        applied = {}
+    def push_blobs(self, blobs: Iterable[tuple[str, bytes]], applied: dict[str, bool]) -> None:
         for vid, blob in blobs:
+            if len(self.pushed) == self.cut_after:
+                raise RemoteError("the router went away")  # this blob was sent, its answer never comes
             self.pushed[vid] = decode_agent_blob(blob, self.layout, expect_agent=vid)[2]
             applied[vid] = vid not in self.gone
-        return applied
 
     def progress(self, job: TwinJob) -> None:
         self.progress_seen.append(job)
@@ -125,6 +126,7 @@ def test_snapshot_train_sync_as_the_in_process_twin(phi) -> None:
     fake.gone = {sorted(snap.agents)[0]}
     done = twin.sync(TwinJobRequest(job_id="j0"))
     assert (done.state, done.synced_agents, done.rejected_agents) == ("synced", 4, 1)
+    assert done.applied_agents == sorted(snap.agents)[1:] and done.unconfirmed_agents == []
     # weights only (this scenario's sync_carries): no optimiser, no replay; the temperature is the twin's
     for vid, state in fake.pushed.items():
         assert not set(OPTIMIZER_KEYS + REPLAY_KEYS) & set(state)
@@ -217,7 +219,9 @@ def test_snapshot_and_sync_keep_at_most_a_window_of_agents_in_flight() -> None:
     blobs = [first, *arrived]
     assert [vid for vid, _ in blobs] == vids and svc.most_in_flight == 4 and svc.in_flight == 0
     svc.most_in_flight = 0
-    assert transport.push_blobs(iter(blobs)) == {vid: True for vid in vids}
+    applied: dict[str, bool] = {}
+    transport.push_blobs(iter(blobs), applied)
+    assert applied == {vid: True for vid in vids}
     assert svc.most_in_flight == 4 and len(svc.sent) == 20
 
 
@@ -242,3 +246,20 @@ def test_a_cancelled_job_stops_training_frees_its_state_and_the_next_job_runs(ph
     assert twin.results == {}
     with pytest.raises(ProtoError, match="no job"):
         twin.cancel(TwinJobRequest(job_id="nope"))
+
+
+def test_a_sync_cut_half_way_records_which_agents_hold_the_state_and_which_may(phi) -> None:
+    sc, snap = phi
+    fake = FakeTransport(sc, snap)
+    fake.cut_after = 2
+    twin = DigitalTwin(fake, sc, SEED)
+    twin.snapshot(TwinTrigger(job_id="j", t_dt_s=T_DT))
+    twin.train(TwinJobRequest(job_id="j"))
+    twin.training.join(timeout=300)
+    with pytest.raises(RemoteError, match="router"):
+        twin.sync(TwinJobRequest(job_id="j"))
+    job = twin.jobs["j"]
+    assert job.state == "failed" and job.error.startswith("sync: RemoteError")
+    assert (job.synced_agents, job.applied_agents) == (2, sorted(fake.pushed))
+    assert len(job.unconfirmed_agents) == 1 and job.unconfirmed_agents[0] not in fake.pushed  # sent, no answer
+    assert twin.results == {}  # the trained agents are not kept for a retry
