@@ -41,6 +41,7 @@ class HostTransport(Protocol):
 class PlacementSettings:
     host_wait_s: float = 300.0  # the run waits this long for its first vehicle hosts
     full_retry_s: float = 0.2  # every host is full: look again after this long
+    place_wait_s: float = 120.0  # every host full or not answering this long: the vehicle cannot be placed
     keep_departed: bool = False  # keep each departed vehicle's last agent state (~1.8 MB): only to save agents
 
 
@@ -113,7 +114,9 @@ class Placement:
     # ---- placing one vehicle ------------------------------------------------------------------------
     def _place(self, vid: str, assign: Assign) -> bool:
         """Give a vehicle to the least-loaded live host that accepts it; False when every host rejected the
-        Assign itself (its agent blob does not validate), so no host ever will."""
+        Assign itself (its agent blob does not validate), so no host ever will. Raises TimeoutError when no host
+        took it within `place_wait_s` (every host full, or none answering)."""
+        deadline, waiting = time.monotonic() + self.settings.place_wait_s, False
         while True:
             self.wait_for_hosts(1)
             rejected = 0
@@ -129,6 +132,13 @@ class Placement:
                     return True
             if rejected == len(self.hosts):
                 return False
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no host took {vid} within {self.settings.place_wait_s:g} s "
+                                   f"(hosts {self.hosts}: full or not answering)")
+            if not waiting:
+                waiting = True
+                log.warning("no host takes %s now (full or not answering): retrying for up to %g s", vid,
+                            self.settings.place_wait_s)
             time.sleep(self.settings.full_retry_s)  # every host is full: wait for one more
             self.apply_host_changes(rebalance=False)
 
@@ -182,9 +192,11 @@ class Placement:
         return True
 
     def rebalance(self) -> None:
-        """A new host takes vehicles from the busiest ones until loads differ by at most one."""
+        """A new host takes vehicles from the busiest ones until loads differ by at most one. It ends when a
+        move does not even the loads out (the idlest host did not take the vehicle: hung, full, or a token with
+        nothing behind it), and after at most one move per vehicle."""
         moved = 0
-        while True:
+        while moved < len(self.host_of):
             load = self.load()
             if not load:
                 break
@@ -196,6 +208,10 @@ class Placement:
             if not self._move(vid, busiest):
                 break
             moved += 1
+            if sorted(self.load().values()) == sorted(load.values()):
+                log.warning("rebalancing stops: %s did not take %s (it went to %s); loads %s", idlest, vid,
+                            self.host_of.get(vid), self.load())
+                break
         self.moved += moved
         if moved:
             log.info("rebalanced at tick %d: moved %d vehicle(s) over %d hosts", self.world.tick, moved, len(self.hosts))

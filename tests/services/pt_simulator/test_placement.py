@@ -184,3 +184,23 @@ def test_a_run_that_saves_no_agents_holds_no_departed_state() -> None:
     _home_all(p)
     p.leave("veh0001")
     assert p.departed == {} and "veh0001" not in p.host_of and "veh0001" not in transport.hosts["a"].vehicles
+
+
+@pytest.mark.parametrize("new_host", [FakeHost(answering=False), FakeHost(capacity=1)], ids=["hung", "full"])
+def test_rebalancing_ends_when_the_new_host_does_not_take_vehicles(new_host: FakeHost) -> None:
+    p, transport = _placement({"a": FakeHost(), "b": FakeHost()}, 6)
+    _home_all(p)
+    transport.hosts["c"] = new_host
+    p.host_event("c", True)
+    p.apply_host_changes()  # returns: it does not loop on a host that never accepts
+    assert sorted(p.load()) == ["a", "b", "c"] and len(p.host_of) == 6
+    assert p.load()["c"] == (0 if not new_host.answering else 1)
+    assert sum(p.load().values()) == 6 and p.moved <= 3
+
+
+def test_a_vehicle_no_host_takes_ends_in_a_clear_error_after_the_bound() -> None:
+    p, _ = _placement({"a": FakeHost(capacity=1)}, 2, place_wait_s=0.05)
+    p.home("veh0000", None)
+    with pytest.raises(TimeoutError, match=r"no host took veh0001 within 0.05 s \(hosts \['a'\]"):
+        p.home("veh0001", None)
+    assert p.host_of == {"veh0000": "a"}
