@@ -17,11 +17,15 @@ x-core: &core
     TWINLOOP_ZENOH: tcp/router:7447   # explicit endpoint: multicast scouting does not cross Docker networks
     TWINLOOP_DEPLOYMENT: ${TWINLOOP_DEPLOYMENT:-default}
     TWINLOOP_LOG: ${TWINLOOP_LOG:-INFO}
-  healthcheck: &ready         # each service touches this file once it serves (Service.ready)
-    test: ["CMD", "test", "-f", "/tmp/twinloop.ready"]
+    # a service whose worker (or the PT's tick loop) has made no progress this long exits: restart: on-failure
+    # brings it back (services.common.Service.ready)
+    TWINLOOP_STALL_EXIT_S: ${TWINLOOP_STALL_EXIT_S:-300}
+  healthcheck: &ready         # live: the ready file was refreshed within 30 s (services/healthcheck.py)
+    test: ["CMD", "python", "-m", "services.healthcheck"]
     interval: 2s
-    timeout: 2s
-    retries: 150
+    timeout: 5s
+    retries: 15
+    start_period: 300s
   depends_on:
     router:
       condition: service_started   # clients retry until the router answers (TWINLOOP_CONNECT_TIMEOUT)

@@ -81,6 +81,11 @@ def open_router(listen: str | list[str]) -> zenoh.Session:
     return zenoh.open(zenoh_config("router", [listen] if isinstance(listen, str) else listen, listen=True))
 
 
+HEARTBEAT = object()  # the worker's queue item that proves the worker is not stuck
+HEARTBEAT_S = 2.0
+STALLED_EXIT_CODE = 3
+
+
 class Service:
     """A service's Zenoh side: queryables whose handlers run one at a time on a worker thread, typed
     replies, per-key reject counters, and a stop event set by SIGTERM/SIGINT."""
@@ -93,6 +98,10 @@ class Service:
         self.stop = threading.Event()
         self._inbox: queue.Queue = queue.Queue()
         self._entities: list = []
+        self._ready_file = os.environ.get("TWINLOOP_READY_FILE")
+        self._last_beat = time.monotonic()
+        self._beat_written = 0.0  # time.monotonic() of the last write of the ready file
+        self._closing = threading.Event()
         self._worker = threading.Thread(target=self._work, name=f"{name}-worker", daemon=True)
         self._worker.start()
 
@@ -135,6 +144,9 @@ class Service:
             item = self._inbox.get()
             if item is None:
                 return
+            if item is HEARTBEAT:
+                self.beat()
+                continue
             self._answer(*item)
 
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
@@ -197,11 +209,34 @@ class Service:
             time.sleep(0.1)
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def ready(self) -> None:
-        """Serving: touch $TWINLOOP_READY_FILE (the containers' health check reads it)."""
-        path = os.environ.get("TWINLOOP_READY_FILE")
-        if path:
-            Path(path).write_text(f"{self.name} {os.getpid()}\n")
+    def ready(self, heartbeat: bool = True) -> None:
+        """Serving: write $TWINLOOP_READY_FILE, then keep it fresh while the service makes progress. With
+        `heartbeat`, a beat goes through the worker's queue every HEARTBEAT_S, so the file ages while a handler
+        is stuck; without, the service calls `beat()` from its own loop (the PT, per tick and while held). The
+        containers' health check (`services.healthcheck`) reads the file's age; with $TWINLOOP_STALL_EXIT_S set,
+        a service whose last beat is older than that exits (code 3) so that its restart policy restarts it."""
+        self.beat(force=True)
+        stall_s = float(os.environ.get("TWINLOOP_STALL_EXIT_S", "0") or 0)
+        if heartbeat or stall_s > 0:
+            threading.Thread(target=self._heartbeat, args=(heartbeat, stall_s), name=f"{self.name}-heartbeat",
+                             daemon=True).start()
+
+    def beat(self, force: bool = False) -> None:
+        """The service made progress: note it, and refresh the ready file (at most once a second)."""
+        now = time.monotonic()
+        self._last_beat = now
+        if self._ready_file and (force or now - self._beat_written >= 1.0):
+            self._beat_written = now
+            Path(self._ready_file).write_text(f"{self.name} {os.getpid()}\n")
+
+    def _heartbeat(self, through_worker: bool, stall_s: float) -> None:
+        while not self._closing.wait(HEARTBEAT_S):
+            if through_worker:
+                self._inbox.put(HEARTBEAT)
+            if stall_s > 0 and time.monotonic() - self._last_beat > stall_s:
+                log.critical("%s: no progress for %.0f s (TWINLOOP_STALL_EXIT_S=%g): exiting so that it is "
+                             "restarted", self.name, time.monotonic() - self._last_beat, stall_s)
+                os._exit(STALLED_EXIT_CODE)
 
     def install_signal_handlers(self) -> None:
         def handler(signum, frame):  # noqa: ARG001
@@ -212,9 +247,9 @@ class Service:
         signal.signal(signal.SIGINT, handler)
 
     def close(self) -> None:
-        path = os.environ.get("TWINLOOP_READY_FILE")
-        if path:
-            Path(path).unlink(missing_ok=True)
+        self._closing.set()
+        if self._ready_file:
+            Path(self._ready_file).unlink(missing_ok=True)
         self._inbox.put(None)
         self._worker.join(timeout=5)
         for e in reversed(self._entities):

@@ -234,6 +234,7 @@ class PhysicalTwin:
         self.held = True
         self.held_pub.put(encode(Held(tick=self.world.tick, t=self.world.t, holds=holds)))
         while not self.svc.stop.is_set():
+            self.svc.beat()  # held is progress too: the orchestrator or the twin decides when it ends
             if self._handle_controls():
                 break
             self.placement.apply_host_changes(rebalance=False)
@@ -261,6 +262,7 @@ class PhysicalTwin:
     def tick(self) -> None:
         w = self.world
         records = self.loop.step()
+        self.svc.beat()
         self.metrics_pub.put(encode(TickMetrics(tick=w.tick, t=w.t, tasks=[TaskMetric(**asdict(r)) for r in records],
                                                 generated_total=w.task_counter, server_rate_hz=w.server_rate.tolist(),
                                                 vehicles=len(w.fleet))))
@@ -357,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     svc.session.declare_queryable(svc.keys.pt_snapshot, pt.on_control)
     svc.session.liveliness().declare_subscriber(svc.keys.alive_all("host"), pt.on_host_token, history=True)
     svc.token(svc.keys.alive("pt", "pt"))
-    svc.ready()
+    svc.ready(heartbeat=False)  # its tick loop beats (services.common.Service.beat)
     svc.wait_alive(svc.keys.alive_all("rsu"), sc.n_servers)
     log.info("%d RSUs alive; scenario %s, seed %d, clock %s", sc.n_servers, sc.name, settings.seed, settings.clock)
     try:

@@ -45,3 +45,68 @@ def test_an_error_reply_raises_remote_error_with_its_text(pair) -> None:
     with pytest.raises(Rejected, match="rejected: bad request"):
         client.request(server.keys.bench_echo(4), None, Ack, timeout=10)
     assert not client.rejects.counts and dict(server.rejects.counts) == {server.keys.bench_echo(4): 1}
+
+
+def test_the_ready_file_ages_while_the_worker_is_stuck(monkeypatch, tmp_path) -> None:
+    import threading
+    import time
+
+    from services import common
+    from services.common import Service, open_router
+    from services.launcher import free_port
+
+    ready_file = tmp_path / "ready"
+    monkeypatch.setenv("TWINLOOP_READY_FILE", str(ready_file))
+    monkeypatch.setattr(common, "HEARTBEAT_S", 0.1)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    server, client = Service("server", endpoint, "unit"), Service("client", endpoint, "unit")
+    release = threading.Event()
+    try:
+        server.serve("twinloop/unit/stuck", lambda q: release.wait(30) and b"done")
+        server.ready()
+        first = ready_file.stat().st_mtime
+        time.sleep(1.3)
+        assert ready_file.stat().st_mtime > first  # the worker takes heartbeats: refreshed
+        call = client.start_request("twinloop/unit/stuck", None, timeout=30)
+        time.sleep(0.3)  # the handler now holds the worker
+        held_at = ready_file.stat().st_mtime
+        time.sleep(1.5)
+        assert ready_file.stat().st_mtime == held_at  # stuck: the file ages
+        release.set()
+        assert client.collect("twinloop/unit/stuck", call, None) == [b"done"]
+        time.sleep(1.3)
+        assert ready_file.stat().st_mtime > held_at  # progress again
+    finally:
+        release.set()
+        client.close()
+        server.close()
+        router.close()
+    assert not ready_file.exists()  # a closed service is not ready
+
+
+STALLING_SERVICE = """
+import threading
+from services.common import Service, open_router
+endpoint = "tcp/127.0.0.1:%d"
+router = open_router(endpoint)
+server, client = Service("server", endpoint, "unit"), Service("client", endpoint, "unit")
+server.serve("twinloop/unit/stuck", lambda q: threading.Event().wait())  # never returns
+server.ready()
+client.start_request("twinloop/unit/stuck", None, timeout=60)
+threading.Event().wait(60)
+"""
+
+
+def test_a_service_that_makes_no_progress_exits_for_its_restart_policy(tmp_path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    from services.common import STALLED_EXIT_CODE
+    from services.launcher import free_port
+
+    env = {**os.environ, "TWINLOOP_STALL_EXIT_S": "1", "TWINLOOP_READY_FILE": str(tmp_path / "ready")}
+    proc = subprocess.run([sys.executable, "-c", STALLING_SERVICE % free_port()], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == STALLED_EXIT_CODE and "no progress for" in proc.stderr
