@@ -96,12 +96,14 @@ class ControlReply(Message):
 class Held(Message):
     """The PT reached a hold and waits for resume; every hold due at this tick boundary, in arming order."""
 
+    run_id: str = Field(min_length=1)  # the PT's run (RunInfo.run_id): a restarted PT's messages are another run's
     tick: int = Field(ge=0)
     t: NonNeg
     holds: list[Hold]
 
 
 class Done(Message):
+    run_id: str = Field(min_length=1)
     tick: int = Field(ge=0)
     t: NonNeg
     tasks: int = Field(ge=0)
@@ -236,6 +238,7 @@ class TaskMetric(Message):
 
 
 class TickMetrics(Message):
+    run_id: str = Field(min_length=1)
     tick: int = Field(ge=0)
     t: NonNeg
     tasks: list[TaskMetric]

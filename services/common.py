@@ -152,6 +152,12 @@ class Service:
     def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
         self._entities.append(self.session.declare_subscriber(key, callback))
 
+    def watch_alive(self, key: str, callback: Callable[[bool], None]) -> None:
+        """callback(True) when a liveliness token on `key` appears (also one there already), callback(False) when
+        it goes: its process closed, or the router lost it (a killed process: after the session lease)."""
+        self._entities.append(self.session.liveliness().declare_subscriber(
+            key, lambda sample: callback(sample.kind == zenoh.SampleKind.PUT), history=True))
+
     def token(self, key: str) -> None:
         self._entities.append(self.session.liveliness().declare_token(key))
 

@@ -100,6 +100,13 @@ class Ledger:
             self.duplicates_refused += len(refused)
         return refused
 
+    def last_tick(self) -> tuple[int, float]:
+        """(tick, t) of the last tick recorded; (0, 0.0) before any."""
+        with self._lock:
+            row = self._db.execute("SELECT tick, t FROM ticks WHERE run_id = ? ORDER BY tick DESC LIMIT 1",
+                                   (self.run_id,)).fetchone()
+        return (int(row[0]), float(row[1])) if row else (0, 0.0)
+
     def tasks(self) -> list[TaskRecord]:
         """Every completed task, in task_id order."""
         with self._lock:

@@ -305,6 +305,8 @@ class Orchestrator:
         self.armed: dict[str, TwinPlan] = {}  # the queued job whose trigger hold is armed (one at most)
         self.train_deadlines: dict[str, float] = {}  # job -> time.monotonic() by which it must have trained
         self.started = False  # resumed from the PT's start hold
+        self.pt_lost: float | None = None  # time.monotonic() when the PT's token went before the run's end
+        self.incomplete: str | None = None  # why the run ended before its end, if it did
         self.outputs_written = False
         self.controller_error: str | None = None  # set if the controller loop died: the process is not live
         self._write_lock = threading.Lock()
@@ -312,7 +314,7 @@ class Orchestrator:
     # ---- Zenoh callbacks: decode and store only -------------------------------------------------
     def on_metrics(self, payload: bytes) -> None:
         try:
-            m = decode(payload, TickMetrics)
+            m = self._this_run(decode(payload, TickMetrics))
             if any(t.phase >= len(self.sc.phases) for t in m.tasks):  # it indexes the phase table
                 raise ProtoError(f"TickMetrics: a task's phase is not one of the scenario's {len(self.sc.phases)}")
             if len(m.server_rate_hz) != self.sc.n_servers:
@@ -332,15 +334,27 @@ class Orchestrator:
 
     def on_held(self, payload: bytes) -> None:
         try:
-            self.held.put(decode(payload, Held))
+            self.held.put(self._this_run(decode(payload, Held)))
         except ProtoError as exc:
             self.link.rejects.reject(self.keys.pt_held, str(exc))
 
     def on_done(self, payload: bytes) -> None:
         try:
-            self.done = decode(payload, Done)
+            self.done = self._this_run(decode(payload, Done))
         except ProtoError as exc:
             self.link.rejects.reject(self.keys.pt_done, str(exc))
+
+    def on_pt_alive(self, alive: bool) -> None:
+        """The PT's liveliness token came or went (Zenoh callback): a PT gone before its run's end is lost."""
+        if not alive and self.done is None and self.pt_lost is None:
+            self.pt_lost = time.monotonic()
+            log.error("the PT's token is gone before the run's end: the run ends incomplete")
+
+    def _this_run(self, msg: M) -> M:
+        """`msg` if it is from this run's PT; a restarted PT's messages belong to another run."""
+        if msg.run_id != self.info.run_id:
+            raise ProtoError(f"{type(msg).__name__}: from run {msg.run_id}, not this run {self.info.run_id}")
+        return msg
 
     # ---- jobs -----------------------------------------------------------------------------------
     def _new_job(self, source: Source, reason: str) -> str:
@@ -420,6 +434,9 @@ class Orchestrator:
             self._arm(*self.requests.get())
         if self.done is not None and self.held.empty() and not self.outputs_written:
             self.finish()
+        elif self.pt_lost is not None and self.done is None and not self.outputs_written:
+            last = self.ledger.last_tick()
+            self.finish(f"the PT was lost after t = {last[1]:g} s (tick {last[0]}): its liveliness token is gone")
 
     def handle_hold(self, held: Held) -> None:
         """Every sync first (a sync lands before a trigger due at the same tick), then the triggers in arming
@@ -542,18 +559,20 @@ class Orchestrator:
         finally:
             self.schedule.end(slot.job_id)
 
-    def finish(self) -> None:
-        """The run ended: a job whose sync can no longer land and every job not yet triggered fail; then the
-        outputs are written."""
+    def finish(self, incomplete: str | None = None) -> None:
+        """The run ended (`incomplete`: why before its end): a job whose sync can no longer land and every job
+        not yet triggered fail; then the outputs are written (what was recorded, marked incomplete if so)."""
+        self.incomplete = incomplete
+        ended = "the run ended" if incomplete is None else "the PT was lost"
         if (slot := self.schedule.busy) is not None:
-            self._fail(slot.job_id, "the run ended before its sync")
+            self._fail(slot.job_id, f"{ended} before its sync")
             self._cancel(slot.job_id)
         waiting = list(self.armed)
         self.armed.clear()
         while not self.requests.empty():
             waiting.append(self.requests.get()[0])
         for job_id in waiting:
-            self._set(job_id, state="failed", error="the run ended before its trigger")
+            self._set(job_id, state="failed", error=f"{ended} before its trigger")
         self.write_outputs()
 
     # ---- records and outputs ------------------------------------------------------------------
@@ -584,7 +603,7 @@ class Orchestrator:
                         "k": self.settings.k, "events": run.events,
                         "jobs": [j.model_dump(mode="json") for j in self.job_list()],
                         "detector": self.detector.state(), "rejected_payloads": dict(self.link.rejects.counts),
-                        "ledger": self.ledger.view().model_dump(),
+                        "ledger": self.ledger.view().model_dump(), "incomplete": self.incomplete,
                         "pt": None if self.done is None or self.done.status is None
                         else self.done.status.model_dump(mode="json", exclude={"vehicles"})}
                 report.write_run_outputs(self.settings.out, [p.name for p in self.sc.phases],
@@ -677,6 +696,7 @@ def main(argv: list[str] | None = None) -> int:
     for key, callback in ((keys.metrics_tasks, orch.on_metrics), (keys.pt_held, orch.on_held),
                           (keys.pt_done, orch.on_done)):
         svc.subscribe(key, lambda sample, callback=callback: callback(sample.payload.to_bytes()))
+    svc.watch_alive(keys.alive("pt", "pt"), orch.on_pt_alive)
 
     def wait_for_twin() -> None:  # REST answers while the twin is still starting
         svc.wait_alive(keys.alive_all("twin"), 1, timeout=settings.twin_wait_s)

@@ -232,7 +232,7 @@ class PhysicalTwin:
 
     def _hold(self, holds: list[Hold]) -> None:
         self.held = True
-        self.held_pub.put(encode(Held(tick=self.world.tick, t=self.world.t, holds=holds)))
+        self.held_pub.put(encode(Held(run_id=self.info.run_id, tick=self.world.tick, t=self.world.t, holds=holds)))
         while not self.svc.stop.is_set():
             self.svc.beat()  # held is progress too: the orchestrator or the twin decides when it ends
             if self._handle_controls():
@@ -263,9 +263,9 @@ class PhysicalTwin:
         w = self.world
         records = self.loop.step()
         self.svc.beat()
-        self.metrics_pub.put(encode(TickMetrics(tick=w.tick, t=w.t, tasks=[TaskMetric(**asdict(r)) for r in records],
-                                                generated_total=w.task_counter, server_rate_hz=w.server_rate.tolist(),
-                                                vehicles=len(w.fleet))))
+        self.metrics_pub.put(encode(TickMetrics(
+            run_id=self.info.run_id, tick=w.tick, t=w.t, tasks=[TaskMetric(**asdict(r)) for r in records],
+            generated_total=w.task_counter, server_rate_hz=w.server_rate.tolist(), vehicles=len(w.fleet))))
         self.clock_pub.put(encode(Clock(tick=w.tick, t=w.t, phase=w.phase, vehicles=len(w.fleet),
                                         hosts=len(self.placement.hosts), late_decisions=self.agents.late_decisions)))
         self._handle_controls()
@@ -371,8 +371,8 @@ def main(argv: list[str] | None = None) -> int:
             pt.save_agents(settings.save_agents)
         if settings.timings:
             pt.write_timings(settings.timings)
-        svc.session.put(svc.keys.pt_done, encode(Done(tick=world.tick, t=world.t, tasks=world.task_counter,
-                                                            status=pt._status())))
+        svc.session.put(svc.keys.pt_done, encode(Done(run_id=info.run_id, tick=world.tick, t=world.t,
+                                                      tasks=world.task_counter, status=pt._status())))
         while settings.linger and not svc.stop.is_set():
             pt._handle_controls()
             time.sleep(0.01)

@@ -55,7 +55,7 @@ ROUND_TRIP = [
                   temperature_override=0.1),
     Assign(vid="v9", number=9, rate_hz=8e8, load_cycles=0.0, tick=4, agent_seed=123, agent_blob=b"\x00\x01\xff"),
     Released(vid="v9", rate_hz=8e8, load_cycles=1e8, agent_blob=None, stream=[2**64 - 1, 0, 5, 2**63 + 1, 1, 2**32 - 1]),
-    TickMetrics(tick=2, t=1.0, server_rate_hz=[2e9], vehicles=3, generated_total=6, tasks=[
+    TickMetrics(run_id="r1", tick=2, t=1.0, server_rate_hz=[2e9], vehicles=3, generated_total=6, tasks=[
         TaskMetric(sim_time=1.0, vehicle="v1", task_id=5, template=0, demand_cycles=1e9, data_bits=2e6, action=3,
                    latency_s=0.25, phase=0)]),
     VehicleState(vid="v1", number=1, x=-3.5, y=10.0, vx=0.0, vy=-1e-3, rate_hz=8e8, load_cycles=0.0),
@@ -112,7 +112,7 @@ def test_error_message_counts_errors() -> None:
 
 
 def test_wrong_type_is_rejected_even_when_fields_fit() -> None:
-    held = encode(Held(tick=1, t=0.5, holds=[Hold(kind="start")]))
+    held = encode(Held(run_id="r1", tick=1, t=0.5, holds=[Hold(kind="start")]))
     with pytest.raises(ProtoError, match="message type 'Held'"):
         decode(held, Clock)
 

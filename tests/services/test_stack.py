@@ -184,6 +184,26 @@ def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syn
     assert processes_of(dep) == []
 
 
+def test_a_killed_pt_ends_the_run_incomplete_with_every_recorded_task(tmp_path: Path) -> None:
+    """SIGKILL the PT mid-run: the orchestrator sees its token go, writes what it recorded (marked incomplete,
+    the ledger with no task unaccounted) and keeps serving REST."""
+    port, dep = free_port(), "it-pt-kill"
+    cfg = StackConfig(scenario="reference", time_scale=0.05, vehicle_hosts=1, zenoh_port=free_port(), port=port,
+                      deployment=dep, orchestrator_mode="manual", out_dir=str(tmp_path / "out"),
+                      log_dir=str(tmp_path / "logs"))
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 30, 120, "the run to be under way")
+        stack.kill("pt")
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 60, "the incomplete run's outputs", step=0.5)
+        assert http(port, "/healthz")[0] == 200
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert meta["incomplete"].startswith("the PT was lost after t = ") and meta["pt"] is None
+    ledger = meta["ledger"]
+    assert ledger["generated"] > 50 and ledger["unaccounted"] == 0 and ledger["duplicates_refused"] == 0
+    assert len(report.read_tasks_csv(tmp_path / "out" / "tasks.csv")["task_id"]) == ledger["completed"]
+    assert processes_of(dep) == []
+
+
 def test_detector_fires_on_phase_change(tmp_path: Path) -> None:
     """Detect mode: the change detector (which never reads pt/phase) triggers the twin after phase 1 starts."""
     port, dep = free_port(), "it-detect"
@@ -305,13 +325,19 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 2, 90, "the run to start")
         probe = Service("probe", stack.endpoint, dep)
+        run_id = status(port)["ledger"]["run_id"]
         try:
-            probe.session.put(probe.keys.pt_held, encode(Held(tick=1, t=0.5, holds=[
+            probe.session.put(probe.keys.pt_held, encode(Held(run_id=run_id, tick=1, t=0.5, holds=[
                 Hold(kind="trigger", job_id="ghost"), Hold(kind="sync", job_id="ghost")])))
             bad = TaskMetric(sim_time=1.0, vehicle="v1", task_id=1, template=0, demand_cycles=1e9, data_bits=1e6,
                              action=0, latency_s=0.5, phase=99)
             probe.session.put(probe.keys.metrics_tasks, encode(TickMetrics(
-                tick=1, t=0.5, tasks=[bad], generated_total=2, server_rate_hz=[1e9] * 16, vehicles=1)))
+                run_id=run_id, tick=1, t=0.5, tasks=[bad], generated_total=2, server_rate_hz=[1e9] * 16, vehicles=1)))
+            other = TaskMetric(sim_time=1.0, vehicle="v1", task_id=1, template=0, demand_cycles=1e9, data_bits=1e6,
+                               action=0, latency_s=0.5, phase=0)  # a restarted PT's run: refused, not recorded
+            probe.session.put(probe.keys.metrics_tasks, encode(TickMetrics(
+                run_id="another-run", tick=1, t=0.5, tasks=[other], generated_total=1, server_rate_hz=[1e9] * 16,
+                vehicles=1)))
             jobs = [http(port, "/api/v1/twin/trigger", {"t_dt_s": 5, "reason": f"rest {i}"}) for i in range(2)]
             assert [code for code, _ in jobs] == [202, 202]
             for _, acc in jobs:
@@ -324,7 +350,8 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
         assert [r["phase"] for r in rows] == ["warmup", "phase1", "phase2", "phase3"]
     events = json.loads((tmp_path / "out" / "run.json").read_text())
     assert [j["state"] for j in events["jobs"]] == ["synced", "synced"]
-    assert events["rejected_payloads"].get(f"twinloop/{dep}/metrics/tasks", 0) >= 1
+    assert events["rejected_payloads"].get(f"twinloop/{dep}/metrics/tasks", 0) >= 2
+    assert events["ledger"]["unaccounted"] == 0 and events["ledger"]["duplicates_refused"] == 0
     assert events["rejected_payloads"].get(f"twinloop/{dep}/pt/held", 0) == 2  # the ghost's trigger and sync
     assert processes_of(dep) == []
 

@@ -109,7 +109,7 @@ def _orch(sc: Scenario, clock: str = "lockstep", **settings) -> tuple[Orchestrat
 
 def _held(link: FakeLink, t: float, *holds: Hold) -> Held:
     link.at(t)
-    return Held(tick=round(t / 0.5), t=t, holds=list(holds))
+    return Held(run_id="run-1", tick=round(t / 0.5), t=t, holds=list(holds))
 
 
 def _sync_hold(link: FakeLink) -> Control:
@@ -129,7 +129,7 @@ def test_scheduled_holds_are_armed_at_the_schedule_times_then_the_run_starts(sc)
     assert all(c.hold == Hold(kind="scheduled") for c in holds)
     assert link.ops()[-1] == "resume"  # the PT started held: resumed once the holds are in
     # the start hold's own sample, arriving late, is not resumed again (it could resume a later hold)
-    orch.handle_hold(Held(tick=0, t=0.0, holds=[Hold(kind="start")]))
+    orch.handle_hold(Held(run_id="run-1", tick=0, t=0.0, holds=[Hold(kind="start")]))
     assert link.ops().count("resume") == 1
     manual, link = _orch(sc, mode="manual", k=2)  # k only counts in scheduled mode
     manual.start()
@@ -141,7 +141,7 @@ def test_a_start_hold_seen_first_is_resumed(sc) -> None:
     link.now = link.now.model_copy(update={"held": False})  # the PT was still waiting for its hosts
     orch.start()
     assert link.ops() == ["status"]
-    orch.handle_hold(Held(tick=0, t=0.0, holds=[Hold(kind="start")]))
+    orch.handle_hold(Held(run_id="run-1", tick=0, t=0.0, holds=[Hold(kind="start")]))
     assert link.ops() == ["status", "resume"]
 
 
@@ -326,12 +326,12 @@ def test_metrics_are_recorded_as_task_records_and_bad_ones_counted(sc) -> None:
     orch, link = _orch(sc, mode="manual")
     tasks = [TaskMetric(sim_time=1.0, vehicle="veh0001", task_id=i, template=0, demand_cycles=1e9,
                         data_bits=1e6, action=1, latency_s=0.1 + 0.2, phase=0) for i in (2, 1)]
-    orch.on_metrics(encode(TickMetrics(tick=2, t=1.0, tasks=tasks, generated_total=3, server_rate_hz=[1e9] * 16,
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=2, t=1.0, tasks=tasks, generated_total=3, server_rate_hz=[1e9] * 16,
                                        vehicles=1)))
     bad = tasks[0].model_copy(update={"phase": 99})
-    orch.on_metrics(encode(TickMetrics(tick=3, t=1.5, tasks=[bad], generated_total=4, server_rate_hz=[1e9] * 16,
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=3, t=1.5, tasks=[bad], generated_total=4, server_rate_hz=[1e9] * 16,
                                        vehicles=1)))
-    orch.on_metrics(encode(TickMetrics(tick=3, t=1.5, tasks=[], generated_total=4, server_rate_hz=[1e9] * 3,
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=3, t=1.5, tasks=[], generated_total=4, server_rate_hz=[1e9] * 3,
                                        vehicles=1)))
     orch.on_held(b"\x93garbage")
     assert link.rejects.counts == {link.keys.metrics_tasks: 2, link.keys.pt_held: 1}
@@ -339,7 +339,7 @@ def test_metrics_are_recorded_as_task_records_and_bad_ones_counted(sc) -> None:
     assert [r.task_id for r in records] == [1, 2] and records[0].latency_s == 0.1 + 0.2
     assert orch.held.empty()
     late = tasks[1].model_copy(update={"latency_s": 5.0})  # task 1 again: refused, counted, not recorded twice
-    orch.on_metrics(encode(TickMetrics(tick=4, t=2.0, tasks=[late], generated_total=4, server_rate_hz=[1e9] * 16,
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=4, t=2.0, tasks=[late], generated_total=4, server_rate_hz=[1e9] * 16,
                                        vehicles=1)))
     assert link.rejects.counts[link.keys.metrics_tasks] == 3 and len(orch.run_records().records) == 2
     assert orch.ledger.view().model_dump(exclude={"run_id"}) == {
@@ -356,7 +356,7 @@ def test_detect_mode_uses_the_scenarios_detector_section(sc) -> None:
     def tick(k: int, demand: float) -> bytes:
         task = TaskMetric(sim_time=k * 0.5, vehicle="veh0001", task_id=k, template=0, demand_cycles=demand,
                           data_bits=1e6, action=0, latency_s=0.5, phase=0)
-        return encode(TickMetrics(tick=k, t=k * 0.5, tasks=[task], generated_total=k + 1, server_rate_hz=[1e9] * 16,
+        return encode(TickMetrics(run_id="run-1", tick=k, t=k * 0.5, tasks=[task], generated_total=k + 1, server_rate_hz=[1e9] * 16,
                                   vehicles=1))
 
     for k in range(6):
@@ -374,11 +374,11 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     t0 = sc.trigger_times(1)[0]
     metric = TaskMetric(sim_time=t0, vehicle="veh0001", task_id=1, template=0, demand_cycles=1e9, data_bits=1e6,
                         action=0, latency_s=0.1 + 0.2, phase=1)
-    orch.on_metrics(encode(TickMetrics(tick=1, t=t0, tasks=[metric], generated_total=2, server_rate_hz=[1e9] * 16,
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=1, t=t0, tasks=[metric], generated_total=2, server_rate_hz=[1e9] * 16,
                                        vehicles=1)))
     orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
     queued = orch.submit(orch.schedule.plan(), "rest", "late")
-    orch.on_done(encode(Done(tick=99, t=sc.duration_s, tasks=1, status=ControlReply(
+    orch.on_done(encode(Done(run_id="run-1", tick=99, t=sc.duration_s, tasks=1, status=ControlReply(
         ok=True, tick=99, t=sc.duration_s, held=False, done=True, moved_vehicles=3, vehicles={"veh0001": "h0"}))))
     link.now = link.now.model_copy(update={"done": True})
     orch.step()
@@ -387,7 +387,8 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     assert orch.jobs[queued].error == "the run ended before its trigger" and orch.schedule.busy is None
     meta = json.loads((tmp_path / "run.json").read_text())
     assert set(meta) == {"scenario", "seed", "mode", "k", "events", "jobs", "detector", "rejected_payloads", "pt",
-                         "ledger"}
+                         "ledger", "incomplete"}
+    assert meta["incomplete"] is None  # the PT said the run is done
     assert meta["ledger"] == {"run_id": "run-1", "generated": 2, "completed": 1, "failed": 0, "in_flight": 0,
                               "unaccounted": 1, "duplicates_refused": 0}  # task 0 was never reported
     assert meta["pt"]["moved_vehicles"] == 3 and "vehicles" not in meta["pt"]  # the PT's counters, not its map
@@ -398,6 +399,41 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     assert list(tasks["method"]) == ["services"] and tasks["latency_s"][0] == 0.1 + 0.2
     assert "d3qn (scheduled, k=1)" in (tmp_path / "table.md").read_text()
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_messages_of_another_run_are_refused_and_counted(sc) -> None:
+    orch, link = _orch(sc, mode="manual")
+    task = TaskMetric(sim_time=1.0, vehicle="veh0001", task_id=0, template=0, demand_cycles=1e9, data_bits=1e6,
+                      action=1, latency_s=0.5, phase=0)
+    orch.on_metrics(encode(TickMetrics(run_id="run-2", tick=2, t=1.0, tasks=[task], generated_total=1,
+                                       server_rate_hz=[1e9] * 16, vehicles=1)))
+    orch.on_held(encode(Held(run_id="run-2", tick=2, t=1.0, holds=[Hold(kind="start")])))
+    orch.on_done(encode(Done(run_id="run-2", tick=2, t=1.0, tasks=1)))
+    assert link.rejects.counts == {link.keys.metrics_tasks: 1, link.keys.pt_held: 1, link.keys.pt_done: 1}
+    assert orch.ledger.view().generated == 0 and orch.held.empty() and orch.done is None
+
+
+def test_a_pt_lost_before_the_runs_end_ends_it_incomplete_with_what_was_recorded(sc, tmp_path) -> None:
+    orch, link = _orch(sc, mode="scheduled", k=1, out=tmp_path)
+    t0 = sc.trigger_times(1)[0]
+    metric = TaskMetric(sim_time=t0, vehicle="veh0001", task_id=0, template=0, demand_cycles=1e9, data_bits=1e6,
+                        action=0, latency_s=0.5, phase=1)
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=51, t=t0, tasks=[metric], generated_total=1,
+                                       server_rate_hz=[1e9] * 16, vehicles=1)))
+    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))  # a job is training
+    orch.on_pt_alive(True)
+    orch.step()
+    assert not orch.outputs_written  # the token is there: nothing happens
+    orch.on_pt_alive(False)
+    orch.step()
+    assert orch.outputs_written and orch.incomplete == f"the PT was lost after t = {t0:g} s (tick 51): its " \
+        "liveliness token is gone"
+    meta = json.loads((tmp_path / "run.json").read_text())
+    assert meta["incomplete"] == orch.incomplete and meta["ledger"]["unaccounted"] == 0
+    assert [j["state"] for j in meta["jobs"]] == ["failed"] and meta["jobs"][0]["error"] == \
+        "the PT was lost before its sync"
+    assert ("cancel", meta["jobs"][0]["job_id"]) in link.twin_calls  # the twin frees the job
+    assert len(report.read_tasks_csv(tmp_path / "tasks.csv")["task_id"]) == 1
 
 
 def test_settings_keep_every_flag_the_launcher_passes() -> None:
@@ -475,7 +511,7 @@ def test_trigger_and_jobs(api, sc) -> None:
         assert ValidationProblem.model_validate(r.json()).detail[0].loc == ["body", field]
     multi = client.post("/api/v1/twin/trigger", json={"scenarios": len(sc.twin.multi_scenarios), "exploit": True})
     assert multi.status_code == 202 and orch.requests.get_nowait()[1] == orch.schedule.plan(multi=True, exploit=True)
-    orch.done = Done(tick=9, t=sc.duration_s, tasks=0)
+    orch.done = Done(run_id="run-1", tick=9, t=sc.duration_s, tasks=0)
     r = client.post("/api/v1/twin/trigger", json={})
     assert r.status_code == 409 and Problem.model_validate(r.json())
     assert orch.requests.empty()
@@ -490,7 +526,7 @@ def test_phases_tasks_and_events(api, sc) -> None:
     metrics = [TaskMetric(sim_time=0.5 * i, vehicle=f"veh{i:04d}", task_id=10 - i, template=i % 6,
                           demand_cycles=1e9 + x, data_bits=1e6 + x, action=i, latency_s=x, phase=1)
                for i, x in enumerate(tricky)]  # fmt: skip
-    orch.on_metrics(encode(TickMetrics(tick=1, t=0.5, tasks=metrics, generated_total=11, server_rate_hz=[1e9] * 16,
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=1, t=0.5, tasks=metrics, generated_total=11, server_rate_hz=[1e9] * 16,
                                        vehicles=5)))
     got = [TaskMetric.model_validate(t) for t in client.get("/api/v1/tasks").json()]
     assert [t.task_id for t in got] == sorted(m.task_id for m in metrics)
