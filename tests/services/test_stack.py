@@ -26,6 +26,15 @@ from twinloop.scenario import load_scenario
 pytestmark = pytest.mark.slow
 
 
+def _manual_stack(tmp_path: Path, deployment: str, **settings) -> tuple[int, StackConfig]:
+    """(REST port, config) of a 1/20-length reference run with one host and REST-only triggers."""
+    port = free_port()
+    return port, StackConfig(**{"scenario": "reference", "time_scale": 0.05, "vehicle_hosts": 1,
+                                "zenoh_port": free_port(), "port": port, "deployment": deployment,
+                                "orchestrator_mode": "manual", "out_dir": str(tmp_path / "out"),
+                                "log_dir": str(tmp_path / "logs"), **settings})
+
+
 def processes_of(deployment: str) -> list[str]:
     out = subprocess.run(["ps", "-eww", "-o", "pid,args"], capture_output=True, text=True).stdout
     return [line for line in out.splitlines() if f"--deployment {deployment}" in line]
@@ -160,10 +169,8 @@ def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syn
     """A twin that would train for hours (a REST job of T_DT = 100000 s) against a 3 s training deadline: the
     orchestrator fails the job, the twin cancels it and frees it, the next job syncs, and the run ends with
     every task in the ledger."""
-    port, dep = free_port(), "it-deadline"
-    cfg = StackConfig(scenario="reference", time_scale=0.05, clock="realtime", speed=2.0, vehicle_hosts=1,
-                      zenoh_port=free_port(), port=port, deployment=dep, orchestrator_mode="manual",
-                      train_deadline_s=3.0, out_dir=str(tmp_path / "out"), log_dir=str(tmp_path / "logs"))
+    dep = "it-deadline"
+    port, cfg = _manual_stack(tmp_path, dep, clock="realtime", speed=2.0, train_deadline_s=3.0)
     with Stack(cfg):
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
         code, hung = http(port, "/api/v1/twin/trigger", {"t_dt_s": 100000, "reason": "hangs"})
@@ -187,10 +194,8 @@ def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syn
 def test_a_killed_pt_ends_the_run_incomplete_with_every_recorded_task(tmp_path: Path) -> None:
     """SIGKILL the PT mid-run: the orchestrator sees its token go, writes what it recorded (marked incomplete,
     the ledger with no task unaccounted) and keeps serving REST."""
-    port, dep = free_port(), "it-pt-kill"
-    cfg = StackConfig(scenario="reference", time_scale=0.05, vehicle_hosts=1, zenoh_port=free_port(), port=port,
-                      deployment=dep, orchestrator_mode="manual", out_dir=str(tmp_path / "out"),
-                      log_dir=str(tmp_path / "logs"))
+    dep = "it-pt-kill"
+    port, cfg = _manual_stack(tmp_path, dep)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 30, 120, "the run to be under way")
         stack.kill("pt")
@@ -318,10 +323,8 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
     from proto import encode
     from proto.messages import Held, Hold, TaskMetric, TickMetrics
 
-    port, dep = free_port(), "it-orch"
-    cfg = StackConfig(scenario="reference", time_scale=0.05, vehicle_hosts=1, zenoh_port=free_port(), port=port,
-                      deployment=dep, orchestrator_mode="manual", out_dir=str(tmp_path / "out"),
-                      log_dir=str(tmp_path / "logs"))
+    dep = "it-orch"
+    port, cfg = _manual_stack(tmp_path, dep)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 2, 90, "the run to start")
         probe = Service("probe", stack.endpoint, dep)
