@@ -98,9 +98,13 @@ def keep(run_dirs: list[Path], dest: Path, add: bool = False, against: Path | No
 
 
 def _grid_value(meta: dict, key: str):
-    """A grid key as compared: the scenario as this version reads it, so a field added since (at its default, which
-    keeps the old behaviour) does not split one grid in two."""
-    return parse_scenario(meta[key]) if key == "resolved_scenario" else meta[key]
+    """A grid key as compared: the scenario as this version reads it, and the methods by name (what defines a
+    method), so a field added since (at its default, which keeps the old behaviour) does not split one grid."""
+    if key == "resolved_scenario":
+        return parse_scenario(meta[key])
+    if key == "methods":
+        return [m["name"] for m in meta[key]]
+    return meta[key]
 
 
 def _previous(dest: Path, add: bool) -> dict | None:

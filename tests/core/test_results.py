@@ -205,10 +205,12 @@ def test_a_grid_of_another_engine_is_compared_task_by_task(experiment: Path, tmp
     assert "Paired per-seed differences" not in md.split("## reference-services")[1]  # not across engines
 
 
-def test_a_scenario_field_added_at_its_default_keeps_one_grid(experiment: Path, tmp_path: Path) -> None:
+def test_a_scenario_or_method_field_added_at_its_default_keeps_one_grid(experiment: Path, tmp_path: Path) -> None:
     more = _experiment(tmp_path / "more", [4])
     meta = json.loads((more / "run.json").read_text())
     del meta["resolved_scenario"]["twin"]["physical_while_training"]  # as an older version wrote it
+    for m in meta["methods"]:
+        del m["detect"]
     (more / "run.json").write_text(json.dumps(meta))
     assert keep([experiment, more], tmp_path / "both")["seeds"] == [1, 2, 3, 4]
     meta["resolved_scenario"]["twin"]["speedup"] = 50.0
