@@ -333,7 +333,7 @@ def plot_over_time(tasks: dict[str, np.ndarray], methods: list[str], out_path: P
         ax.plot(centres, mean, color=f"C{i}", lw=1.4, label=f"{labels.get(method, method)} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
         if np.isfinite(half).any():
             ax.fill_between(centres, mean - half, mean + half, color=f"C{i}", alpha=0.25, lw=0)
-    drawn = "no reference traces (they are drawn next to full-length runs with --reference-data)"
+    drawn = "no reference traces (drawn only next to full-length runs of Table I's phases, with --reference-data)"
     if reference_dir is not None:
         found = [(m, Path(reference_dir) / f) for m, f in REFERENCE_TRACES.items() if m in methods]
         found = [(m, f) for m, f in found if f.is_file()]
