@@ -296,8 +296,9 @@ class Orchestrator:
         self.done: Done | None = None
         # every task, job and event, persisted as it arrives; tasks.csv is exported from it
         self.ledger = Ledger(settings.out / LEDGER_FILE if settings.out is not None else ":memory:", info.run_id)
-        self.events: list[EventView] = []
-        self.jobs: dict[str, JobView] = {}
+        # a restarted orchestrator of this run (same PT, same output directory) takes up what was recorded
+        self.events: list[EventView] = [EventView.model_validate(e) for e in self.ledger.events()]
+        self.jobs: dict[str, JobView] = {j: JobView.model_validate(v) for j, v in self.ledger.jobs().items()}
         self.lock = threading.Lock()  # events, jobs: read by REST, written by callbacks and the loop
         self.stop = threading.Event()
         self.held: queue.Queue[Held] = queue.Queue()
@@ -408,12 +409,32 @@ class Orchestrator:
             log.exception("the controller stopped")
 
     def start(self) -> None:
-        """Arm the scheduled holds, then let the run start (the PT starts held, so they precede tick 1)."""
+        """Arm the scheduled holds still ahead of the PT's clock, then let the run start (the PT starts held, so
+        they precede tick 1). A restarted orchestrator first settles the jobs its predecessor left open and
+        never arms a hold in the past (it would trigger at the wrong time)."""
+        now = self.link.pt(Control(op="status"))
+        self._settle_inherited_jobs()
+        past = [t for t in self.schedule.pending_triggers if t <= now.t]
+        self.schedule.pending_triggers = [t for t in self.schedule.pending_triggers if t > now.t]
+        for t in past:
+            if not any(j.source == "scheduled" and j.trigger_t == t for j in self.jobs.values()):
+                job_id = self._new_job("scheduled", "scheduled")
+                self._set(job_id, state="skipped", trigger_t=t,
+                          error=f"the run was at t = {now.t:g} s when this orchestrator started")
         for t in self.schedule.pending_triggers:
             self.link.pt(Control(op="hold_at", t=t, hold=Hold(kind="scheduled")))
-        if self.link.pt(Control(op="status")).held:
+        if now.held:
             self.started = True
             self.link.pt(Control(op="resume"))
+
+    def _settle_inherited_jobs(self) -> None:
+        """Jobs a predecessor left unfinished cannot be taken up (their holds and the twin's schedule went with
+        it): each fails, and one in training is cancelled in the twin, which frees it."""
+        for job in list(self.jobs.values()):
+            if job.state in ("queued", "waiting for a tick boundary", "training"):
+                self._set(job.job_id, state="failed", error=f"the orchestrator restarted while it was {job.state}")
+                if job.state == "training":
+                    self._cancel(job.job_id)
 
     def step(self) -> None:
         """One pass: a hold first; else (realtime) the busy job's sync once trained, or the next queued job."""

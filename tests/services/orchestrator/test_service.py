@@ -401,6 +401,32 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def test_a_restarted_orchestrator_takes_up_the_ledger_settles_open_jobs_and_arms_no_past_hold(sc, tmp_path) -> None:
+    first, link = _orch(sc, mode="scheduled", k=1, out=tmp_path)
+    triggers = sc.trigger_times(1)
+    metric = TaskMetric(sim_time=1.0, vehicle="veh0001", task_id=0, template=0, demand_cycles=1e9, data_bits=1e6,
+                        action=0, latency_s=0.5, phase=0)
+    first.on_metrics(encode(TickMetrics(run_id="run-1", tick=2, t=1.0, tasks=[metric], generated_total=1,
+                                        server_rate_hz=[1e9] * 16, vehicles=1)))
+    first.handle_hold(_held(link, triggers[0], Hold(kind="scheduled")))  # training when it dies
+    training = _job(first, "scheduled").job_id
+    # a second orchestrator of the same run and output directory, the PT past the second trigger, held
+    second = Orchestrator(link, first.info, first.settings)
+    assert second.ledger.tasks() == first.ledger.tasks() and second.event_list() == first.event_list()
+    link.controls.clear()
+    link.at(triggers[1] + 1.0)
+    second.start()
+    jobs = {j.job_id: j for j in second.job_list()}
+    assert jobs[training].state == "failed" and jobs[training].error == \
+        "the orchestrator restarted while it was training"
+    assert ("cancel", training) in link.twin_calls  # the twin frees it
+    skipped = [j for j in jobs.values() if j.state == "skipped"]
+    assert [j.trigger_t for j in skipped] == [triggers[1]]  # the trigger it missed: recorded, never armed
+    armed = [c.t for c in link.controls if c.op == "hold_at"]
+    assert armed == [t for t in triggers if t > triggers[1] + 1.0] and link.ops()[-1] == "resume"
+    assert second.schedule.busy is None and second.schedule.pending_triggers == armed
+
+
 def test_messages_of_another_run_are_refused_and_counted(sc) -> None:
     orch, link = _orch(sc, mode="manual")
     task = TaskMetric(sim_time=1.0, vehicle="veh0001", task_id=0, template=0, demand_cycles=1e9, data_bits=1e6,
