@@ -144,7 +144,12 @@ class Engine:
         if agent_state is None and self.preset is not None:
             agent_state = self.preset.state_for(vid, number)
         policy = self.host.policy
-        if agent_state is None and self.sc.vehicles.newcomer_init == "clone" and len(policy) > 0 and policy.learns:
+        # a newcomer is a vehicle that joins mid-run, after the initial fleet placed on the first tick: that one
+        # starts cold (cloning it from its first member would give every agent the same weights, and herd their
+        # offloads onto the same servers)
+        mid_run = self.world.tick > 1
+        if (agent_state is None and self.sc.vehicles.newcomer_init == "clone" and mid_run and len(policy) > 0
+                and policy.learns):
             mentor = sorted(policy.slot_of)[int(self._mentor_rng.integers(len(policy)))]
             agent_state = policy.export_state(mentor)
         if agent_state is not None and self._reset_temperature and state is not None:

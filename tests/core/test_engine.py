@@ -18,7 +18,7 @@ from twinloop import physics
 from twinloop.agent import AgentPool
 from twinloop.engine import Engine, Snapshot
 from twinloop.methods import parse_method, run_method
-from twinloop.scenario import Scenario, load_scenario
+from twinloop.scenario import Scenario, load_scenario, parse_scenario
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 
@@ -227,3 +227,34 @@ def test_engine_from_snapshot(phase2_snapshot) -> None:
         assert all(e2.agents.temperature[e2.agents.slot(v.vid)] == sc.agent.temperature_start for v in snap.vehicles)
     finally:
         e2.close()
+
+
+def test_clone_gives_only_mid_run_newcomers_a_peers_agent() -> None:
+    def first_weights(mode: str) -> tuple[dict[str, np.ndarray], set[str]]:
+        """Each vehicle's online weights when it is first seen, and the vehicles of the initial fleet."""
+        data = grid_scenario(0.02, small_agent=True).model_dump()
+        data["vehicles"]["newcomer_init"] = mode
+        e = Engine(parse_scenario(data), 4)
+        seen: dict[str, np.ndarray] = {}
+        initial: set[str] = set()
+
+        def look(engine: Engine) -> None:
+            for vid in engine.fleet.ids:
+                if vid not in seen:
+                    seen[vid] = engine.agents.online[engine.agents.slot(vid)].numpy().copy()
+            if engine.world.tick == 1:  # the initial fleet is placed on the first tick
+                initial.update(engine.fleet.ids)
+
+        e.before_tasks.append(look)
+        try:
+            e.run_until(e.sc.phases[1].start_s + 2.0)  # phase 1: 20 vehicles join
+        finally:
+            e.close()
+        return seen, initial
+
+    cold, initial = first_weights("cold")
+    clone, initial_too = first_weights("clone")
+    assert initial == initial_too and len({w.tobytes() for v, w in clone.items() if v in initial}) == len(initial)
+    assert all(np.array_equal(cold[v], clone[v]) for v in initial)  # the initial fleet starts cold in both
+    joined = set(clone) - initial
+    assert len(joined) >= 15 and not any(np.array_equal(cold[v], clone[v]) for v in joined)  # newcomers: a peer's
