@@ -22,6 +22,7 @@ from pydantic import BaseModel
 
 from proto import Keys, ProtoError, RejectCounter, decode, encode
 from twinloop.errors import InputError
+from twinloop.scenario import Scenario, ScenarioError
 
 log = logging.getLogger("twinloop.services")
 M = TypeVar("M", bound=BaseModel)
@@ -262,6 +263,13 @@ class Service:
             with contextlib.suppress(Exception):
                 e.undeclare()
         self.session.close()
+
+
+def refuse_unsupported(sc: Scenario) -> None:
+    """What the services do not do yet is an error before any process starts, never a silent default."""
+    if sc.vehicles.newcomer_init != "cold":
+        raise ScenarioError(f"vehicles.newcomer_init={sc.vehicles.newcomer_init} runs in-process only: the "
+                            "services' hosts start every agent cold")
 
 
 class RemoteError(RuntimeError):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from services.common import refuse_unsupported
 from services.launcher import Stack, StackConfig, free_port
 from twinloop.methods import MethodResult, MethodSpec
 from twinloop.offline import online_checkpoint, source_seed
@@ -30,6 +31,7 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
     """One (method, seed) over the whole Zenoh stack in lockstep; the same MethodResult as in-process.
     late_host_at_s: one more vehicle host joins once the run's clock passes this simulated time, so that
     vehicles move between hosts mid-run (which must not change a single result)."""
+    refuse_unsupported(sc)
     run_dir = work / f"{spec.name}-seed{seed}"
     cfg = StackConfig(
         scenario=scenario, time_scale=time_scale, seed=seed, vehicle_hosts=vehicle_hosts,

@@ -41,7 +41,14 @@ from proto.messages import (
     VehicleState,
     WorldSnapshot,
 )
-from services.common import REJECTED, Service, add_common_args, query_payload, setup_logging
+from services.common import (
+    REJECTED,
+    Service,
+    add_common_args,
+    query_payload,
+    refuse_unsupported,
+    setup_logging,
+)
 from services.pt_simulator.placement import Placement, PlacementSettings
 from services.pt_simulator.sides import SideTimeouts, Stopping, ZenohAgents, ZenohHosts, ZenohServers
 from twinloop.checkpoint import load_agents
@@ -341,6 +348,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = PtSettings.from_args(args)
 
     sc = load_scenario(settings.scenario).scaled(settings.time_scale)
+    refuse_unsupported(sc)
     preset = None
     if settings.preset_agents:
         agents, _ = load_agents(settings.preset_agents)

@@ -110,3 +110,18 @@ def test_a_service_that_makes_no_progress_exits_for_its_restart_policy(tmp_path)
     proc = subprocess.run([sys.executable, "-c", STALLING_SERVICE % free_port()], env=env, capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == STALLED_EXIT_CODE and "no progress for" in proc.stderr
+
+
+def test_what_the_services_do_not_do_yet_is_refused_before_anything_starts(tmp_path) -> None:
+    from services.common import refuse_unsupported
+    from services.engine import run_on_services
+    from twinloop.methods import parse_method
+    from twinloop.scenario import ScenarioError, load_scenario, with_overrides
+
+    clone = with_overrides(load_scenario("reference"), {"vehicles.newcomer_init": "clone"})
+    with pytest.raises(ScenarioError, match="newcomer_init=clone runs in-process only"):
+        refuse_unsupported(clone)
+    with pytest.raises(ScenarioError, match="in-process only"):
+        run_on_services("reference", clone, parse_method("online"), 1, 1.0, tmp_path, tmp_path)
+    assert list(tmp_path.iterdir()) == []  # no stack was started
+    refuse_unsupported(load_scenario("reference"))  # the default: nothing to refuse
