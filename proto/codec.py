@@ -24,7 +24,7 @@ from pydantic import BaseModel, ValidationError
 
 from twinloop.errors import InputError
 
-PROTO_VERSION = 2  # 2: RunInfo.run_id, TickMetrics.generated_total (the task ledger)
+PROTO_VERSION = 3  # 2: RunInfo.run_id, TickMetrics.generated_total (the task ledger); 3: RSU restore and epochs
 _LIMITS = {"max_bin_len": 512 * 2**20, "max_str_len": 2**20, "max_array_len": 2**20, "max_map_len": 2**16}
 log = logging.getLogger("twinloop.proto")
 

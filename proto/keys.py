@@ -77,6 +77,9 @@ class Keys:
     def rsu_event(self, server: int | str) -> str:  # queryable: infrastructure change (rate) from a tick on
         return f"{self.rsu(server)}/event"
 
+    def rsu_restore(self, server: int | str) -> str:  # queryable: take up the PT's mirror of the queue
+        return f"{self.rsu(server)}/restore"
+
     # --- vehicle hosts and agents ---------------------------------------------------------------
     def host(self, host: str) -> str:
         return f"{self.root}/host/{check_chunk(host, 'host id')}"

@@ -89,6 +89,7 @@ class ControlReply(Message):
     restored_states: int = 0  # vehicles re-homed from their last periodic backup (host killed)
     moved_vehicles: int = 0  # vehicles moved to a new host by rebalancing (each with its whole agent)
     rsu_resyncs: int = 0  # offload replies whose backlog differed from the PT's mirror (never expected)
+    rsu_restores: int = 0  # RSUs given their queue again after the start (failed a request, or restarted)
     rejected_payloads: dict[str, int] = {}  # the PT's own count of refused requests and replies, per key
     error: str = ""
 
@@ -102,12 +103,26 @@ class Held(Message):
     holds: list[Hold]
 
 
+class FailedTask(Message):
+    """A task the world generated whose latency never became known (the tick it was drawn in was cut short)."""
+
+    sim_time: NonNeg
+    vehicle: Vid
+    task_id: int = Field(ge=0)
+    template: int = Field(ge=0)
+    demand_cycles: Positive
+    data_bits: Positive
+    phase: int = Field(ge=0)
+
+
 class Done(Message):
     run_id: str = Field(min_length=1)
     tick: int = Field(ge=0)
     t: NonNeg
     tasks: int = Field(ge=0)
     status: ControlReply | None = None  # the PT's counters at the end of the run
+    incomplete: str | None = Field(default=None, max_length=1000)  # the run ended early: why (e.g. an RSU lost)
+    failed_tasks: list[FailedTask] = []  # an early end's cut tick: its tasks, drawn and never resolved
 
 
 # ---- RSUs ---------------------------------------------------------------------------------------
@@ -122,9 +137,21 @@ class RsuStatus(Message):
     load_cycles: NonNeg
 
 
+class RsuRestore(Message):
+    """The PT gives an RSU process its queue as the PT's mirror holds it at `tick` (at the start, and after a
+    restart). `epoch` counts the PT's restores of this RSU: offloads and events carry the epoch they are for,
+    so a request meant for the RSU's previous copy (one the PT gave up on) is refused, never applied twice."""
+
+    epoch: int = Field(ge=1, lt=2**63)
+    tick: int = Field(ge=0)
+    rate_hz: Positive
+    load_cycles: NonNeg
+
+
 class RsuEvent(Message):
     """Infrastructure change: the server runs at `rate_hz` from tick `tick` on (its drain included)."""
 
+    epoch: int = Field(ge=1, lt=2**63)
     tick: int = Field(ge=0)
     rate_hz: Positive
     reason: str = ""
@@ -137,6 +164,7 @@ class OffloadTask(Message):
 
 
 class OffloadRequest(Message):
+    epoch: int = Field(ge=1, lt=2**63)  # RsuRestore.epoch
     tick: int = Field(ge=0)
     tasks: list[OffloadTask]  # in execution order
 

@@ -57,6 +57,7 @@ class StackConfig:
     save_agents: str | None = None
     timings: str | None = None
     backup_every_s: float = 0.0  # periodic agent backups (a killed host's vehicles restart from them)
+    rsu_restart_s: float | None = None  # how long the PT waits for a failed RSU to be back (its default when None)
     orchestrator_mode: str = "scheduled"  # scheduled | detect | manual
     k: int | None = None  # scheduled triggers per phase (None: manual triggers only)
     t_dt_s: float | None = None
@@ -133,7 +134,6 @@ class Stack:
         from twinloop.scenario import load_scenario
 
         sc = load_scenario(c.scenario)
-        n_servers = sc.n_servers
         self.n_hosts = hosts_needed(sc.peak_vehicles, c.vehicle_hosts, c.host_capacity)
         pt_args = ["--scenario", c.scenario, "--time-scale", str(c.time_scale), "--seed", str(c.seed),
                    "--clock", c.clock, "--speed", str(c.speed), "--policy", c.policy, "--linger",
@@ -152,11 +152,13 @@ class Stack:
             pt_args += ["--timings", c.timings]
         if c.backup_every_s:
             pt_args += ["--backup-every", str(c.backup_every_s)]
+        if c.rsu_restart_s is not None:
+            pt_args += ["--rsu-restart-timeout", str(c.rsu_restart_s)]
         if c.start_held:  # the orchestrator arms its holds, then resumes
             pt_args.append("--start-held")
         self._spawn("pt", "services.pt_simulator", *pt_args)
-        for j in range(n_servers):
-            self._spawn(f"rsu{j}", "services.rsu_server", "--server", str(j))
+        # one process per RSU under their supervisor, which starts an RSU that dies again (as under compose)
+        self._spawn("rsu", "services.rsu_server", "--all")
         for _ in range(self.n_hosts):
             self.add_host()
         if c.twin:

@@ -23,9 +23,11 @@ FILE = "ledger.sqlite"
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS tasks (
     run_id TEXT NOT NULL, task_id INTEGER NOT NULL, sim_time REAL NOT NULL, vehicle TEXT NOT NULL,
-    template INTEGER NOT NULL, demand_cycles REAL NOT NULL, data_bits REAL NOT NULL, action INTEGER NOT NULL,
-    latency_s REAL NOT NULL, phase INTEGER NOT NULL, outcome TEXT NOT NULL DEFAULT 'completed', reason TEXT,
-    PRIMARY KEY (run_id, task_id));
+    template INTEGER NOT NULL, demand_cycles REAL NOT NULL, data_bits REAL NOT NULL, action INTEGER,
+    latency_s REAL, phase INTEGER NOT NULL, outcome TEXT NOT NULL, reason TEXT,
+    PRIMARY KEY (run_id, task_id),
+    CHECK ((outcome = 'completed' AND latency_s IS NOT NULL AND action IS NOT NULL AND reason IS NULL)
+        OR (outcome = 'failed' AND latency_s IS NULL AND action IS NULL AND reason IS NOT NULL)));
 CREATE TABLE IF NOT EXISTS ticks (
     run_id TEXT NOT NULL, tick INTEGER NOT NULL, t REAL NOT NULL, generated_total INTEGER NOT NULL,
     PRIMARY KEY (run_id, tick));
@@ -74,7 +76,18 @@ class Ledger:
     def record_tick(self, tick: int, t: float, generated_total: int, tasks: list[TaskRecord]) -> list[int]:
         """One tick's resolved tasks and the run's generated count, in one transaction. Returns the ids of tasks
         already recorded (refused, not counted twice)."""
+        return self._record(tick, t, generated_total, tasks, None)
+
+    def record_failed(self, tick: int, t: float, generated_total: int, tasks: list[TaskRecord],
+                      reason: str) -> list[int]:
+        """Tasks that will never have a latency (the tick they were drawn in was cut short), each as failed with
+        `reason`; as record_tick otherwise."""
+        return self._record(tick, t, generated_total, tasks, reason)
+
+    def _record(self, tick: int, t: float, generated_total: int, tasks: list[TaskRecord],
+                failed: str | None) -> list[int]:
         ids = sorted({r.task_id for r in tasks})
+        columns = (*TASK_COLUMNS, "outcome", "reason")
         with self._lock:
             self._db.execute("BEGIN")
             try:
@@ -88,9 +101,11 @@ class Ledger:
                     else:
                         fresh.append(r)
                         seen.add(r.task_id)
-                self._db.executemany(f"INSERT INTO tasks ({', '.join(('run_id', *TASK_COLUMNS))}) VALUES "
-                                     f"({', '.join('?' * (len(TASK_COLUMNS) + 1))})",
-                                     [(self.run_id, *(getattr(r, c) for c in TASK_COLUMNS)) for r in fresh])
+                rows = [(self.run_id, *(getattr(r, c) for c in TASK_COLUMNS), "completed", None) for r in fresh]
+                if failed is not None:  # no action and no latency: the task never ran to its end
+                    rows = [(*row[:7], None, None, row[9], "failed", failed) for row in rows]
+                self._db.executemany(f"INSERT INTO tasks ({', '.join(('run_id', *columns))}) VALUES "
+                                     f"({', '.join('?' * (len(columns) + 1))})", rows)
                 self._db.execute("INSERT OR REPLACE INTO ticks VALUES (?, ?, ?, ?)",
                                  (self.run_id, tick, t, generated_total))
                 self._db.execute("COMMIT")
@@ -99,6 +114,13 @@ class Ledger:
                 raise
             self.duplicates_refused += len(refused)
         return refused
+
+    def failed(self) -> list[tuple[int, str]]:
+        """(task id, reason) of every failed task, in task_id order."""
+        with self._lock:
+            rows = self._db.execute("SELECT task_id, reason FROM tasks WHERE run_id = ? AND outcome = 'failed' "
+                                    "ORDER BY task_id", (self.run_id,)).fetchall()
+        return [(int(i), str(why)) for i, why in rows]
 
     def last_tick(self) -> tuple[int, float]:
         """(tick, t) of the last tick recorded; (0, 0.0) before any."""

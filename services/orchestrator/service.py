@@ -454,7 +454,9 @@ class Orchestrator:
         elif not self.armed and not self.requests.empty():
             self._arm(*self.requests.get())
         if self.done is not None and self.held.empty() and not self.outputs_written:
-            self.finish()
+            if self.done.incomplete is not None:
+                self._record_failed(self.done)
+            self.finish(self.done.incomplete)
         elif self.pt_lost is not None and self.done is None and not self.outputs_written:
             last = self.ledger.last_tick()
             self.finish(f"the PT was lost after t = {last[1]:g} s (tick {last[0]}): its liveliness token is gone")
@@ -580,11 +582,18 @@ class Orchestrator:
         finally:
             self.schedule.end(slot.job_id)
 
+    def _record_failed(self, done: Done) -> None:
+        """A run the PT ended early: its cut tick's tasks go into the ledger as failed, with the PT's reason."""
+        tasks = [TaskRecord(**f.model_dump(), action=-1, latency_s=float("nan")) for f in done.failed_tasks]
+        self.ledger.record_failed(done.tick, done.t, done.tasks, tasks, done.incomplete or "")
+        log.error("the PT ended the run early (%s): %d tasks of its last tick failed", done.incomplete, len(tasks))
+
     def finish(self, incomplete: str | None = None) -> None:
         """The run ended (`incomplete`: why before its end): a job whose sync can no longer land and every job
         not yet triggered fail; then the outputs are written (what was recorded, marked incomplete if so)."""
         self.incomplete = incomplete
-        ended = "the run ended" if incomplete is None else "the PT was lost"
+        ended = "the run ended" if incomplete is None else \
+            "the PT was lost" if self.pt_lost is not None else "the run ended early"
         if (slot := self.schedule.busy) is not None:
             self._fail(slot.job_id, f"{ended} before its sync")
             self._cancel(slot.job_id)

@@ -32,6 +32,7 @@ from proto.messages import (
     Control,
     ControlReply,
     Done,
+    FailedTask,
     Held,
     Hold,
     PhaseAnnouncement,
@@ -92,7 +93,8 @@ class PtSettings:
                    learning=not args.no_learning, temperature=args.temperature, preset_agents=args.preset_agents,
                    preset_as_reference=args.preset_as_reference, clock=args.clock, speed=args.speed, min_hosts=args.min_hosts, start_held=args.start_held,
                    linger=args.linger, save_agents=args.save_agents, backup_every_s=args.backup_every,
-                   timings=args.timings, placement=PlacementSettings(keep_departed=args.save_agents is not None))
+                   timings=args.timings, sides=SideTimeouts(rsu_restart_s=args.rsu_restart_timeout),
+                   placement=PlacementSettings(keep_departed=args.save_agents is not None))
 
 
 class PhysicalTwin:
@@ -107,14 +109,17 @@ class PhysicalTwin:
         realtime = settings.clock == "realtime"
         self.agents = ZenohAgents(svc, self.placement, self.sc.n_servers, settings.sides,
                                   self.sc.step_s / settings.speed if realtime else None)
-        servers = ZenohServers(svc, settings.sides, lambda: self.sc.phases[self.world.phase].name)
-        self.loop = PhysicalLoop(world, self.agents, servers, record_timings=settings.timings is not None)
+        self.servers = ZenohServers(svc, settings.sides, lambda: self.sc.phases[self.world.phase].name,
+                                    lambda j: (world.tick, float(world.server_rate[j]), float(world.server_load[j])))
+        self.loop = PhysicalLoop(world, self.agents, self.servers, record_timings=settings.timings is not None)
         self.loop.temperature = info.temperature_override
-        self.loop.before_tasks += [self._announce_phase, self._holds_due, self.placement.apply_host_changes]
+        self.loop.before_tasks += [self.servers.restore_restarted, self._announce_phase, self._holds_due,
+                                   self.placement.apply_host_changes]
         self.control: queue.Queue = queue.Queue()
         self.holds: list[tuple[float, Hold]] = []  # (time, why), in time order, then arming order
         self.held = False
         self.done = False
+        self.incomplete: str | None = None  # why the run ended before its end (an RSU lost, a tick unanswered)
         self.run_wall_s = 0.0
         self.behind_ms: dict[int, float] = {}  # realtime: tick -> how long after its wall deadline it ended
         self._phase_seen = -1
@@ -130,6 +135,11 @@ class PhysicalTwin:
     # ---- vehicles -------------------------------------------------------------------------------
     def on_host_token(self, sample: zenoh.Sample) -> None:  # Zenoh callback: only enqueue
         self.placement.host_event(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+
+    def on_rsu_token(self, sample: zenoh.Sample) -> None:  # Zenoh callback: only record
+        server = str(sample.key_expr).rsplit("/", 1)[-1]
+        if server.isdigit():
+            self.servers.on_rsu_token(int(server), sample.kind == zenoh.SampleKind.PUT)
 
     def _join(self, vid: str, number: int, state) -> None:
         state = self.preset.state_for(vid, number) if self.preset is not None else None
@@ -192,6 +202,7 @@ class PhysicalTwin:
                             holds=[t for t, _ in self.holds], vehicles=dict(p.host_of), hosts=list(p.hosts),
                             late_decisions=self.agents.late_decisions, lost_states=p.lost_states,
                             restored_states=p.restored_states, moved_vehicles=p.moved, rsu_resyncs=self.loop.resyncs,
+                            rsu_restores=self.servers.restores,
                             rejected_payloads=dict(self.svc.rejects.counts), error=error)
 
     def _apply_control(self, msg: Control) -> bool:
@@ -244,6 +255,7 @@ class PhysicalTwin:
             self.svc.beat()  # held is progress too: the orchestrator or the twin decides when it ends
             if self._handle_controls():
                 break
+            self.servers.restore_restarted()  # the twin's snapshot reads the RSUs while held
             self.placement.apply_host_changes(rebalance=False)
             time.sleep(0.002)
         self.held = False
@@ -286,10 +298,15 @@ class PhysicalTwin:
         while not self.svc.stop.is_set() and self.world.t < self.sc.duration_s - 1e-9:
             try:
                 self.tick()
-            except (Stopping, MissingReply) as exc:
-                if not self.svc.stop.is_set():
-                    raise  # a reply that never came: a task without its result must not be recorded
+            except Stopping as exc:
                 log.info("stopping mid-tick (%s)", exc)
+                break
+            except MissingReply as exc:
+                if self.svc.stop.is_set():
+                    log.info("stopping mid-tick (%s)", exc)
+                else:  # a reply that never came: the tick's tasks have no result and are not recorded
+                    self.incomplete = f"t = {self.world.t:g} s: {exc}"
+                    log.error("the run ends incomplete at %s", self.incomplete)
                 break
             self._maybe_backup()
             if self.settings.clock == "realtime":  # pace: tick k ends at k * step / speed of wall time
@@ -301,9 +318,18 @@ class PhysicalTwin:
         self.done = True
         self.run_wall_s = time.perf_counter() - started
         p = self.placement
-        log.info("run complete at t=%g s: %d tasks, %d late decisions, %d agent states lost, %d restored from "
-                 "backups, %d RSU resyncs", self.world.t, self.world.task_counter, self.agents.late_decisions,
-                 p.lost_states, p.restored_states, self.loop.resyncs)
+        log.info("run %s at t=%g s: %d tasks, %d late decisions, %d agent states lost, %d restored from "
+                 "backups, %d RSU resyncs, %d RSU restores", "incomplete" if self.incomplete else "complete",
+                 self.world.t, self.world.task_counter, self.agents.late_decisions, p.lost_states,
+                 p.restored_states, self.loop.resyncs, self.servers.restores)
+
+    def failed_tasks(self) -> list[FailedTask]:
+        """An incomplete run's cut tick: its tasks, each to be recorded once as failed."""
+        if self.incomplete is None:
+            return []
+        return [FailedTask(sim_time=r.sim_time, vehicle=r.vehicle, task_id=r.task_id, template=r.template,
+                           demand_cycles=r.demand_cycles, data_bits=r.data_bits, phase=r.phase)
+                for r in self.loop.unresolved()]
 
     def write_timings(self, path: str) -> None:
         """Per-tick round-trip times of the run (JSON), for `twinloop bench`."""
@@ -338,6 +364,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="fetch every agent's state each S simulated seconds, so a killed host's vehicles restart "
                         "from it (0: off)")
     p.add_argument("--timings", default=None, help="at the end, write per-tick round-trip times (JSON) here")
+    p.add_argument("--rsu-restart-timeout", type=float, default=SideTimeouts.rsu_restart_s, metavar="S",
+                   help="an RSU that failed a request must be back (restored) within S wall seconds, or the run ends "
+                        "incomplete")
     add_common_args(p)
     return p.parse_args(argv)
 
@@ -368,19 +397,24 @@ def main(argv: list[str] | None = None) -> int:
     svc.session.liveliness().declare_subscriber(svc.keys.alive_all("host"), pt.on_host_token, history=True)
     svc.token(svc.keys.alive("pt", "pt"))
     svc.ready(heartbeat=False)  # its tick loop beats (services.common.Service.beat)
-    svc.wait_alive(svc.keys.alive_all("rsu"), sc.n_servers)
-    log.info("%d RSUs alive; scenario %s, seed %d, clock %s", sc.n_servers, sc.name, settings.seed, settings.clock)
     try:
         try:
+            svc.wait_alive(svc.keys.alive_all("rsu"), sc.n_servers)
+            pt.servers.restore_all(sc.n_servers)
+            # after the start's restores: a token that comes now is an RSU process that was restarted
+            svc.session.liveliness().declare_subscriber(svc.keys.alive_all("rsu"), pt.on_rsu_token)
+            log.info("%d RSUs restored; scenario %s, seed %d, clock %s", sc.n_servers, sc.name, settings.seed,
+                     settings.clock)
             pt.run()
-        except InterruptedError:  # stopped before the run could start
+        except (InterruptedError, Stopping):  # stopped before the run could start
             return 0
-        if settings.save_agents and not svc.stop.is_set():
+        if settings.save_agents and not svc.stop.is_set() and pt.incomplete is None:
             pt.save_agents(settings.save_agents)
         if settings.timings:
             pt.write_timings(settings.timings)
         svc.session.put(svc.keys.pt_done, encode(Done(run_id=info.run_id, tick=world.tick, t=world.t,
-                                                      tasks=world.task_counter, status=pt._status())))
+                                                      tasks=world.task_counter, status=pt._status(),
+                                                      incomplete=pt.incomplete, failed_tasks=pt.failed_tasks())))
         while settings.linger and not svc.stop.is_set():
             pt._handle_controls()
             time.sleep(0.01)

@@ -1,15 +1,17 @@
 """The PT's adapters: the core tick's two sides and the placement's host transport, carried over Zenoh.
 
 `ZenohAgents` is the agent side (host/<h>/decide and outcome, one query per host, all in flight at once),
-`ZenohServers` the server side (rsu/<j>/event and offload), `ZenohHosts` the placement's transport
+`ZenohServers` the server side (rsu/<j>/restore, event and offload), `ZenohHosts` the placement's transport
 (host/<h>/assign and release). Each reply is checked before it is used: a reply applies whole or not at all.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +31,7 @@ from proto.messages import (
     Release,
     Released,
     RsuEvent,
+    RsuRestore,
     TaskIn,
 )
 from services.common import RemoteError, Service
@@ -44,10 +47,16 @@ class SideTimeouts:
     host_s: float = 15.0  # a host silent this long on a tick's request has failed
     release_s: float = 5.0  # a release (move, hand-back) not answered by then: the host is gone
     rsu_s: float = 60.0  # an RSU's offload or rate change
+    rsu_restore_s: float = 2.0  # one restore of an RSU
+    rsu_restart_s: float = 30.0  # an RSU that failed a request must be back (restored) by then, or it is lost
 
 
 class Stopping(Exception):
     """A tick cut short by shutdown (a host or RSU gone while the stack goes down together)."""
+
+
+class RsuLost(MissingReply):
+    """An RSU failed a request and no process took up its queue within `rsu_restart_s`: the run cannot go on."""
 
 
 class ZenohHosts:
@@ -174,20 +183,99 @@ class ZenohAgents:
 
 
 class ZenohServers:
-    """The server side of the core tick: one process per RSU."""
+    """The server side of the core tick: one process per RSU, each restored from the world's exact mirror of
+    its queue, at the start and whenever it failed a request or came back after a restart.
 
-    def __init__(self, svc: Service, timeouts: SideTimeouts, phase_name):
+    `mirror(j)` is RSU j's (tick, rate, backlog) in the PT's world. It is exact between the world's advance and
+    the end of a tick's offloads, which is where every restore happens (a tick's rate changes and offloads, the
+    hooks before its tasks, a hold): a restored RSU then answers the retried request as the lost copy would
+    have, bit for bit."""
+
+    def __init__(self, svc: Service, timeouts: SideTimeouts, phase_name: Callable[[], str],
+                 mirror: Callable[[int], tuple[int, float, float]]):
         self.svc, self.keys, self.timeouts = svc, svc.keys, timeouts
-        self.phase_name = phase_name  # () -> the current phase's name, the reason logged by the RSU
+        self.phase_name = phase_name  # the current phase's name, the reason logged by the RSU
+        self.mirror = mirror
+        self.epochs: dict[int, int] = {}  # RSU -> the epoch of its last restore it confirmed
+        self._attempts: dict[int, int] = defaultdict(int)  # RSU -> the last epoch sent (confirmed or not)
+        self.restores = 0  # restores after the start: RSUs that failed a request or restarted
+        self._restarted: set[int] = set()  # tokens that came back (liveliness callback thread)
+        self._lock = threading.Lock()
 
+    # ---- restore -------------------------------------------------------------------------------
+    def restore_all(self, n_servers: int) -> None:
+        """Give every RSU its queue at the start (a fresh RSU process answers nothing before)."""
+        for j in range(n_servers):
+            self._restore_within(j, "the run starts")
+        self.restores = 0
+
+    def on_rsu_token(self, server: int, alive: bool) -> None:  # Zenoh callback: only record
+        if alive and server in self.epochs:  # a new process of an RSU restored before: restarted
+            with self._lock:
+                self._restarted.add(server)
+
+    def restore_restarted(self) -> None:
+        """Restore every RSU whose process came back since the last call (at a tick boundary or in a hold)."""
+        with self._lock:
+            restarted, self._restarted = sorted(self._restarted), set()
+        for j in restarted:
+            self._restore_within(j, "its process restarted")
+
+    def _restore_within(self, j: int, why: str) -> None:
+        """Restore RSU j from the mirror, waiting up to rsu_restart_s for a process to take it up."""
+        started = time.monotonic()
+        deadline = started + self.timeouts.rsu_restart_s
+        while True:
+            try:
+                self._restore(j)
+                if why != "the run starts":
+                    log.warning("RSU %d restored at tick %d, epoch %d, after %.2f s (%s)", j, self.mirror(j)[0],
+                                self.epochs[j], time.monotonic() - started, why)
+                return
+            except RemoteError as exc:
+                if self.svc.stop.is_set():
+                    raise Stopping(f"RSU {j} gone while stopping") from None
+                if time.monotonic() > deadline:
+                    raise RsuLost(f"RSU {j} was not back within {self.timeouts.rsu_restart_s:g} s "
+                                  f"({why}; last: {exc})") from None
+            self.svc.stop.wait(0.2)
+
+    def _restore(self, j: int) -> None:
+        self._attempts[j] += 1  # every attempt a new epoch: a late restore of an earlier one is refused
+        tick, rate_hz, load = self.mirror(j)
+        msg = RsuRestore(epoch=self._attempts[j], tick=tick, rate_hz=rate_hz, load_cycles=load)
+        if not self.svc.request(self.keys.rsu_restore(j), msg, Ack, timeout=self.timeouts.rsu_restore_s):
+            raise RemoteError(f"{self.keys.rsu_restore(j)}: no answer")
+        self.epochs[j] = msg.epoch
+        self.restores += 1
+
+    # ---- the tick's calls -----------------------------------------------------------------------
     def rate_change(self, tick: int, server: int, rate_hz: float) -> None:
         key = self.keys.rsu_event(server)
-        self.svc.request(key, RsuEvent(tick=tick, rate_hz=rate_hz, reason=self.phase_name()), Ack,
-                         timeout=self.timeouts.rsu_s)
+        try:
+            if self.svc.request(key, RsuEvent(epoch=self.epochs[server], tick=tick, rate_hz=rate_hz,
+                                              reason=self.phase_name()), Ack, timeout=self.timeouts.rsu_s):
+                return
+            exc: Exception = RemoteError("no answer")
+        except RemoteError as err:
+            exc = err
+        log.error("tick %d: RSU %d: rate change failed (%s)", tick, server, exc)
+        self._restore_within(server, "a rate change failed")  # the mirror holds the new rate already
 
     def offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]:
-        calls = {j: self.svc.start_request(self.keys.rsu_offload(j), OffloadRequest(tick=tick, tasks=[
-            OffloadTask(vid=t.vid, task_id=t.task_id, demand_cycles=t.demand_cycles) for t in batch]),
+        out = self._offload(tick, tasks)
+        for j in sorted(set(tasks) - set(out)):  # each failed RSU once more, from its restored queue
+            if self.svc.stop.is_set():
+                raise Stopping(f"tick {tick}: an RSU did not answer while stopping")
+            self._restore_within(j, f"tick {tick}'s offload failed")
+            out.update(self._offload(tick, {j: tasks[j]}))
+            if j not in out:
+                raise RsuLost(f"tick {tick}: RSU {j} failed its offload again after its restore")
+        return out
+
+    def _offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]:
+        calls = {j: self.svc.start_request(self.keys.rsu_offload(j), OffloadRequest(epoch=self.epochs[j], tick=tick,
+            tasks=[OffloadTask(vid=t.vid, task_id=t.task_id, demand_cycles=t.demand_cycles) for t in batch]),
             timeout=self.timeouts.rsu_s) for j, batch in tasks.items()}  # fmt: skip
         out = {}
         for j, replies in calls.items():
@@ -199,6 +287,4 @@ class ZenohServers:
                     out[j] = ServerReply({r.task_id: r.compute_s for r in reply.results}, reply.load_cycles)
             except RemoteError as exc:
                 log.error("tick %d: RSU %d: %s", tick, j, exc)
-        if len(out) != len(tasks) and self.svc.stop.is_set():
-            raise Stopping(f"tick {tick}: an RSU did not answer while stopping")
         return out

@@ -2,9 +2,14 @@
 
 `--all` runs every RSU of the scenario, each as its own process (the compose service `rsu_server`).
 
-Keys in: rsu/<j>/status (drain to a tick, answer f_j and L_j), rsu/<j>/offload (accept a tick's tasks in
-order, answer each task's computation time), rsu/<j>/event (a rate change from a tick on).
-The queue is the core's ServerQueue, the same one the in-process engine runs.
+Keys in: rsu/<j>/restore (take up the PT's mirror of the queue), rsu/<j>/status (drain to a tick, answer f_j
+and L_j), rsu/<j>/offload (accept a tick's tasks in order, answer each task's computation time), rsu/<j>/event
+(a rate change from a tick on). The queue is the core's ServerQueue, the same one the in-process engine runs.
+
+An RSU process answers nothing but restore until the PT has restored it, so a restarted process (killed, or its
+container restarted) can never answer from an empty queue: the PT gives it the exact backlog its mirror holds
+and retries what the old copy did not answer. Requests carry the epoch of the restore they are meant for; one
+meant for an older copy is refused (`RsuServer`). The supervisor (`--all`) restarts an RSU process that dies.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from proto.messages import (
     OffloadRequest,
     OffloadResult,
     RsuEvent,
+    RsuRestore,
     RsuStatus,
     RsuStatusRequest,
 )
@@ -36,7 +42,7 @@ from services.common import (
     setup_logging,
 )
 from twinloop.scenario import Scenario
-from twinloop.servers import Offload, ServerQueue
+from twinloop.servers import Offload, ServerInputError, ServerQueue
 
 log = logging.getLogger("twinloop.rsu")
 
@@ -51,6 +57,7 @@ class RsuSettings:
     log_level: str = "INFO"
     watch_s: float = 0.5  # the supervisor looks at its children this often
     child_stop_s: float = 10.0  # a child still running this long after SIGTERM is killed
+    max_restarts: int = 10  # per RSU: one that keeps dying past this ends the supervisor (non-zero)
 
     @classmethod
     def parse(cls, argv: list[str] | None = None) -> RsuSettings:
@@ -65,26 +72,36 @@ class RsuSettings:
 
 
 def run_all(args: RsuSettings) -> int:
-    """Every RSU of the scenario from one command (one container): each RSU is still its own process with
-    its own session; this supervisor forwards SIGTERM, and exits (non-zero) if any RSU dies."""
+    """Every RSU of the scenario from one command (one container): each RSU is still its own process with its
+    own session. An RSU process that dies is started again (the PT restores its queue); one that died more than
+    `max_restarts` times, or a SIGTERM, stops them all."""
     svc = Service("rsu-supervisor", args.connect, args.deployment)
     svc.install_signal_handlers()
     n = Scenario.model_validate(fetch_run_info(svc, timeout=float("inf")).scenario).n_servers
     env = {k: v for k, v in os.environ.items() if k != "TWINLOOP_READY_FILE"}  # the supervisor reports readiness
     base = [sys.executable, "-m", "services.rsu_server", "--connect", args.connect, "--deployment", args.deployment,
             "--log-level", args.log_level]
-    children = [subprocess.Popen([*base, "--server", str(j)], env=env) for j in range(n)]
+    start = lambda j: subprocess.Popen([*base, "--server", str(j)], env=env)  # noqa: E731
+    children = [start(j) for j in range(n)]
+    restarts = [0] * n
     rc = 0
     try:
         svc.wait_alive(svc.keys.alive_all("rsu"), n)
         svc.ready()
         log.info("all %d RSU processes serving", n)
-        while not svc.stop.wait(args.watch_s):
-            dead = [j for j, c in enumerate(children) if c.poll() is not None]
-            if dead:
-                log.error("RSU process(es) %s exited; stopping the others", dead)
-                rc = 1
-                break
+        while rc == 0 and not svc.stop.wait(args.watch_s):
+            for j, child in enumerate(children):
+                if child.poll() is None or svc.stop.is_set():
+                    continue
+                if restarts[j] >= args.max_restarts:
+                    log.error("RSU %d exited (code %s) after %d restarts: stopping the others", j, child.returncode,
+                              restarts[j])
+                    rc = 1
+                    break
+                restarts[j] += 1
+                log.warning("RSU %d exited (code %s): starting it again (restart %d of at most %d)", j,
+                            child.returncode, restarts[j], args.max_restarts)
+                children[j] = start(j)
     finally:
         for c in children:
             if c.poll() is None:
@@ -96,6 +113,46 @@ def run_all(args: RsuSettings) -> int:
                 c.kill()
         svc.close()
     return rc
+
+
+class RsuServer:
+    """One RSU's answers: its queue, and the epoch of the PT's last restore (0: not restored yet)."""
+
+    def __init__(self, queue: ServerQueue):
+        self.queue = queue
+        self.epoch = 0
+
+    def restore(self, msg: RsuRestore) -> Ack:
+        if msg.epoch <= self.epoch:
+            raise ServerInputError(f"restore of epoch {msg.epoch}: already at epoch {self.epoch}")
+        self.queue.restore(msg.tick, msg.rate_hz, msg.load_cycles)
+        self.epoch = msg.epoch
+        return Ack(ok=True)
+
+    def _check(self, epoch: int | None) -> None:
+        if self.epoch == 0:
+            raise ServerInputError("not restored yet: the PT has not given this RSU process its queue")
+        if epoch is not None and epoch != self.epoch:
+            raise ServerInputError(f"epoch {epoch}: this RSU process holds epoch {self.epoch}")
+
+    def status(self, req: RsuStatusRequest) -> RsuStatus:
+        self._check(None)
+        q = self.queue
+        q.drain_to(req.tick)
+        return RsuStatus(server=q.server, tick=q.tick, rate_hz=float(q.rate), load_cycles=float(q.load))
+
+    def offload(self, req: OffloadRequest) -> OffloadReply:
+        self._check(req.epoch)
+        q = self.queue
+        reply = q.offload(req.tick, [Offload(t.vid, t.task_id, t.demand_cycles) for t in req.tasks])
+        results = [OffloadResult(task_id=task, compute_s=c) for task, c in reply.compute_s.items()]
+        return OffloadReply(server=q.server, tick=q.tick, results=results, load_cycles=reply.load_cycles)
+
+    def event(self, ev: RsuEvent) -> Ack:
+        self._check(ev.epoch)
+        self.queue.schedule(ev.tick, ev.rate_hz)
+        log.info("rate %.3g Hz from tick %d (%s)", ev.rate_hz, ev.tick, ev.reason)
+        return Ack(ok=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,34 +168,19 @@ def main(argv: list[str] | None = None) -> int:
     sc = Scenario.model_validate(info.scenario)
     if not 0 <= args.server < sc.n_servers:
         raise SystemExit(f"--server {args.server}: the scenario has servers 0..{sc.n_servers - 1}")
-    rsu = ServerQueue(args.server, sc.servers[args.server].rate_hz, sc.step_s, sc.last_tick)
+    rsu = RsuServer(ServerQueue(args.server, sc.servers[args.server].rate_hz, sc.step_s, sc.last_tick))
     keys = svc.keys
-
-    def status(q) -> bytes:
-        req = decode(query_payload(q), RsuStatusRequest)
-        rsu.drain_to(req.tick)
-        return encode(RsuStatus(server=rsu.server, tick=rsu.tick, rate_hz=float(rsu.rate), load_cycles=float(rsu.load)))
-
-    def offload(q) -> bytes:
-        req = decode(query_payload(q), OffloadRequest)
-        reply = rsu.offload(req.tick, [Offload(t.vid, t.task_id, t.demand_cycles) for t in req.tasks])
-        results = [OffloadResult(task_id=task, compute_s=c) for task, c in reply.compute_s.items()]
-        return encode(OffloadReply(server=rsu.server, tick=rsu.tick, results=results, load_cycles=reply.load_cycles))
-
-    def event(q) -> bytes:
-        ev = decode(query_payload(q), RsuEvent)
-        rsu.schedule(ev.tick, ev.rate_hz)
-        log.info("rate %.3g Hz from tick %d (%s)", ev.rate_hz, ev.tick, ev.reason)
-        return encode(Ack(ok=True))
-
-    # microsecond handlers that never block: answered on Zenoh's callback thread, saving a thread hand-off
-    # per query on the hot path (Zenoh delivers one query at a time per queryable)
-    svc.serve(keys.rsu_status(args.server), status, inline=True)
-    svc.serve(keys.rsu_offload(args.server), offload, inline=True)
-    svc.serve(keys.rsu_event(args.server), event, inline=True)
+    handlers = {keys.rsu_restore(args.server): (RsuRestore, rsu.restore),
+                keys.rsu_status(args.server): (RsuStatusRequest, rsu.status),
+                keys.rsu_offload(args.server): (OffloadRequest, rsu.offload),
+                keys.rsu_event(args.server): (RsuEvent, rsu.event)}
+    for key, (request_type, answer) in handlers.items():
+        # microsecond handlers that never block: answered on Zenoh's callback thread, saving a thread hand-off
+        # per query on the hot path (Zenoh delivers one query at a time per queryable)
+        svc.serve(key, lambda q, t=request_type, f=answer: encode(f(decode(query_payload(q), t))), inline=True)
     svc.token(keys.alive("rsu", str(args.server)))
     svc.ready()
-    log.info("serving %s at %.3g Hz", keys.rsu(args.server), float(rsu.rate))
+    log.info("serving %s (answering once the PT restores it)", keys.rsu(args.server))
     svc.stop.wait()
     svc.close()
     return 0

@@ -60,6 +60,14 @@ class ServerQueue:
             self.load = physics.drain(self.load, self.rate, self.step_s)
         self.tick = tick
 
+    def restore(self, tick: int, rate_hz: float, load_cycles: float) -> None:
+        """Take up the state another copy of this server had at `tick` (a restarted RSU process: the PT's
+        exact mirror of its queue), replacing all of its own; rate changes scheduled before are dropped."""
+        if not 0 <= tick <= self.last_tick:
+            raise ServerInputError(f"restore at tick {tick}: outside the run's ticks 0..{self.last_tick}")
+        self.tick, self.rate, self.load = tick, np.float64(rate_hz), np.float64(load_cycles)
+        self.events.clear()
+
     def schedule(self, tick: int, rate_hz: float) -> None:
         if tick <= self.tick:
             raise ServerInputError(f"event for tick {tick} arrived after the server reached tick {self.tick}")

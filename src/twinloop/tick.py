@@ -94,6 +94,7 @@ class PhysicalLoop:
         self._outcomes: dict[str, int] = defaultdict(int)  # per vehicle, for TickTiming.learners
         self._learners = 0
         self._rates_told = world.base_rate.copy()  # what the server side was created with
+        self._unresolved: DueTasks | None = None  # this tick's tasks until their latencies are known
 
     def step(self) -> list[TaskRecord]:
         """One tick; returns its task records in execution order."""
@@ -105,6 +106,7 @@ class PhysicalLoop:
         due = w.draw_tasks()
         if len(due) == 0:
             return []
+        self._unresolved = due
         t0 = time.perf_counter()
         batch = TaskBatch(w.tick, w.t, due, w.uplink(due.xy), w.server_rate.copy(), w.server_load.copy(),
                           self.temperature)
@@ -135,6 +137,7 @@ class PhysicalLoop:
                 self.resyncs += 1
                 w.server_load[j] = reply.load_cycles
         t2 = time.perf_counter()
+        self._unresolved = None  # every latency is known: an outcome lost from here on costs learning, not tasks
         self.agents.outcome(batch, actions, latency)
         if self.timings is not None:
             t3 = time.perf_counter()
@@ -143,6 +146,15 @@ class PhysicalLoop:
                                            self._learners))
         return [TaskRecord(w.t, due.vids[i], int(due.task_ids[i]), int(due.template[i]), float(due.demand[i]),
                            float(due.data[i]), int(actions[i]), float(latency[i]), w.phase) for i in range(len(due))]
+
+    def unresolved(self) -> list[TaskRecord]:
+        """The tasks of a tick cut short before their latencies were known (action -1, latency NaN): the tasks
+        a run that ends there must record as failed."""
+        due, w = self._unresolved, self.world
+        if due is None:
+            return []
+        return [TaskRecord(w.t, due.vids[i], int(due.task_ids[i]), int(due.template[i]), float(due.demand[i]),
+                           float(due.data[i]), -1, float("nan"), w.phase) for i in range(len(due))]
 
     def _count_learners(self, vids: list[str]) -> None:
         starts = self.world.sc.agent.learning_starts

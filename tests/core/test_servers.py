@@ -110,3 +110,21 @@ def test_local_servers_start_from_phi_and_hear_rate_changes() -> None:
     replies = servers.offload(1, {1: [Offload("a", 0, 2.0e9)]})
     assert set(replies) == {1}
     assert replies[1].compute_s[0] == (4.0e9 - 0.5 * 4.0e9 + 2.0e9) / 4.0e9  # drained at the new rate first
+
+
+def test_a_restored_queue_continues_exactly_as_the_copy_it_replaces() -> None:
+    """A restarted RSU given the mirror's (tick, rate, load) answers every later offload bit for bit as the
+    queue that died would have; a pending rate change of the old copy is not carried over."""
+    alive = ServerQueue(0, 2.0e9, 0.5, last_tick=100)
+    alive.offload(3, [Offload("a", 1, 3.3e9), Offload("b", 2, 1.7e9)])
+    alive.schedule(9, 1.0e9)
+    fresh = ServerQueue(0, 2.0e9, 0.5, last_tick=100)
+    fresh.restore(alive.tick, float(alive.rate), float(alive.load))
+    assert fresh.events == {}
+    fresh.schedule(9, 1.0e9)  # the PT tells a restored RSU its rate changes again
+    for tick in (4, 9, 12):
+        batch = [Offload("c", 10 * tick, 2.1e9)]
+        assert fresh.offload(tick, batch) == alive.offload(tick, batch)
+    with pytest.raises(ServerInputError, match="outside the run's ticks"):
+        fresh.restore(101, 1.0e9, 0.0)
+    assert fresh.tick == 12 and fresh.load == alive.load

@@ -103,12 +103,19 @@ def test_a_server_backlog_other_than_the_mirror_is_followed_and_counted() -> Non
     assert offloaded > 0 and loop.resyncs > 0
 
 
-def test_offloads_without_a_reply_stop_the_tick() -> None:
+def test_offloads_without_a_reply_stop_the_tick_and_leave_its_tasks_unresolved() -> None:
     loop, world = _loop(SilentServers)
+    assert loop.unresolved() == []
+    resolved = 0
     with pytest.raises(MissingReply, match="did not answer"):
         while world.t < 30.0:
-            loop.step()
+            resolved += len(loop.step())
+    cut = loop.unresolved()
     world.close()
+    # the cut tick's tasks, exactly: the ones after every task resolved so far, drawn at this tick
+    assert cut and [r.task_id for r in cut] == list(range(resolved, world.task_counter))
+    assert {r.sim_time for r in cut} == {world.t} and {r.action for r in cut} == {-1}
+    assert all(np.isnan(r.latency_s) for r in cut)
 
 
 def test_a_rate_change_reaches_the_server_side_before_that_ticks_drain() -> None:

@@ -30,6 +30,7 @@ from proto.messages import (
     OffloadRequest,
     OffloadTask,
     Released,
+    RsuRestore,
     RsuStatus,
     TaskIn,
     TaskMetric,
@@ -48,7 +49,8 @@ S_DIM, N_ACT = 52, 17
 ROUND_TRIP = [
     Clock(tick=3, t=1.5, phase=0, vehicles=20, hosts=2, late_decisions=1),
     RsuStatus(server=4, tick=10, rate_hz=3.5e9, load_cycles=1.25e9),
-    OffloadRequest(tick=7, tasks=[OffloadTask(vid="veh.0", task_id=1, demand_cycles=2e9),
+    RsuRestore(epoch=2, tick=9, rate_hz=2e9, load_cycles=1.0000000000000002e9),
+    OffloadRequest(epoch=2, tick=7, tasks=[OffloadTask(vid="veh.0", task_id=1, demand_cycles=2e9),
                                   OffloadTask(vid="veh_1-x", task_id=2, demand_cycles=3e9)]),
     DecideRequest(tick=1, t=0.5, server_rate_hz=[2e9, 3.5e9], server_load_cycles=[0.0, 1e8],
                   tasks=[TaskIn(vid="v1", task_id=0, data_bits=1e6, demand_cycles=1e9, uplink_bps=[1e6, 0.0])],

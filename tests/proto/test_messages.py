@@ -32,7 +32,7 @@ def test_negative_load_rejected() -> None:
 def test_bad_vehicle_id_rejected(vid: str) -> None:
     with pytest.raises(ProtoError, match=r"VehicleState\.vid"):
         decode(_envelope(_vehicle_body(vid=vid), "VehicleState"), VehicleState)
-    body = {"tick": 0, "tasks": [{"vid": vid, "task_id": 0, "demand_cycles": 1e9}]}
+    body = {"epoch": 1, "tick": 0, "tasks": [{"vid": vid, "task_id": 0, "demand_cycles": 1e9}]}
     with pytest.raises(ProtoError, match=r"OffloadRequest\.tasks\.0\.vid"):
         decode(_envelope(body, "OffloadRequest"), OffloadRequest)
 

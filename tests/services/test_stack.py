@@ -209,6 +209,54 @@ def test_a_killed_pt_ends_the_run_incomplete_with_every_recorded_task(tmp_path: 
     assert processes_of(dep) == []
 
 
+def _pid_of_rsu(dep: str, server: int) -> int:
+    line = next(p for p in processes_of(dep) if "services.rsu_server" in p and p.endswith(f"--server {server}"))
+    return int(line.split()[0])
+
+
+def test_a_killed_rsu_is_restarted_and_restored_and_the_run_equals_an_undisturbed_one(tmp_path: Path) -> None:
+    """SIGKILL one RSU process mid-run (lockstep, seeded Random policy: most tasks are offloaded): its supervisor
+    starts it again, the PT restores its exact backlog and retries the offloads the dead copy never answered,
+    and every task's result equals the in-process run's, bit for bit; the other RSUs never stopped."""
+    dep, scale = "it-rsu-kill", 0.05
+    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, seed=4)
+    with Stack(cfg):
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
+        others = {j: _pid_of_rsu(dep, j) for j in (0, 6)}
+        os.kill(_pid_of_rsu(dep, 5), signal.SIGKILL)
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
+        assert {j: _pid_of_rsu(dep, j) for j in (0, 6)} == others
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert meta["incomplete"] is None and meta["pt"]["rsu_restores"] >= 1 and meta["pt"]["rsu_resyncs"] == 0
+    ledger = meta["ledger"]
+    assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
+    sc = load_scenario("reference").scaled(scale)
+    ref = run_method(sc, parse_method("random"), 4, scale, tmp_path)
+    ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
+    assert list(ours["task_id"]) == [r.task_id for r in ref.records] and ledger["completed"] == len(ref.records)
+    assert list(ours["action"]) == [r.action for r in ref.records]
+    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+    assert "RSU 5 restored at tick" in (tmp_path / "logs" / "pt.log").read_text()
+    assert processes_of(dep) == []
+
+
+def test_rsus_that_never_come_back_end_the_run_incomplete_with_the_cut_tick_failed(tmp_path: Path) -> None:
+    """Every RSU gone for good (their supervisor killed with them): the PT waits its bound for them, then ends
+    the run incomplete with its reason; the cut tick's tasks are in the ledger as failed, none unaccounted."""
+    dep = "it-rsu-lost"
+    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, rsu_restart_s=3.0)
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
+        stack.kill("rsu")
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 60, "the incomplete run's outputs", step=0.5)
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert " was not back within 3 s " in meta["incomplete"]
+    ledger = meta["ledger"]
+    assert ledger["failed"] > 0 and ledger["unaccounted"] == 0 and ledger["completed"] > 50
+    assert len(report.read_tasks_csv(tmp_path / "out" / "tasks.csv")["task_id"]) == ledger["completed"]
+    assert processes_of(dep) == []
+
+
 def test_detector_fires_on_phase_change(tmp_path: Path) -> None:
     """Detect mode: the change detector (which never reads pt/phase) triggers the twin after phase 1 starts."""
     port, dep = free_port(), "it-detect"
@@ -261,7 +309,7 @@ def test_metrics_keys_are_rejected_when_malformed(tmp_path: Path) -> None:
             from proto import encode
             from proto.messages import OffloadRequest, OffloadTask, RsuStatus, RsuStatusRequest
 
-            far = OffloadRequest(tick=2**62, tasks=[OffloadTask(vid="v1", task_id=1, demand_cycles=1e9)])
+            far = OffloadRequest(epoch=1, tick=2**62, tasks=[OffloadTask(vid="v1", task_id=1, demand_cycles=1e9)])
             replies = list(svc.session.get(svc.keys.rsu_offload(0), payload=encode(far), timeout=10))
             assert replies and b"after the run's last tick" in replies[0].err.payload.to_bytes()
             # the RSU still answers valid requests

@@ -33,6 +33,18 @@ def test_tasks_the_ledger_never_heard_of_are_unaccounted() -> None:
     assert (view.generated, view.completed, view.unaccounted) == (6, 3, 3)
 
 
+def test_a_cut_ticks_tasks_are_recorded_failed_with_their_reason_and_never_exported() -> None:
+    ledger = Ledger(":memory:", "run-f")
+    ledger.record_tick(1, 0.5, 2, [_task(0), _task(1)])
+    cut = [TaskRecord(1.0, "veh0001", i, 2, 1e9, 1e6, -1, float("nan"), 0) for i in (2, 3)]
+    assert ledger.record_failed(2, 1.0, 4, [*cut, _task(1)], "RSU 3 was not back within 30 s") == [1]
+    assert ledger.failed() == [(2, "RSU 3 was not back within 30 s"), (3, "RSU 3 was not back within 30 s")]
+    assert [r.task_id for r in ledger.tasks()] == [0, 1]  # tasks.csv holds completed tasks only
+    assert ledger.view() == LedgerView(run_id="run-f", generated=4, completed=2, failed=2, in_flight=0,
+                                       unaccounted=0, duplicates_refused=1)
+    assert ledger.record_tick(3, 1.5, 4, [_task(3)]) == [3]  # a failed task cannot complete later
+
+
 def test_runs_sharing_a_file_keep_their_own_tasks_jobs_and_events(tmp_path: Path) -> None:
     a, b = (Ledger(tmp_path / "ledger.sqlite", run) for run in ("a", "b"))
     a.record_tick(1, 0.5, 1, [_task(0)])

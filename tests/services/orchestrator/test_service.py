@@ -16,6 +16,7 @@ from proto.messages import (
     Control,
     ControlReply,
     Done,
+    FailedTask,
     Held,
     Hold,
     RunInfo,
@@ -459,6 +460,24 @@ def test_a_pt_lost_before_the_runs_end_ends_it_incomplete_with_what_was_recorded
     assert [j["state"] for j in meta["jobs"]] == ["failed"] and meta["jobs"][0]["error"] == \
         "the PT was lost before its sync"
     assert ("cancel", meta["jobs"][0]["job_id"]) in link.twin_calls  # the twin frees the job
+    assert len(report.read_tasks_csv(tmp_path / "tasks.csv")["task_id"]) == 1
+
+
+def test_a_run_the_pt_ends_early_records_its_cut_ticks_tasks_as_failed(sc, tmp_path) -> None:
+    orch, _ = _orch(sc, out=tmp_path)
+    done_metric = TaskMetric(sim_time=1.0, vehicle="veh0001", task_id=0, template=0, demand_cycles=1e9,
+                             data_bits=1e6, action=0, latency_s=0.5, phase=0)
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=2, t=1.0, tasks=[done_metric], generated_total=1,
+                                       server_rate_hz=[1e9] * 16, vehicles=1)))
+    cut = [FailedTask(sim_time=1.5, vehicle=f"veh000{i}", task_id=i, template=0, demand_cycles=1e9, data_bits=1e6,
+                      phase=0) for i in (1, 2)]
+    why = "t = 1.5 s: RSU 4 was not back within 30 s (tick 3's offload failed; last: no answer)"
+    orch.on_done(encode(Done(run_id="run-1", tick=3, t=1.5, tasks=3, incomplete=why, failed_tasks=cut)))
+    orch.step()
+    meta = json.loads((tmp_path / "run.json").read_text())
+    assert meta["incomplete"] == why and orch.ledger.failed() == [(1, why), (2, why)]
+    assert meta["ledger"] | {"run_id": None} == {"run_id": None, "generated": 3, "completed": 1, "failed": 2,
+                                                  "in_flight": 0, "unaccounted": 0, "duplicates_refused": 0}
     assert len(report.read_tasks_csv(tmp_path / "tasks.csv")["task_id"]) == 1
 
 

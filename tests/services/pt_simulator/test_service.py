@@ -26,6 +26,8 @@ def test_settings_from_flags() -> None:
     assert s.sides.host_s > s.sides.release_s > 0 and s.placement.host_wait_s > 0
     assert not s.placement.keep_departed  # departed agents' states are kept only to be saved
     assert PtSettings.from_args(parse_args(["--save-agents", "/tmp/a.msgpack"])).placement.keep_departed
+    assert s.sides.rsu_restart_s == 30.0
+    assert PtSettings.from_args(parse_args(["--rsu-restart-timeout", "4"])).sides.rsu_restart_s == 4.0
 
 
 def test_holds_are_kept_in_time_then_arming_order() -> None:

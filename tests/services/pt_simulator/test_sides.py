@@ -15,12 +15,13 @@ from proto.messages import (
     DecideRequest,
     Decision,
     OffloadReply,
-    OffloadRequest,
     OffloadResult,
+    RsuRestore,
 )
-from services.common import BadReply, RemoteError
-from services.pt_simulator.sides import SideTimeouts, ZenohAgents, ZenohServers
-from twinloop.servers import Offload
+from services.common import BadReply, Rejected, RemoteError
+from services.pt_simulator.sides import RsuLost, SideTimeouts, ZenohAgents, ZenohServers
+from services.rsu_server.service import RsuServer
+from twinloop.servers import Offload, ServerInputError, ServerQueue
 from twinloop.tick import MissingReply, TaskBatch
 from twinloop.world import DueTasks
 
@@ -114,15 +115,86 @@ def test_an_unacknowledged_outcome_fails_the_host() -> None:
     assert placement.failed == ["a"]
 
 
-def test_offload_replies_are_checked_per_rsu() -> None:
-    def answer(key, msg: OffloadRequest):
+def test_an_rsu_answering_malformed_offloads_is_restored_once_then_lost() -> None:
+    def answer(key, msg):
+        if isinstance(msg, RsuRestore):
+            return Ack(ok=True)
         results = [OffloadResult(task_id=t.task_id, compute_s=1.0) for t in msg.tasks]
         if key.endswith("/rsu/1/offload"):
             results = results[:-1]  # one result short: malformed
         return OffloadReply(server=0, tick=msg.tick, results=results, load_cycles=5.0)
 
     svc = FakeService(answer)
-    servers = ZenohServers(svc, SideTimeouts(), lambda: "phase")
-    replies = servers.offload(3, {0: [Offload("v0", 1, 1e9)], 1: [Offload("v1", 2, 1e9)]})
-    assert set(replies) == {0} and replies[0].compute_s == {1: 1.0} and replies[0].load_cycles == 5.0
-    assert svc.bad == ["twinloop/unit/rsu/1/offload"]
+    servers = ZenohServers(svc, SideTimeouts(), lambda: "phase", lambda j: (3, 1e9, 0.0))
+    servers.restore_all(2)
+    good = servers.offload(3, {0: [Offload("v0", 1, 1e9)]})
+    assert good[0].compute_s == {1: 1.0} and good[0].load_cycles == 5.0
+    with pytest.raises(RsuLost, match="RSU 1 failed its offload again after its restore"):
+        servers.offload(3, {0: [Offload("v0", 1, 1e9)], 1: [Offload("v1", 2, 1e9)]})
+    assert svc.bad == ["twinloop/unit/rsu/1/offload"] * 2 and servers.restores == 1
+
+
+class RsuFleet:
+    """RSU processes behind a FakeService: each RSU j's live copy (None while dead), and the queue an undisturbed
+    RSU would have, which is also the PT's mirror."""
+
+    def __init__(self, n: int) -> None:
+        self.copies: list[RsuServer | None] = [self._fresh(j) for j in range(n)]
+        self.undisturbed = [ServerQueue(j, 2e9, 0.5, 1000) for j in range(n)]
+        self.tick = 0
+        self.back_after: dict[int, int] = {}  # RSU -> restore attempts it misses before its process is back
+
+    @staticmethod
+    def _fresh(j: int) -> RsuServer:
+        return RsuServer(ServerQueue(j, 2e9, 0.5, 1000))
+
+    def mirror(self, j: int) -> tuple[int, float, float]:
+        q = self.undisturbed[j]
+        q.drain_to(self.tick)
+        return q.tick, float(q.rate), float(q.load)
+
+    def answer(self, key: str, msg):
+        j = int(key.split("/")[3])
+        if self.copies[j] is None:
+            if not isinstance(msg, RsuRestore) or self.back_after.get(j, 0) > 0:
+                self.back_after[j] = self.back_after.get(j, 0) - isinstance(msg, RsuRestore)
+                return None  # nobody serves the key: no reply
+            self.copies[j] = self._fresh(j)  # the supervisor started it again
+        try:
+            return getattr(self.copies[j], key.rsplit("/", 1)[-1])(msg)
+        except ServerInputError as exc:
+            return Rejected(str(exc))
+
+
+def test_an_rsu_restarted_mid_run_is_restored_from_the_mirror_and_answers_as_if_it_never_died() -> None:
+    fleet = RsuFleet(2)
+    servers = ZenohServers(FakeService(fleet.answer), SideTimeouts(rsu_restart_s=5.0), lambda: "phase", fleet.mirror)
+    servers.restore_all(2)
+    for tick in range(1, 30):
+        fleet.tick = tick
+        if tick == 8:
+            fleet.undisturbed[1].schedule(tick, 1e9)  # the world's rate changes first, then the RSU is told
+            servers.rate_change(tick, 1, 1e9)
+        if tick in (5, 12):
+            fleet.copies[1] = None  # SIGKILL: its queue is gone with it
+            fleet.back_after[1] = 2  # and its new process answers from the third restore on
+        if tick == 20:
+            fleet.copies[0] = None
+            fleet.back_after[0] = 0
+            fleet.undisturbed[0].schedule(tick, 3e9)
+            servers.rate_change(tick, 0, 3e9)  # a rate change is what finds it dead
+        tasks = {j: [Offload(f"v{j}", 10 * tick + j, 1.3e9 + 1e7 * tick)] for j in (0, 1)}
+        got = servers.offload(tick, tasks)  # the mirror moves on after the tick's offloads, as the world's does
+        assert got == {j: fleet.undisturbed[j].offload(tick, batch) for j, batch in tasks.items()}
+    # every restore attempt is a new epoch (two missed per restart of RSU 1)
+    assert servers.restores == 3 and servers.epochs == {0: 2, 1: 7}
+
+
+def test_an_rsu_that_does_not_come_back_is_lost_within_its_bound() -> None:
+    fleet = RsuFleet(1)
+    servers = ZenohServers(FakeService(fleet.answer), SideTimeouts(rsu_restart_s=0.3), lambda: "phase", fleet.mirror)
+    servers.restore_all(1)
+    fleet.tick = 1
+    fleet.copies[0], fleet.back_after[0] = None, 10**6
+    with pytest.raises(RsuLost, match=r"RSU 0 was not back within 0.3 s \(tick 1's offload failed; last: .*no answer"):
+        servers.offload(1, {0: [Offload("v0", 1, 1e9)]})

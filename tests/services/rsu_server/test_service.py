@@ -1,11 +1,13 @@
-"""services/rsu_server/service.py: its settings (the queue itself is the core's ServerQueue: tests/core/test_servers.py;
-the process on the bus: tests/services/test_stack.py)."""
+"""services/rsu_server/service.py: its settings and its answers (restore first, epochs; the queue itself is the
+core's ServerQueue: tests/core/test_servers.py; the process on the bus and its restart: tests/services/test_stack.py)."""
 
 from __future__ import annotations
 
 import pytest
 
-from services.rsu_server.service import RsuSettings
+from proto.messages import Ack, OffloadRequest, OffloadTask, RsuEvent, RsuRestore, RsuStatus, RsuStatusRequest
+from services.rsu_server.service import RsuServer, RsuSettings
+from twinloop.servers import ServerInputError, ServerQueue
 
 
 def test_settings_name_one_rsu_or_all_of_them() -> None:
@@ -16,3 +18,36 @@ def test_settings_name_one_rsu_or_all_of_them() -> None:
         RsuSettings.parse([])  # one of --server / --all is required
     with pytest.raises(SystemExit):
         RsuSettings.parse(["--server", "1", "--all"])
+
+
+def _rsu() -> RsuServer:
+    return RsuServer(ServerQueue(2, 2e9, 0.5, last_tick=100))
+
+
+def _offload(epoch: int, tick: int, task_id: int = 1) -> OffloadRequest:
+    return OffloadRequest(epoch=epoch, tick=tick, tasks=[OffloadTask(vid="v1", task_id=task_id, demand_cycles=1e9)])
+
+
+def test_an_rsu_process_answers_nothing_before_the_pt_restores_it() -> None:
+    rsu = _rsu()
+    for call, msg in ((rsu.offload, _offload(1, 1)), (rsu.status, RsuStatusRequest(tick=1)),
+                      (rsu.event, RsuEvent(epoch=1, tick=2, rate_hz=1e9))):
+        with pytest.raises(ServerInputError, match="not restored yet"):
+            call(msg)
+    assert rsu.queue.tick == 0 and rsu.queue.load == 0.0 and rsu.queue.events == {}
+    assert rsu.restore(RsuRestore(epoch=1, tick=4, rate_hz=3e9, load_cycles=6e9)) == Ack(ok=True)
+    assert rsu.status(RsuStatusRequest(tick=4)) == RsuStatus(server=2, tick=4, rate_hz=3e9, load_cycles=6e9)
+
+
+def test_requests_for_another_epoch_and_stale_restores_are_refused_and_change_nothing() -> None:
+    rsu = _rsu()
+    rsu.restore(RsuRestore(epoch=3, tick=4, rate_hz=2e9, load_cycles=1e9))
+    with pytest.raises(ServerInputError, match="epoch 2: this RSU process holds epoch 3"):
+        rsu.offload(_offload(2, 5))  # meant for the copy the PT gave up on
+    with pytest.raises(ServerInputError, match="epoch 4: this RSU process holds epoch 3"):
+        rsu.event(RsuEvent(epoch=4, tick=6, rate_hz=1e9))
+    with pytest.raises(ServerInputError, match="restore of epoch 3: already at epoch 3"):
+        rsu.restore(RsuRestore(epoch=3, tick=9, rate_hz=1e9, load_cycles=0.0))
+    assert (rsu.queue.tick, rsu.queue.load, rsu.queue.events) == (4, 1e9, {})
+    reply = rsu.offload(_offload(3, 5))
+    assert reply.tick == 5 and reply.results[0].compute_s == (1e9 - 0.5 * 2e9 + 1e9) / 2e9
