@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import TypeVar
 
 import zenoh
+import zenoh.ext
 from pydantic import BaseModel
 
 from proto import Keys, ProtoError, RejectCounter, decode, encode
@@ -82,6 +83,7 @@ def open_router(listen: str | list[str]) -> zenoh.Session:
     return zenoh.open(zenoh_config("router", [listen] if isinstance(listen, str) else listen, listen=True))
 
 
+HISTORY_HEARTBEAT_S = 1.0  # a history publisher tells its last sample this often (a lost last sample is recovered)
 HEARTBEAT = object()  # the worker's queue item that proves the worker is not stuck
 HEARTBEAT_S = 2.0
 STALLED_EXIT_CODE = 3
@@ -150,8 +152,15 @@ class Service:
                 continue
             self._answer(*item)
 
-    def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None]) -> None:
-        self._entities.append(self.session.declare_subscriber(key, callback))
+    def subscribe(self, key: str, callback: Callable[[zenoh.Sample], None], history: bool = False) -> None:
+        """history: also get what a history publisher (`publisher(..., history=N)`) published before this
+        subscriber existed, and the samples it missed since (Zenoh's advanced pub/sub: cache, heartbeat)."""
+        if not history:
+            self._entities.append(self.session.declare_subscriber(key, callback))
+            return
+        self._entities.append(zenoh.ext.declare_advanced_subscriber(
+            self.session, key, callback, history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
+            recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True)))
 
     def watch_alive(self, key: str, callback: Callable[[bool], None]) -> None:
         """callback(True) when a liveliness token on `key` appears (also one there already), callback(False) when
@@ -162,8 +171,17 @@ class Service:
     def token(self, key: str) -> None:
         self._entities.append(self.session.liveliness().declare_token(key))
 
-    def publisher(self, key: str):
-        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    def publisher(self, key: str, history: int = 0):
+        """history > 0: keep the last `history` samples for subscribers that come late or missed some (a
+        restarted orchestrator recovers the ticks published while it was down)."""
+        if history > 0:
+            pub = zenoh.ext.declare_advanced_publisher(
+                self.session, key, congestion_control=zenoh.CongestionControl.BLOCK,
+                cache=zenoh.ext.CacheConfig(history), publisher_detection=True,
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=HISTORY_HEARTBEAT_S,
+                                                                    sporadic_heartbeat=None))
+        else:
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         self._entities.append(pub)
         return pub
 

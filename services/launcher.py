@@ -85,6 +85,7 @@ class Stack:
         self.cfg = cfg
         self.endpoint = f"tcp/127.0.0.1:{cfg.zenoh_port}"
         self.procs: dict[str, subprocess.Popen] = {}
+        self._commands: dict[str, tuple[str, tuple[str, ...]]] = {}  # name -> (module, args): for restart()
         self.n_hosts = cfg.vehicle_hosts  # vehicle hosts started (more with a host capacity)
         self.router = None
         self.zenohd: subprocess.Popen | None = None
@@ -92,12 +93,14 @@ class Stack:
 
     # ---- processes ------------------------------------------------------------------------------
     def _spawn(self, name: str, module: str, *args: str) -> subprocess.Popen:
+        mode = "a" if name in self._commands else "w"  # a restarted process's log goes on in the same file
+        self._commands[name] = (module, args)
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **self.cfg.extra_env}
         cmd = [sys.executable, "-m", module, "--connect", self.endpoint, "--deployment", self.cfg.deployment, *args]
         out = subprocess.DEVNULL
         if self.cfg.log_dir:
             Path(self.cfg.log_dir).mkdir(parents=True, exist_ok=True)
-            out = open(Path(self.cfg.log_dir) / f"{name}.log", "w")  # noqa: SIM115 (closed in stop)
+            out = open(Path(self.cfg.log_dir) / f"{name}.log", mode)  # noqa: SIM115 (closed in stop)
             self._logs.append(out)
         proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
         self.procs[name] = proc
@@ -127,6 +130,12 @@ class Stack:
         """SIGKILL one process (a crash: no goodbye, no hand-back)."""
         _signal_group(self.procs[name], signal.SIGKILL)
         self.procs[name].wait(timeout=10)
+
+    def restart(self, name: str) -> None:
+        """Start a process of the stack that exited (or was killed) again, as compose's restart policy does."""
+        if self.procs[name].poll() is None:
+            raise RuntimeError(f"{name} is still running")
+        self._spawn(name, self._commands[name][0], *self._commands[name][1])
 
     def start(self) -> None:
         c = self.cfg

@@ -122,6 +122,11 @@ class Ledger:
                                     "ORDER BY task_id", (self.run_id,)).fetchall()
         return [(int(i), str(why)) for i, why in rows]
 
+    def has_tick(self, tick: int) -> bool:
+        with self._lock:
+            return self._db.execute("SELECT 1 FROM ticks WHERE run_id = ? AND tick = ?",
+                                    (self.run_id, tick)).fetchone() is not None
+
     def last_tick(self) -> tuple[int, float]:
         """(tick, t) of the last tick recorded; (0, 0.0) before any."""
         with self._lock:

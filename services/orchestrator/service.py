@@ -95,6 +95,7 @@ class OrchestratorSettings:
     rsu_count_timeout_s: float = 2.0  # the liveliness query behind /api/v1/status's RSU count
     sync_poll_s: float = 0.05  # how often the controller looks at the twin's training and its queued jobs
     train_deadline_s: float = 1800.0  # wall seconds a job may train; past it the twin cancels it and it fails
+    done_wait_s: float = 10.0  # after the PT's end, how long the last ticks' metrics may still be arriving
 
     @classmethod
     def parse(cls, argv: list[str] | None = None) -> OrchestratorSettings:
@@ -299,6 +300,10 @@ class Orchestrator:
         # a restarted orchestrator of this run (same PT, same output directory) takes up what was recorded
         self.events: list[EventView] = [EventView.model_validate(e) for e in self.ledger.events()]
         self.jobs: dict[str, JobView] = {j: JobView.model_validate(v) for j, v in self.ledger.jobs().items()}
+        self.taken_up_tick = self.ledger.last_tick()[0]  # 0 for a fresh run
+        self.replayed_ticks = 0  # ticks of the PT's metrics history recorded before (by a predecessor)
+        self.detector_tick = 0  # the last tick the detector saw
+        self._done_seen: float | None = None  # time.monotonic() when the controller first saw the PT's end
         self.lock = threading.Lock()  # events, jobs: read by REST, written by callbacks and the loop
         self.stop = threading.Event()
         self.held: queue.Queue[Held] = queue.Queue()
@@ -323,13 +328,20 @@ class Orchestrator:
         except ProtoError as exc:
             self.link.rejects.reject(self.keys.metrics_tasks, str(exc))
             return
-        refused = self.ledger.record_tick(m.tick, m.t, m.generated_total, [TaskRecord(**t.model_dump()) for t in m.tasks])
-        if refused:
-            self.link.rejects.reject(self.keys.metrics_tasks, f"tasks {refused[:5]} are recorded already: not again")
-        if self.settings.mode == "detect":
+        if m.tick <= self.taken_up_tick and self.ledger.has_tick(m.tick):
+            self.replayed_ticks += 1  # the PT's history of a tick a predecessor recorded: only the detector's
+        else:
+            refused = self.ledger.record_tick(m.tick, m.t, m.generated_total,
+                                              [TaskRecord(**t.model_dump()) for t in m.tasks])
+            if refused:
+                self.link.rejects.reject(self.keys.metrics_tasks, f"tasks {refused[:5]} are recorded already: not again")
+        if self.settings.mode == "detect" and m.tick > self.detector_tick:  # in tick order (history, then live)
+            self.detector_tick = m.tick
             det = self.detector.observe(m.t, [x.demand_cycles for x in m.tasks], [x.data_bits for x in m.tasks],
                                         [x.latency_s for x in m.tasks], float(sum(m.server_rate_hz)), m.vehicles)
-            if det is not None:
+            if det is not None and m.tick <= self.taken_up_tick:
+                log.info("detector fired at t=%g on %s again (its predecessor handled it)", det.t, det.feature)
+            elif det is not None:
                 log.info("detector fired at t=%g on %s (%+.0f %%)", det.t, det.feature, 100 * det.change)
                 self.submit(self.plan, "detect", f"detected {det.feature}")
 
@@ -453,13 +465,23 @@ class Orchestrator:
                 self._sync_when_trained(slot)
         elif not self.armed and not self.requests.empty():
             self._arm(*self.requests.get())
-        if self.done is not None and self.held.empty() and not self.outputs_written:
+        if self.done is not None and self.held.empty() and not self.outputs_written and self._all_ticks_in():
             if self.done.incomplete is not None:
                 self._record_failed(self.done)
             self.finish(self.done.incomplete)
         elif self.pt_lost is not None and self.done is None and not self.outputs_written:
             last = self.ledger.last_tick()
             self.finish(f"the PT was lost after t = {last[1]:g} s (tick {last[0]}): its liveliness token is gone")
+
+    def _all_ticks_in(self) -> bool:
+        """Whether every tick before the PT's end is recorded (a restarted orchestrator may get the end before
+        the history of the last ticks), or the wait for them is over (what is missing shows as unaccounted)."""
+        if self._done_seen is None:
+            self._done_seen = time.monotonic()
+        assert self.done is not None
+        expected = self.done.tasks - len(self.done.failed_tasks)
+        return self.ledger.view().generated >= expected or \
+            time.monotonic() > self._done_seen + self.settings.done_wait_s
 
     def handle_hold(self, held: Held) -> None:
         """Every sync first (a sync lands before a trigger due at the same tick), then the triggers in arming
@@ -634,6 +656,7 @@ class Orchestrator:
                         "jobs": [j.model_dump(mode="json") for j in self.job_list()],
                         "detector": self.detector.state(), "rejected_payloads": dict(self.link.rejects.counts),
                         "ledger": self.ledger.view().model_dump(), "incomplete": self.incomplete,
+                        "replayed_ticks": self.replayed_ticks,
                         "pt": None if self.done is None or self.done.status is None
                         else self.done.status.model_dump(mode="json", exclude={"vehicles"})}
                 report.write_run_outputs(self.settings.out, [p.name for p in self.sc.phases],
@@ -723,9 +746,10 @@ def main(argv: list[str] | None = None) -> int:
     svc = Service("orchestrator", settings.connect, settings.deployment)
     orch = Orchestrator(ZenohLink(svc, settings), fetch_run_info(svc), settings)
     keys = svc.keys
-    for key, callback in ((keys.metrics_tasks, orch.on_metrics), (keys.pt_held, orch.on_held),
-                          (keys.pt_done, orch.on_done)):
-        svc.subscribe(key, lambda sample, callback=callback: callback(sample.payload.to_bytes()))
+    # metrics and the end with their history: a restarted orchestrator gets what was published while it was down
+    for key, callback, history in ((keys.metrics_tasks, orch.on_metrics, True), (keys.pt_held, orch.on_held, False),
+                                   (keys.pt_done, orch.on_done, True)):
+        svc.subscribe(key, lambda sample, callback=callback: callback(sample.payload.to_bytes()), history=history)
     svc.watch_alive(keys.alive("pt", "pt"), orch.on_pt_alive)
 
     def wait_for_twin() -> None:  # REST answers while the twin is still starting

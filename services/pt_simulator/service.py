@@ -83,6 +83,7 @@ class PtSettings:
     backup_every_s: float = 0.0
     backup_timeout_s: float = 10.0  # a backup's replies: a vehicle moved meanwhile never answers
     agent_state_timeout_s: float = 60.0  # fetching one agent's state for the checkpoint
+    metrics_history_ticks: int = 7200  # tick metrics kept for a restarted orchestrator (an hour at 0.5 s ticks)
     timings: str | None = None
     sides: SideTimeouts = SideTimeouts()
     placement: PlacementSettings = PlacementSettings()
@@ -127,8 +128,11 @@ class PhysicalTwin:
         self._backup_thread: threading.Thread | None = None
         self._backups_logged = False
         self.clock_pub = svc.publisher(self.keys.pt_clock)
-        self.metrics_pub = svc.publisher(self.keys.metrics_tasks)
+        # kept for a late orchestrator (a restarted one recovers what it missed): the run's ticks, at most
+        self.metrics_pub = svc.publisher(self.keys.metrics_tasks,
+                                         history=min(self.sc.last_tick + 1, settings.metrics_history_ticks))
         self.held_pub = svc.publisher(self.keys.pt_held)
+        self.done_pub = svc.publisher(self.keys.pt_done, history=1)  # an orchestrator down at the end gets it later
         world.on_join.append(self._join)
         world.on_leave.append(self.placement.leave)
 
@@ -412,9 +416,8 @@ def main(argv: list[str] | None = None) -> int:
             pt.save_agents(settings.save_agents)
         if settings.timings:
             pt.write_timings(settings.timings)
-        svc.session.put(svc.keys.pt_done, encode(Done(run_id=info.run_id, tick=world.tick, t=world.t,
-                                                      tasks=world.task_counter, status=pt._status(),
-                                                      incomplete=pt.incomplete, failed_tasks=pt.failed_tasks())))
+        pt.done_pub.put(encode(Done(run_id=info.run_id, tick=world.tick, t=world.t, tasks=world.task_counter,
+                                    status=pt._status(), incomplete=pt.incomplete, failed_tasks=pt.failed_tasks())))
         while settings.linger and not svc.stop.is_set():
             pt._handle_controls()
             time.sleep(0.01)

@@ -191,6 +191,62 @@ def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syn
     assert processes_of(dep) == []
 
 
+def test_a_twin_killed_in_training_fails_its_job_and_a_restarted_twin_syncs_the_next(tmp_path: Path) -> None:
+    """SIGKILL the twin while it trains a job (realtime): the job fails at the orchestrator's next look and the
+    physical side runs on; the twin started again (as compose restarts it) trains and syncs the next job, and the
+    run ends with every task in the ledger."""
+    dep = "it-twin-kill"
+    port, cfg = _manual_stack(tmp_path, dep, clock="realtime", speed=2.0)
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
+        code, long_job = http(port, "/api/v1/twin/trigger", {"t_dt_s": 100000, "reason": "killed"})
+        assert code == 202
+        wait_for(lambda: http(port, f"/api/v1/twin/jobs/{long_job['job_id']}")[1].get("state") == "training", 60,
+                 "the long job to train")
+        stack.kill("twin")
+        t_kill = status(port)["clock"]["t"]
+        failed = wait_for(lambda: (j := http(port, f"/api/v1/twin/jobs/{long_job['job_id']}")[1])
+                          .get("state") == "failed" and j, 30, "the job of the dead twin to fail")
+        assert "no answer" in failed["error"]
+        wait_for(lambda: status(port)["clock"]["t"] > t_kill + 10, 30, "the physical side to run on")
+        assert "error" in status(port)["twin"]  # REST tells the twin is unavailable
+        stack.restart("twin")
+        wait_for(lambda: "jobs" in status(port)["twin"], 60, "the restarted twin to answer")
+        code, next_job = http(port, "/api/v1/twin/trigger", {"t_dt_s": 5, "reason": "after the restart"})
+        assert code == 202
+        wait_for(lambda: http(port, f"/api/v1/twin/jobs/{next_job['job_id']}")[1].get("state") == "synced", 120,
+                 "the next job to sync")
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert [j["state"] for j in meta["jobs"]] == ["failed", "synced"] and meta["incomplete"] is None
+    assert meta["ledger"]["unaccounted"] == 0 and meta["ledger"]["failed"] == 0
+    assert processes_of(dep) == []
+
+
+def test_a_restarted_orchestrator_recovers_every_task_published_while_it_was_down(tmp_path: Path) -> None:
+    """SIGKILL the orchestrator mid-run (lockstep, seeded Random) and start it again 5 s later on the same
+    output directory: it takes up its ledger and gets the ticks it missed from the PT's metrics history, so the
+    run's tasks.csv holds every task, bit for bit as the in-process engine's, none twice."""
+    dep, scale = "it-orch-kill", 0.05
+    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, seed=6)
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
+        stack.kill("orchestrator")
+        time.sleep(5)
+        stack.restart("orchestrator")
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    ledger = meta["ledger"]
+    assert meta["incomplete"] is None and meta["replayed_ticks"] > 10
+    assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
+    sc = load_scenario("reference").scaled(scale)
+    ref = run_method(sc, parse_method("random"), 6, scale, tmp_path)
+    ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
+    assert list(ours["task_id"]) == [r.task_id for r in ref.records] and ledger["completed"] == len(ref.records)
+    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+    assert processes_of(dep) == []
+
+
 def test_a_killed_pt_ends_the_run_incomplete_with_every_recorded_task(tmp_path: Path) -> None:
     """SIGKILL the PT mid-run: the orchestrator sees its token go, writes what it recorded (marked incomplete,
     the ledger with no task unaccounted) and keeps serving REST."""

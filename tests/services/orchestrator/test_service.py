@@ -388,7 +388,7 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     assert orch.jobs[queued].error == "the run ended before its trigger" and orch.schedule.busy is None
     meta = json.loads((tmp_path / "run.json").read_text())
     assert set(meta) == {"scenario", "seed", "mode", "k", "events", "jobs", "detector", "rejected_payloads", "pt",
-                         "ledger", "incomplete"}
+                         "ledger", "incomplete", "replayed_ticks"}
     assert meta["incomplete"] is None  # the PT said the run is done
     assert meta["ledger"] == {"run_id": "run-1", "generated": 2, "completed": 1, "failed": 0, "in_flight": 0,
                               "unaccounted": 1, "duplicates_refused": 0}  # task 0 was never reported
@@ -426,6 +426,27 @@ def test_a_restarted_orchestrator_takes_up_the_ledger_settles_open_jobs_and_arms
     armed = [c.t for c in link.controls if c.op == "hold_at"]
     assert armed == [t for t in triggers if t > triggers[1] + 1.0] and link.ops()[-1] == "resume"
     assert second.schedule.busy is None and second.schedule.pending_triggers == armed
+
+
+def _tick(tick: int, *task_ids: int) -> bytes:
+    tasks = [TaskMetric(sim_time=tick / 2, vehicle="veh0001", task_id=i, template=0, demand_cycles=1e9,
+                        data_bits=1e6, action=1, latency_s=0.5, phase=0) for i in task_ids]
+    return encode(TickMetrics(run_id="run-1", tick=tick, t=tick / 2, tasks=tasks, generated_total=max(task_ids) + 1,
+                              server_rate_hz=[1e9] * 16, vehicles=1))
+
+
+def test_a_restarted_orchestrator_records_the_ticks_it_missed_from_the_pts_history_once(sc, tmp_path) -> None:
+    first, link = _orch(sc, mode="detect", out=tmp_path)
+    for tick in (1, 2, 3):
+        first.on_metrics(_tick(tick, 2 * tick - 2, 2 * tick - 1))
+    second = Orchestrator(link, first.info, first.settings)  # the first died after tick 3; ticks 4-5 went unheard
+    for tick in (1, 2, 3, 4, 5, 6):  # the PT's history (every tick so far), then a live tick
+        second.on_metrics(_tick(tick, 2 * tick - 2, 2 * tick - 1))
+    assert second.replayed_ticks == 3 and second.detector_tick == 6 and not link.rejects.counts
+    assert [r.task_id for r in second.ledger.tasks()] == list(range(12))
+    assert second.ledger.view().unaccounted == 0 and second.ledger.view().duplicates_refused == 0
+    second.on_metrics(_tick(5, 8))  # a live report of a tick it has (not history): refused and counted
+    assert second.ledger.view().duplicates_refused == 1 and link.rejects.counts == {link.keys.metrics_tasks: 1}
 
 
 def test_messages_of_another_run_are_refused_and_counted(sc) -> None:
