@@ -297,3 +297,64 @@ def bench_compose(repeats: int = 3, vehicle_agents: int = 3) -> dict:
             "down_s": round(statistics.median(down), 1), "image_size_gb": sizes}
 
 
+
+
+def _rss_mb(dep: str) -> dict[str, float]:
+    """Resident memory of every process of deployment `dep`, by service name (rsu3, host0, pt, ...)."""
+    out = subprocess.run(["ps", "-eww", "-o", "pid=,rss=,args="], capture_output=True, text=True).stdout
+    rss = {}
+    for line in out.splitlines():
+        pid, kb, *args = line.split()
+        if f"--deployment {dep}" not in line or "-m" not in args:
+            continue
+        module = args[args.index("-m") + 1].removeprefix("services.")
+        name = {"pt_simulator": "pt", "digital_twin": "twin"}.get(module, module)
+        for flag in ("--server", "--host-id"):
+            if flag in args:
+                name = ("rsu" if flag == "--server" else "") + args[args.index(flag) + 1]
+        if name == "rsu_server":
+            name = "rsu-supervisor"
+        rss[name] = rss.get(name, 0.0) + int(kb) / 1024
+        del pid
+    return rss
+
+
+def bench_soak(sizes: tuple[int, ...] = (500,), wall_s: float = 1800.0, sample_s: float = 30.0,
+               vehicle_hosts: int = 2) -> dict:
+    """A long realtime run at 1x (every process of the stack, the orchestrator recording into its ledger, the
+    twin idle): N learning vehicles for `wall_s` wall seconds, the resident memory of every process sampled
+    every `sample_s`. Memory must be flat once every agent learns (replay buffers full): reported per process as
+    the growth from the end of the first third of the run to its end, next to the late ticks and tick p99."""
+    n = sizes[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        path, _ = _fleet_scenario(Path(tmp), n, [("soak", 0.0, wall_s, False)])
+        out = Path(tmp) / "out"
+        cfg = _config(Path(tmp), scenario=str(path), clock="realtime", speed=1.0, vehicle_hosts=vehicle_hosts,
+                      orchestrator_mode="manual", out_dir=str(out))
+        samples: list[tuple[float, dict[str, float]]] = []
+        with Stack(cfg) as stack:
+            t0 = time.monotonic()
+            while not (out / "run.json").exists():
+                dead = [name for name, ok in stack.alive().items() if not ok]
+                if dead or time.monotonic() - t0 > wall_s + 600:
+                    raise RuntimeError(f"soak: stack failed ({dead or 'timeout'}); logs in {cfg.log_dir}")
+                samples.append((time.monotonic() - t0, _rss_mb(cfg.deployment)))
+                time.sleep(sample_s)
+            ledger = json.loads((out / "run.json").read_text())["ledger"]
+        t = json.loads((Path(tmp) / "timings.json").read_text())
+    rows = [dict(zip(t["columns"], r, strict=True)) for r in t["rows"]]
+    tick_ms = [r["decide_ms"] + r["offload_ms"] + r["outcome_ms"] for r in rows]
+    third = next(i for i, (at, _) in enumerate(samples) if at >= samples[-1][0] / 3)
+    per_process = {}
+    for name in sorted(samples[-1][1]):
+        series = [s[name] for _, s in samples[third:] if name in s]
+        if series:
+            per_process[name] = {"rss_mb_at_third": round(series[0], 1), "rss_mb_end": round(series[-1], 1),
+                                 "rss_mb_max": round(max(series), 1), "growth_mb": round(series[-1] - series[0], 1)}
+    growth = [p["growth_mb"] for p in per_process.values()]
+    return {"name": "soak", "vehicles": n, "vehicle_hosts": vehicle_hosts, "wall_s": round(samples[-1][0], 1),
+            "sim_s": t["sim_s"], "samples": len(samples), "late_ticks": t["late_ticks"],
+            "late_decisions": t["late_decisions"], "tick_ms_median": round(_pct(tick_ms, 50), 1),
+            "tick_ms_p99": round(_pct(tick_ms, 99), 1), "tasks": ledger["completed"],
+            "unaccounted": ledger["unaccounted"], "rss_growth_mb_max": max(growth), "processes": per_process,
+            "rss_total_mb_end": round(sum(samples[-1][1].values()), 1)}

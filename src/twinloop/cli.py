@@ -68,7 +68,7 @@ def _bench(args: argparse.Namespace) -> int:
     if args.compare and not Path(args.compare).is_file():
         raise ScenarioError(f"--compare: no baseline file {args.compare}")
     results = run_benchmarks(args.names, repeats=args.repeats, time_scale=args.time_scale, sizes=args.sizes,
-                             steady_s=args.steady_s, gb=args.gb)
+                             steady_s=args.steady_s, gb=args.gb, wall_s=args.wall_s)
     if args.save:
         save_results(Path(args.save), results)
     if args.compare:
@@ -91,7 +91,8 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
     be.add_argument("names", nargs="*", help=f"{', '.join(plugins.benchmark_names())} (default: all)")
     be.add_argument("--repeats", type=int)
     be.add_argument("--time-scale", type=float, help="grid_wall: estimate from a scaled grid")
-    be.add_argument("--sizes", type=_sizes, metavar="N,N", help="fleet_realtime, twin_cycle: fleet sizes")
+    be.add_argument("--sizes", type=_sizes, metavar="N,N", help="fleet_realtime, twin_cycle, soak: fleet sizes")
+    be.add_argument("--wall-s", type=float, metavar="S", help="soak: wall seconds the run lasts (realtime at 1x)")
     be.add_argument("--steady-s", type=float, metavar="S",
                     help="fleet_realtime: run until every agent learns, then S more simulated seconds")
     be.add_argument("--gb", type=float, help="first_touch: GB each pass touches")

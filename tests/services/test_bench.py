@@ -1,5 +1,5 @@
 """services/bench.py: `zenoh_floor` on a small scale (real router, real echo processes, none left behind), and
-how `fleet_realtime` finds its steady window (every agent learning)."""
+how `fleet_realtime` finds its steady window (every agent learning), how `soak` names the processes it samples."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import subprocess
 
 import pytest
 
-from services.bench import _steady_window, all_learning_by, bench_zenoh_floor
+from services.bench import _rss_mb, _steady_window, all_learning_by, bench_zenoh_floor
 
 
 @pytest.mark.slow
@@ -40,3 +40,17 @@ def test_the_steady_window_starts_when_every_vehicle_learns() -> None:
     assert (out["all_learning_at_s"], out["steady_s"], out["steady_late_ticks"]) == (3.0, 2.0, 1)
     assert out["steady_tasks_per_s"] == 1.5 and out["steady_tick_ms_median"] == 18.0
     assert _steady_window({"columns": cols, "rows": rows, "step_s": 0.5, "sim_s": 5.0}, 4)["all_learning_at_s"] is None
+
+
+def test_soak_names_each_process_of_its_deployment_by_service(monkeypatch: pytest.MonkeyPatch) -> None:
+    ps = "\n".join([
+        " 11 204800 /v/python -m services.pt_simulator --connect tcp/x --deployment soak-1 --scenario s.yaml",
+        " 12 102400 /v/python -m services.rsu_server --connect tcp/x --deployment soak-1 --all",
+        " 13  81920 /v/python -m services.rsu_server --connect tcp/x --deployment soak-1 --log-level INFO --server 3",
+        " 14 512000 /v/python -m services.vehicle_agent --connect tcp/x --deployment soak-1 --host-id host1",
+        " 15 409600 /v/python -m services.digital_twin --connect tcp/x --deployment soak-1",
+        " 16 999999 /v/python -m services.pt_simulator --connect tcp/x --deployment other",
+        " 17   1024 ps -eww -o pid=,rss=,args= --deployment soak-1",
+    ])  # fmt: skip
+    monkeypatch.setattr(subprocess, "run", lambda *a, **k: subprocess.CompletedProcess(a, 0, ps, ""))
+    assert _rss_mb("soak-1") == {"pt": 200.0, "rsu-supervisor": 100.0, "rsu3": 80.0, "host1": 500.0, "twin": 400.0}
