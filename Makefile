@@ -58,9 +58,10 @@ reproduce: setup
 		--out runs/reproduce/ablation-paused
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.speedup=75 --seeds 6 \
 		--out runs/reproduce/ablation-speedup
+	$(EXPERIMENT) --engine services --scenario reference --methods all --seeds 1 --out runs/reproduce/reference-services
 	for grid in reference:reference-inprocess paper:paper-inprocess outages:outages-inprocess; do \
 		rm -rf results/$${grid#*:} && $(BIN)/twinloop keep runs/reproduce/$${grid%%:*} results/$${grid#*:} || exit 1; done
-	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup; do \
+	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup reference-services; do \
 		rm -rf results/$$extra && $(BIN)/twinloop keep runs/reproduce/$$extra results/$$extra --against $(BASE) \
 		|| exit 1; done
 	$(MAKE) report

@@ -7,6 +7,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import os
 import queue
 import signal
@@ -83,6 +84,9 @@ def open_router(listen: str | list[str]) -> zenoh.Session:
     return zenoh.open(zenoh_config("router", [listen] if isinstance(listen, str) else listen, listen=True))
 
 
+ROUTER_WAIT_S = 120.0  # a service waits this long for a lost router to come back
+ROUTER_SETTLE_S = 0.5  # before looking whether the router is there
+PEERS_BACK_S = 15.0  # after an outage, the other services have this long to be back on the router
 HISTORY_HEARTBEAT_S = 1.0  # a history publisher tells its last sample this often (a lost last sample is recovered)
 HEARTBEAT = object()  # the worker's queue item that proves the worker is not stuck
 HEARTBEAT_S = 2.0
@@ -105,6 +109,7 @@ class Service:
         self._last_beat = time.monotonic()
         self._beat_written = 0.0  # time.monotonic() of the last write of the ready file
         self._closing = threading.Event()
+        self._router_back_at = -math.inf  # time.monotonic() when this session last got its router back
         self._worker = threading.Thread(target=self._work, name=f"{name}-worker", daemon=True)
         self._worker.start()
 
@@ -184,6 +189,38 @@ class Service:
             pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         self._entities.append(pub)
         return pub
+
+    # -- the router --------------------------------------------------------------------------------
+    def router_connected(self) -> bool:
+        return bool(list(self.session.info.routers_zid()))
+
+    def ride_out_router_outage(self, settle: bool = True, timeout: float = ROUTER_WAIT_S) -> None:
+        """If this session lost its router (restarted, or the link cut), wait until Zenoh has reconnected it
+        (its own retry; declarations come back with it); raises RouterLost past `timeout`. `settle` (after a
+        request came back unanswered) first lets a router that just died show as gone."""
+        if settle:
+            self.stop.wait(ROUTER_SETTLE_S)
+        if self.router_connected():
+            return
+        log.warning("%s: the Zenoh router is gone: waiting up to %g s for it", self.name, timeout)
+        started = time.monotonic()
+        while not self.router_connected():
+            if self.stop.is_set():
+                raise RemoteError("stopping")
+            if time.monotonic() - started > timeout:
+                raise RouterLost(f"{self.name}: no Zenoh router for {timeout:g} s")
+            self.stop.wait(0.1)
+        self._router_back_at = time.monotonic()
+        log.warning("%s: the router is back after %.1f s", self.name, self._router_back_at - started)
+
+    def retry_while_peers_return(self, attempt: Callable[[], bool]) -> None:
+        """After a request came back unanswered: ride out a router outage, call attempt() (True: everything
+        answered) once more, and within PEERS_BACK_S of a router's return again every 0.2 s, while the other
+        services' sessions reconnect and declare their keys again."""
+        self.ride_out_router_outage()
+        deadline = self._router_back_at + PEERS_BACK_S
+        while not attempt() and time.monotonic() < deadline and not self.stop.is_set():
+            self.stop.wait(0.2)
 
     # -- calling ---------------------------------------------------------------------------------
     def request(self, key: str, msg: BaseModel | bytes | None, reply_type: type[M] | None,
@@ -292,6 +329,10 @@ def refuse_unsupported(sc: Scenario) -> None:
 
 class RemoteError(RuntimeError):
     """A service answered a query with an error."""
+
+
+class RouterLost(RemoteError):
+    """This service's Zenoh router did not come back within its bound."""
 
 
 class Rejected(RemoteError):

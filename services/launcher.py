@@ -131,6 +131,17 @@ class Stack:
         _signal_group(self.procs[name], signal.SIGKILL)
         self.procs[name].wait(timeout=10)
 
+    def restart_router(self, down_s: float = 2.0) -> None:
+        """Stop the Zenoh router, and start it again on the same endpoint `down_s` later (every session of the
+        stack reconnects by itself)."""
+        if self.zenohd is not None:
+            self.zenohd.kill()
+            self.zenohd.wait(timeout=10)
+        elif self.router is not None:
+            self.router.close()
+        time.sleep(down_s)
+        self.start_router()
+
     def restart(self, name: str) -> None:
         """Start a process of the stack that exited (or was killed) again, as compose's restart policy does."""
         if self.procs[name].poll() is None:

@@ -96,6 +96,7 @@ class OrchestratorSettings:
     sync_poll_s: float = 0.05  # how often the controller looks at the twin's training and its queued jobs
     train_deadline_s: float = 1800.0  # wall seconds a job may train; past it the twin cancels it and it fails
     done_wait_s: float = 10.0  # after the PT's end, how long the last ticks' metrics may still be arriving
+    pt_lost_after_s: float = 15.0  # the PT's token gone this long (a router restart brings it back sooner): lost
 
     @classmethod
     def parse(cls, argv: list[str] | None = None) -> OrchestratorSettings:
@@ -260,6 +261,8 @@ class Link(Protocol):
 
     def rsus_alive(self) -> int: ...
 
+    def router_connected(self) -> bool: ...
+
 
 class ZenohLink:
     def __init__(self, svc: Service, settings: OrchestratorSettings):
@@ -271,6 +274,9 @@ class ZenohLink:
 
     def twin(self, op: str, msg: Message | None, reply: type[M]) -> M:
         return self._one(self.keys.twin(op), msg, reply, self.settings.twin_timeout_s)
+
+    def router_connected(self) -> bool:
+        return self.svc.router_connected()
 
     def rsus_alive(self) -> int:
         replies = self.svc.session.liveliness().get(self.keys.alive_all("rsu"),
@@ -304,6 +310,8 @@ class Orchestrator:
         self.replayed_ticks = 0  # ticks of the PT's metrics history recorded before (by a predecessor)
         self.detector_tick = 0  # the last tick the detector saw
         self._done_seen: float | None = None  # time.monotonic() when the controller first saw the PT's end
+        # holds up to this tick are over (a predecessor's; one start() resumed): the PT's history repeats them
+        self.held_through = self.taken_up_tick if self.ledger.has_tick(self.taken_up_tick) else -1
         self.lock = threading.Lock()  # events, jobs: read by REST, written by callbacks and the loop
         self.stop = threading.Event()
         self.held: queue.Queue[Held] = queue.Queue()
@@ -347,9 +355,12 @@ class Orchestrator:
 
     def on_held(self, payload: bytes) -> None:
         try:
-            self.held.put(self._this_run(decode(payload, Held)))
+            held = self._this_run(decode(payload, Held))
         except ProtoError as exc:
             self.link.rejects.reject(self.keys.pt_held, str(exc))
+            return
+        if held.tick > self.held_through:  # not a hold of the PT's history that is over already
+            self.held.put(held)
 
     def on_done(self, payload: bytes) -> None:
         try:
@@ -358,10 +369,15 @@ class Orchestrator:
             self.link.rejects.reject(self.keys.pt_done, str(exc))
 
     def on_pt_alive(self, alive: bool) -> None:
-        """The PT's liveliness token came or went (Zenoh callback): a PT gone before its run's end is lost."""
-        if not alive and self.done is None and self.pt_lost is None:
+        """The PT's liveliness token came or went (Zenoh callback): a PT gone before its run's end, and not back
+        within pt_lost_after_s, is lost."""
+        if alive and self.pt_lost is not None and not self.outputs_written:
+            self.pt_lost = None
+            log.warning("the PT's token is back")
+        elif not alive and self.done is None and self.pt_lost is None:
             self.pt_lost = time.monotonic()
-            log.error("the PT's token is gone before the run's end: the run ends incomplete")
+            log.warning("the PT's token is gone before the run's end: the run ends incomplete unless it is back "
+                        "within %g s", self.settings.pt_lost_after_s)
 
     def _this_run(self, msg: M) -> M:
         """`msg` if it is from this run's PT; a restarted PT's messages belong to another run."""
@@ -437,6 +453,7 @@ class Orchestrator:
             self.link.pt(Control(op="hold_at", t=t, hold=Hold(kind="scheduled")))
         if now.held:
             self.started = True
+            self.held_through = max(self.held_through, now.tick)
             self.link.pt(Control(op="resume"))
 
     def _settle_inherited_jobs(self) -> None:
@@ -469,7 +486,8 @@ class Orchestrator:
             if self.done.incomplete is not None:
                 self._record_failed(self.done)
             self.finish(self.done.incomplete)
-        elif self.pt_lost is not None and self.done is None and not self.outputs_written:
+        elif self.pt_lost is not None and self.done is None and not self.outputs_written and \
+                time.monotonic() - self.pt_lost >= self.settings.pt_lost_after_s and self.link.router_connected():
             last = self.ledger.last_tick()
             self.finish(f"the PT was lost after t = {last[1]:g} s (tick {last[0]}): its liveliness token is gone")
 
@@ -746,8 +764,8 @@ def main(argv: list[str] | None = None) -> int:
     svc = Service("orchestrator", settings.connect, settings.deployment)
     orch = Orchestrator(ZenohLink(svc, settings), fetch_run_info(svc), settings)
     keys = svc.keys
-    # metrics and the end with their history: a restarted orchestrator gets what was published while it was down
-    for key, callback, history in ((keys.metrics_tasks, orch.on_metrics, True), (keys.pt_held, orch.on_held, False),
+    # with the PT's history: a restarted orchestrator (or one cut off by a router restart) gets what it missed
+    for key, callback, history in ((keys.metrics_tasks, orch.on_metrics, True), (keys.pt_held, orch.on_held, True),
                                    (keys.pt_done, orch.on_done, True)):
         svc.subscribe(key, lambda sample, callback=callback: callback(sample.payload.to_bytes()), history=history)
     svc.watch_alive(keys.alive("pt", "pt"), orch.on_pt_alive)

@@ -36,6 +36,9 @@ class HostTransport(Protocol):
     def fence(self, host: str, msgs: list[Release]) -> None:
         """Releases nobody waits for: a stalled host that wakes up finds its vehicles gone."""
 
+    def alive(self, host: str) -> bool:
+        """Whether the host's liveliness token is on the bus now (asked, not heard)."""
+
 
 @dataclass(frozen=True)
 class PlacementSettings:
@@ -75,16 +78,22 @@ class Placement:
         hold, while the twin may read or write agents by vehicle key) still takes a leaving host's vehicles
         back, so none is lost, but leaves a new host's share for after the hold."""
         joined, left = self.rebalance_due, []
+        latest: dict[str, bool] = {}  # a token that went and came back (a router restart): no change
         while True:
             try:
                 host, alive = self.events.get_nowait()
             except queue.Empty:
                 break
+            latest[host] = alive
+        for host, alive in latest.items():
             if alive and host not in self.hosts:
                 self.hosts = sorted([*self.hosts, host])
                 joined = True
                 log.info("host %s joined (%d hosts)", host, len(self.hosts))
             elif not alive and host in self.hosts:
+                if self.transport.alive(host):  # its token went and is back (a router restart): still here
+                    log.info("host %s: its token went and came back: it stays", host)
+                    continue
                 self.hosts = [h for h in self.hosts if h != host]
                 left.append(host)
                 log.info("host %s left (%d hosts)", host, len(self.hosts))

@@ -44,6 +44,7 @@ from proto.messages import (
 )
 from services.common import (
     REJECTED,
+    RouterLost,
     Service,
     add_common_args,
     query_payload,
@@ -114,8 +115,9 @@ class PhysicalTwin:
                                     lambda j: (world.tick, float(world.server_rate[j]), float(world.server_load[j])))
         self.loop = PhysicalLoop(world, self.agents, self.servers, record_timings=settings.timings is not None)
         self.loop.temperature = info.temperature_override
-        self.loop.before_tasks += [self.servers.restore_restarted, self._announce_phase, self._holds_due,
-                                   self.placement.apply_host_changes]
+        # a tick starts only with the router there (a restart is ridden out before anyone is asked anything)
+        self.loop.before_tasks += [lambda: svc.ride_out_router_outage(settle=False), self.servers.restore_restarted,
+                                   self._announce_phase, self._holds_due, self.placement.apply_host_changes]
         self.control: queue.Queue = queue.Queue()
         self.holds: list[tuple[float, Hold]] = []  # (time, why), in time order, then arming order
         self.held = False
@@ -131,7 +133,7 @@ class PhysicalTwin:
         # kept for a late orchestrator (a restarted one recovers what it missed): the run's ticks, at most
         self.metrics_pub = svc.publisher(self.keys.metrics_tasks,
                                          history=min(self.sc.last_tick + 1, settings.metrics_history_ticks))
-        self.held_pub = svc.publisher(self.keys.pt_held)
+        self.held_pub = svc.publisher(self.keys.pt_held, history=1)  # a hold heard late is not a PT held for ever
         self.done_pub = svc.publisher(self.keys.pt_done, history=1)  # an orchestrator down at the end gets it later
         world.on_join.append(self._join)
         world.on_leave.append(self.placement.leave)
@@ -305,7 +307,7 @@ class PhysicalTwin:
             except Stopping as exc:
                 log.info("stopping mid-tick (%s)", exc)
                 break
-            except MissingReply as exc:
+            except (MissingReply, RouterLost) as exc:
                 if self.svc.stop.is_set():
                     log.info("stopping mid-tick (%s)", exc)
                 else:  # a reply that never came: the tick's tasks have no result and are not recorded

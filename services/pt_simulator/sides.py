@@ -48,6 +48,7 @@ class SideTimeouts:
     release_s: float = 5.0  # a release (move, hand-back) not answered by then: the host is gone
     rsu_s: float = 60.0  # an RSU's offload or rate change
     rsu_restore_s: float = 2.0  # one restore of an RSU
+    liveliness_s: float = 2.0  # asking whether a host's token is there
     rsu_restart_s: float = 30.0  # an RSU that failed a request must be back (restored) by then, or it is lost
 
 
@@ -93,6 +94,10 @@ class ZenohHosts:
         for m in msgs:
             self.svc.start_request(self.keys.host_release(host), m, timeout=self.timeouts.host_s)
 
+    def alive(self, host: str) -> bool:
+        replies = self.svc.session.liveliness().get(self.keys.alive("host", host), timeout=self.timeouts.liveliness_s)
+        return any(r.ok is not None for r in replies)
+
 
 class ZenohAgents:
     """The agent side of the core tick: each host decides and learns for the vehicles it holds."""
@@ -110,15 +115,23 @@ class ZenohAgents:
         due = batch.due
         decisions = self._decide(batch, range(len(due)))
         if len(decisions) != len(due):
-            # a host that does not answer has failed (killed, or cut off): its vehicles restart elsewhere from
+            # asked again first (a lost reply, say the router restarted: hosts answer a repeat as before); a host
+            # that still does not answer has failed (killed, or cut off): its vehicles restart elsewhere from
             # their backups, and this tick's tasks of those vehicles are decided there
-            lost = [i for i in range(len(due)) if int(due.task_ids[i]) not in decisions]
-            for host in sorted({self.placement.host_of[due.vids[i]] for i in lost}):
+            def lost() -> list[int]:
+                return [i for i in range(len(due)) if int(due.task_ids[i]) not in decisions]
+
+            def ask_again() -> bool:
+                decisions.update(self._decide(batch, lost()))
+                return not lost()
+
+            self.svc.retry_while_peers_return(ask_again)
+            for host in sorted({self.placement.host_of[due.vids[i]] for i in lost()}):
                 if self.svc.stop.is_set():
                     raise Stopping(f"tick {batch.tick}: host {host} gone while stopping")
                 log.warning("host %s did not answer tick %d: treating it as failed", host, batch.tick)
                 self.placement.host_failed(host)
-            decisions.update(self._decide(batch, lost))
+            decisions.update(self._decide(batch, lost()))
         if deadline is not None and time.monotonic() > deadline:
             self.late_decisions += 1
         if len(decisions) != len(due):
@@ -166,20 +179,37 @@ class ZenohAgents:
         by_host: dict[str, list[int]] = defaultdict(list)
         for i, vid in enumerate(due.vids):
             by_host[self.placement.host_of[vid]].append(i)
+        unacknowledged = self._outcome(batch, actions, latency_s, by_host)
+        if unacknowledged:  # asked again (hosts learn from a task once), then the silent ones have failed
+            def ask_again() -> bool:
+                unacknowledged[:] = self._outcome(batch, actions, latency_s,
+                                                  {h: by_host[h] for h in unacknowledged})
+                return not unacknowledged
+
+            self.svc.retry_while_peers_return(ask_again)
+        for h in unacknowledged:
+            if self.svc.stop.is_set():
+                raise Stopping(f"tick {batch.tick}: host {h} gone while stopping")
+            log.warning("host %s did not acknowledge tick %d's outcomes: treating it as failed", h, batch.tick)
+            self.placement.host_failed(h)
+
+    def _outcome(self, batch: TaskBatch, actions: np.ndarray, latency_s: np.ndarray,
+                 by_host: dict[str, list[int]]) -> list[str]:
+        """Send each host its vehicles' outcomes; the hosts that did not acknowledge them."""
+        due = batch.due
         calls = {h: self.svc.start_request(self.keys.host_outcome(h), OutcomeRequest(tick=batch.tick, outcomes=[
             Outcome(vid=due.vids[i], task_id=int(due.task_ids[i]), action=int(actions[i]),
                     latency_s=float(latency_s[i])) for i in idx]), timeout=self.timeouts.host_s)
             for h, idx in by_host.items()}  # fmt: skip
+        silent = []
         for h, replies in calls.items():
             try:
                 if not self.svc.collect(self.keys.host_outcome(h), replies, Ack):
                     raise RemoteError("no answer")
             except RemoteError as exc:
-                if self.svc.stop.is_set():
-                    raise Stopping(f"tick {batch.tick}: host {h} gone while stopping") from None
-                log.warning("host %s did not acknowledge tick %d's outcomes (%s): treating it as failed",
-                            h, batch.tick, exc)
-                self.placement.host_failed(h)
+                log.warning("host %s: outcomes of tick %d: %s", h, batch.tick, exc)
+                silent.append(h)
+        return silent
 
 
 class ZenohServers:
@@ -223,6 +253,8 @@ class ZenohServers:
 
     def _restore_within(self, j: int, why: str) -> None:
         """Restore RSU j from the mirror, waiting up to rsu_restart_s for a process to take it up."""
+        if why != "the run starts":
+            self.svc.ride_out_router_outage()  # the deadline counts from a router that is there
         started = time.monotonic()
         deadline = started + self.timeouts.rsu_restart_s
         while True:

@@ -73,6 +73,8 @@ class AgentHost:
         self.capacity = capacity  # most vehicles held (0: no limit)
         self.queues: dict[str, LocalQueue] = {}
         self.pending: dict[int, Pending] = {}  # task -> its decision, until its outcome (within its tick)
+        self.decided_tick = -1  # the tick of the last decide, and its answers by task: a repeat of it gets these
+        self.decided: dict[int, tuple[int, float]] = {}
 
     def __contains__(self, vid: str) -> bool:
         return vid in self.queues
@@ -114,9 +116,14 @@ class AgentHost:
     def decide(self, tick: int, vids: list[str], task_ids: np.ndarray, demand: np.ndarray, data: np.ndarray,
                server_rate: np.ndarray, server_load: np.ndarray, uplink: np.ndarray,
                temperature: float | None) -> Decisions:
-        """Each vehicle's action for its task of this tick (observations at the tick's start)."""
+        """Each vehicle's action for its task of this tick (observations at the tick's start). Asked again for
+        tasks it decided at this tick (the reply was lost, say a router restart), it answers what it decided,
+        acting and queueing nothing twice."""
         n, n_servers = len(vids), self.sc.n_servers
         self.check_tick("decide", tick)
+        if tick == self.decided_tick and (ids := [int(t) for t in task_ids]) and set(ids) <= self.decided.keys():
+            answers = [self.decided[t] for t in ids]
+            return Decisions(np.array([a for a, _ in answers], dtype=np.int64), np.array([c for _, c in answers]))
         if len(server_rate) != n_servers or len(server_load) != n_servers or uplink.shape != (n, n_servers):
             raise HostInputError(f"decide: expected {n_servers} server rates, loads and uplink rates per task")
         if len(set(vids)) != n:
@@ -142,6 +149,9 @@ class AgentHost:
                 local[i], q.load = physics.enqueue(q.load, q.rate, demand[i])
             if self.learning:
                 self.pending[int(task_ids[i])] = Pending(tick, int(slots[i]), states[i], a, next_states[i])
+        if tick != self.decided_tick:
+            self.decided_tick, self.decided = tick, {}
+        self.decided.update({int(task): (int(a), float(c)) for task, a, c in zip(task_ids, actions, local, strict=True)})
         return Decisions(actions, local)
 
     def check_outcomes(self, task_ids: list[int], actions: list[int]) -> None:

@@ -85,12 +85,13 @@ def test_every_experiment_of_make_reproduce_names_valid_methods_and_overrides(tm
     dry = subprocess.run(["make", "-n", "-s", "reproduce"], cwd=root, capture_output=True, text=True, check=True)
     commands = [shlex.split(line)[1:] for line in dry.stdout.replace("\\\n", " ").splitlines()
                 if "twinloop experiment" in line]
-    asked = []
+    asked, engines = [], []
 
     def validate(scenario, methods, seeds, out, *args) -> dict:
-        overrides = args[-1]
+        engine, overrides = args[-2:]
         with_overrides(load_scenario(scenario), overrides)  # raises on a bad key or value
         asked.append((scenario, [m.name for m in parse_methods(methods)], seeds, out.name, overrides))
+        engines.append(engine)
         out.mkdir(parents=True)
         (out / "table.md").write_text("")
         return {"wall_s_total": 0.0}
@@ -99,8 +100,9 @@ def test_every_experiment_of_make_reproduce_names_valid_methods_and_overrides(tm
     monkeypatch.chdir(tmp_path)
     for argv in commands:
         assert cli.main(argv) == 0, argv
-    assert len(asked) == 8 and len({out for *_, out, _ in asked}) == 8
+    assert len(asked) == 9 and len({out for *_, out, _ in asked}) == 9
     table_i = [m.name for m in parse_methods("all")]
+    assert ("reference", table_i, 1, "reference-services", {}) in asked and engines.count("services") == 1
     assert ("reference", [*table_i, "offline-reference"], 10, "reference", {}) in asked
     assert ("paper", [*table_i, "offline-reference"], 5, "paper", {}) in asked
     assert {key for *_, overrides in asked for key in overrides} == {

@@ -95,3 +95,26 @@ def test_a_decision_whose_outcome_never_came_is_dropped_at_the_next_tick() -> No
     host.outcome(["v", "w", "w"], [100, 101, 200], [*late, int(second.actions[0])], [1.0, 1.5, 2.0])
     assert host.pending == {}
     assert [int(host.policy.buf_size[host.policy.slot(v)]) for v in ("v", "w")] == [0, 1]  # only task 200 stored
+
+
+def test_a_repeated_decide_of_a_tick_answers_as_before_and_a_repeated_outcome_learns_once() -> None:
+    """The PT asks again when a reply was lost (a router restart): nothing is acted, queued or learned twice,
+    so the run goes on exactly as if the reply had arrived."""
+    sc = grid_scenario(small_agent=True)
+    once, twice = AgentHost(sc, "d3qn", learning=True), AgentHost(sc, "d3qn", learning=True)
+    for host in (once, twice):
+        host.add("v", 1, 1e9, 0.0, tick=0)
+        host.add("w", 2, 1e9, 0.0, tick=0)
+    for tick in range(1, sc.agent.learning_starts + 6):
+        a = _decide(once, tick, ["v", "w"])
+        b = _decide(twice, tick, ["v", "w"])
+        again = _decide(twice, tick, ["v", "w"])
+        assert np.array_equal(a.actions, b.actions) and np.array_equal(b.actions, again.actions)
+        assert np.array_equal(b.local_compute_s, again.local_compute_s, equal_nan=True)
+        for host, repeats in ((once, 1), (twice, 2)):
+            for _ in range(repeats):
+                host.outcome(["v", "w"], [100 * tick, 100 * tick + 1], a.actions.tolist(), [1.0, 2.0])
+    for vid in ("v", "w"):
+        assert once.queues[vid].load == twice.queues[vid].load
+        s1, s2 = once.policy.slot(vid), twice.policy.slot(vid)
+        assert once.policy.buf_size[s1] == twice.policy.buf_size[s2] and once.policy.updates[s1] == twice.policy.updates[s2]

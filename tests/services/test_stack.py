@@ -247,6 +247,30 @@ def test_a_restarted_orchestrator_recovers_every_task_published_while_it_was_dow
     assert processes_of(dep) == []
 
 
+def test_a_router_restart_mid_run_changes_no_result(tmp_path: Path) -> None:
+    """Stop the Zenoh router for 2 s mid-run (lockstep, seeded Random) and start it again: every session reconnects
+    by itself, the PT asks again what went unanswered (hosts answer a repeated decide as before, RSUs are restored
+    from the mirror), no host is declared failed, the orchestrator recovers the ticks it missed from the PT's
+    history, and every task's result equals the in-process run's."""
+    dep, scale = "it-router", 0.05
+    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, seed=7)
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
+        stack.restart_router(down_s=2.0)
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    ledger = meta["ledger"]
+    assert meta["incomplete"] is None and meta["pt"]["lost_states"] == 0 and meta["pt"]["restored_states"] == 0
+    assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
+    sc = load_scenario("reference").scaled(scale)
+    ref = run_method(sc, parse_method("random"), 7, scale, tmp_path)
+    ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
+    assert list(ours["task_id"]) == [r.task_id for r in ref.records] and ledger["completed"] == len(ref.records)
+    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+    assert "the router is back after" in (tmp_path / "logs" / "pt.log").read_text()
+    assert processes_of(dep) == []
+
+
 def test_a_killed_pt_ends_the_run_incomplete_with_every_recorded_task(tmp_path: Path) -> None:
     """SIGKILL the PT mid-run: the orchestrator sees its token go, writes what it recorded (marked incomplete,
     the ledger with no task unaccounted) and keeps serving REST."""

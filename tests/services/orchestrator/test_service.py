@@ -85,6 +85,9 @@ class FakeLink:
             return TwinStatus(busy=False, jobs=list(self.twin_jobs.values()))
         return self.twin_jobs[job_id]
 
+    def router_connected(self) -> bool:
+        return True
+
     def rsus_alive(self) -> int:
         return 16
 
@@ -445,6 +448,10 @@ def test_a_restarted_orchestrator_records_the_ticks_it_missed_from_the_pts_histo
     assert second.replayed_ticks == 3 and second.detector_tick == 6 and not link.rejects.counts
     assert [r.task_id for r in second.ledger.tasks()] == list(range(12))
     assert second.ledger.view().unaccounted == 0 and second.ledger.view().duplicates_refused == 0
+    second.on_held(encode(Held(run_id="run-1", tick=2, t=1.0, holds=[Hold(kind="scheduled")])))  # history: over
+    assert second.held.empty()
+    second.on_held(encode(Held(run_id="run-1", tick=7, t=3.5, holds=[Hold(kind="scheduled")])))
+    assert second.held.get_nowait().tick == 7
     second.on_metrics(_tick(5, 8))  # a live report of a tick it has (not history): refused and counted
     assert second.ledger.view().duplicates_refused == 1 and link.rejects.counts == {link.keys.metrics_tasks: 1}
 
@@ -462,7 +469,7 @@ def test_messages_of_another_run_are_refused_and_counted(sc) -> None:
 
 
 def test_a_pt_lost_before_the_runs_end_ends_it_incomplete_with_what_was_recorded(sc, tmp_path) -> None:
-    orch, link = _orch(sc, mode="scheduled", k=1, out=tmp_path)
+    orch, link = _orch(sc, mode="scheduled", k=1, out=tmp_path, pt_lost_after_s=0.2)
     t0 = sc.trigger_times(1)[0]
     metric = TaskMetric(sim_time=t0, vehicle="veh0001", task_id=0, template=0, demand_cycles=1e9, data_bits=1e6,
                         action=0, latency_s=0.5, phase=1)
@@ -473,6 +480,13 @@ def test_a_pt_lost_before_the_runs_end_ends_it_incomplete_with_what_was_recorded
     orch.step()
     assert not orch.outputs_written  # the token is there: nothing happens
     orch.on_pt_alive(False)
+    orch.on_pt_alive(True)  # back within pt_lost_after_s (a router restart): nothing happens
+    orch.step()
+    assert not orch.outputs_written and orch.pt_lost is None
+    orch.on_pt_alive(False)
+    orch.step()
+    assert not orch.outputs_written  # not yet gone for pt_lost_after_s
+    time.sleep(0.25)
     orch.step()
     assert orch.outputs_written and orch.incomplete == f"the PT was lost after t = {t0:g} s (tick 51): its " \
         "liveliness token is gone"

@@ -20,6 +20,7 @@ class FakeHost:
     rejects_blobs: bool = False  # refuses every Assign that carries an agent state (as for a bad blob)
     vehicles: dict[str, Assign] = field(default_factory=dict)
     fenced: list[str] = field(default_factory=list)
+    token: bool = True  # its liveliness token is on the bus (asked now)
 
 
 class FakeTransport:
@@ -53,6 +54,9 @@ class FakeTransport:
 
     def fence(self, host: str, msgs: list[Release]) -> None:
         self.hosts[host].fenced += [m.vid for m in msgs]
+
+    def alive(self, host: str) -> bool:
+        return self.hosts[host].token
 
 
 def _world(n_vehicles: int) -> SimpleNamespace:
@@ -111,13 +115,27 @@ def test_a_join_during_a_hold_moves_nothing_until_after_it() -> None:
 
 
 def test_a_leaving_host_hands_its_vehicles_back_with_their_state() -> None:
-    p, transport = _placement({"a": FakeHost(), "b": FakeHost()}, 4)
+    p, transport = _placement({"a": FakeHost(token=False), "b": FakeHost()}, 4)
     _home_all(p)
     p.host_event("a", False)
     p.apply_host_changes()
     assert p.load() == {"b": 4}
     assert p.lost_states == 0 and p.restored_states == 0
     assert all(m.agent_blob is not None for h, m in transport.assigns if h == "b" and m.vid in ("veh0000", "veh0002"))
+
+
+@pytest.mark.parametrize("events", [[False, True], [False]])
+def test_a_token_that_went_and_came_back_changes_nothing(events: list[bool]) -> None:
+    """A router restart: every host's token goes, then comes back (its DELETE and PUT in one batch, or the PUT
+    not heard yet while the token is there when asked): no vehicle moves."""
+    p, transport = _placement({"a": FakeHost(), "b": FakeHost()}, 4)
+    _home_all(p)
+    before = (dict(p.host_of), len(transport.assigns))
+    for host in ("a", "b"):
+        for alive in events:
+            p.host_event(host, alive)
+    p.apply_host_changes()
+    assert (dict(p.host_of), len(transport.assigns)) == before and p.hosts == ["a", "b"]
 
 
 def test_a_failed_host_is_fenced_and_its_vehicles_restart_from_backups() -> None:

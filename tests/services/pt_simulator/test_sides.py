@@ -53,6 +53,12 @@ class FakeService:
         self.bad.append(key)
         raise BadReply(f"{key}: {exc}")
 
+    def ride_out_router_outage(self, settle=True):  # the router never goes here
+        pass
+
+    def retry_while_peers_return(self, attempt):
+        attempt()
+
 
 def _batch(vids: list[str]) -> TaskBatch:
     n = len(vids)
@@ -97,8 +103,9 @@ def test_a_reply_that_is_not_the_requests_tasks_is_counted_and_the_tick_fails() 
     agents = ZenohAgents(svc, FakePlacement({"v0": "a"}), 2, SideTimeouts(), decide_deadline_s=None)
     with pytest.raises(MissingReply):
         agents.decide(_batch(["v0"]))
-    # a's garbage makes it failed; its task is asked again on b, which answers garbage too: no decision at all
-    assert svc.bad == ["twinloop/unit/host/a/decide", "twinloop/unit/host/b/decide"]
+    # a answers garbage, and again when asked once more: it has failed; its task is asked again on b, which
+    # answers garbage too: no decision at all
+    assert svc.bad == ["twinloop/unit/host/a/decide"] * 2 + ["twinloop/unit/host/b/decide"]
 
 
 def test_a_late_decision_is_counted_and_still_applied() -> None:
