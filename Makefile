@@ -59,9 +59,14 @@ reproduce: setup
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.speedup=75 --seeds 6 \
 		--out runs/reproduce/ablation-speedup
 	$(EXPERIMENT) --engine services --scenario reference --methods all --seeds 1 --out runs/reproduce/reference-services
+	$(EXPERIMENT) --scenario reference --methods random --set phases.0.arrival_mean_s=9.0 --seeds 4 \
+		--out runs/reproduce/sensitivity-random-load11
+	$(EXPERIMENT) --scenario reference --methods random --set phases.0.arrival_mean_s=8.0 --seeds 4 \
+		--out runs/reproduce/sensitivity-random-load25
 	for grid in reference:reference-inprocess paper:paper-inprocess outages:outages-inprocess; do \
 		rm -rf results/$${grid#*:} && $(BIN)/twinloop keep runs/reproduce/$${grid%%:*} results/$${grid#*:} || exit 1; done
-	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup reference-services; do \
+	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup reference-services \
+		sensitivity-random-load11 sensitivity-random-load25; do \
 		rm -rf results/$$extra && $(BIN)/twinloop keep runs/reproduce/$$extra results/$$extra --against $(BASE) \
 		|| exit 1; done
 	$(MAKE) report
