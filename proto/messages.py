@@ -142,6 +142,7 @@ class RsuRestore(Message):
     restart). `epoch` counts the PT's restores of this RSU: offloads and events carry the epoch they are for,
     so a request meant for the RSU's previous copy (one the PT gave up on) is refused, never applied twice."""
 
+    run_id: str = Field(min_length=1, max_length=64)  # a restore of a new run starts the epochs again
     epoch: int = Field(ge=1, lt=2**63)
     tick: int = Field(ge=0)
     rate_hz: Positive
@@ -183,6 +184,7 @@ class OffloadReply(Message):
 
 # ---- vehicle hosts ------------------------------------------------------------------------------
 class Assign(Message):
+    run_id: str = Field(min_length=1, max_length=64)  # a host holding vehicles of another run drops them first
     vid: Vid
     number: int = Field(ge=0)
     rate_hz: Positive

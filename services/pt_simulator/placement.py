@@ -51,9 +51,10 @@ class PlacementSettings:
 class Placement:
     """The vehicles' homes on the live hosts of one run."""
 
-    def __init__(self, world: World, transport: HostTransport, settings: PlacementSettings = PlacementSettings(),
-                 stopping: Callable[[], bool] = lambda: False):
+    def __init__(self, world: World, run_id: str, transport: HostTransport,
+                 settings: PlacementSettings = PlacementSettings(), stopping: Callable[[], bool] = lambda: False):
         self.world = world
+        self.run_id = run_id  # in every Assign: a host still holding another run's vehicles drops them
         self.transport = transport
         self.settings = settings
         self.stopping = stopping
@@ -158,7 +159,7 @@ class Placement:
         w = self.world
         k = w.fleet.ids.index(vid)
         number = int(w.fleet.number[k])
-        assign = Assign(vid=vid, number=number, tick=w.tick,
+        assign = Assign(run_id=self.run_id, vid=vid, number=number, tick=w.tick,
                         rate_hz=float(w.fleet.rate[k]) if rate_hz is None else rate_hz,
                         load_cycles=float(w.fleet.load[k]) if load_cycles is None else load_cycles,
                         agent_seed=stream_seed(w.seed, STREAM_AGENT, number), agent_blob=blob, stream=stream)

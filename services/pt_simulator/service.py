@@ -107,12 +107,14 @@ class PhysicalTwin:
         self.svc, self.settings, self.info, self.world, self.keys = svc, settings, info, world, svc.keys
         self.sc = world.sc
         self.preset = preset  # the agents vehicles start from as they join (Offline)
-        self.placement = Placement(world, ZenohHosts(svc, settings.sides), settings.placement, svc.stop.is_set)
+        self.placement = Placement(world, info.run_id, ZenohHosts(svc, settings.sides), settings.placement,
+                                   svc.stop.is_set)
         realtime = settings.clock == "realtime"
         self.agents = ZenohAgents(svc, self.placement, self.sc.n_servers, settings.sides,
                                   self.sc.step_s / settings.speed if realtime else None)
         self.servers = ZenohServers(svc, settings.sides, lambda: self.sc.phases[self.world.phase].name,
-                                    lambda j: (world.tick, float(world.server_rate[j]), float(world.server_load[j])))
+                                    lambda j: (world.tick, float(world.server_rate[j]), float(world.server_load[j])),
+                                    info.run_id)
         self.loop = PhysicalLoop(world, self.agents, self.servers, record_timings=settings.timings is not None)
         self.loop.temperature = info.temperature_override
         # a tick starts only with the router there (a restart is ridden out before anyone is asked anything)

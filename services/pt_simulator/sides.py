@@ -222,8 +222,8 @@ class ZenohServers:
     have, bit for bit."""
 
     def __init__(self, svc: Service, timeouts: SideTimeouts, phase_name: Callable[[], str],
-                 mirror: Callable[[int], tuple[int, float, float]]):
-        self.svc, self.keys, self.timeouts = svc, svc.keys, timeouts
+                 mirror: Callable[[int], tuple[int, float, float]], run_id: str):
+        self.svc, self.keys, self.timeouts, self.run_id = svc, svc.keys, timeouts, run_id
         self.phase_name = phase_name  # the current phase's name, the reason logged by the RSU
         self.mirror = mirror
         self.epochs: dict[int, int] = {}  # RSU -> the epoch of its last restore it confirmed
@@ -275,7 +275,7 @@ class ZenohServers:
     def _restore(self, j: int) -> None:
         self._attempts[j] += 1  # every attempt a new epoch: a late restore of an earlier one is refused
         tick, rate_hz, load = self.mirror(j)
-        msg = RsuRestore(epoch=self._attempts[j], tick=tick, rate_hz=rate_hz, load_cycles=load)
+        msg = RsuRestore(run_id=self.run_id, epoch=self._attempts[j], tick=tick, rate_hz=rate_hz, load_cycles=load)
         if not self.svc.request(self.keys.rsu_restore(j), msg, Ack, timeout=self.timeouts.rsu_restore_s):
             raise RemoteError(f"{self.keys.rsu_restore(j)}: no answer")
         self.epochs[j] = msg.epoch

@@ -121,12 +121,16 @@ class RsuServer:
     def __init__(self, queue: ServerQueue):
         self.queue = queue
         self.epoch = 0
+        self.run_id: str | None = None
 
     def restore(self, msg: RsuRestore) -> Ack:
-        if msg.epoch <= self.epoch:
+        """Take up the PT's queue. A restore of another run (a new PT) resets the epochs: that run is over."""
+        if msg.run_id != self.run_id:
+            self.epoch = 0
+        elif msg.epoch <= self.epoch:
             raise ServerInputError(f"restore of epoch {msg.epoch}: already at epoch {self.epoch}")
         self.queue.restore(msg.tick, msg.rate_hz, msg.load_cycles)
-        self.epoch = msg.epoch
+        self.epoch, self.run_id = msg.epoch, msg.run_id
         return Ack(ok=True)
 
     def _check(self, epoch: int | None) -> None:

@@ -53,11 +53,12 @@ class VehicleHost:
     """A core AgentHost behind the host's messages: each message is checked, turned into the core call, and
     the answer turned back into a message. Agent states travel as versioned blobs."""
 
-    def __init__(self, sc: Scenario, policy: str, learning: bool, capacity: int):
+    def __init__(self, sc: Scenario, policy: str, learning: bool, capacity: int, run_id: str):
         self.sc = sc
         self.core = AgentHost(sc, policy, learning, capacity)
         self.layout = Layout.of(sc)
         self.versions: dict[str, int] = {}  # vid -> its weight version, bumped by every accepted twin sync
+        self.run_id = run_id  # the PT's run whose vehicles this host holds
 
     @property
     def vehicles(self) -> dict[str, LocalQueue]:
@@ -68,7 +69,15 @@ class VehicleHost:
         return self.core.policy
 
     def assign(self, msg: Assign) -> Ack:
+        """Take a vehicle. An Assign of another run (a restarted PT started a new one: the old run is over) first
+        drops every vehicle of the old run, so the new run's vehicles are never "already here"."""
         self.core.check_tick("Assign", msg.tick)
+        if msg.run_id != self.run_id:
+            dropped = self.core.drop_all()
+            self.versions.clear()
+            log.warning("a new run %s (was %s): dropped the old run's %d vehicle(s)", msg.run_id, self.run_id,
+                        len(dropped))
+            self.run_id = msg.run_id
         if msg.vid in self.core:
             return Ack(ok=False, error=f"{msg.vid} is already here")
         if self.core.full:
@@ -188,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     svc = Service(f"host:{args.host_id}", args.connect, args.deployment)
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
-    host = VehicleHost(Scenario.model_validate(info.scenario), info.policy, info.learning, args.capacity)
+    host = VehicleHost(Scenario.model_validate(info.scenario), info.policy, info.learning, args.capacity, info.run_id)
     keys = svc.keys
     agent_queryables: dict[str, object] = {}
 
@@ -204,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     def assign(q) -> bytes:
         msg = decode(query_payload(q), Assign)
         ack = host.assign(msg)
+        for vid in [v for v in agent_queryables if v not in host.vehicles]:  # dropped with an old run
+            agent_queryables.pop(vid).undeclare()
         if ack.ok:
             agent_queryables[msg.vid] = svc.declare(keys.agent_state(msg.vid), agent_state_handler(msg.vid))
         return encode(ack)

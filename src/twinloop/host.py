@@ -112,6 +112,16 @@ class AgentHost:
         state = self.policy.remove(vid)
         return Departure(float(q.rate), float(q.load), state, stream)
 
+    def drop_all(self) -> list[str]:
+        """Forget every vehicle (their run is over: a new PT started another); returns who was dropped."""
+        dropped = sorted(self.queues)
+        for vid in dropped:
+            self.policy.remove(vid)
+        self.queues.clear()
+        self.pending.clear()
+        self.decided_tick, self.decided = -1, {}
+        return dropped
+
     # ---- the tick ----------------------------------------------------------------------------------
     def decide(self, tick: int, vids: list[str], task_ids: np.ndarray, demand: np.ndarray, data: np.ndarray,
                server_rate: np.ndarray, server_load: np.ndarray, uplink: np.ndarray,

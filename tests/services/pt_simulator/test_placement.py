@@ -68,7 +68,7 @@ def _world(n_vehicles: int) -> SimpleNamespace:
 
 def _placement(hosts: dict[str, FakeHost], n_vehicles: int, **settings) -> tuple[Placement, FakeTransport]:
     transport = FakeTransport(hosts)
-    p = Placement(_world(n_vehicles), transport, PlacementSettings(**{"host_wait_s": 0.5, "full_retry_s": 0.01,
+    p = Placement(_world(n_vehicles), "run-1", transport, PlacementSettings(**{"host_wait_s": 0.5, "full_retry_s": 0.01,
                                                                      **settings}))
     for h in hosts:
         p.host_event(h, True)
@@ -182,7 +182,7 @@ def test_no_host_is_a_bounded_wait_with_a_clear_error() -> None:
 
 
 def test_a_stop_ends_the_wait_for_hosts() -> None:
-    p = Placement(_world(1), FakeTransport({}), PlacementSettings(host_wait_s=60), stopping=lambda: True)
+    p = Placement(_world(1), "run-1", FakeTransport({}), PlacementSettings(host_wait_s=60), stopping=lambda: True)
     with pytest.raises(InterruptedError):
         p.wait_for_hosts(1)
 

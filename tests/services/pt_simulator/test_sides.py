@@ -132,7 +132,7 @@ def test_an_rsu_answering_malformed_offloads_is_restored_once_then_lost() -> Non
         return OffloadReply(server=0, tick=msg.tick, results=results, load_cycles=5.0)
 
     svc = FakeService(answer)
-    servers = ZenohServers(svc, SideTimeouts(), lambda: "phase", lambda j: (3, 1e9, 0.0))
+    servers = ZenohServers(svc, SideTimeouts(), lambda: "phase", lambda j: (3, 1e9, 0.0), "run-1")
     servers.restore_all(2)
     good = servers.offload(3, {0: [Offload("v0", 1, 1e9)]})
     assert good[0].compute_s == {1: 1.0} and good[0].load_cycles == 5.0
@@ -175,7 +175,7 @@ class RsuFleet:
 
 def test_an_rsu_restarted_mid_run_is_restored_from_the_mirror_and_answers_as_if_it_never_died() -> None:
     fleet = RsuFleet(2)
-    servers = ZenohServers(FakeService(fleet.answer), SideTimeouts(rsu_restart_s=5.0), lambda: "phase", fleet.mirror)
+    servers = ZenohServers(FakeService(fleet.answer), SideTimeouts(rsu_restart_s=5.0), lambda: "phase", fleet.mirror, "run-1")
     servers.restore_all(2)
     for tick in range(1, 30):
         fleet.tick = tick
@@ -199,7 +199,7 @@ def test_an_rsu_restarted_mid_run_is_restored_from_the_mirror_and_answers_as_if_
 
 def test_an_rsu_that_does_not_come_back_is_lost_within_its_bound() -> None:
     fleet = RsuFleet(1)
-    servers = ZenohServers(FakeService(fleet.answer), SideTimeouts(rsu_restart_s=0.3), lambda: "phase", fleet.mirror)
+    servers = ZenohServers(FakeService(fleet.answer), SideTimeouts(rsu_restart_s=0.3), lambda: "phase", fleet.mirror, "run-1")
     servers.restore_all(1)
     fleet.tick = 1
     fleet.copies[0], fleet.back_after[0] = None, 10**6

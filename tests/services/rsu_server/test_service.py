@@ -35,19 +35,28 @@ def test_an_rsu_process_answers_nothing_before_the_pt_restores_it() -> None:
         with pytest.raises(ServerInputError, match="not restored yet"):
             call(msg)
     assert rsu.queue.tick == 0 and rsu.queue.load == 0.0 and rsu.queue.events == {}
-    assert rsu.restore(RsuRestore(epoch=1, tick=4, rate_hz=3e9, load_cycles=6e9)) == Ack(ok=True)
+    assert rsu.restore(RsuRestore(run_id="run-1", epoch=1, tick=4, rate_hz=3e9, load_cycles=6e9)) == Ack(ok=True)
     assert rsu.status(RsuStatusRequest(tick=4)) == RsuStatus(server=2, tick=4, rate_hz=3e9, load_cycles=6e9)
 
 
 def test_requests_for_another_epoch_and_stale_restores_are_refused_and_change_nothing() -> None:
     rsu = _rsu()
-    rsu.restore(RsuRestore(epoch=3, tick=4, rate_hz=2e9, load_cycles=1e9))
+    rsu.restore(RsuRestore(run_id="run-1", epoch=3, tick=4, rate_hz=2e9, load_cycles=1e9))
     with pytest.raises(ServerInputError, match="epoch 2: this RSU process holds epoch 3"):
         rsu.offload(_offload(2, 5))  # meant for the copy the PT gave up on
     with pytest.raises(ServerInputError, match="epoch 4: this RSU process holds epoch 3"):
         rsu.event(RsuEvent(epoch=4, tick=6, rate_hz=1e9))
     with pytest.raises(ServerInputError, match="restore of epoch 3: already at epoch 3"):
-        rsu.restore(RsuRestore(epoch=3, tick=9, rate_hz=1e9, load_cycles=0.0))
+        rsu.restore(RsuRestore(run_id="run-1", epoch=3, tick=9, rate_hz=1e9, load_cycles=0.0))
     assert (rsu.queue.tick, rsu.queue.load, rsu.queue.events) == (4, 1e9, {})
     reply = rsu.offload(_offload(3, 5))
     assert reply.tick == 5 and reply.results[0].compute_s == (1e9 - 0.5 * 2e9 + 1e9) / 2e9
+
+
+def test_a_restore_of_a_new_run_starts_its_epochs_again() -> None:
+    """A PT restarted under compose starts a new run: its first restore (epoch 1) is taken, never refused as
+    older than the last run's epochs."""
+    rsu = _rsu()
+    rsu.restore(RsuRestore(run_id="run-1", epoch=7, tick=40, rate_hz=2e9, load_cycles=5e9))
+    rsu.restore(RsuRestore(run_id="run-2", epoch=1, tick=0, rate_hz=2e9, load_cycles=0.0))
+    assert (rsu.run_id, rsu.epoch, rsu.queue.tick, rsu.queue.load) == ("run-2", 1, 0, 0.0)

@@ -11,7 +11,7 @@ from helpers import ready
 
 from proto import decode_agent_blob, encode, encode_agent_blob
 from proto.codec import _checksum
-from proto.messages import Assign, DecideRequest, Outcome, OutcomeRequest, Release, TaskIn
+from proto.messages import Ack, Assign, DecideRequest, Outcome, OutcomeRequest, Release, TaskIn
 from services.vehicle_agent.service import VehicleHost
 from twinloop import physics
 from twinloop.agent import AgentPool
@@ -28,11 +28,11 @@ def sc():
 
 
 def _host(sc) -> VehicleHost:
-    return VehicleHost(sc, "d3qn", True, 2)
+    return VehicleHost(sc, "d3qn", True, 2, "run-1")
 
 
 def _assign(vid: str = "v1", number: int = 1, **kw) -> Assign:
-    base = {"vid": vid, "number": number, "rate_hz": 8e8, "load_cycles": 2e8, "tick": 0, "agent_seed": 100 + number}
+    base = {"run_id": "run-1", "vid": vid, "number": number, "rate_hz": 8e8, "load_cycles": 2e8, "tick": 0, "agent_seed": 100 + number}
     base.update(kw)
     return Assign(**base)
 
@@ -79,7 +79,7 @@ def test_a_moved_vehicle_draws_what_it_would_have_drawn(sc) -> None:
     """Release hands over the agent's random stream; the next host continues it (for the D3QN pool and
     the Random baseline alike), so where a vehicle runs never changes its actions."""
     for policy in ("d3qn", "random"):
-        stay, leave, arrive = (VehicleHost(sc, policy, False, 0) for _ in range(3))
+        stay, leave, arrive = (VehicleHost(sc, policy, False, 0, "run-1") for _ in range(3))
         for host in (stay, leave):
             assert host.assign(_assign("v1")).ok
             host.decide(_request(sc, 1, ["v1"], 0, np.random.default_rng(1)))
@@ -98,6 +98,16 @@ def test_an_assign_with_a_bad_stream_changes_nothing(sc) -> None:
     with pytest.raises(InputError, match="stream"):
         host.assign(_assign("v1", stream=even_increment))
     assert "v1" not in host.vehicles and "v1" not in host.agents
+
+
+def test_an_assign_of_a_new_run_drops_the_old_runs_vehicles_first(sc) -> None:
+    """A PT restarted under compose starts a new run: its vehicles are not "already here" on a host that still
+    holds the old run's agents, which are dropped (their run is over)."""
+    host = _host(sc)
+    assert host.assign(_assign("v1")).ok and host.assign(_assign("v2", 2)).ok
+    assert host.assign(_assign("v1", run_id="run-2")) == Ack(ok=True)
+    assert list(host.vehicles) == ["v1"] and host.run_id == "run-2" and host.versions == {"v1": 0}
+    assert host.assign(_assign("v2", 2, run_id="run-2")).ok and sorted(host.vehicles) == ["v1", "v2"]
 
 
 def test_capacity_full_and_duplicate(sc) -> None:
