@@ -185,6 +185,7 @@ class OffloadReply(Message):
 # ---- vehicle hosts ------------------------------------------------------------------------------
 class Assign(Message):
     run_id: str = Field(min_length=1, max_length=64)  # a host holding vehicles of another run drops them first
+    epoch: int = Field(ge=1, lt=2**63)  # the PT's count of this vehicle's placements: its copy's fence
     vid: Vid
     number: int = Field(ge=0)
     rate_hz: Positive
@@ -196,7 +197,11 @@ class Assign(Message):
 
 
 class Release(Message):
+    """Hand back the copy of `vid` placed with `epoch`. Asked again, a host answers the same Released; for a copy
+    it does not hold it refuses, and refuses a later Assign of that epoch or an older one (a fence)."""
+
     vid: Vid
+    epoch: int = Field(ge=1, lt=2**63)
     tick: int = Field(ge=0)
 
 

@@ -59,6 +59,9 @@ class Placement:
         self.settings = settings
         self.stopping = stopping
         self.host_of: dict[str, str] = {}
+        self.epoch_of: dict[str, int] = {}  # vid -> the epoch of its live copy (on host_of[vid])
+        self.stale: dict[str, list[Release]] = {}  # failed host -> the copies it held (sent again if it comes back)
+        self._epochs_issued: dict[str, int] = {}  # vid -> the last epoch sent in an Assign
         self.hosts: list[str] = []  # live hosts, sorted
         self.events: queue.Queue[tuple[str, bool]] = queue.Queue()  # (host, alive), from liveliness callbacks
         self.backups: dict[str, bytes] = {}  # vid -> its agent blob at the last backup
@@ -88,6 +91,7 @@ class Placement:
             latest[host] = alive
         for host, alive in latest.items():
             if alive and host not in self.hosts:
+                self._drop_stale_copies(host)
                 self.hosts = sorted([*self.hosts, host])
                 joined = True
                 log.info("host %s joined (%d hosts)", host, len(self.hosts))
@@ -131,14 +135,17 @@ class Placement:
             self.wait_for_hosts(1)
             rejected = 0
             for host in sorted(self.hosts, key=lambda h: (self.load()[h], h)):
+                attempt = assign.model_copy(update={"epoch": self._next_epoch(vid)})
                 try:
-                    ack = self.transport.assign(host, assign)
+                    ack = self.transport.assign(host, attempt)
                 except RemoteError as exc:
                     log.warning("assign %s to %s failed: %s", vid, host, exc)
                     rejected += isinstance(exc, Rejected)
+                    if not isinstance(exc, Rejected):  # it may still arrive: fenced, so it is never a second copy
+                        self.transport.fence(host, [self._release(vid, attempt.epoch)])
                     continue
                 if ack.ok:
-                    self.host_of[vid] = host
+                    self.host_of[vid], self.epoch_of[vid] = host, attempt.epoch
                     return True
             if rejected == len(self.hosts):
                 return False
@@ -159,7 +166,7 @@ class Placement:
         w = self.world
         k = w.fleet.ids.index(vid)
         number = int(w.fleet.number[k])
-        assign = Assign(run_id=self.run_id, vid=vid, number=number, tick=w.tick,
+        assign = Assign(run_id=self.run_id, epoch=1, vid=vid, number=number, tick=w.tick,
                         rate_hz=float(w.fleet.rate[k]) if rate_hz is None else rate_hz,
                         load_cycles=float(w.fleet.load[k]) if load_cycles is None else load_cycles,
                         agent_seed=stream_seed(w.seed, STREAM_AGENT, number), agent_blob=blob, stream=stream)
@@ -180,26 +187,48 @@ class Placement:
         host = self.host_of.pop(vid, None)
         if host is None:
             return
-        try:
-            rel = self.transport.release(host, Release(vid=vid, tick=self.world.tick))
-        except RemoteError as exc:
-            log.warning("release of %s from %s failed: %s", vid, host, exc)
+        rel = self._release_from(host, vid, self.epoch_of.pop(vid))
+        if rel is None:
+            log.warning("%s left the world; %s did not hand back its agent (fenced)", vid, host)
             return
         if rel is not None and rel.agent_blob is not None and self.settings.keep_departed:
             self.departed[vid] = rel.agent_blob
 
     # ---- moving vehicles ------------------------------------------------------------------------------
     def _move(self, vid: str, src: str) -> bool:
-        """Release from src (with its state) and place on another host. False if src does not answer."""
-        try:
-            rel = self.transport.release(src, Release(vid=vid, tick=self.world.tick))
-        except RemoteError:
-            rel = None
+        """Release from src (with its state) and place on another host. False if src did not hand it back even
+        when asked twice: src has failed (its vehicles restart elsewhere), never a copy left behind on it."""
+        rel = self._release_from(src, vid, self.epoch_of[vid])
         if rel is None:
+            log.warning("%s did not release %s (asked twice): treating it as failed", src, vid)
+            self.host_failed(src)
             return False
-        del self.host_of[vid]
+        del self.host_of[vid], self.epoch_of[vid]
         self.home(vid, rel.agent_blob, rel.rate_hz, rel.load_cycles, rel.stream)
         return True
+
+    def _release_from(self, host: str, vid: str, epoch: int) -> Released | None:
+        """The copy's state back from host, asked again once if the answer is late (a host answers a repeated
+        release as the first: a late release is never lost); None if it answers neither."""
+        for attempt in (1, 2):
+            try:
+                rel = self.transport.release(host, self._release(vid, epoch))
+            except Rejected as exc:  # it does not hold that copy: nothing to wait for
+                log.warning("release of %s from %s refused: %s", vid, host, exc)
+                return None
+            except RemoteError as exc:
+                log.warning("release of %s from %s (try %d): %s", vid, host, attempt, exc)
+                rel = None
+            if rel is not None:
+                return rel
+        return None
+
+    def _release(self, vid: str, epoch: int) -> Release:
+        return Release(vid=vid, epoch=epoch, tick=self.world.tick)
+
+    def _next_epoch(self, vid: str) -> int:
+        self._epochs_issued[vid] = self._epochs_issued.get(vid, 0) + 1
+        return self._epochs_issued[vid]
 
     def rebalance(self) -> None:
         """A new host takes vehicles from the busiest ones until loads differ by at most one. It ends when a
@@ -234,9 +263,9 @@ class Placement:
         vids = sorted(v for v, h in self.host_of.items() if h == gone)
         released: dict[str, Released] = {}
         if answering and vids:
-            released = self.transport.release_many(gone, [Release(vid=v, tick=self.world.tick) for v in vids])
+            released = self.transport.release_many(gone, [self._release(v, self.epoch_of[v]) for v in vids])
         for vid in vids:
-            del self.host_of[vid]
+            del self.host_of[vid], self.epoch_of[vid]
             if vid in released:
                 r = released[vid]
                 self.home(vid, r.agent_blob, r.rate_hz, r.load_cycles, r.stream)
@@ -254,13 +283,25 @@ class Placement:
 
     def host_failed(self, host: str) -> None:
         """A host that did not answer a tick's request: its vehicles restart elsewhere. A host that is only
-        stalled must not keep serving them when it wakes up (two copies of an agent on the bus): it finds
-        their releases queued."""
+        stalled must not keep serving them when it wakes up (two copies of an agent on the bus): it finds their
+        releases queued, and should the router have dropped those (it cuts off a stalled session), they are sent
+        again when its token comes back, before it takes any vehicle."""
         if host in self.hosts:
             self.hosts = [h for h in self.hosts if h != host]
         vids = sorted(v for v, h in self.host_of.items() if h == host)
-        self.transport.fence(host, [Release(vid=v, tick=self.world.tick) for v in vids])
+        fences = [self._release(v, self.epoch_of[v]) for v in vids]
+        self.stale.setdefault(host, []).extend(fences)
+        self.transport.fence(host, fences)
         self.rehome(host, answering=False)
+
+    def _drop_stale_copies(self, host: str) -> None:
+        """A host that failed is back: the copies it held are released (their states are not used: those
+        vehicles run elsewhere now)."""
+        fences = self.stale.pop(host, [])
+        if fences:
+            dropped = self.transport.release_many(host, fences)
+            log.warning("host %s is back after failing: %d of its %d stale copies dropped now (the rest it had "
+                        "dropped already)", host, len(dropped), len(fences))
 
     def keep_backup(self, vid: str, blob: bytes) -> None:
         """A validated periodic backup: kept unless the vehicle left the world while it was on its way."""

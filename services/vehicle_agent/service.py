@@ -15,6 +15,7 @@ import os
 import socket
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,7 @@ from twinloop.scenario import Scenario
 from twinloop.schedule import sync_parts
 
 log = logging.getLogger("twinloop.vehicle")
+RELEASED_KEPT = 16  # the last releases, answered again if asked again (each holds an agent blob, ~1.8 MB)
 
 
 class VehicleHost:
@@ -59,6 +61,9 @@ class VehicleHost:
         self.layout = Layout.of(sc)
         self.versions: dict[str, int] = {}  # vid -> its weight version, bumped by every accepted twin sync
         self.run_id = run_id  # the PT's run whose vehicles this host holds
+        self.epochs: dict[str, int] = {}  # vid -> the epoch of the copy held here
+        self.fenced: dict[str, int] = {}  # vid -> the highest epoch released (or fenced): older Assigns are refused
+        self.released: OrderedDict[tuple[str, int], Released] = OrderedDict()  # answers to repeat, newest last
 
     @property
     def vehicles(self) -> dict[str, LocalQueue]:
@@ -75,9 +80,14 @@ class VehicleHost:
         if msg.run_id != self.run_id:
             dropped = self.core.drop_all()
             self.versions.clear()
+            self.epochs.clear()
+            self.fenced.clear()
+            self.released.clear()
             log.warning("a new run %s (was %s): dropped the old run's %d vehicle(s)", msg.run_id, self.run_id,
                         len(dropped))
             self.run_id = msg.run_id
+        if msg.epoch <= self.fenced.get(msg.vid, 0):  # late: the PT gave up on this copy and released it
+            return Ack(ok=False, error=f"{msg.vid}: epoch {msg.epoch} was released already")
         if msg.vid in self.core:
             return Ack(ok=False, error=f"{msg.vid} is already here")
         if self.core.full:
@@ -92,14 +102,27 @@ class VehicleHost:
         except AgentStateError as exc:
             raise ProtoError(f"Assign: agent state rejected: {exc}") from None
         self.versions[msg.vid] = version  # a moved agent keeps its weight version: it is the same agent
+        self.epochs[msg.vid] = msg.epoch
         return Ack(ok=True)
 
     def release(self, msg: Release) -> Released:
+        """Hand back the copy of msg.epoch with its state. A repeat (its answer was late or lost) gets the same
+        answer; a release of a copy not held here fences it: its Assign, should it still come, is refused."""
+        if (answer := self.released.get((msg.vid, msg.epoch))) is not None:
+            return answer
+        self.fenced[msg.vid] = max(self.fenced.get(msg.vid, 0), msg.epoch)
+        if self.epochs.get(msg.vid) != msg.epoch:
+            raise ProtoError(f"{msg.vid} (epoch {msg.epoch}) is not on this host")
         gone = self.core.remove(msg.vid, msg.tick)
         version = self.versions.pop(msg.vid)
+        del self.epochs[msg.vid]
         blob = None if gone.state is None else encode_agent_blob(msg.vid, version, gone.state, self.layout)
-        return Released(vid=msg.vid, rate_hz=gone.rate_hz, load_cycles=gone.load_cycles, agent_blob=blob,
-                        stream=gone.stream)
+        answer = Released(vid=msg.vid, rate_hz=gone.rate_hz, load_cycles=gone.load_cycles, agent_blob=blob,
+                          stream=gone.stream)
+        self.released[(msg.vid, msg.epoch)] = answer
+        while len(self.released) > RELEASED_KEPT:
+            self.released.popitem(last=False)
+        return answer
 
     def decide(self, req: DecideRequest) -> DecideReply:
         n, n_servers = len(req.tasks), self.sc.n_servers
@@ -221,11 +244,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def release(q) -> bytes:
         msg = decode(query_payload(q), Release)
-        if msg.vid not in host.vehicles:
-            raise ProtoError(f"{msg.vid} is not on this host")
         out = host.release(msg)
-        qbl = agent_queryables.pop(msg.vid, None)
-        if qbl is not None:
+        if msg.vid not in host.vehicles and (qbl := agent_queryables.pop(msg.vid, None)) is not None:
             qbl.undeclare()
         return encode(out)
 

@@ -55,7 +55,7 @@ ROUND_TRIP = [
     DecideRequest(tick=1, t=0.5, server_rate_hz=[2e9, 3.5e9], server_load_cycles=[0.0, 1e8],
                   tasks=[TaskIn(vid="v1", task_id=0, data_bits=1e6, demand_cycles=1e9, uplink_bps=[1e6, 0.0])],
                   temperature_override=0.1),
-    Assign(run_id="r1", vid="v9", number=9, rate_hz=8e8, load_cycles=0.0, tick=4, agent_seed=123, agent_blob=b"\x00\x01\xff"),
+    Assign(run_id="r1", epoch=1, vid="v9", number=9, rate_hz=8e8, load_cycles=0.0, tick=4, agent_seed=123, agent_blob=b"\x00\x01\xff"),
     Released(vid="v9", rate_hz=8e8, load_cycles=1e8, agent_blob=None, stream=[2**64 - 1, 0, 5, 2**63 + 1, 1, 2**32 - 1]),
     TickMetrics(run_id="r1", tick=2, t=1.0, server_rate_hz=[2e9], vehicles=3, generated_total=6, tasks=[
         TaskMetric(sim_time=1.0, vehicle="v1", task_id=5, template=0, demand_cycles=1e9, data_bits=2e6, action=3,
@@ -73,7 +73,7 @@ def test_round_trip(msg) -> None:
 
 
 def test_bytes_fields_travel_as_bin() -> None:
-    msg = Assign(run_id="r1", vid="v1", number=1, rate_hz=1e9, agent_seed=0, agent_blob=bytes(range(256)))
+    msg = Assign(run_id="r1", epoch=1, vid="v1", number=1, rate_hz=1e9, agent_seed=0, agent_blob=bytes(range(256)))
     assert decode(encode(msg), Assign).agent_blob == bytes(range(256))
     assert decode(encode(msg.model_copy(update={"agent_blob": None})), Assign).agent_blob is None
 

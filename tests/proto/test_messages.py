@@ -40,7 +40,7 @@ def test_bad_vehicle_id_rejected(vid: str) -> None:
 @pytest.mark.parametrize("stream", [[1, 2, 3, 4, 5], [1, 2, 3, 4, 5, 6, 7], [-1, 0, 0, 1, 0, 0], [1.5, 0, 0, 1, 0, 0],
                                     ["a", 0, 0, 1, 0, 0]])
 def test_a_stream_is_six_uint64_words(stream) -> None:
-    good = encode(Assign(run_id="r1", vid="v1", number=1, rate_hz=8e8, agent_seed=1, stream=[0, 0, 0, 1, 0, 0]))
+    good = encode(Assign(run_id="r1", epoch=1, vid="v1", number=1, rate_hz=8e8, agent_seed=1, stream=[0, 0, 0, 1, 0, 0]))
     env = _unpack(good)
     env["body"]["stream"] = stream
     with pytest.raises(ProtoError, match="stream"):

@@ -165,6 +165,40 @@ def test_killed_host_vehicles_restart_from_backups(tmp_path: Path) -> None:
     assert processes_of(dep) == []
 
 
+def test_a_host_that_hangs_is_replaced_and_wakes_up_with_no_copy_left(tmp_path: Path) -> None:
+    """SIGSTOP a vehicle host mid-run for longer than the PT waits: its vehicles restart on the other host from
+    their backups; when it wakes up (SIGCONT) it finds their fence releases queued and drops every copy, so each
+    vehicle answers `agent/<vid>/state` from exactly one host; the run completes with every task in the ledger."""
+    port, zport, dep = free_port(), free_port(), "it-hang"
+    cfg = StackConfig(scenario="reference", time_scale=0.05, clock="realtime", speed=2.0, vehicle_hosts=2,
+                      zenoh_port=zport, port=port, deployment=dep, orchestrator_mode="manual", backup_every_s=5.0,
+                      out_dir=str(tmp_path / "out"), log_dir=str(tmp_path / "logs"))
+    with Stack(cfg) as stack:
+        now = wait_for(lambda: (s := status(port)) and s["clock"]["t"] > 20 and s, 120, "the run to be under way")
+        victims = sorted(v for v, h in now["vehicles"].items() if h == "host1")
+        stack.procs["host1"].send_signal(signal.SIGSTOP)
+        try:
+            wait_for(lambda: set(status(port)["vehicles"].values()) == {"host0"}, 90, "the vehicles to move")
+        finally:
+            stack.procs["host1"].send_signal(signal.SIGCONT)
+        # the router cut its session off while it stalled: it reconnects, and the PT releases its stale copies
+        # before it takes vehicles again
+        wait_for(lambda: status(port)["hosts"] == ["host0", "host1"], 60, "the host to be back")
+        svc = Service("probe", stack.endpoint, dep)
+        try:
+            replies = svc.session.get(svc.keys.agent_state_all, timeout=90)
+            answered = [str(r.ok.key_expr).split("/")[-2] for r in replies if r.ok is not None]
+        finally:
+            svc.close()
+        assert victims and len(answered) == len(set(answered)) == len(status(port)["vehicles"])
+        assert status(port)["agent_states"]["restored_from_backup"] >= len(victims)
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert meta["ledger"]["unaccounted"] == 0 and meta["incomplete"] is None
+    assert "host host1 is back after failing" in (tmp_path / "logs" / "pt.log").read_text()
+    assert processes_of(dep) == []
+
+
 def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syncs(tmp_path: Path) -> None:
     """A twin that would train for hours (a REST job of T_DT = 100000 s) against a 3 s training deadline: the
     orchestrator fails the job, the twin cancels it and frees it, the next job syncs, and the run ends with

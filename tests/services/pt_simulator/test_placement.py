@@ -20,7 +20,9 @@ class FakeHost:
     rejects_blobs: bool = False  # refuses every Assign that carries an agent state (as for a bad blob)
     vehicles: dict[str, Assign] = field(default_factory=dict)
     fenced: list[str] = field(default_factory=list)
+    released: dict = field(default_factory=dict)
     token: bool = True  # its liveliness token is on the bus (asked now)
+    late_releases: int = 0  # this many releases are applied but answered after the PT stopped waiting
 
 
 class FakeTransport:
@@ -44,7 +46,14 @@ class FakeTransport:
         h = self.hosts[host]
         if not h.answering:
             return None
+        if msg.vid not in h.vehicles and (msg.vid, msg.epoch) in h.released:  # asked again: the same answer
+            return h.released[(msg.vid, msg.epoch)]
         a = h.vehicles.pop(msg.vid)
+        h.released[(msg.vid, msg.epoch)] = Released(vid=msg.vid, rate_hz=a.rate_hz, load_cycles=a.load_cycles + 1.0,
+                                                    agent_blob=b"state-of-" + msg.vid.encode(), stream=[1, 2, 3, 5, 0, 0])
+        if h.late_releases > 0:
+            h.late_releases -= 1
+            return None
         return Released(vid=msg.vid, rate_hz=a.rate_hz, load_cycles=a.load_cycles + 1.0,
                         agent_blob=b"state-of-" + msg.vid.encode(), stream=[1, 2, 3, 5, 0, 0])
 
@@ -159,14 +168,46 @@ def test_a_state_no_host_accepts_restarts_fresh_and_is_counted() -> None:
     assert transport.assigns[-1][1].agent_blob is None
 
 
-def test_rebalance_ends_when_the_busiest_host_does_not_answer() -> None:
+def test_a_busiest_host_that_never_answers_a_release_fails_and_is_fenced() -> None:
+    """A rebalance must end when the host giving up a vehicle hangs: asked twice with no answer, it has failed
+    (its vehicles restart on the new host from their backups) and every copy it holds is fenced."""
     p, transport = _placement({"a": FakeHost()}, 4)
     _home_all(p)
+    p.keep_backup("veh0001", b"backup-1")
     transport.hosts["a"].answering = False
     transport.hosts["b"] = FakeHost()
     p.host_event("b", True)
     p.apply_host_changes()  # must return: the release of the first move is never answered
-    assert p.load() == {"a": 4, "b": 0}
+    assert p.load() == {"b": 4} and p.hosts == ["b"] and sorted(transport.hosts["a"].fenced) == sorted(p.host_of)
+    assert p.restored_states == 1 and p.lost_states == 3
+    # it wakes up, its fence releases dropped by the router: its token comes back, and before it takes any
+    # vehicle every stale copy it holds is released
+    transport.hosts["a"].answering = True
+    p.host_event("a", True)
+    p.apply_host_changes()
+    assert transport.hosts["a"].vehicles.keys() <= {v for v, h in p.host_of.items() if h == "a"}
+    assert sorted(p.load().values()) == [2, 2] and p.stale == {}
+
+
+def test_a_late_release_is_answered_again_and_no_copy_outlives_a_failed_assign() -> None:
+    """A release whose answer came too late is asked again (the host answers the same Released: the move keeps
+    the state); an assign that timed out is fenced on that host, with its own epoch, before the vehicle goes
+    elsewhere."""
+    p, transport = _placement({"a": FakeHost()}, 4)
+    _home_all(p)
+    transport.hosts["a"].late_releases = 1  # the first answer misses its timeout
+    transport.hosts["b"] = FakeHost()
+    p.host_event("b", True)
+    p.apply_host_changes()
+    assert p.load() == {"a": 2, "b": 2} and p.lost_states == p.restored_states == 0
+    first_moved = min(v for v, h in p.host_of.items() if h == "b")
+    assert (first_moved, b"state-of-" + first_moved.encode()) in [(m.vid, m.agent_blob) for _, m in transport.assigns]
+    transport.hosts["c"] = FakeHost(answering=False)  # joins, then never answers
+    p.host_event("c", True)
+    p.apply_host_changes()  # a vehicle moves; its assign to c (the idlest) times out, so it goes elsewhere
+    assert "c" not in p.host_of.values() and sorted(p.load().values()) == [0, 2, 2]
+    [fenced] = transport.hosts["c"].fenced
+    assert fenced in p.host_of and p.epoch_of[fenced] > 1  # placed again with a newer epoch than the fenced one
 
 
 def test_full_hosts_spill_to_one_with_room() -> None:

@@ -9,7 +9,7 @@ import pytest
 import torch
 from helpers import ready
 
-from proto import decode_agent_blob, encode, encode_agent_blob
+from proto import ProtoError, decode_agent_blob, encode, encode_agent_blob
 from proto.codec import _checksum
 from proto.messages import Ack, Assign, DecideRequest, Outcome, OutcomeRequest, Release, TaskIn
 from services.vehicle_agent.service import VehicleHost
@@ -32,7 +32,7 @@ def _host(sc) -> VehicleHost:
 
 
 def _assign(vid: str = "v1", number: int = 1, **kw) -> Assign:
-    base = {"run_id": "run-1", "vid": vid, "number": number, "rate_hz": 8e8, "load_cycles": 2e8, "tick": 0, "agent_seed": 100 + number}
+    base = {"run_id": "run-1", "epoch": 1, "vid": vid, "number": number, "rate_hz": 8e8, "load_cycles": 2e8, "tick": 0, "agent_seed": 100 + number}
     base.update(kw)
     return Assign(**base)
 
@@ -55,7 +55,7 @@ def test_assign_release_round_trip(sc) -> None:
     assert host.assign(_assign("v1", load_cycles=4e8, tick=2)).ok
     before = host.agents.export_state("v1")
     host.versions["v1"] = 3  # as after three twin syncs
-    rel = host.release(Release(vid="v1", tick=5))
+    rel = host.release(Release(vid="v1", epoch=1, tick=5))
     assert rel.vid == "v1" and rel.rate_hz == 8e8
     load = np.float64(4e8)
     for _ in range(3):  # drained ticks 3, 4, 5
@@ -83,7 +83,7 @@ def test_a_moved_vehicle_draws_what_it_would_have_drawn(sc) -> None:
         for host in (stay, leave):
             assert host.assign(_assign("v1")).ok
             host.decide(_request(sc, 1, ["v1"], 0, np.random.default_rng(1)))
-        rel = leave.release(Release(vid="v1", tick=1))
+        rel = leave.release(Release(vid="v1", epoch=1, tick=1))
         assert rel.stream is not None and len(rel.stream) == 6
         assert arrive.assign(_assign("v1", tick=1, agent_blob=rel.agent_blob, stream=rel.stream)).ok
         for tick in range(2, 40):
@@ -116,7 +116,7 @@ def test_capacity_full_and_duplicate(sc) -> None:
     full = host.assign(_assign("v3", 3))
     assert not full.ok and full.error == "full"
     assert "v3" not in host.vehicles and "v3" not in host.agents
-    host.release(Release(vid="v2", tick=0))
+    host.release(Release(vid="v2", epoch=1, tick=0))
     dup = host.assign(_assign("v1", 1))
     assert not dup.ok and "already" in dup.error
     assert host.assign(_assign("v3", 3)).ok
@@ -164,7 +164,7 @@ def test_decide_rejects_bad_requests(sc) -> None:
     with pytest.raises(InputError, match="after the run's last tick"):
         host.decide(req.model_copy(update={"tick": sc.last_tick + 1}))
     with pytest.raises(InputError, match="after the run's last tick"):
-        host.release(Release(vid="v1", tick=2**62))
+        host.release(Release(vid="v1", epoch=1, tick=2**62))
     with pytest.raises(InputError, match="after the run's last tick"):
         host.assign(_assign("v2", tick=sc.last_tick + 1))
     assert host.core.pending == {} and host.vehicles["v1"].tick == 0 and set(host.vehicles) == {"v1"}  # nothing applied
@@ -330,3 +330,21 @@ def test_host_settings_from_flags_and_environment(monkeypatch: pytest.MonkeyPatc
     monkeypatch.delenv("TWINLOOP_JOIN_AT")
     with pytest.raises(SystemExit):
         HostSettings.parse(["--host-id", "h1", "--capacity", "-1"])
+
+
+def test_a_repeated_release_gets_the_same_answer_and_a_fenced_copy_is_never_taken(sc) -> None:
+    """The PT asks again when a release's answer was late: the same Released (the state is not lost). A release
+    of a copy this host never got (its Assign is still on the way) fences it: that Assign is refused when it
+    comes, so no vehicle has two live copies."""
+    host = _host(sc)
+    assert host.assign(_assign("v1", epoch=3)).ok
+    first = host.release(Release(vid="v1", epoch=3, tick=2))
+    assert host.release(Release(vid="v1", epoch=3, tick=2)) == first and "v1" not in host.vehicles
+    with pytest.raises(ProtoError, match=r"v2 \(epoch 5\) is not on this host"):
+        host.release(Release(vid="v2", epoch=5, tick=2))
+    late = host.assign(_assign("v2", 2, epoch=5, tick=2))
+    assert not late.ok and "epoch 5 was released already" in late.error and "v2" not in host.vehicles
+    assert host.assign(_assign("v2", 2, epoch=6, tick=2)).ok  # a newer placement of it is welcome
+    with pytest.raises(ProtoError, match="epoch 5"):
+        host.release(Release(vid="v2", epoch=5, tick=3))  # not the copy held: the held one stays
+    assert "v2" in host.vehicles
