@@ -416,13 +416,19 @@ def test_metrics_keys_are_rejected_when_malformed(tmp_path: Path) -> None:
         svc = Service("probe", stack.endpoint, dep)
         try:
             svc.wait_alive(svc.keys.alive_all("rsu"), 16, timeout=60)
+            from proto import encode
+            from proto.messages import OffloadRequest, OffloadTask, RsuStatus, RsuStatusRequest
+
+            def restored() -> bool:  # an RSU answers once the PT gave it its queue, just after they all came up
+                replies = list(svc.session.get(svc.keys.rsu_status(0), payload=encode(RsuStatusRequest(tick=0)),
+                                               timeout=10))
+                return bool(replies) and replies[0].ok is not None
+
+            wait_for(restored, 30, "the PT to restore RSU 0")
             replies = list(svc.session.get(svc.keys.rsu_offload(0), payload=b"\x93garbage", timeout=10))
             assert replies and replies[0].err is not None
             assert b"rejected" in replies[0].err.payload.to_bytes()
             # a tick after the run's end is refused at once (draining to it would block the RSU for ever)
-            from proto import encode
-            from proto.messages import OffloadRequest, OffloadTask, RsuStatus, RsuStatusRequest
-
             far = OffloadRequest(epoch=1, tick=2**62, tasks=[OffloadTask(vid="v1", task_id=1, demand_cycles=1e9)])
             replies = list(svc.session.get(svc.keys.rsu_offload(0), payload=encode(far), timeout=10))
             assert replies and b"after the run's last tick" in replies[0].err.payload.to_bytes()
