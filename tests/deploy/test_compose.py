@@ -102,7 +102,7 @@ def deployment():
     (scenarios / "mine.yaml").chmod(0o644)
     env = {**os.environ, "TWINLOOP_PROJECT": PROJECT, "TWINLOOP_PORT": str(port), "TWINLOOP_ZENOH_PORT": str(zenoh_port),
            "TWINLOOP_SCENARIO_DIR": str(scenarios), "TWINLOOP_SCENARIO": "/scenarios/mine.yaml",
-           "TWINLOOP_TIME_SCALE": "0.1", "TWINLOOP_CLOCK": "realtime",
+           "TWINLOOP_TIME_SCALE": "0.15", "TWINLOOP_CLOCK": "realtime",
            "TWINLOOP_SPEED": "2", "TWINLOOP_MODE": "manual", "TWINLOOP_BACKUP_EVERY_S": "5"}
     start = time.monotonic()
     compose("up", "-d", "--scale", "vehicle_agent=3", "--wait", "--wait-timeout", "300", env=env)
@@ -161,6 +161,28 @@ def test_scale_up_and_down_keeps_agent_state(deployment: Deployment) -> None:
         assert after[vid][1] >= before[vid][1], vid
 
 
+KILL_RSU_4 = ("import os, signal; pid = next(p for p in os.listdir('/proc') if p.isdigit() and "
+              "b'--server\\x004\\x00' in open(f'/proc/{p}/cmdline', 'rb').read()); os.kill(int(pid), signal.SIGKILL)")
+
+
+def test_a_killed_rsu_process_and_a_restarted_orchestrator_lose_no_task(deployment: Deployment) -> None:
+    """SIGKILL one RSU process inside the rsu_server container (its supervisor starts it again and the PT restores
+    its queue), then `docker compose restart orchestrator` (the new one takes up its ledger from the results
+    volume and gets the ticks it missed from the PT's history): the run goes on with no task unaccounted."""
+    port, env = deployment.port, deployment.env
+    compose("exec", "-T", "rsu_server", "python", "-c", KILL_RSU_4, env=env)
+    t = status(port)["clock"]["t"]
+    wait_for(lambda: status(port)["clock"]["t"] > t + 10 and status(port)["rsus"] == 16, 120,
+             "the run to go on with all 16 RSUs")
+    before = status(port)["ledger"]
+    compose("restart", "orchestrator", env=env)
+    wait_for(lambda: http(port, "/healthz")[0] == 200, 120, "the restarted orchestrator")
+    after = wait_for(lambda: (s := status(port)) and s["ledger"]["generated"] > before["generated"] + 20 and s, 120,
+                     "new ticks recorded by the restarted orchestrator")["ledger"]
+    assert after["unaccounted"] == 0 and after["failed"] == 0 and after["completed"] >= before["completed"]
+    assert after["run_id"] == before["run_id"]
+
+
 def test_killed_container_vehicles_rehomed_and_run_completes(deployment: Deployment, tmp_path: Path) -> None:
     port, env = deployment.port, deployment.env
     victim = containers(env, "vehicle_agent")[0]
@@ -174,6 +196,8 @@ def test_killed_container_vehicles_rehomed_and_run_completes(deployment: Deploym
     compose("cp", "orchestrator:/results", str(tmp_path / "results"), env=env)
     assert (tmp_path / "results" / "tasks.csv").stat().st_size > 10_000
     assert (tmp_path / "results" / "table.md").exists()
+    meta = json.loads((tmp_path / "results" / "run.json").read_text())
+    assert meta["ledger"]["unaccounted"] == 0 and meta["pt"]["rsu_restores"] >= 1 and meta["incomplete"] is None
 
 
 def test_down_leaves_nothing(deployment: Deployment) -> None:
