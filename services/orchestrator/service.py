@@ -30,6 +30,7 @@ from typing import Literal, Protocol, TypeVar
 
 import uvicorn
 from fastapi import FastAPI, HTTPException
+from fastapi_offline import FastAPIOffline
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, Field
 
@@ -686,7 +687,9 @@ class Orchestrator:
 
 # ---- REST ---------------------------------------------------------------------------------------
 def make_app(orch: Orchestrator) -> FastAPI:
-    app = FastAPI(title="TwinLoop orchestrator", version="1",
+    # /docs and /redoc load their scripts and styles from this service (fastapi-offline), never from a CDN: the
+    # API docs work on an air-gapped edge site
+    app = FastAPIOffline(title="TwinLoop orchestrator", version="1",
                   description="Digital-twin triggers, jobs, live metrics and results of a TwinLoop deployment.")
 
     @app.get("/healthz", responses={503: {"model": Problem, "description": "the controller loop has stopped"}})

@@ -538,6 +538,23 @@ def api(sc):
     return orch, link, TestClient(make_app(orch))
 
 
+def test_the_api_docs_load_nothing_from_outside_the_service(api) -> None:
+    """/docs and /redoc on an air-gapped site: every script and style they load is served by the service."""
+    import re
+
+    _, _, client = api
+    for page in ("/docs", "/redoc"):
+        r = client.get(page)
+        assert r.status_code == 200
+        assets = re.findall(r'(?:src|href)="([^"]+)"', r.text)
+        assert assets and all(a.startswith("/") for a in assets), assets  # nothing from a CDN
+        for asset in assets:
+            if asset != "/openapi.json":
+                got = client.get(asset)
+                assert got.status_code == 200 and len(got.content) > 1000, asset
+    assert "paths" in client.get("/openapi.json").json()
+
+
 def test_healthz_and_status_validate_against_their_models(api, sc) -> None:
     orch, link, client = api
     r = client.get("/healthz")
