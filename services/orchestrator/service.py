@@ -30,8 +30,8 @@ from typing import Literal, Protocol, TypeVar
 
 import uvicorn
 from fastapi import FastAPI, HTTPException
-from fastapi_offline import FastAPIOffline
 from fastapi.exceptions import RequestValidationError
+from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, Field
 
 from proto import Keys, ProtoError, RejectCounter, decode
