@@ -45,6 +45,7 @@ class PlacementSettings:
     host_wait_s: float = 300.0  # the run waits this long for its first vehicle hosts
     full_retry_s: float = 0.2  # every host is full: look again after this long
     place_wait_s: float = 120.0  # every host full or not answering this long: the vehicle cannot be placed
+    unresponsive_s: float = 60.0  # a host that left an Assign unanswered is offered no vehicle for this long
     keep_departed: bool = False  # keep each departed vehicle's last agent state (~1.8 MB): only to save agents
 
 
@@ -70,6 +71,9 @@ class Placement:
         self.restored_states = 0  # vehicles restarted from their last backup (their host died)
         self.rebalance_due = False  # a host joined during a hold: its share moves after the hold
         self.moved = 0  # vehicles moved by rebalancing
+        # host -> time.monotonic() until which it is passed over: it left an Assign unanswered (hung, or a
+        # liveliness token with nothing behind it), so each placement does not wait for it again
+        self.unresponsive: dict[str, float] = {}
 
     # ---- hosts come and go --------------------------------------------------------------------------
     def host_event(self, host: str, alive: bool) -> None:
@@ -133,21 +137,24 @@ class Placement:
         deadline, waiting = time.monotonic() + self.settings.place_wait_s, False
         while True:
             self.wait_for_hosts(1)
-            rejected = 0
-            for host in sorted(self.hosts, key=lambda h: (self.load()[h], h)):
+            rejected, candidates = 0, self._candidates()
+            for host in candidates:
                 attempt = assign.model_copy(update={"epoch": self._next_epoch(vid)})
                 try:
                     ack = self.transport.assign(host, attempt)
                 except RemoteError as exc:
-                    log.warning("assign %s to %s failed: %s", vid, host, exc)
                     rejected += isinstance(exc, Rejected)
                     if not isinstance(exc, Rejected):  # it may still arrive: fenced, so it is never a second copy
                         self.transport.fence(host, [self._release(vid, attempt.epoch)])
+                        self.unresponsive[host] = time.monotonic() + self.settings.unresponsive_s
+                    log.warning("assign %s to %s failed: %s%s", vid, host, exc, "" if isinstance(exc, Rejected)
+                                else f" (offered nothing for {self.settings.unresponsive_s:g} s)")
                     continue
                 if ack.ok:
                     self.host_of[vid], self.epoch_of[vid] = host, attempt.epoch
+                    self.unresponsive.pop(host, None)
                     return True
-            if rejected == len(self.hosts):
+            if candidates and rejected == len(candidates):
                 return False
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no host took {vid} within {self.settings.place_wait_s:g} s "
@@ -158,6 +165,14 @@ class Placement:
                             self.settings.place_wait_s)
             time.sleep(self.settings.full_retry_s)  # every host is full: wait for one more
             self.apply_host_changes(rebalance=False)
+
+    def _candidates(self) -> list[str]:
+        """Live hosts to offer a vehicle, least loaded first; one that did not answer lately comes only when no
+        other is there."""
+        now, load = time.monotonic(), self.load()
+        ordered = sorted(self.hosts, key=lambda h: (load[h], h))
+        answering = [h for h in ordered if self.unresponsive.get(h, 0.0) <= now]
+        return answering or ordered
 
     def home(self, vid: str, blob: bytes | None, rate_hz: float | None = None, load_cycles: float | None = None,
              stream: list[int] | None = None) -> None:

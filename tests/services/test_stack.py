@@ -199,6 +199,32 @@ def test_a_host_that_hangs_is_replaced_and_wakes_up_with_no_copy_left(tmp_path: 
     assert processes_of(dep) == []
 
 
+def test_a_liveliness_token_with_nothing_behind_it_costs_one_assign_and_changes_no_result(tmp_path: Path) -> None:
+    """A 'host' that is only a liveliness token (lockstep, seeded Random; 20 vehicles join at t = 25 s): the
+    rebalance it starts and the placements after it try it once, fence that Assign and pass it over; every task
+    equals the in-process run's."""
+    dep, scale = "it-ghost", 0.05
+    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, seed=8)
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 10, 120, "the run to be under way")
+        ghost = Service("ghost", stack.endpoint, dep)
+        try:
+            token = ghost.session.liveliness().declare_token(ghost.keys.alive("host", "ghost"))
+            wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
+            token.undeclare()
+        finally:
+            ghost.close()
+    log = (tmp_path / "logs" / "pt.log").read_text()
+    assert "host ghost joined" in log and 1 <= log.count(" to ghost failed") <= 2
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert meta["ledger"]["unaccounted"] == 0 and meta["pt"]["lost_states"] == 0
+    sc = load_scenario("reference").scaled(scale)
+    ref = run_method(sc, parse_method("random"), 8, scale, tmp_path)
+    ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
+    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+    assert processes_of(dep) == []
+
+
 def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syncs(tmp_path: Path) -> None:
     """A twin that would train for hours (a REST job of T_DT = 100000 s) against a 3 s training deadline: the
     orchestrator fails the job, the twin cancels it and frees it, the next job syncs, and the run ends with

@@ -263,3 +263,16 @@ def test_a_vehicle_no_host_takes_ends_in_a_clear_error_after_the_bound() -> None
     with pytest.raises(TimeoutError, match=r"no host took veh0001 within 0.05 s \(hosts \['a'\]"):
         p.home("veh0001", None)
     assert p.host_of == {"veh0000": "a"}
+
+
+def test_a_host_that_leaves_an_assign_unanswered_is_passed_over_for_a_while() -> None:
+    """A liveliness token with nothing behind it (or a hung host) costs one Assign timeout, not one per vehicle:
+    it is offered nothing for `unresponsive_s`, unless no other host is there."""
+    p, transport = _placement({"a": FakeHost(), "ghost": FakeHost(answering=False)}, 3)
+    _home_all(p)
+    assert p.load() == {"a": 3, "ghost": 0} and len(transport.hosts["ghost"].fenced) == 1
+    p.unresponsive["ghost"] = 0.0  # its time is over: offered again (and fenced again)
+    p.leave("veh0002")
+    p.world.fleet.add("veh0009", 9, 1e9, 0.0, 1.0, None)
+    p.home("veh0009", None)
+    assert p.host_of["veh0009"] == "a" and len(transport.hosts["ghost"].fenced) == 2
