@@ -72,16 +72,24 @@ class RejectCounter:
     def __init__(self, service: str):
         self.service = service
         self.counts: Counter[str] = Counter()
+        # per key and kind of reason (the reason's text before its first ':', which names the message or field
+        # that failed): few distinct values, unlike the reasons themselves, which carry numbers
+        self.by_reason: Counter[tuple[str, str]] = Counter()
         self._lock = threading.Lock()
 
     def reject(self, key: str, reason: str) -> None:
         with self._lock:
             self.counts[key] += 1
+            self.by_reason[(key, reason.split(":", 1)[0].strip()[:60])] += 1
             n = self.counts[key]
         log.warning("%s rejected a payload on %s (%d so far): %s", self.service, key, n, reason)
 
     def total(self) -> int:
         return sum(self.counts.values())
+
+    def reasons(self) -> dict[tuple[str, str], int]:
+        with self._lock:
+            return dict(self.by_reason)
 
 
 # ---- weight blob --------------------------------------------------------------------------------

@@ -280,6 +280,13 @@ class TickMetrics(Message):
     generated_total: int = Field(ge=0)  # tasks the run has generated up to this tick: the ledger's check
     server_rate_hz: list[Positive]
     vehicles: int = Field(ge=0)
+    # monitoring (the orchestrator's /metrics): what only the PT knows
+    server_load_cycles: list[NonNeg] = []  # each RSU's backlog after the tick
+    vehicles_per_host: dict[Vid, Annotated[int, Field(ge=0)]] = {}
+    late_decisions: int = Field(0, ge=0)  # so far in the run
+    decide_ms: NonNeg | None = None  # the tick's legs when it had tasks: decisions, offloads, outcomes
+    offload_ms: NonNeg | None = None
+    outcome_ms: NonNeg | None = None
 
 
 # ---- snapshot and twin --------------------------------------------------------------------------
@@ -332,6 +339,7 @@ class TwinJob(Message):
     snapshot_wall_s: NonNeg = 0.0
     sync_wall_s: NonNeg = 0.0
     snapshot_bytes: int = 0
+    sync_bytes: int = 0  # the blobs the sync sent
     synced_agents: int = 0
     rejected_agents: int = 0
     applied_agents: list[Vid] = []  # the agents this job's sync changed (their hosts acknowledged the state)

@@ -142,3 +142,10 @@ FAKE_ENGINE = RunEngine(fake_run, parallel=False)
 
 def fake_bench(repeats: int = 1) -> dict:
     return {"name": "fake", "repeats": repeats}
+
+
+# every metric family the orchestrator's /metrics exports (services/orchestrator/metrics.py)
+METRIC_FAMILIES = {"twinloop_tasks", "twinloop_task_latency_seconds", "twinloop_decision_rtt_seconds",
+                   "twinloop_tick_duration_seconds", "twinloop_late_decisions", "twinloop_vehicles",
+                   "twinloop_rsu_backlog_cycles", "twinloop_rsu_rate_hz", "twinloop_twin_job_seconds",
+                   "twinloop_twin_job_bytes", "twinloop_twin_jobs", "twinloop_rejected_payloads"}

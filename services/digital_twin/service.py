@@ -276,11 +276,12 @@ class DigitalTwin:
         if job.state != "trained":
             raise ProtoError(f"job {job.job_id} is {job.state}, not trained")
         self._update(job.job_id, state="syncing")
-        t0, sent, applied = time.perf_counter(), [], {}
+        t0, sent, applied, sent_bytes = time.perf_counter(), [], {}, [0]
 
         def sending() -> Iterator[tuple[str, bytes]]:  # the transport takes a blob only to send it
             for vid, blob in self.sync_blobs(self.results.pop(job.job_id)):
                 sent.append(vid)
+                sent_bytes[0] += len(blob)
                 yield vid, blob
 
         try:
@@ -292,7 +293,8 @@ class DigitalTwin:
         record = self._sync_record(sent, applied)
         log.info("job %s: synced %d agents (%d not applied)", job.job_id, record["synced_agents"],
                  record["rejected_agents"])
-        return self._update(job.job_id, state="synced", sync_wall_s=time.perf_counter() - t0, **record)
+        return self._update(job.job_id, state="synced", sync_wall_s=time.perf_counter() - t0,
+                            sync_bytes=sent_bytes[0], **record)
 
     @staticmethod
     def _sync_record(sent: list[str], applied: dict[str, bool]) -> dict:

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Literal, Protocol, TypeVar
 
 import uvicorn
-from fastapi import FastAPI, HTTPException
+from fastapi import FastAPI, HTTPException, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, Field
@@ -60,6 +60,7 @@ from services.common import (
 )
 from services.orchestrator.ledger import FILE as LEDGER_FILE
 from services.orchestrator.ledger import Ledger, LedgerView
+from services.orchestrator.metrics import CONTENT_TYPE, MetricsExporter
 from twinloop import report
 from twinloop.detector import ChangeDetector
 from twinloop.records import RunRecords, TaskRecord
@@ -303,6 +304,7 @@ class Orchestrator:
         self.detector = ChangeDetector(self.sc.detector)
         self.done: Done | None = None
         # every task, job and event, persisted as it arrives; tasks.csv is exported from it
+        self.metrics = MetricsExporter([p.name for p in self.sc.phases], link.rejects.reasons)
         self.ledger = Ledger(settings.out / LEDGER_FILE if settings.out is not None else ":memory:", info.run_id)
         # a restarted orchestrator of this run (same PT, same output directory) takes up what was recorded
         self.events: list[EventView] = [EventView.model_validate(e) for e in self.ledger.events()]
@@ -342,6 +344,7 @@ class Orchestrator:
         else:
             refused = self.ledger.record_tick(m.tick, m.t, m.generated_total,
                                               [TaskRecord(**t.model_dump()) for t in m.tasks])
+            self.metrics.observe_tick(m)
             if refused:
                 self.link.rejects.reject(self.keys.metrics_tasks, f"tasks {refused[:5]} are recorded already: not again")
         if self.settings.mode == "detect" and m.tick > self.detector_tick:  # in tick order (history, then live)
@@ -405,6 +408,8 @@ class Orchestrator:
         with self.lock:
             job = self.jobs[job_id] = self.jobs[job_id].model_copy(update=changes)
         self.ledger.save_job(job_id, job.model_dump(mode="json"))
+        if changes.get("state") in ("synced", "failed"):
+            self.metrics.observe_job(job.state, job.twin)
 
     def _fail(self, job_id: str, error: str) -> None:
         self._set(job_id, state="failed", error=error)
@@ -757,6 +762,12 @@ def make_app(orch: Orchestrator) -> FastAPI:
     def events() -> list[EventView]:
         """Every twin trigger, sync and skipped trigger so far, in the order they happened."""
         return orch.event_list()
+
+    @app.get("/metrics", response_class=Response, responses={200: {"content": {CONTENT_TYPE: {}}}})
+    def metrics() -> Response:
+        """Prometheus text exposition: tasks and latency per phase, the tick's legs, late decisions, vehicles
+        per host, RSU backlogs and rates, twin job times and sizes, rejected payloads per key and reason."""
+        return Response(orch.metrics.render(), media_type=CONTENT_TYPE)
 
     return app
 

@@ -21,6 +21,7 @@ import queue
 import threading
 import time
 import uuid
+from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -290,9 +291,13 @@ class PhysicalTwin:
         w = self.world
         records = self.loop.step()
         self.svc.beat()
+        legs = self.loop.last_timing
         self.metrics_pub.put(encode(TickMetrics(
             run_id=self.info.run_id, tick=w.tick, t=w.t, tasks=[TaskMetric(**asdict(r)) for r in records],
-            generated_total=w.task_counter, server_rate_hz=w.server_rate.tolist(), vehicles=len(w.fleet))))
+            generated_total=w.task_counter, server_rate_hz=w.server_rate.tolist(), vehicles=len(w.fleet),
+            server_load_cycles=w.server_load.tolist(), vehicles_per_host=Counter(self.placement.host_of.values()),
+            late_decisions=self.agents.late_decisions, decide_ms=legs and legs.decide_ms,
+            offload_ms=legs and legs.offload_ms, outcome_ms=legs and legs.outcome_ms)))
         self.clock_pub.put(encode(Clock(tick=w.tick, t=w.t, phase=w.phase, vehicles=len(w.fleet),
                                         hosts=len(self.placement.hosts), late_decisions=self.agents.late_decisions)))
         self._handle_controls()

@@ -91,6 +91,7 @@ class PhysicalLoop:
         self.before_tasks: list[Callable[[], None]] = []
         self.resyncs = 0  # a server's backlog differed from the mirror (it is followed; never expected)
         self.timings: list[TickTiming] | None = [] if record_timings else None
+        self.last_timing: TickTiming | None = None  # the last tick's, when it had tasks (monitoring)
         self._outcomes: dict[str, int] = defaultdict(int)  # per vehicle, for TickTiming.learners
         self._learners = 0
         self._rates_told = world.base_rate.copy()  # what the server side was created with
@@ -99,6 +100,7 @@ class PhysicalLoop:
     def step(self) -> list[TaskRecord]:
         """One tick; returns its task records in execution order."""
         w = self.world
+        self.last_timing = None
         w.advance()
         self._tell_rate_changes()
         for hook in self.before_tasks:
@@ -139,11 +141,13 @@ class PhysicalLoop:
         t2 = time.perf_counter()
         self._unresolved = None  # every latency is known: an outcome lost from here on costs learning, not tasks
         self.agents.outcome(batch, actions, latency)
+        t3 = time.perf_counter()
         if self.timings is not None:
-            t3 = time.perf_counter()
             self._count_learners(due.vids)
-            self.timings.append(TickTiming(w.tick, len(due), 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2),
-                                           self._learners))
+        self.last_timing = TickTiming(w.tick, len(due), 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2),
+                                      self._learners)
+        if self.timings is not None:
+            self.timings.append(self.last_timing)
         return [TaskRecord(w.t, due.vids[i], int(due.task_ids[i]), int(due.template[i]), float(due.demand[i]),
                            float(due.data[i]), int(actions[i]), float(latency[i]), w.phase) for i in range(len(due))]
 

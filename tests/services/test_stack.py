@@ -8,11 +8,13 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import http, status, wait_for
+from helpers import METRIC_FAMILIES, http, status, wait_for
+from prometheus_client.parser import text_string_to_metric_families
 
 from proto import decode_agent_blob
 from services.common import Service
@@ -93,6 +95,16 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
         job = wait_for(lambda: (j := http(port, f"/api/v1/twin/jobs/{acc['job_id']}")[1]).get("state") == "synced" and j,
                        120, "the manual job to sync")
         assert job["synced_agents"] > 40
+        # /metrics during the run, parsed with the Prometheus client's own parser: every family, with data
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
+            families = {f.name: f for f in text_string_to_metric_families(r.read().decode())}
+        assert set(families) == METRIC_FAMILIES
+        count = lambda name, **labels: sum(s.value for s in families[name].samples  # noqa: E731
+                                           if s.name.endswith("_count") and labels.items() <= s.labels.items())
+        assert count("twinloop_task_latency_seconds") > 50 and count("twinloop_decision_rtt_seconds") > 20
+        assert count("twinloop_twin_job_seconds", part="train") >= 1
+        assert {s.labels["host"] for s in families["twinloop_vehicles"].samples} == {"host0", "host-late"}
+        assert len(families["twinloop_rsu_backlog_cycles"].samples) == 16
         done = wait_for(lambda: (s := status(port)).get("outputs_written") and s, 240, "the run end")
         scheduled = [j for j in done["jobs"] if j["source"] == "scheduled"]
         assert len(scheduled) == 3 and all(j["state"] in ("synced", "skipped") for j in scheduled)

@@ -26,6 +26,7 @@ from proto.messages import (
     TwinStatus,
 )
 from services.common import RemoteError
+from services.orchestrator.metrics import CONTENT_TYPE
 from services.orchestrator.service import (
     EventView,
     Health,
@@ -555,6 +556,17 @@ def test_the_api_docs_load_nothing_from_outside_the_service(api) -> None:
     assert "paths" in client.get("/openapi.json").json()
 
 
+def test_metrics_are_served_in_prometheus_text_format(api) -> None:
+    from prometheus_client.parser import text_string_to_metric_families
+
+    orch, _, client = api
+    orch.on_metrics(_tick(1, 0, 1))
+    r = client.get("/metrics")
+    assert r.status_code == 200 and r.headers["content-type"] == CONTENT_TYPE
+    tasks = next(f for f in text_string_to_metric_families(r.text) if f.name == "twinloop_tasks")
+    assert sum(s.value for s in tasks.samples) == 2
+
+
 def test_healthz_and_status_validate_against_their_models(api, sc) -> None:
     orch, link, client = api
     r = client.get("/healthz")
@@ -655,12 +667,14 @@ def test_openapi_documents_every_response(api) -> None:
         ("get", "/api/v1/tasks"): {"200"},
         ("get", "/api/v1/events"): {"200"},
     }
-    assert {(m, p) for p, ops in paths.items() for m in ops} == set(expected)
+    assert {(m, p) for p, ops in paths.items() for m in ops} == set(expected) | {("get", "/metrics")}
     for (method, path), codes in expected.items():
         responses = paths[path][method]["responses"]
         assert set(responses) == codes, path
         for code in codes:  # every response has a schema, not an untyped body
             assert responses[code]["content"]["application/json"]["schema"], (path, code)
+    # Prometheus' text format, documented as such
+    assert set(paths["/metrics"]["get"]["responses"]["200"]["content"]) == {CONTENT_TYPE}
     job_state = client.get("/openapi.json").json()["components"]["schemas"]["JobView"]["properties"]["state"]
     assert set(job_state["enum"]) == {"queued", "waiting for a tick boundary", "training", "synced", "skipped",
                                       "failed"}
