@@ -17,6 +17,10 @@ x-core: &core
     TWINLOOP_ZENOH: tcp/router:7447   # explicit endpoint: multicast scouting does not cross Docker networks
     TWINLOOP_DEPLOYMENT: ${TWINLOOP_DEPLOYMENT:-default}
     TWINLOOP_LOG: ${TWINLOOP_LOG:-INFO}
+    # one JSON object a log line (time, level, service, run id, vehicle/host/RSU/job ids); readable with
+    # `docker compose logs --no-log-prefix | jq -rR '. as $l | try (fromjson | "\(.time) \(.service)
+    # \(.level) \(.message)") catch $l'` (Zenoh's own lines stay plain text)
+    TWINLOOP_LOG_FORMAT: ${TWINLOOP_LOG_FORMAT:-json}
     # a service whose worker (or the PT's tick loop) has made no progress this long exits: restart: on-failure
     # brings it back (services.common.Service.ready)
     TWINLOOP_STALL_EXIT_S: ${TWINLOOP_STALL_EXIT_S:-300}

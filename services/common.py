@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import TypeVar
 
@@ -38,11 +39,44 @@ def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--deployment", default=os.environ.get("TWINLOOP_DEPLOYMENT", "default"),
                    help="key-space segment under twinloop/ (env TWINLOOP_DEPLOYMENT)")
     p.add_argument("--log-level", default=os.environ.get("TWINLOOP_LOG", "INFO"))
+    p.add_argument("--log-format", choices=LOG_FORMATS, default=os.environ.get("TWINLOOP_LOG_FORMAT", "text"),
+                   help="text (readable, the default) or json: one object a line (env TWINLOOP_LOG_FORMAT)")
 
 
-def setup_logging(level: str, name: str) -> None:
-    logging.basicConfig(level=level.upper(), format=f"%(asctime)s {name} %(levelname)s %(message)s")
+LOG_FORMATS = ("text", "json")
+LOG_CONTEXT: dict[str, str] = {}  # fields every JSON line of this process carries once known (the run id)
+LOG_IDS = ("vid", "host", "rsu", "job")  # a log call's `extra=` ids, as JSON fields where they apply
+
+
+class JsonLogFormatter(logging.Formatter):
+    """One JSON object a line: time (UTC), level, service, run id, logger, message, and the ids in LOG_IDS."""
+
+    def __init__(self, service: str):
+        super().__init__()
+        self.service = service
+
+    def format(self, record: logging.LogRecord) -> str:
+        line = {"time": datetime.fromtimestamp(record.created, UTC).isoformat(timespec="milliseconds"),
+                "level": record.levelname, "service": self.service, **LOG_CONTEXT, "logger": record.name,
+                "message": record.getMessage()}
+        line.update({k: getattr(record, k) for k in LOG_IDS if getattr(record, k, None) is not None})
+        if record.exc_info:
+            line["exception"] = self.formatException(record.exc_info)
+        return json.dumps(line, default=str)
+
+
+def setup_logging(level: str, name: str, fmt: str = "text") -> None:
+    if fmt not in LOG_FORMATS:
+        raise ValueError(f"log format {fmt!r}: one of {', '.join(LOG_FORMATS)}")
+    handler = logging.StreamHandler()
+    handler.setFormatter(JsonLogFormatter(name) if fmt == "json"
+                         else logging.Formatter(f"%(asctime)s {name} %(levelname)s %(message)s"))
+    logging.basicConfig(level=level.upper(), handlers=[handler])
     init_zenoh_log()
+
+
+def set_log_context(**fields: str) -> None:
+    LOG_CONTEXT.update(fields)
 
 
 def init_zenoh_log() -> None:
@@ -379,6 +413,7 @@ def fetch_run_info(svc: Service, timeout: float = 120.0):
         try:
             infos = svc.request(svc.keys.pt_scenario, None, RunInfo, timeout=2.0)
             if infos:
+                set_log_context(run_id=infos[0].run_id)
                 return infos[0]
         except RemoteError:
             pass

@@ -16,7 +16,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--index", type=int, required=True)
     add_common_args(p)
     args = p.parse_args(argv)
-    setup_logging(args.log_level, f"echo{args.index}")
+    setup_logging(args.log_level, f"echo{args.index}", args.log_format)
     svc = Service(f"echo{args.index}", args.connect, args.deployment)
     svc.install_signal_handlers()
     svc.serve(svc.keys.bench_echo(args.index), query_payload, inline=True)

@@ -63,6 +63,7 @@ class TwinSettings:
     connect: str = DEFAULT_ENDPOINT
     deployment: str = "default"
     log_level: str = "INFO"
+    log_format: str = "text"
     world_timeout_s: float = 30.0  # pt/snapshot, and every RSU's status at the snapshot's tick
     agent_timeout_s: float = 30.0  # one agent/<vid>/state GET (snapshot) or SET (sync)
     # agent states in flight at once (snapshot GETs, sync SETs), a sliding window: each is ~1-2 MB, and a whole
@@ -84,7 +85,7 @@ class TwinSettings:
         a = p.parse_args(argv)
         if a.agent_window < 1:
             p.error("--agent-window must be at least 1")
-        return cls(connect=a.connect, deployment=a.deployment, log_level=a.log_level,
+        return cls(connect=a.connect, deployment=a.deployment, log_level=a.log_level, log_format=a.log_format,
                    world_timeout_s=a.world_timeout, agent_timeout_s=a.agent_timeout, agent_window=a.agent_window,
                    cancel_wait_s=a.cancel_wait)
 
@@ -140,7 +141,7 @@ class ZenohTwinTransport:
             try:
                 acks = self.svc.collect(self.keys.agent_state(vid), replies, Ack)
             except RemoteError as exc:
-                log.warning("sync of %s rejected: %s", vid, exc)
+                log.warning("sync of %s rejected: %s", vid, exc, extra={"vid": vid})
                 acks = []
             applied[vid] = bool(acks) and acks[0].ok  # nobody answers: the vehicle left since the snapshot
 
@@ -224,7 +225,7 @@ class DigitalTwin:
         self.snapshots[trig.job_id] = snap
         log.info("job %s: snapshot at t=%g s, %d agents, %.3f s (world and RSUs %.3f s, agent states %.3f s of "
                  "which decoding %.3f s)", trig.job_id, world.time_s, len(agents), time.perf_counter() - t0,
-                 t_world - t0, time.perf_counter() - t_world, decoding_s)
+                 t_world - t0, time.perf_counter() - t_world, decoding_s, extra={"job": job.job_id})
         return job
 
     # ---- stage 2 --------------------------------------------------------------------------------
@@ -268,7 +269,7 @@ class DigitalTwin:
         done = self._update(job.job_id, state="trained", train_wall_s=time.perf_counter() - t0,
                             progress_sim_s=result.sim_s)
         self.transport.progress(done)
-        log.info("job %s: trained %g sim-s in %.1f s", job.job_id, result.sim_s, done.train_wall_s)
+        log.info("job %s: trained %g sim-s in %.1f s", job.job_id, result.sim_s, done.train_wall_s, extra={"job": job.job_id})
 
     # ---- stage 3 --------------------------------------------------------------------------------
     def sync(self, req: TwinJobRequest) -> TwinJob:
@@ -292,7 +293,7 @@ class DigitalTwin:
             raise
         record = self._sync_record(sent, applied)
         log.info("job %s: synced %d agents (%d not applied)", job.job_id, record["synced_agents"],
-                 record["rejected_agents"])
+                 record["rejected_agents"], extra={"job": job.job_id})
         return self._update(job.job_id, state="synced", sync_wall_s=time.perf_counter() - t0,
                             sync_bytes=sent_bytes[0], **record)
 
@@ -340,7 +341,7 @@ class DigitalTwin:
 
 def main(argv: list[str] | None = None) -> int:
     settings = TwinSettings.parse(argv)
-    setup_logging(settings.log_level, "twin")
+    setup_logging(settings.log_level, "twin", settings.log_format)
     import torch
 
     torch.set_num_threads(1)  # tiny per-agent matmuls: one thread is fastest and leaves the cores to the PT

@@ -91,6 +91,7 @@ class OrchestratorSettings:
     connect: str = DEFAULT_ENDPOINT
     deployment: str = "default"
     log_level: str = "INFO"
+    log_format: str = "text"
     pt_timeout_s: float = 30.0  # one pt/control query
     twin_timeout_s: float = 120.0  # one twin/* query (a snapshot reads every agent)
     twin_wait_s: float = 120.0  # the twin must be up this soon before the run starts
@@ -129,7 +130,7 @@ class OrchestratorSettings:
             p.error("--train-deadline must be positive")
         return cls(mode=a.mode, k=a.k, t_dt=a.t_dt, multi=a.multi, exploit=a.exploit, host=a.host, port=a.port,
                    out=Path(a.out) if a.out else None, connect=a.connect, deployment=a.deployment,
-                   log_level=a.log_level, pt_timeout_s=a.pt_timeout, twin_timeout_s=a.twin_timeout,
+                   log_level=a.log_level, log_format=a.log_format, pt_timeout_s=a.pt_timeout, twin_timeout_s=a.twin_timeout,
                    twin_wait_s=a.twin_wait, sync_poll_s=a.sync_poll, train_deadline_s=a.train_deadline)
 
 
@@ -774,7 +775,7 @@ def make_app(orch: Orchestrator) -> FastAPI:
 
 def main(argv: list[str] | None = None) -> int:
     settings = OrchestratorSettings.parse(argv)
-    setup_logging(settings.log_level, "orchestrator")
+    setup_logging(settings.log_level, "orchestrator", settings.log_format)
     svc = Service("orchestrator", settings.connect, settings.deployment)
     orch = Orchestrator(ZenohLink(svc, settings), fetch_run_info(svc), settings)
     keys = svc.keys

@@ -98,14 +98,14 @@ class Placement:
                 self._drop_stale_copies(host)
                 self.hosts = sorted([*self.hosts, host])
                 joined = True
-                log.info("host %s joined (%d hosts)", host, len(self.hosts))
+                log.info("host %s joined (%d hosts)", host, len(self.hosts), extra={"host": host})
             elif not alive and host in self.hosts:
                 if self.transport.alive(host):  # its token went and is back (a router restart): still here
                     log.info("host %s: its token went and came back: it stays", host)
                     continue
                 self.hosts = [h for h in self.hosts if h != host]
                 left.append(host)
-                log.info("host %s left (%d hosts)", host, len(self.hosts))
+                log.info("host %s left (%d hosts)", host, len(self.hosts), extra={"host": host})
         for host in left:
             self.rehome(host)
         self.rebalance_due = joined and not rebalance
@@ -148,7 +148,7 @@ class Placement:
                         self.transport.fence(host, [self._release(vid, attempt.epoch)])
                         self.unresponsive[host] = time.monotonic() + self.settings.unresponsive_s
                     log.warning("assign %s to %s failed: %s%s", vid, host, exc, "" if isinstance(exc, Rejected)
-                                else f" (offered nothing for {self.settings.unresponsive_s:g} s)")
+                                else f" (offered nothing for {self.settings.unresponsive_s:g} s)", extra={"vid": vid, "host": host})
                     continue
                 if ack.ok:
                     self.host_of[vid], self.epoch_of[vid] = host, attempt.epoch
@@ -191,7 +191,7 @@ class Placement:
             raise RuntimeError(f"every host rejected the Assign of {vid} (see the hosts' logs)")
         # an agent state no host accepts (say, weights gone non-finite): counted and logged, never a hang
         self.lost_states += 1
-        log.error("every host rejected the agent state of %s: it restarts with a fresh agent", vid)
+        log.error("every host rejected the agent state of %s: it restarts with a fresh agent", vid, extra={"vid": vid})
         if not self._place(vid, assign.model_copy(update={"agent_blob": None, "stream": None})):
             raise RuntimeError(f"every host rejected the Assign of {vid} (see the hosts' logs)")
 
@@ -204,7 +204,7 @@ class Placement:
             return
         rel = self._release_from(host, vid, self.epoch_of.pop(vid))
         if rel is None:
-            log.warning("%s left the world; %s did not hand back its agent (fenced)", vid, host)
+            log.warning("%s left the world; %s did not hand back its agent (fenced)", vid, host, extra={"vid": vid, "host": host})
             return
         if rel is not None and rel.agent_blob is not None and self.settings.keep_departed:
             self.departed[vid] = rel.agent_blob
@@ -215,7 +215,7 @@ class Placement:
         when asked twice: src has failed (its vehicles restart elsewhere), never a copy left behind on it."""
         rel = self._release_from(src, vid, self.epoch_of[vid])
         if rel is None:
-            log.warning("%s did not release %s (asked twice): treating it as failed", src, vid)
+            log.warning("%s did not release %s (asked twice): treating it as failed", src, vid, extra={"vid": vid, "host": src})
             self.host_failed(src)
             return False
         del self.host_of[vid], self.epoch_of[vid]
@@ -229,10 +229,10 @@ class Placement:
             try:
                 rel = self.transport.release(host, self._release(vid, epoch))
             except Rejected as exc:  # it does not hold that copy: nothing to wait for
-                log.warning("release of %s from %s refused: %s", vid, host, exc)
+                log.warning("release of %s from %s refused: %s", vid, host, exc, extra={"vid": vid, "host": host})
                 return None
             except RemoteError as exc:
-                log.warning("release of %s from %s (try %d): %s", vid, host, attempt, exc)
+                log.warning("release of %s from %s (try %d): %s", vid, host, attempt, exc, extra={"vid": vid, "host": host})
                 rel = None
             if rel is not None:
                 return rel
@@ -288,10 +288,10 @@ class Placement:
             blob = self.backups.get(vid)
             if blob is None:
                 self.lost_states += 1
-                log.warning("host %s is gone: %s restarts with a fresh agent (no backup)", gone, vid)
+                log.warning("host %s is gone: %s restarts with a fresh agent (no backup)", gone, vid, extra={"vid": vid, "host": gone})
             else:
                 self.restored_states += 1
-                log.warning("host %s is gone: %s restarts from its last backup", gone, vid)
+                log.warning("host %s is gone: %s restarts from its last backup", gone, vid, extra={"vid": vid, "host": gone})
             self.home(vid, blob)
         if released:
             log.info("host %s handed back %d vehicle(s) with their agents", gone, len(released))
@@ -316,7 +316,7 @@ class Placement:
         if fences:
             dropped = self.transport.release_many(host, fences)
             log.warning("host %s is back after failing: %d of its %d stale copies dropped now (the rest it had "
-                        "dropped already)", host, len(dropped), len(fences))
+                        "dropped already)", host, len(dropped), len(fences), extra={"host": host})
 
     def keep_backup(self, vid: str, blob: bytes) -> None:
         """A validated periodic backup: kept unless the vehicle left the world while it was on its way."""

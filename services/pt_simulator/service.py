@@ -50,6 +50,7 @@ from services.common import (
     add_common_args,
     query_payload,
     refuse_unsupported,
+    set_log_context,
     setup_logging,
 )
 from services.pt_simulator.placement import Placement, PlacementSettings
@@ -386,7 +387,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    setup_logging(args.log_level, "pt")
+    setup_logging(args.log_level, "pt", args.log_format)
     settings = PtSettings.from_args(args)
 
     sc = load_scenario(settings.scenario).scaled(settings.time_scale)
@@ -399,6 +400,7 @@ def main(argv: list[str] | None = None) -> int:
                    seed=settings.seed,
                    policy=settings.policy, learning=settings.learning, temperature_override=settings.temperature,
                    clock=settings.clock, speed=settings.speed, preset_agents=preset is not None)
+    set_log_context(run_id=info.run_id)
     svc = Service("pt", args.connect, args.deployment)
     svc.install_signal_handlers()
     info_blob = encode(info)

@@ -129,7 +129,7 @@ class ZenohAgents:
             for host in sorted({self.placement.host_of[due.vids[i]] for i in lost()}):
                 if self.svc.stop.is_set():
                     raise Stopping(f"tick {batch.tick}: host {host} gone while stopping")
-                log.warning("host %s did not answer tick %d: treating it as failed", host, batch.tick)
+                log.warning("host %s did not answer tick %d: treating it as failed", host, batch.tick, extra={"host": host})
                 self.placement.host_failed(host)
             decisions.update(self._decide(batch, lost()))
         if deadline is not None and time.monotonic() > deadline:
@@ -161,7 +161,7 @@ class ZenohAgents:
                     self._check(key, reply, [int(due.task_ids[i]) for i in by_host[h]])
                     decisions.update({d.task_id: d for d in reply.decisions})
             except RemoteError as exc:
-                log.warning("host %s: decide failed: %s", h, exc)
+                log.warning("host %s: decide failed: %s", h, exc, extra={"host": h})
         return decisions
 
     def _check(self, key: str, reply: DecideReply, task_ids: list[int]) -> None:
@@ -190,7 +190,7 @@ class ZenohAgents:
         for h in unacknowledged:
             if self.svc.stop.is_set():
                 raise Stopping(f"tick {batch.tick}: host {h} gone while stopping")
-            log.warning("host %s did not acknowledge tick %d's outcomes: treating it as failed", h, batch.tick)
+            log.warning("host %s did not acknowledge tick %d's outcomes: treating it as failed", h, batch.tick, extra={"host": h})
             self.placement.host_failed(h)
 
     def _outcome(self, batch: TaskBatch, actions: np.ndarray, latency_s: np.ndarray,
@@ -207,7 +207,7 @@ class ZenohAgents:
                 if not self.svc.collect(self.keys.host_outcome(h), replies, Ack):
                     raise RemoteError("no answer")
             except RemoteError as exc:
-                log.warning("host %s: outcomes of tick %d: %s", h, batch.tick, exc)
+                log.warning("host %s: outcomes of tick %d: %s", h, batch.tick, exc, extra={"host": h})
                 silent.append(h)
         return silent
 
@@ -262,7 +262,7 @@ class ZenohServers:
                 self._restore(j)
                 if why != "the run starts":
                     log.warning("RSU %d restored at tick %d, epoch %d, after %.2f s (%s)", j, self.mirror(j)[0],
-                                self.epochs[j], time.monotonic() - started, why)
+                                self.epochs[j], time.monotonic() - started, why, extra={"rsu": j})
                 return
             except RemoteError as exc:
                 if self.svc.stop.is_set():
@@ -291,7 +291,7 @@ class ZenohServers:
             exc: Exception = RemoteError("no answer")
         except RemoteError as err:
             exc = err
-        log.error("tick %d: RSU %d: rate change failed (%s)", tick, server, exc)
+        log.error("tick %d: RSU %d: rate change failed (%s)", tick, server, exc, extra={"rsu": server})
         self._restore_within(server, "a rate change failed")  # the mirror holds the new rate already
 
     def offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]:
@@ -318,5 +318,5 @@ class ZenohServers:
                         self.svc.bad_reply(key, ProtoError("results are not this request's tasks"))
                     out[j] = ServerReply({r.task_id: r.compute_s for r in reply.results}, reply.load_cycles)
             except RemoteError as exc:
-                log.error("tick %d: RSU %d: %s", tick, j, exc)
+                log.error("tick %d: RSU %d: %s", tick, j, exc, extra={"rsu": j})
         return out

@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-multicast-scouting", action="store_true", help="accepted; scouting is always off")
     p.add_argument("--log-level", default=os.environ.get("TWINLOOP_LOG", "INFO"))
     args = p.parse_args(argv)
-    setup_logging(args.log_level, "router")
+    setup_logging(args.log_level, "router", os.environ.get("TWINLOOP_LOG_FORMAT", "text"))
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -55,6 +55,7 @@ class RsuSettings:
     connect: str = DEFAULT_ENDPOINT
     deployment: str = "default"
     log_level: str = "INFO"
+    log_format: str = "text"
     watch_s: float = 0.5  # the supervisor looks at its children this often
     child_stop_s: float = 10.0  # a child still running this long after SIGTERM is killed
     max_restarts: int = 10  # per RSU: one that keeps dying past this ends the supervisor (non-zero)
@@ -68,7 +69,7 @@ class RsuSettings:
         add_common_args(p)
         a = p.parse_args(argv)
         return cls(server=None if a.all else a.server, connect=a.connect, deployment=a.deployment,
-                   log_level=a.log_level)
+                   log_level=a.log_level, log_format=a.log_format)
 
 
 def run_all(args: RsuSettings) -> int:
@@ -80,7 +81,7 @@ def run_all(args: RsuSettings) -> int:
     n = Scenario.model_validate(fetch_run_info(svc, timeout=float("inf")).scenario).n_servers
     env = {k: v for k, v in os.environ.items() if k != "TWINLOOP_READY_FILE"}  # the supervisor reports readiness
     base = [sys.executable, "-m", "services.rsu_server", "--connect", args.connect, "--deployment", args.deployment,
-            "--log-level", args.log_level]
+            "--log-level", args.log_level, "--log-format", args.log_format]
     start = lambda j: subprocess.Popen([*base, "--server", str(j)], env=env)  # noqa: E731
     children = [start(j) for j in range(n)]
     restarts = [0] * n
@@ -162,9 +163,9 @@ class RsuServer:
 def main(argv: list[str] | None = None) -> int:
     args = RsuSettings.parse(argv)
     if args.server is None:
-        setup_logging(args.log_level, "rsu-supervisor")
+        setup_logging(args.log_level, "rsu-supervisor", args.log_format)
         return run_all(args)
-    setup_logging(args.log_level, f"rsu{args.server}")
+    setup_logging(args.log_level, f"rsu{args.server}", args.log_format)
 
     svc = Service(f"rsu{args.server}", args.connect, args.deployment)
     svc.install_signal_handlers()

@@ -189,6 +189,7 @@ class HostSettings:
     connect: str = DEFAULT_ENDPOINT
     deployment: str = "default"
     log_level: str = "INFO"
+    log_format: str = "text"
     hand_back_s: float = 20.0  # leaving: how long the PT has to take every vehicle back
     pt_probe_s: float = 1.0  # leaving: one liveliness look for the PT
 
@@ -209,12 +210,12 @@ class HostSettings:
         if a.capacity < 0:
             p.error("--capacity must be >= 0")
         return cls(host_id=a.host_id, capacity=a.capacity, join_at=a.join_at, connect=a.connect,
-                   deployment=a.deployment, log_level=a.log_level, hand_back_s=a.hand_back)
+                   deployment=a.deployment, log_level=a.log_level, log_format=a.log_format, hand_back_s=a.hand_back)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = HostSettings.parse(argv)
-    setup_logging(args.log_level, f"host:{args.host_id}")
+    setup_logging(args.log_level, f"host:{args.host_id}", args.log_format)
     torch.set_num_threads(1)
 
     svc = Service(f"host:{args.host_id}", args.connect, args.deployment)

@@ -125,3 +125,25 @@ def test_what_the_services_do_not_do_yet_is_refused_before_anything_starts(tmp_p
         run_on_services("reference", clone, parse_method("online"), 1, 1.0, tmp_path, tmp_path)
     assert list(tmp_path.iterdir()) == []  # no stack was started
     refuse_unsupported(load_scenario("reference"))  # the default: nothing to refuse
+
+
+def test_json_log_lines_carry_the_service_the_run_and_the_ids_that_apply(monkeypatch) -> None:
+    import json
+    import logging
+
+    from services import common
+
+    monkeypatch.setattr(common, "LOG_CONTEXT", {})
+    common.set_log_context(run_id="run-7")
+    fmt = common.JsonLogFormatter("pt")
+    record = logging.LogRecord("twinloop.pt", logging.WARNING, __file__, 1, "host %s is gone: %s restarts",
+                               ("host1", "veh0003"), None)
+    record.host, record.vid = "host1", "veh0003"
+    line = json.loads(fmt.format(record))
+    assert line["time"].endswith("+00:00") and line["message"] == "host host1 is gone: veh0003 restarts"
+    assert {k: line[k] for k in ("level", "service", "run_id", "logger", "host", "vid")} == {
+        "level": "WARNING", "service": "pt", "run_id": "run-7", "logger": "twinloop.pt", "host": "host1",
+        "vid": "veh0003"}
+    assert "rsu" not in line and "job" not in line  # only the ids that apply
+    with pytest.raises(ValueError, match="log format 'xml'"):
+        common.setup_logging("INFO", "pt", "xml")

@@ -216,7 +216,8 @@ def test_a_liveliness_token_with_nothing_behind_it_costs_one_assign_and_changes_
     rebalance it starts and the placements after it try it once, fence that Assign and pass it over; every task
     equals the in-process run's."""
     dep, scale = "it-ghost", 0.05
-    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, seed=8)
+    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, seed=8,
+                              extra_env={"TWINLOOP_LOG_FORMAT": "json"})
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 10, 120, "the run to be under way")
         ghost = Service("ghost", stack.endpoint, dep)
@@ -226,9 +227,13 @@ def test_a_liveliness_token_with_nothing_behind_it_costs_one_assign_and_changes_
             token.undeclare()
         finally:
             ghost.close()
-    log = (tmp_path / "logs" / "pt.log").read_text()
-    assert "host ghost joined" in log and 1 <= log.count(" to ghost failed") <= 2
+    lines = [json.loads(line) for line in (tmp_path / "logs" / "pt.log").read_text().splitlines()
+             if line.startswith("{")]  # the services' lines are JSON here (Zenoh's own stay plain text)
     meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert lines and {(x["service"], x["run_id"]) for x in lines} == {("pt", meta["ledger"]["run_id"])}
+    joined = [x for x in lines if x["message"].startswith("host ghost joined")]
+    failed = [x for x in lines if " to ghost failed" in x["message"]]
+    assert joined and joined[0]["host"] == "ghost" and 1 <= len(failed) <= 2 and failed[0]["host"] == "ghost"
     assert meta["ledger"]["unaccounted"] == 0 and meta["pt"]["lost_states"] == 0
     sc = load_scenario("reference").scaled(scale)
     ref = run_method(sc, parse_method("random"), 8, scale, tmp_path)
