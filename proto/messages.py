@@ -14,9 +14,13 @@ def _finite(x: float) -> float:
     return x
 
 
+# Every quantity on the wire (cycles, bits, Hz, bits/s, seconds: latencies too) is at most MAX_QUANTITY, far above
+# any this model makes (a phase-2 backlog of Random is ~1e13 cycles, its worst latencies ~1e4 s) and far below
+# float32's 3.4e38, where the agents' replay buffers and states would turn a value that passed validation into inf.
+MAX_QUANTITY = 1e18
 Finite = Annotated[float, AfterValidator(_finite)]
-NonNeg = Annotated[float, Field(ge=0), AfterValidator(_finite)]
-Positive = Annotated[float, Field(gt=0), AfterValidator(_finite)]
+NonNeg = Annotated[float, Field(ge=0, le=MAX_QUANTITY), AfterValidator(_finite)]
+Positive = Annotated[float, Field(gt=0, le=MAX_QUANTITY), AfterValidator(_finite)]
 Vid = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]
 # a PCG64 random stream position (twinloop.agent.export_stream): six uint64 words
 Stream = Annotated[list[Annotated[int, Field(ge=0, lt=2**64)]], Field(min_length=6, max_length=6)]
@@ -191,7 +195,7 @@ class Assign(Message):
     rate_hz: Positive
     load_cycles: NonNeg = 0.0
     tick: int = Field(0, ge=0)  # the local backlog is as of this tick
-    agent_seed: int = Field(ge=0)
+    agent_seed: int = Field(ge=0, lt=2**64)
     agent_blob: bytes | None = None  # None: a fresh agent from agent_seed
     stream: Stream | None = None  # a moved agent's random stream (None: it starts from agent_seed)
 

@@ -8,7 +8,7 @@ import pytest
 from helpers import _envelope, _pack, _unpack
 
 from proto import ProtoError, decode, encode
-from proto.messages import Assign, OffloadRequest, VehicleState
+from proto.messages import MAX_QUANTITY, Assign, OffloadRequest, OutcomeRequest, VehicleState
 
 
 def _vehicle_body(**kw) -> dict:
@@ -45,3 +45,18 @@ def test_a_stream_is_six_uint64_words(stream) -> None:
     env["body"]["stream"] = stream
     with pytest.raises(ProtoError, match="stream"):
         decode(_pack(env), Assign)
+
+
+def test_values_that_would_overflow_an_agents_float32_state_or_its_seed_are_refused() -> None:
+    """A latency of 1e308 passes "finite" but is -inf as a float32 reward; a rate of 1e19 Hz is no RSU's: both are
+    refused before anything changes, and an agent seed must be a uint64."""
+    outcome = {"tick": 3, "outcomes": [{"vid": "v1", "task_id": 1, "action": 0, "latency_s": 1e308}]}
+    with pytest.raises(ProtoError, match=r"OutcomeRequest\.outcomes\.0\.latency_s"):
+        decode(_envelope(outcome, "OutcomeRequest"), OutcomeRequest)
+    outcome["outcomes"][0]["latency_s"] = MAX_QUANTITY
+    assert decode(_envelope(outcome, "OutcomeRequest"), OutcomeRequest).outcomes[0].latency_s == MAX_QUANTITY
+    with pytest.raises(ValueError, match="agent_seed"):  # msgpack cannot even carry it; the model says so too
+        Assign(run_id="r", epoch=1, vid="v1", number=1, rate_hz=8e8, agent_seed=2**64)
+    assign = {"run_id": "r", "epoch": 1, "vid": "v1", "number": 1, "rate_hz": 1e19, "agent_seed": 2**64 - 1}
+    with pytest.raises(ProtoError, match=r"Assign\.rate_hz"):
+        decode(_envelope(assign, "Assign"), Assign)
