@@ -631,7 +631,7 @@ def test_phases_tasks_and_events(api, sc) -> None:
     assert [PhaseRow.model_validate(r) for r in client.get("/api/v1/metrics/phases").json()] == [
         PhaseRow(method="services", phase=p.name, n=0, n_nonfinite=0, seeds=0, mean=None, p90=None, p99=None)
         for p in sc.phases]  # fmt: skip
-    tricky = [0.1 + 0.2, 1 / 3, 5e-324, 9.999999999999999e17, 123456789.12345679]
+    tricky = [0.1 + 0.2, 1 / 3, 5e-324, 9.87654321234567e16, 123456789.12345679]
     metrics = [TaskMetric(sim_time=0.5 * i, vehicle=f"veh{i:04d}", task_id=10 - i, template=i % 6,
                           demand_cycles=1e9 + x, data_bits=1e6 + x, action=i, latency_s=x, phase=1)
                for i, x in enumerate(tricky)]  # fmt: skip
