@@ -236,7 +236,7 @@ class ZenohServers:
     def restore_all(self, n_servers: int) -> None:
         """Give every RSU its queue at the start (a fresh RSU process answers nothing before)."""
         for j in range(n_servers):
-            self._restore_within(j, "the run starts")
+            self._restore_within(j, "the run starts", at_start=True)
         self.restores = 0
 
     def on_rsu_token(self, server: int, alive: bool) -> None:  # Zenoh callback: only record
@@ -251,16 +251,16 @@ class ZenohServers:
         for j in restarted:
             self._restore_within(j, "its process restarted")
 
-    def _restore_within(self, j: int, why: str) -> None:
+    def _restore_within(self, j: int, why: str, at_start: bool = False) -> None:
         """Restore RSU j from the mirror, waiting up to rsu_restart_s for a process to take it up."""
-        if why != "the run starts":
+        if not at_start:
             self.svc.ride_out_router_outage()  # the deadline counts from a router that is there
         started = time.monotonic()
         deadline = started + self.timeouts.rsu_restart_s
         while True:
             try:
                 self._restore(j)
-                if why != "the run starts":
+                if not at_start:
                     log.warning("RSU %d restored at tick %d, epoch %d, after %.2f s (%s)", j, self.mirror(j)[0],
                                 self.epochs[j], time.monotonic() - started, why, extra={"rsu": j})
                 return
