@@ -107,8 +107,9 @@ class Held(Message):
     holds: list[Hold]
 
 
-class FailedTask(Message):
-    """A task the world generated whose latency never became known (the tick it was drawn in was cut short)."""
+class DrawnTask(Message):
+    """A task as the world drew it; on its own in `Done.failed_tasks`: its latency never became known (the tick
+    it was drawn in was cut short)."""
 
     sim_time: NonNeg
     vehicle: Vid
@@ -116,7 +117,7 @@ class FailedTask(Message):
     template: int = Field(ge=0)
     demand_cycles: Positive
     data_bits: Positive
-    phase: int = Field(ge=0)
+    phase: int = Field(ge=0)  # the receiver also checks it against its scenario's phases
 
 
 class Done(Message):
@@ -126,7 +127,7 @@ class Done(Message):
     tasks: int = Field(ge=0)
     status: ControlReply | None = None  # the PT's counters at the end of the run
     incomplete: str | None = Field(default=None, max_length=1000)  # the run ended early: why (e.g. an RSU lost)
-    failed_tasks: list[FailedTask] = []  # an early end's cut tick: its tasks, drawn and never resolved
+    failed_tasks: list[DrawnTask] = []  # an early end's cut tick: its tasks, drawn and never resolved
 
 
 # ---- RSUs ---------------------------------------------------------------------------------------
@@ -264,16 +265,11 @@ class OutcomeRequest(Message):
 
 
 # ---- metrics ------------------------------------------------------------------------------------
-class TaskMetric(Message):
-    sim_time: NonNeg
-    vehicle: Vid
-    task_id: int = Field(ge=0)
-    template: int = Field(ge=0)
-    demand_cycles: Positive
-    data_bits: Positive
+class TaskMetric(DrawnTask):
+    """A completed task: as drawn, with the action taken and its latency."""
+
     action: int = Field(ge=0)
     latency_s: NonNeg
-    phase: int = Field(ge=0)  # the receiver also checks it against its scenario's phases
 
 
 class TickMetrics(Message):

@@ -33,7 +33,7 @@ from proto.messages import (
     Control,
     ControlReply,
     Done,
-    FailedTask,
+    DrawnTask,
     Held,
     Hold,
     PhaseAnnouncement,
@@ -337,11 +337,11 @@ class PhysicalTwin:
                  self.world.t, self.world.task_counter, self.agents.late_decisions, p.lost_states,
                  p.restored_states, self.loop.resyncs, self.servers.restores)
 
-    def failed_tasks(self) -> list[FailedTask]:
+    def failed_tasks(self) -> list[DrawnTask]:
         """An incomplete run's cut tick: its tasks, each to be recorded once as failed."""
         if self.incomplete is None:
             return []
-        return [FailedTask(sim_time=r.sim_time, vehicle=r.vehicle, task_id=r.task_id, template=r.template,
+        return [DrawnTask(sim_time=r.sim_time, vehicle=r.vehicle, task_id=r.task_id, template=r.template,
                            demand_cycles=r.demand_cycles, data_bits=r.data_bits, phase=r.phase)
                 for r in self.loop.unresolved()]
 

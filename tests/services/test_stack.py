@@ -37,6 +37,31 @@ def _manual_stack(tmp_path: Path, deployment: str, **settings) -> tuple[int, Sta
                                 "log_dir": str(tmp_path / "logs"), **settings})
 
 
+def assert_random_run_equals_inprocess(out: Path, seed: int, scale: float) -> None:
+    """The run's tasks.csv (seeded Random policy on the reference scenario) equals the in-process engine's run of
+    the same seed task by task: ids, actions and latencies exact; and the ledger has every one of them once."""
+    ref = run_method(load_scenario("reference").scaled(scale), parse_method("random"), seed, scale, out / "ref")
+    ours = report.read_tasks_csv(out / "tasks.csv")
+    ledger = json.loads((out / "run.json").read_text())["ledger"]
+    assert len(ref.records) > 100 and ledger["completed"] == len(ref.records) and ledger["unaccounted"] == 0
+    assert list(ours["task_id"]) == [r.task_id for r in ref.records]
+    assert list(ours["action"]) == [r.action for r in ref.records]
+    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+
+
+def trigger(port: int, t_dt_s: float, reason: str) -> str:
+    """A REST twin job; its id."""
+    code, accepted = http(port, "/api/v1/twin/trigger", {"t_dt_s": t_dt_s, "reason": reason})
+    assert code == 202, accepted
+    return accepted["job_id"]
+
+
+def job_in(port: int, job_id: str, state: str, timeout: float) -> dict:
+    """The job once it is in `state` (a bounded wait)."""
+    return wait_for(lambda: (j := http(port, f"/api/v1/twin/jobs/{job_id}")[1]).get("state") == state and j,
+                    timeout, f"job {job_id} to be {state}")
+
+
 def processes_of(deployment: str) -> list[str]:
     out = subprocess.run(["ps", "-eww", "-o", "pid,args"], capture_output=True, text=True).stdout
     return [line for line in out.splitlines() if f"--deployment {deployment}" in line]
@@ -235,10 +260,7 @@ def test_a_liveliness_token_with_nothing_behind_it_costs_one_assign_and_changes_
     failed = [x for x in lines if " to ghost failed" in x["message"]]
     assert joined and joined[0]["host"] == "ghost" and 1 <= len(failed) <= 2 and failed[0]["host"] == "ghost"
     assert meta["ledger"]["unaccounted"] == 0 and meta["pt"]["lost_states"] == 0
-    sc = load_scenario("reference").scaled(scale)
-    ref = run_method(sc, parse_method("random"), 8, scale, tmp_path)
-    ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
-    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+    assert_random_run_equals_inprocess(tmp_path / "out", 8, scale)
     assert processes_of(dep) == []
 
 
@@ -250,17 +272,12 @@ def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syn
     port, cfg = _manual_stack(tmp_path, dep, clock="realtime", speed=2.0, train_deadline_s=3.0)
     with Stack(cfg):
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
-        code, hung = http(port, "/api/v1/twin/trigger", {"t_dt_s": 100000, "reason": "hangs"})
-        assert code == 202
-        failed = wait_for(lambda: (j := http(port, f"/api/v1/twin/jobs/{hung['job_id']}")[1]).get("state") == "failed"
-                          and j, 60, "the job past its deadline to fail")
+        hung = trigger(port, 100000, "hangs")
+        failed = job_in(port, hung, "failed", 60)
         assert "training passed its deadline (3 s): cancelled" in failed["error"]
-        in_twin = next(j for j in status(port)["twin"]["jobs"] if j["job_id"] == hung["job_id"])
+        in_twin = next(j for j in status(port)["twin"]["jobs"] if j["job_id"] == hung)
         assert in_twin["state"] == "failed" and in_twin["error"].startswith("cancelled")
-        code, ok = http(port, "/api/v1/twin/trigger", {"t_dt_s": 5, "reason": "after"})
-        assert code == 202
-        wait_for(lambda: http(port, f"/api/v1/twin/jobs/{ok['job_id']}")[1].get("state") == "synced", 90,
-                 "the next job to sync")
+        job_in(port, trigger(port, 5, "after"), "synced", 90)
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
     meta = json.loads((tmp_path / "out" / "run.json").read_text())
     assert [j["state"] for j in meta["jobs"]] == ["failed", "synced"]
@@ -276,23 +293,16 @@ def test_a_twin_killed_in_training_fails_its_job_and_a_restarted_twin_syncs_the_
     port, cfg = _manual_stack(tmp_path, dep, clock="realtime", speed=2.0)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
-        code, long_job = http(port, "/api/v1/twin/trigger", {"t_dt_s": 100000, "reason": "killed"})
-        assert code == 202
-        wait_for(lambda: http(port, f"/api/v1/twin/jobs/{long_job['job_id']}")[1].get("state") == "training", 60,
-                 "the long job to train")
+        long_job = trigger(port, 100000, "killed")
+        job_in(port, long_job, "training", 60)
         stack.kill("twin")
         t_kill = status(port)["clock"]["t"]
-        failed = wait_for(lambda: (j := http(port, f"/api/v1/twin/jobs/{long_job['job_id']}")[1])
-                          .get("state") == "failed" and j, 30, "the job of the dead twin to fail")
-        assert "no answer" in failed["error"]
+        assert "no answer" in job_in(port, long_job, "failed", 30)["error"]
         wait_for(lambda: status(port)["clock"]["t"] > t_kill + 10, 30, "the physical side to run on")
         assert "error" in status(port)["twin"]  # REST tells the twin is unavailable
         stack.restart("twin")
         wait_for(lambda: "jobs" in status(port)["twin"], 60, "the restarted twin to answer")
-        code, next_job = http(port, "/api/v1/twin/trigger", {"t_dt_s": 5, "reason": "after the restart"})
-        assert code == 202
-        wait_for(lambda: http(port, f"/api/v1/twin/jobs/{next_job['job_id']}")[1].get("state") == "synced", 120,
-                 "the next job to sync")
+        job_in(port, trigger(port, 5, "after the restart"), "synced", 120)
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
     meta = json.loads((tmp_path / "out" / "run.json").read_text())
     assert [j["state"] for j in meta["jobs"]] == ["failed", "synced"] and meta["incomplete"] is None
@@ -316,11 +326,7 @@ def test_a_restarted_orchestrator_recovers_every_task_published_while_it_was_dow
     ledger = meta["ledger"]
     assert meta["incomplete"] is None and meta["replayed_ticks"] > 10
     assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
-    sc = load_scenario("reference").scaled(scale)
-    ref = run_method(sc, parse_method("random"), 6, scale, tmp_path)
-    ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
-    assert list(ours["task_id"]) == [r.task_id for r in ref.records] and ledger["completed"] == len(ref.records)
-    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+    assert_random_run_equals_inprocess(tmp_path / "out", 6, scale)
     assert processes_of(dep) == []
 
 
@@ -339,11 +345,7 @@ def test_a_router_restart_mid_run_changes_no_result(tmp_path: Path) -> None:
     ledger = meta["ledger"]
     assert meta["incomplete"] is None and meta["pt"]["lost_states"] == 0 and meta["pt"]["restored_states"] == 0
     assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
-    sc = load_scenario("reference").scaled(scale)
-    ref = run_method(sc, parse_method("random"), 7, scale, tmp_path)
-    ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
-    assert list(ours["task_id"]) == [r.task_id for r in ref.records] and ledger["completed"] == len(ref.records)
-    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+    assert_random_run_equals_inprocess(tmp_path / "out", 7, scale)
     assert "the router is back after" in (tmp_path / "logs" / "pt.log").read_text()
     assert processes_of(dep) == []
 
@@ -387,12 +389,7 @@ def test_a_killed_rsu_is_restarted_and_restored_and_the_run_equals_an_undisturbe
     assert meta["incomplete"] is None and meta["pt"]["rsu_restores"] >= 1 and meta["pt"]["rsu_resyncs"] == 0
     ledger = meta["ledger"]
     assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
-    sc = load_scenario("reference").scaled(scale)
-    ref = run_method(sc, parse_method("random"), 4, scale, tmp_path)
-    ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
-    assert list(ours["task_id"]) == [r.task_id for r in ref.records] and ledger["completed"] == len(ref.records)
-    assert list(ours["action"]) == [r.action for r in ref.records]
-    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+    assert_random_run_equals_inprocess(tmp_path / "out", 4, scale)
     assert "RSU 5 restored at tick" in (tmp_path / "logs" / "pt.log").read_text()
     assert processes_of(dep) == []
 

@@ -16,7 +16,7 @@ from proto.messages import (
     Control,
     ControlReply,
     Done,
-    FailedTask,
+    DrawnTask,
     Held,
     Hold,
     RunInfo,
@@ -505,7 +505,7 @@ def test_a_run_the_pt_ends_early_records_its_cut_ticks_tasks_as_failed(sc, tmp_p
                              data_bits=1e6, action=0, latency_s=0.5, phase=0)
     orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=2, t=1.0, tasks=[done_metric], generated_total=1,
                                        server_rate_hz=[1e9] * 16, vehicles=1)))
-    cut = [FailedTask(sim_time=1.5, vehicle=f"veh000{i}", task_id=i, template=0, demand_cycles=1e9, data_bits=1e6,
+    cut = [DrawnTask(sim_time=1.5, vehicle=f"veh000{i}", task_id=i, template=0, demand_cycles=1e9, data_bits=1e6,
                       phase=0) for i in (1, 2)]
     why = "t = 1.5 s: RSU 4 was not back within 30 s (tick 3's offload failed; last: no answer)"
     orch.on_done(encode(Done(run_id="run-1", tick=3, t=1.5, tasks=3, incomplete=why, failed_tasks=cut)))
