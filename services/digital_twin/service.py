@@ -167,6 +167,10 @@ class JobCancelled(Exception):
     """The orchestrator cancelled the job (its training passed its deadline, or the run ended)."""
 
 
+MAX_HELD_JOBS = 2  # jobs whose Phi or trained agents the twin holds at once (~119 MB each for 65 agents)
+MAX_JOB_RECORDS = 1000  # ended jobs whose records it keeps (twin/status)
+
+
 class DigitalTwin:
     def __init__(self, transport: TwinTransport, sc: Scenario, seed: int, cancel_wait_s: float = 30.0):
         self.transport, self.sc, self.seed = transport, sc, seed
@@ -190,6 +194,8 @@ class DigitalTwin:
     def snapshot(self, trig: TwinTrigger) -> TwinJob:
         if trig.job_id in self.jobs:
             raise ProtoError(f"job {trig.job_id} exists")
+        if len(self.snapshots) + len(self.results) >= MAX_HELD_JOBS:  # each holds every agent's full state
+            raise ProtoError(f"the twin holds {MAX_HELD_JOBS} jobs' agent states already: sync or cancel one first")
         t0 = time.perf_counter()
         world = self.transport.world()
         status = self.transport.rsu_status(world.tick)
@@ -222,6 +228,8 @@ class DigitalTwin:
         self.triggers += 1
         with self.lock:
             self.jobs[trig.job_id] = job
+            for old in [j for j, v in self.jobs.items() if v.state in ("synced", "failed")][:-MAX_JOB_RECORDS]:
+                del self.jobs[old]  # the records of ended jobs, the newest kept
         self.snapshots[trig.job_id] = snap
         log.info("job %s: snapshot at t=%g s, %d agents, %.3f s (world and RSUs %.3f s, agent states %.3f s of "
                  "which decoding %.3f s)", trig.job_id, world.time_s, len(agents), time.perf_counter() - t0,

@@ -174,6 +174,11 @@ def test_refusals_change_nothing(phi) -> None:
     assert job.t_dt_s == sc.twin.t_dt_s  # no T_DT given: the scenario's
     with pytest.raises(ProtoError, match="exists"):
         twin.snapshot(TwinTrigger(job_id="j0"))
+    # a client asking for snapshot after snapshot under new ids cannot make it hold Phi after Phi
+    twin.snapshot(TwinTrigger(job_id="j1"))
+    with pytest.raises(ProtoError, match="holds 2 jobs' agent states already"):
+        twin.snapshot(TwinTrigger(job_id="j2"))
+    assert set(twin.jobs) == {"j0", "j1"} and set(twin.snapshots) == {"j0", "j1"}
 
 
 def test_settings_from_flags() -> None:
