@@ -119,7 +119,7 @@ def test_up_serves_rest_and_places_vehicles(deployment: Deployment) -> None:
     s = wait_for(lambda: (s := status(deployment.port)) and s["clock"]["t"] > 5 and len(s["hosts"]) == 3 and s,
                  120, "the run to start on 3 vehicle containers")
     assert s["rsus"] == 16 and not s["clock"]["held"]
-    assert deployment.run_info().scenario["name"] == "compose-test@0.1"  # the mounted file, not a shipped one
+    assert deployment.run_info().scenario["name"] == "compose-test@0.15"  # the mounted file, not a shipped one
     assert set(s["vehicles"].values()) == set(s["hosts"])  # every container holds vehicles
     assert len(containers(deployment.env, "vehicle_agent")) == 3
 
