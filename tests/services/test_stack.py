@@ -221,13 +221,18 @@ def test_a_host_that_hangs_is_replaced_and_wakes_up_with_no_copy_left(tmp_path: 
         # the router cut its session off while it stalled: it reconnects, and the PT releases its stale copies
         # before it takes vehicles again
         wait_for(lambda: status(port)["hosts"] == ["host0", "host1"], 60, "the host to be back")
+        present = sorted(status(port)["vehicles"])
         svc = Service("probe", stack.endpoint, dep)
-        try:
-            replies = svc.session.get(svc.keys.agent_state_all, timeout=90)
-            answered = [str(r.ok.key_expr).split("/")[-2] for r in replies if r.ok is not None]
+        try:  # a few agents at a time (each ~1.8 MB): how many copies answer for each vehicle
+            copies = {}
+            for i in range(0, len(present), 8):
+                calls = {vid: svc.start_request(svc.keys.agent_state(vid), None, timeout=30) for vid in present[i:i + 8]}
+                copies.update({vid: sum(r.ok is not None for r in replies) for vid, replies in calls.items()})
         finally:
             svc.close()
-        assert victims and len(answered) == len(set(answered)) == len(status(port)["vehicles"])
+        still = set(status(port)["vehicles"])  # vehicles come and go with the phases meanwhile
+        assert victims and len(present) >= 45 and max(copies.values()) == 1  # never two copies
+        assert all(copies[vid] == 1 for vid in present if vid in still)
         assert status(port)["agent_states"]["restored_from_backup"] >= len(victims)
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
     meta = json.loads((tmp_path / "out" / "run.json").read_text())
