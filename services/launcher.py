@@ -58,6 +58,7 @@ class StackConfig:
     timings: str | None = None
     backup_every_s: float = 0.0  # periodic agent backups (a killed host's vehicles restart from them)
     rsu_restart_s: float | None = None  # how long the PT waits for a failed RSU to be back (its default when None)
+    twin_agent_window: int | None = None  # agent states the twin keeps in flight (its default when None)
     orchestrator_mode: str = "scheduled"  # scheduled | detect | manual
     k: int | None = None  # scheduled triggers per phase (None: manual triggers only)
     t_dt_s: float | None = None
@@ -182,7 +183,8 @@ class Stack:
         for _ in range(self.n_hosts):
             self.add_host()
         if c.twin:
-            self._spawn("twin", "services.digital_twin")
+            twin_args = [] if c.twin_agent_window is None else ["--agent-window", str(c.twin_agent_window)]
+            self._spawn("twin", "services.digital_twin", *twin_args)
         if c.orchestrator:
             o_args = ["--port", str(c.port), "--mode", c.orchestrator_mode]
             if c.k is not None:

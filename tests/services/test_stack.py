@@ -17,6 +17,7 @@ from helpers import METRIC_FAMILIES, http, status, wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
 from proto import decode_agent_blob
+from proto.messages import TwinStatus
 from services.common import Service
 from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
@@ -311,6 +312,35 @@ def test_a_twin_killed_in_training_fails_its_job_and_a_restarted_twin_syncs_the_
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
     meta = json.loads((tmp_path / "out" / "run.json").read_text())
     assert [j["state"] for j in meta["jobs"]] == ["failed", "synced"] and meta["incomplete"] is None
+    assert meta["ledger"]["unaccounted"] == 0 and meta["ledger"]["failed"] == 0
+    assert processes_of(dep) == []
+
+
+def test_a_twin_killed_during_a_sync_fails_its_job_and_the_run_goes_on(tmp_path: Path) -> None:
+    """SIGKILL the twin while it pushes a job's agents back (one agent state in flight at a time, so the sync lasts
+    long enough to be caught): the job fails, the agents it reached keep the twin's weights whole (each applies
+    all or nothing), the physical side runs on and the run ends with every task in the ledger."""
+    dep = "it-twin-sync-kill"
+    port, cfg = _manual_stack(tmp_path, dep, clock="realtime", speed=1.0, twin_agent_window=1)
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
+        probe = Service("probe", stack.endpoint, dep)
+        try:  # the twin's own status, asked directly (REST is too slow to catch a sync of a few seconds)
+            def syncing() -> bool:
+                twin = probe.request(probe.keys.twin("status"), None, TwinStatus, timeout=2)
+                return any(j.job_id == job and j.state == "syncing" for t in twin for j in t.jobs)
+
+            job = trigger(port, 2, "killed while syncing")
+            wait_for(syncing, 120, "the sync to be under way", step=0.005)
+            stack.kill("twin")
+        finally:
+            probe.close()
+        assert "no answer" in job_in(port, job, "failed", 150)["error"]
+        t = status(port)["clock"]["t"]
+        wait_for(lambda: status(port)["clock"]["t"] > t + 5, 30, "the physical side to run on")
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 300, "the run end", step=1)
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert [j["state"] for j in meta["jobs"]] == ["failed"] and meta["incomplete"] is None
     assert meta["ledger"]["unaccounted"] == 0 and meta["ledger"]["failed"] == 0
     assert processes_of(dep) == []
 
