@@ -285,12 +285,13 @@ class DigitalTwin:
         if job.state != "trained":
             raise ProtoError(f"job {job.job_id} is {job.state}, not trained")
         self._update(job.job_id, state="syncing")
-        t0, sent, applied, sent_bytes = time.perf_counter(), [], {}, [0]
+        t0, sent, applied, sent_bytes = time.perf_counter(), [], {}, 0
 
         def sending() -> Iterator[tuple[str, bytes]]:  # the transport takes a blob only to send it
+            nonlocal sent_bytes
             for vid, blob in self.sync_blobs(self.results.pop(job.job_id)):
                 sent.append(vid)
-                sent_bytes[0] += len(blob)
+                sent_bytes += len(blob)
                 yield vid, blob
 
         try:
@@ -303,7 +304,7 @@ class DigitalTwin:
         log.info("job %s: synced %d agents (%d not applied)", job.job_id, record["synced_agents"],
                  record["rejected_agents"], extra={"job": job.job_id})
         return self._update(job.job_id, state="synced", sync_wall_s=time.perf_counter() - t0,
-                            sync_bytes=sent_bytes[0], **record)
+                            sync_bytes=sent_bytes, **record)
 
     @staticmethod
     def _sync_record(sent: list[str], applied: dict[str, bool]) -> dict:

@@ -96,6 +96,7 @@ class OrchestratorSettings:
     twin_timeout_s: float = 120.0  # one twin/* query (a snapshot reads every agent)
     twin_wait_s: float = 120.0  # the twin must be up this soon before the run starts
     rsu_count_timeout_s: float = 2.0  # the liveliness query behind /api/v1/status's RSU count
+    pt_alive_timeout_s: float = 2.0  # the liveliness query that confirms a PT gone before it is declared lost
     sync_poll_s: float = 0.05  # how often the controller looks at the twin's training and its queued jobs
     train_deadline_s: float = 1800.0  # wall seconds a job may train; past it the twin cancels it and it fails
     done_wait_s: float = 10.0  # after the PT's end, how long the last ticks' metrics may still be arriving
@@ -264,6 +265,8 @@ class Link(Protocol):
 
     def rsus_alive(self) -> int: ...
 
+    def pt_alive(self) -> bool: ...
+
     def router_connected(self) -> bool: ...
 
 
@@ -285,6 +288,11 @@ class ZenohLink:
         replies = self.svc.session.liveliness().get(self.keys.alive_all("rsu"),
                                                     timeout=self.settings.rsu_count_timeout_s)
         return sum(1 for r in replies if r.ok)
+
+    def pt_alive(self) -> bool:
+        replies = self.svc.session.liveliness().get(self.keys.alive("pt", "pt"),
+                                                    timeout=self.settings.pt_alive_timeout_s)
+        return any(r.ok for r in replies)
 
     def _one(self, key: str, msg: Message | None, reply: type[M], timeout: float) -> M:
         replies = self.svc.request(key, msg, reply, timeout=timeout)
@@ -495,8 +503,17 @@ class Orchestrator:
             self.finish(self.done.incomplete)
         elif self.pt_lost is not None and self.done is None and not self.outputs_written and \
                 time.monotonic() - self.pt_lost >= self.settings.pt_lost_after_s and self.link.router_connected():
-            last = self.ledger.last_tick()
-            self.finish(f"the PT was lost after t = {last[1]:g} s (tick {last[0]}): its liveliness token is gone")
+            self._declare_pt_lost_unless_there()
+
+    def _declare_pt_lost_unless_there(self) -> None:
+        """Ask for the PT's token before ending the run: after a router restart under load, the token's return
+        can reach this session's liveliness subscriber late or not at all, while a query sees it."""
+        if self.link.pt_alive():
+            self.pt_lost = None
+            log.warning("the PT's token is there when asked: the run goes on")
+            return
+        last = self.ledger.last_tick()
+        self.finish(f"the PT was lost after t = {last[1]:g} s (tick {last[0]}): its liveliness token is gone")
 
     def _all_ticks_in(self) -> bool:
         """Whether every tick before the PT's end is recorded (a restarted orchestrator may get the end before

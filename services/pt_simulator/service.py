@@ -341,9 +341,7 @@ class PhysicalTwin:
         """An incomplete run's cut tick: its tasks, each to be recorded once as failed."""
         if self.incomplete is None:
             return []
-        return [DrawnTask(sim_time=r.sim_time, vehicle=r.vehicle, task_id=r.task_id, template=r.template,
-                           demand_cycles=r.demand_cycles, data_bits=r.data_bits, phase=r.phase)
-                for r in self.loop.unresolved()]
+        return [DrawnTask(**{f: getattr(r, f) for f in DrawnTask.model_fields}) for r in self.loop.unresolved()]
 
     def write_timings(self, path: str) -> None:
         """Per-tick round-trip times of the run (JSON), for `twinloop bench`."""

@@ -59,6 +59,7 @@ class FakeLink:
         self.twin_jobs: dict[str, TwinJob] = {}
         self.after_train = "trained"  # the state twin/status reports once a job trains
         self.failing: set[str] = set()  # pt ops / twin ops that raise
+        self.pt_token = True  # whether a liveliness query finds the PT's token
 
     def pt(self, msg: Control) -> ControlReply:
         if msg.op in self.failing:
@@ -91,6 +92,9 @@ class FakeLink:
 
     def rsus_alive(self) -> int:
         return 16
+
+    def pt_alive(self) -> bool:
+        return self.pt_token
 
     def at(self, t: float) -> None:
         """The PT's clock is at t (and held there)."""
@@ -487,6 +491,11 @@ def test_a_pt_lost_before_the_runs_end_ends_it_incomplete_with_what_was_recorded
     orch.on_pt_alive(False)
     orch.step()
     assert not orch.outputs_written  # not yet gone for pt_lost_after_s
+    time.sleep(0.25)
+    orch.step()
+    assert not orch.outputs_written and orch.pt_lost is None  # gone long enough, but a query still finds it
+    orch.on_pt_alive(False)
+    link.pt_token = False
     time.sleep(0.25)
     orch.step()
     assert orch.outputs_written and orch.incomplete == f"the PT was lost after t = {t0:g} s (tick 51): its " \
