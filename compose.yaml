@@ -1,7 +1,8 @@
 # TwinLoop on Docker Compose: the same system as `twinloop up`, one container per service.
 #
-#   make images                                   # build (online, or offline where nothing can be pulled)
-#   docker compose up -d --scale vehicle_agent=3  # run; REST on http://127.0.0.1:8080 (docs at /docs)
+#   make images                                   # build (online, or offline where nothing can be pulled);
+#                                                 # also writes secrets/rest_token (mutating REST calls need it)
+#   docker compose up -d --scale vehicle_agent=3  # run; dashboard on http://127.0.0.1:8080/, API docs at /docs
 #   docker compose up -d --scale vehicle_agent=5  # rescale mid-run: vehicles move with their agent state
 #   docker compose down                           # stop; the results volume stays (down -v removes it too)
 #
@@ -95,6 +96,11 @@ services:
       - --mode=${TWINLOOP_MODE:-scheduled}
       - --k=${TWINLOOP_K:-1}
       - --out=/results
+    environment:
+      <<: *env
+      TWINLOOP_REST_TOKEN_FILE: /run/secrets/rest_token   # it binds beyond loopback: the token is required
+      TWINLOOP_ALLOWED_HOSTS: ${TWINLOOP_ALLOWED_HOSTS:-}   # Host names to answer besides loopback's
+    secrets: [rest_token]
     ports:
       - "${TWINLOOP_HTTP_BIND:-127.0.0.1}:${TWINLOOP_PORT:-8080}:8080"
     volumes:
@@ -106,6 +112,10 @@ services:
       pt_simulator: {condition: service_healthy}
       rsu_server: {condition: service_healthy}
       digital_twin: {condition: service_healthy}
+
+secrets:
+  rest_token:                 # `make secrets` (and `make images`) writes one; send it as Authorization: Bearer
+    file: ${TWINLOOP_SECRETS_DIR:-./secrets}/rest_token
 
 volumes:
   results:                    # tasks.csv, table.md, plots, run.json of the run

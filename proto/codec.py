@@ -24,7 +24,8 @@ from pydantic import BaseModel, ValidationError
 
 from twinloop.errors import InputError
 
-PROTO_VERSION = 3  # 2: RunInfo.run_id, TickMetrics.generated_total (the task ledger); 3: RSU restore and epochs
+PROTO_VERSION = 4  # 2: RunInfo.run_id, TickMetrics.generated_total (the task ledger); 3: RSU restore and epochs;
+# 4: pt/fleet (FleetPositions) and the agent-state counts in TickMetrics (the dashboard)
 _LIMITS = {"max_bin_len": 512 * 2**20, "max_str_len": 2**20, "max_array_len": 2**20, "max_map_len": 2**16}
 log = logging.getLogger("twinloop.proto")
 

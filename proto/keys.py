@@ -45,6 +45,10 @@ class Keys:
         return f"{self.root}/pt/control"
 
     @property
+    def pt_fleet(self) -> str:  # publication (droppable), at most a few times a wall second: vehicle positions
+        return f"{self.root}/pt/fleet"
+
+    @property
     def pt_held(self) -> str:  # publication: the PT reached a hold tick and waits
         return f"{self.root}/pt/held"
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 
 def _finite(x: float) -> float:
@@ -287,6 +287,25 @@ class TickMetrics(Message):
     decide_ms: NonNeg | None = None  # the tick's legs when it had tasks: decisions, offloads, outcomes
     offload_ms: NonNeg | None = None
     outcome_ms: NonNeg | None = None
+    lost_states: int = Field(0, ge=0)  # so far in the run: vehicles re-homed with a fresh agent
+    restored_states: int = Field(0, ge=0)  # so far in the run: vehicles re-homed from their last backup
+
+
+class FleetPositions(Message):
+    """pt/fleet (monitoring: the dashboard's map): where every vehicle is at the end of a tick."""
+
+    run_id: str = Field(min_length=1)
+    tick: int = Field(ge=0)
+    t: NonNeg
+    vehicles: list[Vid]
+    x: list[Finite]
+    y: list[Finite]
+
+    @model_validator(mode="after")
+    def _columns_align(self) -> FleetPositions:
+        if not len(self.vehicles) == len(self.x) == len(self.y):
+            raise ValueError(f"{len(self.vehicles)} vehicles with {len(self.x)} x and {len(self.y)} y")
+        return self
 
 
 # ---- snapshot and twin --------------------------------------------------------------------------

@@ -14,6 +14,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -271,10 +272,13 @@ def bench_compose(repeats: int = 3, vehicle_agents: int = 3) -> dict:
             return {"name": "compose", "skipped": f"no image {tag}; run `make images` first"}
         sizes[image] = round(int(out.stdout) / 1e9, 2)
     ready, first_tick, down = [], [], []
+    secrets = Path(tempfile.mkdtemp(prefix="twinloop-bench-secrets-"))  # the REST token compose mounts
+    (secrets / "rest_token").write_text(f"bench-{os.urandom(16).hex()}\n")
+    (secrets / "rest_token").chmod(0o644)
     for _ in range(repeats):
         port = free_port()
         env = {**os.environ, "TWINLOOP_PROJECT": "twinloop-bench", "TWINLOOP_PORT": str(port),
-               "TWINLOOP_ZENOH_PORT": str(free_port()), "TWINLOOP_MODE": "manual"}
+               "TWINLOOP_ZENOH_PORT": str(free_port()), "TWINLOOP_MODE": "manual", "TWINLOOP_SECRETS_DIR": str(secrets)}
         compose = ["docker", "compose", "--project-directory", str(root)]
         t0 = time.perf_counter()
         subprocess.run([*compose, "up", "-d", "--scale", f"vehicle_agent={vehicle_agents}", "--wait"],
@@ -358,3 +362,55 @@ def bench_soak(sizes: tuple[int, ...] = (500,), wall_s: float = 1800.0, sample_s
             "tick_ms_p99": round(_pct(tick_ms, 99), 1), "tasks": ledger["completed"],
             "unaccounted": ledger["unaccounted"], "rss_growth_mb_max": max(growth), "processes": per_process,
             "rss_total_mb_end": round(sum(samples[-1][1].values()), 1)}
+
+
+def _read_stream(url: str, stop: threading.Event, events: list[int]) -> None:
+    """A dashboard page's share of the server's work: its event stream, read to the end (reconnecting as the
+    browser does); events[0] counts the events."""
+    while not stop.is_set():
+        try:
+            with urllib.request.urlopen(url, timeout=10) as stream:
+                for line in stream:
+                    if line.startswith(b"data:"):
+                        events[0] += 1
+                    if stop.is_set():
+                        return
+        except OSError:
+            stop.wait(1.0)
+
+
+def bench_dashboard(repeats: int = 3, sizes: tuple[int, ...] = (250,), wall_s: float = 60.0,
+                    vehicle_hosts: int = 2) -> dict:
+    """What open dashboards cost the simulation: realtime runs at 1x of N learning vehicles (every process, the
+    orchestrator recording), alternately with no page and with two pages' event streams open for the whole run;
+    the PT's tick time (its three legs) per run, and the medians' ratio with / without."""
+    n, runs = sizes[0], []
+    for i in range(2 * repeats):
+        pages = 2 if i % 2 else 0
+        with tempfile.TemporaryDirectory() as tmp:
+            path, _ = _fleet_scenario(Path(tmp), n, [("fleet", 0.0, wall_s, False)])
+            cfg = _config(Path(tmp), scenario=str(path), clock="realtime", speed=1.0, vehicle_hosts=vehicle_hosts,
+                          orchestrator_mode="manual", out_dir=str(Path(tmp) / "out"))
+            stop, counts = threading.Event(), [[0] for _ in range(pages)]
+            with Stack(cfg) as stack:
+                readers = [threading.Thread(target=_read_stream, daemon=True, args=(
+                    f"http://127.0.0.1:{cfg.port}/api/v1/dashboard/stream", stop, c)) for c in counts]
+                for r in readers:
+                    r.start()
+                stack.wait_for(Path(tmp) / "timings.json")
+                stop.set()
+            t = json.loads((Path(tmp) / "timings.json").read_text())
+        rows = [dict(zip(t["columns"], r, strict=True)) for r in t["rows"]]
+        tick_ms = [r["decide_ms"] + r["offload_ms"] + r["outcome_ms"] for r in rows]
+        runs.append({"pages": pages, "events_per_page": [c[0] for c in counts], "late_ticks": t["late_ticks"],
+                     "tick_ms_median": round(_pct(tick_ms, 50), 2), "tick_ms_p99": round(_pct(tick_ms, 99), 2)})
+        print(json.dumps({"name": "dashboard.partial", **runs[-1]}), flush=True)
+
+    def median(pages: int, key: str) -> float:
+        return statistics.median(r[key] for r in runs if r["pages"] == pages)
+
+    return {"name": "dashboard", "vehicles": n, "wall_s": wall_s, "repeats": repeats, "runs": runs,
+            **{f"{key}_{label}": median(p, key) for key in ("tick_ms_median", "tick_ms_p99")
+               for p, label in ((0, "no_page"), (2, "two_pages"))},
+            "tick_median_ratio": round(median(2, "tick_ms_median") / median(0, "tick_ms_median"), 3),
+            "tick_p99_ratio": round(median(2, "tick_ms_p99") / median(0, "tick_ms_p99"), 3)}

@@ -204,15 +204,21 @@ class Service:
     def watch_alive(self, key: str, callback: Callable[[bool], None]) -> None:
         """callback(True) when a liveliness token on `key` appears (also one there already), callback(False) when
         it goes: its process closed, or the router lost it (a killed process: after the session lease)."""
+        self.watch_tokens(key, lambda _key, alive: callback(alive))
+
+    def watch_tokens(self, pattern: str, callback: Callable[[str, bool], None]) -> None:
+        """As watch_alive, for every token matching `pattern`: callback(its key, whether it is there)."""
         self._entities.append(self.session.liveliness().declare_subscriber(
-            key, lambda sample: callback(sample.kind == zenoh.SampleKind.PUT), history=True))
+            pattern, lambda sample: callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT),
+            history=True))
 
     def token(self, key: str) -> None:
         self._entities.append(self.session.liveliness().declare_token(key))
 
-    def publisher(self, key: str, history: int = 0):
+    def publisher(self, key: str, history: int = 0, droppable: bool = False):
         """history > 0: keep the last `history` samples for subscribers that come late or missed some (a
-        restarted orchestrator recovers the ticks published while it was down)."""
+        restarted orchestrator recovers the ticks published while it was down). droppable: a sample that
+        cannot be sent at once is dropped (monitoring), instead of blocking the publisher until it can."""
         if history > 0:
             pub = zenoh.ext.declare_advanced_publisher(
                 self.session, key, congestion_control=zenoh.CongestionControl.BLOCK,
@@ -220,7 +226,8 @@ class Service:
                 sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=HISTORY_HEARTBEAT_S,
                                                                     sporadic_heartbeat=None))
         else:
-            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP if droppable
+                                                 else zenoh.CongestionControl.BLOCK)
         self._entities.append(pub)
         return pub
 

@@ -19,18 +19,22 @@ from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario, load_scenario, parse_scenario
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     import pytest
 
     from services.common import Service
+    from services.launcher import StackConfig
     from twinloop.methods import MethodResult
     from twinloop.mobility import SumoMobility
 
 
-def http(port: int, path: str, body: dict | None = None) -> tuple[int, dict]:
-    """(status, JSON body) of a GET (or a POST with `body`) on 127.0.0.1:port; (0, {}) when nothing answers."""
+def http(port: int, path: str, body: dict | None = None, token: str | None = None) -> tuple[int, dict]:
+    """(status, JSON body) of a GET (or a POST with `body`, carrying the REST `token` if given) on 127.0.0.1:port;
+    (0, {}) when nothing answers."""
+    headers = {"Content-Type": "application/json", **({"Authorization": f"Bearer {token}"} if token else {})}
     req = urllib.request.Request(f"http://127.0.0.1:{port}{path}", method="POST" if body is not None else "GET",
-                                 data=json.dumps(body).encode() if body is not None else None,
-                                 headers={"Content-Type": "application/json"})
+                                 data=json.dumps(body).encode() if body is not None else None, headers=headers)
     try:
         with urllib.request.urlopen(req, timeout=15) as r:
             return r.status, json.loads(r.read())
@@ -59,6 +63,17 @@ def status(port: int) -> dict:
 
 # ---- scenarios (tests/core/test_engine.py, test_twin.py) ----------------------------------------------------
 SMALL_AGENT = dict(hidden=32, head_hidden=16, buffer_size=64, batch_size=4, learning_starts=4)
+
+
+def manual_stack(tmp_path: Path, deployment: str, **settings) -> tuple[int, StackConfig]:
+    """(REST port, config) of a 1/20-length reference run with one host and REST-only triggers."""
+    from services.launcher import StackConfig, free_port
+
+    port = free_port()
+    return port, StackConfig(**{"scenario": "reference", "time_scale": 0.05, "vehicle_hosts": 1,
+                                "zenoh_port": free_port(), "port": port, "deployment": deployment,
+                                "orchestrator_mode": "manual", "out_dir": str(tmp_path / "out"),
+                                "log_dir": str(tmp_path / "logs"), **settings})
 
 
 def grid_scenario(scale: float = 1.0, small_agent: bool = False, base: str = "reference", **top) -> Scenario:

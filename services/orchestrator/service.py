@@ -17,8 +17,11 @@ the unit tests).
 from __future__ import annotations
 
 import argparse
+import hmac
+import ipaddress
 import logging
 import math
+import os
 import queue
 import threading
 import time
@@ -26,19 +29,21 @@ import uuid
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal, Protocol, TypeVar
+from typing import Annotated, Protocol, TypeVar
 
 import uvicorn
-from fastapi import FastAPI, HTTPException, Response
+from fastapi import Depends, FastAPI, HTTPException, Response, Security
 from fastapi.exceptions import RequestValidationError
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi_offline import FastAPIOffline
-from pydantic import BaseModel, Field
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from proto import Keys, ProtoError, RejectCounter, decode
 from proto.messages import (
     Control,
     ControlReply,
     Done,
+    FleetPositions,
     Held,
     Hold,
     Message,
@@ -58,9 +63,37 @@ from services.common import (
     fetch_run_info,
     setup_logging,
 )
+from services.orchestrator import dashboard
+from services.orchestrator.dashboard import (
+    CachedState,
+    CountersView,
+    DashboardSettings,
+    DashboardState,
+    EventMark,
+    LiveMonitor,
+)
 from services.orchestrator.ledger import FILE as LEDGER_FILE
-from services.orchestrator.ledger import Ledger, LedgerView
+from services.orchestrator.ledger import Ledger
 from services.orchestrator.metrics import CONTENT_TYPE, MetricsExporter
+from services.orchestrator.views import (
+    AgentStatesView,
+    ClockView,
+    DetectorView,
+    EventKind,
+    EventView,
+    Health,
+    JobView,
+    Mode,
+    PhaseRow,
+    PhaseView,
+    Problem,
+    Source,
+    StatusView,
+    TriggerAccepted,
+    TriggerRequest,
+    TwinUnavailable,
+    ValidationProblem,
+)
 from twinloop import report
 from twinloop.detector import ChangeDetector
 from twinloop.records import RunRecords, TaskRecord
@@ -69,10 +102,38 @@ from twinloop.schedule import TwinJobSlot, TwinPlan, TwinSchedule
 
 log = logging.getLogger("twinloop.orchestrator")
 M = TypeVar("M", bound=Message)
-Mode = Literal["scheduled", "detect", "manual"]
-JobState = Literal["queued", "waiting for a tick boundary", "training", "synced", "skipped", "failed"]
-Source = Literal["scheduled", "rest", "detect"]
-EventKind = Literal["trigger", "sync", "skipped"]
+
+
+# ---- who may call ----------------------------------------------------------------------------------
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+BEARER = HTTPBearer(auto_error=False, description="the deployment's REST token (required where one is set)")
+MIN_TOKEN_CHARS = 16
+
+
+def is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def rest_token(path: str | None, env_value: str | None) -> str | None:
+    """The REST token: a file's (a compose secret) or the environment's, stripped; None for none. A token shorter
+    than MIN_TOKEN_CHARS, or a file that cannot be read, is refused (ValueError) rather than run unprotected."""
+    if path:
+        try:
+            value = Path(path).read_text().strip()
+        except OSError as exc:
+            raise ValueError(f"the REST token file {path}: {exc.strerror}") from None
+    else:
+        value = (env_value or "").strip()
+    if not value:
+        if path:
+            raise ValueError(f"the REST token file {path} is empty")
+        return None
+    if len(value) < MIN_TOKEN_CHARS:
+        raise ValueError(f"the REST token has {len(value)} characters: at least {MIN_TOKEN_CHARS} are needed")
+    return value
 
 
 # ---- settings -----------------------------------------------------------------------------------
@@ -100,6 +161,10 @@ class OrchestratorSettings:
     sync_poll_s: float = 0.05  # how often the controller looks at the twin's training and its queued jobs
     train_deadline_s: float = 1800.0  # wall seconds a job may train; past it the twin cancels it and it fails
     done_wait_s: float = 10.0  # after the PT's end, how long the last ticks' metrics may still be arriving
+    shutdown_grace_s: float = 2.0  # on SIGTERM, how long open requests (a dashboard's stream) may go on
+    status_refresh_s: float = 0.5  # how often the status thread asks the PT, the twin and the RSUs' tokens
+    rest_token: str | None = None  # a bearer token every mutating route requires (required beyond loopback)
+    allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES  # Host headers answered (DNS rebinding gets 400)
     pt_lost_after_s: float = 15.0  # the PT's token gone this long (a router restart brings it back sooner): lost
 
     @classmethod
@@ -111,7 +176,13 @@ class OrchestratorSettings:
         p.add_argument("--t-dt", type=float, default=None, help="T_DT per trigger (simulated s)")
         p.add_argument("--multi", action="store_true", help="scheduled and detected jobs: every what-if scenario")
         p.add_argument("--exploit", action="store_true", help="after a sync every agent acts at tau_min")
-        p.add_argument("--host", default=cls.host, help="REST bind address")
+        p.add_argument("--host", default=cls.host, help="REST bind address (beyond loopback: a token is required)")
+        p.add_argument("--rest-token-file", default=os.environ.get("TWINLOOP_REST_TOKEN_FILE"), metavar="PATH",
+                       help="the REST token, from a file such as a compose secret (env TWINLOOP_REST_TOKEN_FILE; "
+                            "else env TWINLOOP_REST_TOKEN)")
+        p.add_argument("--allowed-host", action="append", default=None, metavar="NAME",
+                       help="a Host header to answer besides loopback's names (repeatable; env "
+                            "TWINLOOP_ALLOWED_HOSTS, comma-separated)")
         p.add_argument("--port", type=int, default=cls.port, help="REST port")
         p.add_argument("--out", default=None, help="write the run's outputs here when it ends (run.json last)")
         p.add_argument("--pt-timeout", type=float, default=cls.pt_timeout_s, metavar="S")
@@ -129,127 +200,19 @@ class OrchestratorSettings:
             p.error("--t-dt must be a positive number of simulated seconds")
         if not a.train_deadline > 0:
             p.error("--train-deadline must be positive")
+        try:
+            token = rest_token(a.rest_token_file, os.environ.get("TWINLOOP_REST_TOKEN"))
+        except ValueError as exc:
+            p.error(str(exc))
+        if token is None and not is_loopback(a.host):
+            p.error(f"--host {a.host} reaches beyond loopback: set a REST token (TWINLOOP_REST_TOKEN, or "
+                    "--rest-token-file / TWINLOOP_REST_TOKEN_FILE)")
+        extra = a.allowed_host or [h for h in os.environ.get("TWINLOOP_ALLOWED_HOSTS", "").split(",") if h.strip()]
         return cls(mode=a.mode, k=a.k, t_dt=a.t_dt, multi=a.multi, exploit=a.exploit, host=a.host, port=a.port,
                    out=Path(a.out) if a.out else None, connect=a.connect, deployment=a.deployment,
                    log_level=a.log_level, log_format=a.log_format, pt_timeout_s=a.pt_timeout, twin_timeout_s=a.twin_timeout,
-                   twin_wait_s=a.twin_wait, sync_poll_s=a.sync_poll, train_deadline_s=a.train_deadline)
-
-
-# ---- REST contract ------------------------------------------------------------------------------
-class TriggerRequest(BaseModel):
-    t_dt_s: float | None = Field(None, gt=0, le=100_000, description="twin training budget (simulated s)")
-    scenarios: int = Field(1, ge=1, le=16, description="1: single scenario; more: the scenario's multi list")
-    exploit: bool = Field(False, description="agents act at tau_min after the sync")
-    reason: str = Field("manual", max_length=200)
-
-
-class TriggerAccepted(BaseModel):
-    job_id: str
-    state: JobState
-
-
-class JobView(BaseModel):
-    job_id: str
-    source: Source
-    reason: str
-    state: JobState
-    trigger_t: float | None = None
-    sync_t: float | None = None
-    synced_agents: int = 0
-    twin: TwinJob | None = Field(None, description="the twin's record of the job (after its snapshot)")
-    error: str = ""
-
-
-class EventView(BaseModel):
-    """A twin trigger, sync or skipped trigger, at the simulated time it happened."""
-
-    kind: EventKind
-    time_s: float
-    job: str
-    agents: int | None = Field(None, description="trigger: agents in the snapshot; sync: agents synced")
-
-
-class Health(BaseModel):
-    status: Literal["ok"] = "ok"
-
-
-class ClockView(BaseModel):
-    tick: int
-    t: float
-    held: bool
-    done: bool
-
-
-class PhaseView(BaseModel):
-    index: int
-    name: str
-
-
-class AgentStatesView(BaseModel):
-    lost: int = Field(description="vehicles of failed hosts restarted with a fresh agent")
-    restored_from_backup: int = Field(description="vehicles of failed hosts restarted from their last backup")
-
-
-class TwinUnavailable(BaseModel):
-    error: str
-
-
-class DetectionView(BaseModel):
-    t: float
-    feature: str
-    change: float
-
-
-class DetectorView(BaseModel):
-    window_s: float
-    thresholds: dict[str, float]
-    reference: dict[str, float] | None
-    last_window: dict[str, float] | None
-    detections: list[DetectionView]
-
-
-class StatusView(BaseModel):
-    clock: ClockView
-    phase: PhaseView
-    vehicles: dict[str, str] = Field(description="vehicle id -> its host")
-    hosts: list[str]
-    rsus: int = Field(description="RSU processes alive")
-    late_decisions: int
-    agent_states: AgentStatesView
-    mode: Mode
-    twin: TwinStatus | TwinUnavailable
-    jobs: list[JobView]
-    detector: DetectorView
-    outputs_written: bool = Field(description="the run's output files are complete")
-    rejected_payloads: dict[str, int] = Field(description="per key, payloads refused as malformed")
-    ledger: LedgerView
-
-
-class PhaseRow(BaseModel):
-    """One row of the live phase table; a statistic of a phase without tasks is null."""
-
-    method: str
-    phase: str
-    n: int
-    n_nonfinite: int
-    seeds: int
-    mean: float | None
-    p90: float | None
-    p99: float | None
-
-
-class Problem(BaseModel):
-    detail: str
-
-
-class FieldProblem(BaseModel):
-    loc: list[str | int]
-    msg: str
-    type: str
-
-
-class ValidationProblem(BaseModel):
-    detail: list[FieldProblem]
+                   twin_wait_s=a.twin_wait, sync_poll_s=a.sync_poll, train_deadline_s=a.train_deadline,
+                   rest_token=token, allowed_hosts=(*LOOPBACK_NAMES, *(h.strip() for h in extra)))
 
 
 # ---- the Zenoh side -----------------------------------------------------------------------------
@@ -301,6 +264,17 @@ class ZenohLink:
         return replies[0]
 
 
+@dataclass(frozen=True)
+class BusView:
+    """What /api/v1/status shows of the other processes, as the status thread last asked them."""
+
+    pt: ControlReply | None
+    pt_error: str  # why the last question to the PT failed ("" when it answered)
+    pt_at: float  # time.monotonic() of the PT's last answer
+    twin: TwinStatus | TwinUnavailable
+    rsus: int
+
+
 # ---- the controller -----------------------------------------------------------------------------
 class Orchestrator:
     def __init__(self, link: Link, info: RunInfo, settings: OrchestratorSettings):
@@ -319,6 +293,8 @@ class Orchestrator:
         self.events: list[EventView] = [EventView.model_validate(e) for e in self.ledger.events()]
         self.jobs: dict[str, JobView] = {j: JobView.model_validate(v) for j, v in self.ledger.jobs().items()}
         self.taken_up_tick = self.ledger.last_tick()[0]  # 0 for a fresh run
+        self.monitor = LiveMonitor(self.sc, self.ledger.tasks())  # the dashboard's
+        self.dashboard_state = CachedState(self._dashboard_state, DashboardSettings().stream_period_s / 2)
         self.replayed_ticks = 0  # ticks of the PT's metrics history recorded before (by a predecessor)
         self.detector_tick = 0  # the last tick the detector saw
         self._done_seen: float | None = None  # time.monotonic() when the controller first saw the PT's end
@@ -335,6 +311,7 @@ class Orchestrator:
         self.incomplete: str | None = None  # why the run ended before its end, if it did
         self.outputs_written = False
         self.controller_error: str | None = None  # set if the controller loop died: the process is not live
+        self.bus_view: BusView | None = None  # what /api/v1/status shows of the PT, twin and RSUs (status thread)
         self._write_lock = threading.Lock()
 
     # ---- Zenoh callbacks: decode and store only -------------------------------------------------
@@ -345,6 +322,9 @@ class Orchestrator:
                 raise ProtoError(f"TickMetrics: a task's phase is not one of the scenario's {len(self.sc.phases)}")
             if len(m.server_rate_hz) != self.sc.n_servers:
                 raise ProtoError(f"TickMetrics: {len(m.server_rate_hz)} server rates, expected {self.sc.n_servers}")
+            if m.server_load_cycles and len(m.server_load_cycles) != self.sc.n_servers:  # the dashboard indexes it
+                raise ProtoError(f"TickMetrics: {len(m.server_load_cycles)} server loads, "
+                                 f"expected {self.sc.n_servers}")
         except ProtoError as exc:
             self.link.rejects.reject(self.keys.metrics_tasks, str(exc))
             return
@@ -354,6 +334,7 @@ class Orchestrator:
             refused = self.ledger.record_tick(m.tick, m.t, m.generated_total,
                                               [TaskRecord(**t.model_dump()) for t in m.tasks])
             self.metrics.observe_tick(m)
+            self.monitor.observe_tick(m)
             if refused:
                 self.link.rejects.reject(self.keys.metrics_tasks, f"tasks {refused[:5]} are recorded already: not again")
         if self.settings.mode == "detect" and m.tick > self.detector_tick:  # in tick order (history, then live)
@@ -380,6 +361,24 @@ class Orchestrator:
             self.done = self._this_run(decode(payload, Done))
         except ProtoError as exc:
             self.link.rejects.reject(self.keys.pt_done, str(exc))
+
+    def on_fleet(self, payload: bytes) -> None:
+        try:
+            self.monitor.observe_fleet(self._this_run(decode(payload, FleetPositions)))
+        except ProtoError as exc:
+            self.link.rejects.reject(self.keys.pt_fleet, str(exc))
+
+    def on_twin_progress(self, payload: bytes) -> None:
+        try:
+            self.monitor.observe_twin(decode(payload, TwinJob))
+        except ProtoError as exc:
+            self.link.rejects.reject(self.keys.twin_progress, str(exc))
+
+    def on_rsu_alive(self, key: str, alive: bool) -> None:
+        """An RSU's liveliness token came or went (Zenoh callback): the dashboard shows it up or down."""
+        name = key.rsplit("/", 1)[-1]
+        if name.isdigit():
+            self.monitor.observe_rsu(int(name), alive)
 
     def on_pt_alive(self, alive: bool) -> None:
         """The PT's liveliness token came or went (Zenoh callback): a PT gone before its run's end, and not back
@@ -430,6 +429,19 @@ class Orchestrator:
             self.events.append(event)
         self.ledger.add_event(event.model_dump(mode="json"))
 
+    def _dashboard_state(self) -> DashboardState:
+        events = [EventMark(method="services", kind=e.kind, time_s=e.time_s, job=e.job) for e in self.event_list()]
+        done = self.done
+        counters = CountersView(rejected_payloads=dict(self.link.rejects.counts), ledger=self.ledger.view())
+        if (tick := self.monitor.tick) is not None:
+            counters = counters.model_copy(update={"late_decisions": tick.late_decisions,
+                                                   "lost_states": tick.lost_states,
+                                                   "restored_states": tick.restored_states})
+        busy = self.schedule.busy
+        return self.monitor.state(self.label, self.info.seed, self.job_list(), busy.job_id if busy else None, events,
+                                  counters, done=done is not None or self.outputs_written,
+                                  incomplete=self.incomplete if self.outputs_written else None)
+
     def job_list(self) -> list[JobView]:
         with self.lock:
             return list(self.jobs.values())
@@ -450,6 +462,49 @@ class Orchestrator:
         except Exception as exc:
             self.controller_error = repr(exc)
             log.exception("the controller stopped")
+
+    def refresh_status(self) -> None:
+        """Ask the PT, the twin and the RSUs' tokens what /api/v1/status shows (the status thread, every
+        status_refresh_s): no REST request waits on the bus. A PT that does not answer keeps its last answer."""
+        try:
+            pt, pt_error, pt_at = self.link.pt(Control(op="status")), "", time.monotonic()
+        except Exception as exc:
+            last = self.bus_view
+            pt, pt_error, pt_at = (last.pt, str(exc), last.pt_at) if last else (None, str(exc), 0.0)
+        try:
+            twin: TwinStatus | TwinUnavailable = self.link.twin("status", None, TwinStatus)
+        except Exception as exc:
+            twin = TwinUnavailable(error=str(exc))
+        self.bus_view = BusView(pt=pt, pt_error=pt_error, pt_at=pt_at, twin=twin, rsus=self.link.rsus_alive())
+
+    def refresh_status_until_stopped(self) -> None:
+        while not self.stop.is_set():
+            try:
+                self.refresh_status()
+            except Exception:  # the next pass asks again; REST shows how old the last answer is
+                log.exception("refreshing the status failed")
+            self.stop.wait(self.settings.status_refresh_s)
+
+    def status_view(self) -> StatusView:
+        """/api/v1/status from the status thread's last answers and this process's own records; raises
+        RemoteError while the PT has not answered within pt_timeout_s (or never)."""
+        bus = self.bus_view
+        if bus is None or bus.pt is None:
+            raise RemoteError(bus.pt_error if bus is not None else "not asked yet")
+        age = time.monotonic() - bus.pt_at
+        if age > self.settings.pt_timeout_s + self.settings.status_refresh_s:
+            raise RemoteError(f"no answer for {age:.0f} s: {bus.pt_error}")
+        pt = bus.pt
+        return StatusView(
+            clock=ClockView(tick=pt.tick, t=pt.t, held=pt.held, done=pt.done),
+            phase=PhaseView(index=pt.phase, name=self.sc.phases[pt.phase].name),
+            vehicles=pt.vehicles, hosts=pt.hosts, rsus=bus.rsus, late_decisions=pt.late_decisions,
+            agent_states=AgentStatesView(lost=pt.lost_states, restored_from_backup=pt.restored_states),
+            mode=self.settings.mode, twin=bus.twin, jobs=self.job_list(),
+            detector=DetectorView.model_validate(self.detector.state()), outputs_written=self.outputs_written,
+            rejected_payloads=dict(self.link.rejects.counts), ledger=self.ledger.view(),
+            status_age_s=round(age, 3),
+        )  # fmt: skip
 
     def start(self) -> None:
         """Arm the scheduled holds still ahead of the PT's clock, then let the run start (the PT starts held, so
@@ -693,7 +748,9 @@ class Orchestrator:
                 return
             if self.settings.out is not None:
                 run = self.run_records()
-                meta = {"scenario": self.sc.name, "seed": self.info.seed, "mode": self.settings.mode,
+                meta = {"scenario": self.sc.name, "resolved_scenario": self.sc.model_dump(mode="json"),
+                        "label": self.label,
+                        "seed": self.info.seed, "mode": self.settings.mode,
                         "k": self.settings.k, "events": run.events,
                         "jobs": [j.model_dump(mode="json") for j in self.job_list()],
                         "detector": self.detector.state(), "rejected_payloads": dict(self.link.rejects.counts),
@@ -714,6 +771,16 @@ def make_app(orch: Orchestrator) -> FastAPI:
     # API docs work on an air-gapped edge site
     app = FastAPIOffline(title="TwinLoop orchestrator", version="1",
                   description="Digital-twin triggers, jobs, live metrics and results of a TwinLoop deployment.")
+    # a page on another site that rebinds its name to 127.0.0.1 sends its own Host: answered with 400
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(orch.settings.allowed_hosts))
+
+    def require_token(credentials: Annotated[HTTPAuthorizationCredentials | None, Security(BEARER)]) -> None:
+        expected = orch.settings.rest_token
+        if expected is None:
+            return
+        if credentials is None or not hmac.compare_digest(credentials.credentials.encode(), expected.encode()):
+            raise HTTPException(401, "this route needs the deployment's REST token (Authorization: Bearer ...)",
+                                headers={"WWW-Authenticate": "Bearer"})
 
     @app.get("/healthz", responses={503: {"model": Problem, "description": "the controller loop has stopped"}})
     def healthz() -> Health:
@@ -723,25 +790,14 @@ def make_app(orch: Orchestrator) -> FastAPI:
 
     @app.get("/api/v1/status", responses={503: {"model": Problem, "description": "the PT does not answer"}})
     def status() -> StatusView:
+        """The run as the status thread last saw it (`status_age_s` ago; it asks every status_refresh_s)."""
         try:
-            pt = orch.link.pt(Control(op="status"))
-        except Exception as exc:
+            return orch.status_view()
+        except RemoteError as exc:
             raise HTTPException(503, f"the PT does not answer: {exc}") from None
-        try:
-            twin: TwinStatus | TwinUnavailable = orch.link.twin("status", None, TwinStatus)
-        except Exception as exc:
-            twin = TwinUnavailable(error=str(exc))
-        return StatusView(
-            clock=ClockView(tick=pt.tick, t=pt.t, held=pt.held, done=pt.done),
-            phase=PhaseView(index=pt.phase, name=orch.sc.phases[pt.phase].name),
-            vehicles=pt.vehicles, hosts=pt.hosts, rsus=orch.link.rsus_alive(), late_decisions=pt.late_decisions,
-            agent_states=AgentStatesView(lost=pt.lost_states, restored_from_backup=pt.restored_states),
-            mode=orch.settings.mode, twin=twin, jobs=orch.job_list(),
-            detector=DetectorView.model_validate(orch.detector.state()), outputs_written=orch.outputs_written,
-            rejected_payloads=dict(orch.link.rejects.counts), ledger=orch.ledger.view(),
-        )  # fmt: skip
 
-    @app.post("/api/v1/twin/trigger", status_code=202, responses={
+    @app.post("/api/v1/twin/trigger", status_code=202, dependencies=[Depends(require_token)], responses={
+        401: {"model": Problem, "description": "a REST token is set and the request does not carry it"},
         409: {"model": Problem, "description": "the run has ended"},
         422: {"model": ValidationProblem, "description": "a field out of range, or `scenarios` neither 1 nor the "
                                                          "length of the scenario's what-if list"}})  # fmt: skip
@@ -787,6 +843,7 @@ def make_app(orch: Orchestrator) -> FastAPI:
         per host, RSU backlogs and rates, twin job times and sizes, rejected payloads per key and reason."""
         return Response(orch.metrics.render(), media_type=CONTENT_TYPE)
 
+    dashboard.mount(app, orch.sc, orch.dashboard_state, live=lambda: not orch.outputs_written)
     return app
 
 
@@ -801,13 +858,18 @@ def main(argv: list[str] | None = None) -> int:
                                    (keys.pt_done, orch.on_done, True)):
         svc.subscribe(key, lambda sample, callback=callback: callback(sample.payload.to_bytes()), history=history)
     svc.watch_alive(keys.alive("pt", "pt"), orch.on_pt_alive)
+    # the dashboard's: droppable monitoring, no history
+    svc.subscribe(keys.pt_fleet, lambda sample: orch.on_fleet(sample.payload.to_bytes()))
+    svc.subscribe(keys.twin_progress, lambda sample: orch.on_twin_progress(sample.payload.to_bytes()))
+    svc.watch_tokens(keys.alive_all("rsu"), orch.on_rsu_alive)
 
     def wait_for_twin() -> None:  # REST answers while the twin is still starting
         svc.wait_alive(keys.alive_all("twin"), 1, timeout=settings.twin_wait_s)
 
     server = uvicorn.Server(uvicorn.Config(make_app(orch), host=settings.host, port=settings.port,
-                                           log_level="warning"))
+                                           log_level="warning", timeout_graceful_shutdown=settings.shutdown_grace_s))
     threading.Thread(target=orch.run, args=(wait_for_twin,), name="controller", daemon=True).start()
+    threading.Thread(target=orch.refresh_status_until_stopped, name="status", daemon=True).start()
     server.run()  # handles SIGTERM/SIGINT itself
     orch.stop.set()
     svc.stop.set()

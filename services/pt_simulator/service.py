@@ -25,6 +25,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_blob
@@ -34,6 +35,7 @@ from proto.messages import (
     ControlReply,
     Done,
     DrawnTask,
+    FleetPositions,
     Held,
     Hold,
     PhaseAnnouncement,
@@ -87,6 +89,7 @@ class PtSettings:
     backup_timeout_s: float = 10.0  # a backup's replies: a vehicle moved meanwhile never answers
     agent_state_timeout_s: float = 60.0  # fetching one agent's state for the checkpoint
     metrics_history_ticks: int = 7200  # tick metrics kept for a restarted orchestrator (an hour at 0.5 s ticks)
+    fleet_period_s: float = 0.2  # wall seconds between two pt/fleet publications (the dashboard's map)
     timings: str | None = None
     sides: SideTimeouts = SideTimeouts()
     placement: PlacementSettings = PlacementSettings()
@@ -134,6 +137,8 @@ class PhysicalTwin:
         self._backup_thread: threading.Thread | None = None
         self._backups_logged = False
         self.clock_pub = svc.publisher(self.keys.pt_clock)
+        self.fleet_pub = svc.publisher(self.keys.pt_fleet, droppable=True)  # monitoring: never holds a tick up
+        self.fleet_due = 0.0  # time.monotonic() of the next pt/fleet publication
         # kept for a late orchestrator (a restarted one recovers what it missed): the run's ticks, at most
         self.metrics_pub = svc.publisher(self.keys.metrics_tasks,
                                          history=min(self.sc.last_tick + 1, settings.metrics_history_ticks))
@@ -298,10 +303,24 @@ class PhysicalTwin:
             generated_total=w.task_counter, server_rate_hz=w.server_rate.tolist(), vehicles=len(w.fleet),
             server_load_cycles=w.server_load.tolist(), vehicles_per_host=Counter(self.placement.host_of.values()),
             late_decisions=self.agents.late_decisions, decide_ms=legs and legs.decide_ms,
-            offload_ms=legs and legs.offload_ms, outcome_ms=legs and legs.outcome_ms)))
+            offload_ms=legs and legs.offload_ms, outcome_ms=legs and legs.outcome_ms,
+            lost_states=self.placement.lost_states, restored_states=self.placement.restored_states)))
+        self._publish_fleet()
         self.clock_pub.put(encode(Clock(tick=w.tick, t=w.t, phase=w.phase, vehicles=len(w.fleet),
                                         hosts=len(self.placement.hosts), late_decisions=self.agents.late_decisions)))
         self._handle_controls()
+
+    def _publish_fleet(self) -> None:
+        """The vehicles' positions, at most once per fleet_period_s of wall time (reading them changes nothing)."""
+        if (now := time.monotonic()) < self.fleet_due:
+            return
+        self.fleet_due = now + self.settings.fleet_period_s
+        w = self.world
+        xy = w.mobility.positions(w.fleet.ids) if len(w.fleet) else np.zeros((0, 2))
+        placed = np.isfinite(xy).all(axis=1)  # a vehicle SUMO has not inserted yet has no position
+        self.fleet_pub.put(encode(FleetPositions(
+            run_id=self.info.run_id, tick=w.tick, t=w.t, vehicles=[v for v, ok in zip(w.fleet.ids, placed, strict=True) if ok],
+            x=xy[placed, 0].tolist(), y=xy[placed, 1].tolist())))
 
     def run(self) -> None:
         self.placement.wait_for_hosts(self.settings.min_hosts)

@@ -91,8 +91,8 @@ def add_bench(sub: argparse._SubParsersAction) -> None:
     be.add_argument("names", nargs="*", help=f"{', '.join(plugins.benchmark_names())} (default: all)")
     be.add_argument("--repeats", type=int)
     be.add_argument("--time-scale", type=float, help="grid_wall: estimate from a scaled grid")
-    be.add_argument("--sizes", type=_sizes, metavar="N,N", help="fleet_realtime, twin_cycle, soak: fleet sizes")
-    be.add_argument("--wall-s", type=float, metavar="S", help="soak: wall seconds the run lasts (realtime at 1x)")
+    be.add_argument("--sizes", type=_sizes, metavar="N,N", help="fleet_realtime, twin_cycle, soak, dashboard: fleet sizes")
+    be.add_argument("--wall-s", type=float, metavar="S", help="soak, dashboard: wall seconds a run lasts (realtime at 1x)")
     be.add_argument("--steady-s", type=float, metavar="S",
                     help="fleet_realtime: run until every agent learns, then S more simulated seconds")
     be.add_argument("--gb", type=float, help="first_touch: GB each pass touches")

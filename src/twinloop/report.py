@@ -134,6 +134,25 @@ def latency_stats(latencies: np.ndarray) -> dict[str, float]:
     return {"mean": mean, "p90": percentile_rank(latencies, 0.90), "p99": percentile_rank(latencies, 0.99)}
 
 
+def latency_bins(sim_time: np.ndarray, latency: np.ndarray, bin_s: float) -> dict[str, np.ndarray]:
+    """Latency over time: per ``bin_s`` bin of sim_time that has tasks with a finite latency, its start
+    (``start_s``), task count (``n``), ``mean``, ``p90`` and ``p99`` (the reference's percentile rule)."""
+    sim_time = np.asarray(sim_time, dtype=np.float64)
+    latency = np.asarray(latency, dtype=np.float64)
+    sel = np.isfinite(latency) & np.isfinite(sim_time)
+    if not sel.any():
+        return {k: np.zeros(0, dtype=np.int64 if k == "n" else np.float64) for k in ("start_s", "n", *STATS)}
+    bins = np.floor(sim_time[sel] / bin_s).astype(np.int64)
+    bins -= min(bins.min(), 0)  # negative times (should not happen) start at bin 0
+    counts = np.bincount(bins)
+    sums = np.bincount(bins, weights=latency[sel])
+    filled = np.flatnonzero(counts)
+    per_bin = np.split(latency[sel][np.argsort(bins, kind="stable")], np.cumsum(counts[filled])[:-1])
+    return {"start_s": filled * bin_s, "n": counts[filled], "mean": sums[filled] / counts[filled],
+            "p90": np.array([percentile_rank(b, 0.90) for b in per_bin]),
+            "p99": np.array([percentile_rank(b, 0.99) for b in per_bin])}
+
+
 def phase_table(tasks: dict[str, np.ndarray], methods: list[str], phase_names: list[str]) -> list[dict]:
     """Per (method, phase) latency statistics, methods and phases in the given order.
 
@@ -338,18 +357,12 @@ def plot_trajectory(tasks: dict[str, np.ndarray], methods: list[str], out_path: 
     ax = fig.add_subplot()
     all_means = []
     for i, method in enumerate(methods):
-        sel = (method_col == method) & np.isfinite(latency) & np.isfinite(sim_time)
-        if not sel.any():
+        binned = latency_bins(sim_time[method_col == method], latency[method_col == method], bin_s)
+        if not len(binned["n"]):
             continue
-        bins = np.floor(sim_time[sel] / bin_s).astype(np.int64)
-        bins -= min(bins.min(), 0)  # negative times (should not happen) start at bin 0
-        counts = np.bincount(bins)
-        sums = np.bincount(bins, weights=latency[sel])
-        filled = counts > 0
-        means = sums[filled] / counts[filled]
-        centres = (np.flatnonzero(filled) + 0.5) * bin_s
-        ax.plot(centres, means, color=f"C{i % 10}", lw=1.2, label=labels.get(method, method))
-        all_means.append(means)
+        ax.plot(binned["start_s"] + 0.5 * bin_s, binned["mean"], color=f"C{i % 10}", lw=1.2,
+                label=labels.get(method, method))
+        all_means.append(binned["mean"])
 
     for bound in phase_bounds:
         ax.axvline(bound, color="grey", ls="--", lw=0.8)

@@ -8,10 +8,11 @@ from helpers import with_plugins
 import services.bench
 import services.engine
 import services.launcher
+import services.orchestrator.dashboard
 from twinloop import bench, cli, experiment, plugins
 
 BENCHMARKS = {"twin_whatif", "grid_wall", "decision_rtt", "zenoh_floor", "snapshot_sync", "services_ratio",
-              "fleet_realtime", "twin_cycle", "compose", "first_touch", "soak"}
+              "fleet_realtime", "twin_cycle", "compose", "first_touch", "soak", "dashboard"}
 
 
 def test_the_registry_finds_the_inprocess_and_services_engines() -> None:
@@ -36,8 +37,9 @@ def test_an_engine_registered_as_something_else_is_refused(monkeypatch: pytest.M
 
 def test_the_registry_finds_the_commands_up_among_them() -> None:
     found = plugins.commands()
-    assert set(found) >= {"experiment", "bench", "scenario", "up"}
+    assert set(found) >= {"experiment", "bench", "scenario", "up", "view"}
     assert found["up"] is services.launcher.add_up_command
+    assert found["view"] is services.orchestrator.dashboard.add_view_command
     assert found["experiment"] is cli.add_experiment
 
 

@@ -168,3 +168,35 @@ def test_plots_write_png(tmp_path):
     plot_trajectory(_as_tasks(task_rows), ["online", "dt", "missing"], traj, phase_bounds=[500.0],
                     events=events, bin_s=50.0, labels={"dt": "DT k=1"})
     assert traj.stat().st_size > 1000 and traj.read_bytes()[:8] == PNG_MAGIC
+
+
+def test_latency_bins_leave_out_bins_without_finite_latencies_and_follow_the_percentile_rule():
+    rng = np.random.default_rng(2)
+    # bin_s 2: bin 0 (0-2 s) and bins 3-4 (6-10 s) have tasks; bin 1 only NaN latencies; bin 2 none at all
+    t = np.concatenate([rng.uniform(0.0, 2.0, 7), [2.5, 3.9], rng.uniform(6.0, 10.0, 40)])
+    latency = np.concatenate([rng.exponential(2.0, 7), [math.nan, math.nan], rng.exponential(2.0, 40)])
+    latency[10] = math.nan  # a lost task among the others: skipped, not a NaN statistic
+    latency[11] = math.inf
+    t[12] = math.nan  # a task without a time: no bin
+    order = rng.permutation(len(t))  # the input's order does not matter
+    bins = report.latency_bins(t[order], latency[order], 2.0)
+    assert bins["start_s"].tolist() == [0.0, 6.0, 8.0] and bins["n"].dtype.kind == "i"
+    ok = np.isfinite(latency) & np.isfinite(t)
+    for k, start in enumerate(bins["start_s"]):
+        cell = latency[ok & (t >= start) & (t < start + 2.0)]
+        assert bins["n"][k] == cell.size > 0
+        assert bins["mean"][k] == pytest.approx(cell.mean(), rel=1e-12)
+        assert bins["p90"][k] == percentile_rank(cell, 0.90) and bins["p99"][k] == percentile_rank(cell, 0.99)
+    assert bins["n"].sum() == ok.sum()
+    # by hand: element int(n q) of the sorted latencies (no interpolation)
+    small = report.latency_bins(np.array([0.4, 0.1, 0.3, 0.2, 5.5]), np.array([4.0, 1.0, 3.0, 2.0, 9.0]), 1.0)
+    assert small["start_s"].tolist() == [0.0, 5.0] and small["n"].tolist() == [4, 1]
+    assert small["mean"].tolist() == [2.5, 9.0] and small["p90"].tolist() == [4.0, 9.0]
+    assert small["p99"].tolist() == [4.0, 9.0]
+
+
+def test_latency_bins_of_no_finite_latency_are_empty_arrays():
+    for t, latency in ((np.array([]), np.array([])), (np.array([1.0, 2.0]), np.array([math.nan, math.inf]))):
+        bins = report.latency_bins(t, latency, 0.5)
+        assert set(bins) == {"start_s", "n", "mean", "p90", "p99"}
+        assert all(v.shape == (0,) for v in bins.values()) and bins["n"].dtype.kind == "i"

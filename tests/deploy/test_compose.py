@@ -13,6 +13,8 @@ import os
 import shutil
 import subprocess
 import time
+import urllib.request
+import uuid
 from pathlib import Path
 
 import pytest
@@ -61,8 +63,8 @@ def containers(env: dict, service: str) -> list[str]:
 
 
 class Deployment:
-    def __init__(self, port: int, zenoh_port: int, env: dict):
-        self.port, self.zenoh_port, self.env = port, zenoh_port, env
+    def __init__(self, port: int, zenoh_port: int, env: dict, token: str):
+        self.port, self.zenoh_port, self.env, self.token = port, zenoh_port, env, token
         self.layout = Layout.of(load_scenario(SCENARIO))
 
     def run_info(self) -> RunInfo:
@@ -100,7 +102,11 @@ def deployment():
     text = (ROOT / "src/twinloop/scenarios" / f"{SCENARIO}.yaml").read_text()
     (scenarios / "mine.yaml").write_text(text.replace(f"name: {SCENARIO}\n", "name: compose-test\n", 1))
     (scenarios / "mine.yaml").chmod(0o644)
-    env = {**os.environ, "TWINLOOP_PROJECT": PROJECT, "TWINLOOP_PORT": str(port), "TWINLOOP_ZENOH_PORT": str(zenoh_port),
+    secrets = ROOT / "build" / "compose-test-secrets"  # the REST token, as `make secrets` writes it
+    secrets.mkdir(parents=True, exist_ok=True)
+    (secrets / "rest_token").write_text(f"compose-test-{uuid.uuid4().hex}\n")
+    (secrets / "rest_token").chmod(0o644)
+    env = {**os.environ, "TWINLOOP_SECRETS_DIR": str(secrets), "TWINLOOP_PROJECT": PROJECT, "TWINLOOP_PORT": str(port), "TWINLOOP_ZENOH_PORT": str(zenoh_port),
            "TWINLOOP_SCENARIO_DIR": str(scenarios), "TWINLOOP_SCENARIO": "/scenarios/mine.yaml",
            "TWINLOOP_TIME_SCALE": "0.15", "TWINLOOP_CLOCK": "realtime",
            "TWINLOOP_SPEED": "2", "TWINLOOP_MODE": "manual", "TWINLOOP_BACKUP_EVERY_S": "5"}
@@ -108,7 +114,7 @@ def deployment():
     compose("up", "-d", "--scale", "vehicle_agent=3", "--wait", "--wait-timeout", "300", env=env)
     print(f"compose up to ready: {time.monotonic() - start:.1f} s")
     try:
-        yield Deployment(port, zenoh_port, env)
+        yield Deployment(port, zenoh_port, env, (secrets / "rest_token").read_text().strip())
     finally:
         if os.environ.get("TWINLOOP_KEEP_COMPOSE") != "1":
             compose("down", "-v", "--timeout", "30", env=env, check=False)
@@ -124,11 +130,26 @@ def test_up_serves_rest_and_places_vehicles(deployment: Deployment) -> None:
     assert len(containers(deployment.env, "vehicle_agent")) == 3
 
 
+def test_the_dashboard_is_served_from_the_orchestrators_image(deployment: Deployment) -> None:
+    """The page, plotly.js (from the image's plotly package) and the map's network (netgenerate in the image)."""
+    base = f"http://127.0.0.1:{deployment.port}"
+    with urllib.request.urlopen(base + "/", timeout=10) as page:
+        assert b"/dashboard/plotly.min.js" in page.read()
+    with urllib.request.urlopen(base + "/dashboard/plotly.min.js", timeout=10) as js:
+        assert len(js.read()) > 1_000_000
+    code, network = http(deployment.port, "/api/v1/dashboard/network")
+    assert code == 200 and len(network["rsus"]) == 16 and len(network["edges"]) > 100
+    code, state = http(deployment.port, "/api/v1/dashboard/state")
+    assert code == 200 and state["live"] and state["scenario"] == "compose-test@0.15"
+
+
 def test_rest_trigger_syncs_every_vehicle(deployment: Deployment) -> None:
     port = deployment.port
-    code, body = http(port, "/api/v1/twin/trigger", {"t_dt_s": -1})
+    code, body = http(port, "/api/v1/twin/trigger", {"t_dt_s": 20})  # the compose secret's token is required
+    assert code == 401 and http(port, "/api/v1/twin/jobs") == (200, [])
+    code, body = http(port, "/api/v1/twin/trigger", {"t_dt_s": -1}, token=deployment.token)
     assert code == 422 and "t_dt_s" in json.dumps(body)
-    code, acc = http(port, "/api/v1/twin/trigger", {"t_dt_s": 20, "reason": "compose test"})
+    code, acc = http(port, "/api/v1/twin/trigger", {"t_dt_s": 20, "reason": "compose test"}, token=deployment.token)
     assert code == 202, acc
     job = wait_for(lambda: (j := http(port, f"/api/v1/twin/jobs/{acc['job_id']}")[1]).get("state") in
                    ("synced", "failed") and j, 180, "the REST job to sync")

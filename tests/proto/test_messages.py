@@ -8,7 +8,7 @@ import pytest
 from helpers import _envelope, _pack, _unpack
 
 from proto import ProtoError, decode, encode
-from proto.messages import MAX_QUANTITY, Assign, OffloadRequest, OutcomeRequest, VehicleState
+from proto.messages import MAX_QUANTITY, Assign, FleetPositions, OffloadRequest, OutcomeRequest, VehicleState
 
 
 def _vehicle_body(**kw) -> dict:
@@ -60,3 +60,20 @@ def test_values_that_would_overflow_an_agents_float32_state_or_its_seed_are_refu
     assign = {"run_id": "r", "epoch": 1, "vid": "v1", "number": 1, "rate_hz": 1e19, "agent_seed": 2**64 - 1}
     with pytest.raises(ProtoError, match=r"Assign\.rate_hz"):
         decode(_envelope(assign, "Assign"), Assign)
+
+
+def test_fleet_positions_have_aligned_columns_of_finite_coordinates() -> None:
+    good = FleetPositions(run_id="r1", tick=3, t=1.5, vehicles=["v1", "v2"], x=[0.0, 10.5], y=[-3.0, 7.25])
+    assert decode(encode(good), FleetPositions) == good
+    empty = FleetPositions(run_id="r1", tick=0, t=0.0, vehicles=[], x=[], y=[])  # before the first vehicle
+    assert decode(encode(empty), FleetPositions) == empty
+    body = good.model_dump()
+    bad_columns = [({"x": [0.0]}, "2 vehicles with 1 x and 2 y"), ({"y": [1.0, 2.0, 3.0]}, "2 x and 3 y"),
+                   ({"vehicles": ["v1"]}, "1 vehicles with 2 x")]
+    non_finite = [({"x": [0.0, math.nan]}, r"\.x\.1: .*finite"),
+                  ({"y": [math.inf, 0.0]}, r"\.y\.0: .*finite")]
+    for bad, match in bad_columns + non_finite:
+        with pytest.raises(ProtoError, match=rf"^FleetPositions.*{match}"):
+            decode(_envelope(body | bad, "FleetPositions"), FleetPositions)
+    with pytest.raises(ValueError, match="2 vehicles with 1 x"):  # the model refuses it before it is sent
+        FleetPositions(run_id="r1", tick=3, t=1.5, vehicles=["v1", "v2"], x=[0.0], y=[0.0, 1.0])

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import METRIC_FAMILIES, http, status, wait_for
+from helpers import METRIC_FAMILIES, http, manual_stack, status, wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
 from proto import decode_agent_blob
@@ -27,15 +27,6 @@ from twinloop.methods import parse_method, run_method
 from twinloop.scenario import load_scenario
 
 pytestmark = pytest.mark.slow
-
-
-def _manual_stack(tmp_path: Path, deployment: str, **settings) -> tuple[int, StackConfig]:
-    """(REST port, config) of a 1/20-length reference run with one host and REST-only triggers."""
-    port = free_port()
-    return port, StackConfig(**{"scenario": "reference", "time_scale": 0.05, "vehicle_hosts": 1,
-                                "zenoh_port": free_port(), "port": port, "deployment": deployment,
-                                "orchestrator_mode": "manual", "out_dir": str(tmp_path / "out"),
-                                "log_dir": str(tmp_path / "logs"), **settings})
 
 
 def assert_random_run_equals_inprocess(out: Path, seed: int, scale: float) -> None:
@@ -247,7 +238,7 @@ def test_a_liveliness_token_with_nothing_behind_it_costs_one_assign_and_changes_
     rebalance it starts and the placements after it try it once, fence that Assign and pass it over; every task
     equals the in-process run's."""
     dep, scale = "it-ghost", 0.05
-    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, seed=8,
+    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=8,
                               extra_env={"TWINLOOP_LOG_FORMAT": "json"})
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 10, 120, "the run to be under way")
@@ -275,7 +266,7 @@ def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syn
     orchestrator fails the job, the twin cancels it and frees it, the next job syncs, and the run ends with
     every task in the ledger."""
     dep = "it-deadline"
-    port, cfg = _manual_stack(tmp_path, dep, clock="realtime", speed=2.0, train_deadline_s=3.0)
+    port, cfg = manual_stack(tmp_path, dep, clock="realtime", speed=2.0, train_deadline_s=3.0)
     with Stack(cfg):
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
         hung = trigger(port, 100000, "hangs")
@@ -296,7 +287,7 @@ def test_a_twin_killed_in_training_fails_its_job_and_a_restarted_twin_syncs_the_
     physical side runs on; the twin started again (as compose restarts it) trains and syncs the next job, and the
     run ends with every task in the ledger."""
     dep = "it-twin-kill"
-    port, cfg = _manual_stack(tmp_path, dep, clock="realtime", speed=2.0)
+    port, cfg = manual_stack(tmp_path, dep, clock="realtime", speed=2.0)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
         long_job = trigger(port, 100000, "killed")
@@ -321,7 +312,7 @@ def test_a_twin_killed_during_a_sync_fails_its_job_and_the_run_goes_on(tmp_path:
     long enough to be caught): the job fails, the agents it reached keep the twin's weights whole (each applies
     all or nothing), the physical side runs on and the run ends with every task in the ledger."""
     dep = "it-twin-sync-kill"
-    port, cfg = _manual_stack(tmp_path, dep, clock="realtime", speed=1.0, twin_agent_window=1)
+    port, cfg = manual_stack(tmp_path, dep, clock="realtime", speed=1.0, twin_agent_window=1)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
         probe = Service("probe", stack.endpoint, dep)
@@ -350,7 +341,7 @@ def test_a_restarted_orchestrator_recovers_every_task_published_while_it_was_dow
     output directory: it takes up its ledger and gets the ticks it missed from the PT's metrics history, so the
     run's tasks.csv holds every task, bit for bit as the in-process engine's, none twice."""
     dep, scale = "it-orch-kill", 0.05
-    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, seed=6)
+    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=6)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
         stack.kill("orchestrator")
@@ -371,7 +362,7 @@ def test_a_router_restart_mid_run_changes_no_result(tmp_path: Path) -> None:
     from the mirror), no host is declared failed, the orchestrator recovers the ticks it missed from the PT's
     history, and every task's result equals the in-process run's."""
     dep, scale = "it-router", 0.05
-    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, seed=7)
+    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=7)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
         stack.restart_router(down_s=2.0)
@@ -389,7 +380,7 @@ def test_a_killed_pt_ends_the_run_incomplete_with_every_recorded_task(tmp_path: 
     """SIGKILL the PT mid-run: the orchestrator sees its token go, writes what it recorded (marked incomplete,
     the ledger with no task unaccounted) and keeps serving REST."""
     dep = "it-pt-kill"
-    port, cfg = _manual_stack(tmp_path, dep)
+    port, cfg = manual_stack(tmp_path, dep)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 30, 120, "the run to be under way")
         stack.kill("pt")
@@ -413,7 +404,7 @@ def test_a_killed_rsu_is_restarted_and_restored_and_the_run_equals_an_undisturbe
     starts it again, the PT restores its exact backlog and retries the offloads the dead copy never answered,
     and every task's result equals the in-process run's, bit for bit; the other RSUs never stopped."""
     dep, scale = "it-rsu-kill", 0.05
-    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, seed=4)
+    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=4)
     with Stack(cfg):
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
         others = {j: _pid_of_rsu(dep, j) for j in (0, 6)}
@@ -433,7 +424,7 @@ def test_rsus_that_never_come_back_end_the_run_incomplete_with_the_cut_tick_fail
     """Every RSU gone for good (their supervisor killed with them): the PT waits its bound for them, then ends
     the run incomplete with its reason; the cut tick's tasks are in the ledger as failed, none unaccounted."""
     dep = "it-rsu-lost"
-    port, cfg = _manual_stack(tmp_path, dep, policy="random", learning=False, rsu_restart_s=3.0)
+    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, rsu_restart_s=3.0)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
         stack.kill("rsu")
@@ -567,7 +558,7 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
     from proto.messages import Held, Hold, TaskMetric, TickMetrics
 
     dep = "it-orch"
-    port, cfg = _manual_stack(tmp_path, dep)
+    port, cfg = manual_stack(tmp_path, dep)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 2, 90, "the run to start")
         probe = Service("probe", stack.endpoint, dep)

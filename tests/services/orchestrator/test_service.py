@@ -4,6 +4,7 @@ and the REST app through FastAPI's TestClient (every route's response against it
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -27,18 +28,16 @@ from proto.messages import (
 )
 from services.common import RemoteError
 from services.orchestrator.metrics import CONTENT_TYPE
-from services.orchestrator.service import (
+from services.orchestrator.service import Orchestrator, OrchestratorSettings, make_app
+from services.orchestrator.views import (
     EventView,
     Health,
     JobView,
-    Orchestrator,
-    OrchestratorSettings,
     PhaseRow,
     Problem,
     StatusView,
     TriggerAccepted,
     ValidationProblem,
-    make_app,
 )
 from twinloop import report
 from twinloop.scenario import Scenario, load_scenario, parse_scenario, with_overrides
@@ -395,7 +394,7 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     assert [j.state for j in orch.job_list()] == ["failed", "failed"]
     assert orch.jobs[queued].error == "the run ended before its trigger" and orch.schedule.busy is None
     meta = json.loads((tmp_path / "run.json").read_text())
-    assert set(meta) == {"scenario", "seed", "mode", "k", "events", "jobs", "detector", "rejected_payloads", "pt",
+    assert set(meta) == {"scenario", "resolved_scenario", "label", "seed", "mode", "k", "events", "jobs", "detector", "rejected_payloads", "pt",
                          "ledger", "incomplete", "replayed_ticks"}
     assert meta["incomplete"] is None  # the PT said the run is done
     assert meta["ledger"] == {"run_id": "run-1", "generated": 2, "completed": 1, "failed": 0, "in_flight": 0,
@@ -526,14 +525,16 @@ def test_a_run_the_pt_ends_early_records_its_cut_ticks_tasks_as_failed(sc, tmp_p
     assert len(report.read_tasks_csv(tmp_path / "tasks.csv")["task_id"]) == 1
 
 
-def test_settings_keep_every_flag_the_launcher_passes() -> None:
+def test_settings_keep_every_flag_the_launcher_passes(monkeypatch) -> None:
+    monkeypatch.setenv("TWINLOOP_REST_TOKEN", "a-token-of-enough-length")  # binding beyond loopback needs one
     s = OrchestratorSettings.parse(["--port", "9000", "--mode", "detect", "--k", "2", "--t-dt", "250", "--multi",
                                     "--exploit", "--out", "/tmp/x", "--host", "0.0.0.0", "--connect", "tcp/h:1",
                                     "--deployment", "d1", "--twin-timeout", "5", "--train-deadline", "60"])
     assert (s.port, s.mode, s.k, s.t_dt, s.multi, s.exploit, str(s.out), s.host) == \
         (9000, "detect", 2, 250.0, True, True, "/tmp/x", "0.0.0.0")
     assert (s.connect, s.deployment, s.twin_timeout_s, s.pt_timeout_s) == ("tcp/h:1", "d1", 5.0, 30.0)
-    assert s.train_deadline_s == 60.0
+    assert s.train_deadline_s == 60.0 and s.rest_token == "a-token-of-enough-length"
+    monkeypatch.delenv("TWINLOOP_REST_TOKEN")
     base = OrchestratorSettings.parse([])  # the environment may set the common three
     assert base == OrchestratorSettings(connect=base.connect, deployment=base.deployment, log_level=base.log_level)
     for bad in (["--k", "0"], ["--t-dt", "-1"], ["--mode", "other"], ["--train-deadline", "0"]):
@@ -545,7 +546,7 @@ def test_settings_keep_every_flag_the_launcher_passes() -> None:
 @pytest.fixture()
 def api(sc):
     orch, link = _orch(sc, mode="scheduled", k=1)
-    return orch, link, TestClient(make_app(orch))
+    return orch, link, TestClient(make_app(orch), base_url="http://127.0.0.1")
 
 
 def test_the_api_docs_load_nothing_from_outside_the_service(api) -> None:
@@ -580,9 +581,14 @@ def test_healthz_and_status_validate_against_their_models(api, sc) -> None:
     orch, link, client = api
     r = client.get("/healthz")
     assert r.status_code == 200 and Health.model_validate(r.json()) == Health()
+    r = client.get("/api/v1/status")
+    assert r.status_code == 503 and "not asked yet" in r.json()["detail"]  # the status thread has not asked yet
     link.now = link.now.model_copy(update={"tick": 4, "t": 2.0, "phase": 0, "vehicles": {"veh0001": "host0"},
                                            "hosts": ["host0"], "lost_states": 1, "restored_states": 2})
+    orch.refresh_status()
+    asked = len(link.controls)
     body = client.get("/api/v1/status").json()
+    assert len(link.controls) == asked  # a request asks nobody: it shows what the status thread last heard
     view = StatusView.model_validate(body)
     assert view.clock.model_dump() == {"tick": 4, "t": 2.0, "held": True, "done": False}
     assert (view.phase.index, view.phase.name) == (0, sc.phases[0].name)
@@ -591,16 +597,69 @@ def test_healthz_and_status_validate_against_their_models(api, sc) -> None:
     assert isinstance(view.twin, TwinStatus) and view.detector.window_s == sc.detector.window_s
     assert set(body) == set(StatusView.model_fields) and not view.outputs_written
     assert (view.ledger.run_id, view.ledger.generated, view.ledger.unaccounted) == ("run-1", 0, 0)
-    link.failing = {"status"}  # the twin's (and the PT's) status calls fail
-    r = client.get("/api/v1/status")
-    assert r.status_code == 503 and Problem.model_validate(r.json())
+    assert 0 <= view.status_age_s < 5
+    link.failing = {"status"}  # the twin's (and the PT's) status calls fail: the PT's last answer stays shown
+    orch.refresh_status()
+    view = StatusView.model_validate(client.get("/api/v1/status").json())
+    assert view.clock.tick == 4 and view.twin.error == "twin status failed"
+    orch.bus_view = dataclasses.replace(orch.bus_view, pt_at=time.monotonic() - orch.settings.pt_timeout_s - 1)
+    r = client.get("/api/v1/status")  # until it is older than a PT query may take
+    assert r.status_code == 503 and "pt status failed" in Problem.model_validate(r.json()).detail
     link.failing = set()
 
     def twin_down(op, msg, reply):
         raise RemoteError("the twin is gone")
 
     link.twin = twin_down
+    orch.refresh_status()
     assert StatusView.model_validate(client.get("/api/v1/status").json()).twin.error == "the twin is gone"
+
+
+def test_a_rest_token_guards_the_trigger_and_nothing_else(sc) -> None:
+    """With a token set, a trigger without it, or with another one, is refused (401) and queues nothing; reads
+    need none."""
+    orch, _ = _orch(sc, mode="manual", rest_token="s3cret-token-0123456789")
+    client = TestClient(make_app(orch), base_url="http://127.0.0.1")
+    for headers in ({}, {"Authorization": "Bearer wrong-token-0123456789"}, {"Authorization": "Basic eA=="}):
+        r = client.post("/api/v1/twin/trigger", json={"t_dt_s": 10}, headers=headers)
+        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer" and Problem.model_validate(r.json())
+    assert orch.job_list() == []
+    r = client.post("/api/v1/twin/trigger", json={"t_dt_s": 10},
+                    headers={"Authorization": "Bearer s3cret-token-0123456789"})
+    assert r.status_code == 202 and [j.job_id for j in orch.job_list()] == [r.json()["job_id"]]
+    for path in ("/healthz", "/api/v1/twin/jobs", "/api/v1/dashboard/state", "/"):
+        assert client.get(path).status_code == 200, path
+
+
+def test_a_foreign_host_header_is_refused(api) -> None:
+    """DNS rebinding: a page on another site whose name now points at 127.0.0.1 sends its own Host."""
+    orch, _, client = api
+    assert client.get("/healthz", headers={"Host": "evil.example"}).status_code == 400
+    r = client.post("/api/v1/twin/trigger", json={"t_dt_s": 10}, headers={"Host": "evil.example:8080"})
+    assert r.status_code == 400 and orch.job_list() == []
+    assert client.get("/healthz", headers={"Host": "localhost:8080"}).status_code == 200
+
+
+def test_settings_refuse_an_api_beyond_loopback_without_a_token(tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.delenv("TWINLOOP_REST_TOKEN", raising=False)
+    monkeypatch.delenv("TWINLOOP_REST_TOKEN_FILE", raising=False)
+    monkeypatch.delenv("TWINLOOP_ALLOWED_HOSTS", raising=False)
+    assert OrchestratorSettings.parse(["--host", "127.0.0.1"]).rest_token is None  # loopback: optional
+    for argv, why in ((["--host", "0.0.0.0"], "reaches beyond loopback"),
+                      (["--rest-token-file", str(tmp_path / "none")], "No such file"),
+                      (["--host", "0.0.0.0", "--rest-token-file", str(tmp_path)], "Is a directory")):
+        with pytest.raises(SystemExit):
+            OrchestratorSettings.parse(argv)
+        assert why in capsys.readouterr().err, argv
+    monkeypatch.setenv("TWINLOOP_REST_TOKEN", "short")
+    with pytest.raises(SystemExit):
+        OrchestratorSettings.parse(["--host", "0.0.0.0"])
+    assert "at least 16" in capsys.readouterr().err
+    (tmp_path / "token").write_text("from-a-secret-file-0123\n")
+    monkeypatch.setenv("TWINLOOP_ALLOWED_HOSTS", "edge-7.example, 10.0.0.5")
+    s = OrchestratorSettings.parse(["--host", "0.0.0.0", "--rest-token-file", str(tmp_path / "token")])
+    assert s.rest_token == "from-a-secret-file-0123"  # the file wins over the environment, stripped
+    assert s.allowed_hosts == ("127.0.0.1", "localhost", "::1", "edge-7.example", "10.0.0.5")
 
 
 def test_a_controller_that_dies_makes_healthz_unhealthy(api, sc) -> None:
@@ -669,14 +728,17 @@ def test_openapi_documents_every_response(api) -> None:
     expected = {
         ("get", "/healthz"): {"200", "503"},
         ("get", "/api/v1/status"): {"200", "503"},
-        ("post", "/api/v1/twin/trigger"): {"202", "409", "422"},
+        ("post", "/api/v1/twin/trigger"): {"202", "401", "409", "422"},
         ("get", "/api/v1/twin/jobs"): {"200"},
         ("get", "/api/v1/twin/jobs/{job_id}"): {"200", "404", "422"},
         ("get", "/api/v1/metrics/phases"): {"200"},
         ("get", "/api/v1/tasks"): {"200"},
         ("get", "/api/v1/events"): {"200"},
+        ("get", "/api/v1/dashboard/network"): {"200"},
+        ("get", "/api/v1/dashboard/state"): {"200"},
     }
-    assert {(m, p) for p, ops in paths.items() for m in ops} == set(expected) | {("get", "/metrics")}
+    streams = {("get", "/metrics"), ("get", "/api/v1/dashboard/stream")}
+    assert {(m, p) for p, ops in paths.items() for m in ops} == set(expected) | streams
     for (method, path), codes in expected.items():
         responses = paths[path][method]["responses"]
         assert set(responses) == codes, path
@@ -684,6 +746,7 @@ def test_openapi_documents_every_response(api) -> None:
             assert responses[code]["content"]["application/json"]["schema"], (path, code)
     # Prometheus' text format, documented as such
     assert set(paths["/metrics"]["get"]["responses"]["200"]["content"]) == {CONTENT_TYPE}
+    assert set(paths["/api/v1/dashboard/stream"]["get"]["responses"]["200"]["content"]) == {"text/event-stream"}
     job_state = client.get("/openapi.json").json()["components"]["schemas"]["JobView"]["properties"]["state"]
     assert set(job_state["enum"]) == {"queued", "waiting for a tick boundary", "training", "synced", "skipped",
                                       "failed"}

@@ -1,0 +1,269 @@
+"use strict";
+// The TwinLoop dashboard. One EventSource stream of DashboardState (services/orchestrator/dashboard.py) drives
+// every panel; the road network is fetched once per connection. Plotly comes from the orchestrator itself.
+
+const seen = { updates: 0, vehicles: 0, latencyPoints: 0, phaseMarks: 0, eventMarks: 0, jobs: [] };
+window.twinloopDashboard = seen; // what the browser test reads
+
+const $ = (id) => document.getElementById(id);
+const fmt = (v, digits = 3) => (v === null || v === undefined ? "–" : Number(v).toFixed(digits));
+const hue = (j, n) => `hsl(${Math.round((j * 360) / Math.max(n, 1))} 70% 42%)`;
+const LOCAL = "#303640";
+const NO_TASK = "#b8bec8";
+const PLOT_CONFIG = { displaylogo: false, responsive: true, modeBarButtonsToRemove: ["lasso2d", "select2d"] };
+
+let network = null;
+let roads = null; // an off-screen canvas with the roads, drawn once per network
+let last = null; // the last state drawn: the map is drawn again when the network arrives after it
+
+// ---- the map ---------------------------------------------------------------------------------------
+function mapTransform(canvas) {
+  const [x0, y0, x1, y1] = network.bounds;
+  const margin = 18;
+  const scale = Math.min((canvas.width - 2 * margin) / (x1 - x0 || 1), (canvas.height - 2 * margin) / (y1 - y0 || 1));
+  return (x, y) => [margin + (x - x0) * scale, canvas.height - margin - (y - y0) * scale];
+}
+
+function drawRoads(canvas) {
+  roads = document.createElement("canvas");
+  roads.width = canvas.width;
+  roads.height = canvas.height;
+  const ctx = roads.getContext("2d");
+  const at = mapTransform(canvas);
+  ctx.strokeStyle = "#c9ced6";
+  ctx.lineWidth = 2;
+  ctx.beginPath();
+  for (const edge of network.edges) {
+    edge.forEach(([x, y], i) => (i ? ctx.lineTo(...at(x, y)) : ctx.moveTo(...at(x, y))));
+  }
+  ctx.stroke();
+}
+
+function rsuColour(rsu, n) {
+  if (rsu.up === false) return "#d73027";
+  if (rsu.rate_hz < rsu.nominal_rate_hz * 0.999) return "#f0a202";
+  return hue(rsu.index, n);
+}
+
+function drawMap(state) {
+  const canvas = $("map");
+  const ctx = canvas.getContext("2d");
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  if (!network) return;
+  if (!roads) drawRoads(canvas);
+  ctx.drawImage(roads, 0, 0);
+  const at = mapTransform(canvas);
+  const n = state.rsus.length;
+  const fleet = state.fleet;
+  if (fleet) {
+    ctx.globalAlpha = 0.18; // a faint line from each vehicle to the RSU of its last task
+    for (let i = 0; i < fleet.vehicles.length; i++) {
+      const a = fleet.last_action[i];
+      if (a > 0 && state.rsus[a - 1]) {
+        ctx.strokeStyle = hue(a - 1, n);
+        ctx.beginPath();
+        ctx.moveTo(...at(fleet.x[i], fleet.y[i]));
+        ctx.lineTo(...at(state.rsus[a - 1].x, state.rsus[a - 1].y));
+        ctx.stroke();
+      }
+    }
+    ctx.globalAlpha = 1;
+    for (let i = 0; i < fleet.vehicles.length; i++) {
+      const a = fleet.last_action[i];
+      ctx.fillStyle = a < 0 ? NO_TASK : a === 0 ? LOCAL : hue(a - 1, n);
+      ctx.beginPath();
+      ctx.arc(...at(fleet.x[i], fleet.y[i]), 3.2, 0, 2 * Math.PI);
+      ctx.fill();
+    }
+  }
+  const maxLoad = Math.max(1, ...state.rsus.map((r) => r.backlog_cycles || 0));
+  for (const rsu of state.rsus) {
+    const [px, py] = at(rsu.x, rsu.y);
+    ctx.fillStyle = rsuColour(rsu, n);
+    ctx.fillRect(px - 7, py - 7, 14, 14);
+    ctx.strokeStyle = "#fff";
+    ctx.strokeRect(px - 7, py - 7, 14, 14);
+    if (rsu.up === false) { // down: a cross
+      ctx.strokeStyle = "#fff";
+      ctx.beginPath();
+      ctx.moveTo(px - 5, py - 5); ctx.lineTo(px + 5, py + 5); ctx.moveTo(px + 5, py - 5); ctx.lineTo(px - 5, py + 5);
+      ctx.stroke();
+    }
+    const h = 26 * Math.sqrt((rsu.backlog_cycles || 0) / maxLoad); // backlog bar above the marker
+    ctx.fillStyle = "rgba(29,35,48,.55)";
+    ctx.fillRect(px + 9, py + 7 - h, 4, h);
+    ctx.fillStyle = "#1d2330";
+    ctx.font = "10px system-ui";
+    ctx.fillText(String(rsu.index), px - 3, py - 10);
+  }
+  seen.vehicles = fleet ? fleet.vehicles.length : 0;
+}
+
+function drawLegend(n) {
+  const items = [[LOCAL, "local"], [NO_TASK, "no task yet"], ["#f0a202", "RSU degraded"], ["#d73027", "RSU down"]];
+  for (let j = 0; j < n; j++) items.push([hue(j, n), `RSU ${j}`]);
+  $("map-legend").innerHTML = items.map(([c, t]) => `<span><i style="background:${c}"></i>${t}</span>`).join("");
+}
+
+// ---- latency over time and the phase table -----------------------------------------------------------
+const DASHES = { mean: "solid", p90: "dot", p99: "dash" };
+
+function drawLatency(state) {
+  const traces = [];
+  state.latency.forEach((s, i) => {
+    const x = s.start_s.map((t) => t + s.bin_s / 2);
+    for (const stat of ["mean", "p90", "p99"]) {
+      traces.push({ x, y: s[stat], name: `${s.label} ${stat === "mean" ? "mean" : stat.toUpperCase()}`,
+                    mode: "lines", line: { dash: DASHES[stat], width: stat === "mean" ? 2 : 1.2,
+                                           color: `hsl(${(i * 137) % 360} 60% 40%)` } });
+    }
+  });
+  const marks = { trigger: ["triangle-up", "twin trigger"], sync: ["triangle-down", "twin sync"],
+                  skipped: ["x", "trigger skipped"] };
+  for (const [kind, [symbol, name]] of Object.entries(marks)) {
+    const evs = state.events.filter((e) => e.kind === kind);
+    if (evs.length) {
+      traces.push({ x: evs.map((e) => e.time_s), y: evs.map(() => 0), name, mode: "markers", yaxis: "y",
+                    marker: { symbol, size: 10, color: kind === "sync" ? "#1a9850" : "#4b5563" },
+                    text: evs.map((e) => `${e.method} ${e.job}`), hoverinfo: "x+text" });
+    }
+  }
+  const bounds = state.phases.slice(1).map((p) => p.start_s);
+  const layout = {
+    margin: { l: 50, r: 10, t: 10, b: 40 }, legend: { orientation: "h", y: -0.2 },
+    xaxis: { title: { text: "simulated time (s)" }, range: [0, state.duration_s] },
+    yaxis: { title: { text: "latency (s)" }, rangemode: "tozero" },
+    shapes: bounds.map((x) => ({ type: "line", x0: x, x1: x, yref: "paper", y0: 0, y1: 1,
+                                 line: { dash: "dash", color: "#9aa1ad", width: 1 } })),
+    annotations: state.phases.map((p) => ({ x: p.start_s, y: 1, yref: "paper", xanchor: "left", yanchor: "top",
+                                            text: p.name, showarrow: false, font: { size: 11, color: "#6b7280" } })),
+  };
+  Plotly.react("latency-chart", traces, layout, PLOT_CONFIG);
+  seen.latencyPoints = state.latency.reduce((n, s) => n + s.mean.length, 0);
+  seen.phaseMarks = bounds.length;
+  seen.eventMarks = state.events.length;
+}
+
+function fillTable(id, rows) {
+  $(id).querySelector("tbody").innerHTML = rows.map((cells) =>
+    `<tr>${cells.map((c) => (Array.isArray(c) ? `<td class="${c[1]}">${c[0]}</td>` : `<td>${c}</td>`)).join("")}</tr>`
+  ).join("");
+}
+
+function drawPhaseTable(state) {
+  const label = Object.fromEntries(state.latency.map((s) => [s.method, s.label]));
+  fillTable("phase-table", state.phase_rows.map((r) =>
+    [label[r.method] || r.method, r.phase, r.n, fmt(r.mean), fmt(r.p90), fmt(r.p99)]));
+}
+
+// ---- servers, hosts, counters -------------------------------------------------------------------
+function drawServers(state) {
+  const n = state.rsus.length;
+  const ids = state.rsus.map((r) => `RSU ${r.index}`);
+  Plotly.react("servers-chart", [
+    { x: ids, y: state.rsus.map((r) => (r.backlog_cycles || 0) / 1e9), type: "bar", name: "backlog (Gcycles)",
+      marker: { color: state.rsus.map((r) => rsuColour(r, n)) } },
+    { x: ids, y: state.rsus.map((r) => r.rate_hz / 1e9), name: "service rate (GHz)", mode: "markers+lines",
+      yaxis: "y2", line: { color: "#1d2330", width: 1 } },
+  ], {
+    margin: { l: 45, r: 45, t: 10, b: 60 }, showlegend: true, legend: { orientation: "h", y: -0.35 },
+    yaxis: { title: { text: "Gcycles" }, rangemode: "tozero" },
+    yaxis2: { title: { text: "GHz" }, overlaying: "y", side: "right", rangemode: "tozero" },
+  }, PLOT_CONFIG);
+  fillTable("hosts-table", Object.entries(state.hosts).sort().map(([h, v]) => [h, v]));
+  const c = state.counters;
+  const ledger = c.ledger || {};
+  const rejected = Object.values(c.rejected_payloads).reduce((a, b) => a + b, 0);
+  const items = [["tasks generated", ledger.generated], ["tasks completed", ledger.completed],
+                 ["tasks failed", ledger.failed], ["tasks unaccounted", ledger.unaccounted],
+                 ["late decisions", c.late_decisions], ["rejected payloads", rejected],
+                 ["agent states restored", c.restored_states], ["agent states lost", c.lost_states]];
+  $("counters").innerHTML = items.map(([k, v]) => `<dt>${k}</dt><dd>${v === undefined ? "–" : v}</dd>`).join("");
+}
+
+// ---- the twin -----------------------------------------------------------------------------------
+function drawTwin(state) {
+  const cur = state.twin.current;
+  const progress = state.twin.progress_sim_s;
+  if (cur) {
+    const budget = cur.twin ? cur.twin.t_dt_s : 0;
+    $("twin-current").textContent = `${cur.job_id}: ${cur.state}` +
+      (progress !== null && budget ? `, ${progress.toFixed(0)} of ${budget.toFixed(0)} simulated s trained` : "");
+    $("twin-progress").style.width = budget ? `${Math.min(100, (100 * (progress || 0)) / budget)}%` : "0";
+  } else {
+    $("twin-current").textContent = state.twin.jobs.length ? "idle" : "no job yet";
+    $("twin-progress").style.width = "0";
+  }
+  fillTable("jobs-table", state.twin.jobs.slice().reverse().map((j) => [
+    j.job_id, j.source, [j.state + (j.error ? `: ${j.error}` : ""), j.state], fmt(j.trigger_t, 1), fmt(j.sync_t, 1),
+    j.synced_agents, j.twin ? fmt(j.twin.train_wall_s, 1) : "–"]));
+  seen.jobs = state.twin.jobs.map((j) => ({ id: j.job_id, state: j.state }));
+  $("trigger-form").classList.toggle("hidden", !state.live || state.done);
+}
+
+// ---- the header and the stream -----------------------------------------------------------------
+function drawHeader(state) {
+  $("run").textContent = `${state.scenario}${state.seed !== null ? ` · seed ${state.seed}` : ""} · ${state.label}`;
+  $("clock").textContent = state.live
+    ? `t = ${state.t.toFixed(1)} of ${state.duration_s.toFixed(0)} s · tick ${state.tick}` +
+      (state.phase ? ` · ${state.phase}` : "") + (state.done ? " · ended" : "")
+    : `finished run, ${state.duration_s.toFixed(0)} simulated s`;
+  if (state.incomplete) $("clock").textContent += ` · incomplete: ${state.incomplete}`;
+  setConnection(state.live && !state.done ? "live" : "finished");
+}
+
+function setConnection(what) {
+  const badge = $("connection");
+  badge.textContent = what;
+  badge.className = `badge ${what}`;
+}
+
+function render(state) {
+  last = state;
+  drawHeader(state);
+  drawMap(state);
+  drawLatency(state);
+  drawPhaseTable(state);
+  drawServers(state);
+  drawTwin(state);
+  seen.updates += 1;
+}
+
+async function loadNetwork() {
+  const reply = await fetch("/api/v1/dashboard/network");
+  if (!reply.ok) throw new Error(`network: HTTP ${reply.status}`);
+  network = await reply.json();
+  roads = null;
+  drawLegend(network.rsus.length);
+  if (last) drawMap(last);
+}
+
+function connect() {
+  const stream = new EventSource("/api/v1/dashboard/stream");
+  stream.onopen = () => loadNetwork().catch(() => setConnection("reconnecting"));
+  stream.onmessage = (msg) => render(JSON.parse(msg.data));
+  stream.onerror = () => setConnection("reconnecting"); // EventSource reconnects by itself (the server's retry)
+}
+
+async function trigger(event) {
+  event.preventDefault();
+  const headers = { "Content-Type": "application/json" };
+  const token = $("token").value.trim();
+  if (token) headers.Authorization = `Bearer ${token}`;
+  const tdt = $("t-dt").value;
+  const body = { t_dt_s: tdt ? Number(tdt) : null, scenarios: Number($("scenarios").value || 1),
+                 exploit: $("exploit").checked, reason: "dashboard" };
+  const out = $("trigger-result");
+  out.textContent = "…";
+  try {
+    const reply = await fetch("/api/v1/twin/trigger", { method: "POST", headers, body: JSON.stringify(body) });
+    const answer = await reply.json();
+    out.textContent = reply.ok ? `job ${answer.job_id} ${answer.state}`
+      : `refused (${reply.status}): ${typeof answer.detail === "string" ? answer.detail : JSON.stringify(answer.detail)}`;
+  } catch (err) {
+    out.textContent = `no answer: ${err}`;
+  }
+}
+
+$("trigger-form").addEventListener("submit", trigger);
+connect();

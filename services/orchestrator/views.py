@@ -1,0 +1,133 @@
+"""The orchestrator's REST contract: every request and response model of its routes (the dashboard's are in
+`services.orchestrator.dashboard`)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+from proto.messages import TwinJob, TwinStatus
+from services.orchestrator.ledger import LedgerView
+
+Mode = Literal["scheduled", "detect", "manual"]
+JobState = Literal["queued", "waiting for a tick boundary", "training", "synced", "skipped", "failed"]
+Source = Literal["scheduled", "rest", "detect"]
+EventKind = Literal["trigger", "sync", "skipped"]
+
+
+class TriggerRequest(BaseModel):
+    t_dt_s: float | None = Field(None, gt=0, le=100_000, description="twin training budget (simulated s)")
+    scenarios: int = Field(1, ge=1, le=16, description="1: single scenario; more: the scenario's multi list")
+    exploit: bool = Field(False, description="agents act at tau_min after the sync")
+    reason: str = Field("manual", max_length=200)
+
+
+class TriggerAccepted(BaseModel):
+    job_id: str
+    state: JobState
+
+
+class JobView(BaseModel):
+    job_id: str
+    source: Source
+    reason: str
+    state: JobState
+    trigger_t: float | None = None
+    sync_t: float | None = None
+    synced_agents: int = 0
+    twin: TwinJob | None = Field(None, description="the twin's record of the job (after its snapshot)")
+    error: str = ""
+
+
+class EventView(BaseModel):
+    """A twin trigger, sync or skipped trigger, at the simulated time it happened."""
+
+    kind: EventKind
+    time_s: float
+    job: str
+    agents: int | None = Field(None, description="trigger: agents in the snapshot; sync: agents synced")
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class ClockView(BaseModel):
+    tick: int
+    t: float
+    held: bool
+    done: bool
+
+
+class PhaseView(BaseModel):
+    index: int
+    name: str
+
+
+class AgentStatesView(BaseModel):
+    lost: int = Field(description="vehicles of failed hosts restarted with a fresh agent")
+    restored_from_backup: int = Field(description="vehicles of failed hosts restarted from their last backup")
+
+
+class TwinUnavailable(BaseModel):
+    error: str
+
+
+class DetectionView(BaseModel):
+    t: float
+    feature: str
+    change: float
+
+
+class DetectorView(BaseModel):
+    window_s: float
+    thresholds: dict[str, float]
+    reference: dict[str, float] | None
+    last_window: dict[str, float] | None
+    detections: list[DetectionView]
+
+
+class StatusView(BaseModel):
+    clock: ClockView
+    phase: PhaseView
+    vehicles: dict[str, str] = Field(description="vehicle id -> its host")
+    hosts: list[str]
+    rsus: int = Field(description="RSU processes alive")
+    late_decisions: int
+    agent_states: AgentStatesView
+    mode: Mode
+    twin: TwinStatus | TwinUnavailable
+    jobs: list[JobView]
+    detector: DetectorView
+    outputs_written: bool = Field(description="the run's output files are complete")
+    rejected_payloads: dict[str, int] = Field(description="per key, payloads refused as malformed")
+    ledger: LedgerView
+    status_age_s: float = Field(description="how long ago the PT gave the clock and fleet shown")
+
+
+class PhaseRow(BaseModel):
+    """One row of the live phase table; a statistic of a phase without tasks is null."""
+
+    method: str
+    phase: str
+    n: int
+    n_nonfinite: int
+    seeds: int
+    mean: float | None
+    p90: float | None
+    p99: float | None
+
+
+class Problem(BaseModel):
+    detail: str
+
+
+class FieldProblem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+
+
+class ValidationProblem(BaseModel):
+    detail: list[FieldProblem]

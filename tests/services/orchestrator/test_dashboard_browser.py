@@ -1,0 +1,123 @@
+"""The dashboard (services/orchestrator/static/) in a real browser: Debian's headless Chromium, driven by Selenium
+through Debian's chromium-driver, with every request that would leave the machine sent to a dead proxy, during a
+short realtime run of the local stack. Screenshots go to $TWINLOOP_ARTIFACTS (default build/artifacts).
+
+`make setup` installs Chromium where it is missing (apt, as root); outside CI a machine without it skips the
+test and says why; in CI it fails."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from helpers import manual_stack, status, wait_for
+
+from services.launcher import Stack
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
+ARTIFACTS = Path(os.environ.get("TWINLOOP_ARTIFACTS", "build/artifacts"))
+
+
+def _browser_or_skip() -> None:
+    if CHROMIUM and CHROMEDRIVER:
+        return
+    why = "Chromium and chromium-driver are not installed (`make setup` installs them with apt, as root)"
+    if os.environ.get("CI"):
+        pytest.fail(why)
+    pytest.skip(why)
+
+
+@pytest.fixture
+def browser() -> Iterator:
+    _browser_or_skip()
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service as DriverService
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1500,1250",
+                # nothing but the stack: any request off the loopback goes to a proxy that is not there
+                "--proxy-server=http://127.0.0.1:9", "--no-first-run", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync", "--disable-default-apps"):
+        options.add_argument(arg)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL", "performance": "ALL"})
+    driver = webdriver.Chrome(service=DriverService(CHROMEDRIVER), options=options)
+    driver.set_page_load_timeout(60)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def _seen(driver) -> dict:
+    """What the page says it drew (dashboard.js's window.twinloopDashboard)."""
+    return driver.execute_script("return window.twinloopDashboard || {}")
+
+
+def _requests(driver) -> list[str]:
+    """Every URL the browser asked for since the last call (Chrome's performance log)."""
+    urls = []
+    for entry in driver.get_log("performance"):
+        msg = json.loads(entry["message"])["message"]
+        if msg["method"] == "Network.requestWillBeSent":
+            urls.append(msg["params"]["request"]["url"])
+    return urls
+
+
+def _severe(driver) -> list[dict]:
+    return [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
+
+
+def test_the_dashboard_shows_a_live_run_and_triggers_the_twin_in_a_real_browser(tmp_path, browser) -> None:
+    """A realtime run (reference at 1/20 length, 3x): the page loads with no console error and no request off the
+    machine, the map shows the PT's vehicles, the latency chart gains points with the phase boundaries marked, the
+    trigger button starts a twin job that reaches `synced`, /docs renders its operations, and the page reconnects
+    by itself after the orchestrator is restarted."""
+    port, cfg = manual_stack(tmp_path, "it-browser", clock="realtime", speed=3.0, vehicle_hosts=2)
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    base = f"http://127.0.0.1:{port}"
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 8, 120, "the run to be under way")
+        browser.get(base + "/")
+        wait_for(lambda: _seen(browser).get("updates", 0) >= 2 and _seen(browser).get("vehicles", 0) > 0, 30,
+                 "the page's first updates")
+        on_road = len(status(port)["vehicles"])
+        drawn = _seen(browser)["vehicles"]
+        assert on_road > 20 and abs(drawn - on_road) <= max(3, on_road // 10), (drawn, on_road)  # joining, leaving
+        assert _seen(browser)["phaseMarks"] == 3  # the reference's four phases: three boundaries
+        points = _seen(browser)["latencyPoints"]
+        wait_for(lambda: _seen(browser)["latencyPoints"] > points, 30, "the latency chart to gain points")
+
+        browser.find_element("id", "t-dt").send_keys("10")
+        browser.find_element("id", "trigger").click()
+        wait_for(lambda: "queued" in browser.find_element("id", "trigger-result").text, 10, "the trigger's answer")
+        job = browser.find_element("id", "trigger-result").text.split()[1]
+        wait_for(lambda: {"id": job, "state": "synced"} in _seen(browser)["jobs"], 120, "the job to sync on the page")
+        assert {e["kind"] for e in stack.rest("/api/v1/events")} >= {"trigger", "sync"}
+        browser.save_screenshot(str(ARTIFACTS / "dashboard-live.png"))
+        urls, severe = _requests(browser), _severe(browser)
+
+        stack.kill("orchestrator")  # the page says so, then picks the stream up again by itself
+        wait_for(lambda: "reconnecting" in browser.find_element("id", "connection").text, 30, "the page to notice")
+        stack.restart("orchestrator")
+        updates = _seen(browser)["updates"]
+        wait_for(lambda: _seen(browser)["updates"] > updates + 2, 90, "the page to reconnect")
+        assert browser.find_element("id", "connection").text in ("live", "finished")
+
+        browser.get(base + "/docs")
+        wait_for(lambda: len(browser.find_elements("css selector", ".opblock")) >= 8, 30, "Swagger UI's operations")
+        browser.save_screenshot(str(ARTIFACTS / "docs.png"))
+        urls += _requests(browser)
+        # the kill cut the page's stream, and while the orchestrator was down its retries were refused: only those
+        cut = ("ERR_INCOMPLETE_CHUNKED_ENCODING", "ERR_CONNECTION_REFUSED")
+        severe += [e for e in _severe(browser) if not ("/api/v1/dashboard/" in e["message"] and
+                                                        any(c in e["message"] for c in cut))]
+    offsite = [u for u in urls if not u.startswith((base, "data:", "blob:"))]
+    assert urls and not offsite, offsite
+    assert not severe, severe
