@@ -9,11 +9,24 @@
 # Every setting is an environment variable (shell or .env): see "Docker Compose" in README.md.
 name: ${TWINLOOP_PROJECT:-twinloop}
 
+x-hardened: &hardened         # every container: no capabilities, no privilege gain, a read-only root
+  cap_drop: [ALL]
+  security_opt: ["no-new-privileges:true"]
+  read_only: true
+  tmpfs: [/tmp]               # readiness files, Python's and matplotlib's scratch
+  pids_limit: 2048            # processes and threads (17 RSU processes with Zenoh's and torch's threads fit)
+  logging:                    # rotated: a week-long run cannot fill the disk
+    driver: json-file
+    options: {max-size: "20m", max-file: "5"}
+
 x-core: &core
+  <<: *hardened
   image: twinloop/core:${TWINLOOP_VERSION:-0.1.0}
   pull_policy: never          # built by `make images` (or by the pt_simulator service's build below)
   init: true                  # reaps the twin's worker processes; forwards SIGTERM
   restart: on-failure
+  tmpfs: [/tmp, "/home/twinloop/.cache"]   # + the generated SUMO network (twinloop.mobility's cache)
+  mem_limit: ${TWINLOOP_CORE_MEMORY:-3g}
   environment: &env
     TWINLOOP_ZENOH: tcp/router:7447   # explicit endpoint: multicast scouting does not cross Docker networks
     TWINLOOP_DEPLOYMENT: ${TWINLOOP_DEPLOYMENT:-default}
@@ -25,6 +38,7 @@ x-core: &core
     # a service whose worker (or the PT's tick loop) has made no progress this long exits: restart: on-failure
     # brings it back (services.common.Service.ready)
     TWINLOOP_STALL_EXIT_S: ${TWINLOOP_STALL_EXIT_S:-300}
+    MPLCONFIGDIR: /tmp/matplotlib   # the root filesystem is read-only
   healthcheck: &ready         # live: the ready file was refreshed within 30 s (services/healthcheck.py)
     test: ["CMD", "python", "-m", "services.healthcheck"]
     interval: 2s
@@ -38,14 +52,17 @@ x-core: &core
 x-agent: &agent
   <<: *core
   image: twinloop/agent:${TWINLOOP_VERSION:-0.1.0}
+  mem_limit: ${TWINLOOP_AGENT_MEMORY:-8g}   # a host of 250 agents holds ~1.7 GB; the twin of 1000 ~5 GB
 
 services:
   router:
+    <<: *hardened
     image: twinloop/router:${TWINLOOP_VERSION:-0.1.0}
     build: {context: ., dockerfile: docker/router.Dockerfile}   # eclipse/zenoh; offline: the Python router
     init: true
     restart: on-failure
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    mem_limit: ${TWINLOOP_ROUTER_MEMORY:-2g}
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
     ports:
       - "${TWINLOOP_ZENOH_BIND:-127.0.0.1}:${TWINLOOP_ZENOH_PORT:-7447}:7447"   # for tools on the host
 

@@ -22,11 +22,13 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
+from proto.messages import MESSAGE_BYTES
 from twinloop.errors import InputError
 
 PROTO_VERSION = 4  # 2: RunInfo.run_id, TickMetrics.generated_total (the task ledger); 3: RSU restore and epochs;
 # 4: pt/fleet (FleetPositions) and the agent-state counts in TickMetrics (the dashboard)
-_LIMITS = {"max_bin_len": 512 * 2**20, "max_str_len": 2**20, "max_array_len": 2**20, "max_map_len": 2**16}
+AGENT_BLOB_BYTES = 512 * 2**20  # an agent's whole state (nets, Adam, replay), the largest payload of all
+_LIMITS = {"max_bin_len": AGENT_BLOB_BYTES, "max_str_len": 2**20, "max_array_len": 2**20, "max_map_len": 2**16}
 log = logging.getLogger("twinloop.proto")
 
 M = TypeVar("M", bound=BaseModel)
@@ -58,6 +60,9 @@ def _unpack(payload: bytes, expected: str) -> dict:
 
 
 def decode(payload: bytes, cls: type[M]) -> M:
+    limit = getattr(cls, "max_bytes", MESSAGE_BYTES)
+    if len(payload) > limit:  # before unpacking: what it would unpack to is many times its size
+        raise ProtoError(f"{cls.__name__}: {len(payload)} bytes, more than its {limit}")
     body = _unpack(payload, cls.__name__)
     try:
         return cls.model_validate(body)
@@ -133,6 +138,8 @@ def decode_agent_blob(payload: bytes, layout, expect_agent: str | None = None) -
     """Check and rebuild (agent id, version, AgentState); with `expect_agent`, a blob for another agent is
     refused too. Shapes, dtypes and values are checked again by AgentPool.validate_state before anything
     is applied."""
+    if len(payload) > AGENT_BLOB_BYTES:
+        raise ProtoError(f"AgentBlob: {len(payload)} bytes, more than its {AGENT_BLOB_BYTES}")
     body = _unpack(payload, "AgentBlob")
     try:
         agent, version, arch = str(body["agent"]), int(body["version"]), str(body["arch"])

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
@@ -26,8 +26,17 @@ Vid = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]
 Stream = Annotated[list[Annotated[int, Field(ge=0, lt=2**64)]], Field(min_length=6, max_length=6)]
 
 
+# The largest payload `decode` unpacks for a message (checked before unpacking: msgpack turns each byte of input
+# into up to ~30 bytes of Python objects). A message whose size grows with the fleet (a tick's tasks, the
+# vehicles' positions, Phi) may take FLEET_MESSAGE_BYTES; one that carries an agent's state AGENT_MESSAGE_BYTES.
+MESSAGE_BYTES = 2**20
+FLEET_MESSAGE_BYTES = 16 * 2**20
+AGENT_MESSAGE_BYTES = 256 * 2**20
+
+
 class Message(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
+    max_bytes: ClassVar[int] = MESSAGE_BYTES
 
 
 # ---- run description ----------------------------------------------------------------------------
@@ -79,6 +88,7 @@ class Control(Message):
 
 
 class ControlReply(Message):
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     ok: bool
     tick: int = Field(ge=0)
     t: NonNeg
@@ -121,6 +131,7 @@ class DrawnTask(Message):
 
 
 class Done(Message):
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     run_id: str = Field(min_length=1)
     tick: int = Field(ge=0)
     t: NonNeg
@@ -170,6 +181,7 @@ class OffloadTask(Message):
 
 
 class OffloadRequest(Message):
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     epoch: int = Field(ge=1, lt=2**63)  # RsuRestore.epoch
     tick: int = Field(ge=0)
     tasks: list[OffloadTask]  # in execution order
@@ -181,6 +193,7 @@ class OffloadResult(Message):
 
 
 class OffloadReply(Message):
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     server: int = Field(ge=0)
     tick: int = Field(ge=0)
     results: list[OffloadResult]
@@ -189,6 +202,7 @@ class OffloadReply(Message):
 
 # ---- vehicle hosts ------------------------------------------------------------------------------
 class Assign(Message):
+    max_bytes: ClassVar[int] = AGENT_MESSAGE_BYTES
     run_id: str = Field(min_length=1, max_length=64)  # a host holding vehicles of another run drops them first
     epoch: int = Field(ge=1, lt=2**63)  # the PT's count of this vehicle's placements: its copy's fence
     vid: Vid
@@ -211,6 +225,7 @@ class Release(Message):
 
 
 class Released(Message):
+    max_bytes: ClassVar[int] = AGENT_MESSAGE_BYTES
     vid: Vid
     rate_hz: Positive
     load_cycles: NonNeg
@@ -233,6 +248,7 @@ class TaskIn(Message):
 
 
 class DecideRequest(Message):
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     tick: int = Field(ge=0)
     t: NonNeg
     server_rate_hz: list[Positive]
@@ -249,6 +265,7 @@ class Decision(Message):
 
 
 class DecideReply(Message):
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     decisions: list[Decision]
 
 
@@ -260,6 +277,7 @@ class Outcome(Message):
 
 
 class OutcomeRequest(Message):
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     tick: int = Field(ge=0)
     outcomes: list[Outcome]
 
@@ -273,6 +291,7 @@ class TaskMetric(DrawnTask):
 
 
 class TickMetrics(Message):
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     run_id: str = Field(min_length=1)
     tick: int = Field(ge=0)
     t: NonNeg
@@ -294,6 +313,7 @@ class TickMetrics(Message):
 class FleetPositions(Message):
     """pt/fleet (monitoring: the dashboard's map): where every vehicle is at the end of a tick."""
 
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     run_id: str = Field(min_length=1)
     tick: int = Field(ge=0)
     t: NonNeg
@@ -323,6 +343,7 @@ class VehicleState(Message):
 class WorldSnapshot(Message):
     """The world part of Phi (eq. 9); servers' loads come from the RSUs, agents from the hosts."""
 
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     time_s: NonNeg
     tick: int = Field(ge=0)
     phase: int = Field(ge=0)
@@ -371,5 +392,6 @@ class TwinJobRequest(Message):
 
 
 class TwinStatus(Message):
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     busy: bool
     jobs: list[TwinJob]

@@ -24,6 +24,7 @@ import zenoh.ext
 from pydantic import BaseModel
 
 from proto import Keys, ProtoError, RejectCounter, decode, encode
+from proto.codec import AGENT_BLOB_BYTES
 from twinloop.errors import InputError
 from twinloop.scenario import Scenario, ScenarioError
 
@@ -86,12 +87,18 @@ def init_zenoh_log() -> None:
     zenoh.init_log_from_env_or("error")
 
 
+# Zenoh's own bound on one message (default 1 GiB): the largest payload any key carries, an agent's whole state,
+# with room for its envelope; every payload is bounded again per message type before it is unpacked
+MAX_WIRE_BYTES = AGENT_BLOB_BYTES + 2**20
+
+
 def zenoh_config(mode: str, endpoints: Iterable[str], listen: bool = False) -> zenoh.Config:
     cfg = {
         "mode": mode,
         # multicast scouting does not cross Docker networks and is flaky in CI: endpoints are explicit
         "scouting": {"multicast": {"enabled": False}},
         ("listen" if listen else "connect"): {"endpoints": list(endpoints)},
+        "transport": {"link": {"rx": {"max_message_size": MAX_WIRE_BYTES}}},
     }
     return zenoh.Config.from_json5(json.dumps(cfg))
 
@@ -294,6 +301,23 @@ class Service:
             except ProtoError as exc:
                 self.bad_reply(str(reply.ok.key_expr), exc)
         return out
+
+    def collect_while(self, key: str, replies, reply_type: type[M] | None, alive: Callable[[], bool],
+                      poll_s: float = 0.1) -> list:
+        """As collect, for a long query whose replier may die meanwhile: gives up (RemoteError) as soon as
+        `alive()` turns false, instead of waiting out the query's timeout."""
+        got = []
+        while True:
+            try:
+                reply = replies.try_recv()
+            except zenoh.ZError:  # the query is over: every reply is in
+                return self.collect(key, got, reply_type)
+            if reply is not None:
+                got.append(reply)
+            elif not alive():
+                raise RemoteError(f"{key}: no answer: the replier's liveliness token went while it worked")
+            elif self.stop.wait(poll_s):
+                raise RemoteError("stopping")
 
     def bad_reply(self, key: str, exc: ProtoError):
         """Count and log a malformed reply from `key`, then raise BadReply."""

@@ -33,7 +33,6 @@ from typing import Annotated, Protocol, TypeVar
 
 import uvicorn
 from fastapi import Depends, FastAPI, HTTPException, Response, Security
-from fastapi.exceptions import RequestValidationError
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi_offline import FastAPIOffline
 from starlette.middleware.trustedhost import TrustedHostMiddleware
@@ -93,6 +92,7 @@ from services.orchestrator.views import (
     TriggerRequest,
     TwinUnavailable,
     ValidationProblem,
+    trigger_request,
 )
 from twinloop import report
 from twinloop.detector import ChangeDetector
@@ -158,6 +158,7 @@ class OrchestratorSettings:
     twin_wait_s: float = 120.0  # the twin must be up this soon before the run starts
     rsu_count_timeout_s: float = 2.0  # the liveliness query behind /api/v1/status's RSU count
     pt_alive_timeout_s: float = 2.0  # the liveliness query that confirms a PT gone before it is declared lost
+    twin_gone_grace_s: float = 2.0  # a twin call gives up once the twin's token has been gone this long
     sync_poll_s: float = 0.05  # how often the controller looks at the twin's training and its queued jobs
     train_deadline_s: float = 1800.0  # wall seconds a job may train; past it the twin cancels it and it fails
     done_wait_s: float = 10.0  # after the PT's end, how long the last ticks' metrics may still be arriving
@@ -237,12 +238,28 @@ class ZenohLink:
     def __init__(self, svc: Service, settings: OrchestratorSettings):
         self.svc, self.settings = svc, settings
         self.keys, self.rejects = svc.keys, svc.rejects
+        self.twin_gone_at: float | None = None  # time.monotonic() when the twin's token went (None: it is there)
+
+    def on_twin_alive(self, alive: bool) -> None:
+        """The twin's liveliness token came or went (Zenoh callback)."""
+        self.twin_gone_at = None if alive else time.monotonic()
+
+    def twin_there(self) -> bool:
+        """False once the twin's token has been gone for twin_gone_grace_s (a router restart's blink is not)."""
+        gone = self.twin_gone_at
+        return gone is None or time.monotonic() - gone < self.settings.twin_gone_grace_s
 
     def pt(self, msg: Control) -> ControlReply:
         return self._one(self.keys.pt_control, msg, ControlReply, self.settings.pt_timeout_s)
 
     def twin(self, op: str, msg: Message | None, reply: type[M]) -> M:
-        return self._one(self.keys.twin(op), msg, reply, self.settings.twin_timeout_s)
+        """One twin call; a twin killed while it works (a snapshot, a sync) fails the call within
+        twin_gone_grace_s of its token going, not after twin_timeout_s."""
+        key, timeout = self.keys.twin(op), self.settings.twin_timeout_s
+        replies = self.svc.collect_while(key, self.svc.start_request(key, msg, timeout), reply, self.twin_there)
+        if not replies:
+            raise RemoteError(f"{key}: no answer within {timeout:g} s")
+        return replies[0]
 
     def router_connected(self) -> bool:
         return self.svc.router_connected()
@@ -796,20 +813,21 @@ def make_app(orch: Orchestrator) -> FastAPI:
         except RemoteError as exc:
             raise HTTPException(503, f"the PT does not answer: {exc}") from None
 
-    @app.post("/api/v1/twin/trigger", status_code=202, dependencies=[Depends(require_token)], responses={
-        401: {"model": Problem, "description": "a REST token is set and the request does not carry it"},
-        409: {"model": Problem, "description": "the run has ended"},
-        422: {"model": ValidationProblem, "description": "a field out of range, or `scenarios` neither 1 nor the "
-                                                         "length of the scenario's what-if list"}})  # fmt: skip
     def trigger(req: TriggerRequest) -> TriggerAccepted:
         if orch.done is not None:
             raise HTTPException(409, "the run has ended; no more twin jobs")
-        n_multi = len(orch.sc.twin.multi_scenarios)
-        if req.scenarios not in (1, n_multi):
-            raise RequestValidationError([{"type": "value_error", "loc": ("body", "scenarios"), "input": req.scenarios,
-                                           "msg": f"scenarios must be 1 or {n_multi} (the scenario's list)"}])
         plan = orch.schedule.plan(req.t_dt_s, multi=req.scenarios > 1, exploit=req.exploit)
         return TriggerAccepted(job_id=orch.submit(plan, "rest", req.reason), state="queued")
+
+    # the body's model names the `scenarios` this run takes, so the published schema is what the route accepts
+    trigger.__annotations__["req"] = trigger_request(len(orch.sc.twin.multi_scenarios))
+    app.post("/api/v1/twin/trigger", status_code=202, dependencies=[Depends(require_token)], responses={
+        400: {"model": Problem, "description": "the body is not JSON"},
+        401: {"model": Problem, "description": "a REST token is set and the request does not carry it"},
+        409: {"model": Problem, "description": "the run has ended"},
+        422: {"model": ValidationProblem, "description": "a field out of range or of another type, an unknown "
+                                                         "field, or `scenarios` neither 1 nor the length of the "
+                                                         "scenario's what-if list"}})(trigger)  # fmt: skip
 
     @app.get("/api/v1/twin/jobs")
     def jobs() -> list[JobView]:
@@ -851,13 +869,15 @@ def main(argv: list[str] | None = None) -> int:
     settings = OrchestratorSettings.parse(argv)
     setup_logging(settings.log_level, "orchestrator", settings.log_format)
     svc = Service("orchestrator", settings.connect, settings.deployment)
-    orch = Orchestrator(ZenohLink(svc, settings), fetch_run_info(svc), settings)
+    link = ZenohLink(svc, settings)
+    orch = Orchestrator(link, fetch_run_info(svc), settings)
     keys = svc.keys
     # with the PT's history: a restarted orchestrator (or one cut off by a router restart) gets what it missed
     for key, callback, history in ((keys.metrics_tasks, orch.on_metrics, True), (keys.pt_held, orch.on_held, True),
                                    (keys.pt_done, orch.on_done, True)):
         svc.subscribe(key, lambda sample, callback=callback: callback(sample.payload.to_bytes()), history=history)
     svc.watch_alive(keys.alive("pt", "pt"), orch.on_pt_alive)
+    svc.watch_alive(keys.alive("twin", "twin"), link.on_twin_alive)
     # the dashboard's: droppable monitoring, no history
     svc.subscribe(keys.pt_fleet, lambda sample: orch.on_fleet(sample.payload.to_bytes()))
     svc.subscribe(keys.twin_progress, lambda sample: orch.on_twin_progress(sample.payload.to_bytes()))

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from proto.messages import TwinJob, TwinStatus
 from services.orchestrator.ledger import LedgerView
@@ -17,10 +17,20 @@ EventKind = Literal["trigger", "sync", "skipped"]
 
 
 class TriggerRequest(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid")  # `0` is no boolean, `2.0` no count, no unknown field
+
     t_dt_s: float | None = Field(None, gt=0, le=100_000, description="twin training budget (simulated s)")
     scenarios: int = Field(1, ge=1, le=16, description="1: single scenario; more: the scenario's multi list")
     exploit: bool = Field(False, description="agents act at tau_min after the sync")
     reason: str = Field("manual", max_length=200)
+
+
+def trigger_request(n_scenarios: int) -> type[TriggerRequest]:
+    """TriggerRequest with `scenarios` limited to what this run takes: 1, or its what-if list's length."""
+    allowed = tuple(sorted({1, n_scenarios}))
+    return create_model("TriggerRequest", __base__=TriggerRequest, scenarios=(
+        Literal[allowed], Field(1, description=f"1: the single scenario; {allowed[-1]}: the scenario's what-if "
+                                               "list" if len(allowed) > 1 else "1: the single scenario")))
 
 
 class TriggerAccepted(BaseModel):

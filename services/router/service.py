@@ -24,6 +24,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("-l", "--listen", action="append", default=None,
                    help="endpoint to listen on, repeatable (default tcp/0.0.0.0:7447)")
     p.add_argument("--no-multicast-scouting", action="store_true", help="accepted; scouting is always off")
+    p.add_argument("--rest-http-port", choices=["none"], default="none",
+                   help="accepted (zenohd's flag): this router has no REST plugin")
     p.add_argument("--log-level", default=os.environ.get("TWINLOOP_LOG", "INFO"))
     args = p.parse_args(argv)
     setup_logging(args.log_level, "router", os.environ.get("TWINLOOP_LOG_FORMAT", "text"))

@@ -2,9 +2,9 @@
 
 `--all` runs every RSU of the scenario, each as its own process (the compose service `rsu_server`).
 
-Keys in: rsu/<j>/restore (take up the PT's mirror of the queue), rsu/<j>/status (drain to a tick, answer f_j
-and L_j), rsu/<j>/offload (accept a tick's tasks in order, answer each task's computation time), rsu/<j>/event
-(a rate change from a tick on). The queue is the core's ServerQueue, the same one the in-process engine runs.
+Keys in: rsu/<j>/restore (take up the PT's mirror of the queue), rsu/<j>/status (f_j and L_j at a tick, read
+without draining: reads never write), rsu/<j>/offload (accept a tick's tasks in order, answer each task's
+computation time), rsu/<j>/event (a rate change from a tick on). The queue is the core's ServerQueue, the same one the in-process engine runs.
 
 An RSU process answers nothing but restore until the PT has restored it, so a restarted process (killed, or its
 container restarted) can never answer from an empty queue: the PT gives it the exact backlog its mirror holds
@@ -141,10 +141,11 @@ class RsuServer:
             raise ServerInputError(f"epoch {epoch}: this RSU process holds epoch {self.epoch}")
 
     def status(self, req: RsuStatusRequest) -> RsuStatus:
+        """(f_j, L_j) at the asked tick, read without draining: a status read cannot move the queue past the
+        PT's clock (only the PT's offloads and events advance it)."""
         self._check(None)
-        q = self.queue
-        q.drain_to(req.tick)
-        return RsuStatus(server=q.server, tick=q.tick, rate_hz=float(q.rate), load_cycles=float(q.load))
+        rate, load = self.queue.state_at(req.tick)
+        return RsuStatus(server=self.queue.server, tick=req.tick, rate_hz=float(rate), load_cycles=float(load))
 
     def offload(self, req: OffloadRequest) -> OffloadReply:
         self._check(req.epoch)

@@ -52,12 +52,20 @@ class ServerQueue:
         if tick > self.last_tick:
             raise ServerInputError(f"tick {tick} is after the run's last tick {self.last_tick}")
 
-    def drain_to(self, tick: int) -> None:
+    def state_at(self, tick: int) -> tuple[np.float64, np.float64]:
+        """(rate, backlog) this server has at `tick`, without advancing it: a read changes nothing (draining
+        later runs the very same steps, so the answer is the state it will have)."""
         self.check_tick(tick)
+        rate, load = self.rate, self.load
         for k in range(self.tick + 1, tick + 1):
-            if k in self.events:
-                self.rate = np.float64(self.events.pop(k))
-            self.load = physics.drain(self.load, self.rate, self.step_s)
+            rate = np.float64(self.events.get(k, rate))
+            load = physics.drain(load, rate, self.step_s)
+        return rate, load
+
+    def drain_to(self, tick: int) -> None:
+        self.rate, self.load = self.state_at(tick)
+        for k in [k for k in self.events if k <= tick]:  # applied
+            del self.events[k]
         self.tick = tick
 
     def restore(self, tick: int, rate_hz: float, load_cycles: float) -> None:

@@ -60,6 +60,25 @@ def test_rsu_event_applies_from_its_tick_before_that_ticks_drain() -> None:
     assert rsu.load == load and rsu.rate == 0.5e9
 
 
+def test_a_servers_state_at_a_later_tick_is_the_state_draining_there_gives_and_changes_nothing() -> None:
+    rsu = ServerQueue(0, 2.0e9, 0.5, last_tick=100)
+    accept(rsu, 1.0e10)
+    rsu.schedule(3, 1.0e9)
+    rsu.schedule(8, 3.0e9)
+    before = (rsu.tick, rsu.rate, rsu.load, dict(rsu.events))
+    seen = {t: rsu.state_at(t) for t in (0, 2, 3, 7, 9, 100)}
+    assert (rsu.tick, rsu.rate, rsu.load, rsu.events) == before  # a read writes nothing
+    for t, (rate, load) in seen.items():  # bit for bit what draining gives: the same steps in the same order
+        twin = ServerQueue(0, 2.0e9, 0.5, last_tick=100)
+        accept(twin, 1.0e10)
+        twin.schedule(3, 1.0e9)
+        twin.schedule(8, 3.0e9)
+        twin.drain_to(t)
+        assert (twin.rate, twin.load) == (rate, load), t
+    with pytest.raises(ServerInputError, match="after the run's last tick"):
+        rsu.state_at(101)
+
+
 def test_rsu_event_for_a_past_tick_raises() -> None:
     rsu = ServerQueue(0, 2.0e9, 0.5, last_tick=100)
     rsu.drain_to(5)

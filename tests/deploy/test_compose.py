@@ -29,6 +29,7 @@ from twinloop.scenario import load_scenario
 
 pytestmark = [pytest.mark.slow, pytest.mark.docker]
 ROOT = Path(__file__).resolve().parents[2]
+TIME_SCALE = "0.2"  # the paper scenario at 1/5 length, 2x real time: ~6 min, every fault test inside it
 PROJECT = f"tltest{os.getpid()}"
 SCENARIO = "paper"
 
@@ -108,7 +109,7 @@ def deployment():
     (secrets / "rest_token").chmod(0o644)
     env = {**os.environ, "TWINLOOP_SECRETS_DIR": str(secrets), "TWINLOOP_PROJECT": PROJECT, "TWINLOOP_PORT": str(port), "TWINLOOP_ZENOH_PORT": str(zenoh_port),
            "TWINLOOP_SCENARIO_DIR": str(scenarios), "TWINLOOP_SCENARIO": "/scenarios/mine.yaml",
-           "TWINLOOP_TIME_SCALE": "0.15", "TWINLOOP_CLOCK": "realtime",
+           "TWINLOOP_TIME_SCALE": TIME_SCALE, "TWINLOOP_CLOCK": "realtime",
            "TWINLOOP_SPEED": "2", "TWINLOOP_MODE": "manual", "TWINLOOP_BACKUP_EVERY_S": "5"}
     start = time.monotonic()
     compose("up", "-d", "--scale", "vehicle_agent=3", "--wait", "--wait-timeout", "300", env=env)
@@ -125,7 +126,7 @@ def test_up_serves_rest_and_places_vehicles(deployment: Deployment) -> None:
     s = wait_for(lambda: (s := status(deployment.port)) and s["clock"]["t"] > 5 and len(s["hosts"]) == 3 and s,
                  120, "the run to start on 3 vehicle containers")
     assert s["rsus"] == 16 and not s["clock"]["held"]
-    assert deployment.run_info().scenario["name"] == "compose-test@0.15"  # the mounted file, not a shipped one
+    assert deployment.run_info().scenario["name"] == f"compose-test@{TIME_SCALE}"  # the mounted file, not a shipped one
     assert set(s["vehicles"].values()) == set(s["hosts"])  # every container holds vehicles
     assert len(containers(deployment.env, "vehicle_agent")) == 3
 
@@ -140,7 +141,7 @@ def test_the_dashboard_is_served_from_the_orchestrators_image(deployment: Deploy
     code, network = http(deployment.port, "/api/v1/dashboard/network")
     assert code == 200 and len(network["rsus"]) == 16 and len(network["edges"]) > 100
     code, state = http(deployment.port, "/api/v1/dashboard/state")
-    assert code == 200 and state["live"] and state["scenario"] == "compose-test@0.15"
+    assert code == 200 and state["live"] and state["scenario"] == f"compose-test@{TIME_SCALE}"
 
 
 def test_rest_trigger_syncs_every_vehicle(deployment: Deployment) -> None:
@@ -202,6 +203,28 @@ def test_a_killed_rsu_process_and_a_restarted_orchestrator_lose_no_task(deployme
                      "new ticks recorded by the restarted orchestrator")["ledger"]
     assert after["unaccounted"] == 0 and after["failed"] == 0 and after["completed"] >= before["completed"]
     assert after["run_id"] == before["run_id"]
+
+
+SUPERVISOR = "b'--all' in open(f'/proc/{p}/cmdline', 'rb').read()"
+CRASH_RSU_CONTAINER = ("import os, signal; pid = next(p for p in os.listdir('/proc') if p.isdigit() and "
+                       f"{SUPERVISOR}); os.kill(int(pid), signal.SIGKILL)")
+
+
+def test_a_crashed_rsu_container_is_restarted_and_loses_no_task(deployment: Deployment) -> None:
+    """SIGKILL the rsu_server container's main process (the supervisor of the 16 RSU processes): the container
+    exits non-zero, compose's restart policy starts it again, and the PT restores every RSU's queue from its
+    mirror when its token is back: the run goes on with all 16 and no task failed or unaccounted."""
+    port, env = deployment.port, deployment.env
+    before = status(port)
+    compose("exec", "-T", "rsu_server", "python", "-c", CRASH_RSU_CONTAINER, env=env, check=False)  # dies with it
+    wait_for(lambda: status(port).get("rsus", 16) < 16, 30, "the RSU container to go down")
+    wait_for(lambda: (s := status(port)).get("rsus") == 16 and s["clock"]["t"] > before["clock"]["t"] + 10, 180,
+             "the restarted container's 16 RSUs and the run going on")
+    restarts = subprocess.run(["docker", "inspect", "-f", "{{.RestartCount}}", containers(env, "rsu_server")[0]],
+                              capture_output=True, text=True, check=True).stdout.strip()
+    assert int(restarts) >= 1
+    ledger = status(port)["ledger"]
+    assert ledger["failed"] == 0 and ledger["unaccounted"] == 0 and ledger["run_id"] == before["ledger"]["run_id"]
 
 
 def test_killed_container_vehicles_rehomed_and_run_completes(deployment: Deployment, tmp_path: Path) -> None:

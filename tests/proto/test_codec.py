@@ -5,23 +5,30 @@ from __future__ import annotations
 import logging
 import math
 
+import hypothesis
 import msgpack
 import numpy as np
 import pytest
 import torch
 from helpers import _envelope, _pack, _unpack
+from hypothesis import strategies as st
 
 from proto import (
     PROTO_VERSION,
     ProtoError,
     RejectCounter,
+    codec,
     decode,
     decode_agent_blob,
     encode,
     encode_agent_blob,
+    messages,
 )
 from proto.codec import _checksum
 from proto.messages import (
+    AGENT_MESSAGE_BYTES,
+    FLEET_MESSAGE_BYTES,
+    MESSAGE_BYTES,
     Assign,
     Clock,
     DecideRequest,
@@ -111,6 +118,29 @@ def test_decode_rejects(payload: bytes, match: str) -> None:
 def test_error_message_counts_errors() -> None:
     with pytest.raises(ProtoError, match=r"\(3 error\(s\)\)"):
         decode(_envelope({"server": -1, "tick": -1, "rate_hz": -1.0, "load_cycles": 0.0}, "RsuStatus"), RsuStatus)
+
+
+def test_a_payload_over_its_types_size_is_refused_before_it_is_unpacked(monkeypatch) -> None:
+    """A small message's key takes at most MESSAGE_BYTES, a fleet-sized one FLEET_MESSAGE_BYTES: an oversized
+    payload (here an array that would unpack to many times its size) is refused without unpacking it."""
+    expanding = _envelope([0] * (MESSAGE_BYTES + 1), "RsuStatus")  # each 1-byte 0 unpacks to a Python int
+    unpacked = []
+    monkeypatch.setattr(msgpack, "unpackb", lambda *a, **k: unpacked.append(1))
+    with pytest.raises(ProtoError, match=rf"RsuStatus: {len(expanding)} bytes, more than its {MESSAGE_BYTES}"):
+        decode(expanding, RsuStatus)
+    with pytest.raises(ProtoError, match=rf"more than its {FLEET_MESSAGE_BYTES}"):
+        decode(b"\x00" * (FLEET_MESSAGE_BYTES + 1), TickMetrics)
+    assert not unpacked
+    monkeypatch.undo()
+    assert Assign.max_bytes == AGENT_MESSAGE_BYTES > FLEET_MESSAGE_BYTES == TickMetrics.max_bytes > MESSAGE_BYTES
+    status = RsuStatus(server=1, tick=2, rate_hz=1e9, load_cycles=0.0)
+    assert decode(encode(status), RsuStatus) == status  # at its limit's side: decoded as before
+
+
+def test_an_agent_blob_over_its_size_is_refused_before_it_is_unpacked(monkeypatch) -> None:
+    monkeypatch.setattr(codec, "AGENT_BLOB_BYTES", 1000)
+    with pytest.raises(ProtoError, match="AgentBlob: 1001 bytes, more than its 1000"):
+        decode_agent_blob(b"\x00" * 1001, None)
 
 
 def test_wrong_type_is_rejected_even_when_fields_fit() -> None:
@@ -300,3 +330,48 @@ def test_reject_counter_counts_per_key(caplog: pytest.LogCaptureFixture) -> None
     last = caplog.records[-1].getMessage()
     assert "host:h1" in last and "twinloop/d/agent/v1/state" in last and "checksum mismatch" in last
     assert "(2 so far)" in caplog.records[1].getMessage()
+
+
+# ---- fuzzing: whatever arrives, decode answers a message or a ProtoError (a service counts it and lives on) ----
+MESSAGE_TYPES = sorted((c for c in vars(messages).values() if isinstance(c, type) and issubclass(c, messages.Message)
+                        and c is not messages.Message), key=lambda c: c.__name__)
+_scalars = (st.none() | st.booleans() | st.integers(min_value=-(2**63), max_value=2**64 - 1)
+            | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=20) | st.binary(max_size=20))
+_values = st.recursive(_scalars, lambda inner: st.lists(inner, max_size=5)
+                       | st.dictionaries(st.text(max_size=10), inner, max_size=5), max_leaves=20)
+
+
+def _body_like(cls: type[messages.Message]) -> st.SearchStrategy[dict]:
+    """Bodies with the message's own field names (so validation, not just the envelope, is reached) and any
+    values, some fields missing, some extra."""
+    names = list(cls.model_fields)
+    return st.dictionaries(st.sampled_from(names) | st.text(max_size=8), _values, max_size=len(names) + 2)
+
+
+@pytest.mark.slow  # ~2,000 payloads: `make test`, not the inner loop
+@pytest.mark.parametrize("cls", MESSAGE_TYPES, ids=lambda c: c.__name__)
+@hypothesis.settings(max_examples=60, deadline=None, derandomize=True)
+@hypothesis.given(data=st.data())
+def test_decode_of_anything_is_a_message_or_a_proto_error(cls, data) -> None:
+    payload = data.draw(st.one_of(
+        st.binary(max_size=200),  # not msgpack, or msgpack of anything
+        _values.map(lambda v: msgpack.packb(v, use_bin_type=True)),
+        st.builds(lambda v, t, body: msgpack.packb({"v": v, "type": t, "body": body}, use_bin_type=True),
+                  st.sampled_from([PROTO_VERSION, PROTO_VERSION - 1, "4"]), st.sampled_from([cls.__name__, "Ack"]),
+                  _body_like(cls)),
+    ))
+    try:
+        msg = decode(payload, cls)
+    except ProtoError:
+        return
+    assert isinstance(msg, cls) and decode(encode(msg), cls) == msg  # what is accepted is a valid message
+
+
+@pytest.mark.slow
+@hypothesis.settings(max_examples=60, deadline=None, derandomize=True)
+@hypothesis.given(body=st.dictionaries(st.sampled_from(["agent", "version", "arch", "tensors", "scalars", "checksum"])
+                                       | st.text(max_size=6), _values, max_size=8))
+def test_decode_of_any_agent_blob_is_a_state_or_a_proto_error(layout: Layout, body: dict) -> None:
+    payload = msgpack.packb({"v": PROTO_VERSION, "type": "AgentBlob", "body": body}, use_bin_type=True)
+    with pytest.raises(ProtoError):
+        decode_agent_blob(payload, layout)  # no checksum over these tensors can match

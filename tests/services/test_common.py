@@ -147,3 +147,37 @@ def test_json_log_lines_carry_the_service_the_run_and_the_ids_that_apply(monkeyp
     assert "rsu" not in line and "job" not in line  # only the ids that apply
     with pytest.raises(ValueError, match="log format 'xml'"):
         common.setup_logging("INFO", "pt", "xml")
+
+
+def test_every_session_bounds_a_zenoh_message_to_the_largest_payload_a_key_carries() -> None:
+    """Zenoh's own default is 1 GiB a message; here it is an agent's whole state and its envelope."""
+    from proto.codec import AGENT_BLOB_BYTES
+    from services.common import MAX_WIRE_BYTES, zenoh_config
+
+    assert AGENT_BLOB_BYTES < MAX_WIRE_BYTES <= AGENT_BLOB_BYTES + 2**20
+    for mode, listen in (("client", False), ("router", True)):
+        cfg = zenoh_config(mode, ["tcp/127.0.0.1:7447"], listen=listen)
+        assert int(cfg.get_json("transport/link/rx/max_message_size")) == MAX_WIRE_BYTES
+
+
+def test_a_long_query_gives_up_when_its_replier_goes_and_collects_when_it_answers(pair) -> None:
+    """collect_while: a replier that dies mid-work fails the call at once, not after the query's timeout; one
+    that answers is collected as by collect."""
+    import threading
+    import time
+
+    server, client = pair
+    slow, release = server.keys.bench_echo(7), threading.Event()
+    server.serve(slow, lambda q: (release.wait(10), encode(Ack(ok=True)))[1])
+    ready(server, client)
+    there = threading.Event()
+    there.set()
+    start = time.monotonic()
+    threading.Timer(0.3, there.clear).start()  # its liveliness token goes while it works
+    with pytest.raises(RemoteError, match="liveliness token went"):
+        client.collect_while(slow, client.start_request(slow, None, timeout=30), Ack, there.is_set)
+    assert time.monotonic() - start < 5  # not the query's 30 s
+    release.set()
+    there.set()
+    replies = client.start_request(slow, None, timeout=30)
+    assert client.collect_while(slow, replies, Ack, there.is_set) == [Ack(ok=True)]

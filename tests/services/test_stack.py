@@ -272,7 +272,10 @@ def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syn
         hung = trigger(port, 100000, "hangs")
         failed = job_in(port, hung, "failed", 60)
         assert "training passed its deadline (3 s): cancelled" in failed["error"]
-        in_twin = next(j for j in status(port)["twin"]["jobs"] if j["job_id"] == hung)
+        # the twin's side as the status thread next hears it (it asks every 0.5 s)
+        in_twin = wait_for(lambda: next((j for j in status(port).get("twin", {}).get("jobs", [])
+                                         if j["job_id"] == hung and j["state"] != "training"), None), 10,
+                           "the twin's record of the cancelled job")
         assert in_twin["state"] == "failed" and in_twin["error"].startswith("cancelled")
         job_in(port, trigger(port, 5, "after"), "synced", 90)
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
@@ -309,8 +312,9 @@ def test_a_twin_killed_in_training_fails_its_job_and_a_restarted_twin_syncs_the_
 
 def test_a_twin_killed_during_a_sync_fails_its_job_and_the_run_goes_on(tmp_path: Path) -> None:
     """SIGKILL the twin while it pushes a job's agents back (one agent state in flight at a time, so the sync lasts
-    long enough to be caught): the job fails, the agents it reached keep the twin's weights whole (each applies
-    all or nothing), the physical side runs on and the run ends with every task in the ledger."""
+    long enough to be caught): the job fails as soon as the twin's liveliness token is gone (not after the sync
+    call's 120 s timeout), the agents it reached keep the twin's weights whole (each applies all or nothing),
+    the physical side runs on and the run ends with every task in the ledger."""
     dep = "it-twin-sync-kill"
     port, cfg = manual_stack(tmp_path, dep, clock="realtime", speed=1.0, twin_agent_window=1)
     with Stack(cfg) as stack:
@@ -326,7 +330,7 @@ def test_a_twin_killed_during_a_sync_fails_its_job_and_the_run_goes_on(tmp_path:
             stack.kill("twin")
         finally:
             probe.close()
-        assert "no answer" in job_in(port, job, "failed", 150)["error"]
+        assert "liveliness token went" in job_in(port, job, "failed", 40)["error"]
         t = status(port)["clock"]["t"]
         wait_for(lambda: status(port)["clock"]["t"] > t + 5, 30, "the physical side to run on")
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 300, "the run end", step=1)

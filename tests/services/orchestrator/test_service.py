@@ -9,7 +9,9 @@ import json
 import math
 import time
 
+import hypothesis
 import pytest
+import schemathesis
 from fastapi.testclient import TestClient
 
 from proto import Keys, RejectCounter, encode
@@ -728,7 +730,7 @@ def test_openapi_documents_every_response(api) -> None:
     expected = {
         ("get", "/healthz"): {"200", "503"},
         ("get", "/api/v1/status"): {"200", "503"},
-        ("post", "/api/v1/twin/trigger"): {"202", "401", "409", "422"},
+        ("post", "/api/v1/twin/trigger"): {"202", "400", "401", "409", "422"},
         ("get", "/api/v1/twin/jobs"): {"200"},
         ("get", "/api/v1/twin/jobs/{job_id}"): {"200", "404", "422"},
         ("get", "/api/v1/metrics/phases"): {"200"},
@@ -750,3 +752,37 @@ def test_openapi_documents_every_response(api) -> None:
     job_state = client.get("/openapi.json").json()["components"]["schemas"]["JobView"]["properties"]["state"]
     assert set(job_state["enum"]) == {"queued", "waiting for a tick boundary", "training", "synced", "skipped",
                                       "failed"}
+
+
+# ---- the REST contract, fuzzed from its own OpenAPI schema (Schemathesis, every check) --------------------
+FUZZ_TOKEN = "fuzz-token-0123456789"
+
+
+def _fuzzed() -> Orchestrator:
+    """An orchestrator with a recorded tick, so reads have content to check."""
+    sc = load_scenario("reference").scaled(0.02)
+    orch, _ = _orch(sc, mode="manual", allowed_hosts=("testserver", "127.0.0.1"), rest_token=FUZZ_TOKEN)
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=3, t=1.5, tasks=[], generated_total=0,
+                                       server_rate_hz=[1e9] * sc.n_servers, vehicles=0)))
+    return orch
+
+
+FUZZED_ORCH = _fuzzed()
+FUZZED = schemathesis.openapi.from_asgi("/openapi.json", make_app(FUZZED_ORCH)).exclude(
+    path="/api/v1/dashboard/stream")  # an endless event stream: test_dashboard reads it to its end
+
+
+@FUZZED.parametrize()
+@hypothesis.settings(max_examples=25, deadline=None, derandomize=True,  # one run, one result
+                     suppress_health_check=list(hypothesis.HealthCheck))
+def test_the_rest_api_keeps_its_own_contract_under_fuzzing(case) -> None:
+    """No 5xx, every status code documented, every response (422s too) matching its schema, schema-invalid
+    requests refused and valid ones accepted; the token-guarded trigger refuses a request without it."""
+    FUZZED_ORCH.refresh_status()  # as the status thread does: a fresh answer from the (fake) PT
+    case.call_and_validate(headers={"Authorization": f"Bearer {FUZZ_TOKEN}"})
+
+
+def test_a_body_that_is_not_json_is_refused_as_documented(api) -> None:
+    orch, _, client = api
+    r = client.post("/api/v1/twin/trigger", content=b"\xff{", headers={"Content-Type": "application/json"})
+    assert r.status_code == 400 and Problem.model_validate(r.json()) and orch.job_list() == []

@@ -60,3 +60,17 @@ def test_a_restore_of_a_new_run_starts_its_epochs_again() -> None:
     rsu.restore(RsuRestore(run_id="run-1", epoch=7, tick=40, rate_hz=2e9, load_cycles=5e9))
     rsu.restore(RsuRestore(run_id="run-2", epoch=1, tick=0, rate_hz=2e9, load_cycles=0.0))
     assert (rsu.run_id, rsu.epoch, rsu.queue.tick, rsu.queue.load) == ("run-2", 1, 0, 0.0)
+
+
+def test_a_status_read_never_advances_the_queue() -> None:
+    """A status for the run's last tick (a hostile or mistaken reader) answers the state the queue would have
+    there, and the PT's next offload and rate change still land: nothing drained."""
+    rsu = _rsu()
+    rsu.restore(RsuRestore(run_id="run-1", epoch=1, tick=4, rate_hz=2e9, load_cycles=3e9))
+    rsu.event(RsuEvent(epoch=1, tick=6, rate_hz=1e9))
+    far = rsu.status(RsuStatusRequest(tick=rsu.queue.last_tick))
+    assert far.tick == rsu.queue.last_tick and far.rate_hz == 1e9 and far.load_cycles == 0.0
+    assert (rsu.queue.tick, rsu.queue.load, rsu.queue.events) == (4, 3e9, {6: 1e9})
+    assert rsu.status(RsuStatusRequest(tick=5)).load_cycles == 3e9 - 0.5 * 2e9
+    reply = rsu.offload(_offload(1, 5))  # not "in the past"
+    assert reply.tick == 5 and reply.results[0].compute_s == (3e9 - 0.5 * 2e9 + 1e9) / 2e9
