@@ -3,3 +3,5 @@
 # where nothing can be pulled; compose.yaml is the same on both paths.)
 ARG ZENOH_IMAGE=eclipse/zenoh:1.10.2
 FROM ${ZENOH_IMAGE}
+# no root inside the container: zenohd writes nothing, and 7447 needs no privilege (nobody:nogroup)
+USER 65534:65534

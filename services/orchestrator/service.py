@@ -164,6 +164,7 @@ class OrchestratorSettings:
     done_wait_s: float = 10.0  # after the PT's end, how long the last ticks' metrics may still be arriving
     shutdown_grace_s: float = 2.0  # on SIGTERM, how long open requests (a dashboard's stream) may go on
     status_refresh_s: float = 0.5  # how often the status thread asks the PT, the twin and the RSUs' tokens
+    status_pt_timeout_s: float = 2.0  # its question to the PT: a PT busy longer keeps its last answer shown
     rest_token: str | None = None  # a bearer token every mutating route requires (required beyond loopback)
     allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES  # Host headers answered (DNS rebinding gets 400)
     pt_lost_after_s: float = 15.0  # the PT's token gone this long (a router restart brings it back sooner): lost
@@ -223,7 +224,7 @@ class Link(Protocol):
     keys: Keys
     rejects: RejectCounter
 
-    def pt(self, msg: Control) -> ControlReply: ...
+    def pt(self, msg: Control, timeout_s: float | None = None) -> ControlReply: ...
 
     def twin(self, op: str, msg: Message | None, reply: type[M]) -> M: ...
 
@@ -249,16 +250,19 @@ class ZenohLink:
         gone = self.twin_gone_at
         return gone is None or time.monotonic() - gone < self.settings.twin_gone_grace_s
 
-    def pt(self, msg: Control) -> ControlReply:
-        return self._one(self.keys.pt_control, msg, ControlReply, self.settings.pt_timeout_s)
+    def pt(self, msg: Control, timeout_s: float | None = None) -> ControlReply:
+        """One pt/control query, bounded by `timeout_s` (pt_timeout_s where None)."""
+        return self._one(self.keys.pt_control, msg, ControlReply,
+                         self.settings.pt_timeout_s if timeout_s is None else timeout_s)
 
     def twin(self, op: str, msg: Message | None, reply: type[M]) -> M:
         """One twin call; a twin killed while it works (a snapshot, a sync) fails the call within
         twin_gone_grace_s of its token going, not after twin_timeout_s."""
-        key, timeout = self.keys.twin(op), self.settings.twin_timeout_s
+        key, timeout, asked = self.keys.twin(op), self.settings.twin_timeout_s, time.monotonic()
         replies = self.svc.collect_while(key, self.svc.start_request(key, msg, timeout), reply, self.twin_there)
-        if not replies:
-            raise RemoteError(f"{key}: no answer within {timeout:g} s")
+        if not replies:  # Zenoh ends a query at once when no queryable (or no longer one) can answer it
+            raise RemoteError(f"{key}: no answer (the query ended after {time.monotonic() - asked:.1f} s of "
+                              f"{timeout:g} s without a reply)")
         return replies[0]
 
     def router_connected(self) -> bool:
@@ -483,8 +487,9 @@ class Orchestrator:
     def refresh_status(self) -> None:
         """Ask the PT, the twin and the RSUs' tokens what /api/v1/status shows (the status thread, every
         status_refresh_s): no REST request waits on the bus. A PT that does not answer keeps its last answer."""
-        try:
-            pt, pt_error, pt_at = self.link.pt(Control(op="status")), "", time.monotonic()
+        try:  # briefly: a PT stuck in a long tick must not hold back the twin's and the RSUs' part
+            pt, pt_error, pt_at = self.link.pt(Control(op="status"), self.settings.status_pt_timeout_s), "", \
+                time.monotonic()
         except Exception as exc:
             last = self.bus_view
             pt, pt_error, pt_at = (last.pt, str(exc), last.pt_at) if last else (None, str(exc), 0.0)

@@ -119,6 +119,7 @@ def test_online_checkpoint_then_offline_from_the_next_seed(tmp_path: Path) -> No
     assert [r.action for r in reference.records] != [r.action for r in offline.records]  # at tau_start, not tau_min
 
 
+@pytest.mark.slow  # a 350 s grid run with twin jobs (~14 s): `make test`, not the inner loop
 def test_dt_detect_triggers_the_twin_at_the_tick_after_each_detection() -> None:
     data = _grid_scenario(0.1).model_dump()  # 350 simulated seconds: phases at 50, 150, 250 s
     data["detector"].update(window_s=10.0, cooldown_s=30.0, min_tasks=10)

@@ -205,9 +205,11 @@ def test_a_killed_rsu_process_and_a_restarted_orchestrator_lose_no_task(deployme
     assert after["run_id"] == before["run_id"]
 
 
-SUPERVISOR = "b'--all' in open(f'/proc/{p}/cmdline', 'rb').read()"
-CRASH_RSU_CONTAINER = ("import os, signal; pid = next(p for p in os.listdir('/proc') if p.isdigit() and "
-                       f"{SUPERVISOR}); os.kill(int(pid), signal.SIGKILL)")
+# the supervisor: `python -m services.rsu_server --all`, the child of docker-init (pid 1, whose command line ends the
+# same way and which a signal from inside cannot kill), and not this very script
+CRASH_RSU_CONTAINER = ("import os, signal; pid = next(p for p in os.listdir('/proc') if p.isdigit() and int(p) not in "
+                       "(1, os.getpid()) and open(f'/proc/{p}/cmdline', 'rb').read().endswith(b'services.rsu_server"
+                       "\\x00--all\\x00')); os.kill(int(pid), signal.SIGKILL)")
 
 
 def test_a_crashed_rsu_container_is_restarted_and_loses_no_task(deployment: Deployment) -> None:
@@ -216,13 +218,17 @@ def test_a_crashed_rsu_container_is_restarted_and_loses_no_task(deployment: Depl
     mirror when its token is back: the run goes on with all 16 and no task failed or unaccounted."""
     port, env = deployment.port, deployment.env
     before = status(port)
+    container = containers(env, "rsu_server")[0]
+
+    def restarts() -> int:
+        return int(subprocess.run(["docker", "inspect", "-f", "{{.RestartCount}}", container], capture_output=True,
+                                  text=True, check=True).stdout)
+
+    assert restarts() == 0
     compose("exec", "-T", "rsu_server", "python", "-c", CRASH_RSU_CONTAINER, env=env, check=False)  # dies with it
-    wait_for(lambda: status(port).get("rsus", 16) < 16, 30, "the RSU container to go down")
+    wait_for(lambda: restarts() == 1, 60, "the restart policy to start the crashed container again")
     wait_for(lambda: (s := status(port)).get("rsus") == 16 and s["clock"]["t"] > before["clock"]["t"] + 10, 180,
              "the restarted container's 16 RSUs and the run going on")
-    restarts = subprocess.run(["docker", "inspect", "-f", "{{.RestartCount}}", containers(env, "rsu_server")[0]],
-                              capture_output=True, text=True, check=True).stdout.strip()
-    assert int(restarts) >= 1
     ledger = status(port)["ledger"]
     assert ledger["failed"] == 0 and ledger["unaccounted"] == 0 and ledger["run_id"] == before["ledger"]["run_id"]
 

@@ -46,6 +46,13 @@ def test_compose_file_shape() -> None:
     assert services["vehicle_agent"]["image"].startswith("twinloop/agent:")
     assert services["digital_twin"]["image"].startswith("twinloop/agent:")
     assert "results" in spec["volumes"]
+    for name, svc in services.items():  # every container hardened, whatever it runs
+        assert svc["cap_drop"] == ["ALL"] and svc["security_opt"] == ["no-new-privileges:true"], name
+        assert svc["read_only"] is True and "/tmp" in svc["tmpfs"] and svc["pids_limit"] > 0, name
+        assert svc["mem_limit"] and svc["logging"]["options"]["max-size"], name
+    assert services["orchestrator"]["secrets"] == ["rest_token"] and "rest_token" in spec["secrets"]
+    assert services["orchestrator"]["environment"]["TWINLOOP_REST_TOKEN_FILE"] == "/run/secrets/rest_token"
+    assert services["router"]["command"][-2:] == ["--rest-http-port", "none"]
 
 
 def test_the_core_images_services_start_without_torch() -> None:

@@ -312,9 +312,10 @@ def test_a_twin_killed_in_training_fails_its_job_and_a_restarted_twin_syncs_the_
 
 def test_a_twin_killed_during_a_sync_fails_its_job_and_the_run_goes_on(tmp_path: Path) -> None:
     """SIGKILL the twin while it pushes a job's agents back (one agent state in flight at a time, so the sync lasts
-    long enough to be caught): the job fails as soon as the twin's liveliness token is gone (not after the sync
-    call's 120 s timeout), the agents it reached keep the twin's weights whole (each applies all or nothing),
-    the physical side runs on and the run ends with every task in the ledger."""
+    long enough to be caught): the job fails at once (Zenoh ends the query when its replier's session goes, and the
+    call also gives up once the twin's liveliness token is gone), not after the sync call's 120 s timeout; the
+    agents it reached keep the twin's weights whole (each applies all or nothing), the physical side runs on and
+    the run ends with every task in the ledger."""
     dep = "it-twin-sync-kill"
     port, cfg = manual_stack(tmp_path, dep, clock="realtime", speed=1.0, twin_agent_window=1)
     with Stack(cfg) as stack:
@@ -330,7 +331,8 @@ def test_a_twin_killed_during_a_sync_fails_its_job_and_the_run_goes_on(tmp_path:
             stack.kill("twin")
         finally:
             probe.close()
-        assert "liveliness token went" in job_in(port, job, "failed", 40)["error"]
+        error = job_in(port, job, "failed", 40)["error"]  # within 40 s: the sync call's 120 s never ran out
+        assert "no answer" in error, error
         t = status(port)["clock"]["t"]
         wait_for(lambda: status(port)["clock"]["t"] > t + 5, 30, "the physical side to run on")
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 300, "the run end", step=1)

@@ -62,7 +62,7 @@ class FakeLink:
         self.failing: set[str] = set()  # pt ops / twin ops that raise
         self.pt_token = True  # whether a liveliness query finds the PT's token
 
-    def pt(self, msg: Control) -> ControlReply:
+    def pt(self, msg: Control, timeout_s: float | None = None) -> ControlReply:
         if msg.op in self.failing:
             raise RemoteError(f"pt {msg.op} failed")
         self.controls.append(msg)
