@@ -241,8 +241,10 @@ def test_killed_container_vehicles_rehomed_and_run_completes(deployment: Deploym
     s = wait_for(lambda: (s := status(port)) and len(s.get("hosts", [])) == 1
                  and len(set(s["vehicles"].values())) == 1 and s, 120, "the victim's vehicles re-homed")
     assert s["agent_states"]["restored_from_backup"] > s0["agent_states"]["restored_from_backup"]
-    done = wait_for(lambda: (s := status(port)) and s.get("outputs_written") and s, 600, "the run end", step=2)
-    assert done["clock"]["done"]
+    # the PT's end as the status thread next hears it (the outputs flag is the orchestrator's own, at once)
+    done = wait_for(lambda: (s := status(port)) and s.get("outputs_written") and s["clock"]["done"] and s, 600,
+                    "the run end", step=2)
+    assert done["ledger"]["unaccounted"] == 0
     compose("cp", "orchestrator:/results", str(tmp_path / "results"), env=env)
     assert (tmp_path / "results" / "tasks.csv").stat().st_size > 10_000
     assert (tmp_path / "results" / "table.md").exists()
