@@ -25,7 +25,6 @@ x-core: &core
   pull_policy: never          # built by `make images` (or by the pt_simulator service's build below)
   init: true                  # reaps the twin's worker processes; forwards SIGTERM
   restart: on-failure
-  tmpfs: [/tmp, "/home/twinloop/.cache"]   # + the generated SUMO network (twinloop.mobility's cache)
   mem_limit: ${TWINLOOP_CORE_MEMORY:-3g}
   environment: &env
     TWINLOOP_ZENOH: tcp/router:7447   # explicit endpoint: multicast scouting does not cross Docker networks
@@ -38,7 +37,8 @@ x-core: &core
     # a service whose worker (or the PT's tick loop) has made no progress this long exits: restart: on-failure
     # brings it back (services.common.Service.ready)
     TWINLOOP_STALL_EXIT_S: ${TWINLOOP_STALL_EXIT_S:-300}
-    MPLCONFIGDIR: /tmp/matplotlib   # the root filesystem is read-only
+    MPLCONFIGDIR: /tmp/matplotlib   # the root filesystem is read-only: scratch goes to the /tmp tmpfs,
+    TWINLOOP_CACHE: /tmp/twinloop   # the generated SUMO network (twinloop.mobility's cache) too
   healthcheck: &ready         # live: the ready file was refreshed within 30 s (services/healthcheck.py)
     test: ["CMD", "python", "-m", "services.healthcheck"]
     interval: 2s
