@@ -22,8 +22,11 @@ Finite = Annotated[float, AfterValidator(_finite)]
 NonNeg = Annotated[float, Field(ge=0, le=MAX_QUANTITY), AfterValidator(_finite)]
 Positive = Annotated[float, Field(gt=0, le=MAX_QUANTITY), AfterValidator(_finite)]
 Vid = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]
-# a PCG64 random stream position (twinloop.agent.export_stream): six uint64 words
+# a PCG64 random stream position (twinloop.world.export_stream): six uint64 words
 Stream = Annotated[list[Annotated[int, Field(ge=0, lt=2**64)]], Field(min_length=6, max_length=6)]
+# how many times the run's PT was resumed from its checkpoint (0: the PT that started the run): a host or RSU that
+# hears of a later incarnation drops what it held of the earlier one, whose ticks after the checkpoint are undone
+Incarnation = Annotated[int, Field(ge=0, lt=2**31)]
 
 
 # The largest payload `decode` unpacks for a message (checked before unpacking: msgpack turns each byte of input
@@ -76,12 +79,12 @@ JobId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]
 class Hold(Message):
     """Why the PT holds at a tick boundary: the run's start, a scheduled trigger, or a job's trigger or sync."""
 
-    kind: Literal["start", "scheduled", "trigger", "sync"]
+    kind: Literal["start", "resume", "scheduled", "trigger", "sync"]  # resume: a PT resumed from its checkpoint
     job_id: JobId | None = None  # set for trigger and sync
 
 
 class Control(Message):
-    op: Literal["hold_at", "resume", "status", "stop", "set_temperature"]
+    op: Literal["hold_at", "resume", "status", "stop", "set_temperature", "checkpoint"]  # checkpoint: at this tick's end
     t: NonNeg | None = None  # hold_at: hold at the first tick with time >= t (before its tasks)
     hold: Hold | None = None  # hold_at: why
     value: Positive | None = None  # set_temperature: every agent acts at this temperature from now on
@@ -104,6 +107,7 @@ class ControlReply(Message):
     moved_vehicles: int = 0  # vehicles moved to a new host by rebalancing (each with its whole agent)
     rsu_resyncs: int = 0  # offload replies whose backlog differed from the PT's mirror (never expected)
     rsu_restores: int = 0  # RSUs given their queue again after the start (failed a request, or restarted)
+    incarnation: Incarnation = 0  # resumes of this run's PT from its checkpoint
     rejected_payloads: dict[str, int] = {}  # the PT's own count of refused requests and replies, per key
     error: str = ""
 
@@ -115,6 +119,7 @@ class Held(Message):
     tick: int = Field(ge=0)
     t: NonNeg
     holds: list[Hold]
+    incarnation: Incarnation = 0
 
 
 class DrawnTask(Message):
@@ -159,6 +164,7 @@ class RsuRestore(Message):
     so a request meant for the RSU's previous copy (one the PT gave up on) is refused, never applied twice."""
 
     run_id: str = Field(min_length=1, max_length=64)  # a restore of a new run starts the epochs again
+    incarnation: Incarnation = 0  # and so does one of a resumed PT of the same run
     epoch: int = Field(ge=1, lt=2**63)
     tick: int = Field(ge=0)
     rate_hz: Positive
@@ -204,6 +210,7 @@ class OffloadReply(Message):
 class Assign(Message):
     max_bytes: ClassVar[int] = AGENT_MESSAGE_BYTES
     run_id: str = Field(min_length=1, max_length=64)  # a host holding vehicles of another run drops them first
+    incarnation: Incarnation = 0  # ... and of an earlier incarnation of this run
     epoch: int = Field(ge=1, lt=2**63)  # the PT's count of this vehicle's placements: its copy's fence
     vid: Vid
     number: int = Field(ge=0)
@@ -222,6 +229,7 @@ class Release(Message):
     vid: Vid
     epoch: int = Field(ge=1, lt=2**63)
     tick: int = Field(ge=0)
+    keep: bool = False  # the PT's checkpoint: the copy's state is handed back and the vehicle stays where it is
 
 
 class Released(Message):
@@ -297,6 +305,7 @@ class TickMetrics(Message):
     t: NonNeg
     tasks: list[TaskMetric]
     generated_total: int = Field(ge=0)  # tasks the run has generated up to this tick: the ledger's check
+    incarnation: Incarnation = 0  # a tick of a later incarnation replays one recorded before: it replaces it
     server_rate_hz: list[Positive]
     vehicles: int = Field(ge=0)
     # monitoring (the orchestrator's /metrics): what only the PT knows
@@ -360,6 +369,7 @@ class WorldSnapshot(Message):
 
 class TwinTrigger(Message):
     job_id: JobId
+    trigger_index: int = Field(ge=0, lt=2**31)  # the run's n-th accepted trigger: its training seed (the schedule's)
     t_dt_s: Positive | None = None
     multi: bool = False
     reason: str = "manual"

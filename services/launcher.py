@@ -57,6 +57,8 @@ class StackConfig:
     save_agents: str | None = None
     timings: str | None = None
     backup_every_s: float = 0.0  # periodic agent backups (a killed host's vehicles restart from them)
+    checkpoint_dir: str | None = None  # the PT's checkpoint (a killed PT started again resumes from it)
+    checkpoint_every_s: float = 0.0  # simulated seconds between the PT's checkpoints (and after every hold)
     rsu_restart_s: float | None = None  # how long the PT waits for a failed RSU to be back (its default when None)
     twin_agent_window: int | None = None  # agent states the twin keeps in flight (its default when None)
     orchestrator_mode: str = "scheduled"  # scheduled | detect | manual
@@ -175,6 +177,8 @@ class Stack:
             pt_args += ["--backup-every", str(c.backup_every_s)]
         if c.rsu_restart_s is not None:
             pt_args += ["--rsu-restart-timeout", str(c.rsu_restart_s)]
+        if c.checkpoint_dir:
+            pt_args += ["--checkpoint-dir", c.checkpoint_dir, "--checkpoint-every", str(c.checkpoint_every_s)]
         if c.start_held:  # the orchestrator arms its holds, then resumes
             pt_args.append("--start-held")
         self._spawn("pt", "services.pt_simulator", *pt_args)

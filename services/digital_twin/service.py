@@ -10,7 +10,8 @@ Keys in:
   twin/status                    the jobs
 The twin's SUMO runs in this process (libsumo: one simulation per process); one training at a time. The seed
 of the n-th job and what a sync carries are the core's rules (`twinloop.schedule`), as in the in-process
-methods. `DigitalTwin` holds no Zenoh: it reaches the PT, the RSUs and the agents through a `TwinTransport`
+methods; n is the orchestrator's schedule's count (`TwinTrigger.trigger_index`), so a restarted twin, or a trigger
+undone by a resumed PT, trains as the undisturbed run would. `DigitalTwin` holds no Zenoh: it reaches the PT, the RSUs and the agents through a `TwinTransport`
 (`ZenohTwinTransport`, or a fake in the unit tests).
 """
 
@@ -180,7 +181,6 @@ class DigitalTwin:
         self.jobs: dict[str, TwinJob] = {}
         self.snapshots: dict[str, Snapshot] = {}
         self.results: dict[str, TwinResult] = {}
-        self.triggers = 0
         self.training: threading.Thread | None = None
         self.lock = threading.Lock()
 
@@ -222,10 +222,9 @@ class DigitalTwin:
             speed_factor=world.speed_factor, agents=agents,
         )  # fmt: skip
         t_dt = trig.t_dt_s if trig.t_dt_s is not None else self.sc.twin.t_dt_s
-        job = TwinJob(job_id=trig.job_id, trigger_index=self.triggers, state="snapshotted", reason=trig.reason,
+        job = TwinJob(job_id=trig.job_id, trigger_index=trig.trigger_index, state="snapshotted", reason=trig.reason,
                       snapshot_t=world.time_s, vehicles=len(agents), t_dt_s=t_dt, multi=trig.multi,
                       snapshot_wall_s=time.perf_counter() - t0, snapshot_bytes=snapshot_bytes)
-        self.triggers += 1
         with self.lock:
             self.jobs[trig.job_id] = job
             for old in [j for j, v in self.jobs.items() if v.state in ("synced", "failed")][:-MAX_JOB_RECORDS]:

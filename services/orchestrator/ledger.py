@@ -1,7 +1,9 @@
 """The orchestrator's task ledger: every task the world generates, its one recorded outcome, the twin's jobs and
 events, kept in SQLite (standard library, WAL journal) as they arrive, so what was recorded survives the process.
 
-A task is recorded once (its run id and task id are the key; a second report of it is refused and counted). The
+A task is recorded once (its run id and task id are the key; a second report of it is refused and counted). A PT
+resumed from its checkpoint runs the ticks since that checkpoint again, as its next incarnation: a task of such a
+tick replaces the record of the incarnation before (whose world was undone) and is marked replayed. The
 PT says in every tick's metrics how many tasks the run has generated so far, so the ledger can tell tasks it never
 heard of (a lost metrics message) from tasks it has: `unaccounted` = generated - completed - failed - in flight.
 Each tick's tasks are resolved within the tick that generated them, so nothing is in flight between ticks.
@@ -25,12 +27,13 @@ CREATE TABLE IF NOT EXISTS tasks (
     run_id TEXT NOT NULL, task_id INTEGER NOT NULL, sim_time REAL NOT NULL, vehicle TEXT NOT NULL,
     template INTEGER NOT NULL, demand_cycles REAL NOT NULL, data_bits REAL NOT NULL, action INTEGER,
     latency_s REAL, phase INTEGER NOT NULL, outcome TEXT NOT NULL, reason TEXT,
+    incarnation INTEGER NOT NULL DEFAULT 0, replayed INTEGER NOT NULL DEFAULT 0,
     PRIMARY KEY (run_id, task_id),
     CHECK ((outcome = 'completed' AND latency_s IS NOT NULL AND action IS NOT NULL AND reason IS NULL)
         OR (outcome = 'failed' AND latency_s IS NULL AND action IS NULL AND reason IS NOT NULL)));
 CREATE TABLE IF NOT EXISTS ticks (
     run_id TEXT NOT NULL, tick INTEGER NOT NULL, t REAL NOT NULL, generated_total INTEGER NOT NULL,
-    PRIMARY KEY (run_id, tick));
+    incarnation INTEGER NOT NULL DEFAULT 0, PRIMARY KEY (run_id, tick));
 CREATE TABLE IF NOT EXISTS jobs (run_id TEXT NOT NULL, job_id TEXT NOT NULL, job TEXT NOT NULL,
     PRIMARY KEY (run_id, job_id));
 CREATE TABLE IF NOT EXISTS events (run_id TEXT NOT NULL, seq INTEGER NOT NULL, event TEXT NOT NULL,
@@ -50,6 +53,7 @@ class LedgerView(BaseModel):
     in_flight: int = Field(ge=0, description="tasks generated and not yet resolved (none between ticks)")
     unaccounted: int = Field(description="generated - completed - failed - in flight: tasks the ledger never got")
     duplicates_refused: int = Field(ge=0, description="reports of a task already recorded (not counted again)")
+    replayed: int = Field(0, ge=0, description="tasks recorded again by a PT resumed from its checkpoint (each once)")
 
 
 class Ledger:
@@ -73,10 +77,12 @@ class Ledger:
         with self._lock:
             self._db.close()
 
-    def record_tick(self, tick: int, t: float, generated_total: int, tasks: list[TaskRecord]) -> list[int]:
+    def record_tick(self, tick: int, t: float, generated_total: int, tasks: list[TaskRecord],
+                    incarnation: int = 0) -> list[int]:
         """One tick's resolved tasks and the run's generated count, in one transaction. Returns the ids of tasks
-        already recorded (refused, not counted twice)."""
-        return self._record(tick, t, generated_total, tasks, None)
+        already recorded by this incarnation or a later one (refused, not counted twice); a task an earlier
+        incarnation recorded is replaced (a resumed PT's replay)."""
+        return self._record(tick, t, generated_total, tasks, None, incarnation)
 
     def record_failed(self, tick: int, t: float, generated_total: int, tasks: list[TaskRecord],
                       reason: str) -> list[int]:
@@ -84,30 +90,37 @@ class Ledger:
         `reason`; as record_tick otherwise."""
         return self._record(tick, t, generated_total, tasks, reason)
 
-    def _record(self, tick: int, t: float, generated_total: int, tasks: list[TaskRecord],
-                failed: str | None) -> list[int]:
+    def _record(self, tick: int, t: float, generated_total: int, tasks: list[TaskRecord], failed: str | None,
+                incarnation: int = 0) -> list[int]:
         ids = sorted({r.task_id for r in tasks})
-        columns = (*TASK_COLUMNS, "outcome", "reason")
+        columns = (*TASK_COLUMNS, "outcome", "reason", "incarnation", "replayed")
         with self._lock:
             self._db.execute("BEGIN")
             try:
-                seen = {i for (i,) in self._db.execute(
-                    f"SELECT task_id FROM tasks WHERE run_id = ? AND task_id IN ({', '.join('?' * len(ids))})",
-                    (self.run_id, *ids))}
-                fresh, refused = [], []
-                for r in tasks:  # a second copy, in this report or an earlier one, is refused
-                    if r.task_id in seen:
-                        refused.append(r.task_id)
-                    else:
+                recorded = dict(self._db.execute(
+                    f"SELECT task_id, incarnation FROM tasks WHERE run_id = ? AND task_id IN "
+                    f"({', '.join('?' * len(ids))})", (self.run_id, *ids)).fetchall())
+                fresh, replays, refused = [], [], []
+                for r in tasks:  # a second copy, in this report or an earlier one of this incarnation, is refused
+                    before = recorded.get(r.task_id)
+                    if before is None:
                         fresh.append(r)
-                        seen.add(r.task_id)
-                rows = [(self.run_id, *(getattr(r, c) for c in TASK_COLUMNS), "completed", None) for r in fresh]
+                    elif before < incarnation:
+                        replays.append(r)
+                    else:
+                        refused.append(r.task_id)
+                        continue
+                    recorded[r.task_id] = incarnation
+                outcome = ("completed", None) if failed is None else ("failed", failed)
+                replayed = {r.task_id for r in replays}
+                rows = [(self.run_id, *(getattr(r, c) for c in TASK_COLUMNS), *outcome, incarnation,
+                         int(r.task_id in replayed)) for r in fresh + replays]
                 if failed is not None:  # no action and no latency: the task never ran to its end
-                    rows = [(*row[:7], None, None, row[9], "failed", failed) for row in rows]
-                self._db.executemany(f"INSERT INTO tasks ({', '.join(('run_id', *columns))}) VALUES "
+                    rows = [(*row[:7], None, None, *row[9:]) for row in rows]
+                self._db.executemany(f"INSERT OR REPLACE INTO tasks ({', '.join(('run_id', *columns))}) VALUES "
                                      f"({', '.join('?' * (len(columns) + 1))})", rows)
-                self._db.execute("INSERT OR REPLACE INTO ticks VALUES (?, ?, ?, ?)",
-                                 (self.run_id, tick, t, generated_total))
+                self._db.execute("INSERT OR REPLACE INTO ticks VALUES (?, ?, ?, ?, ?)",
+                                 (self.run_id, tick, t, generated_total, incarnation))
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
@@ -123,9 +136,14 @@ class Ledger:
         return [(int(i), str(why)) for i, why in rows]
 
     def has_tick(self, tick: int) -> bool:
+        return self.tick_incarnation(tick) is not None
+
+    def tick_incarnation(self, tick: int) -> int | None:
+        """The PT incarnation that recorded `tick` last; None when it is not recorded."""
         with self._lock:
-            return self._db.execute("SELECT 1 FROM ticks WHERE run_id = ? AND tick = ?",
-                                    (self.run_id, tick)).fetchone() is not None
+            row = self._db.execute("SELECT incarnation FROM ticks WHERE run_id = ? AND tick = ?",
+                                   (self.run_id, tick)).fetchone()
+        return None if row is None else int(row[0])
 
     def last_tick(self) -> tuple[int, float]:
         """(tick, t) of the last tick recorded; (0, 0.0) before any."""
@@ -153,8 +171,15 @@ class Ledger:
 
     def add_event(self, event: dict) -> None:
         with self._lock:
-            seq = self._db.execute("SELECT COUNT(*) FROM events WHERE run_id = ?", (self.run_id,)).fetchone()[0]
+            seq = self._db.execute("SELECT COALESCE(MAX(seq) + 1, 0) FROM events WHERE run_id = ?",
+                                   (self.run_id,)).fetchone()[0]
             self._db.execute("INSERT INTO events VALUES (?, ?, ?)", (self.run_id, seq, json.dumps(event)))
+
+    def remove_events(self, job_id: str) -> None:
+        """A job's events are gone from the run's history (a resumed PT undid its trigger, and the tasks after it)."""
+        with self._lock:
+            self._db.execute("DELETE FROM events WHERE run_id = ? AND json_extract(event, '$.job') = ?",
+                             (self.run_id, job_id))
 
     def events(self) -> list[dict]:
         with self._lock:
@@ -167,6 +192,9 @@ class Ledger:
                                          (self.run_id,)).fetchone()[0]
             counts = dict(self._db.execute("SELECT outcome, COUNT(*) FROM tasks WHERE run_id = ? GROUP BY outcome",
                                            (self.run_id,)).fetchall())
+            replayed = self._db.execute("SELECT COUNT(*) FROM tasks WHERE run_id = ? AND replayed = 1",
+                                        (self.run_id,)).fetchone()[0]
         completed, failed = counts.get("completed", 0), counts.get("failed", 0)
         return LedgerView(run_id=self.run_id, generated=generated, completed=completed, failed=failed, in_flight=0,
-                          unaccounted=generated - completed - failed, duplicates_refused=self.duplicates_refused)
+                          unaccounted=generated - completed - failed, duplicates_refused=self.duplicates_refused,
+                          replayed=replayed)

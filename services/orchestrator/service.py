@@ -349,11 +349,15 @@ class Orchestrator:
         except ProtoError as exc:
             self.link.rejects.reject(self.keys.metrics_tasks, str(exc))
             return
-        if m.tick <= self.taken_up_tick and self.ledger.has_tick(m.tick):
+        recorded = self.ledger.tick_incarnation(m.tick)
+        if recorded is not None and m.incarnation > recorded:  # a resumed PT ran this tick again: it replaces it
+            self.ledger.record_tick(m.tick, m.t, m.generated_total, [TaskRecord(**t.model_dump()) for t in m.tasks],
+                                    m.incarnation)
+        elif recorded is not None and m.tick <= self.taken_up_tick:
             self.replayed_ticks += 1  # the PT's history of a tick a predecessor recorded: only the detector's
         else:
             refused = self.ledger.record_tick(m.tick, m.t, m.generated_total,
-                                              [TaskRecord(**t.model_dump()) for t in m.tasks])
+                                              [TaskRecord(**t.model_dump()) for t in m.tasks], m.incarnation)
             self.metrics.observe_tick(m)
             self.monitor.observe_tick(m)
             if refused:
@@ -374,7 +378,8 @@ class Orchestrator:
         except ProtoError as exc:
             self.link.rejects.reject(self.keys.pt_held, str(exc))
             return
-        if held.tick > self.held_through:  # not a hold of the PT's history that is over already
+        # not a hold of the PT's history that is over already; a resumed PT's holds are new whatever their tick
+        if held.tick > self.held_through or any(h.kind == "resume" for h in held.holds):
             self.held.put(held)
 
     def on_done(self, payload: bytes) -> None:
@@ -608,6 +613,8 @@ class Orchestrator:
         if {h.kind for h in held.holds} == {"start"} and self.started:
             return  # the start hold start() already resumed from, seen late
         self.started = True
+        if any(h.kind == "resume" for h in held.holds):
+            self._take_up_resumed_pt(held)
         for h in held.holds:
             if h.kind == "sync":
                 slot = self.schedule.busy
@@ -626,6 +633,32 @@ class Orchestrator:
                     continue
                 self._trigger(h.job_id, plan, held.t)
         self.link.pt(Control(op="resume"))
+
+    def _take_up_resumed_pt(self, held: Held) -> None:
+        """The PT died and resumed from its checkpoint at held.t: the ticks since are undone and will be run again.
+        So are the twin jobs triggered since (each fails, its events leave the run's history, the twin drops it, and
+        a scheduled trigger is due again, with the same seed); a job triggered before keeps its sync hold, which
+        the checkpoint holds. A REST job
+        armed meanwhile is armed again at the next boundary."""
+        log.warning("the PT resumed from its checkpoint at t = %g s (tick %d, incarnation %d)", held.t, held.tick,
+                    held.incarnation)
+        self.held_through = held.tick  # holds after the checkpoint come again
+        for job_id in self.schedule.rewind(held.t):
+            self.train_deadlines.pop(job_id, None)
+            with self.lock:  # its trigger (and sync) are no longer in the run's history: the tasks since are replaced
+                self.events = [e for e in self.events if e.job != job_id]
+            self.ledger.remove_events(job_id)
+            if self.jobs[job_id].state != "failed":
+                self._set(job_id, state="failed", error=f"undone: the PT resumed from its checkpoint at t = "
+                                                        f"{held.t:g} s, before this job's trigger")
+                self._cancel(job_id)
+        for job_id, plan in list(self.armed.items()):
+            del self.armed[job_id]
+            self.requests.put((job_id, plan))
+        for event in self.event_list():  # realtime: a sync that landed in the tick the PT died in
+            if event.kind == "sync" and event.time_s > held.t + 1e-9 and self.jobs[event.job].state == "synced":
+                self._set(event.job, state="failed", error=f"synced at t = {event.time_s:g} s, undone: the PT "
+                                                           f"resumed from its checkpoint at t = {held.t:g} s")
 
     def _resume_after_failure(self) -> None:
         try:
@@ -657,8 +690,8 @@ class Orchestrator:
         try:
             with self.lock:
                 reason = self.jobs[job_id].reason
-            snap = self.link.twin("snapshot", TwinTrigger(job_id=job_id, t_dt_s=plan.t_dt_s, multi=plan.multi,
-                                                          reason=reason), TwinJob)
+            snap = self.link.twin("snapshot", TwinTrigger(job_id=job_id, trigger_index=slot.index, t_dt_s=plan.t_dt_s,
+                                                          multi=plan.multi, reason=reason), TwinJob)
             if snap.snapshot_t != t:  # the sync time counts from the hold's time
                 raise RemoteError(f"the twin's snapshot is at t={snap.snapshot_t}, the hold at t={t}")
             self.link.twin("train", TwinJobRequest(job_id=job_id), TwinJob)
@@ -714,7 +747,9 @@ class Orchestrator:
             done = self.link.twin("sync", TwinJobRequest(job_id=slot.job_id), TwinJob)
             if slot.plan.exploit:
                 self.link.pt(Control(op="set_temperature", value=self.sc.agent.temperature_min))
-            landed = t if t is not None else self.link.pt(Control(op="status")).t
+            # realtime: the sync landed between ticks, not in a hold: the PT checkpoints at once, so that no resume
+            # from an older checkpoint undoes it
+            landed = t if t is not None else self.link.pt(Control(op="checkpoint")).t
             self._event("sync", landed, slot.job_id, done.synced_agents)
             self._set(slot.job_id, state="synced", synced_agents=done.synced_agents, twin=done)
         except Exception as exc:

@@ -56,6 +56,7 @@ class Placement:
                  settings: PlacementSettings = PlacementSettings(), stopping: Callable[[], bool] = lambda: False):
         self.world = world
         self.run_id = run_id  # in every Assign: a host still holding another run's vehicles drops them
+        self.incarnation = 0  # ... and so does one holding vehicles of this run's PT before it was resumed
         self.transport = transport
         self.settings = settings
         self.stopping = stopping
@@ -181,7 +182,7 @@ class Placement:
         w = self.world
         k = w.fleet.ids.index(vid)
         number = int(w.fleet.number[k])
-        assign = Assign(run_id=self.run_id, epoch=1, vid=vid, number=number, tick=w.tick,
+        assign = Assign(run_id=self.run_id, incarnation=self.incarnation, epoch=1, vid=vid, number=number, tick=w.tick,
                         rate_hz=float(w.fleet.rate[k]) if rate_hz is None else rate_hz,
                         load_cycles=float(w.fleet.load[k]) if load_cycles is None else load_cycles,
                         agent_seed=stream_seed(w.seed, STREAM_AGENT, number), agent_blob=blob, stream=stream)
@@ -317,6 +318,23 @@ class Placement:
             dropped = self.transport.release_many(host, fences)
             log.warning("host %s is back after failing: %d of its %d stale copies dropped now (the rest it had "
                         "dropped already)", host, len(dropped), len(fences), extra={"host": host})
+
+    def copies(self, window: int) -> dict[str, Released]:
+        """Every placed vehicle's state as its host holds it now, the vehicles staying where they are (the PT's
+        checkpoint, between two ticks); at most `window` copies asked of a host at once. Raises RemoteError
+        naming the first vehicle whose copy did not come."""
+        out: dict[str, Released] = {}
+        for host in sorted(set(self.host_of.values())):
+            vids = sorted(v for v, h in self.host_of.items() if h == host)
+            for i in range(0, len(vids), window):
+                asked = [Release(vid=v, epoch=self.epoch_of[v], tick=self.world.tick, keep=True)
+                         for v in vids[i:i + window]]
+                got = self.transport.release_many(host, asked)
+                if missing := [m.vid for m in asked if m.vid not in got]:
+                    raise RemoteError(f"{host} did not hand over a copy of {missing[0]} "
+                                      f"({len(missing)} of {len(asked)} missing)")
+                out.update(got)
+        return out
 
     def keep_backup(self, vid: str, blob: bytes) -> None:
         """A validated periodic backup: kept unless the vehicle left the world while it was on its way."""

@@ -10,6 +10,12 @@ Clocks: `lockstep` (a tick advances once every reply of the previous one is in: 
 as the machine allows) and `realtime` (ticks paced to the wall clock at --speed; a decision that misses
 its tick's deadline is counted as late and still applied: no task is dropped).
 Holds (pt/control hold_at) stop the clock before a tick's tasks, where the twin's snapshot is consistent.
+
+Checkpoints (--checkpoint-dir, every --checkpoint-every simulated seconds and after every tick that held): the
+world and every agent between two ticks (services.pt_simulator.checkpoint). A PT started with a checkpoint in its
+directory resumes that run under its run id, as its next incarnation: the world is replayed to the checkpoint's
+tick, the RSUs and vehicles are placed again from it, and the ticks since are run again (the orchestrator's ledger
+records each replayed task once). A resume that is impossible ends the run, incomplete, with its reason.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import threading
 import time
 import uuid
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +53,7 @@ from proto.messages import (
 )
 from services.common import (
     REJECTED,
+    RemoteError,
     RouterLost,
     Service,
     add_common_args,
@@ -55,6 +62,14 @@ from services.common import (
     set_log_context,
     setup_logging,
 )
+from services.pt_simulator.checkpoint import (
+    AgentCopy,
+    PtCheckpoint,
+    checkpoint_path,
+    read_checkpoint,
+    remove_checkpoint,
+    write_checkpoint,
+)
 from services.pt_simulator.placement import Placement, PlacementSettings
 from services.pt_simulator.sides import SideTimeouts, Stopping, ZenohAgents, ZenohHosts, ZenohServers
 from twinloop.checkpoint import load_agents
@@ -62,7 +77,7 @@ from twinloop.layout import Layout
 from twinloop.offline import OfflineAgents
 from twinloop.scenario import load_scenario
 from twinloop.tick import MissingReply, PhysicalLoop
-from twinloop.world import World
+from twinloop.world import ResumeError, World
 
 log = logging.getLogger("twinloop.pt")
 
@@ -91,6 +106,9 @@ class PtSettings:
     metrics_history_ticks: int = 7200  # tick metrics kept for a restarted orchestrator (an hour at 0.5 s ticks)
     fleet_period_s: float = 0.2  # wall seconds between two pt/fleet publications (the dashboard's map)
     timings: str | None = None
+    checkpoint_dir: str | None = None  # where the PT keeps its checkpoint (and finds one to resume from)
+    checkpoint_every_s: float = 0.0  # simulated seconds between checkpoints (0: none but after holds)
+    checkpoint_window: int = 64  # agent copies asked of one host at once (each ~1.8 MB)
     sides: SideTimeouts = SideTimeouts()
     placement: PlacementSettings = PlacementSettings()
 
@@ -100,7 +118,9 @@ class PtSettings:
                    learning=not args.no_learning, temperature=args.temperature, preset_agents=args.preset_agents,
                    preset_as_reference=args.preset_as_reference, clock=args.clock, speed=args.speed, min_hosts=args.min_hosts, start_held=args.start_held,
                    linger=args.linger, save_agents=args.save_agents, backup_every_s=args.backup_every,
-                   timings=args.timings, sides=SideTimeouts(rsu_restart_s=args.rsu_restart_timeout),
+                   timings=args.timings, checkpoint_dir=args.checkpoint_dir,
+                   checkpoint_every_s=args.checkpoint_every,
+                   sides=SideTimeouts(rsu_restart_s=args.rsu_restart_timeout),
                    placement=PlacementSettings(keep_departed=args.save_agents is not None))
 
 
@@ -122,6 +142,9 @@ class PhysicalTwin:
                                     info.run_id)
         self.loop = PhysicalLoop(world, self.agents, self.servers, record_timings=settings.timings is not None)
         self.loop.temperature = info.temperature_override
+        self.incarnation = 0  # resumes of this run from a checkpoint (services.pt_simulator.checkpoint)
+        self.resume_agents: dict[str, AgentCopy] | None = None  # a resumed PT's vehicles, placed once hosts are up
+        self.rsu_restores_before = 0  # RSU restores its earlier incarnations counted
         # a tick starts only with the router there (a restart is ridden out before anyone is asked anything)
         self.loop.before_tasks += [lambda: svc.ride_out_router_outage(settle=False), self.servers.restore_restarted,
                                    self._announce_phase, self._holds_due, self.placement.apply_host_changes]
@@ -134,6 +157,9 @@ class PhysicalTwin:
         self.behind_ms: dict[int, float] = {}  # realtime: tick -> how long after its wall deadline it ended
         self._phase_seen = -1
         self._next_backup_t = 0.0
+        self._next_checkpoint_t = settings.checkpoint_every_s
+        self._checkpoint_asked = False  # a hold in this tick (or a realtime sync landed): checkpoint at its end
+        self.checkpoints = 0
         self._backup_thread: threading.Thread | None = None
         self._backups_logged = False
         self.clock_pub = svc.publisher(self.keys.pt_clock)
@@ -217,7 +243,7 @@ class PhysicalTwin:
                             holds=[t for t, _ in self.holds], vehicles=dict(p.host_of), hosts=list(p.hosts),
                             late_decisions=self.agents.late_decisions, lost_states=p.lost_states,
                             restored_states=p.restored_states, moved_vehicles=p.moved, rsu_resyncs=self.loop.resyncs,
-                            rsu_restores=self.servers.restores,
+                            rsu_restores=self.servers.restores, incarnation=self.incarnation,
                             rejected_payloads=dict(self.svc.rejects.counts), error=error)
 
     def _apply_control(self, msg: Control) -> bool:
@@ -231,6 +257,8 @@ class PhysicalTwin:
             if msg.value is None:
                 raise ValueError("set_temperature needs value")
             self.loop.temperature = msg.value
+        elif msg.op == "checkpoint":  # a realtime sync landed: no replay may undo it
+            self._checkpoint_asked = self.settings.checkpoint_dir is not None
         elif msg.op == "stop":
             self.svc.stop.set()
         return msg.op in ("resume", "stop")
@@ -265,7 +293,10 @@ class PhysicalTwin:
 
     def _hold(self, holds: list[Hold]) -> None:
         self.held = True
-        self.held_pub.put(encode(Held(run_id=self.info.run_id, tick=self.world.tick, t=self.world.t, holds=holds)))
+        # a sync or a trigger may change agents (a resumed PT's own hold changes nothing): checkpoint after it
+        self._checkpoint_asked = self.world.tick > 0 and any(h.kind != "resume" for h in holds)
+        self.held_pub.put(encode(Held(run_id=self.info.run_id, tick=self.world.tick, t=self.world.t, holds=holds,
+                                      incarnation=self.incarnation)))
         while not self.svc.stop.is_set():
             self.svc.beat()  # held is progress too: the orchestrator or the twin decides when it ends
             if self._handle_controls():
@@ -300,7 +331,7 @@ class PhysicalTwin:
         legs = self.loop.last_timing
         self.metrics_pub.put(encode(TickMetrics(
             run_id=self.info.run_id, tick=w.tick, t=w.t, tasks=[TaskMetric(**asdict(r)) for r in records],
-            generated_total=w.task_counter, server_rate_hz=w.server_rate.tolist(), vehicles=len(w.fleet),
+            generated_total=w.task_counter, incarnation=self.incarnation, server_rate_hz=w.server_rate.tolist(), vehicles=len(w.fleet),
             server_load_cycles=w.server_load.tolist(), vehicles_per_host=Counter(self.placement.host_of.values()),
             late_decisions=self.agents.late_decisions, decide_ms=legs and legs.decide_ms,
             offload_ms=legs and legs.offload_ms, outcome_ms=legs and legs.outcome_ms,
@@ -324,9 +355,11 @@ class PhysicalTwin:
 
     def run(self) -> None:
         self.placement.wait_for_hosts(self.settings.min_hosts)
+        if self.resume_agents is not None:
+            self._place_resumed()
         if self.settings.start_held:
-            self._hold([Hold(kind="start")])
-        t_wall0 = time.monotonic()
+            self._hold([Hold(kind="resume" if self.incarnation else "start")])
+        t_wall0, tick0 = time.monotonic(), self.world.tick
         started = time.perf_counter()
         while not self.svc.stop.is_set() and self.world.t < self.sc.duration_s - 1e-9:
             try:
@@ -342,8 +375,9 @@ class PhysicalTwin:
                     log.error("the run ends incomplete at %s", self.incomplete)
                 break
             self._maybe_backup()
+            self._maybe_checkpoint()
             if self.settings.clock == "realtime":  # pace: tick k ends at k * step / speed of wall time
-                ahead = t_wall0 + self.world.tick * self.sc.step_s / self.settings.speed - time.monotonic()
+                ahead = t_wall0 + (self.world.tick - tick0) * self.sc.step_s / self.settings.speed - time.monotonic()
                 if ahead > 0:
                     time.sleep(ahead)
                 else:
@@ -355,6 +389,77 @@ class PhysicalTwin:
                  "backups, %d RSU resyncs, %d RSU restores", "incomplete" if self.incomplete else "complete",
                  self.world.t, self.world.task_counter, self.agents.late_decisions, p.lost_states,
                  p.restored_states, self.loop.resyncs, self.servers.restores)
+
+    # ---- checkpoint and resume --------------------------------------------------------------------
+    def _counters(self) -> dict[str, int]:
+        p = self.placement
+        return {"late_decisions": self.agents.late_decisions, "lost_states": p.lost_states,
+                "restored_states": p.restored_states, "moved": p.moved, "rsu_resyncs": self.loop.resyncs,
+                "rsu_restores": self.servers.restores}
+
+    def _maybe_checkpoint(self) -> None:
+        """Between two ticks: a checkpoint every checkpoint_every_s simulated seconds, and after a tick that held
+        (so no replay ever crosses a twin's trigger or sync). A copy that does not come skips this checkpoint (the
+        previous one stays); the run goes on either way."""
+        s, w = self.settings, self.world
+        if s.checkpoint_dir is None or w.t >= self.sc.duration_s - 1e-9:
+            return
+        if not self._checkpoint_asked and (s.checkpoint_every_s <= 0 or w.t < self._next_checkpoint_t - 1e-9):
+            return
+        self._checkpoint_asked = False
+        self._next_checkpoint_t = w.t + s.checkpoint_every_s
+        started = time.perf_counter()
+        try:
+            copies = self.placement.copies(s.checkpoint_window)
+        except RemoteError as exc:
+            log.warning("no checkpoint at tick %d (the previous one stays): %s", w.tick, exc)
+            return
+        if missing := sorted(set(w.fleet.ids) - set(copies)):
+            log.warning("no checkpoint at tick %d (the previous one stays): %s is on no host", w.tick, missing[0])
+            return
+        agents = {vid: AgentCopy(copies[vid].agent_blob, copies[vid].stream) for vid in w.fleet.ids}
+        size = write_checkpoint(s.checkpoint_dir, PtCheckpoint(
+            info=self.info, incarnation=self.incarnation, world=w.capture(), holds=list(self.holds),
+            temperature=self.loop.temperature, next_backup_t=self._next_backup_t, counters=self._counters(),
+            agents=agents, departed=dict(self.placement.departed)))
+        for vid, copy in agents.items():  # the freshest backups there are
+            if copy.blob is not None:
+                self.placement.keep_backup(vid, copy.blob)
+        self.checkpoints += 1
+        log.log(logging.INFO if self.checkpoints == 1 else logging.DEBUG,
+                "checkpoint at tick %d (t = %g s): %d agents, %.1f MB in %.2f s", w.tick, w.t, len(agents),
+                size / 1e6, time.perf_counter() - started)
+
+    def take_up(self, cp: PtCheckpoint) -> None:
+        """A resumed PT (its world replayed to the checkpoint's tick): the PT's state as it was there, as the run's
+        next incarnation; the vehicles are placed once hosts are up (`run`)."""
+        self.incarnation = cp.incarnation + 1
+        self.placement.incarnation = self.servers.incarnation = self.incarnation
+        self.holds = list(cp.holds)
+        self.loop.temperature = cp.temperature
+        self.loop.resumed()
+        self._next_backup_t = cp.next_backup_t
+        self._next_checkpoint_t = self.world.t + self.settings.checkpoint_every_s
+        c, p = cp.counters, self.placement
+        self.agents.late_decisions = c["late_decisions"]
+        p.lost_states, p.restored_states, p.moved = c["lost_states"], c["restored_states"], c["moved"]
+        self.loop.resyncs = c["rsu_resyncs"]
+        self.rsu_restores_before = c["rsu_restores"]
+        p.departed = dict(cp.departed)
+        p.backups = {vid: a.blob for vid, a in cp.agents.items() if a.blob is not None}
+        self.resume_agents = cp.agents
+        self._phase_seen = self.world.phase  # announced by the incarnation before
+
+    def _place_resumed(self) -> None:
+        """Every vehicle of the checkpoint on a live host, with its agent and stream as they were there (a host
+        that held vehicles of the earlier incarnation drops them at its first Assign of this one)."""
+        started = time.perf_counter()
+        agents, self.resume_agents = self.resume_agents or {}, None
+        for vid in self.world.fleet.ids:
+            self.placement.home(vid, agents[vid].blob, stream=agents[vid].stream)
+        log.warning("resumed run %s at tick %d (t = %g s) as incarnation %d: %d vehicles placed in %.2f s",
+                    self.info.run_id, self.world.tick, self.world.t, self.incarnation, len(agents),
+                    time.perf_counter() - started)
 
     def failed_tasks(self) -> list[DrawnTask]:
         """An incomplete run's cut tick: its tasks, each to be recorded once as failed."""
@@ -395,6 +500,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="fetch every agent's state each S simulated seconds, so a killed host's vehicles restart "
                         "from it (0: off)")
     p.add_argument("--timings", default=None, help="at the end, write per-tick round-trip times (JSON) here")
+    p.add_argument("--checkpoint-dir", default=None, metavar="DIR",
+                   help="keep a checkpoint of the world and every agent here; a PT started with one there resumes "
+                        "its run")
+    p.add_argument("--checkpoint-every", type=float, default=0.0, metavar="S",
+                   help="with --checkpoint-dir: a checkpoint every S simulated seconds (and after every hold)")
     p.add_argument("--rsu-restart-timeout", type=float, default=SideTimeouts.rsu_restart_s, metavar="S",
                    help="an RSU that failed a request must be back (restored) within S wall seconds, or the run ends "
                         "incomplete")
@@ -413,10 +523,20 @@ def main(argv: list[str] | None = None) -> int:
     if settings.preset_agents:
         agents, _ = load_agents(settings.preset_agents)
         preset = OfflineAgents(agents, settings.seed, settings.preset_as_reference, sc.agent.temperature_start)
-    info = RunInfo(deployment=args.deployment, run_id=uuid.uuid4().hex, scenario=sc.model_dump(mode="json"),
-                   seed=settings.seed,
-                   policy=settings.policy, learning=settings.learning, temperature_override=settings.temperature,
-                   clock=settings.clock, speed=settings.speed, preset_agents=preset is not None)
+    configured = RunInfo(deployment=args.deployment, run_id=uuid.uuid4().hex, scenario=sc.model_dump(mode="json"),
+                         seed=settings.seed, policy=settings.policy, learning=settings.learning,
+                         temperature_override=settings.temperature, clock=settings.clock, speed=settings.speed,
+                         preset_agents=preset is not None)
+    checkpoint = None
+    if settings.checkpoint_dir is not None:
+        try:
+            checkpoint = read_checkpoint(settings.checkpoint_dir)
+        except ResumeError as exc:  # kept aside for a post-mortem; the run it was of is declared lost by the orchestrator
+            aside = checkpoint_path(settings.checkpoint_dir).with_suffix(".unreadable")
+            checkpoint_path(settings.checkpoint_dir).replace(aside)
+            log.error("%s: moved to %s; this PT does not start a run in its place", exc, aside)
+            return 0
+    info = configured if checkpoint is None else checkpoint.info  # a resumed run keeps its id
     set_log_context(run_id=info.run_id)
     svc = Service("pt", args.connect, args.deployment)
     svc.install_signal_handlers()
@@ -430,9 +550,11 @@ def main(argv: list[str] | None = None) -> int:
     svc.token(svc.keys.alive("pt", "pt"))
     svc.ready(heartbeat=False)  # its tick loop beats (services.common.Service.beat)
     try:
+        if checkpoint is not None and not resume(pt, checkpoint, configured):
+            return 0
         try:
             svc.wait_alive(svc.keys.alive_all("rsu"), sc.n_servers)
-            pt.servers.restore_all(sc.n_servers)
+            pt.servers.restore_all(sc.n_servers, pt.rsu_restores_before)
             # after the start's restores: a token that comes now is an RSU process that was restarted
             svc.session.liveliness().declare_subscriber(svc.keys.alive_all("rsu"), pt.on_rsu_token)
             log.info("%d RSUs restored; scenario %s, seed %d, clock %s", sc.n_servers, sc.name, settings.seed,
@@ -444,8 +566,7 @@ def main(argv: list[str] | None = None) -> int:
             pt.save_agents(settings.save_agents)
         if settings.timings:
             pt.write_timings(settings.timings)
-        pt.done_pub.put(encode(Done(run_id=info.run_id, tick=world.tick, t=world.t, tasks=world.task_counter,
-                                    status=pt._status(), incomplete=pt.incomplete, failed_tasks=pt.failed_tasks())))
+        end_run(pt)
         while settings.linger and not svc.stop.is_set():
             pt._handle_controls()
             time.sleep(0.01)
@@ -453,3 +574,35 @@ def main(argv: list[str] | None = None) -> int:
         world.close()
         svc.close()
     return 0
+
+
+def resume(pt: PhysicalTwin, checkpoint: PtCheckpoint, configured: RunInfo) -> bool:
+    """Take up the checkpoint's run as its next incarnation (recorded in the checkpoint at once, so a PT that dies
+    again is never the same incarnation twice). False when it cannot be resumed (this PT is configured for another
+    run, or the world does not replay to the checkpoint): the checkpoint's run then ends incomplete."""
+    try:
+        if checkpoint.info.model_dump(exclude={"run_id"}) != configured.model_dump(exclude={"run_id"}):
+            raise ResumeError("the checkpoint is of a run with other settings (scenario, seed, policy or clock)")
+        started = time.perf_counter()
+        pt.world.replay_to(checkpoint.world)
+        log.info("world replayed to tick %d (t = %g s) in %.2f s", pt.world.tick, pt.world.t,
+                 time.perf_counter() - started)
+    except ResumeError as exc:
+        pt.incomplete = f"the PT could not resume from its checkpoint at tick {checkpoint.world.tick}: {exc}"
+        log.error("%s", pt.incomplete)
+        end_run(pt)
+        return False
+    pt.take_up(checkpoint)
+    write_checkpoint(pt.settings.checkpoint_dir, replace(checkpoint, incarnation=pt.incarnation))
+    return True
+
+
+def end_run(pt: PhysicalTwin) -> None:
+    """The run is over (at its end, stopped, or incomplete with its reason): pt/done, and no checkpoint left that a
+    PT started next would resume."""
+    w = pt.world
+    pt.done = True
+    pt.done_pub.put(encode(Done(run_id=pt.info.run_id, tick=w.tick, t=w.t, tasks=w.task_counter, status=pt._status(),
+                                incomplete=pt.incomplete, failed_tasks=pt.failed_tasks())))
+    if pt.settings.checkpoint_dir is not None:
+        remove_checkpoint(pt.settings.checkpoint_dir)

@@ -224,6 +224,7 @@ class ZenohServers:
     def __init__(self, svc: Service, timeouts: SideTimeouts, phase_name: Callable[[], str],
                  mirror: Callable[[int], tuple[int, float, float]], run_id: str):
         self.svc, self.keys, self.timeouts, self.run_id = svc, svc.keys, timeouts, run_id
+        self.incarnation = 0  # the PT's resumes: a restore of a later one resets the RSU's epochs
         self.phase_name = phase_name  # the current phase's name, the reason logged by the RSU
         self.mirror = mirror
         self.epochs: dict[int, int] = {}  # RSU -> the epoch of its last restore it confirmed
@@ -233,11 +234,12 @@ class ZenohServers:
         self._lock = threading.Lock()
 
     # ---- restore -------------------------------------------------------------------------------
-    def restore_all(self, n_servers: int) -> None:
-        """Give every RSU its queue at the start (a fresh RSU process answers nothing before)."""
+    def restore_all(self, n_servers: int, restores_before: int = 0) -> None:
+        """Give every RSU its queue at the start (a fresh RSU process answers nothing before); `restores_before`:
+        the restores a resumed PT's earlier incarnations counted."""
         for j in range(n_servers):
             self._restore_within(j, "the run starts", at_start=True)
-        self.restores = 0
+        self.restores = restores_before
 
     def on_rsu_token(self, server: int, alive: bool) -> None:  # Zenoh callback: only record
         if alive and server in self.epochs:  # a new process of an RSU restored before: restarted
@@ -275,7 +277,8 @@ class ZenohServers:
     def _restore(self, j: int) -> None:
         self._attempts[j] += 1  # every attempt a new epoch: a late restore of an earlier one is refused
         tick, rate_hz, load = self.mirror(j)
-        msg = RsuRestore(run_id=self.run_id, epoch=self._attempts[j], tick=tick, rate_hz=rate_hz, load_cycles=load)
+        msg = RsuRestore(run_id=self.run_id, incarnation=self.incarnation, epoch=self._attempts[j], tick=tick,
+                         rate_hz=rate_hz, load_cycles=load)
         if not self.svc.request(self.keys.rsu_restore(j), msg, Ack, timeout=self.timeouts.rsu_restore_s):
             raise RemoteError(f"{self.keys.rsu_restore(j)}: no answer")
         self.epochs[j] = msg.epoch

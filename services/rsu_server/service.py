@@ -123,15 +123,19 @@ class RsuServer:
         self.queue = queue
         self.epoch = 0
         self.run_id: str | None = None
+        self.incarnation = 0
 
     def restore(self, msg: RsuRestore) -> Ack:
-        """Take up the PT's queue. A restore of another run (a new PT) resets the epochs: that run is over."""
-        if msg.run_id != self.run_id:
+        """Take up the PT's queue. A restore of another run (a new PT), or of a later incarnation of this run (its
+        PT resumed from a checkpoint), resets the epochs: the earlier one is over."""
+        if msg.run_id == self.run_id and msg.incarnation < self.incarnation:
+            raise ServerInputError(f"restore of incarnation {msg.incarnation}: already at {self.incarnation}")
+        if (msg.run_id, msg.incarnation) != (self.run_id, self.incarnation):
             self.epoch = 0
         elif msg.epoch <= self.epoch:
             raise ServerInputError(f"restore of epoch {msg.epoch}: already at epoch {self.epoch}")
         self.queue.restore(msg.tick, msg.rate_hz, msg.load_cycles)
-        self.epoch, self.run_id = msg.epoch, msg.run_id
+        self.epoch, self.run_id, self.incarnation = msg.epoch, msg.run_id, msg.incarnation
         return Ack(ok=True)
 
     def _check(self, epoch: int | None) -> None:

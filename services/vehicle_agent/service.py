@@ -61,6 +61,7 @@ class VehicleHost:
         self.layout = Layout.of(sc)
         self.versions: dict[str, int] = {}  # vid -> its weight version, bumped by every accepted twin sync
         self.run_id = run_id  # the PT's run whose vehicles this host holds
+        self.incarnation = 0  # ... and which of its PT's incarnations (a resumed PT undoes an earlier one's ticks)
         self.epochs: dict[str, int] = {}  # vid -> the epoch of the copy held here
         self.fenced: dict[str, int] = {}  # vid -> the highest epoch released (or fenced): older Assigns are refused
         self.released: OrderedDict[tuple[str, int], Released] = OrderedDict()  # answers to repeat, newest last
@@ -74,18 +75,22 @@ class VehicleHost:
         return self.core.policy
 
     def assign(self, msg: Assign) -> Ack:
-        """Take a vehicle. An Assign of another run (a restarted PT started a new one: the old run is over) first
-        drops every vehicle of the old run, so the new run's vehicles are never "already here"."""
+        """Take a vehicle. An Assign of another run (a restarted PT started a new one: the old run is over), or of a
+        later incarnation of this run (its PT resumed from a checkpoint: the ticks since are undone), first drops
+        every vehicle held, so the new placements are never "already here"."""
         self.core.check_tick("Assign", msg.tick)
-        if msg.run_id != self.run_id:
+        if msg.run_id == self.run_id and msg.incarnation < self.incarnation:
+            return Ack(ok=False, error=f"incarnation {msg.incarnation} of run {msg.run_id} is over "
+                                       f"(this host serves incarnation {self.incarnation})")
+        if (msg.run_id, msg.incarnation) != (self.run_id, self.incarnation):
             dropped = self.core.drop_all()
             self.versions.clear()
             self.epochs.clear()
             self.fenced.clear()
             self.released.clear()
-            log.warning("a new run %s (was %s): dropped the old run's %d vehicle(s)", msg.run_id, self.run_id,
-                        len(dropped))
-            self.run_id = msg.run_id
+            log.warning("run %s, incarnation %d (was %s, %d): dropped the %d vehicle(s) held", msg.run_id,
+                        msg.incarnation, self.run_id, self.incarnation, len(dropped))
+            self.run_id, self.incarnation = msg.run_id, msg.incarnation
         if msg.epoch <= self.fenced.get(msg.vid, 0):  # late: the PT gave up on this copy and released it
             return Ack(ok=False, error=f"{msg.vid}: epoch {msg.epoch} was released already")
         if msg.vid in self.core:
@@ -108,6 +113,8 @@ class VehicleHost:
     def release(self, msg: Release) -> Released:
         """Hand back the copy of msg.epoch with its state. A repeat (its answer was late or lost) gets the same
         answer; a release of a copy not held here fences it: its Assign, should it still come, is refused."""
+        if msg.keep:
+            return self._copy(msg)
         if (answer := self.released.get((msg.vid, msg.epoch))) is not None:
             return answer
         self.fenced[msg.vid] = max(self.fenced.get(msg.vid, 0), msg.epoch)
@@ -123,6 +130,16 @@ class VehicleHost:
         while len(self.released) > RELEASED_KEPT:
             self.released.popitem(last=False)
         return answer
+
+    def _copy(self, msg: Release) -> Released:
+        """The PT's checkpoint of the copy of msg.epoch: its state as a release would hand it back; it stays."""
+        if self.epochs.get(msg.vid) != msg.epoch:
+            raise ProtoError(f"{msg.vid} (epoch {msg.epoch}) is not on this host")
+        copy = self.core.copy(msg.vid, msg.tick)
+        blob = None if copy.state is None else encode_agent_blob(msg.vid, self.versions[msg.vid], copy.state,
+                                                                 self.layout)
+        return Released(vid=msg.vid, rate_hz=copy.rate_hz, load_cycles=copy.load_cycles, agent_blob=blob,
+                        stream=copy.stream)
 
     def decide(self, req: DecideRequest) -> DecideReply:
         n, n_servers = len(req.tasks), self.sc.n_servers

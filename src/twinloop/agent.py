@@ -32,41 +32,23 @@ import torch.nn.functional as F
 from twinloop.errors import InputError
 from twinloop.layout import Layout
 from twinloop.scenario import AgentConfig, Scenario
+from twinloop.world import Stream, StreamError, export_stream
+from twinloop.world import stream_from as world_stream_from
 
 AgentState = dict  # {"arch", "online", "target", "adam_m", "adam_v", "adam_step", "replay", "replay_ptr",
 #                     "temperature", "updates"}
-Stream = list[int]  # an agent's random stream position: PCG64 state hi/lo, inc hi/lo, has_uint32, uinteger
 
 
 class AgentStateError(InputError):
     """An agent state that does not fit this pool (wrong architecture, shapes, dtypes or values)."""
 
 
-_U64 = 2**64 - 1
-
-
-def export_stream(rng: np.random.Generator) -> Stream:
-    """Where `rng` (a default_rng, PCG64) stands, as six uint64 words: what a moved agent takes along so
-    that it draws exactly what it would have drawn on its old host."""
-    s = rng.bit_generator.state
-    if s["bit_generator"] != "PCG64":
-        raise AgentStateError(f"only PCG64 streams travel, not {s['bit_generator']}")
-    state, inc = s["state"]["state"], s["state"]["inc"]
-    return [state >> 64, state & _U64, inc >> 64, inc & _U64, int(s["has_uint32"]), int(s["uinteger"])]
-
-
 def stream_from(words: Stream) -> np.random.Generator:
     """The generator `export_stream` described; AgentStateError (nothing built) for malformed words."""
-    if not isinstance(words, (list, tuple)) or len(words) != 6 or \
-            not all(isinstance(w, int) and 0 <= w <= _U64 for w in words):
-        raise AgentStateError("a stream is six integers in 0..2**64-1")
-    inc = (words[2] << 64) | words[3]
-    if inc % 2 == 0 or words[4] not in (0, 1) or words[5] >= 2**32:
-        raise AgentStateError("not a PCG64 stream (the increment is odd, has_uint32 0/1, uinteger 32 bits)")
-    bg = np.random.PCG64()
-    bg.state = {"bit_generator": "PCG64", "state": {"state": (words[0] << 64) | words[1], "inc": inc},
-                "has_uint32": words[4], "uinteger": words[5]}
-    return np.random.Generator(bg)
+    try:
+        return world_stream_from(words)
+    except StreamError as exc:
+        raise AgentStateError(str(exc)) from None
 
 
 def forward(layout: Layout, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

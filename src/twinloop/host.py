@@ -112,6 +112,17 @@ class AgentHost:
         state = self.policy.remove(vid)
         return Departure(float(q.rate), float(q.load), state, stream)
 
+    def copy(self, vid: str, tick: int) -> Departure:
+        """What `remove` would hand back at `tick`, with the vehicle staying (a checkpoint of it)."""
+        self.check_tick("copy", tick)
+        if vid not in self.queues:
+            raise HostInputError(f"{vid} is not on this host")
+        q = self.queues[vid]
+        drained = LocalQueue(q.rate, q.load, q.tick)
+        drained.drain_to(tick, self.sc.step_s)
+        return Departure(float(q.rate), float(drained.load), self.policy.export_state(vid),
+                         self.policy.export_stream(vid))
+
     def drop_all(self) -> list[str]:
         """Forget every vehicle (their run is over: a new PT started another); returns who was dropped."""
         dropped = sorted(self.queues)

@@ -49,6 +49,8 @@ class TwinSchedule:
         self.pending_triggers: list[float] = sc.trigger_times(k) if k is not None else []
         self.busy: TwinJobSlot | None = None
         self.accepted = 0
+        self._reached: list[float] = []  # scheduled trigger times taken by triggers_due, in order
+        self._begun: list[tuple[float, str]] = []  # (trigger time, job id) of every accepted trigger, in order
 
     def plan(self, t_dt_s: float | None = None, multi: bool = False, exploit: bool = False) -> TwinPlan:
         """A job's plan; T_DT defaults to the scenario's."""
@@ -67,6 +69,7 @@ class TwinSchedule:
         """Scheduled trigger times reached at t (removed from the schedule)."""
         due = [x for x in self.pending_triggers if t >= x - 1e-9]
         self.pending_triggers = self.pending_triggers[len(due):]
+        self._reached += due
         return due
 
     def begin(self, job_id: str, trigger_t: float, plan: TwinPlan) -> TwinJobSlot | None:
@@ -76,6 +79,7 @@ class TwinSchedule:
         self.busy = TwinJobSlot(job_id, self.accepted, twin_seed(self.run_seed, self.accepted), plan, trigger_t,
                                 trigger_t + self.sync_delay(plan))
         self.accepted += 1
+        self._begun.append((trigger_t, job_id))
         return self.busy
 
     def sync_due(self, t: float) -> TwinJobSlot | None:
@@ -83,6 +87,20 @@ class TwinSchedule:
         if self.busy is not None and t >= self.busy.sync_t - 1e-9:
             return self.busy
         return None
+
+    def rewind(self, t: float) -> list[str]:
+        """The physical side went back to time t (a PT resumed from its checkpoint): every trigger after t is
+        undone (scheduled ones are due again, and the next accepted trigger gets the seed the first undone one
+        had); returns the undone jobs' ids. A job triggered at or before t stays busy: its sync is still ahead."""
+        undone = [job for x, job in self._begun if x > t + 1e-9]
+        self._begun = [(x, job) for x, job in self._begun if x <= t + 1e-9]
+        self.accepted = len(self._begun)
+        again = [x for x in self._reached if x > t + 1e-9]
+        self._reached = self._reached[:len(self._reached) - len(again)]
+        self.pending_triggers = sorted([*again, *self.pending_triggers])
+        if self.busy is not None and self.busy.job_id in undone:
+            self.busy = None
+        return undone
 
     def end(self, job_id: str) -> None:
         """The job synced (or failed): the twin is free again."""

@@ -151,6 +151,10 @@ class PhysicalLoop:
         return [TaskRecord(w.t, due.vids[i], int(due.task_ids[i]), int(due.template[i]), float(due.demand[i]),
                            float(due.data[i]), int(actions[i]), float(latency[i]), w.phase) for i in range(len(due))]
 
+    def resumed(self) -> None:
+        """The world was brought back to a checkpoint and the server side restored at its rates: nothing to tell."""
+        self._rates_told = self.world.server_rate.copy()
+
     def unresolved(self) -> list[TaskRecord]:
         """The tasks of a tick cut short before their latencies were known (action -1, latency NaN): the tasks
         a run that ends there must record as failed."""

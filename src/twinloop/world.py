@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from twinloop import physics
+from twinloop.errors import InputError
 from twinloop.mobility import Mobility, make_mobility
 from twinloop.scenario import Scenario
 
@@ -19,6 +20,38 @@ AgentState = dict  # see twinloop.agent (kept here so this module does not impor
 
 # keys of the independent random streams derived from one run seed
 STREAM_SUMO, STREAM_VEHICLE, STREAM_AGENT, STREAM_TWIN, STREAM_MENTOR, STREAM_OUTAGE = 1, 2, 3, 4, 5, 6
+
+
+Stream = list[int]  # a random stream's position: PCG64 state hi/lo, inc hi/lo, has_uint32, uinteger
+_U64 = 2**64 - 1
+
+
+class StreamError(InputError):
+    """Six words that are not a PCG64 stream position."""
+
+
+def export_stream(rng: np.random.Generator) -> Stream:
+    """Where `rng` (a default_rng, PCG64) stands, as six uint64 words: what a moved agent takes along so that it
+    draws exactly what it would have drawn on its old host, and what a checkpoint keeps of each vehicle's stream."""
+    s = rng.bit_generator.state
+    if s["bit_generator"] != "PCG64":
+        raise StreamError(f"only PCG64 streams travel, not {s['bit_generator']}")
+    state, inc = s["state"]["state"], s["state"]["inc"]
+    return [state >> 64, state & _U64, inc >> 64, inc & _U64, int(s["has_uint32"]), int(s["uinteger"])]
+
+
+def stream_from(words: Stream) -> np.random.Generator:
+    """The generator `export_stream` described; StreamError (nothing built) for malformed words."""
+    if not isinstance(words, (list, tuple)) or len(words) != 6 or \
+            not all(isinstance(w, int) and 0 <= w <= _U64 for w in words):
+        raise StreamError("a stream is six integers in 0..2**64-1")
+    inc = (words[2] << 64) | words[3]
+    if inc % 2 == 0 or words[4] not in (0, 1) or words[5] >= 2**32:
+        raise StreamError("not a PCG64 stream (the increment is odd, has_uint32 0/1, uinteger 32 bits)")
+    bg = np.random.PCG64()
+    bg.state = {"bit_generator": "PCG64", "state": {"state": (words[0] << 64) | words[1], "inc": inc},
+                "has_uint32": words[4], "uinteger": words[5]}
+    return np.random.Generator(bg)
 
 
 def stream_seed(seed: int, *key: int) -> int:
@@ -102,6 +135,30 @@ class DueTasks:
 
     def __len__(self) -> int:
         return len(self.vids)
+
+
+class ResumeError(RuntimeError):
+    """A world cannot be brought back to its checkpoint (another scenario or seed, or another SUMO build)."""
+
+
+@dataclass
+class WorldState:
+    """The world between two ticks (`World.capture`): what a replay from the seed must arrive at, and the queues
+    that decisions filled (server and vehicle backlogs), which no replay can recompute. Plain values only."""
+
+    tick: int
+    t: float
+    phase: int
+    task_counter: int
+    vehicle_counter: int
+    server_rate: list[float]
+    server_load: list[float]
+    vids: list[str]
+    numbers: list[int]
+    rates: list[float]
+    loads: list[float]
+    next_task: list[float]
+    streams: list[Stream]  # each vehicle's random stream (`export_stream`)
 
 
 @dataclass(frozen=True)
@@ -267,6 +324,42 @@ class World:
 
     def uplink(self, xy: np.ndarray) -> np.ndarray:
         return physics.rate_matrix(xy, self.server_xy, self.sc.channel)
+
+    # ---- checkpoint ---------------------------------------------------------------------------
+    def capture(self) -> WorldState:
+        """The world between two ticks, for a checkpoint (see `replay_to`)."""
+        f = self.fleet
+        return WorldState(
+            tick=self.tick, t=self.t, phase=self.phase, task_counter=self.task_counter,
+            vehicle_counter=self.vehicle_counter, server_rate=self.server_rate.tolist(),
+            server_load=self.server_load.tolist(), vids=list(f.ids), numbers=f.number.tolist(),
+            rates=f.rate.tolist(), loads=f.load.tolist(), next_task=f.next_task.tolist(),
+            streams=[export_stream(rng) for rng in f.rngs],
+        )  # fmt: skip
+
+    def replay_to(self, state: WorldState) -> None:
+        """Bring a fresh world (same scenario and seed) to a captured tick: every tick up to it is simulated
+        again without agents or servers (mobility, the fleet and every task draw depend only on the seed and the
+        clock, never on a decision), then the queues, which decisions filled, are taken from the capture. SUMO's
+        own saveState/loadState is not used: a loaded state does not step the same twice (docs/model.md). Raises
+        ResumeError, with the world unusable, when the replay does not arrive at the captured fleet and streams."""
+        if self.tick != 0:
+            raise ResumeError(f"replay_to needs a fresh world (this one is at tick {self.tick})")
+        joins, leaves = self.on_join, self.on_leave
+        self.on_join, self.on_leave = [], []  # vehicles join and leave the replay, not the agent side
+        try:
+            while self.tick < state.tick:
+                self.advance()
+                self.draw_tasks()
+        finally:
+            self.on_join, self.on_leave = joins, leaves
+        again = self.capture()
+        for name in ("t", "phase", "task_counter", "vehicle_counter", "server_rate", "vids", "numbers", "rates",
+                     "next_task", "streams"):
+            if getattr(again, name) != getattr(state, name):
+                raise ResumeError(f"the world replayed to tick {state.tick} differs from its checkpoint in {name}")
+        self.server_load = np.array(state.server_load, dtype=np.float64)
+        self.fleet.load = np.array(state.loads, dtype=np.float64)
 
     # ---- snapshot -----------------------------------------------------------------------------
     def snapshot(self) -> Snapshot:

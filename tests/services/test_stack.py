@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -16,8 +17,8 @@ import pytest
 from helpers import METRIC_FAMILIES, http, manual_stack, status, wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
-from proto import decode_agent_blob
-from proto.messages import TwinStatus
+from proto import decode, decode_agent_blob
+from proto.messages import Held, TwinStatus
 from services.common import Service
 from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
@@ -398,6 +399,55 @@ def test_a_killed_pt_ends_the_run_incomplete_with_every_recorded_task(tmp_path: 
     assert ledger["generated"] > 50 and ledger["unaccounted"] == 0 and ledger["duplicates_refused"] == 0
     assert len(report.read_tasks_csv(tmp_path / "out" / "tasks.csv")["task_id"]) == ledger["completed"]
     assert processes_of(dep) == []
+
+
+@pytest.mark.parametrize("method", ["random", "dt-k1"])
+def test_a_killed_pt_resumes_from_its_checkpoint_and_the_run_equals_an_undisturbed_one(method: str,
+                                                                                      tmp_path: Path) -> None:
+    """SIGKILL the PT mid-run (lockstep; a seeded Random policy, and learning agents with the twin's scheduled
+    triggers; a checkpoint every 10 simulated s and after every hold) and start it again, as compose's restart
+    policy does: it resumes the run under its run id from the checkpoint (the world replayed to it, every RSU and
+    vehicle placed again from it with its agent and random stream), the orchestrator records each replayed task
+    once, the twin's jobs go on, and every task's result equals the in-process run's, bit for bit."""
+    scale, seed = 0.05, 5
+    spec = parse_method(method)
+    sc = load_scenario("reference").scaled(scale)
+    port, cfg = manual_stack(tmp_path, f"it-pt-resume-{method}", policy=spec.policy, learning=spec.learning,
+                             seed=seed, checkpoint_dir=str(tmp_path / "checkpoint"), checkpoint_every_s=10.0,
+                             **({"orchestrator_mode": "scheduled", "k": spec.k} if spec.k else {}))
+    with Stack(cfg) as stack:
+        # mid-run; with dt-k1, as the PT holds for the second job's trigger (its snapshot is under way)
+        probe = Service("probe", stack.endpoint, cfg.deployment)
+        held = threading.Event()
+        probe.session.declare_subscriber(probe.keys.pt_held, lambda sample: held.set() if decode(
+            sample.payload.to_bytes(), Held).t > 35 else None)
+        try:
+            if spec.k:
+                assert held.wait(240), "no hold after t = 35 s"
+            else:
+                wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 35, 240, "the run to be under way")
+            stack.kill("pt")
+        finally:
+            probe.close()
+        stack.restart("pt")
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 400, "the run end", step=0.5)
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    ledger = meta["ledger"]
+    assert meta["incomplete"] is None and meta["pt"]["incarnation"] == 1
+    assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
+    assert ledger["replayed"] > 0  # the ticks between the checkpoint and the kill, recorded once each
+    ref = run_method(sc, spec, seed, scale, tmp_path / "ref")
+    ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
+    assert ledger["completed"] == len(ref.records) > 300
+    assert list(ours["task_id"]) == [r.task_id for r in ref.records]
+    assert list(ours["action"]) == [r.action for r in ref.records]
+    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+    if spec.k:  # every job synced as in the undisturbed run
+        assert [(e["kind"], e["time_s"]) for e in meta["events"]] == \
+            [(e["kind"], e["time_s"]) for e in ref.events if e["kind"] != "skipped"]
+    assert "resumed run" in (tmp_path / "logs" / "pt.log").read_text()
+    assert not (tmp_path / "checkpoint" / "pt-checkpoint.msgpack").exists()  # the run is over: nothing to resume
+    assert processes_of(cfg.deployment) == []
 
 
 def _pid_of_rsu(dep: str, server: int) -> int:

@@ -103,7 +103,7 @@ def test_snapshot_train_sync_as_the_in_process_twin(phi) -> None:
     sc, snap = phi
     fake = FakeTransport(sc, snap)
     twin = DigitalTwin(fake, sc, SEED)
-    job = twin.snapshot(TwinTrigger(job_id="j0", t_dt_s=T_DT, reason="test"))
+    job = twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0, t_dt_s=T_DT, reason="test"))
     assert (job.state, job.trigger_index, job.snapshot_t, job.vehicles, job.t_dt_s) == \
         ("snapshotted", 0, snap.time_s, 5, T_DT)
     assert job.snapshot_bytes == sum(len(b) for b in fake.blobs.values())
@@ -133,8 +133,8 @@ def test_snapshot_train_sync_as_the_in_process_twin(phi) -> None:
         np.testing.assert_array_equal(state["online"], ref.agents[vid]["online"])
     with pytest.raises(ProtoError, match="not trained"):
         twin.sync(TwinJobRequest(job_id="j0"))
-    second = twin.snapshot(TwinTrigger(job_id="j1", t_dt_s=T_DT))
-    assert second.trigger_index == 1  # the next job's seed is twin_seed(SEED, 1)
+    second = twin.snapshot(TwinTrigger(job_id="j1", trigger_index=1, t_dt_s=T_DT))
+    assert second.trigger_index == 1  # the schedule's index: that job trains with twin_seed(SEED, 1)
 
 
 @pytest.mark.parametrize("carries", ["weights", "full"])
@@ -163,21 +163,21 @@ def test_refusals_change_nothing(phi) -> None:
     victim = sorted(fake.blobs)[1]
     fake.blobs[victim] = fake.blobs[sorted(fake.blobs)[0]]  # another agent's blob under this vehicle's key
     with pytest.raises(RemoteError):
-        twin.snapshot(TwinTrigger(job_id="j0"))
+        twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
     assert fake.bad == [victim] and twin.jobs == {} and twin.triggers == 0
     fake.blobs[victim] = encode_agent_blob(victim, 0, snap.agents[victim], fake.layout)
     fake.rsu_status = lambda tick: []  # no RSU answers
     with pytest.raises(RemoteError, match="RSUs answered"):
-        twin.snapshot(TwinTrigger(job_id="j0"))
+        twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
     del fake.rsu_status
-    job = twin.snapshot(TwinTrigger(job_id="j0"))
+    job = twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
     assert job.t_dt_s == sc.twin.t_dt_s  # no T_DT given: the scenario's
     with pytest.raises(ProtoError, match="exists"):
-        twin.snapshot(TwinTrigger(job_id="j0"))
+        twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
     # a client asking for snapshot after snapshot under new ids cannot make it hold Phi after Phi
-    twin.snapshot(TwinTrigger(job_id="j1"))
+    twin.snapshot(TwinTrigger(job_id="j1", trigger_index=1))
     with pytest.raises(ProtoError, match="holds 2 jobs' agent states already"):
-        twin.snapshot(TwinTrigger(job_id="j2"))
+        twin.snapshot(TwinTrigger(job_id="j2", trigger_index=2))
     assert set(twin.jobs) == {"j0", "j1"} and set(twin.snapshots) == {"j0", "j1"}
 
 
@@ -234,7 +234,7 @@ def test_a_cancelled_job_stops_training_frees_its_state_and_the_next_job_runs(ph
     sc, snap = phi
     fake = FakeTransport(sc, snap)
     twin = DigitalTwin(fake, sc, SEED, cancel_wait_s=60.0)
-    twin.snapshot(TwinTrigger(job_id="long", t_dt_s=100 * T_DT))
+    twin.snapshot(TwinTrigger(job_id="long", trigger_index=0, t_dt_s=100 * T_DT))
     twin.train(TwinJobRequest(job_id="long"))
     deadline = time.monotonic() + 120
     while not fake.progress_seen and time.monotonic() < deadline:  # it is training (its first progress report)
@@ -243,7 +243,7 @@ def test_a_cancelled_job_stops_training_frees_its_state_and_the_next_job_runs(ph
     assert job.state == "failed" and job.error.startswith("cancelled") and 0 < job.progress_sim_s < 100 * T_DT
     assert not twin.training.is_alive() and twin.snapshots == {} and twin.results == {}
     assert twin.cancel(TwinJobRequest(job_id="long")) == job  # a finished job is left as it is
-    twin.snapshot(TwinTrigger(job_id="next", t_dt_s=T_DT))
+    twin.snapshot(TwinTrigger(job_id="next", trigger_index=0, t_dt_s=T_DT))
     twin.train(TwinJobRequest(job_id="next"))
     twin.training.join(timeout=300)
     assert twin.jobs["next"].state == "trained" and "next" in twin.results
@@ -258,7 +258,7 @@ def test_a_sync_cut_half_way_records_which_agents_hold_the_state_and_which_may(p
     fake = FakeTransport(sc, snap)
     fake.cut_after = 2
     twin = DigitalTwin(fake, sc, SEED)
-    twin.snapshot(TwinTrigger(job_id="j", t_dt_s=T_DT))
+    twin.snapshot(TwinTrigger(job_id="j", trigger_index=0, t_dt_s=T_DT))
     twin.train(TwinJobRequest(job_id="j"))
     twin.training.join(timeout=300)
     with pytest.raises(RemoteError, match="router"):

@@ -353,7 +353,18 @@ def test_metrics_are_recorded_as_task_records_and_bad_ones_counted(sc) -> None:
                                        vehicles=1)))
     assert link.rejects.counts[link.keys.metrics_tasks] == 3 and len(orch.run_records().records) == 2
     assert orch.ledger.view().model_dump(exclude={"run_id"}) == {
-        "generated": 4, "completed": 2, "failed": 0, "in_flight": 0, "unaccounted": 2, "duplicates_refused": 1}
+        "generated": 4, "completed": 2, "failed": 0, "in_flight": 0, "unaccounted": 2, "duplicates_refused": 1,
+        "replayed": 0}
+    # a PT resumed from its checkpoint runs tick 2 again as incarnation 1: its tasks replace the first records
+    replay = [t.model_copy(update={"latency_s": 0.25}) for t in tasks]
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=2, t=1.0, tasks=replay, generated_total=3,
+                                       server_rate_hz=[1e9] * 16, vehicles=1, incarnation=1)))
+    assert [r.latency_s for r in orch.run_records().records] == [0.25, 0.25]
+    assert link.rejects.counts[link.keys.metrics_tasks] == 3  # not a duplicate
+    orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=2, t=1.0, tasks=replay, generated_total=3,
+                                       server_rate_hz=[1e9] * 16, vehicles=1, incarnation=1)))  # the same again
+    view = orch.ledger.view()
+    assert (view.completed, view.replayed, view.duplicates_refused) == (2, 2, 3)  # refused: that incarnation has them
 
 
 def test_detect_mode_uses_the_scenarios_detector_section(sc) -> None:
@@ -400,7 +411,7 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
                          "ledger", "incomplete", "replayed_ticks"}
     assert meta["incomplete"] is None  # the PT said the run is done
     assert meta["ledger"] == {"run_id": "run-1", "generated": 2, "completed": 1, "failed": 0, "in_flight": 0,
-                              "unaccounted": 1, "duplicates_refused": 0}  # task 0 was never reported
+                              "unaccounted": 1, "duplicates_refused": 0, "replayed": 0}  # task 0 was never reported
     assert meta["pt"]["moved_vehicles"] == 3 and "vehicles" not in meta["pt"]  # the PT's counters, not its map
     assert (meta["scenario"], meta["seed"], meta["mode"], meta["k"]) == (sc.name, SEED, "scheduled", 1)
     assert meta["events"] == [{"kind": "trigger", "time_s": t0, "job": orch.job_list()[0].job_id, "agents": 7}]
@@ -523,7 +534,8 @@ def test_a_run_the_pt_ends_early_records_its_cut_ticks_tasks_as_failed(sc, tmp_p
     meta = json.loads((tmp_path / "run.json").read_text())
     assert meta["incomplete"] == why and orch.ledger.failed() == [(1, why), (2, why)]
     assert meta["ledger"] | {"run_id": None} == {"run_id": None, "generated": 3, "completed": 1, "failed": 2,
-                                                  "in_flight": 0, "unaccounted": 0, "duplicates_refused": 0}
+                                                  "in_flight": 0, "unaccounted": 0, "duplicates_refused": 0,
+                                                  "replayed": 0}
     assert len(report.read_tasks_csv(tmp_path / "tasks.csv")["task_id"]) == 1
 
 
