@@ -118,3 +118,16 @@ def test_a_repeated_decide_of_a_tick_answers_as_before_and_a_repeated_outcome_le
         assert once.queues[vid].load == twice.queues[vid].load
         s1, s2 = once.policy.slot(vid), twice.policy.slot(vid)
         assert once.policy.buf_size[s1] == twice.policy.buf_size[s2] and once.policy.updates[s1] == twice.policy.updates[s2]
+
+
+def test_a_copy_is_what_a_departure_would_carry_and_the_vehicle_stays() -> None:
+    sc = grid_scenario()
+    host = AgentHost(sc, "d3qn", learning=True)
+    host.add("v", 1, 1e9, 2e9, tick=0)
+    copy = host.copy("v", tick=2)
+    assert "v" in host and host.queues["v"].tick == 0  # nothing moved: the copy drains a copy of the queue
+    gone = host.remove("v", tick=2)
+    assert (copy.rate_hz, copy.load_cycles, copy.stream) == (gone.rate_hz, gone.load_cycles, gone.stream)
+    assert all(np.array_equal(copy.state[k], gone.state[k]) for k in ("online", "target", "adam_m"))
+    with pytest.raises(HostInputError, match="not on this host"):
+        host.copy("v", tick=2)

@@ -60,3 +60,21 @@ def test_a_paused_physical_side_syncs_at_the_triggers_own_time() -> None:
     schedule = TwinSchedule(sc, 1, k=1)
     job = schedule.begin("j", 525.5, schedule.plan(multi=True))
     assert schedule.sync_delay(job.plan) == 0.0 and job.sync_t == 525.5 and schedule.sync_due(525.5) is job
+
+
+def test_a_rewind_undoes_the_triggers_after_its_time_and_their_seeds() -> None:
+    """The physical side went back to t (a PT resumed from its checkpoint): triggers after t are due again, and
+    the job triggered again gets the seed the undone one had; a job triggered before t stays busy."""
+    sc = grid_scenario()
+    s = TwinSchedule(sc, 1, k=2)
+    times = sc.trigger_times(2)
+    plan = s.plan(t_dt_s=1.0)
+    assert s.triggers_due(times[0]) and s.begin("a", times[0], plan).index == 0
+    s.end("a")
+    assert s.triggers_due(times[1]) and s.begin("b", times[1], plan).index == 1
+    assert s.rewind(times[1] + 1.0) == [] and s.busy.job_id == "b"  # b's trigger is before: its sync is ahead
+    assert s.rewind(times[1] - 1.0) == ["b"] and s.busy is None
+    assert s.pending_triggers == times[1:]
+    assert s.triggers_due(times[1]) == [times[1]]
+    again = s.begin("b2", times[1], plan)
+    assert again.index == 1 and again.seed == twin_seed(1, 1)

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from helpers import grid_scenario
 
 from twinloop.engine import Engine, stream_seed
 from twinloop.mobility import GridWalkMobility
 from twinloop.scenario import load_scenario, parse_scenario
-from twinloop.world import draw_outages
+from twinloop.world import ResumeError, World, draw_outages
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 
@@ -156,3 +157,55 @@ def test_sumo_tasks_only_from_vehicles_on_the_road() -> None:
     assert max(pending_seen) > 0  # SUMO really did hold some vehicles back
 
 
+def test_a_world_replayed_to_a_capture_continues_as_the_original() -> None:
+    """A fresh world of the same scenario and seed, replayed to a captured tick (SUMO included) and given the
+    capture's queues, draws exactly the tasks the original draws from there on."""
+    sc = load_scenario("reference").scaled(0.02)
+
+    def next_draws(w: World) -> list:
+        out = []
+        for _ in range(20):
+            w.advance()
+            d = w.draw_tasks()
+            out.append((d.vids, d.demand.tolist(), d.xy.tolist(), w.server_load.tolist()))
+        return out
+
+    original = World(sc, 4)  # libsumo: one simulation per process, so one world at a time
+    try:
+        for _ in range(30):
+            original.advance()
+            original.draw_tasks()
+        original.server_load[3] = 7e9  # queues are what decisions filled: only the capture knows them
+        original.fleet.load[0] = 2e9
+        state = original.capture()
+        expected = next_draws(original)
+    finally:
+        original.close()
+    replayed = World(sc, 4)
+    joined: list[str] = []
+    replayed.on_join.append(lambda vid, number, snap: joined.append(vid))
+    try:
+        replayed.replay_to(state)
+        assert joined == [] and len(replayed.on_join) == 1  # the replay's vehicles joined no agent side
+        assert replayed.capture() == state
+        assert next_draws(replayed) == expected
+    finally:
+        replayed.close()
+
+
+def test_a_replay_that_does_not_arrive_at_the_capture_is_refused() -> None:
+    sc = load_scenario("reference").scaled(0.02)
+    w = World(sc, 4)
+    for _ in range(10):
+        w.advance()
+        w.draw_tasks()
+    state = w.capture()
+    with pytest.raises(ResumeError, match="fresh world"):
+        w.replay_to(state)
+    w.close()
+    other = World(sc, 5)  # another seed: another fleet
+    try:
+        with pytest.raises(ResumeError, match="differs from its checkpoint"):
+            other.replay_to(state)
+    finally:
+        other.close()

@@ -164,7 +164,7 @@ def test_refusals_change_nothing(phi) -> None:
     fake.blobs[victim] = fake.blobs[sorted(fake.blobs)[0]]  # another agent's blob under this vehicle's key
     with pytest.raises(RemoteError):
         twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
-    assert fake.bad == [victim] and twin.jobs == {} and twin.triggers == 0
+    assert fake.bad == [victim] and twin.jobs == {} and twin.snapshots == {}
     fake.blobs[victim] = encode_agent_blob(victim, 0, snap.agents[victim], fake.layout)
     fake.rsu_status = lambda tick: []  # no RSU answers
     with pytest.raises(RemoteError, match="RSUs answered"):

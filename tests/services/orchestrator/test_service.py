@@ -76,7 +76,7 @@ class FakeLink:
         job_id = getattr(msg, "job_id", None)
         self.twin_calls.append((op, job_id))
         if op == "snapshot":
-            self.twin_jobs[job_id] = TwinJob(job_id=job_id, trigger_index=len(self.twin_jobs), state="snapshotted",
+            self.twin_jobs[job_id] = TwinJob(job_id=job_id, trigger_index=msg.trigger_index, state="snapshotted",
                                              snapshot_t=self.now.t, vehicles=7, t_dt_s=msg.t_dt_s, multi=msg.multi)
         elif op == "train":
             self.twin_jobs[job_id] = self.twin_jobs[job_id].model_copy(update={"state": self.after_train})
@@ -180,6 +180,43 @@ def test_scheduled_trigger_snapshots_trains_and_arms_the_sync_at_the_schedules_t
     assert link.ops()[-1] == "resume" and "set_temperature" not in link.ops()
     assert orch.event_list() == [EventView(kind="trigger", time_s=t0, job=job.job_id, agents=7),
                                  EventView(kind="sync", time_s=t_sync, job=job.job_id, agents=5)]
+
+
+def test_a_resumed_pt_undoes_the_jobs_triggered_after_its_checkpoint_and_they_trigger_again(sc) -> None:
+    """The PT died and resumed from a checkpoint taken after the first job's sync and before the second trigger:
+    the second job fails as undone (its events leave the history, the twin drops it), the replayed scheduled
+    hold triggers it again with the same trigger index (seed), and holds before the checkpoint stay over."""
+    orch, link = _orch(sc, mode="scheduled", k=1)
+    t0, t1 = sc.trigger_times(1)[:2]
+    first = _sync_after_trigger(orch, link, t0)
+    orch.handle_hold(_held(link, t1, Hold(kind="scheduled")))
+    undone = next(j for j in orch.job_list() if j.state == "training")
+    assert link.twin_jobs[undone.job_id].trigger_index == 1
+    t_checkpoint = (t0 + t1) / 2
+    resumed = _held(link, t_checkpoint, Hold(kind="resume")).model_copy(update={"incarnation": 1})
+    orch.on_held(encode(resumed))  # its tick is before the holds handled already: still taken
+    orch.step()
+    job = orch.jobs[undone.job_id]
+    assert job.state == "failed" and job.error.startswith("undone: the PT resumed from its checkpoint")
+    assert ("cancel", undone.job_id) in link.twin_calls and orch.schedule.busy is None
+    assert [e.job for e in orch.event_list()] == [first, first] and orch.held_through == resumed.tick
+    assert [e["job"] for e in orch.ledger.events()] == [first, first]  # the database forgot it too
+    assert link.ops()[-1] == "resume"
+    orch.on_held(encode(_held(link, t1, Hold(kind="scheduled")).model_copy(update={"incarnation": 1})))
+    orch.step()  # the replay reaches the trigger again
+    again = next(j for j in orch.job_list() if j.state == "training")
+    assert again.job_id != undone.job_id and link.twin_jobs[again.job_id].trigger_index == 1
+    orch.on_held(encode(_held(link, t0 + 0.5, Hold(kind="scheduled"))))  # a hold before the checkpoint: over
+    assert orch.held.empty()
+
+
+def _sync_after_trigger(orch: Orchestrator, link: FakeLink, t: float) -> str:
+    """A scheduled job triggered at t and synced at its sync time; its id."""
+    orch.handle_hold(_held(link, t, Hold(kind="scheduled")))
+    job = _job(orch, "scheduled")
+    orch.handle_hold(_held(link, job.sync_t, Hold(kind="sync", job_id=job.job_id)))
+    assert orch.jobs[job.job_id].state == "synced"
+    return job.job_id
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])

@@ -48,6 +48,10 @@ class FakeTransport:
             return None
         if msg.vid not in h.vehicles and (msg.vid, msg.epoch) in h.released:  # asked again: the same answer
             return h.released[(msg.vid, msg.epoch)]
+        if msg.keep:  # a checkpoint's copy: the vehicle stays
+            a = h.vehicles[msg.vid]
+            return Released(vid=msg.vid, rate_hz=a.rate_hz, load_cycles=a.load_cycles,
+                            agent_blob=b"state-of-" + msg.vid.encode(), stream=[1, 2, 3, 5, 0, 0])
         a = h.vehicles.pop(msg.vid)
         h.released[(msg.vid, msg.epoch)] = Released(vid=msg.vid, rate_hz=a.rate_hz, load_cycles=a.load_cycles + 1.0,
                                                     agent_blob=b"state-of-" + msg.vid.encode(), stream=[1, 2, 3, 5, 0, 0])
@@ -276,3 +280,25 @@ def test_a_host_that_leaves_an_assign_unanswered_is_passed_over_for_a_while() ->
     p.world.fleet.add("veh0009", 9, 1e9, 0.0, 1.0, None)
     p.home("veh0009", None)
     assert p.host_of["veh0009"] == "a" and len(transport.hosts["ghost"].fenced) == 2
+
+
+def test_the_checkpoints_copies_come_from_every_host_a_window_at_a_time_and_leave_the_vehicles() -> None:
+    p, transport = _placement({"a": FakeHost(), "b": FakeHost()}, 5)
+    _home_all(p)
+    asked: list[int] = []
+    release_many = transport.release_many
+    transport.release_many = lambda host, msgs: asked.append(len(msgs)) or release_many(host, msgs)
+    copies = p.copies(window=2)
+    assert sorted(copies) == p.world.fleet.ids and asked == [2, 1, 2]  # a: 3 vehicles, b: 2
+    assert p.load() == {"a": 3, "b": 2} and all(copies[v].agent_blob == b"state-of-" + v.encode() for v in copies)
+    transport.hosts["b"].answering = False
+    with pytest.raises(RemoteError, match="b did not hand over a copy of veh0001"):
+        p.copies(window=2)
+    assert p.load() == {"a": 3, "b": 2}  # nothing moved: the checkpoint is only skipped
+
+
+def test_a_resumed_pts_assigns_carry_its_incarnation() -> None:
+    p, transport = _placement({"a": FakeHost()}, 1)
+    p.incarnation = 2
+    p.home("veh0000", b"blob", stream=[1, 2, 3, 5, 0, 0])
+    assert transport.assigns[0][1].incarnation == 2 and transport.assigns[0][1].stream == [1, 2, 3, 5, 0, 0]

@@ -9,9 +9,12 @@ from types import SimpleNamespace
 
 import pytest
 
-from proto.messages import Control, Hold
-from services.pt_simulator.service import PhysicalTwin, PtSettings, parse_args
+from proto import decode
+from proto.messages import Control, Done, Hold, RunInfo
+from services.pt_simulator.checkpoint import PtCheckpoint, checkpoint_path, read_checkpoint, write_checkpoint
+from services.pt_simulator.service import PhysicalTwin, PtSettings, main, parse_args, resume
 from twinloop.tick import TickTiming
+from twinloop.world import ResumeError, WorldState
 
 
 def _pt() -> SimpleNamespace:
@@ -62,3 +65,50 @@ def test_timings_carry_learners_and_how_late_each_tick_ended(tmp_path) -> None:
     rows = [dict(zip(out["columns"], r, strict=True)) for r in out["rows"]]
     assert [(r["tick"], r["learners"], r["behind_ms"]) for r in rows] == [(3, 0, 0.0), (9, 4, 12.5)]
     assert (out["late_ticks"], out["late_decisions"], out["step_s"]) == (2, 1, 0.5)  # a late tick without tasks too
+
+
+def _resumable(tmp_path, replay_error: str | None = None) -> tuple[SimpleNamespace, PtCheckpoint, list[Done]]:
+    """A PT (its parts resume() touches) and the checkpoint it finds in tmp_path."""
+    world = WorldState(tick=40, t=20.0, phase=0, task_counter=95, vehicle_counter=3, server_rate=[2e9],
+                       server_load=[0.0], vids=[], numbers=[], rates=[], loads=[], next_task=[], streams=[])
+    info = RunInfo(deployment="d", run_id="run-1", scenario={"name": "s"}, seed=3)
+    cp = PtCheckpoint(info=info, incarnation=1, world=world, holds=[], temperature=None, next_backup_t=0.0,
+                      counters={}, agents={})
+    write_checkpoint(tmp_path, cp)
+    published: list[Done] = []
+
+    def replay_to(state: WorldState) -> None:
+        if replay_error:
+            raise ResumeError(replay_error)
+
+    pt = SimpleNamespace(info=info, incomplete=None, done=False, incarnation=0,
+                         settings=SimpleNamespace(checkpoint_dir=str(tmp_path)),
+                         world=SimpleNamespace(tick=0, t=0.0, task_counter=0, replay_to=replay_to),
+                         done_pub=SimpleNamespace(put=lambda blob: published.append(decode(blob, Done))),
+                         _status=lambda: None, failed_tasks=lambda: [])
+    pt.take_up = lambda checkpoint: setattr(pt, "incarnation", checkpoint.incarnation + 1)
+    return pt, cp, published
+
+
+def test_a_resumed_pt_records_its_incarnation_before_anything_else(tmp_path) -> None:
+    pt, cp, published = _resumable(tmp_path)
+    assert resume(pt, cp, cp.info.model_copy(update={"run_id": "drawn-anew"}))
+    assert pt.incarnation == 2 and read_checkpoint(tmp_path).incarnation == 2 and published == []
+
+
+@pytest.mark.parametrize("why", ["other settings", "no replay"])
+def test_a_resume_that_is_impossible_ends_the_checkpoints_run_incomplete_and_removes_it(tmp_path, why) -> None:
+    pt, cp, published = _resumable(tmp_path, replay_error="the replay differs" if why == "no replay" else None)
+    configured = cp.info.model_copy(update={"seed": 4} if why == "other settings" else {})
+    assert not resume(pt, cp, configured)
+    assert [(d.run_id, d.incomplete) for d in published] == [("run-1", pt.incomplete)]
+    assert pt.incomplete.startswith("the PT could not resume from its checkpoint at tick 40: ")
+    assert ("other settings" if why == "other settings" else "the replay differs") in pt.incomplete
+    assert read_checkpoint(tmp_path) is None  # never a loop: the next PT starts a new run
+
+
+def test_an_unreadable_checkpoint_is_moved_aside_and_no_run_starts(tmp_path) -> None:
+    checkpoint_path(tmp_path).write_bytes(b"not a checkpoint")
+    assert main(["--checkpoint-dir", str(tmp_path), "--time-scale", "0.02"]) == 0
+    assert not checkpoint_path(tmp_path).exists()
+    assert checkpoint_path(tmp_path).with_suffix(".unreadable").read_bytes() == b"not a checkpoint"

@@ -74,3 +74,15 @@ def test_a_status_read_never_advances_the_queue() -> None:
     assert rsu.status(RsuStatusRequest(tick=5)).load_cycles == 3e9 - 0.5 * 2e9
     reply = rsu.offload(_offload(1, 5))  # not "in the past"
     assert reply.tick == 5 and reply.results[0].compute_s == (3e9 - 0.5 * 2e9 + 1e9) / 2e9
+
+
+def test_a_restore_of_a_resumed_pt_starts_its_epochs_again_and_an_earlier_incarnation_is_refused() -> None:
+    """A PT resumed from its checkpoint (the run's next incarnation) restores at the checkpoint's tick, before
+    the RSU's own, with epoch 1; a restore of the incarnation before is refused and changes nothing."""
+    rsu = _rsu()
+    rsu.restore(RsuRestore(run_id="run-1", epoch=4, tick=40, rate_hz=2e9, load_cycles=5e9))
+    rsu.restore(RsuRestore(run_id="run-1", incarnation=1, epoch=1, tick=30, rate_hz=2e9, load_cycles=3e9))
+    assert (rsu.incarnation, rsu.epoch, rsu.queue.tick, rsu.queue.load) == (1, 1, 30, 3e9)
+    with pytest.raises(ServerInputError, match="restore of incarnation 0: already at 1"):
+        rsu.restore(RsuRestore(run_id="run-1", epoch=5, tick=41, rate_hz=2e9, load_cycles=0.0))
+    assert (rsu.incarnation, rsu.epoch, rsu.queue.tick) == (1, 1, 30)

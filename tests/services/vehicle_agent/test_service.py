@@ -348,3 +348,21 @@ def test_a_repeated_release_gets_the_same_answer_and_a_fenced_copy_is_never_take
     with pytest.raises(ProtoError, match="epoch 5"):
         host.release(Release(vid="v2", epoch=5, tick=3))  # not the copy held: the held one stays
     assert "v2" in host.vehicles
+
+
+def test_a_checkpoint_copy_leaves_the_vehicle_and_a_later_incarnation_starts_afresh(sc) -> None:
+    """The PT's checkpoint asks for a copy (Release.keep): the state a release would hand back, the vehicle
+    staying. A resumed PT (the run's next incarnation) has every vehicle dropped at its first Assign; an Assign of
+    an earlier incarnation is refused."""
+    host = _host(sc)
+    assert host.assign(_assign("v1", epoch=2)).ok and host.assign(_assign("v2", 2)).ok
+    copy = host.release(Release(vid="v1", epoch=2, tick=3, keep=True))
+    assert "v1" in host.vehicles and host.fenced == {} and copy.stream is not None
+    assert decode_agent_blob(copy.agent_blob, host.layout, expect_agent="v1")[1] == 0  # its weight version
+    with pytest.raises(ProtoError, match=r"v1 \(epoch 1\) is not on this host"):
+        host.release(Release(vid="v1", epoch=1, tick=3, keep=True))
+    assert host.release(Release(vid="v1", epoch=2, tick=3)).stream == copy.stream  # the real release: the same
+    assert host.assign(_assign("v1", incarnation=1, agent_blob=copy.agent_blob, stream=copy.stream)).ok
+    assert list(host.vehicles) == ["v1"] and host.incarnation == 1  # v2 of incarnation 0 was dropped first
+    stale = host.assign(_assign("v3", 3, incarnation=0))
+    assert not stale.ok and "incarnation 0 of run run-1 is over" in stale.error and "v3" not in host.vehicles
