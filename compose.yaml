@@ -83,10 +83,14 @@ services:
       - --speed=${TWINLOOP_SPEED:-1.0}
       - --min-hosts=${TWINLOOP_MIN_HOSTS:-1}
       - --backup-every=${TWINLOOP_BACKUP_EVERY_S:-30}
+      # a PT that dies is restarted (restart: on-failure) and resumes its run from this checkpoint
+      - --checkpoint-dir=/var/lib/twinloop/pt
+      - --checkpoint-every=${TWINLOOP_CHECKPOINT_EVERY_S:-60}
       - --start-held
       - --linger
     volumes:
       - ${TWINLOOP_SCENARIO_DIR:-./scenarios}:/scenarios:ro   # TWINLOOP_SCENARIO=/scenarios/<file>.yaml
+      - pt-checkpoint:/var/lib/twinloop/pt
 
   vehicle_agent:              # scalable: docker compose up --scale vehicle_agent=N
     <<: *agent
@@ -136,3 +140,4 @@ secrets:
 
 volumes:
   results:                    # tasks.csv, table.md, plots, run.json of the run
+  pt-checkpoint:              # the PT's last checkpoint while its run is under way (removed at the run's end)

@@ -41,6 +41,8 @@ COPY docker/requirements-core.txt /tmp/requirements-core.txt
 RUN pip install --quiet -r /tmp/requirements-core.txt && pip check
 
 FROM deps-core AS core
+# the PT's checkpoint (a named volume in compose.yaml takes this directory's owner)
+RUN mkdir -p /var/lib/twinloop/pt && chown twinloop:twinloop /var/lib/twinloop/pt
 COPY src/ /app/src/
 COPY proto/ /app/proto/
 COPY services/ /app/services/

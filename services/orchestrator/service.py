@@ -523,7 +523,7 @@ class Orchestrator:
             raise RemoteError(f"no answer for {age:.0f} s: {bus.pt_error}")
         pt = bus.pt
         return StatusView(
-            clock=ClockView(tick=pt.tick, t=pt.t, held=pt.held, done=pt.done),
+            clock=ClockView(tick=pt.tick, t=pt.t, held=pt.held, done=pt.done, incarnation=pt.incarnation),
             phase=PhaseView(index=pt.phase, name=self.sc.phases[pt.phase].name),
             vehicles=pt.vehicles, hosts=pt.hosts, rsus=bus.rsus, late_decisions=pt.late_decisions,
             agent_states=AgentStatesView(lost=pt.lost_states, restored_from_backup=pt.restored_states),

@@ -68,6 +68,7 @@ class ClockView(BaseModel):
     t: float
     held: bool
     done: bool
+    incarnation: int = Field(0, description="how many times the PT resumed this run from its checkpoint")
 
 
 class PhaseView(BaseModel):

@@ -110,7 +110,8 @@ def deployment():
     env = {**os.environ, "TWINLOOP_SECRETS_DIR": str(secrets), "TWINLOOP_PROJECT": PROJECT, "TWINLOOP_PORT": str(port), "TWINLOOP_ZENOH_PORT": str(zenoh_port),
            "TWINLOOP_SCENARIO_DIR": str(scenarios), "TWINLOOP_SCENARIO": "/scenarios/mine.yaml",
            "TWINLOOP_TIME_SCALE": TIME_SCALE, "TWINLOOP_CLOCK": "realtime",
-           "TWINLOOP_SPEED": "2", "TWINLOOP_MODE": "manual", "TWINLOOP_BACKUP_EVERY_S": "5"}
+           "TWINLOOP_SPEED": "2", "TWINLOOP_MODE": "manual", "TWINLOOP_BACKUP_EVERY_S": "5",
+           "TWINLOOP_CHECKPOINT_EVERY_S": "10"}
     start = time.monotonic()
     compose("up", "-d", "--scale", "vehicle_agent=3", "--wait", "--wait-timeout", "300", env=env)
     print(f"compose up to ready: {time.monotonic() - start:.1f} s")
@@ -205,11 +206,18 @@ def test_a_killed_rsu_process_and_a_restarted_orchestrator_lose_no_task(deployme
     assert after["run_id"] == before["run_id"]
 
 
-# the supervisor: `python -m services.rsu_server --all`, the child of docker-init (pid 1, whose command line ends the
-# same way and which a signal from inside cannot kill), and not this very script
-CRASH_RSU_CONTAINER = ("import os, signal; pid = next(p for p in os.listdir('/proc') if p.isdigit() and int(p) not in "
-                       "(1, os.getpid()) and open(f'/proc/{p}/cmdline', 'rb').read().endswith(b'services.rsu_server"
-                       "\\x00--all\\x00')); os.kill(int(pid), signal.SIGKILL)")
+def crash(marker: str) -> str:
+    """A script that SIGKILLs the process whose command line holds `marker` (a container's main process: the child
+    of docker-init, pid 1, whose command line holds it too and which a signal from inside cannot kill), never
+    itself; run with `compose exec`, it dies with the container."""
+    return ("import os, signal; pid = next(p for p in os.listdir('/proc') if p.isdigit() and int(p) not in "
+            f"(1, os.getpid()) and {marker.encode()!r} in open(f'/proc/{{p}}/cmdline', 'rb').read()); "
+            "os.kill(int(pid), signal.SIGKILL)")
+
+
+def restart_count(container: str) -> int:
+    return int(subprocess.run(["docker", "inspect", "-f", "{{.RestartCount}}", container], capture_output=True,
+                              text=True, check=True).stdout)
 
 
 def test_a_crashed_rsu_container_is_restarted_and_loses_no_task(deployment: Deployment) -> None:
@@ -219,18 +227,33 @@ def test_a_crashed_rsu_container_is_restarted_and_loses_no_task(deployment: Depl
     port, env = deployment.port, deployment.env
     before = status(port)
     container = containers(env, "rsu_server")[0]
-
-    def restarts() -> int:
-        return int(subprocess.run(["docker", "inspect", "-f", "{{.RestartCount}}", container], capture_output=True,
-                                  text=True, check=True).stdout)
-
-    assert restarts() == 0
-    compose("exec", "-T", "rsu_server", "python", "-c", CRASH_RSU_CONTAINER, env=env, check=False)  # dies with it
-    wait_for(lambda: restarts() == 1, 60, "the restart policy to start the crashed container again")
+    assert restart_count(container) == 0
+    compose("exec", "-T", "rsu_server", "python", "-c", crash("services.rsu_server\x00--all\x00"), env=env,
+            check=False)  # dies with it
+    wait_for(lambda: restart_count(container) == 1, 60, "the restart policy to start the crashed container again")
     wait_for(lambda: (s := status(port)).get("rsus") == 16 and s["clock"]["t"] > before["clock"]["t"] + 10, 180,
              "the restarted container's 16 RSUs and the run going on")
     ledger = status(port)["ledger"]
     assert ledger["failed"] == 0 and ledger["unaccounted"] == 0 and ledger["run_id"] == before["ledger"]["run_id"]
+
+
+def test_a_crashed_pt_container_resumes_its_run_from_its_checkpoint(deployment: Deployment) -> None:
+    """SIGKILL the pt_simulator container's main process: the container exits non-zero, compose's restart policy
+    starts it again, and the PT finds its checkpoint on its volume and resumes the run under its run id (the world
+    replayed, every RSU and vehicle placed again from the checkpoint): the run goes on with no task failed, none
+    unaccounted, none recorded twice."""
+    port, env = deployment.port, deployment.env
+    before = status(port)
+    container = containers(env, "pt_simulator")[0]
+    assert restart_count(container) == 0 and before["clock"]["incarnation"] == 0
+    compose("exec", "-T", "pt_simulator", "python", "-c", crash("-m\x00services.pt_simulator\x00"), env=env,
+            check=False)
+    wait_for(lambda: restart_count(container) == 1, 60, "the restart policy to start the crashed container again")
+    after = wait_for(lambda: (s := status(port)).get("clock", {}).get("incarnation") == 1 and
+                     s["clock"]["t"] > before["clock"]["t"] + 10 and s, 180, "the resumed run going on")
+    ledger = after["ledger"]
+    assert ledger["run_id"] == before["ledger"]["run_id"] and ledger["failed"] == 0
+    assert ledger["unaccounted"] == 0 and ledger["duplicates_refused"] == 0
 
 
 def test_killed_container_vehicles_rehomed_and_run_completes(deployment: Deployment, tmp_path: Path) -> None:

@@ -46,6 +46,9 @@ def test_compose_file_shape() -> None:
     assert services["vehicle_agent"]["image"].startswith("twinloop/agent:")
     assert services["digital_twin"]["image"].startswith("twinloop/agent:")
     assert "results" in spec["volumes"]
+    pt = services["pt_simulator"]  # a PT that dies resumes from its checkpoint, kept on a volume of its own
+    assert "pt-checkpoint" in spec["volumes"] and "pt-checkpoint:/var/lib/twinloop/pt" in pt["volumes"]
+    assert "--checkpoint-dir=/var/lib/twinloop/pt" in pt["command"] and pt["restart"] == "on-failure"
     for name, svc in services.items():  # every container hardened, whatever it runs
         assert svc["cap_drop"] == ["ALL"] and svc["security_opt"] == ["no-new-privileges:true"], name
         assert svc["read_only"] is True and "/tmp" in svc["tmpfs"] and svc["pids_limit"] > 0, name
