@@ -32,9 +32,11 @@ browser:
 		else echo "Chromium is missing and cannot be installed here (not root, or no apt):" \
 			"the dashboard's browser test will skip outside CI"; fi; fi
 
-# The compose deployment's REST token (a compose secret: mutating calls carry it as Authorization: Bearer).
-# Written once, kept across runs; delete secrets/rest_token to rotate it (then `docker compose up -d` again).
-secrets: secrets/rest_token
+# The compose deployment's secrets: the REST token (mutating calls carry it as Authorization: Bearer) and every
+# service's Zenoh credentials with the router's configuration (services/router/credentials.py). Written once, kept
+# across runs; delete secrets/rest_token or secrets/zenoh to rotate them (then `docker compose up -d` again).
+secrets: secrets/rest_token $(STAMP)
+	$(BIN)/python -m services.router.credentials secrets
 secrets/rest_token:
 	mkdir -p -m 700 secrets
 	umask 022 && $(PYTHON) -c "import secrets; print(secrets.token_urlsafe(32))" > $@.tmp && mv $@.tmp $@

@@ -1,7 +1,9 @@
 # TwinLoop on Docker Compose: the same system as `twinloop up`, one container per service.
 #
 #   make images                                   # build (online, or offline where nothing can be pulled);
-#                                                 # also writes secrets/rest_token (mutating REST calls need it)
+#                                                 # also writes secrets/: the REST token (mutating REST calls need
+#                                                 # it) and every service's Zenoh credentials (the router lets in
+#                                                 # only them, each with its own access rules, proto/acl.py)
 #   docker compose up -d --scale vehicle_agent=3  # run; dashboard on http://127.0.0.1:8080/, API docs at /docs
 #   docker compose up -d --scale vehicle_agent=5  # rescale mid-run: vehicles move with their agent state
 #   docker compose down                           # stop; the results volume stays (down -v removes it too)
@@ -62,13 +64,17 @@ services:
     init: true
     restart: on-failure
     mem_limit: ${TWINLOOP_ROUTER_MEMORY:-2g}
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "none"]
+    # the whole configuration from `make secrets`: listen, authentication, the access rules (default deny)
+    command: ["-c", "/run/secrets/zenoh_router", "--rest-http-port", "none"]
+    secrets: [zenoh_router, zenoh_users]
     ports:
       - "${TWINLOOP_ZENOH_BIND:-127.0.0.1}:${TWINLOOP_ZENOH_PORT:-7447}:7447"   # for tools on the host
 
   rsu_server:                 # one container, one process per RSU of the scenario
     <<: *core
     command: ["services.rsu_server", "--all"]
+    environment: {<<: *env, TWINLOOP_ZENOH_USER: rsu, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_rsu}
+    secrets: [zenoh_rsu]
 
   pt_simulator:
     <<: *core
@@ -91,6 +97,8 @@ services:
     volumes:
       - ${TWINLOOP_SCENARIO_DIR:-./scenarios}:/scenarios:ro   # TWINLOOP_SCENARIO=/scenarios/<file>.yaml
       - pt-checkpoint:/var/lib/twinloop/pt
+    environment: {<<: *env, TWINLOOP_ZENOH_USER: pt, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_pt}
+    secrets: [zenoh_pt]
 
   vehicle_agent:              # scalable: docker compose up --scale vehicle_agent=N
     <<: *agent
@@ -98,6 +106,9 @@ services:
     environment:
       <<: *env
       TWINLOOP_CAPACITY: ${TWINLOOP_HOST_CAPACITY:-0}   # vehicles per container (0: no limit)
+      TWINLOOP_ZENOH_USER: host
+      TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_host
+    secrets: [zenoh_host]
     stop_grace_period: 30s    # SIGTERM: hand every vehicle back with its agent state first
     deploy:
       replicas: ${TWINLOOP_VEHICLE_AGENTS:-2}
@@ -107,6 +118,8 @@ services:
     build: {context: ., dockerfile: docker/Dockerfile, target: agent}
     pull_policy: missing
     command: ["services.digital_twin"]
+    environment: {<<: *env, TWINLOOP_ZENOH_USER: twin, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_twin}
+    secrets: [zenoh_twin]
 
   orchestrator:
     <<: *core
@@ -121,7 +134,9 @@ services:
       <<: *env
       TWINLOOP_REST_TOKEN_FILE: /run/secrets/rest_token   # it binds beyond loopback: the token is required
       TWINLOOP_ALLOWED_HOSTS: ${TWINLOOP_ALLOWED_HOSTS:-}   # Host names to answer besides loopback's
-    secrets: [rest_token]
+      TWINLOOP_ZENOH_USER: orchestrator
+      TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_orchestrator
+    secrets: [rest_token, zenoh_orchestrator]
     ports:
       - "${TWINLOOP_HTTP_BIND:-127.0.0.1}:${TWINLOOP_PORT:-8080}:8080"
     volumes:
@@ -137,6 +152,14 @@ services:
 secrets:
   rest_token:                 # `make secrets` (and `make images`) writes one; send it as Authorization: Bearer
     file: ${TWINLOOP_SECRETS_DIR:-./secrets}/rest_token
+  # Zenoh: the router's configuration and users, one password per role (`make secrets`: services.router.credentials)
+  zenoh_router: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/router.json5"}
+  zenoh_users: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/users.txt"}
+  zenoh_pt: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/pt"}
+  zenoh_rsu: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/rsu"}
+  zenoh_host: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/host"}
+  zenoh_twin: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/twin"}
+  zenoh_orchestrator: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/orchestrator"}
 
 volumes:
   results:                    # tasks.csv, table.md, plots, run.json of the run

@@ -414,3 +414,90 @@ def bench_dashboard(repeats: int = 3, sizes: tuple[int, ...] = (250,), wall_s: f
                for p, label in ((0, "no_page"), (2, "two_pages"))},
             "tick_median_ratio": round(median(2, "tick_ms_median") / median(0, "tick_ms_median"), 3),
             "tick_p99_ratio": round(median(2, "tick_ms_p99") / median(0, "tick_ms_p99"), 3)}
+
+
+def bench_pt_resume(replay_at_s: tuple[float, ...] = (500.0, 1500.0, 3000.0), repeats: int = 3,
+                    time_scale: float = 0.1, kill_at_s: float = 200.0, checkpoint_every_s: float = 20.0) -> dict:
+    """What a PT's resume costs: replaying the world (full-length reference, SUMO included) to a checkpoint's
+    tick; writing and reading a checkpoint of 65 learning agents with real replay buffers; and, on the stack
+    (lockstep Online, 2 hosts), the wall time from a killed PT's restart to its resumed run going on."""
+    from proto import encode_agent_blob
+    from proto.messages import RunInfo
+    from services.pt_simulator.checkpoint import AgentCopy, PtCheckpoint, read_checkpoint, write_checkpoint
+    from twinloop.bench import physical_snapshot
+    from twinloop.world import World
+
+    sc = load_scenario("reference")
+    out: dict = {"name": "pt_resume", "repeats": repeats, "replay": {}}
+    for at in replay_at_s:
+        world = World(sc, 1)
+        while world.t < at - 1e-9:
+            world.advance()
+            world.draw_tasks()
+        state = world.capture()
+        world.close()
+        walls = []
+        for _ in range(repeats):
+            again = World(sc, 1)
+            t0 = time.perf_counter()
+            again.replay_to(state)
+            walls.append(time.perf_counter() - t0)
+            again.close()
+        med = statistics.median(walls)
+        out["replay"][f"{at:g}"] = {"ticks": state.tick, "wall_s_median": round(med, 3),
+                                    "ms_per_tick": round(1e3 * med / state.tick, 3)}
+    snap = physical_snapshot()
+    layout = Layout.of(sc)
+    agents = {vid: AgentCopy(encode_agent_blob(vid, 0, state, layout), [1, 2, 3, 5, 0, 0])
+              for vid, state in snap.agents.items()}
+    world = World(sc, 1)
+    capture = world.capture()
+    world.close()
+    cp = PtCheckpoint(info=RunInfo(deployment="bench", run_id="bench", scenario={}, seed=1), incarnation=0,
+                      world=capture, holds=[], temperature=None, next_backup_t=0.0, counters={}, agents=agents)
+    with tempfile.TemporaryDirectory() as tmp:
+        writes, reads, size = [], [], 0
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            size = write_checkpoint(tmp, cp)
+            writes.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            read_checkpoint(tmp)
+            reads.append(time.perf_counter() - t0)
+    out["checkpoint"] = {"agents": len(agents), "mb": round(size / 1e6, 1),
+                         "write_s_median": round(statistics.median(writes), 3),
+                         "read_s_median": round(statistics.median(reads), 3)}
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = _config(Path(tmp), scenario="reference", time_scale=time_scale, vehicle_hosts=2,
+                      orchestrator_mode="manual", out_dir=str(Path(tmp) / "out"),
+                      checkpoint_dir=str(Path(tmp) / "checkpoint"), checkpoint_every_s=checkpoint_every_s)
+        with Stack(cfg) as stack:
+            def clock() -> dict:
+                try:
+                    return stack.rest("/api/v1/status").get("clock", {})
+                except OSError:  # 503 while the PT does not answer (HTTPError is an OSError)
+                    return {}
+
+            deadline = time.monotonic() + 1800
+            while clock().get("t", 0.0) < kill_at_s and time.monotonic() < deadline:
+                time.sleep(0.2)
+            killed_at = clock().get("t")
+            stack.kill("pt")
+            t0 = time.perf_counter()
+            stack.restart("pt")
+            resumed = None
+            while time.monotonic() < deadline:
+                c = clock()
+                if c.get("incarnation") == 1 and resumed is None:
+                    resumed = c["t"]
+                if resumed is not None and c.get("t", 0.0) > resumed:
+                    break
+                time.sleep(0.05)
+            out["stack"] = {"time_scale": time_scale, "checkpoint_every_s": checkpoint_every_s,
+                            "killed_at_s": killed_at, "resumed_at_s": resumed,
+                            "restart_to_running_s": round(time.perf_counter() - t0, 2)}
+            stack.wait_for(Path(tmp) / "out" / "run.json", timeout_s=1800)
+        meta = json.loads((Path(tmp) / "out" / "run.json").read_text())
+        out["stack"]["ledger"] = meta["ledger"]
+        out["stack"]["incomplete"] = meta["incomplete"]
+    return out

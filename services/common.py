@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TypeVar
@@ -92,18 +93,65 @@ def init_zenoh_log() -> None:
 MAX_WIRE_BYTES = AGENT_BLOB_BYTES + 2**20
 
 
-def zenoh_config(mode: str, endpoints: Iterable[str], listen: bool = False) -> zenoh.Config:
-    cfg = {
+@dataclass(frozen=True)
+class Credentials:
+    """A service's Zenoh identity (transport.auth.usrpwd): the username is its role in proto.acl's rules."""
+
+    user: str
+    password: str
+
+    @classmethod
+    def from_env(cls) -> Credentials | None:
+        """TWINLOOP_ZENOH_USER with TWINLOOP_ZENOH_PASSWORD_FILE (a compose secret) or TWINLOOP_ZENOH_PASSWORD;
+        None when no user is set (a router without authentication)."""
+        user = os.environ.get("TWINLOOP_ZENOH_USER")
+        if not user:
+            return None
+        path = os.environ.get("TWINLOOP_ZENOH_PASSWORD_FILE")
+        password = Path(path).read_text().strip() if path else os.environ.get("TWINLOOP_ZENOH_PASSWORD", "")
+        if not password:
+            raise SystemExit(f"TWINLOOP_ZENOH_USER={user} needs TWINLOOP_ZENOH_PASSWORD_FILE or _PASSWORD")
+        return cls(user, password)
+
+
+@dataclass(frozen=True)
+class RouterSecurity:
+    """What a router checks: the users allowed in (a file of `user:password` lines) and their access rules
+    (proto.acl.router_access_control), default deny."""
+
+    users_file: str
+    access_control: dict
+
+
+def zenoh_config(mode: str, endpoints: Iterable[str], listen: bool = False, credentials: Credentials | None = None,
+                 security: RouterSecurity | None = None) -> zenoh.Config:
+    return zenoh.Config.from_json5(json.dumps(config_dict(mode, endpoints, listen, credentials, security)))
+
+
+def router_config(endpoints: Iterable[str], security: RouterSecurity | None = None) -> dict:
+    """A router's whole configuration (for zenohd's or the project router's `-c FILE`)."""
+    return config_dict("router", endpoints, True, None, security)
+
+
+def config_dict(mode: str, endpoints: Iterable[str], listen: bool, credentials: Credentials | None,
+                security: RouterSecurity | None) -> dict:
+    cfg: dict = {
         "mode": mode,
         # multicast scouting does not cross Docker networks and is flaky in CI: endpoints are explicit
         "scouting": {"multicast": {"enabled": False}},
         ("listen" if listen else "connect"): {"endpoints": list(endpoints)},
         "transport": {"link": {"rx": {"max_message_size": MAX_WIRE_BYTES}}},
     }
-    return zenoh.Config.from_json5(json.dumps(cfg))
+    if credentials is not None:
+        cfg["transport"]["auth"] = {"usrpwd": {"user": credentials.user, "password": credentials.password}}
+    if security is not None:
+        cfg["transport"]["auth"] = {"usrpwd": {"dictionary_file": security.users_file}}
+        cfg["access_control"] = security.access_control
+    return cfg
 
 
-def open_session(connect: str, timeout_s: float | None = None) -> zenoh.Session:
+def open_session(connect: str, timeout_s: float | None = None,
+                 credentials: Credentials | None = None) -> zenoh.Session:
     """A client session to the router; waits (bounded: TWINLOOP_CONNECT_TIMEOUT, default 60 s) until the
     router is reachable, so services may start before it (compose starts them in any order)."""
     endpoints = [e.strip() for e in connect.split(",") if e.strip()]
@@ -112,17 +160,18 @@ def open_session(connect: str, timeout_s: float | None = None) -> zenoh.Session:
     deadline = time.monotonic() + timeout_s
     while True:
         try:
-            return zenoh.open(zenoh_config("client", endpoints))
-        except Exception as exc:  # router not up yet
+            return zenoh.open(zenoh_config("client", endpoints, credentials=credentials))
+        except Exception as exc:  # router not up yet (or these credentials refused)
             if time.monotonic() > deadline:
                 raise RuntimeError(f"cannot reach the Zenoh router at {connect} after {timeout_s:.0f} s: {exc}") from exc
             time.sleep(0.2)
 
 
-def open_router(listen: str | list[str]) -> zenoh.Session:
+def open_router(listen: str | list[str], security: RouterSecurity | None = None) -> zenoh.Session:
     """An embedded Zenoh router (a Python session in router mode routes between clients)."""
     init_zenoh_log()
-    return zenoh.open(zenoh_config("router", [listen] if isinstance(listen, str) else listen, listen=True))
+    return zenoh.open(zenoh_config("router", [listen] if isinstance(listen, str) else listen, listen=True,
+                                   security=security))
 
 
 ROUTER_WAIT_S = 120.0  # a service waits this long for a lost router to come back
@@ -138,10 +187,11 @@ class Service:
     """A service's Zenoh side: queryables whose handlers run one at a time on a worker thread, typed
     replies, per-key reject counters, and a stop event set by SIGTERM/SIGINT."""
 
-    def __init__(self, name: str, connect: str, deployment: str):
+    def __init__(self, name: str, connect: str, deployment: str, credentials: Credentials | None = None,
+                 connect_timeout_s: float | None = None):
         self.name = name
         self.keys = Keys(deployment)
-        self.session = open_session(connect)
+        self.session = open_session(connect, connect_timeout_s, credentials or Credentials.from_env())
         self.rejects = RejectCounter(name)
         self.stop = threading.Event()
         self._inbox: queue.Queue = queue.Queue()

@@ -2,7 +2,9 @@
 
 Every RSU, vehicle host, the PT, the twin and the orchestrator is its own process (`python -m services.X`).
 Stopping (Ctrl-C, SIGTERM, or `Stack.stop()`) sends SIGTERM to every child, waits, then kills what is left:
-no process is left behind. The `up` subcommand is registered under the `twinloop.commands` entry-point group
+no process is left behind. The bus is secured by default: the stack draws Zenoh credentials for each role
+(proto.acl.ROLES) for this run only, kept in a private temporary folder removed at stop, and its router enforces
+the access rules (`insecure=True`, `twinloop up --insecure`, turns both off for debugging). The `up` subcommand is registered under the `twinloop.commands` entry-point group
 (pyproject.toml): the core's CLI finds it there and never imports this package.
 """
 
@@ -14,18 +16,21 @@ import json
 import logging
 import math
 import os
+import secrets
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from services.common import open_router
+from proto.acl import ROLES, router_access_control
+from services.common import Credentials, RouterSecurity, open_router, router_config
 
 log = logging.getLogger("twinloop.launcher")
 
@@ -72,6 +77,7 @@ class StackConfig:
     orchestrator: bool = True
     start_held: bool = True
     log_dir: str | None = None
+    insecure: bool = False  # no Zenoh credentials, no access rules (debugging only)
     extra_env: dict = field(default_factory=dict)
 
 
@@ -93,12 +99,47 @@ class Stack:
         self.router = None
         self.zenohd: subprocess.Popen | None = None
         self._logs: list = []
+        self._secrets: Path | None = None  # this run's users file and router config (mode 700), removed at stop
+        self._passwords: dict[str, str] = {}
+
+    # ---- the bus's credentials ---------------------------------------------------------------------
+    def credentials(self, role: str) -> Credentials | None:
+        """A role's Zenoh credentials for this run (for a client of the test or bench); None when insecure."""
+        if self.cfg.insecure:
+            return None
+        if role not in ROLES:
+            raise ValueError(f"role {role!r}: one of {', '.join(ROLES)}")
+        return Credentials(role, self._password(role))
+
+    def _password(self, role: str) -> str:
+        if not self._passwords:
+            self._passwords = {r: secrets.token_urlsafe(24) for r in ROLES}
+        return self._passwords[role]
+
+    def _security(self) -> RouterSecurity | None:
+        """The router's users and access rules, written once per stack (a restarted router reads the same)."""
+        if self.cfg.insecure:
+            return None
+        if self._secrets is None:
+            self._secrets = Path(tempfile.mkdtemp(prefix="twinloop-zenoh-"))
+            users = self._secrets / "users.txt"
+            users.write_text("".join(f"{role}:{self._password(role)}\n" for role in ROLES))
+            users.chmod(0o600)
+        return RouterSecurity(str(self._secrets / "users.txt"), router_access_control(self.cfg.deployment))
+
+    @staticmethod
+    def role_of(name: str) -> str:
+        """The role of a stack process by its name (pt, rsu, twin, orchestrator; every other is a vehicle host)."""
+        return name if name in ROLES else "host"
 
     # ---- processes ------------------------------------------------------------------------------
     def _spawn(self, name: str, module: str, *args: str) -> subprocess.Popen:
         mode = "a" if name in self._commands else "w"  # a restarted process's log goes on in the same file
         self._commands[name] = (module, args)
-        env = {**os.environ, "PYTHONUNBUFFERED": "1", **self.cfg.extra_env}
+        env = {k: v for k, v in os.environ.items() if not k.startswith("TWINLOOP_ZENOH_")}
+        env.update({"PYTHONUNBUFFERED": "1", **self.cfg.extra_env})
+        if (cred := self.credentials(self.role_of(name))) is not None:  # in the environment of that process only
+            env.update({"TWINLOOP_ZENOH_USER": cred.user, "TWINLOOP_ZENOH_PASSWORD": cred.password})
         cmd = [sys.executable, "-m", module, "--connect", self.endpoint, "--deployment", self.cfg.deployment, *args]
         out = subprocess.DEVNULL
         if self.cfg.log_dir:
@@ -111,12 +152,17 @@ class Stack:
 
     def start_router(self) -> None:
         binary = shutil.which("zenohd")
+        security = self._security()
         if binary and os.environ.get("TWINLOOP_ROUTER", "auto") != "python":
-            self.zenohd = subprocess.Popen([binary, "-l", self.endpoint, "--no-multicast-scouting",
-                                            "--rest-http-port", "none"], stdout=subprocess.DEVNULL,
-                                           stderr=subprocess.DEVNULL, start_new_session=True)
+            args = ["-l", self.endpoint, "--no-multicast-scouting", "--rest-http-port", "none"]
+            if security is not None:
+                config = self._secrets / "router.json5"
+                config.write_text(json.dumps(router_config([self.endpoint], security)))
+                args = ["-c", str(config), "--rest-http-port", "none"]
+            self.zenohd = subprocess.Popen([binary, *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                           start_new_session=True)
         else:
-            self.router = open_router(self.endpoint)  # embedded: a Python session in router mode
+            self.router = open_router(self.endpoint, security)  # embedded: a Python session in router mode
 
     def add_host(self, name: str | None = None, join_at_s: float | None = None) -> str:
         """Start one more vehicle host; with join_at_s it offers itself only once the clock passes that time."""
@@ -243,6 +289,9 @@ class Stack:
             self.router = None
         for f in self._logs:
             f.close()
+        if self._secrets is not None:
+            shutil.rmtree(self._secrets, ignore_errors=True)
+            self._secrets = None
 
     def __enter__(self) -> Stack:
         self.start()
@@ -261,7 +310,10 @@ def _up(args: argparse.Namespace) -> int:
     cfg = StackConfig(scenario=args.scenario, time_scale=args.time_scale, seed=args.seed, clock=args.clock,
                       speed=args.speed, vehicle_hosts=args.vehicle_hosts, host_capacity=args.host_capacity,
                       zenoh_port=args.zenoh_port, port=args.port, deployment=args.deployment,
-                      orchestrator_mode=args.mode, k=args.k, out_dir=args.out, log_dir=args.log_dir)
+                      orchestrator_mode=args.mode, k=args.k, out_dir=args.out, log_dir=args.log_dir,
+                      insecure=args.insecure)
+    if args.insecure:
+        log.warning("--insecure: the Zenoh router takes any client, and every client may send anything")
     stack = Stack(cfg)
     stopping = {"now": False}
 
@@ -304,4 +356,6 @@ def add_up_command(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--deployment", default="default")
     up.add_argument("--out", default=None, help="the orchestrator writes the run's outputs here at the end (run.json last)")
     up.add_argument("--log-dir", default=None, help="one log file per process")
+    up.add_argument("--insecure", action="store_true",
+                    help="debugging only: no Zenoh credentials and no access rules (any client may send anything)")
     up.set_defaults(fn=_up)

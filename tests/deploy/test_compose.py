@@ -22,8 +22,9 @@ from helpers import http, status, wait_for
 
 from proto import decode_agent_blob
 from proto.messages import RunInfo
-from services.common import Service
+from services.common import Credentials, Service
 from services.launcher import free_port
+from services.router.credentials import write_credentials
 from twinloop.layout import Layout
 from twinloop.scenario import load_scenario
 
@@ -64,12 +65,21 @@ def containers(env: dict, service: str) -> list[str]:
 
 
 class Deployment:
-    def __init__(self, port: int, zenoh_port: int, env: dict, token: str):
+    def __init__(self, port: int, zenoh_port: int, env: dict, token: str, secrets: Path):
         self.port, self.zenoh_port, self.env, self.token = port, zenoh_port, env, token
+        self.secrets = secrets
         self.layout = Layout.of(load_scenario(SCENARIO))
 
+    def credentials(self, role: str) -> Credentials:
+        """A role's Zenoh credentials, as `make secrets` wrote them for the deployment's services."""
+        return Credentials(role, (self.secrets / "zenoh" / role).read_text().strip())
+
+    def client(self, role: str = "twin", **kw) -> Service:
+        """A client of the deployment's router through its published port, with a role's credentials."""
+        return Service("probe", f"tcp/127.0.0.1:{self.zenoh_port}", "default", self.credentials(role), **kw)
+
     def run_info(self) -> RunInfo:
-        svc = Service("probe", f"tcp/127.0.0.1:{self.zenoh_port}", "default")
+        svc = self.client()
         try:
             return svc.request(svc.keys.pt_scenario, None, RunInfo, timeout=10)[0]
         finally:
@@ -77,8 +87,8 @@ class Deployment:
 
     def versions(self) -> dict[str, tuple[int, int]]:
         """Every present vehicle's (weight version, replay size), read over Zenoh from the host through
-        the router's published port, as any client of the deployment would."""
-        svc = Service("probe", f"tcp/127.0.0.1:{self.zenoh_port}", "default")
+        the router's published port, with the twin's credentials (only the twin and the PT may read agents)."""
+        svc = self.client()
         try:
             out = {}
             for blob in svc.request(svc.keys.agent_state_all, None, None, timeout=30):
@@ -107,6 +117,8 @@ def deployment():
     secrets.mkdir(parents=True, exist_ok=True)
     (secrets / "rest_token").write_text(f"compose-test-{uuid.uuid4().hex}\n")
     (secrets / "rest_token").chmod(0o644)
+    shutil.rmtree(secrets / "zenoh", ignore_errors=True)  # this deployment's own Zenoh credentials
+    write_credentials(secrets)
     env = {**os.environ, "TWINLOOP_SECRETS_DIR": str(secrets), "TWINLOOP_PROJECT": PROJECT, "TWINLOOP_PORT": str(port), "TWINLOOP_ZENOH_PORT": str(zenoh_port),
            "TWINLOOP_SCENARIO_DIR": str(scenarios), "TWINLOOP_SCENARIO": "/scenarios/mine.yaml",
            "TWINLOOP_TIME_SCALE": TIME_SCALE, "TWINLOOP_CLOCK": "realtime",
@@ -116,7 +128,7 @@ def deployment():
     compose("up", "-d", "--scale", "vehicle_agent=3", "--wait", "--wait-timeout", "300", env=env)
     print(f"compose up to ready: {time.monotonic() - start:.1f} s")
     try:
-        yield Deployment(port, zenoh_port, env, (secrets / "rest_token").read_text().strip())
+        yield Deployment(port, zenoh_port, env, (secrets / "rest_token").read_text().strip(), secrets)
     finally:
         if os.environ.get("TWINLOOP_KEEP_COMPOSE") != "1":
             compose("down", "-v", "--timeout", "30", env=env, check=False)

@@ -19,7 +19,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from proto import decode, decode_agent_blob
 from proto.messages import Held, TwinStatus
-from services.common import Service
+from services.common import Credentials, Service
 from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
 from twinloop import report
@@ -130,7 +130,7 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
         rows = http(port, "/api/v1/metrics/phases")[1]
         assert [r["phase"] for r in rows] == ["warmup", "phase1", "phase2", "phase3"] and all(r["n"] > 0 for r in rows)
         # every vehicle present now went through at least one sync: its weight version advanced
-        svc = Service("probe", stack.endpoint, dep)
+        svc = Service("probe", stack.endpoint, dep, stack.credentials("twin"))
         try:
             sc = load_scenario("reference")
             layout = Layout.of(sc)
@@ -151,9 +151,9 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
     assert processes_of(dep) == []
 
 
-def agent_states(endpoint: str, dep: str, vids: list[str]) -> dict[str, tuple[int, dict]]:
-    """(version, state) of each vehicle's agent, read over Zenoh as any client would."""
-    svc = Service("probe", endpoint, dep)
+def agent_states(stack: Stack, vids: list[str]) -> dict[str, tuple[int, dict]]:
+    """(version, state) of each vehicle's agent, read over Zenoh as the twin does."""
+    svc = Service("probe", stack.endpoint, stack.cfg.deployment, stack.credentials("twin"))
     try:
         layout = Layout.of(load_scenario("reference"))
         out = {}
@@ -179,14 +179,14 @@ def test_killed_host_vehicles_restart_from_backups(tmp_path: Path) -> None:
         victims = sorted(v for v, h in now["vehicles"].items() if h == "host1")
         assert victims and now["agent_states"] == {"lost": 0, "restored_from_backup": 0}
         experience = lambda states: sum(len(st["replay"]["a"]) for _, st in states.values())  # noqa: E731
-        before = experience(agent_states(stack.endpoint, dep, victims))
+        before = experience(agent_states(stack, victims))
         stack.kill("host1")
         now = wait_for(lambda: (s := status(port)).get("hosts") == ["host0"]
                           and set(s["vehicles"].values()) == {"host0"} and s, 60, "the victims to be re-homed")
         assert now["agent_states"]["lost"] == 0
         assert now["agent_states"]["restored_from_backup"] >= len(victims)
         present = [v for v in victims if v in now["vehicles"]]
-        learned = agent_states(stack.endpoint, dep, present)
+        learned = agent_states(stack, present)
         # not fresh agents (those would hold only the few tasks since the re-homing): the experience they had
         # gathered up to their last backup came back
         assert before > 20 and experience(learned) >= 0.5 * before
@@ -215,7 +215,7 @@ def test_a_host_that_hangs_is_replaced_and_wakes_up_with_no_copy_left(tmp_path: 
         # before it takes vehicles again
         wait_for(lambda: status(port)["hosts"] == ["host0", "host1"], 60, "the host to be back")
         present = sorted(status(port)["vehicles"])
-        svc = Service("probe", stack.endpoint, dep)
+        svc = Service("probe", stack.endpoint, dep, stack.credentials("twin"))
         try:  # a few agents at a time (each ~1.8 MB): how many copies answer for each vehicle
             copies = {}
             for i in range(0, len(present), 8):
@@ -243,7 +243,7 @@ def test_a_liveliness_token_with_nothing_behind_it_costs_one_assign_and_changes_
                               extra_env={"TWINLOOP_LOG_FORMAT": "json"})
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 10, 120, "the run to be under way")
-        ghost = Service("ghost", stack.endpoint, dep)
+        ghost = Service("ghost", stack.endpoint, dep, stack.credentials("host"))
         try:
             token = ghost.session.liveliness().declare_token(ghost.keys.alive("host", "ghost"))
             wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
@@ -321,7 +321,7 @@ def test_a_twin_killed_during_a_sync_fails_its_job_and_the_run_goes_on(tmp_path:
     port, cfg = manual_stack(tmp_path, dep, clock="realtime", speed=1.0, twin_agent_window=1)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
-        probe = Service("probe", stack.endpoint, dep)
+        probe = Service("probe", stack.endpoint, dep, stack.credentials("orchestrator"))
         try:  # the twin's own status, asked directly (REST is too slow to catch a sync of a few seconds)
             def syncing() -> bool:
                 twin = probe.request(probe.keys.twin("status"), None, TwinStatus, timeout=2)
@@ -417,7 +417,7 @@ def test_a_killed_pt_resumes_from_its_checkpoint_and_the_run_equals_an_undisturb
                              **({"orchestrator_mode": "scheduled", "k": spec.k} if spec.k else {}))
     with Stack(cfg) as stack:
         # mid-run; with dt-k1, as the PT holds for the second job's trigger (its snapshot is under way)
-        probe = Service("probe", stack.endpoint, cfg.deployment)
+        probe = Service("probe", stack.endpoint, cfg.deployment, stack.credentials("orchestrator"))
         held = threading.Event()
         probe.session.declare_subscriber(probe.keys.pt_held, lambda sample: held.set() if decode(
             sample.payload.to_bytes(), Held).t > 35 else None)
@@ -453,6 +453,53 @@ def test_a_killed_pt_resumes_from_its_checkpoint_and_the_run_equals_an_undisturb
 def _pid_of_rsu(dep: str, server: int) -> int:
     line = next(p for p in processes_of(dep) if "services.rsu_server" in p and p.endswith(f"--server {server}"))
     return int(line.split()[0])
+
+
+def test_a_hostile_client_cannot_connect_or_change_the_run(tmp_path: Path) -> None:
+    """The stack's router lets in only its services, each with the rules of its role (proto.acl): a client with
+    no credentials or a wrong password cannot connect; one with a vehicle host's credentials tries every
+    one-message attack outside a host's rules (stop the run, set every agent's temperature, forge the run's end,
+    a hold and a tick's metrics, overwrite an agent, release a vehicle, drain an RSU, ask a host to decide) and
+    each is refused by the router; the run's tasks.csv equals the undisturbed in-process run's (lockstep, seeded
+    Random)."""
+    from proto import encode
+    from proto.messages import Control, Done, Held, Hold, Release, RsuStatusRequest, TickMetrics
+
+    dep, scale = "it-hostile", 0.05
+    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=8)
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 10, 120, "the run to be under way")
+        for credentials in (None, Credentials("pt", "not-its-password")):
+            with pytest.raises(RuntimeError, match="cannot reach the Zenoh router"):
+                Service("stranger", stack.endpoint, dep, credentials, connect_timeout_s=2)
+        run_id = status(port)["ledger"]["run_id"]
+        rogue = Service("rogue", stack.endpoint, dep, stack.credentials("host"))
+        k = rogue.keys
+        try:
+            queries = [(k.pt_control, Control(op="stop")), (k.pt_control, Control(op="set_temperature", value=9.0)),
+                       (k.agent_state_all, None), (k.host_release("host0"), Release(vid="veh0001", epoch=1, tick=1)),
+                       (k.rsu_status(0), RsuStatusRequest(tick=cfg_last_tick(scale))),
+                       (k.host_decide("host0"), None), (k.pt_snapshot, None)]
+            for key, msg in queries:
+                replies = list(rogue.session.get(key, payload=None if msg is None else encode(msg), timeout=2))
+                assert replies == [], f"{key} answered a vehicle host's query"
+            puts = [(k.pt_done, Done(run_id=run_id, tick=2, t=1.0, tasks=0)),
+                    (k.pt_held, Held(run_id=run_id, tick=99, t=49.5, holds=[Hold(kind="trigger", job_id="forged")])),
+                    (k.metrics_tasks, TickMetrics(run_id=run_id, tick=99999, t=1.0, tasks=[], generated_total=10**6,
+                                                  server_rate_hz=[1e9] * 16, vehicles=1))]
+            for key, msg in puts:
+                rogue.session.put(key, encode(msg))
+            wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
+        finally:
+            rogue.close()
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert meta["incomplete"] is None and meta["rejected_payloads"] == {} and meta["jobs"] == []
+    assert_random_run_equals_inprocess(tmp_path / "out", 8, scale)
+    assert processes_of(dep) == []
+
+
+def cfg_last_tick(scale: float) -> int:
+    return load_scenario("reference").scaled(scale).last_tick
 
 
 def test_a_killed_rsu_is_restarted_and_restored_and_the_run_equals_an_undisturbed_one(tmp_path: Path) -> None:
@@ -535,15 +582,16 @@ def test_metrics_keys_are_rejected_when_malformed(tmp_path: Path) -> None:
     cfg = StackConfig(scenario="reference", time_scale=0.02, vehicle_hosts=1, zenoh_port=zport, deployment=dep,
                       twin=False, orchestrator=False, start_held=True, log_dir=str(tmp_path / "logs"))
     with Stack(cfg) as stack:
-        svc = Service("probe", stack.endpoint, dep)
+        svc = Service("probe", stack.endpoint, dep, stack.credentials("pt"))  # the PT's requests, and the twin's
+        reader = Service("reader", stack.endpoint, dep, stack.credentials("twin"))
         try:
             svc.wait_alive(svc.keys.alive_all("rsu"), 16, timeout=60)
             from proto import encode
             from proto.messages import OffloadRequest, OffloadTask, RsuStatus, RsuStatusRequest
 
             def restored() -> bool:  # an RSU answers once the PT gave it its queue, just after they all came up
-                replies = list(svc.session.get(svc.keys.rsu_status(0), payload=encode(RsuStatusRequest(tick=0)),
-                                               timeout=10))
+                replies = list(reader.session.get(svc.keys.rsu_status(0), payload=encode(RsuStatusRequest(tick=0)),
+                                                  timeout=10))
                 return bool(replies) and replies[0].ok is not None
 
             wait_for(restored, 30, "the PT to restore RSU 0")
@@ -556,10 +604,11 @@ def test_metrics_keys_are_rejected_when_malformed(tmp_path: Path) -> None:
             assert replies and b"after the run's last tick" in replies[0].err.payload.to_bytes()
             # the RSU still answers valid requests
 
-            st = svc.request(svc.keys.rsu_status(0), RsuStatusRequest(tick=0), RsuStatus, timeout=10)
+            st = reader.request(svc.keys.rsu_status(0), RsuStatusRequest(tick=0), RsuStatus, timeout=10)
             assert st and st[0].server == 0 and np.isfinite(st[0].load_cycles)
         finally:
             svc.close()
+            reader.close()
     assert processes_of(dep) == []
 
 
@@ -583,7 +632,7 @@ def test_a_host_answering_garbage_is_treated_as_failed(tmp_path: Path) -> None:
         seen["released"].append(decode(query_payload(q), Release).vid)
 
     with Stack(cfg) as stack:
-        fake = Service("fake-host", stack.endpoint, dep)
+        fake = Service("fake-host", stack.endpoint, dep, stack.credentials("host"))
         try:
             fake.serve(fake.keys.host_assign("fake"), lambda q: encode(Ack(ok=True)))
             fake.serve(fake.keys.host_release("fake"), release)
@@ -617,7 +666,7 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
     port, cfg = manual_stack(tmp_path, dep)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 2, 90, "the run to start")
-        probe = Service("probe", stack.endpoint, dep)
+        probe = Service("probe", stack.endpoint, dep, stack.credentials("pt"))  # a PT gone wrong
         run_id = status(port)["ledger"]["run_id"]
         try:
             probe.session.put(probe.keys.pt_held, encode(Held(run_id=run_id, tick=1, t=0.5, holds=[
@@ -686,7 +735,7 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
                                agent_blob=b"\x93not an agent"))
 
     with Stack(cfg) as stack:
-        fake = Service("fake-host", stack.endpoint, dep)
+        fake = Service("fake-host", stack.endpoint, dep, stack.credentials("host"))
         try:
             fake.serve(fake.keys.host_assign("fake"), assign)
             fake.serve(fake.keys.host_decide("fake"), decide)
@@ -739,7 +788,7 @@ def test_host_capacity_one_runs_every_vehicle_in_its_own_process(tmp_path: Path)
     seen_counts = set()
     with Stack(cfg) as stack:
         assert stack.n_hosts == 6
-        probe = Service("probe", stack.endpoint, dep)
+        probe = Service("probe", stack.endpoint, dep, stack.credentials("orchestrator"))
         try:
             def poll() -> ControlReply | None:
                 replies = probe.request(probe.keys.pt_control, Control(op="status"), ControlReply, timeout=30)

@@ -1,0 +1,99 @@
+"""Who may send what on the bus: the access rules, one row per (role, message kind, keys), next to the key table.
+
+Every service has its own Zenoh credentials (transport.auth.usrpwd: the role is the username) and the router's
+`access_control` allows each role exactly the messages it needs, default deny (`router_access_control`).
+Ingress (what a session sends into the router) is where the rules bite; egress (what the router delivers to a
+session) is allowed to every known role, since everything delivered was admitted by an ingress rule first.
+The same table is in proto/README.md ("Access rules").
+
+Zenoh's advanced pub/sub (the PT's metrics, holds and end) runs on internal keys under `<key>/@adv/**` (a chunk
+that starts with `@` is only matched by itself, never by `**`): its publisher declares a queryable and a
+liveliness token there, its subscriber queries and watches them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from proto.keys import ROOT, Keys
+
+ROLES = ("pt", "rsu", "host", "twin", "orchestrator")
+ADV = "@adv/**"  # the advanced pub/sub internals of a key (see the module docstring)
+PUBLISH = ("put", "delete")
+SERVE = ("declare_queryable", "reply")
+WATCH = ("declare_liveliness_subscriber", "liveliness_query")
+EVERY_MESSAGE = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",
+                 "declare_liveliness_subscriber", "liveliness_query")
+
+
+@dataclass(frozen=True)
+class Rule:
+    """Role `role` may send `messages` on the keys `suffixes` (under twinloop/<deployment>/)."""
+
+    role: str
+    messages: tuple[str, ...]
+    suffixes: tuple[str, ...]
+    why: str
+
+
+def _advanced_publisher(role: str, *keys: str) -> list[Rule]:
+    return [Rule(role, (*PUBLISH, "reply"), keys, "advanced publications (its cache answers with the samples)"),
+            Rule(role, (*SERVE, "liveliness_token"), tuple(f"{k}/{ADV}" for k in keys), "their cache and presence")]
+
+
+def _advanced_subscriber(role: str, *keys: str) -> list[Rule]:
+    return [Rule(role, ("declare_subscriber",), keys, "advanced subscriptions"),
+            Rule(role, ("declare_subscriber", "query", *WATCH), tuple(f"{k}/{ADV}" for k in keys),
+                 "their publishers' caches, heartbeats and presence")]
+
+
+RULES: tuple[Rule, ...] = (
+    # the PT: the clock and the world; it asks the hosts and the RSUs every tick
+    Rule("pt", PUBLISH, ("pt/clock", "pt/phase", "pt/fleet"), "the clock, phase changes, positions"),
+    *_advanced_publisher("pt", "pt/held", "pt/done", "metrics/tasks"),
+    Rule("pt", SERVE, ("pt/scenario", "pt/control", "pt/snapshot"), "the run, control, Phi's world part"),
+    Rule("pt", ("query",), ("host/*/*", "rsu/*/restore", "rsu/*/event", "rsu/*/offload", "agent/*/state"),
+         "the tick's requests, placements, restores, backups and checkpoints"),
+    Rule("pt", ("liveliness_token",), ("alive/pt/pt",), "its presence"),
+    Rule("pt", WATCH, ("alive/host/*", "alive/rsu/*"), "hosts and RSUs coming and going"),
+    # an RSU (and their supervisor): answers the PT, and the twin's status reads
+    Rule("rsu", ("query",), ("pt/scenario",), "the run"),
+    Rule("rsu", SERVE, ("rsu/*/restore", "rsu/*/event", "rsu/*/offload", "rsu/*/status"), "its queue"),
+    Rule("rsu", ("liveliness_token",), ("alive/rsu/*",), "its presence"),
+    Rule("rsu", WATCH, ("alive/rsu/*",), "the supervisor waits for its RSUs"),
+    # a vehicle host: its vehicles' agents
+    Rule("host", ("query",), ("pt/scenario",), "the run"),
+    Rule("host", ("declare_subscriber",), ("pt/clock",), "a host joining later waits for its time"),
+    Rule("host", SERVE, ("host/*/assign", "host/*/release", "host/*/decide", "host/*/outcome", "agent/*/state"),
+         "the PT's requests, and its agents' states"),
+    Rule("host", ("liveliness_token",), ("alive/host/*",), "its presence"),
+    Rule("host", WATCH, ("alive/pt/pt",), "a leaving host looks for the PT"),
+    # the twin: snapshots and syncs
+    Rule("twin", ("query",), ("pt/scenario", "pt/snapshot", "rsu/*/status", "agent/*/state"),
+         "Phi: the world, the RSUs, every agent (GET), and the sync (SET)"),
+    Rule("twin", SERVE, ("twin/snapshot", "twin/train", "twin/sync", "twin/cancel", "twin/status"), "its jobs"),
+    Rule("twin", PUBLISH, ("twin/progress",), "training progress"),
+    Rule("twin", ("liveliness_token",), ("alive/twin/twin",), "its presence"),
+    # the orchestrator: drives the PT's holds and the twin's jobs, records the run
+    Rule("orchestrator", ("query",), ("pt/scenario", "pt/control", "twin/*"), "the run, holds, jobs"),
+    Rule("orchestrator", ("declare_subscriber",), ("pt/fleet", "twin/progress"), "the dashboard"),
+    *_advanced_subscriber("orchestrator", "pt/held", "pt/done", "metrics/tasks"),
+    Rule("orchestrator", WATCH, ("alive/pt/pt", "alive/rsu/*", "alive/twin/twin"), "who is up"),
+)
+
+
+def router_access_control(deployment: str) -> dict:
+    """The router's `access_control` section for one deployment (`*`: every deployment on this router, as in
+    compose): RULES for ingress, egress open to every role, everything else denied (a client with no known
+    username matches no subject)."""
+    root = f"{ROOT}/*" if deployment == "*" else Keys(deployment).root
+    rules, policies = [], []
+    for i, r in enumerate(RULES):
+        rules.append({"id": f"r{i}", "permission": "allow", "flows": ["ingress"], "messages": list(r.messages),
+                      "key_exprs": [f"{root}/{s}" for s in r.suffixes]})
+        policies.append({"rules": [f"r{i}"], "subjects": [r.role]})
+    rules.append({"id": "delivery", "permission": "allow", "flows": ["egress"], "messages": list(EVERY_MESSAGE),
+                  "key_exprs": [f"{root}/**", f"{root}/**/{ADV}"]})
+    policies.append({"rules": ["delivery"], "subjects": list(ROLES)})
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": [{"id": role, "usernames": [role]} for role in ROLES], "policies": policies}
