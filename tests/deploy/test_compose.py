@@ -20,8 +20,8 @@ from pathlib import Path
 import pytest
 from helpers import http, status, wait_for
 
-from proto import decode_agent_blob
-from proto.messages import RunInfo
+from proto import decode_agent_blob, encode
+from proto.messages import Control, RunInfo
 from services.common import Credentials, Service
 from services.launcher import free_port
 from services.router.credentials import write_credentials
@@ -142,6 +142,25 @@ def test_up_serves_rest_and_places_vehicles(deployment: Deployment) -> None:
     assert deployment.run_info().scenario["name"] == f"compose-test@{TIME_SCALE}"  # the mounted file, not a shipped one
     assert set(s["vehicles"].values()) == set(s["hosts"])  # every container holds vehicles
     assert len(containers(deployment.env, "vehicle_agent")) == 3
+
+
+def test_the_router_lets_in_only_the_services_each_with_its_own_rules(deployment: Deployment) -> None:
+    """The deployment's router (its configuration from `make secrets`): a client without credentials, or with a
+    wrong password, cannot connect through the published port; one with a vehicle host's credentials is refused
+    what a host may not do (stop the run, read an agent), and the run goes on."""
+    endpoint = f"tcp/127.0.0.1:{deployment.zenoh_port}"
+    for credentials in (None, Credentials("pt", "not-its-password")):
+        with pytest.raises(RuntimeError, match="cannot reach the Zenoh router"):
+            Service("stranger", endpoint, "default", credentials, connect_timeout_s=3)
+    before = status(deployment.port)["clock"]["t"]
+    host = deployment.client("host")
+    try:
+        for key, payload in ((host.keys.pt_control, encode(Control(op="stop"))), (host.keys.agent_state_all, None)):
+            assert list(host.session.get(key, payload=payload, timeout=3)) == [], f"{key} answered a host's query"
+    finally:
+        host.close()
+    wait_for(lambda: status(deployment.port)["clock"]["t"] > before + 5, 60, "the run going on")
+    assert status(deployment.port)["rejected_payloads"] == {}
 
 
 def test_the_dashboard_is_served_from_the_orchestrators_image(deployment: Deployment) -> None:
