@@ -65,8 +65,10 @@ services:
     restart: on-failure
     mem_limit: ${TWINLOOP_ROUTER_MEMORY:-2g}
     # the whole configuration from `make secrets`: listen, authentication, the access rules (default deny)
-    command: ["-c", "/run/secrets/zenoh_router", "--rest-http-port", "none"]
-    secrets: [zenoh_router, zenoh_users]
+    command: ["-c", "/run/secrets/zenoh_router.json5", "--rest-http-port", "none"]
+    secrets:                  # zenohd takes a configuration file by its extension
+      - {source: zenoh_router, target: zenoh_router.json5}
+      - zenoh_users
     ports:
       - "${TWINLOOP_ZENOH_BIND:-127.0.0.1}:${TWINLOOP_ZENOH_PORT:-7447}:7447"   # for tools on the host
 

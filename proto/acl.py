@@ -97,3 +97,17 @@ def router_access_control(deployment: str) -> dict:
     policies.append({"rules": ["delivery"], "subjects": list(ROLES)})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": [{"id": role, "usernames": [role]} for role in ROLES], "policies": policies}
+
+
+def readme_table() -> str:
+    """The "Access rules" section of proto/README.md (tests/proto/test_acl.py keeps the two the same)."""
+    lines = ["## Access rules", "",
+             "Each service connects with its own credentials (Zenoh `transport.auth.usrpwd`: the username is its",
+             "role) and the router allows each role exactly these messages on these keys (under",
+             "`twinloop/<deployment>/`) as they enter it; everything else is denied. The router's `access_control` is",
+             "generated from `proto/acl.py`, as is this table. `X/@adv/**` are the internal keys of Zenoh's advanced",
+             "pub/sub for X. What the router delivers to a session is open to every role: it was admitted by these",
+             "rules first.", "", "| role | messages | keys | why |", "|---|---|---|---|"]
+    lines += [f"| {r.role} | {', '.join(r.messages)} | {', '.join(f'`{k}`' for k in r.suffixes)} | {r.why} |"
+              for r in RULES]
+    return "\n".join(lines)

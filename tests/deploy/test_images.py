@@ -56,8 +56,8 @@ def test_compose_file_shape() -> None:
     assert services["orchestrator"]["secrets"] == ["rest_token", "zenoh_orchestrator"] and "rest_token" in spec["secrets"]
     for name, svc in services.items():  # every service on the bus authenticates with its own role's password
         if name == "router":
-            assert svc["command"][:2] == ["-c", "/run/secrets/zenoh_router"]
-            assert set(svc["secrets"]) == {"zenoh_router", "zenoh_users"}
+            assert svc["command"][:2] == ["-c", "/run/secrets/zenoh_router.json5"]
+            assert svc["secrets"] == [{"source": "zenoh_router", "target": "zenoh_router.json5"}, "zenoh_users"]
             continue
         role = {"pt_simulator": "pt", "rsu_server": "rsu", "vehicle_agent": "host", "digital_twin": "twin"}.get(name, name)
         assert svc["environment"]["TWINLOOP_ZENOH_USER"] == role, name

@@ -181,3 +181,21 @@ def test_a_long_query_gives_up_when_its_replier_goes_and_collects_when_it_answer
     there.set()
     replies = client.start_request(slow, None, timeout=30)
     assert client.collect_while(slow, replies, Ack, there.is_set) == [Ack(ok=True)]
+
+
+def test_credentials_come_from_the_environment_and_a_password_file(monkeypatch, tmp_path) -> None:
+    from services.common import Credentials, zenoh_config
+
+    monkeypatch.delenv("TWINLOOP_ZENOH_USER", raising=False)
+    assert Credentials.from_env() is None  # a router without authentication
+    monkeypatch.setenv("TWINLOOP_ZENOH_USER", "twin")
+    monkeypatch.delenv("TWINLOOP_ZENOH_PASSWORD", raising=False)
+    monkeypatch.delenv("TWINLOOP_ZENOH_PASSWORD_FILE", raising=False)
+    with pytest.raises(SystemExit, match="TWINLOOP_ZENOH_USER=twin needs"):
+        Credentials.from_env()
+    (tmp_path / "pw").write_text("from-the-secret\n")
+    monkeypatch.setenv("TWINLOOP_ZENOH_PASSWORD_FILE", str(tmp_path / "pw"))
+    creds = Credentials.from_env()
+    assert creds == Credentials("twin", "from-the-secret")
+    cfg = zenoh_config("client", ["tcp/127.0.0.1:7447"], credentials=creds)
+    assert cfg.get_json("transport/auth/usrpwd/user") == '"twin"'

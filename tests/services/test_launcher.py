@@ -69,3 +69,18 @@ def test_the_up_command_parses_its_options() -> None:
     args = parser.parse_args(["up", "--clock", "realtime", "--speed", "2", "--mode", "scheduled", "--k", "1"])
     assert (args.clock, args.speed, args.mode, args.k, args.vehicle_hosts, args.port) == ("realtime", 2.0, "scheduled", 1, 2, 8080)
     assert callable(args.fn)
+
+
+def test_a_stack_draws_credentials_for_each_role_unless_insecure() -> None:
+    stack = Stack(StackConfig(deployment="unit"))
+    pt, host = stack.credentials("pt"), stack.credentials("host")
+    assert (pt.user, host.user) == ("pt", "host") and pt.password != host.password and len(pt.password) >= 24
+    assert stack.credentials("pt") == pt  # one password a role for the whole run
+    assert [Stack.role_of(n) for n in ("pt", "rsu", "twin", "orchestrator", "host0", "host-late")] == \
+        ["pt", "rsu", "twin", "orchestrator", "host", "host"]
+    with pytest.raises(ValueError, match="role 'root'"):
+        stack.credentials("root")
+    assert Stack(StackConfig(insecure=True)).credentials("pt") is None
+    parser = argparse.ArgumentParser()
+    add_up_command(parser.add_subparsers(dest="command"))
+    assert parser.parse_args(["up", "--insecure"]).insecure and not parser.parse_args(["up"]).insecure

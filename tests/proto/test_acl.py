@@ -1,0 +1,44 @@
+"""proto/acl.py: the access rules, the router's access_control generated from them, and their README table."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from proto.acl import ADV, ROLES, RULES, readme_table, router_access_control
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_readme_lists_exactly_the_rules() -> None:
+    assert readme_table() in (ROOT / "proto" / "README.md").read_text()
+
+
+def test_the_router_denies_by_default_and_allows_each_role_only_its_rules() -> None:
+    acl = router_access_control("dep1")
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    assert [s["id"] for s in acl["subjects"]] == list(ROLES) and all(s["usernames"] == [s["id"]] for s in acl["subjects"])
+    rules = {r["id"]: r for r in acl["rules"]}
+    ingress = [p for p in acl["policies"] if rules[p["rules"][0]]["flows"] == ["ingress"]]
+    assert len(ingress) == len(RULES) and all(len(p["subjects"]) == 1 for p in ingress)
+    for policy, rule in zip(ingress, RULES, strict=True):
+        r = rules[policy["rules"][0]]
+        assert policy["subjects"] == [rule.role] and r["permission"] == "allow"
+        assert r["key_exprs"] == [f"twinloop/dep1/{k}" for k in rule.suffixes]  # one deployment's keys only
+    delivery = rules["delivery"]
+    assert delivery["flows"] == ["egress"] and delivery["key_exprs"] == ["twinloop/dep1/**", f"twinloop/dep1/**/{ADV}"]
+    every = router_access_control("*")  # compose: every deployment on its router
+    assert every["rules"][0]["key_exprs"][0].startswith("twinloop/*/")
+
+
+def test_only_the_pt_asks_the_hosts_and_rsus_and_only_the_orchestrator_controls_the_pt() -> None:
+    def who(message: str, suffix: str) -> set[str]:
+        return {r.role for r in RULES if message in r.messages and suffix in r.suffixes}
+
+    assert who("query", "host/*/*") == {"pt"}
+    assert who("query", "rsu/*/offload") == {"pt"}
+    assert who("query", "pt/control") == {"orchestrator"}
+    assert {r.role for r in RULES if "query" in r.messages and "agent/*/state" in r.suffixes} == {"pt", "twin"}
+    assert {r.role for r in RULES if "declare_queryable" in r.messages and any(
+        s.startswith("host/") for s in r.suffixes)} == {"host"}
+    assert {r.role for r in RULES if "put" in r.messages and any(s.startswith(("pt/", "metrics/"))
+                                                                for s in r.suffixes)} == {"pt"}
