@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from helpers import METRIC_FAMILIES, http, manual_stack, status, wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -496,6 +497,86 @@ def test_a_hostile_client_cannot_connect_or_change_the_run(tmp_path: Path) -> No
     assert meta["incomplete"] is None and meta["rejected_payloads"] == {} and meta["jobs"] == []
     assert_random_run_equals_inprocess(tmp_path / "out", 8, scale)
     assert processes_of(dep) == []
+
+
+def _rss_mb(dep: str) -> dict[str, float]:
+    """Resident memory of every process of the deployment, by its command's module and last argument."""
+    out = {}
+    for line in processes_of(dep):
+        pid, *cmd = line.split()
+        try:
+            status_lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+        except FileNotFoundError:
+            continue
+        rss = next(int(x.split()[1]) for x in status_lines if x.startswith("VmRSS:")) / 1024
+        out[f"{cmd[cmd.index('-m') + 1]} {cmd[-1]}"] = rss
+    return out
+
+
+def test_oversized_and_expanding_payloads_on_every_key_leave_every_process_within_its_memory(tmp_path: Path) -> None:
+    """100 payloads to each key a service answers or listens to, from a client holding the right role (the
+    router admits nothing else): half one byte over the key's bound, half a few bytes that claim a huge msgpack
+    array or binary. Every one is refused before it is unpacked, counted, and no process's RSS grows by more than
+    twice the largest payload it was sent plus 384 MB (measured here: the host, sent 256 MiB Assigns, +431-491 MB;
+    the orchestrator, sent 16 MiB metrics, holds, ends and positions, +291 MB; every other process < 60 MB; three
+    times the payloads grew none of them threefold: buffers' high-water marks, not a leak); the run goes on."""
+    from proto.messages import (
+        Assign,
+        ControlReply,
+        Done,
+        FleetPositions,
+        Held,
+        OffloadRequest,
+        RsuStatusRequest,
+        TickMetrics,
+        TwinJob,
+    )
+
+    dep = "it-memory"
+    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=9, clock="realtime", speed=2.0)
+    bombs = [b"\xdd\x7f\xff\xff\xff", b"\xc6\x7f\xff\xff\xff", b"\xdf\x7f\xff\xff\xff"]  # array, bin, map
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 120, "the run to be under way")
+        targets = [  # (role that may send, key, how: query or put, the type whose bound applies, who answers)
+            ("orchestrator", f"twinloop/{dep}/pt/control", "query", ControlReply, "services.pt_simulator"),
+            ("pt", f"twinloop/{dep}/rsu/0/offload", "query", OffloadRequest, "services.rsu_server 0"),
+            ("twin", f"twinloop/{dep}/rsu/0/status", "query", RsuStatusRequest, "services.rsu_server 0"),
+            ("pt", f"twinloop/{dep}/host/host0/assign", "query", Assign, "services.vehicle_agent"),
+            ("orchestrator", f"twinloop/{dep}/twin/snapshot", "query", TwinJob, "services.digital_twin"),
+            ("pt", f"twinloop/{dep}/metrics/tasks", "put", TickMetrics, "services.orchestrator"),
+            ("pt", f"twinloop/{dep}/pt/held", "put", Held, "services.orchestrator"),
+            ("pt", f"twinloop/{dep}/pt/done", "put", Done, "services.orchestrator"),
+            ("pt", f"twinloop/{dep}/pt/fleet", "put", FleetPositions, "services.orchestrator"),
+        ]
+        clients = {role: Service(f"bomber-{role}", stack.endpoint, dep, stack.credentials(role))
+                   for role in {t[0] for t in targets}}
+        try:
+            time.sleep(2)
+            before = _rss_mb(dep)
+            for role, key, how, bound_type, _ in targets:
+                oversized = b"\x00" * (bound_type.max_bytes + 1)
+                for i in range(100):
+                    payload = oversized if i % 2 else bombs[i % len(bombs)]
+                    if how == "put":  # blocking: a dropped sample would prove nothing
+                        clients[role].session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+                    else:
+                        list(clients[role].session.get(key, payload=payload, timeout=10))
+            time.sleep(2)
+            after = _rss_mb(dep)
+        finally:
+            for c in clients.values():
+                c.close()
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 300, "the run end", step=0.5)
+    grown = {name: round(after[name] - before[name], 1) for name in before if name in after}
+    assert len(grown) == len(before) > 20  # every process lived through it
+    for name, mb in grown.items():
+        sent = [t[3].max_bytes for t in targets if name.startswith(t[4])]
+        assert mb < 2 * max(sent, default=0) / 2**20 + 384, (name, mb, grown)
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert meta["incomplete"] is None and meta["ledger"]["unaccounted"] == 0
+    rejected = meta["rejected_payloads"]  # the orchestrator's own count: its subscriptions refused every one
+    assert all(rejected[f"twinloop/{dep}/{key}"] == 100 for key in ("metrics/tasks", "pt/held", "pt/done", "pt/fleet"))
+    assert meta["pt"]["rejected_payloads"][f"twinloop/{dep}/pt/control"] == 100
 
 
 def cfg_last_tick(scale: float) -> int:
