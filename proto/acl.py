@@ -78,7 +78,7 @@ RULES: tuple[Rule, ...] = (
     Rule("orchestrator", ("query",), ("pt/scenario", "pt/control", "twin/*"), "the run, holds, jobs"),
     Rule("orchestrator", ("declare_subscriber",), ("pt/fleet", "twin/progress"), "the dashboard"),
     *_advanced_subscriber("orchestrator", "pt/held", "pt/done", "metrics/tasks"),
-    Rule("orchestrator", WATCH, ("alive/pt/pt", "alive/rsu/*", "alive/twin/twin"), "who is up"),
+    Rule("orchestrator", WATCH, ("alive/pt/pt", "alive/rsu/*", "alive/twin/*"), "who is up"),
 )
 
 
