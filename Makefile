@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 
-.PHONY: setup compose-plugin browser secrets images run run-inprocess test test-fast lint bench quick reproduce report clean
+.PHONY: setup compose-plugin browser secrets certs images run run-inprocess test test-fast lint bench quick reproduce report clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -32,9 +32,11 @@ browser:
 		else echo "Chromium is missing and cannot be installed here (not root, or no apt):" \
 			"the dashboard's browser test will skip outside CI"; fi; fi
 
-# The compose deployment's secrets: the REST token (mutating calls carry it as Authorization: Bearer) and every
-# service's Zenoh credentials with the router's configuration (services/router/credentials.py). Written once, kept
-# across runs; delete secrets/rest_token or secrets/zenoh to rotate them (then `docker compose up -d` again).
+# The compose deployment's secrets: the REST token (mutating calls carry it as Authorization: Bearer), every
+# service's Zenoh password, a local certificate authority with the router's TLS certificate (openssl), and the
+# router's configuration (services/router/credentials.py). Written once, kept across runs; delete
+# secrets/rest_token or secrets/zenoh to rotate them (then `docker compose up -d` again). `make certs`: the same.
+certs: secrets
 secrets: secrets/rest_token $(STAMP)
 	$(BIN)/python -m services.router.credentials secrets
 secrets/rest_token:

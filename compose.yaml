@@ -29,7 +29,8 @@ x-core: &core
   restart: on-failure
   mem_limit: ${TWINLOOP_CORE_MEMORY:-3g}
   environment: &env
-    TWINLOOP_ZENOH: tcp/router:7447   # explicit endpoint: multicast scouting does not cross Docker networks
+    TWINLOOP_ZENOH: tls/router:7447   # explicit endpoint (multicast scouting does not cross Docker networks), TLS:
+    TWINLOOP_ZENOH_CA_FILE: /run/secrets/zenoh_ca   # the router's certificate must come from this authority
     TWINLOOP_DEPLOYMENT: ${TWINLOOP_DEPLOYMENT:-default}
     TWINLOOP_LOG: ${TWINLOOP_LOG:-INFO}
     # one JSON object a log line (time, level, service, run id, vehicle/host/RSU/job ids); readable with
@@ -69,6 +70,8 @@ services:
     secrets:                  # zenohd takes a configuration file by its extension
       - {source: zenoh_router, target: zenoh_router.json5}
       - zenoh_users
+      - zenoh_router_key
+      - zenoh_router_cert
     ports:
       - "${TWINLOOP_ZENOH_BIND:-127.0.0.1}:${TWINLOOP_ZENOH_PORT:-7447}:7447"   # for tools on the host
 
@@ -76,7 +79,7 @@ services:
     <<: *core
     command: ["services.rsu_server", "--all"]
     environment: {<<: *env, TWINLOOP_ZENOH_USER: rsu, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_rsu}
-    secrets: [zenoh_rsu]
+    secrets: [zenoh_rsu, zenoh_ca]
 
   pt_simulator:
     <<: *core
@@ -100,7 +103,7 @@ services:
       - ${TWINLOOP_SCENARIO_DIR:-./scenarios}:/scenarios:ro   # TWINLOOP_SCENARIO=/scenarios/<file>.yaml
       - pt-checkpoint:/var/lib/twinloop/pt
     environment: {<<: *env, TWINLOOP_ZENOH_USER: pt, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_pt}
-    secrets: [zenoh_pt]
+    secrets: [zenoh_pt, zenoh_ca]
 
   vehicle_agent:              # scalable: docker compose up --scale vehicle_agent=N
     <<: *agent
@@ -110,7 +113,7 @@ services:
       TWINLOOP_CAPACITY: ${TWINLOOP_HOST_CAPACITY:-0}   # vehicles per container (0: no limit)
       TWINLOOP_ZENOH_USER: host
       TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_host
-    secrets: [zenoh_host]
+    secrets: [zenoh_host, zenoh_ca]
     stop_grace_period: 30s    # SIGTERM: hand every vehicle back with its agent state first
     deploy:
       replicas: ${TWINLOOP_VEHICLE_AGENTS:-2}
@@ -121,7 +124,7 @@ services:
     pull_policy: missing
     command: ["services.digital_twin"]
     environment: {<<: *env, TWINLOOP_ZENOH_USER: twin, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_twin}
-    secrets: [zenoh_twin]
+    secrets: [zenoh_twin, zenoh_ca]
 
   orchestrator:
     <<: *core
@@ -138,7 +141,7 @@ services:
       TWINLOOP_ALLOWED_HOSTS: ${TWINLOOP_ALLOWED_HOSTS:-}   # Host names to answer besides loopback's
       TWINLOOP_ZENOH_USER: orchestrator
       TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_orchestrator
-    secrets: [rest_token, zenoh_orchestrator]
+    secrets: [rest_token, zenoh_orchestrator, zenoh_ca]
     ports:
       - "${TWINLOOP_HTTP_BIND:-127.0.0.1}:${TWINLOOP_PORT:-8080}:8080"
     volumes:
@@ -154,9 +157,13 @@ services:
 secrets:
   rest_token:                 # `make secrets` (and `make images`) writes one; send it as Authorization: Bearer
     file: ${TWINLOOP_SECRETS_DIR:-./secrets}/rest_token
-  # Zenoh: the router's configuration and users, one password per role (`make secrets`: services.router.credentials)
+  # Zenoh: the router's configuration, users and TLS certificate, one password per role, the certificate authority
+  # (`make secrets`: services.router.credentials)
   zenoh_router: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/router.json5"}
   zenoh_users: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/users.txt"}
+  zenoh_ca: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/ca.pem"}            # the local authority (make secrets)
+  zenoh_router_key: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/router.key"}
+  zenoh_router_cert: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/router.pem"}
   zenoh_pt: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/pt"}
   zenoh_rsu: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/rsu"}
   zenoh_host: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/host"}

@@ -95,15 +95,17 @@ MAX_WIRE_BYTES = AGENT_BLOB_BYTES + 2**20
 
 @dataclass(frozen=True)
 class Credentials:
-    """A service's Zenoh identity (transport.auth.usrpwd): the username is its role in proto.acl's rules."""
+    """A service's Zenoh identity (transport.auth.usrpwd): the username is its role in proto.acl's rules; on a
+    `tls/` endpoint, `ca_file` is the certificate authority the router's certificate must come from."""
 
     user: str
     password: str
+    ca_file: str | None = None
 
     @classmethod
     def from_env(cls) -> Credentials | None:
-        """TWINLOOP_ZENOH_USER with TWINLOOP_ZENOH_PASSWORD_FILE (a compose secret) or TWINLOOP_ZENOH_PASSWORD;
-        None when no user is set (a router without authentication)."""
+        """TWINLOOP_ZENOH_USER with TWINLOOP_ZENOH_PASSWORD_FILE (a compose secret) or TWINLOOP_ZENOH_PASSWORD, and
+        TWINLOOP_ZENOH_CA_FILE for TLS; None when no user is set (a router without authentication)."""
         user = os.environ.get("TWINLOOP_ZENOH_USER")
         if not user:
             return None
@@ -111,16 +113,18 @@ class Credentials:
         password = Path(path).read_text().strip() if path else os.environ.get("TWINLOOP_ZENOH_PASSWORD", "")
         if not password:
             raise SystemExit(f"TWINLOOP_ZENOH_USER={user} needs TWINLOOP_ZENOH_PASSWORD_FILE or _PASSWORD")
-        return cls(user, password)
+        return cls(user, password, os.environ.get("TWINLOOP_ZENOH_CA_FILE") or None)
 
 
 @dataclass(frozen=True)
 class RouterSecurity:
     """What a router checks: the users allowed in (a file of `user:password` lines) and their access rules
-    (proto.acl.router_access_control), default deny."""
+    (proto.acl.router_access_control), default deny; with `tls` (its key and certificate files), it speaks
+    nothing but TLS."""
 
     users_file: str
     access_control: dict
+    tls: tuple[str, str] | None = None
 
 
 def zenoh_config(mode: str, endpoints: Iterable[str], listen: bool = False, credentials: Credentials | None = None,
@@ -144,9 +148,15 @@ def config_dict(mode: str, endpoints: Iterable[str], listen: bool, credentials: 
     }
     if credentials is not None:
         cfg["transport"]["auth"] = {"usrpwd": {"user": credentials.user, "password": credentials.password}}
+        if credentials.ca_file:
+            cfg["transport"]["link"]["tls"] = {"root_ca_certificate": credentials.ca_file}
     if security is not None:
         cfg["transport"]["auth"] = {"usrpwd": {"dictionary_file": security.users_file}}
         cfg["access_control"] = security.access_control
+        if security.tls is not None:
+            key, certificate = security.tls
+            cfg["transport"]["link"]["protocols"] = ["tls"]
+            cfg["transport"]["link"]["tls"] = {"listen_private_key": key, "listen_certificate": certificate}
     return cfg
 
 

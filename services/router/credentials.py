@@ -1,10 +1,13 @@
-"""Write a deployment's Zenoh credentials and its router's configuration (`make secrets` runs this).
+"""Write a deployment's Zenoh credentials, certificates and its router's configuration (`make secrets` runs this).
 
 In `DIR/zenoh/`: one password file per role (proto.acl.ROLES; each service reads its own as a compose secret,
-TWINLOOP_ZENOH_PASSWORD_FILE), `users.txt` (the router's `user:password` dictionary) and `router.json5` (the
-router's whole configuration: listen on every interface inside the compose network, authentication, the access
-rules of proto.acl for every deployment, the message size bound). Existing passwords are kept, so running it again
-changes nothing; delete `DIR/zenoh` and run it again to rotate them all (then `docker compose up -d` again).
+TWINLOOP_ZENOH_PASSWORD_FILE), `users.txt` (the router's `user:password` dictionary), a local certificate
+authority (`ca.pem`, its key `ca.key` never leaves this folder) and the router's TLS key and certificate
+(`router.key`, `router.pem`: names `router`, `localhost`, `127.0.0.1`), all made with the openssl command, and
+`router.json5` (the router's whole configuration: TLS only, on every interface inside the compose network,
+authentication, the access rules of proto.acl for every deployment, the message size bound). What exists is
+kept, so running it again changes nothing; delete `DIR/zenoh` and run it again to rotate everything (then
+`docker compose up -d` again).
 """
 
 from __future__ import annotations
@@ -12,13 +15,41 @@ from __future__ import annotations
 import argparse
 import json
 import secrets
+import subprocess
 from pathlib import Path
 
 from proto.acl import ROLES, router_access_control
 from services.common import RouterSecurity, router_config
 
 SECRETS_MOUNT = "/run/secrets"  # where compose mounts its secrets in a container
-LISTEN = "tcp/0.0.0.0:7447"
+LISTEN = "tls/0.0.0.0:7447"
+ROUTER_NAMES = "DNS:router,DNS:localhost,IP:127.0.0.1"  # compose's service name, and the port published on the host
+CERT_DAYS = "3650"
+
+
+def _openssl(*args: str) -> None:
+    subprocess.run(["openssl", *args], check=True, capture_output=True, text=True)
+
+
+def write_certificates(out: Path) -> None:
+    """A local certificate authority and the router's certificate from it (P-256 keys), unless they exist."""
+    if not (out / "ca.pem").exists():
+        _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout",
+                 str(out / "ca.key"), "-out", str(out / "ca.pem"), "-days", CERT_DAYS, "-subj", "/CN=twinloop-ca")
+        (out / "router.pem").unlink(missing_ok=True)  # a new authority: the router needs a certificate from it
+    if not (out / "router.pem").exists():
+        (out / "router.ext").write_text(f"subjectAltName={ROUTER_NAMES}\nbasicConstraints=CA:FALSE\n"
+                                        "keyUsage=digitalSignature\nextendedKeyUsage=serverAuth\n")
+        _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout",
+                 str(out / "router.key"), "-out", str(out / "router.csr"), "-subj", "/CN=router")
+        _openssl("x509", "-req", "-in", str(out / "router.csr"), "-CA", str(out / "ca.pem"), "-CAkey",
+                 str(out / "ca.key"), "-CAcreateserial", "-out", str(out / "router.pem"), "-days", CERT_DAYS,
+                 "-extfile", str(out / "router.ext"))
+        for leftover in ("router.csr", "router.ext", "ca.srl"):
+            (out / leftover).unlink(missing_ok=True)
+    (out / "ca.key").chmod(0o600)
+    for name in ("ca.pem", "router.pem", "router.key"):  # read by the containers' unprivileged users
+        (out / name).chmod(0o644)
 
 
 def write_credentials(directory: Path) -> Path:
@@ -34,7 +65,9 @@ def write_credentials(directory: Path) -> Path:
         path.chmod(0o644)  # read by the container's unprivileged user; the folder keeps others out
         passwords[role] = path.read_text().strip()
     (out / "users.txt").write_text("".join(f"{role}:{passwords[role]}\n" for role in ROLES))
-    security = RouterSecurity(f"{SECRETS_MOUNT}/zenoh_users", router_access_control("*"))
+    write_certificates(out)
+    security = RouterSecurity(f"{SECRETS_MOUNT}/zenoh_users", router_access_control("*"),
+                              tls=(f"{SECRETS_MOUNT}/zenoh_router_key", f"{SECRETS_MOUNT}/zenoh_router_cert"))
     (out / "router.json5").write_text(json.dumps(router_config([LISTEN], security), indent=1) + "\n")
     for name in ("users.txt", "router.json5"):
         (out / name).chmod(0o644)
@@ -45,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="services.router.credentials", description=__doc__)
     p.add_argument("directory", type=Path, help="the secrets folder (compose's TWINLOOP_SECRETS_DIR)")
     out = write_credentials(p.parse_args(argv).directory)
-    print(f"Zenoh credentials for {', '.join(ROLES)} and the router's configuration in {out}")
+    print(f"Zenoh credentials for {', '.join(ROLES)}, certificates and the router's configuration in {out}")
     return 0
 
 

@@ -70,13 +70,18 @@ class Deployment:
         self.secrets = secrets
         self.layout = Layout.of(load_scenario(SCENARIO))
 
+    @property
+    def endpoint(self) -> str:
+        return f"tls/127.0.0.1:{self.zenoh_port}"  # the router speaks TLS only; its certificate names 127.0.0.1
+
     def credentials(self, role: str) -> Credentials:
-        """A role's Zenoh credentials, as `make secrets` wrote them for the deployment's services."""
-        return Credentials(role, (self.secrets / "zenoh" / role).read_text().strip())
+        """A role's Zenoh credentials, as `make secrets` wrote them for the deployment's services (with its CA)."""
+        zenoh_dir = self.secrets / "zenoh"
+        return Credentials(role, (zenoh_dir / role).read_text().strip(), str(zenoh_dir / "ca.pem"))
 
     def client(self, role: str = "twin", **kw) -> Service:
         """A client of the deployment's router through its published port, with a role's credentials."""
-        return Service("probe", f"tcp/127.0.0.1:{self.zenoh_port}", "default", self.credentials(role), **kw)
+        return Service("probe", self.endpoint, "default", self.credentials(role), **kw)
 
     def run_info(self) -> RunInfo:
         svc = self.client()
@@ -145,11 +150,15 @@ def test_up_serves_rest_and_places_vehicles(deployment: Deployment) -> None:
 
 
 def test_the_router_lets_in_only_the_services_each_with_its_own_rules(deployment: Deployment) -> None:
-    """The deployment's router (its configuration from `make secrets`): a client without credentials, or with a
-    wrong password, cannot connect through the published port; one with a vehicle host's credentials is refused
-    what a host may not do (stop the run, read an agent), and the run goes on."""
-    endpoint = f"tcp/127.0.0.1:{deployment.zenoh_port}"
-    for credentials in (None, Credentials("pt", "not-its-password")):
+    """The deployment's router (its configuration from `make secrets`): it speaks only TLS (a plain TCP client
+    does not get in); a client without credentials, or with a wrong password, or that does not know the
+    deployment's certificate authority cannot connect through the published port; one with a vehicle host's
+    credentials is refused what a host may not do (stop the run, read an agent), and the run goes on."""
+    ca = deployment.credentials("pt").ca_file
+    attempts = [(deployment.endpoint, None), (deployment.endpoint, Credentials("pt", "not-its-password", ca)),
+                (deployment.endpoint, Credentials("pt", deployment.credentials("pt").password)),  # no CA
+                (f"tcp/127.0.0.1:{deployment.zenoh_port}", deployment.credentials("pt"))]
+    for endpoint, credentials in attempts:
         with pytest.raises(RuntimeError, match="cannot reach the Zenoh router"):
             Service("stranger", endpoint, "default", credentials, connect_timeout_s=3)
     before = status(deployment.port)["clock"]["t"]
