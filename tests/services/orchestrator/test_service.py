@@ -641,7 +641,7 @@ def test_healthz_and_status_validate_against_their_models(api, sc) -> None:
     body = client.get("/api/v1/status").json()
     assert len(link.controls) == asked  # a request asks nobody: it shows what the status thread last heard
     view = StatusView.model_validate(body)
-    assert view.clock.model_dump() == {"tick": 4, "t": 2.0, "held": True, "done": False}
+    assert view.clock.model_dump() == {"tick": 4, "t": 2.0, "held": True, "done": False, "incarnation": 0}
     assert (view.phase.index, view.phase.name) == (0, sc.phases[0].name)
     assert (view.vehicles, view.hosts, view.rsus, view.mode) == ({"veh0001": "host0"}, ["host0"], 16, "scheduled")
     assert view.agent_states.model_dump() == {"lost": 1, "restored_from_backup": 2}
