@@ -714,6 +714,7 @@ def test_a_host_answering_garbage_is_treated_as_failed(tmp_path: Path) -> None:
 
     with Stack(cfg) as stack:
         fake = Service("fake-host", stack.endpoint, dep, stack.credentials("host"))
+        control = Service("control", stack.endpoint, dep, stack.credentials("orchestrator"))  # no orchestrator here
         try:
             fake.serve(fake.keys.host_assign("fake"), lambda q: encode(Ack(ok=True)))
             fake.serve(fake.keys.host_release("fake"), release)
@@ -721,7 +722,7 @@ def test_a_host_answering_garbage_is_treated_as_failed(tmp_path: Path) -> None:
             fake.token(fake.keys.alive("host", "fake"))
 
             def pt(op: str) -> ControlReply | None:  # None while the PT is not up yet
-                replies = fake.request(fake.keys.pt_control, Control(op=op), ControlReply, timeout=30)
+                replies = control.request(fake.keys.pt_control, Control(op=op), ControlReply, timeout=30)
                 return replies[0] if replies else None
 
             wait_for(lambda: (s := pt("status")) and sorted(s.hosts) == ["fake", "host0"], 90, "both hosts at the PT")
@@ -729,6 +730,7 @@ def test_a_host_answering_garbage_is_treated_as_failed(tmp_path: Path) -> None:
             end = wait_for(lambda: (s := pt("status")) and s.done and s, 180, "the run end", step=0.5)
         finally:
             fake.close()
+            control.close()
     assert seen["decide"] >= 1
     assert seen["released"], "the failed host was never told to drop its vehicles"
     assert end.hosts == ["host0"] and set(end.vehicles.values()) == {"host0"}
@@ -817,6 +819,7 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
 
     with Stack(cfg) as stack:
         fake = Service("fake-host", stack.endpoint, dep, stack.credentials("host"))
+        control = Service("control", stack.endpoint, dep, stack.credentials("orchestrator"))  # no orchestrator here
         try:
             fake.serve(fake.keys.host_assign("fake"), assign)
             fake.serve(fake.keys.host_decide("fake"), decide)
@@ -825,7 +828,7 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
             fake.token(fake.keys.alive("host", "fake"))
 
             def pt(op: str, **kw) -> ControlReply | None:
-                replies = fake.request(fake.keys.pt_control, Control(op=op, **kw), ControlReply, timeout=30)
+                replies = control.request(fake.keys.pt_control, Control(op=op, **kw), ControlReply, timeout=30)
                 return replies[0] if replies else None
 
             wait_for(lambda: (s := pt("status")) and s.hosts == ["fake"], 90, "the fake host at the PT")
@@ -843,6 +846,7 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
             end = wait_for(lambda: (s := pt("status")) and s.done and s, 180, "the run end", step=0.5)
         finally:
             fake.close()
+            control.close()
     # the moved vehicle's state was refused by every host: it restarted fresh (lost), and the run went on
     assert moved.lost_states >= 1 and end.lost_states >= moved.lost_states and moved.moved_vehicles >= 1
     assert processes_of(dep) == []
