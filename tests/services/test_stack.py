@@ -479,7 +479,7 @@ def test_a_hostile_client_cannot_connect_or_change_the_run(tmp_path: Path) -> No
         try:
             queries = [(k.pt_control, Control(op="stop")), (k.pt_control, Control(op="set_temperature", value=9.0)),
                        (k.agent_state_all, None), (k.host_release("host0"), Release(vid="veh0001", epoch=1, tick=1)),
-                       (k.rsu_status(0), RsuStatusRequest(tick=cfg_last_tick(scale))),
+                       (k.rsu_status(0), RsuStatusRequest(tick=load_scenario("reference").scaled(scale).last_tick)),
                        (k.host_decide("host0"), None), (k.pt_snapshot, None)]
             for key, msg in queries:
                 replies = list(rogue.session.get(key, payload=None if msg is None else encode(msg), timeout=2))
@@ -577,10 +577,6 @@ def test_oversized_and_expanding_payloads_on_every_key_leave_every_process_withi
     rejected = meta["rejected_payloads"]  # the orchestrator's own count: its subscriptions refused every one
     assert all(rejected[f"twinloop/{dep}/{key}"] == 100 for key in ("metrics/tasks", "pt/held", "pt/done", "pt/fleet"))
     assert meta["pt"]["rejected_payloads"][f"twinloop/{dep}/pt/control"] == 100
-
-
-def cfg_last_tick(scale: float) -> int:
-    return load_scenario("reference").scaled(scale).last_tick
 
 
 def test_a_killed_rsu_is_restarted_and_restored_and_the_run_equals_an_undisturbed_one(tmp_path: Path) -> None:
