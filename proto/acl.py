@@ -56,17 +56,18 @@ RULES: tuple[Rule, ...] = (
          "the tick's requests, placements, restores, backups and checkpoints"),
     Rule("pt", ("liveliness_token",), ("alive/pt/pt",), "its presence"),
     Rule("pt", WATCH, ("alive/host/*", "alive/rsu/*"), "hosts and RSUs coming and going"),
+    Rule("pt", WATCH, ("claim/host/*/*", "claim/rsu/*/*"), "the session that answers for each host and RSU"),
     # an RSU (and their supervisor): answers the PT, and the twin's status reads
     Rule("rsu", ("query",), ("pt/scenario",), "the run"),
     Rule("rsu", SERVE, ("rsu/*/restore", "rsu/*/event", "rsu/*/offload", "rsu/*/status"), "its queue"),
-    Rule("rsu", ("liveliness_token",), ("alive/rsu/*",), "its presence"),
+    Rule("rsu", ("liveliness_token",), ("alive/rsu/*", "claim/rsu/*/*"), "its presence, its session"),
     Rule("rsu", WATCH, ("alive/rsu/*",), "the supervisor waits for its RSUs"),
     # a vehicle host: its vehicles' agents
     Rule("host", ("query",), ("pt/scenario",), "the run"),
     Rule("host", ("declare_subscriber",), ("pt/clock",), "a host joining later waits for its time"),
     Rule("host", SERVE, ("host/*/assign", "host/*/release", "host/*/decide", "host/*/outcome", "agent/*/state"),
          "the PT's requests, and its agents' states"),
-    Rule("host", ("liveliness_token",), ("alive/host/*",), "its presence"),
+    Rule("host", ("liveliness_token",), ("alive/host/*", "claim/host/*/*"), "its presence, its session"),
     Rule("host", WATCH, ("alive/pt/pt",), "a leaving host looks for the PT"),
     # the twin: snapshots and syncs
     Rule("twin", ("query",), ("pt/scenario", "pt/snapshot", "rsu/*/status", "agent/*/state"),

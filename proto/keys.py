@@ -125,3 +125,15 @@ class Keys:
 
     def alive_all(self, role: str) -> str:
         return f"{self.root}/alive/{role}/*"
+
+    # --- who answers for a host or an RSU (liveliness tokens: services.common.Repliers) -----------------
+    def claim(self, role: str, name: str, zid: str) -> str:  # session `zid` answers under host/<h> or rsu/<j>
+        return f"{self.root}/claim/{role}/{check_chunk(name, role)}/{check_chunk(zid, 'session id')}"
+
+    def claims(self, role: str) -> str:
+        return f"{self.root}/claim/{role}/*/*"
+
+    def claimed(self, key: str) -> tuple[str, str]:
+        """(the key prefix a claim answers for, e.g. twinloop/<d>/host/<h>, the claiming session's zid)."""
+        role, name, zid = key.removeprefix(f"{self.root}/claim/").split("/")
+        return f"{self.root}/{role}/{name}", zid

@@ -27,6 +27,8 @@ Stream = Annotated[list[Annotated[int, Field(ge=0, lt=2**64)]], Field(min_length
 # how many times the run's PT was resumed from its checkpoint (0: the PT that started the run): a host or RSU that
 # hears of a later incarnation drops what it held of the earlier one, whose ticks after the checkpoint are undone
 Incarnation = Annotated[int, Field(ge=0, lt=2**31)]
+# a Zenoh session's id (hex): who answers for a vehicle's agent or an RSU (services.common.Repliers)
+Zid = Annotated[str, Field(pattern=r"^[0-9a-f]{1,32}$")]
 
 
 # The largest payload `decode` unpacks for a message (checked before unpacking: msgpack turns each byte of input
@@ -365,6 +367,10 @@ class WorldSnapshot(Message):
     demand_multiplier: Positive
     data_multiplier: Positive
     speed_factor: Positive
+    # the session that answers for each vehicle's agent (its host's) and each RSU, as the PT knows them: the twin
+    # takes agent states, sync acknowledgements and RSU statuses from these sessions only
+    agent_sessions: dict[Vid, Zid] = {}
+    server_sessions: list[Zid | None] = Field([], max_length=2**16)  # by RSU; None: no session known
 
 
 class TwinTrigger(Message):
@@ -405,3 +411,4 @@ class TwinStatus(Message):
     max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     busy: bool
     jobs: list[TwinJob]
+    rejected_payloads: dict[str, int] = {}  # the twin's own count of refused requests and replies, per key

@@ -31,8 +31,11 @@ from twinloop.scenario import Scenario, ScenarioError
 
 log = logging.getLogger("twinloop.services")
 M = TypeVar("M", bound=BaseModel)
+# whom a collection takes replies from: a name (`Repliers`), a function giving each reply's name, or anyone
+Replier = str | Callable[[zenoh.Reply], str | None] | None
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 REJECTED = "rejected: "  # how an error reply to a malformed request begins (Service._answer)
+UNEXPECTED_REPLIER = "unexpected replier"  # the reason a reply from a session that does not answer for a name is dropped
 
 
 def add_common_args(p: argparse.ArgumentParser) -> None:
@@ -193,6 +196,76 @@ HEARTBEAT_S = 2.0
 STALLED_EXIT_CODE = 3
 
 
+def replier_of(reply: zenoh.Reply) -> str | None:
+    """The zid of the session that sent a reply (Zenoh sets it; a client cannot)."""
+    return None if reply.replier_id is None else str(reply.replier_id.zid)
+
+
+class Repliers:
+    """Replies only from whom you asked. Every vehicle host connects with the `host` role's credentials and every
+    RSU with the `rsu` role's, so the router's access rules cannot tell one host from another: below the role, a
+    service is its Zenoh session (its zid, which Zenoh sets on every reply). Each name a service is asked under
+    (a host's or an RSU's key prefix, an agent's state key) is bound to one session: the one whose claim token
+    (`Service.claim`) came first and stands, or the one the PT names (the twin learns every agent's and RSU's
+    session from the PT's snapshot), or, for a name nobody claimed, the one that alone answered for it. A reply
+    from any other session is counted under its key and dropped; the collection goes on."""
+
+    def __init__(self, rejects: RejectCounter):
+        self.rejects = rejects
+        self._sessions: dict[str, str] = {}
+        self._claims: dict[str, list[str]] = {}  # name -> the sessions claiming it, oldest first
+        self._lock = threading.Lock()
+
+    def session_of(self, name: str) -> str | None:
+        with self._lock:
+            return self._sessions.get(name)
+
+    def bound(self, prefix: str) -> dict[str, str]:
+        """{name: zid} of every bound name that starts with `prefix`."""
+        with self._lock:
+            return {n: z for n, z in self._sessions.items() if n.startswith(prefix)}
+
+    def told(self, sessions: dict[str, str], prefix: str) -> None:
+        """Replace every binding under `prefix` with `sessions` (what the PT says answers for what)."""
+        with self._lock:
+            self._sessions = {n: z for n, z in self._sessions.items() if not n.startswith(prefix)} | sessions
+
+    def claimed(self, key: str, name: str, zid: str, present: bool) -> None:
+        """A claim token (`key`) of session `zid` for `name` appeared or went. The oldest standing claim holds the
+        name; a second session's claim is counted and waits (a restarted service's new session takes the name
+        when its old session's claim goes)."""
+        with self._lock:
+            claims = [z for z in self._claims.get(name, []) if z != zid] + ([zid] if present else [])
+            self._claims[name] = claims
+            if claims:
+                self._sessions[name] = claims[0]
+            else:
+                self._sessions.pop(name, None)
+        if present and claims[0] != zid:
+            self.rejects.reject(key, f"{UNEXPECTED_REPLIER}: session {zid} claims {name}, held by {claims[0]}")
+
+    def sift(self, key: str, replies: list, name_of: Callable[[zenoh.Reply], str | None]) -> list:
+        """The replies each sent by its name's session, in their order; `name_of(reply)` is the name a reply
+        answers for (None for an error reply to a wildcard query: it is taken from any bound session). A name
+        nobody claimed is bound to the one session that answered for it; answered by two, it takes neither."""
+        names = [name_of(r) for r in replies]
+        with self._lock:
+            for name in set(names) - {None} - set(self._sessions):
+                answering = {replier_of(r) for r, n in zip(replies, names, strict=True) if n == name}
+                if len(answering) == 1 and None not in answering:
+                    self._sessions[name] = answering.pop()
+            sessions = dict(self._sessions)
+        known = set(sessions.values())
+        out = []
+        for reply, name in zip(replies, names, strict=True):
+            zid = replier_of(reply)
+            if (zid in known) if name is None else (zid == sessions.get(name)):
+                out.append(reply)
+            else:
+                self.rejects.reject(key, f"{UNEXPECTED_REPLIER}: session {zid} does not answer for {name or key}")
+        return out
+
+
 class Service:
     """A service's Zenoh side: queryables whose handlers run one at a time on a worker thread, typed
     replies, per-key reject counters, and a stop event set by SIGTERM/SIGINT."""
@@ -203,6 +276,7 @@ class Service:
         self.keys = Keys(deployment)
         self.session = open_session(connect, connect_timeout_s, credentials or Credentials.from_env())
         self.rejects = RejectCounter(name)
+        self.repliers = Repliers(self.rejects)
         self.stop = threading.Event()
         self._inbox: queue.Queue = queue.Queue()
         self._entities: list = []
@@ -282,6 +356,20 @@ class Service:
     def token(self, key: str) -> None:
         self._entities.append(self.session.liveliness().declare_token(key))
 
+    def claim(self, role: str, name: str) -> None:
+        """Claim to answer for host/<name> or rsu/<name> (`Repliers`): declared before the service's presence
+        token, so that whoever hears of it knows its session first."""
+        self.token(self.keys.claim(role, name, str(self.session.info.zid())))
+
+    def watch_claims(self, role: str) -> None:
+        """Bind each host's or RSU's name to the session that claims it (`Repliers.claimed`)."""
+        def heard(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            self.repliers.claimed(key, *self.keys.claimed(key), sample.kind == zenoh.SampleKind.PUT)
+
+        self._entities.append(self.session.liveliness().declare_subscriber(self.keys.claims(role), heard,
+                                                                           history=True))
+
     def publisher(self, key: str, history: int = 0, droppable: bool = False):
         """history > 0: keep the last `history` samples for subscribers that come late or missed some (a
         restarted orchestrator recovers the ticks published while it was down). droppable: a sample that
@@ -332,9 +420,9 @@ class Service:
 
     # -- calling ---------------------------------------------------------------------------------
     def request(self, key: str, msg: BaseModel | bytes | None, reply_type: type[M] | None,
-                timeout: float = 30.0) -> list[M] | list[bytes]:
+                timeout: float = 30.0, replier: Replier = None) -> list[M] | list[bytes]:
         """Query `key` (wildcards allowed) and decode every reply; errors and bad replies raise."""
-        return self.collect(key, self.start_request(key, msg, timeout), reply_type)
+        return self.collect(key, self.start_request(key, msg, timeout), reply_type, replier)
 
     def start_request(self, key: str, msg: BaseModel | bytes | None, timeout: float = 30.0):
         """Send a query now, collect later (several in flight at once)."""
@@ -343,10 +431,14 @@ class Service:
         return self.session.get(key, payload=payload, timeout=timeout, target=zenoh.QueryTarget.ALL,
                                 consolidation=zenoh.ConsolidationMode.NONE)
 
-    def collect(self, key: str, replies, reply_type: type[M] | None) -> list:
+    def collect(self, key: str, replies, reply_type: type[M] | None, replier: Replier = None) -> list:
         """Every reply, decoded. An error reply raises RemoteError (Rejected when the service refused the
         request as malformed); a malformed reply is counted under the replier's key and raises BadReply.
-        Both are RemoteErrors: callers that only care handle them as "that service failed"."""
+        Both are RemoteErrors: callers that only care handle them as "that service failed". `replier`: the name
+        whose session alone may answer (`Repliers`), or a function of the reply giving it; other replies are
+        counted and dropped before anything else."""
+        if replier is not None:
+            replies = self.repliers.sift(key, list(replies), replier if callable(replier) else lambda _r: replier)
         out = []
         for reply in replies:
             if reply.ok is None:

@@ -120,27 +120,34 @@ class ZenohTwinTransport:
         self.progress_pub = svc.publisher(self.keys.twin_progress)
 
     def world(self) -> WorldSnapshot:
+        """The PT's world, and from it the sessions that answer for each agent and RSU."""
         replies = self.svc.request(self.keys.pt_snapshot, None, WorldSnapshot, timeout=self.settings.world_timeout_s)
         if not replies:
             raise RemoteError(f"{self.keys.pt_snapshot}: no answer")
-        return replies[0]
+        world, k = replies[0], self.keys
+        self.svc.repliers.told({k.agent_state(v): z for v, z in world.agent_sessions.items()}, f"{k.root}/agent/")
+        self.svc.repliers.told({k.rsu(j): z for j, z in enumerate(world.server_sessions) if z}, f"{k.root}/rsu/")
+        return world
 
     def rsu_status(self, tick: int) -> list[RsuStatus]:
+        # one query to every RSU: each status is its RSU's (rsu/<j>) only from that RSU's session
         return self.svc.request(self.keys.rsu_status_all, RsuStatusRequest(tick=tick), RsuStatus,
-                                timeout=self.settings.world_timeout_s)
+                                timeout=self.settings.world_timeout_s,
+                                replier=lambda r: None if r.ok is None else str(r.ok.key_expr).rsplit("/", 1)[0])
 
     def agent_blobs(self, vids: list[str]) -> Iterator[tuple[str, bytes]]:
         for vid, replies in self._windowed((vid, None) for vid in vids):
-            if blobs := self.svc.collect(self.keys.agent_state(vid), replies, None):
+            if blobs := self.svc.collect(self.keys.agent_state(vid), replies, None, replier=self.keys.agent_state(vid)):
                 yield vid, blobs[0]
 
     def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
         self.svc.bad_reply(self.keys.agent_state(vid), exc)  # raises BadReply
 
     def push_blobs(self, blobs: Iterable[tuple[str, bytes]], applied: dict[str, bool]) -> None:
+        self.world()  # who holds each agent now: vehicles may have moved since the snapshot
         for vid, replies in self._windowed(blobs):
             try:
-                acks = self.svc.collect(self.keys.agent_state(vid), replies, Ack)
+                acks = self.svc.collect(self.keys.agent_state(vid), replies, Ack, replier=self.keys.agent_state(vid))
             except RemoteError as exc:
                 log.warning("sync of %s rejected: %s", vid, exc, extra={"vid": vid})
                 acks = []
@@ -341,10 +348,10 @@ class DigitalTwin:
             raise ProtoError(f"no job {job_id}")
         return self.jobs[job_id]
 
-    def status(self) -> TwinStatus:
+    def status(self, rejected_payloads: dict[str, int] | None = None) -> TwinStatus:
         busy = self.training is not None and self.training.is_alive()
         with self.lock:
-            return TwinStatus(busy=busy, jobs=list(self.jobs.values()))
+            return TwinStatus(busy=busy, jobs=list(self.jobs.values()), rejected_payloads=rejected_payloads or {})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -363,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     svc.serve(k.twin("train"), lambda q: encode(twin.train(decode(query_payload(q), TwinJobRequest))))
     svc.serve(k.twin("sync"), lambda q: encode(twin.sync(decode(query_payload(q), TwinJobRequest))))
     svc.serve(k.twin("cancel"), lambda q: encode(twin.cancel(decode(query_payload(q), TwinJobRequest))))
-    svc.serve(k.twin("status"), lambda q: encode(twin.status()), inline=True)
+    svc.serve(k.twin("status"), lambda q: encode(twin.status(dict(svc.rejects.counts))), inline=True)
     svc.token(k.alive("twin", "twin"))
     svc.ready()
     log.info("digital twin ready")

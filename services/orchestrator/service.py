@@ -529,8 +529,8 @@ class Orchestrator:
             agent_states=AgentStatesView(lost=pt.lost_states, restored_from_backup=pt.restored_states),
             mode=self.settings.mode, twin=bus.twin, jobs=self.job_list(),
             detector=DetectorView.model_validate(self.detector.state()), outputs_written=self.outputs_written,
-            rejected_payloads=dict(self.link.rejects.counts), ledger=self.ledger.view(),
-            status_age_s=round(age, 3),
+            rejected_payloads=dict(self.link.rejects.counts), pt_rejected_payloads=pt.rejected_payloads,
+            ledger=self.ledger.view(), status_age_s=round(age, 3),
         )  # fmt: skip
 
     def start(self) -> None:

@@ -113,6 +113,9 @@ class StatusView(BaseModel):
     detector: DetectorView
     outputs_written: bool = Field(description="the run's output files are complete")
     rejected_payloads: dict[str, int] = Field(description="per key, payloads refused as malformed")
+    pt_rejected_payloads: dict[str, int] = Field(description="per key, requests and replies the PT refused "
+                                                             "(malformed, or from a session that does not answer "
+                                                             "for that host or RSU); the twin's are in `twin`")
     ledger: LedgerView
     status_age_s: float = Field(description="how long ago the PT gave the clock and fleet shown")
 

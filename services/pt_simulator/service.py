@@ -53,12 +53,14 @@ from proto.messages import (
 )
 from services.common import (
     REJECTED,
+    UNEXPECTED_REPLIER,
     RemoteError,
     RouterLost,
     Service,
     add_common_args,
     query_payload,
     refuse_unsupported,
+    replier_of,
     set_log_context,
     setup_logging,
 )
@@ -192,8 +194,9 @@ class PhysicalTwin:
 
         layout = Layout.of(self.sc)
         blobs = dict(self.placement.departed)
-        for vid in self.placement.host_of:
-            got = self.svc.request(self.keys.agent_state(vid), None, None, timeout=self.settings.agent_state_timeout_s)
+        for vid, host in self.placement.host_of.items():
+            got = self.svc.request(self.keys.agent_state(vid), None, None, timeout=self.settings.agent_state_timeout_s,
+                                   replier=self.keys.host(host))
             if got:
                 blobs[vid] = got[0]
         agents = {vid: decode_agent_blob(b, layout)[2] for vid, b in blobs.items()}
@@ -210,6 +213,7 @@ class PhysicalTwin:
             return  # the previous one is still arriving
         self._next_backup_t = self.world.t + every
         replies = self.svc.start_request(self.keys.agent_state_all, None, timeout=self.settings.backup_timeout_s)
+        holders = self._sessions({vid: self.keys.host(h) for vid, h in self.placement.host_of.items()})
         layout = Layout.of(self.sc)
 
         def collect() -> None:
@@ -219,6 +223,10 @@ class PhysicalTwin:
                     continue
                 key = str(reply.ok.key_expr)
                 vid = key.split("/")[-2]
+                if replier_of(reply) != holders.get(vid):  # only the host that held it when asked
+                    self.svc.rejects.reject(key, f"{UNEXPECTED_REPLIER}: a backup from session {replier_of(reply)}, "
+                                                 "not its host's")
+                    continue
                 blob = reply.ok.payload.to_bytes()
                 try:  # a blob that would not restore must not replace the last good one
                     decode_agent_blob(blob, layout, expect_agent=vid)
@@ -313,8 +321,14 @@ class PhysicalTwin:
             server_rate_hz=s.server_rate_hz.tolist(), server_load_cycles=s.server_load_cycles.tolist(),
             vehicles=[VehicleState(**v.__dict__) for v in s.vehicles], arrival_mean_s=s.arrival_mean_s,
             weights=s.weights, demand_multiplier=s.demand_multiplier, data_multiplier=s.data_multiplier,
-            speed_factor=s.speed_factor,
+            speed_factor=s.speed_factor, agent_sessions=self._sessions(
+                {vid: self.keys.host(h) for vid, h in self.placement.host_of.items()}),
+            server_sessions=[self.svc.repliers.session_of(self.keys.rsu(j)) for j in range(self.sc.n_servers)],
         )  # fmt: skip
+
+    def _sessions(self, names: dict) -> dict:
+        """{k: the session bound to names[k]} for every bound name (services.common.Repliers)."""
+        return {k: z for k, name in names.items() if (z := self.svc.repliers.session_of(name)) is not None}
 
     def _announce_phase(self) -> None:
         w = self.world
@@ -546,6 +560,8 @@ def main(argv: list[str] | None = None) -> int:
     pt = PhysicalTwin(svc, settings, info, world, preset)
     svc.session.declare_queryable(svc.keys.pt_control, pt.on_control)
     svc.session.declare_queryable(svc.keys.pt_snapshot, pt.on_control)
+    svc.watch_claims("host")  # before their presence: a host's or an RSU's session is known when it joins
+    svc.watch_claims("rsu")
     svc.session.liveliness().declare_subscriber(svc.keys.alive_all("host"), pt.on_host_token, history=True)
     svc.token(svc.keys.alive("pt", "pt"))
     svc.ready(heartbeat=False)  # its tick loop beats (services.common.Service.beat)

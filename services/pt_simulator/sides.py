@@ -67,13 +67,15 @@ class ZenohHosts:
         self.svc, self.keys, self.timeouts = svc, svc.keys, timeouts
 
     def assign(self, host: str, msg: Assign) -> Ack:
-        acks = self.svc.request(self.keys.host_assign(host), msg, Ack, timeout=self.timeouts.host_s)
+        acks = self.svc.request(self.keys.host_assign(host), msg, Ack, timeout=self.timeouts.host_s,
+                                replier=self.keys.host(host))
         if not acks:
             raise RemoteError(f"{self.keys.host_assign(host)}: no answer")
         return acks[0]
 
     def release(self, host: str, msg: Release) -> Released | None:
-        got = self.svc.request(self.keys.host_release(host), msg, Released, timeout=self.timeouts.release_s)
+        got = self.svc.request(self.keys.host_release(host), msg, Released, timeout=self.timeouts.release_s,
+                               replier=self.keys.host(host))
         return got[0] if got else None
 
     def release_many(self, host: str, msgs: list[Release]) -> dict[str, Released]:
@@ -82,7 +84,7 @@ class ZenohHosts:
         out = {}
         for vid, replies in calls.items():
             try:
-                got = self.svc.collect(key, replies, Released)
+                got = self.svc.collect(key, replies, Released, replier=self.keys.host(host))
             except RemoteError as exc:
                 log.warning("release of %s from %s failed: %s", vid, host, exc)
                 continue
@@ -157,7 +159,7 @@ class ZenohAgents:
         for h, replies in calls.items():
             key = self.keys.host_decide(h)
             try:
-                for reply in self.svc.collect(key, replies, DecideReply):
+                for reply in self.svc.collect(key, replies, DecideReply, replier=self.keys.host(h)):
                     self._check(key, reply, [int(due.task_ids[i]) for i in by_host[h]])
                     decisions.update({d.task_id: d for d in reply.decisions})
             except RemoteError as exc:
@@ -204,7 +206,7 @@ class ZenohAgents:
         silent = []
         for h, replies in calls.items():
             try:
-                if not self.svc.collect(self.keys.host_outcome(h), replies, Ack):
+                if not self.svc.collect(self.keys.host_outcome(h), replies, Ack, replier=self.keys.host(h)):
                     raise RemoteError("no answer")
             except RemoteError as exc:
                 log.warning("host %s: outcomes of tick %d: %s", h, batch.tick, exc, extra={"host": h})
@@ -279,7 +281,8 @@ class ZenohServers:
         tick, rate_hz, load = self.mirror(j)
         msg = RsuRestore(run_id=self.run_id, incarnation=self.incarnation, epoch=self._attempts[j], tick=tick,
                          rate_hz=rate_hz, load_cycles=load)
-        if not self.svc.request(self.keys.rsu_restore(j), msg, Ack, timeout=self.timeouts.rsu_restore_s):
+        if not self.svc.request(self.keys.rsu_restore(j), msg, Ack, timeout=self.timeouts.rsu_restore_s,
+                                replier=self.keys.rsu(j)):
             raise RemoteError(f"{self.keys.rsu_restore(j)}: no answer")
         self.epochs[j] = msg.epoch
         self.restores += 1
@@ -289,7 +292,8 @@ class ZenohServers:
         key = self.keys.rsu_event(server)
         try:
             if self.svc.request(key, RsuEvent(epoch=self.epochs[server], tick=tick, rate_hz=rate_hz,
-                                              reason=self.phase_name()), Ack, timeout=self.timeouts.rsu_s):
+                                              reason=self.phase_name()), Ack, timeout=self.timeouts.rsu_s,
+                                replier=self.keys.rsu(server)):
                 return
             exc: Exception = RemoteError("no answer")
         except RemoteError as err:
@@ -316,7 +320,7 @@ class ZenohServers:
         for j, replies in calls.items():
             key = self.keys.rsu_offload(j)
             try:
-                for reply in self.svc.collect(key, replies, OffloadReply):
+                for reply in self.svc.collect(key, replies, OffloadReply, replier=self.keys.rsu(j)):
                     if {r.task_id for r in reply.results} != {t.task_id for t in tasks[j]}:
                         self.svc.bad_reply(key, ProtoError("results are not this request's tasks"))
                     out[j] = ServerReply({r.task_id: r.compute_s for r in reply.results}, reply.load_cycles)

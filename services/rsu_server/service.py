@@ -188,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
         # microsecond handlers that never block: answered on Zenoh's callback thread, saving a thread hand-off
         # per query on the hot path (Zenoh delivers one query at a time per queryable)
         svc.serve(key, lambda q, t=request_type, f=answer: encode(f(decode(query_payload(q), t))), inline=True)
+    svc.claim("rsu", str(args.server))
     svc.token(keys.alive("rsu", str(args.server)))
     svc.ready()
     log.info("serving %s (answering once the PT restores it)", keys.rsu(args.server))

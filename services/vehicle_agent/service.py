@@ -276,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         if svc.stop.is_set():  # stopped before its time came: it never joined, so there is nothing to hand back
             svc.close()
             return 0
+    svc.claim("host", args.host_id)
     token = svc.session.liveliness().declare_token(keys.alive("host", args.host_id))
     log.info("host %s ready (capacity %s, policy %s)", args.host_id, args.capacity or "unlimited", info.policy)
     svc.ready()

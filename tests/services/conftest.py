@@ -18,3 +18,15 @@ def pair():
     client.close()
     server.close()
     router.close()
+
+
+@pytest.fixture()
+def trio():
+    """As `pair`, with a third Service, "rogue", on the same router (one role's credentials shared by two)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router(endpoint)
+    services = [Service(name, endpoint, "unit") for name in ("server", "rogue", "client")]
+    yield services
+    for svc in reversed(services):
+        svc.close()
+    router.close()

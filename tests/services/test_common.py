@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import pytest
-from helpers import ready
+from helpers import ready, wait_for
 
-from proto import ProtoError, encode
+from proto import ProtoError, RejectCounter, encode
 from proto.messages import Ack
-from services.common import BadReply, Rejected, RemoteError
+from services.common import UNEXPECTED_REPLIER, BadReply, Rejected, RemoteError, Repliers
 
 
 def test_a_malformed_reply_is_counted_under_the_repliers_key_and_raised(pair) -> None:
@@ -45,6 +45,65 @@ def test_an_error_reply_raises_remote_error_with_its_text(pair) -> None:
     with pytest.raises(Rejected, match="rejected: bad request"):
         client.request(server.keys.bench_echo(4), None, Ack, timeout=10)
     assert not client.rejects.counts and dict(server.rejects.counts) == {server.keys.bench_echo(4): 1}
+
+
+def test_replies_are_taken_only_from_the_session_that_answers_for_a_name(trio) -> None:
+    """Replies only from whom you asked: a host's name is bound to the session that claimed it first; a second
+    session claiming it and answering under the same keys (another holder of the host role) is counted and
+    dropped, its error replies too (never an abort of the collection); a name nobody claimed goes to the one
+    session that alone answers for it, to neither when two do; a wildcard collection takes each reply only from
+    the session of the name its key gives."""
+    server, rogue, client = trio
+    k = client.keys
+    decide, outcome, status_all = k.host_decide("h1"), k.host_outcome("h1"), k.rsu_status_all
+
+    def fails(q):
+        raise RuntimeError("forged failure")
+
+    server.serve(decide, lambda q: encode(Ack(ok=True)))
+    server.serve(outcome, lambda q: encode(Ack(ok=True)))
+    server.serve(k.rsu_status(0), lambda q: encode(Ack(ok=True)))
+    server.serve(k.host_decide("h2"), lambda q: encode(Ack(ok=True)))
+    client.watch_claims("host")
+    server.claim("host", "h1")
+    ready(server, client)
+    server_zid, rogue_zid = str(server.session.info.zid()), str(rogue.session.info.zid())
+    wait_for(lambda: client.repliers.bound(k.root) == {k.host("h1"): server_zid}, 10, "h1's claim")
+
+    rogue.serve(f"{k.root}/host/*/decide", lambda q: encode(Ack(ok=False, error="forged")))
+    rogue.serve(outcome, fails)
+    rogue.serve(k.rsu_status(0), lambda q: encode(Ack(ok=False, error="forged")))
+    rogue.claim("host", "h1")
+    rogue.token(k.alive("unit", "rogue"))
+    client.wait_alive(k.alive_all("unit"), 2, timeout=10)
+    rogue_claim = k.claim("host", "h1", rogue_zid)
+    wait_for(lambda: client.rejects.counts[rogue_claim] == 1, 10, "the second claim, counted")
+    assert client.request(decide, None, Ack, timeout=10, replier=k.host("h1")) == [Ack(ok=True)]
+    assert client.request(outcome, None, Ack, timeout=10, replier=k.host("h1")) == [Ack(ok=True)]
+    assert client.repliers.bound(k.root) == {k.host("h1"): server_zid}
+    assert client.rejects.reasons() == {(rogue_claim, UNEXPECTED_REPLIER): 1, (decide, UNEXPECTED_REPLIER): 1,
+                                        (outcome, UNEXPECTED_REPLIER): 1}
+
+    h2 = k.host_decide("h2")  # nobody claims h2 and two sessions answer for it: neither is taken
+    assert client.request(h2, None, Ack, timeout=10, replier=k.host("h2")) == [] and client.rejects.counts[h2] == 2
+
+    client.repliers.told({k.rsu(0): server_zid}, f"{k.root}/rsu/")  # as the twin hears it from the PT
+    by_key = lambda r: None if r.ok is None else str(r.ok.key_expr).rsplit("/", 1)[0]  # noqa: E731
+    assert client.request(status_all, None, Ack, timeout=10, replier=by_key) == [Ack(ok=True)]
+    assert client.rejects.counts[status_all] == 1
+
+
+def test_the_oldest_standing_claim_holds_a_name_and_the_next_takes_it_when_it_goes() -> None:
+    """A restarted host's new session claims its name while the old session's claim still stands (until its
+    lease ends): the new one waits, counted, and takes the name when the old claim goes."""
+    repliers = Repliers(RejectCounter("unit"))
+    repliers.claimed("claim/old", "host/h1", "a1", True)
+    repliers.claimed("claim/new", "host/h1", "b2", True)
+    assert repliers.session_of("host/h1") == "a1" and dict(repliers.rejects.counts) == {"claim/new": 1}
+    repliers.claimed("claim/old", "host/h1", "a1", False)
+    assert repliers.session_of("host/h1") == "b2"
+    repliers.claimed("claim/new", "host/h1", "b2", False)
+    assert repliers.session_of("host/h1") is None
 
 
 def test_the_ready_file_ages_while_the_worker_is_stuck(monkeypatch, tmp_path) -> None:

@@ -499,6 +499,105 @@ def test_a_hostile_client_cannot_connect_or_change_the_run(tmp_path: Path) -> No
     assert processes_of(dep) == []
 
 
+def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(tmp_path: Path) -> None:
+    """Replies only from whom you asked. Lockstep, learning agents with the twin's scheduled triggers and agent
+    backups; a client holding a vehicle host's credentials answers every host's assigns, decisions (every task to
+    RSU 1) and outcomes and every agent's state (a valid agent of its own, and an ok to every sync); one holding an
+    RSU's answers every RSU's status (an idle, fast server) and offloads (every task computed at once). The PT and
+    the twin take each reply only from the session that answers for its host, RSU or agent: every forged reply
+    is counted as such and dropped, and the run equals the in-process run bit for bit, its twin jobs too."""
+    from collections import Counter
+
+    from proto import encode, encode_agent_blob
+    from proto.messages import (
+        Ack,
+        DecideReply,
+        DecideRequest,
+        Decision,
+        OffloadReply,
+        OffloadRequest,
+        OffloadResult,
+        RsuStatus,
+        RsuStatusRequest,
+    )
+    from services.common import query_payload
+    from twinloop.agent import AgentPool
+
+    scale, seed = 0.05, 6
+    spec = parse_method("dt-k1")
+    sc = load_scenario("reference").scaled(scale)
+    port, cfg = manual_stack(tmp_path, "it-impostor", policy=spec.policy, learning=spec.learning, seed=seed,
+                             orchestrator_mode="scheduled", k=spec.k, backup_every_s=5.0)
+    pool = AgentPool(sc.agent, sc.state_dim, sc.n_actions, capacity=1)
+    pool.add("impostor", seed=99)
+    forged, layout = pool.export_state("impostor"), Layout.of(sc)
+    answered: Counter[str] = Counter()
+
+    def forging(kind: str, reply):
+        def handler(q) -> bytes:
+            answered[kind] += 1
+            return reply(q)
+        return handler
+
+    def decisions(q) -> bytes:
+        tasks = decode(query_payload(q), DecideRequest).tasks
+        return encode(DecideReply(decisions=[Decision(vid=t.vid, task_id=t.task_id, action=1) for t in tasks]))
+
+    def agent(q) -> bytes:
+        vid = str(q.key_expr).split("/")[-2]
+        return encode(Ack(ok=True)) if q.payload is not None else encode_agent_blob(vid, 0, forged, layout)
+
+    def offloads(j: int):
+        def reply(q) -> bytes:
+            req = decode(query_payload(q), OffloadRequest)
+            return encode(OffloadReply(server=j, tick=req.tick, load_cycles=0.0,
+                                       results=[OffloadResult(task_id=t.task_id, compute_s=0.0) for t in req.tasks]))
+        return reply
+
+    with Stack(cfg) as stack:
+        host, rsu = (Service(f"impostor-{role}", stack.endpoint, cfg.deployment, stack.credentials(role))
+                     for role in ("host", "rsu"))
+        try:
+            k = host.keys
+            host.serve(f"{k.root}/host/*/assign", forging("assign", lambda q: encode(Ack(ok=True))))
+            host.serve(f"{k.root}/host/*/decide", forging("decide", decisions))
+            host.serve(f"{k.root}/host/*/outcome", forging("outcome", lambda q: encode(Ack(ok=True))))
+            host.serve(k.agent_state_all, forging("agent", agent))
+            for j in range(sc.n_servers):
+                rsu.serve(k.rsu_status(j), forging("status", lambda q, j=j: encode(RsuStatus(
+                    server=j, tick=decode(query_payload(q), RsuStatusRequest).tick, rate_hz=1e12, load_cycles=0.0))))
+                rsu.serve(k.rsu_offload(j), forging("offload", offloads(j)))
+            wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 400, "the run end", step=0.5)
+            probe = Service("probe", stack.endpoint, cfg.deployment, stack.credentials("orchestrator"))
+            twin_rejected = probe.request(k.twin("status"), None, TwinStatus, timeout=10)[0].rejected_payloads
+            probe.close()
+        finally:
+            host.close()
+            rsu.close()
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert meta["incomplete"] is None and meta["ledger"]["unaccounted"] == 0
+    pt_rejected = meta["pt"]["rejected_payloads"]
+
+    def counted(counts: dict[str, int], suffix: str) -> int:
+        return sum(n for key, n in counts.items() if key.endswith(suffix))
+
+    assert min(answered[kind] for kind in ("decide", "outcome", "agent", "status", "offload")) > 0, answered
+    assert counted(pt_rejected, "/decide") == answered["decide"] and counted(pt_rejected, "/outcome") == answered["outcome"]
+    assert counted(pt_rejected, "/offload") == answered["offload"] and counted(pt_rejected, "/assign") == answered["assign"]
+    assert counted(twin_rejected, "/rsu/*/status") == answered["status"]
+    pt_agents, twin_agents = counted(pt_rejected, "/state"), counted(twin_rejected, "/state")  # backups; snapshots, syncs
+    assert pt_agents > 0 and twin_agents > 0 and pt_agents + twin_agents <= answered["agent"]
+    ref = run_method(sc, spec, seed, scale, tmp_path / "ref")
+    ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
+    assert meta["ledger"]["completed"] == len(ref.records) > 300
+    assert list(ours["task_id"]) == [r.task_id for r in ref.records]
+    assert list(ours["action"]) == [r.action for r in ref.records]
+    assert list(ours["latency_s"]) == [r.latency_s for r in ref.records]
+    assert [(e["kind"], e["time_s"]) for e in meta["events"]] == \
+        [(e["kind"], e["time_s"]) for e in ref.events if e["kind"] != "skipped"]
+    assert all(j["state"] == "synced" and j["twin"]["rejected_agents"] == 0 for j in meta["jobs"]) and meta["jobs"]
+
+
 def _rss_mb(dep: str) -> dict[str, float]:
     """Resident memory of every process of the deployment, by its command's module and last argument."""
     out = {}

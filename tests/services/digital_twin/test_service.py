@@ -11,10 +11,10 @@ import pytest
 import torch
 from helpers import grid_scenario
 
-from proto import ProtoError, decode_agent_blob, encode_agent_blob
+from proto import ProtoError, RejectCounter, decode_agent_blob, encode_agent_blob
 from proto.keys import Keys
 from proto.messages import Ack, RsuStatus, TwinJob, TwinJobRequest, TwinTrigger, VehicleState, WorldSnapshot
-from services.common import RemoteError
+from services.common import RemoteError, Repliers
 from services.digital_twin.service import DigitalTwin, TwinSettings, ZenohTwinTransport
 from twinloop.engine import Engine, Snapshot
 from twinloop.layout import Layout
@@ -191,12 +191,23 @@ def test_settings_from_flags() -> None:
 
 
 class WindowedService:
-    """The parts of a Service the twin's transport uses: requests answered at collect, the most in flight kept."""
+    """The parts of a Service the twin's transport uses: requests answered at collect, the most in flight kept;
+    the PT's world names host session "a1" for every agent."""
 
     def __init__(self) -> None:
         self.keys = Keys("d")
         self.in_flight = self.most_in_flight = 0
         self.sent: list[str] = []
+        self.repliers = Repliers(RejectCounter("d"))
+        self.named: list[str | None] = []  # the replier each collection takes replies from
+
+    def request(self, key: str, msg, reply_type, timeout: float):
+        self.sent.append(key)
+        vids = [f"v{i}" for i in range(10)]
+        return [WorldSnapshot(time_s=0.0, tick=0, phase=0, server_xy=[[0.0, 0.0]], server_rate_hz=[1e9],
+                              server_load_cycles=[0.0], vehicles=[], arrival_mean_s=1.0, weights=[1.0],
+                              demand_multiplier=1.0, data_multiplier=1.0, speed_factor=1.0,
+                              agent_sessions=dict.fromkeys(vids, "a1"), server_sessions=["b2"])]
 
     def publisher(self, key: str):
         return None
@@ -208,8 +219,9 @@ class WindowedService:
         self.sent.append(key)
         return key, msg
 
-    def collect(self, key: str, call, reply_type) -> list:
+    def collect(self, key: str, call, reply_type, replier=None) -> list:
         self.in_flight -= 1
+        self.named.append(replier)
         return [b"blob:" + key.encode()] if reply_type is None else [Ack(ok=True)]
 
 
@@ -227,7 +239,11 @@ def test_snapshot_and_sync_keep_at_most_a_window_of_agents_in_flight() -> None:
     applied: dict[str, bool] = {}
     transport.push_blobs(iter(blobs), applied)
     assert applied == {vid: True for vid in vids}
-    assert svc.most_in_flight == 4 and len(svc.sent) == 20
+    assert svc.most_in_flight == 4 and len(svc.sent) == 21 and svc.sent[10] == svc.keys.pt_snapshot
+    # every blob and every sync acknowledgement is taken only from the session the PT's world names for it
+    assert svc.named == [svc.keys.agent_state(v) for v in vids] * 2
+    assert svc.repliers.bound(svc.keys.root) == {**{svc.keys.agent_state(v): "a1" for v in vids},
+                                                 svc.keys.rsu(0): "b2"}
 
 
 def test_a_cancelled_job_stops_training_frees_its_state_and_the_next_job_runs(phi) -> None:

@@ -8,7 +8,7 @@ import threading
 import numpy as np
 import pytest
 
-from proto import Keys
+from proto import Keys, RejectCounter
 from proto.messages import (
     Ack,
     DecideReply,
@@ -18,7 +18,7 @@ from proto.messages import (
     OffloadResult,
     RsuRestore,
 )
-from services.common import BadReply, Rejected, RemoteError
+from services.common import BadReply, Rejected, RemoteError, Repliers
 from services.pt_simulator.sides import RsuLost, SideTimeouts, ZenohAgents, ZenohServers
 from services.rsu_server.service import RsuServer
 from twinloop.servers import Offload, ServerInputError, ServerQueue
@@ -35,19 +35,22 @@ class FakeService:
         self.answer = answer
         self.sent: list[tuple[str, object]] = []
         self.bad: list[str] = []
+        self.repliers = Repliers(RejectCounter("unit"))
+        self.named: dict[str, str | None] = {}  # key -> the replier its last collection took replies from
 
     def start_request(self, key, msg, timeout=30.0):
         self.sent.append((key, msg))
         return key, msg
 
-    def collect(self, key, replies, reply_type):
+    def collect(self, key, replies, reply_type, replier=None):
+        self.named[key] = replier
         got = self.answer(*replies)
         if isinstance(got, Exception):
             raise got
         return [] if got is None else [got]
 
-    def request(self, key, msg, reply_type, timeout=30.0):
-        return self.collect(key, self.start_request(key, msg, timeout), reply_type)
+    def request(self, key, msg, reply_type, timeout=30.0, replier=None):
+        return self.collect(key, self.start_request(key, msg, timeout), reply_type, replier)
 
     def bad_reply(self, key, exc):
         self.bad.append(key)
@@ -96,6 +99,7 @@ def test_decisions_come_back_in_task_order_and_a_silent_host_is_replaced() -> No
     assert out.local_compute_s.tolist() == [0.25] * 3
     asked_b = [m for k, m in svc.sent if "/host/b/" in k]
     assert [[t.vid for t in m.tasks] for m in asked_b] == [["v1"], ["v0", "v2"]]  # decided again on b
+    assert svc.named == {k.host_decide(h): k.host(h) for k in [svc.keys] for h in "ab"}  # each from its host only
 
 
 def test_a_reply_that_is_not_the_requests_tasks_is_counted_and_the_tick_fails() -> None:
