@@ -21,7 +21,17 @@ import pytest
 from helpers import http, status, wait_for
 
 from proto import decode_agent_blob, encode
-from proto.messages import Control, RunInfo
+from proto.messages import (
+    Control,
+    DecideReply,
+    Done,
+    Held,
+    Hold,
+    Release,
+    RsuStatusRequest,
+    RunInfo,
+    TickMetrics,
+)
 from services.common import Credentials, Service
 from services.launcher import free_port
 from services.router.credentials import write_credentials
@@ -152,8 +162,12 @@ def test_up_serves_rest_and_places_vehicles(deployment: Deployment) -> None:
 def test_the_router_lets_in_only_the_services_each_with_its_own_rules(deployment: Deployment) -> None:
     """The deployment's router (its configuration from `make secrets`): it speaks only TLS (a plain TCP client
     does not get in); a client without credentials, or with a wrong password, or that does not know the
-    deployment's certificate authority cannot connect through the published port; one with a vehicle host's
-    credentials is refused what a host may not do (stop the run, read an agent), and the run goes on."""
+    deployment's certificate authority cannot connect through the published port. A client with a vehicle
+    host's credentials tries every one-message attack outside a host's rules (stop the run, set the temperature,
+    read or overwrite an agent, release a vehicle, drain an RSU, ask a host to decide, read Phi; forge the run's
+    end, a hold and a tick's metrics): the router drops each; then it answers every host's decisions and every
+    agent's state as a second host would: the PT counts each such reply as from a session that does not answer
+    for that host and drops it. The run goes on with its hosts, nothing malformed reached a service."""
     ca = deployment.credentials("pt").ca_file
     attempts = [(deployment.endpoint, None), (deployment.endpoint, Credentials("pt", "not-its-password", ca)),
                 (deployment.endpoint, Credentials("pt", deployment.credentials("pt").password)),  # no CA
@@ -161,15 +175,32 @@ def test_the_router_lets_in_only_the_services_each_with_its_own_rules(deployment
     for endpoint, credentials in attempts:
         with pytest.raises(RuntimeError, match="cannot reach the Zenoh router"):
             Service("stranger", endpoint, "default", credentials, connect_timeout_s=3)
-    before = status(deployment.port)["clock"]["t"]
+    before = status(deployment.port)
+    run_id, hosts = before["ledger"]["run_id"], sorted(before["hosts"])
     host = deployment.client("host")
+    k = host.keys
     try:
-        for key, payload in ((host.keys.pt_control, encode(Control(op="stop"))), (host.keys.agent_state_all, None)):
-            assert list(host.session.get(key, payload=payload, timeout=3)) == [], f"{key} answered a host's query"
+        queries = [(k.pt_control, Control(op="stop")), (k.pt_control, Control(op="set_temperature", value=9.0)),
+                   (k.agent_state_all, None), (k.host_release(hosts[0]), Release(vid="veh0001", epoch=1, tick=1)),
+                   (k.rsu_status(0), RsuStatusRequest(tick=10**6)), (k.host_decide(hosts[0]), None),
+                   (k.pt_snapshot, None)]
+        for key, msg in queries:
+            replies = list(host.session.get(key, payload=None if msg is None else encode(msg), timeout=3))
+            assert replies == [], f"{key} answered a host's query"
+        for key, msg in [(k.pt_done, Done(run_id=run_id, tick=2, t=1.0, tasks=0)),
+                         (k.pt_held, Held(run_id=run_id, tick=99, t=49.5, holds=[Hold(kind="trigger", job_id="x")])),
+                         (k.metrics_tasks, TickMetrics(run_id=run_id, tick=99999, t=1.0, tasks=[],
+                                                       generated_total=10**6, server_rate_hz=[1e9] * 16, vehicles=1))]:
+            host.session.put(key, encode(msg))
+        host.serve(f"{k.root}/host/*/decide", lambda q: encode(DecideReply(decisions=[])))
+        host.serve(k.agent_state_all, lambda q: b"forged")
+        wait_for(lambda: sum(n for key, n in status(deployment.port)["pt_rejected_payloads"].items()
+                             if key.endswith("/decide")) > 10, 60, "the PT dropping the forged decisions")
     finally:
         host.close()
-    wait_for(lambda: status(deployment.port)["clock"]["t"] > before + 5, 60, "the run going on")
-    assert status(deployment.port)["rejected_payloads"] == {}
+    after = wait_for(lambda: (s := status(deployment.port))["clock"]["t"] > before["clock"]["t"] + 5 and s, 60,
+                     "the run going on")
+    assert after["rejected_payloads"] == {} and sorted(after["hosts"]) == hosts and after["ledger"]["failed"] == 0
 
 
 def test_the_dashboard_is_served_from_the_orchestrators_image(deployment: Deployment) -> None:
