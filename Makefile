@@ -33,8 +33,8 @@ browser:
 			"the dashboard's browser test will skip outside CI"; fi; fi
 
 # The compose deployment's secrets: the REST token (mutating calls carry it as Authorization: Bearer), every
-# service's Zenoh password, a local certificate authority with the router's TLS certificate (openssl), and the
-# router's configuration (services/router/credentials.py). Written once, kept across runs; delete
+# service's Zenoh password, a local certificate authority with the router's TLS certificate and one client
+# certificate per role (openssl; mutual TLS), and the router's configuration (services/router/credentials.py). Written once, kept across runs; delete
 # secrets/rest_token or secrets/zenoh to rotate them (then `docker compose up -d` again). `make certs`: the same.
 certs: secrets
 secrets: secrets/rest_token $(STAMP)

@@ -31,6 +31,8 @@ x-core: &core
   environment: &env
     TWINLOOP_ZENOH: tls/router:7447   # explicit endpoint (multicast scouting does not cross Docker networks), TLS:
     TWINLOOP_ZENOH_CA_FILE: /run/secrets/zenoh_ca   # the router's certificate must come from this authority
+    TWINLOOP_ZENOH_KEY_FILE: /run/secrets/zenoh_key   # mutual TLS: the service's own certificate (common name:
+    TWINLOOP_ZENOH_CERT_FILE: /run/secrets/zenoh_cert  # its role), from the same authority
     TWINLOOP_DEPLOYMENT: ${TWINLOOP_DEPLOYMENT:-default}
     TWINLOOP_LOG: ${TWINLOOP_LOG:-INFO}
     # one JSON object a log line (time, level, service, run id, vehicle/host/RSU/job ids); readable with
@@ -79,7 +81,7 @@ services:
     <<: *core
     command: ["services.rsu_server", "--all"]
     environment: {<<: *env, TWINLOOP_ZENOH_USER: rsu, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_rsu}
-    secrets: [zenoh_rsu, zenoh_ca]
+    secrets: [zenoh_rsu, zenoh_ca, {source: zenoh_rsu_key, target: zenoh_key}, {source: zenoh_rsu_cert, target: zenoh_cert}]
 
   pt_simulator:
     <<: *core
@@ -103,7 +105,7 @@ services:
       - ${TWINLOOP_SCENARIO_DIR:-./scenarios}:/scenarios:ro   # TWINLOOP_SCENARIO=/scenarios/<file>.yaml
       - pt-checkpoint:/var/lib/twinloop/pt
     environment: {<<: *env, TWINLOOP_ZENOH_USER: pt, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_pt}
-    secrets: [zenoh_pt, zenoh_ca]
+    secrets: [zenoh_pt, zenoh_ca, {source: zenoh_pt_key, target: zenoh_key}, {source: zenoh_pt_cert, target: zenoh_cert}]
 
   vehicle_agent:              # scalable: docker compose up --scale vehicle_agent=N
     <<: *agent
@@ -113,7 +115,7 @@ services:
       TWINLOOP_CAPACITY: ${TWINLOOP_HOST_CAPACITY:-0}   # vehicles per container (0: no limit)
       TWINLOOP_ZENOH_USER: host
       TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_host
-    secrets: [zenoh_host, zenoh_ca]
+    secrets: [zenoh_host, zenoh_ca, {source: zenoh_host_key, target: zenoh_key}, {source: zenoh_host_cert, target: zenoh_cert}]
     stop_grace_period: 30s    # SIGTERM: hand every vehicle back with its agent state first
     deploy:
       replicas: ${TWINLOOP_VEHICLE_AGENTS:-2}
@@ -124,7 +126,7 @@ services:
     pull_policy: missing
     command: ["services.digital_twin"]
     environment: {<<: *env, TWINLOOP_ZENOH_USER: twin, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_twin}
-    secrets: [zenoh_twin, zenoh_ca]
+    secrets: [zenoh_twin, zenoh_ca, {source: zenoh_twin_key, target: zenoh_key}, {source: zenoh_twin_cert, target: zenoh_cert}]
 
   orchestrator:
     <<: *core
@@ -141,7 +143,7 @@ services:
       TWINLOOP_ALLOWED_HOSTS: ${TWINLOOP_ALLOWED_HOSTS:-}   # Host names to answer besides loopback's
       TWINLOOP_ZENOH_USER: orchestrator
       TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_orchestrator
-    secrets: [rest_token, zenoh_orchestrator, zenoh_ca]
+    secrets: [rest_token, zenoh_orchestrator, zenoh_ca, {source: zenoh_orchestrator_key, target: zenoh_key}, {source: zenoh_orchestrator_cert, target: zenoh_cert}]
     ports:
       - "${TWINLOOP_HTTP_BIND:-127.0.0.1}:${TWINLOOP_PORT:-8080}:8080"
     volumes:
@@ -157,8 +159,8 @@ services:
 secrets:
   rest_token:                 # `make secrets` (and `make images`) writes one; send it as Authorization: Bearer
     file: ${TWINLOOP_SECRETS_DIR:-./secrets}/rest_token
-  # Zenoh: the router's configuration, users and TLS certificate, one password per role, the certificate authority
-  # (`make secrets`: services.router.credentials)
+  # Zenoh: the router's configuration, users and TLS certificate, one password and one client certificate per role,
+  # the certificate authority (`make secrets`: services.router.credentials)
   zenoh_router: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/router.json5"}
   zenoh_users: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/users.txt"}
   zenoh_ca: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/ca.pem"}            # the local authority (make secrets)
@@ -169,6 +171,16 @@ secrets:
   zenoh_host: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/host"}
   zenoh_twin: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/twin"}
   zenoh_orchestrator: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/orchestrator"}
+  zenoh_pt_key: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/pt.key"}
+  zenoh_pt_cert: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/pt.pem"}
+  zenoh_rsu_key: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/rsu.key"}
+  zenoh_rsu_cert: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/rsu.pem"}
+  zenoh_host_key: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/host.key"}
+  zenoh_host_cert: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/host.pem"}
+  zenoh_twin_key: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/twin.key"}
+  zenoh_twin_cert: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/twin.pem"}
+  zenoh_orchestrator_key: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/orchestrator.key"}
+  zenoh_orchestrator_cert: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/orchestrator.pem"}
 
 volumes:
   results:                    # tasks.csv, table.md, plots, run.json of the run

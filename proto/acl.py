@@ -83,10 +83,11 @@ RULES: tuple[Rule, ...] = (
 )
 
 
-def router_access_control(deployment: str) -> dict:
+def router_access_control(deployment: str, certificates: bool = False) -> dict:
     """The router's `access_control` section for one deployment (`*`: every deployment on this router, as in
     compose): RULES for ingress, egress open to every role, everything else denied (a client with no known
-    username matches no subject)."""
+    username matches no subject). `certificates` (mutual TLS): a role's rules apply only to a session whose
+    username and certificate's common name are both that role."""
     root = f"{ROOT}/*" if deployment == "*" else Keys(deployment).root
     rules, policies = [], []
     for i, r in enumerate(RULES):
@@ -97,7 +98,8 @@ def router_access_control(deployment: str) -> dict:
                   "key_exprs": [f"{root}/**", f"{root}/**/{ADV}"]})
     policies.append({"rules": ["delivery"], "subjects": list(ROLES)})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": [{"id": role, "usernames": [role]} for role in ROLES], "policies": policies}
+            "subjects": [{"id": role, "usernames": [role], **({"cert_common_names": [role]} if certificates else {})}
+                         for role in ROLES], "policies": policies}
 
 
 def readme_table() -> str:

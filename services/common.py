@@ -99,16 +99,20 @@ MAX_WIRE_BYTES = AGENT_BLOB_BYTES + 2**20
 @dataclass(frozen=True)
 class Credentials:
     """A service's Zenoh identity (transport.auth.usrpwd): the username is its role in proto.acl's rules; on a
-    `tls/` endpoint, `ca_file` is the certificate authority the router's certificate must come from."""
+    `tls/` endpoint, `ca_file` is the certificate authority the router's certificate must come from, and
+    `key_file`/`certificate_file` the service's own certificate (mutual TLS: its common name is the role)."""
 
     user: str
     password: str
     ca_file: str | None = None
+    key_file: str | None = None
+    certificate_file: str | None = None
 
     @classmethod
     def from_env(cls) -> Credentials | None:
         """TWINLOOP_ZENOH_USER with TWINLOOP_ZENOH_PASSWORD_FILE (a compose secret) or TWINLOOP_ZENOH_PASSWORD, and
-        TWINLOOP_ZENOH_CA_FILE for TLS; None when no user is set (a router without authentication)."""
+        for TLS TWINLOOP_ZENOH_CA_FILE, TWINLOOP_ZENOH_KEY_FILE and TWINLOOP_ZENOH_CERT_FILE; None when no user is
+        set (a router without authentication)."""
         user = os.environ.get("TWINLOOP_ZENOH_USER")
         if not user:
             return None
@@ -116,18 +120,30 @@ class Credentials:
         password = Path(path).read_text().strip() if path else os.environ.get("TWINLOOP_ZENOH_PASSWORD", "")
         if not password:
             raise SystemExit(f"TWINLOOP_ZENOH_USER={user} needs TWINLOOP_ZENOH_PASSWORD_FILE or _PASSWORD")
-        return cls(user, password, os.environ.get("TWINLOOP_ZENOH_CA_FILE") or None)
+        key, certificate = os.environ.get("TWINLOOP_ZENOH_KEY_FILE") or None, os.environ.get("TWINLOOP_ZENOH_CERT_FILE") or None
+        if (key is None) != (certificate is None):
+            raise SystemExit("TWINLOOP_ZENOH_KEY_FILE and TWINLOOP_ZENOH_CERT_FILE go together")
+        return cls(user, password, os.environ.get("TWINLOOP_ZENOH_CA_FILE") or None, key, certificate)
+
+
+@dataclass(frozen=True)
+class RouterTls:
+    """The router's key and certificate, and the authority its clients' certificates must come from (mutual TLS)."""
+
+    key_file: str
+    certificate_file: str
+    client_ca_file: str
 
 
 @dataclass(frozen=True)
 class RouterSecurity:
     """What a router checks: the users allowed in (a file of `user:password` lines) and their access rules
-    (proto.acl.router_access_control), default deny; with `tls` (its key and certificate files), it speaks
-    nothing but TLS."""
+    (proto.acl.router_access_control), default deny; with `tls`, it speaks nothing but TLS and lets in only
+    clients with a certificate of its authority."""
 
     users_file: str
     access_control: dict
-    tls: tuple[str, str] | None = None
+    tls: RouterTls | None = None
 
 
 def zenoh_config(mode: str, endpoints: Iterable[str], listen: bool = False, credentials: Credentials | None = None,
@@ -153,13 +169,18 @@ def config_dict(mode: str, endpoints: Iterable[str], listen: bool, credentials: 
         cfg["transport"]["auth"] = {"usrpwd": {"user": credentials.user, "password": credentials.password}}
         if credentials.ca_file:
             cfg["transport"]["link"]["tls"] = {"root_ca_certificate": credentials.ca_file}
+        if credentials.certificate_file:
+            cfg["transport"]["link"].setdefault("tls", {}).update({
+                "enable_mtls": True, "connect_private_key": credentials.key_file,
+                "connect_certificate": credentials.certificate_file})
     if security is not None:
         cfg["transport"]["auth"] = {"usrpwd": {"dictionary_file": security.users_file}}
         cfg["access_control"] = security.access_control
         if security.tls is not None:
-            key, certificate = security.tls
             cfg["transport"]["link"]["protocols"] = ["tls"]
-            cfg["transport"]["link"]["tls"] = {"listen_private_key": key, "listen_certificate": certificate}
+            cfg["transport"]["link"]["tls"] = {
+                "listen_private_key": security.tls.key_file, "listen_certificate": security.tls.certificate_file,
+                "root_ca_certificate": security.tls.client_ca_file, "enable_mtls": True}
     return cfg
 
 

@@ -19,7 +19,7 @@ import subprocess
 from pathlib import Path
 
 from proto.acl import ROLES, router_access_control
-from services.common import RouterSecurity, router_config
+from services.common import RouterSecurity, RouterTls, router_config
 
 SECRETS_MOUNT = "/run/secrets"  # where compose mounts its secrets in a container
 LISTEN = "tls/0.0.0.0:7447"
@@ -31,25 +31,35 @@ def _openssl(*args: str) -> None:
     subprocess.run(["openssl", *args], check=True, capture_output=True, text=True)
 
 
+def _issue(out: Path, name: str, names: str, usage: str) -> None:
+    """name.key and name.pem, a P-256 certificate with common name `name` from the local authority."""
+    (out / f"{name}.ext").write_text(f"subjectAltName={names}\nbasicConstraints=CA:FALSE\n"
+                                     f"keyUsage=digitalSignature\nextendedKeyUsage={usage}\n")
+    _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout",
+             str(out / f"{name}.key"), "-out", str(out / f"{name}.csr"), "-subj", f"/CN={name}")
+    _openssl("x509", "-req", "-in", str(out / f"{name}.csr"), "-CA", str(out / "ca.pem"), "-CAkey", str(out / "ca.key"),
+             "-CAcreateserial", "-out", str(out / f"{name}.pem"), "-days", CERT_DAYS, "-extfile", str(out / f"{name}.ext"))
+    for leftover in (f"{name}.csr", f"{name}.ext", "ca.srl"):
+        (out / leftover).unlink(missing_ok=True)
+    for suffix in ("key", "pem"):  # read by the containers' unprivileged users; the folder keeps others out
+        (out / f"{name}.{suffix}").chmod(0o644)
+
+
 def write_certificates(out: Path) -> None:
-    """A local certificate authority and the router's certificate from it (P-256 keys), unless they exist."""
+    """A local certificate authority, the router's certificate and one client certificate per role (common
+    name: the role; mutual TLS) from it (P-256 keys), unless they exist."""
     if not (out / "ca.pem").exists():
         _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout",
                  str(out / "ca.key"), "-out", str(out / "ca.pem"), "-days", CERT_DAYS, "-subj", "/CN=twinloop-ca")
-        (out / "router.pem").unlink(missing_ok=True)  # a new authority: the router needs a certificate from it
+        for name in ("router", *ROLES):  # a new authority: every certificate must come from it
+            (out / f"{name}.pem").unlink(missing_ok=True)
     if not (out / "router.pem").exists():
-        (out / "router.ext").write_text(f"subjectAltName={ROUTER_NAMES}\nbasicConstraints=CA:FALSE\n"
-                                        "keyUsage=digitalSignature\nextendedKeyUsage=serverAuth\n")
-        _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout",
-                 str(out / "router.key"), "-out", str(out / "router.csr"), "-subj", "/CN=router")
-        _openssl("x509", "-req", "-in", str(out / "router.csr"), "-CA", str(out / "ca.pem"), "-CAkey",
-                 str(out / "ca.key"), "-CAcreateserial", "-out", str(out / "router.pem"), "-days", CERT_DAYS,
-                 "-extfile", str(out / "router.ext"))
-        for leftover in ("router.csr", "router.ext", "ca.srl"):
-            (out / leftover).unlink(missing_ok=True)
+        _issue(out, "router", ROUTER_NAMES, "serverAuth")
+    for role in ROLES:
+        if not (out / f"{role}.pem").exists():
+            _issue(out, role, f"DNS:{role}", "clientAuth")
     (out / "ca.key").chmod(0o600)
-    for name in ("ca.pem", "router.pem", "router.key"):  # read by the containers' unprivileged users
-        (out / name).chmod(0o644)
+    (out / "ca.pem").chmod(0o644)
 
 
 def write_credentials(directory: Path) -> Path:
@@ -66,8 +76,9 @@ def write_credentials(directory: Path) -> Path:
         passwords[role] = path.read_text().strip()
     (out / "users.txt").write_text("".join(f"{role}:{passwords[role]}\n" for role in ROLES))
     write_certificates(out)
-    security = RouterSecurity(f"{SECRETS_MOUNT}/zenoh_users", router_access_control("*"),
-                              tls=(f"{SECRETS_MOUNT}/zenoh_router_key", f"{SECRETS_MOUNT}/zenoh_router_cert"))
+    security = RouterSecurity(f"{SECRETS_MOUNT}/zenoh_users", router_access_control("*", certificates=True),
+                              tls=RouterTls(f"{SECRETS_MOUNT}/zenoh_router_key", f"{SECRETS_MOUNT}/zenoh_router_cert",
+                                            f"{SECRETS_MOUNT}/zenoh_ca"))
     (out / "router.json5").write_text(json.dumps(router_config([LISTEN], security), indent=1) + "\n")
     for name in ("users.txt", "router.json5"):
         (out / name).chmod(0o644)

@@ -15,6 +15,7 @@ import subprocess
 import time
 import urllib.request
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -87,7 +88,8 @@ class Deployment:
     def credentials(self, role: str) -> Credentials:
         """A role's Zenoh credentials, as `make secrets` wrote them for the deployment's services (with its CA)."""
         zenoh_dir = self.secrets / "zenoh"
-        return Credentials(role, (zenoh_dir / role).read_text().strip(), str(zenoh_dir / "ca.pem"))
+        return Credentials(role, (zenoh_dir / role).read_text().strip(), str(zenoh_dir / "ca.pem"),
+                           str(zenoh_dir / f"{role}.key"), str(zenoh_dir / f"{role}.pem"))
 
     def client(self, role: str = "twin", **kw) -> Service:
         """A client of the deployment's router through its published port, with a role's credentials."""
@@ -162,21 +164,31 @@ def test_up_serves_rest_and_places_vehicles(deployment: Deployment) -> None:
 def test_the_router_lets_in_only_the_services_each_with_its_own_rules(deployment: Deployment) -> None:
     """The deployment's router (its configuration from `make secrets`): it speaks only TLS (a plain TCP client
     does not get in); a client without credentials, or with a wrong password, or that does not know the
-    deployment's certificate authority cannot connect through the published port. A client with a vehicle
+    deployment's certificate authority, or that has no certificate of its own from it (mutual TLS) cannot
+    connect through the published port; one with the PT's password and a host's certificate gets none of the PT's
+    rules (a role's rules need its password and its certificate). A client with a vehicle
     host's credentials tries every one-message attack outside a host's rules (stop the run, set the temperature,
     read or overwrite an agent, release a vehicle, drain an RSU, ask a host to decide, read Phi; forge the run's
     end, a hold and a tick's metrics): the router drops each; then it answers every host's decisions and every
     agent's state as a second host would: the PT counts each such reply as from a session that does not answer
     for that host and drops it. The run goes on with its hosts, nothing malformed reached a service."""
-    ca = deployment.credentials("pt").ca_file
-    attempts = [(deployment.endpoint, None), (deployment.endpoint, Credentials("pt", "not-its-password", ca)),
-                (deployment.endpoint, Credentials("pt", deployment.credentials("pt").password)),  # no CA
-                (f"tcp/127.0.0.1:{deployment.zenoh_port}", deployment.credentials("pt"))]
+    pt = deployment.credentials("pt")
+    attempts = [(deployment.endpoint, None), (deployment.endpoint, replace(pt, password="not-its-password")),
+                (deployment.endpoint, replace(pt, ca_file=None)),  # it does not know the authority
+                (deployment.endpoint, replace(pt, key_file=None, certificate_file=None)),  # no certificate of its own
+                (f"tcp/127.0.0.1:{deployment.zenoh_port}", pt)]
     for endpoint, credentials in attempts:
         with pytest.raises(RuntimeError, match="cannot reach the Zenoh router"):
             Service("stranger", endpoint, "default", credentials, connect_timeout_s=3)
     before = status(deployment.port)
     run_id, hosts = before["ledger"]["run_id"], sorted(before["hosts"])
+    host_certificate = deployment.credentials("host")
+    mixed = Service("mixed", deployment.endpoint, "default", replace(
+        pt, key_file=host_certificate.key_file, certificate_file=host_certificate.certificate_file))
+    try:  # the PT's own rules would let this query reach the host (which refuses an empty decide)
+        assert list(mixed.session.get(mixed.keys.host_decide(hosts[0]), timeout=3)) == []
+    finally:
+        mixed.close()
     host = deployment.client("host")
     k = host.keys
     try:

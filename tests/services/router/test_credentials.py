@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 from pathlib import Path
 
+import pytest
+
 from proto.acl import ROLES
-from services.router.credentials import main
+from services.router.credentials import main, write_credentials
 
 
 def test_credentials_are_written_once_and_the_router_takes_each_role(tmp_path: Path) -> None:
@@ -22,15 +25,69 @@ def test_credentials_are_written_once_and_the_router_takes_each_role(tmp_path: P
     assert config["transport"]["auth"]["usrpwd"] == {"dictionary_file": "/run/secrets/zenoh_users"}
     link = config["transport"]["link"]
     assert link["protocols"] == ["tls"] and link["tls"] == {"listen_private_key": "/run/secrets/zenoh_router_key",
-                                                            "listen_certificate": "/run/secrets/zenoh_router_cert"}
+                                                            "listen_certificate": "/run/secrets/zenoh_router_cert",
+                                                            "root_ca_certificate": "/run/secrets/zenoh_ca",
+                                                            "enable_mtls": True}  # clients need the CA's certificate
     names = subprocess.run(["openssl", "x509", "-in", str(out / "router.pem"), "-noout", "-ext", "subjectAltName"],
                            capture_output=True, text=True, check=True).stdout
     assert "DNS:router" in names and "IP Address:127.0.0.1" in names  # compose's name, the published port
-    assert subprocess.run(["openssl", "verify", "-CAfile", str(out / "ca.pem"), str(out / "router.pem")],
-                          capture_output=True).returncode == 0
+    for name in ("router", *ROLES):
+        assert subprocess.run(["openssl", "verify", "-CAfile", str(out / "ca.pem"), str(out / f"{name}.pem")],
+                              capture_output=True).returncode == 0, name
+    for role in ROLES:  # a role's certificate names the role: the router's rules need it and the password
+        subject = subprocess.run(["openssl", "x509", "-in", str(out / f"{role}.pem"), "-noout", "-subject"],
+                                 capture_output=True, text=True, check=True).stdout
+        assert subject.strip().endswith(f"CN = {role}"), subject
+    assert all(s["cert_common_names"] == s["usernames"] for s in config["access_control"]["subjects"])
     assert (out / "ca.key").stat().st_mode & 0o777 == 0o600
     assert config["access_control"]["default_permission"] == "deny"
     assert main([str(tmp_path)]) == 0  # again: the passwords stay (rotate by deleting the folder)
     assert {role: (out / role).read_text().strip() for role in ROLES} == passwords
     assert sorted(p.name for p in out.iterdir()) == sorted([*ROLES, "users.txt", "router.json5", "ca.pem", "ca.key",
-                                                            "router.key", "router.pem"])
+                                                            "router.key", "router.pem",
+                                                            *(f"{r}.{x}" for r in ROLES for x in ("key", "pem"))])
+
+
+def test_the_written_router_admits_a_role_only_with_its_password_and_its_certificate(tmp_path: Path) -> None:
+    """The router configuration `make secrets` writes, run with its files where compose mounts them: mutual TLS
+    (a client without a certificate of the authority is refused) and the rules of a role only for a session with
+    both its password and its certificate (the PT's password with a host's certificate is denied the PT's puts)."""
+    import threading
+
+    import zenoh
+
+    from services.common import Credentials, open_session
+    from services.launcher import free_port
+
+    out = write_credentials(tmp_path)
+    mounted = {"zenoh_users": "users.txt", "zenoh_router_key": "router.key", "zenoh_router_cert": "router.pem",
+               "zenoh_ca": "ca.pem"}
+    text = (out / "router.json5").read_text()
+    for secret, name in mounted.items():
+        text = text.replace(f"/run/secrets/{secret}", str(out / name))
+    config = json.loads(text)
+    endpoint = f"tls/localhost:{free_port()}"
+    config["listen"]["endpoints"] = [endpoint.replace("localhost", "127.0.0.1")]
+    router = zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
+
+    def credentials(role: str, certificate: str | None) -> Credentials:
+        files = (str(out / f"{certificate}.key"), str(out / f"{certificate}.pem")) if certificate else (None, None)
+        return Credentials(role, (out / role).read_text().strip(), str(out / "ca.pem"), *files)
+
+    try:
+        with pytest.raises(RuntimeError, match="cannot reach the Zenoh router"):
+            open_session(endpoint, 3, credentials("pt", None))
+        listener, pt, mixed = (open_session(endpoint, 10, credentials(role, cert))
+                               for role, cert in (("orchestrator", "orchestrator"), ("pt", "pt"), ("pt", "host")))
+        heard, got = threading.Event(), []
+        listener.declare_subscriber("twinloop/d/pt/fleet", lambda s: (got.append(s.payload.to_bytes()), heard.set()))
+        time.sleep(0.5)
+        mixed.put("twinloop/d/pt/fleet", b"mixed")
+        pt.put("twinloop/d/pt/fleet", b"pt")
+        assert heard.wait(10)
+        time.sleep(0.5)  # the mixed session's put went first: had the router let it through, it would be here
+        assert got == [b"pt"]
+        for session in (listener, pt, mixed):
+            session.close()
+    finally:
+        router.close()
