@@ -5,6 +5,7 @@ readiness of a Zenoh service pair (services), and stand-in plugins (plugins, exp
 from __future__ import annotations
 
 import json
+import os
 import time
 import urllib.error
 import urllib.request
@@ -153,6 +154,20 @@ def fake_run(req: RunRequest) -> MethodResult:
 
 
 FAKE_ENGINE = RunEngine(fake_run, parallel=False)
+
+
+def failing_run(req: RunRequest) -> MethodResult:
+    """As fake_run, but the run of seed 2 raises every time; each attempt appends a line to
+    work_dir/attempts-s<seed> (from whichever process runs it)."""
+    req.work_dir.mkdir(parents=True, exist_ok=True)
+    with (req.work_dir / f"attempts-s{req.seed}").open("a") as fh:
+        fh.write(f"{os.getpid()}\n")
+    if req.seed == 2:
+        raise RuntimeError(f"seed {req.seed} cannot run here")
+    return fake_run(req)
+
+
+FAILING_ENGINE = RunEngine(failing_run)
 
 
 def fake_bench(repeats: int = 1) -> dict:

@@ -14,6 +14,7 @@ import yaml
 
 from twinloop import plugins
 from twinloop.errors import InputError
+from twinloop.executors import EXECUTORS
 from twinloop.scenario import ScenarioError
 
 
@@ -38,11 +39,14 @@ def _experiment(args: argparse.Namespace) -> int:
     from twinloop.experiment import run_experiment
 
     meta = run_experiment(args.scenario, args.methods, args.seeds, Path(args.out), args.time_scale,
-                          args.first_seed, args.jobs, not args.no_progress, args.engine, dict(args.set))
+                          args.first_seed, args.jobs, not args.no_progress, args.engine, dict(args.set),
+                          args.executor, args.ray_address)
     print(f"wrote {args.out}/tasks.csv, table.md, table.csv, phase_means.png, trajectory.png, run.json "
           f"({meta['wall_s_total']:.0f} s)")
     print((Path(args.out) / "table.md").read_text())
-    return 0
+    for failed in meta["failed_runs"]:
+        print(f"FAILED {failed['method']} seed {failed['seed']}: {failed['error']}", file=sys.stderr)
+    return 1 if meta["failed_runs"] else 0
 
 
 def add_experiment(sub: argparse._SubParsersAction) -> None:
@@ -59,6 +63,11 @@ def add_experiment(sub: argparse._SubParsersAction) -> None:
                     help="override a scenario value by its dotted key (YAML value), e.g. twin.sync_carries=weights")
     ex.add_argument("--engine", choices=plugins.engine_names(), default="inprocess",
                     help="inprocess: one process per run; services: the whole Zenoh stack per run (lockstep)")
+    ex.add_argument("--executor", choices=EXECUTORS, default="local",
+                    help="local: a process pool here; ray: each run a task on a Ray cluster (pip install "
+                         "'twinloop[ray]'; Offline runs wait for their Online run's result)")
+    ex.add_argument("--ray-address", metavar="HOST:PORT",
+                    help="the Ray cluster's head (as `ray start --head` prints); default: start one here")
     ex.set_defaults(fn=_experiment)
 
 

@@ -10,7 +10,6 @@ seeds asked for do not include s + 1, that Online run is added as Offline's sour
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import multiprocessing as mp
 import platform
@@ -18,7 +17,6 @@ import subprocess
 import sys
 import threading
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from importlib import metadata
 from pathlib import Path
 
@@ -27,8 +25,18 @@ from tqdm import tqdm
 
 from twinloop import __version__, plugins, report
 from twinloop.engine import STREAM_AGENT, STREAM_MENTOR, STREAM_SUMO, STREAM_TWIN, STREAM_VEHICLE
+from twinloop.executors import (
+    EXECUTORS,
+    ExecutorError,
+    Run,
+    connect_ray,
+    disconnect_ray,
+    ray_queue,
+    run_local,
+    run_ray,
+)
 from twinloop.methods import MethodResult, MethodSpec, parse_methods, run_method
-from twinloop.offline import source_seed
+from twinloop.offline import online_checkpoint, source_seed
 from twinloop.plugins import RunEngine, RunRequest
 from twinloop.records import RunRecords
 from twinloop.scenario import Scenario, load_scenario, with_overrides
@@ -42,18 +50,6 @@ def run_inprocess(req: RunRequest) -> MethodResult:
 
 
 INPROCESS = RunEngine(run_inprocess)  # registered as `inprocess` under twinloop.engines (pyproject.toml)
-
-
-def _run_one(engine: RunEngine, req: RunRequest, queue) -> MethodResult:
-    key = f"{req.spec.name}/s{req.seed}"
-
-    def progress(t: float) -> None:
-        queue.put((key, t))
-
-    progress(0.0)  # the bar shows from the start, also for an engine that reports no progress itself
-    result = engine.run(dataclasses.replace(req, progress=progress))
-    progress(req.sc.duration_s)
-    return result
 
 
 def source_commit() -> str:
@@ -87,7 +83,13 @@ def run_experiment(
     show_progress: bool = True,
     engine: str = "inprocess",
     overrides: dict[str, object] | None = None,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> dict:
+    """Run the grid and write its outputs; a run that fails is reported in run.json (`failed_runs`) while the
+    others finish (the tables then hold the runs that did)."""
+    if executor not in EXECUTORS:
+        raise ExecutorError(f"unknown executor {executor!r} (known: {', '.join(EXECUTORS)})")
     runner = plugins.load_engine(engine)  # an unknown engine fails before anything is written
     base = load_scenario(scenario)
     if overrides:  # every run (and every process of a services run) loads the same file
@@ -98,9 +100,12 @@ def run_experiment(
     if any(s.offline for s in specs) and not any(s.name == "online" for s in specs):
         specs = [online, *specs]  # offline deploys the converged Online weights
     seed_list = list(range(first_seed, first_seed + seeds))
+    out_dir = out_dir.resolve()  # the runs may execute in other working directories (Ray workers)
+    if executor == "ray":
+        connect_ray(ray_address)  # a cluster that cannot be reached fails before anything is written
     out_dir.mkdir(parents=True, exist_ok=True)
     if overrides:
-        scenario = str((out_dir / "scenario.yaml").resolve())
+        scenario = str(out_dir / "scenario.yaml")
         Path(scenario).write_text(yaml.safe_dump(base.model_dump(mode="json"), sort_keys=False))
     ckpt = out_dir / "checkpoints"
     ckpt.mkdir(exist_ok=True)
@@ -108,15 +113,17 @@ def run_experiment(
     def request(spec: MethodSpec, seed: int) -> RunRequest:
         return RunRequest(scenario, sc, spec, seed, time_scale, ckpt, out_dir / engine)
 
-    offline_waiting = [(s, seed) for seed in seed_list for s in specs if s.offline]
-    sources = sorted({source_seed(seed) for _, seed in offline_waiting} - set(seed_list))
-    jobs_todo = [(s, seed) for seed in seed_list for s in specs if not s.offline] + [(online, s) for s in sources]
-    jobs_todo.sort(key=lambda j: (j[0].name != "online", j[1]))  # Online first: Offline waits for it
-    results: dict[tuple[str, int], MethodResult] = {}
+    offline = [(s, seed) for seed in seed_list for s in specs if s.offline]
+    sources = {source_seed(seed) for _, seed in offline}
+    grid = [(s, seed) for seed in seed_list for s in specs if not s.offline] + \
+        [(online, s) for s in sorted(sources - set(seed_list))]
+    grid.sort(key=lambda j: (j[0].name != "online", j[1]))  # Online first: Offline waits for it
+    runs = [Run(request(spec, seed), keep_checkpoint=spec.name == "online" and seed in sources) for spec, seed in grid]
+    runs += [Run(request(spec, seed), after=("online", source_seed(seed))) for spec, seed in offline]
 
     ctx = mp.get_context("spawn")
-    manager = ctx.Manager()
-    queue = manager.Queue()
+    manager = ctx.Manager() if executor == "local" else None
+    queue = manager.Queue() if manager is not None else ray_queue()
     bars: dict[str, tqdm] = {}
     stop = threading.Event()
 
@@ -133,41 +140,43 @@ def run_experiment(
                                  leave=True, dynamic_ncols=True, file=sys.stderr)
             bars[key].update(round(t) - bars[key].n)
 
+    def keep_checkpoint(run: Run, data: bytes) -> None:
+        path = online_checkpoint(ckpt, run.request.seed)
+        if not path.exists() or path.read_bytes() != data:  # a worker on another node: its file is not here
+            path.write_bytes(data)
+
     drawer = threading.Thread(target=draw, daemon=True)
     drawer.start()
     wall0 = time.perf_counter()
     try:
-        with ProcessPoolExecutor(max_workers=jobs if runner.parallel else 1, mp_context=ctx) as pool:
-            running: dict[Future, tuple[MethodSpec, int]] = {}
-            for spec, seed in jobs_todo:
-                running[pool.submit(_run_one, runner, request(spec, seed), queue)] = (spec, seed)
-            while running:
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    spec, seed = running.pop(fut)
-                    results[(spec.name, seed)] = fut.result()
-                    for off in [o for o in offline_waiting if source_seed(o[1]) == seed and spec.name == "online"]:
-                        offline_waiting.remove(off)
-                        running[pool.submit(_run_one, runner, request(*off), queue)] = off
+        outcome = (run_local(runner, runs, queue, jobs) if executor == "local"
+                   else run_ray(runner, runs, queue, keep_checkpoint))
     finally:
         stop.set()
         drawer.join(timeout=5)
         for bar in bars.values():
             bar.close()
-        manager.shutdown()
+        if manager is not None:
+            manager.shutdown()
+        else:
+            disconnect_ray()
     wall = time.perf_counter() - wall0
-    return write_outputs(base, sc, specs, seed_list, results, out_dir, time_scale, wall, engine, overrides or {})
+    return write_outputs(base, sc, specs, seed_list, outcome.results, out_dir, time_scale, wall, engine,
+                         overrides or {}, executor, outcome.failures)
 
 
 def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: list[int],
                   results: dict[tuple[str, int], MethodResult], out_dir: Path, time_scale: float,
-                  wall_s: float, engine: str = "inprocess", overrides: dict | None = None) -> dict:
+                  wall_s: float, engine: str = "inprocess", overrides: dict | None = None, executor: str = "local",
+                  failures: dict[tuple[str, int], str] | None = None) -> dict:
     runs = [RunRecords(spec.name, seed, results[(spec.name, seed)].records, results[(spec.name, seed)].events)
-            for spec in specs for seed in seeds]
+            for spec in specs for seed in seeds if (spec.name, seed) in results]
     meta = {
         "command": sys.argv,
         "scenario": base.name,
         "engine": engine,
+        "executor": executor,
+        "failed_runs": [{"method": m, "seed": s, "error": e} for (m, s), e in sorted((failures or {}).items())],
         "time_scale": time_scale,
         "overrides": overrides or {},
         "resolved_scenario": json.loads(sc.model_dump_json()),
