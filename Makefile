@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 
-.PHONY: setup compose-plugin browser secrets certs images run run-inprocess test test-fast lint bench quick reproduce report clean
+.PHONY: setup compose-plugin browser secrets certs images swarm-stack run run-inprocess test test-fast lint bench quick reproduce report clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -46,6 +46,11 @@ secrets/rest_token:
 # Every image compose.yaml runs (online, or offline where no base image can be pulled): docker/build-images.sh
 images: setup secrets
 	bash docker/build-images.sh
+
+# The same deployment as a Docker Swarm stack file (services/swarm.py, from compose.yaml and the environment):
+# docker stack deploy -c build/twinloop-stack.yaml twinloop (docs/deployment.md, "On Docker Swarm")
+swarm-stack: setup secrets
+	mkdir -p build && $(BIN)/python -m services.swarm build/twinloop-stack.yaml
 
 # The main job: the paper's experiment (Online vs DT k=1) on the paper scenario, over the local stack
 # (every RSU, vehicle host, the PT, the twin and the orchestrator as its own process; embedded Zenoh router).
