@@ -74,6 +74,7 @@ services:
       - zenoh_users
       - zenoh_router_key
       - zenoh_router_cert
+      - zenoh_ca              # mutual TLS: every client's certificate must come from this authority
     ports:
       - "${TWINLOOP_ZENOH_BIND:-127.0.0.1}:${TWINLOOP_ZENOH_PORT:-7447}:7447"   # for tools on the host
 

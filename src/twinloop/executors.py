@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from twinloop.errors import InputError
 from twinloop.plugins import RunEngine, RunRequest
 
 if TYPE_CHECKING:
@@ -34,8 +35,8 @@ RAY_CONNECT_S = 10.0  # the head's port must answer within this
 SERIAL_RUN_CPUS = 2  # what a Ray task of an engine that is not parallel (a whole stack per run) reserves
 
 
-class ExecutorError(RuntimeError):
-    """The executor cannot start (Ray missing, or its cluster unreachable): nothing has run."""
+class ExecutorError(InputError):
+    """The executor asked for cannot start (unknown, Ray missing, its cluster unreachable): nothing has run."""
 
 
 RunKey = tuple[str, int]  # (method, seed)

@@ -59,6 +59,20 @@ def test_cli_experiment_argument_errors(tmp_path: Path, capsys) -> None:
     assert not out.exists()
 
 
+def test_cli_experiment_reports_each_failed_run_and_exits_1_after_the_others(tmp_path: Path, capsys,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    from helpers import with_plugins
+
+    with_plugins(monkeypatch, plugins.ENGINES, failing="helpers:FAILING_ENGINE")  # seed 2 raises
+    out = tmp_path / "o"
+    assert cli.main(["experiment", "--engine", "failing", "--methods", "random", "--seeds", "3", "--out", str(out),
+                     "--time-scale", "0.02", "--no-progress"]) == 1
+    assert "FAILED random seed 2: RuntimeError: seed 2 cannot run here" in capsys.readouterr().err
+    meta = json.loads((out / "run.json").read_text())
+    assert [(r["method"], r["seed"]) for r in meta["runs"]] == [("random", 1), ("random", 3)]
+    assert meta["executor"] == "local" and len((out / "failing" / "attempts-s2").read_text().splitlines()) == 1
+
+
 def test_cli_bench_unknown_name_lists_the_registered_ones(capsys) -> None:
     assert cli.main(["bench", "nope"]) == 2
     err = capsys.readouterr().err
@@ -88,13 +102,13 @@ def test_every_experiment_of_make_reproduce_names_valid_methods_and_overrides(tm
     asked, engines = [], []
 
     def validate(scenario, methods, seeds, out, *args) -> dict:
-        engine, overrides = args[-2:]
+        engine, overrides = args[4:6]  # after time_scale, first_seed, jobs, show_progress
         with_overrides(load_scenario(scenario), overrides)  # raises on a bad key or value
         asked.append((scenario, [m.name for m in parse_methods(methods)], seeds, out.name, overrides))
         engines.append(engine)
         out.mkdir(parents=True)
         (out / "table.md").write_text("")
-        return {"wall_s_total": 0.0}
+        return {"wall_s_total": 0.0, "failed_runs": []}
 
     monkeypatch.setattr(experiment, "run_experiment", validate)
     monkeypatch.chdir(tmp_path)
