@@ -4,12 +4,13 @@
 What changes for Swarm: prebuilt images only (`build`, `pull_policy` dropped; `make images` on every node, or a
 registry); no `depends_on` (every service retries its router and the PT, and `restart_policy` restarts what gave
 up); `restart`, `mem_limit` become `deploy.restart_policy` and `deploy.resources.limits`; published ports bind the
-node itself (`mode: host`: no routing mesh needed, one router and one orchestrator per node); each service is
+node itself (`mode: host`: no routing mesh needed, one router and one orchestrator per node) and names resolve
+to the containers (`endpoint_mode: dnsrr`: no virtual IPs); each service is
 placed by node label: the edge site (`twinloop.edge=true`: the router, the PT, the RSUs, the vehicle agents) and
 the twin's node (`twinloop.twin=true`: the twin, the orchestrator). Two labels, not one `twinloop.role`, so that
 one node can carry both roles. Dropped because Swarm services on a 20.10 engine cannot set them: `pids_limit`,
-`security_opt` (no-new-privileges); kept: capabilities dropped, read-only root, tmpfs, log rotation, health
-checks, secrets (file-based, as compose's).
+`security_opt` (no-new-privileges); kept: capabilities dropped, read-only root, /tmp as a tmpfs mount (Swarm
+ignores `tmpfs:`), log rotation, health checks, secrets (file-based, as compose's).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ def service(name: str, svc: dict) -> dict:
     out = {k: v for k, v in svc.items() if k not in NOT_IN_SWARM and v is not None}
     deploy = {k: v for k, v in svc.get("deploy", {}).items() if v not in ({}, None)}
     deploy["placement"] = {"constraints": [f"node.labels.twinloop.{PLACEMENT[name]} == true"]}
+    deploy["endpoint_mode"] = "dnsrr"  # a service's name resolves to its containers: no virtual IP (IPVS) needed
     if svc.get("restart") == "on-failure":
         deploy["restart_policy"] = {"condition": "on-failure"}
     if "mem_limit" in svc:
@@ -49,8 +51,12 @@ def service(name: str, svc: dict) -> dict:
     if "ports" in svc:
         out["ports"] = [{"target": p["target"], "published": int(p["published"]), "protocol": p.get("protocol", "tcp"),
                          "mode": "host"} for p in svc["ports"]]
-    if "volumes" in svc:
-        out["volumes"] = [{k: v for k, v in vol.items() if k not in ("bind", "volume")} for vol in svc["volumes"]]
+    # Swarm drops `tmpfs:` (the scratch of a read-only root): a tmpfs mount does the same
+    out.pop("tmpfs", None)
+    volumes = [{k: v for k, v in vol.items() if k not in ("bind", "volume")} for vol in svc.get("volumes", [])]
+    volumes += [{"type": "tmpfs", "target": target} for target in svc.get("tmpfs", [])]
+    if volumes:
+        out["volumes"] = volumes
     return out
 
 

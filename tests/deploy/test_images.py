@@ -54,19 +54,25 @@ def test_compose_file_shape() -> None:
         assert svc["cap_drop"] == ["ALL"] and svc["security_opt"] == ["no-new-privileges:true"], name
         assert svc["read_only"] is True and "/tmp" in svc["tmpfs"] and svc["pids_limit"] > 0, name
         assert svc["mem_limit"] and svc["logging"]["options"]["max-size"], name
-    assert services["orchestrator"]["secrets"] == ["rest_token", "zenoh_orchestrator", "zenoh_ca"]
+    assert services["orchestrator"]["secrets"][:3] == ["rest_token", "zenoh_orchestrator", "zenoh_ca"]
     assert "rest_token" in spec["secrets"]
     for name, svc in services.items():  # every service on the bus authenticates with its own role's password
         if name == "router":
             assert svc["command"][:2] == ["-c", "/run/secrets/zenoh_router.json5"]
             assert svc["secrets"] == [{"source": "zenoh_router", "target": "zenoh_router.json5"}, "zenoh_users",
-                                      "zenoh_router_key", "zenoh_router_cert"]
+                                      "zenoh_router_key", "zenoh_router_cert", "zenoh_ca"]  # it checks clients too
             continue
         role = {"pt_simulator": "pt", "rsu_server": "rsu", "vehicle_agent": "host", "digital_twin": "twin"}.get(name, name)
         assert svc["environment"]["TWINLOOP_ZENOH_USER"] == role, name
         assert svc["environment"]["TWINLOOP_ZENOH_PASSWORD_FILE"] == f"/run/secrets/zenoh_{role}", name
         assert f"zenoh_{role}" in svc["secrets"] and f"zenoh_{role}" in spec["secrets"], name
         assert "zenoh_ca" in svc["secrets"], name
+        # mutual TLS: its role's certificate, under the names the shared environment gives
+        assert {"source": f"zenoh_{role}_key", "target": "zenoh_key"} in svc["secrets"], name
+        assert {"source": f"zenoh_{role}_cert", "target": "zenoh_cert"} in svc["secrets"], name
+        assert {f"zenoh_{role}_key", f"zenoh_{role}_cert"} <= set(spec["secrets"]), name
+        assert svc["environment"]["TWINLOOP_ZENOH_KEY_FILE"] == "/run/secrets/zenoh_key", name
+        assert svc["environment"]["TWINLOOP_ZENOH_CERT_FILE"] == "/run/secrets/zenoh_cert", name
     assert services["orchestrator"]["environment"]["TWINLOOP_REST_TOKEN_FILE"] == "/run/secrets/rest_token"
     assert services["router"]["command"][-2:] == ["--rest-http-port", "none"]
 
