@@ -90,7 +90,10 @@ class RejectCounter:
             self.counts[key] += 1
             self.by_reason[(key, reason.split(":", 1)[0].strip()[:60])] += 1
             n = self.counts[key]
-        log.warning("%s rejected a payload on %s (%d so far): %s", self.service, key, n, reason)
+        # rate-limited: a flood of bad payloads on one key logs its 1st, 2nd, 4th, 8th, ... at WARNING, the rest
+        # at DEBUG (the counts stay exact)
+        log.log(logging.WARNING if n & (n - 1) == 0 else logging.DEBUG, "%s rejected a payload on %s (%d so far): %s",
+                self.service, key, n, reason)
 
     def total(self) -> int:
         return sum(self.counts.values())

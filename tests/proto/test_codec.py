@@ -330,6 +330,12 @@ def test_reject_counter_counts_per_key(caplog: pytest.LogCaptureFixture) -> None
     last = caplog.records[-1].getMessage()
     assert "host:h1" in last and "twinloop/d/agent/v1/state" in last and "checksum mismatch" in last
     assert "(2 so far)" in caplog.records[1].getMessage()
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="twinloop.proto"):
+        for _ in range(30):  # a flood on one key: its 4th, 8th, 16th and 32nd are logged
+            rc.reject("twinloop/d/host/h1/decide", "flood")
+    assert [r.getMessage().split("(")[1].split(" ")[0] for r in caplog.records] == ["4", "8", "16", "32"]
+    assert rc.counts["twinloop/d/host/h1/decide"] == 32
 
 
 # ---- fuzzing: whatever arrives, decode answers a message or a ProtoError (a service counts it and lives on) ----
