@@ -6,6 +6,11 @@ Ingress (what a session sends into the router) is where the rules bite; egress (
 session) is allowed to every known role, since everything delivered was admitted by an ingress rule first.
 The same table is in proto/README.md ("Access rules").
 
+Sites (docs/deployment.md, "Two sites"): a site's router may link to another site's router. The linked router
+is the subject `router` (LINK), known by its certificate alone: a router that opens the link authenticates with
+the `router` password, but the router it connects to shows none on that side, so only the certificate names
+both ends. A link forwards what the other site's clients sent, each checked there by its own role's rules.
+
 Zenoh's advanced pub/sub (the PT's metrics, holds and end) runs on internal keys under `<key>/@adv/**` (a chunk
 that starts with `@` is only matched by itself, never by `**`): its publisher declares a queryable and a
 liveliness token there, its subscriber queries and watches them.
@@ -18,6 +23,7 @@ from dataclasses import dataclass
 from proto.keys import ROOT, Keys
 
 ROLES = ("pt", "rsu", "host", "twin", "orchestrator")
+LINK = "router"  # a linked site's router (mutual TLS only: its certificate names it)
 ADV = "@adv/**"  # the advanced pub/sub internals of a key (see the module docstring)
 PUBLISH = ("put", "delete")
 SERVE = ("declare_queryable", "reply")
@@ -80,6 +86,8 @@ RULES: tuple[Rule, ...] = (
     Rule("orchestrator", ("declare_subscriber",), ("pt/fleet", "twin/progress"), "the dashboard"),
     *_advanced_subscriber("orchestrator", "pt/held", "pt/done", "metrics/tasks"),
     Rule("orchestrator", WATCH, ("alive/pt/pt", "alive/rsu/*", "alive/twin/*"), "who is up"),
+    # a linked site's router: what that site's clients sent (each was checked there by its own role's rules)
+    Rule(LINK, EVERY_MESSAGE, ("**", f"**/{ADV}"), "the other site's traffic"),
 )
 
 
@@ -87,19 +95,25 @@ def router_access_control(deployment: str, certificates: bool = False) -> dict:
     """The router's `access_control` section for one deployment (`*`: every deployment on this router, as in
     compose): RULES for ingress, egress open to every role, everything else denied (a client with no known
     username matches no subject). `certificates` (mutual TLS): a role's rules apply only to a session whose
-    username and certificate's common name are both that role."""
+    username and certificate's common name are both that role, and a linked site's router (LINK) is let in by
+    its certificate; without certificates no link is allowed."""
     root = f"{ROOT}/*" if deployment == "*" else Keys(deployment).root
     rules, policies = [], []
     for i, r in enumerate(RULES):
+        if r.role == LINK and not certificates:
+            continue
         rules.append({"id": f"r{i}", "permission": "allow", "flows": ["ingress"], "messages": list(r.messages),
                       "key_exprs": [f"{root}/{s}" for s in r.suffixes]})
         policies.append({"rules": [f"r{i}"], "subjects": [r.role]})
+    subjects = [{"id": role, "usernames": [role], **({"cert_common_names": [role]} if certificates else {})}
+                for role in ROLES]
+    if certificates:
+        subjects.append({"id": LINK, "cert_common_names": [LINK]})
     rules.append({"id": "delivery", "permission": "allow", "flows": ["egress"], "messages": list(EVERY_MESSAGE),
                   "key_exprs": [f"{root}/**", f"{root}/**/{ADV}"]})
-    policies.append({"rules": ["delivery"], "subjects": list(ROLES)})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": [{"id": role, "usernames": [role], **({"cert_common_names": [role]} if certificates else {})}
-                         for role in ROLES], "policies": policies}
+    policies.append({"rules": ["delivery"], "subjects": [s["id"] for s in subjects]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
 
 
 def readme_table() -> str:
@@ -110,7 +124,9 @@ def readme_table() -> str:
              "`twinloop/<deployment>/`) as they enter it; everything else is denied. The router's `access_control` is",
              "generated from `proto/acl.py`, as is this table. `X/@adv/**` are the internal keys of Zenoh's advanced",
              "pub/sub for X. What the router delivers to a session is open to every role: it was admitted by these",
-             "rules first.", "", "| role | messages | keys | why |", "|---|---|---|---|"]
+             "rules first. The `router` row is a linked site's router (mutual TLS only; its certificate names it):",
+             "it forwards what the other site's services sent, each checked by these rules on its own router.", "",
+             "| role | messages | keys | why |", "|---|---|---|---|"]
     lines += [f"| {r.role} | {', '.join(r.messages)} | {', '.join(f'`{k}`' for k in r.suffixes)} | {r.why} |"
               for r in RULES]
     return "\n".join(lines)

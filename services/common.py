@@ -26,6 +26,7 @@ from pydantic import BaseModel
 
 from proto import Keys, ProtoError, RejectCounter, decode, encode
 from proto.codec import AGENT_BLOB_BYTES
+from proto.acl import LINK
 from twinloop.errors import InputError
 from twinloop.scenario import Scenario, ScenarioError
 
@@ -139,11 +140,13 @@ class RouterTls:
 class RouterSecurity:
     """What a router checks: the users allowed in (a file of `user:password` lines) and their access rules
     (proto.acl.router_access_control), default deny; with `tls`, it speaks nothing but TLS and lets in only
-    clients with a certificate of its authority."""
+    clients with a certificate of its authority, and with `link_password` it can open a link to another site's
+    router (its own certificate and that password; the other router checks both)."""
 
     users_file: str
     access_control: dict
     tls: RouterTls | None = None
+    link_password: str | None = None  # with tls: the router links to another site's router (-e) as proto.acl.LINK
 
 
 def zenoh_config(mode: str, endpoints: Iterable[str], listen: bool = False, credentials: Credentials | None = None,
@@ -181,6 +184,10 @@ def config_dict(mode: str, endpoints: Iterable[str], listen: bool, credentials: 
             cfg["transport"]["link"]["tls"] = {
                 "listen_private_key": security.tls.key_file, "listen_certificate": security.tls.certificate_file,
                 "root_ca_certificate": security.tls.client_ca_file, "enable_mtls": True}
+            if security.link_password is not None:
+                cfg["transport"]["auth"]["usrpwd"].update(user=LINK, password=security.link_password)
+                cfg["transport"]["link"]["tls"].update(connect_private_key=security.tls.key_file,
+                                                       connect_certificate=security.tls.certificate_file)
     return cfg
 
 
@@ -201,11 +208,15 @@ def open_session(connect: str, timeout_s: float | None = None,
             time.sleep(0.2)
 
 
-def open_router(listen: str | list[str], security: RouterSecurity | None = None) -> zenoh.Session:
-    """An embedded Zenoh router (a Python session in router mode routes between clients)."""
+def open_router(listen: str | list[str], security: RouterSecurity | None = None,
+                connect: list[str] | None = None) -> zenoh.Session:
+    """An embedded Zenoh router (a Python session in router mode routes between clients), linked to the routers
+    at `connect`."""
     init_zenoh_log()
-    return zenoh.open(zenoh_config("router", [listen] if isinstance(listen, str) else listen, listen=True,
-                                   security=security))
+    config = config_dict("router", [listen] if isinstance(listen, str) else listen, True, None, security)
+    if connect:
+        config["connect"] = {"endpoints": connect}
+    return zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
 
 
 ROUTER_WAIT_S = 120.0  # a service waits this long for a lost router to come back

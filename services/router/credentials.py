@@ -1,12 +1,15 @@
 """Write a deployment's Zenoh credentials, certificates and its router's configuration (`make secrets` runs this).
 
 In `DIR/zenoh/`: one password file per role (proto.acl.ROLES; each service reads its own as a compose secret,
-TWINLOOP_ZENOH_PASSWORD_FILE), `users.txt` (the router's `user:password` dictionary), a local certificate
-authority (`ca.pem`, its key `ca.key` never leaves this folder) and the router's TLS key and certificate
-(`router.key`, `router.pem`: names `router`, `localhost`, `127.0.0.1`), all made with the openssl command, and
-`router.json5` (the router's whole configuration: TLS only, on every interface inside the compose network,
-authentication, the access rules of proto.acl for every deployment, the message size bound). What exists is
-kept, so running it again changes nothing; delete `DIR/zenoh` and run it again to rotate everything (then
+TWINLOOP_ZENOH_PASSWORD_FILE) and one for a linked site's router (`router`, proto.acl.LINK), `users.txt` (the
+router's `user:password` dictionary), a local certificate authority (`ca.pem`, its key `ca.key` never leaves
+this folder), the router's TLS key and certificate (`router.key`, `router.pem`: names `router`, `localhost`,
+`127.0.0.1` and any `--router-name`; it serves the site's clients and opens links to other sites' routers) and
+one client certificate per role, all made with the openssl command, and `router.json5` (the router's whole
+configuration: TLS only, on every interface inside the compose network, authentication, the access rules of
+proto.acl for every deployment, the message size bound, and what it shows a router it links to). Sites that
+link share this folder. What exists is kept, so running it again changes nothing (the router's certificate is
+issued again when its names change); delete `DIR/zenoh` and run it again to rotate everything (then
 `docker compose up -d` again).
 """
 
@@ -14,16 +17,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import secrets
 import subprocess
 from pathlib import Path
 
-from proto.acl import ROLES, router_access_control
+from proto.acl import LINK, ROLES, router_access_control
 from services.common import RouterSecurity, RouterTls, router_config
 
 SECRETS_MOUNT = "/run/secrets"  # where compose mounts its secrets in a container
 LISTEN = "tls/0.0.0.0:7447"
-ROUTER_NAMES = "DNS:router,DNS:localhost,IP:127.0.0.1"  # compose's service name, and the port published on the host
+ROUTER_NAMES = ("router", "localhost", "127.0.0.1")  # compose's service name, and the port published on the host
 CERT_DAYS = "3650"
 
 
@@ -45,16 +49,25 @@ def _issue(out: Path, name: str, names: str, usage: str) -> None:
         (out / f"{name}.{suffix}").chmod(0o644)
 
 
-def write_certificates(out: Path) -> None:
-    """A local certificate authority, the router's certificate and one client certificate per role (common
+def _subject_names(names: tuple[str, ...]) -> str:
+    return ",".join(f"IP:{n}" if n.replace(".", "").isdigit() or ":" in n else f"DNS:{n}" for n in names)
+
+
+def write_certificates(out: Path, router_names: tuple[str, ...] = ()) -> None:
+    """A local certificate authority, the router's certificate (server and client: it also opens links to
+    other sites' routers) with `router_names` besides ROUTER_NAMES, and one client certificate per role (common
     name: the role; mutual TLS) from it (P-256 keys), unless they exist."""
     if not (out / "ca.pem").exists():
         _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout",
                  str(out / "ca.key"), "-out", str(out / "ca.pem"), "-days", CERT_DAYS, "-subj", "/CN=twinloop-ca")
         for name in ("router", *ROLES):  # a new authority: every certificate must come from it
             (out / f"{name}.pem").unlink(missing_ok=True)
-    if not (out / "router.pem").exists():
-        _issue(out, "router", ROUTER_NAMES, "serverAuth")
+    names = _subject_names(tuple(dict.fromkeys((*ROUTER_NAMES, *router_names))))
+    issued = out / "router.names"  # the names router.pem was issued for
+    if not (out / "router.pem").exists() or not issued.exists() or issued.read_text().strip() != names:
+        _issue(out, "router", names, "serverAuth,clientAuth")
+        issued.write_text(names + "\n")
+        issued.chmod(0o644)
     for role in ROLES:
         if not (out / f"{role}.pem").exists():
             _issue(out, role, f"DNS:{role}", "clientAuth")
@@ -62,23 +75,23 @@ def write_certificates(out: Path) -> None:
     (out / "ca.pem").chmod(0o644)
 
 
-def write_credentials(directory: Path) -> Path:
+def write_credentials(directory: Path, router_names: tuple[str, ...] = ()) -> Path:
     """Create what is missing in directory/zenoh; returns that folder."""
     out = directory / "zenoh"
     out.mkdir(parents=True, exist_ok=True)
     out.chmod(0o700)
     passwords = {}
-    for role in ROLES:
-        path = out / role
+    for user in (*ROLES, LINK):
+        path = out / user
         if not path.exists():
             path.write_text(secrets.token_urlsafe(32) + "\n")
         path.chmod(0o644)  # read by the container's unprivileged user; the folder keeps others out
-        passwords[role] = path.read_text().strip()
-    (out / "users.txt").write_text("".join(f"{role}:{passwords[role]}\n" for role in ROLES))
-    write_certificates(out)
+        passwords[user] = path.read_text().strip()
+    (out / "users.txt").write_text("".join(f"{user}:{passwords[user]}\n" for user in (*ROLES, LINK)))
+    write_certificates(out, router_names)
     security = RouterSecurity(f"{SECRETS_MOUNT}/zenoh_users", router_access_control("*", certificates=True),
                               tls=RouterTls(f"{SECRETS_MOUNT}/zenoh_router_key", f"{SECRETS_MOUNT}/zenoh_router_cert",
-                                            f"{SECRETS_MOUNT}/zenoh_ca"))
+                                            f"{SECRETS_MOUNT}/zenoh_ca"), link_password=passwords[LINK])
     (out / "router.json5").write_text(json.dumps(router_config([LISTEN], security), indent=1) + "\n")
     for name in ("users.txt", "router.json5"):
         (out / name).chmod(0o644)
@@ -88,8 +101,13 @@ def write_credentials(directory: Path) -> Path:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="services.router.credentials", description=__doc__)
     p.add_argument("directory", type=Path, help="the secrets folder (compose's TWINLOOP_SECRETS_DIR)")
-    out = write_credentials(p.parse_args(argv).directory)
-    print(f"Zenoh credentials for {', '.join(ROLES)}, certificates and the router's configuration in {out}")
+    p.add_argument("--router-name", action="append", metavar="NAME",
+                   default=[n for n in os.environ.get("TWINLOOP_ROUTER_NAMES", "").split(",") if n.strip()],
+                   help="a DNS name or IP address other sites' routers reach this router by (repeatable; env "
+                        "TWINLOOP_ROUTER_NAMES, comma-separated)")
+    args = p.parse_args(argv)
+    out = write_credentials(args.directory, tuple(n.strip() for n in args.router_name))
+    print(f"Zenoh credentials for {', '.join((*ROLES, LINK))}, certificates and the router's configuration in {out}")
     return 0
 
 

@@ -251,9 +251,14 @@ def main(argv: list[str] | None = None) -> int:
             return encode(host.set_state(vid, q.payload.to_bytes()))
         return handle
 
+    leaving = threading.Lock()  # an Assign is taken whole before the host looks whether it may leave
+
     def assign(q) -> bytes:
         msg = decode(query_payload(q), Assign)
-        ack = host.assign(msg)
+        with leaving:
+            if svc.stop.is_set():  # leaving: "full", so the PT offers the vehicle to another host
+                return encode(Ack(ok=False, error="full: this host is leaving"))
+            ack = host.assign(msg)
         for vid in [v for v in agent_queryables if v not in host.vehicles]:  # dropped with an old run
             agent_queryables.pop(vid).undeclare()
         if ack.ok:
@@ -284,6 +289,8 @@ def main(argv: list[str] | None = None) -> int:
     # leave gracefully: drop the token so the PT re-homes our vehicles, and keep serving its release
     # requests (they carry every agent's state) until none is left or the PT itself is gone
     token.undeclare()
+    with leaving:  # an Assign that came before the stop is held now, or was refused: none comes after this
+        pass
     deadline, pt_alive = time.monotonic() + args.hand_back_s, True
     while host.vehicles and time.monotonic() < deadline:
         pt_alive = any(r.ok for r in svc.session.liveliness().get(keys.alive("pt", "pt"), timeout=args.pt_probe_s))

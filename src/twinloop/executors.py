@@ -106,13 +106,14 @@ def _on_ray(engine: RunEngine, run: Run, queue, source: tuple[MethodResult, byte
 
     torch.set_num_threads(1)  # as the local workers: one thread per run
     if source is not None and source[1] is not None:
-        _write_atomically(online_checkpoint(run.request.checkpoint_dir, run.after[1]), source[1])
+        write_atomically(online_checkpoint(run.request.checkpoint_dir, run.after[1]), source[1])
     result = run_one(engine, run.request, queue)
     checkpoint = online_checkpoint(run.request.checkpoint_dir, run.request.seed)
     return result, checkpoint.read_bytes() if run.keep_checkpoint else None
 
 
-def _write_atomically(path: Path, data: bytes) -> None:
+def write_atomically(path: Path, data: bytes) -> None:
+    """`data` at `path` whole or not at all: a reader (an Offline run on this node) never sees half a checkpoint."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_bytes(data)

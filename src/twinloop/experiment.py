@@ -34,6 +34,7 @@ from twinloop.executors import (
     ray_queue,
     run_local,
     run_ray,
+    write_atomically,
 )
 from twinloop.methods import MethodResult, MethodSpec, parse_methods, run_method
 from twinloop.offline import online_checkpoint, source_seed
@@ -141,9 +142,8 @@ def run_experiment(
             bars[key].update(round(t) - bars[key].n)
 
     def keep_checkpoint(run: Run, data: bytes) -> None:
-        path = online_checkpoint(ckpt, run.request.seed)
-        if not path.exists() or path.read_bytes() != data:  # a worker on another node: its file is not here
-            path.write_bytes(data)
+        # the worker may have run on another node (its file is not here); on this node it is the same bytes
+        write_atomically(online_checkpoint(ckpt, run.request.seed), data)
 
     drawer = threading.Thread(target=draw, daemon=True)
     drawer.start()

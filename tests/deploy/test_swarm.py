@@ -97,7 +97,10 @@ def test_the_stack_deploys_syncs_scales_and_goes_without_a_trace(swarm) -> None:
             docker("service", "scale", f"{STACK}_vehicle_agent={replicas}", "--detach")
             s = wait_for(lambda n=replicas: (s := status(port)) and len(s["hosts"]) == n
                          and len(set(s["vehicles"].values())) == n and s, 300, f"vehicles on {replicas} agents")
-        assert s["agent_states"]["lost"] == 0 and s["agent_states"]["restored_from_backup"] == 0  # all handed back
+        if s["agent_states"]["lost"] or s["agent_states"]["restored_from_backup"]:  # not all handed back: why
+            logs = docker("service", "logs", "--raw", f"{STACK}_pt_simulator", check=False).splitlines()
+            pytest.fail(f"agent states not all handed back: {s['agent_states']}; the PT's warnings:\n"
+                        + "\n".join(line for line in logs if "WARNING" in line)[-6000:])
         assert s["ledger"]["failed"] == 0 and s["ledger"]["unaccounted"] == 0
     finally:
         docker("stack", "rm", STACK, check=False)

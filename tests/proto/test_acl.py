@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from proto.acl import ADV, ROLES, RULES, readme_table, router_access_control
+from proto.acl import ADV, LINK, ROLES, RULES, readme_table, router_access_control
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -19,8 +19,9 @@ def test_the_router_denies_by_default_and_allows_each_role_only_its_rules() -> N
     assert [s["id"] for s in acl["subjects"]] == list(ROLES) and all(s["usernames"] == [s["id"]] for s in acl["subjects"])
     rules = {r["id"]: r for r in acl["rules"]}
     ingress = [p for p in acl["policies"] if rules[p["rules"][0]]["flows"] == ["ingress"]]
-    assert len(ingress) == len(RULES) and all(len(p["subjects"]) == 1 for p in ingress)
-    for policy, rule in zip(ingress, RULES, strict=True):
+    service_rules = [r for r in RULES if r.role != LINK]  # no link to another site without certificates
+    assert len(ingress) == len(service_rules) and all(len(p["subjects"]) == 1 for p in ingress)
+    for policy, rule in zip(ingress, service_rules, strict=True):
         r = rules[policy["rules"][0]]
         assert policy["subjects"] == [rule.role] and r["permission"] == "allow"
         assert r["key_exprs"] == [f"twinloop/dep1/{k}" for k in rule.suffixes]  # one deployment's keys only
@@ -42,3 +43,15 @@ def test_only_the_pt_asks_the_hosts_and_rsus_and_only_the_orchestrator_controls_
         s.startswith("host/") for s in r.suffixes)} == {"host"}
     assert {r.role for r in RULES if "put" in r.messages and any(s.startswith(("pt/", "metrics/"))
                                                                 for s in r.suffixes)} == {"pt"}
+
+
+def test_with_certificates_each_role_needs_both_and_a_linked_router_is_known_by_its_certificate() -> None:
+    acl = router_access_control("*", certificates=True)
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert all(subjects[r] == {"id": r, "usernames": [r], "cert_common_names": [r]} for r in ROLES)
+    # the router that is connected to shows no username on the link: the certificate alone names it
+    assert subjects[LINK] == {"id": LINK, "cert_common_names": [LINK]}
+    rules = {r["id"]: r for r in acl["rules"]}
+    link = [rules[p["rules"][0]] for p in acl["policies"] if p["subjects"] == [LINK]]
+    assert [r["key_exprs"] for r in link] == [["twinloop/*/**", f"twinloop/*/**/{ADV}"]]
+    assert LINK in next(p for p in acl["policies"] if p["rules"] == ["delivery"])["subjects"]

@@ -9,28 +9,38 @@ from pathlib import Path
 
 import pytest
 
-from proto.acl import ROLES
+from proto.acl import LINK, ROLES
 from services.router.credentials import main, write_credentials
 
 
 def test_credentials_are_written_once_and_the_router_takes_each_role(tmp_path: Path) -> None:
-    assert main([str(tmp_path)]) == 0
-    out = tmp_path / "zenoh"
-    passwords = {role: (out / role).read_text().strip() for role in ROLES}
-    assert len(set(passwords.values())) == len(ROLES) and all(len(p) >= 32 for p in passwords.values())
-    assert (out / "users.txt").read_text().splitlines() == [f"{r}:{passwords[r]}" for r in ROLES]
+    assert main([str(tmp_path), "--router-name", "edge.example.org"]) == 0
+    out, users = tmp_path / "zenoh", (*ROLES, LINK)
+    passwords = {user: (out / user).read_text().strip() for user in users}
+    assert len(set(passwords.values())) == len(users) and all(len(p) >= 32 for p in passwords.values())
+    assert (out / "users.txt").read_text().splitlines() == [f"{u}:{passwords[u]}" for u in users]
     assert out.stat().st_mode & 0o777 == 0o700  # only the owner reaches the files
     config = json.loads((out / "router.json5").read_text())
     assert config["mode"] == "router" and config["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
-    assert config["transport"]["auth"]["usrpwd"] == {"dictionary_file": "/run/secrets/zenoh_users"}
+    # it checks its clients against the users, and shows a router it links to the link's password
+    assert config["transport"]["auth"]["usrpwd"] == {"dictionary_file": "/run/secrets/zenoh_users", "user": LINK,
+                                                     "password": passwords[LINK]}
     link = config["transport"]["link"]
     assert link["protocols"] == ["tls"] and link["tls"] == {"listen_private_key": "/run/secrets/zenoh_router_key",
                                                             "listen_certificate": "/run/secrets/zenoh_router_cert",
                                                             "root_ca_certificate": "/run/secrets/zenoh_ca",
-                                                            "enable_mtls": True}  # clients need the CA's certificate
-    names = subprocess.run(["openssl", "x509", "-in", str(out / "router.pem"), "-noout", "-ext", "subjectAltName"],
-                           capture_output=True, text=True, check=True).stdout
+                                                            "enable_mtls": True,  # clients need the CA's certificate
+                                                            "connect_private_key": "/run/secrets/zenoh_router_key",
+                                                            "connect_certificate": "/run/secrets/zenoh_router_cert"}
+
+    def router_certificate() -> str:
+        return subprocess.run(["openssl", "x509", "-in", str(out / "router.pem"), "-noout", "-ext",
+                               "subjectAltName,extendedKeyUsage"], capture_output=True, text=True, check=True).stdout
+
+    names = router_certificate()
     assert "DNS:router" in names and "IP Address:127.0.0.1" in names  # compose's name, the published port
+    assert "DNS:edge.example.org" in names  # another site's router reaches it by this name
+    assert "TLS Web Server Authentication" in names and "TLS Web Client Authentication" in names  # it opens links
     for name in ("router", *ROLES):
         assert subprocess.run(["openssl", "verify", "-CAfile", str(out / "ca.pem"), str(out / f"{name}.pem")],
                               capture_output=True).returncode == 0, name
@@ -38,13 +48,18 @@ def test_credentials_are_written_once_and_the_router_takes_each_role(tmp_path: P
         subject = subprocess.run(["openssl", "x509", "-in", str(out / f"{role}.pem"), "-noout", "-subject"],
                                  capture_output=True, text=True, check=True).stdout
         assert subject.strip().endswith(f"CN = {role}"), subject
-    assert all(s["cert_common_names"] == s["usernames"] for s in config["access_control"]["subjects"])
+    assert all(s["cert_common_names"] == s.get("usernames", [LINK]) for s in config["access_control"]["subjects"])
     assert (out / "ca.key").stat().st_mode & 0o777 == 0o600
     assert config["access_control"]["default_permission"] == "deny"
-    assert main([str(tmp_path)]) == 0  # again: the passwords stay (rotate by deleting the folder)
-    assert {role: (out / role).read_text().strip() for role in ROLES} == passwords
-    assert sorted(p.name for p in out.iterdir()) == sorted([*ROLES, "users.txt", "router.json5", "ca.pem", "ca.key",
-                                                            "router.key", "router.pem",
+    key = (out / "router.key").read_bytes()
+    assert main([str(tmp_path), "--router-name", "edge.example.org"]) == 0  # again: everything stays
+    assert {user: (out / user).read_text().strip() for user in users} == passwords
+    assert (out / "router.key").read_bytes() == key
+    assert main([str(tmp_path), "--router-name", "203.0.113.7"]) == 0  # other names: the router's certificate again
+    assert "IP Address:203.0.113.7" in router_certificate() and (out / "router.key").read_bytes() != key
+    assert {user: (out / user).read_text().strip() for user in users} == passwords
+    assert sorted(p.name for p in out.iterdir()) == sorted([*users, "users.txt", "router.json5", "ca.pem", "ca.key",
+                                                            "router.key", "router.pem", "router.names",
                                                             *(f"{r}.{x}" for r in ROLES for x in ("key", "pem"))])
 
 
