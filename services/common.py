@@ -25,8 +25,8 @@ import zenoh.ext
 from pydantic import BaseModel
 
 from proto import Keys, ProtoError, RejectCounter, decode, encode
-from proto.codec import AGENT_BLOB_BYTES
 from proto.acl import LINK
+from proto.codec import AGENT_BLOB_BYTES
 from twinloop.errors import InputError
 from twinloop.scenario import Scenario, ScenarioError
 
