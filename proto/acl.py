@@ -62,6 +62,7 @@ RULES: tuple[Rule, ...] = (
          "the tick's requests, placements, restores, backups and checkpoints"),
     Rule("pt", ("liveliness_token",), ("alive/pt/pt",), "its presence"),
     Rule("pt", WATCH, ("alive/host/*", "alive/rsu/*"), "hosts and RSUs coming and going"),
+    Rule("pt", WATCH, ("alive/orchestrator/orchestrator",), "a hold outlives its orchestrator only so long"),
     Rule("pt", WATCH, ("claim/host/*/*", "claim/rsu/*/*"), "the session that answers for each host and RSU"),
     # an RSU (and their supervisor): answers the PT, and the twin's status reads
     Rule("rsu", ("query",), ("pt/scenario",), "the run"),
@@ -86,6 +87,7 @@ RULES: tuple[Rule, ...] = (
     Rule("orchestrator", ("declare_subscriber",), ("pt/fleet", "twin/progress"), "the dashboard"),
     *_advanced_subscriber("orchestrator", "pt/held", "pt/done", "metrics/tasks"),
     Rule("orchestrator", WATCH, ("alive/pt/pt", "alive/rsu/*", "alive/twin/*"), "who is up"),
+    Rule("orchestrator", ("liveliness_token",), ("alive/orchestrator/orchestrator",), "its presence"),
     # a linked site's router: what that site's clients sent (each was checked there by its own role's rules)
     Rule(LINK, EVERY_MESSAGE, ("**", f"**/{ADV}"), "the other site's traffic"),
 )

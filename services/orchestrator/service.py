@@ -167,7 +167,8 @@ class OrchestratorSettings:
     status_pt_timeout_s: float = 2.0  # its question to the PT: a PT busy longer keeps its last answer shown
     rest_token: str | None = None  # a bearer token every mutating route requires (required beyond loopback)
     allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES  # Host headers answered (DNS rebinding gets 400)
-    pt_lost_after_s: float = 15.0  # the PT's token gone this long (a router restart brings it back sooner): lost
+    pt_lost_after_s: float = 15.0  # the PT's token gone this long (a router restart brings it back sooner): lost;
+    # where the orchestrator is on another site than the PT, a cut link looks the same: set it longer there
 
     @classmethod
     def parse(cls, argv: list[str] | None = None) -> OrchestratorSettings:
@@ -194,6 +195,10 @@ class OrchestratorSettings:
         p.add_argument("--sync-poll", type=float, default=cls.sync_poll_s, metavar="S")
         p.add_argument("--train-deadline", type=float, default=cls.train_deadline_s, metavar="S",
                        help="wall seconds a twin job may train before it is cancelled and fails (default %(default)s)")
+        p.add_argument("--pt-lost-after", type=float, metavar="S",
+                       default=float(os.environ.get("TWINLOOP_PT_LOST_AFTER_S", cls.pt_lost_after_s)),
+                       help="the PT's token gone this long ends the run as incomplete (env TWINLOOP_PT_LOST_AFTER_S; "
+                            "default %(default)s; on another site than the PT: longer than a cut link may last)")
         add_common_args(p)
         a = p.parse_args(argv)
         if a.k is not None and a.k < 1:
@@ -202,6 +207,8 @@ class OrchestratorSettings:
             p.error("--t-dt must be a positive number of simulated seconds")
         if not a.train_deadline > 0:
             p.error("--train-deadline must be positive")
+        if not a.pt_lost_after > 0:
+            p.error("--pt-lost-after must be positive")
         try:
             token = rest_token(a.rest_token_file, os.environ.get("TWINLOOP_REST_TOKEN"))
         except ValueError as exc:
@@ -214,7 +221,7 @@ class OrchestratorSettings:
                    out=Path(a.out) if a.out else None, connect=a.connect, deployment=a.deployment,
                    log_level=a.log_level, log_format=a.log_format, pt_timeout_s=a.pt_timeout, twin_timeout_s=a.twin_timeout,
                    twin_wait_s=a.twin_wait, sync_poll_s=a.sync_poll, train_deadline_s=a.train_deadline,
-                   rest_token=token, allowed_hosts=(*LOOPBACK_NAMES, *(h.strip() for h in extra)))
+                   pt_lost_after_s=a.pt_lost_after, rest_token=token, allowed_hosts=(*LOOPBACK_NAMES, *(h.strip() for h in extra)))
 
 
 # ---- the Zenoh side -----------------------------------------------------------------------------
@@ -918,6 +925,7 @@ def main(argv: list[str] | None = None) -> int:
         svc.subscribe(key, lambda sample, callback=callback: callback(sample.payload.to_bytes()), history=history)
     svc.watch_alive(keys.alive("pt", "pt"), orch.on_pt_alive)
     svc.watch_alive(keys.alive("twin", "twin"), link.on_twin_alive)
+    svc.token(keys.alive("orchestrator", "orchestrator"))  # a hold it armed outlasts it only orchestrator_gone_s
     # the dashboard's: droppable monitoring, no history
     svc.subscribe(keys.pt_fleet, lambda sample: orch.on_fleet(sample.payload.to_bytes()))
     svc.subscribe(keys.twin_progress, lambda sample: orch.on_twin_progress(sample.payload.to_bytes()))

@@ -105,6 +105,9 @@ class PtSettings:
     backup_every_s: float = 0.0
     backup_timeout_s: float = 10.0  # a backup's replies: a vehicle moved meanwhile never answers
     agent_state_timeout_s: float = 60.0  # fetching one agent's state for the checkpoint
+    # a hold the orchestrator armed ends by itself once the orchestrator's token has been gone this long (it died,
+    # or a cut link parts its site from the PT's): the edge runs on; a router restart brings the token back sooner
+    orchestrator_gone_s: float = 30.0
     metrics_history_ticks: int = 7200  # tick metrics kept for a restarted orchestrator (an hour at 0.5 s ticks)
     fleet_period_s: float = 0.2  # wall seconds between two pt/fleet publications (the dashboard's map)
     timings: str | None = None
@@ -153,6 +156,7 @@ class PhysicalTwin:
         self.control: queue.Queue = queue.Queue()
         self.holds: list[tuple[float, Hold]] = []  # (time, why), in time order, then arming order
         self.held = False
+        self.orchestrator_gone_at: float | None = None  # time.monotonic() when its token went; None: there or unseen
         self.done = False
         self.incomplete: str | None = None  # why the run ended before its end (an RSU lost, a tick unanswered)
         self.run_wall_s = 0.0
@@ -309,10 +313,26 @@ class PhysicalTwin:
             self.svc.beat()  # held is progress too: the orchestrator or the twin decides when it ends
             if self._handle_controls():
                 break
+            if self._holder_gone(holds):
+                log.warning("the orchestrator's token has been gone %g s: the hold at t = %g s (%s) ends without it",
+                            self.settings.orchestrator_gone_s, self.world.t, ", ".join(h.kind for h in holds))
+                break
             self.servers.restore_restarted()  # the twin's snapshot reads the RSUs while held
             self.placement.apply_host_changes(rebalance=False)
             time.sleep(0.002)
         self.held = False
+
+    def on_orchestrator_token(self, alive: bool) -> None:
+        """The orchestrator's liveliness token came or went (Zenoh callback)."""
+        self.orchestrator_gone_at = None if alive else time.monotonic()
+
+    def _holder_gone(self, holds: list[Hold]) -> bool:
+        """Holds the orchestrator armed (triggers, syncs) whose orchestrator has been gone orchestrator_gone_s: the
+        PT goes on by itself and the job fails where the orchestrator is. A start or a resume hold waits for it
+        (the run starts, or a resumed PT is taken up, only with it)."""
+        gone = self.orchestrator_gone_at
+        return gone is not None and all(h.kind in ("scheduled", "trigger", "sync") for h in holds) and \
+            time.monotonic() - gone >= self.settings.orchestrator_gone_s
 
     def _snapshot(self) -> WorldSnapshot:
         s = self.world.snapshot()
@@ -564,6 +584,7 @@ def main(argv: list[str] | None = None) -> int:
     svc.watch_claims("rsu")
     svc.session.liveliness().declare_subscriber(svc.keys.alive_all("host"), pt.on_host_token, history=True)
     svc.token(svc.keys.alive("pt", "pt"))
+    svc.watch_alive(svc.keys.alive("orchestrator", "orchestrator"), pt.on_orchestrator_token)
     svc.ready(heartbeat=False)  # its tick loop beats (services.common.Service.beat)
     try:
         if checkpoint is not None and not resume(pt, checkpoint, configured):

@@ -588,7 +588,10 @@ def test_settings_keep_every_flag_the_launcher_passes(monkeypatch) -> None:
     monkeypatch.delenv("TWINLOOP_REST_TOKEN")
     base = OrchestratorSettings.parse([])  # the environment may set the common three
     assert base == OrchestratorSettings(connect=base.connect, deployment=base.deployment, log_level=base.log_level)
-    for bad in (["--k", "0"], ["--t-dt", "-1"], ["--mode", "other"], ["--train-deadline", "0"]):
+    monkeypatch.setenv("TWINLOOP_PT_LOST_AFTER_S", "3600")  # the twin's site of a two-site deployment
+    assert OrchestratorSettings.parse([]).pt_lost_after_s == 3600.0
+    assert OrchestratorSettings.parse(["--pt-lost-after", "20"]).pt_lost_after_s == 20.0
+    for bad in (["--k", "0"], ["--t-dt", "-1"], ["--mode", "other"], ["--train-deadline", "0"], ["--pt-lost-after", "0"]):
         with pytest.raises(SystemExit):
             OrchestratorSettings.parse(bad)
 

@@ -55,6 +55,23 @@ def test_control_requests() -> None:
     assert PhysicalTwin._apply_control(pt, Control(op="stop")) and pt.svc.stop.is_set()
 
 
+def test_a_hold_the_orchestrator_armed_outlives_it_only_so_long(monkeypatch) -> None:
+    pt = SimpleNamespace(orchestrator_gone_at=None, settings=PtSettings(orchestrator_gone_s=30.0))
+    now = [1000.0]
+    monkeypatch.setattr("services.pt_simulator.service.time.monotonic", lambda: now[0])
+    trigger, sync, start = Hold(kind="trigger", job_id="j"), Hold(kind="sync", job_id="j"), Hold(kind="start")
+    assert not PhysicalTwin._holder_gone(pt, [trigger])  # never seen gone (a controller without a token holds on)
+    PhysicalTwin.on_orchestrator_token(pt, False)
+    now[0] += 29.0
+    assert not PhysicalTwin._holder_gone(pt, [trigger])  # a router restart brings it back sooner
+    now[0] += 1.0
+    assert PhysicalTwin._holder_gone(pt, [trigger]) and PhysicalTwin._holder_gone(pt, [sync, trigger])
+    assert not PhysicalTwin._holder_gone(pt, [start]) and not PhysicalTwin._holder_gone(pt, [Hold(kind="resume")])
+    assert not PhysicalTwin._holder_gone(pt, [start, trigger])  # the run starts only with its orchestrator
+    PhysicalTwin.on_orchestrator_token(pt, True)
+    assert not PhysicalTwin._holder_gone(pt, [trigger])
+
+
 def test_timings_carry_learners_and_how_late_each_tick_ended(tmp_path) -> None:
     timings = [TickTiming(3, 2, 1.0, 2.0, 3.0, 0), TickTiming(9, 1, 1.5, 2.5, 3.5, 4)]
     pt = SimpleNamespace(loop=SimpleNamespace(timings=timings, resyncs=0), agents=SimpleNamespace(late_decisions=1),
