@@ -1,4 +1,4 @@
-"""The benchmarks that start services (a stack, a router, echo processes or the Compose deployment).
+"""The benchmarks that start services (a stack, a router, echo processes, the Compose deployment or two sites).
 
 Registered under the `twinloop.benchmarks` entry-point group (pyproject.toml), so `twinloop bench` runs them
 next to the core's own (twinloop/bench.py); each returns one JSON-able dict with its `name`.
@@ -16,15 +16,17 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from services.common import Service, open_router
+from services.common import Credentials, Service, open_router
 from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
+from services.router.credentials import write_credentials
 from twinloop import __version__
 from twinloop.layout import Layout
 from twinloop.methods import parse_method, run_method
@@ -272,9 +274,10 @@ def bench_compose(repeats: int = 3, vehicle_agents: int = 3) -> dict:
             return {"name": "compose", "skipped": f"no image {tag}; run `make images` first"}
         sizes[image] = round(int(out.stdout) / 1e9, 2)
     ready, first_tick, down = [], [], []
-    secrets = Path(tempfile.mkdtemp(prefix="twinloop-bench-secrets-"))  # the REST token compose mounts
+    secrets = Path(tempfile.mkdtemp(prefix="twinloop-bench-secrets-"))  # the REST token and Zenoh credentials
     (secrets / "rest_token").write_text(f"bench-{os.urandom(16).hex()}\n")
     (secrets / "rest_token").chmod(0o644)
+    write_credentials(secrets)
     for _ in range(repeats):
         port = free_port()
         env = {**os.environ, "TWINLOOP_PROJECT": "twinloop-bench", "TWINLOOP_PORT": str(port),
@@ -301,6 +304,175 @@ def bench_compose(repeats: int = 3, vehicle_agents: int = 3) -> dict:
             "down_s": round(statistics.median(down), 1), "image_size_gb": sizes}
 
 
+
+
+ROOT = Path(__file__).resolve().parents[1]
+EDGE_ROUTER_NAME = "twinloop-edge"  # the edge router's name on the link network, in its certificate
+
+
+def _docker(*args: str, env: dict | None = None, timeout: float = 600, check: bool = True) -> str:
+    out = subprocess.run(["docker", *args], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout)
+    if check and out.returncode != 0:
+        raise RuntimeError(f"docker {' '.join(args)} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}")
+    return out.stdout
+
+
+class TwoSites:
+    """docs/deployment.md's two sites on one Docker engine: the edge (compose.yaml's router, PT, RSUs, vehicle
+    agents) and the twin's site (compose.twin-site.yaml), each a compose project on its own network; the two
+    routers also join `link` (a third network, the only one they share: `cut` and `mend` it), the edge's by
+    EDGE_ROUTER_NAME, which `secrets` (one folder for both, with the REST token) names in its certificate.
+    `linked=False`: the same services in one project, one router (what the link is compared against)."""
+
+    def __init__(self, secrets: Path, env: dict, tag: str, linked: bool = True, vehicle_agents: int = 3):
+        self.secrets, self.token = secrets, (secrets / "rest_token").read_text().strip()
+        self.port, self.edge_zenoh_port, self.linked = free_port(), free_port(), linked
+        self.link, self.vehicle_agents = f"{tag}link", vehicle_agents
+        common = {**os.environ, **env, "TWINLOOP_SECRETS_DIR": str(secrets)}
+        links = secrets.parent / f"{tag}-links"
+        links.mkdir(parents=True, exist_ok=True)
+        (links / "edge.yaml").write_text(json.dumps({  # compose reads JSON as YAML
+            "services": {"router": {"networks": {"default": {}, "link": {"aliases": [EDGE_ROUTER_NAME]}}}},
+            "networks": {"link": {"external": True, "name": self.link}}}))
+        (links / "twin.yaml").write_text(json.dumps({
+            "services": {"router": {"networks": {"default": {}, "link": {}}}},
+            "networks": {"link": {"external": True, "name": self.link}}}))
+        twin_port = str(self.port)
+        self.edge = ({**common, "TWINLOOP_ZENOH_PORT": str(self.edge_zenoh_port),
+                      "TWINLOOP_PORT": str(free_port()) if linked else twin_port},
+                     ["-p", f"{tag}edge", "-f", "compose.yaml", *(["-f", str(links / "edge.yaml")] if linked else [])])
+        self.twin = ({**common, "TWINLOOP_ZENOH_PORT": str(free_port()), "TWINLOOP_PORT": twin_port,
+                      "TWINLOOP_EDGE_ROUTER": f"tls/{EDGE_ROUTER_NAME}:7447"},
+                     ["-p", f"{tag}twin", "-f", "compose.yaml", "-f", "compose.twin-site.yaml", "-f",
+                      str(links / "twin.yaml")])
+        self.projects = [f"{tag}edge", f"{tag}twin"] if linked else [f"{tag}edge"]
+
+    @staticmethod
+    def write_secrets(folder: Path) -> Path:
+        """A fresh secrets folder for both sites: the REST token and every Zenoh credential (the edge router's
+        certificate names EDGE_ROUTER_NAME)."""
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        (folder / "rest_token").write_text(f"sites-{os.urandom(16).hex()}\n")
+        (folder / "rest_token").chmod(0o644)
+        write_credentials(folder, router_names=(EDGE_ROUTER_NAME,))
+        return folder
+
+    def compose(self, site: tuple[dict, list[str]], *args: str, check: bool = True) -> str:
+        env, files = site
+        return _docker("compose", *files, *args, env=env, check=check)
+
+    def up(self) -> None:
+        scale = ["--scale", f"vehicle_agent={self.vehicle_agents}"]
+        if not self.linked:
+            self.compose(self.edge, "up", "-d", *scale, "--wait", "--wait-timeout", "300")
+            return
+        _docker("network", "create", self.link)
+        self.compose(self.edge, "up", "-d", *scale, "router", "pt_simulator", "rsu_server", "vehicle_agent")
+        self.compose(self.twin, "up", "-d", "--wait", "--wait-timeout", "300", "router", "digital_twin", "orchestrator")
+
+    def down(self) -> None:
+        for site in ((self.twin, self.edge) if self.linked else (self.edge,)):
+            self.compose(site, "down", "-v", "--timeout", "30", check=False)
+        if self.linked:
+            _docker("network", "rm", self.link, check=False)
+
+    def twin_router(self) -> str:
+        return self.compose(self.twin, "ps", "-q", "router").strip()
+
+    def cut(self) -> None:
+        _docker("network", "disconnect", self.link, self.twin_router())
+
+    def mend(self) -> None:
+        _docker("network", "connect", self.link, self.twin_router())
+
+    def rest(self, path: str, body: dict | None = None) -> tuple[int, dict]:
+        request = urllib.request.Request(f"http://127.0.0.1:{self.port}{path}", method="POST" if body else "GET",
+                                         data=None if body is None else json.dumps(body).encode(),
+                                         headers={"Content-Type": "application/json",
+                                                  "Authorization": f"Bearer {self.token}"})
+        try:
+            with urllib.request.urlopen(request, timeout=10) as r:
+                return r.status, json.loads(r.read())
+        except urllib.error.HTTPError as exc:
+            return exc.code, json.loads(exc.read() or b"{}")
+        except OSError:
+            return 0, {}
+
+    def status(self) -> dict:
+        code, body = self.rest("/api/v1/status")
+        return body if code == 200 else {}
+
+    def trigger(self, reason: str, t_dt_s: float = 20.0) -> str:
+        code, accepted = self.rest("/api/v1/twin/trigger", {"t_dt_s": t_dt_s, "reason": reason})
+        if code != 202:
+            raise RuntimeError(f"the trigger was refused ({code}): {accepted}")
+        return accepted["job_id"]
+
+    def job(self, job_id: str) -> dict:
+        return self.rest(f"/api/v1/twin/jobs/{job_id}")[1]
+
+    def wait_job(self, job_id: str, timeout_s: float) -> dict:
+        """The job once synced or failed; RuntimeError after timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if (job := self.job(job_id)).get("state") in ("synced", "failed"):
+                return job
+            time.sleep(0.5)
+        raise RuntimeError(f"job {job_id} neither synced nor failed within {timeout_s:g} s")
+
+    def edge_client(self) -> Service:
+        """A client of the edge's router through its published port (the orchestrator's credentials)."""
+        zenoh_dir = self.secrets / "zenoh"
+        return Service("probe", f"tls/127.0.0.1:{self.edge_zenoh_port}", "default", Credentials(
+            "orchestrator", (zenoh_dir / "orchestrator").read_text().strip(), str(zenoh_dir / "ca.pem"),
+            str(zenoh_dir / "orchestrator.key"), str(zenoh_dir / "orchestrator.pem")))
+
+
+def bench_sites(repeats: int = 3, time_scale: float = 0.2, speed: float = 2.0) -> dict:
+    """A twin job's snapshot and sync of the paper scenario's phase-1 fleet (65 agents) across two linked sites
+    (TwoSites), against the same job on one site: the link's cost. Per deployment, `repeats` jobs of T_DT 20
+    simulated s in phase 1, one after another; medians. Needs `make images` (skipped without them)."""
+    if shutil.which("docker") is None:
+        return {"name": "sites", "skipped": "no docker CLI"}
+    for image in ("core", "agent", "router"):
+        if subprocess.run(["docker", "image", "inspect", f"twinloop/{image}:{__version__}"],
+                          capture_output=True).returncode != 0:
+            return {"name": "sites", "skipped": f"no image twinloop/{image}:{__version__}; run `make images` first"}
+    sc = load_scenario("paper").scaled(time_scale)
+    phase1 = sc.phases[1]
+    env = {"TWINLOOP_SCENARIO": "paper", "TWINLOOP_TIME_SCALE": str(time_scale), "TWINLOOP_CLOCK": "realtime",
+           "TWINLOOP_SPEED": str(speed), "TWINLOOP_MODE": "manual"}
+    out: dict = {"name": "sites", "repeats": repeats, "fleet": phase1.vehicles, "t_dt_s": 20.0}
+    with tempfile.TemporaryDirectory(prefix="twinloop-bench-sites-") as tmp:
+        secrets = TwoSites.write_secrets(Path(tmp) / "secrets")
+        for linked in (False, True):
+            sites = TwoSites(secrets, env, f"tlbench{os.getpid()}{'l' if linked else 's'}", linked=linked)
+            jobs = []
+            sites.up()
+            try:
+                deadline = time.monotonic() + 600
+                while not ((s := sites.status()) and s["clock"]["t"] > phase1.start_s + 10 and
+                           len(s["vehicles"]) == phase1.vehicles):
+                    if time.monotonic() > deadline:
+                        raise RuntimeError(f"sites: no phase-1 fleet of {phase1.vehicles} within 600 s")
+                    time.sleep(0.5)
+                for i in range(repeats):
+                    job = sites.wait_job(sites.trigger(f"bench {i}"), 300)
+                    if job["state"] != "synced":
+                        raise RuntimeError(f"sites: job {job['job_id']} failed: {job['error']}")
+                    jobs.append(job["twin"])
+            finally:
+                sites.down()
+            key = "two_sites" if linked else "one_site"
+            out[key] = {"agents": [j["vehicles"] for j in jobs],
+                        "snapshot_MB": round(statistics.median(j["snapshot_bytes"] for j in jobs) / 1e6, 1),
+                        "snapshot_s": round(statistics.median(j["snapshot_wall_s"] for j in jobs), 3),
+                        "sync_MB": round(statistics.median(j["sync_bytes"] for j in jobs) / 1e6, 1),
+                        "sync_s": round(statistics.median(j["sync_wall_s"] for j in jobs), 3)}
+    for part in ("snapshot_s", "sync_s"):
+        out[f"{part.removesuffix('_s')}_ratio"] = round(out["two_sites"][part] / out["one_site"][part], 2)
+    return out
 
 
 def _rss_mb(dep: str) -> dict[str, float]:

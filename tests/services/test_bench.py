@@ -1,14 +1,24 @@
 """services/bench.py: `zenoh_floor` on a small scale (real router, real echo processes, none left behind), and
-how `fleet_realtime` finds its steady window (every agent learning), how `soak` names the processes it samples."""
+how `fleet_realtime` finds its steady window (every agent learning), how `soak` names the processes it samples,
+and the two compose projects of `sites` (TwoSites)."""
 
 from __future__ import annotations
 
 import math
 import subprocess
+from pathlib import Path
 
 import pytest
+import yaml
 
-from services.bench import _rss_mb, _steady_window, all_learning_by, bench_zenoh_floor
+from services.bench import (
+    EDGE_ROUTER_NAME,
+    TwoSites,
+    _rss_mb,
+    _steady_window,
+    all_learning_by,
+    bench_zenoh_floor,
+)
 
 
 @pytest.mark.slow
@@ -54,3 +64,23 @@ def test_soak_names_each_process_of_its_deployment_by_service(monkeypatch: pytes
     ])  # fmt: skip
     monkeypatch.setattr(subprocess, "run", lambda *a, **k: subprocess.CompletedProcess(a, 0, ps, ""))
     assert _rss_mb("soak-1") == {"pt": 200.0, "rsu-supervisor": 100.0, "rsu3": 80.0, "host1": 500.0, "twin": 400.0}
+
+
+def test_two_sites_share_only_their_routers_link_and_the_twins_site_links_to_the_edge(tmp_path: Path) -> None:
+    """TwoSites' compose projects as `docker compose config` resolves them (no engine needed)."""
+    sites = TwoSites(TwoSites.write_secrets(tmp_path / "secrets"), {"TWINLOOP_MODE": "manual"}, "tlunit")
+    edge, twin = (yaml.safe_load(sites.compose(site, "config")) for site in (sites.edge, sites.twin))
+    for config in (edge, twin):
+        on_link = {name for name, svc in config["services"].items() if "link" in (svc.get("networks") or {})}
+        assert on_link == {"router"} and config["networks"]["link"] == {"name": "tlunitlink", "external": True}
+    assert edge["services"]["router"]["networks"]["link"]["aliases"] == [EDGE_ROUTER_NAME]
+    router = twin["services"]["router"]["command"]
+    assert router[router.index("-e") + 1] == f"tls/{EDGE_ROUTER_NAME}:7447"
+    orchestrator = twin["services"]["orchestrator"]
+    assert orchestrator["environment"]["TWINLOOP_PT_LOST_AFTER_S"] == "3600"  # a cut link is not a lost PT
+    assert set(orchestrator["depends_on"]) == {"digital_twin"}  # the PT and the RSUs are at the edge
+    names = subprocess.run(["openssl", "x509", "-in", str(tmp_path / "secrets/zenoh/router.pem"), "-noout", "-ext",
+                            "subjectAltName"], capture_output=True, text=True, check=True).stdout
+    assert f"DNS:{EDGE_ROUTER_NAME}" in names  # the twin's router verifies the edge's by that name
+    alone = TwoSites(tmp_path / "secrets", {}, "tlunit1", linked=False)
+    assert alone.projects == ["tlunit1edge"] and "link" not in yaml.safe_load(alone.compose(alone.edge, "config"))["networks"]
