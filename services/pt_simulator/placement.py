@@ -47,6 +47,7 @@ class PlacementSettings:
     place_wait_s: float = 120.0  # every host full or not answering this long: the vehicle cannot be placed
     unresponsive_s: float = 60.0  # a host that left an Assign unanswered is offered no vehicle for this long
     keep_departed: bool = False  # keep each departed vehicle's last agent state (~1.8 MB): only to save agents
+    hand_back_rounds: int = 3  # a leaving host's releases asked again while each round brings some back
 
 
 class Placement:
@@ -277,9 +278,7 @@ class Placement:
         may exit. A host that does not answer (killed) loses its agents: each restarts from its last
         periodic backup, or fresh when there is none."""
         vids = sorted(v for v, h in self.host_of.items() if h == gone)
-        released: dict[str, Released] = {}
-        if answering and vids:
-            released = self.transport.release_many(gone, [self._release(v, self.epoch_of[v]) for v in vids])
+        released = self._hand_back(gone, vids) if answering and vids else {}
         for vid in vids:
             del self.host_of[vid], self.epoch_of[vid]
             if vid in released:
@@ -296,6 +295,21 @@ class Placement:
             self.home(vid, blob)
         if released:
             log.info("host %s handed back %d vehicle(s) with their agents", gone, len(released))
+
+    def _hand_back(self, host: str, vids: list[str]) -> dict[str, Released]:
+        """A leaving host's releases, all at once; those it did not answer in time are asked again (it answers a
+        repeated release as the first) while a round brings some back, at most hand_back_rounds rounds: a host
+        handing back many agents on a busy machine is late, not gone (a host that answers none is gone)."""
+        released: dict[str, Released] = {}
+        for _ in range(self.settings.hand_back_rounds):
+            asked = [v for v in vids if v not in released]
+            got = self.transport.release_many(host, [self._release(v, self.epoch_of[v]) for v in asked])
+            released.update(got)
+            if not got or len(released) == len(vids):
+                break
+            log.warning("host %s handed back %d of %d vehicle(s) in time: asking again for the rest", host,
+                        len(released), len(vids), extra={"host": host})
+        return released
 
     def host_failed(self, host: str) -> None:
         """A host that did not answer a tick's request: its vehicles restart elsewhere. A host that is only

@@ -98,7 +98,9 @@ def test_the_stack_deploys_syncs_scales_and_goes_without_a_trace(swarm) -> None:
             s = wait_for(lambda n=replicas: (s := status(port)) and len(s["hosts"]) == n
                          and len(set(s["vehicles"].values())) == n and s, 300, f"vehicles on {replicas} agents")
         if s["agent_states"]["lost"] or s["agent_states"]["restored_from_backup"]:  # not all handed back: why
-            logs = docker("service", "logs", "--raw", f"{STACK}_pt_simulator", check=False).splitlines()
+            logs = subprocess.run(["docker", "service", "logs", "--raw", f"{STACK}_pt_simulator"], capture_output=True,
+                                  text=True, timeout=60)  # the services log to stderr
+            logs = (logs.stdout + logs.stderr).splitlines()
             pytest.fail(f"agent states not all handed back: {s['agent_states']}; the PT's warnings:\n"
                         + "\n".join(line for line in logs if "WARNING" in line)[-6000:])
         assert s["ledger"]["failed"] == 0 and s["ledger"]["unaccounted"] == 0

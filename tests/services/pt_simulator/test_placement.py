@@ -137,6 +137,30 @@ def test_a_leaving_host_hands_its_vehicles_back_with_their_state() -> None:
     assert all(m.agent_blob is not None for h, m in transport.assigns if h == "b" and m.vid in ("veh0000", "veh0002"))
 
 
+@pytest.mark.parametrize("late, rounds, restored, asked_per_round", [
+    (2, 3, 0, [6, 2]), (5, 3, 0, [6, 5]),  # the late ones answer when asked again (the same answer)
+    (6, 3, 6, [6]),  # it answered none: gone, no second round
+    (2, 1, 2, [6])])  # no round left
+def test_a_leaving_host_that_answers_late_is_asked_again_while_it_answers(late: int, rounds: int, restored: int,
+                                                                          asked_per_round: list[int]) -> None:
+    """Six vehicles on a leaving host whose first `late` releases miss their timeout (a busy machine): the rest are
+    asked again while a round brings some back; what is still missing after `rounds` rounds (or a round that
+    brought nothing) restarts from its backup."""
+    p, transport = _placement({"a": FakeHost(token=False), "b": FakeHost()}, 12, hand_back_rounds=rounds)
+    _home_all(p)
+    on_a = sorted(v for v, h in p.host_of.items() if h == "a")
+    for vid in on_a:
+        p.keep_backup(vid, b"backup")
+    transport.hosts["a"].late_releases = late
+    asked: list[int] = []
+    release_many = transport.release_many
+    transport.release_many = lambda host, msgs: asked.append(len(msgs)) or release_many(host, msgs)
+    p.host_event("a", False)
+    p.apply_host_changes()
+    assert p.load() == {"b": 12} and p.restored_states == restored and p.lost_states == 0
+    assert asked == asked_per_round  # each round asks only for what is still missing
+
+
 @pytest.mark.parametrize("events", [[False, True], [False]])
 def test_a_token_that_went_and_came_back_changes_nothing(events: list[bool]) -> None:
     """A router restart: every host's token goes, then comes back (its DELETE and PUT in one batch, or the PUT
