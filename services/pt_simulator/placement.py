@@ -108,8 +108,10 @@ class Placement:
                 self.hosts = [h for h in self.hosts if h != host]
                 left.append(host)
                 log.info("host %s left (%d hosts)", host, len(self.hosts), extra={"host": host})
+        # every leaving host's agents back first, then placed: none waits (on its grace period) for another's
+        handed_back = {host: self._hand_back(host, self._vehicles_on(host)) for host in left}
         for host in left:
-            self.rehome(host)
+            self.rehome(host, handed_back[host])
         self.rebalance_due = joined and not rebalance
         if joined and rebalance:
             self.rebalance()
@@ -272,13 +274,16 @@ class Placement:
         if moved:
             log.info("rebalanced at tick %d: moved %d vehicle(s) over %d hosts", self.world.tick, moved, len(self.hosts))
 
-    def rehome(self, gone: str, answering: bool = True) -> None:
-        """A host left: take its vehicles back and place them on the other hosts. A host leaving gracefully
-        (SIGTERM) still answers: every release is sent at once, so it hands its agents back in one go and
-        may exit. A host that does not answer (killed) loses its agents: each restarts from its last
-        periodic backup, or fresh when there is none."""
-        vids = sorted(v for v, h in self.host_of.items() if h == gone)
-        released = self._hand_back(gone, vids) if answering and vids else {}
+    def _vehicles_on(self, host: str) -> list[str]:
+        return sorted(v for v, h in self.host_of.items() if h == host)
+
+    def rehome(self, gone: str, released: dict[str, Released] | None = None) -> None:
+        """A host left: place its vehicles on the other hosts, each with the state the host handed back
+        (`released`: a host leaving gracefully, on SIGTERM, still answers, `_hand_back`). A vehicle not handed
+        back (`released` None: the host was killed) restarts from its last periodic backup, or fresh when there
+        is none."""
+        vids = self._vehicles_on(gone)
+        released = released or {}
         for vid in vids:
             del self.host_of[vid], self.epoch_of[vid]
             if vid in released:
@@ -301,7 +306,7 @@ class Placement:
         repeated release as the first) while a round brings some back, at most hand_back_rounds rounds: a host
         handing back many agents on a busy machine is late, not gone (a host that answers none is gone)."""
         released: dict[str, Released] = {}
-        for _ in range(self.settings.hand_back_rounds):
+        for _ in range(self.settings.hand_back_rounds if vids else 0):
             asked = [v for v in vids if v not in released]
             got = self.transport.release_many(host, [self._release(v, self.epoch_of[v]) for v in asked])
             released.update(got)
@@ -322,7 +327,7 @@ class Placement:
         fences = [self._release(v, self.epoch_of[v]) for v in vids]
         self.stale.setdefault(host, []).extend(fences)
         self.transport.fence(host, fences)
-        self.rehome(host, answering=False)
+        self.rehome(host)
 
     def _drop_stale_copies(self, host: str) -> None:
         """A host that failed is back: the copies it held are released (their states are not used: those

@@ -207,7 +207,7 @@ class HostSettings:
     deployment: str = "default"
     log_level: str = "INFO"
     log_format: str = "text"
-    hand_back_s: float = 20.0  # leaving: how long the PT has to take every vehicle back
+    hand_back_s: float = 20.0  # leaving: how long the PT may go without taking one of its vehicles back
     pt_probe_s: float = 1.0  # leaving: one liveliness look for the PT
 
     @classmethod
@@ -221,7 +221,8 @@ class HostSettings:
                        help="come up ready but offer itself to the PT only once the run's clock passes T_S "
                             "simulated seconds (a scripted scale-out)")
         p.add_argument("--hand-back", type=float, default=cls.hand_back_s, metavar="S",
-                       help="on SIGTERM, wait at most S seconds for the PT to take every vehicle back")
+                       help="on SIGTERM, wait for the PT to take every vehicle back, at most S seconds after the last "
+                            "one it took")
         add_common_args(p)
         a = p.parse_args(argv)
         if a.capacity < 0:
@@ -291,11 +292,15 @@ def main(argv: list[str] | None = None) -> int:
     token.undeclare()
     with leaving:  # an Assign that came before the stop is held now, or was refused: none comes after this
         pass
-    deadline, pt_alive = time.monotonic() + args.hand_back_s, True
+    # the PT takes every leaving host's agents back before it places them; while it keeps taking ours, wait on
+    # (the container's grace period bounds it): hand_back_s counts from the last vehicle taken
+    deadline, pt_alive, held = time.monotonic() + args.hand_back_s, True, len(host.vehicles)
     while host.vehicles and time.monotonic() < deadline:
         pt_alive = any(r.ok for r in svc.session.liveliness().get(keys.alive("pt", "pt"), timeout=args.pt_probe_s))
         if not pt_alive:
             break
+        if len(host.vehicles) < held:
+            deadline, held = time.monotonic() + args.hand_back_s, len(host.vehicles)
         time.sleep(0.1)
     if host.vehicles and pt_alive:
         log.warning("leaving with %d vehicle(s) not handed back", len(host.vehicles))

@@ -137,6 +137,22 @@ def test_a_leaving_host_hands_its_vehicles_back_with_their_state() -> None:
     assert all(m.agent_blob is not None for h, m in transport.assigns if h == "b" and m.vid in ("veh0000", "veh0002"))
 
 
+def test_hosts_leaving_together_are_all_asked_for_their_vehicles_before_any_is_placed() -> None:
+    """A scale-down: each leaving host waits (on its grace period) only for its own releases, not for the others'
+    vehicles to be placed first."""
+    p, transport = _placement({"a": FakeHost(token=False), "b": FakeHost(token=False), "c": FakeHost()}, 9)
+    _home_all(p)
+    calls: list[str] = []
+    release_many, assign = transport.release_many, transport.assign
+    transport.release_many = lambda host, msgs: calls.append(f"release {host}") or release_many(host, msgs)
+    transport.assign = lambda host, msg: calls.append(f"assign {host}") or assign(host, msg)
+    for host in ("a", "b"):
+        p.host_event(host, False)
+    p.apply_host_changes()
+    assert calls[:2] == ["release a", "release b"] and set(calls[2:]) == {"assign c"} and len(calls) == 2 + 6
+    assert p.load() == {"c": 9} and p.restored_states == 0 and p.lost_states == 0
+
+
 @pytest.mark.parametrize("late, rounds, restored, asked_per_round", [
     (2, 3, 0, [6, 2]), (5, 3, 0, [6, 5]),  # the late ones answer when asked again (the same answer)
     (6, 3, 6, [6]),  # it answered none: gone, no second round
