@@ -19,7 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from helpers import docker_problem, http, status, wait_for
+from helpers import build_images, docker_problem, http, status, wait_for
 
 from proto import decode_agent_blob, encode
 from proto.messages import (
@@ -108,8 +108,7 @@ class Deployment:
 def deployment():
     if PROBLEM:
         pytest.fail(f"the container tests are required here (TWINLOOP_REQUIRE_DOCKER=1) but cannot run: {PROBLEM}")
-    build = subprocess.run(["bash", "docker/build-images.sh"], cwd=ROOT, capture_output=True, text=True, timeout=3600)
-    assert build.returncode == 0, f"make images failed:\n{build.stdout[-3000:]}\n{build.stderr[-3000:]}"
+    build_images()
     port, zenoh_port = free_port(), free_port()
     # the run's scenario is a user file mounted into the PT (the shipped paper scenario under another name)
     scenarios = ROOT / "build" / "compose-test-scenarios"

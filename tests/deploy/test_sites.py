@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
-from helpers import docker_problem, wait_for
+from helpers import build_images, docker_problem, wait_for
 
 from proto import decode
 from proto.messages import TickMetrics
@@ -47,8 +47,7 @@ def left_behind(sites: TwoSites) -> dict[str, list[str]]:
 def sites():
     if PROBLEM:
         pytest.fail(f"the container tests are required here (TWINLOOP_REQUIRE_DOCKER=1) but cannot run: {PROBLEM}")
-    build = subprocess.run(["bash", "docker/build-images.sh"], cwd=ROOT, capture_output=True, text=True, timeout=3600)
-    assert build.returncode == 0, f"make images failed:\n{build.stdout[-3000:]}\n{build.stderr[-3000:]}"
+    build_images()
     secrets = TwoSites.write_secrets(ROOT / "build" / "sites-test-secrets")  # one folder for both sites
     s = TwoSites(secrets, {"TWINLOOP_SCENARIO": "paper", "TWINLOOP_TIME_SCALE": "0.2", "TWINLOOP_CLOCK": "realtime",
                            "TWINLOOP_SPEED": "2", "TWINLOOP_MODE": "manual", "TWINLOOP_BACKUP_EVERY_S": "5"}, TAG)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from helpers import docker_problem, http, status, wait_for
+from helpers import build_images, docker_problem, http, status, wait_for
 
 from services.launcher import free_port
 from services.router.credentials import write_credentials
@@ -68,8 +68,7 @@ def swarm():
 
 
 def test_the_stack_deploys_syncs_scales_and_goes_without_a_trace(swarm) -> None:
-    build = subprocess.run(["bash", "docker/build-images.sh"], cwd=ROOT, capture_output=True, text=True, timeout=3600)
-    assert build.returncode == 0, f"make images failed:\n{build.stdout[-3000:]}\n{build.stderr[-3000:]}"
+    build_images()
     secrets = ROOT / "build" / "swarm-test-secrets"
     shutil.rmtree(secrets, ignore_errors=True)
     secrets.mkdir(parents=True)
