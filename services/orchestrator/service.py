@@ -596,10 +596,19 @@ class Orchestrator:
 
     def _declare_pt_lost_unless_there(self) -> None:
         """Ask for the PT's token before ending the run: after a router restart under load, the token's return
-        can reach this session's liveliness subscriber late or not at all, while a query sees it."""
+        can reach this session's liveliness subscriber late or not at all, while a query sees it. A PT that
+        answered the status thread since its token went is there too: the wait starts again (the token may
+        never come back to this session; the PT's answers are what then tells it is alive)."""
+        assert self.pt_lost is not None
         if self.link.pt_alive():
             self.pt_lost = None
             log.warning("the PT's token is there when asked: the run goes on")
+            return
+        view = self.bus_view
+        if view is not None and view.pt is not None and view.pt_at > self.pt_lost:
+            log.warning("the PT's token is still gone, but the PT answered %.1f s ago: the run goes on",
+                        time.monotonic() - view.pt_at)
+            self.pt_lost = time.monotonic()
             return
         last = self.ledger.last_tick()
         self.finish(f"the PT was lost after t = {last[1]:g} s (tick {last[0]}): its liveliness token is gone")

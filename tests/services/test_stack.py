@@ -636,23 +636,29 @@ def test_oversized_and_expanding_payloads_on_every_key_leave_every_process_withi
     bombs = [b"\xdd\x7f\xff\xff\xff", b"\xc6\x7f\xff\xff\xff", b"\xdf\x7f\xff\xff\xff"]  # array, bin, map
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 120, "the run to be under way")
-        targets = [  # (role that may send, key, how: query or put, the type whose bound applies, who answers)
+        # (role that may send, key, how: query or put, the type whose bound applies, who answers). The counts in
+        # run.json are taken at the run's end: the keys it reports on go first (the 256 MiB Assigns take a while)
+        targets = [
             ("orchestrator", f"twinloop/{dep}/pt/control", "query", ControlReply, "services.pt_simulator"),
-            ("pt", f"twinloop/{dep}/rsu/0/offload", "query", OffloadRequest, "services.rsu_server 0"),
-            ("twin", f"twinloop/{dep}/rsu/0/status", "query", RsuStatusRequest, "services.rsu_server 0"),
-            ("pt", f"twinloop/{dep}/host/host0/assign", "query", Assign, "services.vehicle_agent"),
-            ("orchestrator", f"twinloop/{dep}/twin/snapshot", "query", TwinJob, "services.digital_twin"),
             ("pt", f"twinloop/{dep}/metrics/tasks", "put", TickMetrics, "services.orchestrator"),
             ("pt", f"twinloop/{dep}/pt/held", "put", Held, "services.orchestrator"),
             ("pt", f"twinloop/{dep}/pt/done", "put", Done, "services.orchestrator"),
             ("pt", f"twinloop/{dep}/pt/fleet", "put", FleetPositions, "services.orchestrator"),
+            ("pt", f"twinloop/{dep}/rsu/0/offload", "query", OffloadRequest, "services.rsu_server 0"),
+            ("twin", f"twinloop/{dep}/rsu/0/status", "query", RsuStatusRequest, "services.rsu_server 0"),
+            ("pt", f"twinloop/{dep}/host/host0/assign", "query", Assign, "services.vehicle_agent"),
+            ("orchestrator", f"twinloop/{dep}/twin/snapshot", "query", TwinJob, "services.digital_twin"),
         ]
+        reported = 5  # the first five: their refusals are asserted from run.json
         clients = {role: Service(f"bomber-{role}", stack.endpoint, dep, stack.credentials(role))
                    for role in {t[0] for t in targets}}
         try:
             time.sleep(2)
             before = _rss_mb(dep)
-            for role, key, how, bound_type, _ in targets:
+            for n, (role, key, how, bound_type, _) in enumerate(targets):
+                if n == reported:  # else a count below would miss payloads sent after it was written
+                    clock = status(port).get("clock", {})
+                    assert not (tmp_path / "out" / "run.json").exists(), f"the run ended during the test ({clock})"
                 oversized = b"\x00" * (bound_type.max_bytes + 1)
                 for i in range(100):
                     payload = oversized if i % 2 else bombs[i % len(bombs)]
@@ -674,7 +680,8 @@ def test_oversized_and_expanding_payloads_on_every_key_leave_every_process_withi
     meta = json.loads((tmp_path / "out" / "run.json").read_text())
     assert meta["incomplete"] is None and meta["ledger"]["unaccounted"] == 0
     rejected = meta["rejected_payloads"]  # the orchestrator's own count: its subscriptions refused every one
-    assert all(rejected[f"twinloop/{dep}/{key}"] == 100 for key in ("metrics/tasks", "pt/held", "pt/done", "pt/fleet"))
+    assert {key: rejected.get(f"twinloop/{dep}/{key}") for key in ("metrics/tasks", "pt/held", "pt/done", "pt/fleet")} \
+        == dict.fromkeys(("metrics/tasks", "pt/held", "pt/done", "pt/fleet"), 100), rejected
     assert meta["pt"]["rejected_payloads"][f"twinloop/{dep}/pt/control"] == 100
 
 

@@ -545,8 +545,12 @@ def test_a_pt_lost_before_the_runs_end_ends_it_incomplete_with_what_was_recorded
     assert not orch.outputs_written and orch.pt_lost is None  # gone long enough, but a query still finds it
     orch.on_pt_alive(False)
     link.pt_token = False
+    orch.refresh_status()  # the PT answers the status thread while its token stays gone
     time.sleep(0.25)
     orch.step()
+    assert not orch.outputs_written and orch.pt_lost is not None  # gone long enough, but it answered since
+    time.sleep(0.25)
+    orch.step()  # no answer since the wait started again: lost
     assert orch.outputs_written and orch.incomplete == f"the PT was lost after t = {t0:g} s (tick 51): its " \
         "liveliness token is gone"
     meta = json.loads((tmp_path / "run.json").read_text())
