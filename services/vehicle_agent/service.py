@@ -16,7 +16,9 @@ import socket
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable, Container, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -178,6 +180,37 @@ class VehicleHost:
         return Ack(ok=True, version=self.versions[vid])
 
 
+class AgentQueryables:
+    """The agent/<vid>/state queryable of each vehicle on this host. A release (the worker thread) and the host
+    leaving (the main thread, which may see the last vehicle gone before the release has answered) both drop
+    them: each is undeclared once, under a lock, so neither finds it undeclared under its hands (an error
+    there would fail the release, and lose the agent's state the host has already let go)."""
+
+    def __init__(self, declare: Callable[[str], Any]):
+        self._declare = declare  # vid -> its queryable
+        self._by_vid: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+    def add(self, vid: str) -> None:
+        with self._lock:
+            self._by_vid[vid] = self._declare(vid)
+
+    def drop(self, vids: Iterable[str]) -> None:
+        with self._lock:
+            gone = [self._by_vid.pop(v) for v in vids if v in self._by_vid]
+        for queryable in gone:
+            queryable.undeclare()
+
+    def drop_all_but(self, kept: Container[str]) -> None:
+        """Drop every vehicle's queryable that `kept` does not hold (the vehicles an Assign's new run dropped)."""
+        with self._lock:
+            gone = [v for v in self._by_vid if v not in kept]
+        self.drop(gone)
+
+    def close(self) -> None:
+        self.drop_all_but(())
+
+
 def wait_for_clock(svc: Service, t_s: float) -> None:
     """Block until the PT's clock reaches t_s (or we are stopped); the callback only sets an event."""
     reached = threading.Event()
@@ -241,7 +274,6 @@ def main(argv: list[str] | None = None) -> int:
     info = fetch_run_info(svc)
     host = VehicleHost(Scenario.model_validate(info.scenario), info.policy, info.learning, args.capacity, info.run_id)
     keys = svc.keys
-    agent_queryables: dict[str, object] = {}
 
     def agent_state_handler(vid: str):
         def handle(q) -> bytes:
@@ -252,6 +284,7 @@ def main(argv: list[str] | None = None) -> int:
             return encode(host.set_state(vid, q.payload.to_bytes()))
         return handle
 
+    agent_queryables = AgentQueryables(lambda vid: svc.declare(keys.agent_state(vid), agent_state_handler(vid)))
     leaving = threading.Lock()  # an Assign is taken whole before the host looks whether it may leave
 
     def assign(q) -> bytes:
@@ -260,17 +293,16 @@ def main(argv: list[str] | None = None) -> int:
             if svc.stop.is_set():  # leaving: "full", so the PT offers the vehicle to another host
                 return encode(Ack(ok=False, error="full: this host is leaving"))
             ack = host.assign(msg)
-        for vid in [v for v in agent_queryables if v not in host.vehicles]:  # dropped with an old run
-            agent_queryables.pop(vid).undeclare()
+        agent_queryables.drop_all_but(host.vehicles)  # dropped with an old run
         if ack.ok:
-            agent_queryables[msg.vid] = svc.declare(keys.agent_state(msg.vid), agent_state_handler(msg.vid))
+            agent_queryables.add(msg.vid)
         return encode(ack)
 
     def release(q) -> bytes:
         msg = decode(query_payload(q), Release)
         out = host.release(msg)
-        if msg.vid not in host.vehicles and (qbl := agent_queryables.pop(msg.vid, None)) is not None:
-            qbl.undeclare()
+        if msg.vid not in host.vehicles:
+            agent_queryables.drop([msg.vid])
         return encode(out)
 
     svc.serve(keys.host_assign(args.host_id), assign)
@@ -306,7 +338,6 @@ def main(argv: list[str] | None = None) -> int:
         log.warning("leaving with %d vehicle(s) not handed back", len(host.vehicles))
     elif host.vehicles:  # the whole stack is going down (or the PT died): nobody to hand them to
         log.info("the PT is gone: leaving with %d vehicle(s)", len(host.vehicles))
-    for qbl in agent_queryables.values():
-        qbl.undeclare()
-    svc.close()
+    agent_queryables.close()
+    svc.close()  # answers what the worker holds first: the last release's reply goes out
     return 0

@@ -1,5 +1,5 @@
 """services.vehicle_agent.service: the VehicleHost logic without Zenoh (assign, release, decide, outcome, agent
-state), and a host waiting for its join time on a real embedded router."""
+state), the agent-state queryables' bookkeeping, and a host waiting for its join time on a real embedded router."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from helpers import ready
 from proto import ProtoError, decode_agent_blob, encode, encode_agent_blob
 from proto.codec import _checksum
 from proto.messages import Ack, Assign, DecideRequest, Outcome, OutcomeRequest, Release, TaskIn
-from services.vehicle_agent.service import VehicleHost
+from services.vehicle_agent.service import AgentQueryables, VehicleHost
 from twinloop import physics
 from twinloop.agent import AgentPool
 from twinloop.errors import InputError
@@ -366,3 +366,31 @@ def test_a_checkpoint_copy_leaves_the_vehicle_and_a_later_incarnation_starts_afr
     assert list(host.vehicles) == ["v1"] and host.incarnation == 1  # v2 of incarnation 0 was dropped first
     stale = host.assign(_assign("v3", 3, incarnation=0))
     assert not stale.ok and "incarnation 0 of run run-1 is over" in stale.error and "v3" not in host.vehicles
+
+
+# ---- AgentQueryables ------------------------------------------------------------------------------
+class _Queryable:
+    """As zenoh's: a second undeclare raises."""
+
+    def __init__(self, vid: str, undeclared: list[str]):
+        self.vid, self.undeclared = vid, undeclared
+
+    def undeclare(self) -> None:
+        if self.vid in self.undeclared:
+            raise RuntimeError("Undeclared queryable")
+        self.undeclared.append(self.vid)
+
+
+def test_a_release_answered_after_the_host_began_to_leave_finds_its_queryable_gone_without_an_error() -> None:
+    """The swarm test's lost state: the leaving host saw its last vehicle gone (the release had let it go) and
+    undeclared every queryable; the release, undeclaring its vehicle's again, failed and its answer was an error."""
+    undeclared: list[str] = []
+    queryables = AgentQueryables(lambda vid: _Queryable(vid, undeclared))
+    for vid in ("v1", "v2", "v3"):
+        queryables.add(vid)
+    queryables.drop_all_but({"v1", "v3"})  # an Assign of a new run dropped v2
+    assert undeclared == ["v2"]
+    queryables.close()  # the host leaves ...
+    queryables.drop(["v3"])  # ... while v3's release is still being answered
+    queryables.drop(["v9"])  # a vehicle never here
+    assert sorted(undeclared) == ["v1", "v2", "v3"]
