@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import queue
 import threading
 import time
@@ -105,8 +106,10 @@ class PtSettings:
     backup_every_s: float = 0.0
     backup_timeout_s: float = 10.0  # a backup's replies: a vehicle moved meanwhile never answers
     agent_state_timeout_s: float = 60.0  # fetching one agent's state for the checkpoint
-    # a hold the orchestrator armed ends by itself once the orchestrator's token has been gone this long (it died,
-    # or a cut link parts its site from the PT's): the edge runs on; a router restart brings the token back sooner
+    # a hold the orchestrator armed ends by itself once the orchestrator's token has been gone this long, or no
+    # control or snapshot query has come this long (it died, or a cut link parts its site from the PT's, where the
+    # PT's router may keep its token: measured): the edge runs on. Its status thread asks every 0.5 s; a router
+    # restart brings the token back sooner
     orchestrator_gone_s: float = 30.0
     metrics_history_ticks: int = 7200  # tick metrics kept for a restarted orchestrator (an hour at 0.5 s ticks)
     fleet_period_s: float = 0.2  # wall seconds between two pt/fleet publications (the dashboard's map)
@@ -157,6 +160,7 @@ class PhysicalTwin:
         self.holds: list[tuple[float, Hold]] = []  # (time, why), in time order, then arming order
         self.held = False
         self.orchestrator_gone_at: float | None = None  # time.monotonic() when its token went; None: there or unseen
+        self.asked_at = -math.inf  # time.monotonic() of the last control or snapshot query taken
         self.done = False
         self.incomplete: str | None = None  # why the run ended before its end (an RSU lost, a tick unanswered)
         self.run_wall_s = 0.0
@@ -283,6 +287,7 @@ class PhysicalTwin:
                 query = self.control.get_nowait()
             except queue.Empty:
                 return resumed
+            self.asked_at = time.monotonic()
             try:
                 if str(query.key_expr) == self.keys.pt_snapshot:
                     query.reply(query.key_expr, encode(self._snapshot()))
@@ -309,13 +314,14 @@ class PhysicalTwin:
         self._checkpoint_asked = self.world.tick > 0 and any(h.kind != "resume" for h in holds)
         self.held_pub.put(encode(Held(run_id=self.info.run_id, tick=self.world.tick, t=self.world.t, holds=holds,
                                       incarnation=self.incarnation)))
+        held_at = time.monotonic()
         while not self.svc.stop.is_set():
             self.svc.beat()  # held is progress too: the orchestrator or the twin decides when it ends
             if self._handle_controls():
                 break
-            if self._holder_gone(holds):
-                log.warning("the orchestrator's token has been gone %g s: the hold at t = %g s (%s) ends without it",
-                            self.settings.orchestrator_gone_s, self.world.t, ", ".join(h.kind for h in holds))
+            if why := self._holder_gone(holds, held_at):
+                log.warning("%s: the hold at t = %g s (%s) ends without it", why, self.world.t,
+                            ", ".join(h.kind for h in holds))
                 break
             self.servers.restore_restarted()  # the twin's snapshot reads the RSUs while held
             self.placement.apply_host_changes(rebalance=False)
@@ -326,13 +332,21 @@ class PhysicalTwin:
         """The orchestrator's liveliness token came or went (Zenoh callback)."""
         self.orchestrator_gone_at = None if alive else time.monotonic()
 
-    def _holder_gone(self, holds: list[Hold]) -> bool:
-        """Holds the orchestrator armed (triggers, syncs) whose orchestrator has been gone orchestrator_gone_s: the
-        PT goes on by itself and the job fails where the orchestrator is. A start or a resume hold waits for it
-        (the run starts, or a resumed PT is taken up, only with it)."""
+    def _holder_gone(self, holds: list[Hold], held_at: float) -> str:
+        """Why holds the orchestrator armed (triggers, syncs), held since `held_at`, end without it ("" while they
+        do not): its token has been gone orchestrator_gone_s, or nobody has asked the PT anything for as long (its
+        status thread asks every 0.5 s; across a cut link the PT's router may keep its token). The PT goes on by
+        itself and the job fails where the orchestrator is. A start or a resume hold waits for it (the run starts,
+        or a resumed PT is taken up, only with it)."""
+        if not all(h.kind in ("scheduled", "trigger", "sync") for h in holds):
+            return ""
+        now, bound = time.monotonic(), self.settings.orchestrator_gone_s
         gone = self.orchestrator_gone_at
-        return gone is not None and all(h.kind in ("scheduled", "trigger", "sync") for h in holds) and \
-            time.monotonic() - gone >= self.settings.orchestrator_gone_s
+        if gone is not None and now - gone >= bound:
+            return f"the orchestrator's token has been gone {bound:g} s"
+        if now - max(self.asked_at, held_at) >= bound:
+            return f"no control or snapshot query for {bound:g} s"
+        return ""
 
     def _snapshot(self) -> WorldSnapshot:
         s = self.world.snapshot()

@@ -4,6 +4,7 @@ core's: tests/core/test_tick.py; the PT on the bus: tests/services/test_stack.py
 from __future__ import annotations
 
 import json
+import math
 import threading
 from types import SimpleNamespace
 
@@ -56,20 +57,41 @@ def test_control_requests() -> None:
 
 
 def test_a_hold_the_orchestrator_armed_outlives_it_only_so_long(monkeypatch) -> None:
-    pt = SimpleNamespace(orchestrator_gone_at=None, settings=PtSettings(orchestrator_gone_s=30.0))
+    pt = SimpleNamespace(orchestrator_gone_at=None, asked_at=-math.inf, settings=PtSettings(orchestrator_gone_s=30.0))
     now = [1000.0]
     monkeypatch.setattr("services.pt_simulator.service.time.monotonic", lambda: now[0])
     trigger, sync, start = Hold(kind="trigger", job_id="j"), Hold(kind="sync", job_id="j"), Hold(kind="start")
-    assert not PhysicalTwin._holder_gone(pt, [trigger])  # never seen gone (a controller without a token holds on)
+
+    def gone(holds: list[Hold]) -> str:
+        pt.asked_at = now[0]  # the orchestrator's status thread asks on: only the token tells
+        return PhysicalTwin._holder_gone(pt, holds, held_at=now[0])
+
+    assert gone([trigger]) == ""  # never seen gone
     PhysicalTwin.on_orchestrator_token(pt, False)
     now[0] += 29.0
-    assert not PhysicalTwin._holder_gone(pt, [trigger])  # a router restart brings it back sooner
+    assert gone([trigger]) == ""  # a router restart brings it back sooner
     now[0] += 1.0
-    assert PhysicalTwin._holder_gone(pt, [trigger]) and PhysicalTwin._holder_gone(pt, [sync, trigger])
-    assert not PhysicalTwin._holder_gone(pt, [start]) and not PhysicalTwin._holder_gone(pt, [Hold(kind="resume")])
-    assert not PhysicalTwin._holder_gone(pt, [start, trigger])  # the run starts only with its orchestrator
+    assert gone([trigger]) == gone([sync, trigger]) == "the orchestrator's token has been gone 30 s"
+    assert gone([start]) == gone([Hold(kind="resume")]) == ""
+    assert gone([start, trigger]) == ""  # the run starts only with its orchestrator
     PhysicalTwin.on_orchestrator_token(pt, True)
-    assert not PhysicalTwin._holder_gone(pt, [trigger])
+    assert gone([trigger]) == ""
+
+
+def test_a_hold_nobody_asks_about_ends_though_the_orchestrators_token_stays(monkeypatch) -> None:
+    """Measured across a cut link: the PT's router kept the orchestrator's token; no query came any more."""
+    pt = SimpleNamespace(orchestrator_gone_at=None, asked_at=-math.inf, settings=PtSettings(orchestrator_gone_s=30.0))
+    now = [1000.0]
+    monkeypatch.setattr("services.pt_simulator.service.time.monotonic", lambda: now[0])
+    trigger, start, held_at = Hold(kind="trigger", job_id="j"), Hold(kind="start"), now[0]
+    now[0] += 29.0
+    assert PhysicalTwin._holder_gone(pt, [trigger], held_at) == ""  # counted from the hold, not from the last query
+    pt.asked_at = now[0]
+    now[0] += 29.0
+    assert PhysicalTwin._holder_gone(pt, [trigger], held_at) == ""  # asked 29 s ago
+    now[0] += 1.0
+    assert PhysicalTwin._holder_gone(pt, [trigger], held_at) == "no control or snapshot query for 30 s"
+    assert PhysicalTwin._holder_gone(pt, [start], held_at) == ""  # the run starts only with its orchestrator
 
 
 def test_timings_carry_learners_and_how_late_each_tick_ended(tmp_path) -> None:
