@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import threading
 import time
 import urllib.request
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +25,8 @@ from proto.messages import Held, TwinStatus
 from services.common import Credentials, Service
 from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
+from services.orchestrator.ledger import FILE as LEDGER_FILE
+from services.pt_simulator.checkpoint import read_checkpoint
 from twinloop import report
 from twinloop.agent import Layout
 from twinloop.methods import parse_method, run_method
@@ -402,6 +406,28 @@ def test_a_killed_pt_ends_the_run_incomplete_with_every_recorded_task(tmp_path: 
     assert processes_of(dep) == []
 
 
+def _kill_pt_past_its_checkpoint(stack: Stack, checkpoint_dir: Path, ledger: Path) -> None:
+    """SIGKILL the PT once the ledger holds a task of a tick after the PT's last checkpoint, so the resumed PT
+    replays a task the orchestrator has already recorded. The PT is stopped (SIGSTOP) while the test looks, so no
+    newer checkpoint can land between the look and the kill; it runs on (SIGCONT) while the ledger lags behind."""
+    def recorded_since() -> int:
+        checkpoint = read_checkpoint(checkpoint_dir)
+        if checkpoint is None:
+            return 0
+        with closing(sqlite3.connect(f"file:{ledger}?mode=ro", uri=True, timeout=5)) as db:
+            return db.execute("SELECT COUNT(*) FROM tasks WHERE sim_time > ?", (checkpoint.world.t,)).fetchone()[0]
+
+    def stopped_past_it() -> bool:
+        stack.procs["pt"].send_signal(signal.SIGSTOP)
+        if recorded_since() > 0:
+            return True  # a stopped process still dies of SIGKILL
+        stack.procs["pt"].send_signal(signal.SIGCONT)
+        return False
+
+    wait_for(stopped_past_it, 120, "a recorded task after the PT's checkpoint", step=0.2)
+    stack.kill("pt")
+
+
 @pytest.mark.parametrize("method", ["random", "dt-k1"])
 def test_a_killed_pt_resumes_from_its_checkpoint_and_the_run_equals_an_undisturbed_one(method: str,
                                                                                       tmp_path: Path) -> None:
@@ -427,7 +453,7 @@ def test_a_killed_pt_resumes_from_its_checkpoint_and_the_run_equals_an_undisturb
                 assert held.wait(240), "no hold after t = 35 s"
             else:
                 wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 35, 240, "the run to be under way")
-            stack.kill("pt")
+            _kill_pt_past_its_checkpoint(stack, tmp_path / "checkpoint", tmp_path / "out" / LEDGER_FILE)
         finally:
             probe.close()
         stack.restart("pt")
