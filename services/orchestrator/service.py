@@ -165,6 +165,7 @@ class OrchestratorSettings:
     shutdown_grace_s: float = 2.0  # on SIGTERM, how long open requests (a dashboard's stream) may go on
     status_refresh_s: float = 0.5  # how often the status thread asks the PT, the twin and the RSUs' tokens
     status_pt_timeout_s: float = 2.0  # its question to the PT: a PT busy longer keeps its last answer shown
+    resume_retry_s: float = 1.0  # a resume that did not reach the PT (a cut link) is asked again this often
     rest_token: str | None = None  # a bearer token every mutating route requires (required beyond loopback)
     allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES  # Host headers answered (DNS rebinding gets 400)
     pt_lost_after_s: float = 15.0  # the PT's token gone this long (a router restart brings it back sooner): lost;
@@ -336,6 +337,8 @@ class Orchestrator:
         self.train_deadlines: dict[str, float] = {}  # job -> time.monotonic() by which it must have trained
         self.started = False  # resumed from the PT's start hold
         self.pt_lost: float | None = None  # time.monotonic() when the PT's token went before the run's end
+        self.resume_owed: Held | None = None  # a hold whose resume did not reach the PT: asked again
+        self._resume_asked_at = 0.0  # time.monotonic() of the last try
         self.incomplete: str | None = None  # why the run ended before its end, if it did
         self.outputs_written = False
         self.controller_error: str | None = None  # set if the controller loop died: the process is not live
@@ -576,11 +579,14 @@ class Orchestrator:
         except queue.Empty:
             held = None
         if held is not None:
+            self.resume_owed = None  # a newer hold: the PT left the one it was owed a resume for
             try:
                 self.handle_hold(held)
             except Exception:  # the controller must live on: the PT waits for its resume
                 log.exception("handling the hold at t=%g (%s) failed", held.t, held.holds)
-                self._resume_after_failure()
+                self._resume_after_failure(held)
+        elif self.resume_owed is not None:
+            self._resume_again(self.resume_owed)
         elif (slot := self.schedule.busy) is not None:
             if not self.lockstep:
                 self._sync_when_trained(slot)
@@ -676,11 +682,32 @@ class Orchestrator:
                 self._set(event.job, state="failed", error=f"synced at t = {event.time_s:g} s, undone: the PT "
                                                            f"resumed from its checkpoint at t = {held.t:g} s")
 
-    def _resume_after_failure(self) -> None:
+    def _resume_after_failure(self, held: Held) -> None:
         try:
             self.link.pt(Control(op="resume"))
         except Exception:
-            log.exception("resume failed; the PT stays held until a resume reaches it")
+            log.exception("resume failed; asked again every %g s while the PT is in the hold at t = %g s",
+                          self.settings.resume_retry_s, held.t)
+            self.resume_owed, self._resume_asked_at = held, time.monotonic()
+
+    def _resume_again(self, owed: Held) -> None:
+        """Ask again for the resume that did not reach the PT (a link cut in the hold; nothing else would ever
+        end a hold whose asker the PT still hears), once the PT answers that it is still in that hold: after a
+        cut of 30 s it has gone on by itself, and a resume it got then would end its next hold."""
+        if time.monotonic() - self._resume_asked_at < self.settings.resume_retry_s:
+            return
+        self._resume_asked_at = time.monotonic()
+        try:
+            now = self.link.pt(Control(op="status"))
+            if now.held and (now.tick, now.incarnation) == (owed.tick, owed.incarnation):
+                self.link.pt(Control(op="resume"))
+                log.warning("the PT is resumed from its hold at t = %g s", owed.t)
+            else:
+                log.warning("the PT went on from its hold at t = %g s by itself", owed.t)
+        except Exception as exc:
+            log.warning("the resume of the hold at t = %g s fails again: %s", owed.t, exc)
+            return
+        self.resume_owed = None
 
     def _arm(self, job_id: str, plan: TwinPlan) -> None:
         """A REST or detector job: hold the PT at its next tick boundary, where Phi is consistent."""

@@ -37,7 +37,8 @@ class HostTransport(Protocol):
         """Releases nobody waits for: a stalled host that wakes up finds its vehicles gone."""
 
     def alive(self, host: str) -> bool:
-        """Whether the host's liveliness token is on the bus now (asked, not heard)."""
+        """Whether the host's liveliness token is on the bus (asked, not heard; a router outage that took this
+        session's view of it is ridden out first)."""
 
 
 @dataclass(frozen=True)

@@ -97,8 +97,20 @@ class ZenohHosts:
             self.svc.start_request(self.keys.host_release(host), m, timeout=self.timeouts.host_s)
 
     def alive(self, host: str) -> bool:
-        replies = self.svc.session.liveliness().get(self.keys.alive("host", host), timeout=self.timeouts.liveliness_s)
-        return any(r.ok is not None for r in replies)
+        """Asked again while a router outage lasts and within PEERS_BACK_S of its end: the outage took the
+        host's token (this session's view of it) and brings it back once the host has reconnected."""
+        found = False
+
+        def ask() -> bool:
+            nonlocal found
+            replies = self.svc.session.liveliness().get(self.keys.alive("host", host),
+                                                        timeout=self.timeouts.liveliness_s)
+            found = any(r.ok is not None for r in replies)
+            return found
+
+        if not ask():
+            self.svc.retry_while_peers_return(ask)
+        return found
 
 
 class ZenohAgents:

@@ -388,6 +388,33 @@ def test_a_router_restart_mid_run_changes_no_result(tmp_path: Path) -> None:
     assert processes_of(dep) == []
 
 
+def test_a_router_restart_in_a_hold_fails_its_job_and_the_pt_is_resumed_once_the_router_is_back(tmp_path: Path) -> None:
+    """Stop the router for 2 s the moment the PT holds for a REST job's trigger (lockstep, seeded Random): the
+    job fails (its snapshot gets no answer), so does the orchestrator's resume; it asks again once the PT answers
+    that it is still in that hold (the PT hears the status thread again, so nothing else would end the hold), and
+    the run completes with every task's result equal to the in-process run's."""
+    dep, scale = "it-router-hold", 0.05
+    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=7)
+    with Stack(cfg) as stack:
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
+        probe = Service("probe", stack.endpoint, cfg.deployment, stack.credentials("orchestrator"))
+        held = threading.Event()
+        probe.session.declare_subscriber(probe.keys.pt_held, lambda sample: held.set())
+        try:
+            job = trigger(port, 5, "cut in its hold")
+            assert held.wait(60), "no hold for the job"
+            stack.restart_router(down_s=2.0)
+        finally:
+            probe.close()
+        assert "no answer" in job_in(port, job, "failed", 60)["error"]
+        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
+    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert meta["incomplete"] is None and [j["state"] for j in meta["jobs"]] == ["failed"]
+    assert_random_run_equals_inprocess(tmp_path / "out", 7, scale)
+    assert "the PT is resumed from its hold at t = " in (tmp_path / "logs" / "orchestrator.log").read_text()
+    assert processes_of(dep) == []
+
+
 def test_a_killed_pt_ends_the_run_incomplete_with_every_recorded_task(tmp_path: Path) -> None:
     """SIGKILL the PT mid-run: the orchestrator sees its token go, writes what it recorded (marked incomplete,
     the ledger with no task unaccounted) and keeps serving REST."""

@@ -342,6 +342,51 @@ def test_a_failed_hold_still_resumes_the_pt(sc) -> None:
     assert orch.schedule.busy is None and link.ops()[-1] == "resume"
 
 
+def test_a_resume_that_did_not_reach_the_pt_is_asked_again_while_the_pt_is_in_that_hold(sc) -> None:
+    """A link cut in a hold: the resume fails, and the controller asks again (every resume_retry_s) once the PT
+    answers that it is still in that hold; a PT that went on by itself (its 'nobody asked for 30 s' rule) gets
+    no resume, which would end its next hold; a newer hold settles what was owed."""
+    orch, link = _orch(sc, mode="manual", resume_retry_s=0.0)
+    link.failing = {"resume", "status"}
+    orch.held.put(_held(link, 1.0, Hold(kind="trigger", job_id="ghost")))
+    orch.step()
+    orch.step()  # the link is still cut
+    assert orch.resume_owed is not None and link.ops() == []
+    link.failing = set()
+    orch.step()
+    assert link.ops() == ["status", "resume"] and not link.now.held and orch.resume_owed is None
+    orch.step()
+    assert link.ops() == ["status", "resume"]  # asked once
+    link.failing = {"resume"}
+    orch.held.put(_held(link, 2.0, Hold(kind="trigger", job_id="ghost")))
+    orch.step()
+    link.failing = set()
+    link.at(3.0)  # it went on by itself, and holds again at a later tick
+    orch.step()
+    assert link.ops()[2:] == ["status"] and orch.resume_owed is None
+    link.failing = {"resume"}
+    orch.held.put(_held(link, 4.0, Hold(kind="trigger", job_id="ghost")))
+    orch.step()
+    assert orch.resume_owed is not None
+    link.failing = set()
+    orch.held.put(_held(link, 5.0, Hold(kind="trigger", job_id="ghost")))
+    orch.step()
+    assert orch.resume_owed is None and link.ops()[3:] == ["resume"]
+
+
+def test_a_resume_is_asked_again_only_every_resume_retry_s(sc) -> None:
+    orch, link = _orch(sc, mode="manual", resume_retry_s=3600.0)
+    link.failing = {"resume"}
+    orch.held.put(_held(link, 1.0, Hold(kind="trigger", job_id="ghost")))
+    orch.step()
+    link.failing = set()
+    orch.step()
+    assert orch.resume_owed is not None and link.ops() == []
+    orch._resume_asked_at -= 3600.0
+    orch.step()
+    assert link.ops() == ["status", "resume"] and orch.resume_owed is None
+
+
 def test_a_failed_training_fails_the_job_and_frees_the_schedule(sc) -> None:
     orch, link = _orch(sc, mode="scheduled", k=1)
     link.after_train = "failed"
