@@ -261,16 +261,19 @@ class ZenohServers:
                 self._restarted.add(server)
 
     def restore_restarted(self) -> None:
-        """Restore every RSU whose process came back since the last call (at a tick boundary or in a hold)."""
+        """Restore every RSU whose token came back since the last call (at a tick boundary or in a hold)."""
         with self._lock:
             restarted, self._restarted = sorted(self._restarted), set()
+        if not restarted:
+            return
+        self.svc.ride_out_router_outage()  # once for them all: a router's restart brings every token back at once
         for j in restarted:
-            self._restore_within(j, "its process restarted")
+            self._restore_within(j, "its token came back: its process or the router restarted", settle=False)
 
-    def _restore_within(self, j: int, why: str, at_start: bool = False) -> None:
+    def _restore_within(self, j: int, why: str, at_start: bool = False, settle: bool = True) -> None:
         """Restore RSU j from the mirror, waiting up to rsu_restart_s for a process to take it up."""
         if not at_start:
-            self.svc.ride_out_router_outage()  # the deadline counts from a router that is there
+            self.svc.ride_out_router_outage(settle)  # the deadline counts from a router that is there
         started = time.monotonic()
         deadline = started + self.timeouts.rsu_restart_s
         while True:

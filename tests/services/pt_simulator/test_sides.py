@@ -37,6 +37,7 @@ class FakeService:
         self.bad: list[str] = []
         self.repliers = Repliers(RejectCounter("unit"))
         self.named: dict[str, str | None] = {}  # key -> the replier its last collection took replies from
+        self.ride_outs: list[bool] = []  # each ride_out_router_outage's settle
 
     def start_request(self, key, msg, timeout=30.0):
         self.sent.append((key, msg))
@@ -57,7 +58,7 @@ class FakeService:
         raise BadReply(f"{key}: {exc}")
 
     def ride_out_router_outage(self, settle=True):  # the router never goes here
-        pass
+        self.ride_outs.append(settle)
 
     def retry_while_peers_return(self, attempt):
         attempt()
@@ -199,6 +200,22 @@ def test_an_rsu_restarted_mid_run_is_restored_from_the_mirror_and_answers_as_if_
         assert got == {j: fleet.undisturbed[j].offload(tick, batch) for j, batch in tasks.items()}
     # every restore attempt is a new epoch (two missed per restart of RSU 1)
     assert servers.restores == 3 and servers.epochs == {0: 2, 1: 7}
+
+
+def test_rsus_whose_tokens_came_back_together_ride_out_the_router_once() -> None:
+    """A router restart brings every RSU's token back at once: they are restored after one ride-out with its
+    settle (0.5 s), not one each (16 RSUs: 8 s of a hold or a tick)."""
+    fleet = RsuFleet(3)
+    svc = FakeService(fleet.answer)
+    servers = ZenohServers(svc, SideTimeouts(rsu_restart_s=5.0), lambda: "phase", fleet.mirror, "run-1")
+    servers.restore_all(3)
+    assert svc.ride_outs == []  # at the start: the PT has just waited for its router
+    for j in range(3):
+        servers.on_rsu_token(j, True)
+    servers.restore_restarted()
+    assert svc.ride_outs == [True, False, False, False] and servers.restores == 3
+    servers.restore_restarted()  # nothing came back since
+    assert len(svc.ride_outs) == 4
 
 
 def test_an_rsu_that_does_not_come_back_is_lost_within_its_bound() -> None:
