@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-$(shell cksum pyproject.toml | cut -d' ' -f1)
 
-.PHONY: setup compose-plugin browser secrets certs images swarm-stack run run-inprocess test test-fast lint bench quick reproduce report clean
+.PHONY: setup compose-plugin browser secrets certs images test-images images-cold swarm-stack run run-inprocess test test-fast lint bench quick reproduce report clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -46,6 +46,22 @@ secrets/rest_token:
 # Every image compose.yaml runs (online, or offline where no base image can be pulled): docker/build-images.sh
 images: setup secrets
 	bash docker/build-images.sh
+
+# The images `make test`'s container tests run, built before pytest starts (outside any test's timeout, with the
+# build's own progress and error) wherever a Docker engine answers; no engine: nothing to build, and the
+# container tests say why they skip (.ci/run requires them where an engine answers).
+test-images: setup
+	@if command -v docker >/dev/null && docker info >/dev/null 2>&1; then bash docker/build-images.sh; \
+	else echo "images: no Docker engine answers: none built (the container tests will say why they skip)"; fi
+
+# A cold build of every image (no layer cache, a fresh offline base), under a tag of its own that is removed
+# afterwards: the check that a machine with no images can still build them. .ci/run runs it before `make test`.
+COLD_TAG := cold-check
+images-cold: setup
+	@start=$$(date +%s); TWINLOOP_IMAGE_TAG=$(COLD_TAG) TWINLOOP_IMAGES_COLD=1 bash docker/build-images.sh; \
+	status=$$?; echo "images-cold: exit $$status after $$(( $$(date +%s) - start )) s"; \
+	docker image rm twinloop/core:$(COLD_TAG) twinloop/router:$(COLD_TAG) twinloop/agent:$(COLD_TAG) \
+		twinloop/base:bookworm-$(COLD_TAG) >/dev/null 2>&1; exit $$status
 
 # The same deployment as a Docker Swarm stack file (services/swarm.py, from compose.yaml and the environment):
 # docker stack deploy -c build/twinloop-stack.yaml twinloop (docs/deployment.md, "On Docker Swarm")
@@ -106,8 +122,8 @@ lint: setup
 	$(BIN)/ruff check src tests services proto docker
 	$(BIN)/lint-imports --no-cache --no-logo
 
-# Unit and stack tests, and the container tests wherever a Docker engine answers (they build the images).
-test: setup lint
+# Unit and stack tests, and the container tests wherever a Docker engine answers (on the images built first).
+test: setup lint test-images
 	$(BIN)/python -m pytest -q
 
 # The inner loop (under two minutes on 2 cores): everything but the `slow` (stack, end-to-end) and `docker` tests.

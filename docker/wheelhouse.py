@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import functools
 import http.server
+import json
+import re
 import subprocess
 import sys
 import tempfile
@@ -22,9 +24,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_DIR = ROOT / "build" / "wheelhouse"
-REQUIREMENTS = {"core": ROOT / "docker" / "requirements-core.txt", "torch": ROOT / "docker" / "requirements-agent.txt"}
-# torch's CUDA runtime: pinned by torch's own metadata, installed only from PyPI's (CUDA) wheel
+DOCKER = ROOT / "docker"
+# folder of the wheelhouse -> the pins it holds. "cuda": the CUDA libraries PyPI's torch wheel links against,
+# installed in the image only with that wheel (docker/install_torch.py says which, and why not all it requires)
+REQUIREMENTS = {"core": DOCKER / "requirements-core.txt", "torch": DOCKER / "requirements-agent.txt",
+                "cuda": DOCKER / "requirements-cuda-runtime.txt"}
 CUDA_PREFIXES = ("nvidia-", "cuda-", "triton")
+# torch's CPU build is only on PyTorch's own index; tried first, PyPI's (CUDA) wheel where it cannot be reached
+TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"
 
 
 def pip(*args: str) -> None:
@@ -32,11 +39,61 @@ def pip(*args: str) -> None:
 
 
 def fetch(dest: Path) -> None:
-    for name, req in REQUIREMENTS.items():
-        out = dest / name
-        out.mkdir(parents=True, exist_ok=True)
-        pip("download", "--quiet", "--only-binary=:all:", "-r", str(req), "-d", str(out))
+    """Every pinned wheel into dest/<folder>. Each pin file is a whole closure: no resolving past core's."""
+    core, torch, cuda = (dest / name for name in REQUIREMENTS)
+    for folder in (core, torch, cuda):
+        folder.mkdir(parents=True, exist_ok=True)
+    download = ("download", "--quiet", "--only-binary=:all:")
+    pip(*download, "-r", str(REQUIREMENTS["core"]), "-d", str(core))
+    torch_pins = _pins(REQUIREMENTS["torch"])
+    cpu = subprocess.run([sys.executable, "-m", "pip", *download, "--no-deps", "--retries", "0", "--timeout", "15",
+                          "--index-url", TORCH_CPU_INDEX, f"torch=={torch_pins['torch']}", "-d", str(torch)],
+                         capture_output=True, text=True)
+    if cpu.returncode == 0:
+        print("wheelhouse: torch's CPU wheel")
+    else:
+        print("wheelhouse: PyTorch's CPU index cannot be reached: PyPI's (CUDA) torch wheel, and the CUDA libraries"
+              " it links (docker/requirements-cuda-runtime.txt)")
+        pip(*download, "--no-deps", "-r", str(REQUIREMENTS["cuda"]), "-d", str(cuda))
+    pip(*download, "--no-deps", "-d", str(torch), *(f"{n}=={v}" for n, v in torch_pins.items()
+                                                    if n != "torch" or cpu.returncode != 0))
     print(f"wheelhouse ready: {dest}")
+
+
+def _pins(path: Path) -> dict[str, str]:
+    pairs = (line.split("==") for line in path.read_text().splitlines() if line and not line.startswith("#"))
+    return {name: version for name, version in pairs}
+
+
+def _resolve(*requirements: str) -> dict[str, str]:
+    """The closure of requirements on this platform, as name -> version, from pip's resolver alone (wheel
+    metadata; nothing installed, and no multi-GB CUDA wheel downloaded where the index serves metadata)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        report = Path(tmp) / "report.json"
+        pip("install", "--quiet", "--dry-run", "--ignore-installed", "--only-binary=:all:", "--report", str(report),
+            *requirements)
+        installs = json.loads(report.read_text())["install"]
+    return {re.sub(r"[-_.]+", "-", i["metadata"]["name"]).lower(): i["metadata"]["version"] for i in installs}
+
+
+def _rewrite(path: Path, pins: dict[str, str]) -> None:
+    header = [line for line in path.read_text().splitlines() if line.startswith("#")]
+    path.write_text("\n".join([*header, *(f"{n}=={v}" for n, v in sorted(pins.items()))]) + "\n")
+
+
+def lock() -> None:
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    torch_dep = [d for d in deps if d.startswith("torch")]
+    core = _resolve(*(d for d in deps if not d.startswith("torch")))
+    torch = _resolve(*torch_dep)
+    pure = {n: v for n, v in torch.items() if not n.startswith(CUDA_PREFIXES)}
+    sys.path.insert(0, str(DOCKER))
+    from install_torch import NOT_LOADED_ON_CPU
+
+    cuda = {n: v for n, v in torch.items() if n.startswith(CUDA_PREFIXES) and n not in NOT_LOADED_ON_CPU}
+    for path, pins in ((REQUIREMENTS["core"], core), (REQUIREMENTS["torch"], pure), (REQUIREMENTS["cuda"], cuda)):
+        _rewrite(path, pins)
+    print(f"{len(core)} core pins, {len(pure)} agent pins, {len(cuda)} CUDA runtime pins written")
 
 
 def serve(port: int, root: Path) -> None:
@@ -45,33 +102,6 @@ def serve(port: int, root: Path) -> None:
     with http.server.ThreadingHTTPServer(("127.0.0.1", port), handler) as server:
         print(f"serving {root} on http://127.0.0.1:{port}/", flush=True)
         server.serve_forever()
-
-
-def _pins(folder: Path) -> list[str]:
-    out = []
-    for wheel in sorted(folder.glob("*.whl")):
-        dist, version = wheel.name.split("-")[:2]
-        out.append(f"{dist.replace('_', '-').lower()}=={version}")
-    return out
-
-
-def _rewrite(path: Path, pins: list[str]) -> None:
-    header = [line for line in path.read_text().splitlines() if line.startswith("#")]
-    path.write_text("\n".join([*header, *pins]) + "\n")
-
-
-def lock() -> None:
-    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
-    torch = [d for d in deps if d.startswith("torch")]
-    core = [d for d in deps if not d.startswith("torch")]
-    with tempfile.TemporaryDirectory() as tmp:
-        pip("download", "--quiet", "--only-binary=:all:", "-d", f"{tmp}/core", *core)
-        pip("download", "--quiet", "--only-binary=:all:", "-d", f"{tmp}/torch", *torch)
-        core_pins = _pins(Path(tmp, "core"))
-        torch_pins = [p for p in _pins(Path(tmp, "torch")) if not p.startswith(CUDA_PREFIXES)]
-    _rewrite(REQUIREMENTS["core"], core_pins)
-    _rewrite(REQUIREMENTS["torch"], torch_pins)
-    print(f"{len(core_pins)} core pins, {len(torch_pins)} agent pins written")
 
 
 def main(argv: list[str]) -> int:

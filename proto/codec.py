@@ -74,8 +74,16 @@ def decode(payload: bytes, cls: type[M]) -> M:
         raise ProtoError(f"{cls.__name__}.{where}: {first['msg']} ({exc.error_count()} error(s))") from None
 
 
+REJECT_KEYS_MAX = 64  # distinct keys counted by name: keys invented by a sender (claim tokens) add up under OTHER
+REJECT_REASONS_MAX = 256  # distinct (key, kind of reason) pairs, for the metrics; the rest under (OTHER, OTHER)
+OTHER = "other"
+
+
 class RejectCounter:
-    """Per-key counts of rejected payloads, logged with their reason (thread-safe)."""
+    """Per-key counts of rejected payloads, logged with their reason (thread-safe). The keys come from whoever
+    sent the payload, so the maps are capped (REJECT_KEYS_MAX, REJECT_REASONS_MAX): past the cap a new key is
+    counted under OTHER, and every total stays exact. Uncapped, ~65,000 invented keys made every message that
+    carries the counts larger than its decoder's limit."""
 
     def __init__(self, service: str):
         self.service = service
@@ -86,10 +94,15 @@ class RejectCounter:
         self._lock = threading.Lock()
 
     def reject(self, key: str, reason: str) -> None:
+        kind = reason.split(":", 1)[0].strip()[:60]
         with self._lock:
-            self.counts[key] += 1
-            self.by_reason[(key, reason.split(":", 1)[0].strip()[:60])] += 1
-            n = self.counts[key]
+            counted = key if key in self.counts or len(self.counts) < REJECT_KEYS_MAX else OTHER
+            self.counts[counted] += 1
+            pair = (counted, kind)
+            if pair not in self.by_reason and len(self.by_reason) >= REJECT_REASONS_MAX:
+                pair = (OTHER, OTHER)
+            self.by_reason[pair] += 1
+            n = self.counts[counted]
         # rate-limited: a flood of bad payloads on one key logs its 1st, 2nd, 4th, 8th, ... at WARNING, the rest
         # at DEBUG (the counts stay exact)
         log.log(logging.WARNING if n & (n - 1) == 0 else logging.DEBUG, "%s rejected a payload on %s (%d so far): %s",

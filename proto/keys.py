@@ -9,9 +9,14 @@ ROOT = "twinloop"
 _CHUNK = re.compile(r"^[A-Za-z0-9_.\-]+$")
 
 
+def is_chunk(name: str) -> bool:
+    """Whether `name` can stand in a key expression as one chunk (check_chunk's rule, as a test)."""
+    return _CHUNK.match(name) is not None
+
+
 def check_chunk(name: str, what: str) -> str:
     """Ids go into key expressions: one non-empty chunk without wildcards or separators."""
-    if not _CHUNK.match(name):
+    if not is_chunk(name):
         raise ValueError(f"{what} {name!r} must match [A-Za-z0-9_.-]+")
     return name
 
@@ -70,10 +75,6 @@ class Keys:
 
     def rsu_status(self, server: int | str) -> str:  # queryable: (f_j, L_j) drained to a tick
         return f"{self.rsu(server)}/status"
-
-    @property
-    def rsu_status_all(self) -> str:  # one query reaching every RSU (QueryTarget.ALL)
-        return f"{self.root}/rsu/*/status"
 
     def rsu_offload(self, server: int | str) -> str:  # queryable: accept a tick's offloads, in order
         return f"{self.rsu(server)}/offload"

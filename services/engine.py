@@ -7,8 +7,11 @@ returns (a test checks them task by task).
 
 from __future__ import annotations
 
+import contextlib
+import math
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from services.common import refuse_unsupported
 from services.launcher import Stack, StackConfig, free_port
@@ -18,6 +21,11 @@ from twinloop.plugins import RunEngine, RunRequest
 from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario
 
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+CLOCK_EVERY_S = 1.0  # how often the progress display asks the orchestrator for the PT's clock
+
 
 def _record(row: dict) -> TaskRecord:
     return TaskRecord(float(row["sim_time"]), str(row["vehicle"]), int(row["task_id"]), int(row["template"]),
@@ -25,12 +33,29 @@ def _record(row: dict) -> TaskRecord:
                       float(row["latency_s"]), int(row["phase"]))
 
 
+def _clock_reporter(stack: Stack, progress: Callable[[float], None]) -> Callable[[], None]:
+    """A step for Stack.wait_for that passes the PT's clock (REST status) to `progress`, at most once a second."""
+    asked = [-math.inf]
+
+    def step() -> None:
+        if time.monotonic() - asked[0] < CLOCK_EVERY_S:
+            return
+        asked[0] = time.monotonic()
+        # the orchestrator not up yet, or its PT between answers (an error status): the display waits for the next look
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            progress(float(stack.rest("/api/v1/status", timeout_s=CLOCK_EVERY_S)["clock"]["t"]))
+
+    return step
+
+
 def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, time_scale: float, ckpt: Path,
                     work: Path, vehicle_hosts: int = 2, timeout_s: float = 7200.0,
-                    backup_every_s: float = 0.0, late_host_at_s: float | None = None) -> MethodResult:
+                    backup_every_s: float = 0.0, late_host_at_s: float | None = None,
+                    progress: Callable[[float], None] | None = None) -> MethodResult:
     """One (method, seed) over the whole Zenoh stack in lockstep; the same MethodResult as in-process.
     late_host_at_s: one more vehicle host joins once the run's clock passes this simulated time, so that
-    vehicles move between hosts mid-run (which must not change a single result)."""
+    vehicles move between hosts mid-run (which must not change a single result). progress: given the PT's
+    simulated time while the run goes on."""
     refuse_unsupported(sc)
     run_dir = work / f"{spec.name}-seed{seed}"
     cfg = StackConfig(
@@ -49,7 +74,9 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
     with Stack(cfg) as stack:
         if late_host_at_s is not None:
             stack.add_host("host-late", join_at_s=late_host_at_s)
-        stack.wait_for(run_dir / "run.json", timeout_s=timeout_s)  # the orchestrator writes it last, at the end
+        # the orchestrator writes run.json last, at the end
+        stack.wait_for(run_dir / "run.json", timeout_s=timeout_s,
+                       each_step=None if progress is None else _clock_reporter(stack, progress))
         tasks = stack.rest("/api/v1/tasks")  # in task_id order
         events = stack.rest("/api/v1/events")
         jobs = stack.rest("/api/v1/twin/jobs")
@@ -59,7 +86,7 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
 
 def run(req: RunRequest) -> MethodResult:
     return run_on_services(req.scenario, req.sc, req.spec, req.seed, req.time_scale, req.checkpoint_dir,
-                           req.work_dir)
+                           req.work_dir, progress=req.progress)
 
 
 SERVICES = RunEngine(run, parallel=False)  # each stack is 21+ processes: it uses every core by itself

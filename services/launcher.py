@@ -27,10 +27,13 @@ import time
 import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from proto.acl import ROLES, router_access_control
 from services.common import Credentials, RouterSecurity, open_router, router_config
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
 
 log = logging.getLogger("twinloop.launcher")
 
@@ -254,10 +257,13 @@ class Stack:
     def alive(self) -> dict[str, bool]:
         return {n: p.poll() is None for n, p in self.procs.items()}
 
-    def wait_for(self, *paths: Path, timeout_s: float = 7200.0) -> None:
-        """Block until every path exists; a process of the stack exiting first, or the timeout, is an error."""
+    def wait_for(self, *paths: Path, timeout_s: float = 7200.0, each_step: Callable[[], None] | None = None) -> None:
+        """Block until every path exists; a process of the stack exiting first, or the timeout, is an error.
+        each_step, if given, is called at every look (every 0.2 s)."""
         deadline = time.monotonic() + timeout_s
         while not all(p.exists() for p in paths):
+            if each_step is not None:
+                each_step()
             dead = [n for n, ok in self.alive().items() if not ok]
             if dead or time.monotonic() > deadline:
                 missing = ", ".join(str(p) for p in paths if not p.exists())

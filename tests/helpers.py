@@ -198,7 +198,9 @@ def docker_problem() -> str | None:
 
 
 def build_images() -> None:
-    """`make images` (docker/build-images.sh) for the container tests: cached layers make it quick after the first."""
+    """The images for the container tests, by docker/build-images.sh: `make test` has built them before pytest
+    started (a cold build outlasts a test's timeout), so this finds every layer cached in about a second; run
+    alone, a module's tests build what is missing. The script's lock keeps two builds from running at once."""
     import subprocess
     from pathlib import Path
 

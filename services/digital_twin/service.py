@@ -97,8 +97,9 @@ class TwinTransport(Protocol):
     def world(self) -> WorldSnapshot:
         """The PT's world at the tick it holds."""
 
-    def rsu_status(self, tick: int) -> list[RsuStatus]:
-        """Every RSU that answered, drained to `tick`."""
+    def check_servers(self, world: WorldSnapshot) -> list[int]:
+        """Ask every RSU for its queue at the world's tick; the RSUs that did not answer it as the PT's snapshot
+        has it (missing, or another rate or backlog) are counted, and returned."""
 
     def agent_blobs(self, vids: list[str]) -> Iterator[tuple[str, bytes]]:
         """(vehicle, its agent blob) as each arrives; a vehicle nobody answers for is left out."""
@@ -129,11 +130,28 @@ class ZenohTwinTransport:
         self.svc.repliers.told({k.rsu(j): z for j, z in enumerate(world.server_sessions) if z}, f"{k.root}/rsu/")
         return world
 
-    def rsu_status(self, tick: int) -> list[RsuStatus]:
-        # one query to every RSU: each status is its RSU's (rsu/<j>) only from that RSU's session
-        return self.svc.request(self.keys.rsu_status_all, RsuStatusRequest(tick=tick), RsuStatus,
-                                timeout=self.settings.world_timeout_s,
-                                replier=lambda r: None if r.ok is None else str(r.ok.key_expr).rsplit("/", 1)[0])
+    def check_servers(self, world: WorldSnapshot) -> list[int]:
+        # one query per RSU, all in flight at once: each status only from its RSU's session, and about it
+        request = RsuStatusRequest(tick=world.tick)
+        calls = {j: self.svc.start_request(self.keys.rsu_status(j), request, timeout=self.settings.world_timeout_s)
+                 for j in range(len(world.server_rate_hz))}
+        differing = []
+        for j, replies in calls.items():
+            key = self.keys.rsu_status(j)
+            try:
+                got = self.svc.collect(key, replies, RsuStatus, replier=self.keys.rsu(j))
+            except RemoteError as exc:
+                got, why = [], str(exc)
+            else:
+                why = "no answer"
+            expected = (j, world.tick, world.server_rate_hz[j], world.server_load_cycles[j])
+            if got and all((s.server, s.tick, s.rate_hz, s.load_cycles) == expected for s in got):
+                continue
+            if got:
+                why = f"RsuStatus {got[0].model_dump()} is not the PT's (server, tick, rate, backlog) {expected}"
+            self.svc.rejects.reject(key, f"status: {why}")
+            differing.append(j)
+        return differing
 
     def agent_blobs(self, vids: list[str]) -> Iterator[tuple[str, bytes]]:
         for vid, replies in self._windowed((vid, None) for vid in vids):
@@ -205,10 +223,13 @@ class DigitalTwin:
             raise ProtoError(f"the twin holds {MAX_HELD_JOBS} jobs' agent states already: sync or cancel one first")
         t0 = time.perf_counter()
         world = self.transport.world()
-        status = self.transport.rsu_status(world.tick)
-        if len(status) != self.sc.n_servers:
-            raise RemoteError(f"{len(status)}/{self.sc.n_servers} RSUs answered")
-        status.sort(key=lambda s: s.server)
+        if len(world.server_rate_hz) != self.sc.n_servers or len(world.server_load_cycles) != self.sc.n_servers:
+            raise ProtoError(f"WorldSnapshot: {len(world.server_rate_hz)} server rates and "
+                             f"{len(world.server_load_cycles)} backlogs for {self.sc.n_servers} servers")
+        # Phi's servers are the PT's (its mirror is the authority); the RSUs' own answers only cross-check it
+        if differing := self.transport.check_servers(world):
+            log.warning("job %s: RSU(s) %s did not confirm the PT's snapshot of their queues (counted)",
+                        trig.job_id, differing)
         t_world = time.perf_counter()
         agents, snapshot_bytes, decoding_s = {}, 0, 0.0
         for vid, blob in self.transport.agent_blobs([v.vid for v in world.vehicles]):  # decoded as each arrives
@@ -221,8 +242,7 @@ class DigitalTwin:
             decoding_s += time.perf_counter() - t_decode
         snap = Snapshot(
             time_s=world.time_s, phase=world.phase, server_xy=np.array(world.server_xy),
-            server_rate_hz=np.array([s.rate_hz for s in status]),
-            server_load_cycles=np.array([s.load_cycles for s in status]),
+            server_rate_hz=np.array(world.server_rate_hz), server_load_cycles=np.array(world.server_load_cycles),
             vehicles=[VehicleSnapshot(**v.model_dump()) for v in world.vehicles],
             arrival_mean_s=world.arrival_mean_s, weights=list(world.weights),
             demand_multiplier=world.demand_multiplier, data_multiplier=world.data_multiplier,

@@ -136,6 +136,10 @@ def rest_token(path: str | None, env_value: str | None) -> str | None:
     return value
 
 
+class JobQueueFull(Exception):
+    """The twin's job queue holds max_queued_jobs already; nothing was queued."""
+
+
 # ---- settings -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class OrchestratorSettings:
@@ -166,6 +170,7 @@ class OrchestratorSettings:
     status_refresh_s: float = 0.5  # how often the status thread asks the PT, the twin and the RSUs' tokens
     status_pt_timeout_s: float = 2.0  # its question to the PT: a PT busy longer keeps its last answer shown
     resume_retry_s: float = 1.0  # a resume that did not reach the PT (a cut link) is asked again this often
+    max_queued_jobs: int = 32  # REST and detector jobs waiting for the twin; a trigger past it gets 429
     rest_token: str | None = None  # a bearer token every mutating route requires (required beyond loopback)
     allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES  # Host headers answered (DNS rebinding gets 400)
     pt_lost_after_s: float = 15.0  # the PT's token gone this long (a router restart brings it back sooner): lost;
@@ -333,6 +338,7 @@ class Orchestrator:
         self.stop = threading.Event()
         self.held: queue.Queue[Held] = queue.Queue()
         self.requests: queue.Queue[tuple[str, TwinPlan]] = queue.Queue()  # REST and detector jobs, in order
+        self.submitting = threading.Lock()  # the queue's bound is checked and a job queued as one step
         self.armed: dict[str, TwinPlan] = {}  # the queued job whose trigger hold is armed (one at most)
         self.train_deadlines: dict[str, float] = {}  # job -> time.monotonic() by which it must have trained
         self.started = False  # resumed from the PT's start hold
@@ -380,7 +386,10 @@ class Orchestrator:
                 log.info("detector fired at t=%g on %s again (its predecessor handled it)", det.t, det.feature)
             elif det is not None:
                 log.info("detector fired at t=%g on %s (%+.0f %%)", det.t, det.feature, 100 * det.change)
-                self.submit(self.plan, "detect", f"detected {det.feature}")
+                try:
+                    self.submit(self.plan, "detect", f"detected {det.feature}")
+                except JobQueueFull as exc:
+                    log.warning("detector fired at t=%g, no job queued: %s", det.t, exc)
 
     def on_held(self, payload: bytes) -> None:
         try:
@@ -443,9 +452,13 @@ class Orchestrator:
         return job_id
 
     def submit(self, plan: TwinPlan, source: Source, reason: str) -> str:
-        """Queue a REST or detector job; the controller arms one at a time, while the twin is free."""
-        job_id = self._new_job(source, reason)
-        self.requests.put((job_id, plan))
+        """Queue a REST or detector job; the controller arms one at a time, while the twin is free. A full
+        queue (max_queued_jobs) raises JobQueueFull and records no job."""
+        with self.submitting:
+            if self.requests.qsize() >= self.settings.max_queued_jobs:
+                raise JobQueueFull(f"{self.settings.max_queued_jobs} twin jobs are queued already: try again later")
+            job_id = self._new_job(source, reason)
+            self.requests.put((job_id, plan))
         return job_id
 
     def _set(self, job_id: str, **changes) -> None:
@@ -900,7 +913,10 @@ def make_app(orch: Orchestrator) -> FastAPI:
         if orch.done is not None:
             raise HTTPException(409, "the run has ended; no more twin jobs")
         plan = orch.schedule.plan(req.t_dt_s, multi=req.scenarios > 1, exploit=req.exploit)
-        return TriggerAccepted(job_id=orch.submit(plan, "rest", req.reason), state="queued")
+        try:
+            return TriggerAccepted(job_id=orch.submit(plan, "rest", req.reason), state="queued")
+        except JobQueueFull as exc:
+            raise HTTPException(429, str(exc), headers={"Retry-After": "5"}) from None
 
     # the body's model names the `scenarios` this run takes, so the published schema is what the route accepts
     trigger.__annotations__["req"] = trigger_request(len(orch.sc.twin.multi_scenarios))
@@ -908,6 +924,7 @@ def make_app(orch: Orchestrator) -> FastAPI:
         400: {"model": Problem, "description": "the body is not JSON"},
         401: {"model": Problem, "description": "a REST token is set and the request does not carry it"},
         409: {"model": Problem, "description": "the run has ended"},
+        429: {"model": Problem, "description": "max_queued_jobs twin jobs are queued already"},
         422: {"model": ValidationProblem, "description": "a field out of range or of another type, an unknown "
                                                          "field, or `scenarios` neither 1 nor the length of the "
                                                          "scenario's what-if list"}})(trigger)  # fmt: skip

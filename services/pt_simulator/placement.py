@@ -49,19 +49,24 @@ class PlacementSettings:
     unresponsive_s: float = 60.0  # a host that left an Assign unanswered is offered no vehicle for this long
     keep_departed: bool = False  # keep each departed vehicle's last agent state (~1.8 MB): only to save agents
     hand_back_rounds: int = 3  # a leaving host's releases asked again while each round brings some back
+    # hosts admitted at once: any session holding the host role can declare tokens under names of its choosing,
+    # and each host admitted gets vehicles at the next rebalance; past the bound a new name is refused (counted)
+    max_hosts: int = 256
 
 
 class Placement:
     """The vehicles' homes on the live hosts of one run."""
 
     def __init__(self, world: World, run_id: str, transport: HostTransport,
-                 settings: PlacementSettings = PlacementSettings(), stopping: Callable[[], bool] = lambda: False):
+                 settings: PlacementSettings = PlacementSettings(), stopping: Callable[[], bool] = lambda: False,
+                 refuse: Callable[[str, str], None] = lambda host, why: None):
         self.world = world
         self.run_id = run_id  # in every Assign: a host still holding another run's vehicles drops them
         self.incarnation = 0  # ... and so does one holding vehicles of this run's PT before it was resumed
         self.transport = transport
         self.settings = settings
         self.stopping = stopping
+        self.refuse = refuse  # (host, why): a joining host not admitted, for the PT's reject counts
         self.host_of: dict[str, str] = {}
         self.epoch_of: dict[str, int] = {}  # vid -> the epoch of its live copy (on host_of[vid])
         self.stale: dict[str, list[Release]] = {}  # failed host -> the copies it held (sent again if it comes back)
@@ -98,6 +103,9 @@ class Placement:
             latest[host] = alive
         for host, alive in latest.items():
             if alive and host not in self.hosts:
+                if len(self.hosts) >= self.settings.max_hosts:
+                    self.refuse(host, f"host token: {self.settings.max_hosts} hosts already (max_hosts)")
+                    continue
                 self._drop_stale_copies(host)
                 self.hosts = sorted([*self.hosts, host])
                 joined = True
@@ -179,16 +187,15 @@ class Placement:
         answering = [h for h in ordered if self.unresponsive.get(h, 0.0) <= now]
         return answering or ordered
 
-    def home(self, vid: str, blob: bytes | None, rate_hz: float | None = None, load_cycles: float | None = None,
-             stream: list[int] | None = None) -> None:
+    def home(self, vid: str, blob: bytes | None, stream: list[int] | None = None) -> None:
         """Place a vehicle on a live host with this agent (None: a fresh one from its seeded stream); its CPU
-        rate and backlog default to the PT's mirror of the vehicle."""
+        rate and backlog are the PT's mirror of the vehicle, also when it moves: the PT is the authority for
+        what it computes, so a host's report of a queue never travels to the next host."""
         w = self.world
         k = w.fleet.ids.index(vid)
         number = int(w.fleet.number[k])
         assign = Assign(run_id=self.run_id, incarnation=self.incarnation, epoch=1, vid=vid, number=number, tick=w.tick,
-                        rate_hz=float(w.fleet.rate[k]) if rate_hz is None else rate_hz,
-                        load_cycles=float(w.fleet.load[k]) if load_cycles is None else load_cycles,
+                        rate_hz=float(w.fleet.rate[k]), load_cycles=float(w.fleet.load[k]),
                         agent_seed=stream_seed(w.seed, STREAM_AGENT, number), agent_blob=blob, stream=stream)
         if self._place(vid, assign):
             return
@@ -224,7 +231,7 @@ class Placement:
             self.host_failed(src)
             return False
         del self.host_of[vid], self.epoch_of[vid]
-        self.home(vid, rel.agent_blob, rel.rate_hz, rel.load_cycles, rel.stream)
+        self.home(vid, rel.agent_blob, rel.stream)
         return True
 
     def _release_from(self, host: str, vid: str, epoch: int) -> Released | None:
@@ -289,7 +296,7 @@ class Placement:
             del self.host_of[vid], self.epoch_of[vid]
             if vid in released:
                 r = released[vid]
-                self.home(vid, r.agent_blob, r.rate_hz, r.load_cycles, r.stream)
+                self.home(vid, r.agent_blob, r.stream)
                 continue
             blob = self.backups.get(vid)
             if blob is None:

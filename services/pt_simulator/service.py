@@ -36,6 +36,7 @@ import numpy as np
 import zenoh
 
 from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_blob
+from proto.keys import is_chunk
 from proto.messages import (
     Clock,
     Control,
@@ -129,7 +130,7 @@ class PtSettings:
                    timings=args.timings, checkpoint_dir=args.checkpoint_dir,
                    checkpoint_every_s=args.checkpoint_every,
                    sides=SideTimeouts(rsu_restart_s=args.rsu_restart_timeout),
-                   placement=PlacementSettings(keep_departed=args.save_agents is not None))
+                   placement=PlacementSettings(keep_departed=args.save_agents is not None, max_hosts=args.max_hosts))
 
 
 class PhysicalTwin:
@@ -141,7 +142,7 @@ class PhysicalTwin:
         self.sc = world.sc
         self.preset = preset  # the agents vehicles start from as they join (Offline)
         self.placement = Placement(world, info.run_id, ZenohHosts(svc, settings.sides), settings.placement,
-                                   svc.stop.is_set)
+                                   svc.stop.is_set, lambda host, why: svc.rejects.reject(self.keys.alive("host", host), why))
         realtime = settings.clock == "realtime"
         self.agents = ZenohAgents(svc, self.placement, self.sc.n_servers, settings.sides,
                                   self.sc.step_s / settings.speed if realtime else None)
@@ -185,7 +186,12 @@ class PhysicalTwin:
 
     # ---- vehicles -------------------------------------------------------------------------------
     def on_host_token(self, sample: zenoh.Sample) -> None:  # Zenoh callback: only enqueue
-        self.placement.host_event(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
+        key = str(sample.key_expr)
+        host = key.rsplit("/", 1)[-1]
+        if not is_chunk(host):  # a host-role session may declare any name; the PT keys its requests by it
+            self.svc.rejects.reject(key, "host token: the name is not one key chunk ([A-Za-z0-9_.-]+)")
+            return
+        self.placement.host_event(host, sample.kind == zenoh.SampleKind.PUT)
 
     def on_rsu_token(self, sample: zenoh.Sample) -> None:  # Zenoh callback: only record
         server = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -541,6 +547,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     p.add_argument("--speed", type=float, default=1.0, help="realtime: simulated seconds per wall second")
     p.add_argument("--min-hosts", type=int, default=1)
+    p.add_argument("--max-hosts", type=int, default=PlacementSettings.max_hosts,
+                   help="vehicle hosts admitted at once; a host joining past it is refused and counted")
     p.add_argument("--start-held", action="store_true", help="wait for pt/control resume before tick 1")
     p.add_argument("--linger", action="store_true", help="keep answering queries after the run ends")
     p.add_argument("--save-agents", default=None, help="at the end, write every agent's state to this file")

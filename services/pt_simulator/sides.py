@@ -123,8 +123,23 @@ class ZenohAgents:
         self.timeouts = timeouts
         self.decide_deadline_s = decide_deadline_s  # realtime: a decision later than this is counted late
         self.late_decisions = 0
+        self._faulty: set[str] = set()  # hosts that reported what the PT computes otherwise: failed next tick
+
+    def faulty(self, tick: int, vids: list[str]) -> None:
+        """The hosts of these vehicles reported a local computation time that is not the PT's: counted now and
+        failed at the next decide (after this tick's outcomes, which carry the PT's latencies), as a host that
+        stopped answering is."""
+        for host in sorted({self.placement.host_of[vid] for vid in vids}):
+            self.svc.rejects.reject(self.keys.host_decide(host), "decide reply: a local computation time is "
+                                    f"not the PT's (tick {tick})")
+            self._faulty.add(host)
 
     def decide(self, batch: TaskBatch) -> Decisions:
+        for host in sorted(self._faulty):
+            log.warning("host %s reported a local computation time other than the PT's: treating it as failed",
+                        host, extra={"host": host})
+            self.placement.host_failed(host)
+        self._faulty.clear()
         deadline = None if self.decide_deadline_s is None else time.monotonic() + self.decide_deadline_s
         due = batch.due
         decisions = self._decide(batch, range(len(due)))
@@ -315,6 +330,13 @@ class ZenohServers:
             exc = err
         log.error("tick %d: RSU %d: rate change failed (%s)", tick, server, exc, extra={"rsu": server})
         self._restore_within(server, "a rate change failed")  # the mirror holds the new rate already
+
+    def faulty(self, tick: int, server: int) -> None:
+        """RSU `server` reported a computation time or backlog that is not the PT's mirror: counted, and its
+        queue restored from the mirror (exact at the end of a tick's offloads)."""
+        self.svc.rejects.reject(self.keys.rsu_offload(server), "offload reply: a computation time or the "
+                                f"backlog is not the PT's (tick {tick})")
+        self._restore_within(server, f"tick {tick}: its offload reply is not the PT's mirror")
 
     def offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]:
         out = self._offload(tick, tasks)

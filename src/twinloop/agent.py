@@ -39,6 +39,12 @@ AgentState = dict  # {"arch", "online", "target", "adam_m", "adam_v", "adam_step
 #                     "temperature", "updates"}
 
 
+# The largest weight or Adam first moment an agent state may carry (Adam's second moment: its square). Trained
+# agents stay many orders below it; a state from a faulty or hostile peer past it (1e30 overflows float32 in the
+# first layer) is refused wherever states are received (hosts, backups, the twin), before anything is applied.
+PARAMETER_LIMIT = 1e6
+
+
 class AgentStateError(InputError):
     """An agent state that does not fit this pool (wrong architecture, shapes, dtypes or values)."""
 
@@ -321,8 +327,13 @@ class AgentPool:
             if arr.dtype.kind == "f" and not np.isfinite(arr).all():
                 raise AgentStateError(f"{name}: contains NaN or infinity")
 
+        def check_bound(name: str, arr: np.ndarray, limit: float) -> None:
+            if arr.size and float(np.abs(arr).max()) > limit:
+                raise AgentStateError(f"{name}: a value of magnitude {float(np.abs(arr).max()):.3g}, past {limit:g}")
+
         for key in ("online", "target"):
             check_array(key, state.get(key), (P,), np.float32)
+            check_bound(key, state[key], PARAMETER_LIMIT)
         if "adam_m" in state or "adam_v" in state or "adam_step" in state:
             check_array("adam_m", state.get("adam_m"), (P,), np.float32)
             check_array("adam_v", state.get("adam_v"), (P,), np.float32)
@@ -330,6 +341,8 @@ class AgentPool:
                 raise AgentStateError("adam_step must be a non-negative integer")
             if (state["adam_v"] < 0).any():
                 raise AgentStateError("adam_v must be non-negative")
+            check_bound("adam_m", state["adam_m"], PARAMETER_LIMIT)
+            check_bound("adam_v", state["adam_v"], PARAMETER_LIMIT**2)
         if "replay" in state:
             rep = state["replay"]
             if not isinstance(rep, dict):
@@ -352,6 +365,9 @@ class AgentPool:
         t = state.get("temperature")
         if not isinstance(t, float) or not math.isfinite(t) or t <= 0:
             raise AgentStateError("temperature must be a positive finite float")
+        if t > self.cfg.temperature_start:  # it only decays from there (or is set to temperature_min)
+            raise AgentStateError(f"temperature {t:g} is above the scenario's temperature_start "
+                                  f"{self.cfg.temperature_start:g}")
         if not isinstance(state.get("updates"), int) or state["updates"] < 0:
             raise AgentStateError("updates must be a non-negative integer")
 

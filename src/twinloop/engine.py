@@ -54,6 +54,10 @@ class LocalAgents:
     def outcome(self, batch: TaskBatch, actions: np.ndarray, latency_s: np.ndarray) -> None:
         self.host.outcome(batch.due.vids, batch.due.task_ids.tolist(), actions.tolist(), latency_s.tolist())
 
+    def faulty(self, tick: int, vids: list[str]) -> None:
+        raise AssertionError(f"tick {tick}: the local computation times of {vids} differ from the world's mirror: "
+                             "the same rule gave two answers")
+
 
 class Engine:
     """World + agents + servers of one run in one process. `policy` is "d3qn" or "random"; `learning`

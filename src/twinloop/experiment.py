@@ -21,7 +21,6 @@ from importlib import metadata
 from pathlib import Path
 
 import yaml
-from tqdm import tqdm
 
 from twinloop import __version__, plugins, report
 from twinloop.engine import STREAM_AGENT, STREAM_MENTOR, STREAM_SUMO, STREAM_TWIN, STREAM_VEHICLE
@@ -39,6 +38,7 @@ from twinloop.executors import (
 from twinloop.methods import MethodResult, MethodSpec, parse_methods, run_method
 from twinloop.offline import online_checkpoint, source_seed
 from twinloop.plugins import RunEngine, RunRequest
+from twinloop.progress import Display, progress_display
 from twinloop.records import RunRecords
 from twinloop.scenario import Scenario, load_scenario, with_overrides
 
@@ -125,7 +125,7 @@ def run_experiment(
     ctx = mp.get_context("spawn")
     manager = ctx.Manager() if executor == "local" else None
     queue = manager.Queue() if manager is not None else ray_queue()
-    bars: dict[str, tqdm] = {}
+    bars: dict[str, Display] = {}
     stop = threading.Event()
 
     def draw() -> None:
@@ -137,8 +137,7 @@ def run_experiment(
             if not show_progress:
                 continue
             if key not in bars:
-                bars[key] = tqdm(total=round(sc.duration_s), desc=f"{key:<18}", unit="sim-s", position=len(bars),
-                                 leave=True, dynamic_ncols=True, file=sys.stderr)
+                bars[key] = progress_display(round(sc.duration_s), f"{key:<18}", len(bars))
             bars[key].update(round(t) - bars[key].n)
 
     def keep_checkpoint(run: Run, data: bytes) -> None:

@@ -108,3 +108,7 @@ class LocalServers:
 
     def offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]:
         return {j: self.queues[j].offload(tick, batch) for j, batch in tasks.items()}
+
+    def faulty(self, tick: int, server: int) -> None:
+        raise AssertionError(f"tick {tick}: server {server}'s queue differs from the world's mirror of it: the "
+                             "same rule gave two answers")

@@ -15,8 +15,10 @@ A tick of `step_s` seconds, in this order:
 
 The two sides are ports. In-process they are a core `AgentHost` and `LocalServers`; in the services they
 are the PT's adapters that carry the same calls to the vehicle hosts and RSUs over Zenoh. The world keeps
-an exact mirror of every queue (for observations and Phi), updated with the same rule (`physics.enqueue`)
-and checked against each server's reported backlog.
+an exact mirror of every queue (for observations and Phi), updated with the same rule (`physics.enqueue`),
+and it is the authority: every computation time and backlog recorded is the mirror's. A side that reports
+another (a local computation time, a server's computation time or backlog) is told so (`faulty`): over the
+services such a host is failed and such an RSU restored from the mirror; in-process it cannot happen.
 """
 
 from __future__ import annotations
@@ -61,11 +63,17 @@ class AgentSide(Protocol):
 
     def outcome(self, batch: TaskBatch, actions: np.ndarray, latency_s: np.ndarray) -> None: ...
 
+    def faulty(self, tick: int, vids: list[str]) -> None:
+        """These vehicles' decisions reported a local computation time other than the mirror's."""
+
 
 class ServerSide(Protocol):
     def rate_change(self, tick: int, server: int, rate_hz: float) -> None: ...
 
     def offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]: ...
+
+    def faulty(self, tick: int, server: int) -> None:
+        """The server's offload reply gave a computation time or a backlog other than the mirror's."""
 
 
 class MissingReply(RuntimeError):
@@ -89,7 +97,7 @@ class PhysicalLoop:
         self.world, self.agents, self.servers = world, agents, servers
         self.temperature: float | None = None
         self.before_tasks: list[Callable[[], None]] = []
-        self.resyncs = 0  # a server's backlog differed from the mirror (it is followed; never expected)
+        self.resyncs = 0  # servers whose reply differed from the mirror (the mirror stands; never expected)
         self.timings: list[TickTiming] | None = [] if record_timings else None
         self.last_timing: TickTiming | None = None  # the last tick's, when it had tasks (monitoring)
         self._outcomes: dict[str, int] = defaultdict(int)  # per vehicle, for TickTiming.learners
@@ -118,26 +126,32 @@ class PhysicalLoop:
         latency = np.empty(len(due))
         offloads: dict[int, list[Offload]] = defaultdict(list)
         fleet = w.fleet
+        disagreeing: list[str] = []  # vehicles whose decision's local computation time is not the mirror's
         for i, k in enumerate(due.index):
             a = int(actions[i])
             if a == 0:
-                latency[i] = decided.local_compute_s[i]
-                _, fleet.load[k] = physics.enqueue(fleet.load[k], fleet.rate[k], due.demand[i])
+                latency[i], fleet.load[k] = physics.enqueue(fleet.load[k], fleet.rate[k], due.demand[i])
+                if decided.local_compute_s[i] != latency[i]:
+                    disagreeing.append(due.vids[i])
             else:
                 offloads[a - 1].append(Offload(due.vids[i], int(due.task_ids[i]), float(due.demand[i])))
         replies = self.servers.offload(w.tick, offloads)
         if missing := sorted(set(offloads) - set(replies)):
             raise MissingReply(f"tick {w.tick}: server(s) {missing} did not answer their offloads")
+        wrong: set[int] = set()  # servers whose reply is not the mirror's
         for i in range(len(due)):
             a = int(actions[i])
             if a > 0:
-                compute = replies[a - 1].compute_s[int(due.task_ids[i])]
+                compute, w.server_load[a - 1] = physics.enqueue(w.server_load[a - 1], w.server_rate[a - 1],
+                                                                due.demand[i])
                 latency[i] = physics.offload_latency(due.data[i], batch.uplink[i, a - 1], compute)
-                _, w.server_load[a - 1] = physics.enqueue(w.server_load[a - 1], w.server_rate[a - 1], due.demand[i])
-        for j, reply in replies.items():
-            if reply.load_cycles != w.server_load[j]:  # the server is the authority: count and follow it
-                self.resyncs += 1
-                w.server_load[j] = reply.load_cycles
+                wrong.update([a - 1] if replies[a - 1].compute_s[int(due.task_ids[i])] != compute else [])
+        wrong.update(j for j, reply in replies.items() if reply.load_cycles != w.server_load[j])
+        for j in sorted(wrong):
+            self.resyncs += 1
+            self.servers.faulty(w.tick, j)
+        if disagreeing:
+            self.agents.faulty(w.tick, disagreeing)
         t2 = time.perf_counter()
         self._unresolved = None  # every latency is known: an outcome lost from here on costs learning, not tasks
         self.agents.outcome(batch, actions, latency)

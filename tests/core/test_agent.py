@@ -279,6 +279,16 @@ def _bad(state: dict, kind: str) -> dict:
         s["adam_v"][0] = -1.0
     elif kind == "adam_step":
         s["adam_step"] = -3
+    elif kind == "huge_weight":  # finite, but it overflows float32 in the first layer
+        s["online"][5] = 1e30
+    elif kind == "huge_target":
+        s["target"][0] = -2e6
+    elif kind == "huge_adam_m":
+        s["adam_m"][1] = 1e7
+    elif kind == "huge_adam_v":
+        s["adam_v"][2] = 1e13
+    elif kind == "huge_temperature":
+        s["temperature"] = 1e300
     elif kind == "missing_target":
         del s["target"]
     elif kind == "not_dict":
@@ -290,7 +300,8 @@ def _bad(state: dict, kind: str) -> dict:
 
 BAD_KINDS = ["arch", "shape", "nan", "inf_adam", "dtype", "neg_temperature", "replay_action",
              "replay_negative_action", "replay_dtype", "replay_shape", "negative_adam_v", "adam_step",
-             "missing_target", "not_dict"]
+             "huge_weight", "huge_target", "huge_adam_m", "huge_adam_v", "huge_temperature", "missing_target",
+             "not_dict"]
 
 
 @pytest.mark.parametrize("kind", BAD_KINDS)

@@ -49,6 +49,9 @@ class SplitAgents:
                 actions[idx], local[idx] = out.actions, out.local_compute_s
         return Decisions(actions, local)
 
+    def faulty(self, tick: int, vids: list[str]) -> None:
+        raise AssertionError(f"tick {tick}: {vids}")
+
     def outcome(self, batch: TaskBatch, actions: np.ndarray, latency_s: np.ndarray) -> None:
         for host, idx in self._parts(batch):
             host.outcome([batch.due.vids[i] for i in idx], batch.due.task_ids[idx].tolist(), actions[idx].tolist(),
@@ -76,10 +79,41 @@ def test_two_hosts_give_the_results_of_one() -> None:
 
 
 class LyingServers(LocalServers):
-    """Reports one cycle more backlog than it has: the mirror must follow it and count the resync."""
+    """Server 3 reports one cycle more backlog than it has, server 5 each task's computation time doubled; each
+    is told it is faulty (the PT restores such an RSU from the mirror)."""
+
+    def __init__(self, *args) -> None:
+        super().__init__(*args)
+        self.faults: list[tuple[int, int]] = []
 
     def offload(self, tick: int, tasks: dict[int, list[Offload]]) -> dict[int, ServerReply]:
-        return {j: ServerReply(r.compute_s, r.load_cycles + 1.0) for j, r in super().offload(tick, tasks).items()}
+        out = super().offload(tick, tasks)
+        for j, r in out.items():
+            if j == 3:
+                out[j] = ServerReply(r.compute_s, r.load_cycles + 1.0)
+            elif j == 5:
+                out[j] = ServerReply({task: 2 * c for task, c in r.compute_s.items()}, r.load_cycles)
+        return out
+
+    def faulty(self, tick: int, server: int) -> None:
+        self.faults.append((tick, server))
+
+
+class LyingAgents(LocalAgents):
+    """Reports every even-numbered vehicle's local computation time 1 ms longer than it is."""
+
+    def __init__(self, host) -> None:
+        super().__init__(host)
+        self.faults: list[tuple[int, list[str]]] = []
+
+    def decide(self, batch: TaskBatch) -> Decisions:
+        out = super().decide(batch)
+        even = np.array([int(v[-4:]) % 2 == 0 for v in batch.due.vids])
+        return Decisions(out.actions, np.where(even & (out.actions == 0), out.local_compute_s + 1e-3,
+                                               out.local_compute_s))
+
+    def faulty(self, tick: int, vids: list[str]) -> None:
+        self.faults.append((tick, vids))
 
 
 class SilentServers(LocalServers):
@@ -87,20 +121,40 @@ class SilentServers(LocalServers):
         return {}
 
 
-def _loop(servers_cls) -> tuple[PhysicalLoop, World]:
+def _loop(servers_cls, agents_cls=LocalAgents) -> tuple[PhysicalLoop, World]:
     sc = grid_scenario()
-    e = Engine(sc, 3)  # its host and world, with another server side
+    e = Engine(sc, 3)  # its host and world, with other sides
     servers = servers_cls(e.world.base_rate, sc.step_s, sc.last_tick)
-    return PhysicalLoop(e.world, LocalAgents(e.host), servers), e.world
+    return PhysicalLoop(e.world, agents_cls(e.host), servers), e.world
 
 
-def test_a_server_backlog_other_than_the_mirror_is_followed_and_counted() -> None:
-    loop, world = _loop(LyingServers)
-    offloaded = 0
-    while world.t < 30.0:
-        offloaded += sum(r.action > 0 for r in loop.step())
+def test_the_mirror_is_the_authority_and_sides_that_report_otherwise_are_told_they_are_faulty() -> None:
+    """Recorded latencies are the mirror's whatever the sides report: an honest run's, bit for bit."""
+    sc = grid_scenario()
+    honest = Engine(sc, 3)
+    honest.run_until(30.0)
+    honest.close()
+    loop, world = _loop(LyingServers, LyingAgents)
+    records = []
+    while world.t < 30.0 - 1e-9:
+        records += loop.step()
     world.close()
-    assert offloaded > 0 and loop.resyncs > 0
+    assert len(records) > 50 and key(records) == key(honest.records)
+    local_even = [r for r in records if r.action == 0 and int(r.vehicle[-4:]) % 2 == 0]
+    told = [vid for _, vids in loop.agents.faults for vid in vids]
+    assert local_even and sorted(told) == sorted(r.vehicle for r in local_even)
+    faulty = {j for _, j in loop.servers.faults}
+    assert faulty == {a - 1 for a in (3 + 1, 5 + 1) if any(r.action == a for r in records)} and faulty
+    assert loop.resyncs == len(loop.servers.faults)
+
+
+def test_the_in_process_sides_never_disagree_and_would_say_so() -> None:
+    loop, world = _loop(LocalServers)
+    world.close()
+    with pytest.raises(AssertionError, match="same rule gave two answers"):
+        loop.servers.faulty(1, 0)
+    with pytest.raises(AssertionError, match="same rule gave two answers"):
+        loop.agents.faulty(1, ["veh0001"])
 
 
 def test_offloads_without_a_reply_stop_the_tick_and_leave_its_tasks_unresolved() -> None:

@@ -55,7 +55,7 @@ def test_replies_are_taken_only_from_the_session_that_answers_for_a_name(trio) -
     the session of the name its key gives."""
     server, rogue, client = trio
     k = client.keys
-    decide, outcome, status_all = k.host_decide("h1"), k.host_outcome("h1"), k.rsu_status_all
+    decide, outcome, status_all = k.host_decide("h1"), k.host_outcome("h1"), f"{k.root}/rsu/*/status"
 
     def fails(q):
         raise RuntimeError("forged failure")

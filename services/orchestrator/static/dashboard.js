@@ -102,7 +102,13 @@ function drawMap(state) {
 function drawLegend(n) {
   const items = [[LOCAL, "local"], [NO_TASK, "no task yet"], ["#f0a202", "RSU degraded"], ["#d73027", "RSU down"]];
   for (let j = 0; j < n; j++) items.push([hue(j, n), `RSU ${j}`]);
-  $("map-legend").innerHTML = items.map(([c, t]) => `<span><i style="background:${c}"></i>${t}</span>`).join("");
+  $("map-legend").replaceChildren(...items.map(([c, t]) => {
+    const swatch = document.createElement("i");
+    swatch.style.background = c;
+    const item = document.createElement("span");
+    item.append(swatch, t);
+    return item;
+  }));
 }
 
 // ---- latency over time and the phase table -----------------------------------------------------------
@@ -144,10 +150,21 @@ function drawLatency(state) {
   seen.eventMarks = state.events.length;
 }
 
+// Every cell is text, never HTML: a job's error comes from the twin, and `twinloop view` shows whatever a run
+// directory holds; either could carry markup that would run as script in the operator's page.
+function textElement(tag, text, className) {
+  const el = document.createElement(tag);
+  el.textContent = String(text);
+  if (className) el.className = className;
+  return el;
+}
+
 function fillTable(id, rows) {
-  $(id).querySelector("tbody").innerHTML = rows.map((cells) =>
-    `<tr>${cells.map((c) => (Array.isArray(c) ? `<td class="${c[1]}">${c[0]}</td>` : `<td>${c}</td>`)).join("")}</tr>`
-  ).join("");
+  $(id).querySelector("tbody").replaceChildren(...rows.map((cells) => {
+    const row = document.createElement("tr");
+    row.append(...cells.map((c) => (Array.isArray(c) ? textElement("td", c[0], c[1]) : textElement("td", c))));
+    return row;
+  }));
 }
 
 function drawPhaseTable(state) {
@@ -178,7 +195,8 @@ function drawServers(state) {
                  ["tasks failed", ledger.failed], ["tasks unaccounted", ledger.unaccounted],
                  ["late decisions", c.late_decisions], ["rejected payloads", rejected],
                  ["agent states restored", c.restored_states], ["agent states lost", c.lost_states]];
-  $("counters").innerHTML = items.map(([k, v]) => `<dt>${k}</dt><dd>${v === undefined ? "–" : v}</dd>`).join("");
+  $("counters").replaceChildren(...items.flatMap(([k, v]) =>
+    [textElement("dt", k), textElement("dd", v === undefined ? "–" : v)]));
 }
 
 // ---- the twin -----------------------------------------------------------------------------------

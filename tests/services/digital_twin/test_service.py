@@ -13,7 +13,7 @@ from helpers import grid_scenario
 
 from proto import ProtoError, RejectCounter, decode_agent_blob, encode_agent_blob
 from proto.keys import Keys
-from proto.messages import Ack, RsuStatus, TwinJob, TwinJobRequest, TwinTrigger, VehicleState, WorldSnapshot
+from proto.messages import Ack, TwinJob, TwinJobRequest, TwinTrigger, VehicleState, WorldSnapshot
 from services.common import RemoteError, Repliers
 from services.digital_twin.service import DigitalTwin, TwinSettings, ZenohTwinTransport
 from twinloop.engine import Engine, Snapshot
@@ -60,20 +60,22 @@ class FakeTransport:
         self.pushed: dict[str, dict] = {}
         self.progress_seen: list[TwinJob] = []
         self.bad: list[str] = []
+        self.checked: list[int] = []  # the ticks whose RSU queues were cross-checked
+        self.differing: list[int] = []  # the RSUs that do not confirm the PT's snapshot
 
     def world(self) -> WorldSnapshot:
         s = self.snap
         return WorldSnapshot(
             time_s=s.time_s, tick=round(s.time_s / self.sc.step_s), phase=s.phase, server_xy=s.server_xy.tolist(),
-            server_rate_hz=[1.0] * self.sc.n_servers, server_load_cycles=[0.0] * self.sc.n_servers,  # the RSUs say
+            server_rate_hz=s.server_rate_hz.tolist(), server_load_cycles=s.server_load_cycles.tolist(),
             vehicles=[VehicleState(**v.__dict__) for v in s.vehicles], arrival_mean_s=s.arrival_mean_s,
             weights=s.weights, demand_multiplier=s.demand_multiplier, data_multiplier=s.data_multiplier,
             speed_factor=s.speed_factor,
         )  # fmt: skip
 
-    def rsu_status(self, tick: int) -> list[RsuStatus]:
-        return [RsuStatus(server=j, tick=tick, rate_hz=float(self.snap.server_rate_hz[j]),
-                          load_cycles=float(self.snap.server_load_cycles[j])) for j in reversed(range(self.sc.n_servers))]
+    def check_servers(self, world: WorldSnapshot) -> list[int]:
+        self.checked.append(world.tick)
+        return self.differing
 
     def agent_blobs(self, vids: list[str]) -> Iterator[tuple[str, bytes]]:
         return ((vid, self.blobs[vid]) for vid in vids if vid in self.blobs)
@@ -166,11 +168,11 @@ def test_refusals_change_nothing(phi) -> None:
         twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
     assert fake.bad == [victim] and twin.jobs == {} and twin.snapshots == {}
     fake.blobs[victim] = encode_agent_blob(victim, 0, snap.agents[victim], fake.layout)
-    fake.rsu_status = lambda tick: []  # no RSU answers
-    with pytest.raises(RemoteError, match="RSUs answered"):
-        twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
-    del fake.rsu_status
+    fake.differing = [3]  # an RSU that does not confirm the PT's queue changes nothing: the PT is the authority
     job = twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
+    held = twin.snapshots["j0"]
+    assert np.array_equal(held.server_load_cycles, snap.server_load_cycles) and fake.checked
+    assert np.array_equal(held.server_rate_hz, snap.server_rate_hz)
     assert job.t_dt_s == sc.twin.t_dt_s  # no T_DT given: the scenario's
     with pytest.raises(ProtoError, match="exists"):
         twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
@@ -244,6 +246,43 @@ def test_snapshot_and_sync_keep_at_most_a_window_of_agents_in_flight() -> None:
     assert svc.named == [svc.keys.agent_state(v) for v in vids] * 2
     assert svc.repliers.bound(svc.keys.root) == {**{svc.keys.agent_state(v): "a1" for v in vids},
                                                  svc.keys.rsu(0): "b2"}
+
+
+class RsuAnswers:
+    """RSU j answers status requests with `answers[j]` (a list of RsuStatus, or a RemoteError)."""
+
+    def __init__(self, answers: dict) -> None:
+        self.keys, self.answers, self.named = Keys("unit"), answers, {}
+        self.rejects = RejectCounter("twin")
+
+    def publisher(self, key: str):
+        return None
+
+    def start_request(self, key: str, msg, timeout: float):
+        return int(key.split("/")[3])
+
+    def collect(self, key: str, j: int, reply_type, replier=None) -> list:
+        self.named[key] = replier
+        if isinstance(self.answers[j], Exception):
+            raise self.answers[j]
+        return self.answers[j]
+
+
+def test_the_rsus_only_cross_check_the_pts_snapshot_and_each_one_that_differs_is_counted() -> None:
+    from proto.messages import RsuStatus
+
+    world = WorldSnapshot(time_s=5.0, tick=10, phase=0, server_xy=[[0.0, 0.0]] * 4, server_rate_hz=[1e9, 2e9, 3e9, 4e9],
+                          server_load_cycles=[0.0, 5e8, 0.0, 1e9], vehicles=[], arrival_mean_s=1.0, weights=[1.0],
+                          demand_multiplier=1.0, data_multiplier=1.0, speed_factor=1.0)
+    agrees = [RsuStatus(server=j, tick=10, rate_hz=world.server_rate_hz[j], load_cycles=world.server_load_cycles[j])
+              for j in range(4)]
+    svc = RsuAnswers({0: [agrees[0]], 1: [agrees[1].model_copy(update={"load_cycles": 6e8})],  # another backlog
+                      2: [agrees[2].model_copy(update={"server": 3})],  # about another RSU
+                      3: RemoteError("no answer")})
+    transport = ZenohTwinTransport(svc, TwinSettings())
+    assert transport.check_servers(world) == [1, 2, 3]
+    assert svc.rejects.counts == {svc.keys.rsu_status(j): 1 for j in (1, 2, 3)}
+    assert svc.named == {svc.keys.rsu_status(j): svc.keys.rsu(j) for j in range(4)}  # each from its own RSU
 
 
 def test_a_cancelled_job_stops_training_frees_its_state_and_the_next_job_runs(phi) -> None:

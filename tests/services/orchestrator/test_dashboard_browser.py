@@ -14,9 +14,14 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from helpers import manual_stack, status, wait_for
+from helpers import http, manual_stack, status, wait_for
 
-from services.launcher import Stack
+from services.launcher import Stack, free_port
+from services.orchestrator.dashboard import view_app
+from services.orchestrator.views import JobView
+from twinloop import report
+from twinloop.records import RunRecords, TaskRecord
+from twinloop.scenario import load_scenario
 
 pytestmark = pytest.mark.slow
 
@@ -121,3 +126,44 @@ def test_the_dashboard_shows_a_live_run_and_triggers_the_twin_in_a_real_browser(
     offsite = [u for u in urls if not u.startswith((base, "data:", "blob:"))]
     assert urls and not offsite, offsite
     assert not severe, severe
+
+
+MARKUP = '<img src="x" onerror="window.injected = true">'
+
+
+def _hostile_run(out: Path) -> None:
+    """A finished services run whose label and job error (text from the twin) carry markup."""
+    sc = load_scenario("reference")
+    label = f"mine {MARKUP}"
+    job = JobView(job_id="scheduled-1", source="scheduled", reason="", state="failed", trigger_t=12.0,
+                  error=f"twin/train: {MARKUP}")
+    run = RunRecords("services", 1, [TaskRecord(t, "veh0001", i, 1, 1e9, 1e6, 0, 0.5, sc.phase_index(t))
+                                     for i, t in enumerate([2.0, 11.0, 31.0])], [])
+    meta = {"scenario": sc.name, "resolved_scenario": sc.model_dump(mode="json"), "label": label, "seed": 1,
+            "events": [], "jobs": [job.model_dump(mode="json")]}
+    report.write_run_outputs(out, [p.name for p in sc.phases], [p.start_s for p in sc.phases[1:]], sc.duration_s,
+                             [run], {"services": label}, meta)
+
+
+def test_markup_in_a_runs_outputs_is_shown_as_text_and_never_runs(tmp_path, browser) -> None:
+    """`twinloop view` of a run directory whose texts carry an <img onerror>: the table cells show it as text."""
+    import threading
+
+    import uvicorn
+
+    _hostile_run(tmp_path)
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(view_app(tmp_path), host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        wait_for(lambda: http(port, "/api/v1/dashboard/state")[0] == 200, 30, "the view to serve")
+        browser.get(f"http://127.0.0.1:{port}/")
+        wait_for(lambda: _seen(browser).get("updates", 0) >= 1, 30, "the page's first update")
+        cells = [c.text for c in browser.find_elements("css selector", "#phase-table td, #jobs-table td")]
+        assert f"mine {MARKUP}" in cells and f"failed: twin/train: {MARKUP}" in cells
+        assert not browser.find_elements("css selector", "td img")
+        assert browser.execute_script("return window.injected === undefined")
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)

@@ -797,6 +797,18 @@ def test_trigger_and_jobs(api, sc) -> None:
     assert orch.requests.empty()
 
 
+def test_a_trigger_past_the_queues_bound_gets_429_and_queues_nothing(api) -> None:
+    orch, _, client = api
+    for _ in range(orch.settings.max_queued_jobs):
+        assert client.post("/api/v1/twin/trigger", json={}).status_code == 202
+    jobs = len(orch.job_list())
+    r = client.post("/api/v1/twin/trigger", json={"reason": "one too many"})
+    assert r.status_code == 429 and r.headers["Retry-After"] and "queued already" in Problem.model_validate(r.json()).detail
+    assert len(orch.job_list()) == jobs and orch.requests.qsize() == orch.settings.max_queued_jobs
+    orch.requests.get_nowait()  # the controller took one: there is room again
+    assert client.post("/api/v1/twin/trigger", json={}).status_code == 202
+
+
 def test_phases_tasks_and_events(api, sc) -> None:
     orch, link, client = api
     assert [PhaseRow.model_validate(r) for r in client.get("/api/v1/metrics/phases").json()] == [
@@ -831,7 +843,7 @@ def test_openapi_documents_every_response(api) -> None:
     expected = {
         ("get", "/healthz"): {"200", "503"},
         ("get", "/api/v1/status"): {"200", "503"},
-        ("post", "/api/v1/twin/trigger"): {"202", "400", "401", "409", "422"},
+        ("post", "/api/v1/twin/trigger"): {"202", "400", "401", "409", "422", "429"},
         ("get", "/api/v1/twin/jobs"): {"200"},
         ("get", "/api/v1/twin/jobs/{job_id}"): {"200", "404", "422"},
         ("get", "/api/v1/metrics/phases"): {"200"},

@@ -113,7 +113,7 @@ def test_a_joining_host_takes_a_share_with_state_and_stream() -> None:
     assert len(moved) == 2
     for m in moved:
         assert m.agent_blob == b"state-of-" + m.vid.encode() and m.stream == [1, 2, 3, 5, 0, 0]
-        assert m.load_cycles == 1.0  # the host's own backlog, not the PT's mirror
+        assert m.load_cycles == 0.0  # the PT's mirror (the authority), not the +1 the host reported
 
 
 def test_a_join_during_a_hold_moves_nothing_until_after_it() -> None:
@@ -125,6 +125,23 @@ def test_a_join_during_a_hold_moves_nothing_until_after_it() -> None:
     assert p.load() == {"a": 4, "b": 0} and p.rebalance_due
     p.apply_host_changes()
     assert p.load() == {"a": 2, "b": 2} and not p.rebalance_due
+
+
+def test_hosts_past_max_hosts_are_refused_and_counted_and_get_no_vehicle() -> None:
+    p, transport = _placement({"a": FakeHost(), "b": FakeHost()}, 6, max_hosts=3)
+    refused: list[tuple[str, str]] = []
+    p.refuse = lambda host, why: refused.append((host, why))
+    _home_all(p)
+    for name in ("c", "d", "e"):  # one host-role session inventing names
+        transport.hosts[name] = FakeHost()
+        p.host_event(name, True)
+    p.apply_host_changes()
+    assert p.hosts == ["a", "b", "c"] and sorted(p.load().values()) == [2, 2, 2]
+    assert [h for h, _ in refused] == ["d", "e"] and "max_hosts" in refused[0][1]
+    assert not [h for h, _ in transport.assigns if h in ("d", "e")]
+    p.host_event("d", False)  # a refused host leaving changes nothing
+    p.apply_host_changes()
+    assert p.hosts == ["a", "b", "c"]
 
 
 def test_a_leaving_host_hands_its_vehicles_back_with_their_state() -> None:

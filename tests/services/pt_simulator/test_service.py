@@ -9,6 +9,7 @@ import threading
 from types import SimpleNamespace
 
 import pytest
+import zenoh
 
 from proto import decode
 from proto.messages import Control, Done, Hold, RunInfo
@@ -25,13 +26,28 @@ def _pt() -> SimpleNamespace:
 
 def test_settings_from_flags() -> None:
     s = PtSettings.from_args(parse_args(["--seed", "4", "--clock", "realtime", "--speed", "2", "--no-learning",
-                                         "--backup-every", "30", "--min-hosts", "3"]))
+                                         "--backup-every", "30", "--min-hosts", "3", "--max-hosts", "9"]))
     assert (s.seed, s.clock, s.speed, s.learning, s.backup_every_s, s.min_hosts) == (4, "realtime", 2.0, False, 30.0, 3)
     assert s.sides.host_s > s.sides.release_s > 0 and s.placement.host_wait_s > 0
     assert not s.placement.keep_departed  # departed agents' states are kept only to be saved
+    assert s.placement.max_hosts == 9 and PtSettings.from_args(parse_args([])).placement.max_hosts == 256
     assert PtSettings.from_args(parse_args(["--save-agents", "/tmp/a.msgpack"])).placement.keep_departed
     assert s.sides.rsu_restart_s == 30.0
     assert PtSettings.from_args(parse_args(["--rsu-restart-timeout", "4"])).sides.rsu_restart_s == 4.0
+
+
+@pytest.mark.parametrize("name", ["*", "**", "h 1", "höst", ""])
+def test_a_host_token_whose_name_is_no_key_chunk_is_refused_and_counted_never_raised(name: str) -> None:
+    """A host-role session declared alive/host/* and the PT died at its next placement (Keys.host raised)."""
+    rejected, events = [], []
+    pt = SimpleNamespace(svc=SimpleNamespace(rejects=SimpleNamespace(reject=lambda k, why: rejected.append((k, why)))),
+                         placement=SimpleNamespace(host_event=lambda h, alive: events.append((h, alive))))
+    for kind in (zenoh.SampleKind.PUT, zenoh.SampleKind.DELETE):
+        PhysicalTwin.on_host_token(pt, SimpleNamespace(key_expr=f"twinloop/d/alive/host/{name}", kind=kind))
+    PhysicalTwin.on_host_token(pt, SimpleNamespace(key_expr="twinloop/d/alive/host/host-1.b_2",
+                                                   kind=zenoh.SampleKind.PUT))
+    assert events == [("host-1.b_2", True)]
+    assert [k for k, _ in rejected] == [f"twinloop/d/alive/host/{name}"] * 2 and "key chunk" in rejected[0][1]
 
 
 def test_holds_are_kept_in_time_then_arming_order() -> None:

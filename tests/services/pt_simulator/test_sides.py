@@ -35,7 +35,8 @@ class FakeService:
         self.answer = answer
         self.sent: list[tuple[str, object]] = []
         self.bad: list[str] = []
-        self.repliers = Repliers(RejectCounter("unit"))
+        self.rejects = RejectCounter("unit")
+        self.repliers = Repliers(self.rejects)
         self.named: dict[str, str | None] = {}  # key -> the replier its last collection took replies from
         self.ride_outs: list[bool] = []  # each ride_out_router_outage's settle
 
@@ -125,6 +126,34 @@ def test_an_unacknowledged_outcome_fails_the_host() -> None:
     ZenohAgents(svc, placement, 2, SideTimeouts(), None).outcome(_batch(["v0", "v1"]), np.zeros(2, dtype=np.int64),
                                                                 np.ones(2))
     assert placement.failed == ["a"]
+
+
+def test_a_host_that_reported_another_local_time_is_counted_and_failed_before_the_next_decide() -> None:
+    svc = FakeService(_local_everywhere)
+    placement = FakePlacement({"v0": "a", "v1": "a", "v2": "b"})
+    agents = ZenohAgents(svc, placement, 2, SideTimeouts(), decide_deadline_s=None)
+    agents.faulty(3, ["v0", "v1"])  # the tick's outcomes still go to a, with the PT's latencies
+    assert svc.rejects.counts == {"twinloop/unit/host/a/decide": 1} and placement.failed == []
+    svc.sent.clear()
+    agents.decide(_batch(["v0", "v2"]))
+    assert placement.failed == ["a"] and all("/host/b/" in k for k, _ in svc.sent)
+    agents.decide(_batch(["v0"]))
+    assert placement.failed == ["a"]  # once
+
+
+def test_an_rsu_that_reported_another_queue_is_counted_and_restored_from_the_mirror() -> None:
+    fleet = RsuFleet(2)
+    svc = FakeService(fleet.answer)
+    servers = ZenohServers(svc, SideTimeouts(rsu_restart_s=5.0), lambda: "phase", fleet.mirror, "run-1")
+    servers.restore_all(2)
+    fleet.tick = 4
+    fleet.copies[1].queue.load += 5e8  # its queue went astray (a fault, or a lie)
+    servers.faulty(4, 1)
+    restore = [m for k, m in svc.sent if k.endswith("/rsu/1/restore")][-1]
+    assert (restore.tick, restore.load_cycles) == fleet.mirror(1)[::2] and servers.restores == 1
+    assert svc.rejects.counts == {"twinloop/unit/rsu/1/offload": 1}
+    tasks = {1: [Offload("v1", 41, 1.3e9)]}
+    assert servers.offload(4, tasks) == {1: fleet.undisturbed[1].offload(4, tasks[1])}
 
 
 def test_an_rsu_answering_malformed_offloads_is_restored_once_then_lost() -> None:
