@@ -124,7 +124,7 @@ lint: setup
 
 # Unit and stack tests, and the container tests wherever a Docker engine answers (on the images built first).
 test: setup lint test-images
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=25
 
 # The inner loop (under two minutes on 2 cores): everything but the `slow` (stack, end-to-end) and `docker` tests.
 test-fast: setup lint
