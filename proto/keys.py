@@ -135,6 +135,10 @@ class Keys:
         return f"{self.root}/claim/{role}/*/*"
 
     def claimed(self, key: str) -> tuple[str, str]:
-        """(the key prefix a claim answers for, e.g. twinloop/<d>/host/<h>, the claiming session's zid)."""
-        role, name, zid = key.removeprefix(f"{self.root}/claim/").split("/")
+        """(the key prefix a claim answers for, e.g. twinloop/<d>/host/<h>, the claiming session's zid); ValueError
+        for a key that is not a claim of one name by one session (a token may be declared with wildcards)."""
+        parts = key.removeprefix(f"{self.root}/claim/").split("/")
+        if len(parts) != 3 or not all(is_chunk(p) for p in parts):
+            raise ValueError(f"{key!r} is not {self.root}/claim/<role>/<name>/<zid>")
+        role, name, zid = parts
         return f"{self.root}/{role}/{name}", zid

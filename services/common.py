@@ -36,6 +36,8 @@ M = TypeVar("M", bound=BaseModel)
 Replier = str | Callable[[zenoh.Reply], str | None] | None
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 REJECTED = "rejected: "  # how an error reply to a malformed request begins (Service._answer)
+CLAIMED_NAMES_MAX = 4096  # names with a standing claim: far more hosts and RSUs than any deployment has
+CLAIMS_PER_NAME_MAX = 8  # sessions claiming one name at once (a restarted service's new one waits behind the old)
 UNEXPECTED_REPLIER = "unexpected replier"  # the reason a reply from a session that does not answer for a name is dropped
 
 
@@ -265,16 +267,29 @@ class Repliers:
     def claimed(self, key: str, name: str, zid: str, present: bool) -> None:
         """A claim token (`key`) of session `zid` for `name` appeared or went. The oldest standing claim holds the
         name; a second session's claim is counted and waits (a restarted service's new session takes the name
-        when its old session's claim goes)."""
+        when its old session's claim goes). At most CLAIMED_NAMES_MAX names and CLAIMS_PER_NAME_MAX waiting
+        sessions a name are kept: claims past either are counted and ignored (a flood of invented claims)."""
         with self._lock:
-            claims = [z for z in self._claims.get(name, []) if z != zid] + ([zid] if present else [])
-            self._claims[name] = claims
-            if claims:
-                self._sessions[name] = claims[0]
-            else:
-                self._sessions.pop(name, None)
-        if present and claims[0] != zid:
+            known = self._claims.get(name, [])
+            refused = present and zid not in known and (
+                len(known) >= CLAIMS_PER_NAME_MAX or (not known and len(self._claims) >= CLAIMED_NAMES_MAX))
+            claims = [z for z in known if z != zid] + ([zid] if present else [])
+            if not refused:
+                self._bind_claims(name, claims)
+        if refused:
+            self.rejects.reject(key, f"claim: past the bounds ({CLAIMED_NAMES_MAX} names, {CLAIMS_PER_NAME_MAX} "
+                                "sessions a name): ignored")
+        elif present and claims[0] != zid:
             self.rejects.reject(key, f"{UNEXPECTED_REPLIER}: session {zid} claims {name}, held by {claims[0]}")
+
+    def _bind_claims(self, name: str, claims: list[str]) -> None:
+        """`name`'s standing claims, oldest first (under the lock): the oldest answers for it."""
+        if claims:
+            self._claims[name] = claims
+            self._sessions[name] = claims[0]
+        else:
+            self._claims.pop(name, None)
+            self._sessions.pop(name, None)
 
     def sift(self, key: str, replies: list, name_of: Callable[[zenoh.Reply], str | None]) -> list:
         """The replies each sent by its name's session, in their order; `name_of(reply)` is the name a reply
@@ -397,7 +412,12 @@ class Service:
         """Bind each host's or RSU's name to the session that claims it (`Repliers.claimed`)."""
         def heard(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            self.repliers.claimed(key, *self.keys.claimed(key), sample.kind == zenoh.SampleKind.PUT)
+            try:
+                name, zid = self.keys.claimed(key)
+            except ValueError as exc:  # a claim token declared with a wildcard, say: counted, never raised
+                self.rejects.reject(key, f"claim: {exc}")
+                return
+            self.repliers.claimed(key, name, zid, sample.kind == zenoh.SampleKind.PUT)
 
         self._entities.append(self.session.liveliness().declare_subscriber(self.keys.claims(role), heard,
                                                                            history=True))

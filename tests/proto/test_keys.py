@@ -26,6 +26,23 @@ def test_agent_state_rejects_bad_ids(vid: str) -> None:
         Keys("d").alive("host", vid)
 
 
+@pytest.mark.parametrize("tail", ["host/*/z1", "host/h1/*", "host/**", "host/h1/z1/extra", "host/h 1/z1"])
+def test_a_claim_key_of_anything_but_one_name_and_one_session_is_refused(tail: str) -> None:
+    k = Keys("d")
+    assert k.claimed(k.claim("host", "h1", "z1")) == ("twinloop/d/host/h1", "z1")
+    with pytest.raises(ValueError, match="is not twinloop/d/claim"):
+        k.claimed(f"twinloop/d/claim/{tail}")
+
+
+@pytest.mark.parametrize("name", ["*", "h 1", "höst", "", "a/b"])
+def test_is_chunk_is_check_chunks_rule(name: str) -> None:
+    from proto.keys import check_chunk, is_chunk
+
+    assert not is_chunk(name) and is_chunk("host-1.b_2")
+    with pytest.raises(ValueError):
+        check_chunk(name, "host id")
+
+
 def _all_keys(k: Keys) -> dict[str, str]:
     return {
         "pt_scenario": k.pt_scenario, "pt_clock": k.pt_clock, "pt_phase": k.pt_phase, "pt_control": k.pt_control,

@@ -135,6 +135,26 @@ def test_the_oldest_standing_claim_holds_a_name_and_the_next_takes_it_when_it_go
     assert repliers.session_of("host/h1") is None
 
 
+def test_claims_past_the_bounds_are_counted_and_ignored() -> None:
+    """~65,000 invented claims (one host-role session) keep at most CLAIMED_NAMES_MAX names; a held name keeps
+    at most CLAIMS_PER_NAME_MAX sessions in line; a name already held still changes hands when its claim goes."""
+    from services.common import CLAIMED_NAMES_MAX, CLAIMS_PER_NAME_MAX
+
+    repliers = Repliers(RejectCounter("pt"))
+    for i in range(CLAIMED_NAMES_MAX + 100):
+        repliers.claimed(f"claim/host/h{i}/z", f"host/h{i}", "z", True)
+    assert repliers.session_of(f"host/h{CLAIMED_NAMES_MAX - 1}") == "z"
+    assert repliers.session_of(f"host/h{CLAIMED_NAMES_MAX}") is None and repliers.rejects.total() == 100
+    for i in range(CLAIMS_PER_NAME_MAX + 3):
+        repliers.claimed(f"claim/host/h0/q{i}", "host/h0", f"q{i}", True)
+    assert repliers.rejects.total() == 100 + (CLAIMS_PER_NAME_MAX - 1) + 4  # waiting in line, then refused
+    repliers.claimed("claim/host/h0/z", "host/h0", "z", False)
+    assert repliers.session_of("host/h0") == "q0"
+    repliers.claimed("claim/host/h1/z", "host/h1", "z", False)  # a name freed: a new one may take its place
+    repliers.claimed("claim/host/new/y", "host/new", "y", True)
+    assert repliers.session_of("host/new") == "y"
+
+
 def test_the_ready_file_ages_while_the_worker_is_stuck(monkeypatch, tmp_path) -> None:
     import threading
     import time
