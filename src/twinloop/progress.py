@@ -43,7 +43,9 @@ class LogLines:
 Display = tqdm | LogLines
 
 
-def progress_display(total: int, desc: str, position: int, file: TextIO = sys.stderr) -> Display:
+def progress_display(total: int, desc: str, position: int, file: TextIO | None = None) -> Display:
+    """A run's display on `file` (default: sys.stderr as it is when called, not when this module was imported)."""
+    file = sys.stderr if file is None else file
     if file.isatty():
         return tqdm(total=total, desc=desc, unit="sim-s", position=position, leave=True, dynamic_ncols=True,
                     file=file)

@@ -40,3 +40,11 @@ def test_a_terminal_gets_a_tqdm_bar() -> None:
     display = progress_display(10, "online/s1", 0, file=Terminal())
     assert isinstance(display, tqdm)
     display.close()
+
+
+def test_the_default_is_stderr_as_it_is_when_a_run_starts(monkeypatch) -> None:
+    """Not as it was at import: pytest's capfd, a redirected stderr, a Ray driver's stream."""
+    out = io.StringIO()
+    monkeypatch.setattr("sys.stderr", out)
+    progress_display(10, "online/s1", 0).update(10)
+    assert out.getvalue().startswith("online/s1 100% (10/10 sim-s)")
