@@ -488,11 +488,8 @@ class Service:
         request as malformed); a malformed reply is counted under the replier's key and raises BadReply.
         Both are RemoteErrors: callers that only care handle them as "that service failed". `replier`: the name
         whose session alone may answer (`Repliers`), or a function of the reply giving it; other replies are
-        counted and dropped before anything else. A name already bound to a session is answered by that
-        session's first reply, taken as it arrives (`_bound_reply`)."""
-        if isinstance(replier, str) and (zid := self.repliers.session_of(replier)) is not None:
-            replies = self._bound_reply(key, replies, replier, zid)
-        elif replier is not None:
+        counted and dropped before anything else."""
+        if replier is not None:
             replies = self.repliers.sift(key, list(replies), replier if callable(replier) else lambda _r: replier)
         out = []
         for reply in replies:
@@ -508,17 +505,6 @@ class Service:
             except ProtoError as exc:
                 self.bad_reply(str(reply.ok.key_expr), exc)
         return out
-
-    def _bound_reply(self, key: str, replies, name: str, zid: str) -> list:
-        """The first reply of session `zid`, which answers for `name`, as soon as it arrives: the request ends
-        there. Every other session's reply until then is counted and dropped as it arrives, never buffered, and
-        one that holds the query without answering (a second holder of the role, serving a wildcard) no longer
-        makes every request wait out its timeout. [] when the bound session did not answer in time."""
-        for reply in replies:
-            if replier_of(reply) == zid:
-                return [reply]
-            self.rejects.reject(key, f"{UNEXPECTED_REPLIER}: session {replier_of(reply)} does not answer for {name}")
-        return []
 
     def collect_while(self, key: str, replies, reply_type: type[M] | None, alive: Callable[[], bool],
                       poll_s: float = 0.1) -> list:

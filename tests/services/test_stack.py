@@ -557,9 +557,8 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
     backups; a client holding a vehicle host's credentials answers every host's assigns, decisions (every task to
     RSU 1) and outcomes and every agent's state (a valid agent of its own, and an ok to every sync); one holding an
     RSU's answers every RSU's status (an idle, fast server) and offloads (every task computed at once). The PT and
-    the twin take each reply only from the session that answers for its host, RSU or agent: a forged reply that
-    arrives before the real one is counted as such and dropped, one after it is never read (the request has
-    ended), and the run equals the in-process run bit for bit, its twin jobs too."""
+    the twin take each reply only from the session that answers for its host, RSU or agent: every forged reply
+    is counted as such and dropped, and the run equals the in-process run bit for bit, its twin jobs too."""
     from collections import Counter
 
     from proto import encode, encode_agent_blob
@@ -636,13 +635,11 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
         return sum(n for key, n in counts.items() if key.endswith(suffix))
 
     assert min(answered[kind] for kind in ("decide", "outcome", "agent", "status", "offload")) > 0, answered
-    # a request to a bound name ends with its session's reply: a forged reply is read (counted, dropped) only when
-    # it came first, and the rest are never read
-    seen = {kind: counted(pt_rejected, f"/{kind}") for kind in ("decide", "outcome", "offload", "assign")}
-    seen["status"] = counted(twin_rejected, "/status")  # one query per RSU, each counted under its own key
-    assert all(seen[kind] <= answered[kind] for kind in seen) and sum(seen.values()) > 0, (seen, answered)
+    assert counted(pt_rejected, "/decide") == answered["decide"] and counted(pt_rejected, "/outcome") == answered["outcome"]
+    assert counted(pt_rejected, "/offload") == answered["offload"] and counted(pt_rejected, "/assign") == answered["assign"]
+    assert counted(twin_rejected, "/status") == answered["status"]  # one query per RSU, each counted under its key
     pt_agents, twin_agents = counted(pt_rejected, "/state"), counted(twin_rejected, "/state")  # backups; snapshots, syncs
-    assert pt_agents + twin_agents <= answered["agent"]
+    assert pt_agents > 0 and twin_agents > 0 and pt_agents + twin_agents <= answered["agent"]
     ref = run_method(sc, spec, seed, scale, tmp_path / "ref")
     ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
     assert meta["ledger"]["completed"] == len(ref.records) > 300
