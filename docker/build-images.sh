@@ -7,8 +7,9 @@
 # Environment:
 #   TWINLOOP_IMAGES=online|offline   force a path (default auto)
 #   TWINLOOP_IMAGE_TAG=T             the images' tag (default the project's version, which compose.yaml runs)
-#   TWINLOOP_IMAGES_COLD=1           build from nothing: no layer cache, and a fresh offline base image under
-#                                    the same tag (`make images-cold`: the check that a cold build still works)
+#   TWINLOOP_IMAGES_COLD=1           build from nothing: the first image without the layer cache, and a fresh
+#                                    offline base image under its own tag (`make images-cold`: the check that a
+#                                    cold build still works)
 # One build at a time on this machine (the tags are the engine's, not the checkout's): a second waits for the
 # first. Each build step is printed as it starts; a failed build prints its own last lines and exits 1.
 # Ends with each image's build time and size.
@@ -65,6 +66,7 @@ build() {  # build TAG ARGS...
         exit 1
     fi
     echo "  $tag: $((SECONDS - start)) s, $(size "$tag")"
+    cache=()  # a cold build's later images reuse the stages its first one just built, as a warm build would
 }
 
 case "$MODE" in
