@@ -963,10 +963,9 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
             raise ProtoError("this host takes fresh agents only")
         return encode(Ack(ok=True))
 
-    def decide(q) -> bytes:  # every task runs locally in 0.1 s
+    def decide(q) -> bytes:  # every task to RSU 0 (a local time other than the PT's own would fail this host)
         req = decode(query_payload(q), DecideRequest)
-        return encode(DecideReply(decisions=[Decision(vid=t.vid, task_id=t.task_id, action=0, local_compute_s=0.1)
-                                             for t in req.tasks]))
+        return encode(DecideReply(decisions=[Decision(vid=t.vid, task_id=t.task_id, action=1) for t in req.tasks]))
 
     def release(q) -> bytes:  # hands the vehicle back with a blob that is not an agent state
         return encode(Released(vid=decode(query_payload(q), Release).vid, rate_hz=1e9, load_cycles=0.0,
