@@ -145,7 +145,8 @@ class PhysicalLoop:
                 compute, w.server_load[a - 1] = physics.enqueue(w.server_load[a - 1], w.server_rate[a - 1],
                                                                 due.demand[i])
                 latency[i] = physics.offload_latency(due.data[i], batch.uplink[i, a - 1], compute)
-                wrong.update([a - 1] if replies[a - 1].compute_s[int(due.task_ids[i])] != compute else [])
+                if replies[a - 1].compute_s[int(due.task_ids[i])] != compute:
+                    wrong.add(a - 1)
         wrong.update(j for j, reply in replies.items() if reply.load_cycles != w.server_load[j])
         for j in sorted(wrong):
             self.resyncs += 1
