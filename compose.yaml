@@ -135,8 +135,7 @@ services:
       - services.orchestrator
       - --host=0.0.0.0
       - --port=8080
-      - --mode=${TWINLOOP_MODE:-scheduled}
-      - --k=${TWINLOOP_K:-1}
+      - --method=${TWINLOOP_METHOD:-dt-k1}
       - --out=/results
     environment:
       <<: *env

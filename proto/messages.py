@@ -57,6 +57,7 @@ class RunInfo(Message):
     temperature_override: Positive | None = None
     clock: Literal["lockstep", "realtime"] = "lockstep"
     speed: Positive = 1.0
+    time_scale: Annotated[float, Field(gt=0, le=1)] = 1.0  # the scenario is shrunk by it: so is a method's own T_DT
     preset_agents: bool = False  # Offline: hosts load agents from the checkpoint the PT sends
 
 
@@ -79,9 +80,10 @@ JobId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]
 
 
 class Hold(Message):
-    """Why the PT holds at a tick boundary: the run's start, a scheduled trigger, or a job's trigger or sync."""
+    """Why the PT holds at a tick boundary: the run's start, a scheduled trigger, a job's trigger or sync, or a
+    boundary where the twin protocol decides on what the orchestrator has observed (a detection)."""
 
-    kind: Literal["start", "resume", "scheduled", "trigger", "sync"]  # resume: a PT resumed from its checkpoint
+    kind: Literal["start", "resume", "scheduled", "trigger", "sync", "observe"]  # resume: a PT resumed from its checkpoint
     job_id: JobId | None = None  # set for trigger and sync
 
 

@@ -28,8 +28,9 @@ from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
 from services.router.credentials import write_credentials
 from twinloop import __version__
+from twinloop.inprocess import run_method
 from twinloop.layout import Layout
-from twinloop.methods import parse_method, run_method
+from twinloop.methods import parse_method
 from twinloop.scenario import load_scenario, parse_scenario
 
 
@@ -134,7 +135,7 @@ def bench_snapshot_sync(time_scale: float = 0.2, vehicle_hosts: int = 2) -> dict
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out"
         with Stack(_config(Path(tmp), scenario="reference", time_scale=time_scale, vehicle_hosts=vehicle_hosts,
-                           orchestrator_mode="scheduled", k=1, out_dir=str(out))) as stack:
+                           method="dt-k1", out_dir=str(out))) as stack:
             stack.wait_for(out / "run.json")  # the orchestrator writes it last, once the run is over
             jobs = stack.rest("/api/v1/twin/jobs")
     twins = [j["twin"] for j in jobs if j.get("twin")]
@@ -240,8 +241,8 @@ def bench_twin_cycle(sizes: tuple[int, ...] = (250, 500, 1000), warm_s: float = 
             path, data = _fleet_scenario(Path(tmp), n, [("warm", 0.0, warm_s, False), ("cycle", warm_s, end, True)])
             out = Path(tmp) / "out"
             t0 = time.perf_counter()
-            with Stack(_config(Path(tmp), scenario=str(path), vehicle_hosts=vehicle_hosts, orchestrator_mode="scheduled",
-                               k=1, t_dt_s=t_dt_s, out_dir=str(out))) as stack:
+            with Stack(_config(Path(tmp), scenario=str(path), vehicle_hosts=vehicle_hosts, method=f"dt-k1-{t_dt_s:g}",
+                               out_dir=str(out))) as stack:
                 stack.wait_for(out / "run.json")
                 jobs = stack.rest("/api/v1/twin/jobs")
             wall = time.perf_counter() - t0
@@ -281,7 +282,7 @@ def bench_compose(repeats: int = 3, vehicle_agents: int = 3) -> dict:
     for _ in range(repeats):
         port = free_port()
         env = {**os.environ, "TWINLOOP_PROJECT": "twinloop-bench", "TWINLOOP_PORT": str(port),
-               "TWINLOOP_ZENOH_PORT": str(free_port()), "TWINLOOP_MODE": "manual", "TWINLOOP_SECRETS_DIR": str(secrets)}
+               "TWINLOOP_ZENOH_PORT": str(free_port()), "TWINLOOP_METHOD": "online", "TWINLOOP_SECRETS_DIR": str(secrets)}
         compose = ["docker", "compose", "--project-directory", str(root)]
         t0 = time.perf_counter()
         subprocess.run([*compose, "up", "-d", "--scale", f"vehicle_agent={vehicle_agents}", "--wait"],
@@ -442,7 +443,7 @@ def bench_sites(repeats: int = 3, time_scale: float = 0.2, speed: float = 2.0) -
     sc = load_scenario("paper").scaled(time_scale)
     phase1 = sc.phases[1]
     env = {"TWINLOOP_SCENARIO": "paper", "TWINLOOP_TIME_SCALE": str(time_scale), "TWINLOOP_CLOCK": "realtime",
-           "TWINLOOP_SPEED": str(speed), "TWINLOOP_MODE": "manual"}
+           "TWINLOOP_SPEED": str(speed), "TWINLOOP_METHOD": "online"}
     out: dict = {"name": "sites", "repeats": repeats, "fleet": phase1.vehicles, "t_dt_s": 20.0}
     with tempfile.TemporaryDirectory(prefix="twinloop-bench-sites-") as tmp:
         secrets = TwoSites.write_secrets(Path(tmp) / "secrets")
@@ -506,7 +507,7 @@ def bench_soak(sizes: tuple[int, ...] = (500,), wall_s: float = 1800.0, sample_s
         path, _ = _fleet_scenario(Path(tmp), n, [("soak", 0.0, wall_s, False)])
         out = Path(tmp) / "out"
         cfg = _config(Path(tmp), scenario=str(path), clock="realtime", speed=1.0, vehicle_hosts=vehicle_hosts,
-                      orchestrator_mode="manual", out_dir=str(out))
+                      method="online", out_dir=str(out))
         samples: list[tuple[float, dict[str, float]]] = []
         with Stack(cfg) as stack:
             t0 = time.monotonic()
@@ -562,7 +563,7 @@ def bench_dashboard(repeats: int = 3, sizes: tuple[int, ...] = (250,), wall_s: f
         with tempfile.TemporaryDirectory() as tmp:
             path, _ = _fleet_scenario(Path(tmp), n, [("fleet", 0.0, wall_s, False)])
             cfg = _config(Path(tmp), scenario=str(path), clock="realtime", speed=1.0, vehicle_hosts=vehicle_hosts,
-                          orchestrator_mode="manual", out_dir=str(Path(tmp) / "out"))
+                          method="online", out_dir=str(Path(tmp) / "out"))
             stop, counts = threading.Event(), [[0] for _ in range(pages)]
             with Stack(cfg) as stack:
                 readers = [threading.Thread(target=_read_stream, daemon=True, args=(
@@ -641,7 +642,7 @@ def bench_pt_resume(replay_at_s: tuple[float, ...] = (500.0, 1500.0, 3000.0), re
                          "read_s_median": round(statistics.median(reads), 3)}
     with tempfile.TemporaryDirectory() as tmp:
         cfg = _config(Path(tmp), scenario="reference", time_scale=time_scale, vehicle_hosts=2,
-                      orchestrator_mode="manual", out_dir=str(Path(tmp) / "out"),
+                      method="online", out_dir=str(Path(tmp) / "out"),
                       checkpoint_dir=str(Path(tmp) / "checkpoint"), checkpoint_every_s=checkpoint_every_s)
         with Stack(cfg) as stack:
             def clock() -> dict:

@@ -15,9 +15,11 @@ from typing import TYPE_CHECKING
 
 from services.common import refuse_unsupported
 from services.launcher import Stack, StackConfig, free_port
-from twinloop.methods import MethodResult, MethodSpec
+from twinloop.inprocess import MethodResult
+from twinloop.methods import MethodSpec
 from twinloop.offline import online_checkpoint, source_seed
 from twinloop.plugins import RunEngine, RunRequest
+from twinloop.protocol import TwinEvent
 from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario
 
@@ -62,9 +64,7 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
         scenario=scenario, time_scale=time_scale, seed=seed, vehicle_hosts=vehicle_hosts,
         zenoh_port=free_port(), port=free_port(), deployment=f"exp-{spec.name}-{seed}",
         policy=spec.policy, learning=spec.learning, out_dir=str(run_dir), log_dir=str(run_dir / "logs"),
-        orchestrator_mode="scheduled" if spec.k is not None else "manual", k=spec.k,
-        t_dt_s=spec.t_dt_s * time_scale if spec.t_dt_s is not None else None, multi=spec.multi,
-        exploit=spec.exploit, twin=True, backup_every_s=backup_every_s,
+        method=spec.name, twin=True, backup_every_s=backup_every_s,
         temperature=sc.agent.temperature_min if spec.offline == "paired" else None,
         preset_agents=str(online_checkpoint(ckpt, source_seed(seed))) if spec.offline else None,
         preset_as_reference=spec.offline == "reference",
@@ -78,7 +78,7 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
         stack.wait_for(run_dir / "run.json", timeout_s=timeout_s,
                        each_step=None if progress is None else _clock_reporter(stack, progress))
         tasks = stack.rest("/api/v1/tasks")  # in task_id order
-        events = stack.rest("/api/v1/events")
+        events = [TwinEvent.model_validate(e).record() for e in stack.rest("/api/v1/events")]  # run.json's form
         jobs = stack.rest("/api/v1/twin/jobs")
     wall = time.perf_counter() - wall
     return MethodResult(spec.name, seed, [_record(t) for t in tasks], events, wall, jobs)

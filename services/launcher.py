@@ -31,6 +31,8 @@ from typing import TYPE_CHECKING, Any
 
 from proto.acl import ROLES, router_access_control
 from services.common import Credentials, RouterSecurity, open_router, router_config
+from twinloop.methods import MethodSpec, parse_method
+from twinloop.scenario import ScenarioError
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -69,11 +71,7 @@ class StackConfig:
     checkpoint_every_s: float = 0.0  # simulated seconds between the PT's checkpoints (and after every hold)
     rsu_restart_s: float | None = None  # how long the PT waits for a failed RSU to be back (its default when None)
     twin_agent_window: int | None = None  # agent states the twin keeps in flight (its default when None)
-    orchestrator_mode: str = "scheduled"  # scheduled | detect | manual
-    k: int | None = None  # scheduled triggers per phase (None: manual triggers only)
-    t_dt_s: float | None = None
-    multi: bool = False
-    exploit: bool = False
+    method: str = "online"  # the orchestrator's (twinloop.methods: dt-k1, dt-detect, ...; online: REST triggers only)
     train_deadline_s: float | None = None  # the orchestrator's default when None
     out_dir: str | None = None
     twin: bool = True
@@ -239,15 +237,7 @@ class Stack:
             twin_args = [] if c.twin_agent_window is None else ["--agent-window", str(c.twin_agent_window)]
             self._spawn("twin", "services.digital_twin", *twin_args)
         if c.orchestrator:
-            o_args = ["--port", str(c.port), "--mode", c.orchestrator_mode]
-            if c.k is not None:
-                o_args += ["--k", str(c.k)]
-            if c.t_dt_s is not None:
-                o_args += ["--t-dt", str(c.t_dt_s)]
-            if c.multi:
-                o_args.append("--multi")
-            if c.exploit:
-                o_args.append("--exploit")
+            o_args = ["--port", str(c.port), "--method", c.method]
             if c.train_deadline_s is not None:
                 o_args += ["--train-deadline", str(c.train_deadline_s)]
             if c.out_dir:
@@ -312,11 +302,23 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
         os.killpg(proc.pid, sig)  # the child and anything it started (the twin's workers)
 
 
+def _twin_method(name: str) -> MethodSpec:
+    """A method `twinloop up` can run (argparse type: a bad name is a usage error)."""
+    try:
+        spec = parse_method(name)
+    except ScenarioError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if spec.offline:
+        raise argparse.ArgumentTypeError(f"{spec.name} needs an online run's agents: use `twinloop experiment`")
+    return spec
+
+
 def _up(args: argparse.Namespace) -> int:
     cfg = StackConfig(scenario=args.scenario, time_scale=args.time_scale, seed=args.seed, clock=args.clock,
                       speed=args.speed, vehicle_hosts=args.vehicle_hosts, host_capacity=args.host_capacity,
                       zenoh_port=args.zenoh_port, port=args.port, deployment=args.deployment,
-                      orchestrator_mode=args.mode, k=args.k, out_dir=args.out, log_dir=args.log_dir,
+                      method=args.method.name, policy=args.method.policy, learning=args.method.learning,
+                      out_dir=args.out, log_dir=args.log_dir,
                       insecure=args.insecure)
     if args.insecure:
         log.warning("--insecure: the Zenoh router takes any client, and every client may send anything")
@@ -355,8 +357,9 @@ def add_up_command(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--vehicle-hosts", type=int, default=2)
     up.add_argument("--host-capacity", type=int, default=0,
                     help="vehicles per host (0: no limit); with C > 0, enough hosts for the largest fleet start")
-    up.add_argument("--mode", choices=["scheduled", "detect", "manual"], default="manual")
-    up.add_argument("--k", type=int, default=None, help="scheduled mode: triggers per phase")
+    up.add_argument("--method", default="online", type=_twin_method,
+                    help="a method of `twinloop experiment` (dt-k1, dt-multi-k2, exploit-250, dt-detect, random, ...): "
+                         "its policy and what the twin does by itself; online (default): REST triggers only")
     up.add_argument("--port", type=int, default=8080, help="REST port of the orchestrator")
     up.add_argument("--zenoh-port", type=int, default=7447)
     up.add_argument("--deployment", default="default")

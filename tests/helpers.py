@@ -26,7 +26,7 @@ if TYPE_CHECKING:
 
     from services.common import Service
     from services.launcher import StackConfig
-    from twinloop.methods import MethodResult
+    from twinloop.inprocess import MethodResult
     from twinloop.mobility import SumoMobility
 
 
@@ -73,7 +73,7 @@ def manual_stack(tmp_path: Path, deployment: str, **settings) -> tuple[int, Stac
     port = free_port()
     return port, StackConfig(**{"scenario": "reference", "time_scale": 0.05, "vehicle_hosts": 1,
                                 "zenoh_port": free_port(), "port": port, "deployment": deployment,
-                                "orchestrator_mode": "manual", "out_dir": str(tmp_path / "out"),
+                                "method": "online", "out_dir": str(tmp_path / "out"),
                                 "log_dir": str(tmp_path / "logs"), **settings})
 
 
@@ -140,7 +140,7 @@ def with_plugins(monkeypatch: pytest.MonkeyPatch, group: str, **targets: str) ->
 
 def fake_run(req: RunRequest) -> MethodResult:
     """One task per phase; appends what it was asked, and when it ran, to work_dir/runs.jsonl."""
-    from twinloop.methods import MethodResult  # not at the top: it imports torch
+    from twinloop.inprocess import MethodResult  # not at the top: it imports torch
 
     start = time.time()
     records = [TaskRecord(p.start_s, "v0", i, 0, 1e9, 1e6, 0, 0.1 * (i + 1), i) for i, p in enumerate(req.sc.phases)]

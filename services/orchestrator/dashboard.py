@@ -33,10 +33,11 @@ from pydantic import BaseModel, Field
 
 from proto.messages import FleetPositions, TickMetrics, TwinJob
 from services.orchestrator.ledger import LedgerView
-from services.orchestrator.views import EventKind, JobView, PhaseRow
+from services.orchestrator.views import JobView, PhaseRow
 from twinloop import report
 from twinloop.errors import InputError
 from twinloop.mobility import network_path
+from twinloop.protocol import EventKind
 from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario, load_scenario, parse_scenario
 

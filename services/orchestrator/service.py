@@ -78,11 +78,9 @@ from services.orchestrator.views import (
     AgentStatesView,
     ClockView,
     DetectorView,
-    EventKind,
     EventView,
     Health,
     JobView,
-    Mode,
     PhaseRow,
     PhaseView,
     Problem,
@@ -96,12 +94,15 @@ from services.orchestrator.views import (
 )
 from twinloop import report
 from twinloop.detector import ChangeDetector
+from twinloop.methods import parse_method
+from twinloop.protocol import TwinEvent, TwinProtocol
 from twinloop.records import RunRecords, TaskRecord
-from twinloop.scenario import Scenario
-from twinloop.schedule import TwinJobSlot, TwinPlan, TwinSchedule
+from twinloop.scenario import Scenario, ScenarioError
+from twinloop.schedule import TwinJobSlot, TwinPlan
 
 log = logging.getLogger("twinloop.orchestrator")
 M = TypeVar("M", bound=Message)
+OBSERVATIONS_MAX = 100_000  # ticks waiting for the detector (the controller takes them every sync_poll_s)
 
 
 # ---- who may call ----------------------------------------------------------------------------------
@@ -140,16 +141,16 @@ class JobQueueFull(Exception):
     """The twin's job queue holds max_queued_jobs already; nothing was queued."""
 
 
+class RunEnded(Exception):
+    """The run ended before a job could sync."""
+
+
 # ---- settings -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class OrchestratorSettings:
     """Everything the orchestrator is told; `parse` fills it from the flags (and the environment)."""
 
-    mode: Mode = "scheduled"
-    k: int | None = None  # scheduled: triggers per phase (None: no scheduled trigger)
-    t_dt: float | None = None  # T_DT of scheduled and detected jobs (simulated s); None: the scenario's
-    multi: bool = False
-    exploit: bool = False
+    method: str = "online"  # twinloop.methods: what the twin does by itself (online, random: REST triggers only)
     host: str = "127.0.0.1"
     port: int = 8080
     out: Path | None = None
@@ -164,6 +165,7 @@ class OrchestratorSettings:
     pt_alive_timeout_s: float = 2.0  # the liveliness query that confirms a PT gone before it is declared lost
     twin_gone_grace_s: float = 2.0  # a twin call gives up once the twin's token has been gone this long
     sync_poll_s: float = 0.05  # how often the controller looks at the twin's training and its queued jobs
+    observe_wait_s: float = 10.0  # detection, lockstep: at a boundary, how long the tick before's metrics may lag
     train_deadline_s: float = 1800.0  # wall seconds a job may train; past it the twin cancels it and it fails
     done_wait_s: float = 10.0  # after the PT's end, how long the last ticks' metrics may still be arriving
     shutdown_grace_s: float = 2.0  # on SIGTERM, how long open requests (a dashboard's stream) may go on
@@ -180,11 +182,9 @@ class OrchestratorSettings:
     def parse(cls, argv: list[str] | None = None) -> OrchestratorSettings:
         p = argparse.ArgumentParser(prog="orchestrator", description=__doc__,
                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-        p.add_argument("--mode", choices=["scheduled", "detect", "manual"], default=cls.mode)
-        p.add_argument("--k", type=int, default=None, help="scheduled: triggers per phase")
-        p.add_argument("--t-dt", type=float, default=None, help="T_DT per trigger (simulated s)")
-        p.add_argument("--multi", action="store_true", help="scheduled and detected jobs: every what-if scenario")
-        p.add_argument("--exploit", action="store_true", help="after a sync every agent acts at tau_min")
+        p.add_argument("--method", default=cls.method,
+                       help="the twin's part of a method of `twinloop experiment` (dt-k1, dt-multi-k2-250, exploit-250, "
+                            "dt-detect, ...; online or random: REST triggers only; default %(default)s)")
         p.add_argument("--host", default=cls.host, help="REST bind address (beyond loopback: a token is required)")
         p.add_argument("--rest-token-file", default=os.environ.get("TWINLOOP_REST_TOKEN_FILE"), metavar="PATH",
                        help="the REST token, from a file such as a compose secret (env TWINLOOP_REST_TOKEN_FILE; "
@@ -207,10 +207,12 @@ class OrchestratorSettings:
                             "default %(default)s; on another site than the PT: longer than a cut link may last)")
         add_common_args(p)
         a = p.parse_args(argv)
-        if a.k is not None and a.k < 1:
-            p.error("--k must be >= 1")
-        if a.t_dt is not None and not (a.t_dt > 0 and math.isfinite(a.t_dt)):
-            p.error("--t-dt must be a positive number of simulated seconds")
+        try:
+            method = parse_method(a.method)
+        except ScenarioError as exc:
+            p.error(str(exc))
+        if method.offline:
+            p.error(f"--method {method.name}: an offline method never triggers the twin (use online)")
         if not a.train_deadline > 0:
             p.error("--train-deadline must be positive")
         if not a.pt_lost_after > 0:
@@ -223,7 +225,7 @@ class OrchestratorSettings:
             p.error(f"--host {a.host} reaches beyond loopback: set a REST token (TWINLOOP_REST_TOKEN, or "
                     "--rest-token-file / TWINLOOP_REST_TOKEN_FILE)")
         extra = a.allowed_host or [h for h in os.environ.get("TWINLOOP_ALLOWED_HOSTS", "").split(",") if h.strip()]
-        return cls(mode=a.mode, k=a.k, t_dt=a.t_dt, multi=a.multi, exploit=a.exploit, host=a.host, port=a.port,
+        return cls(method=method.name, host=a.host, port=a.port,
                    out=Path(a.out) if a.out else None, connect=a.connect, deployment=a.deployment,
                    log_level=a.log_level, log_format=a.log_format, pt_timeout_s=a.pt_timeout, twin_timeout_s=a.twin_timeout,
                    twin_wait_s=a.twin_wait, sync_poll_s=a.sync_poll, train_deadline_s=a.train_deadline,
@@ -316,9 +318,14 @@ class Orchestrator:
         self.info = info
         self.sc = Scenario.model_validate(info.scenario)
         self.lockstep = info.clock == "lockstep"
-        self.schedule = TwinSchedule(self.sc, info.seed, settings.k if settings.mode == "scheduled" else None)
-        self.plan = self.schedule.plan(settings.t_dt, settings.multi, settings.exploit)  # scheduled, detected
-        self.detector = ChangeDetector(self.sc.detector)
+        self.spec = parse_method(settings.method)
+        # realtime: a sync lands as soon as the twin has trained, not at its sync time
+        self.protocol = TwinProtocol(self.sc, info.seed, self.spec, info.time_scale, lands_at_sync_time=self.lockstep)
+        self.schedule = self.protocol.schedule
+        self.detector = self.protocol.detector or ChangeDetector(self.sc.detector)  # /api/v1/status shows its state
+        # detection: each tick's observed stream, from the metrics callback to the controller, in tick order
+        self.observations: queue.Queue[tuple[TickMetrics, bool]] = queue.Queue(maxsize=OBSERVATIONS_MAX)
+        self.observe_armed = False  # a hold at the next boundary is armed for the protocol's requests
         self.done: Done | None = None
         # every task, job and event, persisted as it arrives; tasks.csv is exported from it
         self.metrics = MetricsExporter([p.name for p in self.sc.phases], link.rejects.reasons)
@@ -330,7 +337,8 @@ class Orchestrator:
         self.monitor = LiveMonitor(self.sc, self.ledger.tasks())  # the dashboard's
         self.dashboard_state = CachedState(self._dashboard_state, DashboardSettings().stream_period_s / 2)
         self.replayed_ticks = 0  # ticks of the PT's metrics history recorded before (by a predecessor)
-        self.detector_tick = 0  # the last tick the detector saw
+        self.detector_tick = 0  # the last tick handed to the detector (the metrics callback's)
+        self.observed_tick = 0  # the last tick the detector has seen (the controller's)
         self._done_seen: float | None = None  # time.monotonic() when the controller first saw the PT's end
         # holds up to this tick are over (a predecessor's; one start() resumed): the PT's history repeats them
         self.held_through = self.taken_up_tick if self.ledger.has_tick(self.taken_up_tick) else -1
@@ -378,18 +386,12 @@ class Orchestrator:
             self.monitor.observe_tick(m)
             if refused:
                 self.link.rejects.reject(self.keys.metrics_tasks, f"tasks {refused[:5]} are recorded already: not again")
-        if self.settings.mode == "detect" and m.tick > self.detector_tick:  # in tick order (history, then live)
+        if self.protocol.detector is not None and m.tick > self.detector_tick:  # in tick order (history, then live)
             self.detector_tick = m.tick
-            det = self.detector.observe(m.t, [x.demand_cycles for x in m.tasks], [x.data_bits for x in m.tasks],
-                                        [x.latency_s for x in m.tasks], float(sum(m.server_rate_hz)), m.vehicles)
-            if det is not None and m.tick <= self.taken_up_tick:
-                log.info("detector fired at t=%g on %s again (its predecessor handled it)", det.t, det.feature)
-            elif det is not None:
-                log.info("detector fired at t=%g on %s (%+.0f %%)", det.t, det.feature, 100 * det.change)
-                try:
-                    self.submit(self.plan, "detect", f"detected {det.feature}")
-                except JobQueueFull as exc:
-                    log.warning("detector fired at t=%g, no job queued: %s", det.t, exc)
+            try:  # a tick its predecessor handled teaches the detector, but triggers nothing again
+                self.observations.put_nowait((m, m.tick > self.taken_up_tick))
+            except queue.Full:
+                self.link.rejects.reject(self.keys.metrics_tasks, f"{OBSERVATIONS_MAX} ticks wait for the detector")
 
     def on_held(self, payload: bytes) -> None:
         try:
@@ -443,7 +445,8 @@ class Orchestrator:
         return msg
 
     # ---- jobs -----------------------------------------------------------------------------------
-    def _new_job(self, source: Source, reason: str) -> str:
+    # ---- the twin protocol's port (twinloop.protocol.TwinPort) ----------------------------------------
+    def new_job(self, source: Source, reason: str) -> str:
         job_id = f"{source}-{uuid.uuid4().hex[:8]}"
         job = JobView(job_id=job_id, source=source, reason=reason, state="queued")
         with self.lock:
@@ -457,7 +460,7 @@ class Orchestrator:
         with self.submitting:
             if self.requests.qsize() >= self.settings.max_queued_jobs:
                 raise JobQueueFull(f"{self.settings.max_queued_jobs} twin jobs are queued already: try again later")
-            job_id = self._new_job(source, reason)
+            job_id = self.new_job(source, reason)
             self.requests.put((job_id, plan))
         return job_id
 
@@ -468,15 +471,49 @@ class Orchestrator:
         if changes.get("state") in ("synced", "failed"):
             self.metrics.observe_job(job.state, job.twin)
 
-    def _fail(self, job_id: str, error: str) -> None:
-        self._set(job_id, state="failed", error=error)
-        self.schedule.end(job_id)
+    def trigger(self, job: TwinJobSlot, reason: str) -> int:
+        """The twin snapshots Phi at this hold and starts training (lockstep: the sync's hold is armed)."""
+        snap = self.link.twin("snapshot", TwinTrigger(job_id=job.job_id, trigger_index=job.index,
+                                                      t_dt_s=job.plan.t_dt_s, multi=job.plan.multi, reason=reason),
+                              TwinJob)
+        if snap.snapshot_t != job.trigger_t:  # the sync time counts from the hold's time
+            raise RemoteError(f"the twin's snapshot is at t={snap.snapshot_t}, the hold at t={job.trigger_t}")
+        self.link.twin("train", TwinJobRequest(job_id=job.job_id), TwinJob)
+        self.train_deadlines[job.job_id] = time.monotonic() + self.settings.train_deadline_s
+        self._set(job.job_id, state="training", trigger_t=job.trigger_t, sync_t=job.sync_t, twin=snap)
+        if self.lockstep and job.sync_t > job.trigger_t:  # paused: the sync lands in this hold
+            self.link.pt(Control(op="hold_at", t=job.sync_t, hold=Hold(kind="sync", job_id=job.job_id)))
+        return snap.vehicles
 
-    def _event(self, kind: EventKind, t: float, job_id: str, agents: int | None = None) -> None:
-        event = EventView(kind=kind, time_s=t, job=job_id, agents=agents)
+    def sync(self, job: TwinJobSlot) -> int:
+        """Once the twin has trained the job, it pushes the agents back."""
+        while not self._training_over(job.job_id):
+            if self.stop.wait(self.settings.sync_poll_s):
+                raise RemoteError("stopping")
+        done = self.link.twin("sync", TwinJobRequest(job_id=job.job_id), TwinJob)
+        self._set(job.job_id, state="synced", synced_agents=done.synced_agents, twin=done)
+        return done.synced_agents
+
+    def exploit(self) -> None:
+        self.link.pt(Control(op="set_temperature", value=self.sc.agent.temperature_min))
+
+    def landed(self, t: float | None) -> float:
+        # realtime: the sync landed between ticks, not in a hold: the PT checkpoints at once, so that no resume from
+        # an older checkpoint undoes it
+        return t if t is not None else self.link.pt(Control(op="checkpoint")).t
+
+    def skipped(self, job_id: str, t: float) -> None:
+        self._set(job_id, state="skipped", error="the twin is busy with an earlier job")
+
+    def failed(self, job_id: str, exc: Exception) -> None:
+        if not isinstance(exc, RunEnded):
+            log.error("twin job %s failed", job_id, exc_info=exc)
+        self._set(job_id, state="failed", error=str(exc) if isinstance(exc, RunEnded) else repr(exc))
+
+    def event(self, event: TwinEvent) -> None:
         with self.lock:
             self.events.append(event)
-        self.ledger.add_event(event.model_dump(mode="json"))
+        self.ledger.add_event(event.record())
 
     def _dashboard_state(self) -> DashboardState:
         events = [EventMark(method="services", kind=e.kind, time_s=e.time_s, job=e.job) for e in self.event_list()]
@@ -550,7 +587,7 @@ class Orchestrator:
             phase=PhaseView(index=pt.phase, name=self.sc.phases[pt.phase].name),
             vehicles=pt.vehicles, hosts=pt.hosts, rsus=bus.rsus, late_decisions=pt.late_decisions,
             agent_states=AgentStatesView(lost=pt.lost_states, restored_from_backup=pt.restored_states),
-            mode=self.settings.mode, twin=bus.twin, jobs=self.job_list(),
+            method=self.spec.name, twin=bus.twin, jobs=self.job_list(),
             detector=DetectorView.model_validate(self.detector.state()), outputs_written=self.outputs_written,
             rejected_payloads=dict(self.link.rejects.counts), pt_rejected_payloads=pt.rejected_payloads,
             ledger=self.ledger.view(), status_age_s=round(age, 3),
@@ -566,11 +603,13 @@ class Orchestrator:
         self.schedule.pending_triggers = [t for t in self.schedule.pending_triggers if t > now.t]
         for t in past:
             if not any(j.source == "scheduled" and j.trigger_t == t for j in self.jobs.values()):
-                job_id = self._new_job("scheduled", "scheduled")
+                job_id = self.new_job("scheduled", "scheduled")
                 self._set(job_id, state="skipped", trigger_t=t,
                           error=f"the run was at t = {now.t:g} s when this orchestrator started")
         for t in self.schedule.pending_triggers:
             self.link.pt(Control(op="hold_at", t=t, hold=Hold(kind="scheduled")))
+        if self.protocol.detector is not None and self.lockstep:  # the first tick's boundary
+            self._arm_boundary(now.t + self.sc.step_s / 2)
         if now.held:
             self.started = True
             self.held_through = max(self.held_through, now.tick)
@@ -586,7 +625,8 @@ class Orchestrator:
                     self._cancel(job.job_id)
 
     def step(self) -> None:
-        """One pass: a hold first; else (realtime) the busy job's sync once trained, or the next queued job."""
+        """One pass: a hold first; else the detector's ticks, a resume still owed, (realtime) the busy job's sync once
+        trained, or the next queued job."""
         try:
             held = self.held.get(timeout=self.settings.sync_poll_s)
         except queue.Empty:
@@ -598,6 +638,10 @@ class Orchestrator:
             except Exception:  # the controller must live on: the PT waits for its resume
                 log.exception("handling the hold at t=%g (%s) failed", held.t, held.holds)
                 self._resume_after_failure(held)
+            return
+        self._observe_waiting()
+        if self.protocol.requests and not self.observe_armed:  # realtime: a detection needs a boundary of its own
+            self._arm_boundary()
         elif self.resume_owed is not None:
             self._resume_again(self.resume_owed)
         elif (slot := self.schedule.busy) is not None:
@@ -643,31 +687,69 @@ class Orchestrator:
             time.monotonic() > self._done_seen + self.settings.done_wait_s
 
     def handle_hold(self, held: Held) -> None:
-        """Every sync first (a sync lands before a trigger due at the same tick), then the triggers in arming
-        order, then resume. A hold for a job this controller does not know is counted (under pt/held) and ignored."""
+        """The tick boundary the PT holds at goes to the twin protocol (syncs, triggers, a paused sync, in its order),
+        after every tick before it has been observed (detection); then the PT resumes. A hold for a job this
+        controller does not know is counted (under pt/held) and ignored."""
         if {h.kind for h in held.holds} == {"start"} and self.started:
             return  # the start hold start() already resumed from, seen late
         self.started = True
         if any(h.kind == "resume" for h in held.holds):
             self._take_up_resumed_pt(held)
         for h in held.holds:
-            if h.kind == "sync":
-                slot = self.schedule.busy
-                if slot is None or slot.job_id != h.job_id:
-                    self.link.rejects.reject(self.link.keys.pt_held, f"sync of unknown job {h.job_id}: ignored")
-                    continue
-                self._sync(slot, held.t)
-        for h in held.holds:
-            if h.kind == "scheduled":  # the schedule says how many are due (none after the first such hold)
-                for _ in self.schedule.triggers_due(held.t):
-                    self._trigger(self._new_job("scheduled", "scheduled"), self.plan, held.t)
+            if h.kind == "sync" and (self.schedule.busy is None or self.schedule.busy.job_id != h.job_id):
+                self.link.rejects.reject(self.link.keys.pt_held, f"sync of unknown job {h.job_id}: ignored")
             elif h.kind == "trigger":
                 plan = self.armed.pop(h.job_id, None)
                 if plan is None:
                     self.link.rejects.reject(self.link.keys.pt_held, f"trigger of unknown job {h.job_id}: ignored")
                     continue
-                self._trigger(h.job_id, plan, held.t)
+                with self.lock:
+                    reason = self.jobs[h.job_id].reason
+                self.protocol.request(h.job_id, plan, "rest", reason)
+            elif h.kind == "observe":
+                self.observe_armed = False
+        if self.protocol.detector is not None:
+            self._observe_through(held.tick - 1)
+        self.protocol.at_boundary(held.t, self)
+        if self.protocol.detector is not None and self.lockstep:  # every boundary: a detection triggers at the next
+            self._arm_boundary(held.t + self.sc.step_s / 2)
         self.link.pt(Control(op="resume"))
+
+    def _observe_waiting(self) -> None:
+        """Hand every tick the metrics callback has queued to the protocol's detector."""
+        while True:
+            try:
+                m, act = self.observations.get_nowait()
+            except queue.Empty:
+                return
+            self.observed_tick = m.tick
+            det = self.protocol.observe(m.t, m.tasks, m.server_rate_hz, m.vehicles, self, act)
+            if det is not None:
+                log.info("detector fired at t=%g on %s (%+.0f %%)%s", det.t, det.feature, 100 * det.change,
+                         "" if act else ": its predecessor handled it")
+
+    def _observe_through(self, tick: int) -> None:
+        """Lockstep: the ticks up to `tick` observed before their boundary's decisions (their metrics left the PT
+        before its hold; they may still be on their way here, for at most observe_wait_s)."""
+        deadline = time.monotonic() + self.settings.observe_wait_s
+        self._observe_waiting()
+        while self.lockstep and self.observed_tick < tick and time.monotonic() < deadline:
+            time.sleep(0.001)
+            self._observe_waiting()
+        if self.lockstep and self.observed_tick < tick:
+            log.warning("the metrics of ticks %d..%d did not come within %g s: the detector decides without them",
+                        self.observed_tick + 1, tick, self.settings.observe_wait_s)
+
+    def _arm_boundary(self, t: float | None = None) -> None:
+        """Hold the PT at its next tick boundary at or after t (None: its clock now): the protocol's requests (a
+        detection) are taken there."""
+        if t is None:
+            now = self.link.pt(Control(op="status"))
+            if now.done:
+                return
+            t = now.t
+        self.link.pt(Control(op="hold_at", t=t, hold=Hold(kind="observe")))
+        self.observe_armed = True
 
     def _take_up_resumed_pt(self, held: Held) -> None:
         """The PT died and resumed from its checkpoint at held.t: the ticks since are undone and will be run again.
@@ -735,33 +817,6 @@ class Orchestrator:
             self.armed.pop(job_id, None)
             self._set(job_id, state="failed", error=repr(exc))
 
-    def _trigger(self, job_id: str, plan: TwinPlan, t: float) -> None:
-        """At a hold: the twin snapshots and starts training (lockstep: the sync's hold is armed), or the
-        trigger is skipped because the twin is still busy with an earlier job (as in the reference)."""
-        slot = self.schedule.begin(job_id, t, plan)
-        if slot is None:
-            self._set(job_id, state="skipped", error="the twin is busy with an earlier job")
-            self._event("skipped", t, job_id)
-            return
-        try:
-            with self.lock:
-                reason = self.jobs[job_id].reason
-            snap = self.link.twin("snapshot", TwinTrigger(job_id=job_id, trigger_index=slot.index, t_dt_s=plan.t_dt_s,
-                                                          multi=plan.multi, reason=reason), TwinJob)
-            if snap.snapshot_t != t:  # the sync time counts from the hold's time
-                raise RemoteError(f"the twin's snapshot is at t={snap.snapshot_t}, the hold at t={t}")
-            self.link.twin("train", TwinJobRequest(job_id=job_id), TwinJob)
-            self.train_deadlines[job_id] = time.monotonic() + self.settings.train_deadline_s
-            self._set(job_id, state="training", trigger_t=t, sync_t=slot.sync_t, twin=snap)
-            self._event("trigger", t, job_id, snap.vehicles)
-            if slot.sync_t <= t:  # the physical side pauses while the twin trains: the PT stays in this hold
-                self._sync(slot, t)
-            elif self.lockstep:
-                self.link.pt(Control(op="hold_at", t=slot.sync_t, hold=Hold(kind="sync", job_id=job_id)))
-        except Exception as exc:
-            log.exception("trigger %s failed", job_id)
-            self._fail(job_id, repr(exc))
-
     def _training_over(self, job_id: str) -> bool:
         """Whether the twin has trained job_id; raises when the job failed there, or when its training passed
         its deadline (the twin is told to cancel it, so its memory is freed and the next job can train)."""
@@ -788,31 +843,9 @@ class Orchestrator:
             if not self._training_over(slot.job_id):
                 return
         except Exception as exc:
-            log.exception("job %s failed", slot.job_id)
-            self._fail(slot.job_id, repr(exc))
+            self.protocol.fail(slot, exc, self)
             return
-        self._sync(slot, None)
-
-    def _sync(self, slot: TwinJobSlot, t: float | None) -> None:
-        """Push the trained agents back once training is over, then exploit if asked; frees the schedule.
-        t: the hold's time (lockstep), or None: whenever the PT is now (realtime)."""
-        try:
-            while not self._training_over(slot.job_id):
-                if self.stop.wait(self.settings.sync_poll_s):
-                    raise RemoteError("stopping")
-            done = self.link.twin("sync", TwinJobRequest(job_id=slot.job_id), TwinJob)
-            if slot.plan.exploit:
-                self.link.pt(Control(op="set_temperature", value=self.sc.agent.temperature_min))
-            # realtime: the sync landed between ticks, not in a hold: the PT checkpoints at once, so that no resume
-            # from an older checkpoint undoes it
-            landed = t if t is not None else self.link.pt(Control(op="checkpoint")).t
-            self._event("sync", landed, slot.job_id, done.synced_agents)
-            self._set(slot.job_id, state="synced", synced_agents=done.synced_agents, twin=done)
-        except Exception as exc:
-            log.exception("sync %s failed", slot.job_id)
-            self._set(slot.job_id, state="failed", error=repr(exc))
-        finally:
-            self.schedule.end(slot.job_id)
+        self.protocol.land(slot, None, self)
 
     def _record_failed(self, done: Done) -> None:
         """A run the PT ended early: its cut tick's tasks go into the ledger as failed, with the PT's reason."""
@@ -827,7 +860,7 @@ class Orchestrator:
         ended = "the run ended" if incomplete is None else \
             "the PT was lost" if self.pt_lost is not None else "the run ended early"
         if (slot := self.schedule.busy) is not None:
-            self._fail(slot.job_id, f"{ended} before its sync")
+            self.protocol.fail(slot, RunEnded(f"{ended} before its sync"), self)
             self._cancel(slot.job_id)
         waiting = list(self.armed)
         self.armed.clear()
@@ -840,8 +873,8 @@ class Orchestrator:
     # ---- records and outputs ------------------------------------------------------------------
     @property
     def label(self) -> str:
-        k = self.settings.k
-        return f"{self.info.policy} ({self.settings.mode}{f', k={k}' if k else ''})"
+        """The method's row name (with the PT's policy where the method does not say it)."""
+        return self.spec.label if self.spec.policy == self.info.policy else f"{self.info.policy} ({self.spec.label})"
 
     def run_records(self) -> RunRecords:
         """Every task recorded so far (the ledger's, in task_id order) and every event: what the output writer
@@ -863,8 +896,7 @@ class Orchestrator:
                 run = self.run_records()
                 meta = {"scenario": self.sc.name, "resolved_scenario": self.sc.model_dump(mode="json"),
                         "label": self.label,
-                        "seed": self.info.seed, "mode": self.settings.mode,
-                        "k": self.settings.k, "events": run.events,
+                        "seed": self.info.seed, "method": self.spec.name, "events": run.events,
                         "jobs": [j.model_dump(mode="json") for j in self.job_list()],
                         "detector": self.detector.state(), "rejected_payloads": dict(self.link.rejects.counts),
                         "ledger": self.ledger.view().model_dump(), "incomplete": self.incomplete,

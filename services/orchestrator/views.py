@@ -9,11 +9,10 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from proto.messages import TwinJob, TwinStatus
 from services.orchestrator.ledger import LedgerView
+from twinloop.protocol import Source, TwinEvent
 
-Mode = Literal["scheduled", "detect", "manual"]
 JobState = Literal["queued", "waiting for a tick boundary", "training", "synced", "skipped", "failed"]
-Source = Literal["scheduled", "rest", "detect"]
-EventKind = Literal["trigger", "sync", "skipped"]
+EventView = TwinEvent  # the core's record, the same in run.json and in the ledger
 
 
 class TriggerRequest(BaseModel):
@@ -48,15 +47,6 @@ class JobView(BaseModel):
     synced_agents: int = 0
     twin: TwinJob | None = Field(None, description="the twin's record of the job (after its snapshot)")
     error: str = ""
-
-
-class EventView(BaseModel):
-    """A twin trigger, sync or skipped trigger, at the simulated time it happened."""
-
-    kind: EventKind
-    time_s: float
-    job: str
-    agents: int | None = Field(None, description="trigger: agents in the snapshot; sync: agents synced")
 
 
 class Health(BaseModel):
@@ -107,7 +97,7 @@ class StatusView(BaseModel):
     rsus: int = Field(description="RSU processes alive")
     late_decisions: int
     agent_states: AgentStatesView
-    mode: Mode
+    method: str = Field(description="what the twin does by itself (twinloop.methods; online: REST triggers only)")
     twin: TwinStatus | TwinUnavailable
     jobs: list[JobView]
     detector: DetectorView

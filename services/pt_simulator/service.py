@@ -344,7 +344,7 @@ class PhysicalTwin:
         status thread asks every 0.5 s; across a cut link the PT's router may keep its token). The PT goes on by
         itself and the job fails where the orchestrator is. A start or a resume hold waits for it (the run starts,
         or a resumed PT is taken up, only with it)."""
-        if not all(h.kind in ("scheduled", "trigger", "sync") for h in holds):
+        if not all(h.kind in ("scheduled", "trigger", "sync", "observe") for h in holds):
             return ""
         now, bound = time.monotonic(), self.settings.orchestrator_gone_s
         gone = self.orchestrator_gone_at
@@ -582,7 +582,7 @@ def main(argv: list[str] | None = None) -> int:
     configured = RunInfo(deployment=args.deployment, run_id=uuid.uuid4().hex, scenario=sc.model_dump(mode="json"),
                          seed=settings.seed, policy=settings.policy, learning=settings.learning,
                          temperature_override=settings.temperature, clock=settings.clock, speed=settings.speed,
-                         preset_agents=preset is not None)
+                         time_scale=settings.time_scale, preset_agents=preset is not None)
     checkpoint = None
     if settings.checkpoint_dir is not None:
         try:

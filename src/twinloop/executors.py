@@ -27,7 +27,7 @@ from twinloop.errors import InputError
 from twinloop.plugins import RunEngine, RunRequest
 
 if TYPE_CHECKING:
-    from twinloop.methods import MethodResult  # it imports torch: not at the command line's start
+    from twinloop.inprocess import MethodResult  # it imports torch: not at the command line's start
 
 EXECUTORS = ("local", "ray")
 RAY_RETRIES = 1  # a Ray task that fails (its node lost, or the run raised) is run once more, then reported

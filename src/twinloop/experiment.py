@@ -35,7 +35,8 @@ from twinloop.executors import (
     run_ray,
     write_atomically,
 )
-from twinloop.methods import MethodResult, MethodSpec, parse_methods, run_method
+from twinloop.inprocess import MethodResult, run_method
+from twinloop.methods import MethodSpec, parse_methods
 from twinloop.offline import online_checkpoint, source_seed
 from twinloop.plugins import RunEngine, RunRequest
 from twinloop.progress import Display, progress_display

@@ -1,4 +1,4 @@
-"""The methods of Table I and how one of them runs on the physical side.
+"""The methods of Table I: their names and what each means (torch-free: the orchestrator reads them too).
 
 Names: random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>],
 dt-detect[-<T>] (T = T_DT in simulated seconds, default the scenario's). `all` is the ten rows of Table I.
@@ -7,17 +7,9 @@ dt-detect[-<T>] (T = T_DT in simulated seconds, default the scenario's). `all` i
 from __future__ import annotations
 
 import re
-import time
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
-from twinloop.checkpoint import save_agents
-from twinloop.detector import ChangeDetector
-from twinloop.engine import Engine, TaskRecord
-from twinloop.offline import OfflineAgents, online_checkpoint
-from twinloop.scenario import Scenario, ScenarioError
-from twinloop.schedule import TwinSchedule, sync_content, sync_parts
-from twinloop.twin import TwinWorker
+from twinloop.scenario import ScenarioError
 
 TABLE_I = ["random", "online", "offline", "exploit-250", "exploit-500", "dt-k1", "dt-k2", "dt-k4",
            "dt-multi-k1", "dt-multi-k2"]  # fmt: skip
@@ -78,100 +70,3 @@ def parse_methods(text: str) -> list[MethodSpec]:
     if len({s.name for s in specs}) != len(specs):
         raise ScenarioError("a method is listed twice")
     return specs
-
-
-@dataclass
-class MethodResult:
-    method: str
-    seed: int
-    records: list[TaskRecord]
-    events: list[dict] = field(default_factory=list)
-    wall_s: float = 0.0
-    twin: list[dict] = field(default_factory=list)
-
-
-def run_method(
-    sc: Scenario,
-    spec: MethodSpec,
-    seed: int,
-    time_scale: float = 1.0,
-    checkpoint_dir: Path | None = None,
-    progress=None,
-) -> MethodResult:
-    """Run one method for one seed on the physical side (in this process) from t = 0 to the end."""
-    wall = time.perf_counter()
-    engine = Engine(sc, seed, policy=spec.policy, learning=spec.learning)
-    events: list[dict] = []
-    twin_stats: list[dict] = []
-    tmin = sc.agent.temperature_min
-
-    if spec.offline:
-        if checkpoint_dir is None:
-            raise ScenarioError("offline needs the checkpoint of an online run (checkpoint_dir)")
-        engine.preset = OfflineAgents.load(checkpoint_dir, seed, spec.offline == "reference", sc.agent.temperature_start)
-        if spec.offline == "paired":
-            engine.temperature_override = tmin  # frozen: exploit the converged policy
-    if spec.name == "online":
-        engine.keep_removed_agents = True  # the checkpoint holds every vehicle's last weights
-
-    twin: TwinWorker | None = None
-    if spec.k is not None or spec.detect:
-        schedule = TwinSchedule(sc, seed, spec.k)  # detect: no scheduled triggers
-        plan = schedule.plan(spec.t_dt_s * time_scale if spec.t_dt_s is not None else None, spec.multi, spec.exploit)
-        twin = TwinWorker()
-        detected: list[float] = []  # detection times not yet triggered (they trigger at the next tick boundary)
-
-        def trigger(e: Engine, t_trig: float) -> None:
-            job = schedule.begin(f"trigger-{schedule.accepted}", e.t, plan)
-            if job is None:  # the twin is still busy: this trigger is skipped
-                events.append({"kind": "skipped", "time_s": t_trig})
-                return
-            snap = e.snapshot()
-            twin.submit(sc, snap, job.seed, plan.multi, plan.t_dt_s)
-            events.append({"kind": "trigger", "time_s": e.t, "vehicles": len(snap.vehicles)})
-
-        def land_due_sync(e: Engine) -> None:
-            if (job := schedule.sync_due(e.t)) is not None:
-                result = twin.result()
-                synced = [vid for vid in result.agents if vid in e.agents]
-                for vid in synced:  # each agent applies its state whole or not at all (validated first)
-                    carried = sync_content(result.agents[vid], sc.twin.sync_carries)
-                    e.agents.import_state(vid, carried, sync_parts(carried))
-                if job.plan.exploit:
-                    e.temperature_override = tmin
-                events.append({"kind": "sync", "time_s": e.t, "agents": len(synced)})
-                twin_stats.append({"trigger": job.index, "sim_s": result.sim_s, "wall_s": result.wall_s,
-                                   "scenarios": [s.__dict__ for s in result.scenarios]})
-                schedule.end(job.job_id)
-
-        def dt_hook(e: Engine) -> None:
-            land_due_sync(e)
-            for t_trig in [*schedule.triggers_due(e.t), *detected]:
-                trigger(e, t_trig)
-            detected.clear()
-            land_due_sync(e)  # a paused physical side: the sync lands at its trigger's tick, before its tasks
-
-        if spec.detect:
-            detector = ChangeDetector(sc.detector)
-
-            def observe(e: Engine, records: list[TaskRecord]) -> None:  # what the orchestrator sees of a tick
-                det = detector.observe(e.t, [r.demand_cycles for r in records], [r.data_bits for r in records],
-                                       [r.latency_s for r in records], float(e.server_rate.sum()), len(e.fleet))
-                if det is not None:
-                    detected.append(det.t)
-                    events.append({"kind": "detected", "time_s": det.t, "feature": det.feature, "change": det.change})
-
-            engine.after_tick.append(observe)
-
-        engine.before_tasks.append(dt_hook)
-    try:
-        engine.run_until(sc.duration_s, progress)
-        if spec.name == "online" and checkpoint_dir is not None:
-            final = {**engine.removed_agents, **{v: engine.agents.export_state(v) for v in engine.agents.slot_of}}
-            save_agents(online_checkpoint(checkpoint_dir, seed), final,
-                        {"scenario": sc.name, "seed": seed, "time_s": engine.t})
-    finally:
-        engine.close()
-        if twin is not None:
-            twin.close()
-    return MethodResult(spec.name, seed, engine.records, events, time.perf_counter() - wall, twin_stats)

@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from twinloop.methods import MethodResult, MethodSpec
+    from twinloop.inprocess import MethodResult
+    from twinloop.methods import MethodSpec
     from twinloop.scenario import Scenario
 
 ENGINES = "twinloop.engines"

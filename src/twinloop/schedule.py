@@ -1,7 +1,7 @@
 """The twin's schedule, written once for both engines: when it triggers, when a trigger is skipped, when
 its weights land, which seed it trains with and what a sync carries.
 
-The in-process DT methods (`twinloop.methods`) and the orchestrator service both drive a `TwinSchedule`:
+The twin protocol (`twinloop.protocol`), which both engines drive, keeps one `TwinSchedule` per run:
 a trigger while the twin is still busy with an earlier job is skipped (as in the reference); a job's sync
 lands n_scenarios x T_DT / speedup simulated seconds after its trigger (the twin is `speedup` times faster
 than the physical world), or at the trigger's own tick when the physical side pauses while the twin trains

@@ -17,7 +17,8 @@ from helpers import grid_scenario
 from twinloop import physics
 from twinloop.agent import AgentPool
 from twinloop.engine import Engine, Snapshot
-from twinloop.methods import parse_method, run_method
+from twinloop.inprocess import run_method
+from twinloop.methods import parse_method
 from twinloop.scenario import Scenario, load_scenario, parse_scenario
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
@@ -67,7 +68,8 @@ _SUMO_RUN = textwrap.dedent("""
     import sys
     import torch
     torch.set_num_threads(1)
-    from twinloop.methods import parse_method, run_method
+    from twinloop.inprocess import run_method
+    from twinloop.methods import parse_method
     from twinloop.scenario import load_scenario
     res = run_method(load_scenario("reference").scaled(0.02), parse_method("online"), int(sys.argv[1]))
 """) + inspect.getsource(_digest) + "print(_digest(res.records))\n"

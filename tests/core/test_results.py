@@ -10,7 +10,8 @@ import pytest
 
 from twinloop import cli, report
 from twinloop.experiment import write_outputs
-from twinloop.methods import MethodResult, parse_methods
+from twinloop.inprocess import MethodResult
+from twinloop.methods import parse_methods
 from twinloop.records import TaskRecord
 from twinloop.results import ResultsError, binned_means, keep, load, write_results_md
 from twinloop.scenario import load_scenario

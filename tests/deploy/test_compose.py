@@ -126,7 +126,7 @@ def deployment():
     env = {**os.environ, "TWINLOOP_SECRETS_DIR": str(secrets), "TWINLOOP_PROJECT": PROJECT, "TWINLOOP_PORT": str(port), "TWINLOOP_ZENOH_PORT": str(zenoh_port),
            "TWINLOOP_SCENARIO_DIR": str(scenarios), "TWINLOOP_SCENARIO": "/scenarios/mine.yaml",
            "TWINLOOP_TIME_SCALE": TIME_SCALE, "TWINLOOP_CLOCK": "realtime",
-           "TWINLOOP_SPEED": "2", "TWINLOOP_MODE": "manual", "TWINLOOP_BACKUP_EVERY_S": "5",
+           "TWINLOOP_SPEED": "2", "TWINLOOP_METHOD": "online", "TWINLOOP_BACKUP_EVERY_S": "5",
            "TWINLOOP_CHECKPOINT_EVERY_S": "10"}
     start = time.monotonic()
     compose("up", "-d", "--scale", "vehicle_agent=3", "--wait", "--wait-timeout", "300", env=env)

@@ -50,7 +50,7 @@ def sites():
     build_images()
     secrets = TwoSites.write_secrets(ROOT / "build" / "sites-test-secrets")  # one folder for both sites
     s = TwoSites(secrets, {"TWINLOOP_SCENARIO": "paper", "TWINLOOP_TIME_SCALE": "0.2", "TWINLOOP_CLOCK": "realtime",
-                           "TWINLOOP_SPEED": "2", "TWINLOOP_MODE": "manual", "TWINLOOP_BACKUP_EVERY_S": "5"}, TAG)
+                           "TWINLOOP_SPEED": "2", "TWINLOOP_METHOD": "online", "TWINLOOP_BACKUP_EVERY_S": "5"}, TAG)
     try:
         s.up()
         yield s

@@ -78,7 +78,7 @@ def test_the_stack_deploys_syncs_scales_and_goes_without_a_trace(swarm) -> None:
     token, port = (secrets / "rest_token").read_text().strip(), free_port()
     env = {**os.environ, "TWINLOOP_SECRETS_DIR": str(secrets), "TWINLOOP_PORT": str(port),
            "TWINLOOP_ZENOH_PORT": str(free_port()), "TWINLOOP_SCENARIO": "paper", "TWINLOOP_TIME_SCALE": "0.2",
-           "TWINLOOP_CLOCK": "realtime", "TWINLOOP_SPEED": "2", "TWINLOOP_MODE": "manual",
+           "TWINLOOP_CLOCK": "realtime", "TWINLOOP_SPEED": "2", "TWINLOOP_METHOD": "online",
            "TWINLOOP_BACKUP_EVERY_S": "5", "TWINLOOP_VEHICLE_AGENTS": "3"}
     stack_file = secrets.parent / f"{STACK}.yaml"
     stack_file.write_text(yaml.safe_dump(stack(compose_config(env)), sort_keys=False))

@@ -68,7 +68,7 @@ def test_soak_names_each_process_of_its_deployment_by_service(monkeypatch: pytes
 
 def test_two_sites_share_only_their_routers_link_and_the_twins_site_links_to_the_edge(tmp_path: Path) -> None:
     """TwoSites' compose projects as `docker compose config` resolves them (no engine needed)."""
-    sites = TwoSites(TwoSites.write_secrets(tmp_path / "secrets"), {"TWINLOOP_MODE": "manual"}, "tlunit")
+    sites = TwoSites(TwoSites.write_secrets(tmp_path / "secrets"), {"TWINLOOP_METHOD": "online"}, "tlunit")
     edge, twin = (yaml.safe_load(sites.compose(site, "config")) for site in (sites.edge, sites.twin))
     for config in (edge, twin):
         on_link = {name for name, svc in config["services"].items() if "link" in (svc.get("networks") or {})}

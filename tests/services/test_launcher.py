@@ -66,9 +66,13 @@ def test_rest_reads_json_from_the_orchestrator_port() -> None:
 def test_the_up_command_parses_its_options() -> None:
     parser = argparse.ArgumentParser()
     add_up_command(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["up", "--clock", "realtime", "--speed", "2", "--mode", "scheduled", "--k", "1"])
-    assert (args.clock, args.speed, args.mode, args.k, args.vehicle_hosts, args.port) == ("realtime", 2.0, "scheduled", 1, 2, 8080)
+    args = parser.parse_args(["up", "--clock", "realtime", "--speed", "2", "--method", "dt-k1"])
+    assert (args.clock, args.speed, args.method.k, args.vehicle_hosts, args.port) == ("realtime", 2.0, 1, 2, 8080)
     assert callable(args.fn)
+    assert parser.parse_args(["up"]).method.name == "online"  # REST triggers only
+    for bad in ("dt-kx", "offline"):  # a usage error, before anything starts
+        with pytest.raises(SystemExit):
+            parser.parse_args(["up", "--method", bad])
 
 
 def test_a_stack_draws_credentials_for_each_role_unless_insecure() -> None:

@@ -29,7 +29,8 @@ from services.orchestrator.ledger import FILE as LEDGER_FILE
 from services.pt_simulator.checkpoint import read_checkpoint
 from twinloop import report
 from twinloop.agent import Layout
-from twinloop.methods import parse_method, run_method
+from twinloop.inprocess import run_method
+from twinloop.methods import parse_method
 from twinloop.scenario import load_scenario
 
 pytestmark = pytest.mark.slow
@@ -65,17 +66,24 @@ def processes_of(deployment: str) -> list[str]:
     return [line for line in out.splitlines() if f"--deployment {deployment}" in line]
 
 
-@pytest.mark.parametrize("method", ["random", "dt-k1"])
+@pytest.mark.parametrize("method", ["random", "dt-k1", "exploit-250", "dt-multi-k2", "dt-detect"])
 def test_services_equal_inprocess(method: str, tmp_path: Path) -> None:
-    """Lockstep services and the in-process engine give identical per-task results for one seed, with a
-    seeded random policy and with learning agents and a twin trigger, while a host joining mid-run takes
-    half the vehicles (each moves with its weights, optimizer, replay buffer and random stream)."""
+    """Lockstep services and the in-process engine give identical per-task results and twin events for one seed,
+    with a seeded random policy and with learning agents under every kind of twin protocol (scheduled, exploit,
+    the what-if list twice a phase, detection), while a host joining mid-run takes half the vehicles (each moves
+    with its weights, optimizer, replay buffer and random stream)."""
     scale = 0.02
-    sc = load_scenario("reference").scaled(scale)
     spec = parse_method(method)
-    # agent backups on (dt-k1): they only read agent state, so they must not change a single result
-    ours = run_on_services("reference", sc, spec, 3, scale, tmp_path, tmp_path / "svc", vehicle_hosts=2,
-                           backup_every_s=2.0 if spec.k else 0.0, late_host_at_s=8.0)
+    scenario = "reference"
+    if spec.detect:  # windows short enough to see this 70 s run's phases (a time scale leaves them as they are)
+        data = load_scenario("reference").model_dump(mode="json")
+        data["detector"].update(window_s=5.0, cooldown_s=15.0, min_tasks=20)
+        scenario = str(tmp_path / "detecting.yaml")
+        Path(scenario).write_text(json.dumps(data))  # JSON is YAML
+    sc = load_scenario(scenario).scaled(scale)
+    # agent backups on (learning): they only read agent state, so they must not change a single result
+    ours = run_on_services(scenario, sc, spec, 3, scale, tmp_path, tmp_path / "svc", vehicle_hosts=2,
+                           backup_every_s=2.0 if spec.learning else 0.0, late_host_at_s=8.0)
     meta = json.loads((tmp_path / "svc" / f"{spec.name}-seed3" / "run.json").read_text())
     pt, ledger = meta["pt"], meta["ledger"]
     assert pt["moved_vehicles"] >= 5 and pt["rsu_resyncs"] == 0
@@ -84,10 +92,10 @@ def test_services_equal_inprocess(method: str, tmp_path: Path) -> None:
     key = lambda r: (r.sim_time, r.vehicle, r.task_id, r.action, r.latency_s)  # noqa: E731
     assert len(ref.records) > 300
     assert [key(r) for r in ours.records] == [key(r) for r in ref.records]
-    if spec.k:
-        assert [e["kind"] for e in ours.events] == [e["kind"] for e in ref.events if e["kind"] != "skipped"]
-        assert [e["time_s"] for e in ours.events if e["kind"] == "trigger"] == \
-            [e["time_s"] for e in ref.events if e["kind"] == "trigger"]
+    without_job = lambda events: [{k: v for k, v in e.items() if k != "job"} for e in events]  # noqa: E731
+    assert without_job(ours.events) == without_job(ref.events)
+    assert (spec.k is None and not spec.detect) == (ref.events == [])
+    assert not spec.detect or [e["kind"] for e in ref.events].count("detected") >= 2
 
 
 def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
@@ -95,7 +103,7 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
     advances after a sync; a host started mid-run receives vehicles; bad REST input is a 4xx."""
     port, zport, dep = free_port(), free_port(), "it-main"
     cfg = StackConfig(scenario="reference", time_scale=0.05, clock="realtime", speed=4.0, vehicle_hosts=1,
-                      zenoh_port=zport, port=port, deployment=dep, orchestrator_mode="scheduled", k=1,
+                      zenoh_port=zport, port=port, deployment=dep, method="dt-k1",
                       out_dir=str(tmp_path / "out"), log_dir=str(tmp_path / "logs"))
     stack = Stack(cfg)
     stack.start()
@@ -176,7 +184,7 @@ def test_killed_host_vehicles_restart_from_backups(tmp_path: Path) -> None:
     from their last periodic backup, with the experience they had learned, and the run completes."""
     port, zport, dep = free_port(), free_port(), "it-kill"
     cfg = StackConfig(scenario="reference", time_scale=0.05, clock="realtime", speed=4.0, vehicle_hosts=2,
-                      zenoh_port=zport, port=port, deployment=dep, orchestrator_mode="manual", backup_every_s=5.0,
+                      zenoh_port=zport, port=port, deployment=dep, method="online", backup_every_s=5.0,
                       out_dir=str(tmp_path / "out"), log_dir=str(tmp_path / "logs"))
     with Stack(cfg) as stack:
         now = wait_for(lambda: (s := status(port)) and s["clock"]["t"] > 40
@@ -206,7 +214,7 @@ def test_a_host_that_hangs_is_replaced_and_wakes_up_with_no_copy_left(tmp_path: 
     vehicle answers `agent/<vid>/state` from exactly one host; the run completes with every task in the ledger."""
     port, zport, dep = free_port(), free_port(), "it-hang"
     cfg = StackConfig(scenario="reference", time_scale=0.05, clock="realtime", speed=2.0, vehicle_hosts=2,
-                      zenoh_port=zport, port=port, deployment=dep, orchestrator_mode="manual", backup_every_s=5.0,
+                      zenoh_port=zport, port=port, deployment=dep, method="online", backup_every_s=5.0,
                       out_dir=str(tmp_path / "out"), log_dir=str(tmp_path / "logs"))
     with Stack(cfg) as stack:
         now = wait_for(lambda: (s := status(port)) and s["clock"]["t"] > 20 and s, 120, "the run to be under way")
@@ -468,7 +476,7 @@ def test_a_killed_pt_resumes_from_its_checkpoint_and_the_run_equals_an_undisturb
     sc = load_scenario("reference").scaled(scale)
     port, cfg = manual_stack(tmp_path, f"it-pt-resume-{method}", policy=spec.policy, learning=spec.learning,
                              seed=seed, checkpoint_dir=str(tmp_path / "checkpoint"), checkpoint_every_s=10.0,
-                             **({"orchestrator_mode": "scheduled", "k": spec.k} if spec.k else {}))
+                             method=spec.name if spec.k else "online")
     with Stack(cfg) as stack:
         # mid-run; with dt-k1, as the PT holds for the second job's trigger (its snapshot is under way)
         probe = Service("probe", stack.endpoint, cfg.deployment, stack.credentials("orchestrator"))
@@ -580,7 +588,7 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
     spec = parse_method("dt-k1")
     sc = load_scenario("reference").scaled(scale)
     port, cfg = manual_stack(tmp_path, "it-impostor", policy=spec.policy, learning=spec.learning, seed=seed,
-                             orchestrator_mode="scheduled", k=spec.k, backup_every_s=5.0)
+                             method=spec.name, backup_every_s=5.0)
     pool = AgentPool(sc.agent, sc.state_dim, sc.n_actions, capacity=1)
     pool.add("impostor", seed=99)
     forged, layout = pool.export_state("impostor"), Layout.of(sc)
@@ -780,7 +788,7 @@ def test_detector_fires_on_phase_change(tmp_path: Path) -> None:
     """Detect mode: the change detector (which never reads pt/phase) triggers the twin after phase 1 starts."""
     port, dep = free_port(), "it-detect"
     cfg = StackConfig(scenario="reference", time_scale=0.1, vehicle_hosts=2, zenoh_port=free_port(), port=port,
-                      deployment=dep, orchestrator_mode="detect", out_dir=str(tmp_path / "out"),
+                      deployment=dep, method="dt-detect", out_dir=str(tmp_path / "out"),
                       log_dir=str(tmp_path / "logs"))
     with Stack(cfg):
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 400, "the run end", step=1)

@@ -58,7 +58,7 @@ def _orch(sc: Scenario) -> tuple[Orchestrator, _Link]:
     link = _Link()
     info = RunInfo(deployment="unit", run_id="run-1", scenario=sc.model_dump(mode="json"), seed=SEED,
                    clock="lockstep")
-    return Orchestrator(link, info, OrchestratorSettings(mode="manual")), link
+    return Orchestrator(link, info, OrchestratorSettings(method="online")), link
 
 
 def _task(t: float, vehicle: str, task_id: int, action: int, latency: float, phase: int) -> TaskMetric:
@@ -214,15 +214,15 @@ def test_a_services_runs_outputs_give_its_seed_events_jobs_counters_and_why_it_e
                         duplicates_refused=2)
     why = "the PT was lost after t = 31 s (tick 62): its liveliness token is gone"
     meta = {"scenario": sc.name, "resolved_scenario": sc.model_dump(mode="json"),
-            "label": "d3qn (scheduled, k=1)", "seed": SEED, "mode": "scheduled", "k": 1, "events": run.events,
+            "label": "DT k=1 (T_DT=500)", "seed": SEED, "method": "dt-k1", "events": run.events,
             "jobs": [job.model_dump(mode="json")], "ledger": ledger.model_dump(),
             "incomplete": why, "rejected_payloads": {"twinloop/unit/pt/fleet": 2},
             "pt": {"tick": 62, "t": 31.0, "late_decisions": 4, "lost_states": 1, "restored_states": 6}}
     report.write_run_outputs(tmp_path, [p.name for p in sc.phases], [p.start_s for p in sc.phases[1:]],
-                             sc.duration_s, [run], {"services": "d3qn (scheduled, k=1)"}, meta)
+                             sc.duration_s, [run], {"services": "DT k=1 (T_DT=500)"}, meta)
     state = finished_state(tmp_path)
     assert (state.live, state.seed, state.tick, state.t, state.incomplete) == (False, SEED, 62, 31.0, why)
-    assert state.label == "d3qn (scheduled, k=1)"  # the run's own label, not its method's name
+    assert state.label == "DT k=1 (T_DT=500)"  # the run's own label, not its method's name
     assert [(s.method, s.label, sum(s.n)) for s in state.latency] == [("services", state.label, 3)]
     assert [r.n for r in state.phase_rows] == [1, 1, 1, 0]
     assert state.events == [EventMark(method="services", kind="trigger", time_s=12.0, job="scheduled-1"),

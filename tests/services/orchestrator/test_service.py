@@ -132,7 +132,7 @@ def _job(orch: Orchestrator, source: str) -> JobView:
 
 # ---- the controller -----------------------------------------------------------------------------
 def test_scheduled_holds_are_armed_at_the_schedule_times_then_the_run_starts(sc) -> None:
-    orch, link = _orch(sc, mode="scheduled", k=2)
+    orch, link = _orch(sc, method="dt-k2")
     orch.start()
     holds = [c for c in link.controls if c.op == "hold_at"]
     assert [c.t for c in holds] == sc.trigger_times(2) == TwinSchedule(sc, SEED, 2).pending_triggers
@@ -141,13 +141,13 @@ def test_scheduled_holds_are_armed_at_the_schedule_times_then_the_run_starts(sc)
     # the start hold's own sample, arriving late, is not resumed again (it could resume a later hold)
     orch.handle_hold(Held(run_id="run-1", tick=0, t=0.0, holds=[Hold(kind="start")]))
     assert link.ops().count("resume") == 1
-    manual, link = _orch(sc, mode="manual", k=2)  # k only counts in scheduled mode
+    manual, link = _orch(sc, method="online")  # REST triggers only
     manual.start()
     assert "hold_at" not in link.ops()
 
 
 def test_a_start_hold_seen_first_is_resumed(sc) -> None:
-    orch, link = _orch(sc, mode="manual")
+    orch, link = _orch(sc, method="online")
     link.now = link.now.model_copy(update={"held": False})  # the PT was still waiting for its hosts
     orch.start()
     assert link.ops() == ["status"]
@@ -156,7 +156,7 @@ def test_a_start_hold_seen_first_is_resumed(sc) -> None:
 
 
 def test_scheduled_trigger_snapshots_trains_and_arms_the_sync_at_the_schedules_time(sc) -> None:
-    orch, link = _orch(sc, mode="scheduled", k=1)
+    orch, link = _orch(sc, method="dt-k1")
     t0 = sc.trigger_times(1)[0]
     orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
     job = _job(orch, "scheduled")
@@ -186,7 +186,7 @@ def test_a_resumed_pt_undoes_the_jobs_triggered_after_its_checkpoint_and_they_tr
     """The PT died and resumed from a checkpoint taken after the first job's sync and before the second trigger:
     the second job fails as undone (its events leave the history, the twin drops it), the replayed scheduled
     hold triggers it again with the same trigger index (seed), and holds before the checkpoint stay over."""
-    orch, link = _orch(sc, mode="scheduled", k=1)
+    orch, link = _orch(sc, method="dt-k1")
     t0, t1 = sc.trigger_times(1)[:2]
     first = _sync_after_trigger(orch, link, t0)
     orch.handle_hold(_held(link, t1, Hold(kind="scheduled")))
@@ -222,7 +222,7 @@ def _sync_after_trigger(orch: Orchestrator, link: FakeLink, t: float) -> str:
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_a_paused_physical_side_takes_the_sync_in_the_triggers_own_hold(sc, clock: str) -> None:
     paused = with_overrides(sc, {"twin.physical_while_training": "paused"})
-    orch, link = _orch(paused, clock, mode="scheduled", k=1)
+    orch, link = _orch(paused, clock, method="dt-k1")
     t0 = paused.trigger_times(1)[0]
     link.after_train = "training"  # the twin reports training at first: the PT stays held while it polls
     polls: list[str | None] = []  # the PT's last control at each status poll
@@ -249,14 +249,14 @@ def test_a_paused_physical_side_takes_the_sync_in_the_triggers_own_hold(sc, cloc
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_training_past_its_deadline_is_cancelled_the_pt_resumed_and_the_next_trigger_works(sc, clock: str) -> None:
-    orch, link = _orch(sc, clock, mode="scheduled", k=1, train_deadline_s=0.05)
+    orch, link = _orch(sc, clock, method="dt-k1", train_deadline_s=0.05)
     first, second = sc.trigger_times(1)[:2]
     link.after_train = "training"  # a twin that never finishes
     orch.handle_hold(_held(link, first, Hold(kind="scheduled")))
     job = _job(orch, "scheduled").job_id
     time.sleep(0.1)
     if clock == "lockstep":  # the PT is held at the sync time until the job is settled
-        orch.handle_hold(_held(link, first + 20.0, Hold(kind="sync", job_id=job)))
+        orch.handle_hold(_held(link, orch.jobs[job].sync_t, Hold(kind="sync", job_id=job)))
     else:
         orch.step()
     assert orch.jobs[job].state == "failed" and "deadline (0.05 s): cancelled" in orch.jobs[job].error
@@ -268,7 +268,7 @@ def test_training_past_its_deadline_is_cancelled_the_pt_resumed_and_the_next_tri
 
 
 def test_a_trigger_while_the_twin_is_busy_is_skipped(sc) -> None:
-    orch, link = _orch(sc, mode="scheduled", k=1, t_dt=2000.0)  # the sync lands 80 s later: after the next trigger
+    orch, link = _orch(sc, method="dt-k1-2000")  # the sync lands 80 s later: after the next trigger
     first, second = sc.trigger_times(1)[:2]
     assert second < first + 2000.0 / sc.twin.speedup
     orch.handle_hold(_held(link, first, Hold(kind="scheduled")))
@@ -281,7 +281,7 @@ def test_a_trigger_while_the_twin_is_busy_is_skipped(sc) -> None:
 
 
 def test_a_sync_lands_before_a_trigger_due_at_the_same_tick(sc) -> None:
-    orch, link = _orch(sc, mode="scheduled", k=1)
+    orch, link = _orch(sc, method="dt-k1")
     first, second = sc.trigger_times(1)[:2]
     orch.handle_hold(_held(link, first, Hold(kind="scheduled")))
     job = _job(orch, "scheduled").job_id
@@ -292,7 +292,7 @@ def test_a_sync_lands_before_a_trigger_due_at_the_same_tick(sc) -> None:
 
 
 def test_rest_jobs_queue_while_the_twin_is_busy_and_are_armed_one_at_a_time(sc) -> None:
-    orch, link = _orch(sc, mode="manual")
+    orch, link = _orch(sc, method="online")
     a = orch.submit(orch.schedule.plan(5.0), "rest", "first")
     b = orch.submit(orch.schedule.plan(5.0, multi=True), "rest", "second")
     link.at(3.0)
@@ -316,24 +316,25 @@ def test_rest_jobs_queue_while_the_twin_is_busy_and_are_armed_one_at_a_time(sc) 
 
 
 def test_exploit_sets_tau_min_after_the_sync(sc) -> None:
-    orch, link = _orch(sc, mode="scheduled", k=1, exploit=True)
+    orch, link = _orch(sc, method="exploit-10")
     t0 = sc.trigger_times(1)[0]
     orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
     assert "set_temperature" not in link.ops()
-    orch.handle_hold(_held(link, t0 + 1.0, Hold(kind="sync", job_id=_job(orch, "scheduled").job_id)))
+    job = _job(orch, "scheduled")
+    orch.handle_hold(_held(link, job.sync_t + 0.1, Hold(kind="sync", job_id=job.job_id)))
     assert link.ops()[-2:] == ["set_temperature", "resume"]
     assert link.controls[-2].value == sc.agent.temperature_min
 
 
 def test_a_hold_for_an_unknown_job_is_ignored_and_the_pt_resumed(sc) -> None:
-    orch, link = _orch(sc, mode="manual")
+    orch, link = _orch(sc, method="online")
     orch.handle_hold(_held(link, 1.0, Hold(kind="trigger", job_id="ghost"), Hold(kind="sync", job_id="ghost")))
     assert link.twin_calls == [] and orch.jobs == {} and orch.events == []
     assert link.ops() == ["resume"]
 
 
 def test_a_failed_hold_still_resumes_the_pt(sc) -> None:
-    orch, link = _orch(sc, mode="scheduled", k=1)
+    orch, link = _orch(sc, method="dt-k1")
     link.failing = {"snapshot"}
     orch.held.put(_held(link, sc.trigger_times(1)[0], Hold(kind="scheduled")))
     orch.step()
@@ -346,7 +347,7 @@ def test_a_resume_that_did_not_reach_the_pt_is_asked_again_while_the_pt_is_in_th
     """A link cut in a hold: the resume fails, and the controller asks again (every resume_retry_s) once the PT
     answers that it is still in that hold; a PT that went on by itself (its 'nobody asked for 30 s' rule) gets
     no resume, which would end its next hold; a newer hold settles what was owed."""
-    orch, link = _orch(sc, mode="manual", resume_retry_s=0.0)
+    orch, link = _orch(sc, method="online", resume_retry_s=0.0)
     link.failing = {"resume", "status"}
     orch.held.put(_held(link, 1.0, Hold(kind="trigger", job_id="ghost")))
     orch.step()
@@ -375,7 +376,7 @@ def test_a_resume_that_did_not_reach_the_pt_is_asked_again_while_the_pt_is_in_th
 
 
 def test_a_resume_is_asked_again_only_every_resume_retry_s(sc) -> None:
-    orch, link = _orch(sc, mode="manual", resume_retry_s=3600.0)
+    orch, link = _orch(sc, method="online", resume_retry_s=3600.0)
     link.failing = {"resume"}
     orch.held.put(_held(link, 1.0, Hold(kind="trigger", job_id="ghost")))
     orch.step()
@@ -388,7 +389,7 @@ def test_a_resume_is_asked_again_only_every_resume_retry_s(sc) -> None:
 
 
 def test_a_failed_training_fails_the_job_and_frees_the_schedule(sc) -> None:
-    orch, link = _orch(sc, mode="scheduled", k=1)
+    orch, link = _orch(sc, method="dt-k1")
     link.after_train = "failed"
     t0 = sc.trigger_times(1)[0]
     orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
@@ -398,7 +399,7 @@ def test_a_failed_training_fails_the_job_and_frees_the_schedule(sc) -> None:
 
 
 def test_realtime_syncs_as_soon_as_the_twin_has_trained(sc) -> None:
-    orch, link = _orch(sc, clock="realtime", mode="scheduled", k=1)
+    orch, link = _orch(sc, clock="realtime", method="dt-k1")
     link.after_train = "training"
     t0 = sc.trigger_times(1)[0]
     orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
@@ -415,7 +416,7 @@ def test_realtime_syncs_as_soon_as_the_twin_has_trained(sc) -> None:
 
 
 def test_metrics_are_recorded_as_task_records_and_bad_ones_counted(sc) -> None:
-    orch, link = _orch(sc, mode="manual")
+    orch, link = _orch(sc, method="online")
     tasks = [TaskMetric(sim_time=1.0, vehicle="veh0001", task_id=i, template=0, demand_cycles=1e9,
                         data_bits=1e6, action=1, latency_s=0.1 + 0.2, phase=0) for i in (2, 1)]
     orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=2, t=1.0, tasks=tasks, generated_total=3, server_rate_hz=[1e9] * 16,
@@ -453,7 +454,7 @@ def test_detect_mode_uses_the_scenarios_detector_section(sc) -> None:
     data = sc.model_dump()
     # one task per tick: 3 tasks in the first 1 s window, 2 in the later ones (their arrival rate moves by 1/3)
     data["detector"] = {"window_s": 1.0, "min_tasks": 1, "cooldown_s": 0.0, "thresholds": {"arrival_rate": 0.5}}
-    orch, link = _orch(parse_scenario(data), mode="detect", t_dt=7.0)
+    orch, link = _orch(parse_scenario(data), method="dt-detect-7")
     assert orch.detector.config.window_s == 1.0
 
     def tick(k: int, demand: float) -> bytes:
@@ -464,16 +465,23 @@ def test_detect_mode_uses_the_scenarios_detector_section(sc) -> None:
 
     for k in range(6):
         orch.on_metrics(tick(k, 1e9))
-    assert orch.jobs == {}
+    orch.step()
+    assert orch.jobs == {} and orch.event_list() == []
     for k in range(6, 12):
         orch.on_metrics(tick(k, 2e9))
+    orch.step()  # the detection waits for the next boundary (lockstep: the PT holds at every one)
+    assert [(e.kind, e.feature) for e in orch.event_list()] == [("detected", "demand")] and orch.jobs == {}
+    orch.handle_hold(_held(link, 6.0, Hold(kind="observe")))  # tick 12: ticks up to 11 are observed
     job = _job(orch, "detect")
-    assert (job.state, job.reason) == ("queued", "detected demand")
-    assert orch.requests.get_nowait()[1] == orch.schedule.plan(7.0)
+    assert (job.state, job.reason, job.trigger_t) == ("training", "detected demand", 6.0)
+    assert link.twin_jobs[job.job_id].t_dt_s == 7.0
+    assert [e.kind for e in orch.event_list()] == ["detected", "trigger"]
+    next_hold = link.controls[-2]  # armed before the resume: the next tick's boundary
+    assert (next_hold.op, next_hold.hold.kind, next_hold.t) == ("hold_at", "observe", 6.0 + sc.step_s / 2)
 
 
 def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) -> None:
-    orch, link = _orch(sc, mode="scheduled", k=1, t_dt=2000.0, out=tmp_path)
+    orch, link = _orch(sc, method="dt-k1-2000", out=tmp_path)
     t0 = sc.trigger_times(1)[0]
     metric = TaskMetric(sim_time=t0, vehicle="veh0001", task_id=1, template=0, demand_cycles=1e9, data_bits=1e6,
                         action=0, latency_s=0.1 + 0.2, phase=1)
@@ -489,23 +497,23 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     assert [j.state for j in orch.job_list()] == ["failed", "failed"]
     assert orch.jobs[queued].error == "the run ended before its trigger" and orch.schedule.busy is None
     meta = json.loads((tmp_path / "run.json").read_text())
-    assert set(meta) == {"scenario", "resolved_scenario", "label", "seed", "mode", "k", "events", "jobs", "detector", "rejected_payloads", "pt",
+    assert set(meta) == {"scenario", "resolved_scenario", "label", "seed", "method", "events", "jobs", "detector", "rejected_payloads", "pt",
                          "ledger", "incomplete", "replayed_ticks"}
     assert meta["incomplete"] is None  # the PT said the run is done
     assert meta["ledger"] == {"run_id": "run-1", "generated": 2, "completed": 1, "failed": 0, "in_flight": 0,
                               "unaccounted": 1, "duplicates_refused": 0, "replayed": 0}  # task 0 was never reported
     assert meta["pt"]["moved_vehicles"] == 3 and "vehicles" not in meta["pt"]  # the PT's counters, not its map
-    assert (meta["scenario"], meta["seed"], meta["mode"], meta["k"]) == (sc.name, SEED, "scheduled", 1)
+    assert (meta["scenario"], meta["seed"], meta["method"]) == (sc.name, SEED, "dt-k1-2000")
     assert meta["events"] == [{"kind": "trigger", "time_s": t0, "job": orch.job_list()[0].job_id, "agents": 7}]
     assert [JobView.model_validate(j) for j in meta["jobs"]] == orch.job_list()
     tasks = report.read_tasks_csv(tmp_path / "tasks.csv")
     assert list(tasks["method"]) == ["services"] and tasks["latency_s"][0] == 0.1 + 0.2
-    assert "d3qn (scheduled, k=1)" in (tmp_path / "table.md").read_text()
+    assert "DT k=1 (T_DT=2000)" in (tmp_path / "table.md").read_text()
     assert not list(tmp_path.glob("*.tmp"))
 
 
 def test_a_restarted_orchestrator_takes_up_the_ledger_settles_open_jobs_and_arms_no_past_hold(sc, tmp_path) -> None:
-    first, link = _orch(sc, mode="scheduled", k=1, out=tmp_path)
+    first, link = _orch(sc, method="dt-k1", out=tmp_path)
     triggers = sc.trigger_times(1)
     metric = TaskMetric(sim_time=1.0, vehicle="veh0001", task_id=0, template=0, demand_cycles=1e9, data_bits=1e6,
                         action=0, latency_s=0.5, phase=0)
@@ -538,7 +546,7 @@ def _tick(tick: int, *task_ids: int) -> bytes:
 
 
 def test_a_restarted_orchestrator_records_the_ticks_it_missed_from_the_pts_history_once(sc, tmp_path) -> None:
-    first, link = _orch(sc, mode="detect", out=tmp_path)
+    first, link = _orch(sc, method="dt-detect", out=tmp_path)
     for tick in (1, 2, 3):
         first.on_metrics(_tick(tick, 2 * tick - 2, 2 * tick - 1))
     second = Orchestrator(link, first.info, first.settings)  # the first died after tick 3; ticks 4-5 went unheard
@@ -556,7 +564,7 @@ def test_a_restarted_orchestrator_records_the_ticks_it_missed_from_the_pts_histo
 
 
 def test_messages_of_another_run_are_refused_and_counted(sc) -> None:
-    orch, link = _orch(sc, mode="manual")
+    orch, link = _orch(sc, method="online")
     task = TaskMetric(sim_time=1.0, vehicle="veh0001", task_id=0, template=0, demand_cycles=1e9, data_bits=1e6,
                       action=1, latency_s=0.5, phase=0)
     orch.on_metrics(encode(TickMetrics(run_id="run-2", tick=2, t=1.0, tasks=[task], generated_total=1,
@@ -568,7 +576,7 @@ def test_messages_of_another_run_are_refused_and_counted(sc) -> None:
 
 
 def test_a_pt_lost_before_the_runs_end_ends_it_incomplete_with_what_was_recorded(sc, tmp_path) -> None:
-    orch, link = _orch(sc, mode="scheduled", k=1, out=tmp_path, pt_lost_after_s=0.2)
+    orch, link = _orch(sc, method="dt-k1", out=tmp_path, pt_lost_after_s=0.2)
     t0 = sc.trigger_times(1)[0]
     metric = TaskMetric(sim_time=t0, vehicle="veh0001", task_id=0, template=0, demand_cycles=1e9, data_bits=1e6,
                         action=0, latency_s=0.5, phase=1)
@@ -627,11 +635,10 @@ def test_a_run_the_pt_ends_early_records_its_cut_ticks_tasks_as_failed(sc, tmp_p
 
 def test_settings_keep_every_flag_the_launcher_passes(monkeypatch) -> None:
     monkeypatch.setenv("TWINLOOP_REST_TOKEN", "a-token-of-enough-length")  # binding beyond loopback needs one
-    s = OrchestratorSettings.parse(["--port", "9000", "--mode", "detect", "--k", "2", "--t-dt", "250", "--multi",
-                                    "--exploit", "--out", "/tmp/x", "--host", "0.0.0.0", "--connect", "tcp/h:1",
-                                    "--deployment", "d1", "--twin-timeout", "5", "--train-deadline", "60"])
-    assert (s.port, s.mode, s.k, s.t_dt, s.multi, s.exploit, str(s.out), s.host) == \
-        (9000, "detect", 2, 250.0, True, True, "/tmp/x", "0.0.0.0")
+    s = OrchestratorSettings.parse(["--port", "9000", "--method", "DT-Multi-k2-250", "--out", "/tmp/x", "--host",
+                                    "0.0.0.0", "--connect", "tcp/h:1", "--deployment", "d1", "--twin-timeout", "5",
+                                    "--train-deadline", "60"])
+    assert (s.port, s.method, str(s.out), s.host) == (9000, "dt-multi-k2-250", "/tmp/x", "0.0.0.0")
     assert (s.connect, s.deployment, s.twin_timeout_s, s.pt_timeout_s) == ("tcp/h:1", "d1", 5.0, 30.0)
     assert s.train_deadline_s == 60.0 and s.rest_token == "a-token-of-enough-length"
     monkeypatch.delenv("TWINLOOP_REST_TOKEN")
@@ -640,7 +647,8 @@ def test_settings_keep_every_flag_the_launcher_passes(monkeypatch) -> None:
     monkeypatch.setenv("TWINLOOP_PT_LOST_AFTER_S", "3600")  # the twin's site of a two-site deployment
     assert OrchestratorSettings.parse([]).pt_lost_after_s == 3600.0
     assert OrchestratorSettings.parse(["--pt-lost-after", "20"]).pt_lost_after_s == 20.0
-    for bad in (["--k", "0"], ["--t-dt", "-1"], ["--mode", "other"], ["--train-deadline", "0"], ["--pt-lost-after", "0"]):
+    for bad in (["--method", "dt-k0x"], ["--method", "offline"], ["--mode", "scheduled"], ["--train-deadline", "0"],
+                ["--pt-lost-after", "0"]):
         with pytest.raises(SystemExit):
             OrchestratorSettings.parse(bad)
 
@@ -648,7 +656,7 @@ def test_settings_keep_every_flag_the_launcher_passes(monkeypatch) -> None:
 # ---- REST ---------------------------------------------------------------------------------------
 @pytest.fixture()
 def api(sc):
-    orch, link = _orch(sc, mode="scheduled", k=1)
+    orch, link = _orch(sc, method="dt-k1")
     return orch, link, TestClient(make_app(orch), base_url="http://127.0.0.1")
 
 
@@ -695,7 +703,7 @@ def test_healthz_and_status_validate_against_their_models(api, sc) -> None:
     view = StatusView.model_validate(body)
     assert view.clock.model_dump() == {"tick": 4, "t": 2.0, "held": True, "done": False, "incarnation": 0}
     assert (view.phase.index, view.phase.name) == (0, sc.phases[0].name)
-    assert (view.vehicles, view.hosts, view.rsus, view.mode) == ({"veh0001": "host0"}, ["host0"], 16, "scheduled")
+    assert (view.vehicles, view.hosts, view.rsus, view.method) == ({"veh0001": "host0"}, ["host0"], 16, "dt-k1")
     assert view.agent_states.model_dump() == {"lost": 1, "restored_from_backup": 2}
     assert isinstance(view.twin, TwinStatus) and view.detector.window_s == sc.detector.window_s
     assert set(body) == set(StatusView.model_fields) and not view.outputs_written
@@ -721,7 +729,7 @@ def test_healthz_and_status_validate_against_their_models(api, sc) -> None:
 def test_a_rest_token_guards_the_trigger_and_nothing_else(sc) -> None:
     """With a token set, a trigger without it, or with another one, is refused (401) and queues nothing; reads
     need none."""
-    orch, _ = _orch(sc, mode="manual", rest_token="s3cret-token-0123456789")
+    orch, _ = _orch(sc, method="online", rest_token="s3cret-token-0123456789")
     client = TestClient(make_app(orch), base_url="http://127.0.0.1")
     for headers in ({}, {"Authorization": "Bearer wrong-token-0123456789"}, {"Authorization": "Basic eA=="}):
         r = client.post("/api/v1/twin/trigger", json={"t_dt_s": 10}, headers=headers)
@@ -831,10 +839,11 @@ def test_phases_tasks_and_events(api, sc) -> None:
     # events, in order
     t0 = sc.trigger_times(1)[0]
     orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
-    orch.handle_hold(_held(link, 0.1 + 0.2 + t0, Hold(kind="sync", job_id=_job(orch, "scheduled").job_id)))
+    t_sync = _job(orch, "scheduled").sync_t + 0.1 + 0.2  # a float the JSON must carry exactly
+    orch.handle_hold(_held(link, t_sync, Hold(kind="sync", job_id=_job(orch, "scheduled").job_id)))
     events = [EventView.model_validate(e) for e in client.get("/api/v1/events").json()]
     assert events == orch.event_list() and [e.kind for e in events] == ["trigger", "sync"]
-    assert events[1].time_s == 0.1 + 0.2 + t0
+    assert events[1].time_s == t_sync
 
 
 def test_openapi_documents_every_response(api) -> None:
@@ -874,7 +883,7 @@ FUZZ_TOKEN = "fuzz-token-0123456789"
 def _fuzzed() -> Orchestrator:
     """An orchestrator with a recorded tick, so reads have content to check."""
     sc = load_scenario("reference").scaled(0.02)
-    orch, _ = _orch(sc, mode="manual", allowed_hosts=("testserver", "127.0.0.1"), rest_token=FUZZ_TOKEN)
+    orch, _ = _orch(sc, method="online", allowed_hosts=("testserver", "127.0.0.1"), rest_token=FUZZ_TOKEN)
     orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=3, t=1.5, tasks=[], generated_total=0,
                                        server_rate_hz=[1e9] * sc.n_servers, vehicles=0)))
     return orch

@@ -1,0 +1,114 @@
+"""One method for one seed on the in-process engine, the twin protocol's port in this process included."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from twinloop.checkpoint import save_agents
+from twinloop.engine import Engine, TaskRecord
+from twinloop.methods import MethodSpec
+from twinloop.offline import OfflineAgents, online_checkpoint
+from twinloop.protocol import TwinEvent, TwinProtocol
+from twinloop.scenario import Scenario, ScenarioError
+from twinloop.schedule import TwinJobSlot, sync_content, sync_parts
+from twinloop.twin import TwinWorker
+
+
+class InProcessTwin:
+    """The twin protocol's port in this process: a `TwinWorker` trains, the engine's agents take the sync."""
+
+    def __init__(self, engine: Engine, twin: TwinWorker, events: list[dict], twin_stats: list[dict]):
+        self.engine, self.twin, self.events, self.twin_stats = engine, twin, events, twin_stats
+        self.jobs = 0
+
+    def new_job(self, source: str, reason: str) -> str:
+        self.jobs += 1
+        return f"{source}-{self.jobs}"
+
+    def trigger(self, job: TwinJobSlot, reason: str) -> int:
+        snap = self.engine.snapshot()
+        self.twin.submit(self.engine.sc, snap, job.seed, job.plan.multi, job.plan.t_dt_s)
+        return len(snap.vehicles)
+
+    def sync(self, job: TwinJobSlot) -> int:
+        result = self.twin.result()
+        e = self.engine
+        synced = [vid for vid in result.agents if vid in e.agents]
+        for vid in synced:  # each agent applies its state whole or not at all (validated first)
+            carried = sync_content(result.agents[vid], e.sc.twin.sync_carries)
+            e.agents.import_state(vid, carried, sync_parts(carried))
+        self.twin_stats.append({"trigger": job.index, "sim_s": result.sim_s, "wall_s": result.wall_s,
+                                "scenarios": [s.__dict__ for s in result.scenarios]})
+        return len(synced)
+
+    def exploit(self) -> None:
+        self.engine.temperature_override = self.engine.sc.agent.temperature_min
+
+    def landed(self, t: float | None) -> float:
+        return self.engine.t
+
+    def skipped(self, job_id: str, t: float) -> None:
+        pass  # the event says it
+
+    def failed(self, job_id: str, exc: Exception) -> None:
+        raise exc  # in this process a twin that fails is a bug: the run stops with it
+
+    def event(self, event: TwinEvent) -> None:
+        self.events.append(event.record())
+
+
+@dataclass
+class MethodResult:
+    method: str
+    seed: int
+    records: list[TaskRecord]
+    events: list[dict] = field(default_factory=list)
+    wall_s: float = 0.0
+    twin: list[dict] = field(default_factory=list)
+
+
+def run_method(
+    sc: Scenario,
+    spec: MethodSpec,
+    seed: int,
+    time_scale: float = 1.0,
+    checkpoint_dir: Path | None = None,
+    progress=None,
+) -> MethodResult:
+    """Run one method for one seed on the physical side (in this process) from t = 0 to the end."""
+    wall = time.perf_counter()
+    engine = Engine(sc, seed, policy=spec.policy, learning=spec.learning)
+    events: list[dict] = []
+    twin_stats: list[dict] = []
+
+    if spec.offline:
+        if checkpoint_dir is None:
+            raise ScenarioError("offline needs the checkpoint of an online run (checkpoint_dir)")
+        engine.preset = OfflineAgents.load(checkpoint_dir, seed, spec.offline == "reference", sc.agent.temperature_start)
+        if spec.offline == "paired":
+            engine.temperature_override = sc.agent.temperature_min  # frozen: exploit the converged policy
+    if spec.name == "online":
+        engine.keep_removed_agents = True  # the checkpoint holds every vehicle's last weights
+
+    twin: TwinWorker | None = None
+    if spec.k is not None or spec.detect:
+        twin = TwinWorker()
+        port = InProcessTwin(engine, twin, events, twin_stats)
+        protocol = TwinProtocol(sc, seed, spec, time_scale)
+        engine.before_tasks.append(lambda e: protocol.at_boundary(e.t, port))
+        if spec.detect:
+            engine.after_tick.append(lambda e, records: protocol.observe(e.t, records, e.server_rate,
+                                                                         len(e.fleet), port))
+    try:
+        engine.run_until(sc.duration_s, progress)
+        if spec.name == "online" and checkpoint_dir is not None:
+            final = {**engine.removed_agents, **{v: engine.agents.export_state(v) for v in engine.agents.slot_of}}
+            save_agents(online_checkpoint(checkpoint_dir, seed), final,
+                        {"scenario": sc.name, "seed": seed, "time_s": engine.t})
+    finally:
+        engine.close()
+        if twin is not None:
+            twin.close()
+    return MethodResult(spec.name, seed, engine.records, events, time.perf_counter() - wall, twin_stats)

@@ -1,0 +1,81 @@
+"""twinloop.inprocess: one method on the in-process engine (online checkpoint, then offline; detection and a
+paused physical side through the twin protocol)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from twinloop.checkpoint import load_agents
+from twinloop.inprocess import run_method
+from twinloop.methods import parse_method
+from twinloop.scenario import ScenarioError, load_scenario, parse_scenario, with_overrides
+
+torch.set_num_threads(1)  # tiny matmuls; the machine is shared
+
+
+def _grid_scenario(scale: float):
+    data = load_scenario("reference").scaled(scale).model_dump()
+    data["mobility"]["backend"] = "grid-walk"
+    data["agent"].update(hidden=32, head_hidden=16, buffer_size=64, batch_size=4, learning_starts=4)
+    return parse_scenario(data)
+
+
+def test_online_checkpoint_then_offline_from_the_next_seed(tmp_path: Path) -> None:
+    sc = _grid_scenario(0.02)  # 70 simulated seconds, up to 65 vehicles
+    with pytest.raises(ScenarioError, match="checkpoint"):
+        run_method(sc, parse_method("offline"), 1)
+    online = run_method(sc, parse_method("online"), 1, checkpoint_dir=tmp_path)
+    assert online.events == [] and online.twin == [] and online.wall_s > 0
+    agents, meta = load_agents(tmp_path / "online-seed1.msgpack")
+    assert meta["seed"] == 1 and meta["time_s"] == pytest.approx(sc.duration_s)
+    assert set(agents) == {f"veh{i:04d}" for i in range(65)}  # every vehicle ever, also those that left
+    assert max(st["updates"] for st in agents.values()) > 0
+    with pytest.raises(FileNotFoundError, match="online-seed2"):
+        run_method(sc, parse_method("offline"), 1, checkpoint_dir=tmp_path)  # seed 1 deploys seed 2's agents
+    run_method(sc, parse_method("online"), 2, checkpoint_dir=tmp_path)
+
+    offline = run_method(sc, parse_method("offline"), 1, checkpoint_dir=tmp_path)
+    assert len(offline.records) == len(online.records)  # same tasks (vehicle streams do not depend on actions)
+    assert [(r.sim_time, r.vehicle, r.demand_cycles) for r in offline.records] == \
+        [(r.sim_time, r.vehicle, r.demand_cycles) for r in online.records]
+    assert [r.action for r in offline.records] != [r.action for r in online.records]
+    again = run_method(sc, parse_method("offline"), 1, checkpoint_dir=tmp_path)
+    assert [r.action for r in again.records] == [r.action for r in offline.records]
+    reference = run_method(sc, parse_method("offline-reference"), 1, checkpoint_dir=tmp_path)
+    assert [r.task_id for r in reference.records] == [r.task_id for r in offline.records]
+    assert [r.action for r in reference.records] != [r.action for r in offline.records]  # at tau_start, not tau_min
+
+
+@pytest.mark.slow  # a 350 s grid run with twin jobs (~14 s): `make test`, not the inner loop
+def test_dt_detect_triggers_the_twin_at_the_tick_after_each_detection() -> None:
+    data = _grid_scenario(0.1).model_dump()  # 350 simulated seconds: phases at 50, 150, 250 s
+    data["detector"].update(window_s=10.0, cooldown_s=30.0, min_tasks=10)
+    sc = parse_scenario(data)
+    out = run_method(sc, parse_method("dt-detect"), 1, time_scale=0.1)
+    detected = [e for e in out.events if e["kind"] == "detected"]
+    triggers = [e for e in out.events if e["kind"] in ("trigger", "skipped")]
+    assert detected and len(triggers) == len(detected)
+    for det, trig in zip(detected, triggers, strict=True):
+        assert trig["time_s"] == pytest.approx(det["time_s"] + sc.step_s) or trig["kind"] == "skipped"
+    assert any(50.0 <= d["time_s"] < 70.0 for d in detected)  # phase 1 (more vehicles, other tasks) is seen
+    assert [e["kind"] for e in out.events].count("sync") == len(out.twin) > 0
+    again = run_method(sc, parse_method("dt-detect"), 1, time_scale=0.1)
+    assert again.events == out.events and [r.action for r in again.records] == [r.action for r in out.records]
+
+
+def test_a_paused_physical_side_takes_each_sync_at_its_triggers_tick() -> None:
+    sc = _grid_scenario(0.02)
+    runs = {mode: run_method(with_overrides(sc, {"twin.physical_while_training": mode}), parse_method("dt-k1"), 1,
+                             time_scale=0.02) for mode in ("runs", "paused")}
+    paused = [(e["kind"], e["time_s"]) for e in runs["paused"].events]
+    triggers = [t for kind, t in paused if kind == "trigger"]
+    assert triggers and paused == [(kind, t) for t in triggers for kind in ("trigger", "sync")]
+    delay = 500.0 * 0.02 / sc.twin.speedup  # T_DT scaled, over the speedup
+    ran = [(e["kind"], e["time_s"]) for e in runs["runs"].events]
+    assert ran[:2] == [("trigger", triggers[0]), ("sync", pytest.approx(triggers[0] + delay, abs=sc.step_s))]
+    first_sync = [r for r in runs["paused"].records if r.sim_time >= triggers[0]]
+    assert first_sync and [r.action for r in first_sync] != \
+        [r.action for r in runs["runs"].records if r.sim_time >= triggers[0]]  # the trained agents act at once
