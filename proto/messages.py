@@ -88,10 +88,12 @@ class Hold(Message):
 
 
 class Control(Message):
-    op: Literal["hold_at", "resume", "status", "stop", "set_temperature", "checkpoint"]  # checkpoint: at this tick's end
+    # checkpoint: at this tick's end; renew: the orchestrator's lease on the holds it arms (services.pt_simulator.lease)
+    op: Literal["hold_at", "resume", "status", "stop", "set_temperature", "checkpoint", "renew"]
     t: NonNeg | None = None  # hold_at: hold at the first tick with time >= t (before its tasks)
     hold: Hold | None = None  # hold_at: why
-    value: Positive | None = None  # set_temperature: every agent acts at this temperature from now on
+    value: Positive | None = None  # set_temperature: every agent acts at this temperature from now on; renew: the
+    # lease's seconds from now
 
 
 class ControlReply(Message):
@@ -112,6 +114,7 @@ class ControlReply(Message):
     rsu_resyncs: int = 0  # offload replies whose backlog differed from the PT's mirror (never expected)
     rsu_restores: int = 0  # RSUs given their queue again after the start (failed a request, or restarted)
     incarnation: Incarnation = 0  # resumes of this run's PT from its checkpoint
+    holds_lapsed: int = Field(0, ge=0)  # holds the PT went on from because the orchestrator's lease lapsed
     rejected_payloads: dict[str, int] = {}  # the PT's own count of refused requests and replies, per key
     error: str = ""
 

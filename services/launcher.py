@@ -72,6 +72,7 @@ class StackConfig:
     rsu_restart_s: float | None = None  # how long the PT waits for a failed RSU to be back (its default when None)
     twin_agent_window: int | None = None  # agent states the twin keeps in flight (its default when None)
     method: str = "online"  # the orchestrator's (twinloop.methods: dt-k1, dt-detect, ...; online: REST triggers only)
+    orchestrator_args: tuple[str, ...] = ()  # more of its flags (a lease, a fault point)
     train_deadline_s: float | None = None  # the orchestrator's default when None
     out_dir: str | None = None
     twin: bool = True
@@ -237,7 +238,7 @@ class Stack:
             twin_args = [] if c.twin_agent_window is None else ["--agent-window", str(c.twin_agent_window)]
             self._spawn("twin", "services.digital_twin", *twin_args)
         if c.orchestrator:
-            o_args = ["--port", str(c.port), "--method", c.method]
+            o_args = ["--port", str(c.port), "--method", c.method, *c.orchestrator_args]
             if c.train_deadline_s is not None:
                 o_args += ["--train-deadline", str(c.train_deadline_s)]
             if c.out_dir:
@@ -302,6 +303,10 @@ def _signal_group(proc: subprocess.Popen, sig: int) -> None:
         os.killpg(proc.pid, sig)  # the child and anything it started (the twin's workers)
 
 
+RESTARTED_ON_FAILURE = ("orchestrator",)  # it exits non-zero when its controller dies; it takes the run up again
+MAX_RESTARTS = 5
+
+
 def _twin_method(name: str) -> MethodSpec:
     """A method `twinloop up` can run (argparse type: a bad name is a usage error)."""
     try:
@@ -333,10 +338,17 @@ def _up(args: argparse.Namespace) -> int:
     stack.start()
     print(f"TwinLoop is up: REST http://127.0.0.1:{args.port} (docs at /docs), Zenoh {stack.endpoint}, "
           f"deployment {args.deployment}, {stack.n_hosts} vehicle host(s), clock {args.clock}", flush=True)
+    restarts = dict.fromkeys(RESTARTED_ON_FAILURE, 0)
     try:
         while not stopping["now"]:
             dead = [n for n, ok in stack.alive().items() if not ok]
-            if dead:
+            again = [n for n in dead if n in restarts and stack.procs[n].returncode != 0 and restarts[n] < MAX_RESTARTS]
+            for name in again:  # as compose's `restart: on-failure` does
+                restarts[name] += 1
+                print(f"{name} exited with {stack.procs[name].returncode}: started again "
+                      f"({restarts[name]} of {MAX_RESTARTS})", file=sys.stderr)
+                stack.restart(name)
+            if dead := [n for n in dead if n not in again]:
                 print(f"process(es) exited: {', '.join(dead)}; stopping", file=sys.stderr)
                 break
             time.sleep(0.5)

@@ -145,6 +145,10 @@ class RunEnded(Exception):
     """The run ended before a job could sync."""
 
 
+class InjectedFault(Exception):
+    """The controller's deterministic fault point (`fault_at_hold`) was reached."""
+
+
 # ---- settings -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class OrchestratorSettings:
@@ -158,9 +162,13 @@ class OrchestratorSettings:
     deployment: str = "default"
     log_level: str = "INFO"
     log_format: str = "text"
-    pt_timeout_s: float = 30.0  # one pt/control query
+    pt_timeout_s: float = 20.0  # one pt/control query (shorter than the lease: a resume in flight lands in its hold)
+    lease_s: float = 30.0  # a hold this orchestrator armed lasts while this lease does (services.pt_simulator.lease)
+    lease_renew_s: float = 1.0  # how often its controller renews the lease (a lease spans several renewals)
+    fault_at_hold: int = 0  # a deterministic fault point for tests: the controller dies at its n-th hold (0: never)
     twin_timeout_s: float = 120.0  # one twin/* query (a snapshot reads every agent)
     twin_wait_s: float = 120.0  # the twin must be up this soon before the run starts
+    pt_wait_s: float = 120.0  # the PT must answer its first control query this soon (it may still be starting)
     rsu_count_timeout_s: float = 2.0  # the liveliness query behind /api/v1/status's RSU count
     pt_alive_timeout_s: float = 2.0  # the liveliness query that confirms a PT gone before it is declared lost
     twin_gone_grace_s: float = 2.0  # a twin call gives up once the twin's token has been gone this long
@@ -177,6 +185,20 @@ class OrchestratorSettings:
     allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES  # Host headers answered (DNS rebinding gets 400)
     pt_lost_after_s: float = 15.0  # the PT's token gone this long (a router restart brings it back sooner): lost;
     # where the orchestrator is on another site than the PT, a cut link looks the same: set it longer there
+
+    def check(self) -> None:
+        """The relations between the timeouts (ValueError naming the first one broken)."""
+        if not self.lease_s >= 3 * self.lease_renew_s > 0:
+            raise ValueError(f"the lease ({self.lease_s:g} s) must span at least three renewals "
+                             f"({self.lease_renew_s:g} s each)")
+        if not 0 < self.pt_timeout_s < self.lease_s:
+            raise ValueError(f"a pt/control query's timeout ({self.pt_timeout_s:g} s) must be shorter than the lease "
+                             f"({self.lease_s:g} s) on the hold it may resume")
+        if not 0 < self.status_pt_timeout_s <= self.pt_timeout_s:
+            raise ValueError(f"the status thread's PT timeout ({self.status_pt_timeout_s:g} s) must be positive and at "
+                             f"most a pt/control query's ({self.pt_timeout_s:g} s)")
+        if self.max_queued_jobs < 1 or self.fault_at_hold < 0:
+            raise ValueError("max_queued_jobs must be >= 1 and fault_at_hold >= 0")
 
     @classmethod
     def parse(cls, argv: list[str] | None = None) -> OrchestratorSettings:
@@ -195,6 +217,12 @@ class OrchestratorSettings:
         p.add_argument("--port", type=int, default=cls.port, help="REST port")
         p.add_argument("--out", default=None, help="write the run's outputs here when it ends (run.json last)")
         p.add_argument("--pt-timeout", type=float, default=cls.pt_timeout_s, metavar="S")
+        p.add_argument("--lease", type=float, default=cls.lease_s, metavar="S",
+                       help="a hold this orchestrator armed lasts this long past its last renewal (default %(default)s)")
+        p.add_argument("--lease-renew", type=float, default=cls.lease_renew_s, metavar="S",
+                       help="how often the controller renews the lease (default %(default)s)")
+        p.add_argument("--fault-at-hold", type=int, default=0, metavar="N",
+                       help="fault injection for tests: the controller dies at its N-th hold (default: never)")
         p.add_argument("--twin-timeout", type=float, default=cls.twin_timeout_s, metavar="S")
         p.add_argument("--twin-wait", type=float, default=cls.twin_wait_s, metavar="S",
                        help="how long to wait for the twin before the run")
@@ -225,11 +253,17 @@ class OrchestratorSettings:
             p.error(f"--host {a.host} reaches beyond loopback: set a REST token (TWINLOOP_REST_TOKEN, or "
                     "--rest-token-file / TWINLOOP_REST_TOKEN_FILE)")
         extra = a.allowed_host or [h for h in os.environ.get("TWINLOOP_ALLOWED_HOSTS", "").split(",") if h.strip()]
-        return cls(method=method.name, host=a.host, port=a.port,
+        settings = cls(method=method.name, host=a.host, port=a.port,
                    out=Path(a.out) if a.out else None, connect=a.connect, deployment=a.deployment,
                    log_level=a.log_level, log_format=a.log_format, pt_timeout_s=a.pt_timeout, twin_timeout_s=a.twin_timeout,
                    twin_wait_s=a.twin_wait, sync_poll_s=a.sync_poll, train_deadline_s=a.train_deadline,
-                   pt_lost_after_s=a.pt_lost_after, rest_token=token, allowed_hosts=(*LOOPBACK_NAMES, *(h.strip() for h in extra)))
+                   pt_lost_after_s=a.pt_lost_after, rest_token=token, allowed_hosts=(*LOOPBACK_NAMES, *(h.strip() for h in extra)),
+                   lease_s=a.lease, lease_renew_s=a.lease_renew, fault_at_hold=a.fault_at_hold)
+        try:
+            settings.check()
+        except ValueError as exc:
+            p.error(str(exc))
+        return settings
 
 
 # ---- the Zenoh side -----------------------------------------------------------------------------
@@ -314,6 +348,7 @@ class BusView:
 # ---- the controller -----------------------------------------------------------------------------
 class Orchestrator:
     def __init__(self, link: Link, info: RunInfo, settings: OrchestratorSettings):
+        settings.check()
         self.link, self.keys, self.settings = link, link.keys, settings
         self.info = info
         self.sc = Scenario.model_validate(info.scenario)
@@ -356,6 +391,9 @@ class Orchestrator:
         self.incomplete: str | None = None  # why the run ended before its end, if it did
         self.outputs_written = False
         self.controller_error: str | None = None  # set if the controller loop died: the process is not live
+        self.on_controller_death: Callable[[], None] = lambda: None  # main: stop serving, exit non-zero
+        self.holds_seen = 0  # holds taken from the queue (the fault point counts them)
+        self._lease_failing = False  # the last renewal failed (logged once per streak)
         self.bus_view: BusView | None = None  # what /api/v1/status shows of the PT, twin and RSUs (status thread)
         self._write_lock = threading.Lock()
 
@@ -399,9 +437,13 @@ class Orchestrator:
         except ProtoError as exc:
             self.link.rejects.reject(self.keys.pt_held, str(exc))
             return
-        # not a hold of the PT's history that is over already; a resumed PT's holds are new whatever their tick
-        if held.tick > self.held_through or any(h.kind == "resume" for h in held.holds):
+        if not self._over(held):
             self.held.put(held)
+
+    def _over(self, held: Held) -> bool:
+        """A hold of the PT's history that is over already (a predecessor's, or one the PT has gone past); a resumed
+        PT's holds are new whatever their tick."""
+        return held.tick <= self.held_through and not any(h.kind == "resume" for h in held.holds)
 
     def on_done(self, payload: bytes) -> None:
         try:
@@ -539,7 +581,8 @@ class Orchestrator:
     # ---- the controller loop --------------------------------------------------------------------
     def run(self, wait_for_twin: Callable[[], object] = lambda: None) -> None:
         """The controller: wait for the twin, start the run, then step until stopped. It never ends quietly: if
-        anything escapes it, `controller_error` says what, and /healthz answers 503 from then on."""
+        anything escapes it, `controller_error` says what, /healthz answers 503, and the process exits non-zero
+        (compose and `twinloop up` start it again; the PT's hold ends by its lease, which nobody renews now)."""
         try:
             wait_for_twin()
             self.start()
@@ -547,7 +590,38 @@ class Orchestrator:
                 self.step()
         except Exception as exc:
             self.controller_error = repr(exc)
-            log.exception("the controller stopped")
+            log.exception("the controller stopped: the orchestrator exits")
+            self.stop.set()
+            self.on_controller_death()
+
+    def renew_lease(self) -> None:
+        """Renew the lease on the holds this orchestrator arms (bounded by pt_timeout_s; raises on failure)."""
+        self.link.pt(Control(op="renew", value=self.settings.lease_s))
+
+    def _first_renewal(self) -> None:
+        """The lease's first renewal, asked again while the PT is still starting (up to pt_wait_s)."""
+        deadline = time.monotonic() + self.settings.pt_wait_s
+        while True:
+            try:
+                self.renew_lease()
+                return
+            except RemoteError:
+                if time.monotonic() > deadline or self.stop.wait(self.settings.lease_renew_s):
+                    raise
+
+    def keep_lease(self, controller: threading.Thread) -> None:
+        """The lease thread: renew every lease_renew_s while the controller lives (a dead one renews nothing)."""
+        while not self.stop.is_set() and controller.is_alive():
+            try:
+                self.renew_lease()
+                if self._lease_failing:
+                    log.warning("the lease is renewed again")
+                self._lease_failing = False
+            except Exception as exc:
+                if not self._lease_failing:
+                    log.warning("renewing the lease failed (asked again every %g s): %s", self.settings.lease_renew_s, exc)
+                self._lease_failing = True
+            self.stop.wait(self.settings.lease_renew_s)
 
     def refresh_status(self) -> None:
         """Ask the PT, the twin and the RSUs' tokens what /api/v1/status shows (the status thread, every
@@ -597,6 +671,7 @@ class Orchestrator:
         """Arm the scheduled holds still ahead of the PT's clock, then let the run start (the PT starts held, so
         they precede tick 1). A restarted orchestrator first settles the jobs its predecessor left open and
         never arms a hold in the past (it would trigger at the wrong time)."""
+        self._first_renewal()  # before any hold is armed: the lease covers them from the first
         now = self.link.pt(Control(op="status"))
         self._settle_inherited_jobs()
         past = [t for t in self.schedule.pending_triggers if t <= now.t]
@@ -614,6 +689,8 @@ class Orchestrator:
             self.started = True
             self.held_through = max(self.held_through, now.tick)
             self.link.pt(Control(op="resume"))
+        else:  # a hold of the tick it is in is over (or, at tick 0, the start hold still to come)
+            self.held_through = max(self.held_through, now.tick - 1)
 
     def _settle_inherited_jobs(self) -> None:
         """Jobs a predecessor left unfinished cannot be taken up (their holds and the twin's schedule went with
@@ -631,7 +708,12 @@ class Orchestrator:
             held = self.held.get(timeout=self.settings.sync_poll_s)
         except queue.Empty:
             held = None
+        if held is not None and self._over(held):  # taken from the history before start() knew the PT's tick
+            return
         if held is not None:
+            self.holds_seen += 1
+            if self.holds_seen == self.settings.fault_at_hold:
+                raise InjectedFault(f"the fault point at hold {self.holds_seen} (t = {held.t:g} s)")
             self.resume_owed = None  # a newer hold: the PT left the one it was owed a resume for
             try:
                 self.handle_hold(held)
@@ -786,9 +868,9 @@ class Orchestrator:
             self.resume_owed, self._resume_asked_at = held, time.monotonic()
 
     def _resume_again(self, owed: Held) -> None:
-        """Ask again for the resume that did not reach the PT (a link cut in the hold; nothing else would ever
-        end a hold whose asker the PT still hears), once the PT answers that it is still in that hold: after a
-        cut of 30 s it has gone on by itself, and a resume it got then would end its next hold."""
+        """Ask again for the resume that did not reach the PT (a link cut in the hold), once the PT answers that it
+        is still in that hold: after a cut longer than the lease it has gone on by itself, and a resume it got then
+        would end its next hold."""
         if time.monotonic() - self._resume_asked_at < self.settings.resume_retry_s:
             return
         self._resume_asked_at = time.monotonic()
@@ -1010,7 +1092,7 @@ def main(argv: list[str] | None = None) -> int:
         svc.subscribe(key, lambda sample, callback=callback: callback(sample.payload.to_bytes()), history=history)
     svc.watch_alive(keys.alive("pt", "pt"), orch.on_pt_alive)
     svc.watch_alive(keys.alive("twin", "twin"), link.on_twin_alive)
-    svc.token(keys.alive("orchestrator", "orchestrator"))  # a hold it armed outlasts it only orchestrator_gone_s
+    svc.token(keys.alive("orchestrator", "orchestrator"))  # who is up (healthchecks, the dashboard's peers)
     # the dashboard's: droppable monitoring, no history
     svc.subscribe(keys.pt_fleet, lambda sample: orch.on_fleet(sample.payload.to_bytes()))
     svc.subscribe(keys.twin_progress, lambda sample: orch.on_twin_progress(sample.payload.to_bytes()))
@@ -1021,7 +1103,10 @@ def main(argv: list[str] | None = None) -> int:
 
     server = uvicorn.Server(uvicorn.Config(make_app(orch), host=settings.host, port=settings.port,
                                            log_level="warning", timeout_graceful_shutdown=settings.shutdown_grace_s))
-    threading.Thread(target=orch.run, args=(wait_for_twin,), name="controller", daemon=True).start()
+    controller = threading.Thread(target=orch.run, args=(wait_for_twin,), name="controller", daemon=True)
+    orch.on_controller_death = lambda: setattr(server, "should_exit", True)
+    controller.start()
+    threading.Thread(target=orch.keep_lease, args=(controller,), name="lease", daemon=True).start()
     threading.Thread(target=orch.refresh_status_until_stopped, name="status", daemon=True).start()
     server.run()  # handles SIGTERM/SIGINT itself
     orch.stop.set()
@@ -1030,4 +1115,4 @@ def main(argv: list[str] | None = None) -> int:
         orch.write_outputs()
     orch.ledger.close()
     svc.close()
-    return 0
+    return 1 if orch.controller_error is not None else 0

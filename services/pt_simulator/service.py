@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import queue
 import threading
 import time
@@ -74,6 +73,7 @@ from services.pt_simulator.checkpoint import (
     remove_checkpoint,
     write_checkpoint,
 )
+from services.pt_simulator.lease import HoldLease
 from services.pt_simulator.placement import Placement, PlacementSettings
 from services.pt_simulator.sides import SideTimeouts, Stopping, ZenohAgents, ZenohHosts, ZenohServers
 from twinloop.checkpoint import load_agents
@@ -107,11 +107,6 @@ class PtSettings:
     backup_every_s: float = 0.0
     backup_timeout_s: float = 10.0  # a backup's replies: a vehicle moved meanwhile never answers
     agent_state_timeout_s: float = 60.0  # fetching one agent's state for the checkpoint
-    # a hold the orchestrator armed ends by itself once the orchestrator's token has been gone this long, or no
-    # control or snapshot query has come this long (it died, or a cut link parts its site from the PT's, where the
-    # PT's router may keep its token: measured): the edge runs on. Its status thread asks every 0.5 s; a router
-    # restart brings the token back sooner
-    orchestrator_gone_s: float = 30.0
     metrics_history_ticks: int = 7200  # tick metrics kept for a restarted orchestrator (an hour at 0.5 s ticks)
     fleet_period_s: float = 0.2  # wall seconds between two pt/fleet publications (the dashboard's map)
     timings: str | None = None
@@ -160,8 +155,8 @@ class PhysicalTwin:
         self.control: queue.Queue = queue.Queue()
         self.holds: list[tuple[float, Hold]] = []  # (time, why), in time order, then arming order
         self.held = False
-        self.orchestrator_gone_at: float | None = None  # time.monotonic() when its token went; None: there or unseen
-        self.asked_at = -math.inf  # time.monotonic() of the last control or snapshot query taken
+        self.lease = HoldLease()  # the orchestrator's, on the holds it arms (services.pt_simulator.lease)
+        self.holds_lapsed = 0  # holds gone on from because that lease lapsed
         self.done = False
         self.incomplete: str | None = None  # why the run ended before its end (an RSU lost, a tick unanswered)
         self.run_wall_s = 0.0
@@ -266,6 +261,7 @@ class PhysicalTwin:
                             late_decisions=self.agents.late_decisions, lost_states=p.lost_states,
                             restored_states=p.restored_states, moved_vehicles=p.moved, rsu_resyncs=self.loop.resyncs,
                             rsu_restores=self.servers.restores, incarnation=self.incarnation,
+                            holds_lapsed=self.holds_lapsed,
                             rejected_payloads=dict(self.svc.rejects.counts), error=error)
 
     def _apply_control(self, msg: Control) -> bool:
@@ -275,6 +271,10 @@ class PhysicalTwin:
                 raise ValueError("hold_at needs t and hold")
             self.holds.append((msg.t, msg.hold))
             self.holds.sort(key=lambda h: h[0])  # stable: holds at one time stay in arming order
+        elif msg.op == "renew":
+            if msg.value is None:
+                raise ValueError("renew needs value (the lease's seconds)")
+            self.lease.renew(time.monotonic(), msg.value)
         elif msg.op == "set_temperature":
             if msg.value is None:
                 raise ValueError("set_temperature needs value")
@@ -293,7 +293,6 @@ class PhysicalTwin:
                 query = self.control.get_nowait()
             except queue.Empty:
                 return resumed
-            self.asked_at = time.monotonic()
             try:
                 if str(query.key_expr) == self.keys.pt_snapshot:
                     query.reply(query.key_expr, encode(self._snapshot()))
@@ -320,39 +319,19 @@ class PhysicalTwin:
         self._checkpoint_asked = self.world.tick > 0 and any(h.kind != "resume" for h in holds)
         self.held_pub.put(encode(Held(run_id=self.info.run_id, tick=self.world.tick, t=self.world.t, holds=holds,
                                       incarnation=self.incarnation)))
-        held_at = time.monotonic()
         while not self.svc.stop.is_set():
             self.svc.beat()  # held is progress too: the orchestrator or the twin decides when it ends
             if self._handle_controls():
                 break
-            if why := self._holder_gone(holds, held_at):
+            if why := self.lease.ends(holds, time.monotonic()):
                 log.warning("%s: the hold at t = %g s (%s) ends without it", why, self.world.t,
                             ", ".join(h.kind for h in holds))
+                self.holds_lapsed += 1
                 break
             self.servers.restore_restarted()  # the twin's snapshot reads the RSUs while held
             self.placement.apply_host_changes(rebalance=False)
             time.sleep(0.002)
         self.held = False
-
-    def on_orchestrator_token(self, alive: bool) -> None:
-        """The orchestrator's liveliness token came or went (Zenoh callback)."""
-        self.orchestrator_gone_at = None if alive else time.monotonic()
-
-    def _holder_gone(self, holds: list[Hold], held_at: float) -> str:
-        """Why holds the orchestrator armed (triggers, syncs), held since `held_at`, end without it ("" while they
-        do not): its token has been gone orchestrator_gone_s, or nobody has asked the PT anything for as long (its
-        status thread asks every 0.5 s; across a cut link the PT's router may keep its token). The PT goes on by
-        itself and the job fails where the orchestrator is. A start or a resume hold waits for it (the run starts,
-        or a resumed PT is taken up, only with it)."""
-        if not all(h.kind in ("scheduled", "trigger", "sync", "observe") for h in holds):
-            return ""
-        now, bound = time.monotonic(), self.settings.orchestrator_gone_s
-        gone = self.orchestrator_gone_at
-        if gone is not None and now - gone >= bound:
-            return f"the orchestrator's token has been gone {bound:g} s"
-        if now - max(self.asked_at, held_at) >= bound:
-            return f"no control or snapshot query for {bound:g} s"
-        return ""
 
     def _snapshot(self) -> WorldSnapshot:
         s = self.world.snapshot()
@@ -606,7 +585,6 @@ def main(argv: list[str] | None = None) -> int:
     svc.watch_claims("rsu")
     svc.session.liveliness().declare_subscriber(svc.keys.alive_all("host"), pt.on_host_token, history=True)
     svc.token(svc.keys.alive("pt", "pt"))
-    svc.watch_alive(svc.keys.alive("orchestrator", "orchestrator"), pt.on_orchestrator_token)
     svc.ready(heartbeat=False)  # its tick loop beats (services.common.Service.beat)
     try:
         if checkpoint is not None and not resume(pt, checkpoint, configured):

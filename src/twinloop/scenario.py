@@ -193,7 +193,7 @@ class DetectorThresholds(_Strict):
 
 
 class DetectorConfig(_Strict):
-    """The orchestrator's change detector (`--mode detect`): windows of the observed task streams only."""
+    """The change detector of `dt-detect` (both engines): windows of the observed task streams only."""
 
     window_s: float = Field(
         50.0, gt=0, description="simulated seconds summarised per window (a time scale leaves it as it is)"

@@ -21,7 +21,7 @@ from helpers import METRIC_FAMILIES, http, manual_stack, status, wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
 from proto import decode, decode_agent_blob
-from proto.messages import Held, TwinStatus
+from proto.messages import Control, ControlReply, Held, TwinStatus
 from services.common import Credentials, Service
 from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
@@ -356,21 +356,33 @@ def test_a_twin_killed_during_a_sync_fails_its_job_and_the_run_goes_on(tmp_path:
     assert processes_of(dep) == []
 
 
-def test_a_restarted_orchestrator_recovers_every_task_published_while_it_was_down(tmp_path: Path) -> None:
-    """SIGKILL the orchestrator mid-run (lockstep, seeded Random) and start it again 5 s later on the same
-    output directory: it takes up its ledger and gets the ticks it missed from the PT's metrics history, so the
-    run's tasks.csv holds every task, bit for bit as the in-process engine's, none twice."""
-    dep, scale = "it-orch-kill", 0.05
-    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=6)
+def test_an_orchestrator_whose_controller_dies_exits_the_hold_ends_by_its_lease_and_a_restart_recovers_every_task(
+        tmp_path: Path) -> None:
+    """The orchestrator's controller dies at a REST job's trigger hold (a fault point, lockstep, seeded Random): the
+    process exits non-zero; the PT, asked for its status all along (which renews nothing), goes on once the lease
+    (4 s) lapses; the orchestrator started again on the same output directory fails the job, takes up its ledger
+    and gets the ticks it missed from the PT's metrics history, so tasks.csv holds every task, bit for bit as the
+    in-process engine's, none twice."""
+    dep, scale = "it-orch-dies", 0.05
+    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=6, orchestrator_args=(
+        "--fault-at-hold", "1", "--lease", "4", "--lease-renew", "0.5", "--pt-timeout", "3"))
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
-        stack.kill("orchestrator")
-        time.sleep(5)
+        job = trigger(port, 5.0, "the controller dies at its hold")
+        assert wait_for(lambda: stack.procs["orchestrator"].poll(), 60, "the orchestrator to exit") == 1
+        probe = Service("probe", stack.endpoint, dep, stack.credentials("orchestrator"))
+        try:  # a status thread that lives on: it asks, and the hold still ends
+            ask = lambda: probe.request(probe.keys.pt_control, Control(op="status"), ControlReply, timeout=5)[0]  # noqa: E731
+            lapsed = wait_for(lambda: (now := ask()).holds_lapsed == 1 and not now.held and now, 60, "the lease to lapse",
+                              step=0.2)
+        finally:
+            probe.close()
         stack.restart("orchestrator")
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
     meta = json.loads((tmp_path / "out" / "run.json").read_text())
     ledger = meta["ledger"]
-    assert meta["incomplete"] is None and meta["replayed_ticks"] > 10
+    assert lapsed.t > 20 and meta["incomplete"] is None and meta["replayed_ticks"] > 0 and meta["pt"]["holds_lapsed"] == 1
+    assert next(j for j in meta["jobs"] if j["job_id"] == job)["state"] == "failed"
     assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
     assert_random_run_equals_inprocess(tmp_path / "out", 6, scale)
     assert processes_of(dep) == []

@@ -1,6 +1,6 @@
 # A world that no trigger schedule can know: the reference's settings, its warm-up, then one long phase with
 # phase 1's load, during which single RSUs fail at random times (drawn per seed). Not in the paper: it is where
-# the orchestrator's change detector (`dt-detect`, `--mode detect`) is compared with fixed schedules (issue 11).
+# the orchestrator's change detector (`dt-detect`) is compared with fixed schedules (issue 11).
 name: outages
 description: >-
   The reference scenario's servers, channel, agent and twin; warm-up as in the reference, then 3000 s of phase
@@ -65,7 +65,7 @@ twin:
     - {name: slight_traffic, speed: 0.95, demand: 1.05}
     - {name: compute_surge, data: 1.05}
     - {name: baseline}
-detector:   # --mode detect: relative change of a window's feature against the reference window that fires
+detector:   # dt-detect: relative change of a window's feature against the reference window that fires
   window_s: 50.0
   thresholds: {demand: 0.12, data: 0.2, arrival_rate: 0.12, capacity: 0.03, vehicles: 0.08, latency: 1.0}
   cooldown_s: 100.0

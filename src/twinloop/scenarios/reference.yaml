@@ -74,7 +74,7 @@ twin:
     - {name: slight_traffic, speed: 0.95, demand: 1.05}
     - {name: compute_surge, data: 1.05}
     - {name: baseline}
-detector:   # --mode detect: relative change of a window's feature against the reference window that fires
+detector:   # dt-detect: relative change of a window's feature against the reference window that fires
   window_s: 50.0
   thresholds: {demand: 0.12, data: 0.2, arrival_rate: 0.12, capacity: 0.05, vehicles: 0.08, latency: 1.0}
   cooldown_s: 100.0

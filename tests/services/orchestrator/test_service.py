@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import threading
 import time
 
 import hypothesis
@@ -61,10 +62,14 @@ class FakeLink:
         self.after_train = "trained"  # the state twin/status reports once a job trains
         self.failing: set[str] = set()  # pt ops / twin ops that raise
         self.pt_token = True  # whether a liveliness query finds the PT's token
+        self.renewals: list[float] = []  # the lease's, apart from the other controls
 
     def pt(self, msg: Control, timeout_s: float | None = None) -> ControlReply:
         if msg.op in self.failing:
             raise RemoteError(f"pt {msg.op} failed")
+        if msg.op == "renew":
+            self.renewals.append(msg.value)
+            return self.now
         self.controls.append(msg)
         if msg.op == "resume":
             self.now = self.now.model_copy(update={"held": False})
@@ -639,7 +644,7 @@ def test_settings_keep_every_flag_the_launcher_passes(monkeypatch) -> None:
                                     "0.0.0.0", "--connect", "tcp/h:1", "--deployment", "d1", "--twin-timeout", "5",
                                     "--train-deadline", "60"])
     assert (s.port, s.method, str(s.out), s.host) == (9000, "dt-multi-k2-250", "/tmp/x", "0.0.0.0")
-    assert (s.connect, s.deployment, s.twin_timeout_s, s.pt_timeout_s) == ("tcp/h:1", "d1", 5.0, 30.0)
+    assert (s.connect, s.deployment, s.twin_timeout_s, s.pt_timeout_s) == ("tcp/h:1", "d1", 5.0, 20.0)
     assert s.train_deadline_s == 60.0 and s.rest_token == "a-token-of-enough-length"
     monkeypatch.delenv("TWINLOOP_REST_TOKEN")
     base = OrchestratorSettings.parse([])  # the environment may set the common three
@@ -651,6 +656,56 @@ def test_settings_keep_every_flag_the_launcher_passes(monkeypatch) -> None:
                 ["--pt-lost-after", "0"]):
         with pytest.raises(SystemExit):
             OrchestratorSettings.parse(bad)
+
+
+def test_settings_check_the_relations_between_their_timeouts() -> None:
+    OrchestratorSettings().check()  # the defaults hold
+    for bad, broken in (({"lease_s": 2.0, "lease_renew_s": 1.0}, "three renewals"),
+                        ({"pt_timeout_s": 30.0, "lease_s": 30.0}, "shorter than the lease"),
+                        ({"status_pt_timeout_s": 25.0}, "status thread"),
+                        ({"fault_at_hold": -1}, "fault_at_hold")):
+        with pytest.raises(ValueError, match=broken):
+            OrchestratorSettings(**bad).check()
+    with pytest.raises(SystemExit):
+        OrchestratorSettings.parse(["--lease", "2"])  # a flag that breaks one: a usage error
+
+
+def test_the_lease_is_renewed_before_any_hold_and_only_while_the_controller_lives(sc) -> None:
+    orch, link = _orch(sc, method="dt-k1", lease_renew_s=0.01, lease_s=1.0, pt_timeout_s=0.5, status_pt_timeout_s=0.5)
+    orch.start()
+    assert link.renewals == [1.0] and link.ops()[0] == "status"  # renewed before the first hold_at
+    controller = threading.Thread(target=orch.stop.wait, args=(0.2,))
+    controller.start()
+    orch.keep_lease(controller)  # returns once the controller is gone
+    assert not controller.is_alive() and len(link.renewals) > 3
+    link.failing.add("renew")
+    orch.keep_lease(threading.Thread())  # never started: not alive, so nothing is renewed
+    assert "status" not in [c.op for c in link.controls[1:]]  # the lease thread asks nothing else
+
+
+def test_a_hold_of_the_history_the_pt_has_gone_past_is_not_handled(sc) -> None:
+    """A restarted orchestrator gets the PT's last hold from its history, before start() knows the PT's tick: a
+    hold the PT has gone past (its lease lapsed) is neither resumed nor counted; a new one is handled."""
+    orch, link = _orch(sc, method="online")
+    link.now = ControlReply(ok=True, tick=40, t=20.0, held=False)
+    orch.on_held(encode(Held(run_id="run-1", tick=30, t=15.0, holds=[Hold(kind="trigger", job_id="gone")])))
+    orch.start()
+    orch.step()
+    assert "resume" not in link.ops() and orch.held.empty() and not link.rejects.counts
+    orch.on_held(encode(Held(run_id="run-1", tick=41, t=20.5, holds=[Hold(kind="trigger", job_id="gone")])))
+    orch.step()
+    assert link.ops()[-1] == "resume" and sum(link.rejects.counts.values()) == 1  # its job is unknown: counted
+
+
+def test_a_controller_that_dies_at_its_fault_point_stops_the_process(sc) -> None:
+    orch, link = _orch(sc, method="dt-k1", fault_at_hold=1)
+    died = threading.Event()
+    orch.on_controller_death = died.set
+    t0 = sc.trigger_times(1)[0]
+    orch.on_held(encode(Held(run_id="run-1", tick=21, t=t0, holds=[Hold(kind="scheduled")])))  # the PT: at its start
+    orch.run()  # returns: the injected fault escaped the loop
+    assert died.is_set() and orch.stop.is_set() and "fault point at hold 1" in orch.controller_error
+    assert link.ops().count("resume") == 1  # start()'s: the trigger's hold is left to its lease
 
 
 # ---- REST ---------------------------------------------------------------------------------------

@@ -4,7 +4,6 @@ core's: tests/core/test_tick.py; the PT on the bus: tests/services/test_stack.py
 from __future__ import annotations
 
 import json
-import math
 import threading
 from types import SimpleNamespace
 
@@ -14,13 +13,14 @@ import zenoh
 from proto import decode
 from proto.messages import Control, Done, Hold, RunInfo
 from services.pt_simulator.checkpoint import PtCheckpoint, checkpoint_path, read_checkpoint, write_checkpoint
+from services.pt_simulator.lease import HoldLease
 from services.pt_simulator.service import PhysicalTwin, PtSettings, main, parse_args, resume
 from twinloop.tick import TickTiming
 from twinloop.world import ResumeError, WorldState
 
 
 def _pt() -> SimpleNamespace:
-    return SimpleNamespace(holds=[], loop=SimpleNamespace(temperature=None),
+    return SimpleNamespace(holds=[], loop=SimpleNamespace(temperature=None), lease=HoldLease(),
                            svc=SimpleNamespace(stop=threading.Event()))
 
 
@@ -70,44 +70,9 @@ def test_control_requests() -> None:
     assert PhysicalTwin._apply_control(pt, Control(op="resume"))
     assert not PhysicalTwin._apply_control(pt, Control(op="status"))
     assert PhysicalTwin._apply_control(pt, Control(op="stop")) and pt.svc.stop.is_set()
-
-
-def test_a_hold_the_orchestrator_armed_outlives_it_only_so_long(monkeypatch) -> None:
-    pt = SimpleNamespace(orchestrator_gone_at=None, asked_at=-math.inf, settings=PtSettings(orchestrator_gone_s=30.0))
-    now = [1000.0]
-    monkeypatch.setattr("services.pt_simulator.service.time.monotonic", lambda: now[0])
-    trigger, sync, start = Hold(kind="trigger", job_id="j"), Hold(kind="sync", job_id="j"), Hold(kind="start")
-
-    def gone(holds: list[Hold]) -> str:
-        pt.asked_at = now[0]  # the orchestrator's status thread asks on: only the token tells
-        return PhysicalTwin._holder_gone(pt, holds, held_at=now[0])
-
-    assert gone([trigger]) == ""  # never seen gone
-    PhysicalTwin.on_orchestrator_token(pt, False)
-    now[0] += 29.0
-    assert gone([trigger]) == ""  # a router restart brings it back sooner
-    now[0] += 1.0
-    assert gone([trigger]) == gone([sync, trigger]) == "the orchestrator's token has been gone 30 s"
-    assert gone([start]) == gone([Hold(kind="resume")]) == ""
-    assert gone([start, trigger]) == ""  # the run starts only with its orchestrator
-    PhysicalTwin.on_orchestrator_token(pt, True)
-    assert gone([trigger]) == ""
-
-
-def test_a_hold_nobody_asks_about_ends_though_the_orchestrators_token_stays(monkeypatch) -> None:
-    """Measured across a cut link: the PT's router kept the orchestrator's token; no query came any more."""
-    pt = SimpleNamespace(orchestrator_gone_at=None, asked_at=-math.inf, settings=PtSettings(orchestrator_gone_s=30.0))
-    now = [1000.0]
-    monkeypatch.setattr("services.pt_simulator.service.time.monotonic", lambda: now[0])
-    trigger, start, held_at = Hold(kind="trigger", job_id="j"), Hold(kind="start"), now[0]
-    now[0] += 29.0
-    assert PhysicalTwin._holder_gone(pt, [trigger], held_at) == ""  # counted from the hold, not from the last query
-    pt.asked_at = now[0]
-    now[0] += 29.0
-    assert PhysicalTwin._holder_gone(pt, [trigger], held_at) == ""  # asked 29 s ago
-    now[0] += 1.0
-    assert PhysicalTwin._holder_gone(pt, [trigger], held_at) == "no control or snapshot query for 30 s"
-    assert PhysicalTwin._holder_gone(pt, [start], held_at) == ""  # the run starts only with its orchestrator
+    with pytest.raises(ValueError, match="renew needs value"):
+        PhysicalTwin._apply_control(pt, Control(op="renew"))
+    assert not PhysicalTwin._apply_control(pt, Control(op="renew", value=30.0)) and pt.lease.until > 0
 
 
 def test_timings_carry_learners_and_how_late_each_tick_ended(tmp_path) -> None:
