@@ -1006,6 +1006,7 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
                 return replies[0] if replies else None
 
             wait_for(lambda: (s := pt("status")) and s.hosts == ["fake"], 90, "the fake host at the PT")
+            pt("renew", value=600.0)  # the lease on the holds it arms (the orchestrator's controller renews it)
             pt("hold_at", t=20.0, hold=Hold(kind="scheduled"))
             pt("resume")
             wait_for(lambda: (s := pt("status")) and s.held and s.t >= 20, 60, "the hold at t = 20 s")
