@@ -20,19 +20,13 @@ from twinloop.methods import MethodSpec
 from twinloop.offline import online_checkpoint, source_seed
 from twinloop.plugins import RunEngine, RunRequest
 from twinloop.protocol import TwinEvent
-from twinloop.records import TaskRecord
+from twinloop.records import task_record
 from twinloop.scenario import Scenario
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
 CLOCK_EVERY_S = 1.0  # how often the progress display asks the orchestrator for the PT's clock
-
-
-def _record(row: dict) -> TaskRecord:
-    return TaskRecord(float(row["sim_time"]), str(row["vehicle"]), int(row["task_id"]), int(row["template"]),
-                      float(row["demand_cycles"]), float(row["data_bits"]), int(row["action"]),
-                      float(row["latency_s"]), int(row["phase"]))
 
 
 def _clock_reporter(stack: Stack, progress: Callable[[float], None]) -> Callable[[], None]:
@@ -81,7 +75,7 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
         events = [TwinEvent.model_validate(e).record() for e in stack.rest("/api/v1/events")]  # run.json's form
         jobs = stack.rest("/api/v1/twin/jobs")
     wall = time.perf_counter() - wall
-    return MethodResult(spec.name, seed, [_record(t) for t in tasks], events, wall, jobs)
+    return MethodResult(spec.name, seed, [task_record(t) for t in tasks], events, wall, jobs)
 
 
 def run(req: RunRequest) -> MethodResult:

@@ -19,14 +19,15 @@ from pathlib import Path
 
 from pydantic import BaseModel, Field
 
-from twinloop.records import TaskRecord
+from twinloop.records import OUTCOME_FIELDS, TASK_FIELDS, TaskRecord
 
 FILE = "ledger.sqlite"
-SCHEMA = """
+TASK_COLUMNS = tuple(TASK_FIELDS)  # the task record's fields, declared once (twinloop.records)
+SQL_TYPES = {float: "REAL", int: "INTEGER", str: "TEXT"}
+SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS tasks (
-    run_id TEXT NOT NULL, task_id INTEGER NOT NULL, sim_time REAL NOT NULL, vehicle TEXT NOT NULL,
-    template INTEGER NOT NULL, demand_cycles REAL NOT NULL, data_bits REAL NOT NULL, action INTEGER,
-    latency_s REAL, phase INTEGER NOT NULL, outcome TEXT NOT NULL, reason TEXT,
+    run_id TEXT NOT NULL, {", ".join(f"{name} {SQL_TYPES[kind]}{'' if name in OUTCOME_FIELDS else ' NOT NULL'}"
+                                     for name, kind in TASK_FIELDS.items())}, outcome TEXT NOT NULL, reason TEXT,
     incarnation INTEGER NOT NULL DEFAULT 0, replayed INTEGER NOT NULL DEFAULT 0,
     PRIMARY KEY (run_id, task_id),
     CHECK ((outcome = 'completed' AND latency_s IS NOT NULL AND action IS NOT NULL AND reason IS NULL)
@@ -39,8 +40,6 @@ CREATE TABLE IF NOT EXISTS jobs (run_id TEXT NOT NULL, job_id TEXT NOT NULL, job
 CREATE TABLE IF NOT EXISTS events (run_id TEXT NOT NULL, seq INTEGER NOT NULL, event TEXT NOT NULL,
     PRIMARY KEY (run_id, seq));
 """
-TASK_COLUMNS = ("task_id", "sim_time", "vehicle", "template", "demand_cycles", "data_bits", "action", "latency_s",
-                "phase")
 
 
 class LedgerView(BaseModel):

@@ -18,14 +18,14 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from twinloop.records import RunRecords
+from twinloop.records import TASK_FIELDS, RunRecords
 
-TASK_COLUMNS = ["method", "seed", "sim_time", "vehicle", "task_id", "template", "demand_cycles", "data_bits",
-                "action", "latency_s", "phase", "phase_name"]
+# tasks.csv: which run, the task record's fields (twinloop.records), its phase's name
+TASK_COLUMNS = ["method", "seed", *TASK_FIELDS, "phase_name"]
 
-STR_COLUMNS = ("method", "vehicle", "phase_name")
-INT_COLUMNS = ("seed", "task_id", "template", "action", "phase")
-FLOAT_COLUMNS = ("sim_time", "demand_cycles", "data_bits", "latency_s")
+STR_COLUMNS = ("method", *(n for n, kind in TASK_FIELDS.items() if kind is str), "phase_name")
+INT_COLUMNS = ("seed", *(n for n, kind in TASK_FIELDS.items() if kind is int))
+FLOAT_COLUMNS = tuple(n for n, kind in TASK_FIELDS.items() if kind is float)
 
 PAPER_PHASES = ["Warmup", "Phase 1", "Phase 2", "Phase 3"]
 STATS = ("mean", "p90", "p99")

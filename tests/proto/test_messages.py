@@ -3,12 +3,22 @@
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 
 import pytest
 from helpers import _envelope, _pack, _unpack
 
 from proto import ProtoError, decode, encode
-from proto.messages import MAX_QUANTITY, Assign, FleetPositions, OffloadRequest, OutcomeRequest, VehicleState
+from proto.messages import (
+    MAX_QUANTITY,
+    Assign,
+    FleetPositions,
+    OffloadRequest,
+    OutcomeRequest,
+    TaskMetric,
+    VehicleState,
+)
+from twinloop.records import TASK_FIELDS, task_record
 
 
 def _vehicle_body(**kw) -> dict:
@@ -77,3 +87,12 @@ def test_fleet_positions_have_aligned_columns_of_finite_coordinates() -> None:
             decode(_envelope(body | bad, "FleetPositions"), FleetPositions)
     with pytest.raises(ValueError, match="2 vehicles with 1 x"):  # the model refuses it before it is sent
         FleetPositions(run_id="r1", tick=3, t=1.5, vehicles=["v1", "v2"], x=[0.0], y=[0.0, 1.0])
+
+
+def test_a_task_metric_is_the_task_records_wire_form_field_for_field() -> None:
+    """TaskRecord declares a task's fields once; the wire form has exactly those, of the same types."""
+    assert set(TaskMetric.model_fields) == set(TASK_FIELDS)  # DrawnTask's, then action and latency_s
+    record = task_record({"sim_time": "1.5", "vehicle": "v1", "task_id": "3", "template": 2, "demand_cycles": 1e9,
+                          "data_bits": 2e6, "action": "0", "latency_s": 0.25, "phase": 1})  # a CSV row's strings
+    assert TaskMetric(**asdict(record)).model_dump() == asdict(record)
+    assert [type(v) for v in asdict(record).values()] == list(TASK_FIELDS.values())
