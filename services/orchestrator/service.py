@@ -71,6 +71,7 @@ from services.orchestrator.dashboard import (
     EventMark,
     LiveMonitor,
 )
+from services.orchestrator.jobs import OPEN, JobEvent, next_state
 from services.orchestrator.ledger import FILE as LEDGER_FILE
 from services.orchestrator.ledger import Ledger
 from services.orchestrator.metrics import CONTENT_TYPE, MetricsExporter
@@ -506,11 +507,13 @@ class Orchestrator:
             self.requests.put((job_id, plan))
         return job_id
 
-    def _set(self, job_id: str, **changes) -> None:
+    def _move(self, job_id: str, event: JobEvent, **changes) -> None:
+        """The job's state changes by `event` (services.orchestrator.jobs: JobTransitionError where it cannot)."""
         with self.lock:
-            job = self.jobs[job_id] = self.jobs[job_id].model_copy(update=changes)
+            current = self.jobs[job_id]
+            job = self.jobs[job_id] = current.model_copy(update={**changes, "state": next_state(current.state, event)})
         self.ledger.save_job(job_id, job.model_dump(mode="json"))
-        if changes.get("state") in ("synced", "failed"):
+        if job.state in ("synced", "failed"):
             self.metrics.observe_job(job.state, job.twin)
 
     def trigger(self, job: TwinJobSlot, reason: str) -> int:
@@ -522,7 +525,7 @@ class Orchestrator:
             raise RemoteError(f"the twin's snapshot is at t={snap.snapshot_t}, the hold at t={job.trigger_t}")
         self.link.twin("train", TwinJobRequest(job_id=job.job_id), TwinJob)
         self.train_deadlines[job.job_id] = time.monotonic() + self.settings.train_deadline_s
-        self._set(job.job_id, state="training", trigger_t=job.trigger_t, sync_t=job.sync_t, twin=snap)
+        self._move(job.job_id, "train", trigger_t=job.trigger_t, sync_t=job.sync_t, twin=snap)
         if self.lockstep and job.sync_t > job.trigger_t:  # paused: the sync lands in this hold
             self.link.pt(Control(op="hold_at", t=job.sync_t, hold=Hold(kind="sync", job_id=job.job_id)))
         return snap.vehicles
@@ -533,7 +536,7 @@ class Orchestrator:
             if self.stop.wait(self.settings.sync_poll_s):
                 raise RemoteError("stopping")
         done = self.link.twin("sync", TwinJobRequest(job_id=job.job_id), TwinJob)
-        self._set(job.job_id, state="synced", synced_agents=done.synced_agents, twin=done)
+        self._move(job.job_id, "sync", synced_agents=done.synced_agents, twin=done)
         return done.synced_agents
 
     def exploit(self) -> None:
@@ -545,12 +548,12 @@ class Orchestrator:
         return t if t is not None else self.link.pt(Control(op="checkpoint")).t
 
     def skipped(self, job_id: str, t: float) -> None:
-        self._set(job_id, state="skipped", error="the twin is busy with an earlier job")
+        self._move(job_id, "skip", trigger_t=t, error="the twin is busy with an earlier job")
 
     def failed(self, job_id: str, exc: Exception) -> None:
         if not isinstance(exc, RunEnded):
             log.error("twin job %s failed", job_id, exc_info=exc)
-        self._set(job_id, state="failed", error=str(exc) if isinstance(exc, RunEnded) else repr(exc))
+        self._move(job_id, "fail", error=str(exc) if isinstance(exc, RunEnded) else repr(exc))
 
     def event(self, event: TwinEvent) -> None:
         with self.lock:
@@ -679,7 +682,7 @@ class Orchestrator:
         for t in past:
             if not any(j.source == "scheduled" and j.trigger_t == t for j in self.jobs.values()):
                 job_id = self.new_job("scheduled", "scheduled")
-                self._set(job_id, state="skipped", trigger_t=t,
+                self._move(job_id, "skip", trigger_t=t,
                           error=f"the run was at t = {now.t:g} s when this orchestrator started")
         for t in self.schedule.pending_triggers:
             self.link.pt(Control(op="hold_at", t=t, hold=Hold(kind="scheduled")))
@@ -696,8 +699,8 @@ class Orchestrator:
         """Jobs a predecessor left unfinished cannot be taken up (their holds and the twin's schedule went with
         it): each fails, and one in training is cancelled in the twin, which frees it."""
         for job in list(self.jobs.values()):
-            if job.state in ("queued", "waiting for a tick boundary", "training"):
-                self._set(job.job_id, state="failed", error=f"the orchestrator restarted while it was {job.state}")
+            if job.state in OPEN:
+                self._move(job.job_id, "fail", error=f"the orchestrator restarted while it was {job.state}")
                 if job.state == "training":
                     self._cancel(job.job_id)
 
@@ -847,8 +850,8 @@ class Orchestrator:
             with self.lock:  # its trigger (and sync) are no longer in the run's history: the tasks since are replaced
                 self.events = [e for e in self.events if e.job != job_id]
             self.ledger.remove_events(job_id)
-            if self.jobs[job_id].state != "failed":
-                self._set(job_id, state="failed", error=f"undone: the PT resumed from its checkpoint at t = "
+            if self.jobs[job_id].state in ("training", "synced"):
+                self._move(job_id, "undo", error=f"undone: the PT resumed from its checkpoint at t = "
                                                         f"{held.t:g} s, before this job's trigger")
                 self._cancel(job_id)
         for job_id, plan in list(self.armed.items()):
@@ -856,7 +859,7 @@ class Orchestrator:
             self.requests.put((job_id, plan))
         for event in self.event_list():  # realtime: a sync that landed in the tick the PT died in
             if event.kind == "sync" and event.time_s > held.t + 1e-9 and self.jobs[event.job].state == "synced":
-                self._set(event.job, state="failed", error=f"synced at t = {event.time_s:g} s, undone: the PT "
+                self._move(event.job, "undo", error=f"synced at t = {event.time_s:g} s, undone: the PT "
                                                            f"resumed from its checkpoint at t = {held.t:g} s")
 
     def _resume_after_failure(self, held: Held) -> None:
@@ -894,10 +897,10 @@ class Orchestrator:
                 raise RemoteError("the run is over")
             self.armed[job_id] = plan
             self.link.pt(Control(op="hold_at", t=now.t, hold=Hold(kind="trigger", job_id=job_id)))
-            self._set(job_id, state="waiting for a tick boundary")
+            self._move(job_id, "arm")
         except Exception as exc:
             self.armed.pop(job_id, None)
-            self._set(job_id, state="failed", error=repr(exc))
+            self._move(job_id, "fail", error=repr(exc))
 
     def _training_over(self, job_id: str) -> bool:
         """Whether the twin has trained job_id; raises when the job failed there, or when its training passed
@@ -949,7 +952,7 @@ class Orchestrator:
         while not self.requests.empty():
             waiting.append(self.requests.get()[0])
         for job_id in waiting:
-            self._set(job_id, state="failed", error=f"{ended} before its trigger")
+            self._move(job_id, "fail", error=f"{ended} before its trigger")
         self.write_outputs()
 
     # ---- records and outputs ------------------------------------------------------------------

@@ -8,10 +8,10 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from proto.messages import TwinJob, TwinStatus
+from services.orchestrator.jobs import JobState
 from services.orchestrator.ledger import LedgerView
 from twinloop.protocol import Source, TwinEvent
 
-JobState = Literal["queued", "waiting for a tick boundary", "training", "synced", "skipped", "failed"]
 EventView = TwinEvent  # the core's record, the same in run.json and in the ledger
 
 
