@@ -488,8 +488,11 @@ class Service:
         request as malformed); a malformed reply is counted under the replier's key and raises BadReply.
         Both are RemoteErrors: callers that only care handle them as "that service failed". `replier`: the name
         whose session alone may answer (`Repliers`), or a function of the reply giving it; other replies are
-        counted and dropped before anything else."""
-        if replier is not None:
+        counted and dropped before anything else. A concrete key asked of a name bound to a session is answered
+        by that session's first reply, taken as it arrives (`_bound_reply`)."""
+        if isinstance(replier, str) and "*" not in key and self.repliers.session_of(replier) is not None:
+            replies = self._bound_reply(key, replies, replier)
+        elif replier is not None:
             replies = self.repliers.sift(key, list(replies), replier if callable(replier) else lambda _r: replier)
         out = []
         for reply in replies:
@@ -505,6 +508,23 @@ class Service:
             except ProtoError as exc:
                 self.bad_reply(str(reply.ok.key_expr), exc)
         return out
+
+    def _bound_reply(self, key: str, replies, name: str) -> list:
+        """The first reply of the session `name` is bound to, as soon as it arrives: the request ends there. Every
+        other session's reply until then is counted and dropped as it arrives, never buffered, so one that holds
+        the query without answering (a second holder of the role, serving a wildcard) makes no request wait out
+        its timeout. The binding is read at each reply: a restarted service's new session may take the name while
+        the request is in flight (its old claim lapsing), and then its reply is the one. A name that loses its
+        binding meanwhile falls back to the lone-answer rule over the replies still to come. [] when the bound
+        session did not answer in time."""
+        for reply in replies:
+            zid = self.repliers.session_of(name)
+            if zid is None:
+                return self.repliers.sift(key, [reply, *replies], lambda _r: name)
+            if replier_of(reply) == zid:
+                return [reply]
+            self.rejects.reject(key, f"{UNEXPECTED_REPLIER}: session {replier_of(reply)} does not answer for {name}")
+        return []
 
     def collect_while(self, key: str, replies, reply_type: type[M] | None, alive: Callable[[], bool],
                       poll_s: float = 0.1) -> list:

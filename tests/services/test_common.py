@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 from helpers import ready, wait_for
 
@@ -60,8 +62,12 @@ def test_replies_are_taken_only_from_the_session_that_answers_for_a_name(trio) -
     def fails(q):
         raise RuntimeError("forged failure")
 
-    server.serve(decide, lambda q: encode(Ack(ok=True)))
-    server.serve(outcome, lambda q: encode(Ack(ok=True)))
+    def late_ack(q) -> bytes:  # the rogue's reply arrives first: it is read, counted and dropped
+        time.sleep(0.3)
+        return encode(Ack(ok=True))
+
+    server.serve(decide, late_ack)
+    server.serve(outcome, late_ack)
     server.serve(k.rsu_status(0), lambda q: encode(Ack(ok=True)))
     server.serve(k.host_decide("h2"), lambda q: encode(Ack(ok=True)))
     client.watch_claims("host")
@@ -91,6 +97,30 @@ def test_replies_are_taken_only_from_the_session_that_answers_for_a_name(trio) -
     by_key = lambda r: None if r.ok is None else str(r.ok.key_expr).rsplit("/", 1)[0]  # noqa: E731
     assert client.request(status_all, None, Ack, timeout=10, replier=by_key) == [Ack(ok=True)]
     assert client.rejects.counts[status_all] == 1
+
+
+def test_a_bound_sessions_reply_ends_the_request_though_another_session_holds_the_query(trio) -> None:
+    """A second holder of the host role serves host/*/decide and never answers, holding every query open: a
+    request to a host whose name is bound returns on that host's reply, not when the query times out (five
+    requests of 60 s each would take 300 s)."""
+    server, rogue, client = trio
+    k = client.keys
+    decide = k.host_decide("h1")
+    server.serve(decide, lambda q: encode(Ack(ok=True)))
+    client.watch_claims("host")
+    server.claim("host", "h1")
+    ready(server, client)
+    wait_for(lambda: client.repliers.bound(k.root) == {k.host("h1"): str(server.session.info.zid())}, 10,
+             "h1's claim")
+    held: list = []  # the Query objects, kept unanswered: each stays open until its querier's timeout
+    rogue.session.declare_queryable(f"{k.root}/host/*/decide", held.append)
+    rogue.token(k.alive("unit", "rogue"))
+    client.wait_alive(k.alive_all("unit"), 2, timeout=10)
+    started = time.monotonic()
+    for _ in range(5):
+        assert client.request(decide, None, Ack, timeout=60, replier=k.host("h1")) == [Ack(ok=True)]
+    assert len(held) == 5 and time.monotonic() - started < 60
+    held.clear()
 
 
 def test_the_oldest_standing_claim_holds_a_name_and_the_next_takes_it_when_it_goes() -> None:

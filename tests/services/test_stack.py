@@ -655,9 +655,11 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
         return sum(n for key, n in counts.items() if key.endswith(suffix))
 
     assert min(answered[kind] for kind in ("decide", "outcome", "agent", "status", "offload")) > 0, answered
-    assert counted(pt_rejected, "/decide") == answered["decide"] and counted(pt_rejected, "/outcome") == answered["outcome"]
-    assert counted(pt_rejected, "/offload") == answered["offload"] and counted(pt_rejected, "/assign") == answered["assign"]
-    assert counted(twin_rejected, "/status") == answered["status"]  # one query per RSU, each counted under its key
+    # a forged reply that came before the bound session's is counted; one after it is never even read
+    for kind in ("decide", "outcome", "offload"):
+        assert 0 < counted(pt_rejected, f"/{kind}") <= answered[kind], (kind, pt_rejected, answered)
+    assert counted(pt_rejected, "/assign") <= answered["assign"]
+    assert 0 < counted(twin_rejected, "/status") <= answered["status"]  # one query per RSU, each counted under its key
     pt_agents, twin_agents = counted(pt_rejected, "/state"), counted(twin_rejected, "/state")  # backups; snapshots, syncs
     assert pt_agents > 0 and twin_agents > 0 and pt_agents + twin_agents <= answered["agent"]
     ref = run_method(sc, spec, seed, scale, tmp_path / "ref")
