@@ -275,65 +275,40 @@ def test_a_liveliness_token_with_nothing_behind_it_costs_one_assign_and_changes_
     assert processes_of(dep) == []
 
 
-def test_a_twin_job_past_its_training_deadline_is_cancelled_and_the_next_one_syncs(tmp_path: Path) -> None:
-    """A twin that would train for hours (a REST job of T_DT = 100000 s) against a 3 s training deadline: the
-    orchestrator fails the job, the twin cancels it and frees it, the next job syncs, and the run ends with
-    every task in the ledger."""
-    dep = "it-deadline"
-    port, cfg = manual_stack(tmp_path, dep, clock="realtime", speed=2.0, train_deadline_s=3.0)
-    with Stack(cfg):
-        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
-        hung = trigger(port, 100000, "hangs")
-        failed = job_in(port, hung, "failed", 60)
-        assert "training passed its deadline (3 s): cancelled" in failed["error"]
-        # the twin's side as the status thread next hears it (it asks every 0.5 s)
-        in_twin = wait_for(lambda: next((j for j in status(port).get("twin", {}).get("jobs", [])
-                                         if j["job_id"] == hung and j["state"] != "training"), None), 10,
-                           "the twin's record of the cancelled job")
-        assert in_twin["state"] == "failed" and in_twin["error"].startswith("cancelled")
-        job_in(port, trigger(port, 5, "after"), "synced", 90)
-        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
-    assert [j["state"] for j in meta["jobs"]] == ["failed", "synced"]
-    assert meta["ledger"]["unaccounted"] == 0 and meta["ledger"]["generated"] > 300
-    assert processes_of(dep) == []
-
-
-def test_a_twin_killed_in_training_fails_its_job_and_a_restarted_twin_syncs_the_next(tmp_path: Path) -> None:
-    """SIGKILL the twin while it trains a job (realtime): the job fails at the orchestrator's next look and the
-    physical side runs on; the twin started again (as compose restarts it) trains and syncs the next job, and the
-    run ends with every task in the ledger."""
-    dep = "it-twin-kill"
-    port, cfg = manual_stack(tmp_path, dep, clock="realtime", speed=2.0)
+def test_a_twin_job_past_its_deadline_or_whose_twin_is_killed_in_training_or_in_a_sync_fails_and_the_run_goes_on(
+        tmp_path: Path) -> None:
+    """One realtime stack (one agent state in flight at a time, so that a sync lasts long enough to be caught), three
+    twin faults in turn, each failing only its job while the physical side runs on:
+    1. a job that would train for hours (T_DT = 100000 s) against a 10 s training deadline: the orchestrator fails
+       it and the twin cancels it and frees it;
+    2. the twin SIGKILLed while it trains a job: the job fails at the orchestrator's next look, REST tells the twin
+       is unavailable, and the twin started again (as compose restarts it) answers;
+    3. the twin SIGKILLed while it pushes a job's agents back: the job fails at once (Zenoh ends the query when its
+       replier's session goes, and the call gives up once the twin's token is gone), not after the sync call's
+       120 s timeout; the agents it reached keep the twin's weights whole (each applies all or nothing).
+    The next job syncs, and the run ends with every task in the ledger."""
+    dep = "it-twin-faults"
+    port, cfg = manual_stack(tmp_path, dep, clock="realtime", speed=1.0, train_deadline_s=10.0, twin_agent_window=1)
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
+        # 1. past its deadline
+        hung = trigger(port, 100000, "hangs")
+        assert "training passed its deadline (10 s): cancelled" in job_in(port, hung, "failed", 60)["error"]
+        in_twin = wait_for(lambda: next((j for j in status(port).get("twin", {}).get("jobs", [])
+                                         if j["job_id"] == hung and j["state"] != "training"), None), 10,
+                           "the twin's record of the cancelled job")  # as the status thread next hears it
+        assert in_twin["state"] == "failed" and in_twin["error"].startswith("cancelled")
+        # 2. killed in training
         long_job = trigger(port, 100000, "killed")
         job_in(port, long_job, "training", 60)
         stack.kill("twin")
         t_kill = status(port)["clock"]["t"]
         assert "no answer" in job_in(port, long_job, "failed", 30)["error"]
-        wait_for(lambda: status(port)["clock"]["t"] > t_kill + 10, 30, "the physical side to run on")
+        wait_for(lambda: status(port)["clock"]["t"] > t_kill + 5, 30, "the physical side to run on")
         assert "error" in status(port)["twin"]  # REST tells the twin is unavailable
         stack.restart("twin")
         wait_for(lambda: "jobs" in status(port)["twin"], 60, "the restarted twin to answer")
-        job_in(port, trigger(port, 5, "after the restart"), "synced", 120)
-        wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
-    assert [j["state"] for j in meta["jobs"]] == ["failed", "synced"] and meta["incomplete"] is None
-    assert meta["ledger"]["unaccounted"] == 0 and meta["ledger"]["failed"] == 0
-    assert processes_of(dep) == []
-
-
-def test_a_twin_killed_during_a_sync_fails_its_job_and_the_run_goes_on(tmp_path: Path) -> None:
-    """SIGKILL the twin while it pushes a job's agents back (one agent state in flight at a time, so the sync lasts
-    long enough to be caught): the job fails at once (Zenoh ends the query when its replier's session goes, and the
-    call also gives up once the twin's liveliness token is gone), not after the sync call's 120 s timeout; the
-    agents it reached keep the twin's weights whole (each applies all or nothing), the physical side runs on and
-    the run ends with every task in the ledger."""
-    dep = "it-twin-sync-kill"
-    port, cfg = manual_stack(tmp_path, dep, clock="realtime", speed=1.0, twin_agent_window=1)
-    with Stack(cfg) as stack:
-        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 5, 90, "the run to start")
+        # 3. killed during a sync
         probe = Service("probe", stack.endpoint, dep, stack.credentials("orchestrator"))
         try:  # the twin's own status, asked directly (REST is too slow to catch a sync of a few seconds)
             def syncing() -> bool:
@@ -349,10 +324,13 @@ def test_a_twin_killed_during_a_sync_fails_its_job_and_the_run_goes_on(tmp_path:
         assert "no answer" in error, error
         t = status(port)["clock"]["t"]
         wait_for(lambda: status(port)["clock"]["t"] > t + 5, 30, "the physical side to run on")
+        stack.restart("twin")
+        wait_for(lambda: "jobs" in status(port)["twin"], 60, "the restarted twin to answer")
+        job_in(port, trigger(port, 5, "after the restarts"), "synced", 120)
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 300, "the run end", step=1)
     meta = json.loads((tmp_path / "out" / "run.json").read_text())
-    assert [j["state"] for j in meta["jobs"]] == ["failed"] and meta["incomplete"] is None
-    assert meta["ledger"]["unaccounted"] == 0 and meta["ledger"]["failed"] == 0
+    assert [j["state"] for j in meta["jobs"]] == ["failed", "failed", "failed", "synced"] and meta["incomplete"] is None
+    assert meta["ledger"]["unaccounted"] == 0 and meta["ledger"]["failed"] == 0 and meta["ledger"]["generated"] > 300
     assert processes_of(dep) == []
 
 
