@@ -62,7 +62,6 @@ RULES: tuple[Rule, ...] = (
          "the tick's requests, placements, restores, backups and checkpoints"),
     Rule("pt", ("liveliness_token",), ("alive/pt/pt",), "its presence"),
     Rule("pt", WATCH, ("alive/host/*", "alive/rsu/*"), "hosts and RSUs coming and going"),
-    Rule("pt", WATCH, ("alive/orchestrator/orchestrator",), "a hold outlives its orchestrator only so long"),
     Rule("pt", WATCH, ("claim/host/*/*", "claim/rsu/*/*"), "the session that answers for each host and RSU"),
     # an RSU (and their supervisor): answers the PT, and the twin's status reads
     Rule("rsu", ("query",), ("pt/scenario",), "the run"),
