@@ -21,8 +21,9 @@ from helpers import METRIC_FAMILIES, http, manual_stack, status, wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
 from proto import decode, decode_agent_blob
+from proto.codec import OTHER, REJECT_KEYS_MAX
 from proto.messages import Control, ControlReply, Held, TwinStatus
-from services.common import Credentials, Service
+from services.common import CLAIMED_NAMES_MAX, Credentials, Service
 from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
 from services.orchestrator.ledger import FILE as LEDGER_FILE
@@ -551,12 +552,16 @@ def test_a_hostile_client_cannot_connect_or_change_the_run(tmp_path: Path) -> No
 
 
 def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(tmp_path: Path) -> None:
-    """Replies only from whom you asked. Lockstep, learning agents with the twin's scheduled triggers and agent
-    backups; a client holding a vehicle host's credentials answers every host's assigns, decisions (every task to
-    RSU 1) and outcomes and every agent's state (a valid agent of its own, and an ok to every sync); one holding an
-    RSU's answers every RSU's status (an idle, fast server) and offloads (every task computed at once). The PT and
-    the twin take each reply only from the session that answers for its host, RSU or agent: every forged reply
-    is counted as such and dropped, and the run equals the in-process run bit for bit, its twin jobs too."""
+    """An insider with one host-role and one RSU-role credential, doing all at once. Lockstep, learning agents with
+    the twin's scheduled triggers and agent backups; the host-role client answers every host's assigns, decisions
+    (every task to RSU 1) and outcomes and every agent's state (an agent of its own with absurd weights, and an ok
+    to every sync), holds every release query unanswered, declares host tokens whose names are no key chunk (a
+    space, a non-ASCII letter, a wildcard) and floods 5,000 invented claims; the RSU-role client answers every
+    RSU's status (an idle, fast server) and offloads (every task computed at once) and holds every rate-change
+    event unanswered. The PT and the twin take each reply only from the session that answers for its host, RSU or
+    agent (forged replies before it are counted and dropped, none after it is read, a held query stalls nothing),
+    refuse and count the token names and the claims past their bound under capped keys, no process exits, and the
+    run equals the in-process run bit for bit, its twin jobs too."""
     from collections import Counter
 
     from proto import encode, encode_agent_blob
@@ -582,6 +587,7 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
     pool = AgentPool(sc.agent, sc.state_dim, sc.n_actions, capacity=1)
     pool.add("impostor", seed=99)
     forged, layout = pool.export_state("impostor"), Layout.of(sc)
+    forged = {**forged, "online": forged["online"] * 1e30, "temperature": 1e300}  # absurd, though finite
     answered: Counter[str] = Counter()
 
     def forging(kind: str, reply):
@@ -614,11 +620,19 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
             host.serve(f"{k.root}/host/*/decide", forging("decide", decisions))
             host.serve(f"{k.root}/host/*/outcome", forging("outcome", lambda q: encode(Ack(ok=True))))
             host.serve(k.agent_state_all, forging("agent", agent))
+            held: list = []  # queries kept open, never answered
+            host.session.declare_queryable(f"{k.root}/host/*/release", held.append)
+            rsu.session.declare_queryable(f"{k.root}/rsu/*/event", held.append)
+            for name in ("bad name", "hôte", "*"):  # no key chunk: Keys.alive would refuse to write them
+                host.token(f"{k.root}/alive/host/{name}")
+            for i in range(5000):
+                host.claim("host", f"flood{i}")
             for j in range(sc.n_servers):
                 rsu.serve(k.rsu_status(j), forging("status", lambda q, j=j: encode(RsuStatus(
                     server=j, tick=decode(query_payload(q), RsuStatusRequest).tick, rate_hz=1e12, load_cycles=0.0))))
                 rsu.serve(k.rsu_offload(j), forging("offload", offloads(j)))
             wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 400, "the run end", step=0.5)
+            assert all(stack.alive().values()), stack.alive()
             probe = Service("probe", stack.endpoint, cfg.deployment, stack.credentials("orchestrator"))
             twin_rejected = probe.request(k.twin("status"), None, TwinStatus, timeout=10)[0].rejected_payloads
             probe.close()
@@ -633,13 +647,17 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
         return sum(n for key, n in counts.items() if key.endswith(suffix))
 
     assert min(answered[kind] for kind in ("decide", "outcome", "agent", "status", "offload")) > 0, answered
-    # a forged reply that came before the bound session's is counted; one after it is never even read
-    for kind in ("decide", "outcome", "offload"):
-        assert 0 < counted(pt_rejected, f"/{kind}") <= answered[kind], (kind, pt_rejected, answered)
-    assert counted(pt_rejected, "/assign") <= answered["assign"]
-    assert 0 < counted(twin_rejected, "/status") <= answered["status"]  # one query per RSU, each counted under its key
+    # a forged reply that came before the bound session's is counted (by its key, or under OTHER once the claims
+    # have filled the named keys); one after it is never even read
+    for kind in ("decide", "outcome", "offload", "assign"):
+        assert counted(pt_rejected, f"/{kind}") <= answered[kind], (kind, pt_rejected, answered)
+    past_bound = 5000 - CLAIMED_NAMES_MAX  # claims refused, each counted
+    assert len(pt_rejected) <= REJECT_KEYS_MAX + 1 and sum(pt_rejected.values()) > past_bound + 3
+    assert held  # the PT asked the keys held unanswered, and went on
+    assert all(any(name in key for key in pt_rejected) for name in ("bad name", "hôte"))
+    assert counted(twin_rejected, "/status") <= answered["status"]  # one query per RSU, each counted under its key
     pt_agents, twin_agents = counted(pt_rejected, "/state"), counted(twin_rejected, "/state")  # backups; snapshots, syncs
-    assert pt_agents > 0 and twin_agents > 0 and pt_agents + twin_agents <= answered["agent"]
+    assert pt_agents + twin_agents <= answered["agent"]  # the PT's: by key, or under OTHER
     ref = run_method(sc, spec, seed, scale, tmp_path / "ref")
     ours = report.read_tasks_csv(tmp_path / "out" / "tasks.csv")
     assert meta["ledger"]["completed"] == len(ref.records) > 300
