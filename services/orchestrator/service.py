@@ -75,6 +75,7 @@ from services.orchestrator.jobs import OPEN, JobEvent, next_state
 from services.orchestrator.ledger import FILE as LEDGER_FILE
 from services.orchestrator.ledger import Ledger
 from services.orchestrator.metrics import CONTENT_TYPE, MetricsExporter
+from services.orchestrator.peers import PtWatch
 from services.orchestrator.views import (
     AgentStatesView,
     ClockView,
@@ -386,7 +387,7 @@ class Orchestrator:
         self.armed: dict[str, TwinPlan] = {}  # the queued job whose trigger hold is armed (one at most)
         self.train_deadlines: dict[str, float] = {}  # job -> time.monotonic() by which it must have trained
         self.started = False  # resumed from the PT's start hold
-        self.pt_lost: float | None = None  # time.monotonic() when the PT's token went before the run's end
+        self.pt_watch = PtWatch(settings.pt_lost_after_s)  # services.orchestrator.peers: is the PT lost?
         self.resume_owed: Held | None = None  # a hold whose resume did not reach the PT: asked again
         self._resume_asked_at = 0.0  # time.monotonic() of the last try
         self.incomplete: str | None = None  # why the run ended before its end, if it did
@@ -472,14 +473,15 @@ class Orchestrator:
 
     def on_pt_alive(self, alive: bool) -> None:
         """The PT's liveliness token came or went (Zenoh callback): a PT gone before its run's end, and not back
-        within pt_lost_after_s, is lost."""
-        if alive and self.pt_lost is not None and not self.outputs_written:
-            self.pt_lost = None
-            log.warning("the PT's token is back")
-        elif not alive and self.done is None and self.pt_lost is None:
-            self.pt_lost = time.monotonic()
-            log.warning("the PT's token is gone before the run's end: the run ends incomplete unless it is back "
-                        "within %g s", self.settings.pt_lost_after_s)
+        within pt_lost_after_s, is lost (`PtWatch`)."""
+        if self.done is not None or self.outputs_written:
+            return
+        if self.pt_watch.token(alive, time.monotonic()):
+            if alive:
+                log.warning("the PT's token is back")
+            else:
+                log.warning("the PT's token is gone before the run's end: the run ends incomplete unless it is back "
+                            "within %g s", self.settings.pt_lost_after_s)
 
     def _this_run(self, msg: M) -> M:
         """`msg` if it is from this run's PT; a restarted PT's messages belong to another run."""
@@ -738,28 +740,24 @@ class Orchestrator:
             if self.done.incomplete is not None:
                 self._record_failed(self.done)
             self.finish(self.done.incomplete)
-        elif self.pt_lost is not None and self.done is None and not self.outputs_written and \
-                time.monotonic() - self.pt_lost >= self.settings.pt_lost_after_s and self.link.router_connected():
+        elif self.done is None and not self.outputs_written and self.pt_watch.due(time.monotonic()) and \
+                self.link.router_connected():
             self._declare_pt_lost_unless_there()
 
     def _declare_pt_lost_unless_there(self) -> None:
-        """Ask for the PT's token before ending the run: after a router restart under load, the token's return
-        can reach this session's liveliness subscriber late or not at all, while a query sees it. A PT that
-        answered the status thread since its token went is there too: the wait starts again (the token may
-        never come back to this session; the PT's answers are what then tells it is alive)."""
-        assert self.pt_lost is not None
-        if self.link.pt_alive():
-            self.pt_lost = None
-            log.warning("the PT's token is there when asked: the run goes on")
-            return
+        """Past the deadline, the last two questions before the run ends as lost: does a liveliness query find the
+        PT's token, has the PT answered the status thread since its token went (`PtWatch.decide`)."""
         view = self.bus_view
-        if view is not None and view.pt is not None and view.pt_at > self.pt_lost:
+        answered = view.pt_at if view is not None and view.pt is not None else None
+        state = self.pt_watch.decide(self.link.pt_alive(), answered, time.monotonic())
+        if state == "up":
+            log.warning("the PT's token is there when asked: the run goes on")
+        elif state == "gone":
             log.warning("the PT's token is still gone, but the PT answered %.1f s ago: the run goes on",
-                        time.monotonic() - view.pt_at)
-            self.pt_lost = time.monotonic()
-            return
-        last = self.ledger.last_tick()
-        self.finish(f"the PT was lost after t = {last[1]:g} s (tick {last[0]}): its liveliness token is gone")
+                        time.monotonic() - (answered or 0.0))
+        else:
+            last = self.ledger.last_tick()
+            self.finish(f"the PT was lost after t = {last[1]:g} s (tick {last[0]}): its liveliness token is gone")
 
     def _all_ticks_in(self) -> bool:
         """Whether every tick before the PT's end is recorded (a restarted orchestrator may get the end before
@@ -942,8 +940,10 @@ class Orchestrator:
         """The run ended (`incomplete`: why before its end): a job whose sync can no longer land and every job
         not yet triggered fail; then the outputs are written (what was recorded, marked incomplete if so)."""
         self.incomplete = incomplete
+        lost = self.pt_watch.state == "lost"
+        self.pt_watch.ended()
         ended = "the run ended" if incomplete is None else \
-            "the PT was lost" if self.pt_lost is not None else "the run ended early"
+            "the PT was lost" if lost else "the run ended early"
         if (slot := self.schedule.busy) is not None:
             self.protocol.fail(slot, RunEnded(f"{ended} before its sync"), self)
             self._cancel(slot.job_id)

@@ -594,19 +594,19 @@ def test_a_pt_lost_before_the_runs_end_ends_it_incomplete_with_what_was_recorded
     orch.on_pt_alive(False)
     orch.on_pt_alive(True)  # back within pt_lost_after_s (a router restart): nothing happens
     orch.step()
-    assert not orch.outputs_written and orch.pt_lost is None
+    assert not orch.outputs_written and orch.pt_watch.state == "up"
     orch.on_pt_alive(False)
     orch.step()
     assert not orch.outputs_written  # not yet gone for pt_lost_after_s
     time.sleep(0.25)
     orch.step()
-    assert not orch.outputs_written and orch.pt_lost is None  # gone long enough, but a query still finds it
+    assert not orch.outputs_written and orch.pt_watch.state == "up"  # gone long enough, but a query finds it
     orch.on_pt_alive(False)
     link.pt_token = False
     orch.refresh_status()  # the PT answers the status thread while its token stays gone
     time.sleep(0.25)
     orch.step()
-    assert not orch.outputs_written and orch.pt_lost is not None  # gone long enough, but it answered since
+    assert not orch.outputs_written and orch.pt_watch.state == "gone"  # gone long enough, but it answered since
     time.sleep(0.25)
     orch.step()  # no answer since the wait started again: lost
     assert orch.outputs_written and orch.incomplete == f"the PT was lost after t = {t0:g} s (tick 51): its " \
