@@ -141,7 +141,7 @@ def test_experiment_all_methods_end_to_end(tmp_path: Path) -> None:
         for e in events:
             if e["kind"] == "trigger":
                 assert pending is None
-                assert e["vehicles"] > 0
+                assert e["agents"] > 0  # in the snapshot
                 pending = e["time_s"]
             elif e["kind"] == "sync":
                 assert pending is not None
