@@ -8,7 +8,10 @@
 #                   docker compose -p twin -f compose.yaml -f compose.twin-site.yaml up -d router digital_twin orchestrator
 #
 # Both sites use one secrets folder (`TWINLOOP_ROUTER_NAMES=edge.example.org make secrets`: the edge router's
-# certificate must carry the name the twin's router reaches it by). Needs Compose 2.24.4 or later (!override).
+# certificate must carry the name the twin's router reaches it by; copy secrets/zenoh and secrets/rest_token to the
+# other site, never secrets/zenoh-ca: the authority's key stays where certificates are issued). This site's router
+# takes router-twin-site.json5: over the link it admits only what the edge's roles may send (and the edge's router
+# only what this site's may). Needs Compose 2.24.4 or later (!override).
 services:
   router:                     # links to the edge's router (zenohd's -e), retrying until it answers and whenever lost
     command: ["-c", "/run/secrets/zenoh_router.json5", "--rest-http-port", "none",
@@ -21,3 +24,6 @@ services:
       TWINLOOP_PT_LOST_AFTER_S: ${TWINLOOP_PT_LOST_AFTER_S:-3600}
     depends_on: !override     # the PT and the RSUs are at the edge site: only the twin is here to wait for
       digital_twin: {condition: service_healthy}
+
+secrets:
+  zenoh_router: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/router-twin-site.json5"}

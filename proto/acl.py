@@ -9,7 +9,9 @@ The same table is in proto/README.md ("Access rules").
 Sites (docs/deployment.md, "Two sites"): a site's router may link to another site's router. The linked router
 is the subject `router` (LINK), known by its certificate alone: a router that opens the link authenticates with
 the `router` password, but the router it connects to shows none on that side, so only the certificate names
-both ends. A link forwards what the other site's clients sent, each checked there by its own role's rules.
+both ends. A link forwards what the other site's clients sent, each checked there by its own role's rules; the
+router at this end admits from it only what the roles of the other site (SITES) may send, so a router, or a
+client of a role, that is not at the other site gains nothing by the link.
 
 Zenoh's advanced pub/sub (the PT's metrics, holds and end) runs on internal keys under `<key>/@adv/**` (a chunk
 that starts with `@` is only matched by itself, never by `**`): its publisher declares a queryable and a
@@ -24,6 +26,7 @@ from proto.keys import ROOT, Keys
 
 ROLES = ("pt", "rsu", "host", "twin", "orchestrator")
 LINK = "router"  # a linked site's router (mutual TLS only: its certificate names it)
+SITES = {"edge": ("pt", "rsu", "host"), "twin": ("twin", "orchestrator")}  # the roles each site of two runs
 ADV = "@adv/**"  # the advanced pub/sub internals of a key (see the module docstring)
 PUBLISH = ("put", "delete")
 SERVE = ("declare_queryable", "reply")
@@ -87,28 +90,31 @@ RULES: tuple[Rule, ...] = (
     *_advanced_subscriber("orchestrator", "pt/held", "pt/done", "metrics/tasks"),
     Rule("orchestrator", WATCH, ("alive/pt/pt", "alive/rsu/*", "alive/twin/*"), "who is up"),
     Rule("orchestrator", ("liveliness_token",), ("alive/orchestrator/orchestrator",), "its presence"),
-    # a linked site's router: what that site's clients sent (each was checked there by its own role's rules)
-    Rule(LINK, EVERY_MESSAGE, ("**", f"**/{ADV}"), "the other site's traffic"),
 )
 
 
-def router_access_control(deployment: str, certificates: bool = False) -> dict:
+def link_rules(other_site: str) -> tuple[Rule, ...]:
+    """What a linked router may send: the rules of the roles at the other site, as its (LINK's)."""
+    return tuple(Rule(LINK, r.messages, r.suffixes, f"{other_site} site's {r.role}: {r.why}")
+                 for r in RULES if r.role in SITES[other_site])
+
+
+def router_access_control(deployment: str, certificates: bool = False, linked_site: str | None = None) -> dict:
     """The router's `access_control` section for one deployment (`*`: every deployment on this router, as in
     compose): RULES for ingress, egress open to every role, everything else denied (a client with no known
     username matches no subject). `certificates` (mutual TLS): a role's rules apply only to a session whose
-    username and certificate's common name are both that role, and a linked site's router (LINK) is let in by
-    its certificate; without certificates no link is allowed."""
+    username and certificate's common name are both that role, and a router of `linked_site` (LINK, known by its
+    certificate) may send what that site's roles may (`link_rules`); without certificates no link is allowed."""
     root = f"{ROOT}/*" if deployment == "*" else Keys(deployment).root
     rules, policies = [], []
-    for i, r in enumerate(RULES):
-        if r.role == LINK and not certificates:
-            continue
+    linked = link_rules(linked_site) if certificates and linked_site is not None else ()
+    for i, r in enumerate((*RULES, *linked)):
         rules.append({"id": f"r{i}", "permission": "allow", "flows": ["ingress"], "messages": list(r.messages),
                       "key_exprs": [f"{root}/{s}" for s in r.suffixes]})
         policies.append({"rules": [f"r{i}"], "subjects": [r.role]})
     subjects = [{"id": role, "usernames": [role], **({"cert_common_names": [role]} if certificates else {})}
                 for role in ROLES]
-    if certificates:
+    if linked:
         subjects.append({"id": LINK, "cert_common_names": [LINK]})
     rules.append({"id": "delivery", "permission": "allow", "flows": ["egress"], "messages": list(EVERY_MESSAGE),
                   "key_exprs": [f"{root}/**", f"{root}/**/{ADV}"]})
@@ -125,8 +131,10 @@ def readme_table() -> str:
              "`twinloop/<deployment>/`) as they enter it; everything else is denied. The router's `access_control` is",
              "generated from `proto/acl.py`, as is this table. `X/@adv/**` are the internal keys of Zenoh's advanced",
              "pub/sub for X. What the router delivers to a session is open to every role: it was admitted by these",
-             "rules first. The `router` row is a linked site's router (mutual TLS only; its certificate names it):",
-             "it forwards what the other site's services sent, each checked by these rules on its own router.", "",
+             "rules first. A linked site's router (subject `router`: mutual TLS only; its certificate names it)",
+             "forwards what the other site's services sent, each checked by these rules on its own router; it may",
+             "send exactly the rules of the other site's roles (edge: pt, rsu, host; twin's site: twin, orchestrator).",
+             "",
              "| role | messages | keys | why |", "|---|---|---|---|"]
     lines += [f"| {r.role} | {', '.join(r.messages)} | {', '.join(f'`{k}`' for k in r.suffixes)} | {r.why} |"
               for r in RULES]

@@ -2,15 +2,19 @@
 
 In `DIR/zenoh/`: one password file per role (proto.acl.ROLES; each service reads its own as a compose secret,
 TWINLOOP_ZENOH_PASSWORD_FILE) and one for a linked site's router (`router`, proto.acl.LINK), `users.txt` (the
-router's `user:password` dictionary), a local certificate authority (`ca.pem`, its key `ca.key` never leaves
-this folder), the router's TLS key and certificate (`router.key`, `router.pem`: names `router`, `localhost`,
+router's `user:password` dictionary), the local certificate authority's certificate (`ca.pem`; its key is
+`DIR/zenoh-ca/ca.key`, outside the folder the sites share, so that it stays on the machine that issues the
+certificates), the router's TLS key and certificate (`router.key`, `router.pem`: names `router`, `localhost`,
 `127.0.0.1` and any `--router-name`; it serves the site's clients and opens links to other sites' routers) and
-one client certificate per role, all made with the openssl command, and `router.json5` (the router's whole
-configuration: TLS only, on every interface inside the compose network, authentication, the access rules of
-proto.acl for every deployment, the message size bound, and what it shows a router it links to). Sites that
-link share this folder. What exists is kept, so running it again changes nothing (the router's certificate is
-issued again when its names change); delete `DIR/zenoh` and run it again to rotate everything (then
-`docker compose up -d` again).
+one client certificate per role, all made with the openssl command, and the router's whole configuration (TLS
+only, on every interface inside the compose network, authentication, the access rules of proto.acl for every
+deployment, the message size bound, and what it shows a router it links to) once per site: `router.json5` for
+the edge (compose.yaml; a linked router may send what the twin's site's roles may) and `router-twin-site.json5`
+for the twin's site (compose.twin-site.yaml; a linked router may send what the edge's roles may). Sites that
+link share `DIR/zenoh` (copy it, and the REST token, to the other site; never `DIR/zenoh-ca`). What exists is
+kept, so running it again changes nothing (the router's certificate is issued again when its names change);
+delete `DIR/zenoh` and `DIR/zenoh-ca` and run it again to rotate everything (then `docker compose up -d`
+again).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from services.common import RouterSecurity, RouterTls, router_config
 SECRETS_MOUNT = "/run/secrets"  # where compose mounts its secrets in a container
 LISTEN = "tls/0.0.0.0:7447"
 ROUTER_NAMES = ("router", "localhost", "127.0.0.1")  # compose's service name, and the port published on the host
+ROUTER_CONFIGS = {"router.json5": "twin", "router-twin-site.json5": "edge"}  # each site's: the site it links to
 CERT_DAYS = "3650"
 
 
@@ -35,13 +40,13 @@ def _openssl(*args: str) -> None:
     subprocess.run(["openssl", *args], check=True, capture_output=True, text=True)
 
 
-def _issue(out: Path, name: str, names: str, usage: str) -> None:
+def _issue(out: Path, ca_key: Path, name: str, names: str, usage: str) -> None:
     """name.key and name.pem, a P-256 certificate with common name `name` from the local authority."""
     (out / f"{name}.ext").write_text(f"subjectAltName={names}\nbasicConstraints=CA:FALSE\n"
                                      f"keyUsage=digitalSignature\nextendedKeyUsage={usage}\n")
     _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout",
              str(out / f"{name}.key"), "-out", str(out / f"{name}.csr"), "-subj", f"/CN={name}")
-    _openssl("x509", "-req", "-in", str(out / f"{name}.csr"), "-CA", str(out / "ca.pem"), "-CAkey", str(out / "ca.key"),
+    _openssl("x509", "-req", "-in", str(out / f"{name}.csr"), "-CA", str(out / "ca.pem"), "-CAkey", str(ca_key),
              "-CAcreateserial", "-out", str(out / f"{name}.pem"), "-days", CERT_DAYS, "-extfile", str(out / f"{name}.ext"))
     for leftover in (f"{name}.csr", f"{name}.ext", "ca.srl"):
         (out / leftover).unlink(missing_ok=True)
@@ -54,24 +59,31 @@ def _subject_names(names: tuple[str, ...]) -> str:
 
 
 def write_certificates(out: Path, router_names: tuple[str, ...] = ()) -> None:
-    """A local certificate authority, the router's certificate (server and client: it also opens links to
-    other sites' routers) with `router_names` besides ROUTER_NAMES, and one client certificate per role (common
-    name: the role; mutual TLS) from it (P-256 keys), unless they exist."""
-    if not (out / "ca.pem").exists():
+    """A local certificate authority (its key in the sibling folder `zenoh-ca`), the router's certificate (server
+    and client: it also opens links to other sites' routers) with `router_names` besides ROUTER_NAMES, and one
+    client certificate per role (common name: the role; mutual TLS) from it (P-256 keys), unless they exist."""
+    ca_dir = out.parent / "zenoh-ca"
+    ca_dir.mkdir(exist_ok=True)
+    ca_dir.chmod(0o700)
+    ca_key = ca_dir / "ca.key"
+    if (out / "ca.key").exists() and not ca_key.exists():  # a folder written before the key moved out of it
+        (out / "ca.key").rename(ca_key)
+    (out / "ca.key").unlink(missing_ok=True)
+    if not (out / "ca.pem").exists() or not ca_key.exists():
         _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout",
-                 str(out / "ca.key"), "-out", str(out / "ca.pem"), "-days", CERT_DAYS, "-subj", "/CN=twinloop-ca")
+                 str(ca_key), "-out", str(out / "ca.pem"), "-days", CERT_DAYS, "-subj", "/CN=twinloop-ca")
         for name in ("router", *ROLES):  # a new authority: every certificate must come from it
             (out / f"{name}.pem").unlink(missing_ok=True)
     names = _subject_names(tuple(dict.fromkeys((*ROUTER_NAMES, *router_names))))
     issued = out / "router.names"  # the names router.pem was issued for
     if not (out / "router.pem").exists() or not issued.exists() or issued.read_text().strip() != names:
-        _issue(out, "router", names, "serverAuth,clientAuth")
+        _issue(out, ca_key, "router", names, "serverAuth,clientAuth")
         issued.write_text(names + "\n")
         issued.chmod(0o644)
     for role in ROLES:
         if not (out / f"{role}.pem").exists():
-            _issue(out, role, f"DNS:{role}", "clientAuth")
-    (out / "ca.key").chmod(0o600)
+            _issue(out, ca_key, role, f"DNS:{role}", "clientAuth")
+    ca_key.chmod(0o600)
     (out / "ca.pem").chmod(0o644)
 
 
@@ -89,11 +101,13 @@ def write_credentials(directory: Path, router_names: tuple[str, ...] = ()) -> Pa
         passwords[user] = path.read_text().strip()
     (out / "users.txt").write_text("".join(f"{user}:{passwords[user]}\n" for user in (*ROLES, LINK)))
     write_certificates(out, router_names)
-    security = RouterSecurity(f"{SECRETS_MOUNT}/zenoh_users", router_access_control("*", certificates=True),
-                              tls=RouterTls(f"{SECRETS_MOUNT}/zenoh_router_key", f"{SECRETS_MOUNT}/zenoh_router_cert",
-                                            f"{SECRETS_MOUNT}/zenoh_ca"), link_password=passwords[LINK])
-    (out / "router.json5").write_text(json.dumps(router_config([LISTEN], security), indent=1) + "\n")
-    for name in ("users.txt", "router.json5"):
+    tls = RouterTls(f"{SECRETS_MOUNT}/zenoh_router_key", f"{SECRETS_MOUNT}/zenoh_router_cert", f"{SECRETS_MOUNT}/zenoh_ca")
+    for name, linked_site in ROUTER_CONFIGS.items():
+        security = RouterSecurity(f"{SECRETS_MOUNT}/zenoh_users",
+                                  router_access_control("*", certificates=True, linked_site=linked_site), tls=tls,
+                                  link_password=passwords[LINK])
+        (out / name).write_text(json.dumps(router_config([LISTEN], security), indent=1) + "\n")
+    for name in ("users.txt", *ROUTER_CONFIGS):
         (out / name).chmod(0o644)
     return out
 

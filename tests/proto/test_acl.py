@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from proto.acl import ADV, LINK, ROLES, RULES, readme_table, router_access_control
+from proto.acl import ADV, LINK, ROLES, RULES, SITES, readme_table, router_access_control
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -19,7 +19,7 @@ def test_the_router_denies_by_default_and_allows_each_role_only_its_rules() -> N
     assert [s["id"] for s in acl["subjects"]] == list(ROLES) and all(s["usernames"] == [s["id"]] for s in acl["subjects"])
     rules = {r["id"]: r for r in acl["rules"]}
     ingress = [p for p in acl["policies"] if rules[p["rules"][0]]["flows"] == ["ingress"]]
-    service_rules = [r for r in RULES if r.role != LINK]  # no link to another site without certificates
+    service_rules = list(RULES)  # no link to another site without certificates
     assert len(ingress) == len(service_rules) and all(len(p["subjects"]) == 1 for p in ingress)
     for policy, rule in zip(ingress, service_rules, strict=True):
         r = rules[policy["rules"][0]]
@@ -46,12 +46,18 @@ def test_only_the_pt_asks_the_hosts_and_rsus_and_only_the_orchestrator_controls_
 
 
 def test_with_certificates_each_role_needs_both_and_a_linked_router_is_known_by_its_certificate() -> None:
-    acl = router_access_control("*", certificates=True)
+    acl = router_access_control("*", certificates=True, linked_site="twin")
     subjects = {s["id"]: s for s in acl["subjects"]}
     assert all(subjects[r] == {"id": r, "usernames": [r], "cert_common_names": [r]} for r in ROLES)
     # the router that is connected to shows no username on the link: the certificate alone names it
     assert subjects[LINK] == {"id": LINK, "cert_common_names": [LINK]}
     rules = {r["id"]: r for r in acl["rules"]}
     link = [rules[p["rules"][0]] for p in acl["policies"] if p["subjects"] == [LINK]]
-    assert [r["key_exprs"] for r in link] == [["twinloop/*/**", f"twinloop/*/**/{ADV}"]]
+    # the edge's router admits from the link exactly what the twin's site's roles may send, nothing more
+    expected = [r for r in RULES if r.role in SITES["twin"]]
+    assert [(r["messages"], r["key_exprs"]) for r in link] == \
+        [(list(e.messages), [f"twinloop/*/{k}" for k in e.suffixes]) for e in expected]
+    assert not any("pt/control" in k and "declare_queryable" in r["messages"] for r in link for k in r["key_exprs"])
     assert LINK in next(p for p in acl["policies"] if p["rules"] == ["delivery"])["subjects"]
+    alone = router_access_control("*", certificates=True)  # no linked site: no router gets in
+    assert LINK not in [s["id"] for s in alone["subjects"]]

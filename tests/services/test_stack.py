@@ -21,7 +21,7 @@ from helpers import METRIC_FAMILIES, http, manual_stack, status, wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
 from proto import decode, decode_agent_blob
-from proto.codec import OTHER, REJECT_KEYS_MAX
+from proto.codec import REJECT_KEYS_MAX
 from proto.messages import Control, ControlReply, Held, TwinStatus
 from services.common import CLAIMED_NAMES_MAX, Credentials, Service
 from services.engine import run_on_services

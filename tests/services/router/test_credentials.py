@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from proto.acl import LINK, ROLES
+from proto.acl import LINK, ROLES, RULES, SITES
 from services.router.credentials import main, write_credentials
 
 
@@ -49,16 +49,27 @@ def test_credentials_are_written_once_and_the_router_takes_each_role(tmp_path: P
                                  capture_output=True, text=True, check=True).stdout
         assert subject.strip().endswith(f"CN = {role}"), subject
     assert all(s["cert_common_names"] == s.get("usernames", [LINK]) for s in config["access_control"]["subjects"])
-    assert (out / "ca.key").stat().st_mode & 0o777 == 0o600
+    ca_key = tmp_path / "zenoh-ca" / "ca.key"  # beside the folder the sites share, not in it
+    assert not (out / "ca.key").exists() and ca_key.stat().st_mode & 0o777 == 0o600
+    assert (tmp_path / "zenoh-ca").stat().st_mode & 0o777 == 0o700
+    twin_site = json.loads((out / "router-twin-site.json5").read_text())
+    for site, cfg, other in (("edge", config, SITES["twin"]), ("twin", twin_site, SITES["edge"])):
+        rules = {r["id"]: r for r in cfg["access_control"]["rules"]}
+        linked = [rules[p["rules"][0]] for p in cfg["access_control"]["policies"] if p["subjects"] == [LINK]]
+        assert len(linked) == sum(1 for r in RULES if r.role in other) > 0, site  # the other site's roles' rules
+        assert not any(k[-3:] == "/**" and k.count("/") == 2 for r in linked for k in r["key_exprs"]), site
     assert config["access_control"]["default_permission"] == "deny"
     key = (out / "router.key").read_bytes()
     assert main([str(tmp_path), "--router-name", "edge.example.org"]) == 0  # again: everything stays
     assert {user: (out / user).read_text().strip() for user in users} == passwords
     assert (out / "router.key").read_bytes() == key
+    ca_key.rename(out / "ca.key")  # a folder of before the key moved out: it is moved, nothing is issued again
+    assert main([str(tmp_path), "--router-name", "edge.example.org"]) == 0
+    assert ca_key.exists() and not (out / "ca.key").exists() and (out / "router.key").read_bytes() == key
     assert main([str(tmp_path), "--router-name", "203.0.113.7"]) == 0  # other names: the router's certificate again
     assert "IP Address:203.0.113.7" in router_certificate() and (out / "router.key").read_bytes() != key
     assert {user: (out / user).read_text().strip() for user in users} == passwords
-    assert sorted(p.name for p in out.iterdir()) == sorted([*users, "users.txt", "router.json5", "ca.pem", "ca.key",
+    assert sorted(p.name for p in out.iterdir()) == sorted([*users, "users.txt", "router.json5", "router-twin-site.json5", "ca.pem",
                                                             "router.key", "router.pem", "router.names",
                                                             *(f"{r}.{x}" for r in ROLES for x in ("key", "pem"))])
 

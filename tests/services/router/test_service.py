@@ -24,15 +24,17 @@ MOUNTED = {"zenoh_users": "users.txt", "zenoh_router_key": "router.key", "zenoh_
            "zenoh_ca": "ca.pem"}
 
 
-def local_config(out: Path, link_password: str | None = None) -> Path:
-    """router.json5 with the files where they are here, not where compose mounts them."""
-    text = (out / "router.json5").read_text()
+def local_config(out: Path, link_password: str | None = None, site: str = "router.json5", rules: bool = True) -> Path:
+    """A site's router configuration (the edge's router.json5, or router-twin-site.json5) with the files where they
+    are here, not where compose mounts them."""
+    text = (out / site).read_text()
     for secret, name in MOUNTED.items():
         text = text.replace(f"/run/secrets/{secret}", str(out / name))
     config = json.loads(text)
     if link_password is not None:
         config["transport"]["auth"]["usrpwd"]["password"] = link_password
-    path = out.parent / f"router-{link_password or 'site'}.json5"
+    config["access_control"]["enabled"] = rules
+    path = out.parent / f"{Path(site).stem}-{link_password or 'local'}{'' if rules else '-open'}.json5"
     path.write_text(json.dumps(config))
     return path
 
@@ -50,9 +52,13 @@ def test_two_sites_linked_router_to_router_reach_each_other_and_keep_their_rules
     out = write_credentials(tmp_path)
     edge_port, twin_port, forged_port = free_port(), free_port(), free_port()
     edge = start_router(local_config(out), edge_port, tmp_path / "edge.ready")
-    twin_site = start_router(local_config(out), twin_port, tmp_path / "twin.ready", f"tls/localhost:{edge_port}")
-    forged = start_router(local_config(out, link_password="not-the-link-password"), forged_port,
-                          tmp_path / "forged.ready", f"tls/localhost:{edge_port}")
+    twin_config = local_config(out, site="router-twin-site.json5")  # it admits from the link what the edge's roles send
+    twin_site = start_router(twin_config, twin_port, tmp_path / "twin.ready", f"tls/localhost:{edge_port}")
+    forged = start_router(local_config(out, link_password="not-the-link-password", site="router-twin-site.json5"),
+                          forged_port, tmp_path / "forged.ready", f"tls/localhost:{edge_port}")
+    open_port = free_port()  # a twin's-site router that checks nothing (it has the link's certificate and password)
+    open_router = start_router(local_config(out, site="router-twin-site.json5", rules=False), open_port,
+                               tmp_path / "open.ready", f"tls/localhost:{edge_port}")
 
     def client(role: str, port: int):
         return open_session(f"tls/localhost:{port}", 10, Credentials(
@@ -61,9 +67,9 @@ def test_two_sites_linked_router_to_router_reach_each_other_and_keep_their_rules
     sessions = []
     try:
         pt, edge_watch = client("pt", edge_port), client("orchestrator", edge_port)
-        orchestrator, twin, behind_forged = (client(r, p) for r, p in (("orchestrator", twin_port), ("twin", twin_port),
-                                                                        ("orchestrator", forged_port)))
-        sessions = [pt, edge_watch, orchestrator, twin, behind_forged]
+        orchestrator, twin, behind_forged, behind_open = (client(r, p) for r, p in (
+            ("orchestrator", twin_port), ("twin", twin_port), ("orchestrator", forged_port), ("twin", open_port)))
+        sessions = [pt, edge_watch, orchestrator, twin, behind_forged, behind_open]
         root = "twinloop/d"
         token = pt.liveliness().declare_token(f"{root}/alive/pt/pt")  # kept: a dropped token is undeclared
         scenario = pt.declare_queryable(f"{root}/pt/scenario", lambda q: q.reply(q.key_expr, b"scenario" * 4096))
@@ -75,6 +81,9 @@ def test_two_sites_linked_router_to_router_reach_each_other_and_keep_their_rules
         wait_for(lambda: any(r.ok for r in orchestrator.liveliness().get(f"{root}/alive/pt/pt", timeout=1)), 30,
                  "the edge's PT token seen on the twin's site")
         twin.put(f"{root}/pt/fleet", b"forged by the twin")  # its role may not: its own router drops it
+        wait_for(lambda: any(r.ok for r in behind_open.liveliness().get(f"{root}/alive/pt/pt", timeout=1)), 30,
+                 "the open router's link")
+        behind_open.put(f"{root}/pt/fleet", b"forged across the link")  # no twin's-site role may: the edge drops it
         time.sleep(0.5)
         pt.put(f"{root}/pt/fleet", b"fleet")
         assert arrived.wait(10)
@@ -88,6 +97,6 @@ def test_two_sites_linked_router_to_router_reach_each_other_and_keep_their_rules
     finally:
         for session in sessions:
             session.close()
-        for proc in (forged, twin_site, edge):
+        for proc in (open_router, forged, twin_site, edge):
             proc.terminate()
             proc.wait(timeout=10)
