@@ -528,7 +528,7 @@ class Orchestrator:
         self.link.twin("train", TwinJobRequest(job_id=job.job_id), TwinJob)
         self.train_deadlines[job.job_id] = time.monotonic() + self.settings.train_deadline_s
         self._move(job.job_id, "train", trigger_t=job.trigger_t, sync_t=job.sync_t, twin=snap)
-        if self.lockstep and job.sync_t > job.trigger_t:  # paused: the sync lands in this hold
+        if self.lockstep and job.sync_t > job.trigger_t:  # (paused: the protocol lands it in this very hold)
             self.link.pt(Control(op="hold_at", t=job.sync_t, hold=Hold(kind="sync", job_id=job.job_id)))
         return snap.vehicles
 
@@ -553,9 +553,11 @@ class Orchestrator:
         self._move(job_id, "skip", trigger_t=t, error="the twin is busy with an earlier job")
 
     def failed(self, job_id: str, exc: Exception) -> None:
-        if not isinstance(exc, RunEnded):
-            log.error("twin job %s failed", job_id, exc_info=exc)
-        self._move(job_id, "fail", error=str(exc) if isinstance(exc, RunEnded) else repr(exc))
+        if isinstance(exc, RunEnded):  # not an error: the reason is the whole story
+            self._move(job_id, "fail", error=str(exc))
+            return
+        log.error("twin job %s failed", job_id, exc_info=exc)
+        self._move(job_id, "fail", error=repr(exc))
 
     def event(self, event: TwinEvent) -> None:
         with self.lock:
@@ -713,9 +715,9 @@ class Orchestrator:
             held = self.held.get(timeout=self.settings.sync_poll_s)
         except queue.Empty:
             held = None
-        if held is not None and self._over(held):  # taken from the history before start() knew the PT's tick
-            return
         if held is not None:
+            if self._over(held):  # taken from the history before start() knew the PT's tick
+                return
             self.holds_seen += 1
             if self.holds_seen == self.settings.fault_at_hold:
                 raise InjectedFault(f"the fault point at hold {self.holds_seen} (t = {held.t:g} s)")

@@ -93,12 +93,12 @@ def run_method(
         engine.keep_removed_agents = True  # the checkpoint holds every vehicle's last weights
 
     twin: TwinWorker | None = None
-    if spec.k is not None or spec.detect:
+    protocol = TwinProtocol(sc, seed, spec, time_scale)  # what the method means for the twin, read there once
+    if protocol.uses_twin:
         twin = TwinWorker()
         port = InProcessTwin(engine, twin, events, twin_stats)
-        protocol = TwinProtocol(sc, seed, spec, time_scale)
         engine.before_tasks.append(lambda e: protocol.at_boundary(e.t, port))
-        if spec.detect:
+        if protocol.detector is not None:
             engine.after_tick.append(lambda e, records: protocol.observe(e.t, records, e.server_rate,
                                                                          len(e.fleet), port))
     try:
