@@ -248,6 +248,19 @@ class Stack:
     def alive(self) -> dict[str, bool]:
         return {n: p.poll() is None for n, p in self.procs.items()}
 
+    def exits(self, lines: int = 20) -> str:
+        """Every exited process's code and the last `lines` lines of its own log (Zenoh's lines left out): what a
+        failure report needs when a process died before its time."""
+        out = []
+        for name, proc in self.procs.items():
+            if proc.poll() is None:
+                continue
+            log = Path(self.cfg.log_dir or "") / f"{name}.log"
+            own = [ln for ln in log.read_text(errors="replace").splitlines() if "zenoh::" not in ln] \
+                if self.cfg.log_dir and log.exists() else []
+            out.append(f"{name} exited {proc.returncode}:\n" + "\n".join(own[-lines:]))
+        return "\n".join(out)
+
     def wait_for(self, *paths: Path, timeout_s: float = 7200.0, each_step: Callable[[], None] | None = None) -> None:
         """Block until every path exists; a process of the stack exiting first, or the timeout, is an error.
         each_step, if given, is called at every look (every 0.2 s)."""
@@ -259,7 +272,8 @@ class Stack:
             if dead or time.monotonic() > deadline:
                 missing = ", ".join(str(p) for p in paths if not p.exists())
                 why = f"process(es) exited: {', '.join(dead)}" if dead else f"no {missing} after {timeout_s:g} s"
-                raise RuntimeError(f"stack {self.cfg.deployment} failed ({why}); logs in {self.cfg.log_dir}")
+                raise RuntimeError(f"stack {self.cfg.deployment} failed ({why}); logs in {self.cfg.log_dir}\n"
+                                   f"{self.exits()}")
             time.sleep(0.2)
 
     def rest(self, path: str, timeout_s: float = 60.0) -> Any:

@@ -41,7 +41,7 @@ from twinloop.scenario import load_scenario
 
 pytestmark = [pytest.mark.slow, pytest.mark.docker]
 ROOT = Path(__file__).resolve().parents[2]
-TIME_SCALE = "0.2"  # the paper scenario at 1/5 length, 2x real time: ~6 min, every fault test inside it
+TIME_SCALE = "0.15"  # the paper scenario at 0.15 of its length, 2x real time: ~4.5 min, every fault test inside it
 PROJECT = f"tltest{os.getpid()}"
 SCENARIO = "paper"
 

@@ -354,6 +354,8 @@ def test_an_orchestrator_whose_controller_dies_exits_the_hold_ends_by_its_lease_
             ask = lambda: probe.request(probe.keys.pt_control, Control(op="status"), ControlReply, timeout=5)[0]  # noqa: E731
             lapsed = wait_for(lambda: (now := ask()).holds_lapsed == 1 and not now.held and now, 60, "the lease to lapse",
                               step=0.2)
+            # ticks the orchestrator misses while it is down: the restarted one must replay them
+            wait_for(lambda: ask().tick >= lapsed.tick + 5, 60, "the PT to go on without an orchestrator", step=0.2)
         finally:
             probe.close()
         stack.restart("orchestrator")
@@ -632,7 +634,7 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
                     server=j, tick=decode(query_payload(q), RsuStatusRequest).tick, rate_hz=1e12, load_cycles=0.0))))
                 rsu.serve(k.rsu_offload(j), forging("offload", offloads(j)))
             wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 400, "the run end", step=0.5)
-            assert all(stack.alive().values()), stack.alive()
+            assert all(stack.alive().values()), stack.exits()
             probe = Service("probe", stack.endpoint, cfg.deployment, stack.credentials("orchestrator"))
             twin_rejected = probe.request(k.twin("status"), None, TwinStatus, timeout=10)[0].rejected_payloads
             probe.close()
