@@ -96,10 +96,10 @@ services:
       - --clock=${TWINLOOP_CLOCK:-realtime}
       - --speed=${TWINLOOP_SPEED:-1.0}
       - --min-hosts=${TWINLOOP_MIN_HOSTS:-1}
-      - --backup-every=${TWINLOOP_BACKUP_EVERY_S:-30}
+      - --backup-every-s=${TWINLOOP_BACKUP_EVERY_S:-30}
       # a PT that dies is restarted (restart: on-failure) and resumes its run from this checkpoint
       - --checkpoint-dir=/var/lib/twinloop/pt
-      - --checkpoint-every=${TWINLOOP_CHECKPOINT_EVERY_S:-60}
+      - --checkpoint-every-s=${TWINLOOP_CHECKPOINT_EVERY_S:-60}
       - --start-held
       - --linger
     volumes:

@@ -92,8 +92,8 @@ def bench_zenoh_floor(rounds: int = 2000, processes: int = 18, cadence_ms: float
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     deployment = f"floor-{os.getpid()}"
     router = open_router(endpoint)
-    procs = [subprocess.Popen([sys.executable, "-m", "services.echo", "--index", str(i), "--connect", endpoint,
-                               "--deployment", deployment, "--log-level", "WARNING"]) for i in range(processes)]
+    procs = [subprocess.Popen([sys.executable, "-m", "services.echo", "--index", str(i), "--zenoh", endpoint,
+                               "--deployment", deployment, "--log", "WARNING"]) for i in range(processes)]
     client = None
     try:
         client = Service("bench", endpoint, deployment)

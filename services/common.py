@@ -3,7 +3,6 @@ keeps heavy work out of Zenoh's callback threads, typed request/reply, and clean
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import logging
@@ -34,21 +33,10 @@ log = logging.getLogger("twinloop.services")
 M = TypeVar("M", bound=BaseModel)
 # whom a collection takes replies from: a name (`Repliers`), a function giving each reply's name, or anyone
 Replier = str | Callable[[zenoh.Reply], str | None] | None
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 REJECTED = "rejected: "  # how an error reply to a malformed request begins (Service._answer)
 CLAIMED_NAMES_MAX = 4096  # names with a standing claim: far more hosts and RSUs than any deployment has
 CLAIMS_PER_NAME_MAX = 8  # sessions claiming one name at once (a restarted service's new one waits behind the old)
 UNEXPECTED_REPLIER = "unexpected replier"  # the reason a reply from a session that does not answer for a name is dropped
-
-
-def add_common_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--connect", default=os.environ.get("TWINLOOP_ZENOH", DEFAULT_ENDPOINT),
-                   help="Zenoh router endpoint(s), comma-separated (env TWINLOOP_ZENOH)")
-    p.add_argument("--deployment", default=os.environ.get("TWINLOOP_DEPLOYMENT", "default"),
-                   help="key-space segment under twinloop/ (env TWINLOOP_DEPLOYMENT)")
-    p.add_argument("--log-level", default=os.environ.get("TWINLOOP_LOG", "INFO"))
-    p.add_argument("--log-format", choices=LOG_FORMATS, default=os.environ.get("TWINLOOP_LOG_FORMAT", "text"),
-                   help="text (readable, the default) or json: one object a line (env TWINLOOP_LOG_FORMAT)")
 
 
 LOG_FORMATS = ("text", "json")

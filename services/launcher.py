@@ -142,7 +142,7 @@ class Stack:
         env.update({"PYTHONUNBUFFERED": "1", **self.cfg.extra_env})
         if (cred := self.credentials(self.role_of(name))) is not None:  # in the environment of that process only
             env.update({"TWINLOOP_ZENOH_USER": cred.user, "TWINLOOP_ZENOH_PASSWORD": cred.password})
-        cmd = [sys.executable, "-m", module, "--connect", self.endpoint, "--deployment", self.cfg.deployment, *args]
+        cmd = [sys.executable, "-m", module, "--zenoh", self.endpoint, "--deployment", self.cfg.deployment, *args]
         out = subprocess.DEVNULL
         if self.cfg.log_dir:
             Path(self.cfg.log_dir).mkdir(parents=True, exist_ok=True)
@@ -222,11 +222,11 @@ class Stack:
         if c.timings:
             pt_args += ["--timings", c.timings]
         if c.backup_every_s:
-            pt_args += ["--backup-every", str(c.backup_every_s)]
+            pt_args += ["--backup-every-s", str(c.backup_every_s)]
         if c.rsu_restart_s is not None:
-            pt_args += ["--rsu-restart-timeout", str(c.rsu_restart_s)]
+            pt_args += ["--sides.rsu-restart-s", str(c.rsu_restart_s)]
         if c.checkpoint_dir:
-            pt_args += ["--checkpoint-dir", c.checkpoint_dir, "--checkpoint-every", str(c.checkpoint_every_s)]
+            pt_args += ["--checkpoint-dir", c.checkpoint_dir, "--checkpoint-every-s", str(c.checkpoint_every_s)]
         if c.start_held:  # the orchestrator arms its holds, then resumes
             pt_args.append("--start-held")
         self._spawn("pt", "services.pt_simulator", *pt_args)
@@ -240,7 +240,7 @@ class Stack:
         if c.orchestrator:
             o_args = ["--port", str(c.port), "--method", c.method, *c.orchestrator_args]
             if c.train_deadline_s is not None:
-                o_args += ["--train-deadline", str(c.train_deadline_s)]
+                o_args += ["--train-deadline-s", str(c.train_deadline_s)]
             if c.out_dir:
                 o_args += ["--out", c.out_dir]
             self._spawn("orchestrator", "services.orchestrator", *o_args)

@@ -17,16 +17,15 @@ undone by a resumed PT, trains as the undisturbed run would. `DigitalTwin` holds
 
 from __future__ import annotations
 
-import argparse
 import logging
 import threading
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
-from typing import NoReturn, Protocol
+from typing import ClassVar, NoReturn, Protocol
 
 import numpy as np
+from pydantic import Field, PositiveFloat
 
 from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_blob
 from proto.messages import (
@@ -39,15 +38,8 @@ from proto.messages import (
     TwinTrigger,
     WorldSnapshot,
 )
-from services.common import (
-    DEFAULT_ENDPOINT,
-    RemoteError,
-    Service,
-    add_common_args,
-    fetch_run_info,
-    query_payload,
-    setup_logging,
-)
+from services.common import RemoteError, Service, fetch_run_info, query_payload, setup_logging
+from services.settings import ServiceSettings
 from twinloop.layout import Layout
 from twinloop.scenario import Scenario
 from twinloop.schedule import sync_content, twin_seed
@@ -57,38 +49,20 @@ from twinloop.world import Snapshot, VehicleSnapshot
 log = logging.getLogger("twinloop.twin")
 
 
-@dataclass(frozen=True)
-class TwinSettings:
-    """Everything the twin is told; `parse` fills it from the flags (and the environment)."""
+class TwinSettings(ServiceSettings):
+    """Everything the twin is told (services.settings: each a flag and a TWINLOOP_ variable)."""
 
-    connect: str = DEFAULT_ENDPOINT
-    deployment: str = "default"
-    log_level: str = "INFO"
-    log_format: str = "text"
-    world_timeout_s: float = 30.0  # pt/snapshot, and every RSU's status at the snapshot's tick
-    agent_timeout_s: float = 30.0  # one agent/<vid>/state GET (snapshot) or SET (sync)
-    # agent states in flight at once (snapshot GETs, sync SETs), a sliding window: each is ~1-2 MB, and a whole
-    # fleet at once is GBs held in the router and the twin (docs/benchmarks.md, twin_cycle and first_touch)
-    agent_window: int = 64
-    cancel_wait_s: float = 30.0  # a cancelled job's training stops at its next progress report: wait this long
+    prog: ClassVar[str] = "digital_twin"
 
-    @classmethod
-    def parse(cls, argv: list[str] | None = None) -> TwinSettings:
-        p = argparse.ArgumentParser(prog="digital_twin", description=__doc__,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-        p.add_argument("--world-timeout", type=float, default=cls.world_timeout_s, metavar="S")
-        p.add_argument("--agent-timeout", type=float, default=cls.agent_timeout_s, metavar="S")
-        p.add_argument("--agent-window", type=int, default=cls.agent_window, metavar="N",
-                       help="agent states in flight at once during a snapshot or a sync (default %(default)s)")
-        p.add_argument("--cancel-wait", type=float, default=cls.cancel_wait_s, metavar="S",
-                       help="how long a cancel waits for the job's training to stop (default %(default)s)")
-        add_common_args(p)
-        a = p.parse_args(argv)
-        if a.agent_window < 1:
-            p.error("--agent-window must be at least 1")
-        return cls(connect=a.connect, deployment=a.deployment, log_level=a.log_level, log_format=a.log_format,
-                   world_timeout_s=a.world_timeout, agent_timeout_s=a.agent_timeout, agent_window=a.agent_window,
-                   cancel_wait_s=a.cancel_wait)
+    world_timeout_s: PositiveFloat = 30.0
+    """pt/snapshot, and every RSU's status at the snapshot's tick"""
+    agent_timeout_s: PositiveFloat = 30.0
+    """one agent/<vid>/state GET (snapshot) or SET (sync)"""
+    agent_window: int = Field(64, ge=1)
+    """agent states in flight at once (snapshot GETs, sync SETs), a sliding window: each is ~1-2 MB, and a whole
+    fleet at once is GBs held in the router and the twin (docs/benchmarks.md, twin_cycle and first_touch)"""
+    cancel_wait_s: PositiveFloat = 30.0
+    """a cancelled job's training stops at its next progress report: wait this long"""
 
 
 class TwinTransport(Protocol):
@@ -376,11 +350,11 @@ class DigitalTwin:
 
 def main(argv: list[str] | None = None) -> int:
     settings = TwinSettings.parse(argv)
-    setup_logging(settings.log_level, "twin", settings.log_format)
+    setup_logging(settings.log, "twin", settings.log_format)
     import torch
 
     torch.set_num_threads(1)  # tiny per-agent matmuls: one thread is fastest and leaves the cores to the PT
-    svc = Service("twin", settings.connect, settings.deployment)
+    svc = Service("twin", settings.zenoh, settings.deployment)
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
     twin = DigitalTwin(ZenohTwinTransport(svc, settings), Scenario.model_validate(info.scenario), info.seed,

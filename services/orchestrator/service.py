@@ -16,19 +16,15 @@ the unit tests).
 
 from __future__ import annotations
 
-import argparse
 import hmac
-import ipaddress
 import logging
 import math
-import os
 import queue
 import threading
 import time
 import uuid
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Annotated, Protocol, TypeVar
 
 import uvicorn
@@ -54,14 +50,7 @@ from proto.messages import (
     TwinStatus,
     TwinTrigger,
 )
-from services.common import (
-    DEFAULT_ENDPOINT,
-    RemoteError,
-    Service,
-    add_common_args,
-    fetch_run_info,
-    setup_logging,
-)
+from services.common import RemoteError, Service, fetch_run_info, setup_logging
 from services.orchestrator import dashboard
 from services.orchestrator.dashboard import (
     CachedState,
@@ -76,6 +65,7 @@ from services.orchestrator.ledger import FILE as LEDGER_FILE
 from services.orchestrator.ledger import Ledger
 from services.orchestrator.metrics import CONTENT_TYPE, MetricsExporter
 from services.orchestrator.peers import PtWatch
+from services.orchestrator.settings import OrchestratorSettings
 from services.orchestrator.views import (
     AgentStatesView,
     ClockView,
@@ -99,7 +89,7 @@ from twinloop.detector import ChangeDetector
 from twinloop.methods import parse_method
 from twinloop.protocol import TwinEvent, TwinProtocol
 from twinloop.records import RunRecords, TaskRecord
-from twinloop.scenario import Scenario, ScenarioError
+from twinloop.scenario import Scenario
 from twinloop.schedule import TwinJobSlot, TwinPlan
 
 log = logging.getLogger("twinloop.orchestrator")
@@ -108,35 +98,7 @@ OBSERVATIONS_MAX = 100_000  # ticks waiting for the detector (the controller tak
 
 
 # ---- who may call ----------------------------------------------------------------------------------
-LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
 BEARER = HTTPBearer(auto_error=False, description="the deployment's REST token (required where one is set)")
-MIN_TOKEN_CHARS = 16
-
-
-def is_loopback(host: str) -> bool:
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return host == "localhost"
-
-
-def rest_token(path: str | None, env_value: str | None) -> str | None:
-    """The REST token: a file's (a compose secret) or the environment's, stripped; None for none. A token shorter
-    than MIN_TOKEN_CHARS, or a file that cannot be read, is refused (ValueError) rather than run unprotected."""
-    if path:
-        try:
-            value = Path(path).read_text().strip()
-        except OSError as exc:
-            raise ValueError(f"the REST token file {path}: {exc.strerror}") from None
-    else:
-        value = (env_value or "").strip()
-    if not value:
-        if path:
-            raise ValueError(f"the REST token file {path} is empty")
-        return None
-    if len(value) < MIN_TOKEN_CHARS:
-        raise ValueError(f"the REST token has {len(value)} characters: at least {MIN_TOKEN_CHARS} are needed")
-    return value
 
 
 class JobQueueFull(Exception):
@@ -149,123 +111,6 @@ class RunEnded(Exception):
 
 class InjectedFault(Exception):
     """The controller's deterministic fault point (`fault_at_hold`) was reached."""
-
-
-# ---- settings -----------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class OrchestratorSettings:
-    """Everything the orchestrator is told; `parse` fills it from the flags (and the environment)."""
-
-    method: str = "online"  # twinloop.methods: what the twin does by itself (online, random: REST triggers only)
-    host: str = "127.0.0.1"
-    port: int = 8080
-    out: Path | None = None
-    connect: str = DEFAULT_ENDPOINT
-    deployment: str = "default"
-    log_level: str = "INFO"
-    log_format: str = "text"
-    pt_timeout_s: float = 20.0  # one pt/control query (shorter than the lease: a resume in flight lands in its hold)
-    lease_s: float = 30.0  # a hold this orchestrator armed lasts while this lease does (services.pt_simulator.lease)
-    lease_renew_s: float = 1.0  # how often its controller renews the lease (a lease spans several renewals)
-    fault_at_hold: int = 0  # a deterministic fault point for tests: the controller dies at its n-th hold (0: never)
-    twin_timeout_s: float = 120.0  # one twin/* query (a snapshot reads every agent)
-    twin_wait_s: float = 120.0  # the twin must be up this soon before the run starts
-    pt_wait_s: float = 120.0  # the PT must answer its first control query this soon (it may still be starting)
-    rsu_count_timeout_s: float = 2.0  # the liveliness query behind /api/v1/status's RSU count
-    pt_alive_timeout_s: float = 2.0  # the liveliness query that confirms a PT gone before it is declared lost
-    twin_gone_grace_s: float = 2.0  # a twin call gives up once the twin's token has been gone this long
-    sync_poll_s: float = 0.05  # how often the controller looks at the twin's training and its queued jobs
-    observe_wait_s: float = 10.0  # detection, lockstep: at a boundary, how long the tick before's metrics may lag
-    train_deadline_s: float = 1800.0  # wall seconds a job may train; past it the twin cancels it and it fails
-    done_wait_s: float = 10.0  # after the PT's end, how long the last ticks' metrics may still be arriving
-    shutdown_grace_s: float = 2.0  # on SIGTERM, how long open requests (a dashboard's stream) may go on
-    status_refresh_s: float = 0.5  # how often the status thread asks the PT, the twin and the RSUs' tokens
-    status_pt_timeout_s: float = 2.0  # its question to the PT: a PT busy longer keeps its last answer shown
-    resume_retry_s: float = 1.0  # a resume that did not reach the PT (a cut link) is asked again this often
-    max_queued_jobs: int = 32  # REST and detector jobs waiting for the twin; a trigger past it gets 429
-    rest_token: str | None = None  # a bearer token every mutating route requires (required beyond loopback)
-    allowed_hosts: tuple[str, ...] = LOOPBACK_NAMES  # Host headers answered (DNS rebinding gets 400)
-    pt_lost_after_s: float = 15.0  # the PT's token gone this long (a router restart brings it back sooner): lost;
-    # where the orchestrator is on another site than the PT, a cut link looks the same: set it longer there
-
-    def check(self) -> None:
-        """The relations between the timeouts (ValueError naming the first one broken)."""
-        if not self.lease_s >= 3 * self.lease_renew_s > 0:
-            raise ValueError(f"the lease ({self.lease_s:g} s) must span at least three renewals "
-                             f"({self.lease_renew_s:g} s each)")
-        if not 0 < self.pt_timeout_s < self.lease_s:
-            raise ValueError(f"a pt/control query's timeout ({self.pt_timeout_s:g} s) must be shorter than the lease "
-                             f"({self.lease_s:g} s) on the hold it may resume")
-        if not 0 < self.status_pt_timeout_s <= self.pt_timeout_s:
-            raise ValueError(f"the status thread's PT timeout ({self.status_pt_timeout_s:g} s) must be positive and at "
-                             f"most a pt/control query's ({self.pt_timeout_s:g} s)")
-        if self.max_queued_jobs < 1 or self.fault_at_hold < 0:
-            raise ValueError("max_queued_jobs must be >= 1 and fault_at_hold >= 0")
-
-    @classmethod
-    def parse(cls, argv: list[str] | None = None) -> OrchestratorSettings:
-        p = argparse.ArgumentParser(prog="orchestrator", description=__doc__,
-                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-        p.add_argument("--method", default=cls.method,
-                       help="the twin's part of a method of `twinloop experiment` (dt-k1, dt-multi-k2-250, exploit-250, "
-                            "dt-detect, ...; online or random: REST triggers only; default %(default)s)")
-        p.add_argument("--host", default=cls.host, help="REST bind address (beyond loopback: a token is required)")
-        p.add_argument("--rest-token-file", default=os.environ.get("TWINLOOP_REST_TOKEN_FILE"), metavar="PATH",
-                       help="the REST token, from a file such as a compose secret (env TWINLOOP_REST_TOKEN_FILE; "
-                            "else env TWINLOOP_REST_TOKEN)")
-        p.add_argument("--allowed-host", action="append", default=None, metavar="NAME",
-                       help="a Host header to answer besides loopback's names (repeatable; env "
-                            "TWINLOOP_ALLOWED_HOSTS, comma-separated)")
-        p.add_argument("--port", type=int, default=cls.port, help="REST port")
-        p.add_argument("--out", default=None, help="write the run's outputs here when it ends (run.json last)")
-        p.add_argument("--pt-timeout", type=float, default=cls.pt_timeout_s, metavar="S")
-        p.add_argument("--lease", type=float, default=cls.lease_s, metavar="S",
-                       help="a hold this orchestrator armed lasts this long past its last renewal (default %(default)s)")
-        p.add_argument("--lease-renew", type=float, default=cls.lease_renew_s, metavar="S",
-                       help="how often the controller renews the lease (default %(default)s)")
-        p.add_argument("--fault-at-hold", type=int, default=0, metavar="N",
-                       help="fault injection for tests: the controller dies at its N-th hold (default: never)")
-        p.add_argument("--twin-timeout", type=float, default=cls.twin_timeout_s, metavar="S")
-        p.add_argument("--twin-wait", type=float, default=cls.twin_wait_s, metavar="S",
-                       help="how long to wait for the twin before the run")
-        p.add_argument("--sync-poll", type=float, default=cls.sync_poll_s, metavar="S")
-        p.add_argument("--train-deadline", type=float, default=cls.train_deadline_s, metavar="S",
-                       help="wall seconds a twin job may train before it is cancelled and fails (default %(default)s)")
-        p.add_argument("--pt-lost-after", type=float, metavar="S",
-                       default=float(os.environ.get("TWINLOOP_PT_LOST_AFTER_S", cls.pt_lost_after_s)),
-                       help="the PT's token gone this long ends the run as incomplete (env TWINLOOP_PT_LOST_AFTER_S; "
-                            "default %(default)s; on another site than the PT: longer than a cut link may last)")
-        add_common_args(p)
-        a = p.parse_args(argv)
-        try:
-            method = parse_method(a.method)
-        except ScenarioError as exc:
-            p.error(str(exc))
-        if method.offline:
-            p.error(f"--method {method.name}: an offline method never triggers the twin (use online)")
-        if not a.train_deadline > 0:
-            p.error("--train-deadline must be positive")
-        if not a.pt_lost_after > 0:
-            p.error("--pt-lost-after must be positive")
-        try:
-            token = rest_token(a.rest_token_file, os.environ.get("TWINLOOP_REST_TOKEN"))
-        except ValueError as exc:
-            p.error(str(exc))
-        if token is None and not is_loopback(a.host):
-            p.error(f"--host {a.host} reaches beyond loopback: set a REST token (TWINLOOP_REST_TOKEN, or "
-                    "--rest-token-file / TWINLOOP_REST_TOKEN_FILE)")
-        extra = a.allowed_host or [h for h in os.environ.get("TWINLOOP_ALLOWED_HOSTS", "").split(",") if h.strip()]
-        settings = cls(method=method.name, host=a.host, port=a.port,
-                   out=Path(a.out) if a.out else None, connect=a.connect, deployment=a.deployment,
-                   log_level=a.log_level, log_format=a.log_format, pt_timeout_s=a.pt_timeout, twin_timeout_s=a.twin_timeout,
-                   twin_wait_s=a.twin_wait, sync_poll_s=a.sync_poll, train_deadline_s=a.train_deadline,
-                   pt_lost_after_s=a.pt_lost_after, rest_token=token, allowed_hosts=(*LOOPBACK_NAMES, *(h.strip() for h in extra)),
-                   lease_s=a.lease, lease_renew_s=a.lease_renew, fault_at_hold=a.fault_at_hold)
-        try:
-            settings.check()
-        except ValueError as exc:
-            p.error(str(exc))
-        return settings
 
 
 # ---- the Zenoh side -----------------------------------------------------------------------------
@@ -350,7 +195,6 @@ class BusView:
 # ---- the controller -----------------------------------------------------------------------------
 class Orchestrator:
     def __init__(self, link: Link, info: RunInfo, settings: OrchestratorSettings):
-        settings.check()
         self.link, self.keys, self.settings = link, link.keys, settings
         self.info = info
         self.sc = Scenario.model_validate(info.scenario)
@@ -1004,7 +848,7 @@ def make_app(orch: Orchestrator) -> FastAPI:
     app = FastAPIOffline(title="TwinLoop orchestrator", version="1",
                   description="Digital-twin triggers, jobs, live metrics and results of a TwinLoop deployment.")
     # a page on another site that rebinds its name to 127.0.0.1 sends its own Host: answered with 400
-    app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(orch.settings.allowed_hosts))
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=list(orch.settings.answered_hosts))
 
     def require_token(credentials: Annotated[HTTPAuthorizationCredentials | None, Security(BEARER)]) -> None:
         expected = orch.settings.rest_token
@@ -1086,8 +930,8 @@ def make_app(orch: Orchestrator) -> FastAPI:
 
 def main(argv: list[str] | None = None) -> int:
     settings = OrchestratorSettings.parse(argv)
-    setup_logging(settings.log_level, "orchestrator", settings.log_format)
-    svc = Service("orchestrator", settings.connect, settings.deployment)
+    setup_logging(settings.log, "orchestrator", settings.log_format)
+    svc = Service("orchestrator", settings.zenoh, settings.deployment)
     link = ZenohLink(svc, settings)
     orch = Orchestrator(link, fetch_run_info(svc), settings)
     keys = svc.keys

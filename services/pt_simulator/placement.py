@@ -12,11 +12,13 @@ import logging
 import queue
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Protocol
+
+from pydantic import Field, PositiveFloat
 
 from proto.messages import Ack, Assign, Release, Released
 from services.common import Rejected, RemoteError
+from services.settings import Group
 from twinloop.world import STREAM_AGENT, World, stream_seed
 
 log = logging.getLogger("twinloop.pt")
@@ -41,30 +43,37 @@ class HostTransport(Protocol):
         session's view of it is ridden out first)."""
 
 
-@dataclass(frozen=True)
-class PlacementSettings:
-    host_wait_s: float = 300.0  # the run waits this long for its first vehicle hosts
-    full_retry_s: float = 0.2  # every host is full: look again after this long
-    place_wait_s: float = 120.0  # every host full or not answering this long: the vehicle cannot be placed
-    unresponsive_s: float = 60.0  # a host that left an Assign unanswered is offered no vehicle for this long
-    keep_departed: bool = False  # keep each departed vehicle's last agent state (~1.8 MB): only to save agents
-    hand_back_rounds: int = 3  # a leaving host's releases asked again while each round brings some back
-    # hosts admitted at once: any session holding the host role can declare tokens under names of its choosing,
-    # and each host admitted gets vehicles at the next rebalance; past the bound a new name is refused (counted)
-    max_hosts: int = 256
+class PlacementSettings(Group):
+    """Where the PT puts vehicles, and how long it waits for hosts (`--placement.NAME`,
+    `TWINLOOP_PLACEMENT__NAME`)."""
+
+    host_wait_s: PositiveFloat = 300.0
+    """the run waits this long for its first vehicle hosts"""
+    full_retry_s: PositiveFloat = 0.2
+    """every host is full: look again after this long"""
+    place_wait_s: PositiveFloat = 120.0
+    """every host full or not answering this long: the vehicle cannot be placed"""
+    unresponsive_s: PositiveFloat = 60.0
+    """a host that left an Assign unanswered is offered no vehicle for this long"""
+    hand_back_rounds: int = Field(3, ge=1)
+    """a leaving host's releases asked again while each round brings some back"""
+    max_hosts: int = Field(256, ge=1)
+    """hosts admitted at once: any session holding the host role can declare tokens under names of its choosing,
+    and each host admitted gets vehicles at the next rebalance; past the bound a new name is refused (counted)"""
 
 
 class Placement:
     """The vehicles' homes on the live hosts of one run."""
 
     def __init__(self, world: World, run_id: str, transport: HostTransport,
-                 settings: PlacementSettings = PlacementSettings(), stopping: Callable[[], bool] = lambda: False,
-                 refuse: Callable[[str, str], None] = lambda host, why: None):
+                 settings: PlacementSettings | None = None, stopping: Callable[[], bool] = lambda: False,
+                 refuse: Callable[[str, str], None] = lambda host, why: None, keep_departed: bool = False):
         self.world = world
         self.run_id = run_id  # in every Assign: a host still holding another run's vehicles drops them
         self.incarnation = 0  # ... and so does one holding vehicles of this run's PT before it was resumed
         self.transport = transport
-        self.settings = settings
+        self.settings = settings or PlacementSettings()
+        self.keep_departed = keep_departed  # each departed vehicle's last agent state (~1.8 MB): only to save agents
         self.stopping = stopping
         self.refuse = refuse  # (host, why): a joining host not admitted, for the PT's reject counts
         self.host_of: dict[str, str] = {}
@@ -218,7 +227,7 @@ class Placement:
         if rel is None:
             log.warning("%s left the world; %s did not hand back its agent (fenced)", vid, host, extra={"vid": vid, "host": host})
             return
-        if rel is not None and rel.agent_blob is not None and self.settings.keep_departed:
+        if rel is not None and rel.agent_blob is not None and self.keep_departed:
             self.departed[vid] = rel.agent_blob
 
     # ---- moving vehicles ------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ as the machine allows) and `realtime` (ticks paced to the wall clock at --speed;
 its tick's deadline is counted as late and still applied: no task is dropped).
 Holds (pt/control hold_at) stop the clock before a tick's tasks, where the twin's snapshot is consistent.
 
-Checkpoints (--checkpoint-dir, every --checkpoint-every simulated seconds and after every tick that held): the
+Checkpoints (--checkpoint-dir, every --checkpoint-every-s simulated seconds and after every tick that held): the
 world and every agent between two ticks (services.pt_simulator.checkpoint). A PT started with a checkpoint in its
 directory resumes that run under its run id, as its next incarnation: the world is replayed to the checkpoint's
 tick, the RSUs and vehicles are placed again from it, and the ticks since are run again (the orchestrator's ledger
@@ -20,7 +20,6 @@ records each replayed task once). A resume that is impossible ends the run, inco
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import queue
@@ -28,11 +27,13 @@ import threading
 import time
 import uuid
 from collections import Counter
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
+from typing import ClassVar, Literal, Self
 
 import numpy as np
 import zenoh
+from pydantic import Field, NonNegativeFloat, PositiveFloat, model_validator
 
 from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_blob
 from proto.keys import is_chunk
@@ -58,7 +59,6 @@ from services.common import (
     RemoteError,
     RouterLost,
     Service,
-    add_common_args,
     query_payload,
     refuse_unsupported,
     replier_of,
@@ -76,6 +76,7 @@ from services.pt_simulator.checkpoint import (
 from services.pt_simulator.lease import HoldLease
 from services.pt_simulator.placement import Placement, PlacementSettings
 from services.pt_simulator.sides import SideTimeouts, Stopping, ZenohAgents, ZenohHosts, ZenohServers
+from services.settings import ServiceSettings
 from twinloop.checkpoint import load_agents
 from twinloop.layout import Layout
 from twinloop.offline import OfflineAgents
@@ -86,46 +87,66 @@ from twinloop.world import ResumeError, World
 log = logging.getLogger("twinloop.pt")
 
 
-@dataclass(frozen=True)
-class PtSettings:
-    """Everything the PT is told at start, from its flags (and the environment through them)."""
+class PtSettings(ServiceSettings):
+    """Everything the PT is told (services.settings: each a flag and a TWINLOOP_ variable)."""
+
+    prog: ClassVar[str] = "pt_simulator"
 
     scenario: str = "reference"
-    time_scale: float = 1.0
-    seed: int = 1
-    policy: str = "d3qn"
+    """a shipped scenario's name or a YAML file"""
+    time_scale: PositiveFloat = 1.0
+    """the scenario's times scaled by this (a shorter run of the same shape)"""
+    seed: int = Field(1, ge=0)
+    policy: Literal["d3qn", "random"] = "d3qn"
     learning: bool = True
-    temperature: float | None = None
+    """the agents learn online (--no-learning: they only act)"""
+    temperature: PositiveFloat | None = None
+    """every agent acts at this temperature"""
     preset_agents: str | None = None
-    preset_as_reference: bool = False  # twinloop.offline: the reference's Offline (clones, tau_start)
-    clock: str = "lockstep"
-    speed: float = 1.0
-    min_hosts: int = 1
+    """a checkpoint file: vehicles start from these agents"""
+    preset_as_reference: bool = False
+    """with --preset-agents: the reference's Offline (missing ids clone an agent, all at tau_start)"""
+    clock: Literal["lockstep", "realtime"] = "lockstep"
+    speed: PositiveFloat = 1.0
+    """realtime: simulated seconds per wall second"""
+    min_hosts: int = Field(1, ge=1)
+    """the run starts once this many vehicle hosts are up"""
     start_held: bool = False
+    """wait for pt/control resume before tick 1"""
     linger: bool = False
+    """keep answering queries after the run ends"""
     save_agents: str | None = None
-    backup_every_s: float = 0.0
-    backup_timeout_s: float = 10.0  # a backup's replies: a vehicle moved meanwhile never answers
-    agent_state_timeout_s: float = 60.0  # fetching one agent's state for the checkpoint
-    metrics_history_ticks: int = 7200  # tick metrics kept for a restarted orchestrator (an hour at 0.5 s ticks)
-    fleet_period_s: float = 0.2  # wall seconds between two pt/fleet publications (the dashboard's map)
+    """at the end, write every agent's state to this file"""
+    backup_every_s: NonNegativeFloat = 0.0
+    """fetch every agent's state each this many simulated seconds, so a killed host's vehicles restart from it
+    (0: off)"""
+    backup_timeout_s: PositiveFloat = 10.0
+    """a backup's replies: a vehicle moved meanwhile never answers"""
+    agent_state_timeout_s: PositiveFloat = 60.0
+    """fetching one agent's state for the checkpoint"""
+    metrics_history_ticks: int = Field(7200, ge=1)
+    """tick metrics kept for a restarted orchestrator (an hour at 0.5 s ticks)"""
+    fleet_period_s: PositiveFloat = 0.2
+    """wall seconds between two pt/fleet publications (the dashboard's map)"""
     timings: str | None = None
-    checkpoint_dir: str | None = None  # where the PT keeps its checkpoint (and finds one to resume from)
-    checkpoint_every_s: float = 0.0  # simulated seconds between checkpoints (0: none but after holds)
-    checkpoint_window: int = 64  # agent copies asked of one host at once (each ~1.8 MB)
+    """at the end, write per-tick round-trip times (JSON) here"""
+    checkpoint_dir: str | None = None
+    """keep a checkpoint of the world and every agent here; a PT started with one there resumes its run"""
+    checkpoint_every_s: NonNegativeFloat = 0.0
+    """with --checkpoint-dir: a checkpoint every this many simulated seconds (0: none but after holds)"""
+    checkpoint_window: int = Field(64, ge=1)
+    """agent copies asked of one host at once (each ~1.8 MB)"""
     sides: SideTimeouts = SideTimeouts()
     placement: PlacementSettings = PlacementSettings()
 
-    @classmethod
-    def from_args(cls, args: argparse.Namespace) -> PtSettings:
-        return cls(scenario=args.scenario, time_scale=args.time_scale, seed=args.seed, policy=args.policy,
-                   learning=not args.no_learning, temperature=args.temperature, preset_agents=args.preset_agents,
-                   preset_as_reference=args.preset_as_reference, clock=args.clock, speed=args.speed, min_hosts=args.min_hosts, start_held=args.start_held,
-                   linger=args.linger, save_agents=args.save_agents, backup_every_s=args.backup_every,
-                   timings=args.timings, checkpoint_dir=args.checkpoint_dir,
-                   checkpoint_every_s=args.checkpoint_every,
-                   sides=SideTimeouts(rsu_restart_s=args.rsu_restart_timeout),
-                   placement=PlacementSettings(keep_departed=args.save_agents is not None, max_hosts=args.max_hosts))
+    @model_validator(mode="after")
+    def _relations(self) -> Self:
+        if self.preset_as_reference and not self.preset_agents:
+            raise ValueError("--preset-as-reference needs --preset-agents")
+        if not self.sides.rsu_restore_s < self.sides.rsu_restart_s:
+            raise ValueError(f"one RSU restore ({self.sides.rsu_restore_s:g} s) must fit in the time a restarted RSU "
+                             f"has to be back ({self.sides.rsu_restart_s:g} s)")
+        return self
 
 
 class PhysicalTwin:
@@ -137,7 +158,8 @@ class PhysicalTwin:
         self.sc = world.sc
         self.preset = preset  # the agents vehicles start from as they join (Offline)
         self.placement = Placement(world, info.run_id, ZenohHosts(svc, settings.sides), settings.placement,
-                                   svc.stop.is_set, lambda host, why: svc.rejects.reject(self.keys.alive("host", host), why))
+                                   svc.stop.is_set, lambda host, why: svc.rejects.reject(self.keys.alive("host", host), why),
+                                   keep_departed=settings.save_agents is not None)
         realtime = settings.clock == "realtime"
         self.agents = ZenohAgents(svc, self.placement, self.sc.n_servers, settings.sides,
                                   self.sc.step_s / settings.speed if realtime else None)
@@ -512,45 +534,9 @@ class PhysicalTwin:
             "rows": rows}))
 
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="pt_simulator", description=__doc__)
-    p.add_argument("--scenario", default="reference")
-    p.add_argument("--time-scale", type=float, default=1.0)
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--policy", choices=["d3qn", "random"], default="d3qn")
-    p.add_argument("--no-learning", action="store_true")
-    p.add_argument("--temperature", type=float, default=None, help="every agent acts at this temperature")
-    p.add_argument("--preset-agents", default=None, help="checkpoint file: vehicles start from these agents")
-    p.add_argument("--preset-as-reference", action="store_true",
-                   help="with --preset-agents: the reference's Offline (missing ids clone an agent, all at tau_start)")
-    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
-    p.add_argument("--speed", type=float, default=1.0, help="realtime: simulated seconds per wall second")
-    p.add_argument("--min-hosts", type=int, default=1)
-    p.add_argument("--max-hosts", type=int, default=PlacementSettings.max_hosts,
-                   help="vehicle hosts admitted at once; a host joining past it is refused and counted")
-    p.add_argument("--start-held", action="store_true", help="wait for pt/control resume before tick 1")
-    p.add_argument("--linger", action="store_true", help="keep answering queries after the run ends")
-    p.add_argument("--save-agents", default=None, help="at the end, write every agent's state to this file")
-    p.add_argument("--backup-every", type=float, default=0.0, metavar="S",
-                   help="fetch every agent's state each S simulated seconds, so a killed host's vehicles restart "
-                        "from it (0: off)")
-    p.add_argument("--timings", default=None, help="at the end, write per-tick round-trip times (JSON) here")
-    p.add_argument("--checkpoint-dir", default=None, metavar="DIR",
-                   help="keep a checkpoint of the world and every agent here; a PT started with one there resumes "
-                        "its run")
-    p.add_argument("--checkpoint-every", type=float, default=0.0, metavar="S",
-                   help="with --checkpoint-dir: a checkpoint every S simulated seconds (and after every hold)")
-    p.add_argument("--rsu-restart-timeout", type=float, default=SideTimeouts.rsu_restart_s, metavar="S",
-                   help="an RSU that failed a request must be back (restored) within S wall seconds, or the run ends "
-                        "incomplete")
-    add_common_args(p)
-    return p.parse_args(argv)
-
-
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    setup_logging(args.log_level, "pt", args.log_format)
-    settings = PtSettings.from_args(args)
+    settings = PtSettings.parse(argv)
+    setup_logging(settings.log, "pt", settings.log_format)
 
     sc = load_scenario(settings.scenario).scaled(settings.time_scale)
     refuse_unsupported(sc)
@@ -558,7 +544,7 @@ def main(argv: list[str] | None = None) -> int:
     if settings.preset_agents:
         agents, _ = load_agents(settings.preset_agents)
         preset = OfflineAgents(agents, settings.seed, settings.preset_as_reference, sc.agent.temperature_start)
-    configured = RunInfo(deployment=args.deployment, run_id=uuid.uuid4().hex, scenario=sc.model_dump(mode="json"),
+    configured = RunInfo(deployment=settings.deployment, run_id=uuid.uuid4().hex, scenario=sc.model_dump(mode="json"),
                          seed=settings.seed, policy=settings.policy, learning=settings.learning,
                          temperature_override=settings.temperature, clock=settings.clock, speed=settings.speed,
                          time_scale=settings.time_scale, preset_agents=preset is not None)
@@ -573,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
     info = configured if checkpoint is None else checkpoint.info  # a resumed run keeps its id
     set_log_context(run_id=info.run_id)
-    svc = Service("pt", args.connect, args.deployment)
+    svc = Service("pt", settings.zenoh, settings.deployment)
     svc.install_signal_handlers()
     info_blob = encode(info)
     svc.serve(svc.keys.pt_scenario, lambda q: info_blob, inline=True)

@@ -12,9 +12,9 @@ import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
+from pydantic import PositiveFloat
 
 from proto import ProtoError
 from proto.messages import (
@@ -36,20 +36,28 @@ from proto.messages import (
 )
 from services.common import RemoteError, Service
 from services.pt_simulator.placement import Placement
+from services.settings import Group
 from twinloop.servers import Offload, ServerReply
 from twinloop.tick import Decisions, MissingReply, TaskBatch
 
 log = logging.getLogger("twinloop.pt")
 
 
-@dataclass(frozen=True)
-class SideTimeouts:
-    host_s: float = 15.0  # a host silent this long on a tick's request has failed
-    release_s: float = 5.0  # a release (move, hand-back) not answered by then: the host is gone
-    rsu_s: float = 60.0  # an RSU's offload or rate change
-    rsu_restore_s: float = 2.0  # one restore of an RSU
-    liveliness_s: float = 2.0  # asking whether a host's token is there
-    rsu_restart_s: float = 30.0  # an RSU that failed a request must be back (restored) by then, or it is lost
+class SideTimeouts(Group):
+    """How long the PT waits on its hosts and RSUs (`--sides.NAME`, `TWINLOOP_SIDES__NAME`)."""
+
+    host_s: PositiveFloat = 15.0
+    """a host silent this long on a tick's request has failed"""
+    release_s: PositiveFloat = 5.0
+    """a release (move, hand-back) not answered by then: the host is gone"""
+    rsu_s: PositiveFloat = 60.0
+    """an RSU's offload or rate change"""
+    rsu_restore_s: PositiveFloat = 2.0
+    """one restore of an RSU"""
+    liveliness_s: PositiveFloat = 2.0
+    """asking whether a host's token is there"""
+    rsu_restart_s: PositiveFloat = 30.0
+    """an RSU that failed a request must be back (restored) by then, or the run ends incomplete"""
 
 
 class Stopping(Exception):

@@ -14,13 +14,14 @@ meant for an older copy is refused (`RsuServer`). The supervisor (`--all`) resta
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import signal
 import subprocess
 import sys
-from dataclasses import dataclass
+from typing import ClassVar, Self
+
+from pydantic import Field, PositiveFloat, model_validator
 
 from proto import decode, encode
 from proto.messages import (
@@ -33,55 +34,47 @@ from proto.messages import (
     RsuStatus,
     RsuStatusRequest,
 )
-from services.common import (
-    DEFAULT_ENDPOINT,
-    Service,
-    add_common_args,
-    fetch_run_info,
-    query_payload,
-    setup_logging,
-)
+from services.common import Service, fetch_run_info, query_payload, setup_logging
+from services.settings import ServiceSettings
 from twinloop.scenario import Scenario
 from twinloop.servers import Offload, ServerInputError, ServerQueue
 
 log = logging.getLogger("twinloop.rsu")
 
 
-@dataclass(frozen=True)
-class RsuSettings:
-    """An RSU process's (or the supervisor's) settings, from its flags."""
+class RsuSettings(ServiceSettings):
+    """An RSU process's (or the supervisor's) settings (services.settings: each a flag and a TWINLOOP_ variable)."""
 
-    server: int | None  # None: the supervisor of every RSU (--all)
-    connect: str = DEFAULT_ENDPOINT
-    deployment: str = "default"
-    log_level: str = "INFO"
-    log_format: str = "text"
-    watch_s: float = 0.5  # the supervisor looks at its children this often
-    child_stop_s: float = 10.0  # a child still running this long after SIGTERM is killed
-    max_restarts: int = 10  # per RSU: one that keeps dying past this ends the supervisor (non-zero)
+    prog: ClassVar[str] = "rsu_server"
 
-    @classmethod
-    def parse(cls, argv: list[str] | None = None) -> RsuSettings:
-        p = argparse.ArgumentParser(prog="rsu_server", description=__doc__)
-        which = p.add_mutually_exclusive_group(required=True)
-        which.add_argument("--server", type=int, help="RSU index 0..N-1")
-        which.add_argument("--all", action="store_true", help="one process per RSU of the run's scenario")
-        add_common_args(p)
-        a = p.parse_args(argv)
-        return cls(server=None if a.all else a.server, connect=a.connect, deployment=a.deployment,
-                   log_level=a.log_level, log_format=a.log_format)
+    server: int | None = Field(None, ge=0)
+    """this process's RSU, 0..N-1"""
+    all: bool = False
+    """the supervisor: one process per RSU of the run's scenario"""
+    watch_s: PositiveFloat = 0.5
+    """the supervisor looks at its children this often"""
+    child_stop_s: PositiveFloat = 10.0
+    """a child still running this long after SIGTERM is killed"""
+    max_restarts: int = Field(10, ge=0)
+    """per RSU: one that keeps dying past this ends the supervisor (non-zero)"""
+
+    @model_validator(mode="after")
+    def _one_role(self) -> Self:
+        if (self.server is None) == (not self.all):
+            raise ValueError("give exactly one of --server J and --all")
+        return self
 
 
 def run_all(args: RsuSettings) -> int:
     """Every RSU of the scenario from one command (one container): each RSU is still its own process with its
     own session. An RSU process that dies is started again (the PT restores its queue); one that died more than
     `max_restarts` times, or a SIGTERM, stops them all."""
-    svc = Service("rsu-supervisor", args.connect, args.deployment)
+    svc = Service("rsu-supervisor", args.zenoh, args.deployment)
     svc.install_signal_handlers()
     n = Scenario.model_validate(fetch_run_info(svc, timeout=float("inf")).scenario).n_servers
     env = {k: v for k, v in os.environ.items() if k != "TWINLOOP_READY_FILE"}  # the supervisor reports readiness
-    base = [sys.executable, "-m", "services.rsu_server", "--connect", args.connect, "--deployment", args.deployment,
-            "--log-level", args.log_level, "--log-format", args.log_format]
+    base = [sys.executable, "-m", "services.rsu_server", "--zenoh", args.zenoh, "--deployment", args.deployment,
+            "--log", args.log, "--log-format", args.log_format]
     start = lambda j: subprocess.Popen([*base, "--server", str(j)], env=env)  # noqa: E731
     children = [start(j) for j in range(n)]
     restarts = [0] * n
@@ -167,12 +160,12 @@ class RsuServer:
 
 def main(argv: list[str] | None = None) -> int:
     args = RsuSettings.parse(argv)
-    if args.server is None:
-        setup_logging(args.log_level, "rsu-supervisor", args.log_format)
+    if args.all:
+        setup_logging(args.log, "rsu-supervisor", args.log_format)
         return run_all(args)
-    setup_logging(args.log_level, f"rsu{args.server}", args.log_format)
+    setup_logging(args.log, f"rsu{args.server}", args.log_format)
 
-    svc = Service(f"rsu{args.server}", args.connect, args.deployment)
+    svc = Service(f"rsu{args.server}", args.zenoh, args.deployment)
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
     sc = Scenario.model_validate(info.scenario)

@@ -9,7 +9,6 @@ Presence: liveliness token alive/host/<h>.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import socket
@@ -17,11 +16,11 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Container, Iterable
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
+from pydantic import Field, NonNegativeFloat, PositiveFloat
 
 from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_blob
 from proto.messages import (
@@ -35,14 +34,8 @@ from proto.messages import (
     Release,
     Released,
 )
-from services.common import (
-    DEFAULT_ENDPOINT,
-    Service,
-    add_common_args,
-    fetch_run_info,
-    query_payload,
-    setup_logging,
-)
+from services.common import Service, fetch_run_info, query_payload, setup_logging
+from services.settings import ServiceSettings
 from twinloop.agent import AgentStateError, Policy
 from twinloop.host import AgentHost, LocalQueue
 from twinloop.layout import Layout
@@ -229,47 +222,34 @@ def wait_for_clock(svc: Service, t_s: float) -> None:
     sub.undeclare()
 
 
-@dataclass(frozen=True)
-class HostSettings:
-    """A vehicle host's settings, from its flags (the environment fills their defaults)."""
+def default_host_id() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}"
 
-    host_id: str
-    capacity: int = 0
-    join_at: float | None = None
-    connect: str = DEFAULT_ENDPOINT
-    deployment: str = "default"
-    log_level: str = "INFO"
-    log_format: str = "text"
-    hand_back_s: float = 20.0  # leaving: how long the PT may go without taking one of its vehicles back
-    pt_probe_s: float = 1.0  # leaving: one liveliness look for the PT
 
-    @classmethod
-    def parse(cls, argv: list[str] | None = None) -> HostSettings:
-        p = argparse.ArgumentParser(prog="vehicle_agent", description=__doc__)
-        p.add_argument("--host-id", default=os.environ.get("TWINLOOP_HOST_ID") or f"{socket.gethostname()}-{os.getpid()}")
-        p.add_argument("--capacity", type=int, default=int(os.environ.get("TWINLOOP_CAPACITY", "0")),
-                       help="most vehicles this host takes (0: no limit; 1: one process per vehicle)")
-        # a string default goes through type=float too, so a bad TWINLOOP_JOIN_AT is argparse's clear error
-        p.add_argument("--join-at", type=float, default=os.environ.get("TWINLOOP_JOIN_AT") or None, metavar="T_S",
-                       help="come up ready but offer itself to the PT only once the run's clock passes T_S "
-                            "simulated seconds (a scripted scale-out)")
-        p.add_argument("--hand-back", type=float, default=cls.hand_back_s, metavar="S",
-                       help="on SIGTERM, wait for the PT to take every vehicle back, at most S seconds after the last "
-                            "one it took")
-        add_common_args(p)
-        a = p.parse_args(argv)
-        if a.capacity < 0:
-            p.error("--capacity must be >= 0")
-        return cls(host_id=a.host_id, capacity=a.capacity, join_at=a.join_at, connect=a.connect,
-                   deployment=a.deployment, log_level=a.log_level, log_format=a.log_format, hand_back_s=a.hand_back)
+class HostSettings(ServiceSettings):
+    """A vehicle host's settings (services.settings: each a flag and a TWINLOOP_ variable)."""
+
+    prog: ClassVar[str] = "vehicle_agent"
+
+    host_id: str = Field(default_factory=default_host_id, pattern=r"^[A-Za-z0-9_.-]+$")
+    """this host's name, one key chunk (default: hostname-pid)"""
+    capacity: int = Field(0, ge=0)
+    """most vehicles this host takes (0: no limit; 1: one process per vehicle)"""
+    join_at: NonNegativeFloat | None = None
+    """come up ready but offer itself to the PT only once the run's clock passes this many simulated seconds (a
+    scripted scale-out)"""
+    hand_back_s: PositiveFloat = 20.0
+    """on SIGTERM, wait for the PT to take every vehicle back, at most this long after the last one it took"""
+    pt_probe_s: PositiveFloat = 1.0
+    """leaving: one liveliness look for the PT"""
 
 
 def main(argv: list[str] | None = None) -> int:
     args = HostSettings.parse(argv)
-    setup_logging(args.log_level, f"host:{args.host_id}", args.log_format)
+    setup_logging(args.log, f"host:{args.host_id}", args.log_format)
     torch.set_num_threads(1)
 
-    svc = Service(f"host:{args.host_id}", args.connect, args.deployment)
+    svc = Service(f"host:{args.host_id}", args.zenoh, args.deployment)
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
     host = VehicleHost(Scenario.model_validate(info.scenario), info.policy, info.learning, args.capacity, info.run_id)

@@ -54,12 +54,12 @@ def test_the_steady_window_starts_when_every_vehicle_learns() -> None:
 
 def test_soak_names_each_process_of_its_deployment_by_service(monkeypatch: pytest.MonkeyPatch) -> None:
     ps = "\n".join([
-        " 11 204800 /v/python -m services.pt_simulator --connect tcp/x --deployment soak-1 --scenario s.yaml",
-        " 12 102400 /v/python -m services.rsu_server --connect tcp/x --deployment soak-1 --all",
-        " 13  81920 /v/python -m services.rsu_server --connect tcp/x --deployment soak-1 --log-level INFO --server 3",
-        " 14 512000 /v/python -m services.vehicle_agent --connect tcp/x --deployment soak-1 --host-id host1",
-        " 15 409600 /v/python -m services.digital_twin --connect tcp/x --deployment soak-1",
-        " 16 999999 /v/python -m services.pt_simulator --connect tcp/x --deployment other",
+        " 11 204800 /v/python -m services.pt_simulator --zenoh tcp/x --deployment soak-1 --scenario s.yaml",
+        " 12 102400 /v/python -m services.rsu_server --zenoh tcp/x --deployment soak-1 --all",
+        " 13  81920 /v/python -m services.rsu_server --zenoh tcp/x --deployment soak-1 --log INFO --server 3",
+        " 14 512000 /v/python -m services.vehicle_agent --zenoh tcp/x --deployment soak-1 --host-id host1",
+        " 15 409600 /v/python -m services.digital_twin --zenoh tcp/x --deployment soak-1",
+        " 16 999999 /v/python -m services.pt_simulator --zenoh tcp/x --deployment other",
         " 17   1024 ps -eww -o pid=,rss=,args= --deployment soak-1",
     ])  # fmt: skip
     monkeypatch.setattr(subprocess, "run", lambda *a, **k: subprocess.CompletedProcess(a, 0, ps, ""))

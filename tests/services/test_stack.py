@@ -344,7 +344,7 @@ def test_an_orchestrator_whose_controller_dies_exits_the_hold_ends_by_its_lease_
     in-process engine's, none twice."""
     dep, scale = "it-orch-dies", 0.05
     port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=6, orchestrator_args=(
-        "--fault-at-hold", "1", "--lease", "4", "--lease-renew", "0.5", "--pt-timeout", "3"))
+        "--fault-at-hold", "1", "--lease-s", "4", "--lease-renew-s", "0.5", "--pt-timeout-s", "3"))
     with Stack(cfg) as stack:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
         job = trigger(port, 5.0, "the controller dies at its hold")

@@ -184,9 +184,9 @@ def test_refusals_change_nothing(phi) -> None:
 
 
 def test_settings_from_flags() -> None:
-    s = TwinSettings.parse(["--connect", "tcp/h:1", "--deployment", "d1", "--agent-timeout", "5", "--agent-window", "8",
-                            "--cancel-wait", "9"])
-    assert (s.connect, s.deployment, s.agent_timeout_s, s.world_timeout_s, s.agent_window) == ("tcp/h:1", "d1", 5.0, 30.0, 8)
+    s = TwinSettings.parse(["--zenoh", "tcp/h:1", "--deployment", "d1", "--agent-timeout-s", "5", "--agent-window", "8",
+                            "--cancel-wait-s", "9"])
+    assert (s.zenoh, s.deployment, s.agent_timeout_s, s.world_timeout_s, s.agent_window) == ("tcp/h:1", "d1", 5.0, 30.0, 8)
     assert s.cancel_wait_s == 9.0
     with pytest.raises(SystemExit):
         TwinSettings.parse(["--agent-window", "0"])

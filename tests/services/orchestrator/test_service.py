@@ -638,36 +638,42 @@ def test_a_run_the_pt_ends_early_records_its_cut_ticks_tasks_as_failed(sc, tmp_p
     assert len(report.read_tasks_csv(tmp_path / "tasks.csv")["task_id"]) == 1
 
 
-def test_settings_keep_every_flag_the_launcher_passes(monkeypatch) -> None:
+def test_settings_keep_every_flag_the_launcher_passes(monkeypatch, tmp_path) -> None:
+    monkeypatch.delenv("TWINLOOP_ALLOWED_HOSTS", raising=False)
     monkeypatch.setenv("TWINLOOP_REST_TOKEN", "a-token-of-enough-length")  # binding beyond loopback needs one
     s = OrchestratorSettings.parse(["--port", "9000", "--method", "DT-Multi-k2-250", "--out", "/tmp/x", "--host",
-                                    "0.0.0.0", "--connect", "tcp/h:1", "--deployment", "d1", "--twin-timeout", "5",
-                                    "--train-deadline", "60"])
+                                    "0.0.0.0", "--zenoh", "tcp/h:1", "--deployment", "d1", "--twin-timeout-s", "5",
+                                    "--train-deadline-s", "60", "--allowed-hosts", "a.example", "--allowed-hosts", "b"])
     assert (s.port, s.method, str(s.out), s.host) == (9000, "dt-multi-k2-250", "/tmp/x", "0.0.0.0")
-    assert (s.connect, s.deployment, s.twin_timeout_s, s.pt_timeout_s) == ("tcp/h:1", "d1", 5.0, 20.0)
+    assert (s.zenoh, s.deployment, s.twin_timeout_s, s.pt_timeout_s) == ("tcp/h:1", "d1", 5.0, 20.0)
     assert s.train_deadline_s == 60.0 and s.rest_token == "a-token-of-enough-length"
+    assert s.answered_hosts == ("127.0.0.1", "localhost", "::1", "a.example", "b")
     monkeypatch.delenv("TWINLOOP_REST_TOKEN")
-    base = OrchestratorSettings.parse([])  # the environment may set the common three
-    assert base == OrchestratorSettings(connect=base.connect, deployment=base.deployment, log_level=base.log_level)
     monkeypatch.setenv("TWINLOOP_PT_LOST_AFTER_S", "3600")  # the twin's site of a two-site deployment
+    monkeypatch.setenv("TWINLOOP_ALLOWED_HOSTS", "x.example, y.example")
     assert OrchestratorSettings.parse([]).pt_lost_after_s == 3600.0
-    assert OrchestratorSettings.parse(["--pt-lost-after", "20"]).pt_lost_after_s == 20.0
-    for bad in (["--method", "dt-k0x"], ["--method", "offline"], ["--mode", "scheduled"], ["--train-deadline", "0"],
-                ["--pt-lost-after", "0"]):
-        with pytest.raises(SystemExit):
+    assert OrchestratorSettings.parse([]).allowed_hosts == ("x.example", "y.example")
+    assert OrchestratorSettings.parse(["--pt-lost-after-s", "20"]).pt_lost_after_s == 20.0
+    (tmp_path / "empty").write_text("\n")
+    for bad in (["--method", "dt-k0x"], ["--method", "offline"], ["--mode", "scheduled"], ["--train-deadline-s", "0"],
+                ["--pt-lost-after-s", "0"], ["--rest-token-file", str(tmp_path / "empty")],
+                ["--rest-token", "a-token-of-enough-length"]):  # a token is never a flag (`ps` shows flags)
+        with pytest.raises(SystemExit) as exit_:
             OrchestratorSettings.parse(bad)
+        assert exit_.value.code == 2, bad
 
 
 def test_settings_check_the_relations_between_their_timeouts() -> None:
-    OrchestratorSettings().check()  # the defaults hold
+    OrchestratorSettings()  # the defaults hold
     for bad, broken in (({"lease_s": 2.0, "lease_renew_s": 1.0}, "three renewals"),
                         ({"pt_timeout_s": 30.0, "lease_s": 30.0}, "shorter than the lease"),
                         ({"status_pt_timeout_s": 25.0}, "status thread"),
-                        ({"fault_at_hold": -1}, "fault_at_hold")):
+                        ({"fault_at_hold": -1}, "greater than or equal to 0"),
+                        ({"rest_token": "short"}, "at least 16")):
         with pytest.raises(ValueError, match=broken):
-            OrchestratorSettings(**bad).check()
+            OrchestratorSettings(**bad)
     with pytest.raises(SystemExit):
-        OrchestratorSettings.parse(["--lease", "2"])  # a flag that breaks one: a usage error
+        OrchestratorSettings.parse(["--lease-s", "2"])  # a flag that breaks one: a usage error
 
 
 def test_the_lease_is_renewed_before_any_hold_and_only_while_the_controller_lives(sc) -> None:
@@ -825,7 +831,7 @@ def test_settings_refuse_an_api_beyond_loopback_without_a_token(tmp_path, monkey
     monkeypatch.setenv("TWINLOOP_ALLOWED_HOSTS", "edge-7.example, 10.0.0.5")
     s = OrchestratorSettings.parse(["--host", "0.0.0.0", "--rest-token-file", str(tmp_path / "token")])
     assert s.rest_token == "from-a-secret-file-0123"  # the file wins over the environment, stripped
-    assert s.allowed_hosts == ("127.0.0.1", "localhost", "::1", "edge-7.example", "10.0.0.5")
+    assert s.answered_hosts == ("127.0.0.1", "localhost", "::1", "edge-7.example", "10.0.0.5")
 
 
 def test_a_controller_that_dies_makes_healthz_unhealthy(api, sc) -> None:

@@ -79,10 +79,11 @@ def _world(n_vehicles: int) -> SimpleNamespace:
     return SimpleNamespace(fleet=fleet, tick=7, seed=1)
 
 
-def _placement(hosts: dict[str, FakeHost], n_vehicles: int, **settings) -> tuple[Placement, FakeTransport]:
+def _placement(hosts: dict[str, FakeHost], n_vehicles: int, keep_departed: bool = False,
+               **settings) -> tuple[Placement, FakeTransport]:
     transport = FakeTransport(hosts)
     p = Placement(_world(n_vehicles), "run-1", transport, PlacementSettings(**{"host_wait_s": 0.5, "full_retry_s": 0.01,
-                                                                     **settings}))
+                                                                     **settings}), keep_departed=keep_departed)
     for h in hosts:
         p.host_event(h, True)
     p.apply_host_changes()

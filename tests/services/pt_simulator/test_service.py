@@ -14,7 +14,7 @@ from proto import decode
 from proto.messages import Control, Done, Hold, RunInfo
 from services.pt_simulator.checkpoint import PtCheckpoint, checkpoint_path, read_checkpoint, write_checkpoint
 from services.pt_simulator.lease import HoldLease
-from services.pt_simulator.service import PhysicalTwin, PtSettings, main, parse_args, resume
+from services.pt_simulator.service import PhysicalTwin, PtSettings, main, resume
 from twinloop.tick import TickTiming
 from twinloop.world import ResumeError, WorldState
 
@@ -24,16 +24,20 @@ def _pt() -> SimpleNamespace:
                            svc=SimpleNamespace(stop=threading.Event()))
 
 
-def test_settings_from_flags() -> None:
-    s = PtSettings.from_args(parse_args(["--seed", "4", "--clock", "realtime", "--speed", "2", "--no-learning",
-                                         "--backup-every", "30", "--min-hosts", "3", "--max-hosts", "9"]))
+def test_settings_from_flags_and_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    s = PtSettings.parse(["--seed", "4", "--clock", "realtime", "--speed", "2", "--no-learning", "--backup-every-s",
+                          "30", "--min-hosts", "3", "--placement.max-hosts", "9", "--sides.rsu-restart-s", "4"])
     assert (s.seed, s.clock, s.speed, s.learning, s.backup_every_s, s.min_hosts) == (4, "realtime", 2.0, False, 30.0, 3)
     assert s.sides.host_s > s.sides.release_s > 0 and s.placement.host_wait_s > 0
-    assert not s.placement.keep_departed  # departed agents' states are kept only to be saved
-    assert s.placement.max_hosts == 9 and PtSettings.from_args(parse_args([])).placement.max_hosts == 256
-    assert PtSettings.from_args(parse_args(["--save-agents", "/tmp/a.msgpack"])).placement.keep_departed
-    assert s.sides.rsu_restart_s == 30.0
-    assert PtSettings.from_args(parse_args(["--rsu-restart-timeout", "4"])).sides.rsu_restart_s == 4.0
+    assert s.placement.max_hosts == 9 and PtSettings.parse([]).placement.max_hosts == 256
+    assert s.sides.rsu_restart_s == 4.0 and PtSettings.parse([]).sides.rsu_restart_s == 30.0
+    monkeypatch.setenv("TWINLOOP_SIDES__HOST_S", "7")  # a nested one from the environment, the rest kept
+    monkeypatch.setenv("TWINLOOP_CLOCK", "realtime")
+    s = PtSettings.parse(["--clock", "lockstep"])  # a flag wins over the environment
+    assert (s.sides.host_s, s.sides.rsu_s, s.clock) == (7.0, 60.0, "lockstep")
+    for bad in (["--clock", "wall"], ["--speed", "0"], ["--preset-as-reference"], ["--sides.rsu-restore-s", "40"]):
+        with pytest.raises(SystemExit):
+            PtSettings.parse(bad)
 
 
 @pytest.mark.parametrize("name", ["*", "**", "h 1", "höst", ""])

@@ -323,9 +323,9 @@ def test_host_settings_from_flags_and_environment(monkeypatch: pytest.MonkeyPatc
     monkeypatch.setenv("TWINLOOP_JOIN_AT", "12.5")
     s = HostSettings.parse(["--host-id", "h1"])
     assert (s.host_id, s.capacity, s.join_at, s.hand_back_s) == ("h1", 3, 12.5, 20.0)
-    assert HostSettings.parse(["--host-id", "h1", "--capacity", "0", "--hand-back", "5"]).hand_back_s == 5.0
+    assert HostSettings.parse(["--host-id", "h1", "--capacity", "0", "--hand-back-s", "5"]).hand_back_s == 5.0
     monkeypatch.setenv("TWINLOOP_JOIN_AT", "soon")
-    with pytest.raises(SystemExit):  # a bad TWINLOOP_JOIN_AT is argparse's clear error
+    with pytest.raises(SystemExit):  # a bad TWINLOOP_JOIN_AT is a clear error (exit 2)
         HostSettings.parse(["--host-id", "h1"])
     monkeypatch.delenv("TWINLOOP_JOIN_AT")
     with pytest.raises(SystemExit):
