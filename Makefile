@@ -123,12 +123,15 @@ lint: setup
 	$(BIN)/lint-imports --no-cache --no-logo
 
 # Unit and stack tests, and the container tests wherever a Docker engine answers (on the images built first).
+# Two workers (pytest-xdist): a stack test spends much of its time waiting (leases, timeouts, a paced clock), so a
+# second one fills the other core; the container tests stay on one worker (tests/conftest.py).
+TEST_WORKERS ?= 2
 test: setup lint test-images
-	$(BIN)/python -m pytest -q --durations=25
+	$(BIN)/python -m pytest -q --durations=25 -n $(TEST_WORKERS) --dist loadgroup
 
-# The inner loop (under two minutes on 2 cores): everything but the `slow` (stack, end-to-end) and `docker` tests.
+# The inner loop (under 90 s on 2 cores, two workers): everything but the `slow` (stack, end-to-end) and `docker` tests.
 test-fast: setup lint
-	$(BIN)/python -m pytest -q -m "not slow and not docker"
+	$(BIN)/python -m pytest -q -m "not slow and not docker" -n $(TEST_WORKERS)
 
 bench: setup
 	$(BIN)/twinloop bench

@@ -77,14 +77,24 @@ class PhaseAnnouncement(Message):
 
 
 JobId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]
+# who armed a hold: one orchestrator process (a restarted one is another holder), or the PT itself ("pt")
+Holder = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+$", max_length=32)]
+HoldId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_\-]+\.[A-Za-z0-9_.\-]+$", max_length=80)]  # <holder>.<n>
 
 
 class Hold(Message):
     """Why the PT holds at a tick boundary: the run's start, a scheduled trigger, a job's trigger or sync, or a
-    boundary where the twin protocol decides on what the orchestrator has observed (a detection)."""
+    boundary where the twin protocol decides on what the orchestrator has observed (a detection). Its id names
+    its holder (`<holder>.<n>`): only that holder's renewals keep it (services.pt_simulator.lease), and a resume
+    names the holds it ends."""
 
     kind: Literal["start", "resume", "scheduled", "trigger", "sync", "observe"]  # resume: a PT resumed from its checkpoint
+    hold_id: HoldId
     job_id: JobId | None = None  # set for trigger and sync
+
+    @property
+    def holder(self) -> str:
+        return self.hold_id.split(".", 1)[0]
 
 
 class Control(Message):
@@ -94,6 +104,8 @@ class Control(Message):
     hold: Hold | None = None  # hold_at: why
     value: Positive | None = None  # set_temperature: every agent acts at this temperature from now on; renew: the
     # lease's seconds from now
+    holder: Holder | None = None  # renew: the holds of this holder (and no other's) are kept
+    hold_ids: list[HoldId] = Field([], max_length=64)  # resume: the holds this resume ends (those the PT is in)
 
 
 class ControlReply(Message):
@@ -105,6 +117,7 @@ class ControlReply(Message):
     done: bool = False
     phase: int = Field(0, ge=0)
     holds: list[NonNeg] = []
+    held_ids: list[HoldId] = []  # the holds the PT is in now (a resume must name them)
     vehicles: dict[str, str] = {}  # vid -> host
     hosts: list[str] = []
     late_decisions: int = 0

@@ -1,5 +1,7 @@
 """Where .ci/run requires the container tests (TWINLOOP_REQUIRE_DOCKER=1: the machine has a Docker engine),
-a run in which none of them passed fails, whatever the reason (skipped, deselected, not collected)."""
+a run in which none of them passed fails, whatever the reason (skipped, deselected, not collected). Under
+pytest-xdist (`make test`: two workers) every container test runs on one worker, one after another: they share
+the Docker engine and the images' tag, and each module brings up one deployment for all of its tests."""
 
 from __future__ import annotations
 
@@ -10,6 +12,13 @@ import pytest
 _docker_passed = 0
 
 
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.get_closest_marker("docker"):
+            item.add_marker(pytest.mark.xdist_group("docker"))
+
+
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:
     global _docker_passed
     if report.when == "call" and report.passed and "docker" in report.keywords:
@@ -17,6 +26,8 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    if hasattr(session.config, "workerinput"):  # an xdist worker: the controller sees every worker's reports
+        return
     if os.environ.get("TWINLOOP_REQUIRE_DOCKER") == "1" and _docker_passed == 0 and exitstatus == 0:
         print("\nTWINLOOP_REQUIRE_DOCKER=1 but no container test passed: failing the run")
         session.exitstatus = 1

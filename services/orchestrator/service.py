@@ -233,6 +233,8 @@ class Orchestrator:
         self.started = False  # resumed from the PT's start hold
         self.pt_watch = PtWatch(settings.pt_lost_after_s)  # services.orchestrator.peers: is the PT lost?
         self.resume_owed: Held | None = None  # a hold whose resume did not reach the PT: asked again
+        self.holder = uuid.uuid4().hex[:16]  # this process, as the holder of the holds it arms (their ids name it)
+        self.holds_armed = 0
         self._resume_asked_at = 0.0  # time.monotonic() of the last try
         self.incomplete: str | None = None  # why the run ended before its end, if it did
         self.outputs_written = False
@@ -373,7 +375,7 @@ class Orchestrator:
         self.train_deadlines[job.job_id] = time.monotonic() + self.settings.train_deadline_s
         self._move(job.job_id, "train", trigger_t=job.trigger_t, sync_t=job.sync_t, twin=snap)
         if self.lockstep and job.sync_t > job.trigger_t:  # (paused: the protocol lands it in this very hold)
-            self.link.pt(Control(op="hold_at", t=job.sync_t, hold=Hold(kind="sync", job_id=job.job_id)))
+            self.link.pt(Control(op="hold_at", t=job.sync_t, hold=self._new_hold("sync", job.job_id)))
         return snap.vehicles
 
     def sync(self, job: TwinJobSlot) -> int:
@@ -447,7 +449,7 @@ class Orchestrator:
 
     def renew_lease(self) -> None:
         """Renew the lease on the holds this orchestrator arms (bounded by pt_timeout_s; raises on failure)."""
-        self.link.pt(Control(op="renew", value=self.settings.lease_s))
+        self.link.pt(Control(op="renew", value=self.settings.lease_s, holder=self.holder))
 
     def _first_renewal(self) -> None:
         """The lease's first renewal, asked again while the PT is still starting (up to pt_wait_s)."""
@@ -533,13 +535,13 @@ class Orchestrator:
                 self._move(job_id, "skip", trigger_t=t,
                           error=f"the run was at t = {now.t:g} s when this orchestrator started")
         for t in self.schedule.pending_triggers:
-            self.link.pt(Control(op="hold_at", t=t, hold=Hold(kind="scheduled")))
+            self.link.pt(Control(op="hold_at", t=t, hold=self._new_hold("scheduled")))
         if self.protocol.detector is not None and self.lockstep:  # the first tick's boundary
             self._arm_boundary(now.t + self.sc.step_s / 2)
         if now.held:
             self.started = True
             self.held_through = max(self.held_through, now.tick)
-            self.link.pt(Control(op="resume"))
+            self.link.pt(Control(op="resume", hold_ids=now.held_ids))
         else:  # a hold of the tick it is in is over (or, at tick 0, the start hold still to come)
             self.held_through = max(self.held_through, now.tick - 1)
 
@@ -642,7 +644,7 @@ class Orchestrator:
         self.protocol.at_boundary(held.t, self)
         if self.protocol.detector is not None and self.lockstep:  # every boundary: a detection triggers at the next
             self._arm_boundary(held.t + self.sc.step_s / 2)
-        self.link.pt(Control(op="resume"))
+        self._resume(held)
 
     def _observe_waiting(self) -> None:
         """Hand every tick the metrics callback has queued to the protocol's detector."""
@@ -677,7 +679,7 @@ class Orchestrator:
             if now.done:
                 return
             t = now.t
-        self.link.pt(Control(op="hold_at", t=t, hold=Hold(kind="observe")))
+        self.link.pt(Control(op="hold_at", t=t, hold=self._new_hold("observe")))
         self.observe_armed = True
 
     def _take_up_resumed_pt(self, held: Held) -> None:
@@ -706,25 +708,32 @@ class Orchestrator:
                 self._move(event.job, "undo", error=f"synced at t = {event.time_s:g} s, undone: the PT "
                                                            f"resumed from its checkpoint at t = {held.t:g} s")
 
+    def _resume(self, held: Held) -> ControlReply:
+        """End the holds of this boundary, by their ids (a PT no longer in them answers ok=False and goes on)."""
+        return self.link.pt(Control(op="resume", hold_ids=[h.hold_id for h in held.holds]))
+
+    def _new_hold(self, kind: str, job_id: str | None = None) -> Hold:
+        """A hold this orchestrator arms: its id names this process as the holder (its lease alone keeps it)."""
+        self.holds_armed += 1
+        return Hold(kind=kind, hold_id=f"{self.holder}.{self.holds_armed}", job_id=job_id)
+
     def _resume_after_failure(self, held: Held) -> None:
         try:
-            self.link.pt(Control(op="resume"))
+            self._resume(held)
         except Exception:
             log.exception("resume failed; asked again every %g s while the PT is in the hold at t = %g s",
                           self.settings.resume_retry_s, held.t)
             self.resume_owed, self._resume_asked_at = held, time.monotonic()
 
     def _resume_again(self, owed: Held) -> None:
-        """Ask again for the resume that did not reach the PT (a link cut in the hold), once the PT answers that it
-        is still in that hold: after a cut longer than the lease it has gone on by itself, and a resume it got then
-        would end its next hold."""
+        """Ask again for the resume that did not reach the PT (a link cut in the hold). It names the holds, so a PT
+        that went on by itself after a cut longer than the lease refuses it (ok=False) rather than leave its next
+        hold."""
         if time.monotonic() - self._resume_asked_at < self.settings.resume_retry_s:
             return
         self._resume_asked_at = time.monotonic()
         try:
-            now = self.link.pt(Control(op="status"))
-            if now.held and (now.tick, now.incarnation) == (owed.tick, owed.incarnation):
-                self.link.pt(Control(op="resume"))
+            if self._resume(owed).ok:
                 log.warning("the PT is resumed from its hold at t = %g s", owed.t)
             else:
                 log.warning("the PT went on from its hold at t = %g s by itself", owed.t)
@@ -740,7 +749,7 @@ class Orchestrator:
             if now.done:
                 raise RemoteError("the run is over")
             self.armed[job_id] = plan
-            self.link.pt(Control(op="hold_at", t=now.t, hold=Hold(kind="trigger", job_id=job_id)))
+            self.link.pt(Control(op="hold_at", t=now.t, hold=self._new_hold("trigger", job_id)))
             self._move(job_id, "arm")
         except Exception as exc:
             self.armed.pop(job_id, None)

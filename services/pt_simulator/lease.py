@@ -1,11 +1,16 @@
-"""The lease on the holds the orchestrator arms: it lasts while the orchestrator's controller renews it.
+"""The leases on the holds an orchestrator arms: a hold lasts while its holder renews it.
 
-A hold the orchestrator armed (a scheduled trigger, a job's trigger or sync, a detection's boundary) waits for
-its resume only while the lease holds: the orchestrator's controller renews it every `lease_renew_s` for
-`lease_s` (`pt/control` `renew`); a status query, or any other request, extends nothing. A controller that dies
-takes its process with it, so a dead or cut-off orchestrator holds the PT at most `lease_s` longer; the PT then
-goes on by itself and the job fails where the orchestrator is. The run's start hold and a resumed PT's own hold
-wait for the orchestrator whatever the lease (the run starts, and a resumed PT is taken up, only with it).
+Every hold has an id that names its holder (`<holder>.<n>`, proto.messages.Hold): one orchestrator process, so a
+restarted orchestrator is another holder. A hold an orchestrator armed (a scheduled trigger, a job's trigger or
+sync, a detection's boundary) waits for its resume only while its holder's lease holds: the holder's controller
+renews it every `lease_renew_s` for `lease_s` (`pt/control` `renew`, naming the holder); a status query, a
+renewal by another holder, or any other request extends nothing. A controller that dies takes its process with
+it, so a dead or cut-off orchestrator holds the PT at most `lease_s` longer, and its successor's renewals cannot
+keep its holds; the PT then goes on by itself and the job fails where the orchestrator is. The run's start hold
+and a resumed PT's own hold (holder `pt`) wait for an orchestrator whatever the lease (the run starts, and a
+resumed PT is taken up, only with one). Holders are capped (MAX_HOLDERS): the oldest lease is forgotten first.
+
+One holder's lease:
 
 | state | event | next state |
 |---|---|---|
@@ -18,30 +23,40 @@ wait for the orchestrator whatever the lease (the run starts, and a resumed PT i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import OrderedDict
 
 from proto.messages import Hold
 
 MAX_LEASE_S = 600.0  # the longest lease one renewal may ask for
-LEASED_KINDS = frozenset({"scheduled", "trigger", "sync", "observe"})  # the holds the orchestrator arms
+MAX_HOLDERS = 64  # leases kept at once: a restarted orchestrator is a new holder, and any may renew
+PT_HOLDER = "pt"  # the PT's own holds (start, resume): no lease ends them
+LEASED_KINDS = frozenset({"scheduled", "trigger", "sync", "observe"})  # the holds an orchestrator arms
 
 
-@dataclass
 class HoldLease:
-    until: float = -math.inf  # time.monotonic() the lease lapses at; -inf: never renewed
+    def __init__(self) -> None:
+        self.until: OrderedDict[str, float] = OrderedDict()  # holder -> time.monotonic() its lease lapses at
 
-    def renew(self, now: float, lease_s: float) -> None:
-        """The holder renewed its lease for lease_s from now (ValueError, and no change, past MAX_LEASE_S)."""
+    def renew(self, holder: str, now: float, lease_s: float) -> None:
+        """The holder renewed its lease for lease_s from now (ValueError, and no change, past MAX_LEASE_S or for the
+        PT's own holds)."""
         if not 0 < lease_s <= MAX_LEASE_S:
             raise ValueError(f"a lease of {lease_s:g} s: it must be in (0, {MAX_LEASE_S:g}]")
-        self.until = now + lease_s
+        if holder == PT_HOLDER:
+            raise ValueError("the PT's own holds have no lease")
+        self.until[holder] = now + lease_s
+        self.until.move_to_end(holder)
+        while len(self.until) > MAX_HOLDERS:
+            self.until.popitem(last=False)
 
     def ends(self, holds: list[Hold], now: float) -> str:
-        """Why these holds end without their resume ("" while they wait): the lease on them has lapsed."""
+        """Why these holds end without their resume ("" while they wait): every holder's lease on them lapsed."""
         if not holds or not all(h.kind in LEASED_KINDS for h in holds):
             return ""
-        if now < self.until:
+        holders = sorted({h.holder for h in holds})
+        untils = [self.until.get(holder, -math.inf) for holder in holders]
+        if now < max(untils):
             return ""
-        if self.until == -math.inf:
-            return "the orchestrator never renewed its lease"
-        return f"the orchestrator's lease lapsed {now - self.until:.1f} s ago"
+        if max(untils) == -math.inf:
+            return f"their holder ({', '.join(holders)}) never renewed its lease"
+        return f"the lease of their holder ({', '.join(holders)}) lapsed {now - max(untils):.1f} s ago"

@@ -73,7 +73,7 @@ from services.pt_simulator.checkpoint import (
     remove_checkpoint,
     write_checkpoint,
 )
-from services.pt_simulator.lease import HoldLease
+from services.pt_simulator.lease import LEASED_KINDS, PT_HOLDER, HoldLease
 from services.pt_simulator.placement import Placement, PlacementSettings
 from services.pt_simulator.sides import SideTimeouts, Stopping, ZenohAgents, ZenohHosts, ZenohServers
 from services.settings import ServiceSettings
@@ -149,6 +149,13 @@ class PtSettings(ServiceSettings):
         return self
 
 
+MAX_PENDING_HOLDS = 1024  # holds armed and not yet reached: far more than any schedule arms
+
+
+class NotInHold(Exception):
+    """A resume named holds the PT is not in."""
+
+
 class PhysicalTwin:
     """The PT: the core tick over Zenoh, holds and control, Phi for the twin, agent backups."""
 
@@ -177,7 +184,8 @@ class PhysicalTwin:
         self.control: queue.Queue = queue.Queue()
         self.holds: list[tuple[float, Hold]] = []  # (time, why), in time order, then arming order
         self.held = False
-        self.lease = HoldLease()  # the orchestrator's, on the holds it arms (services.pt_simulator.lease)
+        self.lease = HoldLease()  # each orchestrator's, on the holds it arms (services.pt_simulator.lease)
+        self.held_at: list[Hold] = []  # the holds the PT is in now (empty while it runs)
         self.holds_lapsed = 0  # holds gone on from because that lease lapsed
         self.done = False
         self.incomplete: str | None = None  # why the run ended before its end (an RSU lost, a tick unanswered)
@@ -279,7 +287,7 @@ class PhysicalTwin:
     def _status(self, ok: bool = True, error: str = "") -> ControlReply:
         w, p = self.world, self.placement
         return ControlReply(ok=ok, tick=w.tick, t=w.t, held=self.held, done=self.done, phase=max(w.phase, 0),
-                            holds=[t for t, _ in self.holds], vehicles=dict(p.host_of), hosts=list(p.hosts),
+                            holds=[t for t, _ in self.holds], held_ids=[h.hold_id for h in self.held_at], vehicles=dict(p.host_of), hosts=list(p.hosts),
                             late_decisions=self.agents.late_decisions, lost_states=p.lost_states,
                             restored_states=p.restored_states, moved_vehicles=p.moved, rsu_resyncs=self.loop.resyncs,
                             rsu_restores=self.servers.restores, incarnation=self.incarnation,
@@ -291,12 +299,20 @@ class PhysicalTwin:
         if msg.op == "hold_at":
             if msg.t is None or msg.hold is None:
                 raise ValueError("hold_at needs t and hold")
+            if msg.hold.kind not in LEASED_KINDS or msg.hold.holder == PT_HOLDER:
+                raise ValueError(f"a {msg.hold.kind} hold of holder {msg.hold.holder} is the PT's own to arm")
+            if len(self.holds) >= MAX_PENDING_HOLDS:
+                raise ValueError(f"{MAX_PENDING_HOLDS} holds are armed already")
             self.holds.append((msg.t, msg.hold))
             self.holds.sort(key=lambda h: h[0])  # stable: holds at one time stay in arming order
         elif msg.op == "renew":
-            if msg.value is None:
-                raise ValueError("renew needs value (the lease's seconds)")
-            self.lease.renew(time.monotonic(), msg.value)
+            if msg.value is None or msg.holder is None:
+                raise ValueError("renew needs value (the lease's seconds) and holder")
+            self.lease.renew(msg.holder, time.monotonic(), msg.value)
+        elif msg.op == "resume":
+            at = [h.hold_id for h in self.held_at]
+            if not at or sorted(msg.hold_ids) != sorted(at):
+                raise NotInHold(f"the PT is in {', '.join(at) or 'no hold'}, not in {', '.join(msg.hold_ids) or 'none'}")
         elif msg.op == "set_temperature":
             if msg.value is None:
                 raise ValueError("set_temperature needs value")
@@ -321,6 +337,8 @@ class PhysicalTwin:
                     continue
                 resumed |= self._apply_control(decode(query_payload(query), Control))
                 query.reply(query.key_expr, encode(self._status()))
+            except NotInHold as exc:  # a resume of a hold the PT went on from (its lease lapsed): it asks nothing
+                query.reply(query.key_expr, encode(self._status(ok=False, error=str(exc))))
             except Exception as exc:
                 self.svc.rejects.reject(str(query.key_expr), str(exc))
                 query.reply_err(f"{REJECTED}{exc}".encode())
@@ -336,7 +354,7 @@ class PhysicalTwin:
             self._hold(due)
 
     def _hold(self, holds: list[Hold]) -> None:
-        self.held = True
+        self.held, self.held_at = True, holds
         # a sync or a trigger may change agents (a resumed PT's own hold changes nothing): checkpoint after it
         self._checkpoint_asked = self.world.tick > 0 and any(h.kind != "resume" for h in holds)
         self.held_pub.put(encode(Held(run_id=self.info.run_id, tick=self.world.tick, t=self.world.t, holds=holds,
@@ -353,7 +371,7 @@ class PhysicalTwin:
             self.servers.restore_restarted()  # the twin's snapshot reads the RSUs while held
             self.placement.apply_host_changes(rebalance=False)
             time.sleep(0.002)
-        self.held = False
+        self.held, self.held_at = False, []
 
     def _snapshot(self) -> WorldSnapshot:
         s = self.world.snapshot()
@@ -413,7 +431,8 @@ class PhysicalTwin:
         if self.resume_agents is not None:
             self._place_resumed()
         if self.settings.start_held:
-            self._hold([Hold(kind="resume" if self.incarnation else "start")])
+            kind = "resume" if self.incarnation else "start"
+            self._hold([Hold(kind=kind, hold_id=f"{PT_HOLDER}.{kind}{self.incarnation}")])
         t_wall0, tick0 = time.monotonic(), self.world.tick
         started = time.perf_counter()
         while not self.svc.stop.is_set() and self.world.t < self.sc.duration_s - 1e-9:

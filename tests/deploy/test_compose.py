@@ -187,7 +187,7 @@ def test_the_router_lets_in_only_the_services_each_with_its_own_rules(deployment
             replies = list(host.session.get(key, payload=None if msg is None else encode(msg), timeout=3))
             assert replies == [], f"{key} answered a host's query"
         for key, msg in [(k.pt_done, Done(run_id=run_id, tick=2, t=1.0, tasks=0)),
-                         (k.pt_held, Held(run_id=run_id, tick=99, t=49.5, holds=[Hold(kind="trigger", job_id="x")])),
+                         (k.pt_held, Held(run_id=run_id, tick=99, t=49.5, holds=[Hold(kind="trigger", hold_id="forger.1", job_id="x")])),
                          (k.metrics_tasks, TickMetrics(run_id=run_id, tick=99999, t=1.0, tasks=[],
                                                        generated_total=10**6, server_rate_hz=[1e9] * 16, vehicles=1))]:
             host.session.put(key, encode(msg))

@@ -144,7 +144,7 @@ def test_an_agent_blob_over_its_size_is_refused_before_it_is_unpacked(monkeypatc
 
 
 def test_wrong_type_is_rejected_even_when_fields_fit() -> None:
-    held = encode(Held(run_id="r1", tick=1, t=0.5, holds=[Hold(kind="start")]))
+    held = encode(Held(run_id="r1", tick=1, t=0.5, holds=[Hold(kind="start", hold_id="pt.start0")]))
     with pytest.raises(ProtoError, match="message type 'Held'"):
         decode(held, Clock)
 

@@ -539,7 +539,7 @@ def test_a_hostile_client_cannot_connect_or_change_the_run(tmp_path: Path) -> No
                 replies = list(rogue.session.get(key, payload=None if msg is None else encode(msg), timeout=2))
                 assert replies == [], f"{key} answered a vehicle host's query"
             puts = [(k.pt_done, Done(run_id=run_id, tick=2, t=1.0, tasks=0)),
-                    (k.pt_held, Held(run_id=run_id, tick=99, t=49.5, holds=[Hold(kind="trigger", job_id="forged")])),
+                    (k.pt_held, Held(run_id=run_id, tick=99, t=49.5, holds=[Hold(kind="trigger", hold_id="forger.1", job_id="forged")])),
                     (k.metrics_tasks, TickMetrics(run_id=run_id, tick=99999, t=1.0, tasks=[], generated_total=10**6,
                                                   server_rate_hz=[1e9] * 16, vehicles=1))]
             for key, msg in puts:
@@ -896,12 +896,12 @@ def test_a_host_answering_garbage_is_treated_as_failed(tmp_path: Path) -> None:
             fake.serve(fake.keys.host_decide("fake"), decide)
             fake.token(fake.keys.alive("host", "fake"))
 
-            def pt(op: str) -> ControlReply | None:  # None while the PT is not up yet
-                replies = control.request(fake.keys.pt_control, Control(op=op), ControlReply, timeout=30)
+            def pt(op: str, **kw) -> ControlReply | None:  # None while the PT is not up yet
+                replies = control.request(fake.keys.pt_control, Control(op=op, **kw), ControlReply, timeout=30)
                 return replies[0] if replies else None
 
             wait_for(lambda: (s := pt("status")) and sorted(s.hosts) == ["fake", "host0"], 90, "both hosts at the PT")
-            pt("resume")
+            pt("resume", hold_ids=pt("status").held_ids)  # the run's start hold
             end = wait_for(lambda: (s := pt("status")) and s.done and s, 180, "the run end", step=0.5)
         finally:
             fake.close()
@@ -928,7 +928,7 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
         run_id = status(port)["ledger"]["run_id"]
         try:
             probe.session.put(probe.keys.pt_held, encode(Held(run_id=run_id, tick=1, t=0.5, holds=[
-                Hold(kind="trigger", job_id="ghost"), Hold(kind="sync", job_id="ghost")])))
+                Hold(kind="trigger", hold_id="ghost.1", job_id="ghost"), Hold(kind="sync", hold_id="ghost.2", job_id="ghost")])))
             bad = TaskMetric(sim_time=1.0, vehicle="v1", task_id=1, template=0, demand_cycles=1e9, data_bits=1e6,
                              action=0, latency_s=0.5, phase=99)
             probe.session.put(probe.keys.metrics_tasks, encode(TickMetrics(
@@ -1006,16 +1006,16 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
                 return replies[0] if replies else None
 
             wait_for(lambda: (s := pt("status")) and s.hosts == ["fake"], 90, "the fake host at the PT")
-            pt("renew", value=600.0)  # the lease on the holds it arms (the orchestrator's controller renews it)
-            pt("hold_at", t=20.0, hold=Hold(kind="scheduled"))
-            pt("resume")
+            pt("renew", value=600.0, holder="probe")  # the lease on the holds it arms (the orchestrator's controller renews it)
+            pt("hold_at", t=20.0, hold=Hold(kind="scheduled", hold_id="probe.1"))
+            pt("resume", hold_ids=pt("status").held_ids)  # the run's start hold
             wait_for(lambda: (s := pt("status")) and s.held and s.t >= 20, 60, "the hold at t = 20 s")
             stack.add_host("host0")
             joined = wait_for(lambda: (s := pt("status")) and "host0" in s.hosts and s, 90, "host0 at the PT")
             # a hold is where the twin reads and writes agents by vehicle key: nothing moves until it ends
             time.sleep(1.0)
             assert "host0" not in pt("status").vehicles.values() and joined.held
-            pt("resume")  # now the rebalance moves half of them: release -> assign
+            pt("resume", hold_ids=["probe.1"])  # now the rebalance moves half of them: release -> assign
             moved = wait_for(lambda: (s := pt("status")) and "host0" in s.vehicles.values() and s, 90,
                              "vehicles on host0")
             end = wait_for(lambda: (s := pt("status")) and s.done and s, 180, "the run end", step=0.5)

@@ -5,6 +5,7 @@ and the REST app through FastAPI's TestClient (every route's response against it
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import threading
@@ -71,8 +72,10 @@ class FakeLink:
             self.renewals.append(msg.value)
             return self.now
         self.controls.append(msg)
-        if msg.op == "resume":
-            self.now = self.now.model_copy(update={"held": False})
+        if msg.op == "resume":  # as the PT: a resume ends the holds it names, and none it does not
+            if not self.now.held or sorted(msg.hold_ids) != sorted(self.now.held_ids):
+                return self.now.model_copy(update={"ok": False, "error": "not in those holds"})
+            self.now = self.now.model_copy(update={"held": False, "held_ids": []})
         return self.now
 
     def twin(self, op: str, msg, reply):
@@ -102,9 +105,10 @@ class FakeLink:
     def pt_alive(self) -> bool:
         return self.pt_token
 
-    def at(self, t: float) -> None:
-        """The PT's clock is at t (and held there)."""
-        self.now = self.now.model_copy(update={"t": t, "tick": round(t / 0.5), "held": True})
+    def at(self, t: float, *holds: Hold) -> None:
+        """The PT's clock is at t (and held there, in these holds)."""
+        self.now = self.now.model_copy(update={"t": t, "tick": round(t / 0.5), "held": True,
+                                               "held_ids": [h.hold_id for h in holds]})
 
     def ops(self) -> list[str]:
         return [c.op for c in self.controls]
@@ -122,8 +126,16 @@ def _orch(sc: Scenario, clock: str = "lockstep", **settings) -> tuple[Orchestrat
     return orch, link
 
 
+_hold_ids = itertools.count(1)
+
+
+def H(kind: str, job_id: str | None = None) -> Hold:  # noqa: N802 (a hold as the PT reports it, with its id)
+    holder = "pt" if kind in ("start", "resume") else "test"
+    return Hold(kind=kind, hold_id=f"{holder}.{next(_hold_ids)}", job_id=job_id)
+
+
 def _held(link: FakeLink, t: float, *holds: Hold) -> Held:
-    link.at(t)
+    link.at(t, *holds)
     return Held(run_id="run-1", tick=round(t / 0.5), t=t, holds=list(holds))
 
 
@@ -141,10 +153,10 @@ def test_scheduled_holds_are_armed_at_the_schedule_times_then_the_run_starts(sc)
     orch.start()
     holds = [c for c in link.controls if c.op == "hold_at"]
     assert [c.t for c in holds] == sc.trigger_times(2) == TwinSchedule(sc, SEED, 2).pending_triggers
-    assert all(c.hold == Hold(kind="scheduled") for c in holds)
+    assert all(c.hold.kind == "scheduled" and c.hold.holder == orch.holder for c in holds)
     assert link.ops()[-1] == "resume"  # the PT started held: resumed once the holds are in
     # the start hold's own sample, arriving late, is not resumed again (it could resume a later hold)
-    orch.handle_hold(Held(run_id="run-1", tick=0, t=0.0, holds=[Hold(kind="start")]))
+    orch.handle_hold(Held(run_id="run-1", tick=0, t=0.0, holds=[H("start")]))
     assert link.ops().count("resume") == 1
     manual, link = _orch(sc, method="online")  # REST triggers only
     manual.start()
@@ -156,14 +168,14 @@ def test_a_start_hold_seen_first_is_resumed(sc) -> None:
     link.now = link.now.model_copy(update={"held": False})  # the PT was still waiting for its hosts
     orch.start()
     assert link.ops() == ["status"]
-    orch.handle_hold(Held(run_id="run-1", tick=0, t=0.0, holds=[Hold(kind="start")]))
+    orch.handle_hold(Held(run_id="run-1", tick=0, t=0.0, holds=[H("start")]))
     assert link.ops() == ["status", "resume"]
 
 
 def test_scheduled_trigger_snapshots_trains_and_arms_the_sync_at_the_schedules_time(sc) -> None:
     orch, link = _orch(sc, method="dt-k1")
     t0 = sc.trigger_times(1)[0]
-    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, t0, H("scheduled")))
     job = _job(orch, "scheduled")
     ref = TwinSchedule(sc, SEED, 1)
     expected_sync = ref.begin("x", t0, ref.plan()).sync_t
@@ -172,12 +184,12 @@ def test_scheduled_trigger_snapshots_trains_and_arms_the_sync_at_the_schedules_t
     assert link.twin_calls == [("snapshot", job.job_id), ("train", job.job_id)]
     assert link.twin_jobs[job.job_id].t_dt_s == sc.twin.t_dt_s and not link.twin_jobs[job.job_id].multi
     sync = _sync_hold(link)
-    assert (sync.t, sync.hold) == (expected_sync, Hold(kind="sync", job_id=job.job_id))
+    assert (sync.t, sync.hold.kind, sync.hold.job_id) == (expected_sync, "sync", job.job_id)
     assert link.ops()[-1] == "resume"
     assert orch.schedule.busy.job_id == job.job_id and orch.schedule.pending_triggers == sc.trigger_times(1)[1:]
     # the sync hold: the agents go back, the schedule is free, the PT resumes
     t_sync = expected_sync + 0.1  # the first tick at or after the sync time
-    orch.handle_hold(_held(link, t_sync, Hold(kind="sync", job_id=job.job_id)))
+    orch.handle_hold(_held(link, t_sync, H("sync", job.job_id)))
     job = orch.jobs[job.job_id]
     assert (job.state, job.synced_agents, job.twin.state) == ("synced", 5, "synced")
     assert orch.schedule.busy is None
@@ -194,11 +206,11 @@ def test_a_resumed_pt_undoes_the_jobs_triggered_after_its_checkpoint_and_they_tr
     orch, link = _orch(sc, method="dt-k1")
     t0, t1 = sc.trigger_times(1)[:2]
     first = _sync_after_trigger(orch, link, t0)
-    orch.handle_hold(_held(link, t1, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, t1, H("scheduled")))
     undone = next(j for j in orch.job_list() if j.state == "training")
     assert link.twin_jobs[undone.job_id].trigger_index == 1
     t_checkpoint = (t0 + t1) / 2
-    resumed = _held(link, t_checkpoint, Hold(kind="resume")).model_copy(update={"incarnation": 1})
+    resumed = _held(link, t_checkpoint, H("resume")).model_copy(update={"incarnation": 1})
     orch.on_held(encode(resumed))  # its tick is before the holds handled already: still taken
     orch.step()
     job = orch.jobs[undone.job_id]
@@ -207,19 +219,19 @@ def test_a_resumed_pt_undoes_the_jobs_triggered_after_its_checkpoint_and_they_tr
     assert [e.job for e in orch.event_list()] == [first, first] and orch.held_through == resumed.tick
     assert [e["job"] for e in orch.ledger.events()] == [first, first]  # the database forgot it too
     assert link.ops()[-1] == "resume"
-    orch.on_held(encode(_held(link, t1, Hold(kind="scheduled")).model_copy(update={"incarnation": 1})))
+    orch.on_held(encode(_held(link, t1, H("scheduled")).model_copy(update={"incarnation": 1})))
     orch.step()  # the replay reaches the trigger again
     again = next(j for j in orch.job_list() if j.state == "training")
     assert again.job_id != undone.job_id and link.twin_jobs[again.job_id].trigger_index == 1
-    orch.on_held(encode(_held(link, t0 + 0.5, Hold(kind="scheduled"))))  # a hold before the checkpoint: over
+    orch.on_held(encode(_held(link, t0 + 0.5, H("scheduled"))))  # a hold before the checkpoint: over
     assert orch.held.empty()
 
 
 def _sync_after_trigger(orch: Orchestrator, link: FakeLink, t: float) -> str:
     """A scheduled job triggered at t and synced at its sync time; its id."""
-    orch.handle_hold(_held(link, t, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, t, H("scheduled")))
     job = _job(orch, "scheduled")
-    orch.handle_hold(_held(link, job.sync_t, Hold(kind="sync", job_id=job.job_id)))
+    orch.handle_hold(_held(link, job.sync_t, H("sync", job.job_id)))
     assert orch.jobs[job.job_id].state == "synced"
     return job.job_id
 
@@ -242,7 +254,7 @@ def test_a_paused_physical_side_takes_the_sync_in_the_triggers_own_hold(sc, cloc
         return real_twin(op, msg, reply)
 
     link.twin = twin
-    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, t0, H("scheduled")))
     job = _job(orch, "scheduled")
     assert (job.state, job.trigger_t, job.sync_t) == ("synced", t0, t0)
     assert [op for op, _ in link.twin_calls] == ["snapshot", "train", "status", "status", "status", "sync"]
@@ -257,18 +269,18 @@ def test_training_past_its_deadline_is_cancelled_the_pt_resumed_and_the_next_tri
     orch, link = _orch(sc, clock, method="dt-k1", train_deadline_s=0.05)
     first, second = sc.trigger_times(1)[:2]
     link.after_train = "training"  # a twin that never finishes
-    orch.handle_hold(_held(link, first, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, first, H("scheduled")))
     job = _job(orch, "scheduled").job_id
     time.sleep(0.1)
     if clock == "lockstep":  # the PT is held at the sync time until the job is settled
-        orch.handle_hold(_held(link, orch.jobs[job].sync_t, Hold(kind="sync", job_id=job)))
+        orch.handle_hold(_held(link, orch.jobs[job].sync_t, H("sync", job)))
     else:
         orch.step()
     assert orch.jobs[job].state == "failed" and "deadline (0.05 s): cancelled" in orch.jobs[job].error
     assert ("cancel", job) in link.twin_calls and link.twin_jobs[job].state == "failed"
     assert orch.schedule.busy is None and link.ops()[-1] == "resume"
     link.after_train = "trained"
-    orch.handle_hold(_held(link, second, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, second, H("scheduled")))
     assert [j.state for j in orch.job_list()] == ["failed", "training"]
 
 
@@ -276,8 +288,8 @@ def test_a_trigger_while_the_twin_is_busy_is_skipped(sc) -> None:
     orch, link = _orch(sc, method="dt-k1-2000")  # the sync lands 80 s later: after the next trigger
     first, second = sc.trigger_times(1)[:2]
     assert second < first + 2000.0 / sc.twin.speedup
-    orch.handle_hold(_held(link, first, Hold(kind="scheduled")))
-    orch.handle_hold(_held(link, second, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, first, H("scheduled")))
+    orch.handle_hold(_held(link, second, H("scheduled")))
     jobs = orch.job_list()
     assert [j.state for j in jobs] == ["training", "skipped"]
     assert [op for op, _ in link.twin_calls] == ["snapshot", "train"]  # no second snapshot
@@ -288,10 +300,10 @@ def test_a_trigger_while_the_twin_is_busy_is_skipped(sc) -> None:
 def test_a_sync_lands_before_a_trigger_due_at_the_same_tick(sc) -> None:
     orch, link = _orch(sc, method="dt-k1")
     first, second = sc.trigger_times(1)[:2]
-    orch.handle_hold(_held(link, first, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, first, H("scheduled")))
     job = _job(orch, "scheduled").job_id
     # both holds due at one boundary, the trigger armed first: the sync still goes first, so nothing is skipped
-    orch.handle_hold(_held(link, second, Hold(kind="scheduled"), Hold(kind="sync", job_id=job)))
+    orch.handle_hold(_held(link, second, H("scheduled"), H("sync", job)))
     assert [j.state for j in orch.job_list()] == ["synced", "training"]
     assert [e.kind for e in orch.event_list()] == ["trigger", "sync", "trigger"]
 
@@ -303,18 +315,18 @@ def test_rest_jobs_queue_while_the_twin_is_busy_and_are_armed_one_at_a_time(sc) 
     link.at(3.0)
     orch.step()
     assert orch.jobs[a].state == "waiting for a tick boundary" and orch.jobs[b].state == "queued"
-    assert link.controls[-1] == Control(op="hold_at", t=3.0, hold=Hold(kind="trigger", job_id=a))
+    assert (link.controls[-1].op, link.controls[-1].t, link.controls[-1].hold.job_id) == ("hold_at", 3.0, a)
     orch.step()  # a is armed: b waits
     assert orch.jobs[b].state == "queued"
-    orch.handle_hold(_held(link, 3.5, Hold(kind="trigger", job_id=a)))
+    orch.handle_hold(_held(link, 3.5, H("trigger", a)))
     assert orch.jobs[a].state == "training" and orch.jobs[a].sync_t == 3.5 + 5.0 / sc.twin.speedup
     orch.step()  # the twin is busy: b still waits (and is not skipped)
     assert orch.jobs[b].state == "queued"
-    orch.handle_hold(_held(link, 4.0, Hold(kind="sync", job_id=a)))
+    orch.handle_hold(_held(link, 4.0, H("sync", a)))
     assert orch.jobs[a].state == "synced"
     orch.step()
     assert orch.jobs[b].state == "waiting for a tick boundary"
-    orch.handle_hold(_held(link, 4.5, Hold(kind="trigger", job_id=b)))
+    orch.handle_hold(_held(link, 4.5, H("trigger", b)))
     n_multi = len(sc.twin.multi_scenarios)
     assert orch.jobs[b].state == "training" and orch.jobs[b].sync_t == 4.5 + n_multi * 5.0 / sc.twin.speedup
     assert link.twin_jobs[b].multi
@@ -323,17 +335,17 @@ def test_rest_jobs_queue_while_the_twin_is_busy_and_are_armed_one_at_a_time(sc) 
 def test_exploit_sets_tau_min_after_the_sync(sc) -> None:
     orch, link = _orch(sc, method="exploit-10")
     t0 = sc.trigger_times(1)[0]
-    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, t0, H("scheduled")))
     assert "set_temperature" not in link.ops()
     job = _job(orch, "scheduled")
-    orch.handle_hold(_held(link, job.sync_t + 0.1, Hold(kind="sync", job_id=job.job_id)))
+    orch.handle_hold(_held(link, job.sync_t + 0.1, H("sync", job.job_id)))
     assert link.ops()[-2:] == ["set_temperature", "resume"]
     assert link.controls[-2].value == sc.agent.temperature_min
 
 
 def test_a_hold_for_an_unknown_job_is_ignored_and_the_pt_resumed(sc) -> None:
     orch, link = _orch(sc, method="online")
-    orch.handle_hold(_held(link, 1.0, Hold(kind="trigger", job_id="ghost"), Hold(kind="sync", job_id="ghost")))
+    orch.handle_hold(_held(link, 1.0, H("trigger", "ghost"), H("sync", "ghost")))
     assert link.twin_calls == [] and orch.jobs == {} and orch.events == []
     assert link.ops() == ["resume"]
 
@@ -341,64 +353,68 @@ def test_a_hold_for_an_unknown_job_is_ignored_and_the_pt_resumed(sc) -> None:
 def test_a_failed_hold_still_resumes_the_pt(sc) -> None:
     orch, link = _orch(sc, method="dt-k1")
     link.failing = {"snapshot"}
-    orch.held.put(_held(link, sc.trigger_times(1)[0], Hold(kind="scheduled")))
+    orch.held.put(_held(link, sc.trigger_times(1)[0], H("scheduled")))
     orch.step()
     job = _job(orch, "scheduled")
     assert job.state == "failed" and "snapshot failed" in job.error
     assert orch.schedule.busy is None and link.ops()[-1] == "resume"
 
 
-def test_a_resume_that_did_not_reach_the_pt_is_asked_again_while_the_pt_is_in_that_hold(sc) -> None:
-    """A link cut in a hold: the resume fails, and the controller asks again (every resume_retry_s) once the PT
-    answers that it is still in that hold; a PT that went on by itself (its 'nobody asked for 30 s' rule) gets
-    no resume, which would end its next hold; a newer hold settles what was owed."""
+def test_a_resume_that_did_not_reach_the_pt_is_asked_again_and_names_its_holds(sc) -> None:
+    """A link cut in a hold: the resume fails, and the controller asks again (every resume_retry_s), naming the
+    holds it ends; a PT that went on by itself (its lease lapsed) and holds again refuses it (ok=False), so the
+    retry never ends a later hold; a newer hold settles what was owed."""
     orch, link = _orch(sc, method="online", resume_retry_s=0.0)
-    link.failing = {"resume", "status"}
-    orch.held.put(_held(link, 1.0, Hold(kind="trigger", job_id="ghost")))
+    link.failing = {"resume"}
+    first = _held(link, 1.0, H("trigger", "ghost"))
+    orch.held.put(first)
     orch.step()
     orch.step()  # the link is still cut
     assert orch.resume_owed is not None and link.ops() == []
     link.failing = set()
     orch.step()
-    assert link.ops() == ["status", "resume"] and not link.now.held and orch.resume_owed is None
+    assert link.ops() == ["resume"] and link.controls[-1].hold_ids == [first.holds[0].hold_id]
+    assert not link.now.held and orch.resume_owed is None
     orch.step()
-    assert link.ops() == ["status", "resume"]  # asked once
+    assert link.ops() == ["resume"]  # asked once
     link.failing = {"resume"}
-    orch.held.put(_held(link, 2.0, Hold(kind="trigger", job_id="ghost")))
+    orch.held.put(_held(link, 2.0, H("trigger", "ghost")))
     orch.step()
     link.failing = set()
-    link.at(3.0)  # it went on by itself, and holds again at a later tick
+    later = H("trigger", "ghost")
+    link.at(3.0, later)  # it went on by itself, and holds again at a later tick
     orch.step()
-    assert link.ops()[2:] == ["status"] and orch.resume_owed is None
+    assert link.ops()[1:] == ["resume"] and link.now.held and link.now.held_ids == [later.hold_id]  # refused
+    assert orch.resume_owed is None
     link.failing = {"resume"}
-    orch.held.put(_held(link, 4.0, Hold(kind="trigger", job_id="ghost")))
+    orch.held.put(_held(link, 4.0, H("trigger", "ghost")))
     orch.step()
     assert orch.resume_owed is not None
     link.failing = set()
-    orch.held.put(_held(link, 5.0, Hold(kind="trigger", job_id="ghost")))
+    orch.held.put(_held(link, 5.0, H("trigger", "ghost")))
     orch.step()
-    assert orch.resume_owed is None and link.ops()[3:] == ["resume"]
+    assert orch.resume_owed is None and link.ops()[2:] == ["resume"] and not link.now.held
 
 
 def test_a_resume_is_asked_again_only_every_resume_retry_s(sc) -> None:
     orch, link = _orch(sc, method="online", resume_retry_s=3600.0)
     link.failing = {"resume"}
-    orch.held.put(_held(link, 1.0, Hold(kind="trigger", job_id="ghost")))
+    orch.held.put(_held(link, 1.0, H("trigger", "ghost")))
     orch.step()
     link.failing = set()
     orch.step()
     assert orch.resume_owed is not None and link.ops() == []
     orch._resume_asked_at -= 3600.0
     orch.step()
-    assert link.ops() == ["status", "resume"] and orch.resume_owed is None
+    assert link.ops() == ["resume"] and orch.resume_owed is None
 
 
 def test_a_failed_training_fails_the_job_and_frees_the_schedule(sc) -> None:
     orch, link = _orch(sc, method="dt-k1")
     link.after_train = "failed"
     t0 = sc.trigger_times(1)[0]
-    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
-    orch.handle_hold(_held(link, _sync_hold(link).t, Hold(kind="sync", job_id=_job(orch, "scheduled").job_id)))
+    orch.handle_hold(_held(link, t0, H("scheduled")))
+    orch.handle_hold(_held(link, _sync_hold(link).t, H("sync", _job(orch, "scheduled").job_id)))
     assert _job(orch, "scheduled").state == "failed"
     assert orch.schedule.busy is None and ("sync", _job(orch, "scheduled").job_id) not in link.twin_calls
 
@@ -407,7 +423,7 @@ def test_realtime_syncs_as_soon_as_the_twin_has_trained(sc) -> None:
     orch, link = _orch(sc, clock="realtime", method="dt-k1")
     link.after_train = "training"
     t0 = sc.trigger_times(1)[0]
-    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, t0, H("scheduled")))
     assert not any(c.op == "hold_at" for c in link.controls)  # realtime: no sync hold
     job = _job(orch, "scheduled").job_id
     link.at(t0 + 0.2)
@@ -476,7 +492,7 @@ def test_detect_mode_uses_the_scenarios_detector_section(sc) -> None:
         orch.on_metrics(tick(k, 2e9))
     orch.step()  # the detection waits for the next boundary (lockstep: the PT holds at every one)
     assert [(e.kind, e.feature) for e in orch.event_list()] == [("detected", "demand")] and orch.jobs == {}
-    orch.handle_hold(_held(link, 6.0, Hold(kind="observe")))  # tick 12: ticks up to 11 are observed
+    orch.handle_hold(_held(link, 6.0, H("observe")))  # tick 12: ticks up to 11 are observed
     job = _job(orch, "detect")
     assert (job.state, job.reason, job.trigger_t) == ("training", "detected demand", 6.0)
     assert link.twin_jobs[job.job_id].t_dt_s == 7.0
@@ -492,7 +508,7 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
                         action=0, latency_s=0.1 + 0.2, phase=1)
     orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=1, t=t0, tasks=[metric], generated_total=2, server_rate_hz=[1e9] * 16,
                                        vehicles=1)))
-    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, t0, H("scheduled")))
     queued = orch.submit(orch.schedule.plan(), "rest", "late")
     orch.on_done(encode(Done(run_id="run-1", tick=99, t=sc.duration_s, tasks=1, status=ControlReply(
         ok=True, tick=99, t=sc.duration_s, held=False, done=True, moved_vehicles=3, vehicles={"veh0001": "h0"}))))
@@ -524,7 +540,7 @@ def test_a_restarted_orchestrator_takes_up_the_ledger_settles_open_jobs_and_arms
                         action=0, latency_s=0.5, phase=0)
     first.on_metrics(encode(TickMetrics(run_id="run-1", tick=2, t=1.0, tasks=[metric], generated_total=1,
                                         server_rate_hz=[1e9] * 16, vehicles=1)))
-    first.handle_hold(_held(link, triggers[0], Hold(kind="scheduled")))  # training when it dies
+    first.handle_hold(_held(link, triggers[0], H("scheduled")))  # training when it dies
     training = _job(first, "scheduled").job_id
     # a second orchestrator of the same run and output directory, the PT past the second trigger, held
     second = Orchestrator(link, first.info, first.settings)
@@ -560,9 +576,9 @@ def test_a_restarted_orchestrator_records_the_ticks_it_missed_from_the_pts_histo
     assert second.replayed_ticks == 3 and second.detector_tick == 6 and not link.rejects.counts
     assert [r.task_id for r in second.ledger.tasks()] == list(range(12))
     assert second.ledger.view().unaccounted == 0 and second.ledger.view().duplicates_refused == 0
-    second.on_held(encode(Held(run_id="run-1", tick=2, t=1.0, holds=[Hold(kind="scheduled")])))  # history: over
+    second.on_held(encode(Held(run_id="run-1", tick=2, t=1.0, holds=[H("scheduled")])))  # history: over
     assert second.held.empty()
-    second.on_held(encode(Held(run_id="run-1", tick=7, t=3.5, holds=[Hold(kind="scheduled")])))
+    second.on_held(encode(Held(run_id="run-1", tick=7, t=3.5, holds=[H("scheduled")])))
     assert second.held.get_nowait().tick == 7
     second.on_metrics(_tick(5, 8))  # a live report of a tick it has (not history): refused and counted
     assert second.ledger.view().duplicates_refused == 1 and link.rejects.counts == {link.keys.metrics_tasks: 1}
@@ -574,7 +590,7 @@ def test_messages_of_another_run_are_refused_and_counted(sc) -> None:
                       action=1, latency_s=0.5, phase=0)
     orch.on_metrics(encode(TickMetrics(run_id="run-2", tick=2, t=1.0, tasks=[task], generated_total=1,
                                        server_rate_hz=[1e9] * 16, vehicles=1)))
-    orch.on_held(encode(Held(run_id="run-2", tick=2, t=1.0, holds=[Hold(kind="start")])))
+    orch.on_held(encode(Held(run_id="run-2", tick=2, t=1.0, holds=[H("start")])))
     orch.on_done(encode(Done(run_id="run-2", tick=2, t=1.0, tasks=1)))
     assert link.rejects.counts == {link.keys.metrics_tasks: 1, link.keys.pt_held: 1, link.keys.pt_done: 1}
     assert orch.ledger.view().generated == 0 and orch.held.empty() and orch.done is None
@@ -587,7 +603,7 @@ def test_a_pt_lost_before_the_runs_end_ends_it_incomplete_with_what_was_recorded
                         action=0, latency_s=0.5, phase=1)
     orch.on_metrics(encode(TickMetrics(run_id="run-1", tick=51, t=t0, tasks=[metric], generated_total=1,
                                        server_rate_hz=[1e9] * 16, vehicles=1)))
-    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))  # a job is training
+    orch.handle_hold(_held(link, t0, H("scheduled")))  # a job is training
     orch.on_pt_alive(True)
     orch.step()
     assert not orch.outputs_written  # the token is there: nothing happens
@@ -694,11 +710,11 @@ def test_a_hold_of_the_history_the_pt_has_gone_past_is_not_handled(sc) -> None:
     hold the PT has gone past (its lease lapsed) is neither resumed nor counted; a new one is handled."""
     orch, link = _orch(sc, method="online")
     link.now = ControlReply(ok=True, tick=40, t=20.0, held=False)
-    orch.on_held(encode(Held(run_id="run-1", tick=30, t=15.0, holds=[Hold(kind="trigger", job_id="gone")])))
+    orch.on_held(encode(Held(run_id="run-1", tick=30, t=15.0, holds=[H("trigger", "gone")])))
     orch.start()
     orch.step()
     assert "resume" not in link.ops() and orch.held.empty() and not link.rejects.counts
-    orch.on_held(encode(Held(run_id="run-1", tick=41, t=20.5, holds=[Hold(kind="trigger", job_id="gone")])))
+    orch.on_held(encode(Held(run_id="run-1", tick=41, t=20.5, holds=[H("trigger", "gone")])))
     orch.step()
     assert link.ops()[-1] == "resume" and sum(link.rejects.counts.values()) == 1  # its job is unknown: counted
 
@@ -708,7 +724,7 @@ def test_a_controller_that_dies_at_its_fault_point_stops_the_process(sc) -> None
     died = threading.Event()
     orch.on_controller_death = died.set
     t0 = sc.trigger_times(1)[0]
-    orch.on_held(encode(Held(run_id="run-1", tick=21, t=t0, holds=[Hold(kind="scheduled")])))  # the PT: at its start
+    orch.on_held(encode(Held(run_id="run-1", tick=21, t=t0, holds=[H("scheduled")])))  # the PT: at its start
     orch.run()  # returns: the injected fault escaped the loop
     assert died.is_set() and orch.stop.is_set() and "fault point at hold 1" in orch.controller_error
     assert link.ops().count("resume") == 1  # start()'s: the trigger's hold is left to its lease
@@ -899,9 +915,9 @@ def test_phases_tasks_and_events(api, sc) -> None:
     assert rows[0].mean is None and math.isfinite(rows[1].p99)
     # events, in order
     t0 = sc.trigger_times(1)[0]
-    orch.handle_hold(_held(link, t0, Hold(kind="scheduled")))
+    orch.handle_hold(_held(link, t0, H("scheduled")))
     t_sync = _job(orch, "scheduled").sync_t + 0.1 + 0.2  # a float the JSON must carry exactly
-    orch.handle_hold(_held(link, t_sync, Hold(kind="sync", job_id=_job(orch, "scheduled").job_id)))
+    orch.handle_hold(_held(link, t_sync, H("sync", _job(orch, "scheduled").job_id)))
     events = [EventView.model_validate(e) for e in client.get("/api/v1/events").json()]
     assert events == orch.event_list() and [e.kind for e in events] == ["trigger", "sync"]
     assert events[1].time_s == t_sync

@@ -25,7 +25,7 @@ def _checkpoint(incarnation: int = 0) -> PtCheckpoint:
                        loads=[0.0, 5e8], next_task=[20.4, 21.0], streams=[[2**63 + 1, 2, 3, 5, 0, 0], [7, 8, 9, 11, 1, 4]])
     return PtCheckpoint(
         info=RunInfo(deployment="d", run_id="run-1", scenario={"name": "s"}, seed=3), incarnation=incarnation,
-        world=world, holds=[(30.0, Hold(kind="scheduled")), (31.5, Hold(kind="sync", job_id="scheduled-1"))],
+        world=world, holds=[(30.0, Hold(kind="scheduled", hold_id="o1.1")), (31.5, Hold(kind="sync", hold_id="o1.2", job_id="scheduled-1"))],
         temperature=None, next_backup_t=25.0, counters={"late_decisions": 2, "rsu_restores": 1},
         agents={"veh0000": AgentCopy(b"blob-0", [1, 2, 3, 5, 0, 0]), "veh0002": AgentCopy(None, [1, 2, 3, 7, 0, 0])},
         departed={"veh0001": b"blob-1"},

@@ -56,8 +56,8 @@ def test_a_host_token_whose_name_is_no_key_chunk_is_refused_and_counted_never_ra
 
 def test_holds_are_kept_in_time_then_arming_order() -> None:
     pt = _pt()
-    for t, hold in [(5.0, Hold(kind="sync", job_id="a")), (2.0, Hold(kind="scheduled")),
-                    (5.0, Hold(kind="trigger", job_id="b"))]:
+    for t, hold in [(5.0, Hold(kind="sync", hold_id="o.1", job_id="a")), (2.0, Hold(kind="scheduled", hold_id="o.2")),
+                    (5.0, Hold(kind="trigger", hold_id="o.3", job_id="b"))]:
         assert not PhysicalTwin._apply_control(pt, Control(op="hold_at", t=t, hold=hold))
     assert [(t, h.kind) for t, h in pt.holds] == [(2.0, "scheduled"), (5.0, "sync"), (5.0, "trigger")]
 
