@@ -59,7 +59,11 @@ class PlacementSettings(Group):
     """a leaving host's releases asked again while each round brings some back"""
     max_hosts: int = Field(256, ge=1)
     """hosts admitted at once: any session holding the host role can declare tokens under names of its choosing,
-    and each host admitted gets vehicles at the next rebalance; past the bound a new name is refused (counted)"""
+    and each host admitted gets vehicles at the next rebalance; past the bound a new name waits for a place"""
+    join_rate_per_s: PositiveFloat = 4.0
+    """new hosts admitted per second in the long run (a token bucket): names invented faster wait their turn"""
+    join_burst: int = Field(16, ge=1)
+    """new hosts admitted at once (the bucket's size): a scale-out of this many joins without waiting"""
 
 
 class Placement:
@@ -67,7 +71,8 @@ class Placement:
 
     def __init__(self, world: World, run_id: str, transport: HostTransport,
                  settings: PlacementSettings | None = None, stopping: Callable[[], bool] = lambda: False,
-                 refuse: Callable[[str, str], None] = lambda host, why: None, keep_departed: bool = False):
+                 refuse: Callable[[str, str], None] = lambda host, why: None, keep_departed: bool = False,
+                 clock: Callable[[], float] = time.monotonic):
         self.world = world
         self.run_id = run_id  # in every Assign: a host still holding another run's vehicles drops them
         self.incarnation = 0  # ... and so does one holding vehicles of this run's PT before it was resumed
@@ -81,6 +86,11 @@ class Placement:
         self.stale: dict[str, list[Release]] = {}  # failed host -> the copies it held (sent again if it comes back)
         self._epochs_issued: dict[str, int] = {}  # vid -> the last epoch sent in an Assign
         self.hosts: list[str] = []  # live hosts, sorted
+        # hosts whose token is up, not admitted yet (past max_hosts, or the join rate), in arrival order; at most
+        # max_hosts wait, a further name is refused (counted)
+        self.waiting: dict[str, None] = {}
+        self.join_tokens, self.tokens_at = float(self.settings.join_burst), clock()
+        self.clock = clock
         self.events: queue.Queue[tuple[str, bool]] = queue.Queue()  # (host, alive), from liveliness callbacks
         self.backups: dict[str, bytes] = {}  # vid -> its agent blob at the last backup
         self.departed: dict[str, bytes] = {}  # vid -> its last agent blob after it left (`keep_departed`)
@@ -111,14 +121,13 @@ class Placement:
                 break
             latest[host] = alive
         for host, alive in latest.items():
-            if alive and host not in self.hosts:
-                if len(self.hosts) >= self.settings.max_hosts:
-                    self.refuse(host, f"host token: {self.settings.max_hosts} hosts already (max_hosts)")
+            if alive and host not in self.hosts and host not in self.waiting:
+                if len(self.waiting) >= self.settings.max_hosts:
+                    self.refuse(host, f"host token: {len(self.waiting)} hosts wait to join already (max_hosts)")
                     continue
-                self._drop_stale_copies(host)
-                self.hosts = sorted([*self.hosts, host])
-                joined = True
-                log.info("host %s joined (%d hosts)", host, len(self.hosts), extra={"host": host})
+                self.waiting[host] = None
+            elif not alive and host in self.waiting:
+                del self.waiting[host]
             elif not alive and host in self.hosts:
                 if self.transport.alive(host):  # its token went and is back (a router restart): still here
                     log.info("host %s: its token went and came back: it stays", host)
@@ -126,6 +135,7 @@ class Placement:
                 self.hosts = [h for h in self.hosts if h != host]
                 left.append(host)
                 log.info("host %s left (%d hosts)", host, len(self.hosts), extra={"host": host})
+        joined |= self._admit_waiting()
         # every leaving host's agents back first, then placed: none waits (on its grace period) for another's
         handed_back = {host: self._hand_back(host, self._vehicles_on(host)) for host in left}
         for host in left:
@@ -140,6 +150,23 @@ class Placement:
             if h in counts:
                 counts[h] += 1
         return counts
+
+    def _admit_waiting(self) -> bool:
+        """Admit waiting hosts in arrival order while there is a place (max_hosts) and the join rate allows (a
+        token bucket of join_burst, refilled at join_rate_per_s); True when one joined."""
+        now, cfg = self.clock(), self.settings
+        self.join_tokens = min(float(cfg.join_burst), self.join_tokens + (now - self.tokens_at) * cfg.join_rate_per_s)
+        self.tokens_at = now
+        joined = False
+        while self.waiting and len(self.hosts) < cfg.max_hosts and self.join_tokens >= 1.0:
+            host = next(iter(self.waiting))
+            del self.waiting[host]
+            self.join_tokens -= 1.0
+            self._drop_stale_copies(host)
+            self.hosts = sorted([*self.hosts, host])
+            joined = True
+            log.info("host %s joined (%d hosts)", host, len(self.hosts), extra={"host": host})
+        return joined
 
     def wait_for_hosts(self, n: int) -> None:
         deadline = time.monotonic() + self.settings.host_wait_s

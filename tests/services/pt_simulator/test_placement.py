@@ -128,21 +128,47 @@ def test_a_join_during_a_hold_moves_nothing_until_after_it() -> None:
     assert p.load() == {"a": 2, "b": 2} and not p.rebalance_due
 
 
-def test_hosts_past_max_hosts_are_refused_and_counted_and_get_no_vehicle() -> None:
+def test_hosts_past_max_hosts_wait_for_a_place_get_no_vehicle_meanwhile_and_past_that_are_refused() -> None:
     p, transport = _placement({"a": FakeHost(), "b": FakeHost()}, 6, max_hosts=3)
     refused: list[tuple[str, str]] = []
     p.refuse = lambda host, why: refused.append((host, why))
     _home_all(p)
-    for name in ("c", "d", "e"):  # one host-role session inventing names
+    for name in ("c", "d", "e", "f", "g"):  # one host-role session inventing names
         transport.hosts[name] = FakeHost()
         p.host_event(name, True)
     p.apply_host_changes()
     assert p.hosts == ["a", "b", "c"] and sorted(p.load().values()) == [2, 2, 2]
-    assert [h for h, _ in refused] == ["d", "e"] and "max_hosts" in refused[0][1]
-    assert not [h for h, _ in transport.assigns if h in ("d", "e")]
-    p.host_event("d", False)  # a refused host leaving changes nothing
+    # at most max_hosts names wait at once (c among them, admitted right after): the rest are refused, counted
+    assert list(p.waiting) == ["d", "e"] and [h for h, _ in refused] == ["f", "g"] and "max_hosts" in refused[0][1]
+    assert not [h for h, _ in transport.assigns if h in ("d", "e", "f", "g")]
+    p.host_event("d", False)  # a waiting host leaving: it waits no more
+    p.host_event("a", False)  # an admitted one leaving: the first waiting takes its place
+    transport.hosts["a"].token = False
     p.apply_host_changes()
-    assert p.hosts == ["a", "b", "c"]
+    assert p.hosts == ["b", "c", "e"] and not p.waiting and sorted(p.load().values()) == [2, 2, 2]
+
+
+def test_new_hosts_are_admitted_at_the_join_rate_in_arrival_order() -> None:
+    """A token bucket: join_burst at once, then join_rate_per_s; the rest wait their turn (none is refused)."""
+    now = [100.0]
+    transport = FakeTransport({})
+    p = Placement(_world(2), "run-1", transport, PlacementSettings(join_rate_per_s=2.0, join_burst=3),
+                  clock=lambda: now[0])
+    names = [f"h{i}" for i in range(8)]
+    for name in names:
+        transport.hosts[name] = FakeHost()
+        p.host_event(name, True)
+    p.apply_host_changes()
+    assert p.hosts == names[:3] and list(p.waiting) == names[3:]
+    now[0] += 0.4  # 0.8 of a token
+    p.apply_host_changes()
+    assert p.hosts == names[:3]
+    now[0] += 0.6  # 2 tokens in all since the burst
+    p.apply_host_changes()
+    assert p.hosts == sorted(names[:5]) and list(p.waiting) == names[5:]
+    now[0] += 100.0  # the bucket refills to join_burst, no further
+    p.apply_host_changes()
+    assert p.hosts == sorted(names) and not p.waiting and p.join_tokens == 0.0
 
 
 def test_a_leaving_host_hands_its_vehicles_back_with_their_state() -> None:

@@ -14,13 +14,13 @@ from proto import decode
 from proto.messages import Control, Done, Hold, RunInfo
 from services.pt_simulator.checkpoint import PtCheckpoint, checkpoint_path, read_checkpoint, write_checkpoint
 from services.pt_simulator.lease import HoldLease
-from services.pt_simulator.service import PhysicalTwin, PtSettings, main, resume
+from services.pt_simulator.service import NotInHold, PhysicalTwin, PtSettings, main, resume
 from twinloop.tick import TickTiming
 from twinloop.world import ResumeError, WorldState
 
 
 def _pt() -> SimpleNamespace:
-    return SimpleNamespace(holds=[], loop=SimpleNamespace(temperature=None), lease=HoldLease(),
+    return SimpleNamespace(holds=[], held_at=[], loop=SimpleNamespace(temperature=None), lease=HoldLease(),
                            svc=SimpleNamespace(stop=threading.Event()))
 
 
@@ -71,12 +71,23 @@ def test_control_requests() -> None:
     assert pt.holds == [] and pt.loop.temperature is None  # a refused request changed nothing
     assert not PhysicalTwin._apply_control(pt, Control(op="set_temperature", value=0.1))
     assert pt.loop.temperature == 0.1
-    assert PhysicalTwin._apply_control(pt, Control(op="resume"))
+    with pytest.raises(NotInHold, match="in no hold"):  # a resume names the holds it ends
+        PhysicalTwin._apply_control(pt, Control(op="resume", hold_ids=["o.1"]))
+    pt.held_at = [Hold(kind="trigger", hold_id="o.1", job_id="j"), Hold(kind="sync", hold_id="o.2", job_id="k")]
+    for wrong in ([], ["o.1"], ["o.1", "o.3"]):
+        with pytest.raises(NotInHold, match="in o.1, o.2"):
+            PhysicalTwin._apply_control(pt, Control(op="resume", hold_ids=wrong))
+    assert PhysicalTwin._apply_control(pt, Control(op="resume", hold_ids=["o.2", "o.1"]))
     assert not PhysicalTwin._apply_control(pt, Control(op="status"))
+    with pytest.raises(ValueError, match="the PT's own to arm"):
+        PhysicalTwin._apply_control(pt, Control(op="hold_at", t=1.0, hold=Hold(kind="start", hold_id="o.9")))
+    with pytest.raises(ValueError, match="the PT's own to arm"):
+        PhysicalTwin._apply_control(pt, Control(op="hold_at", t=1.0, hold=Hold(kind="trigger", hold_id="pt.9")))
     assert PhysicalTwin._apply_control(pt, Control(op="stop")) and pt.svc.stop.is_set()
     with pytest.raises(ValueError, match="renew needs value"):
-        PhysicalTwin._apply_control(pt, Control(op="renew"))
-    assert not PhysicalTwin._apply_control(pt, Control(op="renew", value=30.0)) and pt.lease.until > 0
+        PhysicalTwin._apply_control(pt, Control(op="renew", value=30.0))  # and the holder
+    assert not PhysicalTwin._apply_control(pt, Control(op="renew", value=30.0, holder="o"))
+    assert list(pt.lease.until) == ["o"] and pt.holds == []
 
 
 def test_timings_carry_learners_and_how_late_each_tick_ended(tmp_path) -> None:
