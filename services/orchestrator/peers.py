@@ -1,5 +1,7 @@
-"""The PT's health as the orchestrator sees it, as a transition table: when a PT whose liveliness token went is
-declared lost (the run then ends incomplete with what was recorded).
+"""The peers' health as the orchestrator sees it, each a transition table.
+
+**The PT** (`PtWatch`): when a PT whose liveliness token went is declared lost (the run then ends incomplete with
+what was recorded).
 
 | state | event | next | why |
 |---|---|---|---|
@@ -12,6 +14,17 @@ declared lost (the run then ends incomplete with what was recorded).
 
 A deadline is only looked at while this session is connected to its router (`step`'s caller checks): cut off from
 it, the orchestrator cannot tell a lost PT from its own outage.
+
+**The twin** (`TwinWatch`): whether a twin call still waits for its answer. Zenoh ends a query whose replier's
+session goes, but a twin whose session lingers (killed mid-call, its router connection not yet timed out) would
+hold a call for its whole `twin_timeout_s`; a call gives up once the twin's token has been gone `grace_s`.
+
+| state | event | next | why |
+|---|---|---|---|
+| up | token gone | gone since now | |
+| gone since g | token back | up | a router restart's blink |
+| gone since g | now - g >= grace_s | away | every call waiting on the twin gives up (`there` is False) |
+| away | token back | up | a restarted twin: the next job calls it again |
 """
 
 from __future__ import annotations
@@ -20,6 +33,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 PtState = Literal["up", "gone", "lost", "ended"]
+TwinState = Literal["up", "gone", "away"]
 
 
 @dataclass
@@ -58,3 +72,24 @@ class PtWatch:
     def ended(self) -> None:
         """The run ended: from now on nothing is lost."""
         self.state = "ended"
+
+
+@dataclass
+class TwinWatch:
+    grace_s: float
+    state: TwinState = "up"
+    gone_since: float = 0.0  # time.monotonic() when the token went
+
+    def token(self, alive: bool, now: float) -> None:
+        """The twin's token came (alive) or went."""
+        if alive:
+            self.state = "up"
+        elif self.state == "up":  # Zenoh's callback thread, while a call reads `there`: the time first
+            self.gone_since = now
+            self.state = "gone"
+
+    def there(self, now: float) -> bool:
+        """Whether a call may still wait for the twin (False once away)."""
+        if self.state == "gone" and now - self.gone_since >= self.grace_s:
+            self.state = "away"
+        return self.state != "away"

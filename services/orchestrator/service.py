@@ -64,7 +64,7 @@ from services.orchestrator.jobs import OPEN, JobEvent, next_state
 from services.orchestrator.ledger import FILE as LEDGER_FILE
 from services.orchestrator.ledger import Ledger
 from services.orchestrator.metrics import CONTENT_TYPE, MetricsExporter
-from services.orchestrator.peers import PtWatch
+from services.orchestrator.peers import PtWatch, TwinWatch
 from services.orchestrator.settings import OrchestratorSettings
 from services.orchestrator.views import (
     AgentStatesView,
@@ -135,16 +135,15 @@ class ZenohLink:
     def __init__(self, svc: Service, settings: OrchestratorSettings):
         self.svc, self.settings = svc, settings
         self.keys, self.rejects = svc.keys, svc.rejects
-        self.twin_gone_at: float | None = None  # time.monotonic() when the twin's token went (None: it is there)
+        self.twin_watch = TwinWatch(settings.twin_gone_grace_s)
 
     def on_twin_alive(self, alive: bool) -> None:
         """The twin's liveliness token came or went (Zenoh callback)."""
-        self.twin_gone_at = None if alive else time.monotonic()
+        self.twin_watch.token(alive, time.monotonic())
 
     def twin_there(self) -> bool:
         """False once the twin's token has been gone for twin_gone_grace_s (a router restart's blink is not)."""
-        gone = self.twin_gone_at
-        return gone is None or time.monotonic() - gone < self.settings.twin_gone_grace_s
+        return self.twin_watch.there(time.monotonic())
 
     def pt(self, msg: Control, timeout_s: float | None = None) -> ControlReply:
         """One pt/control query, bounded by `timeout_s` (pt_timeout_s where None)."""
