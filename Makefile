@@ -27,7 +27,7 @@ compose-plugin: $(STAMP)
 browser:
 	@if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then \
 		if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-			apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver \
+			apt-get -o DPkg::Lock::Timeout=600 update -qq && DEBIAN_FRONTEND=noninteractive apt-get -o DPkg::Lock::Timeout=600 install -y -qq chromium chromium-driver \
 			>/dev/null && echo "installed $$(chromium --version 2>/dev/null)"; \
 		else echo "Chromium is missing and cannot be installed here (not root, or no apt):" \
 			"the dashboard's browser test will skip outside CI"; fi; fi

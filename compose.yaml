@@ -52,7 +52,7 @@ x-core: &core
     start_period: 300s
   depends_on:
     router:
-      condition: service_started   # clients retry until the router answers (TWINLOOP_CONNECT_TIMEOUT)
+      condition: service_started   # clients retry until the router answers (TWINLOOP_ROUTER__CONNECT_S)
 
 x-agent: &agent
   <<: *core
@@ -81,8 +81,10 @@ services:
   rsu_server:                 # one container, one process per RSU of the scenario
     <<: *core
     command: ["services.rsu_server", "--all"]
-    environment: {<<: *env, TWINLOOP_ZENOH_USER: rsu, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_rsu}
-    secrets: [zenoh_rsu, zenoh_ca, {source: zenoh_rsu_key, target: zenoh_key}, {source: zenoh_rsu_cert, target: zenoh_cert}]
+    environment: {<<: *env, TWINLOOP_ZENOH_USER: rsu, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_rsu,
+                  TWINLOOP_ZENOH_RSU_PASSWORDS_FILE: /run/secrets/zenoh_rsu_passwords}   # each RSU its own identity
+    secrets: [zenoh_rsu, zenoh_rsu_passwords, zenoh_ca, {source: zenoh_rsu_key, target: zenoh_key},
+              {source: zenoh_rsu_cert, target: zenoh_cert}]
 
   pt_simulator:
     <<: *core
@@ -168,6 +170,7 @@ secrets:
   zenoh_router_cert: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/router.pem"}
   zenoh_pt: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/pt"}
   zenoh_rsu: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/rsu"}
+  zenoh_rsu_passwords: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/rsu-passwords"}
   zenoh_host: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/host"}
   zenoh_twin: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/twin"}
   zenoh_orchestrator: {file: "${TWINLOOP_SECRETS_DIR:-./secrets}/zenoh/orchestrator"}

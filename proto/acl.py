@@ -25,6 +25,19 @@ from dataclasses import dataclass
 from proto.keys import ROOT, Keys
 
 ROLES = ("pt", "rsu", "host", "twin", "orchestrator")
+# Each RSU has an identity of its own (the set of names is fixed), `rsu<j>`: its rules are ONE_RSU's with <j> its
+# number, so that one RSU's credentials serve and declare only under its own name. The role `rsu` is the
+# supervisor's that starts them (and the TLS certificate every RSU process shows). A scenario with more RSUs than
+# RSU_IDENTITIES cannot run on a secured bus (the supervisor says so).
+ONE_RSU = "rsu<j>"
+RSU_IDENTITIES = 32
+
+
+def rsu_identity(j: int) -> str:
+    return f"rsu{j}"
+
+
+IDENTITIES = (*ROLES, *(rsu_identity(j) for j in range(RSU_IDENTITIES)))  # every username of a deployment
 LINK = "router"  # a linked site's router (mutual TLS only: its certificate names it)
 SITES = {"edge": ("pt", "rsu", "host"), "twin": ("twin", "orchestrator")}  # the roles each site of two runs
 ADV = "@adv/**"  # the advanced pub/sub internals of a key (see the module docstring)
@@ -66,11 +79,12 @@ RULES: tuple[Rule, ...] = (
     Rule("pt", ("liveliness_token",), ("alive/pt/pt",), "its presence"),
     Rule("pt", WATCH, ("alive/host/*", "alive/rsu/*"), "hosts and RSUs coming and going"),
     Rule("pt", WATCH, ("claim/host/*/*", "claim/rsu/*/*"), "the session that answers for each host and RSU"),
-    # an RSU (and their supervisor): answers the PT, and the twin's status reads
-    Rule("rsu", ("query",), ("pt/scenario",), "the run"),
-    Rule("rsu", SERVE, ("rsu/*/restore", "rsu/*/event", "rsu/*/offload", "rsu/*/status"), "its queue"),
-    Rule("rsu", ("liveliness_token",), ("alive/rsu/*", "claim/rsu/*/*"), "its presence, its session"),
+    # the RSUs' supervisor, and each RSU <j> under its own name: answers the PT, and the twin's status reads
+    Rule("rsu", ("query",), ("pt/scenario",), "the run: how many RSUs to start"),
     Rule("rsu", WATCH, ("alive/rsu/*",), "the supervisor waits for its RSUs"),
+    Rule(ONE_RSU, ("query",), ("pt/scenario",), "the run"),
+    Rule(ONE_RSU, SERVE, ("rsu/<j>/restore", "rsu/<j>/event", "rsu/<j>/offload", "rsu/<j>/status"), "its queue"),
+    Rule(ONE_RSU, ("liveliness_token",), ("alive/rsu/<j>", "claim/rsu/<j>/*"), "its presence, its session"),
     # a vehicle host: its vehicles' agents
     Rule("host", ("query",), ("pt/scenario",), "the run"),
     Rule("host", ("declare_subscriber",), ("pt/clock",), "a host joining later waits for its time"),
@@ -93,27 +107,46 @@ RULES: tuple[Rule, ...] = (
 )
 
 
+def family(role: str) -> str:
+    """The role a rule's subject belongs to (ONE_RSU's identities are the RSUs')."""
+    return "rsu" if role == ONE_RSU else role
+
+
+def for_rsu(rule: Rule, j: int | str) -> Rule:
+    """ONE_RSU's `rule` for RSU j (`*`: for every RSU, as a linked router forwards them)."""
+    return Rule(rsu_identity(j) if isinstance(j, int) else rule.role, rule.messages,
+                tuple(s.replace("<j>", str(j)) for s in rule.suffixes), rule.why)
+
+
+def subject_rules() -> tuple[Rule, ...]:
+    """RULES with ONE_RSU's expanded to every RSU identity."""
+    return tuple(x for r in RULES for x in ([for_rsu(r, j) for j in range(RSU_IDENTITIES)] if r.role == ONE_RSU
+                                            else [r]))
+
+
 def link_rules(other_site: str) -> tuple[Rule, ...]:
     """What a linked router may send: the rules of the roles at the other site, as its (LINK's)."""
-    return tuple(Rule(LINK, r.messages, r.suffixes, f"{other_site} site's {r.role}: {r.why}")
-                 for r in RULES if r.role in SITES[other_site])
+    return tuple(Rule(LINK, r.messages, for_rsu(r, "*").suffixes, f"{other_site} site's {r.role}: {r.why}")
+                 for r in RULES if family(r.role) in SITES[other_site])
 
 
 def router_access_control(deployment: str, certificates: bool = False, linked_site: str | None = None) -> dict:
     """The router's `access_control` section for one deployment (`*`: every deployment on this router, as in
-    compose): RULES for ingress, egress open to every role, everything else denied (a client with no known
+    compose): RULES for ingress, egress open to every identity, everything else denied (a client with no known
     username matches no subject). `certificates` (mutual TLS): a role's rules apply only to a session whose
-    username and certificate's common name are both that role, and a router of `linked_site` (LINK, known by its
-    certificate) may send what that site's roles may (`link_rules`); without certificates no link is allowed."""
+    username and certificate's common name are both that role (an RSU's: its identity and `rsu`), and a router of
+    `linked_site` (LINK, known by its certificate) may send what that site's roles may (`link_rules`); without
+    certificates no link is allowed."""
     root = f"{ROOT}/*" if deployment == "*" else Keys(deployment).root
     rules, policies = [], []
     linked = link_rules(linked_site) if certificates and linked_site is not None else ()
-    for i, r in enumerate((*RULES, *linked)):
+    for i, r in enumerate((*subject_rules(), *linked)):
         rules.append({"id": f"r{i}", "permission": "allow", "flows": ["ingress"], "messages": list(r.messages),
                       "key_exprs": [f"{root}/{s}" for s in r.suffixes]})
         policies.append({"rules": [f"r{i}"], "subjects": [r.role]})
-    subjects = [{"id": role, "usernames": [role], **({"cert_common_names": [role]} if certificates else {})}
-                for role in ROLES]
+    subjects = [{"id": name, "usernames": [name],
+                 **({"cert_common_names": ["rsu" if name not in ROLES else name]} if certificates else {})}
+                for name in IDENTITIES]
     if linked:
         subjects.append({"id": LINK, "cert_common_names": [LINK]})
     rules.append({"id": "delivery", "permission": "allow", "flows": ["egress"], "messages": list(EVERY_MESSAGE),
@@ -127,7 +160,8 @@ def readme_table() -> str:
     """The "Access rules" section of proto/README.md (tests/proto/test_acl.py keeps the two the same)."""
     lines = ["## Access rules", "",
              "Each service connects with its own credentials (Zenoh `transport.auth.usrpwd`: the username is its",
-             "role) and the router allows each role exactly these messages on these keys (under",
+             "role; each RSU's is `rsu<j>`, its own, with `<j>` its number in the rules) and the router allows each",
+             "role exactly these messages on these keys (under",
              "`twinloop/<deployment>/`) as they enter it; everything else is denied. The router's `access_control` is",
              "generated from `proto/acl.py`, as is this table. `X/@adv/**` are the internal keys of Zenoh's advanced",
              "pub/sub for X. What the router delivers to a session is open to every role: it was admitted by these",

@@ -22,6 +22,7 @@ import msgpack
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
+from proto.keys import key_shape
 from proto.messages import MESSAGE_BYTES
 from twinloop.errors import InputError
 
@@ -76,16 +77,18 @@ def decode(payload: bytes, cls: type[M]) -> M:
         raise ProtoError(f"{cls.__name__}.{where}: {first['msg']} ({exc.error_count()} error(s))") from None
 
 
-REJECT_KEYS_MAX = 64  # distinct keys counted by name: keys invented by a sender (claim tokens) add up under OTHER
+REJECT_KEYS_MAX = 64  # distinct keys counted by name: keys invented by a sender (claim tokens) add up by shape
+REJECT_SHAPES_MAX = 16  # distinct shapes (proto.keys.key_shape) past REJECT_KEYS_MAX; past both, OTHER
 REJECT_REASONS_MAX = 256  # distinct (key, kind of reason) pairs, for the metrics; the rest under (OTHER, OTHER)
 OTHER = "other"
 
 
 class RejectCounter:
     """Per-key counts of rejected payloads, logged with their reason (thread-safe). The keys come from whoever
-    sent the payload, so the maps are capped (REJECT_KEYS_MAX, REJECT_REASONS_MAX): past the cap a new key is
-    counted under OTHER, and every total stays exact. Uncapped, ~65,000 invented keys made every message that
-    carries the counts larger than its decoder's limit."""
+    sent the payload, so the maps are capped: past REJECT_KEYS_MAX keys a new key is counted under its shape
+    (`key_shape`: twinloop/d/claim/host/*/*), past REJECT_SHAPES_MAX shapes under OTHER, and the reasons past
+    REJECT_REASONS_MAX pairs under (OTHER, OTHER); every total stays exact. Uncapped, ~65,000 invented keys made
+    every message that carries the counts larger than its decoder's limit."""
 
     def __init__(self, service: str):
         self.service = service
@@ -98,7 +101,7 @@ class RejectCounter:
     def reject(self, key: str, reason: str) -> None:
         kind = reason.split(":", 1)[0].strip()[:60]
         with self._lock:
-            counted = key if key in self.counts or len(self.counts) < REJECT_KEYS_MAX else OTHER
+            counted = self._counted_as(key)
             self.counts[counted] += 1
             pair = (counted, kind)
             if pair not in self.by_reason and len(self.by_reason) >= REJECT_REASONS_MAX:
@@ -109,6 +112,12 @@ class RejectCounter:
         # at DEBUG (the counts stay exact)
         log.log(logging.WARNING if n & (n - 1) == 0 else logging.DEBUG, "%s rejected a payload on %s (%d so far): %s",
                 self.service, key, n, reason)
+
+    def _counted_as(self, key: str) -> str:
+        if key in self.counts or len(self.counts) < REJECT_KEYS_MAX:
+            return key
+        shape = key_shape(key)
+        return shape if shape in self.counts or len(self.counts) < REJECT_KEYS_MAX + REJECT_SHAPES_MAX else OTHER
 
     def total(self) -> int:
         return sum(self.counts.values())

@@ -21,6 +21,20 @@ def check_chunk(name: str, what: str) -> str:
     return name
 
 
+INSTANCE_AT = {"host": (3,), "rsu": (3,), "agent": (3,), "alive": (4,), "claim": (4, 5)}  # kind -> name positions
+
+
+def key_shape(key: str) -> str:
+    """`key` with the names of instances (a host, an RSU, an agent, a token's or claim's name and session)
+    replaced by `*`: twinloop/d/host/h1/decide -> twinloop/d/host/*/decide. What a reject counter past its cap
+    counts a key under, so that invented names still tell which kind of key they came on."""
+    parts = key.split("/")
+    for i in INSTANCE_AT.get(parts[2], ()) if len(parts) > 2 else ():
+        if i < len(parts):
+            parts[i] = "*"
+    return "/".join(parts)
+
+
 @dataclass(frozen=True)
 class Keys:
     deployment: str = "default"

@@ -6,13 +6,13 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import math
 import os
 import queue
 import signal
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -26,6 +26,8 @@ from pydantic import BaseModel
 from proto import Keys, ProtoError, RejectCounter, decode, encode
 from proto.acl import LINK
 from proto.codec import AGENT_BLOB_BYTES
+from services.link import RouterWatch
+from services.settings import RouterLink, ServiceSettings
 from twinloop.errors import InputError
 from twinloop.scenario import Scenario, ScenarioError
 
@@ -36,6 +38,9 @@ Replier = str | Callable[[zenoh.Reply], str | None] | None
 REJECTED = "rejected: "  # how an error reply to a malformed request begins (Service._answer)
 CLAIMED_NAMES_MAX = 4096  # names with a standing claim: far more hosts and RSUs than any deployment has
 CLAIMS_PER_NAME_MAX = 8  # sessions claiming one name at once (a restarted service's new one waits behind the old)
+# names one session claims at once: a host or an RSU process claims its own one; a flood from one session past this
+# is refused, so that it cannot fill CLAIMED_NAMES_MAX and lock out the claim of a host that joins after it
+CLAIMS_PER_SESSION_MAX = 4
 UNEXPECTED_REPLIER = "unexpected replier"  # the reason a reply from a session that does not answer for a name is dropped
 
 
@@ -181,13 +186,10 @@ def config_dict(mode: str, endpoints: Iterable[str], listen: bool, credentials: 
     return cfg
 
 
-def open_session(connect: str, timeout_s: float | None = None,
-                 credentials: Credentials | None = None) -> zenoh.Session:
-    """A client session to the router; waits (bounded: TWINLOOP_CONNECT_TIMEOUT, default 60 s) until the
-    router is reachable, so services may start before it (compose starts them in any order)."""
+def open_session(connect: str, timeout_s: float, credentials: Credentials | None = None) -> zenoh.Session:
+    """A client session to the router; waits (bounded: `RouterLink.connect_s`) until the router is reachable, so
+    services may start before it (compose starts them in any order)."""
     endpoints = [e.strip() for e in connect.split(",") if e.strip()]
-    if timeout_s is None:
-        timeout_s = float(os.environ.get("TWINLOOP_CONNECT_TIMEOUT", "60"))
     deadline = time.monotonic() + timeout_s
     while True:
         try:
@@ -209,9 +211,6 @@ def open_router(listen: str | list[str], security: RouterSecurity | None = None,
     return zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
 
 
-ROUTER_WAIT_S = 120.0  # a service waits this long for a lost router to come back
-ROUTER_SETTLE_S = 0.5  # before looking whether the router is there
-PEERS_BACK_S = 15.0  # after an outage, the other services have this long to be back on the router
 HISTORY_HEARTBEAT_S = 1.0  # a history publisher tells its last sample this often (a lost last sample is recovered)
 HEARTBEAT = object()  # the worker's queue item that proves the worker is not stuck
 HEARTBEAT_S = 2.0
@@ -236,6 +235,7 @@ class Repliers:
         self.rejects = rejects
         self._sessions: dict[str, str] = {}
         self._claims: dict[str, list[str]] = {}  # name -> the sessions claiming it, oldest first
+        self._names_of: Counter[str] = Counter()  # session -> names it claims in _claims (bounded by _claims)
         self._lock = threading.Lock()
 
     def session_of(self, name: str) -> str | None:
@@ -255,18 +255,24 @@ class Repliers:
     def claimed(self, key: str, name: str, zid: str, present: bool) -> None:
         """A claim token (`key`) of session `zid` for `name` appeared or went. The oldest standing claim holds the
         name; a second session's claim is counted and waits (a restarted service's new session takes the name
-        when its old session's claim goes). At most CLAIMED_NAMES_MAX names and CLAIMS_PER_NAME_MAX waiting
-        sessions a name are kept: claims past either are counted and ignored (a flood of invented claims)."""
+        when its old session's claim goes). At most CLAIMED_NAMES_MAX names, CLAIMS_PER_NAME_MAX waiting sessions
+        a name and CLAIMS_PER_SESSION_MAX names a session are kept: claims past any are counted and ignored (a
+        flood of invented claims)."""
         with self._lock:
             known = self._claims.get(name, [])
             refused = present and zid not in known and (
-                len(known) >= CLAIMS_PER_NAME_MAX or (not known and len(self._claims) >= CLAIMED_NAMES_MAX))
+                len(known) >= CLAIMS_PER_NAME_MAX or self._names_of[zid] >= CLAIMS_PER_SESSION_MAX
+                or (not known and len(self._claims) >= CLAIMED_NAMES_MAX))
+            if not refused and (zid in known) != present:
+                self._names_of[zid] += 1 if present else -1
+                if self._names_of[zid] <= 0:
+                    del self._names_of[zid]
             claims = [z for z in known if z != zid] + ([zid] if present else [])
             if not refused:
                 self._bind_claims(name, claims)
         if refused:
             self.rejects.reject(key, f"claim: past the bounds ({CLAIMED_NAMES_MAX} names, {CLAIMS_PER_NAME_MAX} "
-                                "sessions a name): ignored")
+                                f"sessions a name, {CLAIMS_PER_SESSION_MAX} names a session): ignored")
         elif present and claims[0] != zid:
             self.rejects.reject(key, f"{UNEXPECTED_REPLIER}: session {zid} claims {name}, held by {claims[0]}")
 
@@ -306,10 +312,13 @@ class Service:
     replies, per-key reject counters, and a stop event set by SIGTERM/SIGINT."""
 
     def __init__(self, name: str, connect: str, deployment: str, credentials: Credentials | None = None,
-                 connect_timeout_s: float | None = None):
+                 link: RouterLink | None = None, stall_exit_s: float = 0.0):
         self.name = name
         self.keys = Keys(deployment)
-        self.session = open_session(connect, connect_timeout_s, credentials or Credentials.from_env())
+        self.link = link or RouterLink()
+        self.stall_exit_s = stall_exit_s  # ServiceSettings.stall_exit_s
+        self.router = RouterWatch(self.link)
+        self.session = open_session(connect, self.link.connect_s, credentials or Credentials.from_env())
         self.rejects = RejectCounter(name)
         self.repliers = Repliers(self.rejects)
         self.stop = threading.Event()
@@ -319,9 +328,14 @@ class Service:
         self._last_beat = time.monotonic()
         self._beat_written = 0.0  # time.monotonic() of the last write of the ready file
         self._closing = threading.Event()
-        self._router_back_at = -math.inf  # time.monotonic() when this session last got its router back
         self._worker = threading.Thread(target=self._work, name=f"{name}-worker", daemon=True)
         self._worker.start()
+
+    @classmethod
+    def of(cls, name: str, settings: ServiceSettings) -> Service:
+        """The service `name` as its settings say (router, deployment, the router's timeouts, the watchdog)."""
+        return cls(name, settings.zenoh, settings.deployment, link=settings.router,
+                   stall_exit_s=settings.stall_exit_s)
 
     # -- serving ---------------------------------------------------------------------------------
     def serve(self, key: str, handler: Callable[[zenoh.Query], bytes | None], inline: bool = False) -> None:
@@ -430,32 +444,32 @@ class Service:
     def router_connected(self) -> bool:
         return bool(list(self.session.info.routers_zid()))
 
-    def ride_out_router_outage(self, settle: bool = True, timeout: float = ROUTER_WAIT_S) -> None:
+    def ride_out_router_outage(self, settle: bool = True) -> None:
         """If this session lost its router (restarted, or the link cut), wait until Zenoh has reconnected it
-        (its own retry; declarations come back with it); raises RouterLost past `timeout`. `settle` (after a
-        request came back unanswered) first lets a router that just died show as gone."""
+        (its own retry; declarations come back with it); raises RouterLost once it has been gone
+        `RouterLink.wait_s` (`RouterWatch`). `settle` (after a request came back unanswered) first lets a router
+        that just died show as gone."""
         if settle:
-            self.stop.wait(ROUTER_SETTLE_S)
-        if self.router_connected():
-            return
-        log.warning("%s: the Zenoh router is gone: waiting up to %g s for it", self.name, timeout)
-        started = time.monotonic()
-        while not self.router_connected():
-            if self.stop.is_set():
+            self.stop.wait(self.link.settle_s)
+        state = self.router.look(self.router_connected(), time.monotonic())
+        if state == "gone":
+            log.warning("%s: the Zenoh router is gone: waiting up to %g s for it", self.name, self.link.wait_s)
+        while state == "gone":
+            if self.stop.wait(0.1):
                 raise RemoteError("stopping")
-            if time.monotonic() - started > timeout:
-                raise RouterLost(f"{self.name}: no Zenoh router for {timeout:g} s")
-            self.stop.wait(0.1)
-        self._router_back_at = time.monotonic()
-        log.warning("%s: the router is back after %.1f s", self.name, self._router_back_at - started)
+            state = self.router.look(self.router_connected(), time.monotonic())
+            if state == "back":
+                log.warning("%s: the router is back after %.1f s", self.name, self.router.last_outage_s)
+        if state == "lost":
+            raise RouterLost(f"{self.name}: no Zenoh router for {self.link.wait_s:g} s")
 
     def retry_while_peers_return(self, attempt: Callable[[], bool]) -> None:
         """After a request came back unanswered: ride out a router outage, call attempt() (True: everything
-        answered) once more, and within PEERS_BACK_S of a router's return again every 0.2 s, while the other
-        services' sessions reconnect and declare their keys again."""
+        answered) once more, and while the router is `back` (within `RouterLink.peers_back_s` of its return)
+        again every 0.2 s, while the other services' sessions reconnect and declare their keys again."""
         self.ride_out_router_outage()
-        deadline = self._router_back_at + PEERS_BACK_S
-        while not attempt() and time.monotonic() < deadline and not self.stop.is_set():
+        while not attempt() and not self.stop.is_set() \
+                and self.router.look(self.router_connected(), time.monotonic()) == "back":
             self.stop.wait(0.2)
 
     # -- calling ---------------------------------------------------------------------------------
@@ -552,10 +566,10 @@ class Service:
         """Serving: write $TWINLOOP_READY_FILE, then keep it fresh while the service makes progress. With
         `heartbeat`, a beat goes through the worker's queue every HEARTBEAT_S, so the file ages while a handler
         is stuck; without, the service calls `beat()` from its own loop (the PT, per tick and while held). The
-        containers' health check (`services.healthcheck`) reads the file's age; with $TWINLOOP_STALL_EXIT_S set,
-        a service whose last beat is older than that exits (code 3) so that its restart policy restarts it."""
+        containers' health check (`services.healthcheck`) reads the file's age; with `stall_exit_s` set, a
+        service whose last beat is older than that exits (code 3) so that its restart policy restarts it."""
         self.beat(force=True)
-        stall_s = float(os.environ.get("TWINLOOP_STALL_EXIT_S", "0") or 0)
+        stall_s = self.stall_exit_s
         if heartbeat or stall_s > 0:
             threading.Thread(target=self._heartbeat, args=(heartbeat, stall_s), name=f"{self.name}-heartbeat",
                              daemon=True).start()
@@ -573,7 +587,7 @@ class Service:
             if through_worker:
                 self._inbox.put(HEARTBEAT)
             if stall_s > 0 and time.monotonic() - self._last_beat > stall_s:
-                log.critical("%s: no progress for %.0f s (TWINLOOP_STALL_EXIT_S=%g): exiting so that it is "
+                log.critical("%s: no progress for %.0f s (stall_exit_s %g): exiting so that it is "
                              "restarted", self.name, time.monotonic() - self._last_beat, stall_s)
                 os._exit(STALLED_EXIT_CODE)
 

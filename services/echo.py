@@ -24,7 +24,7 @@ class EchoSettings(ServiceSettings):
 def main(argv: list[str] | None = None) -> int:
     args = EchoSettings.parse(argv)
     setup_logging(args.log, f"echo{args.index}", args.log_format)
-    svc = Service(f"echo{args.index}", args.zenoh, args.deployment)
+    svc = Service.of(f"echo{args.index}", args)
     svc.install_signal_handlers()
     svc.serve(svc.keys.bench_echo(args.index), query_payload, inline=True)
     svc.token(svc.keys.alive("echo", str(args.index)))

@@ -3,7 +3,7 @@
 Every RSU, vehicle host, the PT, the twin and the orchestrator is its own process (`python -m services.X`).
 Stopping (Ctrl-C, SIGTERM, or `Stack.stop()`) sends SIGTERM to every child, waits, then kills what is left:
 no process is left behind. The bus is secured by default: the stack draws Zenoh credentials for each role
-(proto.acl.ROLES) for this run only, kept in a private temporary folder removed at stop, and its router enforces
+(proto.acl.ROLES, and each RSU its own) for this run only, kept in a private temporary folder removed at stop, and its router enforces
 the access rules (`insecure=True`, `twinloop up --insecure`, turns both off for debugging). The `up` subcommand is registered under the `twinloop.commands` entry-point group
 (pyproject.toml): the core's CLI finds it there and never imports this package.
 """
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from proto.acl import ROLES, router_access_control
+from proto.acl import IDENTITIES, ROLES, router_access_control
 from services.common import Credentials, RouterSecurity, open_router, router_config
 from twinloop.methods import MethodSpec, parse_method
 from twinloop.scenario import ScenarioError
@@ -106,16 +106,17 @@ class Stack:
 
     # ---- the bus's credentials ---------------------------------------------------------------------
     def credentials(self, role: str) -> Credentials | None:
-        """A role's Zenoh credentials for this run (for a client of the test or bench); None when insecure."""
+        """A role's (or an RSU identity's, `rsu<j>`) Zenoh credentials for this run (for a client of the test or
+        bench); None when insecure."""
         if self.cfg.insecure:
             return None
-        if role not in ROLES:
-            raise ValueError(f"role {role!r}: one of {', '.join(ROLES)}")
+        if role not in IDENTITIES:
+            raise ValueError(f"role {role!r}: one of {', '.join(ROLES)}, or rsu<j>")
         return Credentials(role, self._password(role))
 
     def _password(self, role: str) -> str:
         if not self._passwords:
-            self._passwords = {r: secrets.token_urlsafe(24) for r in ROLES}
+            self._passwords = {r: secrets.token_urlsafe(24) for r in IDENTITIES}
         return self._passwords[role]
 
     def _security(self) -> RouterSecurity | None:
@@ -124,9 +125,11 @@ class Stack:
             return None
         if self._secrets is None:
             self._secrets = Path(tempfile.mkdtemp(prefix="twinloop-zenoh-"))
-            users = self._secrets / "users.txt"
-            users.write_text("".join(f"{role}:{self._password(role)}\n" for role in ROLES))
+            users, rsus = self._secrets / "users.txt", self._secrets / "rsu-passwords"
+            users.write_text("".join(f"{role}:{self._password(role)}\n" for role in IDENTITIES))
+            rsus.write_text("".join(f"{r}:{self._password(r)}\n" for r in IDENTITIES if r not in ROLES))
             users.chmod(0o600)
+            rsus.chmod(0o600)
         return RouterSecurity(str(self._secrets / "users.txt"), router_access_control(self.cfg.deployment))
 
     @staticmethod
@@ -142,6 +145,9 @@ class Stack:
         env.update({"PYTHONUNBUFFERED": "1", **self.cfg.extra_env})
         if (cred := self.credentials(self.role_of(name))) is not None:  # in the environment of that process only
             env.update({"TWINLOOP_ZENOH_USER": cred.user, "TWINLOOP_ZENOH_PASSWORD": cred.password})
+            if name == "rsu":  # the RSUs' supervisor hands each RSU process its own identity
+                self._security()
+                env["TWINLOOP_ZENOH_RSU_PASSWORDS_FILE"] = str(self._secrets / "rsu-passwords")
         cmd = [sys.executable, "-m", module, "--zenoh", self.endpoint, "--deployment", self.cfg.deployment, *args]
         out = subprocess.DEVNULL
         if self.cfg.log_dir:

@@ -10,16 +10,16 @@ from __future__ import annotations
 import sys
 from typing import Annotated, ClassVar, Literal, Self
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, NonNegativeFloat, PositiveFloat, ValidationError, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict, SettingsError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # a router on this machine (the launcher's, or `zenohd` by hand)
 # read by every process outside its settings (services.common, twinloop.mobility, services.healthcheck): the
-# Zenoh credentials (kept out of settings objects that get logged), the watchdog, readiness and the cache
+# Zenoh credentials (kept out of settings objects that get logged), readiness and the cache
 PROCESS_VARIABLES = frozenset({
     "TWINLOOP_ZENOH_USER", "TWINLOOP_ZENOH_PASSWORD", "TWINLOOP_ZENOH_PASSWORD_FILE", "TWINLOOP_ZENOH_CA_FILE",
-    "TWINLOOP_ZENOH_KEY_FILE", "TWINLOOP_ZENOH_CERT_FILE", "TWINLOOP_CONNECT_TIMEOUT", "TWINLOOP_STALL_EXIT_S",
-    "TWINLOOP_READY_FILE", "TWINLOOP_HEALTHY_WITHIN_S", "TWINLOOP_CACHE",
+    "TWINLOOP_ZENOH_KEY_FILE", "TWINLOOP_ZENOH_CERT_FILE", "TWINLOOP_ZENOH_RSU_PASSWORDS_FILE", "TWINLOOP_READY_FILE",
+    "TWINLOOP_HEALTHY_WITHIN_S", "TWINLOOP_CACHE",
 })
 # a comma-separated list in the environment (TWINLOOP_ALLOWED_HOSTS=a,b), a repeated flag on the command line
 CommaList = Annotated[tuple[str, ...], NoDecode]
@@ -32,8 +32,30 @@ class Group(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", use_attribute_docstrings=True)
 
 
+class RouterLink(Group):
+    """How a service rides out its router's absence (`--router.NAME`, `TWINLOOP_ROUTER__NAME`; the states are
+    services.link.RouterWatch's)."""
+
+    connect_s: PositiveFloat = 60.0
+    """the router must take the first connection by then (compose starts services in any order)"""
+    wait_s: PositiveFloat = 120.0
+    """a router gone mid-run must be back by then, or the call that waits on it fails (RouterLost)"""
+    settle_s: NonNegativeFloat = 0.5
+    """after a request came back unanswered: time for a router that just died to show as gone"""
+    peers_back_s: PositiveFloat = 15.0
+    """after the router's return: the other services have this long to reconnect and declare their keys again"""
+
+    @model_validator(mode="after")
+    def _relations(self) -> Self:
+        if self.settle_s >= self.peers_back_s:
+            raise ValueError("settle_s must be shorter than peers_back_s (a request retried within the peers' "
+                             "return must first see whether the router is there)")
+        return self
+
+
 class ServiceSettings(BaseSettings):
-    """What every service is told: where the router is, its deployment, and how it logs."""
+    """What every service is told: where the router is, its deployment, how it logs, how it rides out its router's
+    absence and when it gives itself up as stuck."""
 
     model_config = SettingsConfigDict(env_prefix="TWINLOOP_", env_nested_delimiter="__", cli_kebab_case=True,
                                       cli_implicit_flags=True, cli_avoid_json=True, env_ignore_empty=True, frozen=True,
@@ -49,6 +71,9 @@ class ServiceSettings(BaseSettings):
     """the log level"""
     log_format: Literal["text", "json"] = "text"
     """text (readable) or json: one object a line"""
+    router: RouterLink = RouterLink()
+    stall_exit_s: NonNegativeFloat = 0.0
+    """a service that made no progress this long exits with code 3, so that its restart policy restarts it (0: never)"""
 
     @classmethod
     def variables(cls) -> frozenset[str]:

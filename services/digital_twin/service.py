@@ -354,7 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)  # tiny per-agent matmuls: one thread is fastest and leaves the cores to the PT
-    svc = Service("twin", settings.zenoh, settings.deployment)
+    svc = Service.of("twin", settings)
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
     twin = DigitalTwin(ZenohTwinTransport(svc, settings), Scenario.model_validate(info.scenario), info.seed,

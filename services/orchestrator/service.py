@@ -939,7 +939,7 @@ def make_app(orch: Orchestrator) -> FastAPI:
 def main(argv: list[str] | None = None) -> int:
     settings = OrchestratorSettings.parse(argv)
     setup_logging(settings.log, "orchestrator", settings.log_format)
-    svc = Service("orchestrator", settings.zenoh, settings.deployment)
+    svc = Service.of("orchestrator", settings)
     link = ZenohLink(svc, settings)
     orch = Orchestrator(link, fetch_run_info(svc), settings)
     keys = svc.keys

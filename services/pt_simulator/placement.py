@@ -18,6 +18,7 @@ from pydantic import Field, PositiveFloat
 
 from proto.messages import Ack, Assign, Release, Released
 from services.common import Rejected, RemoteError
+from services.pt_simulator.host_health import HostHealth
 from services.settings import Group
 from twinloop.world import STREAM_AGENT, World, stream_seed
 
@@ -85,12 +86,7 @@ class Placement:
         self.epoch_of: dict[str, int] = {}  # vid -> the epoch of its live copy (on host_of[vid])
         self.stale: dict[str, list[Release]] = {}  # failed host -> the copies it held (sent again if it comes back)
         self._epochs_issued: dict[str, int] = {}  # vid -> the last epoch sent in an Assign
-        self.hosts: list[str] = []  # live hosts, sorted
-        # hosts whose token is up, not admitted yet (past max_hosts, or the join rate), in arrival order; at most
-        # max_hosts wait, a further name is refused (counted)
-        self.waiting: dict[str, None] = {}
-        self.join_tokens, self.tokens_at = float(self.settings.join_burst), clock()
-        self.clock = clock
+        self.health = HostHealth(self.settings, clock)  # each host's state: waiting, live, passed over, failed
         self.events: queue.Queue[tuple[str, bool]] = queue.Queue()  # (host, alive), from liveliness callbacks
         self.backups: dict[str, bytes] = {}  # vid -> its agent blob at the last backup
         self.departed: dict[str, bytes] = {}  # vid -> its last agent blob after it left (`keep_departed`)
@@ -98,9 +94,11 @@ class Placement:
         self.restored_states = 0  # vehicles restarted from their last backup (their host died)
         self.rebalance_due = False  # a host joined during a hold: its share moves after the hold
         self.moved = 0  # vehicles moved by rebalancing
-        # host -> time.monotonic() until which it is passed over: it left an Assign unanswered (hung, or a
-        # liveliness token with nothing behind it), so each placement does not wait for it again
-        self.unresponsive: dict[str, float] = {}
+
+    @property
+    def hosts(self) -> list[str]:
+        """The admitted hosts, sorted."""
+        return self.health.live()
 
     # ---- hosts come and go --------------------------------------------------------------------------
     def host_event(self, host: str, alive: bool) -> None:
@@ -121,18 +119,14 @@ class Placement:
                 break
             latest[host] = alive
         for host, alive in latest.items():
-            if alive and host not in self.hosts and host not in self.waiting:
-                if len(self.waiting) >= self.settings.max_hosts:
-                    self.refuse(host, f"host token: {len(self.waiting)} hosts wait to join already (max_hosts)")
-                    continue
-                self.waiting[host] = None
-            elif not alive and host in self.waiting:
-                del self.waiting[host]
-            elif not alive and host in self.hosts:
+            if alive:
+                if not self.health.token_up(host):
+                    self.refuse(host, f"host token: {self.settings.max_hosts} hosts wait to join already (max_hosts)")
+            elif self.health.token_gone(host) in ("live", "passed_over"):
                 if self.transport.alive(host):  # its token went and is back (a router restart): still here
                     log.info("host %s: its token went and came back: it stays", host)
                     continue
-                self.hosts = [h for h in self.hosts if h != host]
+                self.health.left(host)
                 left.append(host)
                 log.info("host %s left (%d hosts)", host, len(self.hosts), extra={"host": host})
         joined |= self._admit_waiting()
@@ -152,21 +146,12 @@ class Placement:
         return counts
 
     def _admit_waiting(self) -> bool:
-        """Admit waiting hosts in arrival order while there is a place (max_hosts) and the join rate allows (a
-        token bucket of join_burst, refilled at join_rate_per_s); True when one joined."""
-        now, cfg = self.clock(), self.settings
-        self.join_tokens = min(float(cfg.join_burst), self.join_tokens + (now - self.tokens_at) * cfg.join_rate_per_s)
-        self.tokens_at = now
-        joined = False
-        while self.waiting and len(self.hosts) < cfg.max_hosts and self.join_tokens >= 1.0:
-            host = next(iter(self.waiting))
-            del self.waiting[host]
-            self.join_tokens -= 1.0
+        """Admit waiting hosts as `HostHealth.admit` allows (max_hosts, the join rate); True when one joined."""
+        admitted = self.health.admit()
+        for host in admitted:
             self._drop_stale_copies(host)
-            self.hosts = sorted([*self.hosts, host])
-            joined = True
             log.info("host %s joined (%d hosts)", host, len(self.hosts), extra={"host": host})
-        return joined
+        return bool(admitted)
 
     def wait_for_hosts(self, n: int) -> None:
         deadline = time.monotonic() + self.settings.host_wait_s
@@ -195,13 +180,13 @@ class Placement:
                     rejected += isinstance(exc, Rejected)
                     if not isinstance(exc, Rejected):  # it may still arrive: fenced, so it is never a second copy
                         self.transport.fence(host, [self._release(vid, attempt.epoch)])
-                        self.unresponsive[host] = time.monotonic() + self.settings.unresponsive_s
+                        self.health.unanswered(host)
                     log.warning("assign %s to %s failed: %s%s", vid, host, exc, "" if isinstance(exc, Rejected)
                                 else f" (offered nothing for {self.settings.unresponsive_s:g} s)", extra={"vid": vid, "host": host})
                     continue
                 if ack.ok:
                     self.host_of[vid], self.epoch_of[vid] = host, attempt.epoch
-                    self.unresponsive.pop(host, None)
+                    self.health.answered(host)
                     return True
             if candidates and rejected == len(candidates):
                 return False
@@ -218,10 +203,10 @@ class Placement:
     def _candidates(self) -> list[str]:
         """Live hosts to offer a vehicle, least loaded first; one that did not answer lately comes only when no
         other is there."""
-        now, load = time.monotonic(), self.load()
+        load = self.load()
         ordered = sorted(self.hosts, key=lambda h: (load[h], h))
-        answering = [h for h in ordered if self.unresponsive.get(h, 0.0) <= now]
-        return answering or ordered
+        answering = set(self.health.answering())
+        return [h for h in ordered if h in answering] or ordered
 
     def home(self, vid: str, blob: bytes | None, stream: list[int] | None = None) -> None:
         """Place a vehicle on a live host with this agent (None: a fresh one from its seeded stream); its CPU
@@ -365,11 +350,11 @@ class Placement:
         stalled must not keep serving them when it wakes up (two copies of an agent on the bus): it finds their
         releases queued, and should the router have dropped those (it cuts off a stalled session), they are sent
         again when its token comes back, before it takes any vehicle."""
-        if host in self.hosts:
-            self.hosts = [h for h in self.hosts if h != host]
+        self.health.failed(host)
         vids = sorted(v for v, h in self.host_of.items() if h == host)
         fences = [self._release(v, self.epoch_of[v]) for v in vids]
         self.stale.setdefault(host, []).extend(fences)
+        self.stale = {h: f for h, f in self.stale.items() if h in self.health.states}  # as bounded as the states
         self.transport.fence(host, fences)
         self.rehome(host)
 

@@ -219,9 +219,7 @@ class PhysicalTwin:
         self.placement.host_event(host, sample.kind == zenoh.SampleKind.PUT)
 
     def on_rsu_token(self, sample: zenoh.Sample) -> None:  # Zenoh callback: only record
-        server = str(sample.key_expr).rsplit("/", 1)[-1]
-        if server.isdigit():
-            self.servers.on_rsu_token(int(server), sample.kind == zenoh.SampleKind.PUT)
+        self.servers.on_rsu_token(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
     def _join(self, vid: str, number: int, state) -> None:
         state = self.preset.state_for(vid, number) if self.preset is not None else None
@@ -578,7 +576,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
     info = configured if checkpoint is None else checkpoint.info  # a resumed run keeps its id
     set_log_context(run_id=info.run_id)
-    svc = Service("pt", settings.zenoh, settings.deployment)
+    svc = Service.of("pt", settings)
     svc.install_signal_handlers()
     info_blob = encode(info)
     svc.serve(svc.keys.pt_scenario, lambda q: info_blob, inline=True)

@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -36,6 +35,7 @@ from proto.messages import (
 )
 from services.common import RemoteError, Service
 from services.pt_simulator.placement import Placement
+from services.pt_simulator.rsu_health import RsuHealth
 from services.settings import Group
 from twinloop.servers import Offload, ServerReply
 from twinloop.tick import Decisions, MissingReply, TaskBatch
@@ -251,7 +251,7 @@ class ZenohAgents:
 
 class ZenohServers:
     """The server side of the core tick: one process per RSU, each restored from the world's exact mirror of
-    its queue, at the start and whenever it failed a request or came back after a restart.
+    its queue, at the start and whenever it failed a request or came back after a restart (`RsuHealth`'s table).
 
     `mirror(j)` is RSU j's (tick, rate, backlog) in the PT's world. It is exact between the world's advance and
     the end of a tick's offloads, which is where every restore happens (a tick's rate changes and offloads, the
@@ -264,29 +264,30 @@ class ZenohServers:
         self.incarnation = 0  # the PT's resumes: a restore of a later one resets the RSU's epochs
         self.phase_name = phase_name  # the current phase's name, the reason logged by the RSU
         self.mirror = mirror
+        self.health = RsuHealth(0, timeouts.rsu_restart_s)
         self.epochs: dict[int, int] = {}  # RSU -> the epoch of its last restore it confirmed
         self._attempts: dict[int, int] = defaultdict(int)  # RSU -> the last epoch sent (confirmed or not)
         self.restores = 0  # restores after the start: RSUs that failed a request or restarted
-        self._restarted: set[int] = set()  # tokens that came back (liveliness callback thread)
-        self._lock = threading.Lock()
 
     # ---- restore -------------------------------------------------------------------------------
     def restore_all(self, n_servers: int, restores_before: int = 0) -> None:
         """Give every RSU its queue at the start (a fresh RSU process answers nothing before); `restores_before`:
         the restores a resumed PT's earlier incarnations counted."""
+        self.health = RsuHealth(n_servers, self.timeouts.rsu_restart_s)
         for j in range(n_servers):
             self._restore_within(j, "the run starts", at_start=True)
         self.restores = restores_before
 
-    def on_rsu_token(self, server: int, alive: bool) -> None:  # Zenoh callback: only record
-        if alive and server in self.epochs:  # a new process of an RSU restored before: restarted
-            with self._lock:
-                self._restarted.add(server)
+    def on_rsu_token(self, key: str, alive: bool) -> None:  # Zenoh callback: only record
+        server = key.rsplit("/", 1)[-1]
+        if not (server.isdigit() and int(server) in self.health.states):
+            self.svc.rejects.reject(key, "rsu token: not an RSU of this run")
+        elif alive:
+            self.health.token_back(int(server))
 
     def restore_restarted(self) -> None:
         """Restore every RSU whose token came back since the last call (at a tick boundary or in a hold)."""
-        with self._lock:
-            restarted, self._restarted = sorted(self._restarted), set()
+        restarted = self.health.due(time.monotonic())
         if not restarted:
             return
         self.svc.ride_out_router_outage()  # once for them all: a router's restart brings every token back at once
@@ -294,14 +295,15 @@ class ZenohServers:
             self._restore_within(j, "its token came back: its process or the router restarted", settle=False)
 
     def _restore_within(self, j: int, why: str, at_start: bool = False, settle: bool = True) -> None:
-        """Restore RSU j from the mirror, waiting up to rsu_restart_s for a process to take it up."""
+        """Restore RSU j from the mirror, asking again until it confirms or `RsuHealth` says it is lost."""
         if not at_start:
-            self.svc.ride_out_router_outage(settle)  # the deadline counts from a router that is there
+            self.svc.ride_out_router_outage(settle)
         started = time.monotonic()
-        deadline = started + self.timeouts.rsu_restart_s
+        self.health.restoring(j, started)  # its deadline counts from a router that is there
         while True:
             try:
                 self._restore(j)
+                self.health.confirmed(j)
                 if not at_start:
                     log.warning("RSU %d restored at tick %d, epoch %d, after %.2f s (%s)", j, self.mirror(j)[0],
                                 self.epochs[j], time.monotonic() - started, why, extra={"rsu": j})
@@ -309,7 +311,7 @@ class ZenohServers:
             except RemoteError as exc:
                 if self.svc.stop.is_set():
                     raise Stopping(f"RSU {j} gone while stopping") from None
-                if time.monotonic() > deadline:
+                if self.health.unconfirmed(j, time.monotonic()) == "lost":
                     raise RsuLost(f"RSU {j} was not back within {self.timeouts.rsu_restart_s:g} s "
                                   f"({why}; last: {exc})") from None
             self.svc.stop.wait(0.2)

@@ -1,8 +1,9 @@
 """Write a deployment's Zenoh credentials, certificates and its router's configuration (`make secrets` runs this).
 
 In `DIR/zenoh/`: one password file per role (proto.acl.ROLES; each service reads its own as a compose secret,
-TWINLOOP_ZENOH_PASSWORD_FILE) and one for a linked site's router (`router`, proto.acl.LINK), `users.txt` (the
-router's `user:password` dictionary), the local certificate authority's certificate (`ca.pem`; its key is
+TWINLOOP_ZENOH_PASSWORD_FILE), `rsu-passwords` with each RSU identity's (`rsu<j>:<password>`, which the RSUs'
+supervisor hands out, one to each RSU process) and one for a linked site's router (`router`,
+proto.acl.LINK), `users.txt` (the router's `user:password` dictionary), the local certificate authority's certificate (`ca.pem`; its key is
 `DIR/zenoh-ca/ca.key`, outside the folder the sites share, so that it stays on the machine that issues the
 certificates), the router's TLS key and certificate (`router.key`, `router.pem`: names `router`, `localhost`,
 `127.0.0.1` and any `--router-name`; it serves the site's clients and opens links to other sites' routers) and
@@ -26,7 +27,7 @@ import secrets
 import subprocess
 from pathlib import Path
 
-from proto.acl import LINK, ROLES, router_access_control
+from proto.acl import IDENTITIES, LINK, ROLES, router_access_control
 from services.common import RouterSecurity, RouterTls, router_config
 
 SECRETS_MOUNT = "/run/secrets"  # where compose mounts its secrets in a container
@@ -34,6 +35,7 @@ LISTEN = "tls/0.0.0.0:7447"
 ROUTER_NAMES = ("router", "localhost", "127.0.0.1")  # compose's service name, and the port published on the host
 ROUTER_CONFIGS = {"router.json5": "twin", "router-twin-site.json5": "edge"}  # each site's: the site it links to
 CERT_DAYS = "3650"
+RSU_PASSWORDS = "rsu-passwords"  # every RSU identity's `rsu<j>:<password>`, read by the RSUs' supervisor
 
 
 def _openssl(*args: str) -> None:
@@ -99,7 +101,13 @@ def write_credentials(directory: Path, router_names: tuple[str, ...] = ()) -> Pa
             path.write_text(secrets.token_urlsafe(32) + "\n")
         path.chmod(0o644)  # read by the container's unprivileged user; the folder keeps others out
         passwords[user] = path.read_text().strip()
-    (out / "users.txt").write_text("".join(f"{user}:{passwords[user]}\n" for user in (*ROLES, LINK)))
+    rsus = out / RSU_PASSWORDS  # each RSU's own (`rsu<j>:<password>`), for their supervisor to hand out
+    kept = dict(line.split(":", 1) for line in rsus.read_text().split() if ":" in line) if rsus.exists() else {}
+    for user in IDENTITIES:
+        if user not in ROLES:
+            passwords[user] = kept.get(user) or secrets.token_urlsafe(32)
+    rsus.write_text("".join(f"{user}:{passwords[user]}\n" for user in IDENTITIES if user not in ROLES))
+    (out / "users.txt").write_text("".join(f"{user}:{passwords[user]}\n" for user in (*IDENTITIES, LINK)))
     write_certificates(out, router_names)
     tls = RouterTls(f"{SECRETS_MOUNT}/zenoh_router_key", f"{SECRETS_MOUNT}/zenoh_router_cert", f"{SECRETS_MOUNT}/zenoh_ca")
     for name, linked_site in ROUTER_CONFIGS.items():
@@ -107,7 +115,7 @@ def write_credentials(directory: Path, router_names: tuple[str, ...] = ()) -> Pa
                                   router_access_control("*", certificates=True, linked_site=linked_site), tls=tls,
                                   link_password=passwords[LINK])
         (out / name).write_text(json.dumps(router_config([LISTEN], security), indent=1) + "\n")
-    for name in ("users.txt", *ROUTER_CONFIGS):
+    for name in ("users.txt", RSU_PASSWORDS, *ROUTER_CONFIGS):
         (out / name).chmod(0o644)
     return out
 
@@ -121,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
                         "TWINLOOP_ROUTER_NAMES, comma-separated)")
     args = p.parse_args(argv)
     out = write_credentials(args.directory, tuple(n.strip() for n in args.router_name))
-    print(f"Zenoh credentials for {', '.join((*ROLES, LINK))}, certificates and the router's configuration in {out}")
+    print(f"Zenoh credentials for {', '.join((*ROLES, LINK))} and every RSU, certificates and the router's "
+          f"configuration in {out}")
     return 0
 
 

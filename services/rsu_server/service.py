@@ -19,11 +19,13 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 from typing import ClassVar, Self
 
 from pydantic import Field, PositiveFloat, model_validator
 
 from proto import decode, encode
+from proto.acl import RSU_IDENTITIES, rsu_identity
 from proto.messages import (
     Ack,
     OffloadReply,
@@ -65,17 +67,37 @@ class RsuSettings(ServiceSettings):
         return self
 
 
+def child_environments(n: int) -> list[dict[str, str]]:
+    """Each RSU process's environment: the supervisor's, with RSU j's own Zenoh identity (`rsu<j>`, its password
+    from $TWINLOOP_ZENOH_RSU_PASSWORDS_FILE, lines `rsu<j>:<password>`) where the bus is secured (the supervisor
+    has a user), so that one RSU's credentials answer only under its own name (proto.acl.ONE_RSU)."""
+    env = {k: v for k, v in os.environ.items() if k != "TWINLOOP_READY_FILE"}  # the supervisor reports readiness
+    if not env.get("TWINLOOP_ZENOH_USER"):
+        return [env] * n
+    path = env.pop("TWINLOOP_ZENOH_RSU_PASSWORDS_FILE", "")
+    if not path:
+        raise SystemExit("rsu_server --all on a secured bus needs TWINLOOP_ZENOH_RSU_PASSWORDS_FILE (each RSU's "
+                         "own credentials: `make secrets` writes secrets/zenoh/rsu-passwords)")
+    passwords = dict(line.split(":", 1) for line in Path(path).read_text().split() if ":" in line)
+    if missing := [rsu_identity(j) for j in range(n) if rsu_identity(j) not in passwords]:
+        raise SystemExit(f"the scenario has {n} RSUs; {path} has no credentials for {', '.join(missing[:3])}"
+                         f"{' ...' if len(missing) > 3 else ''} (at most {RSU_IDENTITIES} RSUs on a secured bus)")
+    env.pop("TWINLOOP_ZENOH_PASSWORD_FILE", None)
+    return [{**env, "TWINLOOP_ZENOH_USER": rsu_identity(j), "TWINLOOP_ZENOH_PASSWORD": passwords[rsu_identity(j)]}
+            for j in range(n)]
+
+
 def run_all(args: RsuSettings) -> int:
     """Every RSU of the scenario from one command (one container): each RSU is still its own process with its
-    own session. An RSU process that dies is started again (the PT restores its queue); one that died more than
-    `max_restarts` times, or a SIGTERM, stops them all."""
-    svc = Service("rsu-supervisor", args.zenoh, args.deployment)
+    own session and its own identity. An RSU process that dies is started again (the PT restores its queue); one
+    that died more than `max_restarts` times, or a SIGTERM, stops them all."""
+    svc = Service.of("rsu-supervisor", args)
     svc.install_signal_handlers()
     n = Scenario.model_validate(fetch_run_info(svc, timeout=float("inf")).scenario).n_servers
-    env = {k: v for k, v in os.environ.items() if k != "TWINLOOP_READY_FILE"}  # the supervisor reports readiness
+    envs = child_environments(n)
     base = [sys.executable, "-m", "services.rsu_server", "--zenoh", args.zenoh, "--deployment", args.deployment,
             "--log", args.log, "--log-format", args.log_format]
-    start = lambda j: subprocess.Popen([*base, "--server", str(j)], env=env)  # noqa: E731
+    start = lambda j: subprocess.Popen([*base, "--server", str(j)], env=envs[j])  # noqa: E731
     children = [start(j) for j in range(n)]
     restarts = [0] * n
     rc = 0
@@ -165,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         return run_all(args)
     setup_logging(args.log, f"rsu{args.server}", args.log_format)
 
-    svc = Service(f"rsu{args.server}", args.zenoh, args.deployment)
+    svc = Service.of(f"rsu{args.server}", args)
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
     sc = Scenario.model_validate(info.scenario)

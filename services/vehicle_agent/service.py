@@ -249,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.log, f"host:{args.host_id}", args.log_format)
     torch.set_num_threads(1)
 
-    svc = Service(f"host:{args.host_id}", args.zenoh, args.deployment)
+    svc = Service.of(f"host:{args.host_id}", args)
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
     host = VehicleHost(Scenario.model_validate(info.scenario), info.policy, info.learning, args.capacity, info.run_id)

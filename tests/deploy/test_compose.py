@@ -36,6 +36,7 @@ from proto.messages import (
 from services.common import Credentials, Service
 from services.launcher import free_port
 from services.router.credentials import write_credentials
+from services.settings import RouterLink
 from twinloop.layout import Layout
 from twinloop.scenario import load_scenario
 
@@ -166,7 +167,7 @@ def test_the_router_lets_in_only_the_services_each_with_its_own_rules(deployment
                 (f"tcp/127.0.0.1:{deployment.zenoh_port}", pt)]
     for endpoint, credentials in attempts:
         with pytest.raises(RuntimeError, match="cannot reach the Zenoh router"):
-            Service("stranger", endpoint, "default", credentials, connect_timeout_s=3)
+            Service("stranger", endpoint, "default", credentials, link=RouterLink(connect_s=3))
     before = status(deployment.port)
     run_id, hosts = before["ledger"]["run_id"], sorted(before["hosts"])
     host_certificate = deployment.credentials("host")

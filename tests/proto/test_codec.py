@@ -24,7 +24,7 @@ from proto import (
     encode_agent_blob,
     messages,
 )
-from proto.codec import OTHER, REJECT_KEYS_MAX, REJECT_REASONS_MAX, _checksum
+from proto.codec import OTHER, REJECT_KEYS_MAX, REJECT_REASONS_MAX, REJECT_SHAPES_MAX, _checksum
 from proto.messages import (
     AGENT_MESSAGE_BYTES,
     FLEET_MESSAGE_BYTES,
@@ -338,16 +338,20 @@ def test_reject_counter_counts_per_key(caplog: pytest.LogCaptureFixture) -> None
     assert rc.counts["twinloop/d/host/h1/decide"] == 32
 
 
-def test_reject_counter_counts_invented_keys_past_its_cap_under_other(caplog: pytest.LogCaptureFixture) -> None:
+def test_reject_counter_counts_invented_keys_past_its_cap_by_shape_then_under_other() -> None:
     """~65,000 claim-token keys (a host-role insider) once made every ControlReply and Done too large to decode."""
     rc = RejectCounter("pt")
-    with caplog.at_level(logging.ERROR, logger="twinloop.proto"):
-        for i in range(65_000):
-            rc.reject(f"twinloop/d/claim/{i}/token", f"Claim{i % 500}: not ours")
-        rc.reject("twinloop/d/claim/0/token", "again")  # a key counted by name stays counted by name
+    for i in range(65_000):
+        rc.reject(f"twinloop/d/claim/host/h{i}/z", f"Claim{i % 500}: not ours")
+    rc.reject("twinloop/d/claim/host/h0/z", "again")  # a key counted by name stays counted by name
+    claims = "twinloop/d/claim/host/*/*"
     assert len(rc.counts) == REJECT_KEYS_MAX + 1 and len(rc.reasons()) <= REJECT_REASONS_MAX + 1
-    assert rc.counts["twinloop/d/claim/0/token"] == 2 and rc.counts[OTHER] == 65_000 - REJECT_KEYS_MAX
+    assert rc.counts["twinloop/d/claim/host/h0/z"] == 2 and rc.counts[claims] == 65_000 - REJECT_KEYS_MAX
     assert rc.total() == 65_001 and sum(rc.reasons().values()) == 65_001
+    for i in range(REJECT_SHAPES_MAX + 5):  # invented shapes (a new last chunk each): capped too
+        rc.reject(f"twinloop/d/host/h/verb{i}", "no such key")
+    assert len(rc.counts) == REJECT_KEYS_MAX + REJECT_SHAPES_MAX + 1 and rc.counts[OTHER] == 6
+    assert rc.total() == 65_001 + REJECT_SHAPES_MAX + 5
 
 
 # ---- fuzzing: whatever arrives, decode answers a message or a ProtoError (a service counts it and lives on) ----

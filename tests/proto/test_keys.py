@@ -78,3 +78,13 @@ def test_keys_match_the_table() -> None:
         "twin_snapshot": "twin/snapshot", "twin_progress": "twin/progress", "alive": "alive/rsu/3",
         "alive_all": "alive/host/*",
     }  # fmt: skip
+
+
+def test_a_key_shape_names_no_instance() -> None:
+    from proto.keys import key_shape
+
+    assert key_shape("twinloop/d/host/h1/decide") == "twinloop/d/host/*/decide"
+    assert key_shape("twinloop/d/claim/host/flood7/ab12") == "twinloop/d/claim/host/*/*"
+    assert key_shape("twinloop/d/alive/host/bad name") == "twinloop/d/alive/host/*"
+    assert key_shape("twinloop/d/agent/veh0001/state") == "twinloop/d/agent/*/state"
+    assert key_shape("twinloop/d/pt/control") == "twinloop/d/pt/control" and key_shape("x") == "x"

@@ -137,21 +137,31 @@ def test_the_oldest_standing_claim_holds_a_name_and_the_next_takes_it_when_it_go
 
 
 def test_claims_past_the_bounds_are_counted_and_ignored() -> None:
-    """~65,000 invented claims (one host-role session) keep at most CLAIMED_NAMES_MAX names; a held name keeps
+    """Invented claims keep at most CLAIMED_NAMES_MAX names (from many sessions) and CLAIMS_PER_SESSION_MAX names
+    of one session (so one session's flood leaves room for a host that claims its name later); a held name keeps
     at most CLAIMS_PER_NAME_MAX sessions in line; a name already held still changes hands when its claim goes."""
-    from services.common import CLAIMED_NAMES_MAX, CLAIMS_PER_NAME_MAX
+    from services.common import CLAIMED_NAMES_MAX, CLAIMS_PER_NAME_MAX, CLAIMS_PER_SESSION_MAX
 
     repliers = Repliers(RejectCounter("pt"))
-    for i in range(CLAIMED_NAMES_MAX + 100):
-        repliers.claimed(f"claim/host/h{i}/z", f"host/h{i}", "z", True)
-    assert repliers.session_of(f"host/h{CLAIMED_NAMES_MAX - 1}") == "z"
+    for i in range(1000):  # one session's flood
+        repliers.claimed(f"claim/host/f{i}/flood", f"host/f{i}", "flood", True)
+    assert repliers.session_of(f"host/f{CLAIMS_PER_SESSION_MAX - 1}") == "flood"
+    assert repliers.session_of(f"host/f{CLAIMS_PER_SESSION_MAX}") is None
+    assert repliers.rejects.total() == 1000 - CLAIMS_PER_SESSION_MAX
+    repliers.claimed("claim/host/f0/flood", "host/f0", "flood", False)  # one of its names freed: one more may come
+    repliers.claimed("claim/host/g/flood", "host/g", "flood", True)
+    assert repliers.session_of("host/g") == "flood" and repliers.session_of("host/f0") is None
+    repliers = Repliers(RejectCounter("pt"))
+    for i in range(CLAIMED_NAMES_MAX + 100):  # many sessions, a name each
+        repliers.claimed(f"claim/host/h{i}/z{i}", f"host/h{i}", f"z{i}", True)
+    assert repliers.session_of(f"host/h{CLAIMED_NAMES_MAX - 1}") == f"z{CLAIMED_NAMES_MAX - 1}"
     assert repliers.session_of(f"host/h{CLAIMED_NAMES_MAX}") is None and repliers.rejects.total() == 100
     for i in range(CLAIMS_PER_NAME_MAX + 3):
         repliers.claimed(f"claim/host/h0/q{i}", "host/h0", f"q{i}", True)
     assert repliers.rejects.total() == 100 + (CLAIMS_PER_NAME_MAX - 1) + 4  # waiting in line, then refused
-    repliers.claimed("claim/host/h0/z", "host/h0", "z", False)
+    repliers.claimed("claim/host/h0/z0", "host/h0", "z0", False)
     assert repliers.session_of("host/h0") == "q0"
-    repliers.claimed("claim/host/h1/z", "host/h1", "z", False)  # a name freed: a new one may take its place
+    repliers.claimed("claim/host/h1/z1", "host/h1", "z1", False)  # a name freed: a new one may take its place
     repliers.claimed("claim/host/new/y", "host/new", "y", True)
     assert repliers.session_of("host/new") == "y"
 
@@ -197,9 +207,11 @@ def test_the_ready_file_ages_while_the_worker_is_stuck(monkeypatch, tmp_path) ->
 STALLING_SERVICE = """
 import threading
 from services.common import Service, open_router
+from services.settings import ServiceSettings
 endpoint = "tcp/127.0.0.1:%d"
 router = open_router(endpoint)
-server, client = Service("server", endpoint, "unit"), Service("client", endpoint, "unit")
+settings = ServiceSettings(zenoh=endpoint, deployment="unit")  # TWINLOOP_STALL_EXIT_S from the environment
+server, client = Service.of("server", settings), Service("client", endpoint, "unit")
 server.serve("twinloop/unit/stuck", lambda q: threading.Event().wait())  # never returns
 server.ready()
 client.start_request("twinloop/unit/stuck", None, timeout=60)

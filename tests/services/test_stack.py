@@ -21,13 +21,15 @@ from helpers import METRIC_FAMILIES, http, manual_stack, status, wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
 from proto import decode, decode_agent_blob
-from proto.codec import REJECT_KEYS_MAX
+from proto.codec import REJECT_KEYS_MAX, REJECT_SHAPES_MAX
 from proto.messages import Control, ControlReply, Held, TwinStatus
-from services.common import CLAIMED_NAMES_MAX, Credentials, Service
+from services.common import CLAIMS_PER_SESSION_MAX, Credentials, Service
 from services.engine import run_on_services
 from services.launcher import Stack, StackConfig, free_port
 from services.orchestrator.ledger import FILE as LEDGER_FILE
 from services.pt_simulator.checkpoint import read_checkpoint
+from services.pt_simulator.sides import SideTimeouts
+from services.settings import RouterLink
 from twinloop import report
 from twinloop.agent import Layout
 from twinloop.inprocess import run_method
@@ -526,7 +528,7 @@ def test_a_hostile_client_cannot_connect_or_change_the_run(tmp_path: Path) -> No
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 10, 120, "the run to be under way")
         for credentials in (None, Credentials("pt", "not-its-password")):
             with pytest.raises(RuntimeError, match="cannot reach the Zenoh router"):
-                Service("stranger", stack.endpoint, dep, credentials, connect_timeout_s=2)
+                Service("stranger", stack.endpoint, dep, credentials, link=RouterLink(connect_s=2))
         run_id = status(port)["ledger"]["run_id"]
         rogue = Service("rogue", stack.endpoint, dep, stack.credentials("host"))
         k = rogue.keys
@@ -554,14 +556,14 @@ def test_a_hostile_client_cannot_connect_or_change_the_run(tmp_path: Path) -> No
 
 
 def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(tmp_path: Path) -> None:
-    """An insider with one host-role and one RSU-role credential, doing all at once. Lockstep, learning agents with
+    """An insider with the host role's credentials and RSU 1's, doing all at once. Lockstep, learning agents with
     the twin's scheduled triggers and agent backups; the host-role client answers every host's assigns, decisions
     (every task to RSU 1) and outcomes and every agent's state (an agent of its own with absurd weights, and an ok
     to every sync), holds every release query unanswered, declares host tokens whose names are no key chunk (a
     space, a non-ASCII letter, a wildcard) and floods 5,000 invented claims; the RSU-role client answers every
     RSU's status (an idle, fast server) and offloads (every task computed at once) and holds every rate-change
-    event unanswered. The PT and the twin take each reply only from the session that answers for its host, RSU or
-    agent (forged replies before it are counted and dropped, none after it is read, a held query stalls nothing),
+    event unanswered (the router admits its queryables on RSU 1's keys only: each RSU has its own identity). The PT
+    and the twin take each reply only from the session that answers for its host, RSU or agent (forged replies before it are counted and dropped, none after it is read, a held query stalls nothing),
     refuse and count the token names and the claims past their bound under capped keys, no process exits, and the
     run equals the in-process run bit for bit, its twin jobs too."""
     from collections import Counter
@@ -585,16 +587,19 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
     spec = parse_method("dt-k1")
     sc = load_scenario("reference").scaled(scale)
     port, cfg = manual_stack(tmp_path, "it-impostor", policy=spec.policy, learning=spec.learning, seed=seed,
-                             method=spec.name, backup_every_s=5.0)
+                             method=spec.name, backup_every_s=5.0, timings=str(tmp_path / "timings.json"))
     pool = AgentPool(sc.agent, sc.state_dim, sc.n_actions, capacity=1)
     pool.add("impostor", seed=99)
     forged, layout = pool.export_state("impostor"), Layout.of(sc)
     forged = {**forged, "online": forged["online"] * 1e30, "temperature": 1e300}  # absurd, though finite
     answered: Counter[str] = Counter()
+    rsu_keys_answered: set[str] = set()
 
     def forging(kind: str, reply):
         def handler(q) -> bytes:
             answered[kind] += 1
+            if "/rsu/" in str(q.key_expr):
+                rsu_keys_answered.add(str(q.key_expr))
             return reply(q)
         return handler
 
@@ -615,7 +620,7 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
 
     with Stack(cfg) as stack:
         host, rsu = (Service(f"impostor-{role}", stack.endpoint, cfg.deployment, stack.credentials(role))
-                     for role in ("host", "rsu"))
+                     for role in ("host", "rsu1"))
         try:
             k = host.keys
             host.serve(f"{k.root}/host/*/assign", forging("assign", lambda q: encode(Ack(ok=True))))
@@ -648,15 +653,16 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
     def counted(counts: dict[str, int], suffix: str) -> int:
         return sum(n for key, n in counts.items() if key.endswith(suffix))
 
-    assert min(answered[kind] for kind in ("decide", "outcome", "agent", "status", "offload")) > 0, answered
-    # a forged reply that came before the bound session's is counted (by its key, or under OTHER once the claims
-    # have filled the named keys); one after it is never even read
+    assert min(answered[kind] for kind in ("decide", "outcome", "agent", "status")) > 0, answered
+    assert rsu_keys_answered and all("/rsu/1/" in key for key in rsu_keys_answered)  # the router kept it to RSU 1
+    # a forged reply that came before the bound session's is counted (by its key, or by its key's shape once the
+    # claims have filled the named keys); one after it is never even read
     for kind in ("decide", "outcome", "offload", "assign"):
         assert counted(pt_rejected, f"/{kind}") <= answered[kind], (kind, pt_rejected, answered)
-    past_bound = 5000 - CLAIMED_NAMES_MAX  # claims refused, each counted
-    assert len(pt_rejected) <= REJECT_KEYS_MAX + 1 and sum(pt_rejected.values()) > past_bound + 3
+    past_bound = 5000 - CLAIMS_PER_SESSION_MAX  # claims refused, each counted
+    assert len(pt_rejected) <= REJECT_KEYS_MAX + REJECT_SHAPES_MAX + 1 and sum(pt_rejected.values()) > past_bound + 3
     assert held  # the PT asked the keys held unanswered, and went on
-    assert all(any(name in key for key in pt_rejected) for name in ("bad name", "hôte"))
+    assert sum(n for key, n in pt_rejected.items() if "/alive/host/" in key) >= 3  # by name or as alive/host/*
     assert counted(twin_rejected, "/status") <= answered["status"]  # one query per RSU, each counted under its key
     pt_agents, twin_agents = counted(pt_rejected, "/state"), counted(twin_rejected, "/state")  # backups; snapshots, syncs
     assert pt_agents + twin_agents <= answered["agent"]  # the PT's: by key, or under OTHER
@@ -669,6 +675,10 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
     assert [(e["kind"], e["time_s"]) for e in meta["events"]] == \
         [(e["kind"], e["time_s"]) for e in ref.events if e["kind"] != "skipped"]
     assert all(j["state"] == "synced" and j["twin"]["rejected_agents"] == 0 for j in meta["jobs"]) and meta["jobs"]
+    # no request waited on a held query: a stalled one waits its whole timeout (SideTimeouts.host_s, 15 s; rsu_s)
+    timings = json.loads((tmp_path / "timings.json").read_text())
+    slowest = max(max(row[2:5]) for row in timings["rows"])
+    assert slowest < SideTimeouts().host_s * 1000 / 5, (slowest, timings["columns"])
 
 
 def _rss_mb(dep: str) -> dict[str, float]:

@@ -139,13 +139,13 @@ def test_hosts_past_max_hosts_wait_for_a_place_get_no_vehicle_meanwhile_and_past
     p.apply_host_changes()
     assert p.hosts == ["a", "b", "c"] and sorted(p.load().values()) == [2, 2, 2]
     # at most max_hosts names wait at once (c among them, admitted right after): the rest are refused, counted
-    assert list(p.waiting) == ["d", "e"] and [h for h, _ in refused] == ["f", "g"] and "max_hosts" in refused[0][1]
+    assert p.health.waiting() == ["d", "e"] and [h for h, _ in refused] == ["f", "g"] and "max_hosts" in refused[0][1]
     assert not [h for h, _ in transport.assigns if h in ("d", "e", "f", "g")]
     p.host_event("d", False)  # a waiting host leaving: it waits no more
     p.host_event("a", False)  # an admitted one leaving: the first waiting takes its place
     transport.hosts["a"].token = False
     p.apply_host_changes()
-    assert p.hosts == ["b", "c", "e"] and not p.waiting and sorted(p.load().values()) == [2, 2, 2]
+    assert p.hosts == ["b", "c", "e"] and not p.health.waiting() and sorted(p.load().values()) == [2, 2, 2]
 
 
 def test_new_hosts_are_admitted_at_the_join_rate_in_arrival_order() -> None:
@@ -159,16 +159,16 @@ def test_new_hosts_are_admitted_at_the_join_rate_in_arrival_order() -> None:
         transport.hosts[name] = FakeHost()
         p.host_event(name, True)
     p.apply_host_changes()
-    assert p.hosts == names[:3] and list(p.waiting) == names[3:]
+    assert p.hosts == names[:3] and p.health.waiting() == names[3:]
     now[0] += 0.4  # 0.8 of a token
     p.apply_host_changes()
     assert p.hosts == names[:3]
     now[0] += 0.6  # 2 tokens in all since the burst
     p.apply_host_changes()
-    assert p.hosts == sorted(names[:5]) and list(p.waiting) == names[5:]
+    assert p.hosts == sorted(names[:5]) and p.health.waiting() == names[5:]
     now[0] += 100.0  # the bucket refills to join_burst, no further
     p.apply_host_changes()
-    assert p.hosts == sorted(names) and not p.waiting and p.join_tokens == 0.0
+    assert p.hosts == sorted(names) and not p.health.waiting() and p.health.join_tokens == 0.0
 
 
 def test_a_leaving_host_hands_its_vehicles_back_with_their_state() -> None:
@@ -359,7 +359,8 @@ def test_a_host_that_leaves_an_assign_unanswered_is_passed_over_for_a_while() ->
     p, transport = _placement({"a": FakeHost(), "ghost": FakeHost(answering=False)}, 3)
     _home_all(p)
     assert p.load() == {"a": 3, "ghost": 0} and len(transport.hosts["ghost"].fenced) == 1
-    p.unresponsive["ghost"] = 0.0  # its time is over: offered again (and fenced again)
+    assert p.health.states["ghost"] == "passed_over"
+    p.health.passed_over_until["ghost"] = 0.0  # its time is over: offered again (and fenced again)
     p.leave("veh0002")
     p.world.fleet.add("veh0009", 9, 1e9, 0.0, 1.0, None)
     p.home("veh0009", None)

@@ -240,7 +240,7 @@ def test_rsus_whose_tokens_came_back_together_ride_out_the_router_once() -> None
     servers.restore_all(3)
     assert svc.ride_outs == []  # at the start: the PT has just waited for its router
     for j in range(3):
-        servers.on_rsu_token(j, True)
+        servers.on_rsu_token(f"twinloop/unit/alive/rsu/{j}", True)
     servers.restore_restarted()
     assert svc.ride_outs == [True, False, False, False] and servers.restores == 3
     servers.restore_restarted()  # nothing came back since
@@ -255,3 +255,15 @@ def test_an_rsu_that_does_not_come_back_is_lost_within_its_bound() -> None:
     fleet.copies[0], fleet.back_after[0] = None, 10**6
     with pytest.raises(RsuLost, match=r"RSU 0 was not back within 0.3 s \(tick 1's offload failed; last: .*no answer"):
         servers.offload(1, {0: [Offload("v0", 1, 1e9)]})
+
+
+def test_a_token_of_no_rsu_of_the_run_is_counted_never_raised() -> None:
+    svc = FakeService(lambda key, msg: Ack(ok=True))
+    servers = ZenohServers(svc, SideTimeouts(), lambda: "phase", lambda j: (0, 1e9, 0.0), "run-1")
+    servers.restore_all(2)
+    for name in ("7", "x", "-1"):
+        servers.on_rsu_token(f"twinloop/unit/alive/rsu/{name}", True)
+    servers.on_rsu_token("twinloop/unit/alive/rsu/1", True)  # a restored RSU's new process: restored next boundary
+    assert svc.rejects.total() == 3 and servers.health.states == {0: "serving", 1: "restarted"}
+    servers.restore_restarted()
+    assert servers.health.states == {0: "serving", 1: "serving"} and servers.restores == 1

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from proto.acl import LINK, ROLES, RULES, SITES
+from proto.acl import IDENTITIES, LINK, ROLES, RULES, SITES, family
 from services.router.credentials import main, write_credentials
 
 
@@ -18,7 +18,11 @@ def test_credentials_are_written_once_and_the_router_takes_each_role(tmp_path: P
     out, users = tmp_path / "zenoh", (*ROLES, LINK)
     passwords = {user: (out / user).read_text().strip() for user in users}
     assert len(set(passwords.values())) == len(users) and all(len(p) >= 32 for p in passwords.values())
-    assert (out / "users.txt").read_text().splitlines() == [f"{u}:{passwords[u]}" for u in users]
+    rsus = dict(line.split(":", 1) for line in (out / "rsu-passwords").read_text().split())
+    assert list(rsus) == [u for u in IDENTITIES if u not in ROLES] and len(set(rsus.values())) == len(rsus)
+    every = passwords | rsus  # each RSU its own, none shared with a role
+    assert len(set(every.values())) == len(every)
+    assert (out / "users.txt").read_text().splitlines() == [f"{u}:{every[u]}" for u in (*IDENTITIES, LINK)]
     assert out.stat().st_mode & 0o777 == 0o700  # only the owner reaches the files
     config = json.loads((out / "router.json5").read_text())
     assert config["mode"] == "router" and config["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]
@@ -48,7 +52,10 @@ def test_credentials_are_written_once_and_the_router_takes_each_role(tmp_path: P
         subject = subprocess.run(["openssl", "x509", "-in", str(out / f"{role}.pem"), "-noout", "-subject"],
                                  capture_output=True, text=True, check=True).stdout
         assert subject.strip().endswith(f"CN = {role}"), subject
-    assert all(s["cert_common_names"] == s.get("usernames", [LINK]) for s in config["access_control"]["subjects"])
+    # a role's subject needs its certificate; an RSU's identity needs the RSUs' certificate and its own password
+    for subject in config["access_control"]["subjects"]:
+        user = subject.get("usernames", [LINK])[0]
+        assert subject["cert_common_names"] == [user if user in (*ROLES, LINK) else "rsu"], subject
     ca_key = tmp_path / "zenoh-ca" / "ca.key"  # beside the folder the sites share, not in it
     assert not (out / "ca.key").exists() and ca_key.stat().st_mode & 0o777 == 0o600
     assert (tmp_path / "zenoh-ca").stat().st_mode & 0o777 == 0o700
@@ -56,7 +63,7 @@ def test_credentials_are_written_once_and_the_router_takes_each_role(tmp_path: P
     for site, cfg, other in (("edge", config, SITES["twin"]), ("twin", twin_site, SITES["edge"])):
         rules = {r["id"]: r for r in cfg["access_control"]["rules"]}
         linked = [rules[p["rules"][0]] for p in cfg["access_control"]["policies"] if p["subjects"] == [LINK]]
-        assert len(linked) == sum(1 for r in RULES if r.role in other) > 0, site  # the other site's roles' rules
+        assert len(linked) == sum(1 for r in RULES if family(r.role) in other) > 0, site  # the other site's roles' rules
         assert not any(k[-3:] == "/**" and k.count("/") == 2 for r in linked for k in r["key_exprs"]), site
     assert config["access_control"]["default_permission"] == "deny"
     key = (out / "router.key").read_bytes()
@@ -69,7 +76,9 @@ def test_credentials_are_written_once_and_the_router_takes_each_role(tmp_path: P
     assert main([str(tmp_path), "--router-name", "203.0.113.7"]) == 0  # other names: the router's certificate again
     assert "IP Address:203.0.113.7" in router_certificate() and (out / "router.key").read_bytes() != key
     assert {user: (out / user).read_text().strip() for user in users} == passwords
-    assert sorted(p.name for p in out.iterdir()) == sorted([*users, "users.txt", "router.json5", "router-twin-site.json5", "ca.pem",
+    assert (out / "rsu-passwords").read_text().split() == [f"{u}:{p}" for u, p in rsus.items()]  # kept too
+    assert sorted(p.name for p in out.iterdir()) == sorted([*users, "users.txt", "rsu-passwords", "router.json5",
+                                                            "router-twin-site.json5", "ca.pem",
                                                             "router.key", "router.pem", "router.names",
                                                             *(f"{r}.{x}" for r in ROLES for x in ("key", "pem"))])
 
@@ -96,9 +105,12 @@ def test_the_written_router_admits_a_role_only_with_its_password_and_its_certifi
     config["listen"]["endpoints"] = [endpoint.replace("localhost", "127.0.0.1")]
     router = zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
 
+    rsu_passwords = dict(line.split(":", 1) for line in (out / "rsu-passwords").read_text().split())
+
     def credentials(role: str, certificate: str | None) -> Credentials:
         files = (str(out / f"{certificate}.key"), str(out / f"{certificate}.pem")) if certificate else (None, None)
-        return Credentials(role, (out / role).read_text().strip(), str(out / "ca.pem"), *files)
+        password = rsu_passwords[role] if role in rsu_passwords else (out / role).read_text().strip()
+        return Credentials(role, password, str(out / "ca.pem"), *files)
 
     try:
         with pytest.raises(RuntimeError, match="cannot reach the Zenoh router"):
@@ -113,7 +125,16 @@ def test_the_written_router_admits_a_role_only_with_its_password_and_its_certifi
         assert heard.wait(10)
         time.sleep(0.5)  # the mixed session's put went first: had the router let it through, it would be here
         assert got == [b"pt"]
-        for session in (listener, pt, mixed):
+        # RSU 3's identity serves RSU 3's keys only: its queryable on RSU 4's is denied, so the PT's query there
+        # finds nobody (as a query to a key nobody serves)
+        rsu3 = open_session(endpoint, 10, credentials("rsu3", "rsu"))
+        for j in (3, 4):
+            rsu3.declare_queryable(f"twinloop/d/rsu/{j}/offload", lambda q, j=j: q.reply(q.key_expr, f"rsu{j}"))
+        time.sleep(0.5)
+        answers = {j: [r.ok.payload.to_bytes() for r in pt.get(f"twinloop/d/rsu/{j}/offload", timeout=3) if r.ok]
+                   for j in (3, 4)}
+        assert answers == {3: [b"rsu3"], 4: []}
+        for session in (listener, pt, mixed, rsu3):
             session.close()
     finally:
         router.close()

@@ -86,3 +86,22 @@ def test_a_restore_of_a_resumed_pt_starts_its_epochs_again_and_an_earlier_incarn
     with pytest.raises(ServerInputError, match="restore of incarnation 0: already at 1"):
         rsu.restore(RsuRestore(run_id="run-1", epoch=5, tick=41, rate_hz=2e9, load_cycles=0.0))
     assert (rsu.incarnation, rsu.epoch, rsu.queue.tick) == (1, 1, 30)
+
+
+def test_the_supervisor_gives_each_rsu_process_its_own_identity(monkeypatch, tmp_path) -> None:
+    from services.rsu_server.service import child_environments
+
+    monkeypatch.delenv("TWINLOOP_ZENOH_USER", raising=False)
+    assert all("TWINLOOP_ZENOH_PASSWORD" not in env for env in child_environments(2))  # an open bus: nothing
+    passwords = tmp_path / "rsu-passwords"
+    passwords.write_text("rsu0:zero\nrsu1:one\n")
+    monkeypatch.setenv("TWINLOOP_ZENOH_USER", "rsu")
+    monkeypatch.setenv("TWINLOOP_ZENOH_PASSWORD_FILE", str(tmp_path / "rsu"))
+    with pytest.raises(SystemExit, match="needs TWINLOOP_ZENOH_RSU_PASSWORDS_FILE"):
+        child_environments(2)
+    monkeypatch.setenv("TWINLOOP_ZENOH_RSU_PASSWORDS_FILE", str(passwords))
+    envs = child_environments(2)
+    assert [(e["TWINLOOP_ZENOH_USER"], e["TWINLOOP_ZENOH_PASSWORD"]) for e in envs] == [("rsu0", "zero"), ("rsu1", "one")]
+    assert not any("TWINLOOP_ZENOH_PASSWORD_FILE" in e or "TWINLOOP_ZENOH_RSU_PASSWORDS_FILE" in e for e in envs)
+    with pytest.raises(SystemExit, match="the scenario has 3 RSUs; .* no credentials for rsu2"):
+        child_environments(3)
