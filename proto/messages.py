@@ -399,6 +399,17 @@ class TwinTrigger(Message):
     reason: str = "manual"
 
 
+class TwinScenario(Message):
+    """One what-if scenario a twin job trained on (twinloop.twin.TwinScenarioStats)."""
+
+    name: Annotated[str, Field(max_length=64)]
+    factors: Annotated[dict[Annotated[str, Field(max_length=64)], NonNeg], Field(max_length=16)]
+    sim_s: NonNeg
+    wall_s: NonNeg
+    tasks: int = Field(ge=0)
+    mean_latency_s: NonNeg | None  # None: no task completed in it
+
+
 class TwinJob(Message):
     job_id: str
     trigger_index: int = 0
@@ -418,6 +429,7 @@ class TwinJob(Message):
     rejected_agents: int = 0
     applied_agents: list[Vid] = []  # the agents this job's sync changed (their hosts acknowledged the state)
     unconfirmed_agents: list[Vid] = []  # sent, never acknowledged: the sync was cut (each may or may not hold it)
+    scenarios: Annotated[list[TwinScenario], Field(max_length=64)] = []  # what it trained on, once trained
     error: str = ""
 
 

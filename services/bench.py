@@ -517,7 +517,7 @@ def bench_soak(sizes: tuple[int, ...] = (500,), wall_s: float = 1800.0, sample_s
                     raise RuntimeError(f"soak: stack failed ({dead or 'timeout'}); logs in {cfg.log_dir}")
                 samples.append((time.monotonic() - t0, _rss_mb(cfg.deployment)))
                 time.sleep(sample_s)
-            ledger = json.loads((out / "run.json").read_text())["ledger"]
+            ledger = json.loads((out / "run.json").read_text())["services"]["ledger"]
         t = json.loads((Path(tmp) / "timings.json").read_text())
     rows = [dict(zip(t["columns"], r, strict=True)) for r in t["rows"]]
     tick_ms = [r["decide_ms"] + r["offload_ms"] + r["outcome_ms"] for r in rows]
@@ -671,6 +671,6 @@ def bench_pt_resume(replay_at_s: tuple[float, ...] = (500.0, 1500.0, 3000.0), re
                             "restart_to_running_s": round(time.perf_counter() - t0, 2)}
             stack.wait_for(Path(tmp) / "out" / "run.json", timeout_s=1800)
         meta = json.loads((Path(tmp) / "out" / "run.json").read_text())
-        out["stack"]["ledger"] = meta["ledger"]
-        out["stack"]["incomplete"] = meta["incomplete"]
+        out["stack"]["ledger"] = meta["services"]["ledger"]
+        out["stack"]["incomplete"] = meta["services"]["incomplete"]
     return out

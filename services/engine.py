@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 
 from services.common import refuse_unsupported
 from services.launcher import Stack, StackConfig, free_port
+from services.orchestrator.views import JobView, synced_twin_jobs
 from twinloop.inprocess import MethodResult
 from twinloop.methods import MethodSpec
 from twinloop.offline import online_checkpoint, source_seed
@@ -73,9 +74,9 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
                        each_step=None if progress is None else _clock_reporter(stack, progress))
         tasks = stack.rest("/api/v1/tasks")  # in task_id order
         events = [TwinEvent.model_validate(e).record() for e in stack.rest("/api/v1/events")]  # run.json's form
-        jobs = stack.rest("/api/v1/twin/jobs")
+        jobs = [JobView.model_validate(j) for j in stack.rest("/api/v1/twin/jobs")]
     wall = time.perf_counter() - wall
-    return MethodResult(spec.name, seed, [task_record(t) for t in tasks], events, wall, jobs)
+    return MethodResult(spec.name, seed, [task_record(t) for t in tasks], events, wall, synced_twin_jobs(jobs))
 
 
 def run(req: RunRequest) -> MethodResult:

@@ -207,3 +207,15 @@ def build_images() -> None:
     build = subprocess.run(["bash", "docker/build-images.sh"], cwd=Path(__file__).resolve().parents[1],
                            capture_output=True, text=True, timeout=3600)
     assert build.returncode == 0, f"make images failed:\n{build.stdout[-3000:]}\n{build.stderr[-3000:]}"
+
+
+def services_run(path: Path) -> dict:
+    """A services run's run.json, checked against the one schema of every run.json (twinloop.manifest), as its
+    `services` record with the run's events beside it and the whole manifest under "manifest"."""
+    from pathlib import Path
+
+    from twinloop.manifest import RunManifest
+
+    manifest = RunManifest.model_validate_json(Path(path).read_text())
+    assert manifest.engine == "services" and manifest.services is not None and len(manifest.runs) == 1
+    return {**manifest.services.model_dump(mode="json"), "events": manifest.runs[0].events, "manifest": manifest}

@@ -34,6 +34,7 @@ from proto.messages import (
     RsuStatusRequest,
     TwinJob,
     TwinJobRequest,
+    TwinScenario,
     TwinStatus,
     TwinTrigger,
     WorldSnapshot,
@@ -275,7 +276,8 @@ class DigitalTwin:
             return
         self.results[job.job_id] = result
         done = self._update(job.job_id, state="trained", train_wall_s=time.perf_counter() - t0,
-                            progress_sim_s=result.sim_s)
+                            progress_sim_s=result.sim_s,
+                            scenarios=[TwinScenario(**s.__dict__) for s in result.scenarios])
         self.transport.progress(done)
         log.info("job %s: trained %g sim-s in %.1f s", job.job_id, result.sim_s, done.train_wall_s, extra={"job": job.job_id})
 

@@ -221,16 +221,17 @@ class LiveMonitor:
             with self._lock:
                 self.rsus_up[index] = up
 
-    def state(self, label: str, seed: int, jobs: list[JobView], busy_job: str | None, events: list[EventMark],
-              counters: CountersView, done: bool, incomplete: str | None) -> DashboardState:
-        """Everything the page shows, from this monitor and what the orchestrator passes in."""
+    def state(self, method: str, label: str, seed: int, jobs: list[JobView], busy_job: str | None,
+              events: list[EventMark], counters: CountersView, done: bool, incomplete: str | None) -> DashboardState:
+        """Everything the page shows, from this monitor and what the orchestrator passes in (`method`: the run's
+        row, as in its tasks.csv)."""
         with self._lock:
             tick, fleet = self.tick, self.fleet
             sim_time, latency = np.array(self._sim_time, dtype=np.float64), np.array(self._latency, dtype=np.float64)
             phase = np.array(self._phase, dtype=np.int64)
             actions = [self.last_action.get(v, -1) for v in fleet.vehicles] if fleet is not None else []
             up, progress = dict(self.rsus_up), dict(self.twin_progress)
-        cols = {"method": np.full(len(phase), "services"), "seed": np.full(len(phase), seed), "phase": phase,
+        cols = {"method": np.full(len(phase), method), "seed": np.full(len(phase), seed), "phase": phase,
                 "latency_s": latency}
         t = tick.t if tick is not None else 0.0
         rsus = [RsuView(index=j, x=s.x, y=s.y, nominal_rate_hz=s.rate_hz, up=up.get(j),
@@ -242,8 +243,8 @@ class LiveMonitor:
             live=True, scenario=self.sc.name, seed=seed, label=label, duration_s=self.sc.duration_s,
             tick=tick.tick if tick is not None else 0, t=t, phase=self.sc.phases[self.sc.phase_index(t)].name,
             done=done, incomplete=incomplete, phases=phase_spans(self.sc),
-            phase_rows=phase_rows(cols, ["services"], self.sc),
-            latency=[latency_series("services", label, sim_time, latency, self.sc.duration_s)], events=events,
+            phase_rows=phase_rows(cols, [method], self.sc),
+            latency=[latency_series(method, label, sim_time, latency, self.sc.duration_s)], events=events,
             fleet=None if fleet is None else FleetView(tick=fleet.tick, t=fleet.t, vehicles=fleet.vehicles, x=fleet.x,
                                                        y=fleet.y, last_action=actions),
             rsus=rsus, hosts=dict(tick.vehicles_per_host) if tick is not None else {}, counters=counters,
@@ -271,26 +272,22 @@ def finished_state(out_dir: Path) -> DashboardState:
     sc = finished_scenario(meta)
     cols = report.read_tasks_csv(out_dir / "tasks.csv")
     methods = list(dict.fromkeys(cols["method"].tolist()))
-    labels = {m["name"]: m["label"] for m in meta.get("methods", [])} if "methods" in meta else \
-        {m: meta.get("label", m) for m in methods}  # an experiment's methods, or the one services run
-    if "runs" in meta:  # an experiment: each method's events of its first seed, as the trajectory figure
-        first: dict[str, list[dict]] = {}
-        for run in meta["runs"]:
-            first.setdefault(run["method"], run.get("events", []))
-        marks = [EventMark(method=m, kind=e["kind"], time_s=e["time_s"], job=str(e.get("job", "")))
-                 for m, evs in first.items() for e in evs if e.get("kind") in ("trigger", "sync", "skipped")]
-    else:  # one services run
-        marks = [EventMark(method=m, kind=e["kind"], time_s=e["time_s"], job=e.get("job", ""))
-                 for m in methods for e in meta.get("events", [])]
-    pt = meta.get("pt") or {}
-    ledger = meta.get("ledger")
-    jobs = [JobView.model_validate(j) for j in meta.get("jobs", [])]
-    seeds = meta.get("seeds") or [meta.get("seed")]
+    services = meta.get("services") or {}  # one services run: its own label, counters and jobs
+    labels = {m["name"]: services.get("label", m["label"]) for m in meta.get("methods", [])}
+    first: dict[str, list[dict]] = {}  # each method's events of its first seed, as the trajectory figure
+    for run in meta.get("runs", []):
+        first.setdefault(run["method"], run.get("events", []))
+    marks = [EventMark(method=m, kind=e["kind"], time_s=e["time_s"], job=str(e.get("job", "")))
+             for m, evs in first.items() for e in evs if e.get("kind") in ("trigger", "sync", "skipped")]
+    pt = services.get("pt") or {}
+    ledger = services.get("ledger")
+    jobs = [JobView.model_validate(j) for j in services.get("jobs", [])]
+    seeds = meta.get("seeds") or [None]
     return DashboardState(
         live=False, scenario=sc.name, seed=seeds[0] if len(seeds) == 1 else None,
         label=", ".join(labels.get(m, m) for m in methods), duration_s=sc.duration_s,
         tick=int(pt.get("tick", 0)), t=float(np.max(cols["sim_time"])) if len(cols["sim_time"]) else 0.0,
-        phase=None, done=True, incomplete=meta.get("incomplete"), phases=phase_spans(sc),
+        phase=None, done=True, incomplete=services.get("incomplete"), phases=phase_spans(sc),
         phase_rows=phase_rows(cols, methods, sc),
         latency=[latency_series(m, labels.get(m, m), cols["sim_time"][cols["method"] == m],
                                 cols["latency_s"][cols["method"] == m], sc.duration_s) for m in methods],
@@ -300,7 +297,7 @@ def finished_state(out_dir: Path) -> DashboardState:
         hosts={},
         counters=CountersView(late_decisions=int(pt.get("late_decisions", 0)), lost_states=int(pt.get("lost_states", 0)),
                               restored_states=int(pt.get("restored_states", 0)),
-                              rejected_payloads=meta.get("rejected_payloads", {}),
+                              rejected_payloads=services.get("rejected_payloads", {}),
                               ledger=LedgerView.model_validate(ledger) if ledger else None),
         twin=TwinPanel(current=None, progress_sim_s=None, jobs=jobs),
     )  # fmt: skip

@@ -82,10 +82,12 @@ from services.orchestrator.views import (
     TriggerRequest,
     TwinUnavailable,
     ValidationProblem,
+    synced_twin_jobs,
     trigger_request,
 )
 from twinloop import report
 from twinloop.detector import ChangeDetector
+from twinloop.manifest import ServicesRecord, one_run
 from twinloop.methods import parse_method
 from twinloop.protocol import TwinEvent, TwinProtocol
 from twinloop.records import RunRecords, TaskRecord
@@ -230,6 +232,7 @@ class Orchestrator:
         self.armed: dict[str, TwinPlan] = {}  # the queued job whose trigger hold is armed (one at most)
         self.train_deadlines: dict[str, float] = {}  # job -> time.monotonic() by which it must have trained
         self.started = False  # resumed from the PT's start hold
+        self.started_at = time.monotonic()  # run.json's wall_s: this orchestrator's time on the run
         self.pt_watch = PtWatch(settings.pt_lost_after_s)  # services.orchestrator.peers: is the PT lost?
         self.resume_owed: Held | None = None  # a hold whose resume did not reach the PT: asked again
         self.holder = uuid.uuid4().hex[:16]  # this process, as the holder of the holds it arms (their ids name it)
@@ -410,7 +413,7 @@ class Orchestrator:
         self.ledger.add_event(event.record())
 
     def _dashboard_state(self) -> DashboardState:
-        events = [EventMark(method="services", kind=e.kind, time_s=e.time_s, job=e.job) for e in self.event_list()]
+        events = [EventMark(method=self.spec.name, kind=e.kind, time_s=e.time_s, job=e.job) for e in self.event_list()]
         done = self.done
         counters = CountersView(rejected_payloads=dict(self.link.rejects.counts), ledger=self.ledger.view())
         if (tick := self.monitor.tick) is not None:
@@ -418,7 +421,7 @@ class Orchestrator:
                                                    "lost_states": tick.lost_states,
                                                    "restored_states": tick.restored_states})
         busy = self.schedule.busy
-        return self.monitor.state(self.label, self.info.seed, self.job_list(), busy.job_id if busy else None, events,
+        return self.monitor.state(self.spec.name, self.label, self.info.seed, self.job_list(), busy.job_id if busy else None, events,
                                   counters, done=done is not None or self.outputs_written,
                                   incomplete=self.incomplete if self.outputs_written else None)
 
@@ -820,11 +823,11 @@ class Orchestrator:
         takes."""
         with self.lock:
             events = [e.model_dump(exclude_none=True) for e in self.events]
-        return RunRecords("services", self.info.seed, self.ledger.tasks(), events)
+        return RunRecords(self.spec.name, self.info.seed, self.ledger.tasks(), events)
 
     def phase_rows(self) -> list[dict]:
         names = [p.name for p in self.sc.phases]
-        return report.phase_table(report.task_columns([self.run_records()], names), ["services"], names)
+        return report.phase_table(report.task_columns([self.run_records()], names), [self.spec.name], names)
 
     def write_outputs(self) -> None:
         """Write the run's outputs once; `outputs_written` turns true only when every file is complete."""
@@ -832,19 +835,19 @@ class Orchestrator:
             if self.outputs_written:
                 return
             if self.settings.out is not None:
-                run = self.run_records()
-                meta = {"scenario": self.sc.name, "resolved_scenario": self.sc.model_dump(mode="json"),
-                        "label": self.label,
-                        "seed": self.info.seed, "method": self.spec.name, "events": run.events,
-                        "jobs": [j.model_dump(mode="json") for j in self.job_list()],
-                        "detector": self.detector.state(), "rejected_payloads": dict(self.link.rejects.counts),
-                        "ledger": self.ledger.view().model_dump(), "incomplete": self.incomplete,
-                        "replayed_ticks": self.replayed_ticks,
-                        "pt": None if self.done is None or self.done.status is None
-                        else self.done.status.model_dump(mode="json", exclude={"vehicles"})}
+                run, jobs = self.run_records(), self.job_list()
+                services = ServicesRecord(
+                    label=self.label, jobs=[j.model_dump(mode="json") for j in jobs], detector=self.detector.state(),
+                    rejected_payloads=dict(self.link.rejects.counts), ledger=self.ledger.view().model_dump(),
+                    incomplete=self.incomplete, replayed_ticks=self.replayed_ticks,
+                    pt=None if self.done is None or self.done.status is None
+                    else self.done.status.model_dump(mode="json", exclude={"vehicles"}))
+                meta = one_run(self.sc, self.spec, self.info.seed, self.info.time_scale,
+                               time.monotonic() - self.started_at, len(run.records), run.events,
+                               synced_twin_jobs(jobs), services, report.OUTPUTS)
                 report.write_run_outputs(self.settings.out, [p.name for p in self.sc.phases],
                                          [p.start_s for p in self.sc.phases[1:]], self.sc.duration_s, [run],
-                                         {"services": self.label}, meta)
+                                         {self.spec.name: self.label}, meta.model_dump(mode="json"))
                 log.info("wrote %d tasks to %s", len(run.records), self.settings.out)
             self.outputs_written = True
 

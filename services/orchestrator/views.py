@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 from proto.messages import TwinJob, TwinStatus
 from services.orchestrator.jobs import JobState
 from services.orchestrator.ledger import LedgerView
+from twinloop.manifest import TwinJobRecord
 from twinloop.protocol import Source, TwinEvent
 
 EventView = TwinEvent  # the core's record, the same in run.json and in the ledger
@@ -47,6 +48,13 @@ class JobView(BaseModel):
     synced_agents: int = 0
     twin: TwinJob | None = Field(None, description="the twin's record of the job (after its snapshot)")
     error: str = ""
+
+
+def synced_twin_jobs(jobs: list[JobView]) -> list[TwinJobRecord]:
+    """run.json's record of each job that synced (`twinloop.manifest.TwinJobRecord`, as in-process)."""
+    return [TwinJobRecord(job_id=j.job_id, trigger=j.twin.trigger_index, sim_s=j.twin.progress_sim_s,
+                          wall_s=j.twin.train_wall_s, scenarios=[s.model_dump() for s in j.twin.scenarios])
+            for j in jobs if j.state == "synced" and j.twin is not None]
 
 
 class Health(BaseModel):

@@ -35,6 +35,7 @@ LISTEN = "tls/0.0.0.0:7447"
 ROUTER_NAMES = ("router", "localhost", "127.0.0.1")  # compose's service name, and the port published on the host
 ROUTER_CONFIGS = {"router.json5": "twin", "router-twin-site.json5": "edge"}  # each site's: the site it links to
 CERT_DAYS = "3650"
+CONTAINER_UID = 10001  # the images' unprivileged user (docker/Dockerfile: useradd --uid)
 RSU_PASSWORDS = "rsu-passwords"  # every RSU identity's `rsu<j>:<password>`, read by the RSUs' supervisor
 
 
@@ -52,8 +53,6 @@ def _issue(out: Path, ca_key: Path, name: str, names: str, usage: str) -> None:
              "-CAcreateserial", "-out", str(out / f"{name}.pem"), "-days", CERT_DAYS, "-extfile", str(out / f"{name}.ext"))
     for leftover in (f"{name}.csr", f"{name}.ext", "ca.srl"):
         (out / leftover).unlink(missing_ok=True)
-    for suffix in ("key", "pem"):  # read by the containers' unprivileged users; the folder keeps others out
-        (out / f"{name}.{suffix}").chmod(0o644)
 
 
 def _subject_names(names: tuple[str, ...]) -> str:
@@ -81,12 +80,10 @@ def write_certificates(out: Path, router_names: tuple[str, ...] = ()) -> None:
     if not (out / "router.pem").exists() or not issued.exists() or issued.read_text().strip() != names:
         _issue(out, ca_key, "router", names, "serverAuth,clientAuth")
         issued.write_text(names + "\n")
-        issued.chmod(0o644)
     for role in ROLES:
         if not (out / f"{role}.pem").exists():
             _issue(out, ca_key, role, f"DNS:{role}", "clientAuth")
     ca_key.chmod(0o600)
-    (out / "ca.pem").chmod(0o644)
 
 
 def write_credentials(directory: Path, router_names: tuple[str, ...] = ()) -> Path:
@@ -99,7 +96,6 @@ def write_credentials(directory: Path, router_names: tuple[str, ...] = ()) -> Pa
         path = out / user
         if not path.exists():
             path.write_text(secrets.token_urlsafe(32) + "\n")
-        path.chmod(0o644)  # read by the container's unprivileged user; the folder keeps others out
         passwords[user] = path.read_text().strip()
     rsus = out / RSU_PASSWORDS  # each RSU's own (`rsu<j>:<password>`), for their supervisor to hand out
     kept = dict(line.split(":", 1) for line in rsus.read_text().split() if ":" in line) if rsus.exists() else {}
@@ -115,9 +111,23 @@ def write_credentials(directory: Path, router_names: tuple[str, ...] = ()) -> Pa
                                   router_access_control("*", certificates=True, linked_site=linked_site), tls=tls,
                                   link_password=passwords[LINK])
         (out / name).write_text(json.dumps(router_config([LISTEN], security), indent=1) + "\n")
-    for name in ("users.txt", RSU_PASSWORDS, *ROUTER_CONFIGS):
-        (out / name).chmod(0o644)
+    for path in [*sorted(out.iterdir()), directory / "rest_token"]:
+        if path.is_file():
+            for_containers(path)
     return out
+
+
+def for_containers(path: Path) -> None:
+    """A secret that a container reads through compose's bind mount, which keeps the host file's owner and mode
+    (compose ignores a file secret's uid, gid and mode: docker/compose#9648). Written by root (CI, a server):
+    0600, owned by the images' user (CONTAINER_UID), so that nobody else on the host or in a container reads it.
+    Otherwise it must stay readable by that user: 0644, inside the 0700 folder that keeps the host's other users
+    out (`make secrets` says so)."""
+    if os.geteuid() == 0:
+        os.chown(path, CONTAINER_UID, CONTAINER_UID)
+        path.chmod(0o600)
+    else:
+        path.chmod(0o644)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -131,6 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     out = write_credentials(args.directory, tuple(n.strip() for n in args.router_name))
     print(f"Zenoh credentials for {', '.join((*ROLES, LINK))} and every RSU, certificates and the router's "
           f"configuration in {out}")
+    if os.geteuid() != 0:
+        print(f"not root: the secrets are mode 0644 (the containers' user {CONTAINER_UID} reads them through "
+              f"compose's bind mounts) inside the 0700 folder {out}; run `make secrets` as root for 0600")
     return 0
 
 

@@ -20,7 +20,7 @@ import torch
 
 from twinloop import plugins
 from twinloop.engine import Engine, Snapshot
-from twinloop.experiment import source_commit
+from twinloop.manifest import source_commit
 from twinloop.scenario import load_scenario
 from twinloop.twin import train_in_twin
 

@@ -12,18 +12,13 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import platform
-import subprocess
-import sys
 import threading
 import time
-from importlib import metadata
 from pathlib import Path
 
 import yaml
 
-from twinloop import __version__, plugins, report
-from twinloop.engine import STREAM_AGENT, STREAM_MENTOR, STREAM_SUMO, STREAM_TWIN, STREAM_VEHICLE
+from twinloop import plugins, report
 from twinloop.executors import (
     EXECUTORS,
     ExecutorError,
@@ -36,6 +31,7 @@ from twinloop.executors import (
     write_atomically,
 )
 from twinloop.inprocess import MethodResult, run_method
+from twinloop.manifest import RunEntry, manifest, method_entry
 from twinloop.methods import MethodSpec, parse_methods
 from twinloop.offline import online_checkpoint, source_seed
 from twinloop.plugins import RunEngine, RunRequest
@@ -52,26 +48,6 @@ def run_inprocess(req: RunRequest) -> MethodResult:
 
 
 INPROCESS = RunEngine(run_inprocess)  # registered as `inprocess` under twinloop.engines (pyproject.toml)
-
-
-def source_commit() -> str:
-    """The git commit of this checkout (short), or "unknown" outside a git checkout."""
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
-                             cwd=Path(__file__).parent)
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.TimeoutExpired):
-        return "unknown"
-
-
-def package_versions() -> dict[str, str]:
-    out = {"python": platform.python_version(), "twinloop": __version__}
-    for name in ("numpy", "torch", "eclipse-sumo", "libsumo", "eclipse-zenoh", "msgpack", "pydantic"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "not installed"
-    return out
 
 
 def run_experiment(
@@ -171,34 +147,19 @@ def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: 
                   failures: dict[tuple[str, int], str] | None = None) -> dict:
     runs = [RunRecords(spec.name, seed, results[(spec.name, seed)].records, results[(spec.name, seed)].events)
             for spec in specs for seed in seeds if (spec.name, seed) in results]
-    meta = {
-        "command": sys.argv,
-        "scenario": base.name,
-        "engine": engine,
-        "executor": executor,
-        "failed_runs": [{"method": m, "seed": s, "error": e} for (m, s), e in sorted((failures or {}).items())],
-        "time_scale": time_scale,
-        "overrides": overrides or {},
-        "resolved_scenario": json.loads(sc.model_dump_json()),
-        "methods": [{"name": s.name, "label": s.label, **{k: v for k, v in s.__dict__.items() if k != "name"}}
-                    for s in specs],
-        "seeds": seeds,
-        "offline_sources": {str(seed): source_seed(seed) for seed in seeds} if any(s.offline for s in specs) else {},
-        "random_streams": {
-            "derivation": "numpy SeedSequence([seed, stream, *key]) -> 63-bit seed (twinloop.world.stream_seed)",
-            "streams": {"sumo": STREAM_SUMO, "vehicle (local rate + tasks), key = vehicle number": STREAM_VEHICLE,
-                        "agent (init, Boltzmann, replay), key = vehicle number": STREAM_AGENT,
-                        "twin, key = trigger / scenario": STREAM_TWIN, "newcomer mentor": STREAM_MENTOR},
-        },
-        "versions": package_versions(),
-        "commit": source_commit(),
-        "platform": platform.platform(),
-        "wall_s_total": wall_s,
-        "runs": [{"method": m, "seed": s, "wall_s": r.wall_s, "tasks": len(r.records), "events": r.events,
-                  "twin": r.twin, **({} if s in seeds else {"reported": False, "why": "an Offline run's source"})}
-                 for (m, s), r in sorted(results.items())],
-        "outputs": [*report.OUTPUTS, "checkpoints/"],
-    }
+    meta = manifest(
+        scenario=base.name, engine=engine, executor=executor,
+        failed_runs=[{"method": m, "seed": s, "error": e} for (m, s), e in sorted((failures or {}).items())],
+        time_scale=time_scale, overrides=overrides or {}, resolved_scenario=json.loads(sc.model_dump_json()),
+        methods=[method_entry(s) for s in specs],
+        seeds=seeds,
+        offline_sources={str(seed): source_seed(seed) for seed in seeds} if any(s.offline for s in specs) else {},
+        wall_s_total=wall_s,
+        runs=[RunEntry(method=m, seed=s, wall_s=r.wall_s, tasks=len(r.records), events=r.events, twin=r.twin,
+                       **({} if s in seeds else {"reported": False, "why": "an Offline run's source"}))
+              for (m, s), r in sorted(results.items())],
+        outputs=[*report.OUTPUTS, "checkpoints/"],
+    ).model_dump(mode="json")
     report.write_run_outputs(out_dir, [p.name for p in sc.phases], [p.start_s for p in sc.phases[1:]], sc.duration_s,
                              runs, {s.name: s.label for s in specs}, meta, report.paper_table_i())
     return meta

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from twinloop.checkpoint import save_agents
 from twinloop.engine import Engine, TaskRecord
+from twinloop.manifest import TwinJobRecord
 from twinloop.methods import MethodSpec
 from twinloop.offline import OfflineAgents, online_checkpoint
 from twinloop.protocol import TwinEvent, TwinProtocol
@@ -19,8 +20,8 @@ from twinloop.twin import TwinWorker
 class InProcessTwin:
     """The twin protocol's port in this process: a `TwinWorker` trains, the engine's agents take the sync."""
 
-    def __init__(self, engine: Engine, twin: TwinWorker, events: list[dict], twin_stats: list[dict]):
-        self.engine, self.twin, self.events, self.twin_stats = engine, twin, events, twin_stats
+    def __init__(self, engine: Engine, twin: TwinWorker, events: list[dict], twin_jobs: list[TwinJobRecord]):
+        self.engine, self.twin, self.events, self.twin_jobs = engine, twin, events, twin_jobs
         self.jobs = 0
 
     def new_job(self, source: str, reason: str) -> str:
@@ -39,8 +40,8 @@ class InProcessTwin:
         for vid in synced:  # each agent applies its state whole or not at all (validated first)
             carried = sync_content(result.agents[vid], e.sc.twin.sync_carries)
             e.agents.import_state(vid, carried, sync_parts(carried))
-        self.twin_stats.append({"trigger": job.index, "sim_s": result.sim_s, "wall_s": result.wall_s,
-                                "scenarios": [s.__dict__ for s in result.scenarios]})
+        self.twin_jobs.append(TwinJobRecord(job_id=job.job_id, trigger=job.index, sim_s=result.sim_s,
+                                            wall_s=result.wall_s, scenarios=[s.__dict__ for s in result.scenarios]))
         return len(synced)
 
     def exploit(self) -> None:
@@ -66,7 +67,7 @@ class MethodResult:
     records: list[TaskRecord]
     events: list[dict] = field(default_factory=list)
     wall_s: float = 0.0
-    twin: list[dict] = field(default_factory=list)
+    twin: list[TwinJobRecord] = field(default_factory=list)  # each twin job that synced
 
 
 def run_method(
@@ -81,7 +82,7 @@ def run_method(
     wall = time.perf_counter()
     engine = Engine(sc, seed, policy=spec.policy, learning=spec.learning)
     events: list[dict] = []
-    twin_stats: list[dict] = []
+    twin_jobs: list[TwinJobRecord] = []
 
     if spec.offline:
         if checkpoint_dir is None:
@@ -96,7 +97,7 @@ def run_method(
     protocol = TwinProtocol(sc, seed, spec, time_scale)  # what the method means for the twin, read there once
     if protocol.uses_twin:
         twin = TwinWorker()
-        port = InProcessTwin(engine, twin, events, twin_stats)
+        port = InProcessTwin(engine, twin, events, twin_jobs)
         engine.before_tasks.append(lambda e: protocol.at_boundary(e.t, port))
         if protocol.detector is not None:
             engine.after_tick.append(lambda e, records: protocol.observe(e.t, records, e.server_rate,
@@ -111,4 +112,4 @@ def run_method(
         engine.close()
         if twin is not None:
             twin.close()
-    return MethodResult(spec.name, seed, engine.records, events, time.perf_counter() - wall, twin_stats)
+    return MethodResult(spec.name, seed, engine.records, events, time.perf_counter() - wall, twin_jobs)

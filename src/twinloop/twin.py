@@ -26,7 +26,7 @@ class TwinScenarioStats:
     sim_s: float
     wall_s: float
     tasks: int
-    mean_latency_s: float
+    mean_latency_s: float | None  # None: no task completed in it
 
 
 @dataclass
@@ -100,7 +100,7 @@ def train_in_twin(
         lat = np.array([r.latency_s for r in engine.records])
         result.scenarios.append(TwinScenarioStats(
             ts.name, factors, t_dt_s, time.perf_counter() - wall, len(lat),
-            float(lat.mean()) if len(lat) else float("nan"),
+            float(lat.mean()) if len(lat) else None,
         ))  # fmt: skip
     result.agents = {vid: agents[vid] for vid in snap.agents if vid in agents}
     return result

@@ -19,7 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from helpers import build_images, docker_problem, http, status, wait_for
+from helpers import build_images, docker_problem, http, services_run, status, wait_for
 
 from proto import decode_agent_blob, encode
 from proto.messages import (
@@ -342,7 +342,7 @@ def test_killed_container_vehicles_rehomed_and_run_completes(deployment: Deploym
     compose("cp", "orchestrator:/results", str(tmp_path / "results"), env=env)
     assert (tmp_path / "results" / "tasks.csv").stat().st_size > 10_000
     assert (tmp_path / "results" / "table.md").exists()
-    meta = json.loads((tmp_path / "results" / "run.json").read_text())
+    meta = services_run(tmp_path / "results" / "run.json")
     assert meta["ledger"]["unaccounted"] == 0 and meta["pt"]["rsu_restores"] >= 1 and meta["incomplete"] is None
 
 

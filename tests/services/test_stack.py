@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from helpers import METRIC_FAMILIES, http, manual_stack, status, wait_for
+from helpers import METRIC_FAMILIES, http, manual_stack, services_run, status, wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
 from proto import decode, decode_agent_blob
@@ -44,7 +44,7 @@ def assert_random_run_equals_inprocess(out: Path, seed: int, scale: float) -> No
     the same seed task by task: ids, actions and latencies exact; and the ledger has every one of them once."""
     ref = run_method(load_scenario("reference").scaled(scale), parse_method("random"), seed, scale, out / "ref")
     ours = report.read_tasks_csv(out / "tasks.csv")
-    ledger = json.loads((out / "run.json").read_text())["ledger"]
+    ledger = services_run(out / "run.json")["ledger"]
     assert len(ref.records) > 100 and ledger["completed"] == len(ref.records) and ledger["unaccounted"] == 0
     assert list(ours["task_id"]) == [r.task_id for r in ref.records]
     assert list(ours["action"]) == [r.action for r in ref.records]
@@ -87,7 +87,7 @@ def test_services_equal_inprocess(method: str, tmp_path: Path) -> None:
     # agent backups on (learning): they only read agent state, so they must not change a single result
     ours = run_on_services(scenario, sc, spec, 3, scale, tmp_path, tmp_path / "svc", vehicle_hosts=2,
                            backup_every_s=2.0 if spec.learning else 0.0, late_host_at_s=8.0)
-    meta = json.loads((tmp_path / "svc" / f"{spec.name}-seed3" / "run.json").read_text())
+    meta = services_run(tmp_path / "svc" / f"{spec.name}-seed3" / "run.json")
     pt, ledger = meta["pt"], meta["ledger"]
     assert pt["moved_vehicles"] >= 5 and pt["rsu_resyncs"] == 0
     assert ledger["generated"] == ledger["completed"] == len(ours.records) and ledger["unaccounted"] == 0
@@ -99,6 +99,9 @@ def test_services_equal_inprocess(method: str, tmp_path: Path) -> None:
     assert without_job(ours.events) == without_job(ref.events)
     assert (spec.k is None and not spec.detect) == (ref.events == [])
     assert not spec.detect or [e["kind"] for e in ref.events].count("detected") >= 2
+    # run.json's twin record, one form in both engines: the same jobs, trained as long on the same scenarios
+    twin = lambda jobs: [(j.trigger, j.sim_s, [(s.name, s.tasks) for s in j.scenarios]) for j in jobs]  # noqa: E731
+    assert twin(ours.twin) == twin(ref.twin) and len(ref.twin) == [e["kind"] for e in ref.events].count("sync")
 
 
 def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
@@ -155,7 +158,7 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
             svc.close()
         versions = [decode_agent_blob(b, layout)[1] for b in blobs]
         assert len(versions) == 55 and min(versions) >= 1
-        events = json.loads((tmp_path / "out" / "run.json").read_text())
+        events = services_run(tmp_path / "out" / "run.json")
         assert {e["kind"] for e in events["events"]} >= {"trigger", "sync"}
         assert (tmp_path / "out" / "tasks.csv").stat().st_size > 10_000
         ledger = events["ledger"]  # realtime, a host joining mid-run: still every task exactly once
@@ -244,7 +247,7 @@ def test_a_host_that_hangs_is_replaced_and_wakes_up_with_no_copy_left(tmp_path: 
         assert all(copies[vid] == 1 for vid in present if vid in still)
         assert status(port)["agent_states"]["restored_from_backup"] >= len(victims)
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=1)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     assert meta["ledger"]["unaccounted"] == 0 and meta["incomplete"] is None
     assert "host host1 is back after failing" in (tmp_path / "logs" / "pt.log").read_text()
     assert processes_of(dep) == []
@@ -268,7 +271,7 @@ def test_a_liveliness_token_with_nothing_behind_it_costs_one_assign_and_changes_
             ghost.close()
     lines = [json.loads(line) for line in (tmp_path / "logs" / "pt.log").read_text().splitlines()
              if line.startswith("{")]  # the services' lines are JSON here (Zenoh's own stay plain text)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     assert lines and {(x["service"], x["run_id"]) for x in lines} == {("pt", meta["ledger"]["run_id"])}
     joined = [x for x in lines if x["message"].startswith("host ghost joined")]
     failed = [x for x in lines if " to ghost failed" in x["message"]]
@@ -331,7 +334,7 @@ def test_a_twin_job_past_its_deadline_or_whose_twin_is_killed_in_training_or_in_
         wait_for(lambda: "jobs" in status(port)["twin"], 60, "the restarted twin to answer")
         job_in(port, trigger(port, 5, "after the restarts"), "synced", 120)
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 300, "the run end", step=1)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     assert [j["state"] for j in meta["jobs"]] == ["failed", "failed", "failed", "synced"] and meta["incomplete"] is None
     assert meta["ledger"]["unaccounted"] == 0 and meta["ledger"]["failed"] == 0 and meta["ledger"]["generated"] > 300
     assert processes_of(dep) == []
@@ -362,7 +365,7 @@ def test_an_orchestrator_whose_controller_dies_exits_the_hold_ends_by_its_lease_
             probe.close()
         stack.restart("orchestrator")
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     ledger = meta["ledger"]
     assert lapsed.t > 20 and meta["incomplete"] is None and meta["replayed_ticks"] > 0 and meta["pt"]["holds_lapsed"] == 1
     assert next(j for j in meta["jobs"] if j["job_id"] == job)["state"] == "failed"
@@ -382,7 +385,7 @@ def test_a_router_restart_mid_run_changes_no_result(tmp_path: Path) -> None:
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
         stack.restart_router(down_s=2.0)
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     ledger = meta["ledger"]
     assert meta["incomplete"] is None and meta["pt"]["lost_states"] == 0 and meta["pt"]["restored_states"] == 0
     assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
@@ -411,7 +414,7 @@ def test_a_router_restart_in_a_hold_fails_its_job_and_the_pt_is_resumed_once_the
             probe.close()
         assert "no answer" in job_in(port, job, "failed", 60)["error"]
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     assert meta["incomplete"] is None and [j["state"] for j in meta["jobs"]] == ["failed"]
     assert_random_run_equals_inprocess(tmp_path / "out", 7, scale)
     assert "the PT is resumed from its hold at t = " in (tmp_path / "logs" / "orchestrator.log").read_text()
@@ -428,7 +431,7 @@ def test_a_killed_pt_ends_the_run_incomplete_with_every_recorded_task(tmp_path: 
         stack.kill("pt")
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 60, "the incomplete run's outputs", step=0.5)
         assert http(port, "/healthz")[0] == 200
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     assert meta["incomplete"].startswith("the PT was lost after t = ") and meta["pt"] is None
     ledger = meta["ledger"]
     assert ledger["generated"] > 50 and ledger["unaccounted"] == 0 and ledger["duplicates_refused"] == 0
@@ -488,7 +491,7 @@ def test_a_killed_pt_resumes_from_its_checkpoint_and_the_run_equals_an_undisturb
             probe.close()
         stack.restart("pt")
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 400, "the run end", step=0.5)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     ledger = meta["ledger"]
     assert meta["incomplete"] is None and meta["pt"]["incarnation"] == 1
     assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
@@ -549,7 +552,7 @@ def test_a_hostile_client_cannot_connect_or_change_the_run(tmp_path: Path) -> No
             wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
         finally:
             rogue.close()
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     assert meta["incomplete"] is None and meta["rejected_payloads"] == {} and meta["jobs"] == []
     assert_random_run_equals_inprocess(tmp_path / "out", 8, scale)
     assert processes_of(dep) == []
@@ -646,7 +649,7 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
         finally:
             host.close()
             rsu.close()
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     assert meta["incomplete"] is None and meta["ledger"]["unaccounted"] == 0
     pt_rejected = meta["pt"]["rejected_payloads"]
 
@@ -760,7 +763,7 @@ def test_oversized_and_expanding_payloads_on_every_key_leave_every_process_withi
     for name, mb in grown.items():
         sent = [t[3].max_bytes for t in targets if name.startswith(t[4])]
         assert mb < 2 * max(sent, default=0) / 2**20 + 384, (name, mb, grown)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     assert meta["incomplete"] is None and meta["ledger"]["unaccounted"] == 0
     rejected = meta["rejected_payloads"]  # the orchestrator's own count: its subscriptions refused every one
     assert {key: rejected.get(f"twinloop/{dep}/{key}") for key in ("metrics/tasks", "pt/held", "pt/done", "pt/fleet")} \
@@ -780,7 +783,7 @@ def test_a_killed_rsu_is_restarted_and_restored_and_the_run_equals_an_undisturbe
         os.kill(_pid_of_rsu(dep, 5), signal.SIGKILL)
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
         assert {j: _pid_of_rsu(dep, j) for j in (0, 6)} == others
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     assert meta["incomplete"] is None and meta["pt"]["rsu_restores"] >= 1 and meta["pt"]["rsu_resyncs"] == 0
     ledger = meta["ledger"]
     assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
@@ -798,7 +801,7 @@ def test_rsus_that_never_come_back_end_the_run_incomplete_with_the_cut_tick_fail
         wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
         stack.kill("rsu")
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 60, "the incomplete run's outputs", step=0.5)
-    meta = json.loads((tmp_path / "out" / "run.json").read_text())
+    meta = services_run(tmp_path / "out" / "run.json")
     assert " was not back within 3 s " in meta["incomplete"]
     ledger = meta["ledger"]
     assert ledger["failed"] > 0 and ledger["unaccounted"] == 0 and ledger["completed"] > 50
@@ -814,7 +817,7 @@ def test_detector_fires_on_phase_change(tmp_path: Path) -> None:
                       log_dir=str(tmp_path / "logs"))
     with Stack(cfg):
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 400, "the run end", step=1)
-    events = json.loads((tmp_path / "out" / "run.json").read_text())
+    events = services_run(tmp_path / "out" / "run.json")
     detections = events["detector"]["detections"]
     assert detections, "the detector never fired"
     assert 50 < detections[0]["t"] <= 150  # phase 1 starts at 50 s at this time scale
@@ -958,7 +961,7 @@ def test_orchestrator_survives_bad_holds_and_metrics_and_queues_rest_jobs(tmp_pa
             probe.close()
         rows = http(port, "/api/v1/metrics/phases")[1]
         assert [r["phase"] for r in rows] == ["warmup", "phase1", "phase2", "phase3"]
-    events = json.loads((tmp_path / "out" / "run.json").read_text())
+    events = services_run(tmp_path / "out" / "run.json")
     assert [j["state"] for j in events["jobs"]] == ["synced", "synced"]
     assert events["rejected_payloads"].get(f"twinloop/{dep}/metrics/tasks", 0) >= 2
     assert events["ledger"]["unaccounted"] == 0 and events["ledger"]["duplicates_refused"] == 0

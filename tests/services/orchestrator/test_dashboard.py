@@ -33,6 +33,8 @@ from services.orchestrator.ledger import LedgerView
 from services.orchestrator.service import Orchestrator, OrchestratorSettings, make_app
 from services.orchestrator.views import JobView
 from twinloop import cli, report
+from twinloop.manifest import ServicesRecord, one_run
+from twinloop.methods import parse_method
 from twinloop.records import RunRecords, TaskRecord
 from twinloop.scenario import Scenario, load_scenario, with_overrides
 
@@ -80,7 +82,7 @@ def _metrics(tick: int, tasks: list[TaskMetric], loads: list[float], rates: list
 
 def _state(monitor: LiveMonitor, jobs: list[JobView] | None = None, busy: str | None = None
            ) -> DashboardState:
-    return monitor.state("d3qn (manual)", SEED, jobs or [], busy, [], CountersView(), done=False,
+    return monitor.state("manual", "d3qn (manual)", SEED, jobs or [], busy, [], CountersView(), done=False,
                          incomplete=None)
 
 
@@ -154,11 +156,11 @@ def test_the_monitor_shows_the_newest_tick_and_fleet_each_vehicles_last_action_r
     assert [(r.index, r.x, r.y) for r in state.rsus] == [(j, s.x, s.y) for j, s in enumerate(sc.servers)]
     assert [r.up for r in state.rsus] == [None, None, None, False, True] + [None] * (sc.n_servers - 5)
     # the phase table: recorded and fed tasks alike (the warm-up's NaN latency counted apart)
-    assert [(r.method, r.phase, r.n) for r in state.phase_rows] == [("services", "warmup", 1),
-        ("services", "phase1", 3), ("services", "phase2", 0), ("services", "phase3", 0)]  # fmt: skip
+    assert [(r.method, r.phase, r.n) for r in state.phase_rows] == [("manual", "warmup", 1),
+        ("manual", "phase1", 3), ("manual", "phase2", 0), ("manual", "phase3", 0)]  # fmt: skip
     assert state.phase_rows[1].mean == pytest.approx((0.2 + 0.6 + 0.1) / 3) and state.phase_rows[1].p99 == 0.6
     (series,) = state.latency
-    assert (series.method, series.label) == ("services", "d3qn (manual)")
+    assert (series.method, series.label) == ("manual", "d3qn (manual)")
     assert sum(series.n) == 4 and series.start_s == sorted(series.start_s)  # every finite latency, in time
     assert state.twin.current == job and state.twin.progress_sim_s == 12.5 and state.twin.jobs == [other, job]
     idle = _state(monitor, [other, job], busy=None)
@@ -206,27 +208,27 @@ def test_an_experiments_outputs_give_each_methods_series_phase_rows_and_first_se
 def test_a_services_runs_outputs_give_its_seed_events_jobs_counters_and_why_it_ended(sc, tmp_path) -> None:
     events = [{"kind": "trigger", "time_s": 12.0, "job": "scheduled-1", "agents": 7},
               {"kind": "sync", "time_s": 20.5, "job": "scheduled-1", "agents": 5}]
-    run = RunRecords("services", SEED, [_record(t, "veh0001", i, 1, 0.5, sc.phase_index(t))
-                                        for i, t in enumerate([2.0, 11.0, 31.0])], events)
+    run = RunRecords("dt-k1", SEED, [_record(t, "veh0001", i, 1, 0.5, sc.phase_index(t))
+                                     for i, t in enumerate([2.0, 11.0, 31.0])], events)
     job = JobView(job_id="scheduled-1", source="scheduled", reason="", state="synced", trigger_t=12.0,
                   sync_t=20.5)
     ledger = LedgerView(run_id="run-1", generated=4, completed=3, failed=0, in_flight=0, unaccounted=1,
                         duplicates_refused=2)
     why = "the PT was lost after t = 31 s (tick 62): its liveliness token is gone"
-    meta = {"scenario": sc.name, "resolved_scenario": sc.model_dump(mode="json"),
-            "label": "DT k=1 (T_DT=500)", "seed": SEED, "method": "dt-k1", "events": run.events,
-            "jobs": [job.model_dump(mode="json")], "ledger": ledger.model_dump(),
-            "incomplete": why, "rejected_payloads": {"twinloop/unit/pt/fleet": 2},
-            "pt": {"tick": 62, "t": 31.0, "late_decisions": 4, "lost_states": 1, "restored_states": 6}}
+    services = ServicesRecord(label="mine: DT k=1", jobs=[job.model_dump(mode="json")], detector=None,
+                              rejected_payloads={"twinloop/unit/pt/fleet": 2}, ledger=ledger.model_dump(),
+                              incomplete=why, replayed_ticks=0,
+                              pt={"tick": 62, "t": 31.0, "late_decisions": 4, "lost_states": 1, "restored_states": 6})
+    meta = one_run(sc, parse_method("dt-k1"), SEED, 1.0, 9.5, 3, run.events, [], services, report.OUTPUTS)
     report.write_run_outputs(tmp_path, [p.name for p in sc.phases], [p.start_s for p in sc.phases[1:]],
-                             sc.duration_s, [run], {"services": "DT k=1 (T_DT=500)"}, meta)
+                             sc.duration_s, [run], {"dt-k1": "mine: DT k=1"}, meta.model_dump(mode="json"))
     state = finished_state(tmp_path)
     assert (state.live, state.seed, state.tick, state.t, state.incomplete) == (False, SEED, 62, 31.0, why)
-    assert state.label == "DT k=1 (T_DT=500)"  # the run's own label, not its method's name
-    assert [(s.method, s.label, sum(s.n)) for s in state.latency] == [("services", state.label, 3)]
+    assert state.label == "mine: DT k=1"  # the run's own label, not its method's
+    assert [(s.method, s.label, sum(s.n)) for s in state.latency] == [("dt-k1", state.label, 3)]
     assert [r.n for r in state.phase_rows] == [1, 1, 1, 0]
-    assert state.events == [EventMark(method="services", kind="trigger", time_s=12.0, job="scheduled-1"),
-                            EventMark(method="services", kind="sync", time_s=20.5, job="scheduled-1")]
+    assert state.events == [EventMark(method="dt-k1", kind="trigger", time_s=12.0, job="scheduled-1"),
+                            EventMark(method="dt-k1", kind="sync", time_s=20.5, job="scheduled-1")]
     assert state.twin.jobs == [job] and state.twin.current is None
     c = state.counters
     assert (c.late_decisions, c.lost_states, c.restored_states) == (4, 1, 6)
@@ -350,7 +352,7 @@ def _stream(sc: Scenario, live: bool, settings: DashboardSettings) -> tuple[list
 
 
 def test_the_stream_sends_fresh_states_a_few_times_a_second_and_ends_by_itself(sc) -> None:
-    settings = DashboardSettings(stream_period_s=0.05, stream_max_s=0.3)
+    settings = DashboardSettings(stream_period_s=0.05, stream_max_s=1.0)  # 20 periods: 3 arrive on a loaded machine too
     events, took = _stream(sc, True, settings)
     assert took < 5.0  # bounded: the browser reconnects, the server holds no stream for ever
     assert len(events) >= 3, events

@@ -20,6 +20,8 @@ from services.launcher import Stack, free_port
 from services.orchestrator.dashboard import view_app
 from services.orchestrator.views import JobView
 from twinloop import report
+from twinloop.manifest import ServicesRecord, one_run
+from twinloop.methods import parse_method
 from twinloop.records import RunRecords, TaskRecord
 from twinloop.scenario import load_scenario
 
@@ -137,12 +139,13 @@ def _hostile_run(out: Path) -> None:
     label = f"mine {MARKUP}"
     job = JobView(job_id="scheduled-1", source="scheduled", reason="", state="failed", trigger_t=12.0,
                   error=f"twin/train: {MARKUP}")
-    run = RunRecords("services", 1, [TaskRecord(t, "veh0001", i, 1, 1e9, 1e6, 0, 0.5, sc.phase_index(t))
-                                     for i, t in enumerate([2.0, 11.0, 31.0])], [])
-    meta = {"scenario": sc.name, "resolved_scenario": sc.model_dump(mode="json"), "label": label, "seed": 1,
-            "events": [], "jobs": [job.model_dump(mode="json")]}
+    run = RunRecords("dt-k1", 1, [TaskRecord(t, "veh0001", i, 1, 1e9, 1e6, 0, 0.5, sc.phase_index(t))
+                                  for i, t in enumerate([2.0, 11.0, 31.0])], [])
+    services = ServicesRecord(label=label, jobs=[job.model_dump(mode="json")], detector=None, rejected_payloads={},
+                              ledger={}, incomplete=None, replayed_ticks=0, pt=None)
+    meta = one_run(sc, parse_method("dt-k1"), 1, 1.0, 1.0, 3, [], [], services, report.OUTPUTS)
     report.write_run_outputs(out, [p.name for p in sc.phases], [p.start_s for p in sc.phases[1:]], sc.duration_s,
-                             [run], {"services": label}, meta)
+                             [run], {"dt-k1": label}, meta.model_dump(mode="json"))
 
 
 def test_markup_in_a_runs_outputs_is_shown_as_text_and_never_runs(tmp_path, browser) -> None:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import math
 import threading
 import time
@@ -15,6 +14,7 @@ import hypothesis
 import pytest
 import schemathesis
 from fastapi.testclient import TestClient
+from helpers import services_run
 
 from proto import Keys, RejectCounter, encode
 from proto.messages import (
@@ -517,18 +517,20 @@ def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) 
     assert orch.outputs_written
     assert [j.state for j in orch.job_list()] == ["failed", "failed"]
     assert orch.jobs[queued].error == "the run ended before its trigger" and orch.schedule.busy is None
-    meta = json.loads((tmp_path / "run.json").read_text())
-    assert set(meta) == {"scenario", "resolved_scenario", "label", "seed", "method", "events", "jobs", "detector", "rejected_payloads", "pt",
-                         "ledger", "incomplete", "replayed_ticks"}
+    meta = services_run(tmp_path / "run.json")
+    assert set(meta) == {"label", "events", "jobs", "detector", "rejected_payloads", "pt", "ledger", "incomplete",
+                         "replayed_ticks", "manifest"}  # run.json passed the one schema of every engine's
     assert meta["incomplete"] is None  # the PT said the run is done
     assert meta["ledger"] == {"run_id": "run-1", "generated": 2, "completed": 1, "failed": 0, "in_flight": 0,
                               "unaccounted": 1, "duplicates_refused": 0, "replayed": 0}  # task 0 was never reported
     assert meta["pt"]["moved_vehicles"] == 3 and "vehicles" not in meta["pt"]  # the PT's counters, not its map
-    assert (meta["scenario"], meta["seed"], meta["method"]) == (sc.name, SEED, "dt-k1-2000")
+    manifest = meta["manifest"]
+    assert (manifest.scenario, manifest.seeds, manifest.methods[0]["name"]) == (sc.name, [SEED], "dt-k1-2000")
+    assert [(r.method, r.seed, r.tasks) for r in manifest.runs] == [("dt-k1-2000", SEED, 1)]
     assert meta["events"] == [{"kind": "trigger", "time_s": t0, "job": orch.job_list()[0].job_id, "agents": 7}]
     assert [JobView.model_validate(j) for j in meta["jobs"]] == orch.job_list()
     tasks = report.read_tasks_csv(tmp_path / "tasks.csv")
-    assert list(tasks["method"]) == ["services"] and tasks["latency_s"][0] == 0.1 + 0.2
+    assert list(tasks["method"]) == ["dt-k1-2000"] and tasks["latency_s"][0] == 0.1 + 0.2
     assert "DT k=1 (T_DT=2000)" in (tmp_path / "table.md").read_text()
     assert not list(tmp_path.glob("*.tmp"))
 
@@ -627,7 +629,7 @@ def test_a_pt_lost_before_the_runs_end_ends_it_incomplete_with_what_was_recorded
     orch.step()  # no answer since the wait started again: lost
     assert orch.outputs_written and orch.incomplete == f"the PT was lost after t = {t0:g} s (tick 51): its " \
         "liveliness token is gone"
-    meta = json.loads((tmp_path / "run.json").read_text())
+    meta = services_run(tmp_path / "run.json")
     assert meta["incomplete"] == orch.incomplete and meta["ledger"]["unaccounted"] == 0
     assert [j["state"] for j in meta["jobs"]] == ["failed"] and meta["jobs"][0]["error"] == \
         "the PT was lost before its sync"
@@ -646,7 +648,7 @@ def test_a_run_the_pt_ends_early_records_its_cut_ticks_tasks_as_failed(sc, tmp_p
     why = "t = 1.5 s: RSU 4 was not back within 30 s (tick 3's offload failed; last: no answer)"
     orch.on_done(encode(Done(run_id="run-1", tick=3, t=1.5, tasks=3, incomplete=why, failed_tasks=cut)))
     orch.step()
-    meta = json.loads((tmp_path / "run.json").read_text())
+    meta = services_run(tmp_path / "run.json")
     assert meta["incomplete"] == why and orch.ledger.failed() == [(1, why), (2, why)]
     assert meta["ledger"] | {"run_id": None} == {"run_id": None, "generated": 3, "completed": 1, "failed": 2,
                                                   "in_flight": 0, "unaccounted": 0, "duplicates_refused": 0,
@@ -897,7 +899,7 @@ def test_a_trigger_past_the_queues_bound_gets_429_and_queues_nothing(api) -> Non
 def test_phases_tasks_and_events(api, sc) -> None:
     orch, link, client = api
     assert [PhaseRow.model_validate(r) for r in client.get("/api/v1/metrics/phases").json()] == [
-        PhaseRow(method="services", phase=p.name, n=0, n_nonfinite=0, seeds=0, mean=None, p90=None, p99=None)
+        PhaseRow(method=orch.spec.name, phase=p.name, n=0, n_nonfinite=0, seeds=0, mean=None, p90=None, p99=None)
         for p in sc.phases]  # fmt: skip
     tricky = [0.1 + 0.2, 1 / 3, 5e-324, 9.87654321234567e16, 123456789.12345679]
     metrics = [TaskMetric(sim_time=0.5 * i, vehicle=f"veh{i:04d}", task_id=10 - i, template=i % 6,

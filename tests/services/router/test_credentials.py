@@ -138,3 +138,26 @@ def test_the_written_router_admits_a_role_only_with_its_password_and_its_certifi
             session.close()
     finally:
         router.close()
+
+
+def test_every_secret_a_container_reads_is_private_to_the_containers_user(tmp_path: Path) -> None:
+    """As root (CI, a server): 0600 and owned by the images' user; otherwise 0644 inside the 0700 folder (compose's
+    bind mounts keep the host file's owner and mode, so the containers' user must be able to read it)."""
+    import os
+
+    from services.router.credentials import CONTAINER_UID
+
+    (tmp_path / "rest_token").write_text("token\n")
+    out = write_credentials(tmp_path)
+    files = [*(p for p in out.iterdir() if p.is_file()), tmp_path / "rest_token"]
+    assert len(files) > 20
+    for path in files:
+        st = path.stat()
+        if os.geteuid() == 0:
+            assert (st.st_mode & 0o777, st.st_uid, st.st_gid) == (0o600, CONTAINER_UID, CONTAINER_UID), path
+        else:
+            assert st.st_mode & 0o777 == 0o644, path
+    assert (tmp_path / "zenoh-ca" / "ca.key").stat().st_mode & 0o777 == 0o600  # never mounted: the operator's
+    docker = Path(__file__).resolve().parents[3] / "docker"
+    assert f"--uid {CONTAINER_UID} " in (docker / "Dockerfile").read_text()  # the images' user owns the secrets
+    assert f"USER {CONTAINER_UID}:{CONTAINER_UID}" in (docker / "router.Dockerfile").read_text()  # zenohd's too
