@@ -105,8 +105,8 @@ class ZenohHosts:
             self.svc.start_request(self.keys.host_release(host), m, timeout=self.timeouts.host_s)
 
     def alive(self, host: str) -> bool:
-        """Asked again while a router outage lasts and within PEERS_BACK_S of its end: the outage took the
-        host's token (this session's view of it) and brings it back once the host has reconnected."""
+        """Asked again while a router outage lasts and within `RouterLink.peers_back_s` of its end: the outage took
+        the host's token (this session's view of it) and brings it back once the host has reconnected."""
         found = False
 
         def ask() -> bool:
