@@ -75,6 +75,56 @@ def bench_decision_rtt(time_scale: float = 0.1, vehicle_hosts: int = 2, floor: b
     return out
 
 
+def bench_insider(time_scale: float = 0.1, vehicle_hosts: int = 2, repeats: int = 3) -> dict:
+    """Per tick with tasks, decisions + offloads + outcomes: an undisturbed lockstep run, then the same run while an
+    insider with the host role's credentials and RSU 1's holds every host's and RSU 1's queries unanswered
+    (wildcard queryables), declares host tokens that are no key chunk and floods 5,000 claims. The issue's bound:
+    the insider's median at most 2x the undisturbed one (the PT takes each reply from the session bound to the
+    name as it arrives, so a held query costs nothing). `repeats` pairs, one after the other; their median."""
+    medians: dict[bool, list[float]] = {False: [], True: []}
+    held = 0
+    for _ in range(repeats):
+        for disturbed in (False, True):
+            with tempfile.TemporaryDirectory() as tmp:
+                out = Path(tmp)
+                with Stack(_config(out, scenario="reference", time_scale=time_scale, vehicle_hosts=vehicle_hosts,
+                                   twin=False, orchestrator=False, start_held=False)) as stack:
+                    insiders, queries = _insider(stack) if disturbed else ([], [])
+                    try:
+                        stack.wait_for(out / "timings.json")
+                    finally:
+                        held = max(held, len(queries))
+                        for svc in insiders:
+                            svc.close()
+                t = json.loads((out / "timings.json").read_text())
+            rows = [dict(zip(t["columns"], r, strict=True)) for r in t["rows"]]
+            medians[disturbed].append(_pct([r["decide_ms"] + r["offload_ms"] + r["outcome_ms"] for r in rows], 50))
+    ratios = [a / c for a, c in zip(medians[True], medians[False], strict=True)]
+    return {"name": "insider", "time_scale": time_scale, "vehicle_hosts": vehicle_hosts, "repeats": repeats,
+            "queries_held": held, "tick_ms_median_undisturbed": [round(m, 3) for m in medians[False]],
+            "tick_ms_median_insider": [round(m, 3) for m in medians[True]],
+            "ratio_median": round(float(np.median(ratios)), 3), "target_ratio_median": 2.0}
+
+
+def _insider(stack: Stack) -> tuple[list[Service], list]:
+    """A host-role session and one of RSU 1's identity that hold every query they can declare for unanswered
+    (the sessions, and the queries held)."""
+    host = Service("insider-host", stack.endpoint, stack.cfg.deployment, stack.credentials("host"))
+    rsu = Service("insider-rsu", stack.endpoint, stack.cfg.deployment, stack.credentials("rsu1"))
+    held: list = []
+    k = host.keys
+    for verb in ("assign", "release", "decide", "outcome"):
+        host.session.declare_queryable(f"{k.root}/host/*/{verb}", held.append)
+    host.session.declare_queryable(k.agent_state_all, held.append)
+    for key in (k.rsu_offload(1), k.rsu_event(1), k.rsu_status(1)):
+        rsu.session.declare_queryable(key, held.append)
+    for name in ("bad name", "*"):
+        host.token(f"{k.root}/alive/host/{name}")
+    for i in range(5000):
+        host.claim("host", f"flood{i}")
+    return [host, rsu], held
+
+
 def _echo_leg(client: Service, which, payload: bytes) -> list[bytes]:
     """One leg: query every echo process in `which` at once, then collect their answers."""
     calls = [(client.keys.bench_echo(int(j)), client.start_request(client.keys.bench_echo(int(j)), payload))

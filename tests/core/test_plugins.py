@@ -11,7 +11,7 @@ import services.launcher
 import services.orchestrator.dashboard
 from twinloop import bench, cli, experiment, plugins
 
-BENCHMARKS = {"twin_whatif", "grid_wall", "decision_rtt", "zenoh_floor", "snapshot_sync", "services_ratio",
+BENCHMARKS = {"twin_whatif", "grid_wall", "decision_rtt", "insider", "zenoh_floor", "snapshot_sync", "services_ratio",
               "fleet_realtime", "twin_cycle", "compose", "first_touch", "soak", "dashboard", "pt_resume", "sites"}
 
 
