@@ -532,7 +532,7 @@ def _rss_mb(dep: str) -> dict[str, float]:
     rss = {}
     for line in out.splitlines():
         pid, kb, *args = line.split()
-        if f"--deployment {dep}" not in line or "-m" not in args:
+        if f" --deployment {dep} " not in f"{line} " or "-m" not in args:
             continue
         module = args[args.index("-m") + 1].removeprefix("services.")
         name = {"pt_simulator": "pt", "digital_twin": "twin"}.get(module, module)

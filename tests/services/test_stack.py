@@ -65,8 +65,9 @@ def job_in(port: int, job_id: str, state: str, timeout: float) -> dict:
 
 
 def processes_of(deployment: str) -> list[str]:
+    """This deployment's processes (its name exactly: another test's `it-badblob` is not `it-bad`'s)."""
     out = subprocess.run(["ps", "-eww", "-o", "pid,args"], capture_output=True, text=True).stdout
-    return [line for line in out.splitlines() if f"--deployment {deployment}" in line]
+    return [line for line in out.splitlines() if f" --deployment {deployment} " in f"{line} "]
 
 
 @pytest.mark.parametrize("method", ["random", "dt-k1", "exploit-250", "dt-multi-k2", "dt-detect"])
