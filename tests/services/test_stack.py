@@ -561,15 +561,17 @@ def test_a_hostile_client_cannot_connect_or_change_the_run(tmp_path: Path) -> No
 
 def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(tmp_path: Path) -> None:
     """An insider with the host role's credentials and RSU 1's, doing all at once. Lockstep, learning agents with
-    the twin's scheduled triggers and agent backups; the host-role client answers every host's assigns, decisions
-    (every task to RSU 1) and outcomes and every agent's state (an agent of its own with absurd weights, and an ok
-    to every sync), holds every release query unanswered, declares host tokens whose names are no key chunk (a
-    space, a non-ASCII letter, a wildcard) and floods 5,000 invented claims; the RSU-role client answers every
-    RSU's status (an idle, fast server) and offloads (every task computed at once) and holds every rate-change
-    event unanswered (the router admits its queryables on RSU 1's keys only: each RSU has its own identity). The PT
-    and the twin take each reply only from the session that answers for its host, RSU or agent (forged replies before it are counted and dropped, none after it is read, a held query stalls nothing),
-    refuse and count the token names and the claims past their bound under capped keys, no process exits, and the
-    run equals the in-process run bit for bit, its twin jobs too."""
+    the twin's scheduled triggers and agent backups, a deployment bound of one host; the host-role client answers
+    every host's assigns, decisions (every task to RSU 1) and outcomes and every agent's state (an agent of its own
+    with absurd weights, and an ok to every sync), holds every release query unanswered, declares host tokens whose
+    names are no key chunk (a space, a non-ASCII letter, a wildcard) and five valid names past the bound, and
+    floods 5,000 invented claims; the RSU client answers every RSU's status (an idle, fast server) and offloads
+    (every task computed at once) and holds every rate-change event unanswered (the router admits its queryables
+    on RSU 1's keys only: each RSU has its own identity). The PT and the twin take each reply only from the
+    session that answers for its host, RSU or agent (forged replies before it are counted and dropped, none after
+    it is read, a held query stalls nothing), refuse and count the token names, the names past the bound and the
+    claims past theirs under capped keys, no process exits, and the run equals the in-process run bit for bit,
+    its twin jobs too."""
     from collections import Counter
 
     from proto import encode, encode_agent_blob
@@ -591,7 +593,8 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
     spec = parse_method("dt-k1")
     sc = load_scenario("reference").scaled(scale)
     port, cfg = manual_stack(tmp_path, "it-impostor", policy=spec.policy, learning=spec.learning, seed=seed,
-                             method=spec.name, backup_every_s=5.0, timings=str(tmp_path / "timings.json"))
+                             method=spec.name, backup_every_s=5.0, timings=str(tmp_path / "timings.json"),
+                             extra_env={"TWINLOOP_PLACEMENT__MAX_HOSTS": "1"})  # the deployment's bound: one host
     pool = AgentPool(sc.agent, sc.state_dim, sc.n_actions, capacity=1)
     pool.add("impostor", seed=99)
     forged, layout = pool.export_state("impostor"), Layout.of(sc)
@@ -638,12 +641,16 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
                 host.token(f"{k.root}/alive/host/{name}")
             for i in range(5000):
                 host.claim("host", f"flood{i}")
+            wait_for(lambda: status(port).get("hosts") == ["host0"], 60, "host0 to join")
+            for i in range(5):  # valid names past max_hosts: one waits for a place, four are refused
+                host.token(k.alive("host", f"spare{i}"))
             for j in range(sc.n_servers):
                 rsu.serve(k.rsu_status(j), forging("status", lambda q, j=j: encode(RsuStatus(
                     server=j, tick=decode(query_payload(q), RsuStatusRequest).tick, rate_hz=1e12, load_cycles=0.0))))
                 rsu.serve(k.rsu_offload(j), forging("offload", offloads(j)))
             wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 400, "the run end", step=0.5)
             assert all(stack.alive().values()), stack.exits()
+            assert status(port)["hosts"] == ["host0"]  # no name past the bound was given a vehicle
             probe = Service("probe", stack.endpoint, cfg.deployment, stack.credentials("orchestrator"))
             twin_rejected = probe.request(k.twin("status"), None, TwinStatus, timeout=10)[0].rejected_payloads
             probe.close()
@@ -666,7 +673,8 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
     past_bound = 5000 - CLAIMS_PER_SESSION_MAX  # claims refused, each counted
     assert len(pt_rejected) <= REJECT_KEYS_MAX + REJECT_SHAPES_MAX + 1 and sum(pt_rejected.values()) > past_bound + 3
     assert held  # the PT asked the keys held unanswered, and went on
-    assert sum(n for key, n in pt_rejected.items() if "/alive/host/" in key) >= 3  # by name or as alive/host/*
+    # the three names that are no key chunk and the four valid ones past the bound, by name or as alive/host/*
+    assert sum(n for key, n in pt_rejected.items() if "/alive/host/" in key) >= 3 + 4
     assert counted(twin_rejected, "/status") <= answered["status"]  # one query per RSU, each counted under its key
     pt_agents, twin_agents = counted(pt_rejected, "/state"), counted(twin_rejected, "/state")  # backups; snapshots, syncs
     assert pt_agents + twin_agents <= answered["agent"]  # the PT's: by key, or under OTHER
