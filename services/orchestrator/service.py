@@ -610,13 +610,15 @@ class Orchestrator:
             self.finish(f"the PT was lost after t = {last[1]:g} s (tick {last[0]}): its liveliness token is gone")
 
     def _all_ticks_in(self) -> bool:
-        """Whether every tick before the PT's end is recorded (a restarted orchestrator may get the end before
-        the history of the last ticks), or the wait for them is over (what is missing shows as unaccounted)."""
+        """Whether every task the PT's ticks reported is recorded (a restarted orchestrator may get the end, and
+        the newest ticks, before the history of the ticks it missed: the count of tasks recorded says it, not the
+        newest tick's generated total), or the wait for them is over (what is missing shows as unaccounted)."""
         if self._done_seen is None:
             self._done_seen = time.monotonic()
         assert self.done is not None
         expected = self.done.tasks - len(self.done.failed_tasks)
-        return self.ledger.view().generated >= expected or \
+        view = self.ledger.view()
+        return view.completed + view.failed >= expected or \
             time.monotonic() > self._done_seen + self.settings.done_wait_s
 
     def handle_hold(self, held: Held) -> None:

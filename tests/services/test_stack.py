@@ -348,11 +348,11 @@ def test_an_orchestrator_whose_controller_dies_exits_the_hold_ends_by_its_lease_
     (4 s) lapses; the orchestrator started again on the same output directory fails the job, takes up its ledger
     and gets the ticks it missed from the PT's metrics history, so tasks.csv holds every task, bit for bit as the
     in-process engine's, none twice."""
-    dep, scale = "it-orch-dies", 0.05
-    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=6, orchestrator_args=(
+    dep, scale = "it-orch-dies", 0.1  # 350 simulated s: a REST trigger armed seconds late still lands before the end
+    port, cfg = manual_stack(tmp_path, dep, policy="random", learning=False, seed=6, time_scale=scale, orchestrator_args=(
         "--fault-at-hold", "1", "--lease-s", "4", "--lease-renew-s", "0.5", "--pt-timeout-s", "3"))
     with Stack(cfg) as stack:
-        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 20, 120, "the run to be under way")
+        wait_for(lambda: status(port).get("clock", {}).get("t", 0) > 10, 120, "the run to be under way")
         job = trigger(port, 5.0, "the controller dies at its hold")
         assert wait_for(lambda: stack.procs["orchestrator"].poll(), 60, "the orchestrator to exit") == 1
         probe = Service("probe", stack.endpoint, dep, stack.credentials("orchestrator"))
@@ -368,7 +368,7 @@ def test_an_orchestrator_whose_controller_dies_exits_the_hold_ends_by_its_lease_
         wait_for(lambda: (tmp_path / "out" / "run.json").exists(), 240, "the run end", step=0.5)
     meta = services_run(tmp_path / "out" / "run.json")
     ledger = meta["ledger"]
-    assert lapsed.t > 20 and meta["incomplete"] is None and meta["replayed_ticks"] > 0 and meta["pt"]["holds_lapsed"] == 1
+    assert lapsed.t > 10 and meta["incomplete"] is None and meta["replayed_ticks"] > 0 and meta["pt"]["holds_lapsed"] == 1
     assert next(j for j in meta["jobs"] if j["job_id"] == job)["state"] == "failed"
     assert ledger["unaccounted"] == 0 and ledger["failed"] == 0 and ledger["duplicates_refused"] == 0
     assert_random_run_equals_inprocess(tmp_path / "out", 6, scale)

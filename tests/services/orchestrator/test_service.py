@@ -501,6 +501,28 @@ def test_detect_mode_uses_the_scenarios_detector_section(sc) -> None:
     assert (next_hold.op, next_hold.hold.kind, next_hold.t) == ("hold_at", "observe", 6.0 + sc.step_s / 2)
 
 
+def test_a_restarted_orchestrator_waits_for_the_history_of_the_ticks_it_missed_before_it_writes(sc, tmp_path) -> None:
+    """The PT ended while the orchestrator was down: its end and its newest tick (with the run's generated total)
+    can arrive before the history of the ticks before it; the outputs wait for every task reported."""
+    orch, link = _orch(sc, out=tmp_path)
+
+    def tick(n: int) -> bytes:
+        task = TaskMetric(sim_time=0.5 * n, vehicle="veh0001", task_id=n, template=0, demand_cycles=1e9,
+                          data_bits=1e6, action=0, latency_s=0.5, phase=0)
+        return encode(TickMetrics(run_id="run-1", tick=n, t=0.5 * n, tasks=[task], generated_total=n + 1,
+                                  server_rate_hz=[1e9] * 16, vehicles=1))
+
+    orch.on_metrics(tick(2))  # the newest first: generated total 3, one task recorded
+    orch.on_done(encode(Done(run_id="run-1", tick=2, t=1.0, tasks=3)))
+    link.now = link.now.model_copy(update={"done": True})
+    orch.step()
+    assert not orch.outputs_written  # 1 of 3 tasks in: the history of ticks 0 and 1 is still on its way
+    orch.on_metrics(tick(0))
+    orch.on_metrics(tick(1))
+    orch.step()
+    assert orch.outputs_written and services_run(tmp_path / "run.json")["ledger"]["unaccounted"] == 0
+
+
 def test_the_run_end_fails_what_cannot_run_and_writes_the_outputs(sc, tmp_path) -> None:
     orch, link = _orch(sc, method="dt-k1-2000", out=tmp_path)
     t0 = sc.trigger_times(1)[0]
