@@ -51,6 +51,9 @@ FROM deps-core AS core
 COPY src/ /app/src/
 COPY proto/ /app/proto/
 COPY services/ /app/services/
+COPY pyproject.toml docker/dist_info.py /tmp/project/
+# the project's entry points (policies, engines, commands) where importlib.metadata looks: next to /app/src
+RUN python /tmp/project/dist_info.py /tmp/project/pyproject.toml /app/src && rm -rf /tmp/project
 USER twinloop
 
 FROM core AS router-python

@@ -3,19 +3,23 @@
 Envelope: a msgpack map {"v": PROTO_VERSION, "type": <message class name>, "body": <fields>}. `decode`
 checks the version, the type and every field; anything wrong raises ProtoError and nothing is applied.
 
-Weight blob (an agent's state, `twinloop.agent.AgentState`): an envelope of type "AgentBlob" whose body is
-{"agent", "version", "arch", "tensors": {name: {"dtype", "shape", "data"}}, "scalars", "checksum"} with
-tensor names `online/<layer>`, `target/<layer>`, optional `adam_m/<layer>`, `adam_v/<layer>`,
-`replay/{s,a,r,s2}`; scalars temperature, updates, optional adam_step and replay_ptr; checksum = BLAKE2b-128 over the
-tensor names, dtypes, shapes and bytes in sorted name order.
+Weight blob (one agent's state as its policy exports it, twinloop.policies): an envelope of type "AgentBlob"
+whose body is {"agent", "version", "arch", "tensors": {path: {"dtype", "shape", "data"}}, "scalars": {path: int |
+float | str}, "checksum"}. `arch` is the state's signature (`PolicyClass.signature`: the policy and its shapes); a
+path names a value of the state, nested maps joined by "/" (D3QN: `online`, `target`, `adam_m`, `adam_v`,
+`replay/{s,a,r,s2}`; scalars temperature, updates, adam_step, replay_ptr); checksum = BLAKE2b-128 over the tensor
+paths, dtypes, shapes and bytes in sorted path order. The blob checks its own shape; what the values must be is the
+policy's `check_state`, which every receiver runs before applying one.
 """
 
 from __future__ import annotations
 
 import hashlib
 import logging
+import re
 import threading
 from collections import Counter
+from collections.abc import Iterator
 from typing import TypeVar
 
 import msgpack
@@ -26,13 +30,14 @@ from proto.keys import key_shape
 from proto.messages import MESSAGE_BYTES
 from twinloop.errors import InputError
 
-PROTO_VERSION = 9  # 2: RunInfo.run_id, TickMetrics.generated_total (the task ledger); 3: RSU restore and epochs;
+PROTO_VERSION = 10  # 2: RunInfo.run_id, TickMetrics.generated_total (the task ledger); 3: RSU restore and epochs;
 # 4: pt/fleet (FleetPositions) and the agent-state counts in TickMetrics (the dashboard); 5: the PT's incarnation
 # (resumed from its checkpoint) in Assign, RsuRestore, Held, TickMetrics and ControlReply, Release.keep; 6: the
 # sessions that answer for each agent and RSU in WorldSnapshot; 7: RunInfo.time_scale, the `observe` hold (the twin
 # protocol's boundaries for detection) and the hold lease (Control `renew`); 8: hold ids (Hold.hold_id, named by
 # a resume, renewed by their holder: Control.holder, hold_ids; ControlReply.held_ids); 9: TwinJob.scenarios (what
-# a job trained on, run.json's twin record in both engines)
+# a job trained on, run.json's twin record in both engines); 10: policies as plug-ins (RunInfo.policy any registered
+# name; AgentBlob paths are the policy's own state, not D3QN's layers)
 AGENT_BLOB_BYTES = 512 * 2**20  # an agent's whole state (nets, Adam, replay), the largest payload of all
 _LIMITS = {"max_bin_len": AGENT_BLOB_BYTES, "max_str_len": 2**20, "max_array_len": 2**20, "max_map_len": 2**16}
 log = logging.getLogger("twinloop.proto")
@@ -145,29 +150,67 @@ def _checksum(tensors: dict[str, dict]) -> bytes:
     return h.digest()
 
 
-def encode_agent_blob(agent_id: str, version: int, state: dict, layout) -> bytes:
-    """Serialise an AgentState; `layout` (twinloop.agent.Layout) names the per-layer tensors."""
+BLOB_PATHS_MAX = 64  # tensors, and scalars, per blob: a policy's state is a handful of named parts
+BLOB_DEPTH_MAX = 4  # nested maps per path
+BLOB_NAME = re.compile(r"[A-Za-z0-9_.-]{1,64}")
+
+
+def _flatten(state: dict, prefix: str = "") -> Iterator[tuple[str, object]]:
+    for name, value in state.items():
+        if not isinstance(name, str) or not BLOB_NAME.fullmatch(name):
+            raise ProtoError(f"AgentBlob: state key {name!r} is not a name ([A-Za-z0-9_.-], at most 64)")
+        path = f"{prefix}{name}"
+        if isinstance(value, dict):
+            yield from _flatten(value, f"{path}/")
+        else:
+            yield path, value
+
+
+def encode_agent_blob(agent_id: str, version: int, state: dict) -> bytes:
+    """Serialise an agent state: its "arch" signature, then every array as a tensor and every number or string
+    as a scalar, under its path."""
     tensors: dict[str, dict] = {}
-    for part in ("online", "target", "adam_m", "adam_v"):
-        if part in state:
-            for name, arr in layout.split(state[part]).items():
-                tensors[f"{part}/{name}"] = _tensor(arr)
-    if "replay" in state:
-        for name, arr in state["replay"].items():
-            tensors[f"replay/{name}"] = _tensor(arr)
-    scalars = {"temperature": float(state["temperature"]), "updates": int(state["updates"])}
-    for name in ("adam_step", "replay_ptr"):
-        if name in state:
-            scalars[name] = int(state[name])
-    body = {"agent": agent_id, "version": int(version), "arch": state["arch"], "tensors": tensors,
+    scalars: dict[str, int | float | str] = {}
+    for path, value in _flatten({k: v for k, v in state.items() if k != "arch"}):
+        if isinstance(value, np.ndarray):
+            tensors[path] = _tensor(value)
+        elif isinstance(value, bool | int | float | str | np.generic):
+            scalars[path] = value.item() if isinstance(value, np.generic) else value
+        else:
+            raise ProtoError(f"AgentBlob: {path} is a {type(value).__name__}, not an array, number or string")
+    body = {"agent": agent_id, "version": int(version), "arch": str(state["arch"]), "tensors": tensors,
             "scalars": scalars, "checksum": _checksum(tensors)}
     return msgpack.packb({"v": PROTO_VERSION, "type": "AgentBlob", "body": body}, use_bin_type=True)
 
 
-def decode_agent_blob(payload: bytes, layout, expect_agent: str | None = None) -> tuple[str, int, dict]:
-    """Check and rebuild (agent id, version, AgentState); with `expect_agent`, a blob for another agent is
-    refused too. Shapes, dtypes and values are checked again by AgentPool.validate_state before anything
-    is applied."""
+def _nest(flat: dict[str, object], into: dict) -> None:
+    for path, value in flat.items():
+        if not isinstance(path, str):
+            raise ProtoError(f"AgentBlob: path {path!r} is not a string")
+        names = path.split("/")
+        if len(names) > BLOB_DEPTH_MAX or not all(BLOB_NAME.fullmatch(n) for n in names):
+            raise ProtoError(f"AgentBlob: path {path[:100]!r} is not a path of at most {BLOB_DEPTH_MAX} names")
+        node = into
+        for name in names[:-1]:
+            node = node.setdefault(name, {})
+            if not isinstance(node, dict):
+                raise ProtoError(f"AgentBlob: path {path!r} goes through a value")
+        if names[-1] in node:
+            raise ProtoError(f"AgentBlob: path {path!r} is given twice")
+        node[names[-1]] = value
+
+
+def _array(name: str, t: dict) -> np.ndarray:
+    dtype = np.dtype(t["dtype"])
+    if dtype.kind not in "fiu" or dtype.hasobject:
+        raise ProtoError(f"AgentBlob: tensor {name} has dtype {dtype}")
+    return np.frombuffer(t["data"], dtype=dtype).reshape(t["shape"]).copy()
+
+
+def decode_agent_blob(payload: bytes, signature: str, expect_agent: str | None = None) -> tuple[str, int, dict]:
+    """Check and rebuild (agent id, version, state) of a blob whose state has `signature`; with `expect_agent`, a
+    blob for another agent is refused too. What the values must be is checked by the policy's `check_state`
+    before anything is applied."""
     if len(payload) > AGENT_BLOB_BYTES:
         raise ProtoError(f"AgentBlob: {len(payload)} bytes, more than its {AGENT_BLOB_BYTES}")
     body = _unpack(payload, "AgentBlob")
@@ -178,47 +221,24 @@ def decode_agent_blob(payload: bytes, layout, expect_agent: str | None = None) -
         raise ProtoError(f"AgentBlob: missing or bad field {exc}") from None
     if expect_agent is not None and agent != expect_agent:
         raise ProtoError(f"AgentBlob: the blob is for agent {agent!r}, not {expect_agent!r}")
-    if arch != layout.signature:
-        raise ProtoError(f"AgentBlob: architecture {arch!r} != {layout.signature!r}")
+    if arch != signature:
+        raise ProtoError(f"AgentBlob: architecture {arch!r} != {signature!r}")
     if not isinstance(tensors, dict) or not isinstance(scalars, dict):
         raise ProtoError("AgentBlob: tensors and scalars must be maps")
+    if len(tensors) > BLOB_PATHS_MAX or len(scalars) > BLOB_PATHS_MAX:
+        raise ProtoError(f"AgentBlob: more than {BLOB_PATHS_MAX} tensors or scalars")
+    if bad := [k for k, v in scalars.items() if not isinstance(v, bool | int | float | str)]:
+        raise ProtoError(f"AgentBlob: scalar {str(bad[0])[:100]!r} is not a number or string")
     try:
         if _checksum(tensors) != checksum:
             raise ProtoError("AgentBlob: checksum mismatch")
-        arrays = {}
-        for name, t in tensors.items():
-            dtype = np.dtype(t["dtype"])
-            if dtype.kind not in "fiu" or dtype.hasobject:
-                raise ProtoError(f"AgentBlob: tensor {name} has dtype {dtype}")
-            arrays[name] = np.frombuffer(t["data"], dtype=dtype).reshape(t["shape"]).copy()
+        arrays = {name: _array(name, t) for name, t in tensors.items()}
     except ProtoError:
         raise
     except Exception as exc:
         raise ProtoError(f"AgentBlob: bad tensor: {exc}") from None
-
+    if both := set(arrays) & set(scalars):
+        raise ProtoError(f"AgentBlob: {sorted(map(str, both))[0]!r} is both a tensor and a scalar")
     state: dict = {"arch": arch}
-    try:
-        for part in ("online", "target", "adam_m", "adam_v"):
-            names = [f"{part}/{n}" for n in layout.shapes]
-            present = [n in arrays for n in names]
-            if any(present) and not all(present):
-                raise ProtoError(f"AgentBlob: {part} is incomplete")
-            if all(present):
-                state[part] = np.concatenate([arrays[n].reshape(-1) for n in names]).astype(arrays[names[0]].dtype)
-        if "online" not in state or "target" not in state:
-            raise ProtoError("AgentBlob: online and target weights are required")
-        replay = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("replay/")}
-        if replay:
-            if set(replay) != {"s", "a", "r", "s2"}:
-                raise ProtoError("AgentBlob: replay needs s, a, r, s2")
-            state["replay"] = replay
-        state["temperature"] = float(scalars["temperature"])
-        state["updates"] = int(scalars["updates"])
-        for name in ("adam_step", "replay_ptr"):
-            if name in scalars:
-                state[name] = int(scalars[name])
-    except ProtoError:
-        raise
-    except Exception as exc:
-        raise ProtoError(f"AgentBlob: {exc}") from None
+    _nest({**arrays, **scalars}, state)
     return agent, version, state

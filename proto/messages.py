@@ -45,6 +45,9 @@ class Message(BaseModel):
 
 
 # ---- run description ----------------------------------------------------------------------------
+PolicyName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]  # an entry-point name
+
+
 class RunInfo(Message):
     """pt/scenario: everything a service needs to join the run."""
 
@@ -52,7 +55,7 @@ class RunInfo(Message):
     run_id: str = Field(min_length=1)  # drawn by the PT at start: every ledger record carries it
     scenario: dict  # the resolved twinloop Scenario (JSON)
     seed: int
-    policy: Literal["d3qn", "random"] = "d3qn"
+    policy: PolicyName = "d3qn"  # a registered policy (twinloop.policies); a service without it refuses the run
     learning: bool = True
     temperature_override: Positive | None = None
     clock: Literal["lockstep", "realtime"] = "lockstep"

@@ -670,8 +670,7 @@ def bench_pt_resume(replay_at_s: tuple[float, ...] = (500.0, 1500.0, 3000.0), re
         out["replay"][f"{at:g}"] = {"ticks": state.tick, "wall_s_median": round(med, 3),
                                     "ms_per_tick": round(1e3 * med / state.tick, 3)}
     snap = physical_snapshot()
-    layout = Layout.of(sc)
-    agents = {vid: AgentCopy(encode_agent_blob(vid, 0, state, layout), [1, 2, 3, 5, 0, 0])
+    agents = {vid: AgentCopy(encode_agent_blob(vid, 0, state), [1, 2, 3, 5, 0, 0])
               for vid, state in snap.agents.items()}
     world = World(sc, 1)
     capture = world.capture()

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 from proto.acl import IDENTITIES, ROLES, router_access_control
 from services.common import Credentials, RouterSecurity, open_router, router_config
 from twinloop.methods import MethodSpec, parse_method
+from twinloop.policies import DEFAULT_POLICY, PolicyError
 from twinloop.scenario import ScenarioError
 
 if TYPE_CHECKING:
@@ -59,7 +60,7 @@ class StackConfig:
     zenoh_port: int = 7447
     port: int = 8080
     deployment: str = "default"
-    policy: str = "d3qn"
+    policy: str = DEFAULT_POLICY
     learning: bool = True
     temperature: float | None = None
     preset_agents: str | None = None
@@ -339,10 +340,15 @@ def _twin_method(name: str) -> MethodSpec:
 
 
 def _up(args: argparse.Namespace) -> int:
+    try:  # the method's learning rows learn with --policy
+        method = parse_method(args.method.name, args.policy)
+    except (ScenarioError, PolicyError) as exc:
+        print(f"twinloop up: {exc}", file=sys.stderr)
+        return 2
     cfg = StackConfig(scenario=args.scenario, time_scale=args.time_scale, seed=args.seed, clock=args.clock,
                       speed=args.speed, vehicle_hosts=args.vehicle_hosts, host_capacity=args.host_capacity,
                       zenoh_port=args.zenoh_port, port=args.port, deployment=args.deployment,
-                      method=args.method.name, policy=args.method.policy, learning=args.method.learning,
+                      method=method.name, policy=method.policy, learning=method.learning,
                       out_dir=args.out, log_dir=args.log_dir,
                       insecure=args.insecure)
     if args.insecure:
@@ -392,6 +398,8 @@ def add_up_command(sub: argparse._SubParsersAction) -> None:
     up.add_argument("--method", default="online", type=_twin_method,
                     help="a method of `twinloop experiment` (dt-k1, dt-multi-k2, exploit-250, dt-detect, random, ...): "
                          "its policy and what the twin does by itself; online (default): REST triggers only")
+    up.add_argument("--policy", default=DEFAULT_POLICY,
+                    help="the registered policy a learning method learns with (twinloop.policies)")
     up.add_argument("--port", type=int, default=8080, help="REST port of the orchestrator")
     up.add_argument("--zenoh-port", type=int, default=7447)
     up.add_argument("--deployment", default="default")

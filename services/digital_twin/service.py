@@ -41,9 +41,9 @@ from proto.messages import (
 )
 from services.common import RemoteError, Service, fetch_run_info, query_payload, setup_logging
 from services.settings import ServiceSettings
-from twinloop.layout import Layout
+from twinloop.policies import DEFAULT_POLICY, AgentStateError, load_policy
 from twinloop.scenario import Scenario
-from twinloop.schedule import sync_content, twin_seed
+from twinloop.schedule import twin_seed
 from twinloop.twin import TwinResult, train_in_twin
 from twinloop.world import Snapshot, VehicleSnapshot
 
@@ -79,7 +79,7 @@ class TwinTransport(Protocol):
     def agent_blobs(self, vids: list[str]) -> Iterator[tuple[str, bytes]]:
         """(vehicle, its agent blob) as each arrives; a vehicle nobody answers for is left out."""
 
-    def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
+    def bad_blob(self, vid: str, exc: ProtoError | AgentStateError) -> NoReturn:
         """Count a malformed blob under the vehicle's key and raise a RemoteError: the snapshot fails."""
 
     def push_blobs(self, blobs: Iterable[tuple[str, bytes]], applied: dict[str, bool]) -> None:
@@ -133,7 +133,7 @@ class ZenohTwinTransport:
             if blobs := self.svc.collect(self.keys.agent_state(vid), replies, None, replier=self.keys.agent_state(vid)):
                 yield vid, blobs[0]
 
-    def bad_blob(self, vid: str, exc: ProtoError) -> NoReturn:
+    def bad_blob(self, vid: str, exc: ProtoError | AgentStateError) -> NoReturn:
         self.svc.bad_reply(self.keys.agent_state(vid), exc)  # raises BadReply
 
     def push_blobs(self, blobs: Iterable[tuple[str, bytes]], applied: dict[str, bool]) -> None:
@@ -173,11 +173,13 @@ MAX_JOB_RECORDS = 1000  # ended jobs whose records it keeps (twin/status)
 
 
 class DigitalTwin:
-    def __init__(self, transport: TwinTransport, sc: Scenario, seed: int, cancel_wait_s: float = 30.0):
+    def __init__(self, transport: TwinTransport, sc: Scenario, seed: int, cancel_wait_s: float = 30.0,
+                 policy: str = DEFAULT_POLICY):
         self.transport, self.sc, self.seed = transport, sc, seed
         self.cancel_wait_s = cancel_wait_s
         self.cancelled: set[str] = set()
-        self.layout = Layout.of(sc)
+        self.policy_name, self.policy = policy, load_policy(policy)  # the physical agents': the twin trains copies
+        self.signature = self.policy.signature(sc)
         self.jobs: dict[str, TwinJob] = {}
         self.snapshots: dict[str, Snapshot] = {}
         self.results: dict[str, TwinResult] = {}
@@ -211,8 +213,9 @@ class DigitalTwin:
             t_decode = time.perf_counter()
             snapshot_bytes += len(blob)
             try:
-                agents[vid] = decode_agent_blob(blob, self.layout, expect_agent=vid)[2]
-            except ProtoError as exc:  # counted under the agent's key; no job is created
+                agents[vid] = decode_agent_blob(blob, self.signature, expect_agent=vid)[2]
+                self.policy.check_state(self.sc, agents[vid])
+            except (ProtoError, AgentStateError) as exc:  # counted under the agent's key; no job is created
                 self.transport.bad_blob(vid, exc)
             decoding_s += time.perf_counter() - t_decode
         snap = Snapshot(
@@ -260,7 +263,7 @@ class DigitalTwin:
         t0 = time.perf_counter()
         try:
             result = train_in_twin(self.sc, snap, twin_seed(self.seed, job.trigger_index), job.multi, job.t_dt_s,
-                                   progress)
+                                   progress, self.policy_name)
         except JobCancelled as exc:
             log.warning("%s", exc)
             self._update(job.job_id, state="failed", error=f"cancelled: {exc}")
@@ -318,7 +321,7 @@ class DigitalTwin:
         """Per trained agent, the blob a sync sends (what the scenario's `twin.sync_carries` says it carries),
         encoded only when the window has room for it."""
         for vid, state in result.agents.items():
-            yield vid, encode_agent_blob(vid, 0, sync_content(state, self.sc.twin.sync_carries), self.layout)
+            yield vid, encode_agent_blob(vid, 0, self.policy.sync_content(state, self.sc.twin.sync_carries))
 
     # ---- cancel -----------------------------------------------------------------------------------
     def cancel(self, req: TwinJobRequest) -> TwinJob:
@@ -360,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
     twin = DigitalTwin(ZenohTwinTransport(svc, settings), Scenario.model_validate(info.scenario), info.seed,
-                       settings.cancel_wait_s)
+                       settings.cancel_wait_s, info.policy)
     k = svc.keys
     svc.serve(k.twin("snapshot"), lambda q: encode(twin.snapshot(decode(query_payload(q), TwinTrigger))))
     svc.serve(k.twin("train"), lambda q: encode(twin.train(decode(query_payload(q), TwinJobRequest))))

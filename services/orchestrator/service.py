@@ -88,7 +88,8 @@ from services.orchestrator.views import (
 from twinloop import report
 from twinloop.detector import ChangeDetector
 from twinloop.manifest import ServicesRecord, one_run
-from twinloop.methods import parse_method
+from twinloop.methods import MethodSpec, parse_method
+from twinloop.policies import load_policy
 from twinloop.protocol import TwinEvent, TwinProtocol
 from twinloop.records import RunRecords, TaskRecord
 from twinloop.scenario import Scenario
@@ -194,13 +195,21 @@ class BusView:
 
 
 # ---- the controller -----------------------------------------------------------------------------
+def method_of(name: str, policy: str) -> MethodSpec:
+    """The method the orchestrator drives: a learning row learns with the PT's policy where that one learns."""
+    spec = parse_method(name)
+    if spec.learning and policy != spec.policy and load_policy(policy).learns:
+        return parse_method(name, policy)
+    return spec
+
+
 class Orchestrator:
     def __init__(self, link: Link, info: RunInfo, settings: OrchestratorSettings):
         self.link, self.keys, self.settings = link, link.keys, settings
         self.info = info
         self.sc = Scenario.model_validate(info.scenario)
         self.lockstep = info.clock == "lockstep"
-        self.spec = parse_method(settings.method)
+        self.spec = method_of(settings.method, info.policy)
         # realtime: a sync lands as soon as the twin has trained, not at its sync time
         self.protocol = TwinProtocol(self.sc, info.seed, self.spec, info.time_scale, lands_at_sync_time=self.lockstep)
         self.schedule = self.protocol.schedule

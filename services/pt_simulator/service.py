@@ -28,12 +28,13 @@ import time
 import uuid
 from collections import Counter
 from dataclasses import asdict, replace
+from functools import partial
 from pathlib import Path
 from typing import ClassVar, Literal, Self
 
 import numpy as np
 import zenoh
-from pydantic import Field, NonNegativeFloat, PositiveFloat, model_validator
+from pydantic import Field, NonNegativeFloat, PositiveFloat, field_validator, model_validator
 
 from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_blob
 from proto.keys import is_chunk
@@ -78,8 +79,8 @@ from services.pt_simulator.placement import Placement, PlacementSettings
 from services.pt_simulator.sides import SideTimeouts, Stopping, ZenohAgents, ZenohHosts, ZenohServers
 from services.settings import ServiceSettings
 from twinloop.checkpoint import load_agents
-from twinloop.layout import Layout
 from twinloop.offline import OfflineAgents
+from twinloop.policies import DEFAULT_POLICY, AgentStateError, check_policy_name, load_policy
 from twinloop.scenario import load_scenario
 from twinloop.tick import MissingReply, PhysicalLoop
 from twinloop.world import ResumeError, World
@@ -97,7 +98,8 @@ class PtSettings(ServiceSettings):
     time_scale: PositiveFloat = 1.0
     """the scenario's times scaled by this (a shorter run of the same shape)"""
     seed: int = Field(1, ge=0)
-    policy: Literal["d3qn", "random"] = "d3qn"
+    policy: str = DEFAULT_POLICY
+    """the registered policy every vehicle's agent runs (twinloop.policies)"""
     learning: bool = True
     """the agents learn online (--no-learning: they only act)"""
     temperature: PositiveFloat | None = None
@@ -139,6 +141,11 @@ class PtSettings(ServiceSettings):
     sides: SideTimeouts = SideTimeouts()
     placement: PlacementSettings = PlacementSettings()
 
+    @field_validator("policy")
+    @classmethod
+    def _registered(cls, value: str) -> str:
+        return check_policy_name(value)
+
     @model_validator(mode="after")
     def _relations(self) -> Self:
         if self.preset_as_reference and not self.preset_agents:
@@ -164,6 +171,8 @@ class PhysicalTwin:
         self.svc, self.settings, self.info, self.world, self.keys = svc, settings, info, world, svc.keys
         self.sc = world.sc
         self.preset = preset  # the agents vehicles start from as they join (Offline)
+        self.policy = load_policy(info.policy)
+        self.signature = self.policy.signature(self.sc)  # what every agent blob of this run carries
         self.placement = Placement(world, info.run_id, ZenohHosts(svc, settings.sides), settings.placement,
                                    svc.stop.is_set, lambda host, why: svc.rejects.reject(self.keys.alive("host", host), why),
                                    keep_departed=settings.save_agents is not None)
@@ -223,20 +232,19 @@ class PhysicalTwin:
 
     def _join(self, vid: str, number: int, state) -> None:
         state = self.preset.state_for(vid, number) if self.preset is not None else None
-        self.placement.home(vid, None if state is None else encode_agent_blob(vid, 0, state, Layout.of(self.sc)))
+        self.placement.home(vid, None if state is None else encode_agent_blob(vid, 0, state))
 
     def save_agents(self, path: str) -> None:
         """Every vehicle's last agent state (present ones fetched now) as a checkpoint file (Offline)."""
         from twinloop.checkpoint import save_agents
 
-        layout = Layout.of(self.sc)
         blobs = dict(self.placement.departed)
         for vid, host in self.placement.host_of.items():
             got = self.svc.request(self.keys.agent_state(vid), None, None, timeout=self.settings.agent_state_timeout_s,
                                    replier=self.keys.host(host))
             if got:
                 blobs[vid] = got[0]
-        agents = {vid: decode_agent_blob(b, layout)[2] for vid, b in blobs.items()}
+        agents = {vid: decode_agent_blob(b, self.signature)[2] for vid, b in blobs.items()}
         save_agents(path, agents, {"scenario": self.sc.name, "seed": self.world.seed, "time_s": self.world.t})
         log.info("saved %d agents to %s", len(agents), path)
 
@@ -251,7 +259,6 @@ class PhysicalTwin:
         self._next_backup_t = self.world.t + every
         replies = self.svc.start_request(self.keys.agent_state_all, None, timeout=self.settings.backup_timeout_s)
         holders = self._sessions({vid: self.keys.host(h) for vid, h in self.placement.host_of.items()})
-        layout = Layout.of(self.sc)
 
         def collect() -> None:
             got = 0
@@ -266,8 +273,8 @@ class PhysicalTwin:
                     continue
                 blob = reply.ok.payload.to_bytes()
                 try:  # a blob that would not restore must not replace the last good one
-                    decode_agent_blob(blob, layout, expect_agent=vid)
-                except ProtoError as exc:
+                    self.policy.check_state(self.sc, decode_agent_blob(blob, self.signature, expect_agent=vid)[2])
+                except (ProtoError, AgentStateError) as exc:
                     self.svc.rejects.reject(key, f"backup: {exc}")
                     continue
                 self.placement.keep_backup(vid, blob)
@@ -560,7 +567,8 @@ def main(argv: list[str] | None = None) -> int:
     preset = None
     if settings.preset_agents:
         agents, _ = load_agents(settings.preset_agents)
-        preset = OfflineAgents(agents, settings.seed, settings.preset_as_reference, sc.agent.temperature_start)
+        preset = OfflineAgents(agents, settings.seed, settings.preset_as_reference,
+                               partial(load_policy(settings.policy).explore_again, sc))
     configured = RunInfo(deployment=settings.deployment, run_id=uuid.uuid4().hex, scenario=sc.model_dump(mode="json"),
                          seed=settings.seed, policy=settings.policy, learning=settings.learning,
                          temperature_override=settings.temperature, clock=settings.clock, speed=settings.speed,

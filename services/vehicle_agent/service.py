@@ -36,11 +36,9 @@ from proto.messages import (
 )
 from services.common import Service, fetch_run_info, query_payload, setup_logging
 from services.settings import ServiceSettings
-from twinloop.agent import AgentStateError, Policy
 from twinloop.host import AgentHost, LocalQueue
-from twinloop.layout import Layout
+from twinloop.policies import AgentStateError, Policy
 from twinloop.scenario import Scenario
-from twinloop.schedule import sync_parts
 
 log = logging.getLogger("twinloop.vehicle")
 RELEASED_KEPT = 16  # the last releases, answered again if asked again (each holds an agent blob, ~1.8 MB)
@@ -53,7 +51,7 @@ class VehicleHost:
     def __init__(self, sc: Scenario, policy: str, learning: bool, capacity: int, run_id: str):
         self.sc = sc
         self.core = AgentHost(sc, policy, learning, capacity)
-        self.layout = Layout.of(sc)
+        self.signature = self.core.policy_class.signature(sc)  # what every agent blob of this run carries
         self.versions: dict[str, int] = {}  # vid -> its weight version, bumped by every accepted twin sync
         self.run_id = run_id  # the PT's run whose vehicles this host holds
         self.incarnation = 0  # ... and which of its PT's incarnations (a resumed PT undoes an earlier one's ticks)
@@ -96,7 +94,7 @@ class VehicleHost:
         if msg.agent_blob is not None:
             if not self.core.policy.learns:
                 return Ack(ok=False, error="this run's policy has no agent state")
-            _, version, state = decode_agent_blob(msg.agent_blob, self.layout, expect_agent=msg.vid)
+            _, version, state = decode_agent_blob(msg.agent_blob, self.signature, expect_agent=msg.vid)
         try:  # validates the state and the stream before anything changes
             self.core.add(msg.vid, msg.agent_seed, msg.rate_hz, msg.load_cycles, msg.tick, state, msg.stream)
         except AgentStateError as exc:
@@ -118,7 +116,7 @@ class VehicleHost:
         gone = self.core.remove(msg.vid, msg.tick)
         version = self.versions.pop(msg.vid)
         del self.epochs[msg.vid]
-        blob = None if gone.state is None else encode_agent_blob(msg.vid, version, gone.state, self.layout)
+        blob = None if gone.state is None else encode_agent_blob(msg.vid, version, gone.state)
         answer = Released(vid=msg.vid, rate_hz=gone.rate_hz, load_cycles=gone.load_cycles, agent_blob=blob,
                           stream=gone.stream)
         self.released[(msg.vid, msg.epoch)] = answer
@@ -131,8 +129,7 @@ class VehicleHost:
         if self.epochs.get(msg.vid) != msg.epoch:
             raise ProtoError(f"{msg.vid} (epoch {msg.epoch}) is not on this host")
         copy = self.core.copy(msg.vid, msg.tick)
-        blob = None if copy.state is None else encode_agent_blob(msg.vid, self.versions[msg.vid], copy.state,
-                                                                 self.layout)
+        blob = None if copy.state is None else encode_agent_blob(msg.vid, self.versions[msg.vid], copy.state)
         return Released(vid=msg.vid, rate_hz=copy.rate_hz, load_cycles=copy.load_cycles, agent_blob=blob,
                         stream=copy.stream)
 
@@ -158,15 +155,15 @@ class VehicleHost:
     def get_state(self, vid: str) -> bytes:
         if not self.core.policy.learns:
             raise ProtoError("this run's policy has no agent state")
-        return encode_agent_blob(vid, self.versions[vid], self.core.policy.export_state(vid), self.layout)
+        return encode_agent_blob(vid, self.versions[vid], self.core.policy.export_state(vid))
 
     def set_state(self, vid: str, blob: bytes) -> Ack:
-        """A twin sync: apply the blob whole (weights, plus optimizer/replay if it carries them) or reject it."""
+        """A twin sync: apply what the blob carries whole (its policy's `apply_sync`) or reject it."""
         if not self.core.policy.learns:
             return Ack(ok=False, error="this run's policy has no agent state")
-        _, _, state = decode_agent_blob(blob, self.layout, expect_agent=vid)
+        _, _, state = decode_agent_blob(blob, self.signature, expect_agent=vid)
         try:
-            self.core.policy.import_state(vid, state, sync_parts(state))  # validates first: all or nothing
+            self.core.policy.apply_sync(vid, state)  # validates first: all or nothing
         except AgentStateError as exc:
             raise ProtoError(f"agent state rejected: {exc}") from None
         self.versions[vid] += 1

@@ -22,39 +22,18 @@ dict is what travels as a msgpack blob and what checkpoints hold.
 
 from __future__ import annotations
 
-import math
-from typing import Protocol
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from twinloop.errors import InputError
 from twinloop.layout import Layout
-from twinloop.scenario import AgentConfig, Scenario
-from twinloop.world import Stream, StreamError, export_stream
-from twinloop.world import stream_from as world_stream_from
+from twinloop.observation import Observations, build_states, next_observations  # noqa: F401  TEMP-REEXPORT
+from twinloop.policies import AgentState, check_d3qn_state, generator_of
+from twinloop.scenario import AgentConfig
+from twinloop.world import Stream, export_stream
 
-AgentState = dict  # {"arch", "online", "target", "adam_m", "adam_v", "adam_step", "replay", "replay_ptr",
-#                     "temperature", "updates"}
-
-
-# The largest weight or Adam first moment an agent state may carry (Adam's second moment: its square). Trained
-# agents stay many orders below it; a state from a faulty or hostile peer past it (1e30 overflows float32 in the
-# first layer) is refused wherever states are received (hosts, backups, the twin), before anything is applied.
-PARAMETER_LIMIT = 1e6
-
-
-class AgentStateError(InputError):
-    """An agent state that does not fit this pool (wrong architecture, shapes, dtypes or values)."""
-
-
-def stream_from(words: Stream) -> np.random.Generator:
-    """The generator `export_stream` described; AgentStateError (nothing built) for malformed words."""
-    try:
-        return world_stream_from(words)
-    except StreamError as exc:
-        raise AgentStateError(str(exc)) from None
+# A D3QN agent's state: {"arch", "online", "target", "adam_m", "adam_v", "adam_step", "replay", "replay_ptr",
+# "temperature", "updates"}
 
 
 def forward(layout: Layout, params: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -249,7 +228,7 @@ class AgentPool:
             raise KeyError(f"agent {agent_id} already exists")
         if state is not None:
             self.validate_state(state)
-        rng = np.random.default_rng(seed) if stream is None else stream_from(stream)
+        rng = np.random.default_rng(seed) if stream is None else generator_of(stream)
         try:
             slot = self.ids.index(None)
         except ValueError:
@@ -314,62 +293,14 @@ class AgentPool:
 
     def validate_state(self, state: AgentState) -> None:
         """Raise AgentStateError unless `state` can be applied whole to an agent of this pool."""
-        if not isinstance(state, dict):
-            raise AgentStateError("agent state must be a mapping")
-        if state.get("arch") != self.layout.signature:
-            raise AgentStateError(f"architecture {state.get('arch')!r} != {self.layout.signature!r}")
-        P, S = self.layout.size, self.layout.state_dim
+        check_d3qn_state(self.cfg, self.layout, state)
 
-        def check_array(name: str, arr, shape, dtype) -> None:
-            if not isinstance(arr, np.ndarray) or arr.shape != shape or arr.dtype != dtype:
-                got = (getattr(arr, "shape", None), getattr(arr, "dtype", type(arr).__name__))
-                raise AgentStateError(f"{name}: expected {dtype} {shape}, got {got}")
-            if arr.dtype.kind == "f" and not np.isfinite(arr).all():
-                raise AgentStateError(f"{name}: contains NaN or infinity")
-
-        def check_bound(name: str, arr: np.ndarray, limit: float) -> None:
-            if arr.size and float(np.abs(arr).max()) > limit:
-                raise AgentStateError(f"{name}: a value of magnitude {float(np.abs(arr).max()):.3g}, past {limit:g}")
-
-        for key in ("online", "target"):
-            check_array(key, state.get(key), (P,), np.float32)
-            check_bound(key, state[key], PARAMETER_LIMIT)
-        if "adam_m" in state or "adam_v" in state or "adam_step" in state:
-            check_array("adam_m", state.get("adam_m"), (P,), np.float32)
-            check_array("adam_v", state.get("adam_v"), (P,), np.float32)
-            if not isinstance(state.get("adam_step"), int) or state["adam_step"] < 0:
-                raise AgentStateError("adam_step must be a non-negative integer")
-            if (state["adam_v"] < 0).any():
-                raise AgentStateError("adam_v must be non-negative")
-            check_bound("adam_m", state["adam_m"], PARAMETER_LIMIT)
-            check_bound("adam_v", state["adam_v"], PARAMETER_LIMIT**2)
-        if "replay" in state:
-            rep = state["replay"]
-            if not isinstance(rep, dict):
-                raise AgentStateError("replay must be a mapping")
-            if not isinstance(rep.get("a"), np.ndarray) or rep["a"].ndim != 1:
-                raise AgentStateError("replay.a must be a 1-D int64 array")
-            n = len(rep["a"])
-            if n > self.cfg.buffer_size:
-                raise AgentStateError(f"replay holds {n} transitions, buffer_size is {self.cfg.buffer_size}")
-            check_array("replay.s", rep.get("s"), (n, S), np.float32)
-            check_array("replay.s2", rep.get("s2"), (n, S), np.float32)
-            check_array("replay.a", rep.get("a"), (n,), np.int64)
-            check_array("replay.r", rep.get("r"), (n,), np.float32)
-            if n and (rep["a"].min() < 0 or rep["a"].max() >= self.layout.n_actions):
-                raise AgentStateError("replay.a holds an action outside 0..n_actions-1")
-            if "replay_ptr" in state:
-                ptr, R = state["replay_ptr"], self.cfg.buffer_size
-                if not isinstance(ptr, int) or not (0 <= ptr < R) or (n < R and ptr != n):
-                    raise AgentStateError(f"replay_ptr {ptr!r} does not fit {n} transitions in a buffer of {R}")
-        t = state.get("temperature")
-        if not isinstance(t, float) or not math.isfinite(t) or t <= 0:
-            raise AgentStateError("temperature must be a positive finite float")
-        if t > self.cfg.temperature_start:  # it only decays from there (or is set to temperature_min)
-            raise AgentStateError(f"temperature {t:g} is above the scenario's temperature_start "
-                                  f"{self.cfg.temperature_start:g}")
-        if not isinstance(state.get("updates"), int) or state["updates"] < 0:
-            raise AgentStateError("updates must be a non-negative integer")
+    def apply_sync(self, agent_id: str, carried: AgentState) -> None:
+        """A twin sync (D3QN.sync_content): the weights always, the optimiser and replay when it carries them,
+        never the temperature (each agent keeps its own)."""
+        parts = ({"weights"} | ({"optimizer"} if "adam_m" in carried else set())
+                 | ({"replay"} if "replay" in carried else set()))
+        self.import_state(agent_id, carried, parts)
 
     def import_state(self, agent_id: str, state: AgentState, parts: set[str] | None = None) -> None:
         """Apply `state` to an existing agent, all or nothing. parts: any of weights, optimizer, replay,
@@ -408,12 +339,13 @@ class AgentPool:
         q, _ = _forward(self._gather("online", self._row_views()[0], ids), x)
         return q[:, 0, :].double().numpy()
 
-    def act(self, slots: np.ndarray, states: np.ndarray, temperature: np.ndarray | None = None) -> np.ndarray:
-        """Boltzmann actions for agents `slots` observing `states` [n, S]; one forward pass for all."""
+    def act(self, slots: np.ndarray, obs: Observations) -> np.ndarray:
+        """Boltzmann actions for agents `slots` on their observations `obs.states` [n, S]; one forward pass for
+        all, each at its own temperature unless `obs.temperature` sets one."""
         if len(slots) == 0:
             return np.zeros(0, dtype=np.int64)
-        q = self.q_values(slots, states)
-        temps = self.temperature[slots] if temperature is None else temperature
+        q = self.q_values(slots, obs.states)
+        temps = self.temperature[slots] if obs.temperature is None else obs.temperature
         actions = np.empty(len(slots), dtype=np.int64)
         for k, slot in enumerate(slots):
             p = boltzmann_probabilities(q[k], float(temps[k]))
@@ -479,126 +411,3 @@ class AgentPool:
         temp = self.temperature[ready]
         self.temperature[ready] = np.where(temp > cfg.temperature_min, temp * self.temperature_decay, temp)
         return loss.double().numpy()
-
-
-def build_states(
-    cfg: AgentConfig,
-    local_rate: np.ndarray,
-    local_load: np.ndarray,
-    data_bits: np.ndarray,
-    demand_cycles: np.ndarray,
-    server_load: np.ndarray,
-    server_rate: np.ndarray,
-    uplink_bps: np.ndarray,
-) -> np.ndarray:
-    """Eq. 7 observations for n deciding vehicles: [f_i, L_i, b, D] + per server a triple, each raw SI value
-    divided by a fixed constant (docs/model.md, "State, action, reward"; no clipping). Shapes: vehicle arrays [n], server_load and
-    server_rate [N] (shared) or [n, N], uplink [n, N]. Returns float32 [n, 4 + 3N]."""
-    n, N = uplink_bps.shape
-    out = np.empty((n, 4 + 3 * N), dtype=np.float32)
-    out[:, 0] = local_rate / cfg.norm_local_rate_hz
-    out[:, 1] = local_load / cfg.norm_load_cycles
-    out[:, 2] = data_bits / cfg.norm_data_bits
-    out[:, 3] = demand_cycles / cfg.norm_demand_cycles
-    load = np.broadcast_to(server_load / cfg.norm_load_cycles, (n, N))
-    rate = np.broadcast_to(server_rate / cfg.norm_server_rate_hz, (n, N))
-    first, second = (load, rate) if cfg.server_feature_order == "load_rate_uplink" else (rate, load)
-    out[:, 4::3] = first
-    out[:, 5::3] = second
-    out[:, 6::3] = uplink_bps / cfg.norm_uplink_bps
-    return out
-
-
-def server_load_feature(cfg: AgentConfig) -> int:
-    """Offset (within a server's triple) of the backlog feature, used to build s' from s."""
-    return 0 if cfg.server_feature_order == "load_rate_uplink" else 1
-
-
-class RandomPolicy:
-    """The Random baseline: local with probability p, else a uniformly random server; per-vehicle streams.
-    It has no state beyond its streams and never learns."""
-
-    learns = False
-
-    def __init__(self, local_probability: float, n_actions: int):
-        self.p_local = local_probability
-        self.n_actions = n_actions
-        self.slot_of: dict[str, int] = {}
-        self.rngs: list[np.random.Generator | None] = []
-
-    def __contains__(self, agent_id: str) -> bool:
-        return agent_id in self.slot_of
-
-    def __len__(self) -> int:
-        return len(self.slot_of)
-
-    def slot(self, agent_id: str) -> int:
-        return self.slot_of[agent_id]
-
-    def add(self, agent_id: str, seed: int, state: AgentState | None = None, stream: Stream | None = None) -> int:
-        rng = np.random.default_rng(seed) if stream is None else stream_from(stream)
-        slot = self.rngs.index(None) if None in self.rngs else len(self.rngs)
-        if slot == len(self.rngs):
-            self.rngs.append(None)
-        self.rngs[slot] = rng
-        self.slot_of[agent_id] = slot
-        return slot
-
-    def remove(self, agent_id: str) -> None:
-        self.rngs[self.slot_of.pop(agent_id)] = None
-
-    def export_state(self, agent_id: str) -> None:
-        return None
-
-    def store(self, slot: int, s: np.ndarray, a: int, r: float, s2: np.ndarray) -> None:
-        raise TypeError("the Random policy does not learn")
-
-    def learn(self, slots: np.ndarray) -> np.ndarray:
-        raise TypeError("the Random policy does not learn")
-
-    def export_stream(self, agent_id: str) -> Stream:
-        return export_stream(self.rngs[self.slot_of[agent_id]])
-
-    def act(self, slots: np.ndarray, states: np.ndarray, temperature: np.ndarray | None = None) -> np.ndarray:
-        out = np.empty(len(slots), dtype=np.int64)
-        for k, slot in enumerate(slots):
-            rng = self.rngs[slot]
-            out[k] = 0 if rng.random() < self.p_local else 1 + int(rng.integers(self.n_actions - 1))
-        return out
-
-
-class Policy(Protocol):
-    """What the agent side needs of a set of per-vehicle policies (AgentPool, RandomPolicy)."""
-
-    learns: bool  # has a state (weights, optimiser, replay) that learns, exports and imports
-
-    def __contains__(self, agent_id: str) -> bool: ...
-    def __len__(self) -> int: ...
-    def slot(self, agent_id: str) -> int: ...
-    def add(self, agent_id: str, seed: int, state: AgentState | None = None, stream: Stream | None = None) -> int: ...
-    def remove(self, agent_id: str) -> AgentState | None: ...
-    def export_stream(self, agent_id: str) -> Stream: ...
-    def export_state(self, agent_id: str) -> AgentState | None: ...
-    def act(self, slots: np.ndarray, states: np.ndarray, temperature: np.ndarray | None = None) -> np.ndarray: ...
-    def store(self, slot: int, s: np.ndarray, a: int, r: float, s2: np.ndarray) -> None: ...
-    def learn(self, slots: np.ndarray) -> np.ndarray: ...
-
-
-def make_policy(sc: Scenario, policy: str, capacity: int) -> Policy:
-    """The agents of a run: "d3qn" (learning D3QN agents) or "random" (the Random baseline), with room for
-    `capacity` agents before the pool grows (growing copies every agent's tensors)."""
-    if policy == "d3qn":
-        return AgentPool(sc.agent, sc.state_dim, sc.n_actions, capacity)
-    if policy == "random":
-        return RandomPolicy(sc.random_policy.local_probability, sc.n_actions)
-    raise ValueError(f"unknown policy {policy!r}")
-
-
-def next_observations(cfg: AgentConfig, states: np.ndarray, actions: np.ndarray, demand: np.ndarray) -> np.ndarray:
-    """s' = s with each task's own cycles added to the queue it chose (local or server)."""
-    out = states.copy()
-    load_offset = 4 + server_load_feature(cfg)
-    for i, a in enumerate(actions):
-        col = 1 if a == 0 else load_offset + 3 * (int(a) - 1)
-        out[i, col] += demand[i] / cfg.norm_load_cycles
-    return out

@@ -15,6 +15,7 @@ import yaml
 from twinloop import plugins
 from twinloop.errors import InputError
 from twinloop.executors import EXECUTORS
+from twinloop.policies import DEFAULT_POLICY, policy_names
 from twinloop.scenario import ScenarioError
 
 
@@ -40,7 +41,7 @@ def _experiment(args: argparse.Namespace) -> int:
 
     meta = run_experiment(args.scenario, args.methods, args.seeds, Path(args.out), args.time_scale,
                           args.first_seed, args.jobs, not args.no_progress, args.engine, dict(args.set),
-                          args.executor, args.ray_address)
+                          args.executor, args.ray_address, args.policy)
     print(f"wrote {args.out}/tasks.csv, table.md, table.csv, phase_means.png, trajectory.png, run.json "
           f"({meta['wall_s_total']:.0f} s)")
     print((Path(args.out) / "table.md").read_text())
@@ -52,7 +53,12 @@ def _experiment(args: argparse.Namespace) -> int:
 def add_experiment(sub: argparse._SubParsersAction) -> None:
     ex = sub.add_parser("experiment", help="run methods x seeds on an engine and write tables and figures")
     ex.add_argument("--scenario", default="reference", help="shipped name (paper, reference) or a YAML file")
-    ex.add_argument("--methods", default="online,dt-k1", help="comma list or 'all' (the ten rows of Table I)")
+    ex.add_argument("--methods", default="online,dt-k1",
+                    help="comma list, 'all' (the ten rows of Table I) or 'baselines' (greedy-oracle, least-loaded, "
+                         "nearest-rsu, local-only)")
+    ex.add_argument("--policy", default=DEFAULT_POLICY,
+                    help="the registered policy (entry point group twinloop.policies) every learning row learns "
+                         f"with: {', '.join(policy_names())}")
     ex.add_argument("--seeds", type=_positive_int, default=1, help="number of seeds")
     ex.add_argument("--first-seed", type=int, default=1)
     ex.add_argument("--out", default="runs/latest")

@@ -14,10 +14,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from twinloop.agent import AgentState, Policy
 from twinloop.host import AgentHost
 from twinloop.mobility import Mobility
 from twinloop.offline import OfflineAgents
+from twinloop.policies import DEFAULT_POLICY, AgentState, Policy, PolicyClass
 from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario
 from twinloop.servers import LocalServers
@@ -60,20 +60,20 @@ class LocalAgents:
 
 
 class Engine:
-    """World + agents + servers of one run in one process. `policy` is "d3qn" or "random"; `learning`
-    switches online updates; `temperature_override` makes every agent act at that temperature (Exploit,
-    Offline); `reset_temperature` starts agents taken from Phi at the initial temperature (the twin)."""
+    """World + agents + servers of one run in one process. `policy` names a registered policy
+    (twinloop.policies); `learning` switches online updates; `temperature_override` makes every agent act at that
+    temperature (Exploit, Offline); `in_twin`: the twin's copy (its agents start from Phi's exploring again,
+    `PolicyClass.explore_again`, and learn with the twin's settings)."""
 
     def __init__(
         self,
         scenario: Scenario,
         seed: int,
-        policy: str = "d3qn",
+        policy: str = DEFAULT_POLICY,
         learning: bool = True,
         initial: Snapshot | None = None,
         mobility: Mobility | None = None,
-        agent_temperature_decay: float | None = None,
-        reset_temperature: bool = False,
+        in_twin: bool = False,
     ):
         self.sc = scenario
         self.seed = seed
@@ -84,10 +84,8 @@ class Engine:
         self.keep_removed_agents = False
         self.preset: OfflineAgents | None = None  # the agents vehicles start from as they join (Offline)
         self._mentor_rng = np.random.default_rng(stream_seed(seed, STREAM_MENTOR))
-        self._reset_temperature = reset_temperature
-        self.host = AgentHost(scenario, policy, learning)
-        if agent_temperature_decay is not None:
-            self.host.policy.temperature_decay = agent_temperature_decay
+        self.in_twin = in_twin
+        self.host = AgentHost(scenario, policy, learning, in_twin=in_twin)
         self.world = World(scenario, seed, initial, mobility)
         self.world.on_join.append(self._agent_joins)
         self.world.on_leave.append(self._agent_leaves)
@@ -100,6 +98,14 @@ class Engine:
     @property
     def agents(self) -> Policy:
         return self.host.policy
+
+    @property
+    def policy_name(self) -> str:
+        return self.host.policy_name
+
+    @property
+    def policy_class(self) -> PolicyClass:
+        return self.host.policy_class
 
     @property
     def learning(self) -> bool:
@@ -156,8 +162,8 @@ class Engine:
                 and policy.learns):
             mentor = sorted(policy.slot_of)[int(self._mentor_rng.integers(len(policy)))]
             agent_state = policy.export_state(mentor)
-        if agent_state is not None and self._reset_temperature and state is not None:
-            agent_state = {**agent_state, "temperature": self.sc.agent.temperature_start}
+        if agent_state is not None and self.in_twin and state is not None:
+            agent_state = self.host.policy_class.explore_again(self.sc, agent_state)
         fleet = self.world.fleet
         k = fleet.ids.index(vid)
         self.host.add(vid, stream_seed(self.seed, STREAM_AGENT, number), float(fleet.rate[k]), float(fleet.load[k]),

@@ -17,6 +17,7 @@ import dataclasses
 import multiprocessing as mp
 import os
 import socket
+import traceback
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -53,10 +54,23 @@ class Run:
         return self.request.spec.name, self.request.seed
 
 
+@dataclass(frozen=True)
+class RunFailure:
+    """Why a run did not finish: its error in a line, and the traceback where it raised (run.json keeps both)."""
+
+    error: str
+    traceback: str = ""
+
+    @classmethod
+    def of(cls, exc: BaseException) -> RunFailure:
+        # a worker's exception carries the worker's own traceback as its cause (concurrent.futures)
+        return cls(f"{type(exc).__name__}: {exc}", "".join(traceback.format_exception(exc)))
+
+
 @dataclass
 class Outcome:
     results: dict[RunKey, MethodResult] = field(default_factory=dict)
-    failures: dict[RunKey, str] = field(default_factory=dict)  # the error of each run that did not finish
+    failures: dict[RunKey, RunFailure] = field(default_factory=dict)  # each run that did not finish
 
 
 def run_one(engine: RunEngine, req: RunRequest, queue) -> MethodResult:
@@ -86,11 +100,11 @@ def run_local(engine: RunEngine, runs: list[Run], queue, jobs: int) -> Outcome:
                 try:
                     outcome.results[run.key] = fut.result()
                 except Exception as exc:
-                    outcome.failures[run.key] = f"{type(exc).__name__}: {exc}"
+                    outcome.failures[run.key] = RunFailure.of(exc)
                 for dependent in [w for w in waiting if w.after == run.key]:
                     waiting.remove(dependent)
                     if run.key in outcome.failures:
-                        outcome.failures[dependent.key] = f"its source run {run.key} failed"
+                        outcome.failures[dependent.key] = RunFailure(f"its source run {run.key} failed")
                     else:
                         running[pool.submit(run_one, engine, dependent.request, queue)] = dependent
     return outcome
@@ -173,7 +187,7 @@ def run_ray(engine: RunEngine, runs: list[Run], queue, on_checkpoint: Callable[[
         try:
             result, checkpoint = ray.get(ready[0])
         except ray.exceptions.RayError as exc:
-            outcome.failures[run.key] = _ray_error(exc)
+            outcome.failures[run.key] = RunFailure(_ray_error(exc), str(exc))
             continue
         outcome.results[run.key] = result
         if checkpoint is not None:

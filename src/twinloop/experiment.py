@@ -23,6 +23,7 @@ from twinloop.executors import (
     EXECUTORS,
     ExecutorError,
     Run,
+    RunFailure,
     connect_ray,
     disconnect_ray,
     ray_queue,
@@ -35,6 +36,7 @@ from twinloop.manifest import RunEntry, manifest, method_entry
 from twinloop.methods import MethodSpec, parse_methods
 from twinloop.offline import online_checkpoint, source_seed
 from twinloop.plugins import RunEngine, RunRequest
+from twinloop.policies import DEFAULT_POLICY
 from twinloop.progress import Display, progress_display
 from twinloop.records import RunRecords
 from twinloop.scenario import Scenario, load_scenario, with_overrides
@@ -63,6 +65,7 @@ def run_experiment(
     overrides: dict[str, object] | None = None,
     executor: str = "local",
     ray_address: str | None = None,
+    policy: str = DEFAULT_POLICY,
 ) -> dict:
     """Run the grid and write its outputs; a run that fails is reported in run.json (`failed_runs`) while the
     others finish (the tables then hold the runs that did)."""
@@ -73,8 +76,8 @@ def run_experiment(
     if overrides:  # every run (and every process of a services run) loads the same file
         base = with_overrides(base, overrides)
     sc = base.scaled(time_scale)
-    specs = parse_methods(methods)
-    online = parse_methods("online")[0]
+    specs = parse_methods(methods, policy)  # an unknown method or policy fails before anything is written
+    online = parse_methods("online", policy)[0]
     if any(s.offline for s in specs) and not any(s.name == "online" for s in specs):
         specs = [online, *specs]  # offline deploys the converged Online weights
     seed_list = list(range(first_seed, first_seed + seeds))
@@ -144,12 +147,13 @@ def run_experiment(
 def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: list[int],
                   results: dict[tuple[str, int], MethodResult], out_dir: Path, time_scale: float,
                   wall_s: float, engine: str = "inprocess", overrides: dict | None = None, executor: str = "local",
-                  failures: dict[tuple[str, int], str] | None = None) -> dict:
+                  failures: dict[tuple[str, int], RunFailure] | None = None) -> dict:
     runs = [RunRecords(spec.name, seed, results[(spec.name, seed)].records, results[(spec.name, seed)].events)
             for spec in specs for seed in seeds if (spec.name, seed) in results]
     meta = manifest(
         scenario=base.name, engine=engine, executor=executor,
-        failed_runs=[{"method": m, "seed": s, "error": e} for (m, s), e in sorted((failures or {}).items())],
+        failed_runs=[{"method": m, "seed": s, "error": f.error, "traceback": f.traceback}
+                     for (m, s), f in sorted((failures or {}).items())],
         time_scale=time_scale, overrides=overrides or {}, resolved_scenario=json.loads(sc.model_dump_json()),
         methods=[method_entry(s) for s in specs],
         seeds=seeds,

@@ -18,14 +18,20 @@ from typing import NamedTuple
 import numpy as np
 
 from twinloop import physics
-from twinloop.agent import AgentState, Policy, Stream, build_states, make_policy, next_observations
 from twinloop.errors import InputError
+from twinloop.observation import next_observations, observe
+from twinloop.policies import AgentState, Policy, load_policy
 from twinloop.scenario import Scenario
 from twinloop.tick import Decisions
+from twinloop.world import Stream
 
 
 class HostInputError(InputError):
     """A request the host refuses as malformed; nothing changed."""
+
+
+class PolicyActionError(RuntimeError):
+    """The policy answered something other than one valid action per task: a bug in the policy, not the input."""
 
 
 @dataclass
@@ -65,10 +71,11 @@ class Pending(NamedTuple):
 class AgentHost:
     """Vehicles with their agents; `decide` and `outcome` are the two halves of the agent side of a tick."""
 
-    def __init__(self, sc: Scenario, policy: str, learning: bool, capacity: int = 0):
+    def __init__(self, sc: Scenario, policy: str, learning: bool, capacity: int = 0, in_twin: bool = False):
         self.sc = sc
+        self.policy_name, self.policy_class = policy, load_policy(policy)
         # room for every vehicle it may hold: the host's capacity, or the scenario's largest fleet
-        self.policy: Policy = make_policy(sc, policy, capacity or sc.peak_vehicles)
+        self.policy: Policy = self.policy_class.build(sc, capacity or sc.peak_vehicles, in_twin)
         self.learning = learning and self.policy.learns
         self.capacity = capacity  # most vehicles held (0: no limit)
         self.queues: dict[str, LocalQueue] = {}
@@ -157,11 +164,11 @@ class AgentHost:
         self.pending = {task: p for task, p in self.pending.items() if p.tick >= tick}
         for q in queues:
             q.drain_to(tick, self.sc.step_s)
-        states = build_states(self.sc.agent, np.array([q.rate for q in queues]), np.array([q.load for q in queues]),
-                              data, demand, server_load, server_rate, uplink)
+        obs = observe(self.sc.agent, np.array([q.rate for q in queues]), np.array([q.load for q in queues]), data,
+                      demand, server_load, server_rate, uplink, None if temperature is None else np.full(n, temperature))
         slots = np.array([self.policy.slot(v) for v in vids], dtype=np.int64)
-        temps = None if temperature is None else np.full(n, temperature)
-        actions = self.policy.act(slots, states, temps)
+        actions = self.checked_actions(self.policy.act(slots, obs), n)
+        states = obs.states
         next_states = next_observations(self.sc.agent, states, actions, demand)
         local = np.full(n, np.nan)
         for i, q in enumerate(queues):
@@ -174,6 +181,14 @@ class AgentHost:
             self.decided_tick, self.decided = tick, {}
         self.decided.update({int(task): (int(a), float(c)) for task, a, c in zip(task_ids, actions, local, strict=True)})
         return Decisions(actions, local)
+
+    def checked_actions(self, actions: np.ndarray, n: int) -> np.ndarray:
+        """The policy's answer as int64 actions, or PolicyActionError (before anything is queued)."""
+        actions, top = np.asarray(actions), self.sc.n_actions - 1
+        if actions.shape != (n,) or actions.dtype.kind not in "iu" or (n and not 0 <= actions.min() <= actions.max() <= top):
+            raise PolicyActionError(f"policy {self.policy_class.__name__} answered {actions!r} for {n} tasks: "
+                                    f"one integer action in 0..{top} each")
+        return actions.astype(np.int64, copy=False)
 
     def check_outcomes(self, task_ids: list[int], actions: list[int]) -> None:
         """Before anything is stored: a task at most once, each with the action it was decided with."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 from twinloop.checkpoint import save_agents
@@ -13,7 +14,7 @@ from twinloop.methods import MethodSpec
 from twinloop.offline import OfflineAgents, online_checkpoint
 from twinloop.protocol import TwinEvent, TwinProtocol
 from twinloop.scenario import Scenario, ScenarioError
-from twinloop.schedule import TwinJobSlot, sync_content, sync_parts
+from twinloop.schedule import TwinJobSlot
 from twinloop.twin import TwinWorker
 
 
@@ -30,7 +31,7 @@ class InProcessTwin:
 
     def trigger(self, job: TwinJobSlot, reason: str) -> int:
         snap = self.engine.snapshot()
-        self.twin.submit(self.engine.sc, snap, job.seed, job.plan.multi, job.plan.t_dt_s)
+        self.twin.submit(self.engine.sc, snap, job.seed, job.plan.multi, job.plan.t_dt_s, self.engine.policy_name)
         return len(snap.vehicles)
 
     def sync(self, job: TwinJobSlot) -> int:
@@ -38,8 +39,7 @@ class InProcessTwin:
         e = self.engine
         synced = [vid for vid in result.agents if vid in e.agents]
         for vid in synced:  # each agent applies its state whole or not at all (validated first)
-            carried = sync_content(result.agents[vid], e.sc.twin.sync_carries)
-            e.agents.import_state(vid, carried, sync_parts(carried))
+            e.agents.apply_sync(vid, e.policy_class.sync_content(result.agents[vid], e.sc.twin.sync_carries))
         self.twin_jobs.append(TwinJobRecord(job_id=job.job_id, trigger=job.index, sim_s=result.sim_s,
                                             wall_s=result.wall_s, scenarios=[s.__dict__ for s in result.scenarios]))
         return len(synced)
@@ -87,7 +87,8 @@ def run_method(
     if spec.offline:
         if checkpoint_dir is None:
             raise ScenarioError("offline needs the checkpoint of an online run (checkpoint_dir)")
-        engine.preset = OfflineAgents.load(checkpoint_dir, seed, spec.offline == "reference", sc.agent.temperature_start)
+        engine.preset = OfflineAgents.load(checkpoint_dir, seed, spec.offline == "reference",
+                                           partial(engine.policy_class.explore_again, sc))
         if spec.offline == "paired":
             engine.temperature_override = sc.agent.temperature_min  # frozen: exploit the converged policy
     if spec.name == "online":

@@ -1,7 +1,11 @@
-"""The methods of Table I: their names and what each means (torch-free: the orchestrator reads them too).
+"""The methods of Table I and the baselines: their names and what each means (torch-free: the orchestrator reads
+them too).
 
 Names: random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>],
-dt-detect[-<T>] (T = T_DT in simulated seconds, default the scenario's). `all` is the ten rows of Table I.
+dt-detect[-<T>] (T = T_DT in simulated seconds, default the scenario's), and the baselines greedy-oracle,
+least-loaded, nearest-rsu, local-only (twinloop.baselines). `all` is the ten rows of Table I, `baselines` the four
+rows that bound them. Every learning row learns with the policy `--policy` names (default d3qn); a baseline is a
+policy of its own.
 """
 
 from __future__ import annotations
@@ -9,16 +13,19 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from twinloop.policies import DEFAULT_POLICY, check_policy_name, load_policy
 from twinloop.scenario import ScenarioError
 
 TABLE_I = ["random", "online", "offline", "exploit-250", "exploit-500", "dt-k1", "dt-k2", "dt-k4",
            "dt-multi-k1", "dt-multi-k2"]  # fmt: skip
+BASELINES = {"greedy-oracle": "Greedy oracle", "least-loaded": "Least loaded", "nearest-rsu": "Nearest RSU",
+             "local-only": "Local only"}  # name (= its registered policy) -> row label
 
 
 @dataclass(frozen=True)
 class MethodSpec:
     name: str
-    policy: str = "d3qn"
+    policy: str = DEFAULT_POLICY
     learning: bool = True
     k: int | None = None  # twin triggers per phase; None = no twin
     t_dt_s: float | None = None  # None: the scenario's T_DT
@@ -29,10 +36,16 @@ class MethodSpec:
 
     @property
     def label(self) -> str:
-        """The row name used in Table I."""
-        t = f"T_DT={self.t_dt_s:g}" if self.t_dt_s is not None else "T_DT=500"
+        """The row name used in Table I; a learning row of another policy than d3qn names it."""
         if self.policy == "random":
             return "Random"
+        if self.name in BASELINES:
+            return BASELINES[self.name]
+        return self._row if self.policy == DEFAULT_POLICY else f"{self._row} [{self.policy}]"
+
+    @property
+    def _row(self) -> str:
+        t = f"T_DT={self.t_dt_s:g}" if self.t_dt_s is not None else "T_DT=500"
         if self.offline:
             return "Offline" if self.offline == "paired" else "Offline (reference)"
         if self.exploit:
@@ -44,10 +57,20 @@ class MethodSpec:
         return f"DT {'multi ' if self.multi else ''}k={self.k} ({t})"
 
 
-def parse_method(name: str) -> MethodSpec:
+def parse_method(name: str, policy: str = DEFAULT_POLICY) -> MethodSpec:
+    """What method `name` means, its learning rows learning with `policy` (a registered policy that learns)."""
     name = name.strip().lower()
-    if name == "random":
-        return MethodSpec(name, policy="random", learning=False)
+    if name == "random" or name in BASELINES:
+        return MethodSpec(name, policy=name, learning=False)
+    spec = _learning_row(name)
+    check_policy_name(policy)
+    if not load_policy(policy).learns:
+        raise ScenarioError(f"--policy {policy!r} does not learn: name it as a method instead (learning rows need "
+                            "a policy that learns)")
+    return MethodSpec(**{**spec.__dict__, "policy": policy})
+
+
+def _learning_row(name: str) -> MethodSpec:
     if name == "online":
         return MethodSpec(name)
     if name in ("offline", "offline-reference"):
@@ -60,13 +83,16 @@ def parse_method(name: str) -> MethodSpec:
         return MethodSpec(name, k=int(m[2]), t_dt_s=float(m[3]) if m[3] else None, multi=bool(m[1]))
     raise ScenarioError(
         f"unknown method {name!r}: use random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], "
-        "dt-multi-k<k>[-<T>], dt-detect[-<T>] or all"
+        f"dt-multi-k<k>[-<T>], dt-detect[-<T>], {', '.join(BASELINES)}, all or baselines"
     )
 
 
-def parse_methods(text: str) -> list[MethodSpec]:
-    names = [m for n in text.split(",") if n.strip() for m in (TABLE_I if n.strip().lower() == "all" else [n])]
-    specs = [parse_method(n) for n in names]
+GROUPS = {"all": TABLE_I, "baselines": list(BASELINES)}
+
+
+def parse_methods(text: str, policy: str = DEFAULT_POLICY) -> list[MethodSpec]:
+    names = [m for n in text.split(",") if n.strip() for m in GROUPS.get(n.strip().lower(), [n])]
+    specs = [parse_method(n, policy) for n in names]
     if len({s.name for s in specs}) != len(specs):
         raise ScenarioError("a method is listed twice")
     return specs

@@ -9,14 +9,15 @@ Two variants (docs/model.md, "Offline"):
 
 * `offline`: every agent acts at tau_min (the experiment's temperature override) and never learns;
 * `offline-reference`: as the reference code behaved (../shared/reference/MODEL.md 5.8): its temperature is not
-  part of what it loads, so every agent is back at tau_start, and with no gradient step it stays there; a
-  vehicle id the checkpoint does not hold gets a clone of a randomly chosen agent of it.
+  part of what it loads, so every agent is back at tau_start (its policy's `explore_again`), and with no gradient
+  step it stays there; a vehicle id the checkpoint does not hold gets a clone of a randomly chosen agent of it.
 
 Torch-free, so that the PT (which presets agents for the services engine) uses this same rule.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,12 +44,12 @@ class OfflineAgents:
     agents: dict[str, dict]  # vid -> agent state, from the source seed's checkpoint
     seed: int  # the Offline run's own seed: it draws the reference variant's clones
     reference: bool
-    temperature_start: float
+    explore_again: Callable[[dict], dict]  # the reference variant's loaded state (PolicyClass.explore_again)
 
     @classmethod
-    def load(cls, folder: Path, seed: int, reference: bool, temperature_start: float) -> OfflineAgents:
+    def load(cls, folder: Path, seed: int, reference: bool, explore_again: Callable[[dict], dict]) -> OfflineAgents:
         agents, _ = load_agents(online_checkpoint(folder, source_seed(seed)))
-        return cls(agents, seed, reference, temperature_start)
+        return cls(agents, seed, reference, explore_again)
 
     def state_for(self, vid: str, number: int) -> dict | None:
         """The state vehicle `vid` (arrival number `number`) starts from; None: a fresh agent."""
@@ -59,4 +60,4 @@ class OfflineAgents:
             ids = sorted(self.agents)
             state = self.agents[ids[int(np.random.default_rng(stream_seed(self.seed, STREAM_MENTOR, number))
                                         .integers(len(ids)))]]
-        return None if state is None else {**state, "temperature": self.temperature_start}
+        return None if state is None else self.explore_again(state)

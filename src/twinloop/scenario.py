@@ -240,6 +240,9 @@ class Scenario(_Strict):
     detector: DetectorConfig = DetectorConfig()
     outages: OutageConfig | None = None
     random_policy: RandomPolicyConfig = RandomPolicyConfig()
+    policies: dict[str, dict[str, bool | int | float | str]] = Field(
+        default_factory=dict, description="a plug-in policy's hyper-parameters by its registered name; the policy "
+        "validates its own (twinloop.policies.policy_params)")
 
     @model_validator(mode="after")
     def _check(self) -> Scenario:

@@ -1,5 +1,5 @@
 """The twin's schedule, written once for both engines: when it triggers, when a trigger is skipped, when
-its weights land, which seed it trains with and what a sync carries.
+its weights land and which seed it trains with (what a sync carries is its policy's: twinloop.policies).
 
 The twin protocol (`twinloop.protocol`), which both engines drive, keeps one `TwinSchedule` per run:
 a trigger while the twin is still busy with an earlier job is skipped (as in the reference); a job's sync
@@ -13,10 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from twinloop.scenario import Scenario
-from twinloop.world import STREAM_TWIN, AgentState, stream_seed
-
-OPTIMIZER_KEYS = ("adam_m", "adam_v", "adam_step")
-REPLAY_KEYS = ("replay", "replay_ptr")
+from twinloop.world import STREAM_TWIN, stream_seed
 
 
 @dataclass(frozen=True)
@@ -111,16 +108,3 @@ class TwinSchedule:
 def twin_seed(run_seed: int, trigger_index: int) -> int:
     """The seed of the run's n-th accepted twin job (each what-if scenario derives its own from it)."""
     return stream_seed(run_seed, STREAM_TWIN, 1000 + trigger_index)
-
-
-def sync_content(state: AgentState, carries: str) -> AgentState:
-    """What a sync carries of a trained agent: "weights" (online, target, update count) or "full" (plus the
-    optimiser moments and the replay buffer). A sync never applies the temperature: each agent keeps its own."""
-    if carries == "full":
-        return state
-    return {k: v for k, v in state.items() if k not in OPTIMIZER_KEYS + REPLAY_KEYS}
-
-
-def sync_parts(state: AgentState) -> set[str]:
-    """The parts a received sync applies: weights always, optimiser and replay when it carries them."""
-    return {"weights"} | ({"optimizer"} if "adam_m" in state else set()) | ({"replay"} if "replay" in state else set())

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twinloop.agent import AgentState
 from twinloop.engine import STREAM_TWIN, Engine, Snapshot, stream_seed
+from twinloop.policies import DEFAULT_POLICY, AgentState
 from twinloop.scenario import Scenario, TwinScenario
 
 
@@ -75,9 +75,10 @@ def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str,
 
 
 def train_in_twin(
-    base: Scenario, snap: Snapshot, seed: int, multi: bool, t_dt_s: float, progress=None
+    base: Scenario, snap: Snapshot, seed: int, multi: bool, t_dt_s: float, progress=None, policy: str = DEFAULT_POLICY
 ) -> TwinResult:
-    """Run T_DT simulated seconds per what-if scenario from Phi; return every agent's trained state."""
+    """Run T_DT simulated seconds per what-if scenario from Phi with the physical agents' policy; return every
+    agent's trained state."""
     tw = base.twin
     plan = tw.multi_scenarios if multi else [TwinScenario(name="baseline")]
     agents = dict(snap.agents)
@@ -88,8 +89,7 @@ def train_in_twin(
         world = twin_world(base, snap, t_dt_s, factors)
         start = Snapshot(**{**snap.__dict__, "agents": agents})
         wall = time.perf_counter()
-        engine = Engine(world, stream_seed(seed, STREAM_TWIN, i, 1), initial=start,
-                        agent_temperature_decay=tw.temperature_decay, reset_temperature=True)
+        engine = Engine(world, stream_seed(seed, STREAM_TWIN, i, 1), policy, initial=start, in_twin=True)
         engine.keep_removed_agents = True
         try:
             engine.run_until(t_dt_s, progress)
@@ -132,10 +132,10 @@ class TwinWorker:
         child.close()
         self.busy = False
 
-    def submit(self, base: Scenario, snap: Snapshot, seed: int, multi: bool, t_dt_s: float) -> None:
+    def submit(self, base: Scenario, snap: Snapshot, seed: int, multi: bool, t_dt_s: float, policy: str) -> None:
         if self.busy:
             raise RuntimeError("the twin is still training")
-        self._conn.send((base, snap, seed, multi, t_dt_s))
+        self._conn.send((base, snap, seed, multi, t_dt_s, None, policy))
         self.busy = True
 
     def result(self) -> TwinResult:

@@ -16,7 +16,7 @@ from twinloop.errors import InputError
 from twinloop.mobility import Mobility, make_mobility
 from twinloop.scenario import Scenario
 
-AgentState = dict  # see twinloop.agent (kept here so this module does not import torch)
+AgentState = dict  # one agent's state, as its policy exports it: str keys -> arrays, numbers, strs or such dicts
 
 # keys of the independent random streams derived from one run seed
 STREAM_SUMO, STREAM_VEHICLE, STREAM_AGENT, STREAM_TWIN, STREAM_MENTOR, STREAM_OUTAGE = 1, 2, 3, 4, 5, 6

@@ -9,19 +9,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from twinloop.agent import (
-    AgentPool,
-    AgentStateError,
-    Layout,
-    RandomPolicy,
-    boltzmann_probabilities,
-    build_states,
-    export_stream,
-    forward,
-    server_load_feature,
-    stream_from,
-)
+from twinloop.agent import AgentPool, Layout, boltzmann_probabilities, forward
+from twinloop.observation import Observations, build_states, server_load_feature
+from twinloop.policies import AgentStateError, generator_of
 from twinloop.scenario import AgentConfig
+from twinloop.world import export_stream
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 
@@ -189,6 +181,21 @@ def test_export_replay_chronological_after_wrap() -> None:
     other.store(oslot, np.zeros(S_DIM, np.float32), 0, 100.0, np.zeros(S_DIM, np.float32))
     r = other.export_state("w")["replay"]["r"]
     np.testing.assert_array_equal(r, np.r_[np.arange(8, 27), 100.0].astype(np.float32))
+
+
+def test_a_sync_applies_what_it_carries_and_never_the_temperature() -> None:
+    src, _ = trained_pool(seed=2, steps=5)
+    state = src.export_state("v0")
+    weights_only = {k: v for k, v in state.items() if k not in ("adam_m", "adam_v", "adam_step", "replay", "replay_ptr")}
+    dst = AgentPool(src.cfg, S_DIM, N_ACT)
+    dst.add("w", 7)
+    before = dst.export_state("w")
+    dst.apply_sync("w", weights_only)
+    after = dst.export_state("w")
+    np.testing.assert_array_equal(after["online"], state["online"])
+    assert after["adam_step"] == 0 and len(after["replay"]["a"]) == 0 and after["temperature"] == before["temperature"]
+    dst.apply_sync("w", state)
+    full_state_equal(dst.export_state("w"), {**state, "temperature": before["temperature"]})
 
 
 def test_import_parts_only() -> None:
@@ -385,14 +392,14 @@ def test_low_temperature_acts_greedily() -> None:
     for _ in range(10):
         states = rng.random((4, S_DIM)).astype(np.float32)
         greedy = pool.q_values(slots, states).argmax(axis=1)
-        np.testing.assert_array_equal(pool.act(slots, states, np.full(4, 1e-6)), greedy)
+        np.testing.assert_array_equal(pool.act(slots, Observations(states, np.full(4, 1e-6))), greedy)
 
 
 def test_high_temperature_explores() -> None:
     pool = AgentPool(small_cfg(), S_DIM, N_ACT)
     slot = pool.add("v", 0)
     state = np.random.default_rng(0).random((1, S_DIM)).astype(np.float32)
-    actions = [int(pool.act(np.array([slot]), state, np.array([1e4]))[0]) for _ in range(300)]
+    actions = [int(pool.act(np.array([slot]), Observations(state, np.array([1e4])))[0]) for _ in range(300)]
     counts = np.bincount(actions, minlength=N_ACT)
     assert counts.min() > 60  # ~uniform over 3 actions
 
@@ -402,11 +409,11 @@ def test_act_deterministic_for_seed() -> None:
         pool = AgentPool(small_cfg(), S_DIM, N_ACT)
         slot = pool.add("v", seed)
         states = np.random.default_rng(7).random((50, S_DIM)).astype(np.float32)
-        return [int(pool.act(np.array([slot]), states[i : i + 1], np.array([1.0]))[0]) for i in range(50)]
+        return [int(pool.act(np.array([slot]), Observations(states[i : i + 1], np.array([1.0])))[0]) for i in range(50)]
 
     assert run(5) == run(5)
     assert run(5) != run(6)
-    assert len(AgentPool(small_cfg(), S_DIM, N_ACT).act(np.zeros(0, np.int64), np.zeros((0, S_DIM)))) == 0
+    assert len(AgentPool(small_cfg(), S_DIM, N_ACT).act(np.zeros(0, np.int64), Observations(np.zeros((0, S_DIM))))) == 0
 
 
 # ---- (g) the fused Adam step against torch.optim.Adam ---------------------------------------------------
@@ -507,19 +514,6 @@ def test_build_states_layout_and_order() -> None:
     assert server_load_feature(cfg2) == 1
 
 
-def test_random_policy() -> None:
-    pol = RandomPolicy(0.25, 17)
-    slot = pol.add("v", 1)
-    acts = pol.act(np.full(4000, slot), np.zeros((4000, 1)))
-    assert acts.min() >= 0 and acts.max() <= 16
-    assert abs((acts == 0).mean() - 0.25) < 0.03
-    assert len(np.unique(acts[acts > 0])) == 16
-    other = RandomPolicy(0.25, 17)
-    np.testing.assert_array_equal(other.act(np.full(4000, other.add("v", 1)), np.zeros((4000, 1))), acts)
-    pol.remove("v")
-    assert "v" not in pol and pol.add("w", 2) == slot
-
-
 @pytest.mark.parametrize("replay_a", [5, None])
 def test_malformed_replay_raises_agent_state_error(replay_a) -> None:
     pool, _ = trained_pool(seed=0, steps=0)
@@ -535,7 +529,7 @@ def _live(pool: AgentPool, vid: str, rng: np.random.Generator, steps: int) -> li
     slot, actions = pool.slot(vid), []
     for _ in range(steps):
         s, _, r = bandit(rng, 1)
-        a = int(pool.act(np.array([slot]), s)[0])
+        a = int(pool.act(np.array([slot]), Observations(s))[0])
         pool.store(slot, s[0], a, float(r[0]), s[0])
         pool.learn(np.array([slot]))
         actions.append(a)
@@ -583,7 +577,7 @@ def test_stream_round_trip_and_rejects() -> None:
     rng.integers(10, size=5, dtype=np.uint32)  # leaves a buffered half word (has_uint32)
     words = export_stream(rng)
     assert len(words) == 6 and all(0 <= w < 2**64 for w in words)
-    copy_ = stream_from(words)
+    copy_ = generator_of(words)
     np.testing.assert_array_equal(copy_.random(10), rng.random(10))
     good = export_stream(rng)
     bad = [good[:5], [*good[:3], good[3] - 1, *good[4:]], [*good[:4], 2, good[5]], [-1, *good[1:]],
@@ -591,7 +585,7 @@ def test_stream_round_trip_and_rejects() -> None:
     pool = AgentPool(small_cfg(), S_DIM, N_ACT)
     for words in bad:
         with pytest.raises(AgentStateError):
-            stream_from(words)  # type: ignore[arg-type]
+            generator_of(words)  # type: ignore[arg-type]
         with pytest.raises(AgentStateError):
             pool.add("v", 1, None, words)  # type: ignore[arg-type]
         assert "v" not in pool and len(pool) == 0
@@ -605,11 +599,3 @@ def test_replay_ptr_that_does_not_fit_is_rejected(ptr) -> None:
     state = {**pool.export_state("v"), "replay_ptr": ptr}
     with pytest.raises(AgentStateError, match="replay_ptr"):
         pool.validate_state(state)
-
-
-def test_random_policy_moves_with_its_stream() -> None:
-    src, dst = RandomPolicy(0.25, 17), RandomPolicy(0.25, 17)
-    slot = src.add("v", 7)
-    src.act(np.full(13, slot), np.zeros((13, 1)))
-    moved = dst.add("v", 0, None, src.export_stream("v"))
-    np.testing.assert_array_equal(dst.act(np.full(50, moved), np.zeros((50, 1))), src.act(np.full(50, slot), np.zeros((50, 1))))

@@ -224,7 +224,7 @@ def test_engine_from_snapshot(phase2_snapshot) -> None:
             np.testing.assert_array_equal(st["replay"]["r"], snap.agents[v.vid]["replay"]["r"])
     finally:
         e.close()
-    e2 = Engine(sc, 99, initial=snap, reset_temperature=True)
+    e2 = Engine(sc, 99, initial=snap, in_twin=True)
     try:
         assert all(e2.agents.temperature[e2.agents.slot(v.vid)] == sc.agent.temperature_start for v in snap.vehicles)
     finally:

@@ -84,7 +84,9 @@ def test_a_failed_run_is_retried_once_then_reported_while_the_others_finish(
     with_plugins(monkeypatch, plugins.ENGINES, failing="helpers:FAILING_ENGINE")
     meta = run_experiment("reference", "random", 3, tmp_path, time_scale=0.02, show_progress=False,
                           engine="failing", executor="ray", ray_address=ray_cluster)
-    assert meta["failed_runs"] == [{"method": "random", "seed": 2, "error": "RuntimeError: seed 2 cannot run here"}]
+    assert [(f["method"], f["seed"], f["error"]) for f in meta["failed_runs"]] == \
+        [("random", 2, "RuntimeError: seed 2 cannot run here")]
+    assert "in failing_run" in meta["failed_runs"][0]["traceback"]
     attempts = {seed: len((tmp_path / "failing" / f"attempts-s{seed}").read_text().splitlines()) for seed in (1, 2, 3)}
     assert attempts == {1: 1, 2: 2, 3: 1}  # the failed one ran twice
     assert [(r["method"], r["seed"]) for r in meta["runs"]] == [("random", 1), ("random", 3)]

@@ -162,3 +162,44 @@ def test_experiment_all_methods_end_to_end(tmp_path: Path) -> None:
     assert mean("dt-multi-k2", 3) < 0.5 * mean("online", 3)
     assert mean("random", 2) > mean("random", 0)  # the degraded servers show
     assert (tmp_path / "checkpoints" / "online-seed1.msgpack").exists()
+
+
+def test_an_unknown_or_non_learning_policy_fails_before_anything_is_written(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown policy 'nope'.*registered policies: d3qn"):
+        run_experiment("reference", "online", 1, tmp_path / "a", time_scale=0.02, show_progress=False, policy="nope")
+    with pytest.raises(ValueError, match="does not learn"):
+        run_experiment("reference", "online", 1, tmp_path / "b", time_scale=0.02, show_progress=False,
+                       policy="local-only")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+RAISING_POLICY = '''
+from twinloop.baselines import LocalOnly
+
+
+class Raising(LocalOnly):
+    learns = True
+
+    def act(self, slots, obs):
+        raise RuntimeError("this plug-in cannot decide")
+'''
+
+
+def test_a_plugin_that_raises_fails_its_run_with_the_traceback_and_the_other_runs_finish(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    site = tmp_path / "site"  # an installed distribution, as pip leaves one: its module and its entry point
+    (site / "raising_policy-0.dist-info").mkdir(parents=True)
+    (site / "raising_policy.py").write_text(RAISING_POLICY)
+    (site / "raising_policy-0.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: raising-policy\n"
+                                                                  "Version: 0\n")
+    (site / "raising_policy-0.dist-info" / "entry_points.txt").write_text(
+        "[twinloop.policies]\nraising = raising_policy:Raising\n")
+    monkeypatch.syspath_prepend(str(site))
+    monkeypatch.setenv("PYTHONPATH", str(site))  # the run's worker processes find it too
+    meta = run_experiment("reference", "online,local-only", 1, tmp_path / "out", time_scale=0.02,
+                          show_progress=False, policy="raising")
+    [failed] = meta["failed_runs"]
+    assert (failed["method"], failed["error"]) == ("online", "RuntimeError: this plug-in cannot decide")
+    assert "raising_policy.py" in failed["traceback"] and "in act" in failed["traceback"]
+    assert [r["method"] for r in meta["runs"]] == ["local-only"]
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["failed_runs"] == meta["failed_runs"]

@@ -10,6 +10,10 @@ from twinloop.checkpoint import save_agents
 from twinloop.offline import OfflineAgents, online_checkpoint, source_seed
 
 
+def _explore_again(state: dict) -> dict:
+    return {**state, "temperature": 1.0}
+
+
 def _agents() -> dict[str, dict]:
     return {vid: {"online": np.full(3, i, dtype=np.float32), "temperature": 0.1} for i, vid in
             enumerate(["veh0000", "veh0001", "veh0002"])}
@@ -19,30 +23,30 @@ def test_an_offline_run_never_deploys_its_own_seeds_agents(tmp_path: Path) -> No
     assert [source_seed(s) for s in (1, 2, 10)] == [2, 3, 11]
     save_agents(online_checkpoint(tmp_path, 2), _agents(), {"seed": 2})
     save_agents(online_checkpoint(tmp_path, 1), {}, {"seed": 1})
-    loaded = OfflineAgents.load(tmp_path, 1, reference=False, temperature_start=1.0)
+    loaded = OfflineAgents.load(tmp_path, 1, reference=False, explore_again=_explore_again)
     assert sorted(loaded.agents) == ["veh0000", "veh0001", "veh0002"]  # seed 2's, not seed 1's (empty)
 
 
 def test_paired_offline_deploys_each_vehicles_own_agent_unchanged() -> None:
     agents = _agents()
-    paired = OfflineAgents(agents, seed=1, reference=False, temperature_start=1.0)
+    paired = OfflineAgents(agents, seed=1, reference=False, explore_again=_explore_again)
     assert paired.state_for("veh0001", 1) is agents["veh0001"]
     assert paired.state_for("veh0007", 7) is None  # a vehicle the source run never had: a fresh agent
 
 
 def test_the_reference_variant_resets_the_temperature_and_clones_for_missing_ids() -> None:
     agents = _agents()
-    ref = OfflineAgents(agents, seed=1, reference=True, temperature_start=1.0)
+    ref = OfflineAgents(agents, seed=1, reference=True, explore_again=_explore_again)
     own = ref.state_for("veh0001", 1)
     assert own["temperature"] == 1.0 and own["online"] is agents["veh0001"]["online"]
     assert agents["veh0001"]["temperature"] == 0.1  # the checkpoint's state is not changed
     clones = [ref.state_for(f"veh{n:04d}", n) for n in range(3, 40)]
     sources = {int(c["online"][0]) for c in clones}
     assert sources == {0, 1, 2} and all(c["temperature"] == 1.0 for c in clones)  # random agents of the checkpoint
-    again = OfflineAgents(agents, seed=1, reference=True, temperature_start=1.0)
+    again = OfflineAgents(agents, seed=1, reference=True, explore_again=_explore_again)
     assert [int(again.state_for(f"veh{n:04d}", n)["online"][0]) for n in range(3, 40)] == \
         [int(c["online"][0]) for c in clones]  # drawn from the run's seeded stream
-    other_seed = OfflineAgents(agents, seed=2, reference=True, temperature_start=1.0)
+    other_seed = OfflineAgents(agents, seed=2, reference=True, explore_again=_explore_again)
     assert [int(other_seed.state_for(f"veh{n:04d}", n)["online"][0]) for n in range(3, 40)] != \
         [int(c["online"][0]) for c in clones]
-    assert OfflineAgents({}, seed=1, reference=True, temperature_start=1.0).state_for("veh0000", 0) is None
+    assert OfflineAgents({}, seed=1, reference=True, explore_again=_explore_again).state_for("veh0000", 0) is None

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import numpy as np
 from helpers import grid_scenario
 
 from twinloop.scenario import load_scenario, with_overrides
-from twinloop.schedule import TwinSchedule, sync_content, sync_parts, twin_seed
+from twinloop.schedule import TwinSchedule, twin_seed
 
 
 def test_triggers_come_due_once_at_the_scenarios_times() -> None:
@@ -44,15 +43,6 @@ def test_multi_scenario_jobs_take_longer_and_t_dt_defaults_to_the_scenarios() ->
 def test_twin_seeds_differ_per_trigger_and_run() -> None:
     assert len({twin_seed(1, 0), twin_seed(1, 1), twin_seed(2, 0)}) == 3
     assert twin_seed(1, 0) == twin_seed(1, 0)
-
-
-def test_sync_content_weights_or_full() -> None:
-    state = {"arch": "x", "online": np.zeros(2), "target": np.zeros(2), "adam_m": np.zeros(2), "adam_v": np.zeros(2),
-             "adam_step": 3, "replay": {}, "replay_ptr": 0, "temperature": 0.5, "updates": 4}
-    weights = sync_content(state, "weights")
-    assert set(weights) == {"arch", "online", "target", "temperature", "updates"}
-    assert sync_parts(weights) == {"weights"}
-    assert sync_content(state, "full") is state and sync_parts(state) == {"weights", "optimizer", "replay"}
 
 
 def test_a_paused_physical_side_syncs_at_the_triggers_own_time() -> None:

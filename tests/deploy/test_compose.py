@@ -98,7 +98,7 @@ class Deployment:
         try:
             out = {}
             for blob in svc.request(svc.keys.agent_state_all, None, None, timeout=30):
-                vid, version, state = decode_agent_blob(blob, self.layout)
+                vid, version, state = decode_agent_blob(blob, self.layout.signature)
                 out[vid] = (version, len(state["replay"]["a"]))
             return out
         finally:

@@ -88,5 +88,8 @@ def test_the_core_images_services_start_without_torch() -> None:
                      if svc["image"].startswith("twinloop/core:") and svc["command"][0].startswith("services."))
     assert {"services.pt_simulator", "services.rsu_server", "services.orchestrator"} <= set(modules)
     code = "import sys; sys.modules['torch'] = None\n" + "".join(f"import {m}.service\n" for m in modules)
+    # ... and the PT checks every policy's states: each registered class answers without torch
+    code += ("from twinloop.policies import load_policy, policy_names\nfrom twinloop.scenario import load_scenario\n"
+             "sc = load_scenario('reference')\nprint([load_policy(n).signature(sc) for n in policy_names()])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]

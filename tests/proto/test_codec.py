@@ -45,6 +45,7 @@ from proto.messages import (
     VehicleState,
 )
 from twinloop.agent import AgentPool, Layout
+from twinloop.policies import AgentStateError
 from twinloop.scenario import AgentConfig
 
 torch.set_num_threads(1)
@@ -190,31 +191,65 @@ def _assert_states_equal(a: dict, b: dict) -> None:
 def test_agent_blob_round_trip_is_exact(pool: AgentPool, layout: Layout) -> None:
     state = pool.export_state("v1")
     assert state["updates"] == 1 and state["adam_step"] == 1 and len(state["replay"]["a"]) == 37
-    blob = encode_agent_blob("v1", 7, state, layout)
-    agent, version, got = decode_agent_blob(blob, layout)
+    blob = encode_agent_blob("v1", 7, state)
+    agent, version, got = decode_agent_blob(blob, layout.signature)
     assert (agent, version) == ("v1", 7)
     _assert_states_equal(state, got)
     pool.validate_state(got)  # the decoded state is importable as it stands
 
 
-def test_agent_blob_tensor_naming(pool: AgentPool, layout: Layout) -> None:
-    body = _unpack(encode_agent_blob("v1", 0, pool.export_state("v1"), layout))["body"]
+def test_agent_blob_names_each_part_of_the_state_by_its_path(pool: AgentPool, layout: Layout) -> None:
+    body = _unpack(encode_agent_blob("v1", 0, pool.export_state("v1")))["body"]
     assert set(body) == {"agent", "version", "arch", "tensors", "scalars", "checksum"}
     assert body["arch"] == layout.signature == "d3qn-silu-ln:52-256-64-17"
-    names = set(body["tensors"])
-    for part in ("online", "target", "adam_m", "adam_v"):
-        assert {f"{part}/{n}" for n in layout.shapes} <= names
-    assert {"replay/s", "replay/a", "replay/r", "replay/s2"} <= names
-    assert len(names) == 4 * len(layout.shapes) + 4
-    assert body["tensors"]["online/trunk1.w"]["shape"] == [52, 256]
-    assert body["tensors"]["online/trunk1.w"]["dtype"] == "<f4"
+    assert set(body["tensors"]) == {"online", "target", "adam_m", "adam_v", "replay/s", "replay/a", "replay/r",
+                                    "replay/s2"}
+    assert body["tensors"]["online"]["shape"] == [layout.size] and body["tensors"]["online"]["dtype"] == "<f4"
+    assert body["tensors"]["replay/s"]["shape"] == [37, S_DIM]
     assert set(body["scalars"]) == {"temperature", "updates", "adam_step", "replay_ptr"}
     assert len(body["checksum"]) == 16  # BLAKE2b-128
 
 
+def test_any_policys_state_round_trips_through_the_blob() -> None:
+    state = {"arch": "linear-q:4-3", "w": np.arange(12, dtype=np.float64).reshape(4, 3), "steps": 5, "lr": 0.5,
+             "opt": {"m": np.zeros(3, np.float32), "kind": "sgd", "inner": {"n": np.ones(2, np.int32)}}}
+    agent, version, got = decode_agent_blob(encode_agent_blob("v9", 2, state), "linear-q:4-3")
+    assert (agent, version) == ("v9", 2)
+    np.testing.assert_array_equal(got["w"], state["w"])
+    assert got["w"].dtype == np.float64 and got["steps"] == 5 and got["lr"] == 0.5
+    assert got["opt"]["kind"] == "sgd" and got["opt"]["inner"]["n"].dtype == np.int32
+
+
+@pytest.mark.parametrize("state, match", [
+    ({"arch": "x", "a/b": np.zeros(1)}, "is not a name"),
+    ({"arch": "x", "a": object()}, "not an array, number or string"),
+    ({"arch": "x", "a": [1, 2]}, "not an array, number or string"),
+])
+def test_a_state_the_blob_cannot_name_is_refused_when_encoded(state: dict, match: str) -> None:
+    with pytest.raises(ProtoError, match=match):
+        encode_agent_blob("v1", 0, state)
+
+
+@pytest.mark.parametrize("mutate, match", [
+    (lambda b: b["scalars"].update({"a/b/c/d/e": 1}), "at most 4 names"),
+    (lambda b: b["scalars"].update({"online": 1}), "both a tensor and a scalar"),
+    (lambda b: b["scalars"].update({"online/x": 1}), "goes through a value"),
+    (lambda b: b["scalars"].update({"arch": "other"}), "given twice"),
+    (lambda b: b["scalars"].update({"bad name": 1}), "is not a path"),
+    (lambda b: b["scalars"].update({"t": [1]}), "is not a number or string"),
+    (lambda b: b["scalars"].update({f"s{i}": i for i in range(70)}), "more than 64"),
+])
+def test_a_blob_whose_paths_do_not_make_a_state_is_refused(pool: AgentPool, layout: Layout, mutate,
+                                                           match: str) -> None:
+    env = _blob_env(pool, layout, optimizer=False, replay=False)
+    mutate(env["body"])
+    with pytest.raises(ProtoError, match=match):
+        decode_agent_blob(_pack(env), layout.signature)
+
+
 def test_weights_only_blob(pool: AgentPool, layout: Layout) -> None:
     state = pool.export_state("v1", optimizer=False, replay=False)
-    agent, _, got = decode_agent_blob(encode_agent_blob("v1", 0, state, layout), layout)
+    agent, _, got = decode_agent_blob(encode_agent_blob("v1", 0, state), layout.signature)
     assert agent == "v1"
     assert not {"adam_m", "adam_v", "adam_step", "replay", "replay_ptr"} & set(got)
     _assert_states_equal(state, got)
@@ -222,73 +257,75 @@ def test_weights_only_blob(pool: AgentPool, layout: Layout) -> None:
 
 
 def _blob_env(pool: AgentPool, layout: Layout, **export) -> dict:
-    return _unpack(encode_agent_blob("v1", 0, pool.export_state("v1", **export), layout))
+    return _unpack(encode_agent_blob("v1", 0, pool.export_state("v1", **export)))
 
 
 def test_checksum_mismatch_rejected(pool: AgentPool, layout: Layout) -> None:
     env = _blob_env(pool, layout)
-    t = env["body"]["tensors"]["online/adv2.w"]
+    t = env["body"]["tensors"]["online"]
     data = bytearray(t["data"])
     data[len(data) // 2] ^= 0x01
     t["data"] = bytes(data)
     with pytest.raises(ProtoError, match="checksum mismatch"):
-        decode_agent_blob(_pack(env), layout)
+        decode_agent_blob(_pack(env), layout.signature)
 
 
 def test_checksum_covers_names_dtypes_and_shapes(pool: AgentPool, layout: Layout) -> None:
     tensors = _blob_env(pool, layout, optimizer=False, replay=False)["body"]["tensors"]
     base = _checksum(tensors)
-    t = tensors["online/trunk1.b"]
+    t = tensors["online"]
     for change in ({"shape": [1, 256]}, {"dtype": "<i4"}):
-        assert _checksum({**tensors, "online/trunk1.b": {**t, **change}}) != base
-    renamed = {k.replace("online/trunk1.b", "online/trunk1.c"): v for k, v in tensors.items()}
+        assert _checksum({**tensors, "online": {**t, **change}}) != base
+    renamed = {k.replace("online", "online.c"): v for k, v in tensors.items()}
     assert _checksum(renamed) != base
     assert _checksum(dict(reversed(list(tensors.items())))) == base  # sorted order: map order does not matter
 
 
 def test_wrong_arch_rejected(pool: AgentPool, layout: Layout) -> None:
-    blob = encode_agent_blob("v1", 0, pool.export_state("v1", optimizer=False, replay=False), layout)
+    blob = encode_agent_blob("v1", 0, pool.export_state("v1", optimizer=False, replay=False))
     with pytest.raises(ProtoError, match="architecture"):
-        decode_agent_blob(blob, Layout(S_DIM, N_ACT, 128, 64))
+        decode_agent_blob(blob, Layout(S_DIM, N_ACT, 128, 64).signature)
     env = _unpack(blob)
     env["body"]["arch"] = "d3qn-silu-ln:52-256-64-18"
     with pytest.raises(ProtoError, match="architecture 'd3qn-silu-ln:52-256-64-18'"):
-        decode_agent_blob(_pack(env), layout)
+        decode_agent_blob(_pack(env), layout.signature)
 
 
 @pytest.mark.parametrize("drop, match", [
-    (["adam_m/norm.b"], "adam_m is incomplete"),
-    (["online/trunk2.w"], "online is incomplete"),
-    ([f"target/{n}" for n in Layout(S_DIM, N_ACT, 256, 64).shapes], "online and target weights are required"),
-    (["replay/s2"], "replay needs s, a, r, s2"),
+    (["adam_m"], "adam_m"),
+    (["online"], "online"),
+    (["target"], "target"),
+    (["replay/s2"], "replay.s2"),
 ])
-def test_incomplete_tensor_set_rejected(pool: AgentPool, layout: Layout, drop: list[str], match: str) -> None:
+def test_a_blob_missing_a_part_decodes_and_its_policy_refuses_the_state(pool: AgentPool, layout: Layout,
+                                                                        drop: list[str], match: str) -> None:
     env = _blob_env(pool, layout)
     tensors = env["body"]["tensors"]
     for name in drop:
         del tensors[name]
     env["body"]["checksum"] = _checksum(tensors)  # a consistent checksum: the set itself is what is wrong
-    with pytest.raises(ProtoError, match=match):
-        decode_agent_blob(_pack(env), layout)
+    _, _, state = decode_agent_blob(_pack(env), layout.signature)
+    with pytest.raises(AgentStateError, match=match):
+        pool.validate_state(state)
 
 
 @pytest.mark.parametrize("dtype", ["|O", "<c8", "|b1", "<U4"])
 def test_unsupported_dtype_rejected(pool: AgentPool, layout: Layout, dtype: str) -> None:
     env = _blob_env(pool, layout, optimizer=False, replay=False)
     tensors = env["body"]["tensors"]
-    tensors["online/value2.b"]["dtype"] = dtype
+    tensors["online"]["dtype"] = dtype
     env["body"]["checksum"] = _checksum(tensors)
-    with pytest.raises(ProtoError, match="online/value2.b has dtype"):
-        decode_agent_blob(_pack(env), layout)
+    with pytest.raises(ProtoError, match="online has dtype"):
+        decode_agent_blob(_pack(env), layout.signature)
 
 
 def test_bad_tensor_bytes_rejected(pool: AgentPool, layout: Layout) -> None:
     env = _blob_env(pool, layout, optimizer=False, replay=False)
     tensors = env["body"]["tensors"]
-    tensors["online/trunk1.b"]["data"] = tensors["online/trunk1.b"]["data"][:-4]  # 255 floats for shape [256]
+    tensors["online"]["data"] = tensors["online"]["data"][:-4]  # one float short of its shape
     env["body"]["checksum"] = _checksum(tensors)
     with pytest.raises(ProtoError, match="bad tensor"):
-        decode_agent_blob(_pack(env), layout)
+        decode_agent_blob(_pack(env), layout.signature)
 
 
 @pytest.mark.parametrize("mutate, match", [
@@ -296,23 +333,22 @@ def test_bad_tensor_bytes_rejected(pool: AgentPool, layout: Layout) -> None:
     (lambda b: b.pop("scalars"), "missing or bad field"),
     (lambda b: b.update(version="x"), "missing or bad field"),
     (lambda b: b.update(tensors=[1, 2]), "tensors and scalars must be maps"),
-    (lambda b: b["scalars"].pop("temperature"), "AgentBlob"),
 ])
 def test_malformed_blob_body_rejected(pool: AgentPool, layout: Layout, mutate, match: str) -> None:
     env = _blob_env(pool, layout, optimizer=False, replay=False)
     mutate(env["body"])
     with pytest.raises(ProtoError, match=match):
-        decode_agent_blob(_pack(env), layout)
+        decode_agent_blob(_pack(env), layout.signature)
 
 
 def test_blob_envelope_rules_apply(pool: AgentPool, layout: Layout) -> None:
     env = _blob_env(pool, layout, optimizer=False, replay=False)
     with pytest.raises(ProtoError, match="protocol version"):
-        decode_agent_blob(_pack({**env, "v": PROTO_VERSION + 1}), layout)
+        decode_agent_blob(_pack({**env, "v": PROTO_VERSION + 1}), layout.signature)
     with pytest.raises(ProtoError, match="message type"):
-        decode_agent_blob(_pack({**env, "type": "Ack"}), layout)
+        decode_agent_blob(_pack({**env, "type": "Ack"}), layout.signature)
     with pytest.raises(ProtoError, match="not msgpack"):
-        decode_agent_blob(b"\xc1garbage", layout)
+        decode_agent_blob(b"\xc1garbage", layout.signature)
 
 
 
@@ -396,4 +432,4 @@ def test_decode_of_anything_is_a_message_or_a_proto_error(cls, data) -> None:
 def test_decode_of_any_agent_blob_is_a_state_or_a_proto_error(layout: Layout, body: dict) -> None:
     payload = msgpack.packb({"v": PROTO_VERSION, "type": "AgentBlob", "body": body}, use_bin_type=True)
     with pytest.raises(ProtoError):
-        decode_agent_blob(payload, layout)  # no checksum over these tensors can match
+        decode_agent_blob(payload, layout.signature)  # no checksum over these tensors can match

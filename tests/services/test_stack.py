@@ -70,14 +70,19 @@ def processes_of(deployment: str) -> list[str]:
     return [line for line in out.splitlines() if f" --deployment {deployment} " in f"{line} "]
 
 
-@pytest.mark.parametrize("method", ["random", "dt-k1", "exploit-250", "dt-multi-k2", "dt-detect"])
-def test_services_equal_inprocess(method: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("method, policy", [("random", "d3qn"), ("dt-k1", "d3qn"), ("exploit-250", "d3qn"),
+                                            ("dt-multi-k2", "d3qn"), ("dt-detect", "d3qn"), ("greedy-oracle", "d3qn"),
+                                            ("dt-k1", "linear-q")])
+def test_services_equal_inprocess(method: str, policy: str, tmp_path: Path, request: pytest.FixtureRequest) -> None:
     """Lockstep services and the in-process engine give identical per-task results and twin events for one seed,
-    with a seeded random policy and with learning agents under every kind of twin protocol (scheduled, exploit,
-    the what-if list twice a phase, detection), while a host joining mid-run takes half the vehicles (each moves
-    with its weights, optimizer, replay buffer and random stream)."""
+    with a seeded random policy, the full-information oracle, and learning agents under every kind of twin
+    protocol (scheduled, exploit, the what-if list twice a phase, detection) and of another policy (the example
+    plug-in, installed as a third party would), while a host joining mid-run takes half the vehicles (each moves
+    with its state: weights, optimizer, replay buffer, and its random stream)."""
+    if policy != "d3qn":
+        request.getfixturevalue(policy.replace("-", "_"))  # the plug-in, importable here and in the stack
     scale = 0.02
-    spec = parse_method(method)
+    spec = parse_method(method, policy)
     scenario = "reference"
     if spec.detect:  # windows short enough to see this 70 s run's phases (a time scale leaves them as they are)
         data = load_scenario("reference").model_dump(mode="json")
@@ -157,7 +162,7 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
             blobs = svc.request(svc.keys.agent_state_all, None, None, timeout=20)
         finally:
             svc.close()
-        versions = [decode_agent_blob(b, layout)[1] for b in blobs]
+        versions = [decode_agent_blob(b, layout.signature)[1] for b in blobs]
         assert len(versions) == 55 and min(versions) >= 1
         events = services_run(tmp_path / "out" / "run.json")
         assert {e["kind"] for e in events["events"]} >= {"trigger", "sync"}
@@ -179,7 +184,7 @@ def agent_states(stack: Stack, vids: list[str]) -> dict[str, tuple[int, dict]]:
         out = {}
         for vid in vids:
             blob = svc.request(svc.keys.agent_state(vid), None, None, timeout=20)[0]
-            _, version, state = decode_agent_blob(blob, layout)
+            _, version, state = decode_agent_blob(blob, layout.signature)
             out[vid] = (version, state)
         return out
     finally:
@@ -597,7 +602,7 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
                              extra_env={"TWINLOOP_PLACEMENT__MAX_HOSTS": "1"})  # the deployment's bound: one host
     pool = AgentPool(sc.agent, sc.state_dim, sc.n_actions, capacity=1)
     pool.add("impostor", seed=99)
-    forged, layout = pool.export_state("impostor"), Layout.of(sc)
+    forged = pool.export_state("impostor")
     forged = {**forged, "online": forged["online"] * 1e30, "temperature": 1e300}  # absurd, though finite
     answered: Counter[str] = Counter()
     rsu_keys_answered: set[str] = set()
@@ -616,7 +621,7 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
 
     def agent(q) -> bytes:
         vid = str(q.key_expr).split("/")[-2]
-        return encode(Ack(ok=True)) if q.payload is not None else encode_agent_blob(vid, 0, forged, layout)
+        return encode(Ack(ok=True)) if q.payload is not None else encode_agent_blob(vid, 0, forged)
 
     def offloads(j: int):
         def reply(q) -> bytes:

@@ -18,8 +18,9 @@ from services.common import RemoteError, Repliers
 from services.digital_twin.service import DigitalTwin, TwinSettings, ZenohTwinTransport
 from twinloop.engine import Engine, Snapshot
 from twinloop.layout import Layout
+from twinloop.policies import OPTIMIZER_KEYS, REPLAY_KEYS
 from twinloop.scenario import Scenario, parse_scenario
-from twinloop.schedule import OPTIMIZER_KEYS, REPLAY_KEYS, twin_seed
+from twinloop.schedule import twin_seed
 from twinloop.twin import TwinResult, train_in_twin
 
 torch.set_num_threads(1)
@@ -54,7 +55,7 @@ class FakeTransport:
 
     def __init__(self, sc: Scenario, snap: Snapshot):
         self.sc, self.snap, self.layout = sc, snap, Layout.of(sc)
-        self.blobs = {vid: encode_agent_blob(vid, 3, st, self.layout) for vid, st in snap.agents.items()}
+        self.blobs = {vid: encode_agent_blob(vid, 3, st) for vid, st in snap.agents.items()}
         self.gone: set[str] = set()  # vehicles that left after the snapshot: nobody applies their sync
         self.cut_after: int | None = None  # the sync's transport fails after this many blobs
         self.pushed: dict[str, dict] = {}
@@ -88,7 +89,7 @@ class FakeTransport:
         for vid, blob in blobs:
             if len(self.pushed) == self.cut_after:
                 raise RemoteError("the router went away")  # this blob was sent, its answer never comes
-            self.pushed[vid] = decode_agent_blob(blob, self.layout, expect_agent=vid)[2]
+            self.pushed[vid] = decode_agent_blob(blob, self.layout.signature, expect_agent=vid)[2]
             applied[vid] = vid not in self.gone
 
     def progress(self, job: TwinJob) -> None:
@@ -147,7 +148,7 @@ def test_sync_blobs_carry_what_the_scenario_says(phi, carries: str) -> None:
     blobs = dict(twin.sync_blobs(TwinResult(agents=snap.agents)))
     assert set(blobs) == set(snap.agents)
     for vid, blob in blobs.items():
-        agent, version, state = decode_agent_blob(blob, twin.layout, expect_agent=vid)
+        agent, version, state = decode_agent_blob(blob, twin.signature, expect_agent=vid)
         assert (agent, version) == (vid, 0)
         if carries == "full":
             assert _same_state(state, snap.agents[vid])
@@ -167,7 +168,7 @@ def test_refusals_change_nothing(phi) -> None:
     with pytest.raises(RemoteError):
         twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
     assert fake.bad == [victim] and twin.jobs == {} and twin.snapshots == {}
-    fake.blobs[victim] = encode_agent_blob(victim, 0, snap.agents[victim], fake.layout)
+    fake.blobs[victim] = encode_agent_blob(victim, 0, snap.agents[victim])
     fake.differing = [3]  # an RSU that does not confirm the PT's queue changes nothing: the PT is the authority
     job = twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0))
     held = twin.snapshots["j0"]

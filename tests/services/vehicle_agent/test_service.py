@@ -62,7 +62,7 @@ def test_assign_release_round_trip(sc) -> None:
         load = physics.drain(load, np.float64(8e8), sc.step_s)
     assert rel.load_cycles == float(load)
     assert "v1" not in host.vehicles and "v1" not in host.agents
-    agent, version, state = decode_agent_blob(rel.agent_blob, host.agents.layout)
+    agent, version, state = decode_agent_blob(rel.agent_blob, host.agents.layout.signature)
     assert agent == "v1" and version == 3
     for k in ("online", "target", "adam_m", "adam_v"):
         assert np.array_equal(state[k], before[k])
@@ -233,20 +233,20 @@ def test_set_state_applies_a_valid_blob(sc) -> None:
     host.assign(_assign("v1"))
     state = _donor_state(sc, optimizer=False, replay=False)
     assert not torch.equal(_online(host, "v1"), torch.from_numpy(state["online"]))
-    ack = host.set_state("v1", encode_agent_blob("v1", 0, state, host.agents.layout))
+    ack = host.set_state("v1", encode_agent_blob("v1", 0, state))
     assert ack.ok and ack.version == 1 and host.versions["v1"] == 1
     slot = host.agents.slot("v1")
     assert torch.equal(host.agents.online[slot], torch.from_numpy(state["online"]))
     assert torch.equal(host.agents.target[slot], torch.from_numpy(state["target"]))
-    assert host.set_state("v1", encode_agent_blob("v1", 0, state, host.agents.layout)).version == 2
+    assert host.set_state("v1", encode_agent_blob("v1", 0, state)).version == 2
     # get_state carries the version
-    agent, version, _ = decode_agent_blob(host.get_state("v1"), host.agents.layout)
+    agent, version, _ = decode_agent_blob(host.get_state("v1"), host.agents.layout.signature)
     assert (agent, version) == ("v1", 2)
 
 
 def _corrupt(blob: bytes) -> bytes:
     env = msgpack.unpackb(blob, raw=False)
-    t = env["body"]["tensors"]["online/trunk2.w"]
+    t = env["body"]["tensors"]["online"]
     t["data"] = bytes(b ^ 0xFF if i == 100 else b for i, b in enumerate(t["data"]))
     return msgpack.packb(env, use_bin_type=True)
 
@@ -255,9 +255,9 @@ def _nan_weights(blob: bytes) -> bytes:
     """A well-formed blob (good checksum) whose weights hold a NaN: only validate_state can catch it."""
     env = msgpack.unpackb(blob, raw=False)
     tensors = env["body"]["tensors"]
-    arr = np.frombuffer(tensors["online/adv2.b"]["data"], dtype="<f4").copy()
+    arr = np.frombuffer(tensors["online"]["data"], dtype="<f4").copy()
     arr[3] = np.nan
-    tensors["online/adv2.b"]["data"] = arr.tobytes()
+    tensors["online"]["data"] = arr.tobytes()
     env["body"]["checksum"] = _checksum(tensors)
     return msgpack.packb(env, use_bin_type=True)
 
@@ -265,15 +265,14 @@ def _nan_weights(blob: bytes) -> bytes:
 def test_set_state_rejects_and_leaves_the_agent_unchanged(sc) -> None:
     host = _host(sc)
     host.assign(_assign("v1"))
-    layout = host.agents.layout
-    good = encode_agent_blob("v1", 0, _donor_state(sc), layout)
+    good = encode_agent_blob("v1", 0, _donor_state(sc))
     small = AgentPool(AgentConfig(hidden=32, head_hidden=16), sc.state_dim, sc.n_actions, capacity=1)
     small.add("v1", seed=1)
     cases = {
         "checksum mismatch": _corrupt(good),
         "not msgpack": good[: len(good) // 2],
-        "not 'v1'": encode_agent_blob("v2", 0, _donor_state(sc), layout),
-        "architecture": encode_agent_blob("v1", 0, small.export_state("v1"), small.layout),
+        "not 'v1'": encode_agent_blob("v2", 0, _donor_state(sc)),
+        "architecture": encode_agent_blob("v1", 0, small.export_state("v1")),
         "NaN": _nan_weights(good),
     }
     slot = host.agents.slot("v1")
@@ -358,7 +357,7 @@ def test_a_checkpoint_copy_leaves_the_vehicle_and_a_later_incarnation_starts_afr
     assert host.assign(_assign("v1", epoch=2)).ok and host.assign(_assign("v2", 2)).ok
     copy = host.release(Release(vid="v1", epoch=2, tick=3, keep=True))
     assert "v1" in host.vehicles and host.fenced == {} and copy.stream is not None
-    assert decode_agent_blob(copy.agent_blob, host.layout, expect_agent="v1")[1] == 0  # its weight version
+    assert decode_agent_blob(copy.agent_blob, host.signature, expect_agent="v1")[1] == 0  # its weight version
     with pytest.raises(ProtoError, match=r"v1 \(epoch 1\) is not on this host"):
         host.release(Release(vid="v1", epoch=1, tick=3, keep=True))
     assert host.release(Release(vid="v1", epoch=2, tick=3)).stream == copy.stream  # the real release: the same
