@@ -2,12 +2,25 @@
 
 Runs of one seed share their vehicles, routes and task draws (common random numbers), so a method's statistic
 minus the baseline's statistic of the same seed leaves out most of the variation between seeds. A claim is
-judged on the mean of those differences over seeds and its 95 % Student-t interval:
+judged on the mean of those differences d over n seeds, with its 95 % Student-t interval d +- t * s / sqrt(n),
+and a p-value of the paired t statistic on n - 1 degrees of freedom:
 
-* "lower" (the method's latency is lower than the baseline's): holds when the whole interval is below 0, does
-  not hold when it is above 0, and otherwise cannot be told from these seeds;
-* "similar" (the difference is marginal): holds when the whole interval lies within +-`margin` of the
-  baseline's mean, does not hold when it lies entirely outside that band, and otherwise cannot be told.
+* "lower" (the method's latency is lower than the baseline's): p is the two-sided p of d = 0;
+* "similar" (the difference is marginal, within +-band = +-`margin` x the baseline's mean): p is that of the
+  two one-sided tests (TOST) of d <= -band and d >= +band, the larger of their two one-sided p-values.
+
+The claims judged together (one grid's table) are one family: their p-values are adjusted by Holm-Bonferroni
+(sorted ascending p_(1) <= ... <= p_(m), adjusted p_(i) = max over j <= i of min(1, (m - j + 1) p_(j))), so
+that the chance of any wrong "holds" or "does not hold" in the table stays below 5 %. The verdicts:
+
+* "holds": adjusted p < 0.05 ("lower": with d < 0);
+* "does not hold": "lower", adjusted p < 0.05 with d > 0; "similar", the whole 95 % interval outside +-band;
+* otherwise the seeds do not decide, and of those
+  * "excludes the paper's effect" ("lower" claims only): the paper's own difference D (method minus baseline
+    in its Table I, one unseeded run each) is on the claimed side (D < 0), and the whole 95 % interval lies
+    above it (d - t * s / sqrt(n) > D): whatever the effect is, it is smaller than the one the paper reports;
+  * "too noisy to tell": every other case (the interval reaches down to the paper's D, the paper has no such
+    D, a "similar" claim's interval straddles an edge of the band, or one seed gives no interval).
 """
 
 from __future__ import annotations
@@ -17,7 +30,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twinloop.report import ci95_half_width, latency_stats
+from twinloop.report import ci95_half_width, latency_stats, t_cdf
+
+ALPHA = 0.05  # the family-wise error rate of one table's verdicts
+HOLDS, FAILS = "holds", "does not hold"
+EXCLUDES_PAPER, TOO_NOISY = "excludes the paper's effect", "too noisy to tell"
 
 
 @dataclass(frozen=True)
@@ -38,7 +55,10 @@ class Verdict:
     baseline_mean: float  # the baseline's statistic, mean over seeds
     diff_mean: float  # method - baseline, mean over seeds
     diff_ci95: float  # half-width
-    verdict: str  # holds | does not hold | cannot tell
+    p: float  # raw p-value (module docstring); NaN below two seeds
+    p_holm: float  # Holm-adjusted within the family judged together
+    paper_diff: float  # the paper's Table I method - baseline; NaN where it has none
+    verdict: str  # HOLDS | FAILS | EXCLUDES_PAPER | TOO_NOISY
 
     @property
     def relative(self) -> float:
@@ -79,20 +99,76 @@ def per_seed_stats(tasks: dict[str, np.ndarray]) -> dict[tuple[str, int, str], d
     return out
 
 
-def judge(stats: dict[tuple[str, int, str], dict[str, float]], claim: Claim) -> Verdict:
-    """The claim against the seeds that have both the method and the baseline in its phase."""
+def holm(p_values: list[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values, in the input order; a NaN p (no test) stays NaN, uncounted."""
+    finite = sorted((p, i) for i, p in enumerate(p_values) if math.isfinite(p))
+    adjusted = [math.nan] * len(p_values)
+    running = 0.0  # adjusted p-values never decrease along the sorted order
+    for rank, (p, i) in enumerate(finite):
+        running = max(running, min(1.0, (len(finite) - rank) * p))
+        adjusted[i] = running
+    return adjusted
+
+
+def _t_tail_above(mean: float, mu: float, sd: float, n: int) -> float:
+    """One-sided p of the paired t test, P(T >= t) for t = (mean - mu) / (sd / sqrt(n)) on n - 1 dof."""
+    num, se = mean - mu, sd / math.sqrt(n)
+    t = num / se if se > 0 else math.copysign(math.inf, num) if num else 0.0  # identical differences
+    return 1.0 - t_cdf(t, n - 1)
+
+
+def p_value(diff: np.ndarray, claim: Claim, band: float) -> float:
+    """The claim's raw p (module docstring): two-sided of d = 0 ("lower"), TOST against +-band ("similar")."""
+    n = diff.size
+    if n < 2:
+        return math.nan
+    mean, sd = float(diff.mean()), float(np.std(diff, ddof=1))
+    if claim.kind == "lower":
+        above = _t_tail_above(mean, 0.0, sd, n)
+        return min(1.0, 2.0 * min(above, 1.0 - above))
+    return max(_t_tail_above(mean, -band, sd, n), 1.0 - _t_tail_above(mean, band, sd, n))
+
+
+def decide(claim: Claim, diff_mean: float, half: float, p_holm: float, band: float, paper_diff: float) -> str:
+    """The verdict from the adjusted p and the raw 95 % interval (the rules of the module docstring)."""
+    lo, hi = diff_mean - half, diff_mean + half
+    if claim.kind == "lower":
+        if p_holm < ALPHA:
+            return HOLDS if diff_mean < 0 else FAILS
+        return EXCLUDES_PAPER if paper_diff < 0 and lo > paper_diff else TOO_NOISY
+    if p_holm < ALPHA:
+        return HOLDS
+    return FAILS if lo > band or hi < -band else TOO_NOISY
+
+
+def judge_family(stats: dict[tuple[str, int, str], dict[str, float]], family: list[Claim],
+                 paper_diffs: list[float] | None = None) -> list[Verdict]:
+    """The claims of one table, Holm-adjusted together; `paper_diffs`: each one's paper difference, or NaN."""
+    paper_diffs = paper_diffs or [math.nan] * len(family)
+    paired = [_paired(stats, claim) for claim in family]
+    base_means = [float(base.mean()) if base.size else math.nan for base, _ in paired]
+    bands = [claim.margin * abs(b) for claim, b in zip(family, base_means, strict=True)]
+    raw = [p_value(diff, claim, band) for claim, (_, diff), band in zip(family, paired, bands, strict=True)]
+    verdicts = []
+    for claim, (_, diff), base_mean, band, p, p_holm, paper in zip(family, paired, base_means, bands, raw,
+                                                                    holm(raw), paper_diffs, strict=True):
+        mean, half = (float(diff.mean()), ci95_half_width(diff)) if diff.size else (math.nan, math.nan)
+        verdicts.append(Verdict(claim, int(diff.size), base_mean, mean, half, p, p_holm, paper,
+                                decide(claim, mean, half, p_holm, band, paper)))
+    return verdicts
+
+
+def judge(stats: dict[tuple[str, int, str], dict[str, float]], claim: Claim,
+          paper_diff: float = math.nan) -> Verdict:
+    """One claim on its own (a family of one: the adjusted p is the raw one)."""
+    return judge_family(stats, [claim], [paper_diff])[0]
+
+
+def _paired(stats: dict[tuple[str, int, str], dict[str, float]],
+            claim: Claim) -> tuple[np.ndarray, np.ndarray]:
+    """The baseline's statistic and method - baseline, per seed that has both in the claim's phase."""
     seeds = sorted({s for m, s, p in stats if m == claim.method and p == claim.phase} &
                    {s for m, s, p in stats if m == claim.baseline and p == claim.phase})
-    base = np.array([stats[(claim.baseline, s, claim.phase)][claim.stat] for s in seeds])
-    diff = np.array([stats[(claim.method, s, claim.phase)][claim.stat] for s in seeds]) - base
-    mean, half = (float(diff.mean()), ci95_half_width(diff)) if seeds else (math.nan, math.nan)
-    base_mean = float(base.mean()) if seeds else math.nan
-    lo, hi = mean - half, mean + half
-    if not math.isfinite(half):
-        verdict = "cannot tell"
-    elif claim.kind == "lower":
-        verdict = "holds" if hi < 0 else "does not hold" if lo > 0 else "cannot tell"
-    else:
-        band = claim.margin * abs(base_mean)
-        verdict = "holds" if -band < lo and hi < band else "does not hold" if lo > band or hi < -band else "cannot tell"
-    return Verdict(claim, len(seeds), base_mean, mean, half, verdict)
+    base = np.array([stats[(claim.baseline, s, claim.phase)][claim.stat] for s in seeds], dtype=np.float64)
+    method = np.array([stats[(claim.method, s, claim.phase)][claim.stat] for s in seeds], dtype=np.float64)
+    return base, method - base

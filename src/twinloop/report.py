@@ -68,6 +68,58 @@ def ci95_half_width(samples: np.ndarray) -> float:
     return t95(n - 1) * float(np.std(x, ddof=1)) / math.sqrt(n)
 
 
+def pi95_half_width(samples: np.ndarray) -> float:
+    """Half-width t(N-1) * sd * sqrt(1 + 1/N) of a 95 % prediction interval for one more draw; NaN for N < 2.
+
+    One more run of the same method: its spread (sd) plus the uncertainty of the mean it scatters around."""
+    x = np.asarray(samples, dtype=np.float64)
+    n = x.size
+    if n < 2:
+        return math.nan
+    return t95(n - 1) * float(np.std(x, ddof=1)) * math.sqrt(1.0 + 1.0 / n)
+
+
+def regularized_beta(x: float, a: float, b: float) -> float:
+    """The regularized incomplete beta function I_x(a, b), for a, b > 0 and x in [0, 1] (no scipy here)."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    log_front = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
+    front = math.exp(log_front)
+    if x < (a + 1.0) / (a + b + 2.0):  # where the continued fraction converges fast; else use the symmetry
+        return front * _beta_continued_fraction(x, a, b) / a
+    return 1.0 - front * _beta_continued_fraction(1.0 - x, b, a) / b
+
+
+def _beta_continued_fraction(x: float, a: float, b: float) -> float:
+    """The continued fraction of I_x(a, b), by the modified Lentz method (Numerical Recipes, betacf)."""
+    tiny, eps = 1e-300, 1e-15
+
+    def nonzero(v: float) -> float:
+        return v if abs(v) > tiny else tiny
+
+    c, d = 1.0, 1.0 / nonzero(1.0 - (a + b) * x / (a + 1.0))
+    h = d
+    for m in range(1, 1000):
+        for coef in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),  # the even step, then the odd one
+                     -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1.0 / nonzero(1.0 + coef * d)
+            c = nonzero(1.0 + coef / c)
+            h *= d * c
+        if abs(d * c - 1.0) < eps:
+            break
+    return h
+
+
+def t_cdf(t: float, dof: float) -> float:
+    """P(T <= t) for Student's t with ``dof`` degrees of freedom (t may be +-inf)."""
+    if math.isinf(t):
+        return 1.0 if t > 0 else 0.0
+    tail = 0.5 * regularized_beta(dof / (dof + t * t), 0.5 * dof, 0.5)  # P(T > |t|)
+    return 1.0 - tail if t > 0 else tail
+
+
 # ----------------------------------------------------------------------------------------------- CSV I/O
 
 

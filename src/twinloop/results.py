@@ -169,43 +169,93 @@ def load(folder: Path) -> tuple[dict[str, np.ndarray], dict]:
 
 
 # ---- docs/RESULTS.md ------------------------------------------------------------------------------------
-def _cell(stats: dict, method: str, phase: str, stat: str, seeds: list[int]) -> tuple[float, float]:
-    values = np.array([stats[(method, s, phase)][stat] for s in seeds if (method, s, phase) in stats])
-    return (float(values.mean()) if values.size else math.nan), report.ci95_half_width(values)
+PI_MARK = "†"  # a paper cell outside the 95 % prediction interval of one of our runs
+
+
+def _seed_values(stats: dict, method: str, phase: str, stat: str, seeds: list[int]) -> np.ndarray:
+    return np.array([stats[(method, s, phase)][stat] for s in seeds if (method, s, phase) in stats])
+
+
+def _paper_value(paper: dict[str, list[float]] | None, labels: dict[str, str], method: str, phase: str,
+                 stat: str) -> float:
+    """The paper's Table I cell of `method` (by its label, or PAPER_ROW's row), NaN where it has none."""
+    row = paper.get(PAPER_ROW.get(method, labels.get(method, method))) if paper else None
+    if row is None or phase not in TABLE_I_PHASES:
+        return math.nan
+    return row[3 * TABLE_I_PHASES.index(phase) + report.STATS.index(stat)]
+
+
+def _outside_pi(values: np.ndarray, ref: float) -> bool | None:
+    """Whether `ref` lies outside the 95 % prediction interval for one more run (report.pi95_half_width) of
+    the per-seed `values`; None where there is no interval (fewer than two seeds) or no `ref`."""
+    half = report.pi95_half_width(values)
+    if not (math.isfinite(half) and math.isfinite(ref)):
+        return None
+    return abs(ref - float(values.mean())) > half
 
 
 def table_lines(stats: dict, methods: list[str], phases: list[str], labels: dict[str, str],
                 paper: dict[str, list[float]] | None) -> list[str]:
     """Table I as markdown: each cell the mean over seeds of the per-seed statistic +- its 95 % half-width, with
-    the paper's value in brackets; then the tasks per phase (mean over seeds)."""
+    the paper's value in brackets, marked PI_MARK where it lies outside the 95 % prediction interval of one of
+    our runs; then how many paper cells lie inside it, and the tasks per phase (mean over seeds)."""
     seeds = sorted({s for _, s, _ in stats})
     head = ["Method", *[f"{p} {s}" for p in phases for s in ("mean", "P90", "P99")]]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    inside: dict[str, list[bool]] = {}  # method -> per paper cell with an interval, whether it is inside
     for method in methods:
         cells = []
-        for i, phase in enumerate(phases):
-            for j, stat in enumerate(report.STATS):
-                mean, half = _cell(stats, method, phase, stat, seeds)
+        for phase in phases:
+            for stat in report.STATS:
+                values = _seed_values(stats, method, phase, stat, seeds)
+                mean = float(values.mean()) if values.size else math.nan
+                half = report.ci95_half_width(values)
                 text = "-" if not math.isfinite(mean) else f"{mean:.2f}" + (f" ± {half:.2f}" if math.isfinite(half) else "")
-                ref = paper.get(PAPER_ROW.get(method, labels.get(method, method))) if paper else None
-                cells.append(text + (f" ({ref[3 * i + j]:.2f})" if ref and i < 4 else ""))
+                ref = _paper_value(paper, labels, method, phase, stat)
+                outside = _outside_pi(values, ref)
+                if outside is not None:
+                    inside.setdefault(method, []).append(not outside)
+                mark = PI_MARK if outside else ""
+                cells.append(text + (f" ({ref:.2f}{mark})" if math.isfinite(ref) else ""))
         lines.append("| " + " | ".join([labels.get(method, method), *cells]) + " |")
+    if inside:
+        lines += ["", _pi_coverage_line(inside, labels, len(seeds))]
     lines += ["", "Tasks per phase (mean over seeds): " + ", ".join(
         f"{p} {np.mean([stats[(methods[0], s, p)]['n'] for s in seeds if (methods[0], s, p) in stats]):.0f}"
         for p in phases) + "."]
     return lines
 
 
-def claim_lines(stats: dict) -> list[str]:
-    lines = ["| claim | seeds | baseline | difference (95 % CI) | relative | verdict |", "|---|---|---|---|---|---|"]
-    for c in claims.PAPER_CLAIMS:
-        v = claims.judge(stats, c)
-        if v.seeds == 0:  # a method this grid did not run
-            continue
+def _pi_coverage_line(inside: dict[str, list[bool]], labels: dict[str, str], seeds: int) -> str:
+    """How many of the paper's cells lie inside the 95 % prediction interval of one of our runs: over Table
+    I's own rows, per row, and apart for the rows compared with a paper row of another label (PAPER_ROW)."""
+    own = [m for m in inside if m not in PAPER_ROW]
+    counts = [f"**{sum(sum(inside[m]) for m in own)} of {sum(len(inside[m]) for m in own)}** ("
+              + ", ".join(f"{labels.get(m, m)} {sum(inside[m])}/{len(inside[m])}" for m in own) + ")"] if own else []
+    counts += [f"{labels.get(m, m)} against the paper's {PAPER_ROW[m]} row: {sum(inside[m])} of {len(inside[m])}"
+               for m in inside if m in PAPER_ROW]
+    return (f"Paper cells inside the 95 % prediction interval of one run from these {seeds} seeds "
+            f"(mean ± t · s · √(1 + 1/n); {PI_MARK}: outside): " + "; ".join(counts) + ".")
+
+
+def _fmt_p(p: float) -> str:
+    return "-" if not math.isfinite(p) else "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def claim_lines(stats: dict, labels: dict[str, str], paper: dict[str, list[float]] | None) -> list[str]:
+    """The paper's claims that this grid can judge, as one Holm family (claims.judge_family), one row each."""
+    lines = ["| claim | seeds | baseline | difference (95 % CI) | relative | the paper's difference | p | "
+             "Holm p | verdict |", "|---|---|---|---|---|---|---|---|---|"]
+    present = {(m, p) for m, _, p in stats}
+    family = [c for c in claims.PAPER_CLAIMS if {(c.method, c.phase), (c.baseline, c.phase)} <= present]
+    paper_diffs = [_paper_value(paper, labels, c.method, c.phase, c.stat)
+                   - _paper_value(paper, labels, c.baseline, c.phase, c.stat) for c in family]
+    for c, v in zip(family, claims.judge_family(stats, family, paper_diffs), strict=True):
         lines.append(f"| {c.text} ({c.stat}; {c.method} - {c.baseline}) | {v.seeds} | {v.baseline_mean:.2f} s | "
-                     f"{v.diff_mean:+.2f} ± {v.diff_ci95:.2f} s | {100 * v.relative:+.1f} % | **{v.verdict}** |"
-                     .replace("± nan s", "s (one seed: no interval)"))
-    return lines
+                     f"{v.diff_mean:+.2f} ± {v.diff_ci95:.2f} s | {100 * v.relative:+.1f} % | "
+                     + (f"{v.paper_diff:+.2f} s" if math.isfinite(v.paper_diff) else "-")
+                     + f" | {_fmt_p(v.p)} | {_fmt_p(v.p_holm)} | **{v.verdict}** |")
+    return [line.replace("± nan s", "s (one seed: no interval)") for line in lines]
 
 
 def _vs(stats_a: dict, method_a: str, stats_b: dict, method_b: str, phase: str, stat: str) -> claims.Verdict:
@@ -401,7 +451,7 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
                   "Latency (s): mean over seeds ± 95 % CI half-width (Student t)"
                   + ("; the paper's Table I in brackets." if table_i else "."), "",
                   *table_lines(stats, methods, phases, labels, report.paper_table_i() if table_i else None), ""]
-        if len(found := claim_lines(stats)) > 2:
+        if len(found := claim_lines(stats, labels, report.paper_table_i() if table_i else None)) > 2:
             lines += ["### The paper's claims (paired per-seed differences)", "", *found, ""]
         pairs = _own_pairs(stats, methods, labels, table_i)
         if against := meta["kept"].get("against"):

@@ -93,6 +93,31 @@ def test_ci95_half_width_three_seeds():
     assert report.t95(31) == 1.96
     assert math.isnan(ci95_half_width(np.array([1.0])))
 
+
+def test_pi95_half_width_is_for_one_more_run():
+    assert report.pi95_half_width(np.array([1.0, 2.0, 3.0])) == pytest.approx(4.3027 * math.sqrt(4 / 3))
+    assert report.pi95_half_width(np.array([1.0, 2.0, 3.0])) > ci95_half_width(np.array([1.0, 2.0, 3.0]))
+    assert math.isnan(report.pi95_half_width(np.array([5.0])))
+
+
+def test_t_cdf_matches_closed_forms_and_the_quantile_table():
+    assert report.t_cdf(1.0, 1) == pytest.approx(0.75)  # Cauchy: 1/2 + atan(t)/pi
+    assert report.t_cdf(2.0, 2) == pytest.approx(0.5 + 2.0 / (2 * math.sqrt(6.0)))  # 1/2 + t/2/sqrt(2 + t^2)
+    assert report.t_cdf(0.0, 7) == 0.5
+    assert report.t_cdf(-math.inf, 3) == 0.0 and report.t_cdf(math.inf, 3) == 1.0
+    assert 2 * (1 - report.t_cdf(2.262, 9)) == pytest.approx(0.05, abs=1e-4)  # the two-sided 5 % point, 9 dof
+    for dof in range(1, 31):
+        assert report.t_cdf(report.t95(dof), dof) == pytest.approx(0.975, abs=1e-5)
+        assert report.t_cdf(-report.t95(dof), dof) == pytest.approx(0.025, abs=1e-5)
+    assert report.t_cdf(1.959964, 1e6) == pytest.approx(0.975, abs=1e-5)  # the normal limit
+
+
+def test_regularized_beta():
+    # I_x(2, 3) = P(Binomial(4, x) >= 2); x = 0.8 takes the branch of the symmetry I_x(a, b) = 1 - I_1-x(b, a)
+    for x in (0.3, 0.8):
+        assert report.regularized_beta(x, 2.0, 3.0) == pytest.approx(1 - (1 - x) ** 4 - 4 * x * (1 - x) ** 3)
+    assert report.regularized_beta(0.0, 2.0, 3.0) == 0.0 and report.regularized_beta(1.0, 2.0, 3.0) == 1.0
+
     # per-seed means 1, 2, 3 (each seed: two tasks) -> pooled mean 2, CI half-width t(2)*1/sqrt(3)
     rows = [_row("A", s, float(j), lat, 0, j) for s, lats in enumerate([(0.5, 1.5), (2.0, 2.0), (1.0, 5.0)])
             for j, lat in enumerate(lats)]

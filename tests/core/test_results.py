@@ -13,7 +13,7 @@ from twinloop.experiment import write_outputs
 from twinloop.inprocess import MethodResult
 from twinloop.methods import parse_methods
 from twinloop.records import TaskRecord
-from twinloop.results import ResultsError, binned_means, keep, load, write_results_md
+from twinloop.results import ResultsError, binned_means, keep, load, table_lines, write_results_md
 from twinloop.scenario import load_scenario
 
 
@@ -76,11 +76,28 @@ def test_report_regenerates_tables_claims_and_figures_from_results_alone(experim
     assert "Tasks per phase (mean over seeds):" in md
     dt = next(line for line in md.splitlines() if line.startswith("| DT (k=1) lowers the phase-1 mean"))
     assert "**holds**" in dt and "-1.00 ± 0.00 s" in dt  # the same 1 s on every seed's common draws
-    assert "**cannot tell**" in next(line for line in md.splitlines() if "phase-2 mean against Online" in line)
+    assert "| -8.11 s | < 0.001 | < 0.001 |" in dt  # the paper's 10.19 - 18.29 s, the raw and the Holm p
+    same = next(line for line in md.splitlines() if "phase-2 mean against Online" in line)
+    assert "| -1.33 s | 1.000 | 1.000 | **excludes the paper's effect** |" in same  # exactly 0 on every seed
     assert "Offline is worse" not in md  # a claim about a method this grid did not run is left out
     assert "Written by hand." in md and "int(n*q)" in md
     for fig in ("reference-inprocess-phase-means.png", "reference-inprocess-over-time.png"):
         assert (tmp_path / "docs" / "results" / fig).stat().st_size > 10_000
+
+
+def test_a_paper_cell_outside_the_prediction_interval_of_one_run_is_marked_and_counted() -> None:
+    # every cell's per-seed values are 1, 2, 3 (mean 2, sd 1): one more run lies in 2 +- 4.3027 x sqrt(4/3)
+    phases = ["warmup", "phase1", "phase2", "phase3"]
+    stats = {(m, s, p): {"n": 10, "mean": float(s), "p90": float(s), "p99": float(s)}
+             for m in ("online", "offline-reference") for s in (1, 2, 3) for p in phases}
+    paper = {"Online": [6.9, 7.0, -2.9, *[2.0] * 9], "Offline": [7.0] * 12}
+    lines = table_lines(stats, ["online", "offline-reference"], phases, {"online": "Online"}, paper)
+    online = lines[2].split(" | ")
+    assert online[1:4] == ["2.00 ± 2.48 (6.90)", "2.00 ± 2.48 (7.00†)", "2.00 ± 2.48 (-2.90)"]
+    assert lines[3].count("†") == 12  # Offline (reference), against the paper's Offline row
+    count = next(line for line in lines if line.startswith("Paper cells"))
+    assert "from these 3 seeds" in count and "**11 of 12** (Online 11/12)" in count
+    assert count.endswith("; offline-reference against the paper's Offline row: 0 of 12.")
 
 
 def test_report_refuses_a_folder_without_kept_results_and_writes_nothing(tmp_path: Path, capsys) -> None:
