@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from twinloop.layout import Layout
-from twinloop.observation import Observations, build_states, next_observations  # noqa: F401  TEMP-REEXPORT
+from twinloop.observation import Observations
 from twinloop.policies import AgentState, check_d3qn_state, generator_of
 from twinloop.scenario import AgentConfig
 from twinloop.world import Stream, export_stream

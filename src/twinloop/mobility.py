@@ -1,4 +1,5 @@
-"""Vehicle mobility: SUMO (libsumo, in-process) on a generated grid network, or a numpy grid walk for tests.
+"""Vehicle mobility: SUMO (libsumo, in-process) on the scenario's road network (netgenerate's grid, spider or
+random network, or a SUMO .net.xml file), or a numpy grid walk for tests.
 
 Both backends share the `Mobility` protocol. Vehicles never leave on their own: routes are extended before
 they run out, so the vehicle count is controlled only by `add_vehicle` / `remove_vehicle`.
@@ -6,6 +7,7 @@ they run out, so the vehicle count is controlled only by `add_vehicle` / `remove
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib.metadata
 import json
@@ -14,13 +16,16 @@ import os
 import re
 import subprocess
 import tempfile
+import xml.etree.ElementTree as ET
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
-from twinloop.scenario import MobilityConfig, NetworkConfig
+from twinloop.errors import InputError
+from twinloop.scenario import JunctionPlacement, LatticePlacement, MobilityConfig, NetworkConfig
 
 VTYPE = "car"
 ROUTE_TAIL_EDGES = 2  # extend a route once the vehicle is this many edges (or fewer) from its end
@@ -77,13 +82,51 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("TWINLOOP_CACHE") or Path.home() / ".cache" / "twinloop")
 
 
+Bounds = tuple[float, float, float, float]  # x min, y min, x max, y max
+
+
+class NetworkError(InputError):
+    """A road network the project cannot use (missing, not a SUMO network, no road for cars), or RSUs its rule
+    cannot place on it."""
+
+
+def _netgenerate_args(cfg: NetworkConfig) -> list[str]:
+    """netgenerate's options for a generated network (type grid, spider or random), but the output file."""
+    if cfg.type == "grid":
+        shape = ["--grid", "--grid.number", str(cfg.grid_number), "--grid.length", str(cfg.grid_length_m)]
+    elif cfg.type == "spider":
+        sp = cfg.spider
+        shape = [
+            "--spider", "--spider.arm-number", str(sp.arms), "--spider.circle-number", str(sp.circles),
+            "--spider.space-radius", str(sp.space_m), "--spider.omit-center", str(sp.omit_center).lower(),
+        ]  # fmt: skip
+    else:
+        r = cfg.random
+        shape = [
+            "--rand", "--rand.iterations", str(r.iterations), "--rand.min-distance", str(r.min_distance_m),
+            "--rand.max-distance", str(r.max_distance_m), "--rand.min-angle", str(r.min_angle_deg),
+            "--rand.connectivity", str(r.connectivity), "--bidi-probability", str(r.bidi_probability),
+        ]  # fmt: skip
+    return shape + [
+        "--default.lanenumber", str(cfg.lanes),
+        "--default.speed", str(cfg.speed_mps),
+        "--tls.guess", "true" if cfg.traffic_lights else "false",
+        "--seed", str(cfg.random.seed if cfg.type == "random" else 0),
+    ]  # fmt: skip
+
+
 def network_path(cfg: NetworkConfig, cache_dir: Path | None = None) -> Path:
-    """Generate (once) the grid network described by `cfg`; returns the cached .net.xml path."""
+    """The .net.xml of `cfg`: a file network's own file, else netgenerate's, generated once and cached."""
+    if cfg.type == "file":
+        if not cfg.file.is_file():
+            raise NetworkError(f"no network file {cfg.file}")
+        return cfg.file
+    args = _netgenerate_args(cfg)
     version = sumo_version()
-    key = json.dumps({"net": cfg.model_dump(), "sumo": version}, sort_keys=True)
+    key = json.dumps({"netgenerate": args, "sumo": version})
     digest = hashlib.sha256(key.encode()).hexdigest()[:12]
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    path = cache_dir / f"grid-{digest}-sumo{version}.net.xml"
+    path = cache_dir / f"{cfg.type}-{digest}-sumo{version}.net.xml"
     if path.exists():
         return path
 
@@ -91,17 +134,7 @@ def network_path(cfg: NetworkConfig, cache_dir: Path | None = None) -> Path:
     fd, tmp_name = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=cache_dir)
     os.close(fd)
     tmp = Path(tmp_name)
-    cmd = [
-        str(sumo_home() / "bin" / "netgenerate"),
-        "--grid",
-        "--grid.number", str(cfg.grid_number),
-        "--grid.length", str(cfg.grid_length_m),
-        "--default.lanenumber", str(cfg.lanes),
-        "--default.speed", str(cfg.speed_mps),
-        "--tls.guess", "true" if cfg.traffic_lights else "false",
-        "--seed", "0",
-        "--output-file", str(tmp),
-    ]  # fmt: skip
+    cmd = [str(sumo_home() / "bin" / "netgenerate"), *args, "--output-file", str(tmp)]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, env=_sumo_env())
         if proc.returncode != 0:
@@ -119,6 +152,149 @@ def network_path(cfg: NetworkConfig, cache_dir: Path | None = None) -> Path:
     return path
 
 
+@dataclass(frozen=True)
+class NetworkInfo:
+    """What the project reads of a SUMO network: its extent, and where cars drive and RSUs may stand."""
+
+    bounds: Bounds  # its convBoundary
+    edges: tuple[str, ...]  # the drivable edges (`network_info`), sorted
+    lanes: tuple[str, ...]  # their lanes that allow passenger cars, sorted
+    junctions: tuple[tuple[str, float, float], ...]  # (id, x, y) of those edges' ends, sorted by id
+
+
+def network_info(path: Path) -> NetworkInfo:
+    """The network at `path`, read once per version of the file. Its drivable edges are the largest set of
+    normal edges with a lane for passenger cars in which each edge leads to every other, so that a car on one
+    always finds a route on (a file's dead ends and cut-off pieces are left out; netgenerate's are one)."""
+    stat = Path(path).stat()
+    return _read_network(str(path), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _read_network(path: str, mtime_ns: int, size: int) -> NetworkInfo:
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise NetworkError(f"{path} is not XML: {exc}") from None
+    location = root.find("location")
+    if root.tag != "net" or location is None or location.get("convBoundary") is None:
+        raise NetworkError(f"{path} is not a SUMO network (no <net> with a <location convBoundary>)")
+    x0, y0, x1, y1 = (float(v) for v in location.get("convBoundary").split(","))
+    graph, ends, car_lanes = _car_graph(root)
+    edges = _largest_strongly_connected(graph)
+    if len(edges) < 2:
+        raise NetworkError(f"{path} has no roads a passenger car can drive on for ever (no two edges that "
+                           "lead to each other on lanes allowing class passenger)")  # fmt: skip
+    used = {j for e in edges for j in ends[e]}
+    junctions = sorted((j.get("id"), float(j.get("x")), float(j.get("y")))
+                       for j in root.iter("junction") if j.get("id") in used)  # fmt: skip
+    lanes = sorted(lane for e in edges for lane in car_lanes[e])
+    return NetworkInfo((x0, y0, x1, y1), tuple(sorted(edges)), tuple(lanes), tuple(junctions))
+
+
+def _allows_passenger(lane: ET.Element) -> bool:
+    # SUMO's permissions: `allow` lists the classes allowed, else `disallow` the classes refused, else all
+    allow, disallow = lane.get("allow"), lane.get("disallow")
+    if allow is not None:
+        return bool({"passenger", "all"} & set(allow.split()))
+    return disallow is None or not {"passenger", "all"} & set(disallow.split())
+
+
+def _car_graph(
+    root: ET.Element,
+) -> tuple[dict[str, set[str]], dict[str, tuple[str, str]], dict[str, set[str]]]:
+    """Edge -> the edges a car can turn into (connections between car lanes); each edge's junctions; its car
+    lanes (normal edges with at least one)."""
+    car_lanes, ends = {}, {}
+    for edge in root.iter("edge"):
+        lanes = {lane.get("id") for lane in edge.iter("lane") if _allows_passenger(lane)}
+        if edge.get("function", "normal") == "normal" and lanes:
+            car_lanes[edge.get("id")] = lanes
+            ends[edge.get("id")] = (edge.get("from"), edge.get("to"))
+    every = set().union(*car_lanes.values())
+    graph: dict[str, set[str]] = {e: set() for e in ends}
+    for c in root.iter("connection"):
+        a, b = c.get("from"), c.get("to")
+        if f"{a}_{c.get('fromLane')}" in every and f"{b}_{c.get('toLane')}" in every:
+            graph[a].add(b)
+    return graph, ends, car_lanes
+
+
+def _largest_strongly_connected(graph: dict[str, set[str]]) -> set[str]:
+    """Kosaraju's algorithm, iterative (networks outgrow Python's stack); ties: the first found."""
+    order, seen = [], set()  # nodes by finishing time of a depth-first search
+    for start in sorted(graph):
+        if start in seen:
+            continue
+        seen.add(start)
+        stack = [(start, iter(sorted(graph[start])))]
+        while stack:
+            node, successors = stack[-1]
+            nxt = next((n for n in successors if n not in seen), None)
+            if nxt is None:
+                stack.pop()
+                order.append(node)
+            else:
+                seen.add(nxt)
+                stack.append((nxt, iter(sorted(graph[nxt]))))
+    reverse: dict[str, set[str]] = {n: set() for n in graph}
+    for a, bs in graph.items():
+        for b in bs:
+            reverse[b].add(a)
+    best, assigned = set(), set()
+    for start in reversed(order):  # each search of the reversed graph from here finds one component
+        if start in assigned:
+            continue
+        component, stack = {start}, [start]
+        assigned.add(start)
+        while stack:
+            for m in reverse[stack.pop()] - assigned:
+                assigned.add(m)
+                component.add(m)
+                stack.append(m)
+        if len(component) > len(best):
+            best = component
+    return best
+
+
+# ---- RSU placement --------------------------------------------------------------------------------------
+
+
+def rsu_positions(
+    rule: LatticePlacement | JunctionPlacement, info: NetworkInfo, n: int
+) -> list[tuple[float, float]]:
+    """Where `rule` puts servers 0..n-1 on the network `info` describes."""
+    if rule.rule == "lattice":
+        if rule.rows * rule.cols != n:
+            raise NetworkError(f"a {rule.rows} x {rule.cols} lattice places {rule.rows * rule.cols} servers, "
+                               f"the scenario lists {n}")  # fmt: skip
+        return lattice_positions(info.bounds, rule.rows, rule.cols)
+    return spread_junctions(info, n)
+
+
+def lattice_positions(bounds: Bounds, rows: int, cols: int) -> list[tuple[float, float]]:
+    """The centres of `bounds` cut into rows x cols cells, row by row from the lowest y, each by rising x."""
+    x0, y0, x1, y1 = bounds
+    w, h = (x1 - x0) / cols, (y1 - y0) / rows
+    return [(x0 + (c + 0.5) * w, y0 + (r + 0.5) * h) for r in range(rows) for c in range(cols)]
+
+
+def spread_junctions(info: NetworkInfo, n: int) -> list[tuple[float, float]]:
+    """n junctions, greedily farthest apart: first the one nearest the bounding box's centre, then each time
+    the one farthest from its nearest pick (ties: the lowest id, as `info.junctions` is sorted by id)."""
+    if n > len(info.junctions):
+        raise NetworkError(f"the network's roads have {len(info.junctions)} junctions, the scenario lists "
+                           f"{n} servers to place on them")  # fmt: skip
+    xy = np.array([(x, y) for _, x, y in info.junctions])
+    x0, y0, x1, y1 = info.bounds
+    picks = [int(np.argmin(np.linalg.norm(xy - ((x0 + x1) / 2, (y0 + y1) / 2), axis=1)))]
+    gap = np.linalg.norm(xy - xy[picks[0]], axis=1)  # each junction's distance to its nearest pick
+    while len(picks) < n:
+        picks.append(int(np.argmax(gap)))  # argmin, argmax: the first index of a tie, the lowest id
+        gap = np.minimum(gap, np.linalg.norm(xy - xy[picks[-1]], axis=1))
+    return [(float(xy[k, 0]), float(xy[k, 1])) for k in picks]
+
+
 # ---- SUMO -----------------------------------------------------------------------------------------------
 
 _running: SumoMobility | None = None  # libsumo holds one simulation per process
@@ -133,7 +309,7 @@ def _guard(owner: SumoMobility) -> None:
 
 
 class SumoMobility:
-    """SUMO via libsumo: a grid network, one vehicle type, vehicles added and removed explicitly."""
+    """SUMO via libsumo: the scenario's network, one vehicle type, vehicles added and removed explicitly."""
 
     def __init__(self, cfg: MobilityConfig, step_s: float, seed: int, cache_dir: Path | None = None):
         _guard(self)
@@ -191,7 +367,12 @@ class SumoMobility:
         libsumo.vehicletype.setMaxSpeed(VTYPE, 50.0)
         # no per-vehicle speed-factor spread: set_speed_factor sets every vehicle's factor exactly
         libsumo.vehicletype.setSpeedDeviation(VTYPE, 0.0)
-        self._edges = sorted(e for e in libsumo.edge.getIDList() if not e.startswith(":"))
+        info = network_info(self.net_file)
+        self._edges = info.edges  # where routes start and end: a car can drive on from any of them
+        self._drivable, self._lanes = frozenset(info.edges), info.lanes
+        self._segments: tuple[list[str], np.ndarray, np.ndarray, np.ndarray] | None = (
+            None  # built when needed
+        )
 
     def close(self) -> None:
         global _running
@@ -278,6 +459,9 @@ class SumoMobility:
             while lane_id.startswith(":"):
                 lane_id = ls.lane.getLinks(lane_id)[0][0]
                 pos = 0.0
+            # no route leads on from a dead end or cut-off piece of a file network: take the nearest that does
+            if ls.lane.getEdgeID(lane_id) not in self._drivable:
+                lane_id, pos = self._nearest_lane(x, y)
             edge, lane = ls.lane.getEdgeID(lane_id), int(lane_id.rsplit("_", 1)[1])
         route = self._new_route(edge)
         if lane is not None:
@@ -286,6 +470,29 @@ class SumoMobility:
                 lane = None
         self._routes[vid] = route
         self._insert(vid, lane, pos, speed)
+
+    def _nearest_lane(self, x: float, y: float) -> tuple[str, float]:
+        """The drivable car lane nearest (x, y), and how far along it the nearest point is."""
+        if self._segments is None:
+            self._segments = self._lane_segments()
+        ids, start, end, offset = self._segments
+        d = end - start
+        t = ((np.array([x, y]) - start) * d).sum(axis=1) / np.maximum((d * d).sum(axis=1), 1e-12)
+        t = np.clip(t, 0.0, 1.0)
+        k = int(np.argmin(np.linalg.norm(start + t[:, None] * d - (x, y), axis=1)))
+        return ids[k], float(offset[k] + t[k] * np.linalg.norm(d[k]))
+
+    def _lane_segments(self) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+        """Every straight piece of every drivable car lane: its lane, start, end, distance along the lane."""
+        ids, start, end, offset = [], [], [], []
+        for lane in self._lanes:
+            shape = np.array(self.ls.lane.getShape(lane), dtype=float)
+            piece = np.linalg.norm(np.diff(shape, axis=0), axis=1)
+            ids += [lane] * len(piece)
+            start.append(shape[:-1])
+            end.append(shape[1:])
+            offset.append(np.cumsum(piece) - piece)
+        return ids, np.concatenate(start), np.concatenate(end), np.concatenate(offset)
 
     def _insert(self, vid: str, lane: int | None, pos: float, speed: float) -> None:
         ls = self.ls

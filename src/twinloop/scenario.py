@@ -8,10 +8,21 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+if TYPE_CHECKING:
+    from twinloop.mobility import NetworkInfo  # mobility imports this module
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 
@@ -84,12 +95,83 @@ class Phase(_Strict):
     twin_triggers: bool = Field(True, description="whether the scheduled DT triggers fire in this phase")
 
 
+class SpiderNetwork(_Strict):
+    """netgenerate --spider: `arms` straight roads from the centre and `circles` rings, `space_m` apart."""
+
+    arms: int = Field(8, ge=3)
+    circles: int = Field(5, ge=1)
+    space_m: float = Field(200.0, gt=0, description="distance between neighbouring rings")
+    omit_center: bool = Field(False, description="no junction at the centre: the arms start at ring 1")
+
+
+class RandomNetwork(_Strict):
+    """netgenerate --rand: a network grown edge by edge from netgenerate's own stream."""
+
+    iterations: int = Field(100, ge=1, description="edges added")
+    seed: int = Field(0, ge=0, description="netgenerate --seed: one network per scenario, whatever the seed")
+    min_distance_m: float = Field(100.0, gt=0, description="shortest edge")
+    max_distance_m: float = Field(250.0, gt=0, description="longest edge")
+    min_angle_deg: float = Field(45.0, ge=0, lt=180, description="smallest angle between roads at a junction")
+    connectivity: float = Field(0.95, ge=0, le=1, description="probability that a road goes on at a junction")
+    bidi_probability: float = Field(1.0, ge=0, le=1, description="probability that a road is two-way")
+
+    @model_validator(mode="after")
+    def _check(self) -> RandomNetwork:
+        if self.max_distance_m < self.min_distance_m:
+            raise ValueError("max_distance_m must be >= min_distance_m")
+        return self
+
+
+class LatticePlacement(_Strict):
+    """Server i at the centre of cell i of the network's bounding box cut into rows x cols equal cells,
+    counted row by row from the lowest y, each row by rising x (the shipped grids' RSUs: rows = cols = 4)."""
+
+    rule: Literal["lattice"]
+    rows: int = Field(ge=1)
+    cols: int = Field(ge=1)
+
+
+class JunctionPlacement(_Strict):
+    """Servers on junctions spread over the network: server 0 on the junction nearest the bounding box's
+    centre, each next one on the junction farthest from the servers placed before it (ties: the lowest id)."""
+
+    rule: Literal["junctions"]
+
+
 class NetworkConfig(_Strict):
-    grid_number: int = Field(11, ge=2)
-    grid_length_m: float = Field(200.0, gt=0)
+    """The road network: netgenerate's grid (the default), spider or random network, or a SUMO .net.xml file.
+    Each type reads its own fields (grid_*, spider, random or file); lanes, speed_mps and traffic_lights are
+    netgenerate's for every generated type."""
+
+    type: Literal["grid", "spider", "random", "file"] = "grid"
+    grid_number: int = Field(11, ge=2, description="type grid: junctions per side")
+    grid_length_m: float = Field(200.0, gt=0, description="type grid: block length")
+    spider: SpiderNetwork = SpiderNetwork()
+    random: RandomNetwork = RandomNetwork()
+    file: Path | None = Field(None, description="type file: a SUMO .net.xml, relative to the scenario file")
     lanes: int = Field(3, ge=1)
     speed_mps: float = Field(13.0, gt=0)
     traffic_lights: bool = True
+    rsu_placement: Annotated[LatticePlacement | JunctionPlacement, Field(discriminator="rule")] | None = (
+        Field(None, description="places every server listed without x and y; null: each server gives its own")
+    )
+
+    @field_validator("file")
+    @classmethod
+    def _absolute(cls, path: Path | None, info: ValidationInfo) -> Path | None:
+        # a resolved scenario (DIR/scenario.yaml, run.json) is read from elsewhere: keep the path absolute
+        if path is None or path.is_absolute():
+            return path
+        base = (info.context or {}).get("base_dir") or Path.cwd()
+        return Path(base, path).resolve()
+
+    @model_validator(mode="after")
+    def _check(self) -> NetworkConfig:
+        if (self.type == "file") != (self.file is not None):
+            raise ValueError("file names the network of type file, and only of that type")
+        if self.file is not None and not self.file.name.endswith(".net.xml"):
+            raise ValueError(f"file must be a SUMO network (.net.xml), got {self.file.name}")
+        return self
 
 
 class MobilityConfig(_Strict):
@@ -99,6 +181,12 @@ class MobilityConfig(_Strict):
     network: NetworkConfig = NetworkConfig()
     route_waypoints: int = Field(8, ge=1, description="random way-points chained into each vehicle's route")
     count_control_after_s: float = Field(0.0, ge=0, description="vehicle-count control starts at this time")
+
+    @model_validator(mode="after")
+    def _check(self) -> MobilityConfig:
+        if self.backend == "grid-walk" and self.network.type != "grid":
+            raise ValueError(f"backend grid-walk walks a grid, not a network of type {self.network.type}")
+        return self
 
 
 class AgentConfig(_Strict):
@@ -360,7 +448,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         raise ScenarioError(f"invalid scenario {path}: not valid YAML: {exc}") from exc
     if not isinstance(data, dict):
         raise ScenarioError(f"invalid scenario {path}: the top level must be a mapping")
-    return parse_scenario(data, str(path))
+    sc = parse_scenario(data, str(path), base_dir=path.parent)
+    check_network(sc, str(path))
+    return sc
 
 
 def with_overrides(sc: Scenario, overrides: dict[str, object]) -> Scenario:
@@ -379,11 +469,62 @@ def with_overrides(sc: Scenario, overrides: dict[str, object]) -> Scenario:
                 node[index] = value
             else:
                 node = node[index]
-    return parse_scenario(data, f"{sc.name} with --set {', '.join(overrides)}")
+    source = f"{sc.name} with --set {', '.join(overrides)}"
+    changed = parse_scenario(data, source)
+    check_network(changed, source)
+    return changed
 
 
-def parse_scenario(data: dict, source: str = "<dict>") -> Scenario:
+def parse_scenario(data: dict, source: str = "<dict>", base_dir: Path | None = None) -> Scenario:
+    """The scenario `data` describes (a relative network file is taken from `base_dir`, else the working
+    directory), servers without coordinates placed by the network's rule. Whether the network exists and holds
+    every server is `check_network`'s (load_scenario and with_overrides call it; a kept run's scenario is read
+    without it)."""
     try:
-        return Scenario.model_validate(data)
+        return Scenario.model_validate(_place_servers(data, source, base_dir), context={"base_dir": base_dir})
     except ValidationError as exc:
         raise ScenarioError(_format_error(exc, source)) from None
+
+
+def _place_servers(data: dict, source: str, base_dir: Path | None) -> dict:
+    """`data` with each server listed without x and y at its place by mobility.network.rsu_placement."""
+    servers = data.get("servers")
+    if not isinstance(servers, list):
+        return data
+    unplaced = [i for i, s in enumerate(servers) if isinstance(s, dict) and "x" not in s and "y" not in s]
+    if not unplaced:
+        return data
+    try:
+        mobility = MobilityConfig.model_validate(data.get("mobility", {}), context={"base_dir": base_dir})
+    except ValidationError:
+        return data  # the scenario's own validation names the field
+    rule = mobility.network.rsu_placement
+    if rule is None:
+        return data  # servers.<i>.x: field required
+    from twinloop.mobility import NetworkError, rsu_positions  # mobility imports this module
+
+    info = _network_info(mobility.network, source)
+    try:
+        places = rsu_positions(rule, info, len(servers))
+    except NetworkError as exc:
+        raise ScenarioError(f"invalid scenario {source}:\n  mobility.network.rsu_placement: {exc}") from None
+    placed = list(servers)
+    for i in unplaced:
+        placed[i] = {**servers[i], "x": places[i][0], "y": places[i][1]}
+    return {**data, "servers": placed}
+
+
+def check_network(sc: Scenario, source: str) -> None:
+    """ScenarioError unless the network exists and has roads a car can drive on for ever (generates a netgenerate
+    network, once: it is cached). A server may stand anywhere, off the roads too (its uplink falls with distance)."""
+    _network_info(sc.mobility.network, source)
+
+
+def _network_info(network: NetworkConfig, source: str) -> NetworkInfo:
+    """The network's `twinloop.mobility.NetworkInfo`; ScenarioError if it is missing or unusable."""
+    from twinloop.mobility import NetworkError, network_info, network_path  # mobility imports this module
+
+    try:
+        return network_info(network_path(network))
+    except NetworkError as exc:
+        raise ScenarioError(f"invalid scenario {source}:\n  mobility.network: {exc}") from None

@@ -13,6 +13,9 @@ A tick of `step_s` seconds, in this order:
 6. latency (eq. 5) = the local computation time, or upload + the server's computation time;
 7. the agent side gets the latencies: each agent stores (s, a, -latency, s') and learns.
 
+`step` is the whole tick; it is `begin` (1-3) and `finish` (5-7) around the agent side's decisions (4), so a
+caller that decides for the agents itself (the PettingZoo environment, `twinloop.env`) runs this same tick.
+
 The two sides are ports. In-process they are a core `AgentHost` and `LocalServers`; in the services they
 are the PT's adapters that carry the same calls to the vehicle hosts and RSUs over Zenoh. The world keeps
 an exact mirror of every queue (for observations and Phi), updated with the same rule (`physics.enqueue`),
@@ -104,9 +107,18 @@ class PhysicalLoop:
         self._learners = 0
         self._rates_told = world.base_rate.copy()  # what the server side was created with
         self._unresolved: DueTasks | None = None  # this tick's tasks until their latencies are known
+        self._drawn_at = 0.0  # when `begin` drew them (perf_counter)
 
     def step(self) -> list[TaskRecord]:
         """One tick; returns its task records in execution order."""
+        batch = self.begin()
+        if batch is None:
+            return []
+        return self.finish(batch, self.agents.decide(batch))
+
+    def begin(self) -> TaskBatch | None:
+        """The tick's first half: the world advances, rate changes are told, hooks run, due tasks are drawn.
+        Returns the tasks to decide, or None when none is due (the tick is then over)."""
         w = self.world
         self.last_timing = None
         w.advance()
@@ -115,12 +127,19 @@ class PhysicalLoop:
             hook()
         due = w.draw_tasks()
         if len(due) == 0:
-            return []
+            return None
         self._unresolved = due
-        t0 = time.perf_counter()
-        batch = TaskBatch(w.tick, w.t, due, w.uplink(due.xy), w.server_rate.copy(), w.server_load.copy(),
-                          self.temperature)
-        decided = self.agents.decide(batch)
+        self._drawn_at = time.perf_counter()  # decide_ms runs from here to `finish`, however decisions come
+        return TaskBatch(w.tick, w.t, due, w.uplink(due.xy), w.server_rate.copy(), w.server_load.copy(),
+                         self.temperature)
+
+    def finish(self, batch: TaskBatch, decided: Decisions) -> list[TaskRecord]:
+        """The tick's second half, for the batch `begin` returned and its decisions: local tasks join their
+        vehicles' queues, offloads go to the server side, latencies are computed (the mirror's) and the agent
+        side gets them. Returns the tick's task records in execution order."""
+        if batch.due is not self._unresolved:
+            raise RuntimeError(f"finish: tick {batch.tick}'s batch is not the one begun last, or is finished")
+        w, due = self.world, batch.due
         t1 = time.perf_counter()
         actions = decided.actions
         latency = np.empty(len(due))
@@ -159,8 +178,8 @@ class PhysicalLoop:
         t3 = time.perf_counter()
         if self.timings is not None:
             self._count_learners(due.vids)
-        self.last_timing = TickTiming(w.tick, len(due), 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t3 - t2),
-                                      self._learners)
+        self.last_timing = TickTiming(w.tick, len(due), 1e3 * (t1 - self._drawn_at), 1e3 * (t2 - t1),
+                                      1e3 * (t3 - t2), self._learners)
         if self.timings is not None:
             self.timings.append(self.last_timing)
         return [TaskRecord(w.t, due.vids[i], int(due.task_ids[i]), int(due.template[i]), float(due.demand[i]),

@@ -29,7 +29,7 @@ def test_cli_subcommands_and_their_choices_come_from_the_registry(capsys) -> Non
 
 def test_cli_scenario_commands(capsys) -> None:
     assert cli.main(["scenario"]) == 0
-    assert capsys.readouterr().out.split() == ["outages", "paper", "reference"]
+    assert capsys.readouterr().out.split() == ["outages", "paper", "reference", "spider"]
     assert cli.main(["scenario", "paper"]) == 0
     assert "paper: valid (4 phases, 16 servers, 3500 s)" in capsys.readouterr().out
     assert cli.main(["scenario", "reference", "--show"]) == 0

@@ -1,7 +1,10 @@
-"""Mobility backends: network generation, SUMO behaviour (real libsumo) and the grid-walk stand-in."""
+"""Mobility backends: network generation and reading, RSU placement, SUMO behaviour (real libsumo) and the
+grid-walk stand-in."""
 
 from __future__ import annotations
 
+import re
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -13,10 +16,23 @@ import pytest
 from helpers import _trace
 
 from twinloop import mobility
-from twinloop.mobility import GridWalkMobility, SumoMobility, make_mobility, network_path
-from twinloop.scenario import MobilityConfig, NetworkConfig
+from twinloop.mobility import (
+    GridWalkMobility,
+    NetworkError,
+    SumoMobility,
+    lattice_positions,
+    make_mobility,
+    network_info,
+    network_path,
+    spread_junctions,
+)
+from twinloop.scenario import MobilityConfig, NetworkConfig, load_scenario
 
 CFG = MobilityConfig()
+SPIDER = NetworkConfig(type="spider", spider={"arms": 8, "circles": 5, "space_m": 200.0, "omit_center": True})
+RANDOM = NetworkConfig(type="random", random={"iterations": 60, "seed": 4})
+ONE_WAY = NetworkConfig(type="random", random={"iterations": 120, "seed": 2, "bidi_probability": 0.5})
+GENERATED = {"spider": SPIDER, "random": RANDOM, "one-way": ONE_WAY}
 
 
 @pytest.fixture(scope="module")
@@ -86,6 +102,84 @@ def test_netgenerate_failure_raises(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     with pytest.raises(RuntimeError, match="boom: bad option"):
         network_path(CFG.network, tmp_path / "cache")
     assert list((tmp_path / "cache").iterdir()) == []
+
+
+def test_grid_network_info(cache_dir: Path) -> None:
+    info = network_info(network_path(CFG.network, cache_dir))
+    assert info.bounds == (0.0, 0.0, 2000.0, 2000.0)
+    assert len(info.edges) == 440 and len(info.lanes) == 3 * 440 and len(info.junctions) == 121
+    assert list(info.edges) == sorted(info.edges)  # what routes drew from before: every edge, sorted
+
+
+@pytest.fixture(scope="module")
+def nets(tmp_path_factory: pytest.TempPathFactory, cache_dir: Path) -> dict[str, Path]:
+    """The spider, random and one-way random networks, and a copy of the spider as a user's file."""
+    out = {name: network_path(cfg, cache_dir) for name, cfg in GENERATED.items()}
+    out["file"] = tmp_path_factory.mktemp("user") / "city.net.xml"
+    shutil.copy(out["spider"], out["file"])
+    return out
+
+
+def test_spider_and_random_networks(nets: dict[str, Path], cache_dir: Path, tmp_path: Path) -> None:
+    spider = network_info(nets["spider"])
+    assert spider.bounds == (0.0, 0.0, 2000.0, 2000.0)  # 5 rings 200 m apart around the centre
+    assert len(spider.junctions) == 8 * 5  # arms x rings, no centre
+    assert nets["spider"].name.startswith("spider-") and nets["random"].name.startswith("random-")
+    random = network_info(nets["random"])
+    assert len(random.edges) >= 40 and random.bounds[2] > 500
+    # netgenerate's seed is the scenario's: the same network again, another one for another seed
+    assert network_path(RANDOM, tmp_path).read_bytes() == nets["random"].read_bytes()
+    other = network_path(NetworkConfig(type="random", random={"iterations": 60, "seed": 5}), cache_dir)
+    assert other.read_bytes() != nets["random"].read_bytes()
+
+
+def test_drivable_edges_leave_out_what_leads_nowhere(nets: dict[str, Path]) -> None:
+    root = ET.parse(nets["one-way"]).getroot()
+    every = {e.get("id") for e in root.iter("edge") if e.get("function") != "internal"}
+    info = network_info(nets["one-way"])
+    assert 2 <= len(info.edges) < len(every) and set(info.edges) < every
+    assert {lane.rsplit("_", 1)[0] for lane in info.lanes} == set(info.edges)
+
+
+def _rewrite(src: Path, dest: Path, change) -> Path:
+    dest.write_text(change(src.read_text()))
+    return dest
+
+
+def test_unusable_networks_raise(nets: dict[str, Path], tmp_path: Path) -> None:
+    with pytest.raises(NetworkError, match="no network file"):
+        network_path(NetworkConfig(type="file", file=tmp_path / "missing.net.xml"))
+    no_cars = _rewrite(nets["spider"], tmp_path / "walk.net.xml",
+                       lambda t: re.sub(r"<lane ", '<lane allow="pedestrian" ', t))  # fmt: skip
+    with pytest.raises(NetworkError, match="no roads a passenger car can drive on"):
+        network_info(no_cars)
+    with pytest.raises(NetworkError, match="not a SUMO network"):
+        network_info(_rewrite(nets["spider"], tmp_path / "x.net.xml", lambda _: "<routes/>"))
+    with pytest.raises(NetworkError, match="not XML"):
+        network_info(_rewrite(nets["spider"], tmp_path / "y.net.xml", lambda t: t[: len(t) // 2]))
+
+
+def test_lattice_rule_is_the_shipped_grid_placement() -> None:
+    expected = [(s.x, s.y) for s in load_scenario("reference").servers]
+    assert lattice_positions((0.0, 0.0, 2000.0, 2000.0), 4, 4) == expected
+    row = lattice_positions((100.0, 0.0, 400.0, 100.0), 1, 3)
+    assert row == [(150.0, 50.0), (250.0, 50.0), (350.0, 50.0)]
+
+
+def test_junction_rule_spreads_deterministically(nets: dict[str, Path], tmp_path: Path) -> None:
+    info = network_info(nets["random"])
+    picks = spread_junctions(info, 6)
+    junctions = {(x, y) for _, x, y in info.junctions}
+    assert len(set(picks)) == 6 and set(picks) <= junctions
+    centre = np.array([(info.bounds[0] + info.bounds[2]) / 2, (info.bounds[1] + info.bounds[3]) / 2])
+    assert np.linalg.norm(picks[0] - centre) == min(np.linalg.norm(np.array(j) - centre) for j in junctions)
+    # each pick is the junction farthest from the picks before it
+    for k in range(1, 6):
+        gap = {j: min(np.hypot(j[0] - p[0], j[1] - p[1]) for p in picks[:k]) for j in junctions}
+        assert gap[picks[k]] == max(gap.values())
+    assert spread_junctions(network_info(network_path(RANDOM, tmp_path)), 6) == picks  # regenerated: the same
+    with pytest.raises(NetworkError, match="junctions"):
+        spread_junctions(info, len(info.junctions) + 1)
 
 
 # ---- SUMO -----------------------------------------------------------------------------------------------
@@ -290,6 +384,29 @@ def test_deterministic_across_processes(cache_dir: Path, tmp_path: Path) -> None
     assert a.shape == (300, 12, 2) and np.isfinite(a[-1]).sum() >= 2 * 9
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(np.nan_to_num(a), np.nan_to_num(c))
+
+
+# one-way: most points of its box are nearest a lane that leads nowhere (cut off by one-way roads)
+@pytest.mark.parametrize("name", ["spider", "random", "file", "one-way"])
+def test_vehicles_drive_on_other_networks(nets: dict[str, Path], cache_dir: Path, name: str) -> None:
+    cfg = NetworkConfig(type="file", file=nets["file"]) if name == "file" else GENERATED[name]
+    info = network_info(nets[name])
+    x0, y0, x1, y1 = info.bounds
+    rng = np.random.default_rng(0)
+    ids = [f"v{i}" for i in range(30)]
+    with SumoMobility(MobilityConfig(network=cfg), step_s=0.5, seed=2, cache_dir=cache_dir) as m:
+        assert m.net_file == nets[name]
+        for i, vid in enumerate(ids):  # every other one at a point of the box: the nearest drivable lane
+            m.add_vehicle(
+                vid, position=(rng.uniform(x0, x1), rng.uniform(y0, y1)) if i % 2 else None, speed=8.0
+            )
+        for _ in range(200):
+            m.step()
+        assert m.on_road() == set(ids)
+        roads = {m.ls.vehicle.getRoadID(vid) for vid in ids}
+        assert all(r in info.edges or r.startswith(":") for r in roads)  # drivable edges or their junctions
+        p = m.positions(ids)
+        assert (p >= (x0 - 20, y0 - 20)).all() and (p <= (x1 + 20, y1 + 20)).all()
 
 
 # ---- grid walk ------------------------------------------------------------------------------------------

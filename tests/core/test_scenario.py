@@ -1,13 +1,19 @@
-"""Scenario files: the shipped ones, validation errors naming the field, the phase schedule, triggers, scaling."""
+"""Scenario files: the shipped ones, validation errors naming the field, the phase schedule, triggers, scaling,
+road networks and RSU placement."""
 
 from __future__ import annotations
 
+import re
+import shutil
 from pathlib import Path
 
 import pytest
 import yaml
 
+from twinloop.mobility import network_info, network_path, spread_junctions
 from twinloop.scenario import (
+    SCENARIO_DIR,
+    NetworkConfig,
     Scenario,
     ScenarioError,
     load_scenario,
@@ -41,7 +47,7 @@ def _ref_data() -> dict:
 
 
 def test_shipped_scenarios_load(ref: Scenario, paper: Scenario) -> None:
-    assert shipped_scenarios() == ["outages", "paper", "reference"]
+    assert shipped_scenarios() == ["outages", "paper", "reference", "spider"]
     for sc, name in ((ref, "reference"), (paper, "paper")):
         assert sc.name == name
         assert sc.n_servers == 16
@@ -54,8 +60,6 @@ def test_shipped_scenarios_load(ref: Scenario, paper: Scenario) -> None:
 
 
 def test_load_by_path_equals_load_by_name(ref: Scenario) -> None:
-    from twinloop.scenario import SCENARIO_DIR
-
     assert load_scenario(SCENARIO_DIR / "reference.yaml") == ref
 
 
@@ -157,8 +161,17 @@ def test_trigger_offsets_must_match_k() -> None:
 
 @pytest.mark.parametrize(
     ("t", "phase"),
-    [(0.0, 0), (499.5, 0), (500.0, 1), (1499.99, 1), (1500.0, 2), (2499.5, 2), (2500.0, 3), (3500.0, 3),
-     (4000.0, 3)],
+    [
+        (0.0, 0),
+        (499.5, 0),
+        (500.0, 1),
+        (1499.99, 1),
+        (1500.0, 2),
+        (2499.5, 2),
+        (2500.0, 3),
+        (3500.0, 3),
+        (4000.0, 3),
+    ],
 )
 def test_phase_index(ref: Scenario, t: float, phase: int) -> None:
     assert ref.phase_index(t) == phase
@@ -213,9 +226,14 @@ def test_scaled_out_of_range_raises(ref: Scenario, factor: float) -> None:
 
 
 def test_overrides_set_dotted_keys_and_refuse_what_the_scenario_lacks(ref: Scenario) -> None:
-    sc = with_overrides(ref, {"twin.sync_carries": "weights", "phases.1.vehicles": 80,
-                              "vehicles.newcomer_init": "clone"})
-    assert (sc.twin.sync_carries, sc.phases[1].vehicles, sc.vehicles.newcomer_init) == ("weights", 80, "clone")
+    sc = with_overrides(
+        ref, {"twin.sync_carries": "weights", "phases.1.vehicles": 80, "vehicles.newcomer_init": "clone"}
+    )
+    assert (sc.twin.sync_carries, sc.phases[1].vehicles, sc.vehicles.newcomer_init) == (
+        "weights",
+        80,
+        "clone",
+    )
     assert ref.twin.sync_carries == "full" and ref.phases[1].vehicles == 65  # the original is unchanged
     with pytest.raises(ScenarioError, match="no twin.sync_carrie"):
         with_overrides(ref, {"twin.sync_carrie": "weights"})
@@ -227,7 +245,135 @@ def test_overrides_set_dotted_keys_and_refuse_what_the_scenario_lacks(ref: Scena
 
 def test_outages_must_fit_their_window(ref: Scenario) -> None:
     data = ref.model_dump()
-    data["outages"] = {"count": 2, "duration_s": 300.0, "rate_factor": 0.05, "earliest_s": 600.0, "latest_s": 800.0}
+    data["outages"] = {
+        "count": 2,
+        "duration_s": 300.0,
+        "rate_factor": 0.05,
+        "earliest_s": 600.0,
+        "latest_s": 800.0,
+    }
     with pytest.raises(ScenarioError, match="outages: .*fit between earliest_s and latest_s"):
         parse_scenario(data)
     assert load_scenario("outages").outages.count == 4 and load_scenario("reference").outages is None
+
+
+# ---- road networks and RSU placement -----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def spider() -> Scenario:
+    return load_scenario("spider")
+
+
+@pytest.fixture(scope="module")
+def net_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A user's network file: a 1.2 km spider (3 rings 200 m apart), smaller than the reference's RSU lattice."""
+    path = tmp_path_factory.mktemp("nets") / "city.net.xml"
+    shutil.copy(network_path(NetworkConfig(type="spider", spider={"circles": 3})), path)
+    return path
+
+
+def _on_network(network: dict, servers: list[dict] | None = None) -> dict:
+    data = _ref_data()
+    data["mobility"]["network"] = network
+    if servers is not None:
+        data["servers"] = servers
+    return data
+
+
+def _unplaced(n: int = 16) -> list[dict]:
+    return [{"rate_hz": 3.0e9} for _ in range(n)]
+
+
+def test_spider_is_the_reference_on_another_network(ref: Scenario, spider: Scenario) -> None:
+    assert spider.mobility.network.type == "spider" and ref.mobility.network.type == "grid"
+    # the 4 x 4 lattice rule over the same 2 km box puts the RSUs where the reference has them
+    assert spider.servers == ref.servers
+    same = ("step_s", "channel", "vehicles", "tasks", "phases", "agent", "twin", "detector", "random_policy")
+    for key in same:
+        assert getattr(spider, key) == getattr(ref, key), key
+    assert spider.mobility.route_waypoints == ref.mobility.route_waypoints
+    assert parse_scenario(spider.model_dump(mode="json")) == spider  # a resolved scenario keeps its places
+    assert ref.mobility.network.rsu_placement is None  # the grids' RSUs stay as their files give them
+
+
+def test_file_network_relative_to_the_scenario_and_junction_rule(
+    tmp_path: Path, net_file: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (tmp_path / "maps").mkdir()
+    shutil.copy(net_file, tmp_path / "maps" / "city.net.xml")
+    network = {"type": "file", "file": "maps/city.net.xml", "rsu_placement": {"rule": "junctions"}}
+    path = _write(tmp_path, _on_network(network, _unplaced()))
+    monkeypatch.chdir(tmp_path.parent)  # the path is the scenario file's, not the working directory's
+    sc = load_scenario(path)
+    assert sc.mobility.network.file == tmp_path / "maps" / "city.net.xml"
+    placed = [(s.x, s.y) for s in sc.servers]
+    assert placed == spread_junctions(network_info(sc.mobility.network.file), 16)
+    assert load_scenario(path) == sc  # the rule is deterministic
+    assert with_overrides(sc, {"phases.1.vehicles": 70}).servers == sc.servers  # placed once, kept
+
+
+def test_explicit_positions_are_used_as_given(tmp_path: Path) -> None:
+    servers = _unplaced()
+    servers[5] = {"x": 610.0, "y": 1420.0, "rate_hz": 1.0e9}
+    network = {"type": "spider", "rsu_placement": {"rule": "lattice", "rows": 4, "cols": 4}}
+    sc = load_scenario(_write(tmp_path, _on_network(network, servers)))
+    placed = [(s.x, s.y) for s in sc.servers]
+    assert placed[5] == (610.0, 1420.0) and sc.servers[5].rate_hz == 1.0e9  # as given, the others by the rule
+    assert placed[4:7] == [(250.0, 750.0), (610.0, 1420.0), (1250.0, 750.0)]
+    raw = yaml.safe_load((SCENARIO_DIR / "reference.yaml").read_text())["servers"]
+    assert [(s.x, s.y) for s in load_scenario("reference").servers] == [(r["x"], r["y"]) for r in raw]
+
+
+@pytest.mark.parametrize(
+    ("network", "error"),
+    [
+        ({"type": "hexagon"}, r"mobility.network.type: Input should be 'grid', 'spider', 'random' or 'file'"),
+        ({"type": "spider", "spider": {"rings": 3}}, r"mobility.network.spider.rings: Extra inputs"),
+        ({"type": "spider", "spider": {"arms": 2}}, r"mobility.network.spider.arms"),
+        ({"type": "random", "random": {"min_distance_m": 300.0}}, r"max_distance_m must be >= min_distance"),
+        ({"type": "file"}, r"mobility.network: .*file names the network of type file"),
+        ({"file": "city.net.xml"}, r"mobility.network: .*file names the network of type file"),
+        ({"type": "file", "file": "city.osm.xml"}, r"must be a SUMO network \(.net.xml\)"),
+        ({"type": "file", "file": "nowhere.net.xml"}, r"mobility.network: no network file .*nowhere.net.xml"),
+        ({"rsu_placement": {"rule": "centroid"}}, r"mobility.network.rsu_placement: Input tag 'centroid'"),
+    ],
+)
+def test_bad_network_is_named(tmp_path: Path, network: dict, error: str) -> None:
+    with pytest.raises(ScenarioError, match=error):
+        load_scenario(_write(tmp_path, _on_network(network)))
+
+
+def test_grid_walk_walks_grids_only() -> None:
+    data = _on_network({"type": "spider"})
+    data["mobility"]["backend"] = "grid-walk"
+    with pytest.raises(ScenarioError, match="grid-walk walks a grid, not a network of type spider"):
+        parse_scenario(data)
+
+
+def test_network_without_roads_for_cars(tmp_path: Path, net_file: Path) -> None:
+    walk = tmp_path / "walk.net.xml"
+    walk.write_text(re.sub(r"<lane ", '<lane disallow="passenger" ', net_file.read_text()))
+    servers = [{"x": 600.0, "y": 600.0, "rate_hz": 3.0e9}] * 16
+    with pytest.raises(ScenarioError, match="mobility.network: .*no roads a passenger car can drive on"):
+        load_scenario(_write(tmp_path, _on_network({"type": "file", "file": str(walk)}, servers)))
+
+
+def test_placement_needs_a_rule_that_fits(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="servers.0.x: Field required"):
+        load_scenario(_write(tmp_path, _on_network({"type": "spider"}, _unplaced())))
+    lattice = {"type": "spider", "rsu_placement": {"rule": "lattice", "rows": 3, "cols": 3}}
+    with pytest.raises(ScenarioError, match="rsu_placement: a 3 x 3 lattice places 9 servers, .* lists 16"):
+        load_scenario(_write(tmp_path, _on_network(lattice, _unplaced())))
+    junctions = {"type": "spider", "spider": {"circles": 1}, "rsu_placement": {"rule": "junctions"}}
+    with pytest.raises(ScenarioError, match="rsu_placement: the network's roads have 9 junctions"):
+        load_scenario(_write(tmp_path, _on_network(junctions, _unplaced())))
+
+
+def test_a_bad_network_fails_before_anything_is_written(tmp_path: Path) -> None:
+    from twinloop.experiment import run_experiment
+
+    bad = _write(tmp_path, _on_network({"type": "file", "file": "nowhere.net.xml"}))
+    with pytest.raises(ScenarioError, match="no network file"):
+        run_experiment(str(bad), "random", 1, tmp_path / "out", time_scale=0.05)
+    assert not (tmp_path / "out").exists()

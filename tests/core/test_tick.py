@@ -217,3 +217,16 @@ def test_an_empty_tick_asks_nobody() -> None:
     loop = PhysicalLoop(world, Nobody(), SilentServers(world.base_rate, sc.step_s, sc.last_tick))
     assert loop.step() == [] and isinstance(world.draw_tasks(), DueTasks)
     world.close()
+
+
+def test_the_halves_of_a_tick_finish_only_the_batch_begun_last_and_once() -> None:
+    sc = grid_scenario()
+    e = Engine(sc, 3)
+    loop = e.loop
+    while (batch := loop.begin()) is None:
+        pass
+    records = loop.finish(batch, loop.agents.decide(batch))
+    with pytest.raises(RuntimeError, match="not the one begun last, or is finished"):
+        loop.finish(batch, loop.agents.decide(batch))
+    e.close()
+    assert [r.task_id for r in records] == batch.due.task_ids.tolist() and loop.unresolved() == []
