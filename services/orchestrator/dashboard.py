@@ -34,7 +34,7 @@ from pydantic import BaseModel, Field
 from proto.messages import FleetPositions, TickMetrics, TwinJob
 from services.orchestrator.ledger import LedgerView
 from services.orchestrator.views import JobView, PhaseRow
-from twinloop import report
+from twinloop import curves, report
 from twinloop.errors import InputError
 from twinloop.mobility import network_path
 from twinloop.protocol import EventKind
@@ -67,6 +67,17 @@ class PhaseSpan(BaseModel):
     name: str
     start_s: float
     end_s: float
+
+
+class LearningSeries(BaseModel):
+    """One method's learning over time (its first seed's physical agents: twinloop.curves): per window of simulated
+    time, its end, the agents' mean TD loss over the window's updates and their mean reward."""
+
+    method: str
+    label: str
+    t_end: list[float]
+    td_loss: list[float]
+    reward: list[float | None]  # None: no outcome in that window
 
 
 class LatencySeries(BaseModel):
@@ -137,6 +148,8 @@ class DashboardState(BaseModel):
     phases: list[PhaseSpan]
     phase_rows: list[PhaseRow]
     latency: list[LatencySeries]
+    learning: list[LearningSeries] = Field(default_factory=list, description="a finished run's training curves "
+                                           "(curves.csv); a live one shows none yet (its hosts keep theirs)")
     events: list[EventMark]
     fleet: FleetView | None
     rsus: list[RsuView]
@@ -260,6 +273,23 @@ def finished_scenario(meta: dict) -> Scenario:
     return load_scenario(meta["scenario"])
 
 
+def learning_series(path: Path, methods: list[str], labels: dict[str, str], seed: int | None) -> list[LearningSeries]:
+    """Each learning method's curve of its first seed's physical agents, from curves.csv (none without it)."""
+    if not path.is_file() or seed is None:
+        return []
+    by_source = curves.read_csv(path)
+    out = []
+    for m in methods:
+        series = by_source.get(f"{m}/seed{seed}/physical", {})
+        if "td_loss" not in series:
+            continue
+        loss_t, loss = series["td_loss"]
+        reward = dict(zip(*series.get("reward", ([], [])), strict=True))
+        out.append(LearningSeries(method=m, label=labels.get(m, m), t_end=loss_t, td_loss=loss,
+                                  reward=[reward.get(t) for t in loss_t]))
+    return out
+
+
 def finished_state(out_dir: Path) -> DashboardState:
     """The page's data from a run's outputs alone (tasks.csv, run.json): an experiment's grid (every method,
     pooled over its seeds) or one services run. Raises FileNotFoundError/ValueError on a directory that is not
@@ -291,6 +321,7 @@ def finished_state(out_dir: Path) -> DashboardState:
         phase_rows=phase_rows(cols, methods, sc),
         latency=[latency_series(m, labels.get(m, m), cols["sim_time"][cols["method"] == m],
                                 cols["latency_s"][cols["method"] == m], sc.duration_s) for m in methods],
+        learning=learning_series(out_dir / curves.CSV_FILE, methods, labels, seeds[0]),
         events=marks, fleet=None,
         rsus=[RsuView(index=j, x=s.x, y=s.y, backlog_cycles=None, rate_hz=s.rate_hz, nominal_rate_hz=s.rate_hz,
                       up=None) for j, s in enumerate(sc.servers)],

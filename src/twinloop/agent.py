@@ -361,13 +361,15 @@ class AgentPool:
         self.buf_size[slot] = min(int(self.buf_size[slot]) + 1, self.cfg.buffer_size)
 
     @torch.inference_mode()  # no autograd anywhere: the backward below is written out by hand
-    def learn(self, slots: np.ndarray) -> np.ndarray:
-        """One gradient step for every agent in `slots` whose buffer is ready; returns their losses."""
+    def learn(self, slots: np.ndarray) -> dict[str, np.ndarray]:
+        """One gradient step for every agent in `slots` whose buffer is ready; returns, per agent that stepped, its
+        TD loss, its mean Q(s, a) over the batch, and its temperature and replay size after the step (the
+        training curves: twinloop.curves)."""
         cfg = self.cfg
         slots = np.asarray(slots, dtype=np.int64)
         ready = slots[self.buf_size[slots] >= cfg.learning_starts]
         if len(ready) == 0:
-            return np.zeros(0)
+            return {}
         B = cfg.batch_size
         batch = np.stack([self.rngs[s].choice(int(self.buf_size[s]), B, replace=False) for s in ready])
         rows = ready[:, None]
@@ -410,4 +412,5 @@ class AgentPool:
         self.updates[ready] += 1
         temp = self.temperature[ready]
         self.temperature[ready] = np.where(temp > cfg.temperature_min, temp * self.temperature_decay, temp)
-        return loss.double().numpy()
+        return {"td_loss": loss.double().numpy(), "mean_q": q.mean(dim=1).double().numpy(),
+                "temperature": self.temperature[ready].copy(), "replay_size": self.buf_size[ready].astype(np.float64)}

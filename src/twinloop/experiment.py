@@ -19,6 +19,7 @@ from pathlib import Path
 import yaml
 
 from twinloop import plugins, report
+from twinloop.curves import write_run_curves
 from twinloop.executors import (
     EXECUTORS,
     ExecutorError,
@@ -150,6 +151,12 @@ def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: 
                   failures: dict[tuple[str, int], RunFailure] | None = None) -> dict:
     runs = [RunRecords(spec.name, seed, results[(spec.name, seed)].records, results[(spec.name, seed)].events)
             for spec in specs for seed in seeds if (spec.name, seed) in results]
+    curve_outputs = write_run_curves(out_dir, {key: r.curves for key, r in results.items() if r.curves})
+    phase_names, phase_starts = [p.name for p in sc.phases], [p.start_s for p in sc.phases]
+
+    def learning(r: MethodResult) -> dict:
+        return r.curves["physical"].summary(phase_starts, phase_names) if "physical" in r.curves else {}
+
     meta = manifest(
         scenario=base.name, engine=engine, executor=executor,
         failed_runs=[{"method": m, "seed": s, "error": f.error, "traceback": f.traceback}
@@ -160,9 +167,10 @@ def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: 
         offline_sources={str(seed): source_seed(seed) for seed in seeds} if any(s.offline for s in specs) else {},
         wall_s_total=wall_s,
         runs=[RunEntry(method=m, seed=s, wall_s=r.wall_s, tasks=len(r.records), events=r.events, twin=r.twin,
+                       learning=learning(r),
                        **({} if s in seeds else {"reported": False, "why": "an Offline run's source"}))
               for (m, s), r in sorted(results.items())],
-        outputs=[*report.OUTPUTS, "checkpoints/"],
+        outputs=[*report.OUTPUTS, "checkpoints/", *curve_outputs],
     ).model_dump(mode="json")
     report.write_run_outputs(out_dir, [p.name for p in sc.phases], [p.start_s for p in sc.phases[1:]], sc.duration_s,
                              runs, {s.name: s.label for s in specs}, meta, report.paper_table_i())

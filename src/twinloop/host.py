@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from twinloop import physics
+from twinloop.curves import LearningCurve
 from twinloop.errors import InputError
 from twinloop.observation import next_observations, observe
 from twinloop.policies import AgentState, Policy, load_policy
@@ -82,6 +83,7 @@ class AgentHost:
         self.pending: dict[int, Pending] = {}  # task -> its decision, until its outcome (within its tick)
         self.decided_tick = -1  # the tick of the last decide, and its answers by task: a repeat of it gets these
         self.decided: dict[int, tuple[int, float]] = {}
+        self.curve = LearningCurve()  # what its learning steps report, over simulated time (this run's)
 
     def __contains__(self, vid: str) -> bool:
         return vid in self.queues
@@ -138,6 +140,7 @@ class AgentHost:
         self.queues.clear()
         self.pending.clear()
         self.decided_tick, self.decided = -1, {}
+        self.curve = LearningCurve()
         return dropped
 
     # ---- the tick ----------------------------------------------------------------------------------
@@ -200,14 +203,18 @@ class AgentHost:
                 raise HostInputError(f"outcome for task {task}: action {a} != decided {entry.action}")
 
     def outcome(self, vids: list[str], task_ids: list[int], actions: list[int], latency_s: list[float]) -> None:
-        """Rewards (-latency) for decided tasks: store each transition, then one batched learning step."""
+        """Rewards (-latency) for decided tasks: store each transition, then one batched learning step, whose
+        statistics join the training curve."""
         self.check_outcomes(task_ids, actions)
-        slots = []
+        slots, rewards, tick = [], [], None
         for vid, task, lat in zip(vids, task_ids, latency_s, strict=True):
             entry = self.pending.pop(task, None)
             if entry is None or vid not in self.queues:
                 continue  # not learning, or the vehicle moved away since it decided: nothing to learn from
             self.policy.store(entry.slot, entry.state, entry.action, -lat, entry.next_state)
             slots.append(entry.slot)
+            rewards.append(-lat)
+            tick = entry.tick
         if self.learning and slots:
-            self.policy.learn(np.array(slots, dtype=np.int64))
+            stats = self.policy.learn(np.array(slots, dtype=np.int64))
+            self.curve.add(tick * self.sc.step_s, stats, np.array(rewards))

@@ -8,6 +8,7 @@ from functools import partial
 from pathlib import Path
 
 from twinloop.checkpoint import save_agents
+from twinloop.curves import LearningCurve
 from twinloop.engine import Engine, TaskRecord
 from twinloop.manifest import TwinJobRecord
 from twinloop.methods import MethodSpec
@@ -21,8 +22,9 @@ from twinloop.twin import TwinWorker
 class InProcessTwin:
     """The twin protocol's port in this process: a `TwinWorker` trains, the engine's agents take the sync."""
 
-    def __init__(self, engine: Engine, twin: TwinWorker, events: list[dict], twin_jobs: list[TwinJobRecord]):
-        self.engine, self.twin, self.events, self.twin_jobs = engine, twin, events, twin_jobs
+    def __init__(self, engine: Engine, twin: TwinWorker, events: list[dict], twin_jobs: list[TwinJobRecord],
+                 curves: dict[str, LearningCurve]):
+        self.engine, self.twin, self.events, self.twin_jobs, self.curves = engine, twin, events, twin_jobs, curves
         self.jobs = 0
 
     def new_job(self, source: str, reason: str) -> str:
@@ -42,6 +44,7 @@ class InProcessTwin:
             e.agents.apply_sync(vid, e.policy_class.sync_content(result.agents[vid], e.sc.twin.sync_carries))
         self.twin_jobs.append(TwinJobRecord(job_id=job.job_id, trigger=job.index, sim_s=result.sim_s,
                                             wall_s=result.wall_s, scenarios=[s.__dict__ for s in result.scenarios]))
+        self.curves.update({f"twin-{job.job_id}-{name}": curve for name, curve in result.curves.items()})
         return len(synced)
 
     def exploit(self) -> None:
@@ -68,6 +71,7 @@ class MethodResult:
     events: list[dict] = field(default_factory=list)
     wall_s: float = 0.0
     twin: list[TwinJobRecord] = field(default_factory=list)  # each twin job that synced
+    curves: dict[str, LearningCurve] = field(default_factory=dict)  # "physical", and each synced twin job's
 
 
 def run_method(
@@ -83,6 +87,7 @@ def run_method(
     engine = Engine(sc, seed, policy=spec.policy, learning=spec.learning)
     events: list[dict] = []
     twin_jobs: list[TwinJobRecord] = []
+    curves = {"physical": engine.host.curve}
 
     if spec.offline:
         if checkpoint_dir is None:
@@ -98,7 +103,7 @@ def run_method(
     protocol = TwinProtocol(sc, seed, spec, time_scale)  # what the method means for the twin, read there once
     if protocol.uses_twin:
         twin = TwinWorker()
-        port = InProcessTwin(engine, twin, events, twin_jobs)
+        port = InProcessTwin(engine, twin, events, twin_jobs, curves)
         engine.before_tasks.append(lambda e: protocol.at_boundary(e.t, port))
         if protocol.detector is not None:
             engine.after_tick.append(lambda e, records: protocol.observe(e.t, records, e.server_rate,
@@ -113,4 +118,5 @@ def run_method(
         engine.close()
         if twin is not None:
             twin.close()
-    return MethodResult(spec.name, seed, engine.records, events, time.perf_counter() - wall, twin_jobs)
+    curves = {source: curve for source, curve in curves.items() if not curve.empty}
+    return MethodResult(spec.name, seed, engine.records, events, time.perf_counter() - wall, twin_jobs, curves)

@@ -76,6 +76,9 @@ class RunEntry(Strict):
     twin: list[TwinJobRecord]
     reported: bool = True
     why: str | None = Field(None, description="why a run is not reported (an Offline run's source)")
+    learning: dict[str, dict[str, int | float]] = Field(
+        default_factory=dict, description="per phase, the physical agents' learning steps (twinloop.curves): "
+        "their number, each statistic's mean over them, the mean reward")
 
 
 class ServicesRecord(Strict):

@@ -74,7 +74,9 @@ class Policy(Protocol):
         """Apply what a twin sync carried (`sync_content`), all or nothing."""
     def act(self, slots: np.ndarray, obs: Observations) -> np.ndarray: ...
     def store(self, slot: int, s: np.ndarray, a: int, r: float, s2: np.ndarray) -> None: ...
-    def learn(self, slots: np.ndarray) -> np.ndarray: ...
+    def learn(self, slots: np.ndarray) -> dict[str, np.ndarray]:
+        """A learning step for `slots`; per statistic (the training curves: twinloop.curves), one value per agent
+        that took a step."""
 
 
 class PolicyClass(Protocol):
@@ -205,7 +207,7 @@ class PerVehicle:
     def store(self, slot: int, s: np.ndarray, a: int, r: float, s2: np.ndarray) -> None:
         raise TypeError(f"{type(self).__name__} does not learn")
 
-    def learn(self, slots: np.ndarray) -> np.ndarray:
+    def learn(self, slots: np.ndarray) -> dict[str, np.ndarray]:
         raise TypeError(f"{type(self).__name__} does not learn")
 
     def act(self, slots: np.ndarray, obs: Observations) -> np.ndarray:

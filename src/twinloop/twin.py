@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from twinloop.curves import LearningCurve
 from twinloop.engine import STREAM_TWIN, Engine, Snapshot, stream_seed
 from twinloop.policies import DEFAULT_POLICY, AgentState
 from twinloop.scenario import Scenario, TwinScenario
@@ -33,6 +34,7 @@ class TwinScenarioStats:
 class TwinResult:
     agents: dict[str, AgentState]
     scenarios: list[TwinScenarioStats] = field(default_factory=list)
+    curves: dict[str, LearningCurve] = field(default_factory=dict)  # per what-if scenario: its learning steps
 
     @property
     def sim_s(self) -> float:
@@ -97,6 +99,7 @@ def train_in_twin(
             engine.close()
         agents = {**agents, **engine.removed_agents}
         agents.update({vid: engine.agents.export_state(vid) for vid in engine.agents.slot_of})
+        result.curves[ts.name] = engine.host.curve
         lat = np.array([r.latency_s for r in engine.records])
         result.scenarios.append(TwinScenarioStats(
             ts.name, factors, t_dt_s, time.perf_counter() - wall, len(lat),

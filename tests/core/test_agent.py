@@ -94,12 +94,14 @@ def test_learn_waits_for_learning_starts() -> None:
     slot = pool.add("a", 0)
     fill(pool, slot, np.random.default_rng(0), 15)
     before = pool.online[slot].clone()
-    assert len(pool.learn(np.array([slot]))) == 0
+    assert pool.learn(np.array([slot])) == {}
     assert torch.equal(pool.online[slot], before)
     assert pool.updates[slot] == 0
     fill(pool, slot, np.random.default_rng(1), 1)
-    losses = pool.learn(np.array([slot]))
-    assert losses.shape == (1,) and np.isfinite(losses).all()
+    stats = pool.learn(np.array([slot]))
+    assert set(stats) == {"td_loss", "mean_q", "temperature", "replay_size"}
+    assert all(v.shape == (1,) and np.isfinite(v).all() for v in stats.values())
+    assert stats["replay_size"][0] == 16 and stats["temperature"][0] == pool.temperature[slot]
     assert not torch.equal(pool.online[slot], before)
     assert pool.updates[slot] == 1
 
@@ -117,9 +119,9 @@ def test_batched_learning_equals_sequential() -> None:
     batched, single = pools
     np.testing.assert_array_equal(batched.online.numpy(), single.online.numpy())
     for _ in range(5):
-        lb = batched.learn(np.array([0, 1]))
-        l0 = single.learn(np.array([0]))
-        l1 = single.learn(np.array([1]))
+        lb = batched.learn(np.array([0, 1]))["td_loss"]
+        l0 = single.learn(np.array([0]))["td_loss"]
+        l1 = single.learn(np.array([1]))["td_loss"]
         np.testing.assert_allclose(lb, np.concatenate([l0, l1]), rtol=1e-5, atol=1e-6)
     for name in ("online", "target", "adam_m", "adam_v", "adam_step"):
         np.testing.assert_allclose(getattr(batched, name)[:2].numpy(), getattr(single, name)[:2].numpy(),
@@ -458,8 +460,8 @@ def test_fused_update_matches_torch_adam(clip: float) -> None:
         with torch.no_grad():
             target.lerp_(param, cfg.target_tau)
 
-        losses = pool.learn(slots)
-        assert losses[k] == pytest.approx(loss.item(), rel=1e-5)
+        stats = pool.learn(slots)
+        assert stats["td_loss"][k] == pytest.approx(loss.item(), rel=1e-5)
         if clip < 1:
             assert norm > clip  # the clip was really exercised
         np.testing.assert_allclose(pool.online[slot].numpy(), param.detach()[0].numpy(), rtol=1e-5, atol=1e-6)
@@ -485,7 +487,7 @@ def test_update_reduces_loss_on_same_batch() -> None:
         return float(F.smooth_l1_loss(q, r))
 
     before = loss()
-    reported = pool.learn(np.array([slot]))[0]
+    reported = pool.learn(np.array([slot]))["td_loss"][0]
     assert reported == pytest.approx(before, rel=1e-5)
     assert loss() < before
 

@@ -2,7 +2,7 @@
 // The TwinLoop dashboard. One EventSource stream of DashboardState (services/orchestrator/dashboard.py) drives
 // every panel; the road network is fetched once per connection. Plotly comes from the orchestrator itself.
 
-const seen = { updates: 0, vehicles: 0, latencyPoints: 0, phaseMarks: 0, eventMarks: 0, jobs: [] };
+const seen = { updates: 0, vehicles: 0, latencyPoints: 0, learningPoints: 0, phaseMarks: 0, eventMarks: 0, jobs: [] };
 window.twinloopDashboard = seen; // what the browser test reads
 
 const $ = (id) => document.getElementById(id);
@@ -124,30 +124,55 @@ function drawLatency(state) {
                                            color: `hsl(${(i * 137) % 360} 60% 40%)` } });
     }
   });
+  traces.push(...twinMarks(state));
+  const bounds = state.phases.slice(1).map((p) => p.start_s);
+  Plotly.react("latency-chart", traces, timeLayout(state, "latency (s)"), PLOT_CONFIG);
+  seen.latencyPoints = state.latency.reduce((n, s) => n + s.mean.length, 0);
+  seen.phaseMarks = bounds.length;
+  seen.eventMarks = state.events.length;
+}
+
+// the twin's triggers, syncs and skips on a chart over simulated time, at y = 0
+function twinMarks(state) {
   const marks = { trigger: ["triangle-up", "twin trigger"], sync: ["triangle-down", "twin sync"],
                   skipped: ["x", "trigger skipped"] };
-  for (const [kind, [symbol, name]] of Object.entries(marks)) {
+  return Object.entries(marks).flatMap(([kind, [symbol, name]]) => {
     const evs = state.events.filter((e) => e.kind === kind);
-    if (evs.length) {
-      traces.push({ x: evs.map((e) => e.time_s), y: evs.map(() => 0), name, mode: "markers", yaxis: "y",
-                    marker: { symbol, size: 10, color: kind === "sync" ? "#1a9850" : "#4b5563" },
-                    text: evs.map((e) => `${e.method} ${e.job}`), hoverinfo: "x+text" });
-    }
-  }
+    return evs.length ? [{ x: evs.map((e) => e.time_s), y: evs.map(() => 0), name, mode: "markers", yaxis: "y",
+                           marker: { symbol, size: 10, color: kind === "sync" ? "#1a9850" : "#4b5563" },
+                           text: evs.map((e) => `${e.method} ${e.job}`), hoverinfo: "x+text" }] : [];
+  });
+}
+
+// a chart over the run's simulated time, its phases dashed and named
+function timeLayout(state, yTitle, extra = {}) {
   const bounds = state.phases.slice(1).map((p) => p.start_s);
-  const layout = {
-    margin: { l: 50, r: 10, t: 10, b: 40 }, legend: { orientation: "h", y: -0.2 },
+  return {
+    margin: { l: 50, r: 50, t: 10, b: 40 }, legend: { orientation: "h", y: -0.2 },
     xaxis: { title: { text: "simulated time (s)" }, range: [0, state.duration_s] },
-    yaxis: { title: { text: "latency (s)" }, rangemode: "tozero" },
+    yaxis: { title: { text: yTitle }, rangemode: "tozero" },
     shapes: bounds.map((x) => ({ type: "line", x0: x, x1: x, yref: "paper", y0: 0, y1: 1,
                                  line: { dash: "dash", color: "#9aa1ad", width: 1 } })),
     annotations: state.phases.map((p) => ({ x: p.start_s, y: 1, yref: "paper", xanchor: "left", yanchor: "top",
                                             text: p.name, showarrow: false, font: { size: 11, color: "#6b7280" } })),
+    ...extra,
   };
-  Plotly.react("latency-chart", traces, layout, PLOT_CONFIG);
-  seen.latencyPoints = state.latency.reduce((n, s) => n + s.mean.length, 0);
-  seen.phaseMarks = bounds.length;
-  seen.eventMarks = state.events.length;
+}
+
+// ---- training curves: the physical agents' TD loss and reward per window ------------------------------
+function drawLearning(state) {
+  $("learning-panel").hidden = state.learning.length === 0;
+  if (!state.learning.length) return;
+  const traces = state.learning.flatMap((s, i) => {
+    const color = `hsl(${(i * 137) % 360} 60% 40%)`;
+    return [{ x: s.t_end, y: s.td_loss, name: `${s.label} TD loss`, mode: "lines", line: { color, width: 2 } },
+            { x: s.t_end, y: s.reward, name: `${s.label} reward`, mode: "lines", yaxis: "y2",
+              line: { color, width: 1.2, dash: "dot" } }];
+  });
+  traces.push(...twinMarks(state));
+  Plotly.react("learning-chart", traces, timeLayout(state, "TD loss", {
+    yaxis2: { title: { text: "reward (-s)" }, overlaying: "y", side: "right" } }), PLOT_CONFIG);
+  seen.learningPoints = state.learning.reduce((n, s) => n + s.td_loss.length, 0);
 }
 
 // Every cell is text, never HTML: a job's error comes from the twin, and `twinloop view` shows whatever a run
@@ -241,6 +266,7 @@ function render(state) {
   drawHeader(state);
   drawMap(state);
   drawLatency(state);
+  drawLearning(state);
   drawPhaseTable(state);
   drawServers(state);
   drawTwin(state);

@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -19,7 +20,8 @@ from helpers import http, manual_stack, status, wait_for
 from services.launcher import Stack, free_port
 from services.orchestrator.dashboard import view_app
 from services.orchestrator.views import JobView
-from twinloop import report
+from twinloop import curves, report
+from twinloop.experiment import run_experiment
 from twinloop.manifest import ServicesRecord, one_run
 from twinloop.methods import parse_method
 from twinloop.records import RunRecords, TaskRecord
@@ -148,25 +150,51 @@ def _hostile_run(out: Path) -> None:
                              [run], {"dt-k1": label}, meta.model_dump(mode="json"))
 
 
-def test_markup_in_a_runs_outputs_is_shown_as_text_and_never_runs(tmp_path, browser) -> None:
-    """`twinloop view` of a run directory whose texts carry an <img onerror>: the table cells show it as text."""
+@contextmanager
+def viewing(out: Path) -> Iterator[int]:
+    """`twinloop view` of `out` served on a free port, for the test's duration."""
     import threading
 
     import uvicorn
 
-    _hostile_run(tmp_path)
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(view_app(tmp_path), host="127.0.0.1", port=port, log_level="warning"))
+    server = uvicorn.Server(uvicorn.Config(view_app(out), host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     try:
         wait_for(lambda: http(port, "/api/v1/dashboard/state")[0] == 200, 30, "the view to serve")
+        yield port
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
+def test_markup_in_a_runs_outputs_is_shown_as_text_and_never_runs(tmp_path, browser) -> None:
+    """`twinloop view` of a run directory whose texts carry an <img onerror>: the table cells show it as text."""
+    _hostile_run(tmp_path)
+    with viewing(tmp_path) as port:
         browser.get(f"http://127.0.0.1:{port}/")
         wait_for(lambda: _seen(browser).get("updates", 0) >= 1, 30, "the page's first update")
         cells = [c.text for c in browser.find_elements("css selector", "#phase-table td, #jobs-table td")]
         assert f"mine {MARKUP}" in cells and f"failed: twin/train: {MARKUP}" in cells
         assert not browser.find_elements("css selector", "td img")
         assert browser.execute_script("return window.injected === undefined")
-    finally:
-        server.should_exit = True
-        thread.join(timeout=10)
+        assert not browser.find_element("id", "learning-panel").is_displayed()  # no curves.csv: no learning panel
+
+
+def test_a_learning_runs_loss_curve_is_drawn_with_its_twin_jobs_marked(tmp_path, browser) -> None:
+    """`twinloop view` of an in-process DT run: the learning chart draws its agents' TD loss and reward from
+    curves.csv, with the twin's triggers and syncs on it."""
+    meta = run_experiment("reference", "dt-k1", 1, tmp_path, time_scale=0.05, show_progress=False)
+    points = len(curves.read_csv(tmp_path / curves.CSV_FILE)["dt-k1/seed1/physical"]["td_loss"][0])
+    with viewing(tmp_path) as port:
+        browser.get(f"http://127.0.0.1:{port}/")
+        wait_for(lambda: _seen(browser).get("learningPoints", 0) > 0, 30, "the learning chart")
+        assert _seen(browser)["learningPoints"] == points > 5
+        assert browser.find_element("id", "learning-panel").is_displayed()
+        names = browser.execute_script("return document.getElementById('learning-chart').data.map((t) => t.name)")
+        assert {"DT k=1 (T_DT=500) TD loss", "DT k=1 (T_DT=500) reward", "twin trigger", "twin sync"} <= set(names)
+        assert _severe(browser) == []
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
+        browser.save_screenshot(str(ARTIFACTS / "dashboard-learning.png"))
+    assert [e["kind"] for e in meta["runs"][0]["events"]].count("sync") >= 1

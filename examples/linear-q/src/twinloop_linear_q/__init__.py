@@ -104,7 +104,7 @@ class LinearQ(PerVehicle):
     def store(self, slot: int, s: np.ndarray, a: int, r: float, s2: np.ndarray) -> None:
         self.transitions[slot] = (s, a, r, s2)
 
-    def learn(self, slots: np.ndarray) -> np.ndarray:
+    def learn(self, slots: np.ndarray) -> dict[str, np.ndarray]:
         p, errors = self.params, []
         for slot in slots:
             s, a, r, s2 = self.transitions.pop(int(slot))
@@ -116,7 +116,7 @@ class LinearQ(PerVehicle):
             self.epsilon[slot] = max(p.epsilon_min, self.epsilon[slot] * p.epsilon_decay)
             self.updates[slot] += 1
             errors.append(0.5 * td * td)
-        return np.array(errors)
+        return {"td_loss": np.array(errors), "epsilon": np.array([self.epsilon[int(s)] for s in slots])}
 
     def remove(self, agent_id: str) -> AgentState:
         slot = self.slot_of[agent_id]
