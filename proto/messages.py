@@ -22,6 +22,9 @@ Finite = Annotated[float, AfterValidator(_finite)]
 NonNeg = Annotated[float, Field(ge=0, le=MAX_QUANTITY), AfterValidator(_finite)]
 Positive = Annotated[float, Field(gt=0, le=MAX_QUANTITY), AfterValidator(_finite)]
 Vid = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=64)]
+StatName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.\-]+$", max_length=32)]  # a learning statistic's
+# per statistic (at most twinloop.curves.STATS_MAX), with "updates" and "reward" beside them
+LearningSums = Annotated[dict[StatName, Finite], Field(max_length=18)]
 # a PCG64 random stream position (twinloop.world.export_stream): six uint64 words
 Stream = Annotated[list[Annotated[int, Field(ge=0, lt=2**64)]], Field(min_length=6, max_length=6)]
 # how many times the run's PT was resumed from its checkpoint (0: the PT that started the run): a host or RSU that
@@ -270,6 +273,16 @@ class Ack(Message):
     version: int = 0
 
 
+class Learned(Message):
+    """host/<h>/outcome's answer: the outcomes are taken, and what the learning step they made reports
+    (twinloop.curves.LearningStep: sums, so that the PT adds its hosts' up into the tick's)."""
+
+    updates: int = Field(0, ge=0)
+    sums: Annotated[dict[StatName, Finite], Field(max_length=16)] = {}
+    outcomes: int = Field(0, ge=0)
+    reward_sum: Finite = 0.0
+
+
 class TaskIn(Message):
     vid: Vid
     task_id: int = Field(ge=0)
@@ -340,6 +353,7 @@ class TickMetrics(Message):
     outcome_ms: NonNeg | None = None
     lost_states: int = Field(0, ge=0)  # so far in the run: vehicles re-homed with a fresh agent
     restored_states: int = Field(0, ge=0)  # so far in the run: vehicles re-homed from their last backup
+    learned: Learned | None = None  # the tick's learning steps over every host (the run's training curve)
 
 
 class FleetPositions(Message):
@@ -411,6 +425,7 @@ class TwinScenario(Message):
     wall_s: NonNeg
     tasks: int = Field(ge=0)
     mean_latency_s: NonNeg | None  # None: no task completed in it
+    learning: LearningSums = {}  # its learning steps: updates, each statistic's mean, the mean reward
 
 
 class TwinJob(Message):

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 from proto.acl import IDENTITIES, ROLES, router_access_control
 from services.common import Credentials, RouterSecurity, open_router, router_config
+from twinloop.curves import TENSORBOARD_DIR
 from twinloop.methods import MethodSpec, parse_method
 from twinloop.policies import DEFAULT_POLICY, PolicyError
 from twinloop.scenario import ScenarioError
@@ -243,6 +244,8 @@ class Stack:
             self.add_host()
         if c.twin:
             twin_args = [] if c.twin_agent_window is None else ["--agent-window", str(c.twin_agent_window)]
+            if c.out_dir:  # next to the orchestrator's curves of the physical agents (twinloop.curves)
+                twin_args += ["--curves-dir", str(Path(c.out_dir) / TENSORBOARD_DIR / f"{c.method}-seed{c.seed}")]
             self._spawn("twin", "services.digital_twin", *twin_args)
         if c.orchestrator:
             o_args = ["--port", str(c.port), "--method", c.method, *c.orchestrator_args]

@@ -22,6 +22,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Iterable, Iterator
+from pathlib import Path
 from typing import ClassVar, NoReturn, Protocol
 
 import numpy as np
@@ -41,6 +42,7 @@ from proto.messages import (
 )
 from services.common import RemoteError, Service, fetch_run_info, query_payload, setup_logging
 from services.settings import ServiceSettings
+from twinloop.curves import write_tensorboard
 from twinloop.policies import DEFAULT_POLICY, AgentStateError, load_policy
 from twinloop.scenario import Scenario
 from twinloop.schedule import twin_seed
@@ -64,6 +66,8 @@ class TwinSettings(ServiceSettings):
     fleet at once is GBs held in the router and the twin (docs/benchmarks.md, twin_cycle and first_touch)"""
     cancel_wait_s: PositiveFloat = 30.0
     """a cancelled job's training stops at its next progress report: wait this long"""
+    curves_dir: str | None = None
+    """each job's training curves as TensorBoard event files here (twin-<job>-<scenario>; none: not written)"""
 
 
 class TwinTransport(Protocol):
@@ -174,9 +178,9 @@ MAX_JOB_RECORDS = 1000  # ended jobs whose records it keeps (twin/status)
 
 class DigitalTwin:
     def __init__(self, transport: TwinTransport, sc: Scenario, seed: int, cancel_wait_s: float = 30.0,
-                 policy: str = DEFAULT_POLICY):
+                 policy: str = DEFAULT_POLICY, curves_dir: Path | None = None):
         self.transport, self.sc, self.seed = transport, sc, seed
-        self.cancel_wait_s = cancel_wait_s
+        self.cancel_wait_s, self.curves_dir = cancel_wait_s, curves_dir
         self.cancelled: set[str] = set()
         self.policy_name, self.policy = policy, load_policy(policy)  # the physical agents': the twin trains copies
         self.signature = self.policy.signature(sc)
@@ -278,6 +282,9 @@ class DigitalTwin:
             self._update(job.job_id, state="failed", error="cancelled after training")
             return
         self.results[job.job_id] = result
+        if self.curves_dir is not None:
+            for name, curve in result.curves.items():
+                write_tensorboard(curve, self.curves_dir / f"twin-{job.job_id}-{name}")
         done = self._update(job.job_id, state="trained", train_wall_s=time.perf_counter() - t0,
                             progress_sim_s=result.sim_s,
                             scenarios=[TwinScenario(**s.__dict__) for s in result.scenarios])
@@ -363,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     svc.install_signal_handlers()
     info = fetch_run_info(svc)
     twin = DigitalTwin(ZenohTwinTransport(svc, settings), Scenario.model_validate(info.scenario), info.seed,
-                       settings.cancel_wait_s, info.policy)
+                       settings.cancel_wait_s, info.policy, settings.curves_dir and Path(settings.curves_dir))
     k = svc.keys
     svc.serve(k.twin("snapshot"), lambda q: encode(twin.snapshot(decode(query_payload(q), TwinTrigger))))
     svc.serve(k.twin("train"), lambda q: encode(twin.train(decode(query_payload(q), TwinJobRequest))))

@@ -209,11 +209,15 @@ class LiveMonitor:
         self.fleet: FleetPositions | None = None
         self.twin_progress: dict[str, float] = {}  # job id -> simulated seconds trained
         self.rsus_up: dict[int, bool] = {}
+        self.curve = curves.LearningCurve()  # the physical agents' learning, every host's added up per tick
 
     def observe_tick(self, m: TickMetrics) -> None:
         with self._lock:
             if self.tick is None or m.tick >= self.tick.tick:
                 self.tick = m
+            if m.learned is not None and (m.learned.updates or m.learned.outcomes):
+                self.curve.add(m.t, curves.LearningStep(m.learned.updates, dict(m.learned.sums), m.learned.outcomes,
+                                                        m.learned.reward_sum))
             for task in m.tasks:
                 self._sim_time.append(task.sim_time)
                 self._latency.append(task.latency_s)
@@ -244,6 +248,7 @@ class LiveMonitor:
             phase = np.array(self._phase, dtype=np.int64)
             actions = [self.last_action.get(v, -1) for v in fleet.vehicles] if fleet is not None else []
             up, progress = dict(self.rsus_up), dict(self.twin_progress)
+            learning = curve_series(method, label, self.curve)
         cols = {"method": np.full(len(phase), method), "seed": np.full(len(phase), seed), "phase": phase,
                 "latency_s": latency}
         t = tick.t if tick is not None else 0.0
@@ -257,7 +262,8 @@ class LiveMonitor:
             tick=tick.tick if tick is not None else 0, t=t, phase=self.sc.phases[self.sc.phase_index(t)].name,
             done=done, incomplete=incomplete, phases=phase_spans(self.sc),
             phase_rows=phase_rows(cols, [method], self.sc),
-            latency=[latency_series(method, label, sim_time, latency, self.sc.duration_s)], events=events,
+            latency=[latency_series(method, label, sim_time, latency, self.sc.duration_s)],
+            learning=[learning] if learning is not None else [], events=events,
             fleet=None if fleet is None else FleetView(tick=fleet.tick, t=fleet.t, vehicles=fleet.vehicles, x=fleet.x,
                                                        y=fleet.y, last_action=actions),
             rsus=rsus, hosts=dict(tick.vehicles_per_host) if tick is not None else {}, counters=counters,
@@ -271,6 +277,15 @@ def finished_scenario(meta: dict) -> Scenario:
     if "resolved_scenario" in meta:
         return parse_scenario(meta["resolved_scenario"])
     return load_scenario(meta["scenario"])
+
+
+def curve_series(method: str, label: str, curve: curves.LearningCurve) -> LearningSeries | None:
+    """A live run's curve so far (its closed windows), as the page draws it; None before its first update."""
+    points = [(p.t_end, p.means()) for p in curve.points if p.updates and "td_loss" in p.sums]
+    if not points:
+        return None
+    return LearningSeries(method=method, label=label, t_end=[t for t, _ in points],
+                          td_loss=[m["td_loss"] for _, m in points], reward=[m.get("reward") for _, m in points])
 
 
 def learning_series(path: Path, methods: list[str], labels: dict[str, str], seed: int | None) -> list[LearningSeries]:

@@ -85,7 +85,7 @@ from services.orchestrator.views import (
     synced_twin_jobs,
     trigger_request,
 )
-from twinloop import report
+from twinloop import curves, report
 from twinloop.detector import ChangeDetector
 from twinloop.manifest import ServicesRecord, one_run
 from twinloop.methods import MethodSpec, parse_method
@@ -853,9 +853,14 @@ class Orchestrator:
                     incomplete=self.incomplete, replayed_ticks=self.replayed_ticks,
                     pt=None if self.done is None or self.done.status is None
                     else self.done.status.model_dump(mode="json", exclude={"vehicles"}))
+                curve = self.monitor.curve
+                written = curves.write_run_curves(self.settings.out, {(self.spec.name, self.info.seed): {
+                    "physical": curve}} if not curve.empty else {})
                 meta = one_run(self.sc, self.spec, self.info.seed, self.info.time_scale,
                                time.monotonic() - self.started_at, len(run.records), run.events,
-                               synced_twin_jobs(jobs), services, report.OUTPUTS)
+                               synced_twin_jobs(jobs), services, [*report.OUTPUTS, *written],
+                               {} if curve.empty else
+                               curve.summary([p.start_s for p in self.sc.phases], [p.name for p in self.sc.phases]))
                 report.write_run_outputs(self.settings.out, [p.name for p in self.sc.phases],
                                          [p.start_s for p in self.sc.phases[1:]], self.sc.duration_s, [run],
                                          {self.spec.name: self.label}, meta.model_dump(mode="json"))

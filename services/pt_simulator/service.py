@@ -404,6 +404,7 @@ class PhysicalTwin:
     # ---- the run ----------------------------------------------------------------------------------
     def tick(self) -> None:
         w = self.world
+        self.agents.learned = None
         records = self.loop.step()
         self.svc.beat()
         legs = self.loop.last_timing
@@ -413,7 +414,8 @@ class PhysicalTwin:
             server_load_cycles=w.server_load.tolist(), vehicles_per_host=Counter(self.placement.host_of.values()),
             late_decisions=self.agents.late_decisions, decide_ms=legs and legs.decide_ms,
             offload_ms=legs and legs.offload_ms, outcome_ms=legs and legs.outcome_ms,
-            lost_states=self.placement.lost_states, restored_states=self.placement.restored_states)))
+            lost_states=self.placement.lost_states, restored_states=self.placement.restored_states,
+            learned=self.agents.learned)))
         self._publish_fleet()
         self.clock_pub.put(encode(Clock(tick=w.tick, t=w.t, phase=w.phase, vehicles=len(w.fleet),
                                         hosts=len(self.placement.hosts), late_decisions=self.agents.late_decisions)))

@@ -22,6 +22,7 @@ from proto.messages import (
     DecideReply,
     DecideRequest,
     Decision,
+    Learned,
     OffloadReply,
     OffloadRequest,
     OffloadTask,
@@ -131,6 +132,7 @@ class ZenohAgents:
         self.timeouts = timeouts
         self.decide_deadline_s = decide_deadline_s  # realtime: a decision later than this is counted late
         self.late_decisions = 0
+        self.learned: Learned | None = None  # this tick's learning steps, every host's added up (monitoring)
         self._faulty: set[str] = set()  # hosts that reported what the PT computes otherwise: failed next tick
 
     def faulty(self, tick: int, vids: list[str]) -> None:
@@ -230,6 +232,13 @@ class ZenohAgents:
             log.warning("host %s did not acknowledge tick %d's outcomes: treating it as failed", h, batch.tick, extra={"host": h})
             self.placement.host_failed(h)
 
+    def _add_learned(self, got: Learned) -> None:
+        """A host's learning step joins the tick's (its statistics' sums add up; a repeat answers nothing new)."""
+        was = self.learned or Learned()
+        sums = {k: was.sums.get(k, 0.0) + got.sums.get(k, 0.0) for k in was.sums.keys() | got.sums.keys()}
+        self.learned = Learned(updates=was.updates + got.updates, sums=dict(list(sorted(sums.items()))[:16]),
+                               outcomes=was.outcomes + got.outcomes, reward_sum=was.reward_sum + got.reward_sum)
+
     def _outcome(self, batch: TaskBatch, actions: np.ndarray, latency_s: np.ndarray,
                  by_host: dict[str, list[int]]) -> list[str]:
         """Send each host its vehicles' outcomes; the hosts that did not acknowledge them."""
@@ -241,8 +250,10 @@ class ZenohAgents:
         silent = []
         for h, replies in calls.items():
             try:
-                if not self.svc.collect(self.keys.host_outcome(h), replies, Ack, replier=self.keys.host(h)):
+                if not (answers := self.svc.collect(self.keys.host_outcome(h), replies, Learned,
+                                                    replier=self.keys.host(h))):
                     raise RemoteError("no answer")
+                self._add_learned(answers[0])
             except RemoteError as exc:
                 log.warning("host %s: outcomes of tick %d: %s", h, batch.tick, exc, extra={"host": h})
                 silent.append(h)

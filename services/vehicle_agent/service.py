@@ -30,6 +30,7 @@ from proto.messages import (
     DecideReply,
     DecideRequest,
     Decision,
+    Learned,
     OutcomeRequest,
     Release,
     Released,
@@ -147,10 +148,11 @@ class VehicleHost:
             Decision(vid=t.vid, task_id=t.task_id, action=int(a), local_compute_s=None if a else float(local))
             for t, a, local in zip(req.tasks, out.actions, out.local_compute_s, strict=True)])  # fmt: skip
 
-    def outcome(self, req: OutcomeRequest) -> Ack:
+    def outcome(self, req: OutcomeRequest) -> Learned:
         o = req.outcomes
-        self.core.outcome([x.vid for x in o], [x.task_id for x in o], [x.action for x in o], [x.latency_s for x in o])
-        return Ack(ok=True)
+        step = self.core.outcome([x.vid for x in o], [x.task_id for x in o], [x.action for x in o],
+                                 [x.latency_s for x in o])
+        return Learned(updates=step.updates, sums=step.sums, outcomes=step.outcomes, reward_sum=step.reward_sum)
 
     def get_state(self, vid: str) -> bytes:
         if not self.core.policy.learns:

@@ -6,12 +6,16 @@ A learning policy's `learn(slots)` returns its per-update statistics, one value 
 of the outcomes it stored. A `LearningCurve` keeps one point per `period_s` simulated seconds: each statistic's
 mean over that window's updates, the number of updates, and the mean reward. Memory is bounded: past
 `max_points` two neighbouring points merge into one (the period doubles), so a curve of any length keeps its
-whole span. Numpy only; `write_tensorboard` imports torch's SummaryWriter (the `tensorboard` package) when it runs.
+whole span. Windows lie on one grid of simulated time, so the steps of several processes (the vehicle hosts of a
+deployment, each reporting its tick's `LearningStep`) add up into the one curve of the run.
+`write_tensorboard` writes TensorBoard's own event files (the `tensorboard` package, no torch: the orchestrator
+writes them too).
 """
 
 from __future__ import annotations
 
 import csv
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,8 +24,34 @@ import numpy as np
 CURVE_PERIOD_S = 10.0  # one point per 10 simulated seconds: 350 over the reference's 3500 s
 CURVE_POINTS_MAX = 2048
 STATS_MAX = 16  # statistics one policy may report (what a plug-in names is not ours to trust with memory)
+STAT_NAME = re.compile(r"[A-Za-z0-9_.-]{1,32}")
 CSV_FILE = "curves.csv"
 TENSORBOARD_DIR = "tensorboard"
+
+
+@dataclass(frozen=True)
+class LearningStep:
+    """One tick's learning on one agent side: its updates, per statistic the sum over them, its rewards' count and
+    sum (what a vehicle host reports with a tick's outcomes; sums, so that hosts add up)."""
+
+    updates: int = 0
+    sums: dict[str, float] = field(default_factory=dict)
+    outcomes: int = 0
+    reward_sum: float = 0.0
+
+    @classmethod
+    def of(cls, stats: dict[str, np.ndarray], rewards: np.ndarray) -> LearningStep:
+        """From a policy's `learn` answer: a statistic whose name is not a plain name (`STAT_NAME`) or whose sum is
+        not finite is left out of the curve (it is monitoring: a policy's odd value must not stop a run)."""
+        sums = {name: float(np.sum(v, dtype=np.float64)) for name, v in stats.items() if STAT_NAME.fullmatch(name)}
+        return cls(max((len(v) for v in stats.values()), default=0),
+                   dict(list((k, v) for k, v in sums.items() if np.isfinite(v))[:STATS_MAX]),
+                   len(rewards), float(np.sum(rewards, dtype=np.float64)))
+
+    def plus(self, other: LearningStep) -> LearningStep:
+        sums = {k: self.sums.get(k, 0.0) + other.sums.get(k, 0.0) for k in self.sums.keys() | other.sums.keys()}
+        return LearningStep(self.updates + other.updates, sums, self.outcomes + other.outcomes,
+                            self.reward_sum + other.reward_sum)
 
 
 @dataclass
@@ -54,15 +84,15 @@ class LearningCurve:
     def empty(self) -> bool:
         return not self.points and self._open is None
 
-    def add(self, t: float, stats: dict[str, np.ndarray], rewards: np.ndarray) -> None:
-        """One tick's learning step (`stats`: per statistic, a value per agent that stepped) and its rewards."""
+    def add(self, t: float, step: LearningStep) -> None:
+        """One tick's learning step, at the tick's simulated time `t`."""
         point = self._window(t)
-        n = max((len(v) for v in stats.values()), default=0)
-        point.updates += n
-        for name, values in list(stats.items())[:STATS_MAX]:
-            point.sums[name] = point.sums.get(name, 0.0) + float(np.sum(values, dtype=np.float64))
-        point.outcomes += len(rewards)
-        point.reward_sum += float(np.sum(rewards, dtype=np.float64))
+        point.updates += step.updates
+        for name, total in step.sums.items():
+            if name in point.sums or len(point.sums) < STATS_MAX:
+                point.sums[name] = point.sums.get(name, 0.0) + total
+        point.outcomes += step.outcomes
+        point.reward_sum += step.reward_sum
 
     def _window(self, t: float) -> CurvePoint:
         if self._open is not None and t <= self._open.t_end:
@@ -83,6 +113,10 @@ class LearningCurve:
             merged = [a.merged(b) for a, b in pairs]
             self.points = merged + (self.points[-1:] if len(self.points) % 2 else [])
             self.period_s *= 2
+
+    def total(self) -> dict[str, float]:
+        """Over the whole curve: its updates, each statistic's mean over them and the mean reward."""
+        return self.summary([-np.inf], ["all"])["all"]
 
     def summary(self, phase_starts: list[float], phase_names: list[str]) -> dict[str, dict[str, float]]:
         """Per phase: its updates and the mean of every statistic over them, and the mean reward (run.json)."""
@@ -136,15 +170,21 @@ def write_run_curves(out_dir: Path, runs: dict[tuple[str, int], dict[str, Learni
 
 def write_tensorboard(curve: LearningCurve, logdir: Path) -> Path:
     """The curve as TensorBoard scalars under `logdir` (`tensorboard --logdir` its parent): `learning/<stat>`,
-    `learning/updates` and `reward/mean`, at step = the window's end in whole simulated seconds."""
-    from torch.utils.tensorboard import SummaryWriter
+    `learning/updates` and `reward/mean`, at step = the window's end in whole simulated seconds. The event file is
+    TensorBoard's own (`EventFileWriter`, scalar summaries: what torch's SummaryWriter writes too)."""
+    from tensorboard.compat.proto.event_pb2 import Event
+    from tensorboard.compat.proto.summary_pb2 import Summary
+    from tensorboard.summary.writer.event_file_writer import EventFileWriter
 
     curve.close()
     logdir.mkdir(parents=True, exist_ok=True)
-    with SummaryWriter(log_dir=str(logdir)) as writer:
+    writer = EventFileWriter(str(logdir))
+    try:
         for p in curve.points:
-            step = round(p.t_end)
-            writer.add_scalar("learning/updates", p.updates, step)
-            for stat, value in p.means().items():
-                writer.add_scalar("reward/mean" if stat == "reward" else f"learning/{stat}", value, step)
+            values = {"learning/updates": float(p.updates)}
+            values |= {("reward/mean" if k == "reward" else f"learning/{k}"): v for k, v in p.means().items()}
+            summary = Summary(value=[Summary.Value(tag=tag, simple_value=v) for tag, v in values.items()])
+            writer.add_event(Event(wall_time=0.0, step=round(p.t_end), summary=summary))
+    finally:
+        writer.close()
     return logdir

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from twinloop import physics
-from twinloop.curves import LearningCurve
+from twinloop.curves import LearningCurve, LearningStep
 from twinloop.errors import InputError
 from twinloop.observation import next_observations, observe
 from twinloop.policies import AgentState, Policy, load_policy
@@ -202,9 +202,9 @@ class AgentHost:
             if entry is not None and entry.action != a:
                 raise HostInputError(f"outcome for task {task}: action {a} != decided {entry.action}")
 
-    def outcome(self, vids: list[str], task_ids: list[int], actions: list[int], latency_s: list[float]) -> None:
+    def outcome(self, vids: list[str], task_ids: list[int], actions: list[int], latency_s: list[float]) -> LearningStep:
         """Rewards (-latency) for decided tasks: store each transition, then one batched learning step, whose
-        statistics join the training curve."""
+        statistics join the training curve; returns them (none: no learning step)."""
         self.check_outcomes(task_ids, actions)
         slots, rewards, tick = [], [], None
         for vid, task, lat in zip(vids, task_ids, latency_s, strict=True):
@@ -215,6 +215,8 @@ class AgentHost:
             slots.append(entry.slot)
             rewards.append(-lat)
             tick = entry.tick
-        if self.learning and slots:
-            stats = self.policy.learn(np.array(slots, dtype=np.int64))
-            self.curve.add(tick * self.sc.step_s, stats, np.array(rewards))
+        if not (self.learning and slots):
+            return LearningStep()
+        step = LearningStep.of(self.policy.learn(np.array(slots, dtype=np.int64)), np.array(rewards))
+        self.curve.add(tick * self.sc.step_s, step)
+        return step

@@ -53,6 +53,8 @@ class TwinScenarioRecord(Strict):
     wall_s: float
     tasks: int
     mean_latency_s: float | None = Field(description="None: no task completed in it")
+    learning: dict[str, float] = Field(default_factory=dict, description="its learning steps (twinloop.curves): "
+                                       "their number, each statistic's mean over them, the mean reward")
 
 
 class TwinJobRecord(Strict):
@@ -149,11 +151,13 @@ def method_entry(spec: MethodSpec) -> dict:
 
 
 def one_run(sc: Scenario, spec: MethodSpec, seed: int, time_scale: float, wall_s: float, tasks: int,
-            events: list[dict], twin: list[TwinJobRecord], services: ServicesRecord, outputs: list[str]) -> RunManifest:
+            events: list[dict], twin: list[TwinJobRecord], services: ServicesRecord, outputs: list[str],
+            learning: dict[str, dict[str, int | float]] | None = None) -> RunManifest:
     """The manifest of one services run (the orchestrator's): `sc` as it ran (shrunk by `time_scale`)."""
     return manifest(
         scenario=sc.name.removesuffix(f"@{time_scale:g}"), engine="services", executor="deployment", failed_runs=[],
         time_scale=time_scale, overrides={}, resolved_scenario=sc.model_dump(mode="json"),
         methods=[method_entry(spec)], seeds=[seed], offline_sources={}, wall_s_total=wall_s,
-        runs=[RunEntry(method=spec.name, seed=seed, wall_s=wall_s, tasks=tasks, events=events, twin=twin)],
+        runs=[RunEntry(method=spec.name, seed=seed, wall_s=wall_s, tasks=tasks, events=events, twin=twin,
+                       learning=learning or {})],
         outputs=outputs, services=services)

@@ -28,6 +28,7 @@ class TwinScenarioStats:
     wall_s: float
     tasks: int
     mean_latency_s: float | None  # None: no task completed in it
+    learning: dict[str, float] = field(default_factory=dict)  # its learning steps (twinloop.curves.LearningCurve.total)
 
 
 @dataclass
@@ -103,7 +104,7 @@ def train_in_twin(
         lat = np.array([r.latency_s for r in engine.records])
         result.scenarios.append(TwinScenarioStats(
             ts.name, factors, t_dt_s, time.perf_counter() - wall, len(lat),
-            float(lat.mean()) if len(lat) else None,
+            float(lat.mean()) if len(lat) else None, engine.host.curve.total(),
         ))  # fmt: skip
     result.agents = {vid: agents[vid] for vid in snap.agents if vid in agents}
     return result

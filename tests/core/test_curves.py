@@ -5,19 +5,37 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from twinloop.curves import LearningCurve, read_csv, write_csv, write_run_curves, write_tensorboard
+from twinloop.curves import (
+    LearningCurve,
+    LearningStep,
+    read_csv,
+    write_csv,
+    write_run_curves,
+    write_tensorboard,
+)
 
 
 def _curve() -> LearningCurve:
     curve = LearningCurve(period_s=10.0)
-    curve.add(1.0, {"td_loss": np.array([1.0, 3.0])}, np.array([-2.0]))
-    curve.add(9.5, {"td_loss": np.array([5.0])}, np.array([-4.0, -6.0]))
-    curve.add(10.5, {}, np.array([-1.0]))  # a tick whose agents were not ready yet: rewards, no update
-    curve.add(25.0, {"td_loss": np.array([2.0]), "mean_q": np.array([-7.0])}, np.array([]))
+    curve.add(1.0, LearningStep.of({"td_loss": np.array([1.0, 3.0])}, np.array([-2.0])))
+    curve.add(9.5, LearningStep.of({"td_loss": np.array([5.0])}, np.array([-4.0, -6.0])))
+    curve.add(10.5, LearningStep.of({}, np.array([-1.0])))  # a tick whose agents were not ready yet: no update
+    curve.add(25.0, LearningStep.of({"td_loss": np.array([2.0]), "mean_q": np.array([-7.0])}, np.array([])))
     return curve
+
+
+def test_the_steps_of_several_hosts_add_up_to_one_curve() -> None:
+    one, two = LearningCurve(), LearningCurve()
+    a, b = LearningStep.of({"td_loss": np.array([1.0])}, np.array([-1.0])), LearningStep.of({"td_loss": np.array(
+        [2.0, 4.0])}, np.array([-3.0]))
+    one.add(3.0, a)
+    one.add(3.0, b)
+    two.add(3.0, a.plus(b))
+    one.close()
+    two.close()
+    assert one.points == two.points and one.points[0].means() == {"td_loss": 7.0 / 3, "reward": -2.0}
 
 
 def test_a_point_holds_the_means_of_its_window() -> None:
@@ -31,7 +49,7 @@ def test_a_point_holds_the_means_of_its_window() -> None:
 def test_a_long_curve_keeps_its_whole_span_in_bounded_memory() -> None:
     curve = LearningCurve(period_s=1.0, max_points=8)
     for t in range(100):
-        curve.add(t + 0.5, {"td_loss": np.array([float(t)])}, np.array([-1.0]))
+        curve.add(t + 0.5, LearningStep.of({"td_loss": np.array([float(t)])}, np.array([-1.0])))
     curve.close()
     assert len(curve.points) <= 8 and curve.period_s > 1.0
     assert 99.5 <= curve.points[-1].t_end < 99.5 + curve.period_s and sum(p.updates for p in curve.points) == 100

@@ -108,6 +108,16 @@ def test_services_equal_inprocess(method: str, policy: str, tmp_path: Path, requ
     # run.json's twin record, one form in both engines: the same jobs, trained as long on the same scenarios
     twin = lambda jobs: [(j.trigger, j.sim_s, [(s.name, s.tasks) for s in j.scenarios]) for j in jobs]  # noqa: E731
     assert twin(ours.twin) == twin(ref.twin) and len(ref.twin) == [e["kind"] for e in ref.events].count("sync")
+    # the training curve: every host's learning steps, added up per tick by the PT, are the in-process agents'
+    learning = meta["manifest"].runs[0].learning
+    assert not spec.learning or learning  # a baseline learns nothing, and says so by an empty record
+    if spec.learning:
+        expected = ref.curves["physical"].summary([p.start_s for p in sc.phases], [p.name for p in sc.phases])
+        assert {p: v["updates"] for p, v in learning.items()} == {p: v["updates"] for p, v in expected.items()}
+        assert learning["phase3"]["td_loss"] == pytest.approx(expected["phase3"]["td_loss"], rel=1e-9)
+        tensorboard = tmp_path / "svc" / f"{spec.name}-seed3" / "tensorboard" / f"{spec.name}-seed3"
+        assert (tensorboard / "physical").is_dir()
+        assert len(list(tensorboard.glob("twin-*"))) == sum(len(j.scenarios) for j in ref.twin)
 
 
 def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ from proto.messages import (
     DecideReply,
     DecideRequest,
     Decision,
+    Learned,
     OffloadReply,
     OffloadResult,
     RsuRestore,
@@ -121,11 +122,20 @@ def test_a_late_decision_is_counted_and_still_applied() -> None:
 
 
 def test_an_unacknowledged_outcome_fails_the_host() -> None:
-    svc = FakeService(lambda key, msg: RemoteError("gone") if "/host/a/" in key else Ack(ok=True))
+    svc = FakeService(lambda key, msg: RemoteError("gone") if "/host/a/" in key else Learned())
     placement = FakePlacement({"v0": "a", "v1": "b"})
     ZenohAgents(svc, placement, 2, SideTimeouts(), None).outcome(_batch(["v0", "v1"]), np.zeros(2, dtype=np.int64),
                                                                 np.ones(2))
     assert placement.failed == ["a"]
+
+
+def test_the_hosts_learning_steps_add_up_into_the_ticks() -> None:
+    steps = {"a": Learned(updates=2, sums={"td_loss": 3.0, "mean_q": -1.0}, outcomes=2, reward_sum=-4.0),
+             "b": Learned(updates=1, sums={"td_loss": 1.5}, outcomes=1, reward_sum=-0.5)}
+    svc = FakeService(lambda key, msg: steps[key.split("/host/")[1].split("/")[0]])
+    agents = ZenohAgents(svc, FakePlacement({"v0": "a", "v1": "b"}), 2, SideTimeouts(), None)
+    agents.outcome(_batch(["v0", "v1"]), np.zeros(2, dtype=np.int64), np.ones(2))
+    assert agents.learned == Learned(updates=3, sums={"mean_q": -1.0, "td_loss": 4.5}, outcomes=3, reward_sum=-4.5)
 
 
 def test_a_host_that_reported_another_local_time_is_counted_and_failed_before_the_next_decide() -> None:

@@ -181,13 +181,16 @@ def test_outcome_stores_and_learns_from_learning_starts(sc) -> None:
         reply = host.decide(_request(sc, tick, ["v1"], tick, rng))
         d = reply.decisions[0]
         assert d.task_id in host.core.pending
-        ack = host.outcome(OutcomeRequest(tick=tick, outcomes=[
+        learned = host.outcome(OutcomeRequest(tick=tick, outcomes=[
             Outcome(vid="v1", task_id=d.task_id, action=d.action, latency_s=0.1 * tick)]))
-        assert ack.ok and d.task_id not in host.core.pending
+        assert d.task_id not in host.core.pending
         assert host.agents.buf_size[slot] == tick
         assert host.agents.buf_r[slot, tick - 1] == np.float32(-0.1 * tick)
         expected_updates = max(0, tick - starts + 1)
         assert host.agents.updates[slot] == expected_updates, tick
+        # the answer carries the step's statistics (the run's training curve): one update once the buffer is ready
+        assert (learned.updates, learned.outcomes) == (1 if expected_updates else 0, 1)
+        assert learned.reward_sum == pytest.approx(-0.1 * tick) and ("td_loss" in learned.sums) == bool(expected_updates)
         if expected_updates == 0:
             assert torch.equal(_online(host, "v1"), w0)
     assert not torch.equal(_online(host, "v1"), w0)
@@ -201,7 +204,8 @@ def test_outcome_with_a_different_action_is_rejected(sc) -> None:
         host.outcome(OutcomeRequest(tick=1, outcomes=[
             Outcome(vid="v1", task_id=d.task_id, action=(d.action + 1) % sc.n_actions, latency_s=0.1)]))
     # unknown tasks are ignored (the vehicle moved, or the host is not learning)
-    assert host.outcome(OutcomeRequest(tick=1, outcomes=[Outcome(vid="v1", task_id=999, action=0, latency_s=1.0)])).ok
+    assert host.outcome(OutcomeRequest(tick=1, outcomes=[Outcome(vid="v1", task_id=999, action=0,
+                                                                 latency_s=1.0)])).outcomes == 0
 
 
 def test_a_rejected_outcome_request_stores_nothing(sc) -> None:
