@@ -2,10 +2,11 @@
 them too).
 
 Names: random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>],
-dt-detect[-<T>] (T = T_DT in simulated seconds, default the scenario's), and the baselines greedy-oracle,
-least-loaded, nearest-rsu, local-only (twinloop.baselines). `all` is the ten rows of Table I, `baselines` the four
-rows that bound them. Every learning row learns with the policy `--policy` names (default d3qn); a baseline is a
-policy of its own.
+dt-detect[-<T>], dt-oracle[-<T>] (T = T_DT in simulated seconds, default the scenario's), and the baselines
+greedy-oracle, least-loaded, nearest-rsu, local-only (twinloop.baselines). dt-oracle triggers the twin at the
+run's true change times (`twinloop.detector.oracle_trigger_times`), as a change detector without delay or false
+alarms would. `all` is the ten rows of Table I, `baselines` the four rows that bound them. Every learning row learns
+with the policy `--policy` names (default d3qn); a baseline is a policy of its own.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ class MethodSpec:
     exploit: bool = False
     offline: str = ""  # "paired" (frozen at tau_min) or "reference" (as the reference code): twinloop.offline
     detect: bool = False  # the twin triggers when the change detector fires (twinloop.detector), not on a schedule
+    oracle: bool = False  # the twin triggers at the run's true change times (twinloop.detector), known in advance
 
     @property
     def label(self) -> str:
@@ -52,6 +54,8 @@ class MethodSpec:
             return f"Exploit ({t})"
         if self.detect:
             return f"DT detect ({t})"
+        if self.oracle:
+            return f"DT oracle ({t})"
         if self.k is None:
             return "Online"
         return f"DT {'multi ' if self.multi else ''}k={self.k} ({t})"
@@ -77,13 +81,14 @@ def _learning_row(name: str) -> MethodSpec:
         return MethodSpec(name, learning=False, offline="paired" if name == "offline" else "reference")
     if m := re.fullmatch(r"exploit-(\d+(?:\.\d+)?)", name):
         return MethodSpec(name, k=1, t_dt_s=float(m[1]), exploit=True)
-    if m := re.fullmatch(r"dt-detect(?:-(\d+(?:\.\d+)?))?", name):
-        return MethodSpec(name, t_dt_s=float(m[1]) if m[1] else None, detect=True)
+    if m := re.fullmatch(r"dt-(detect|oracle)(?:-(\d+(?:\.\d+)?))?", name):
+        t_dt_s = float(m[2]) if m[2] else None
+        return MethodSpec(name, t_dt_s=t_dt_s, detect=m[1] == "detect", oracle=m[1] == "oracle")
     if m := re.fullmatch(r"dt-(multi-)?k(\d+)(?:-(\d+(?:\.\d+)?))?", name):
         return MethodSpec(name, k=int(m[2]), t_dt_s=float(m[3]) if m[3] else None, multi=bool(m[1]))
     raise ScenarioError(
         f"unknown method {name!r}: use random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], "
-        f"dt-multi-k<k>[-<T>], dt-detect[-<T>], {', '.join(BASELINES)}, all or baselines"
+        f"dt-multi-k<k>[-<T>], dt-detect[-<T>], dt-oracle[-<T>], {', '.join(BASELINES)}, all or baselines"
     )
 
 

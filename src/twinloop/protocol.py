@@ -1,8 +1,8 @@
 """The twin's protocol at the physical side's tick boundaries, written once for both engines.
 
 A method's meaning for the twin is read here, once (`TwinProtocol.__init__` from a `MethodSpec`): how many
-scheduled triggers per phase, T_DT, the what-if list or one scenario, exploit after a sync, triggers on the
-change detector's detections. At every tick boundary it is given (`at_boundary`), in this order:
+scheduled triggers per phase (or, dt-oracle, scheduled triggers at the run's true change times), T_DT, the
+what-if list or one scenario, exploit after a sync, triggers on the change detector's detections. At every tick boundary it is given (`at_boundary`), in this order:
 
 1. a due sync lands (the twin's trained agents are applied; exploit plans then act at tau_min);
 2. the triggers due here, scheduled ones first, then requested ones (a detection of the tick before, a REST
@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Literal, Protocol
 
 from pydantic import BaseModel, Field
 
-from twinloop.detector import ChangeDetector, Detection
+from twinloop.detector import ChangeDetector, Detection, oracle_trigger_times
 from twinloop.schedule import TwinJobSlot, TwinPlan, TwinSchedule
 
 if TYPE_CHECKING:
@@ -96,7 +96,9 @@ class TwinProtocol:
     def __init__(self, sc: Scenario, run_seed: int, spec: MethodSpec, time_scale: float = 1.0,
                  lands_at_sync_time: bool = True):
         self.spec = spec
-        self.schedule = TwinSchedule(sc, run_seed, spec.k if spec.k is not None and not spec.detect else None)
+        # dt-oracle's triggers are scheduled ones at the run's true change times: both engines take them as any other
+        self.schedule = TwinSchedule(sc, run_seed, spec.k if spec.k is not None and not spec.detect else None,
+                                     at=oracle_trigger_times(sc, run_seed) if spec.oracle else ())
         self.plan: TwinPlan = self.schedule.plan(spec.t_dt_s * time_scale if spec.t_dt_s is not None else None,
                                                  spec.multi, spec.exploit)
         self.detector = ChangeDetector(sc.detector) if spec.detect else None

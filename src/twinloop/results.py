@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -310,48 +311,111 @@ def _run_tasks(tasks: dict[str, np.ndarray], method: str, seed: int) -> np.ndarr
     return rows[np.lexsort((rows[:, 2], rows[:, 0]))]
 
 
+CREDIT_RULES = {"any feature": False, "feature matched": True}  # judge_detections' match_features per rule
+
+
+@dataclass
+class _Credited:
+    """One crediting rule over every run of a detecting method: per kind of change, each change's delay (None:
+    missed) and a random detector's chance of finding it; the detections credited to no change."""
+
+    delays: dict[str, list[float | None]] = field(default_factory=dict)
+    chances: dict[str, list[float]] = field(default_factory=dict)
+    false_alarms: list[float] = field(default_factory=list)
+
+
+def _credit(runs: list[tuple[list[detector.Change], list[tuple[float, str]]]], horizon_s: float, duration_s: float,
+            match_features: bool) -> _Credited:
+    """Every run's detections (time, feature) judged against its true changes under one rule, and a random
+    detector with that run's alarms (features kept, times uniform over the run) under the same rule."""
+    out = _Credited()
+    for changes, detections in runs:
+        judged = detector.judge_detections(changes, detections, horizon_s, match_features)
+        chances = detector.random_detection_chances(changes, [f for _, f in detections], duration_s, horizon_s,
+                                                    match_features)
+        for change in changes:
+            out.delays.setdefault(change.kind, []).append(judged.delays[change])
+            out.chances.setdefault(change.kind, []).append(chances[change])
+        out.false_alarms += judged.false_alarms
+    return out
+
+
+def _rate(found: int, total: int) -> str:
+    return f"{found} ({100 * found / total:.0f} %)" if total else "-"
+
+
+def _delay_cells(values: list[float | None]) -> tuple[str, str]:
+    """Median and mean ± 95 % half-width of the delays of the changes found."""
+    found = np.array([d for d in values if d is not None])
+    if not found.size:
+        return "-", "-"
+    return f"{np.median(found):.1f}", f"{found.mean():.1f} ± {report.ci95_half_width(found):.1f}".replace("± nan", "(one)")
+
+
 def detection_lines(meta: dict, method: str, figure: Path) -> list[str]:
     """How the change detector of `method` did on each seed against what really changed (phase starts, outage
-    starts and ends): detection rate and delay per kind of change, false alarms, the features that fired; and a
-    figure of the delays."""
+    starts and ends), credited two ways (any feature; only a feature the change moves): detection rate against a
+    random detector's with the same alarms, delay per kind of change, false alarms, the features that fired; and a
+    figure of the feature-matched delays."""
     sc = parse_scenario(meta["resolved_scenario"])
     horizon = DETECTION_HORIZON_WINDOWS * sc.detector.window_s
-    delays: dict[str, list[float | None]] = {}
-    false_alarms, runs, features = [], 0, {}
-    for run in meta["runs"]:
-        if run["method"] != method:
-            continue
-        runs += 1
-        detected = [e for e in run["events"] if e["kind"] == "detected"]
-        for e in detected:
-            features[e["feature"]] = features.get(e["feature"], 0) + 1
-        judged = detector.judge_detections(detector.true_changes(sc, run["seed"]), [e["time_s"] for e in detected],
-                                           horizon)
-        for change, delay in judged.delays.items():
-            delays.setdefault(change.kind, []).append(delay)
-        false_alarms += judged.false_alarms
+    runs = [(detector.true_changes(sc, run["seed"]),
+             [(e["time_s"], e["feature"]) for e in run["events"] if e["kind"] == "detected"])
+            for run in meta["runs"] if run["method"] == method]
+    rules = {rule: _credit(runs, horizon, sc.duration_s, match) for rule, match in CREDIT_RULES.items()}
+    moved = "; ".join(f"at {c.t:g} s {', '.join(sorted(c.features))}" for c in runs[0][0] if c.kind == "phase change") \
+        if runs else ""
     lines = [f"A detection explains the latest change at most {horizon:g} s ({DETECTION_HORIZON_WINDOWS} windows of "
-             f"{sc.detector.window_s:g} s) before it; any other detection is a false alarm. {runs} runs.", "",
-             "| change | changes | detected | delay median (s) | delay mean ± 95 % CI (s) |", "|---|---|---|---|---|"]
-    for kind, values in delays.items():
-        found = np.array([d for d in values if d is not None])
-        stats = (f"{np.median(found):.1f} | {found.mean():.1f} ± {report.ci95_half_width(found):.1f}"
-                 .replace("± nan", "(one)") if found.size else "- | -")
-        lines.append(f"| {kind} | {len(values)} | {found.size} ({100 * found.size / len(values):.0f} %) | {stats} |")
-    lines += ["", f"False alarms: {len(false_alarms)} in {runs} runs ({len(false_alarms) / max(runs, 1):.1f} per run)"
-              + (f", at {', '.join(f'{t:g}' for t in sorted(false_alarms)[:12])}"
-                 + (" ..." if len(false_alarms) > 12 else "") + " s" if false_alarms else "")
-              + ". Features that fired: " + (", ".join(f"{f} {n}" for f, n in sorted(features.items())) or "none") + "."]
+             f"{sc.detector.window_s:g} s) before it; any other detection is a false alarm. {len(runs)} runs. "
+             "*Any feature*: whatever feature fired. *Feature matched*: only a feature the change moves (an outage's "
+             "start or end: capacity; a phase change: each feature whose expected value its definition changes, "
+             f"never latency; here {moved or 'none'}). *Random*: the expected rate of a random detector with each "
+             f"run's own alarms ({np.mean([len(d) for _, d in runs]) if runs else 0:.1f} per run, features kept) at "
+             f"uniform random times over the run's {sc.duration_s:g} s, judged by the same rule; exact, not sampled "
+             "(per change 1 - Π over the alarms of (1 - its credit span / the run's length)).", "",
+             "| change | changes | detected, any feature | random, any feature | detected, feature matched | "
+             "random, feature matched | delay median, any / matched (s) | delay mean ± 95 % CI, matched (s) |",
+             "|---|---|---|---|---|---|---|---|"]
+    kinds = list(rules["any feature"].delays)
+    lines += [_detection_row(kind, [kind] if kind != "all" else kinds, rules)
+              for kind in ([*kinds, "all"] if len(kinds) > 1 else kinds)]
+    features: dict[str, int] = {}
+    for _, detections in runs:
+        for _, f in detections:
+            features[f] = features.get(f, 0) + 1
+    false_alarms = rules["any feature"].false_alarms
+    lines += ["", f"False alarms: {len(false_alarms)} in {len(runs)} runs ({len(false_alarms) / max(len(runs), 1):.1f} "
+              "per run)" + (f", at {', '.join(f'{t:g}' for t in sorted(false_alarms)[:12])}"
+                            + (" ..." if len(false_alarms) > 12 else "") + " s" if false_alarms else "")
+              + f"; feature matched {len(rules['feature matched'].false_alarms)}. Features that fired: "
+              + (", ".join(f"{f} {n}" for f, n in sorted(features.items())) or "none") + "."]
+    _plot_delays(rules["feature matched"].delays, figure)
+    return lines
+
+
+def _detection_row(name: str, kinds: list[str], rules: dict[str, _Credited]) -> str:
+    """The table row of the changes of `kinds` (one kind, or every kind: the row `all`) under both rules."""
+    delays = {r: [d for k in kinds for d in c.delays[k]] for r, c in rules.items()}
+    random = {r: f"{100 * np.mean(v):.0f} %" for r, c in rules.items() if (v := [x for k in kinds for x in c.chances[k]])}
+    n = len(delays["any feature"])
+    found = {r: _rate(sum(d is not None for d in v), n) for r, v in delays.items()}
+    (any_median, _), (matched_median, matched_mean) = (_delay_cells(delays[r]) for r in CREDIT_RULES)
+    return (f"| {name} | {n} | {found['any feature']} | {random.get('any feature', '-')} | "
+            f"{found['feature matched']} | {random.get('feature matched', '-')} | {any_median} / {matched_median} | "
+            f"{matched_mean} |")
+
+
+def _plot_delays(delays: dict[str, list[float | None]], figure: Path) -> None:
+    """The delays of the changes found, one row per kind of change."""
     fig = report.new_figure(6.0, 3.5)
     ax = fig.add_subplot()
     for i, values in enumerate(delays.values()):
         found = [d for d in values if d is not None]
         ax.scatter(found, np.full(len(found), i) + np.linspace(-0.2, 0.2, len(found)), s=12, color=f"C{i}")
     ax.set_yticks(range(len(delays)), list(delays))
-    ax.set_xlabel("detection delay (s)")
+    ax.set_xlabel("detection delay, feature matched (s)")
     ax.grid(axis="x", alpha=0.3)
     report.save_figure(fig, figure)
-    return lines
 
 
 def binned_means(sim_time: np.ndarray, latency: np.ndarray, bin_s: float, n_bins: int) -> np.ndarray:
@@ -404,16 +468,84 @@ def plot_over_time(tasks: dict[str, np.ndarray], methods: list[str], out_path: P
     return drawn
 
 
-def _own_pairs(stats: dict, methods: list[str], labels: dict[str, str], table_i: bool) -> list[tuple]:
+def _is_trigger_baseline(name: str) -> bool:
+    """A twin that triggers on a schedule of its own (dt-k<k>, dt-oracle): what a change detector is held against."""
+    spec = parse_method(name)
+    return spec.oracle or (spec.k is not None and not spec.multi and not spec.exploit)
+
+
+Pair = tuple[str, dict, str, dict, str]  # (text, stats, method, baseline's stats, baseline), as paired_lines takes
+Side = tuple[str, dict, str]  # (the label a pair's text gives it, its folder's metadata, method): its twin jobs
+
+
+def _own_pairs(stats: dict, meta: dict, table_i: bool) -> tuple[list[Pair], list[Side]]:
     """Comparisons within one grid that the paper's claims do not make: each change-detecting method against every
-    fixed schedule and Online; outside Table I's phases, every method against Online too."""
-    out = []
-    for m in methods:
-        spec = parse_method(m)
-        baselines = [b for b in methods if b != m and (b == "online" or spec.detect and parse_method(b).k is not None)]
-        if spec.detect or not table_i:
-            out += [(f"{labels[m]} - {labels[b]}", stats, m, stats, b) for b in baselines]
-    return out
+    fixed schedule, the oracle and Online; outside Table I's phases, every method against Online too."""
+    labels = {m["name"]: m["label"] for m in meta["methods"]}
+    pairs, sides = [], []
+    for m in labels:
+        detect = parse_method(m).detect
+        baselines = [b for b in labels if b != m and (b == "online" or detect and _is_trigger_baseline(b))]
+        for b in baselines if detect or not table_i else []:
+            pairs.append((f"{labels[m]} - {labels[b]}", stats, m, stats, b))
+            sides += [(labels[m], meta, m), (labels[b], meta, b)]
+    return pairs, sides
+
+
+def _cross_pairs(name: str, by_name: dict[str, tuple[dict, dict]]) -> tuple[list[Pair], list[Side]]:
+    """A folder kept against a grid of the same engine, against that grid seed by seed: each method against
+    itself there, Online and DT k=1 and 2; a change-detecting method also against every fixed schedule and oracle
+    there and in every other folder kept against the same grid with the same world (`_same_world`: a schedule of
+    another k, the oracle)."""
+    stats, meta = by_name[name]
+    against = meta["kept"]["against"]
+    base_meta = by_name[against][1]
+    if base_meta["engine"] != meta["engine"]:  # across engines: compared task by task instead
+        return [], []
+    siblings = [against, *(f for f, (_, m) in by_name.items() if f not in (name, against) and m["kept"].get("against")
+                           == against and m["engine"] == meta["engine"] and _same_world(m, meta))]
+    pairs, sides = [], []
+    for m in (x["name"] for x in meta["methods"]):
+        label = f"{_label(meta, m)} ({name})"
+        detect = parse_method(m).detect
+        for folder in siblings:
+            other_stats, other_meta = by_name[folder]
+            others = [x["name"] for x in other_meta["methods"]]
+            fixed = list(dict.fromkeys([m, "online", "dt-k1", "dt-k2"])) if folder == against else []
+            for b in dict.fromkeys([*fixed, *(x for x in others if detect and _is_trigger_baseline(x))]):
+                if b in others:
+                    pairs.append((f"{label} - {_label(other_meta, b)} ({folder})", stats, m, other_stats, b))
+                    sides += [(label, meta, m), (f"{_label(other_meta, b)} ({folder})", other_meta, b)]
+    return pairs, sides
+
+
+def _same_world(meta_a: dict, meta_b: dict) -> bool:
+    """Whether two kept grids ran the same world: their scenarios differ at most in the trigger offsets (which only
+    fixed schedules read; an ablation's override changes more)."""
+    def world(meta: dict) -> dict:
+        data = parse_scenario(meta["resolved_scenario"]).model_dump()
+        del data["twin"]["trigger_offsets_s"]
+        return data
+
+    return world(meta_a) == world(meta_b)
+
+
+def _label(meta: dict, method: str) -> str:
+    return next(m["label"] for m in meta["methods"] if m["name"] == method)
+
+
+def synced_jobs(meta: dict, method: str) -> list[int]:
+    """Per run of `method`, in the order kept, the twin jobs that synced (its sync events: both engines record
+    them)."""
+    return [sum(e["kind"] == "sync" for e in run["events"]) for run in meta["runs"] if run["method"] == method]
+
+
+def job_count_line(sides: list[Side]) -> str:
+    """How many twin jobs synced per run for each method in a section's comparisons that used the twin at all."""
+    counts = {label: synced_jobs(meta, method) for label, meta, method in sides}
+    cells = [f"{label} {np.mean(n):.1f}" + (f" ({min(n)}-{max(n)})" if min(n) != max(n) else "")
+             for label, n in counts.items() if n and max(n) > 0]
+    return "Twin jobs that synced per run (mean, fewest-most over seeds): " + "; ".join(cells) + "." if cells else ""
 
 
 def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -> list[Path]:
@@ -453,17 +585,16 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
                   *table_lines(stats, methods, phases, labels, report.paper_table_i() if table_i else None), ""]
         if len(found := claim_lines(stats, labels, report.paper_table_i() if table_i else None)) > 2:
             lines += ["### The paper's claims (paired per-seed differences)", "", *found, ""]
-        pairs = _own_pairs(stats, methods, labels, table_i)
+        pairs, sides = _own_pairs(stats, meta, table_i)
         if against := meta["kept"].get("against"):
             if against not in by_name:
                 raise ResultsError(f"{folder} is kept against {against}, which is not under {root}")
-            base_stats, base_meta = by_name[against]
-            base_labels = {m["name"]: m["label"] for m in base_meta["methods"]}
-            if base_meta["engine"] == meta["engine"]:  # across engines: compared task by task below
-                pairs += [(f"{labels[m]} ({folder.name}) - {base_labels[b]} ({against})", stats, m, base_stats, b)
-                          for m in methods for b in dict.fromkeys([m, "online", "dt-k1", "dt-k2"]) if b in base_labels]
+            cross, cross_sides = _cross_pairs(folder.name, by_name)
+            pairs, sides = pairs + cross, sides + cross_sides
         if pairs:
-            lines += ["### Paired per-seed differences (s)", "", *paired_lines(pairs, phases[1:]), ""]
+            jobs = job_count_line(sides)
+            lines += ["### Paired per-seed differences (s)", "", *paired_lines(pairs, phases[1:]), "",
+                      *([jobs, ""] if jobs else [])]
         if against and by_name[against][1]["engine"] != meta["engine"]:
             lines += [f"### Task by task against {against} (engine `{by_name[against][1]['engine']}`)", "",
                       *identity_lines(tasks, tasks_of[against], labels), ""]

@@ -10,6 +10,7 @@ than the physical world), or at the trigger's own tick when the physical side pa
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from twinloop.scenario import Scenario
@@ -38,12 +39,13 @@ class TwinJobSlot:
 
 
 class TwinSchedule:
-    """One run's twin schedule: scheduled trigger times, one job at a time, sync times and seeds."""
+    """One run's twin schedule: scheduled trigger times (k per phase at the scenario's offsets, or the times
+    `at`), one job at a time, sync times and seeds."""
 
-    def __init__(self, sc: Scenario, run_seed: int, k: int | None = None):
+    def __init__(self, sc: Scenario, run_seed: int, k: int | None = None, at: Sequence[float] = ()):
         self.sc = sc
         self.run_seed = run_seed
-        self.pending_triggers: list[float] = sc.trigger_times(k) if k is not None else []
+        self.pending_triggers: list[float] = sc.trigger_times(k) if k is not None else sorted(at)
         self.busy: TwinJobSlot | None = None
         self.accepted = 0
         self._reached: list[float] = []  # scheduled trigger times taken by triggers_due, in order

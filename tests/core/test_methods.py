@@ -37,6 +37,8 @@ def test_table_i_names() -> None:
         ("offline", MethodSpec("offline", learning=False, offline="paired")),
         ("offline-reference", MethodSpec("offline-reference", learning=False, offline="reference")),
         ("dt-detect-100", MethodSpec("dt-detect-100", t_dt_s=100.0, detect=True)),
+        ("dt-oracle", MethodSpec("dt-oracle", oracle=True)),
+        ("dt-oracle-250", MethodSpec("dt-oracle-250", t_dt_s=250.0, oracle=True)),
         ("exploit-250", MethodSpec("exploit-250", k=1, t_dt_s=250.0, exploit=True)),
         ("exploit-500", MethodSpec("exploit-500", k=1, t_dt_s=500.0, exploit=True)),
         ("dt-k1", MethodSpec("dt-k1", k=1)),
@@ -58,14 +60,15 @@ def test_parse_method(name: str, expected: MethodSpec) -> None:
     [("dt-k1", "DT k=1 (T_DT=500)"), ("exploit-250", "Exploit (T_DT=250)"), ("random", "Random"),
      ("online", "Online"), ("offline", "Offline"), ("offline-reference", "Offline (reference)"), ("dt-multi-k2", "DT multi k=2 (T_DT=500)"),
      ("dt-k2-250", "DT k=2 (T_DT=250)"), ("dt-multi-k4-100.5", "DT multi k=4 (T_DT=100.5)"),
-     ("dt-detect", "DT detect (T_DT=500)"), ("dt-detect-250", "DT detect (T_DT=250)")],
+     ("dt-detect", "DT detect (T_DT=500)"), ("dt-detect-250", "DT detect (T_DT=250)"),
+     ("dt-oracle", "DT oracle (T_DT=500)"), ("dt-oracle-250", "DT oracle (T_DT=250)")],
 )
 def test_labels(name: str, label: str) -> None:
     assert parse_method(name).label == label
 
 
 @pytest.mark.parametrize("bad", ["", "bogus", "dt", "dt-k", "dt-kx", "exploit", "exploit-", "dt-k1-", "online2",
-                                 "random-1", "dt-single-k1"])
+                                 "random-1", "dt-single-k1", "dt-oracle-", "dt-oracle-k1"])
 def test_unknown_method_raises(bad: str) -> None:
     with pytest.raises(ScenarioError, match="unknown method"):
         parse_method(bad)

@@ -8,6 +8,7 @@ from twinloop.methods import parse_method
 from twinloop.protocol import MAX_REQUESTS, TwinEvent, TwinProtocol
 from twinloop.scenario import Scenario, load_scenario, parse_scenario, with_overrides
 from twinloop.schedule import TwinJobSlot
+from twinloop.world import draw_outages
 
 SEED = 3
 
@@ -72,6 +73,25 @@ def test_a_method_is_read_once_into_the_schedule_plan_and_detector(sc) -> None:
     assert detect.schedule.pending_triggers == [] and detect.detector is not None and detect.uses_twin
     assert detect.plan.t_dt_s == sc.twin.t_dt_s  # the scenario's T_DT where the name gives none
     assert not TwinProtocol(sc, SEED, parse_method("online")).uses_twin
+
+
+def test_the_oracle_triggers_at_the_first_boundary_at_or_after_each_true_change(sc) -> None:
+    """dt-oracle: a scheduled trigger at each phase start after the warm-up and each outage's start (not its end),
+    taken at the first tick boundary at or after it; one while the twin is busy is skipped as any other."""
+    protocol = TwinProtocol(sc, SEED, parse_method("dt-oracle"), time_scale=0.02)
+    assert protocol.schedule.pending_triggers == [p.start_s for p in sc.phases[1:]] and protocol.uses_twin
+    assert protocol.detector is None and protocol.plan.t_dt_s == sc.twin.t_dt_s
+    outages = load_scenario("outages")
+    starts = [o.start_s for o in draw_outages(outages, SEED)]
+    times = TwinProtocol(outages, SEED, parse_method("dt-oracle")).schedule.pending_triggers
+    assert times == sorted([500.0, *starts]) and all(t % outages.step_s for t in starts)  # off the tick grid
+    protocol, port = TwinProtocol(outages, SEED, parse_method("dt-oracle-2000")), RecordingPort()  # busy 80 s
+    boundaries = [k * outages.step_s for k in range(int(outages.duration_s / outages.step_s) + 1)]
+    for t in boundaries:
+        protocol.at_boundary(t, port)
+    taken = [min(b for b in boundaries if b >= x - 1e-9) for x in times]
+    assert [t for kind, t in port.kinds() if kind in ("trigger", "skipped")] == taken
+    assert [t for kind, t in port.kinds() if kind == "skipped"] == [taken[2]]  # 23 s after the outage before it
 
 
 def test_a_due_sync_lands_before_a_trigger_at_the_same_boundary_and_a_busy_twin_skips(sc) -> None:

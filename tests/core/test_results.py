@@ -13,15 +13,24 @@ from twinloop.experiment import write_outputs
 from twinloop.inprocess import MethodResult
 from twinloop.methods import parse_methods
 from twinloop.records import TaskRecord
-from twinloop.results import ResultsError, binned_means, keep, load, table_lines, write_results_md
-from twinloop.scenario import load_scenario
+from twinloop.results import (
+    ResultsError,
+    binned_means,
+    detection_lines,
+    keep,
+    load,
+    table_lines,
+    write_results_md,
+)
+from twinloop.scenario import load_scenario, with_overrides
+from twinloop.world import draw_outages
 
 
 def _experiment(out: Path, seeds: list[int], methods: str = "online,dt-k1,random", scale: float = 0.1,
                 shifts: dict[str, float] | None = None, overrides: dict | None = None) -> Path:
     """Online, DT k=1 and Random: DT 1 s below Online in phase 1 on every seed's common draws (`shifts`: other
     offsets); `dt-detect` detects each phase change 20 s late and raises one false alarm at 10 s."""
-    base = load_scenario("reference")
+    base = with_overrides(load_scenario("reference"), overrides) if overrides else load_scenario("reference")
     sc = base.scaled(scale)
     specs = parse_methods(methods)
     results = {}
@@ -200,11 +209,59 @@ def test_the_detector_is_judged_against_the_phase_changes(tmp_path: Path) -> Non
     out = tmp_path / "RESULTS.md"
     written = write_results_md(root, out)
     md = out.read_text()
-    assert "| phase change | 6 | 6 (100 %) | 20.0 | 20.0 ± 0.0 |" in md  # 3 changes x 2 seeds, 20 s late
-    assert "False alarms: 2 in 2 runs (1.0 per run), at 10, 10 s. Features that fired: demand 8." in md
+    # 3 changes x 2 seeds, 20 s late; a random detector's 4 alarms in 350 s: each span 100 s, 1 - (5/7)^4 = 74 %
+    assert "| phase change | 6 | 6 (100 %) | 74 % | 6 (100 %) | 74 % | 20.0 / 20.0 | 20.0 ± 0.0 |" in md
+    assert "False alarms: 2 in 2 runs (1.0 per run), at 10, 10 s; feature matched 2. Features that fired: demand 8." in md
     vs_k1 = next(line for line in md.splitlines() if line.startswith("| DT detect (T_DT=500) - DT k=1"))
     assert vs_k1.split(" | ")[1:3] == ["2", "+0.50 ± 0.00 (+5 %) **higher**"]  # phase 1: -0.5 against -1
     assert tmp_path / "results" / "detect-dt-detect-delays.png" in written
+
+
+def test_a_detection_by_a_feature_the_change_does_not_move_is_not_credited_when_matched(tmp_path: Path) -> None:
+    sc = load_scenario("outages").scaled(0.1)
+    outages = draw_outages(sc, 1)
+    events = [{"kind": "detected", "time_s": 60.0, "feature": "vehicles"},  # the phase change at 50 s
+              {"kind": "detected", "time_s": outages[0].start_s + 5.0, "feature": "arrival_rate"},  # noise
+              {"kind": "detected", "time_s": outages[0].start_s + 9.0, "feature": "capacity"},
+              {"kind": "detected", "time_s": outages[1].end_s + 1.0, "feature": "latency"}]
+    meta = {"resolved_scenario": json.loads(sc.model_dump_json()),
+            "runs": [{"method": "dt-detect", "seed": 1, "events": events}]}
+    lines = detection_lines(meta, "dt-detect", tmp_path / "delays.png")
+    row = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[1:] for line in lines if line.startswith("| ")}
+    assert row["phase change"][1:4:2] == ["1 (100 %)", "1 (100 %)"]
+    assert row["outage start"][1:4:2] == ["1 (25 %)", "1 (25 %)"] and row["outage start"][5] == "5.0 / 9.0"
+    assert row["outage end"][1:4:2] == ["1 (25 %)", "0 (0 %)"]
+    assert row["all"][1:4:2] == ["3 (33 %)", "2 (22 %)"]
+    assert any("; feature matched 2. Features that fired: arrival_rate 1, capacity 1, latency 1, vehicles 1." in line
+               for line in lines)
+
+
+def test_a_detector_is_paired_with_the_oracle_and_schedules_kept_against_its_grid(tmp_path: Path) -> None:
+    """Other folders kept against the same grid of the same world (not an ablation's) give the detector its
+    oracle and a schedule of another k; each comparison's twin jobs per run are stated."""
+    root = tmp_path / "results"
+    keep([_experiment(tmp_path / "grid", [1, 2, 3], methods="online,dt-k1,dt-k4", shifts={"dt-k4": -0.8})],
+         root / "reference-inprocess")
+    for name, methods, shift, overrides, syncs in [
+            ("reference-detect", "dt-detect", -0.5, None, [2, 3, 4]),
+            ("reference-dt-oracle", "dt-oracle", -0.75, None, [3, 3, 3]),
+            ("ablation-clone", "dt-k1", 0.0, {"vehicles.newcomer_init": "clone"}, [3, 3, 3])]:
+        run = _experiment(tmp_path / name, [1, 2, 3], methods=methods, shifts={methods: shift}, overrides=overrides)
+        meta = json.loads((run / "run.json").read_text())
+        for r, n in zip(meta["runs"], syncs, strict=True):
+            r["events"] += [{"kind": "sync", "time_s": 100.0 + i, "job": f"j{i}", "agents": 5} for i in range(n)]
+        (run / "run.json").write_text(json.dumps(meta))
+        keep([run], root / name, against=root / "reference-inprocess")
+    out = tmp_path / "RESULTS.md"
+    write_results_md(root, out)
+    section = out.read_text().split("## reference-detect")[1].split("\n## ")[0]
+    rows = {line.split(" | ")[0]: line.split(" | ")[1:3] for line in section.splitlines() if " - " in line}
+    detect = "| DT detect (T_DT=500) (reference-detect) - "
+    assert rows[detect + "DT oracle (T_DT=500) (reference-dt-oracle)"] == ["3", "+0.25 ± 0.00 (+2 %) **higher**"]
+    assert rows[detect + "DT k=4 (T_DT=500) (reference-inprocess)"] == ["3", "+0.30 ± 0.00 (+3 %) **higher**"]
+    assert detect + "DT k=1 (T_DT=500) (reference-inprocess)" in rows and "ablation-clone" not in section
+    assert ("Twin jobs that synced per run (mean, fewest-most over seeds): DT detect (T_DT=500) (reference-detect) "
+            "3.0 (2-4); DT oracle (T_DT=500) (reference-dt-oracle) 3.0.") in section
 
 
 def test_a_grid_of_another_engine_is_compared_task_by_task(experiment: Path, tmp_path: Path) -> None:

@@ -17,6 +17,8 @@ def test_triggers_come_due_once_at_the_scenarios_times() -> None:
     assert s.triggers_due(times[0]) == [times[0]]
     assert s.triggers_due(times[0]) == []
     assert TwinSchedule(sc, 1).pending_triggers == []  # no k: manual triggers only
+    given = TwinSchedule(sc, 1, at=[30.0, 10.0])  # times of its own (dt-oracle's), due as the scenario's are
+    assert given.pending_triggers == [10.0, 30.0] and given.triggers_due(10.0) == [10.0]
 
 
 def test_a_trigger_while_busy_is_skipped_and_the_sync_frees_the_twin() -> None:
