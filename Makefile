@@ -105,12 +105,20 @@ reproduce: setup
 		--out runs/reproduce/sensitivity-random-load11
 	$(EXPERIMENT) --scenario reference --methods random --set phases.0.arrival_mean_s=8.0 --seeds 4 \
 		--out runs/reproduce/sensitivity-random-load25
-	for grid in reference:reference-inprocess paper:paper-inprocess outages:outages-inprocess; do \
+	$(EXPERIMENT) --scenario reference --methods baselines --seeds 10 --out runs/reproduce/reference-baselines
+	$(EXPERIMENT) --scenario paper --methods baselines --seeds 10 --out runs/reproduce/paper-baselines
+	$(EXPERIMENT) --scenario reference --methods dt-oracle --seeds 10 --out runs/reproduce/reference-dt-oracle
+	$(EXPERIMENT) --scenario reference --methods dt-k3 --seeds 10 --out runs/reproduce/reference-dt-k3 \
+		--set 'twin.trigger_offsets_s={1: [25.5], 2: [25.5, 500.5], 3: [25.5, 358.5, 691.5], 4: [25.5, 250.5, 500.5, 750.5]}'
+	$(EXPERIMENT) --scenario spider --methods random,online,dt-k1,greedy-oracle --seeds 10 --out runs/reproduce/spider
+	for grid in reference:reference-inprocess paper:paper-inprocess outages:outages-inprocess spider:spider-inprocess; do \
 		rm -rf results/$${grid#*:} && $(BIN)/twinloop keep runs/reproduce/$${grid%%:*} results/$${grid#*:} || exit 1; done
 	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup reference-services \
-		sensitivity-random-load11 sensitivity-random-load25; do \
+		sensitivity-random-load11 sensitivity-random-load25 reference-baselines reference-dt-oracle reference-dt-k3; do \
 		rm -rf results/$$extra && $(BIN)/twinloop keep runs/reproduce/$$extra results/$$extra --against $(BASE) \
 		|| exit 1; done
+	rm -rf results/paper-baselines && $(BIN)/twinloop keep runs/reproduce/paper-baselines results/paper-baselines \
+		--against results/paper-inprocess
 	$(MAKE) report
 
 # docs/RESULTS.md and its figures from results/ alone (seconds).
