@@ -113,8 +113,9 @@ def test_services_equal_inprocess(method: str, policy: str, tmp_path: Path, requ
     assert not spec.learning or learning  # a baseline learns nothing, and says so by an empty record
     if spec.learning:
         expected = ref.curves["physical"].summary([p.start_s for p in sc.phases], [p.name for p in sc.phases])
-        assert {p: v["updates"] for p, v in learning.items()} == {p: v["updates"] for p, v in expected.items()}
-        assert learning["phase3"]["td_loss"] == pytest.approx(expected["phase3"]["td_loss"], rel=1e-9)
+        assert {p: v.keys() for p, v in learning.items()} == {p: v.keys() for p, v in expected.items()}
+        for phase, stats in expected.items():  # the same steps: their statistics added up in another order
+            assert learning[phase] == {k: pytest.approx(v, abs=2e-6) for k, v in stats.items()}, phase  # 6 decimals
         tensorboard = tmp_path / "svc" / f"{spec.name}-seed3" / "tensorboard" / f"{spec.name}-seed3"
         assert (tensorboard / "physical").is_dir()
         assert len(list(tensorboard.glob("twin-*"))) == sum(len(j.scenarios) for j in ref.twin)
@@ -595,6 +596,7 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
         DecideReply,
         DecideRequest,
         Decision,
+        Learned,
         OffloadReply,
         OffloadRequest,
         OffloadResult,
@@ -647,7 +649,7 @@ def test_a_second_holder_of_a_role_cannot_answer_for_a_host_an_rsu_or_an_agent(t
             k = host.keys
             host.serve(f"{k.root}/host/*/assign", forging("assign", lambda q: encode(Ack(ok=True))))
             host.serve(f"{k.root}/host/*/decide", forging("decide", decisions))
-            host.serve(f"{k.root}/host/*/outcome", forging("outcome", lambda q: encode(Ack(ok=True))))
+            host.serve(f"{k.root}/host/*/outcome", forging("outcome", lambda q: encode(Learned())))
             host.serve(k.agent_state_all, forging("agent", agent))
             held: list = []  # queries kept open, never answered
             host.session.declare_queryable(f"{k.root}/host/*/release", held.append)
@@ -1006,6 +1008,7 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
         DecideRequest,
         Decision,
         Hold,
+        Learned,
         Release,
         Released,
     )
@@ -1034,7 +1037,7 @@ def test_an_agent_state_no_host_accepts_restarts_fresh_instead_of_hanging(tmp_pa
         try:
             fake.serve(fake.keys.host_assign("fake"), assign)
             fake.serve(fake.keys.host_decide("fake"), decide)
-            fake.serve(fake.keys.host_outcome("fake"), lambda q: encode(Ack(ok=True)))
+            fake.serve(fake.keys.host_outcome("fake"), lambda q: encode(Learned()))
             fake.serve(fake.keys.host_release("fake"), release)
             fake.token(fake.keys.alive("host", "fake"))
 
