@@ -111,10 +111,15 @@ reproduce: setup
 	$(EXPERIMENT) --scenario reference --methods dt-k3 --seeds 10 --out runs/reproduce/reference-dt-k3 \
 		--set 'twin.trigger_offsets_s={1: [25.5], 2: [25.5, 500.5], 3: [25.5, 358.5, 691.5], 4: [25.5, 250.5, 500.5, 750.5]}'
 	$(EXPERIMENT) --scenario spider --methods random,online,dt-k1,greedy-oracle --seeds 10 --out runs/reproduce/spider
+	$(EXPERIMENT) --scenario reference --methods offline-warmup,offline-learning --seeds 10 \
+		--out runs/reproduce/reference-offline-variants
+	$(EXPERIMENT) --scenario reference --methods online --set phases.0.arrival_mean_s=9.0 --seeds 10 \
+		--out runs/reproduce/sensitivity-online-load11
 	for grid in reference:reference-inprocess paper:paper-inprocess outages:outages-inprocess spider:spider-inprocess; do \
 		rm -rf results/$${grid#*:} && $(BIN)/twinloop keep runs/reproduce/$${grid%%:*} results/$${grid#*:} || exit 1; done
 	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup reference-services \
-		sensitivity-random-load11 sensitivity-random-load25 reference-baselines reference-dt-oracle reference-dt-k3; do \
+		sensitivity-random-load11 sensitivity-random-load25 reference-baselines reference-dt-oracle reference-dt-k3 \
+		reference-offline-variants sensitivity-online-load11; do \
 		rm -rf results/$$extra && $(BIN)/twinloop keep runs/reproduce/$$extra results/$$extra --against $(BASE) \
 		|| exit 1; done
 	rm -rf results/paper-baselines && $(BIN)/twinloop keep runs/reproduce/paper-baselines results/paper-baselines \

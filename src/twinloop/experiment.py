@@ -5,7 +5,8 @@ each (method, seed) in this package; other layers register theirs (`services`: t
 Each run goes to its own worker process (libsumo: one simulation per process; DT methods start one more
 process for the twin), `jobs` at a time for a parallel engine, one at a time otherwise. Offline of seed s deploys
 the agents of the Online run of seed s + 1 (twinloop.offline), so it starts once that run has finished; where the
-seeds asked for do not include s + 1, that Online run is added as Offline's source and not reported.
+seeds asked for do not include s + 1, that Online run is added as Offline's source and not reported. Every
+Offline variant (twinloop.offline) is scheduled so; offline-warmup runs in-process only.
 """
 
 from __future__ import annotations
@@ -40,17 +41,29 @@ from twinloop.plugins import RunEngine, RunRequest
 from twinloop.policies import DEFAULT_POLICY
 from twinloop.progress import Display, progress_display
 from twinloop.records import RunRecords
-from twinloop.scenario import Scenario, load_scenario, with_overrides
+from twinloop.scenario import Scenario, ScenarioError, load_scenario, with_overrides
 
 
 def run_inprocess(req: RunRequest) -> MethodResult:
     import torch
 
     torch.set_num_threads(1)  # tiny per-agent matmuls: one thread per process is fastest on 2 cores
-    return run_method(req.sc, req.spec, req.seed, req.time_scale, req.checkpoint_dir, req.progress)
+    return run_method(req.sc, req.spec, req.seed, req.time_scale, req.checkpoint_dir, req.progress,
+                      req.warmup_agents)
 
 
 INPROCESS = RunEngine(run_inprocess)  # registered as `inprocess` under twinloop.engines (pyproject.toml)
+
+
+def check_warmup_source(sc: Scenario, engine: str, executor: str) -> None:
+    """offline-warmup deploys the warm-up checkpoint of an Online run, which only the in-process engine writes,
+    in this node's checkpoints/ (a Ray node passes on the final checkpoint alone)."""
+    if engine != "inprocess" or executor != "local":
+        raise ScenarioError(f"offline-warmup runs on --engine inprocess with --executor local only (here --engine "
+                            f"{engine} --executor {executor}): only there does its source Online run leave the "
+                            "agents of its warm-up where it reads them")
+    if len(sc.phases) < 2:
+        raise ScenarioError(f"offline-warmup needs a phase after the warm-up: scenario {sc.name!r} has one phase")
 
 
 def run_experiment(
@@ -78,6 +91,8 @@ def run_experiment(
         base = with_overrides(base, overrides)
     sc = base.scaled(time_scale)
     specs = parse_methods(methods, policy)  # an unknown method or policy fails before anything is written
+    if any(s.offline == "warmup" for s in specs):
+        check_warmup_source(sc, engine, executor)
     online = parse_methods("online", policy)[0]
     if any(s.offline for s in specs) and not any(s.name == "online" for s in specs):
         specs = [online, *specs]  # offline deploys the converged Online weights
@@ -92,8 +107,10 @@ def run_experiment(
     ckpt = out_dir / "checkpoints"
     ckpt.mkdir(exist_ok=True)
 
+    warmup = any(s.offline == "warmup" for s in specs)  # ~80 MB a run: only when a variant deploys them
+
     def request(spec: MethodSpec, seed: int) -> RunRequest:
-        return RunRequest(scenario, sc, spec, seed, time_scale, ckpt, out_dir / engine)
+        return RunRequest(scenario, sc, spec, seed, time_scale, ckpt, out_dir / engine, warmup_agents=warmup)
 
     offline = [(s, seed) for seed in seed_list for s in specs if s.offline]
     sources = {source_seed(seed) for _, seed in offline}

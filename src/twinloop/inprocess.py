@@ -12,7 +12,7 @@ from twinloop.curves import LearningCurve
 from twinloop.engine import Engine, TaskRecord
 from twinloop.manifest import TwinJobRecord
 from twinloop.methods import MethodSpec
-from twinloop.offline import OfflineAgents, online_checkpoint
+from twinloop.offline import FROZEN, OfflineAgents, online_checkpoint
 from twinloop.protocol import TwinEvent, TwinProtocol
 from twinloop.scenario import Scenario, ScenarioError
 from twinloop.schedule import TwinJobSlot
@@ -63,6 +63,31 @@ class InProcessTwin:
         self.events.append(event.record())
 
 
+class WarmupCheckpoint:
+    """An engine hook (before_tasks) that leaves an Online run's agents as they were at the end of its warm-up
+    (its first phase) at `path`, for `offline-warmup`: at the first tick past the warm-up, every agent seen in it,
+    removed ones included. No agent learns between a tick's end and the next tick's hooks, so these are the
+    weights after the warm-up's last tick; the vehicles that join at this tick never saw the warm-up."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.joined = 0  # vehicles that joined by the last warm-up tick (arrival numbers below this)
+        self.saved = False
+
+    def __call__(self, e: Engine) -> None:
+        if self.saved:
+            return
+        if e.phase == 0:
+            self.joined = e.world.vehicle_counter
+            return
+        fleet = e.fleet
+        present = {vid: e.agents.export_state(vid)
+                   for vid, number in zip(fleet.ids, fleet.number.tolist(), strict=True) if number < self.joined}
+        save_agents(self.path, {**e.removed_agents, **present},
+                    {"scenario": e.sc.name, "seed": e.seed, "time_s": e.t, "phase": 0})
+        self.saved = True
+
+
 @dataclass
 class MethodResult:
     method: str
@@ -81,8 +106,10 @@ def run_method(
     time_scale: float = 1.0,
     checkpoint_dir: Path | None = None,
     progress=None,
+    warmup_agents: bool = False,
 ) -> MethodResult:
-    """Run one method for one seed on the physical side (in this process) from t = 0 to the end."""
+    """Run one method for one seed on the physical side (in this process) from t = 0 to the end; an Online run
+    leaves its agents in `checkpoint_dir` at the end, and with `warmup_agents` at the warm-up's end too."""
     wall = time.perf_counter()
     engine = Engine(sc, seed, policy=spec.policy, learning=spec.learning)
     events: list[dict] = []
@@ -92,12 +119,14 @@ def run_method(
     if spec.offline:
         if checkpoint_dir is None:
             raise ScenarioError("offline needs the checkpoint of an online run (checkpoint_dir)")
-        engine.preset = OfflineAgents.load(checkpoint_dir, seed, spec.offline == "reference",
+        engine.preset = OfflineAgents.load(checkpoint_dir, seed, spec.offline,
                                            partial(engine.policy_class.explore_again, sc))
-        if spec.offline == "paired":
-            engine.temperature_override = sc.agent.temperature_min  # frozen: exploit the converged policy
+        if spec.offline in FROZEN:
+            engine.temperature_override = sc.agent.temperature_min  # frozen: exploit the trained policy
     if spec.name == "online":
-        engine.keep_removed_agents = True  # the checkpoint holds every vehicle's last weights
+        engine.keep_removed_agents = True  # the checkpoints hold every vehicle's last weights
+        if warmup_agents and checkpoint_dir is not None and len(sc.phases) > 1:
+            engine.before_tasks.append(WarmupCheckpoint(online_checkpoint(checkpoint_dir, seed, warmup=True)))
 
     twin: TwinWorker | None = None
     protocol = TwinProtocol(sc, seed, spec, time_scale)  # what the method means for the twin, read there once

@@ -1,12 +1,16 @@
 """The methods of Table I and the baselines: their names and what each means (torch-free: the orchestrator reads
 them too).
 
-Names: random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>],
-dt-detect[-<T>], dt-oracle[-<T>] (T = T_DT in simulated seconds, default the scenario's), and the baselines
-greedy-oracle, least-loaded, nearest-rsu, local-only (twinloop.baselines). dt-oracle triggers the twin at the
-run's true change times (`twinloop.detector.oracle_trigger_times`), as a change detector without delay or false
-alarms would. `all` is the ten rows of Table I, `baselines` the four rows that bound them. Every learning row learns
-with the policy `--policy` names (default d3qn); a baseline is a policy of its own.
+Names: random, online, offline, offline-warmup, offline-learning, offline-reference, exploit-<T>, dt-k<k>[-<T>],
+dt-multi-k<k>[-<T>], dt-detect[-<T>], dt-oracle[-<T>] (T = T_DT in simulated seconds, default the scenario's), and
+the baselines greedy-oracle, least-loaded, nearest-rsu, local-only (twinloop.baselines). dt-oracle triggers the
+twin at the run's true change times (`twinloop.detector.oracle_trigger_times`), as a change detector without delay
+or false alarms would. The Offline variants (twinloop.offline) deploy the agents of another seed's Online run:
+`offline` its final agents frozen at tau_min, `offline-warmup` its agents at the warm-up's end frozen at tau_min
+(trained before any shift), `offline-learning` its final agents learning on at their own temperature (a warm
+start), and `offline-reference` as the reference code behaved. `all` is the ten rows of Table I, `baselines` the
+four rows that bound them. Every learning row learns with the policy `--policy` names (default d3qn); a baseline
+is a policy of its own.
 """
 
 from __future__ import annotations
@@ -19,6 +23,10 @@ from twinloop.scenario import ScenarioError
 
 TABLE_I = ["random", "online", "offline", "exploit-250", "exploit-500", "dt-k1", "dt-k2", "dt-k4",
            "dt-multi-k1", "dt-multi-k2"]  # fmt: skip
+OFFLINE = {"offline": "paired", "offline-warmup": "warmup", "offline-learning": "learning",
+           "offline-reference": "reference"}  # name -> MethodSpec.offline
+OFFLINE_ROWS = {"paired": "Offline", "warmup": "Offline (warm-up)", "learning": "Offline + learning",
+                "reference": "Offline (reference)"}
 BASELINES = {"greedy-oracle": "Greedy oracle", "least-loaded": "Least loaded", "nearest-rsu": "Nearest RSU",
              "local-only": "Local only"}  # name (= its registered policy) -> row label
 
@@ -32,7 +40,7 @@ class MethodSpec:
     t_dt_s: float | None = None  # None: the scenario's T_DT
     multi: bool = False
     exploit: bool = False
-    offline: str = ""  # "paired" (frozen at tau_min) or "reference" (as the reference code): twinloop.offline
+    offline: str = ""  # an OFFLINE variant ("paired", "warmup", "learning", "reference"): twinloop.offline
     detect: bool = False  # the twin triggers when the change detector fires (twinloop.detector), not on a schedule
     oracle: bool = False  # the twin triggers at the run's true change times (twinloop.detector), known in advance
 
@@ -49,7 +57,7 @@ class MethodSpec:
     def _row(self) -> str:
         t = f"T_DT={self.t_dt_s:g}" if self.t_dt_s is not None else "T_DT=500"
         if self.offline:
-            return "Offline" if self.offline == "paired" else "Offline (reference)"
+            return OFFLINE_ROWS[self.offline]
         if self.exploit:
             return f"Exploit ({t})"
         if self.detect:
@@ -77,8 +85,8 @@ def parse_method(name: str, policy: str = DEFAULT_POLICY) -> MethodSpec:
 def _learning_row(name: str) -> MethodSpec:
     if name == "online":
         return MethodSpec(name)
-    if name in ("offline", "offline-reference"):
-        return MethodSpec(name, learning=False, offline="paired" if name == "offline" else "reference")
+    if name in OFFLINE:  # only the warm start learns on
+        return MethodSpec(name, learning=OFFLINE[name] == "learning", offline=OFFLINE[name])
     if m := re.fullmatch(r"exploit-(\d+(?:\.\d+)?)", name):
         return MethodSpec(name, k=1, t_dt_s=float(m[1]), exploit=True)
     if m := re.fullmatch(r"dt-(detect|oracle)(?:-(\d+(?:\.\d+)?))?", name):
@@ -87,8 +95,9 @@ def _learning_row(name: str) -> MethodSpec:
     if m := re.fullmatch(r"dt-(multi-)?k(\d+)(?:-(\d+(?:\.\d+)?))?", name):
         return MethodSpec(name, k=int(m[2]), t_dt_s=float(m[3]) if m[3] else None, multi=bool(m[1]))
     raise ScenarioError(
-        f"unknown method {name!r}: use random, online, offline, offline-reference, exploit-<T>, dt-k<k>[-<T>], "
-        f"dt-multi-k<k>[-<T>], dt-detect[-<T>], dt-oracle[-<T>], {', '.join(BASELINES)}, all or baselines"
+        f"unknown method {name!r}: use random, online, offline, offline-warmup, offline-learning, offline-reference, "
+        f"exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>], dt-detect[-<T>], dt-oracle[-<T>], {', '.join(BASELINES)}, "
+        "all or baselines"
     )
 
 

@@ -5,12 +5,17 @@ agent on exactly the trajectory an Offline run of that seed would be evaluated o
 Offline run of seed s therefore deploys the agents of the Online run of seed s + 1 (`source_seed`); vehicle ids
 are the same across seeds (`veh0000`, ... in order of arrival), their routes and tasks are not.
 
-Two variants (docs/model.md, "Offline"):
+Four variants (docs/model.md, "Offline"), by `MethodSpec.offline`:
 
-* `offline`: every agent acts at tau_min (the experiment's temperature override) and never learns;
-* `offline-reference`: as the reference code behaved (../shared/reference/MODEL.md 5.8): its temperature is not
-  part of what it loads, so every agent is back at tau_start (its policy's `explore_again`), and with no gradient
-  step it stays there; a vehicle id the checkpoint does not hold gets a clone of a randomly chosen agent of it.
+* `paired` (`offline`): every agent acts at tau_min (the experiment's temperature override) and never learns;
+* `warmup` (`offline-warmup`): as `paired`, with the agents as they were at the end of the source run's warm-up
+  (its first phase), before any shift of the world: the Online run leaves them in `online_checkpoint(...,
+  warmup=True)`;
+* `learning` (`offline-learning`): the final agents as a warm start: they learn on, each at its own temperature;
+* `reference` (`offline-reference`): as the reference code behaved (../shared/reference/MODEL.md 5.8): its
+  temperature is not part of what it loads, so every agent is back at tau_start (its policy's `explore_again`),
+  and with no gradient step it stays there; a vehicle id the checkpoint does not hold gets a clone of a randomly
+  chosen agent of it.
 
 Torch-free, so that the PT (which presets agents for the services engine) uses this same rule.
 """
@@ -32,9 +37,13 @@ def source_seed(seed: int) -> int:
     return seed + 1
 
 
-def online_checkpoint(folder: Path, seed: int) -> Path:
-    """Where the Online run of `seed` leaves every vehicle's last agent."""
-    return Path(folder) / f"online-seed{seed}.msgpack"
+FROZEN = ("paired", "warmup")  # the variants whose agents act at tau_min and never learn
+
+
+def online_checkpoint(folder: Path, seed: int, warmup: bool = False) -> Path:
+    """Where the Online run of `seed` leaves every vehicle's last agent; `warmup`: every agent seen in the
+    warm-up, as it was at the warm-up's end."""
+    return Path(folder) / f"online-seed{seed}{'-warmup' if warmup else ''}.msgpack"
 
 
 @dataclass(frozen=True)
@@ -47,9 +56,10 @@ class OfflineAgents:
     explore_again: Callable[[dict], dict]  # the reference variant's loaded state (PolicyClass.explore_again)
 
     @classmethod
-    def load(cls, folder: Path, seed: int, reference: bool, explore_again: Callable[[dict], dict]) -> OfflineAgents:
-        agents, _ = load_agents(online_checkpoint(folder, source_seed(seed)))
-        return cls(agents, seed, reference, explore_again)
+    def load(cls, folder: Path, seed: int, variant: str, explore_again: Callable[[dict], dict]) -> OfflineAgents:
+        """The agents variant `variant` (MethodSpec.offline) of seed `seed` deploys, from `folder`."""
+        agents, _ = load_agents(online_checkpoint(folder, source_seed(seed), warmup=variant == "warmup"))
+        return cls(agents, seed, variant == "reference", explore_again)
 
     def state_for(self, vid: str, number: int) -> dict | None:
         """The state vehicle `vid` (arrival number `number`) starts from; None: a fresh agent."""

@@ -47,6 +47,7 @@ class RunRequest:
     checkpoint_dir: Path  # Online saves its agents here, Offline loads them
     work_dir: Path  # the engine's own files (a stack's logs and outputs); created by the engine if it needs it
     progress: Callable[[float], None] | None = None  # simulated seconds done so far
+    warmup_agents: bool = False  # Online also leaves its agents of the warm-up's end (an offline-warmup deploys them)
 
 
 @dataclass(frozen=True)

@@ -114,11 +114,15 @@ def test_every_experiment_of_make_reproduce_names_valid_methods_and_overrides(tm
     monkeypatch.chdir(tmp_path)
     for argv in commands:
         assert cli.main(argv) == 0, argv
-    assert len(asked) == 11 and len({out for *_, out, _ in asked}) == 11
+    assert len(asked) == 18 and len({out for *_, out, _ in asked}) == 18
     table_i = [m.name for m in parse_methods("all")]
     assert ("reference", table_i, 1, "reference-services", {}) in asked and engines.count("services") == 1
     assert ("reference", [*table_i, "offline-reference"], 10, "reference", {}) in asked
     assert ("paper", [*table_i, "offline-reference"], 5, "paper", {}) in asked
+    baselines = [m.name for m in parse_methods("baselines")]
+    assert ("reference", baselines, 10, "reference-baselines", {}) in asked
+    assert ("paper", baselines, 10, "paper-baselines", {}) in asked
+    assert ("spider", ["random", "online", "dt-k1", "greedy-oracle"], 10, "spider", {}) in asked
     assert {key for *_, overrides in asked for key in overrides} == {
         "vehicles.newcomer_init", "twin.sync_carries", "twin.physical_while_training", "twin.speedup",
-        "phases.0.arrival_mean_s"}
+        "phases.0.arrival_mean_s", "twin.trigger_offsets_s"}

@@ -8,8 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from twinloop.checkpoint import load_agents
-from twinloop.inprocess import run_method
+from twinloop.checkpoint import load_agents, pack
+from twinloop.engine import Engine
+from twinloop.inprocess import WarmupCheckpoint, run_method
 from twinloop.methods import parse_method
 from twinloop.scenario import ScenarioError, load_scenario, parse_scenario, with_overrides
 
@@ -35,7 +36,8 @@ def test_online_checkpoint_then_offline_from_the_next_seed(tmp_path: Path) -> No
     assert max(st["updates"] for st in agents.values()) > 0
     with pytest.raises(FileNotFoundError, match="online-seed2"):
         run_method(sc, parse_method("offline"), 1, checkpoint_dir=tmp_path)  # seed 1 deploys seed 2's agents
-    run_method(sc, parse_method("online"), 2, checkpoint_dir=tmp_path)
+    assert not (tmp_path / "online-seed1-warmup.msgpack").exists()  # only where an offline-warmup deploys it
+    run_method(sc, parse_method("online"), 2, checkpoint_dir=tmp_path, warmup_agents=True)
 
     offline = run_method(sc, parse_method("offline"), 1, checkpoint_dir=tmp_path)
     assert len(offline.records) == len(online.records)  # same tasks (vehicle streams do not depend on actions)
@@ -47,6 +49,42 @@ def test_online_checkpoint_then_offline_from_the_next_seed(tmp_path: Path) -> No
     reference = run_method(sc, parse_method("offline-reference"), 1, checkpoint_dir=tmp_path)
     assert [r.task_id for r in reference.records] == [r.task_id for r in offline.records]
     assert [r.action for r in reference.records] != [r.action for r in offline.records]  # at tau_start, not tau_min
+
+    warmup_agents, warmup_meta = load_agents(tmp_path / "online-seed2-warmup.msgpack")
+    assert set(warmup_agents) == {f"veh{i:04d}" for i in range(45)} and warmup_meta["phase"] == 0
+    warmup = run_method(sc, parse_method("offline-warmup"), 1, checkpoint_dir=tmp_path)
+    assert [r.task_id for r in warmup.records] == [r.task_id for r in offline.records]
+    assert [r.action for r in warmup.records] != [r.action for r in offline.records]  # other weights
+    assert "physical" not in warmup.curves  # frozen: no learning step
+    learning = run_method(sc, parse_method("offline-learning"), 1, checkpoint_dir=tmp_path)
+    assert [r.action for r in learning.records] != [r.action for r in offline.records]  # its own temperature
+    assert "physical" in learning.curves  # the warm start learns on
+
+
+@pytest.mark.parametrize("later_vehicles", [65, 40])  # newcomers join at the boundary / the latest leave there
+def test_the_warmup_checkpoint_holds_every_warmup_agent_as_its_last_tick_left_it(tmp_path: Path,
+                                                                                  later_vehicles: int) -> None:
+    sc = with_overrides(_grid_scenario(0.1), {"phases.1.vehicles": later_vehicles})  # warm-up: 50 s, 45 vehicles
+    engine = Engine(sc, 1)
+    engine.keep_removed_agents = True
+    engine.before_tasks.append(WarmupCheckpoint(tmp_path / "warmup.msgpack"))
+    last: dict[str, bytes] = {}  # every agent after each warm-up tick: the last one's stays
+
+    def after_warmup_tick(e: Engine, records: list) -> None:
+        if e.phase == 0:
+            last.update({vid: pack(e.agents.export_state(vid)) for vid in e.agents.slot_of})
+
+    engine.after_tick.append(after_warmup_tick)
+    try:
+        engine.run_until(sc.phases[1].start_s + 5.0)
+        agents, meta = load_agents(tmp_path / "warmup.msgpack")
+        assert meta["time_s"] == pytest.approx(sc.phases[1].start_s) and meta["phase"] == 0
+        assert set(agents) == set(last) == {f"veh{i:04d}" for i in range(45)}
+        assert {vid: pack(state) for vid, state in agents.items()} == last
+        assert max(state["updates"] for state in agents.values()) > 0  # trained in the warm-up
+        assert len(engine.removed_agents) == 45 - min(45, later_vehicles)
+    finally:
+        engine.close()
 
 
 @pytest.mark.slow  # a 350 s grid run with twin jobs (~14 s): `make test`, not the inner loop

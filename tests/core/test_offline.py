@@ -1,13 +1,17 @@
-"""twinloop.offline: which seed's agents an Offline run deploys, and the reference variant's clones and temperature."""
+"""twinloop.offline: which seed's agents (final or warm-up) an Offline variant deploys, the reference variant's
+clones and temperature, and where offline-warmup is refused."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from twinloop.checkpoint import save_agents
+from twinloop.experiment import check_warmup_source
 from twinloop.offline import OfflineAgents, online_checkpoint, source_seed
+from twinloop.scenario import ScenarioError, load_scenario, parse_scenario
 
 
 def _explore_again(state: dict) -> dict:
@@ -23,8 +27,35 @@ def test_an_offline_run_never_deploys_its_own_seeds_agents(tmp_path: Path) -> No
     assert [source_seed(s) for s in (1, 2, 10)] == [2, 3, 11]
     save_agents(online_checkpoint(tmp_path, 2), _agents(), {"seed": 2})
     save_agents(online_checkpoint(tmp_path, 1), {}, {"seed": 1})
-    loaded = OfflineAgents.load(tmp_path, 1, reference=False, explore_again=_explore_again)
+    loaded = OfflineAgents.load(tmp_path, 1, "paired", explore_again=_explore_again)
     assert sorted(loaded.agents) == ["veh0000", "veh0001", "veh0002"]  # seed 2's, not seed 1's (empty)
+
+
+@pytest.mark.parametrize(("variant", "warmup", "reference"),
+                         [("paired", False, False), ("learning", False, False), ("warmup", True, False),
+                          ("reference", False, True)])
+def test_each_variant_loads_the_source_seeds_final_or_warmup_agents(tmp_path: Path, variant: str, warmup: bool,
+                                                                    reference: bool) -> None:
+    assert online_checkpoint(tmp_path, 2, warmup=True) == tmp_path / "online-seed2-warmup.msgpack"
+    assert online_checkpoint(tmp_path, 2) == tmp_path / "online-seed2.msgpack"
+    final, at_warmup = _agents(), {"veh0000": {"online": np.zeros(3, dtype=np.float32), "temperature": 0.5}}
+    save_agents(online_checkpoint(tmp_path, 2), final)
+    save_agents(online_checkpoint(tmp_path, 2, warmup=True), at_warmup)
+    loaded = OfflineAgents.load(tmp_path, 1, variant, explore_again=_explore_again)
+    assert sorted(loaded.agents) == sorted(at_warmup if warmup else final)
+    assert loaded.reference == reference and loaded.seed == 1
+
+
+def test_offline_warmup_is_refused_where_its_source_leaves_no_warmup_agents() -> None:
+    sc = load_scenario("reference")
+    check_warmup_source(sc, "inprocess", "local")
+    for engine, executor in (("services", "local"), ("inprocess", "ray")):
+        with pytest.raises(ScenarioError, match="offline-warmup runs on --engine inprocess"):
+            check_warmup_source(sc, engine, executor)
+    data = sc.model_dump()
+    data["phases"] = data["phases"][:1]
+    with pytest.raises(ScenarioError, match="a phase after the warm-up"):
+        check_warmup_source(parse_scenario(data), "inprocess", "local")
 
 
 def test_paired_offline_deploys_each_vehicles_own_agent_unchanged() -> None:
