@@ -81,7 +81,8 @@ class TwinTransport(Protocol):
         has it (missing, or another rate or backlog) are counted, and returned."""
 
     def agent_blobs(self, vids: list[str]) -> Iterator[tuple[str, bytes]]:
-        """(vehicle, its agent blob) as each arrives; a vehicle nobody answers for is left out."""
+        """(vehicle, its agent blob) as each arrives; a vehicle nobody answers for, asked again, is left out and
+        counted under its key."""
 
     def bad_blob(self, vid: str, exc: ProtoError | AgentStateError) -> NoReturn:
         """Count a malformed blob under the vehicle's key and raise a RemoteError: the snapshot fails."""
@@ -92,6 +93,9 @@ class TwinTransport(Protocol):
 
     def progress(self, job: TwinJob) -> None:
         """Publish a job's progress (monitoring)."""
+
+
+AGENT_ASKS, AGENT_ASK_AGAIN_S = 3, 0.25  # a snapshot's GET of an agent nobody answered: asked again after 0.25, 0.5 s
 
 
 class ZenohTwinTransport:
@@ -133,9 +137,27 @@ class ZenohTwinTransport:
         return differing
 
     def agent_blobs(self, vids: list[str]) -> Iterator[tuple[str, bytes]]:
+        unanswered = []
         for vid, replies in self._windowed((vid, None) for vid in vids):
             if blobs := self.svc.collect(self.keys.agent_state(vid), replies, None, replier=self.keys.agent_state(vid)):
                 yield vid, blobs[0]
+            else:
+                unanswered.append(vid)
+        # a vehicle placed just before the hold: its host's queryable may not have reached the router when the
+        # window asked; asked again, each at most AGENT_ASKS times (a held PT moves no vehicle meanwhile)
+        for attempt in range(1, AGENT_ASKS):
+            if not unanswered:
+                return
+            time.sleep(AGENT_ASK_AGAIN_S * attempt)
+            again, unanswered = unanswered, []
+            for vid, replies in self._windowed((vid, None) for vid in again):
+                if blobs := self.svc.collect(self.keys.agent_state(vid), replies, None,
+                                             replier=self.keys.agent_state(vid)):
+                    yield vid, blobs[0]
+                else:
+                    unanswered.append(vid)
+        for vid in unanswered:  # left out of Phi: its agent keeps learning on its own, untrained by this job
+            self.svc.rejects.reject(self.keys.agent_state(vid), f"snapshot: no answer after {AGENT_ASKS} asks")
 
     def bad_blob(self, vid: str, exc: ProtoError | AgentStateError) -> NoReturn:
         self.svc.bad_reply(self.keys.agent_state(vid), exc)  # raises BadReply

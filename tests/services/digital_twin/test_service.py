@@ -324,3 +324,22 @@ def test_a_sync_cut_half_way_records_which_agents_hold_the_state_and_which_may(p
     assert (job.synced_agents, job.applied_agents) == (2, sorted(fake.pushed))
     assert len(job.unconfirmed_agents) == 1 and job.unconfirmed_agents[0] not in fake.pushed  # sent, no answer
     assert twin.results == {}  # the trained agents are not kept for a retry
+
+
+def test_a_snapshot_asks_again_for_an_agent_whose_host_was_not_yet_reachable(pair) -> None:
+    """A vehicle placed just before the hold: its host's agent queryable reaches the router after the snapshot's
+    first ask. The twin asks again (bounded) and gets the blob; one nobody ever answers is counted, not hung on."""
+    import threading
+
+    server, client = pair
+    k = client.keys
+    client.repliers.told({k.agent_state("v1"): str(server.session.info.zid()),
+                          k.agent_state("v2"): str(server.session.info.zid())}, f"{k.root}/agent/")
+    late = threading.Timer(0.15, lambda: server.serve(k.agent_state("v1"), lambda q: b"blob-of-v1"))
+    late.start()
+    try:
+        got = list(ZenohTwinTransport(client, TwinSettings(agent_timeout_s=2.0)).agent_blobs(["v1", "v2"]))
+    finally:
+        late.cancel()
+    assert got == [("v1", b"blob-of-v1")]
+    assert client.rejects.counts == {k.agent_state("v2"): 1}  # never answered: left out of Phi, counted
