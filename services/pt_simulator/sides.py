@@ -38,6 +38,7 @@ from services.common import RemoteError, Service
 from services.pt_simulator.placement import Placement
 from services.pt_simulator.rsu_health import RsuHealth
 from services.settings import Group
+from twinloop.curves import STATS_MAX, LearningStep
 from twinloop.servers import Offload, ServerReply
 from twinloop.tick import Decisions, MissingReply, TaskBatch
 
@@ -235,9 +236,10 @@ class ZenohAgents:
     def _add_learned(self, got: Learned) -> None:
         """A host's learning step joins the tick's (its statistics' sums add up; a repeat answers nothing new)."""
         was = self.learned or Learned()
-        sums = {k: was.sums.get(k, 0.0) + got.sums.get(k, 0.0) for k in was.sums.keys() | got.sums.keys()}
-        self.learned = Learned(updates=was.updates + got.updates, sums=dict(list(sorted(sums.items()))[:16]),
-                               outcomes=was.outcomes + got.outcomes, reward_sum=was.reward_sum + got.reward_sum)
+        step = LearningStep(was.updates, dict(was.sums), was.outcomes, was.reward_sum).plus(
+            LearningStep(got.updates, dict(got.sums), got.outcomes, got.reward_sum))
+        self.learned = Learned(updates=step.updates, sums=dict(sorted(step.sums.items())[:STATS_MAX]),
+                               outcomes=step.outcomes, reward_sum=step.reward_sum)
 
     def _outcome(self, batch: TaskBatch, actions: np.ndarray, latency_s: np.ndarray,
                  by_host: dict[str, list[int]]) -> list[str]:
