@@ -63,7 +63,7 @@ def run_on_services(scenario: str, sc: Scenario, spec: MethodSpec, seed: int, ti
         temperature=sc.agent.temperature_min if spec.offline == "paired" else None,
         preset_agents=str(online_checkpoint(ckpt, source_seed(seed))) if spec.offline else None,
         preset_as_reference=spec.offline == "reference",
-        save_agents=str(online_checkpoint(ckpt, seed)) if spec.name == "online" else None,
+        save_agents=str(online_checkpoint(ckpt, seed)) if spec.is_online else None,
     )  # fmt: skip
     wall = time.perf_counter()
     with Stack(cfg) as stack:

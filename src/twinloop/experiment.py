@@ -6,7 +6,8 @@ Each run goes to its own worker process (libsumo: one simulation per process; DT
 process for the twin), `jobs` at a time for a parallel engine, one at a time otherwise. Offline of seed s deploys
 the agents of the Online run of seed s + 1 (twinloop.offline), so it starts once that run has finished; where the
 seeds asked for do not include s + 1, that Online run is added as Offline's source and not reported. Every
-Offline variant (twinloop.offline) is scheduled so; offline-warmup runs in-process only.
+Offline variant (twinloop.offline) is scheduled so; offline-warmup runs in-process only. `offline-from-<scenario>`'s
+sources are Online runs on that scenario (`online@<scenario>`, never reported), their agents in checkpoints/<scenario>/.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ from twinloop.manifest import RunEntry, manifest, method_entry
 from twinloop.methods import MethodSpec, parse_methods
 from twinloop.offline import online_checkpoint, source_seed
 from twinloop.plugins import RunEngine, RunRequest
-from twinloop.policies import DEFAULT_POLICY
+from twinloop.policies import DEFAULT_POLICY, load_policy
 from twinloop.progress import Display, progress_display
 from twinloop.records import RunRecords
 from twinloop.scenario import Scenario, ScenarioError, load_scenario, with_overrides
@@ -64,6 +65,24 @@ def check_warmup_source(sc: Scenario, engine: str, executor: str) -> None:
                             "agents of its warm-up where it reads them")
     if len(sc.phases) < 2:
         raise ScenarioError(f"offline-warmup needs a phase after the warm-up: scenario {sc.name!r} has one phase")
+
+
+def source_worlds(sc: Scenario, specs: list[MethodSpec], time_scale: float) -> dict[str, Scenario]:
+    """The scenario of each `offline-from-<name>` source, scaled as the grid: its agents must fit this grid's world
+    (the policy's signature: observation and action sizes, architecture), or the variant is refused here."""
+    worlds = {}
+    for spec in specs:
+        if not spec.trained_on or spec.trained_on in worlds:
+            continue
+        if spec.trained_on == sc.name:
+            raise ScenarioError(f"{spec.name}: the run's own scenario is `offline` (its agents of another seed)")
+        world = load_scenario(spec.trained_on).scaled(time_scale)
+        policy = load_policy(spec.policy)
+        if policy.signature(world) != policy.signature(sc):
+            raise ScenarioError(f"{spec.name}: a {spec.policy} agent of scenario {spec.trained_on!r} does not fit "
+                                f"{sc.name!r} ({policy.signature(world)} against {policy.signature(sc)})")
+        worlds[spec.trained_on] = world
+    return worlds
 
 
 def run_experiment(
@@ -94,8 +113,9 @@ def run_experiment(
     if any(s.offline == "warmup" for s in specs):
         check_warmup_source(sc, engine, executor)
     online = parse_methods("online", policy)[0]
-    if any(s.offline for s in specs) and not any(s.name == "online" for s in specs):
+    if any(s.offline and not s.trained_on for s in specs) and not any(s.name == "online" for s in specs):
         specs = [online, *specs]  # offline deploys the converged Online weights
+    worlds = source_worlds(sc, specs, time_scale)  # a source scenario that cannot serve fails here
     seed_list = list(range(first_seed, first_seed + seeds))
     out_dir = out_dir.resolve()  # the runs may execute in other working directories (Ray workers)
     if executor == "ray":
@@ -110,15 +130,19 @@ def run_experiment(
     warmup = any(s.offline == "warmup" for s in specs)  # ~80 MB a run: only when a variant deploys them
 
     def request(spec: MethodSpec, seed: int) -> RunRequest:
-        return RunRequest(scenario, sc, spec, seed, time_scale, ckpt, out_dir / engine, warmup_agents=warmup)
+        if spec.is_online and spec.trained_on:  # an offline-from-<name>'s source: on its own world
+            return RunRequest(spec.trained_on, worlds[spec.trained_on], spec, seed, time_scale,
+                              ckpt / spec.trained_on, out_dir / engine)
+        return RunRequest(scenario, sc, spec, seed, time_scale, ckpt / spec.trained_on, out_dir / engine,
+                          warmup_agents=warmup)
 
     offline = [(s, seed) for seed in seed_list for s in specs if s.offline]
-    sources = {source_seed(seed) for _, seed in offline}
-    grid = [(s, seed) for seed in seed_list for s in specs if not s.offline] + \
-        [(online, s) for s in sorted(sources - set(seed_list))]
-    grid.sort(key=lambda j: (j[0].name != "online", j[1]))  # Online first: Offline waits for it
-    runs = [Run(request(spec, seed), keep_checkpoint=spec.name == "online" and seed in sources) for spec, seed in grid]
-    runs += [Run(request(spec, seed), after=("online", source_seed(seed))) for spec, seed in offline]
+    sources = {(s.source(), source_seed(seed)) for s, seed in offline}  # (its Online spec, the seed it deploys)
+    grid = [(s, seed) for seed in seed_list for s in specs if not s.offline]
+    grid += sorted(sources - set(grid), key=lambda j: (j[0].name, j[1]))
+    grid.sort(key=lambda j: (not j[0].is_online, j[1]))  # Online first: Offline waits for it
+    runs = [Run(request(spec, seed), keep_checkpoint=(spec, seed) in sources) for spec, seed in grid]
+    runs += [Run(request(spec, seed), after=(spec.source().name, source_seed(seed))) for spec, seed in offline]
 
     ctx = mp.get_context("spawn")
     manager = ctx.Manager() if executor == "local" else None
@@ -170,6 +194,7 @@ def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: 
             for spec in specs for seed in seeds if (spec.name, seed) in results]
     curve_outputs = write_run_curves(out_dir, {key: r.curves for key, r in results.items() if r.curves})
     phase_names, phase_starts = [p.name for p in sc.phases], [p.start_s for p in sc.phases]
+    reported = {spec.name for spec in specs}  # not a source run on another scenario
 
     def learning(r: MethodResult) -> dict:
         return r.curves["physical"].summary(phase_starts, phase_names) if "physical" in r.curves else {}
@@ -185,7 +210,7 @@ def write_outputs(base: Scenario, sc: Scenario, specs: list[MethodSpec], seeds: 
         wall_s_total=wall_s,
         runs=[RunEntry(method=m, seed=s, wall_s=r.wall_s, tasks=len(r.records), events=r.events, twin=r.twin,
                        learning=learning(r),
-                       **({} if s in seeds else {"reported": False, "why": "an Offline run's source"}))
+                       **({} if s in seeds and m in reported else {"reported": False, "why": "an Offline run's source"}))
               for (m, s), r in sorted(results.items())],
         outputs=[*report.OUTPUTS, "checkpoints/", *curve_outputs],
     ).model_dump(mode="json")

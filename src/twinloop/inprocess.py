@@ -123,7 +123,7 @@ def run_method(
                                            partial(engine.policy_class.explore_again, sc))
         if spec.offline in FROZEN:
             engine.temperature_override = sc.agent.temperature_min  # frozen: exploit the trained policy
-    if spec.name == "online":
+    if spec.is_online:
         engine.keep_removed_agents = True  # the checkpoints hold every vehicle's last weights
         if warmup_agents and checkpoint_dir is not None and len(sc.phases) > 1:
             engine.before_tasks.append(WarmupCheckpoint(online_checkpoint(checkpoint_dir, seed, warmup=True)))
@@ -139,7 +139,7 @@ def run_method(
                                                                          len(e.fleet), port))
     try:
         engine.run_until(sc.duration_s, progress)
-        if spec.name == "online" and checkpoint_dir is not None:
+        if spec.is_online and checkpoint_dir is not None:
             final = {**engine.removed_agents, **{v: engine.agents.export_state(v) for v in engine.agents.slot_of}}
             save_agents(online_checkpoint(checkpoint_dir, seed), final,
                         {"scenario": sc.name, "seed": seed, "time_s": engine.t})

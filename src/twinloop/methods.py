@@ -8,7 +8,8 @@ twin at the run's true change times (`twinloop.detector.oracle_trigger_times`), 
 or false alarms would. The Offline variants (twinloop.offline) deploy the agents of another seed's Online run:
 `offline` its final agents frozen at tau_min, `offline-warmup` its agents at the warm-up's end frozen at tau_min
 (trained before any shift), `offline-learning` its final agents learning on at their own temperature (a warm
-start), and `offline-reference` as the reference code behaved. `all` is the ten rows of Table I, `baselines` the
+start), `offline-reference` as the reference code behaved, and `offline-from-<scenario>` the final agents of Online
+runs on another shipped scenario, frozen at tau_min: weights trained in another world. `all` is the ten rows of Table I, `baselines` the
 four rows that bound them. Every learning row learns with the policy `--policy` names (default d3qn); a baseline
 is a policy of its own.
 """
@@ -27,6 +28,8 @@ OFFLINE = {"offline": "paired", "offline-warmup": "warmup", "offline-learning": 
            "offline-reference": "reference"}  # name -> MethodSpec.offline
 OFFLINE_ROWS = {"paired": "Offline", "warmup": "Offline (warm-up)", "learning": "Offline + learning",
                 "reference": "Offline (reference)"}
+TRANSFER_PREFIX = "offline-from-"  # offline-from-<scenario>: Offline with agents trained on another scenario
+SOURCE_PREFIX = "online@"  # the name of such a variant's source Online runs (never asked for by name)
 BASELINES = {"greedy-oracle": "Greedy oracle", "least-loaded": "Least loaded", "nearest-rsu": "Nearest RSU",
              "local-only": "Local only"}  # name (= its registered policy) -> row label
 
@@ -43,6 +46,17 @@ class MethodSpec:
     offline: str = ""  # an OFFLINE variant ("paired", "warmup", "learning", "reference"): twinloop.offline
     detect: bool = False  # the twin triggers when the change detector fires (twinloop.detector), not on a schedule
     oracle: bool = False  # the twin triggers at the run's true change times (twinloop.detector), known in advance
+    trained_on: str = ""  # Offline: the scenario its source Online runs ran on ("": the run's own)
+
+    @property
+    def is_online(self) -> bool:
+        """An Online run: the row, or the source run of an `offline-from-<scenario>` (which leaves its agents)."""
+        return self.name == "online" or self.name.startswith(SOURCE_PREFIX)
+
+    def source(self) -> MethodSpec:
+        """The Online run whose agents this Offline variant deploys (named for its scenario where it is another)."""
+        name = f"{SOURCE_PREFIX}{self.trained_on}" if self.trained_on else "online"
+        return MethodSpec(name, policy=self.policy, trained_on=self.trained_on)
 
     @property
     def label(self) -> str:
@@ -56,6 +70,10 @@ class MethodSpec:
     @property
     def _row(self) -> str:
         t = f"T_DT={self.t_dt_s:g}" if self.t_dt_s is not None else "T_DT=500"
+        if self.trained_on and self.offline:
+            return f"Offline (from {self.trained_on})"
+        if self.trained_on:
+            return f"Online ({self.trained_on})"
         if self.offline:
             return OFFLINE_ROWS[self.offline]
         if self.exploit:
@@ -87,6 +105,8 @@ def _learning_row(name: str) -> MethodSpec:
         return MethodSpec(name)
     if name in OFFLINE:  # only the warm start learns on
         return MethodSpec(name, learning=OFFLINE[name] == "learning", offline=OFFLINE[name])
+    if m := re.fullmatch(rf"{TRANSFER_PREFIX}([a-z0-9][a-z0-9_-]*)", name):
+        return MethodSpec(name, learning=False, offline="paired", trained_on=m[1])
     if m := re.fullmatch(r"exploit-(\d+(?:\.\d+)?)", name):
         return MethodSpec(name, k=1, t_dt_s=float(m[1]), exploit=True)
     if m := re.fullmatch(r"dt-(detect|oracle)(?:-(\d+(?:\.\d+)?))?", name):
@@ -96,6 +116,7 @@ def _learning_row(name: str) -> MethodSpec:
         return MethodSpec(name, k=int(m[2]), t_dt_s=float(m[3]) if m[3] else None, multi=bool(m[1]))
     raise ScenarioError(
         f"unknown method {name!r}: use random, online, offline, offline-warmup, offline-learning, offline-reference, "
+        f"{TRANSFER_PREFIX}<scenario>, "
         f"exploit-<T>, dt-k<k>[-<T>], dt-multi-k<k>[-<T>], dt-detect[-<T>], dt-oracle[-<T>], {', '.join(BASELINES)}, "
         "all or baselines"
     )

@@ -17,6 +17,9 @@ Four variants (docs/model.md, "Offline"), by `MethodSpec.offline`:
   and with no gradient step it stays there; a vehicle id the checkpoint does not hold gets a clone of a randomly
   chosen agent of it.
 
+`offline-from-<scenario>` is `paired` with source runs on another scenario (`MethodSpec.trained_on`): weights trained
+in another world. In every variant but `reference` a vehicle id the checkpoint does not hold starts a fresh agent.
+
 Torch-free, so that the PT (which presets agents for the services engine) uses this same rule.
 """
 

@@ -494,7 +494,7 @@ def _own_pairs(stats: dict, meta: dict, table_i: bool) -> tuple[list[Pair], list
 
 def _cross_pairs(name: str, by_name: dict[str, tuple[dict, dict]]) -> tuple[list[Pair], list[Side]]:
     """A folder kept against a grid of the same engine, against that grid seed by seed: each method against
-    itself there, Online and DT k=1 and 2; a change-detecting method also against every fixed schedule and oracle
+    itself there, Online and DT k=1 and 2 (an Offline variant also against Offline); a change-detecting method also against every fixed schedule and oracle
     there and in every other folder kept against the same grid with the same world (`_same_world`: a schedule of
     another k, the oracle)."""
     stats, meta = by_name[name]
@@ -511,7 +511,8 @@ def _cross_pairs(name: str, by_name: dict[str, tuple[dict, dict]]) -> tuple[list
         for folder in siblings:
             other_stats, other_meta = by_name[folder]
             others = [x["name"] for x in other_meta["methods"]]
-            fixed = list(dict.fromkeys([m, "online", "dt-k1", "dt-k2"])) if folder == against else []
+            variant = ["offline"] if parse_method(m).offline else []  # an Offline variant: also against Offline
+            fixed = list(dict.fromkeys([m, *variant, "online", "dt-k1", "dt-k2"])) if folder == against else []
             for b in dict.fromkeys([*fixed, *(x for x in others if detect and _is_trigger_baseline(x))]):
                 if b in others:
                     pairs.append((f"{label} - {_label(other_meta, b)} ({folder})", stats, m, other_stats, b))

@@ -38,6 +38,7 @@ def test_table_i_names() -> None:
         ("offline-reference", MethodSpec("offline-reference", learning=False, offline="reference")),
         ("offline-warmup", MethodSpec("offline-warmup", learning=False, offline="warmup")),
         ("offline-learning", MethodSpec("offline-learning", offline="learning")),  # the warm start learns on
+        ("offline-from-paper", MethodSpec("offline-from-paper", learning=False, offline="paired", trained_on="paper")),
         ("dt-detect-100", MethodSpec("dt-detect-100", t_dt_s=100.0, detect=True)),
         ("dt-oracle", MethodSpec("dt-oracle", oracle=True)),
         ("dt-oracle-250", MethodSpec("dt-oracle-250", t_dt_s=250.0, oracle=True)),
@@ -64,7 +65,8 @@ def test_parse_method(name: str, expected: MethodSpec) -> None:
      ("dt-k2-250", "DT k=2 (T_DT=250)"), ("dt-multi-k4-100.5", "DT multi k=4 (T_DT=100.5)"),
      ("dt-detect", "DT detect (T_DT=500)"), ("dt-detect-250", "DT detect (T_DT=250)"),
      ("dt-oracle", "DT oracle (T_DT=500)"), ("dt-oracle-250", "DT oracle (T_DT=250)"),
-     ("offline-warmup", "Offline (warm-up)"), ("offline-learning", "Offline + learning")],
+     ("offline-warmup", "Offline (warm-up)"), ("offline-learning", "Offline + learning"),
+     ("offline-from-spider", "Offline (from spider)")],
 )
 def test_labels(name: str, label: str) -> None:
     assert parse_method(name).label == label
@@ -72,7 +74,7 @@ def test_labels(name: str, label: str) -> None:
 
 @pytest.mark.parametrize("bad", ["", "bogus", "dt", "dt-k", "dt-kx", "exploit", "exploit-", "dt-k1-", "online2",
                                  "random-1", "dt-single-k1", "dt-oracle-", "dt-oracle-k1", "offline-warm",
-                                 "offline-paired"])
+                                 "offline-paired", "offline-from-", "offline-from-a/b"])
 def test_unknown_method_raises(bad: str) -> None:
     with pytest.raises(ScenarioError, match="unknown method.*offline-warmup, offline-learning"):
         parse_method(bad)
