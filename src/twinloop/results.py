@@ -19,7 +19,7 @@ import numpy as np
 
 from twinloop import claims, detector, report
 from twinloop.errors import InputError
-from twinloop.methods import parse_method
+from twinloop.methods import BASELINES, parse_method
 from twinloop.scenario import parse_scenario
 
 TASKS_FILE = "seed{seed}.tasks.npz"  # one per seed: each stays small (~1.1 MB for the 11-row grid)
@@ -520,6 +520,23 @@ def _cross_pairs(name: str, by_name: dict[str, tuple[dict, dict]]) -> tuple[list
     return pairs, sides
 
 
+def bound_rows(name: str, by_name: dict[str, tuple[dict, dict]]) -> tuple[dict, list[str], dict[str, str]]:
+    """The baselines (twinloop.methods.BASELINES) kept against grid `name` on its engine, world and seeds, as rows of
+    its own table: their per-seed statistics, names and labels (each label naming the folder that keeps it)."""
+    stats, meta = by_name[name]
+    rows: dict = {}
+    methods, labels = [], {}
+    for folder, (other_stats, other) in by_name.items():
+        if (other["kept"].get("against") != name or other["engine"] != meta["engine"]
+                or other["seeds"] != meta["seeds"] or not _same_world(other, meta)):
+            continue
+        for m in (x["name"] for x in other["methods"] if x["name"] in BASELINES and x["name"] not in labels):
+            methods.append(m)
+            labels[m] = f"{_label(other, m)} ({folder})"
+            rows.update({key: value for key, value in other_stats.items() if key[0] == m})
+    return rows, methods, labels
+
+
 def _same_world(meta_a: dict, meta_b: dict) -> bool:
     """Whether two kept grids ran the same world: their scenarios differ at most in the trigger offsets (which only
     fixed schedules read; an ablation's override changes more)."""
@@ -574,6 +591,8 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
         phases = meta["kept"]["phase_names"]
         seeds = meta["seeds"]
         table_i = phases == TABLE_I_PHASES
+        bounds, bound_methods, bound_labels = ({}, [], {}) if "against" in meta["kept"] else bound_rows(folder.name,
+                                                                                                       by_name)
         overrides = ", ".join(f"`{k}={v}`" for k, v in meta.get("overrides", {}).items())
         lines += [f"## {folder.name}", "",
                   f"Scenario `{meta['scenario']}`{f' with {overrides}' if overrides else ''}, engine "
@@ -583,7 +602,8 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
                   "that ran it.", "",
                   "Latency (s): mean over seeds ± 95 % CI half-width (Student t)"
                   + ("; the paper's Table I in brackets." if table_i else "."), "",
-                  *table_lines(stats, methods, phases, labels, report.paper_table_i() if table_i else None), ""]
+                  *table_lines({**stats, **bounds}, [*methods, *bound_methods], phases, {**labels, **bound_labels},
+                               report.paper_table_i() if table_i else None), ""]
         if len(found := claim_lines(stats, labels, report.paper_table_i() if table_i else None)) > 2:
             lines += ["### The paper's claims (paired per-seed differences)", "", *found, ""]
         pairs, sides = _own_pairs(stats, meta, table_i)

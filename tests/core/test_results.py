@@ -198,6 +198,23 @@ def test_an_ablation_is_paired_seed_by_seed_with_the_grid_it_is_kept_against(exp
         write_results_md(root, out)
 
 
+def test_baselines_kept_against_a_grid_on_its_seeds_are_rows_of_its_table(experiment: Path, tmp_path: Path) -> None:
+    root = tmp_path / "results"
+    keep([experiment], root / "reference-inprocess")
+    bound = _experiment(tmp_path / "bound", [1, 2, 3], methods="greedy-oracle", shifts={"greedy-oracle": -3.0})
+    keep([bound], root / "reference-baselines", against=root / "reference-inprocess")
+    fewer = _experiment(tmp_path / "fewer", [1, 2], methods="local-only", shifts={"local-only": 0.0})
+    keep([fewer], root / "reference-local", against=root / "reference-inprocess")
+    out = tmp_path / "RESULTS.md"
+    write_results_md(root, out)
+    grid = out.read_text().split("## reference-inprocess")[1].split("\n## ")[0]
+    rows = {line.split(" | ")[0][2:]: line.split(" | ") for line in grid.splitlines() if line.startswith("| ")}
+    assert "Greedy oracle (reference-baselines)" in rows  # same seeds: next to the grid's own rows
+    assert not any(label.startswith("Local only") for label in rows)  # other seeds: only in its own section
+    online, oracle = rows["Online"], rows["Greedy oracle (reference-baselines)"]
+    assert float(oracle[4].split()[0]) == pytest.approx(float(online[4].split()[0]) - 3.0, abs=0.011)  # phase 1
+
+
 def _kept(folder: Path, scale: float) -> Path:
     keep([_experiment(folder.with_name(folder.name + "-run"), [1], scale=scale)], folder)
     return folder
