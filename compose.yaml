@@ -127,7 +127,10 @@ services:
     <<: *agent
     build: {context: ., dockerfile: docker/Dockerfile, target: agent}
     pull_policy: missing
-    command: ["services.digital_twin"]
+    # each twin job's training curves as TensorBoard files next to the run's outputs (the physical side's beside them)
+    command: ["services.digital_twin", "--curves-dir=/results/tensorboard/${TWINLOOP_METHOD:-dt-k1}-seed${TWINLOOP_SEED:-1}"]
+    volumes:
+      - results:/results
     environment: {<<: *env, TWINLOOP_ZENOH_USER: twin, TWINLOOP_ZENOH_PASSWORD_FILE: /run/secrets/zenoh_twin}
     secrets: [zenoh_twin, zenoh_ca, {source: zenoh_twin_key, target: zenoh_key}, {source: zenoh_twin_cert, target: zenoh_cert}]
 

@@ -342,6 +342,9 @@ def test_killed_container_vehicles_rehomed_and_run_completes(deployment: Deploym
     compose("cp", "orchestrator:/results", str(tmp_path / "results"), env=env)
     assert (tmp_path / "results" / "tasks.csv").stat().st_size > 10_000
     assert (tmp_path / "results" / "table.md").exists()
+    curves = tmp_path / "results" / "tensorboard" / "online-seed1"  # the orchestrator's and the twin's, one volume
+    assert list((curves / "physical").glob("events.out.tfevents.*"))
+    assert list(curves.glob("twin-*/events.out.tfevents.*")), sorted(p.name for p in curves.iterdir())
     meta = services_run(tmp_path / "results" / "run.json")
     assert meta["ledger"]["unaccounted"] == 0 and meta["pt"]["rsu_restores"] >= 1 and meta["incomplete"] is None
 
