@@ -215,14 +215,23 @@ class LiveMonitor:
         with self._lock:
             if self.tick is None or m.tick >= self.tick.tick:
                 self.tick = m
-            if m.learned is not None and (m.learned.updates or m.learned.outcomes):
-                self.curve.add(m.t, curves.LearningStep(m.learned.updates, dict(m.learned.sums), m.learned.outcomes,
-                                                        m.learned.reward_sum))
+            self._learned(m)
             for task in m.tasks:
                 self._sim_time.append(task.sim_time)
                 self._latency.append(task.latency_s)
                 self._phase.append(task.phase)
                 self.last_action[task.vehicle] = task.action
+
+    def observe_learning(self, m: TickMetrics) -> None:
+        """Only the tick's learning step: a tick a predecessor recorded, replayed from the PT's history, so that a
+        restarted orchestrator's curve still starts at the run's start."""
+        with self._lock:
+            self._learned(m)
+
+    def _learned(self, m: TickMetrics) -> None:
+        if m.learned is not None and (m.learned.updates or m.learned.outcomes):
+            self.curve.add(m.t, curves.LearningStep(m.learned.updates, dict(m.learned.sums), m.learned.outcomes,
+                                                    m.learned.reward_sum))
 
     def observe_fleet(self, fleet: FleetPositions) -> None:
         with self._lock:

@@ -275,7 +275,8 @@ class Orchestrator:
             self.ledger.record_tick(m.tick, m.t, m.generated_total, [TaskRecord(**t.model_dump()) for t in m.tasks],
                                     m.incarnation)
         elif recorded is not None and m.tick <= self.taken_up_tick:
-            self.replayed_ticks += 1  # the PT's history of a tick a predecessor recorded: only the detector's
+            self.replayed_ticks += 1  # the PT's history of a tick a predecessor recorded: the detector's, the curve's
+            self.monitor.observe_learning(m)
         else:
             refused = self.ledger.record_tick(m.tick, m.t, m.generated_total,
                                               [TaskRecord(**t.model_dump()) for t in m.tasks], m.incarnation)

@@ -24,6 +24,7 @@ from proto.messages import (
     DrawnTask,
     Held,
     Hold,
+    Learned,
     RunInfo,
     TaskMetric,
     TickMetrics,
@@ -44,6 +45,7 @@ from services.orchestrator.views import (
     ValidationProblem,
 )
 from twinloop import report
+from twinloop.curves import CurvePoint
 from twinloop.scenario import Scenario, load_scenario, parse_scenario, with_overrides
 from twinloop.schedule import TwinSchedule
 
@@ -587,7 +589,8 @@ def _tick(tick: int, *task_ids: int) -> bytes:
     tasks = [TaskMetric(sim_time=tick / 2, vehicle="veh0001", task_id=i, template=0, demand_cycles=1e9,
                         data_bits=1e6, action=1, latency_s=0.5, phase=0) for i in task_ids]
     return encode(TickMetrics(run_id="run-1", tick=tick, t=tick / 2, tasks=tasks, generated_total=max(task_ids) + 1,
-                              server_rate_hz=[1e9] * 16, vehicles=1))
+                              server_rate_hz=[1e9] * 16, vehicles=1,
+                              learned=Learned(updates=1, sums={"td_loss": float(tick)}, outcomes=2, reward_sum=-1.0)))
 
 
 def test_a_restarted_orchestrator_records_the_ticks_it_missed_from_the_pts_history_once(sc, tmp_path) -> None:
@@ -598,6 +601,9 @@ def test_a_restarted_orchestrator_records_the_ticks_it_missed_from_the_pts_histo
     for tick in (1, 2, 3, 4, 5, 6):  # the PT's history (every tick so far), then a live tick
         second.on_metrics(_tick(tick, 2 * tick - 2, 2 * tick - 1))
     assert second.replayed_ticks == 3 and second.detector_tick == 6 and not link.rejects.counts
+    second.monitor.curve.close()  # ticks 1-6 are one 10 s window: each tick's learning step once, 1-3 replayed
+    assert second.monitor.curve.points == [CurvePoint(10.0, updates=6, outcomes=12, sums={"td_loss": 21.0},
+                                                      reward_sum=-6.0)]
     assert [r.task_id for r in second.ledger.tasks()] == list(range(12))
     assert second.ledger.view().unaccounted == 0 and second.ledger.view().duplicates_refused == 0
     second.on_held(encode(Held(run_id="run-1", tick=2, t=1.0, holds=[H("scheduled")])))  # history: over
