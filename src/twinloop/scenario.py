@@ -239,6 +239,17 @@ class TwinScenario(_Strict):
     )
 
 
+class TwinBias(_Strict):
+    """How wrong the twin's world is, on purpose: each factor multiplies the twin's value of one parameter (1: as
+    the twin would have it; a sensitivity grid moves one). Applied in `twinloop.twin.twin_world`, both engines."""
+
+    server_rate: float = Field(1.0, gt=0, le=100, description="every RSU's service rate")
+    arrival_rate: float = Field(1.0, gt=0, le=100, description="tasks per second per vehicle (1 / arrival mean)")
+    cycles: float = Field(1.0, gt=0, le=100, description="each task's CPU cycles (the demand multiplier)")
+    data: float = Field(1.0, gt=0, le=100, description="each task's input size (the data multiplier)")
+    fleet: float = Field(1.0, gt=0, le=10, description="the vehicle count the twin holds its fleet at")
+
+
 class TwinConfig(_Strict):
     trigger_offsets_s: dict[int, list[float]] = Field(
         description="k -> offsets (s) after each phase start at which the twin is triggered"
@@ -258,6 +269,7 @@ class TwinConfig(_Strict):
     mirror_task_multipliers: bool = Field(True, description="copy demand/data multipliers into the twin")
     mirror_speed_factor: bool = Field(True, description="copy the vehicles' speed factor into the twin")
     multi_scenarios: list[TwinScenario] = Field(min_length=1)
+    bias: TwinBias = Field(default_factory=TwinBias, description="multiply the twin's parameters (sensitivity)")
 
     @model_validator(mode="after")
     def _check(self) -> TwinConfig:

@@ -55,20 +55,22 @@ def scenario_factors(ts: TwinScenario, rng: np.random.Generator) -> dict[str, fl
 
 
 def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str, float]) -> Scenario:
-    """The twin's scenario: one phase of T_DT seconds holding Phi's conditions (rates, lambda, w, fleet size)."""
-    tw = base.twin
+    """The twin's scenario: one phase of T_DT seconds holding Phi's conditions (rates, lambda, w, fleet size), each
+    times the scenario's `twin.bias` (all 1 unless a sensitivity run says otherwise)."""
+    tw, bias = base.twin, base.twin.bias
     data = base.model_dump()
     data["name"] = f"{base.name}:twin"
     data["servers"] = [
-        {"x": float(x), "y": float(y), "rate_hz": float(r)}
+        {"x": float(x), "y": float(y), "rate_hz": float(r) * bias.server_rate}
         for (x, y), r in zip(snap.server_xy, snap.server_rate_hz, strict=True)
     ]
     data["phases"] = [{
-        "name": "twin", "start_s": 0.0, "end_s": t_dt_s, "vehicles": max(1, len(snap.vehicles)),
-        "arrival_mean_s": snap.arrival_mean_s, "weights": snap.weights,
+        "name": "twin", "start_s": 0.0, "end_s": t_dt_s, "vehicles": max(1, round(len(snap.vehicles) * bias.fleet)),
+        "arrival_mean_s": snap.arrival_mean_s / bias.arrival_rate, "weights": snap.weights,
         "speed_factor": (snap.speed_factor if tw.mirror_speed_factor else 1.0) * factors["speed"],
-        "demand_multiplier": (snap.demand_multiplier if tw.mirror_task_multipliers else 1.0) * factors["demand"],
-        "data_multiplier": (snap.data_multiplier if tw.mirror_task_multipliers else 1.0) * factors["data"],
+        "demand_multiplier": (snap.demand_multiplier if tw.mirror_task_multipliers else 1.0) * factors["demand"]
+        * bias.cycles,
+        "data_multiplier": (snap.data_multiplier if tw.mirror_task_multipliers else 1.0) * factors["data"] * bias.data,
         "twin_triggers": False,
     }]  # fmt: skip
     data["tasks"]["first_task_mean_s"] = None  # Phi holds no pending arrival times: draw from lambda
@@ -90,7 +92,9 @@ def train_in_twin(
         rng = np.random.default_rng(stream_seed(seed, STREAM_TWIN, i))
         factors = scenario_factors(ts, rng)
         world = twin_world(base, snap, t_dt_s, factors)
-        start = Snapshot(**{**snap.__dict__, "agents": agents})
+        # the twin's RSUs start at its world's rates (Phi's, times any bias), with Phi's backlogs
+        start = Snapshot(**{**snap.__dict__, "agents": agents,
+                            "server_rate_hz": np.array([s.rate_hz for s in world.servers])})
         wall = time.perf_counter()
         engine = Engine(world, stream_seed(seed, STREAM_TWIN, i, 1), policy, initial=start, in_twin=True)
         engine.keep_removed_agents = True

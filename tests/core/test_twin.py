@@ -9,7 +9,7 @@ from helpers import grid_scenario
 
 from twinloop.agent import AgentPool
 from twinloop.engine import Engine, Snapshot, VehicleSnapshot
-from twinloop.scenario import Scenario, TwinScenario, load_scenario, parse_scenario
+from twinloop.scenario import Scenario, TwinScenario, load_scenario, parse_scenario, with_overrides
 from twinloop.twin import scenario_factors, train_in_twin, twin_world
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
@@ -72,6 +72,31 @@ def test_twin_world() -> None:
     ph = pap.phases[0]
     assert ph.speed_factor == pytest.approx(0.7 * 0.9)
     assert ph.demand_multiplier == pytest.approx(0.8 * 1.1) and ph.data_multiplier == pytest.approx(1.5 * 1.2)
+
+
+def test_a_biased_twin_world_multiplies_each_parameter_and_an_unbiased_one_is_phis() -> None:
+    snap = Snapshot(time_s=600.0, phase=2, server_xy=np.array([[0.0, 0.0], [100.0, 0.0]]),
+                    server_rate_hz=np.array([1e9, 2e9]), server_load_cycles=np.zeros(2),
+                    vehicles=[VehicleSnapshot(f"veh{i:04d}", i, 0.0, 0.0, 0.0, 0.0, 1e9, 0.0) for i in range(4)],
+                    arrival_mean_s=5.0, weights=[1, 1, 1, 1, 1, 1], demand_multiplier=0.8, data_multiplier=1.5,
+                    speed_factor=0.7)
+    factors = {"speed": 1.0, "demand": 1.0, "data": 1.0}
+    paper = load_scenario("paper")  # mirrors the multipliers: the bias multiplies Phi's values
+    biased = with_overrides(paper, {"twin.bias.server_rate": 0.5, "twin.bias.arrival_rate": 2.0,
+                                    "twin.bias.cycles": 1.5, "twin.bias.data": 0.5, "twin.bias.fleet": 1.5})
+    ph, world = twin_world(biased, snap, 100.0, factors).phases[0], twin_world(biased, snap, 100.0, factors)
+    assert [s.rate_hz for s in world.servers] == [0.5e9, 1e9]
+    assert (ph.arrival_mean_s, ph.vehicles) == (2.5, 6)
+    assert ph.demand_multiplier == pytest.approx(0.8 * 1.5) and ph.data_multiplier == pytest.approx(1.5 * 0.5)
+    plain = twin_world(paper, snap, 100.0, factors)
+    assert [s.rate_hz for s in plain.servers] == [1e9, 2e9] and plain.phases[0].arrival_mean_s == 5.0
+
+
+def test_a_twin_that_underestimates_the_rsus_trains_in_a_slower_world() -> None:
+    sc, snap = _tiny_snapshot()
+    slow = with_overrides(sc, {"twin.bias.server_rate": 0.25})
+    exact, under = (train_in_twin(s, snap, seed=5, multi=False, t_dt_s=8.0).scenarios[0] for s in (sc, slow))
+    assert under.tasks == exact.tasks and under.mean_latency_s > exact.mean_latency_s  # the same tasks, served slower
 
 
 def test_scenario_factors() -> None:
