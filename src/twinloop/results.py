@@ -418,6 +418,74 @@ def _plot_delays(delays: dict[str, list[float | None]], figure: Path) -> None:
     report.save_figure(fig, figure)
 
 
+BIAS_KEY = "twin.bias."  # a folder whose one override is a twin.bias factor is a point of a sensitivity curve
+SENSITIVE = ("dt-k1", "online")  # the gain a sensitivity curve follows: DT k=1 against Online, seed by seed
+
+
+def bias_points(by_name: dict[str, tuple[dict, dict]]) -> dict[tuple[str, str], list[tuple[float, str]]]:
+    """(grid, parameter) -> [(factor, folder)] in factor order, factor 1 the grid itself: every folder kept
+    against a grid (that runs both SENSITIVE methods) on its engine and seeds whose only override is one twin.bias
+    factor and which runs DT k=1."""
+    points: dict[tuple[str, str], list[tuple[float, str]]] = {}
+    for name, (_, meta) in by_name.items():
+        overrides, grid = meta.get("overrides", {}), meta["kept"].get("against")
+        if len(overrides) != 1 or not next(iter(overrides)).startswith(BIAS_KEY) or grid not in by_name:
+            continue
+        base = by_name[grid][1]
+        if (SENSITIVE[0] not in (m["name"] for m in meta["methods"]) or base["engine"] != meta["engine"]
+                or base["seeds"] != meta["seeds"] or not set(SENSITIVE) <= {m["name"] for m in base["methods"]}):
+            continue
+        key, factor = next(iter(overrides.items()))
+        points.setdefault((grid, key.removeprefix(BIAS_KEY)), [(1.0, grid)]).append((float(factor), name))
+    return {k: sorted(v) for k, v in sorted(points.items())}
+
+
+def sensitivity_lines(by_name: dict[str, tuple[dict, dict]], figure: Path) -> list[str]:
+    """Per (grid, parameter): DT k=1 minus Online (the grid's Online, seed by seed) per phase at each factor of the
+    twin's error, with its 95 % interval (unadjusted), whether the twin helps (lower) or hurts (higher) there, and
+    the factors at which it helps; the gains drawn against the factor into `figure`. No bias folder: nothing."""
+    points = bias_points(by_name)
+    if not points:
+        return []
+    lines: list[str] = []
+    fig = report.new_figure(5.0 * len(points), 3.8)
+    for i, ((grid, param), items) in enumerate(points.items()):
+        base_stats, base_meta = by_name[grid]
+        phases = base_meta["kept"]["phase_names"][1:]
+        head = ["factor", "folder", *[f"{p}: DT k=1 − Online (s)" for p in phases]]
+        lines += [f"**`{BIAS_KEY}{param}`** (grid `{grid}`, {len(base_meta['seeds'])} seeds):", "",
+                  "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        helps: dict[str, list[float]] = {p: [] for p in phases}
+        hurts: dict[str, list[float]] = {p: [] for p in phases}
+        curves: dict[str, list[tuple[float, float, float]]] = {p: [] for p in phases}
+        for factor, folder in items:
+            cells = []
+            for phase in phases:
+                v = _vs(by_name[folder][0], SENSITIVE[0], base_stats, SENSITIVE[1], phase, "mean")
+                word = {claims.HOLDS: " **helps**", claims.FAILS: " **hurts**"}.get(v.verdict, "")
+                if v.verdict == claims.HOLDS:
+                    helps[phase].append(factor)
+                elif v.verdict == claims.FAILS:
+                    hurts[phase].append(factor)
+                curves[phase].append((factor, v.diff_mean, v.diff_ci95))
+                cells.append(f"{v.diff_mean:+.2f} ± {v.diff_ci95:.2f} ({100 * v.relative:+.0f} %){word}")
+            lines.append("| " + " | ".join([f"{factor:g}", folder, *cells]) + " |")
+        lines += ["", "Helps (the whole interval below 0) at factors: " + "; ".join(
+            f"{p} {', '.join(f'{f:g}' for f in helps[p]) or 'none'}" for p in phases) + ". Hurts at: " + "; ".join(
+            f"{p} {', '.join(f'{f:g}' for f in hurts[p]) or 'none'}" for p in phases) + ".", ""]
+        ax = fig.add_subplot(1, len(points), i + 1)
+        for j, phase in enumerate(phases):
+            xs, ys, errs = (np.array(c, dtype=np.float64) for c in zip(*curves[phase], strict=True))
+            ax.errorbar(xs, ys, yerr=np.nan_to_num(errs), marker="o", capsize=3, color=f"C{j}", label=phase)
+        ax.axhline(0.0, color="grey", lw=0.8)
+        ax.set_xlabel(f"{BIAS_KEY}{param} (1: the twin as it is)")
+        ax.set_ylabel("DT k=1 − Online, mean latency (s)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    report.save_figure(fig, figure)
+    return lines
+
+
 def binned_means(sim_time: np.ndarray, latency: np.ndarray, bin_s: float, n_bins: int) -> np.ndarray:
     """Mean latency per `bin_s` bin of sim_time (NaN for an empty bin)."""
     ok = np.isfinite(latency)
@@ -637,6 +705,14 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
         lines += [f"![phase means]({bars.relative_to(out.parent)})", "",
                   f"Mean latency per {100 * scale:g} s over time, mean over seeds with its 95 % band; {shown}.", "",
                   f"![over time]({over_time.relative_to(out.parent)})", ""]
+    sensitivity = figures / "twin-bias-sensitivity.png"
+    if found := sensitivity_lines(by_name, sensitivity):
+        lines += ["## How wrong may the twin be? (`twin.bias`)", "",
+                  "Each folder runs DT k=1 with one of the twin's parameters multiplied by a factor (`--set "
+                  f"{BIAS_KEY}<parameter>=F`, twinloop.twin.twin_world), paired seed by seed with the Online of the grid "
+                  "it is kept against; factor 1 is that grid's own DT k=1. A negative difference: the twin helps.", "",
+                  *found, f"![twin bias sensitivity]({sensitivity.relative_to(out.parent)})", ""]
+        written.append(sensitivity)
     notes = root / NOTES_FILE
     if notes.is_file():
         lines += [notes.read_text().rstrip(), ""]

@@ -215,6 +215,29 @@ def test_baselines_kept_against_a_grid_on_its_seeds_are_rows_of_its_table(experi
     assert float(oracle[4].split()[0]) == pytest.approx(float(online[4].split()[0]) - 3.0, abs=0.011)  # phase 1
 
 
+def test_twin_bias_folders_make_a_sensitivity_curve_of_dt_k1_against_the_grids_online(
+        experiment: Path, tmp_path: Path) -> None:
+    root = tmp_path / "results"
+    keep([experiment], root / "reference-inprocess")  # DT k=1 is 1 s below Online in phase 1 on every seed
+    for factor, shift in ((0.5, 2.0), (1.5, -0.5)):  # a twin at half the RSU rate hurts; at 1.5 it still helps
+        run = _experiment(tmp_path / f"bias-{factor}", [1, 2, 3], methods="dt-k1", shifts={"dt-k1": shift},
+                          overrides={"twin.bias.server_rate": factor})
+        keep([run], root / f"bias-rate-{factor}", against=root / "reference-inprocess")
+    noisy = _experiment(tmp_path / "two", [1, 2], methods="dt-k1", overrides={"twin.bias.server_rate": 0.75})
+    keep([noisy], root / "bias-rate-two-seeds", against=root / "reference-inprocess")  # other seeds: not a point
+    out = tmp_path / "RESULTS.md"
+    written = write_results_md(root, out)
+    section = out.read_text().split("## How wrong may the twin be?")[1]
+    rows = [line.split(" | ") for line in section.splitlines() if line.startswith("| ") and "folder" not in line]
+    assert [(r[0], r[1]) for r in rows] == [("| 0.5", "bias-rate-0.5"), ("| 1", "reference-inprocess"),
+                                            ("| 1.5", "bias-rate-1.5")]
+    assert [r[2].split(" (")[0] for r in rows] == ["+2.00 ± 0.00", "-1.00 ± 0.00", "-0.50 ± 0.00"]  # phase 1
+    assert "**hurts**" in rows[0][2] and "**helps**" in rows[1][2] and "**helps**" in rows[2][2]
+    assert "Helps (the whole interval below 0) at factors: phase1 1, 1.5;" in section
+    assert "Hurts at: phase1 0.5;" in section
+    assert (tmp_path / "results" / "twin-bias-sensitivity.png") in written
+
+
 def _kept(folder: Path, scale: float) -> Path:
     keep([_experiment(folder.with_name(folder.name + "-run"), [1], scale=scale)], folder)
     return folder
