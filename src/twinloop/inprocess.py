@@ -43,7 +43,8 @@ class InProcessTwin:
         for vid in synced:  # each agent applies its state whole or not at all (validated first)
             e.agents.apply_sync(vid, e.policy_class.sync_content(result.agents[vid], e.sc.twin.sync_carries))
         self.twin_jobs.append(TwinJobRecord(job_id=job.job_id, trigger=job.index, sim_s=result.sim_s,
-                                            wall_s=result.wall_s, scenarios=[s.__dict__ for s in result.scenarios]))
+                                            wall_s=result.wall_s, scenarios=[s.__dict__ for s in result.scenarios],
+                                            estimates=result.estimates))
         self.curves.update({f"twin-{job.job_id}-{name}": curve for name, curve in result.curves.items()})
         return len(synced)
 

@@ -65,6 +65,9 @@ class TwinJobRecord(Strict):
     sim_s: float = Field(description="simulated seconds trained, every scenario together")
     wall_s: float = Field(description="wall seconds of training")
     scenarios: list[TwinScenarioRecord]
+    estimates: dict[str, dict | list[str]] = Field(
+        default_factory=dict, description="an estimated twin's parameters at its snapshot: per parameter the "
+        "estimate, the truth and the relative error; `priors`: those that fell back to their prior")
 
 
 class RunEntry(Strict):

@@ -270,6 +270,10 @@ class TwinConfig(_Strict):
     mirror_speed_factor: bool = Field(True, description="copy the vehicles' speed factor into the twin")
     multi_scenarios: list[TwinScenario] = Field(min_length=1)
     bias: TwinBias = Field(default_factory=TwinBias, description="multiply the twin's parameters (sensitivity)")
+    knowledge: Literal["oracle", "estimated"] = Field(
+        "oracle", description="oracle: the twin's world holds Phi's true parameters; estimated: only what the "
+        "physical side emitted over the last estimate_window_s (twinloop.estimate)")
+    estimate_window_s: float = Field(100.0, gt=0, le=3600, description="estimated: the observations' window")
 
     @model_validator(mode="after")
     def _check(self) -> TwinConfig:

@@ -16,6 +16,7 @@ import numpy as np
 
 from twinloop.curves import LearningCurve
 from twinloop.engine import STREAM_TWIN, Engine, Snapshot, stream_seed
+from twinloop.estimate import Estimates, estimate_world
 from twinloop.policies import DEFAULT_POLICY, AgentState
 from twinloop.scenario import Scenario, TwinScenario
 
@@ -36,6 +37,7 @@ class TwinResult:
     agents: dict[str, AgentState]
     scenarios: list[TwinScenarioStats] = field(default_factory=list)
     curves: dict[str, LearningCurve] = field(default_factory=dict)  # per what-if scenario: its learning steps
+    estimates: dict[str, dict] = field(default_factory=dict)  # an estimated twin's: per parameter, against the truth
 
     @property
     def sim_s(self) -> float:
@@ -54,25 +56,42 @@ def scenario_factors(ts: TwinScenario, rng: np.random.Generator) -> dict[str, fl
     return out
 
 
-def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str, float]) -> Scenario:
-    """The twin's scenario: one phase of T_DT seconds holding Phi's conditions (rates, lambda, w, fleet size), each
-    times the scenario's `twin.bias` (all 1 unless a sensitivity run says otherwise)."""
+def twin_knowledge(base: Scenario, snap: Snapshot) -> Estimates:
+    """What the twin takes the world to be at Phi: its true parameters (`oracle`, as the mirror settings copy them)
+    or its estimates from the snapshot's observations (`estimated`, twinloop.estimate)."""
+    tw = base.twin
+    if tw.knowledge == "estimated":
+        if snap.observed is None:
+            raise ValueError("an estimated twin needs the snapshot's observations (the world records none)")
+        return estimate_world(base, snap.observed)
+    return Estimates(snap.arrival_mean_s, list(snap.weights),
+                     snap.demand_multiplier if tw.mirror_task_multipliers else 1.0,
+                     snap.data_multiplier if tw.mirror_task_multipliers else 1.0, list(snap.server_rate_hz))
+
+
+def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str, float],
+               known: Estimates | None = None) -> Scenario:
+    """The twin's scenario: one phase of T_DT seconds holding the conditions it knows at Phi (`twin_knowledge`:
+    rates, lambda, w, multipliers; the fleet's size is Phi's), each times the scenario's `twin.bias` (all 1 unless a
+    sensitivity run says otherwise)."""
     tw, bias = base.twin, base.twin.bias
+    known = known or twin_knowledge(base, snap)
+    speed = snap.speed_factor if tw.mirror_speed_factor and tw.knowledge == "oracle" else 1.0  # never estimated
     data = base.model_dump()
     data["name"] = f"{base.name}:twin"
     data["servers"] = [
         {"x": float(x), "y": float(y), "rate_hz": float(r) * bias.server_rate}
-        for (x, y), r in zip(snap.server_xy, snap.server_rate_hz, strict=True)
+        for (x, y), r in zip(snap.server_xy, known.server_rate_hz, strict=True)
     ]
     data["phases"] = [{
         "name": "twin", "start_s": 0.0, "end_s": t_dt_s, "vehicles": max(1, round(len(snap.vehicles) * bias.fleet)),
-        "arrival_mean_s": snap.arrival_mean_s / bias.arrival_rate, "weights": snap.weights,
-        "speed_factor": (snap.speed_factor if tw.mirror_speed_factor else 1.0) * factors["speed"],
-        "demand_multiplier": (snap.demand_multiplier if tw.mirror_task_multipliers else 1.0) * factors["demand"]
-        * bias.cycles,
-        "data_multiplier": (snap.data_multiplier if tw.mirror_task_multipliers else 1.0) * factors["data"] * bias.data,
+        "arrival_mean_s": known.arrival_mean_s / bias.arrival_rate, "weights": known.weights,
+        "speed_factor": speed * factors["speed"],
+        "demand_multiplier": known.demand_multiplier * factors["demand"] * bias.cycles,
+        "data_multiplier": known.data_multiplier * factors["data"] * bias.data,
         "twin_triggers": False,
     }]  # fmt: skip
+    data["twin"]["knowledge"] = "oracle"  # the twin's own world records nothing for a twin of its own
     data["tasks"]["first_task_mean_s"] = None  # Phi holds no pending arrival times: draw from lambda
     data["outages"] = None  # the twin cannot know outages to come; one under way at Phi is in Phi's server rates
     data["mobility"]["count_control_after_s"] = 0.0
@@ -87,11 +106,16 @@ def train_in_twin(
     tw = base.twin
     plan = tw.multi_scenarios if multi else [TwinScenario(name="baseline")]
     agents = dict(snap.agents)
+    known = twin_knowledge(base, snap)
     result = TwinResult(agents={})
+    if tw.knowledge == "estimated":
+        truth = {"arrival_mean_s": snap.arrival_mean_s, "demand_multiplier": snap.demand_multiplier,
+                 "data_multiplier": snap.data_multiplier, "server_rate_hz": snap.server_rate_hz}
+        result.estimates = {**known.errors(truth), "priors": known.priors}
     for i, ts in enumerate(plan):
         rng = np.random.default_rng(stream_seed(seed, STREAM_TWIN, i))
         factors = scenario_factors(ts, rng)
-        world = twin_world(base, snap, t_dt_s, factors)
+        world = twin_world(base, snap, t_dt_s, factors, known)
         # the twin's RSUs start at its world's rates (Phi's, times any bias), with Phi's backlogs
         start = Snapshot(**{**snap.__dict__, "agents": agents,
                             "server_rate_hz": np.array([s.rate_hz for s in world.servers])})

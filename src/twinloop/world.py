@@ -13,6 +13,7 @@ import numpy as np
 
 from twinloop import physics
 from twinloop.errors import InputError
+from twinloop.estimate import ObservationWindow, ObservedTotals, server_work
 from twinloop.mobility import Mobility, make_mobility
 from twinloop.scenario import Scenario
 
@@ -87,6 +88,7 @@ class Snapshot:
     data_multiplier: float
     speed_factor: float
     agents: dict[str, AgentState] = field(default_factory=dict)
+    observed: ObservedTotals | None = None  # an estimated twin's window of observations (twinloop.estimate)
 
 
 class Fleet:
@@ -213,6 +215,9 @@ class World:
         self.mobility = mobility or make_mobility(scenario.mobility, scenario.step_s, sumo_seed)
         self.mobility.start()
         self.outages = draw_outages(scenario, seed)
+        # what an estimated twin may know of this world (twinloop.estimate): recorded only where one reads it
+        self.observed = ObservationWindow(scenario) if scenario.twin.knowledge == "estimated" else None
+        self._work = (np.zeros(scenario.n_servers), np.zeros(scenario.n_servers))  # the last drain's, per RSU
         self._apply_phase(0)
 
     def place_initial(self) -> None:
@@ -291,8 +296,10 @@ class World:
         if self.outages:
             self._apply_outages()
         self._control_vehicle_count()
-        self.server_load = physics.drain(self.server_load, self.server_rate, self.step_s)
+        before, self.server_load = self.server_load, physics.drain(self.server_load, self.server_rate, self.step_s)
         self.fleet.load = physics.drain(self.fleet.load, self.fleet.rate, self.step_s)
+        if self.observed is not None:
+            self._work = server_work(before, self.server_load, self.server_rate, self.step_s)
 
     # ---- the tick, second half: tasks ----------------------------------------------------------
     def draw_tasks(self) -> DueTasks:
@@ -319,6 +326,8 @@ class World:
             fleet.next_task[k] = base + rng.exponential(ph.arrival_mean_s)
         task_ids = np.arange(self.task_counter, self.task_counter + n, dtype=np.int64)
         self.task_counter += n
+        if self.observed is not None:
+            self.observed.record(len(fleet), template, demand, data, *self._work)
         return DueTasks(due, [fleet.ids[k] for k in due], fleet.number[due].copy(), xy, template, demand, data,
                         task_ids)
 
@@ -380,7 +389,7 @@ class World:
             server_rate_hz=self.server_rate.copy(), server_load_cycles=self.server_load.copy(),
             vehicles=vehicles, arrival_mean_s=ph.arrival_mean_s, weights=list(ph.weights),
             demand_multiplier=ph.demand_multiplier, data_multiplier=ph.data_multiplier,
-            speed_factor=ph.speed_factor,
+            speed_factor=ph.speed_factor, observed=self.observed.totals() if self.observed is not None else None,
         )  # fmt: skip
 
     def close(self) -> None:

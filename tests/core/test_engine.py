@@ -182,7 +182,9 @@ def test_snapshot_contents(phase2_snapshot) -> None:
     sc, snap, view = phase2_snapshot
     names = {f.name for f in fields(Snapshot)}
     assert names == {"time_s", "phase", "server_xy", "server_rate_hz", "server_load_cycles", "vehicles",
-                     "arrival_mean_s", "weights", "demand_multiplier", "data_multiplier", "speed_factor", "agents"}
+                     "arrival_mean_s", "weights", "demand_multiplier", "data_multiplier", "speed_factor", "agents",
+                     "observed"}
+    assert snap.observed is None  # an oracle twin's run records no observations
     assert snap.time_s == view["t"] and snap.phase == view["phase"] == 2
     np.testing.assert_array_equal(snap.server_load_cycles, view["server_load"])
     assert snap.server_load_cycles.sum() > 0

@@ -117,3 +117,17 @@ def test_a_paused_physical_side_takes_each_sync_at_its_triggers_tick() -> None:
     first_sync = [r for r in runs["paused"].records if r.sim_time >= triggers[0]]
     assert first_sync and [r.action for r in first_sync] != \
         [r.action for r in runs["runs"].records if r.sim_time >= triggers[0]]  # the trained agents act at once
+
+
+def test_an_estimated_twins_jobs_record_each_estimate_against_the_truth() -> None:
+    sc = with_overrides(_grid_scenario(0.05), {"twin.knowledge": "estimated", "twin.estimate_window_s": 20.0})
+    out = run_method(sc, parse_method("dt-k1"), 1, time_scale=0.05)
+    assert len(out.twin) == 3  # a job per phase after the warm-up, each with what it estimated
+    for job in out.twin:
+        est = job.estimates
+        assert set(est) == {"arrival_mean_s", "demand_multiplier", "data_multiplier", "server_rate_hz", "priors"}
+        assert est["arrival_mean_s"]["truth"] in [p.arrival_mean_s for p in sc.phases]
+        assert abs(est["arrival_mean_s"]["relative_error"]) < 0.5 and len(est["server_rate_hz"]["estimate"]) == 16
+    oracle = run_method(_grid_scenario(0.05), parse_method("dt-k1"), 1, time_scale=0.05)
+    assert all(job.estimates == {} for job in oracle.twin)  # an oracle twin estimates nothing
+    assert [r.latency_s for r in oracle.records] != [r.latency_s for r in out.records]  # another twin world
