@@ -386,6 +386,30 @@ class VehicleState(Message):
     load_cycles: NonNeg
 
 
+class Observed(Message):
+    """An estimated twin's window of observations at the snapshot (twinloop.estimate.ObservedTotals)."""
+
+    seconds: NonNeg
+    vehicle_seconds: NonNeg
+    tasks: int = Field(ge=0)
+    demand_cycles: NonNeg
+    data_bits: NonNeg
+    nominal_demand_cycles: NonNeg
+    nominal_data_bits: NonNeg
+    template_counts: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=64)]
+    completed_cycles: Annotated[list[NonNeg], Field(max_length=2**16)]  # per RSU
+    busy_s: Annotated[list[NonNeg], Field(max_length=2**16)]
+
+
+class Estimate(Message):
+    """One parameter an estimated twin estimated: its value, the truth at the snapshot, the relative error (the
+    RSU rates: per RSU, and their mean absolute relative error; NaN where no RSU's truth is positive)."""
+
+    estimate: Finite | Annotated[list[Finite], Field(max_length=2**16)]
+    truth: Finite | Annotated[list[Finite], Field(max_length=2**16)]
+    relative_error: float
+
+
 class WorldSnapshot(Message):
     """The world part of Phi (eq. 9); servers' loads come from the RSUs, agents from the hosts."""
 
@@ -402,6 +426,7 @@ class WorldSnapshot(Message):
     demand_multiplier: Positive
     data_multiplier: Positive
     speed_factor: Positive
+    observed: Observed | None = None  # an estimated twin's observations (none for an oracle twin)
     # the session that answers for each vehicle's agent (its host's) and each RSU, as the PT knows them: the twin
     # takes agent states, sync acknowledgements and RSU statuses from these sessions only
     agent_sessions: dict[Vid, Zid] = {}
@@ -428,6 +453,9 @@ class TwinScenario(Message):
     learning: LearningSums = {}  # its learning steps: updates, each statistic's mean, the mean reward
 
 
+EstimatedName = Literal["arrival_mean_s", "demand_multiplier", "data_multiplier", "server_rate_hz"]
+
+
 class TwinJob(Message):
     job_id: str
     trigger_index: int = 0
@@ -448,6 +476,8 @@ class TwinJob(Message):
     applied_agents: list[Vid] = []  # the agents this job's sync changed (their hosts acknowledged the state)
     unconfirmed_agents: list[Vid] = []  # sent, never acknowledged: the sync was cut (each may or may not hold it)
     scenarios: Annotated[list[TwinScenario], Field(max_length=64)] = []  # what it trained on, once trained
+    estimates: Annotated[dict[EstimatedName, Estimate], Field(max_length=8)] = {}  # an estimated twin's, once trained
+    estimate_priors: Annotated[list[Annotated[str, Field(max_length=64)]], Field(max_length=2**16 + 8)] = []
     error: str = ""
 
 

@@ -616,9 +616,6 @@ def refuse_unsupported(sc: Scenario) -> None:
     if sc.vehicles.newcomer_init != "cold":
         raise ScenarioError(f"vehicles.newcomer_init={sc.vehicles.newcomer_init} runs in-process only: the "
                             "services' hosts start every agent cold")
-    if sc.twin.knowledge != "oracle":
-        raise ScenarioError(f"twin.knowledge={sc.twin.knowledge} runs in-process only for now: the services' "
-                            "snapshot carries no observation window yet (twinloop.estimate)")
 
 
 class RemoteError(RuntimeError):

@@ -31,6 +31,7 @@ from pydantic import Field, PositiveFloat
 from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_blob
 from proto.messages import (
     Ack,
+    Estimate,
     RsuStatus,
     RsuStatusRequest,
     TwinJob,
@@ -43,6 +44,7 @@ from proto.messages import (
 from services.common import RemoteError, Service, fetch_run_info, query_payload, setup_logging
 from services.settings import ServiceSettings
 from twinloop.curves import write_tensorboard
+from twinloop.estimate import ObservedTotals
 from twinloop.policies import DEFAULT_POLICY, AgentStateError, load_policy
 from twinloop.scenario import Scenario
 from twinloop.schedule import twin_seed
@@ -251,6 +253,7 @@ class DigitalTwin:
             arrival_mean_s=world.arrival_mean_s, weights=list(world.weights),
             demand_multiplier=world.demand_multiplier, data_multiplier=world.data_multiplier,
             speed_factor=world.speed_factor, agents=agents,
+            observed=ObservedTotals(**world.observed.model_dump()) if world.observed is not None else None,
         )  # fmt: skip
         t_dt = trig.t_dt_s if trig.t_dt_s is not None else self.sc.twin.t_dt_s
         job = TwinJob(job_id=trig.job_id, trigger_index=trig.trigger_index, state="snapshotted", reason=trig.reason,
@@ -309,7 +312,9 @@ class DigitalTwin:
                 write_tensorboard(curve, self.curves_dir / f"twin-{job.job_id}-{name}")
         done = self._update(job.job_id, state="trained", train_wall_s=time.perf_counter() - t0,
                             progress_sim_s=result.sim_s,
-                            scenarios=[TwinScenario(**s.__dict__) for s in result.scenarios])
+                            scenarios=[TwinScenario(**s.__dict__) for s in result.scenarios],
+                            estimates={k: Estimate(**v) for k, v in result.estimates.items() if k != "priors"},
+                            estimate_priors=result.estimates.get("priors", []))
         self.transport.progress(done)
         log.info("job %s: trained %g sim-s in %.1f s", job.job_id, result.sim_s, done.train_wall_s, extra={"job": job.job_id})
 

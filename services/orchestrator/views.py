@@ -53,7 +53,9 @@ class JobView(BaseModel):
 def synced_twin_jobs(jobs: list[JobView]) -> list[TwinJobRecord]:
     """run.json's record of each job that synced (`twinloop.manifest.TwinJobRecord`, as in-process)."""
     return [TwinJobRecord(job_id=j.job_id, trigger=j.twin.trigger_index, sim_s=j.twin.progress_sim_s,
-                          wall_s=j.twin.train_wall_s, scenarios=[s.model_dump() for s in j.twin.scenarios])
+                          wall_s=j.twin.train_wall_s, scenarios=[s.model_dump() for s in j.twin.scenarios],
+                          estimates={**{k: e.model_dump() for k, e in j.twin.estimates.items()},
+                                     "priors": j.twin.estimate_priors} if j.twin.estimates else {})
             for j in jobs if j.state == "synced" and j.twin is not None]
 
 

@@ -47,6 +47,7 @@ from proto.messages import (
     FleetPositions,
     Held,
     Hold,
+    Observed,
     PhaseAnnouncement,
     RunInfo,
     TaskMetric,
@@ -385,7 +386,8 @@ class PhysicalTwin:
             server_rate_hz=s.server_rate_hz.tolist(), server_load_cycles=s.server_load_cycles.tolist(),
             vehicles=[VehicleState(**v.__dict__) for v in s.vehicles], arrival_mean_s=s.arrival_mean_s,
             weights=s.weights, demand_multiplier=s.demand_multiplier, data_multiplier=s.data_multiplier,
-            speed_factor=s.speed_factor, agent_sessions=self._sessions(
+            speed_factor=s.speed_factor, observed=Observed(**s.observed.__dict__) if s.observed is not None else None,
+            agent_sessions=self._sessions(
                 {vid: self.keys.host(h) for vid, h in self.placement.host_of.items()}),
             server_sessions=[self.svc.repliers.session_of(self.keys.rsu(j)) for j in range(self.sc.n_servers)],
         )  # fmt: skip

@@ -63,6 +63,17 @@ class ObservationWindow:
                           float(self.nominal_demand[template].sum()), float(self.nominal_data[template].sum()),
                           counts, completed.copy(), busy_s.copy()))
 
+    def export(self) -> list[list]:
+        """The rows as plain values (a checkpoint's: no replay can recompute the RSUs' work)."""
+        return [[v, n, d, b, nd, nb, c.tolist(), w.tolist(), u.tolist()] for v, n, d, b, nd, nb, c, w, u in self.rows]
+
+    def load(self, rows: list[list]) -> None:
+        """The window as `export` left it."""
+        self.rows.clear()
+        for v, n, d, b, nd, nb, c, w, u in rows:
+            self.rows.append((int(v), int(n), float(d), float(b), float(nd), float(nb), np.array(c, dtype=np.int64),
+                              np.array(w, dtype=np.float64), np.array(u, dtype=np.float64)))
+
     def totals(self) -> ObservedTotals:
         rows = list(self.rows)
         if not rows:

@@ -161,6 +161,7 @@ class WorldState:
     loads: list[float]
     next_task: list[float]
     streams: list[Stream]  # each vehicle's random stream (`export_stream`)
+    observed: list[list] = field(default_factory=list)  # an estimated twin's window (`ObservationWindow.export`)
 
 
 @dataclass(frozen=True)
@@ -344,12 +345,14 @@ class World:
             server_load=self.server_load.tolist(), vids=list(f.ids), numbers=f.number.tolist(),
             rates=f.rate.tolist(), loads=f.load.tolist(), next_task=f.next_task.tolist(),
             streams=[export_stream(rng) for rng in f.rngs],
+            observed=self.observed.export() if self.observed is not None else [],
         )  # fmt: skip
 
     def replay_to(self, state: WorldState) -> None:
         """Bring a fresh world (same scenario and seed) to a captured tick: every tick up to it is simulated
         again without agents or servers (mobility, the fleet and every task draw depend only on the seed and the
-        clock, never on a decision), then the queues, which decisions filled, are taken from the capture. SUMO's
+        clock, never on a decision), then the queues, which decisions filled, are taken from the capture (and an
+        estimated twin's window of observations, which holds the RSUs' work). SUMO's
         own saveState/loadState is not used: a loaded state does not step the same twice (docs/model.md). Raises
         ResumeError, with the world unusable, when the replay does not arrive at the captured fleet and streams."""
         if self.tick != 0:
@@ -369,6 +372,8 @@ class World:
                 raise ResumeError(f"the world replayed to tick {state.tick} differs from its checkpoint in {name}")
         self.server_load = np.array(state.server_load, dtype=np.float64)
         self.fleet.load = np.array(state.loads, dtype=np.float64)
+        if self.observed is not None:  # the replay saw no RSU work: the window is the capture's
+            self.observed.load(state.observed)
 
     # ---- snapshot -----------------------------------------------------------------------------
     def snapshot(self) -> Snapshot:

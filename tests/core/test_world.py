@@ -9,7 +9,7 @@ from helpers import grid_scenario
 
 from twinloop.engine import Engine, stream_seed
 from twinloop.mobility import GridWalkMobility
-from twinloop.scenario import load_scenario, parse_scenario
+from twinloop.scenario import load_scenario, parse_scenario, with_overrides
 from twinloop.world import ResumeError, World, draw_outages
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
@@ -159,15 +159,16 @@ def test_sumo_tasks_only_from_vehicles_on_the_road() -> None:
 
 def test_a_world_replayed_to_a_capture_continues_as_the_original() -> None:
     """A fresh world of the same scenario and seed, replayed to a captured tick (SUMO included) and given the
-    capture's queues, draws exactly the tasks the original draws from there on."""
-    sc = load_scenario("reference").scaled(0.02)
+    capture's queues (and an estimated twin's window of observations, RSU work included), draws exactly the tasks
+    the original draws from there on and observes what it observes."""
+    sc = with_overrides(load_scenario("reference").scaled(0.02), {"twin.knowledge": "estimated"})
 
     def next_draws(w: World) -> list:
         out = []
         for _ in range(20):
             w.advance()
             d = w.draw_tasks()
-            out.append((d.vids, d.demand.tolist(), d.xy.tolist(), w.server_load.tolist()))
+            out.append((d.vids, d.demand.tolist(), d.xy.tolist(), w.server_load.tolist(), w.observed.totals()))
         return out
 
     original = World(sc, 4)  # libsumo: one simulation per process, so one world at a time
@@ -176,8 +177,12 @@ def test_a_world_replayed_to_a_capture_continues_as_the_original() -> None:
             original.advance()
             original.draw_tasks()
         original.server_load[3] = 7e9  # queues are what decisions filled: only the capture knows them
+        for _ in range(5):  # RSU 3 works on it: what the window observed, no replay can see again
+            original.advance()
+            original.draw_tasks()
         original.fleet.load[0] = 2e9
         state = original.capture()
+        assert state.observed and original.observed.totals().busy_s[3] > 0
         expected = next_draws(original)
     finally:
         original.close()

@@ -245,9 +245,6 @@ def test_what_the_services_do_not_do_yet_is_refused_before_anything_starts(tmp_p
     with pytest.raises(ScenarioError, match="in-process only"):
         run_on_services("reference", clone, parse_method("online"), 1, 1.0, tmp_path, tmp_path)
     assert list(tmp_path.iterdir()) == []  # no stack was started
-    estimated = with_overrides(load_scenario("reference"), {"twin.knowledge": "estimated"})
-    with pytest.raises(ScenarioError, match="twin.knowledge=estimated runs in-process only"):
-        refuse_unsupported(estimated)
     refuse_unsupported(load_scenario("reference"))  # the default: nothing to refuse
 
 

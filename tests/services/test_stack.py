@@ -70,24 +70,29 @@ def processes_of(deployment: str) -> list[str]:
     return [line for line in out.splitlines() if f" --deployment {deployment} " in f"{line} "]
 
 
-@pytest.mark.parametrize("method, policy", [("random", "d3qn"), ("dt-k1", "d3qn"), ("exploit-250", "d3qn"),
-                                            ("dt-multi-k2", "d3qn"), ("dt-detect", "d3qn"), ("greedy-oracle", "d3qn"),
-                                            ("dt-k1", "linear-q")])
-def test_services_equal_inprocess(method: str, policy: str, tmp_path: Path, request: pytest.FixtureRequest) -> None:
+@pytest.mark.parametrize("method, policy, knowledge", [
+    ("random", "d3qn", "oracle"), ("dt-k1", "d3qn", "oracle"), ("exploit-250", "d3qn", "oracle"),
+    ("dt-multi-k2", "d3qn", "oracle"), ("dt-detect", "d3qn", "oracle"), ("greedy-oracle", "d3qn", "oracle"),
+    ("dt-k1", "linear-q", "estimated")])
+def test_services_equal_inprocess(method: str, policy: str, knowledge: str, tmp_path: Path,
+                                  request: pytest.FixtureRequest) -> None:
     """Lockstep services and the in-process engine give identical per-task results and twin events for one seed,
     with a seeded random policy, the full-information oracle, and learning agents under every kind of twin
-    protocol (scheduled, exploit, the what-if list twice a phase, detection) and of another policy (the example
-    plug-in, installed as a third party would), while a host joining mid-run takes half the vehicles (each moves
-    with its state: weights, optimizer, replay buffer, and its random stream)."""
+    protocol (scheduled, exploit, the what-if list twice a phase, detection), of another policy (the example
+    plug-in, installed as a third party would) and of an estimated twin (its estimates too), while a host joining
+    mid-run takes half the vehicles (each moves with its state: weights, optimizer, replay buffer, and its random
+    stream)."""
     if policy != "d3qn":
         request.getfixturevalue(policy.replace("-", "_"))  # the plug-in, importable here and in the stack
     scale = 0.02
     spec = parse_method(method, policy)
     scenario = "reference"
-    if spec.detect:  # windows short enough to see this 70 s run's phases (a time scale leaves them as they are)
+    if spec.detect or knowledge != "oracle":
         data = load_scenario("reference").model_dump(mode="json")
+        # windows short enough to see this 70 s run's phases (a time scale leaves them as they are)
         data["detector"].update(window_s=5.0, cooldown_s=15.0, min_tasks=20)
-        scenario = str(tmp_path / "detecting.yaml")
+        data["twin"].update(knowledge=knowledge, estimate_window_s=10.0)
+        scenario = str(tmp_path / "scenario.yaml")
         Path(scenario).write_text(json.dumps(data))  # JSON is YAML
     sc = load_scenario(scenario).scaled(scale)
     # agent backups on (learning): they only read agent state, so they must not change a single result
@@ -108,6 +113,8 @@ def test_services_equal_inprocess(method: str, policy: str, tmp_path: Path, requ
     # run.json's twin record, one form in both engines: the same jobs, trained as long on the same scenarios
     twin = lambda jobs: [(j.trigger, j.sim_s, [(s.name, s.tasks) for s in j.scenarios]) for j in jobs]  # noqa: E731
     assert twin(ours.twin) == twin(ref.twin) and len(ref.twin) == [e["kind"] for e in ref.events].count("sync")
+    assert [j.estimates for j in ours.twin] == [j.estimates for j in ref.twin]  # the same observations, estimated
+    assert all(bool(j.estimates) == (knowledge == "estimated") for j in ref.twin)
     # the training curve: every host's learning steps, added up per tick by the PT, are the in-process agents'
     learning = meta["manifest"].runs[0].learning
     assert not spec.learning or learning  # a baseline learns nothing, and says so by an empty record
