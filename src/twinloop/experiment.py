@@ -37,6 +37,7 @@ from twinloop.executors import (
 from twinloop.inprocess import MethodResult, run_method
 from twinloop.manifest import RunEntry, manifest, method_entry
 from twinloop.methods import MethodSpec, parse_methods
+from twinloop.observation import observation_meaning
 from twinloop.offline import online_checkpoint, source_seed
 from twinloop.plugins import RunEngine, RunRequest
 from twinloop.policies import DEFAULT_POLICY, load_policy
@@ -69,7 +70,8 @@ def check_warmup_source(sc: Scenario, engine: str, executor: str) -> None:
 
 def source_worlds(sc: Scenario, specs: list[MethodSpec], time_scale: float) -> dict[str, Scenario]:
     """The scenario of each `offline-from-<name>` source, scaled as the grid: its agents must fit this grid's world
-    (the policy's signature: observation and action sizes, architecture), or the variant is refused here."""
+    (the policy's signature: observation and action sizes, architecture) and read its observations alike
+    (`observation_meaning`: normalisers, feature order), or the variant is refused here."""
     worlds = {}
     for spec in specs:
         if not spec.trained_on or spec.trained_on in worlds:
@@ -81,6 +83,10 @@ def source_worlds(sc: Scenario, specs: list[MethodSpec], time_scale: float) -> d
         if policy.signature(world) != policy.signature(sc):
             raise ScenarioError(f"{spec.name}: a {spec.policy} agent of scenario {spec.trained_on!r} does not fit "
                                 f"{sc.name!r} ({policy.signature(world)} against {policy.signature(sc)})")
+        theirs, ours = observation_meaning(world.agent), observation_meaning(sc.agent)
+        if differ := {k: (theirs[k], ours[k]) for k in ours if theirs[k] != ours[k]}:
+            raise ScenarioError(f"{spec.name}: the agents of scenario {spec.trained_on!r} read their observations "
+                                f"otherwise ({', '.join(f'agent.{k}: {a!r} against {b!r}' for k, (a, b) in differ.items())})")
         worlds[spec.trained_on] = world
     return worlds
 

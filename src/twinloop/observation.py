@@ -67,6 +67,13 @@ def build_states(
     return out
 
 
+def observation_meaning(cfg: AgentConfig) -> dict[str, float | str]:
+    """What decides the meaning of an observation's numbers (its normalisers and the per-server feature order):
+    an agent trained on one scenario acts sensibly on another only where these agree."""
+    return {name: value for name, value in cfg.model_dump().items()
+            if name.startswith("norm_") or name == "server_feature_order"}
+
+
 def server_load_feature(cfg: AgentConfig) -> int:
     """Offset (within a server's triple) of the backlog feature, used to build s' from s."""
     return 0 if cfg.server_feature_order == "load_rate_uplink" else 1

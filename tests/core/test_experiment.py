@@ -42,31 +42,35 @@ def test_run_experiment_hands_each_run_to_the_engine_named(tmp_path: Path, monke
 def test_offline_from_another_scenario_deploys_the_agents_of_online_runs_on_that_scenario(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     with_plugins(monkeypatch, plugins.ENGINES, fake="helpers:FAKE_ENGINE")
-    meta = run_experiment("reference", "offline-from-paper", 1, tmp_path, time_scale=0.02, show_progress=False,
+    meta = run_experiment("reference", "offline-from-spider", 1, tmp_path, time_scale=0.02, show_progress=False,
                           engine="fake")
     runs = [json.loads(line) for line in (tmp_path / "fake" / "runs.jsonl").read_text().splitlines()]
-    # no Online of the run's own scenario: the source is Online on paper, seed 2, its agents apart from any other
+    # no Online of the run's own scenario: the source is Online on spider, seed 2, its agents apart from any other
     assert [(r["method"], r["seed"], r["scenario"], r["checkpoint_dir"]) for r in runs] == [
-        ("online@paper", 2, "paper", str(tmp_path / "checkpoints" / "paper")),
-        ("offline-from-paper", 1, "reference", str(tmp_path / "checkpoints" / "paper"))]
+        ("online@spider", 2, "spider", str(tmp_path / "checkpoints" / "spider")),
+        ("offline-from-spider", 1, "reference", str(tmp_path / "checkpoints" / "spider"))]
     assert [(r["method"], r["seed"], r.get("reported", True)) for r in meta["runs"]] == [
-        ("offline-from-paper", 1, True), ("online@paper", 2, False)]
+        ("offline-from-spider", 1, True), ("online@spider", 2, False)]
     assert [(m["name"], m["label"], m["trained_on"]) for m in meta["methods"]] == [
-        ("offline-from-paper", "Offline (from paper)", "paper")]
+        ("offline-from-spider", "Offline (from spider)", "spider")]
     with (tmp_path / "tasks.csv").open() as fh:
-        assert {r["method"] for r in csv.DictReader(fh)} == {"offline-from-paper"}
+        assert {r["method"] for r in csv.DictReader(fh)} == {"offline-from-spider"}
 
 
 def test_offline_from_a_scenario_its_agents_cannot_fit_or_from_its_own_fails_before_anything_is_written(
         tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="offline-from-paper: a d3qn agent of scenario 'paper' does not fit"):
-        run_experiment("reference", "offline-from-paper", 1, tmp_path / "a", time_scale=0.02, show_progress=False,
+    with pytest.raises(ValueError, match="offline-from-spider: a d3qn agent of scenario 'spider' does not fit"):
+        run_experiment("reference", "offline-from-spider", 1, tmp_path / "a", time_scale=0.02, show_progress=False,
                        overrides={"agent.hidden": 128})
+    with pytest.raises(ValueError, match="offline-from-paper: the agents of scenario 'paper' read their observations "
+                                         "otherwise \\(agent.server_feature_order: 'rate_load_uplink' against "
+                                         "'load_rate_uplink'\\)"):
+        run_experiment("reference", "offline-from-paper", 1, tmp_path / "d", show_progress=False)
     with pytest.raises(ValueError, match="the run's own scenario is `offline`"):
         run_experiment("reference", "offline-from-reference", 1, tmp_path / "b", show_progress=False)
     with pytest.raises(ValueError, match="unknown scenario|no scenario|nope"):
         run_experiment("reference", "offline-from-nope", 1, tmp_path / "c", show_progress=False)
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+    assert not any((tmp_path / d).exists() for d in "abcd")
 
 
 def test_overrides_reach_every_run_as_one_scenario_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
