@@ -18,6 +18,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from twinloop.latency import latency_stats, percentile_rank
 from twinloop.records import TASK_FIELDS, RunRecords
 
 # tasks.csv: which run, the task record's fields (twinloop.records), its phase's name
@@ -37,19 +38,6 @@ PERCENTILE_RULE = ("Percentile rule: P90/P99 are element int(n*q) (clamped to n-
 _T95 = [12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281,
         2.2010, 2.1788, 2.1604, 2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860,
         2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555, 2.0518, 2.0484, 2.0452, 2.0423]
-
-
-def percentile_rank(values: np.ndarray, q: float) -> float:
-    """Percentile by the reference's rule: element ``int(n*q)`` of the ascending-sorted values.
-
-    No interpolation; the index is clamped to ``n-1`` (so q=1 gives the maximum) and NaN is returned for
-    empty input. ``q`` is a fraction in [0, 1]. This is the rule used for the paper's Table I P90/P99.
-    """
-    arr = np.sort(np.asarray(values, dtype=np.float64).ravel())
-    n = arr.size
-    if n == 0:
-        return math.nan
-    return float(arr[min(int(n * q), n - 1)])
 
 
 def t95(dof: int) -> float:
@@ -178,12 +166,6 @@ def read_tasks_csv(path: Path) -> dict[str, np.ndarray]:
 
 
 # ------------------------------------------------------------------------------------------- statistics
-
-
-def latency_stats(latencies: np.ndarray) -> dict[str, float]:
-    """Mean, P90 and P99 (the reference's percentile rule) of finite latencies; NaN where there are none."""
-    mean = float(np.mean(latencies)) if latencies.size else math.nan
-    return {"mean": mean, "p90": percentile_rank(latencies, 0.90), "p99": percentile_rank(latencies, 0.99)}
 
 
 def latency_bins(sim_time: np.ndarray, latency: np.ndarray, bin_s: float) -> dict[str, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Tests for twinloop.report: percentile rule, lossless CSV, phase statistics, tables and plots."""
+"""Tests for twinloop.report: lossless CSV, phase statistics, tables and plots."""
 
 import csv
 import math
@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from twinloop import report
+from twinloop.latency import percentile_rank
 from twinloop.report import (
     TASK_COLUMNS,
     ci95_half_width,
     paper_table_i,
-    percentile_rank,
     phase_table,
     plot_phase_means,
     plot_trajectory,
@@ -32,19 +32,6 @@ def _row(method, seed, t, latency, phase, task_id=0):
 
 def _as_tasks(rows):
     return {col: np.array([r[col] for r in rows]) for col in TASK_COLUMNS}
-
-
-def test_percentile_rank_reference_rule():
-    values = np.arange(1.0, 11.0)
-    assert percentile_rank(values, 0.9) == 10.0  # int(10*0.9) = 9 -> 10
-    assert percentile_rank(values, 0.99) == 10.0  # int(9.9) = 9
-    assert percentile_rank(values, 0.5) == 6.0  # index 5
-    assert percentile_rank(values, 0.0) == 1.0
-    assert percentile_rank(values, 1.0) == 10.0  # clamped to n-1
-    assert percentile_rank(np.array([7.0, 3.0, 9.0, 1.0, 5.0]), 0.5) == 5.0  # sorted 1,3,5,7,9; index 2
-    assert percentile_rank(np.array([7.0, 3.0, 9.0, 1.0, 5.0]), 0.9) == 9.0  # index 4
-    assert percentile_rank(np.array([4.2]), 0.99) == 4.2
-    assert math.isnan(percentile_rank(np.array([]), 0.9))
 
 
 def test_csv_round_trip_is_lossless(tmp_path):
