@@ -453,6 +453,16 @@ class TwinScenario(Message):
     learning: LearningSums = {}  # its learning steps: updates, each statistic's mean, the mean reward
 
 
+class Prediction(Message):
+    """The latency a twin job predicts for the window after its sync (twinloop.twin.predict; NaN: no task)."""
+
+    window_s: NonNeg
+    tasks: int = Field(ge=0)
+    mean: float
+    p90: float
+    p99: float
+
+
 EstimatedName = Literal["arrival_mean_s", "demand_multiplier", "data_multiplier", "server_rate_hz"]
 
 
@@ -478,6 +488,7 @@ class TwinJob(Message):
     scenarios: Annotated[list[TwinScenario], Field(max_length=64)] = []  # what it trained on, once trained
     estimates: Annotated[dict[EstimatedName, Estimate], Field(max_length=8)] = {}  # an estimated twin's, once trained
     estimate_priors: Annotated[list[Annotated[str, Field(max_length=64)]], Field(max_length=2**16 + 8)] = []
+    prediction: Prediction | None = None  # once trained
     error: str = ""
 
 

@@ -32,6 +32,7 @@ from proto import ProtoError, decode, decode_agent_blob, encode, encode_agent_bl
 from proto.messages import (
     Ack,
     Estimate,
+    Prediction,
     RsuStatus,
     RsuStatusRequest,
     TwinJob,
@@ -314,7 +315,8 @@ class DigitalTwin:
                             progress_sim_s=result.sim_s,
                             scenarios=[TwinScenario(**s.__dict__) for s in result.scenarios],
                             estimates={k: Estimate(**v) for k, v in result.estimates.items() if k != "priors"},
-                            estimate_priors=result.estimates.get("priors", []))
+                            estimate_priors=result.estimates.get("priors", []),
+                            prediction=Prediction(**result.prediction))
         self.transport.progress(done)
         log.info("job %s: trained %g sim-s in %.1f s", job.job_id, result.sim_s, done.train_wall_s, extra={"job": job.job_id})
 

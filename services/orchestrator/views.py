@@ -55,7 +55,8 @@ def synced_twin_jobs(jobs: list[JobView]) -> list[TwinJobRecord]:
     return [TwinJobRecord(job_id=j.job_id, trigger=j.twin.trigger_index, sim_s=j.twin.progress_sim_s,
                           wall_s=j.twin.train_wall_s, scenarios=[s.model_dump() for s in j.twin.scenarios],
                           estimates={**{k: e.model_dump() for k, e in j.twin.estimates.items()},
-                                     "priors": j.twin.estimate_priors} if j.twin.estimates else {})
+                                     "priors": j.twin.estimate_priors} if j.twin.estimates else {},
+                          prediction=j.twin.prediction.model_dump() if j.twin.prediction is not None else {})
             for j in jobs if j.state == "synced" and j.twin is not None]
 
 

@@ -44,7 +44,7 @@ class InProcessTwin:
             e.agents.apply_sync(vid, e.policy_class.sync_content(result.agents[vid], e.sc.twin.sync_carries))
         self.twin_jobs.append(TwinJobRecord(job_id=job.job_id, trigger=job.index, sim_s=result.sim_s,
                                             wall_s=result.wall_s, scenarios=[s.__dict__ for s in result.scenarios],
-                                            estimates=result.estimates))
+                                            estimates=result.estimates, prediction=result.prediction))
         self.curves.update({f"twin-{job.job_id}-{name}": curve for name, curve in result.curves.items()})
         return len(synced)
 

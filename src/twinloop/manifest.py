@@ -68,6 +68,9 @@ class TwinJobRecord(Strict):
     estimates: dict[str, dict | list[str]] = Field(
         default_factory=dict, description="an estimated twin's parameters at its snapshot: per parameter the "
         "estimate, the truth and the relative error; `priors`: those that fell back to their prior")
+    prediction: dict[str, float | int] = Field(
+        default_factory=dict, description="the latency it predicts for the window after its sync "
+        "(twinloop.twin.predict: window_s, tasks, mean, p90, p99)")
 
 
 class RunEntry(Strict):

@@ -19,6 +19,7 @@ import numpy as np
 
 from twinloop import claims, detector, report
 from twinloop.errors import InputError
+from twinloop.latency import latency_stats
 from twinloop.methods import BASELINES, parse_method
 from twinloop.scenario import parse_scenario
 
@@ -486,6 +487,79 @@ def sensitivity_lines(by_name: dict[str, tuple[dict, dict]], figure: Path) -> li
     return lines
 
 
+@dataclass(frozen=True)
+class Scored:
+    """One twin job's prediction and what the physical side then measured over the same window."""
+
+    folder: str
+    method: str
+    seed: int
+    phase: str
+    predicted: dict[str, float]  # mean, p90, p99
+    realised: dict[str, float]
+
+
+def scored_jobs(by_name: dict[str, tuple[dict, dict]], tasks_of: dict[str, dict[str, np.ndarray]]) -> list[Scored]:
+    """Every kept twin job with a prediction (twinloop.twin.predict), against the physical side's latencies of
+    its run in [sync, sync + window): the jobs whose window holds tasks."""
+    out = []
+    for folder, (_, meta) in by_name.items():
+        tasks = tasks_of[folder]
+        phases = meta["resolved_scenario"]["phases"]
+        for run in (r for r in meta["runs"] if r.get("reported", True)):
+            landed = {e.get("job"): e["time_s"] for e in run["events"] if e["kind"] == "sync"}
+            for job in (j for j in run["twin"] if j.get("prediction", {}).get("tasks") and j["job_id"] in landed):
+                start, end = landed[job["job_id"]], landed[job["job_id"]] + job["prediction"]["window_s"]
+                sel = ((tasks["method"] == run["method"]) & (tasks["seed"] == run["seed"])
+                       & (tasks["sim_time"] >= start) & (tasks["sim_time"] < end) & np.isfinite(tasks["latency_s"]))
+                if not sel.any():
+                    continue
+                phase = max((p for p in phases if p["start_s"] <= start), key=lambda p: p["start_s"])["name"]
+                predicted = {k: job["prediction"][k] for k in ("mean", "p90", "p99")}
+                out.append(Scored(folder, run["method"], run["seed"], phase, predicted,
+                                  latency_stats(tasks["latency_s"][sel])))
+    return out
+
+
+def calibration_lines(scored: list[Scored], labels: dict[tuple[str, str], str], figure: Path) -> list[str]:
+    """Per folder, method and phase: how the twin's predicted mean and P99 compare with the realised ones
+    (realised / predicted: mean over jobs ± its 95 % half-width; the jobs within ±25 % of their prediction); the
+    jobs' predicted and realised means drawn against each other into `figure`."""
+    if not scored:
+        return []
+    head = ["folder", "method", "phase", "jobs", "predicted mean (s)", "realised mean (s)", "realised / predicted",
+            "within ±25 %", "P99 realised / predicted"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    groups: dict[tuple[str, str, str], list[Scored]] = {}
+    for job in scored:
+        groups.setdefault((job.folder, job.method, job.phase), []).append(job)
+    for (folder, method, phase), jobs in groups.items():
+        ratio = np.array([j.realised["mean"] / j.predicted["mean"] for j in jobs])
+        tail = np.array([j.realised["p99"] / j.predicted["p99"] for j in jobs])
+        within = int(np.sum(np.abs(ratio - 1.0) <= 0.25))
+        lines.append("| " + " | ".join([
+            folder, labels.get((folder, method), method), phase, str(len(jobs)),
+            f"{np.mean([j.predicted['mean'] for j in jobs]):.2f}", f"{np.mean([j.realised['mean'] for j in jobs]):.2f}",
+            f"{ratio.mean():.2f} ± {report.ci95_half_width(ratio):.2f}".replace(" ± nan", ""),
+            f"{within} of {len(jobs)}", f"{tail.mean():.2f}"]) + " |")
+    fig = report.new_figure(5.0, 4.5)
+    ax = fig.add_subplot()
+    for i, folder in enumerate(dict.fromkeys(j.folder for j in scored)):
+        mine = [j for j in scored if j.folder == folder]
+        ax.scatter([j.predicted["mean"] for j in mine], [j.realised["mean"] for j in mine], s=14, color=f"C{i}",
+                   label=folder)
+    both = [v for j in scored for v in (j.predicted["mean"], j.realised["mean"])]
+    ax.plot([min(both), max(both)], [min(both), max(both)], color="grey", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("predicted mean latency (s)")
+    ax.set_ylabel("realised mean latency (s)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize="small")
+    report.save_figure(fig, figure)
+    return lines
+
+
 def binned_means(sim_time: np.ndarray, latency: np.ndarray, bin_s: float, n_bins: int) -> np.ndarray:
     """Mean latency per `bin_s` bin of sim_time (NaN for an empty bin)."""
     ok = np.isfinite(latency)
@@ -713,6 +787,16 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
                   "it is kept against; factor 1 is that grid's own DT k=1. A negative difference: the twin helps.", "",
                   *found, f"![twin bias sensitivity]({sensitivity.relative_to(out.parent)})", ""]
         written.append(sensitivity)
+    calibration = figures / "twin-calibration.png"
+    labels_of = {(f, m["name"]): m["label"] for f, (_, meta) in by_name.items() for m in meta["methods"]}
+    if found := calibration_lines(scored_jobs(by_name, tasks_of), labels_of, calibration):
+        lines += ["## Are the twin's predictions right? (calibration)", "",
+                  "Each twin job predicts the latency the physical side will see in the window after its sync "
+                  "(`twin.predict_window_s`, twinloop.twin.predict: its last scenario's last window, the trained "
+                  "agents acting), scored against the physical side's tasks of that window; per kept folder, "
+                  "method and the phase the sync landed in.", "", *found, "",
+                  f"![twin calibration]({calibration.relative_to(out.parent)})", ""]
+        written.append(calibration)
     notes = root / NOTES_FILE
     if notes.is_file():
         lines += [notes.read_text().rstrip(), ""]

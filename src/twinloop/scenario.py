@@ -274,6 +274,8 @@ class TwinConfig(_Strict):
         "oracle", description="oracle: the twin's world holds Phi's true parameters; estimated: only what the "
         "physical side emitted over the last estimate_window_s (twinloop.estimate)")
     estimate_window_s: float = Field(100.0, gt=0, le=3600, description="estimated: the observations' window")
+    predict_window_s: float = Field(100.0, gt=0, le=3600, description="each job predicts the latency of this "
+                                    "long after its sync: its last scenario's last predict_window_s")
 
     @model_validator(mode="after")
     def _check(self) -> TwinConfig:
@@ -431,6 +433,8 @@ class Scenario(_Strict):
         tw = data["twin"]
         tw["trigger_offsets_s"] = {k: [o * factor for o in v] for k, v in tw["trigger_offsets_s"].items()}
         tw["t_dt_s"] *= factor
+        tw["estimate_window_s"] *= factor
+        tw["predict_window_s"] *= factor
         data["mobility"]["count_control_after_s"] *= factor
         if data["outages"] is not None:
             for key in ("duration_s", "earliest_s", "latest_s"):

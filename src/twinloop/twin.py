@@ -17,6 +17,7 @@ import numpy as np
 from twinloop.curves import LearningCurve
 from twinloop.engine import STREAM_TWIN, Engine, Snapshot, stream_seed
 from twinloop.estimate import Estimates, estimate_world
+from twinloop.latency import latency_stats
 from twinloop.policies import DEFAULT_POLICY, AgentState
 from twinloop.scenario import Scenario, TwinScenario
 
@@ -38,6 +39,7 @@ class TwinResult:
     scenarios: list[TwinScenarioStats] = field(default_factory=list)
     curves: dict[str, LearningCurve] = field(default_factory=dict)  # per what-if scenario: its learning steps
     estimates: dict[str, dict] = field(default_factory=dict)  # an estimated twin's: per parameter, against the truth
+    prediction: dict[str, float | int] = field(default_factory=dict)  # `predict` of its last scenario
 
     @property
     def sim_s(self) -> float:
@@ -54,6 +56,16 @@ def scenario_factors(ts: TwinScenario, rng: np.random.Generator) -> dict[str, fl
     if ts.perturb > 0:
         out = {k: v * float(rng.uniform(1 - ts.perturb, 1 + ts.perturb)) for k, v in out.items()}
     return out
+
+
+def predict(records: list, t_dt_s: float, window_s: float) -> dict[str, float | int]:
+    """What the twin predicts the physical side will see in the `window_s` after the sync: the latency of its last
+    scenario's tasks in its last `window_s` (the trained agents acting, at the twin's temperature by then): their
+    count, mean, P90 and P99 (NaN without a task)."""
+    window_s = min(window_s, t_dt_s)
+    lat = np.array([r.latency_s for r in records if r.sim_time >= t_dt_s - window_s - 1e-9])
+    lat = lat[np.isfinite(lat)]
+    return {"window_s": window_s, "tasks": len(lat), **latency_stats(lat)}
 
 
 def twin_knowledge(base: Scenario, snap: Snapshot) -> Estimates:
@@ -129,6 +141,7 @@ def train_in_twin(
         agents = {**agents, **engine.removed_agents}
         agents.update({vid: engine.agents.export_state(vid) for vid in engine.agents.slot_of})
         result.curves[ts.name] = engine.host.curve
+        result.prediction = predict(engine.records, t_dt_s, tw.predict_window_s)  # the last scenario's stands
         lat = np.array([r.latency_s for r in engine.records])
         result.scenarios.append(TwinScenarioStats(
             ts.name, factors, t_dt_s, time.perf_counter() - wall, len(lat),

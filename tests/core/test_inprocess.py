@@ -128,6 +128,7 @@ def test_an_estimated_twins_jobs_record_each_estimate_against_the_truth() -> Non
         assert set(est) == {"arrival_mean_s", "demand_multiplier", "data_multiplier", "server_rate_hz", "priors"}
         assert est["arrival_mean_s"]["truth"] in [p.arrival_mean_s for p in sc.phases]
         assert abs(est["arrival_mean_s"]["relative_error"]) < 0.5 and len(est["server_rate_hz"]["estimate"]) == 16
+        assert job.prediction["tasks"] > 0 and job.prediction["window_s"] == sc.twin.predict_window_s  # 5 s
     oracle = run_method(_grid_scenario(0.05), parse_method("dt-k1"), 1, time_scale=0.05)
     assert all(job.estimates == {} for job in oracle.twin)  # an oracle twin estimates nothing
     assert [r.latency_s for r in oracle.records] != [r.latency_s for r in out.records]  # another twin world

@@ -238,6 +238,32 @@ def test_twin_bias_folders_make_a_sensitivity_curve_of_dt_k1_against_the_grids_o
     assert (tmp_path / "results" / "twin-bias-sensitivity.png") in written
 
 
+def test_each_twin_jobs_prediction_is_scored_against_the_window_after_its_sync(experiment: Path,
+                                                                              tmp_path: Path) -> None:
+    root = tmp_path / "results"
+    keep([experiment], root / "reference-inprocess")
+    meta_file = root / "reference-inprocess" / "run.json"
+    meta = json.loads(meta_file.read_text())
+    tasks, _ = load(root / "reference-inprocess")
+    sync_t, window = 60.0, 20.0  # phase 1 of the fixture's scaled reference (50-150 s)
+    for run in (r for r in meta["runs"] if r["method"] == "dt-k1"):
+        sel = (tasks["method"] == "dt-k1") & (tasks["seed"] == run["seed"]) & (tasks["sim_time"] >= sync_t) & \
+            (tasks["sim_time"] < sync_t + window)
+        realised = float(tasks["latency_s"][sel].mean())
+        run["events"] = [{"kind": "sync", "time_s": sync_t, "job": f"j{run['seed']}", "agents": 3}]
+        run["twin"] = [{"job_id": f"j{run['seed']}", "trigger": 0, "sim_s": 1.0, "wall_s": 1.0, "scenarios": [],
+                        "prediction": {"window_s": window, "tasks": 9, "mean": realised / 1.1, "p90": 1.0,
+                                       "p99": 1.0}}]
+    meta_file.write_text(json.dumps(meta))
+    out = tmp_path / "RESULTS.md"
+    written = write_results_md(root, out)
+    section = out.read_text().split("## Are the twin's predictions right?")[1]
+    row = next(line.split(" | ") for line in section.splitlines() if line.startswith("| reference-inprocess"))
+    assert row[1:4] == ["DT k=1 (T_DT=500)", "phase1", "3"]
+    assert row[6] == "1.10 ± 0.00" and row[7] == "3 of 3"  # realised 10 % above predicted on every job
+    assert (tmp_path / "results" / "twin-calibration.png") in written
+
+
 def _kept(folder: Path, scale: float) -> Path:
     keep([_experiment(folder.with_name(folder.name + "-run"), [1], scale=scale)], folder)
     return folder

@@ -9,8 +9,9 @@ from helpers import grid_scenario
 
 from twinloop.agent import AgentPool
 from twinloop.engine import Engine, Snapshot, VehicleSnapshot
+from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario, TwinScenario, load_scenario, parse_scenario, with_overrides
-from twinloop.twin import scenario_factors, train_in_twin, twin_world
+from twinloop.twin import predict, scenario_factors, train_in_twin, twin_world
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 
@@ -97,6 +98,17 @@ def test_a_twin_that_underestimates_the_rsus_trains_in_a_slower_world() -> None:
     slow = with_overrides(sc, {"twin.bias.server_rate": 0.25})
     exact, under = (train_in_twin(s, snap, seed=5, multi=False, t_dt_s=8.0).scenarios[0] for s in (sc, slow))
     assert under.tasks == exact.tasks and under.mean_latency_s > exact.mean_latency_s  # the same tasks, served slower
+
+
+def test_a_jobs_prediction_is_the_latency_of_its_last_scenarios_last_window() -> None:
+    records = [TaskRecord(t, "veh0001", i, 0, 1e9, 1e6, 1, lat, 0)
+               for i, (t, lat) in enumerate([(1.0, 50.0), (8.0, 2.0), (9.0, 4.0), (9.5, float("nan"))])]
+    assert predict(records, t_dt_s=10.0, window_s=2.0) == {"window_s": 2.0, "tasks": 2, "mean": 3.0, "p90": 4.0,
+                                                           "p99": 4.0}
+    assert predict(records, t_dt_s=10.0, window_s=50.0)["window_s"] == 10.0  # never longer than the run
+    sc, snap = _tiny_snapshot()
+    res = train_in_twin(sc, snap, seed=5, multi=True, t_dt_s=8.0)
+    assert res.prediction["tasks"] > 0 and res.prediction["window_s"] == min(sc.twin.predict_window_s, 8.0)
 
 
 def test_scenario_factors() -> None:

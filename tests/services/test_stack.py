@@ -114,6 +114,7 @@ def test_services_equal_inprocess(method: str, policy: str, knowledge: str, tmp_
     twin = lambda jobs: [(j.trigger, j.sim_s, [(s.name, s.tasks) for s in j.scenarios]) for j in jobs]  # noqa: E731
     assert twin(ours.twin) == twin(ref.twin) and len(ref.twin) == [e["kind"] for e in ref.events].count("sync")
     assert [j.estimates for j in ours.twin] == [j.estimates for j in ref.twin]  # the same observations, estimated
+    assert [j.prediction for j in ours.twin] == [j.prediction for j in ref.twin]  # and the same predictions
     assert all(bool(j.estimates) == (knowledge == "estimated") for j in ref.twin)
     # the training curve: every host's learning steps, added up per tick by the PT, are the in-process agents'
     learning = meta["manifest"].runs[0].learning
