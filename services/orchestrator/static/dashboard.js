@@ -239,9 +239,26 @@ function drawTwin(state) {
   }
   fillTable("jobs-table", state.twin.jobs.slice().reverse().map((j) => [
     j.job_id, j.source, [j.state + (j.error ? `: ${j.error}` : ""), j.state], fmt(j.trigger_t, 1), fmt(j.sync_t, 1),
-    j.synced_agents, j.twin ? fmt(j.twin.train_wall_s, 1) : "–"]));
-  seen.jobs = state.twin.jobs.map((j) => ({ id: j.job_id, state: j.state }));
+    j.synced_agents, j.twin ? fmt(j.twin.train_wall_s, 1) : "–", predicted(j), estimated(j)]));
+  seen.jobs = state.twin.jobs.map((j) => ({ id: j.job_id, state: j.state, predicted: predictedMean(j) }));
   $("trigger-form").classList.toggle("hidden", !state.live || state.done);
+}
+
+// A job's prediction of the window after its sync (mean / P99, s), and an estimated twin's errors at its snapshot.
+function predictedMean(j) {
+  return j.twin && j.twin.prediction && j.twin.prediction.tasks ? j.twin.prediction.mean : null;
+}
+
+function predicted(j) {
+  const p = j.twin && j.twin.prediction;
+  return p && p.tasks ? `${fmt(p.mean, 2)} / ${fmt(p.p99, 1)}` : "–";
+}
+
+function estimated(j) {
+  const e = j.twin && j.twin.estimates;
+  if (!e || !e.arrival_mean_s) return j.twin ? "oracle" : "–";
+  const pct = (x) => `${x >= 0 ? "+" : ""}${(100 * x).toFixed(0)} %`;
+  return `arrival ${pct(e.arrival_mean_s.relative_error)}, RSU rates ${pct(e.server_rate_hz.relative_error)}`;
 }
 
 // ---- the header and the stream -----------------------------------------------------------------
