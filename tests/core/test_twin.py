@@ -54,12 +54,16 @@ def test_train_in_twin() -> None:
     assert all(snap.agents[vid]["updates"] < res.agents[vid]["updates"] for vid in snap.agents)
 
 
-def test_twin_world() -> None:
-    snap = Snapshot(time_s=600.0, phase=2, server_xy=np.array([[0.0, 0.0], [100.0, 0.0]]),
+def _two_server_snapshot(vehicles: int) -> Snapshot:
+    return Snapshot(time_s=600.0, phase=2, server_xy=np.array([[0.0, 0.0], [100.0, 0.0]]),
                     server_rate_hz=np.array([1e9, 2e9]), server_load_cycles=np.zeros(2),
-                    vehicles=[VehicleSnapshot(f"veh{i:04d}", i, 0.0, 0.0, 0.0, 0.0, 1e9, 0.0) for i in range(3)],
+                    vehicles=[VehicleSnapshot(f"veh{i:04d}", i, 0.0, 0.0, 0.0, 0.0, 1e9, 0.0) for i in range(vehicles)],
                     arrival_mean_s=5.0, weights=[1, 1, 1, 1, 1, 1], demand_multiplier=0.8, data_multiplier=1.5,
                     speed_factor=0.7)
+
+
+def test_twin_world() -> None:
+    snap = _two_server_snapshot(3)
     factors = {"speed": 0.9, "demand": 1.1, "data": 1.2}
     ref = twin_world(load_scenario("reference"), snap, 123.0, factors)  # mirrors neither
     assert len(ref.phases) == 1
@@ -76,11 +80,7 @@ def test_twin_world() -> None:
 
 
 def test_a_biased_twin_world_multiplies_each_parameter_and_an_unbiased_one_is_phis() -> None:
-    snap = Snapshot(time_s=600.0, phase=2, server_xy=np.array([[0.0, 0.0], [100.0, 0.0]]),
-                    server_rate_hz=np.array([1e9, 2e9]), server_load_cycles=np.zeros(2),
-                    vehicles=[VehicleSnapshot(f"veh{i:04d}", i, 0.0, 0.0, 0.0, 0.0, 1e9, 0.0) for i in range(4)],
-                    arrival_mean_s=5.0, weights=[1, 1, 1, 1, 1, 1], demand_multiplier=0.8, data_multiplier=1.5,
-                    speed_factor=0.7)
+    snap = _two_server_snapshot(4)
     factors = {"speed": 1.0, "demand": 1.0, "data": 1.0}
     paper = load_scenario("paper")  # mirrors the multipliers: the bias multiplies Phi's values
     biased = with_overrides(paper, {"twin.bias.server_rate": 0.5, "twin.bias.arrival_rate": 2.0,
