@@ -12,6 +12,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -109,13 +110,23 @@ def bench_first_touch(gb: float = 6.0, chunk_mb: float = 1.83, passes: int = 2) 
     return {"name": "first_touch", "gb": gb, "chunk_mb": chunk_mb, "passes": runs}
 
 
+def machine() -> dict[str, str]:
+    """What a timing depends on most: the CPU's model (machines of one kind differ: Intel with AMX, AMD Zen 4) and
+    the instruction set torch's CPU kernels use on it."""
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), "") if Path("/proc/cpuinfo").is_file() else ""
+    return {"cpu_model": model or platform.processor() or platform.machine(),
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
+
+
 def run_benchmarks(names: list[str], **kwargs) -> list[dict]:
-    """Run the benchmarks named (all for none), printing each result as it comes; a keyword goes to those
-    benchmarks that take it, None means each one's default."""
+    """Run the benchmarks named (all for none), printing each result as it comes, each with the `machine` it
+    ran on; a keyword goes to those benchmarks that take it, None means each one's default."""
     results = []
+    where = machine()
     for fn in plugins.load_benchmarks(names).values():
         params = inspect.signature(fn).parameters
-        res = fn(**{k: v for k, v in kwargs.items() if v is not None and k in params})
+        res = {**fn(**{k: v for k, v in kwargs.items() if v is not None and k in params}), "machine": where}
         print(json.dumps(res), flush=True)
         results.append(res)
     return results
@@ -126,7 +137,7 @@ def save_results(path: Path, results: list[dict]) -> None:
     """Results with where they were measured (date, commit, machine): the baseline for a later --compare."""
     commit = source_commit()
     meta = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "commit": commit, "platform": platform.platform(),
-            "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads()}
+            "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(), **machine()}
     Path(path).write_text(json.dumps({"measured": meta, "results": results}, indent=1))
 
 
@@ -160,7 +171,20 @@ def compare(results: list[dict], baseline_path: Path) -> list[dict]:
     return rows
 
 
+def other_machine(baseline_path: Path) -> str | None:
+    """Why a saved baseline's ratios compare two machines (its CPU model or torch's CPU capability is not this
+    one's), or None where it was measured on this kind of CPU."""
+    measured = json.loads(Path(baseline_path).read_text()).get("measured", {})
+    here = machine()
+    differ = [f"{k} {measured.get(k, 'unrecorded')!r} there, {v!r} here" for k, v in here.items() if measured.get(k) != v]
+    return "; ".join(differ) or None
+
+
 def print_comparison(rows: list[dict], baseline_path: Path) -> None:
+    if why := other_machine(baseline_path):
+        warning = f"# WARNING: the baseline was measured on another CPU ({why}): these ratios compare two machines"
+        print(warning, file=sys.stderr)
+        print(warning)
     print(f"# against {baseline_path} (ratio = now / baseline)")
     for row in rows:
         ratio = "-" if row["ratio"] is None else f"{row['ratio']:.3f}"
