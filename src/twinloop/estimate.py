@@ -14,7 +14,7 @@ their sums (`ObservedTotals`); `estimate_world` turns them into the twin's param
 * the fleet size and positions are Phi's own (observed); the vehicles' speed factor is not estimated (1).
 
 An empty window (no task yet; an RSU never busy in it) falls back to a stated prior: the scenario's warm-up
-arrival mean, task mix and multipliers of 1, the RSU's nominal rate; `Estimates.priors` names each one used.
+arrival mean, task mix and multipliers of 1, the RSU's nominal rate; `WorldParameters.priors` names each one used.
 Numpy only: the PT (services) records the same window with the same code.
 """
 
@@ -99,8 +99,9 @@ def server_work(load_before: np.ndarray, load_after: np.ndarray, rate_hz: np.nda
 
 
 @dataclass
-class Estimates:
-    """The twin's world parameters as estimated, and which fell back to their prior."""
+class WorldParameters:
+    """The parameters of the world a twin simulates (Phi's true ones, or estimated), and which estimates fell back
+    to their prior."""
 
     arrival_mean_s: float
     weights: list[float]
@@ -123,7 +124,7 @@ class Estimates:
         return out
 
 
-def estimate_world(sc: Scenario, seen: ObservedTotals) -> Estimates:
+def estimate_world(sc: Scenario, seen: ObservedTotals) -> WorldParameters:
     """The twin's parameters from the window's observations (module docstring), priors where it holds none."""
     priors = []
     if seen.tasks > 0 and seen.vehicle_seconds > 0:
@@ -143,4 +144,4 @@ def estimate_world(sc: Scenario, seen: ObservedTotals) -> Estimates:
         else:
             rates.append(nominal_hz)
             priors.append(f"server_rate_hz[{j}]")
-    return Estimates(arrival_mean_s, weights, demand, data, rates, priors)
+    return WorldParameters(arrival_mean_s, weights, demand, data, rates, priors)

@@ -16,7 +16,7 @@ import numpy as np
 
 from twinloop.curves import LearningCurve
 from twinloop.engine import STREAM_TWIN, Engine, Snapshot, stream_seed
-from twinloop.estimate import Estimates, estimate_world
+from twinloop.estimate import WorldParameters, estimate_world
 from twinloop.latency import latency_stats
 from twinloop.policies import DEFAULT_POLICY, AgentState
 from twinloop.scenario import Scenario, TwinScenario
@@ -68,7 +68,7 @@ def predict(records: list, t_dt_s: float, window_s: float) -> dict[str, float | 
     return {"window_s": window_s, "tasks": len(lat), **latency_stats(lat)}
 
 
-def twin_knowledge(base: Scenario, snap: Snapshot) -> Estimates:
+def twin_knowledge(base: Scenario, snap: Snapshot) -> WorldParameters:
     """What the twin takes the world to be at Phi: its true parameters (`oracle`, as the mirror settings copy them)
     or its estimates from the snapshot's observations (`estimated`, twinloop.estimate)."""
     tw = base.twin
@@ -76,13 +76,13 @@ def twin_knowledge(base: Scenario, snap: Snapshot) -> Estimates:
         if snap.observed is None:
             raise ValueError("an estimated twin needs the snapshot's observations (the world records none)")
         return estimate_world(base, snap.observed)
-    return Estimates(snap.arrival_mean_s, list(snap.weights),
+    return WorldParameters(snap.arrival_mean_s, list(snap.weights),
                      snap.demand_multiplier if tw.mirror_task_multipliers else 1.0,
                      snap.data_multiplier if tw.mirror_task_multipliers else 1.0, list(snap.server_rate_hz))
 
 
 def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str, float],
-               known: Estimates | None = None) -> Scenario:
+               known: WorldParameters | None = None) -> Scenario:
     """The twin's scenario: one phase of T_DT seconds holding the conditions it knows at Phi (`twin_knowledge`:
     rates, lambda, w, multipliers; the fleet's size is Phi's), each times the scenario's `twin.bias` (all 1 unless a
     sensitivity run says otherwise)."""
