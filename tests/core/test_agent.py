@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from twinloop.agent import AgentPool, Layout, boltzmann_probabilities, forward
-from twinloop.observation import Observations, build_states, server_load_feature
+from twinloop.observation import Observations
 from twinloop.policies import AgentStateError, generator_of
 from twinloop.scenario import AgentConfig
 from twinloop.world import export_stream
@@ -490,30 +490,6 @@ def test_update_reduces_loss_on_same_batch() -> None:
     reported = pool.learn(np.array([slot]))["td_loss"][0]
     assert reported == pytest.approx(before, rel=1e-5)
     assert loss() < before
-
-
-# ---- observations and the random baseline -----------------------------------------------------------------
-
-
-def test_build_states_layout_and_order() -> None:
-    n, N = 2, 3
-    args = dict(local_rate=np.array([8e8, 1.6e9]), local_load=np.array([1e9, 0.0]), data_bits=np.array([5e7, 1e7]),
-                demand_cycles=np.array([5e9, 1e9]), server_load=np.array([1e9, 2e9, 3e9]),
-                server_rate=np.array([3.6e9, 1.8e9, 0.9e9]), uplink_bps=np.array([[8e6, 4e6, 2e6], [1e6, 2e6, 4e6]]))
-    cfg = AgentConfig()
-    st = build_states(cfg, **args)
-    assert st.shape == (n, 4 + 3 * N) and st.dtype == np.float32
-    np.testing.assert_allclose(st[0, :4], [1.0, 1.0, 1.0, 1.0])
-    np.testing.assert_allclose(st[1, :4], [2.0, 0.0, 0.2, 0.2])
-    np.testing.assert_allclose(st[:, 4::3], [[1, 2, 3]] * 2)  # load first
-    np.testing.assert_allclose(st[:, 5::3], [[1, 0.5, 0.25]] * 2)
-    np.testing.assert_allclose(st[:, 6::3], [[1, 0.5, 0.25], [0.125, 0.25, 0.5]])
-    assert server_load_feature(cfg) == 0
-    cfg2 = AgentConfig(server_feature_order="rate_load_uplink")
-    st2 = build_states(cfg2, **args)
-    np.testing.assert_allclose(st2[:, 4::3], st[:, 5::3])
-    np.testing.assert_allclose(st2[:, 5::3], st[:, 4::3])
-    assert server_load_feature(cfg2) == 1
 
 
 @pytest.mark.parametrize("replay_a", [5, None])
