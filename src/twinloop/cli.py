@@ -1,7 +1,7 @@
 """The `twinloop` command line.
 
 Its subcommands come from the `twinloop.commands` registry (twinloop.plugins): the core registers experiment,
-bench, scenario, keep and report (below), the services package registers `up`.
+bench, scenario, keep, report and whatif (below), the services package registers `up` and `view`.
 """
 
 from __future__ import annotations
@@ -171,6 +171,61 @@ def add_report(sub: argparse._SubParsersAction) -> None:
     rp.add_argument("--reference-data", metavar="DIR",
                     help="the reference's result files (online.csv, 1_500.csv), drawn next to ours where present")
     rp.set_defaults(fn=_report)
+
+
+def _rsu_list(text: str) -> list[int]:
+    try:
+        return [int(j) for j in text.split(",") if j.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma list of RSU indices: {text!r}") from None
+
+
+def _rsu_rate(text: str) -> tuple[int, float]:
+    rsu, sep, rate = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return int(rsu), float(rate)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not RSU=HZ: {text!r}") from None
+
+
+def _whatif(args: argparse.Namespace) -> int:
+    import json
+
+    from twinloop.whatif import ask_run
+
+    answer = ask_run(Path(args.run_dir), args.method, args.seed, args.at, {
+        "rsus_out": args.rsus_out, "rsu_rate_hz": dict(args.rsu_rate), "vehicles": args.vehicles,
+        "cycles": args.cycles, "data": args.data, "horizon_s": args.horizon, "retrain": args.retrain})
+    rows = [("current agents", answer.current), *([("retrained", answer.retrained)] if answer.retrained else [])]
+    print(f"what if, at t = {answer.at_s:g} s of {args.method} seed {args.seed}, over {args.horizon:g} s "
+          f"({answer.wall_s:.1f} s to answer):")
+    for name, o in rows:
+        print(f"  {name:<15} {o.tasks:>6} tasks  mean {o.mean:8.2f} s  P90 {o.p90:8.2f} s  P99 {o.p99:8.2f} s")
+    if args.out:
+        Path(args.out).write_text(json.dumps(answer.record(), indent=1))
+        print(f"wrote {args.out}")
+    return 0
+
+
+def add_whatif(sub: argparse._SubParsersAction) -> None:
+    wi = sub.add_parser("whatif", help="ask the twin what if something changed at a time of a finished run")
+    wi.add_argument("run_dir", metavar="RUN_DIR", help="a finished `twinloop experiment --out` folder (run.json)")
+    wi.add_argument("--method", required=True, help="one of the run's methods")
+    wi.add_argument("--seed", type=int, required=True, help="one of the run's seeds")
+    wi.add_argument("--at", type=float, required=True, metavar="S",
+                    help="simulated seconds into the run: the run is replayed to there (it is seeded) and Phi taken")
+    wi.add_argument("--horizon", type=float, required=True, metavar="S", help="simulated seconds to look ahead")
+    wi.add_argument("--rsus-out", type=_rsu_list, default=[], metavar="J,J", help="RSUs out of service")
+    wi.add_argument("--rsu-rate", type=_rsu_rate, action="append", default=[], metavar="J=HZ",
+                    help="an RSU at another service rate (repeatable)")
+    wi.add_argument("--vehicles", type=int, default=0, metavar="N", help="vehicles more (negative: fewer)")
+    wi.add_argument("--cycles", type=float, default=1.0, metavar="F", help="each task's CPU cycles, times F")
+    wi.add_argument("--data", type=float, default=1.0, metavar="F", help="each task's input size, times F")
+    wi.add_argument("--retrain", action="store_true", help="also answer for agents retrained in the changed world")
+    wi.add_argument("--out", metavar="FILE", help="write the whole answer as JSON (with each RSU's load over time)")
+    wi.set_defaults(fn=_whatif)
 
 
 def main(argv: list[str] | None = None) -> int:

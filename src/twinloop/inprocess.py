@@ -9,7 +9,7 @@ from pathlib import Path
 
 from twinloop.checkpoint import save_agents
 from twinloop.curves import LearningCurve
-from twinloop.engine import Engine, TaskRecord
+from twinloop.engine import Engine, Snapshot, TaskRecord
 from twinloop.manifest import TwinJobRecord
 from twinloop.methods import MethodSpec
 from twinloop.offline import FROZEN, OfflineAgents, online_checkpoint
@@ -98,6 +98,7 @@ class MethodResult:
     wall_s: float = 0.0
     twin: list[TwinJobRecord] = field(default_factory=list)  # each twin job that synced
     curves: dict[str, LearningCurve] = field(default_factory=dict)  # "physical", and each synced twin job's
+    snapshot: Snapshot | None = None  # Phi where the run was stopped early (`snapshot_at_s`)
 
 
 def run_method(
@@ -108,9 +109,12 @@ def run_method(
     checkpoint_dir: Path | None = None,
     progress=None,
     warmup_agents: bool = False,
+    snapshot_at_s: float | None = None,
 ) -> MethodResult:
     """Run one method for one seed on the physical side (in this process) from t = 0 to the end; an Online run
-    leaves its agents in `checkpoint_dir` at the end, and with `warmup_agents` at the warm-up's end too."""
+    leaves its agents in `checkpoint_dir` at the end, and with `warmup_agents` at the warm-up's end too.
+    `snapshot_at_s`: stop at the first tick boundary at or after it instead and return Phi there (`snapshot`: the
+    run as it was, a twin job still training then not landed; twinloop.whatif asks its questions of it)."""
     wall = time.perf_counter()
     engine = Engine(sc, seed, policy=spec.policy, learning=spec.learning)
     events: list[dict] = []
@@ -138,9 +142,12 @@ def run_method(
         if protocol.detector is not None:
             engine.after_tick.append(lambda e, records: protocol.observe(e.t, records, e.server_rate,
                                                                          len(e.fleet), port))
+    snapshot = None
     try:
-        engine.run_until(sc.duration_s, progress)
-        if spec.is_online and checkpoint_dir is not None:
+        engine.run_until(sc.duration_s if snapshot_at_s is None else snapshot_at_s, progress)
+        if snapshot_at_s is not None:
+            snapshot = engine.snapshot()
+        elif spec.is_online and checkpoint_dir is not None:
             final = {**engine.removed_agents, **{v: engine.agents.export_state(v) for v in engine.agents.slot_of}}
             save_agents(online_checkpoint(checkpoint_dir, seed), final,
                         {"scenario": sc.name, "seed": seed, "time_s": engine.t})
@@ -149,4 +156,5 @@ def run_method(
         if twin is not None:
             twin.close()
     curves = {source: curve for source, curve in curves.items() if not curve.empty}
-    return MethodResult(spec.name, seed, engine.records, events, time.perf_counter() - wall, twin_jobs, curves)
+    return MethodResult(spec.name, seed, engine.records, events, time.perf_counter() - wall, twin_jobs, curves,
+                        snapshot)

@@ -82,12 +82,13 @@ def twin_knowledge(base: Scenario, snap: Snapshot) -> WorldParameters:
 
 
 def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str, float],
-               known: WorldParameters | None = None) -> Scenario:
-    """The twin's scenario: one phase of T_DT seconds holding the conditions it knows at Phi (`twin_knowledge`:
-    rates, lambda, w, multipliers; the fleet's size is Phi's), each times the scenario's `twin.bias` (all 1 unless a
-    sensitivity run says otherwise)."""
+               known: WorldParameters | None = None, vehicles: int | None = None) -> Scenario:
+    """The twin's scenario: one phase of T_DT seconds holding the conditions it knows at Phi (`twin_knowledge`, or
+    `known`: rates, lambda, w, multipliers) and Phi's fleet size (or `vehicles`: a what-if), each times the
+    scenario's `twin.bias` (all 1 unless a sensitivity run says otherwise)."""
     tw, bias = base.twin, base.twin.bias
     known = known or twin_knowledge(base, snap)
+    vehicles = len(snap.vehicles) if vehicles is None else vehicles
     speed = snap.speed_factor if tw.mirror_speed_factor and tw.knowledge == "oracle" else 1.0  # never estimated
     data = base.model_dump()
     data["name"] = f"{base.name}:twin"
@@ -96,7 +97,7 @@ def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str,
         for (x, y), r in zip(snap.server_xy, known.server_rate_hz, strict=True)
     ]
     data["phases"] = [{
-        "name": "twin", "start_s": 0.0, "end_s": t_dt_s, "vehicles": max(1, round(len(snap.vehicles) * bias.fleet)),
+        "name": "twin", "start_s": 0.0, "end_s": t_dt_s, "vehicles": max(1, round(vehicles * bias.fleet)),
         "arrival_mean_s": known.arrival_mean_s / bias.arrival_rate, "weights": known.weights,
         "speed_factor": speed * factors["speed"],
         "demand_multiplier": known.demand_multiplier * factors["demand"] * bias.cycles,
@@ -111,23 +112,25 @@ def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str,
 
 
 def train_in_twin(
-    base: Scenario, snap: Snapshot, seed: int, multi: bool, t_dt_s: float, progress=None, policy: str = DEFAULT_POLICY
+    base: Scenario, snap: Snapshot, seed: int, multi: bool, t_dt_s: float, progress=None, policy: str = DEFAULT_POLICY,
+    known: WorldParameters | None = None, vehicles: int | None = None,
 ) -> TwinResult:
     """Run T_DT simulated seconds per what-if scenario from Phi with the physical agents' policy; return every
-    agent's trained state."""
+    agent's trained state. `known`, `vehicles`: another world than the one the twin knows (twinloop.whatif)."""
     tw = base.twin
     plan = tw.multi_scenarios if multi else [TwinScenario(name="baseline")]
     agents = dict(snap.agents)
-    known = twin_knowledge(base, snap)
     result = TwinResult(agents={})
     if tw.knowledge == "estimated":
+        estimated = twin_knowledge(base, snap)
         truth = {"arrival_mean_s": snap.arrival_mean_s, "demand_multiplier": snap.demand_multiplier,
                  "data_multiplier": snap.data_multiplier, "server_rate_hz": snap.server_rate_hz}
-        result.estimates = {**known.errors(truth), "priors": known.priors}
+        result.estimates = {**estimated.errors(truth), "priors": estimated.priors}
+    known = known or twin_knowledge(base, snap)
     for i, ts in enumerate(plan):
         rng = np.random.default_rng(stream_seed(seed, STREAM_TWIN, i))
         factors = scenario_factors(ts, rng)
-        world = twin_world(base, snap, t_dt_s, factors, known)
+        world = twin_world(base, snap, t_dt_s, factors, known, vehicles)
         # the twin's RSUs start at its world's rates (Phi's, times any bias), with Phi's backlogs
         start = Snapshot(**{**snap.__dict__, "agents": agents,
                             "server_rate_hz": np.array([s.rate_hz for s in world.servers])})

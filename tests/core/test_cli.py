@@ -126,3 +126,32 @@ def test_every_experiment_of_make_reproduce_names_valid_methods_and_overrides(tm
     assert {key for *_, overrides in asked for key in overrides} == {
         "vehicles.newcomer_init", "twin.sync_carries", "twin.physical_while_training", "twin.speedup",
         "phases.0.arrival_mean_s", "twin.trigger_offsets_s"}
+
+
+def test_whatif_asks_a_finished_runs_replay_and_refuses_what_the_run_cannot_mean(tmp_path: Path, capsys) -> None:
+    run = tmp_path / "run"
+    fast = ["--set", "mobility.backend=grid-walk", "--set", "agent.hidden=32", "--set", "agent.head_hidden=16"]
+    assert cli.main(["experiment", "--methods", "online", "--seeds", "1", "--time-scale", "0.05", *fast,
+                     "--out", str(run), "--no-progress"]) == 0
+    ask = ["whatif", str(run), "--method", "online", "--seed", "1", "--at", "100", "--horizon", "20"]
+    answer = tmp_path / "answer.json"
+    assert cli.main([*ask, "--rsus-out", "3,7", "--rsu-rate", "5=2e9", "--out", str(answer)]) == 0
+    assert "what if, at t = 100 s of online seed 1, over 20 s" in capsys.readouterr().out
+    record = json.loads(answer.read_text())
+    assert record["at_s"] == 100.0 and record["current"]["tasks"] > 0 and record["retrained"] is None
+    assert (record["change"]["rsus_out"], record["change"]["rsu_rate_hz"]) == ([3, 7], {"5": 2e9})
+    assert len(record["current"]["rsu_load_cycles"][0]) == 16
+    again = tmp_path / "again.json"
+    assert cli.main([*ask, "--rsus-out", "3,7", "--rsu-rate", "5=2e9", "--out", str(again)]) == 0
+    assert json.loads(again.read_text())["current"] == record["current"]  # a seeded replay: the same answer
+    for wrong, why in ((["--method", "dt-k1"], "has no method 'dt-k1' (it has online)"),
+                       (["--seed", "2"], "has no seed 2"), (["--at", "9999"], "the run lasts 175 simulated seconds"),
+                       (["--rsus-out", "16"], "RSU(s) [16] do not exist"), (["--horizon", "99999"], "horizon_s")):
+        argv = list(ask)
+        flag = wrong[0]
+        if flag in argv:
+            argv[argv.index(flag) + 1] = wrong[1]
+        else:
+            argv += wrong
+        assert cli.main(argv) == 2
+        assert why in capsys.readouterr().err

@@ -1,0 +1,170 @@
+"""What-if queries: the twin's answer to "what if this changed now?" from a snapshot Phi, without touching the
+physical side.
+
+A change (`WhatIf`) names RSUs out of service (failing as the scenario's outages do) or at another rate, vehicles more or fewer, heavier or lighter
+tasks, and a horizon. The twin's world is what it knows at Phi (`twinloop.twin.twin_knowledge`: the true
+parameters or its estimates, times any `twin.bias`) with the change applied (`changed`); `what_if` plays it for
+the horizon with Phi's agents as they are (their own temperatures, no learning) and, if asked, with agents first
+retrained in that changed world for T_DT (`train_in_twin`, one scenario). The answer is the predicted mean, P90
+and P99 latency over the horizon and each RSU's backlog over time. Bounded: the horizon, the change's size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from twinloop.engine import STREAM_TWIN, Engine, Snapshot, stream_seed
+from twinloop.errors import InputError
+from twinloop.estimate import WorldParameters
+from twinloop.latency import latency_stats
+from twinloop.methods import parse_method
+from twinloop.policies import DEFAULT_POLICY
+from twinloop.scenario import Scenario, parse_scenario
+from twinloop.twin import train_in_twin, twin_knowledge, twin_world
+
+MAX_HORIZON_S = 3600.0  # simulated seconds a what-if may look ahead
+MAX_VEHICLE_CHANGE = 1000
+OUT_OF_SERVICE = 0.05  # an RSU out of service works at this fraction of its rate (or the scenario's outage factor)
+LOAD_SAMPLE_S = 10.0  # each RSU's backlog is sampled this often over the horizon
+WHATIF_STREAM = 7  # the what-if's world seed: stream_seed(run seed, STREAM_TWIN, WHATIF_STREAM)
+
+
+class WhatIfError(InputError):
+    """A what-if that cannot be asked of this scenario (an RSU it does not have, a fleet below one vehicle)."""
+
+
+class WhatIf(BaseModel):
+    """A change to the world as the twin knows it, and how far to look ahead."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    rsus_out: list[int] = Field([], max_length=64, description="RSUs out of service (their indices)")
+    rsu_rate_hz: dict[int, float] = Field({}, max_length=64, description="RSU index -> its new service rate")
+    vehicles: int = Field(0, ge=-MAX_VEHICLE_CHANGE, le=MAX_VEHICLE_CHANGE, description="vehicles more (or fewer)")
+    cycles: float = Field(1.0, gt=0, le=10, description="each task's CPU cycles, times this")
+    data: float = Field(1.0, gt=0, le=10, description="each task's input size, times this")
+    horizon_s: float = Field(gt=0, le=MAX_HORIZON_S, description="simulated seconds to look ahead")
+    retrain: bool = Field(False, description="also answer for agents retrained in the changed world for T_DT")
+
+    def check(self, sc: Scenario, vehicles_now: int) -> None:
+        """Refuse what this scenario cannot mean, before anything runs."""
+        named = [*self.rsus_out, *self.rsu_rate_hz]
+        if bad := sorted({j for j in named if not 0 <= j < sc.n_servers}):
+            raise WhatIfError(f"RSU(s) {bad} do not exist: the scenario has RSUs 0-{sc.n_servers - 1}")
+        if both := sorted(set(self.rsus_out) & set(self.rsu_rate_hz)):
+            raise WhatIfError(f"RSU(s) {both} are both out of service and given a rate")
+        if bad := sorted(j for j, r in self.rsu_rate_hz.items() if not 0 < r <= 1e12):
+            raise WhatIfError(f"RSU(s) {bad}: a rate must be in (0, 1e12] Hz")
+        if vehicles_now + self.vehicles < 1:
+            raise WhatIfError(f"{self.vehicles:+d} vehicles leaves none of the {vehicles_now} present")
+
+
+@dataclass
+class Outcome:
+    """One play of the horizon: the tasks' latency, each RSU's backlog every LOAD_SAMPLE_S."""
+
+    tasks: int
+    mean: float
+    p90: float
+    p99: float
+    load_t_s: list[float] = field(default_factory=list)
+    rsu_load_cycles: list[list[float]] = field(default_factory=list)  # [sample][rsu]
+
+
+@dataclass
+class WhatIfAnswer:
+    change: WhatIf
+    at_s: float  # Phi's time
+    current: Outcome  # Phi's agents as they are
+    retrained: Outcome | None  # agents retrained in the changed world first (`retrain`)
+    wall_s: float
+
+    def record(self) -> dict:
+        """The answer as plain values (JSON)."""
+        return {"change": self.change.model_dump(), "at_s": self.at_s, "current": dataclasses.asdict(self.current),
+                "retrained": dataclasses.asdict(self.retrained) if self.retrained else None, "wall_s": self.wall_s}
+
+
+def changed(sc: Scenario, known: WorldParameters, change: WhatIf, vehicles_now: int) -> tuple[WorldParameters, int]:
+    """The world the twin knows with the change applied, and the fleet size it holds. An RSU out of service fails
+    as the scenario's outages do (`outages.rate_factor`; without outages OUT_OF_SERVICE, the shipped `outages`
+    scenario's): it still accepts the offloads its agents send it (they do not know) and serves them slowly."""
+    rates = list(known.server_rate_hz)
+    factor = sc.outages.rate_factor if sc.outages is not None else OUT_OF_SERVICE
+    for j in change.rsus_out:
+        rates[j] = rates[j] * factor
+    for j, rate in change.rsu_rate_hz.items():
+        rates[j] = rate
+    return dataclasses.replace(known, server_rate_hz=rates, demand_multiplier=known.demand_multiplier * change.cycles,
+                               data_multiplier=known.data_multiplier * change.data), vehicles_now + change.vehicles
+
+
+def what_if(sc: Scenario, snap: Snapshot, change: WhatIf, seed: int, policy: str = DEFAULT_POLICY) -> WhatIfAnswer:
+    """The twin's answer to `change` at Phi (module docstring); Phi is left as it is."""
+    wall = time.perf_counter()
+    change.check(sc, len(snap.vehicles))
+    known, vehicles = changed(sc, twin_knowledge(sc, snap), change, len(snap.vehicles))
+    world = twin_world(sc, snap, change.horizon_s, {"speed": 1.0, "demand": 1.0, "data": 1.0}, known, vehicles)
+    world_seed = stream_seed(seed, STREAM_TWIN, WHATIF_STREAM)
+    current = _play(world, snap, snap.agents, world_seed, policy)
+    retrained = None
+    if change.retrain:
+        trained = train_in_twin(sc, snap, seed, multi=False, t_dt_s=sc.twin.t_dt_s, policy=policy,
+                                known=known, vehicles=vehicles)
+        retrained = _play(world, snap, {**snap.agents, **trained.agents}, world_seed, policy)
+    return WhatIfAnswer(change, snap.time_s, current, retrained, time.perf_counter() - wall)
+
+
+def _play(world: Scenario, snap: Snapshot, agents: dict, seed: int, policy: str) -> Outcome:
+    """The horizon in `world` from Phi with these agents acting as they are (no learning)."""
+    start = Snapshot(**{**snap.__dict__, "agents": agents,
+                        "server_rate_hz": np.array([s.rate_hz for s in world.servers])})
+    engine = Engine(world, seed, policy, learning=False, initial=start)
+    samples: list[tuple[float, list[float]]] = []
+    every = max(1, round(LOAD_SAMPLE_S / world.step_s))
+    engine.after_tick.append(lambda e, _: samples.append((e.t, e.world.server_load.tolist()))
+                             if e.tick % every == 0 else None)
+    try:
+        engine.run_until(world.duration_s)
+    finally:
+        engine.close()
+    lat = np.array([r.latency_s for r in engine.records])
+    lat = lat[np.isfinite(lat)]
+    return Outcome(len(lat), **latency_stats(lat), load_t_s=[t for t, _ in samples],
+                   rsu_load_cycles=[load for _, load in samples])
+
+
+def ask_run(run_dir: Path, method: str, seed: int, at_s: float, change: dict) -> WhatIfAnswer:
+    """`change` asked at `at_s` of a finished in-process experiment's run (`run_dir`'s run.json: its scenario as it
+    ran, the method's policy): the run is replayed to there, seeded as it was, and the twin answers from its Phi.
+    What the run cannot mean is refused before anything runs."""
+    from twinloop.inprocess import run_method  # torch: only once a question is asked
+
+    meta_file = Path(run_dir) / "run.json"
+    if not meta_file.is_file():
+        raise WhatIfError(f"{run_dir} has no run.json: not a finished experiment")
+    meta = json.loads(meta_file.read_text())
+    if meta.get("engine") != "inprocess":
+        raise WhatIfError(f"{run_dir} ran on engine {meta.get('engine')!r}: replays are in-process runs only")
+    methods = {m["name"]: m for m in meta["methods"]}
+    if method not in methods:
+        raise WhatIfError(f"{run_dir} has no method {method!r} (it has {', '.join(methods)})")
+    if seed not in meta["seeds"]:
+        raise WhatIfError(f"{run_dir} has no seed {seed} (it has {meta['seeds']})")
+    sc = parse_scenario(meta["resolved_scenario"])
+    if not 0 <= at_s < sc.duration_s:
+        raise WhatIfError(f"--at {at_s:g}: the run lasts {sc.duration_s:g} simulated seconds")
+    try:
+        question = WhatIf(**change)
+    except ValidationError as exc:
+        raise WhatIfError("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())) from None
+    spec = parse_method(method, methods[method].get("policy", DEFAULT_POLICY))
+    replayed = run_method(sc, spec, seed, meta["time_scale"], Path(run_dir) / "checkpoints", snapshot_at_s=at_s)
+    return what_if(sc, replayed.snapshot, question, seed, spec.policy)
