@@ -327,6 +327,25 @@ class OutageConfig(_Strict):
         return self
 
 
+FAILURE_RATE_FACTOR = 0.05  # an RSU that fails works at this fraction of its rate (the shipped outages scenario's)
+
+
+class Failure(_Strict):
+    """One RSU failing at a known time (not in the paper; a what-if made real, twinloop.whatif): in [start_s, end_s)
+    it works at `rate_factor` of its phase's rate, as in an outage."""
+
+    server: int = Field(ge=0)
+    start_s: float = Field(ge=0)
+    end_s: float
+    rate_factor: float = Field(FAILURE_RATE_FACTOR, gt=0, le=1)
+
+    @model_validator(mode="after")
+    def _order(self) -> Failure:
+        if self.end_s <= self.start_s:
+            raise ValueError("a failure must end after it starts")
+        return self
+
+
 class RandomPolicyConfig(_Strict):
     local_probability: float = Field(1.0 / 17.0, ge=0, le=1)
 
@@ -345,6 +364,7 @@ class Scenario(_Strict):
     twin: TwinConfig
     detector: DetectorConfig = DetectorConfig()
     outages: OutageConfig | None = None
+    failures: list[Failure] = Field(default_factory=list, max_length=1024)
     random_policy: RandomPolicyConfig = RandomPolicyConfig()
     policies: dict[str, dict[str, bool | int | float | str]] = Field(
         default_factory=dict, description="a plug-in policy's hyper-parameters by its registered name; the policy "
@@ -374,6 +394,8 @@ class Scenario(_Strict):
             prev_end = ph.end_s
         if self.agent.temperature_min > self.agent.temperature_start:
             raise ValueError("agent.temperature_min must be <= temperature_start")
+        if bad := sorted({f.server for f in self.failures if f.server >= len(self.servers)}):
+            raise ValueError(f"failures name server(s) {bad}, only 0..{len(self.servers) - 1} exist")
         return self
 
     # ---- derived quantities -------------------------------------------------------------
@@ -436,6 +458,9 @@ class Scenario(_Strict):
         tw["estimate_window_s"] *= factor
         tw["predict_window_s"] *= factor
         data["mobility"]["count_control_after_s"] *= factor
+        for failure in data["failures"]:
+            failure["start_s"] *= factor
+            failure["end_s"] *= factor
         if data["outages"] is not None:
             for key in ("duration_s", "earliest_s", "latest_s"):
                 data["outages"][key] *= factor

@@ -106,7 +106,8 @@ def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str,
     }]  # fmt: skip
     data["twin"]["knowledge"] = "oracle"  # the twin's own world records nothing for a twin of its own
     data["tasks"]["first_task_mean_s"] = None  # Phi holds no pending arrival times: draw from lambda
-    data["outages"] = None  # the twin cannot know outages to come; one under way at Phi is in Phi's server rates
+    data["outages"], data["failures"] = None, []  # the twin cannot know outages to come; one under way at Phi is in
+    # Phi's server rates
     data["mobility"]["count_control_after_s"] = 0.0
     return Scenario.model_validate(data)
 

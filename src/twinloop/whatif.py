@@ -26,12 +26,11 @@ from twinloop.estimate import WorldParameters
 from twinloop.latency import latency_stats
 from twinloop.methods import parse_method
 from twinloop.policies import DEFAULT_POLICY
-from twinloop.scenario import Scenario, parse_scenario
+from twinloop.scenario import FAILURE_RATE_FACTOR, Failure, Scenario, parse_scenario
 from twinloop.twin import train_in_twin, twin_knowledge, twin_world
 
 MAX_HORIZON_S = 3600.0  # simulated seconds a what-if may look ahead
 MAX_VEHICLE_CHANGE = 1000
-OUT_OF_SERVICE = 0.05  # an RSU out of service works at this fraction of its rate (or the scenario's outage factor)
 LOAD_SAMPLE_S = 10.0  # each RSU's backlog is sampled this often over the horizon
 WHATIF_STREAM = 7  # the what-if's world seed: stream_seed(run seed, STREAM_TWIN, WHATIF_STREAM)
 
@@ -94,10 +93,10 @@ class WhatIfAnswer:
 
 def changed(sc: Scenario, known: WorldParameters, change: WhatIf, vehicles_now: int) -> tuple[WorldParameters, int]:
     """The world the twin knows with the change applied, and the fleet size it holds. An RSU out of service fails
-    as the scenario's outages do (`outages.rate_factor`; without outages OUT_OF_SERVICE, the shipped `outages`
-    scenario's): it still accepts the offloads its agents send it (they do not know) and serves them slowly."""
+    as the scenario's outages do (`outages.rate_factor`; without outages FAILURE_RATE_FACTOR, a `failures` entry's
+    default): it still accepts the offloads its agents send it (they do not know) and serves them slowly."""
     rates = list(known.server_rate_hz)
-    factor = sc.outages.rate_factor if sc.outages is not None else OUT_OF_SERVICE
+    factor = sc.outages.rate_factor if sc.outages is not None else FAILURE_RATE_FACTOR
     for j in change.rsus_out:
         rates[j] = rates[j] * factor
     for j, rate in change.rsu_rate_hz.items():
@@ -168,3 +167,40 @@ def ask_run(run_dir: Path, method: str, seed: int, at_s: float, change: dict) ->
     spec = parse_method(method, methods[method].get("policy", DEFAULT_POLICY))
     replayed = run_method(sc, spec, seed, meta["time_scale"], Path(run_dir) / "checkpoints", snapshot_at_s=at_s)
     return what_if(sc, replayed.snapshot, question, seed, spec.policy)
+
+
+@dataclass
+class RealityCheck:
+    """A what-if made real: the twin's prediction for RSUs failing at Phi, and what a second run of the same seed,
+    in which exactly those RSUs fail then for the horizon, measured over it."""
+
+    seed: int
+    at_s: float
+    predicted: Outcome
+    realised: Outcome
+    whatif_wall_s: float
+
+    @property
+    def relative_error(self) -> float:
+        """(predicted - realised) / realised, of the mean latency."""
+        return self.predicted.mean / self.realised.mean - 1.0
+
+
+def reality_check(sc: Scenario, method: str, seed: int, at_s: float, rsus_out: list[int], horizon_s: float,
+                  time_scale: float = 1.0, policy: str = DEFAULT_POLICY) -> RealityCheck:
+    """Ask "what if `rsus_out` fail now" at `at_s` of a run of `method`, then run the same seed again with those
+    RSUs failing from Phi's time for `horizon_s` (scenario `failures`, at the rate factor the what-if assumes) and
+    measure its tasks of that window."""
+    from twinloop.inprocess import run_method  # torch: only once a question is asked
+
+    spec = parse_method(method, policy)
+    replayed = run_method(sc, spec, seed, time_scale, snapshot_at_s=at_s)
+    answer = what_if(sc, replayed.snapshot, WhatIf(rsus_out=rsus_out, horizon_s=horizon_s), seed, spec.policy)
+    start, end = answer.at_s, answer.at_s + horizon_s
+    factor = sc.outages.rate_factor if sc.outages is not None else FAILURE_RATE_FACTOR
+    failing = sc.model_copy(update={"failures": [*sc.failures, *(
+        Failure(server=j, start_s=start, end_s=end, rate_factor=factor) for j in rsus_out)]})
+    real = run_method(Scenario.model_validate(failing.model_dump()), spec, seed, time_scale, snapshot_at_s=end)
+    lat = np.array([r.latency_s for r in real.records if start - 1e-9 <= r.sim_time < end])
+    lat = lat[np.isfinite(lat)]
+    return RealityCheck(seed, start, answer.current, Outcome(len(lat), **latency_stats(lat)), answer.wall_s)

@@ -169,19 +169,20 @@ class Outage:
     server: int
     start_s: float
     end_s: float
+    rate_factor: float  # the RSU's rate during it, as a fraction of its phase's
 
 
 def draw_outages(sc: Scenario, seed: int) -> list[Outage]:
-    """The run's unannounced RSU outages (scenario `outages`), drawn from its own stream: none without them."""
+    """The run's RSU outages in time order: the unannounced ones (scenario `outages`), drawn from the run's own
+    stream, and the scenario's `failures` at their known times."""
+    out = [Outage(f.server, f.start_s, f.end_s, f.rate_factor) for f in sc.failures]
     cfg = sc.outages
-    if cfg is None:
-        return []
-    rng = np.random.default_rng(stream_seed(seed, STREAM_OUTAGE))
-    out = []
-    for _ in range(cfg.count):
-        server = int(rng.integers(sc.n_servers))
-        start = float(rng.uniform(cfg.earliest_s, cfg.latest_s - cfg.duration_s))
-        out.append(Outage(server, start, start + cfg.duration_s))
+    if cfg is not None:
+        rng = np.random.default_rng(stream_seed(seed, STREAM_OUTAGE))
+        for _ in range(cfg.count):
+            server = int(rng.integers(sc.n_servers))
+            start = float(rng.uniform(cfg.earliest_s, cfg.latest_s - cfg.duration_s))
+            out.append(Outage(server, start, start + cfg.duration_s, cfg.rate_factor))
     return sorted(out, key=lambda o: o.start_s)
 
 
@@ -280,11 +281,11 @@ class World:
         self.mobility.set_speed_factor(ph.speed_factor)
 
     def _apply_outages(self) -> None:
-        """Each RSU in an outage at t works at the outage's fraction of its phase rate (scenario `outages`)."""
+        """Each RSU in an outage at t works at the outage's fraction of its phase rate (`outages`, `failures`)."""
         rate = self.phase_rate.copy()
         for out in self.outages:
             if out.start_s <= self.t < out.end_s:
-                rate[out.server] = self.phase_rate[out.server] * self.sc.outages.rate_factor
+                rate[out.server] = self.phase_rate[out.server] * out.rate_factor
         self.server_rate = rate
 
     # ---- the tick, first half: time, phase, fleet, drain ----------------------------------------

@@ -243,6 +243,14 @@ def test_overrides_set_dotted_keys_and_refuse_what_the_scenario_lacks(ref: Scena
         with_overrides(ref, {"twin.sync_carries": "everything"})  # the model's own validation names the key
 
 
+def test_a_failure_must_name_an_rsu_and_end_after_it_starts(ref: Scenario) -> None:
+    with pytest.raises(ScenarioError, match="failures name server\\(s\\) \\[16\\], only 0..15 exist"):
+        with_overrides(ref, {"failures": [{"server": 16, "start_s": 10.0, "end_s": 20.0}]})
+    with pytest.raises(ScenarioError, match="a failure must end after it starts"):
+        with_overrides(ref, {"failures": [{"server": 3, "start_s": 10.0, "end_s": 10.0}]})
+    assert with_overrides(ref, {"failures": [{"server": 3, "start_s": 1.0, "end_s": 2.0}]}).failures[0].rate_factor == 0.05
+
+
 def test_outages_must_fit_their_window(ref: Scenario) -> None:
     data = ref.model_dump()
     data["outages"] = {

@@ -9,7 +9,7 @@ from helpers import grid_scenario
 from pydantic import ValidationError
 
 from twinloop.engine import Engine
-from twinloop.whatif import MAX_HORIZON_S, WhatIf, WhatIfError, what_if
+from twinloop.whatif import MAX_HORIZON_S, WhatIf, WhatIfError, reality_check, what_if
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 
@@ -71,3 +71,20 @@ def test_the_horizon_and_the_changes_size_are_bounded() -> None:
                 dict(horizon_s=10.0, surprise=1)):
         with pytest.raises(ValidationError):
             WhatIf(**bad)
+
+
+def test_a_what_if_made_real_is_predicted_within_a_quarter_over_five_seeds() -> None:
+    """"What if RSUs 3 and 7 fail now?" asked at 20 s into phase 1, then made to happen in a second run of each
+    seed: the predicted mean latency over the 40 s after is, over five seeds, within 25 % of the realised one
+    (geometric mean of predicted / realised; one seed's twin world draws other routes and tasks, so a single
+    seed may be off by ~40 %), and the failure's effect, predicted and realised, is several-fold."""
+    sc = grid_scenario(0.1, small_agent=True)
+    at = sc.phases[1].start_s + 20.0
+    ratios = []
+    for seed in range(1, 6):
+        failing = reality_check(sc, "online", seed, at, [3, 7], 40.0, time_scale=0.1)
+        steady = reality_check(sc, "online", seed, at, [], 40.0, time_scale=0.1)
+        assert failing.at_s == steady.at_s == at and failing.realised.tasks > 100
+        assert failing.predicted.mean > 2 * steady.predicted.mean and failing.realised.mean > 2 * steady.realised.mean
+        ratios.append(failing.predicted.mean / failing.realised.mean)
+    assert 0.75 < float(np.exp(np.mean(np.log(ratios)))) < 1 / 0.75, ratios

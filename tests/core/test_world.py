@@ -10,7 +10,7 @@ from helpers import grid_scenario
 from twinloop.engine import Engine, stream_seed
 from twinloop.mobility import GridWalkMobility
 from twinloop.scenario import load_scenario, parse_scenario, with_overrides
-from twinloop.world import ResumeError, World, draw_outages
+from twinloop.world import Outage, ResumeError, World, draw_outages
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 
@@ -65,12 +65,15 @@ def test_server_rates_follow_phase() -> None:
 def test_outages_slow_one_rsu_for_their_duration_and_differ_by_seed() -> None:
     data = grid_scenario(0.02, small_agent=True).model_dump()  # phases 0-10-30-50-70 s
     data["outages"] = {"count": 2, "duration_s": 6.0, "rate_factor": 0.1, "earliest_s": 32.0, "latest_s": 68.0}
+    data["failures"] = [{"server": 5, "start_s": 12.0, "end_s": 15.0, "rate_factor": 0.1}]  # known: every seed's
     sc = parse_scenario(data)
     assert draw_outages(sc, 1) != draw_outages(sc, 2) and draw_outages(sc, 1) == draw_outages(sc, 1)
+    assert all(Outage(5, 12.0, 15.0, 0.1) in draw_outages(sc, seed) for seed in (1, 2))
     e = Engine(sc, 1)
     try:
         outages = e.world.outages
-        assert len(outages) == 2 and all(o.start_s >= 32.0 and o.end_s <= 68.0 for o in outages)
+        drawn = [o for o in outages if o.start_s != 12.0]
+        assert len(drawn) == 2 and all(o.start_s >= 32.0 and o.end_s <= 68.0 for o in drawn)
         base = np.array([s.rate_hz for s in sc.servers])
         slowed = 0
         while e.t < sc.duration_s - 1e-9:
@@ -86,8 +89,9 @@ def test_outages_slow_one_rsu_for_their_duration_and_differ_by_seed() -> None:
             assert e.phase == sc.phase_index(e.t)  # unannounced: the phases do not change for them
     finally:
         e.close()
-    assert slowed == 2 * 12  # two outages of 6 s, 12 ticks each
+    assert slowed == 2 * 12 + 6  # two outages of 6 s, 12 ticks each, and the failure's 3 s
     assert sc.scaled(0.5).outages.latest_s == 34.0  # a time scale shrinks them with everything else
+    assert (sc.scaled(0.5).failures[0].start_s, sc.scaled(0.5).failures[0].end_s) == (6.0, 7.5)
     assert draw_outages(grid_scenario(0.02), 1) == []
 
 
