@@ -17,6 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from twinloop import plugins
@@ -59,6 +60,33 @@ def bench_twin_whatif(repeats: int = 3, t_dt_s: float = 500.0, threads: tuple[in
                               "ms_per_task": round(1e3 * med / max(tasks, 1), 3)}
     torch.set_num_threads(1)
     return out
+
+
+def bench_whatif_reality(time_scale: float = 1.0, sizes: tuple[int, ...] = (65, 250), seeds: int = 5,
+                         at_s: float = 600.0, horizon_s: float = 200.0) -> dict:
+    """What-if answers against reality (twinloop.whatif.reality_check) on the reference scenario: "RSUs 3 and 7
+    fail now" asked 100 s into phase 1 of an Online run (65 vehicles), then made to happen in a second run of the
+    seed; per seed the predicted and realised mean latency over the horizon. Then the what-if's wall time from the
+    first seed's Phi for each fleet size in `sizes` (Phi's 65, and that many vehicles by a `vehicles` change)."""
+    from twinloop.inprocess import run_method
+    from twinloop.methods import parse_method
+    from twinloop.whatif import WhatIf, reality_check, what_if
+
+    sc = load_scenario("reference").scaled(time_scale)
+    at, horizon = at_s * time_scale, horizon_s * time_scale
+    checks = [reality_check(sc, "online", seed, at, [3, 7], horizon, time_scale) for seed in range(1, seeds + 1)]
+    ratios = [c.predicted.mean / c.realised.mean for c in checks]
+    snap = run_method(sc, parse_method("online"), 1, time_scale, snapshot_at_s=at).snapshot
+    walls = {}
+    for n in sizes:
+        answer = what_if(sc, snap, WhatIf(rsus_out=[3, 7], vehicles=n - len(snap.vehicles), horizon_s=horizon), 1)
+        walls[str(n)] = {"wall_s": round(answer.wall_s, 2), "tasks": answer.current.tasks}
+    return {"name": "whatif_reality", "time_scale": time_scale, "at_s": at, "horizon_s": horizon, "rsus_out": [3, 7],
+            "per_seed": [{"seed": c.seed, "predicted_mean_s": round(c.predicted.mean, 3),
+                          "realised_mean_s": round(c.realised.mean, 3), "relative_error": round(c.relative_error, 3),
+                          "tasks": c.realised.tasks} for c in checks],
+            "geometric_mean_ratio": round(float(np.exp(np.mean(np.log(ratios)))), 3),
+            "whatif_wall_by_vehicles": walls}
 
 
 def bench_grid_wall(time_scale: float = 1.0, jobs: int = 2) -> dict:
