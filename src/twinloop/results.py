@@ -792,8 +792,8 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
     if found := calibration_lines(scored_jobs(by_name, tasks_of), labels_of, calibration):
         lines += ["## Are the twin's predictions right? (calibration)", "",
                   "Each twin job predicts the latency the physical side will see in the window after its sync "
-                  "(`twin.predict_window_s`, twinloop.twin.predict: its last scenario's last window, the trained "
-                  "agents acting), scored against the physical side's tasks of that window; per kept folder, "
+                  "(`twin.predict_window_s`, twinloop.twin.predict: the twin's world played from Phi with the "
+                  "synced agents), scored against the physical side's tasks of that window; per kept folder, "
                   "method and the phase the sync landed in.", "", *found, "",
                   f"![twin calibration]({calibration.relative_to(out.parent)})", ""]
         written.append(calibration)

@@ -275,7 +275,7 @@ class TwinConfig(_Strict):
         "physical side emitted over the last estimate_window_s (twinloop.estimate)")
     estimate_window_s: float = Field(100.0, gt=0, le=3600, description="estimated: the observations' window")
     predict_window_s: float = Field(100.0, gt=0, le=3600, description="each job predicts the latency of this "
-                                    "long after its sync: its last scenario's last predict_window_s")
+                                    "long after its sync (twinloop.twin.predict: played from Phi, agents synced)")
 
     @model_validator(mode="after")
     def _check(self) -> TwinConfig:

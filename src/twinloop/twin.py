@@ -18,7 +18,8 @@ from twinloop.curves import LearningCurve
 from twinloop.engine import STREAM_TWIN, Engine, Snapshot, stream_seed
 from twinloop.estimate import WorldParameters, estimate_world
 from twinloop.latency import latency_stats
-from twinloop.policies import DEFAULT_POLICY, AgentState
+from twinloop.policies import DEFAULT_POLICY, AgentState, load_policy
+from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario, TwinScenario
 
 
@@ -58,14 +59,43 @@ def scenario_factors(ts: TwinScenario, rng: np.random.Generator) -> dict[str, fl
     return out
 
 
-def predict(records: list, t_dt_s: float, window_s: float) -> dict[str, float | int]:
-    """What the twin predicts the physical side will see in the `window_s` after the sync: the latency of its last
-    scenario's tasks in its last `window_s` (the trained agents acting, at the twin's temperature by then): their
-    count, mean, P90 and P99 (NaN without a task)."""
-    window_s = min(window_s, t_dt_s)
-    lat = np.array([r.latency_s for r in records if r.sim_time >= t_dt_s - window_s - 1e-9])
+PREDICTION_STREAM = 2**16  # the prediction's world: stream_seed(seed, STREAM_TWIN, this); scenarios take 0..63
+
+
+def play(world: Scenario, snap: Snapshot, seed: int, policy: str, synced: dict[str, AgentState] | None = None,
+         sample_every_s: float | None = None) -> tuple[list[TaskRecord], list[tuple[float, list[float]]]]:
+    """`world` from Phi for its whole length, Phi's agents acting as they are (no learning) after `synced` (each a
+    state the twin syncs, applied as a host applies it: `Policy.apply_sync`); its tasks and, every `sample_every_s`,
+    each RSU's backlog."""
+    start = Snapshot(**{**snap.__dict__, "server_rate_hz": np.array([s.rate_hz for s in world.servers])})
+    engine = Engine(world, seed, policy, learning=False, initial=start)
+    for vid, state in (synced or {}).items():
+        if vid in engine.agents:
+            engine.agents.apply_sync(vid, state)
+    samples: list[tuple[float, list[float]]] = []
+    if sample_every_s is not None:
+        every = max(1, round(sample_every_s / world.step_s))
+        engine.after_tick.append(lambda e, _: samples.append((e.t, e.world.server_load.tolist()))
+                                 if e.tick % every == 0 else None)
+    try:
+        engine.run_until(world.duration_s)
+    finally:
+        engine.close()
+    return engine.records, samples
+
+
+def predict(base: Scenario, snap: Snapshot, seed: int, policy: str, known: WorldParameters, vehicles: int | None,
+            trained: dict[str, AgentState]) -> dict[str, float | int]:
+    """What the job predicts the physical side will see for `twin.predict_window_s` after its sync: the twin's
+    world (as it knows it) played from Phi with the synced agents (each physical agent with what the sync carries,
+    its own temperature kept): the tasks' count, mean, P90 and P99 latency (NaN without a task)."""
+    window = base.twin.predict_window_s
+    world = twin_world(base, snap, window, {"speed": 1.0, "demand": 1.0, "data": 1.0}, known, vehicles)
+    carried = {vid: load_policy(policy).sync_content(state, base.twin.sync_carries) for vid, state in trained.items()}
+    records, _ = play(world, snap, stream_seed(seed, STREAM_TWIN, PREDICTION_STREAM), policy, carried)
+    lat = np.array([r.latency_s for r in records])
     lat = lat[np.isfinite(lat)]
-    return {"window_s": window_s, "tasks": len(lat), **latency_stats(lat)}
+    return {"window_s": window, "tasks": len(lat), **latency_stats(lat)}
 
 
 def twin_knowledge(base: Scenario, snap: Snapshot) -> WorldParameters:
@@ -114,10 +144,11 @@ def twin_world(base: Scenario, snap: Snapshot, t_dt_s: float, factors: dict[str,
 
 def train_in_twin(
     base: Scenario, snap: Snapshot, seed: int, multi: bool, t_dt_s: float, progress=None, policy: str = DEFAULT_POLICY,
-    known: WorldParameters | None = None, vehicles: int | None = None,
+    known: WorldParameters | None = None, vehicles: int | None = None, predicting: bool = True,
 ) -> TwinResult:
     """Run T_DT simulated seconds per what-if scenario from Phi with the physical agents' policy; return every
-    agent's trained state. `known`, `vehicles`: another world than the one the twin knows (twinloop.whatif)."""
+    agent's trained state and (`predicting`) the job's prediction (`predict`). `known`, `vehicles`: another world
+    than the one the twin knows (twinloop.whatif)."""
     tw = base.twin
     plan = tw.multi_scenarios if multi else [TwinScenario(name="baseline")]
     agents = dict(snap.agents)
@@ -145,13 +176,14 @@ def train_in_twin(
         agents = {**agents, **engine.removed_agents}
         agents.update({vid: engine.agents.export_state(vid) for vid in engine.agents.slot_of})
         result.curves[ts.name] = engine.host.curve
-        result.prediction = predict(engine.records, t_dt_s, tw.predict_window_s)  # the last scenario's stands
         lat = np.array([r.latency_s for r in engine.records])
         result.scenarios.append(TwinScenarioStats(
             ts.name, factors, t_dt_s, time.perf_counter() - wall, len(lat),
             float(lat.mean()) if len(lat) else None, engine.host.curve.total(),
         ))  # fmt: skip
     result.agents = {vid: agents[vid] for vid in snap.agents if vid in agents}
+    if predicting:
+        result.prediction = predict(base, snap, seed, policy, known, vehicles, result.agents)
     return result
 
 

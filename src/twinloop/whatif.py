@@ -5,7 +5,8 @@ A change (`WhatIf`) names RSUs out of service (failing as the scenario's outages
 tasks, and a horizon. The twin's world is what it knows at Phi (`twinloop.twin.twin_knowledge`: the true
 parameters or its estimates, times any `twin.bias`) with the change applied (`changed`); `what_if` plays it for
 the horizon with Phi's agents as they are (their own temperatures, no learning) and, if asked, with agents first
-retrained in that changed world for T_DT (`train_in_twin`, one scenario). The answer is the predicted mean, P90
+retrained in that changed world for T_DT (`train_in_twin`, one scenario) and synced as a sync would (each agent
+keeps its own temperature). The answer is the predicted mean, P90
 and P99 latency over the horizon and each RSU's backlog over time. Bounded: the horizon, the change's size.
 """
 
@@ -20,19 +21,19 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from twinloop.engine import STREAM_TWIN, Engine, Snapshot, stream_seed
+from twinloop.engine import STREAM_TWIN, Snapshot, stream_seed
 from twinloop.errors import InputError
 from twinloop.estimate import WorldParameters
 from twinloop.latency import latency_stats
 from twinloop.methods import parse_method
-from twinloop.policies import DEFAULT_POLICY
+from twinloop.policies import DEFAULT_POLICY, AgentState, load_policy
 from twinloop.scenario import FAILURE_RATE_FACTOR, Failure, Scenario, parse_scenario
-from twinloop.twin import train_in_twin, twin_knowledge, twin_world
+from twinloop.twin import PREDICTION_STREAM, play, train_in_twin, twin_knowledge, twin_world
 
 MAX_HORIZON_S = 3600.0  # simulated seconds a what-if may look ahead
 MAX_VEHICLE_CHANGE = 1000
 LOAD_SAMPLE_S = 10.0  # each RSU's backlog is sampled this often over the horizon
-WHATIF_STREAM = 7  # the what-if's world seed: stream_seed(run seed, STREAM_TWIN, WHATIF_STREAM)
+WHATIF_STREAM = PREDICTION_STREAM + 1  # the what-if's world: stream_seed(run seed, STREAM_TWIN, this)
 
 
 class WhatIfError(InputError):
@@ -112,29 +113,22 @@ def what_if(sc: Scenario, snap: Snapshot, change: WhatIf, seed: int, policy: str
     known, vehicles = changed(sc, twin_knowledge(sc, snap), change, len(snap.vehicles))
     world = twin_world(sc, snap, change.horizon_s, {"speed": 1.0, "demand": 1.0, "data": 1.0}, known, vehicles)
     world_seed = stream_seed(seed, STREAM_TWIN, WHATIF_STREAM)
-    current = _play(world, snap, snap.agents, world_seed, policy)
+    current = _outcome(world, snap, world_seed, policy)
     retrained = None
-    if change.retrain:
+    if change.retrain:  # the retrained agents as a sync would leave them (each keeps its own temperature)
         trained = train_in_twin(sc, snap, seed, multi=False, t_dt_s=sc.twin.t_dt_s, policy=policy,
-                                known=known, vehicles=vehicles)
-        retrained = _play(world, snap, {**snap.agents, **trained.agents}, world_seed, policy)
+                                known=known, vehicles=vehicles, predicting=False)
+        carried = {vid: load_policy(policy).sync_content(state, sc.twin.sync_carries)
+                   for vid, state in trained.agents.items()}
+        retrained = _outcome(world, snap, world_seed, policy, carried)
     return WhatIfAnswer(change, snap.time_s, current, retrained, time.perf_counter() - wall)
 
 
-def _play(world: Scenario, snap: Snapshot, agents: dict, seed: int, policy: str) -> Outcome:
-    """The horizon in `world` from Phi with these agents acting as they are (no learning)."""
-    start = Snapshot(**{**snap.__dict__, "agents": agents,
-                        "server_rate_hz": np.array([s.rate_hz for s in world.servers])})
-    engine = Engine(world, seed, policy, learning=False, initial=start)
-    samples: list[tuple[float, list[float]]] = []
-    every = max(1, round(LOAD_SAMPLE_S / world.step_s))
-    engine.after_tick.append(lambda e, _: samples.append((e.t, e.world.server_load.tolist()))
-                             if e.tick % every == 0 else None)
-    try:
-        engine.run_until(world.duration_s)
-    finally:
-        engine.close()
-    lat = np.array([r.latency_s for r in engine.records])
+def _outcome(world: Scenario, snap: Snapshot, seed: int, policy: str,
+             synced: dict[str, AgentState] | None = None) -> Outcome:
+    """The horizon played (twinloop.twin.play) and summarised."""
+    records, samples = play(world, snap, seed, policy, synced, LOAD_SAMPLE_S)
+    lat = np.array([r.latency_s for r in records])
     lat = lat[np.isfinite(lat)]
     return Outcome(len(lat), **latency_stats(lat), load_t_s=[t for t, _ in samples],
                    rsu_load_cycles=[load for _, load in samples])

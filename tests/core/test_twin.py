@@ -9,9 +9,10 @@ from helpers import grid_scenario
 
 from twinloop.agent import AgentPool
 from twinloop.engine import Engine, Snapshot, VehicleSnapshot
-from twinloop.records import TaskRecord
+from twinloop.policies import D3QN
 from twinloop.scenario import Scenario, TwinScenario, load_scenario, parse_scenario, with_overrides
-from twinloop.twin import predict, scenario_factors, train_in_twin, twin_world
+from twinloop.twin import PREDICTION_STREAM, play, scenario_factors, train_in_twin, twin_world
+from twinloop.world import STREAM_TWIN, stream_seed
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 
@@ -100,15 +101,20 @@ def test_a_twin_that_underestimates_the_rsus_trains_in_a_slower_world() -> None:
     assert under.tasks == exact.tasks and under.mean_latency_s > exact.mean_latency_s  # the same tasks, served slower
 
 
-def test_a_jobs_prediction_is_the_latency_of_its_last_scenarios_last_window() -> None:
-    records = [TaskRecord(t, "veh0001", i, 0, 1e9, 1e6, 1, lat, 0)
-               for i, (t, lat) in enumerate([(1.0, 50.0), (8.0, 2.0), (9.0, 4.0), (9.5, float("nan"))])]
-    assert predict(records, t_dt_s=10.0, window_s=2.0) == {"window_s": 2.0, "tasks": 2, "mean": 3.0, "p90": 4.0,
-                                                           "p99": 4.0}
-    assert predict(records, t_dt_s=10.0, window_s=50.0)["window_s"] == 10.0  # never longer than the run
+def test_a_jobs_prediction_plays_the_window_after_its_sync_from_phi_with_the_synced_agents() -> None:
     sc, snap = _tiny_snapshot()
-    res = train_in_twin(sc, snap, seed=5, multi=True, t_dt_s=8.0)
-    assert res.prediction["tasks"] > 0 and res.prediction["window_s"] == min(sc.twin.predict_window_s, 8.0)
+    res = train_in_twin(sc, snap, seed=5, multi=False, t_dt_s=8.0)
+    p = res.prediction
+    assert p["window_s"] == sc.twin.predict_window_s == 5.0 and p["tasks"] > 0 and p["p99"] >= p["p90"]
+    assert train_in_twin(sc, snap, seed=5, multi=False, t_dt_s=8.0).prediction == p  # seeded
+    world = twin_world(sc, snap, 5.0, {"speed": 1.0, "demand": 1.0, "data": 1.0})
+    carried = {vid: D3QN.sync_content(state, sc.twin.sync_carries) for vid, state in res.agents.items()}
+    seed = stream_seed(5, STREAM_TWIN, PREDICTION_STREAM)
+    synced, _ = play(world, snap, seed, "d3qn", carried)
+    assert p["mean"] == pytest.approx(np.mean([r.latency_s for r in synced]))
+    unsynced, _ = play(world, snap, seed, "d3qn")
+    assert [r.action for r in unsynced] != [r.action for r in synced]  # the synced agents decide otherwise
+    assert not train_in_twin(sc, snap, seed=5, multi=False, t_dt_s=8.0, predicting=False).prediction
 
 
 def test_scenario_factors() -> None:
