@@ -63,12 +63,13 @@ PREDICTION_STREAM = 2**16  # the prediction's world: stream_seed(seed, STREAM_TW
 
 
 def play(world: Scenario, snap: Snapshot, seed: int, policy: str, synced: dict[str, AgentState] | None = None,
-         sample_every_s: float | None = None) -> tuple[list[TaskRecord], list[tuple[float, list[float]]]]:
-    """`world` from Phi for its whole length, Phi's agents acting as they are (no learning) after `synced` (each a
-    state the twin syncs, applied as a host applies it: `Policy.apply_sync`); its tasks and, every `sample_every_s`,
-    each RSU's backlog."""
+         sample_every_s: float | None = None, learning: bool = True) -> tuple[list[TaskRecord],
+                                                                             list[tuple[float, list[float]]]]:
+    """`world` from Phi for its whole length, Phi's agents going on as the physical side's do (at their own
+    temperatures, learning online where `learning`) after `synced` (each a state the twin syncs, applied as a host
+    applies it: `Policy.apply_sync`); its tasks and, every `sample_every_s`, each RSU's backlog."""
     start = Snapshot(**{**snap.__dict__, "server_rate_hz": np.array([s.rate_hz for s in world.servers])})
-    engine = Engine(world, seed, policy, learning=False, initial=start)
+    engine = Engine(world, seed, policy, learning=learning, initial=start)
     for vid, state in (synced or {}).items():
         if vid in engine.agents:
             engine.agents.apply_sync(vid, state)
@@ -88,7 +89,8 @@ def predict(base: Scenario, snap: Snapshot, seed: int, policy: str, known: World
             trained: dict[str, AgentState]) -> dict[str, float | int]:
     """What the job predicts the physical side will see for `twin.predict_window_s` after its sync: the twin's
     world (as it knows it) played from Phi with the synced agents (each physical agent with what the sync carries,
-    its own temperature kept): the tasks' count, mean, P90 and P99 latency (NaN without a task)."""
+    its own temperature kept), learning on as every DT method's physical agents do: the tasks' count, mean, P90 and
+    P99 latency (NaN without a task)."""
     window = base.twin.predict_window_s
     world = twin_world(base, snap, window, {"speed": 1.0, "demand": 1.0, "data": 1.0}, known, vehicles)
     carried = {vid: load_policy(policy).sync_content(state, base.twin.sync_carries) for vid, state in trained.items()}

@@ -4,7 +4,8 @@ physical side.
 A change (`WhatIf`) names RSUs out of service (failing as the scenario's outages do) or at another rate, vehicles more or fewer, heavier or lighter
 tasks, and a horizon. The twin's world is what it knows at Phi (`twinloop.twin.twin_knowledge`: the true
 parameters or its estimates, times any `twin.bias`) with the change applied (`changed`); `what_if` plays it for
-the horizon with Phi's agents as they are (their own temperatures, no learning) and, if asked, with agents first
+the horizon with Phi's agents going on as the physical side's do (their own temperatures, learning online where
+the run's agents learn) and, if asked, with agents first
 retrained in that changed world for T_DT (`train_in_twin`, one scenario) and synced as a sync would (each agent
 keeps its own temperature). The answer is the predicted mean, P90
 and P99 latency over the horizon and each RSU's backlog over time. Bounded: the horizon, the change's size.
@@ -106,28 +107,30 @@ def changed(sc: Scenario, known: WorldParameters, change: WhatIf, vehicles_now: 
                                data_multiplier=known.data_multiplier * change.data), vehicles_now + change.vehicles
 
 
-def what_if(sc: Scenario, snap: Snapshot, change: WhatIf, seed: int, policy: str = DEFAULT_POLICY) -> WhatIfAnswer:
-    """The twin's answer to `change` at Phi (module docstring); Phi is left as it is."""
+def what_if(sc: Scenario, snap: Snapshot, change: WhatIf, seed: int, policy: str = DEFAULT_POLICY,
+            learning: bool = True) -> WhatIfAnswer:
+    """The twin's answer to `change` at Phi (module docstring), the agents learning on over the horizon where the
+    physical side's do (`learning`); Phi is left as it is."""
     wall = time.perf_counter()
     change.check(sc, len(snap.vehicles))
     known, vehicles = changed(sc, twin_knowledge(sc, snap), change, len(snap.vehicles))
     world = twin_world(sc, snap, change.horizon_s, {"speed": 1.0, "demand": 1.0, "data": 1.0}, known, vehicles)
     world_seed = stream_seed(seed, STREAM_TWIN, WHATIF_STREAM)
-    current = _outcome(world, snap, world_seed, policy)
+    current = _outcome(world, snap, world_seed, policy, learning=learning)
     retrained = None
     if change.retrain:  # the retrained agents as a sync would leave them (each keeps its own temperature)
         trained = train_in_twin(sc, snap, seed, multi=False, t_dt_s=sc.twin.t_dt_s, policy=policy,
                                 known=known, vehicles=vehicles, predicting=False)
         carried = {vid: load_policy(policy).sync_content(state, sc.twin.sync_carries)
                    for vid, state in trained.agents.items()}
-        retrained = _outcome(world, snap, world_seed, policy, carried)
+        retrained = _outcome(world, snap, world_seed, policy, carried, learning)
     return WhatIfAnswer(change, snap.time_s, current, retrained, time.perf_counter() - wall)
 
 
-def _outcome(world: Scenario, snap: Snapshot, seed: int, policy: str,
-             synced: dict[str, AgentState] | None = None) -> Outcome:
+def _outcome(world: Scenario, snap: Snapshot, seed: int, policy: str, synced: dict[str, AgentState] | None = None,
+             learning: bool = True) -> Outcome:
     """The horizon played (twinloop.twin.play) and summarised."""
-    records, samples = play(world, snap, seed, policy, synced, LOAD_SAMPLE_S)
+    records, samples = play(world, snap, seed, policy, synced, LOAD_SAMPLE_S, learning)
     lat = np.array([r.latency_s for r in records])
     lat = lat[np.isfinite(lat)]
     return Outcome(len(lat), **latency_stats(lat), load_t_s=[t for t, _ in samples],
@@ -160,7 +163,7 @@ def ask_run(run_dir: Path, method: str, seed: int, at_s: float, change: dict) ->
         raise WhatIfError("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())) from None
     spec = parse_method(method, methods[method].get("policy", DEFAULT_POLICY))
     replayed = run_method(sc, spec, seed, meta["time_scale"], Path(run_dir) / "checkpoints", snapshot_at_s=at_s)
-    return what_if(sc, replayed.snapshot, question, seed, spec.policy)
+    return what_if(sc, replayed.snapshot, question, seed, spec.policy, spec.learning)
 
 
 @dataclass
@@ -189,7 +192,8 @@ def reality_check(sc: Scenario, method: str, seed: int, at_s: float, rsus_out: l
 
     spec = parse_method(method, policy)
     replayed = run_method(sc, spec, seed, time_scale, snapshot_at_s=at_s)
-    answer = what_if(sc, replayed.snapshot, WhatIf(rsus_out=rsus_out, horizon_s=horizon_s), seed, spec.policy)
+    answer = what_if(sc, replayed.snapshot, WhatIf(rsus_out=rsus_out, horizon_s=horizon_s), seed, spec.policy,
+                     spec.learning)
     start, end = answer.at_s, answer.at_s + horizon_s
     factor = sc.outages.rate_factor if sc.outages is not None else FAILURE_RATE_FACTOR
     failing = sc.model_copy(update={"failures": [*sc.failures, *(
