@@ -89,7 +89,7 @@ EXPERIMENT = $(BIN)/twinloop experiment --no-progress --jobs $(JOBS)
 BASE = results/reference-inprocess
 reproduce: setup
 	$(EXPERIMENT) --scenario reference --methods all,offline-reference --seeds 10 --out runs/reproduce/reference
-	$(EXPERIMENT) --scenario paper --methods all,offline-reference --seeds 5 --out runs/reproduce/paper
+	$(EXPERIMENT) --scenario paper --methods all,offline-reference --seeds 10 --out runs/reproduce/paper
 	$(EXPERIMENT) --scenario outages --methods online,dt-k1,dt-k2,dt-detect --seeds 6 --out runs/reproduce/outages
 	$(EXPERIMENT) --scenario reference --methods dt-detect --seeds 10 --out runs/reproduce/reference-detect
 	$(EXPERIMENT) --scenario reference --methods online --set vehicles.newcomer_init=clone --seeds 10 \
@@ -115,15 +115,36 @@ reproduce: setup
 		--out runs/reproduce/reference-offline-variants
 	$(EXPERIMENT) --scenario reference --methods online --set phases.0.arrival_mean_s=9.0 --seeds 10 \
 		--out runs/reproduce/sensitivity-online-load11
+	$(EXPERIMENT) --scenario reference --methods offline-from-outages --seeds 10 \
+		--out runs/reproduce/reference-offline-from-outages
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --seeds 5 --out runs/reproduce/reference-dt-k1-scored
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.knowledge=estimated --seeds 10 \
+		--out runs/reproduce/twin-estimated
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.knowledge=estimated \
+		--set twin.estimate_window_s=25 --seeds 10 --out runs/reproduce/twin-estimated-window25
+	$(EXPERIMENT) --scenario outages --methods dt-k1 --set twin.knowledge=estimated --seeds 6 \
+		--out runs/reproduce/twin-estimated-outages
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.server_rate=0.5 --seeds 10 \
+		--out runs/reproduce/twin-bias-server_rate-0.5
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.server_rate=1.5 --seeds 10 \
+		--out runs/reproduce/twin-bias-server_rate-1.5
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.arrival_rate=0.5 --seeds 10 \
+		--out runs/reproduce/twin-bias-arrival_rate-0.5
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.arrival_rate=1.5 --seeds 10 \
+		--out runs/reproduce/twin-bias-arrival_rate-1.5
 	for grid in reference:reference-inprocess paper:paper-inprocess outages:outages-inprocess spider:spider-inprocess; do \
 		rm -rf results/$${grid#*:} && $(BIN)/twinloop keep runs/reproduce/$${grid%%:*} results/$${grid#*:} || exit 1; done
 	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup reference-services \
 		sensitivity-random-load11 sensitivity-random-load25 reference-baselines reference-dt-oracle reference-dt-k3 \
-		reference-offline-variants sensitivity-online-load11; do \
+		reference-offline-variants sensitivity-online-load11 reference-offline-from-outages reference-dt-k1-scored \
+		twin-estimated twin-estimated-window25 twin-bias-server_rate-0.5 twin-bias-server_rate-1.5 \
+		twin-bias-arrival_rate-0.5 twin-bias-arrival_rate-1.5; do \
 		rm -rf results/$$extra && $(BIN)/twinloop keep runs/reproduce/$$extra results/$$extra --against $(BASE) \
 		|| exit 1; done
 	rm -rf results/paper-baselines && $(BIN)/twinloop keep runs/reproduce/paper-baselines results/paper-baselines \
 		--against results/paper-inprocess
+	rm -rf results/twin-estimated-outages && $(BIN)/twinloop keep runs/reproduce/twin-estimated-outages \
+		results/twin-estimated-outages --against results/outages-inprocess
 	$(MAKE) report
 
 # docs/RESULTS.md and its figures from results/ alone (seconds).
