@@ -12,7 +12,8 @@ import services.orchestrator.dashboard
 from twinloop import bench, cli, experiment, plugins
 
 BENCHMARKS = {"twin_whatif", "grid_wall", "decision_rtt", "insider", "zenoh_floor", "snapshot_sync", "services_ratio",
-              "fleet_realtime", "twin_cycle", "compose", "first_touch", "soak", "dashboard", "pt_resume", "sites"}
+              "fleet_realtime", "twin_cycle", "compose", "first_touch", "soak", "dashboard", "pt_resume", "sites",
+              "whatif_reality"}
 
 
 def test_the_registry_finds_the_inprocess_and_services_engines() -> None:
