@@ -132,6 +132,9 @@ class TwinPanel(BaseModel):
     current: JobView | None = Field(description="the job the twin is busy with, if any")
     progress_sim_s: float | None = Field(description="simulated seconds the current job has trained")
     jobs: list[JobView]
+    realised_mean_s: dict[str, float] = Field(
+        default_factory=dict, description="job id -> the physical side's mean latency over the window its prediction "
+        "covers (from its sync), once that window has passed: the prediction's score")
 
 
 class DashboardState(BaseModel):
@@ -276,8 +279,26 @@ class LiveMonitor:
             fleet=None if fleet is None else FleetView(tick=fleet.tick, t=fleet.t, vehicles=fleet.vehicles, x=fleet.x,
                                                        y=fleet.y, last_action=actions),
             rsus=rsus, hosts=dict(tick.vehicles_per_host) if tick is not None else {}, counters=counters,
-            twin=TwinPanel(current=current, progress_sim_s=progress.get(busy_job) if busy_job else None, jobs=jobs),
+            twin=TwinPanel(current=current, progress_sim_s=progress.get(busy_job) if busy_job else None, jobs=jobs,
+                           realised_mean_s=realised_means(jobs, events, sim_time, latency, t)),
         )  # fmt: skip
+
+
+def realised_means(jobs: list[JobView], events: list[EventMark], sim_time: np.ndarray, latency: np.ndarray,
+                   t: float) -> dict[str, float]:
+    """Each synced job's prediction window [its sync, + window_s), once passed (t is the run's clock): the mean
+    latency of the tasks the physical side completed in it."""
+    landed = {e.job: e.time_s for e in events if e.kind == "sync"}
+    out = {}
+    for job in jobs:
+        prediction = job.twin.prediction if job.twin is not None else None
+        if prediction is None or job.job_id not in landed or t < landed[job.job_id] + prediction.window_s:
+            continue
+        start = landed[job.job_id]
+        sel = (sim_time >= start) & (sim_time < start + prediction.window_s) & np.isfinite(latency)
+        if sel.any():
+            out[job.job_id] = float(latency[sel].mean())
+    return out
 
 
 # ---- a finished run -----------------------------------------------------------------------------

@@ -239,8 +239,11 @@ function drawTwin(state) {
   }
   fillTable("jobs-table", state.twin.jobs.slice().reverse().map((j) => [
     j.job_id, j.source, [j.state + (j.error ? `: ${j.error}` : ""), j.state], fmt(j.trigger_t, 1), fmt(j.sync_t, 1),
-    j.synced_agents, j.twin ? fmt(j.twin.train_wall_s, 1) : "–", predicted(j), estimated(j)]));
-  seen.jobs = state.twin.jobs.map((j) => ({ id: j.job_id, state: j.state, predicted: predictedMean(j) }));
+    j.synced_agents, j.twin ? fmt(j.twin.train_wall_s, 1) : "–", predicted(j, state.twin.realised_mean_s[j.job_id]),
+    estimated(j)]));
+  seen.jobs = state.twin.jobs.map((j) => ({
+    id: j.job_id, state: j.state, predicted: predictedMean(j), realised: state.twin.realised_mean_s[j.job_id] ?? null,
+  }));
   $("trigger-form").classList.toggle("hidden", !state.live || state.done);
 }
 
@@ -249,9 +252,10 @@ function predictedMean(j) {
   return j.twin && j.twin.prediction && j.twin.prediction.tasks ? j.twin.prediction.mean : null;
 }
 
-function predicted(j) {
+function predicted(j, realised) {
   const p = j.twin && j.twin.prediction;
-  return p && p.tasks ? `${fmt(p.mean, 2)} / ${fmt(p.p99, 1)}` : "–";
+  if (!p || !p.tasks) return "–";
+  return `${fmt(p.mean, 2)} / ${fmt(p.p99, 1)}` + (realised !== undefined ? ` (realised mean ${fmt(realised, 2)})` : "");
 }
 
 function estimated(j) {

@@ -27,6 +27,7 @@ from services.orchestrator.dashboard import (
     LiveMonitor,
     RoadNetwork,
     finished_state,
+    realised_means,
     road_network,
 )
 from services.orchestrator.ledger import LedgerView
@@ -402,3 +403,18 @@ def test_view_serves_a_finished_runs_state_on_the_given_port(sc, tmp_path, monke
     state = DashboardState.model_validate(client.get("/api/v1/dashboard/state").json())
     assert not state.live and [s.method for s in state.latency] == ["online", "dt-k1"]
     assert client.get("/").status_code == 200
+
+
+def test_a_synced_jobs_prediction_is_scored_once_its_window_has_passed() -> None:
+    import numpy as np
+
+    from proto.messages import Prediction
+
+    twin = TwinJob(job_id="j1", state="synced", prediction=Prediction(window_s=10.0, tasks=5, mean=2.0, p90=3.0,
+                                                                       p99=4.0))
+    jobs = [JobView(job_id="j1", source="rest", reason="", state="synced", twin=twin),
+            JobView(job_id="j2", source="rest", reason="", state="training")]
+    events = [EventMark(method="dt-k1", kind="sync", time_s=5.0, job="j1")]
+    sim_time, latency = np.array([4.0, 5.0, 9.5, 14.5, 15.0]), np.array([9.0, 1.0, 3.0, float("nan"), 9.0])
+    assert realised_means(jobs, events, sim_time, latency, t=14.0) == {}  # the window [5, 15) has not passed
+    assert realised_means(jobs, events, sim_time, latency, t=15.0) == {"j1": 2.0}  # its finite tasks only

@@ -110,6 +110,9 @@ def test_the_dashboard_shows_a_live_run_and_triggers_the_twin_in_a_real_browser(
         synced = wait_for(lambda: next((j for j in _seen(browser)["jobs"] if j["id"] == job and j["state"] == "synced"),
                                        None), 120, "the job to sync on the page")
         assert synced["predicted"] > 0  # the twin's prediction of the window after its sync, in the jobs table
+        scored = wait_for(lambda: next((j for j in _seen(browser)["jobs"] if j["id"] == job and j["realised"]), None),
+                          60, "the prediction's window to pass and be scored on the page")
+        assert scored["realised"] > 0
         # realtime: the job is synced once the twin pushed its agents; its sync event follows once the PT has
         # checkpointed the landing (its time), one more bounded call
         wait_for(lambda: {e["kind"] for e in stack.rest("/api/v1/events")} >= {"trigger", "sync"}, 30,
