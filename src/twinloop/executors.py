@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from twinloop.errors import InputError
+from twinloop.lifetime import die_with_parent
 from twinloop.plugins import RunEngine, RunRequest
 
 if TYPE_CHECKING:
@@ -87,10 +88,11 @@ def run_one(engine: RunEngine, req: RunRequest, queue) -> MethodResult:
 
 
 def run_local(engine: RunEngine, runs: list[Run], queue, jobs: int) -> Outcome:
-    """A spawn process pool of `jobs` workers (one for an engine that is not parallel); an Offline run is
-    submitted once its Online run has finished, and fails without running if that run failed."""
+    """A spawn process pool of `jobs` workers (one for an engine that is not parallel; each dies with this process);
+    an Offline run is submitted once its Online run has finished, and fails without running if that run failed."""
     outcome, waiting = Outcome(), [r for r in runs if r.after is not None]
-    with ProcessPoolExecutor(max_workers=jobs if engine.parallel else 1, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=jobs if engine.parallel else 1, mp_context=mp.get_context("spawn"),
+                             initializer=die_with_parent) as pool:
         running: dict[Future, Run] = {pool.submit(run_one, engine, r.request, queue): r for r in runs
                                       if r.after is None}
         while running:

@@ -18,6 +18,7 @@ from twinloop.curves import LearningCurve
 from twinloop.engine import STREAM_TWIN, Engine, Snapshot, stream_seed
 from twinloop.estimate import WorldParameters, estimate_world
 from twinloop.latency import latency_stats
+from twinloop.lifetime import die_with_parent
 from twinloop.policies import DEFAULT_POLICY, AgentState, load_policy
 from twinloop.records import TaskRecord
 from twinloop.scenario import Scenario, TwinScenario
@@ -192,6 +193,8 @@ def train_in_twin(
 # ---- a twin in its own process (libsumo: one simulation per process) -------------------------------
 def _worker_main(conn) -> None:
     import torch
+
+    die_with_parent()  # a twin whose run is gone stops, mid-training too
 
     torch.set_num_threads(1)
     while True:
