@@ -120,10 +120,6 @@ reproduce: setup
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --seeds 5 --out runs/reproduce/reference-dt-k1-scored
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.knowledge=estimated --seeds 10 \
 		--out runs/reproduce/twin-estimated
-	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.knowledge=estimated \
-		--set twin.estimate_window_s=25 --seeds 10 --out runs/reproduce/twin-estimated-window25
-	$(EXPERIMENT) --scenario outages --methods dt-k1 --set twin.knowledge=estimated --seeds 6 \
-		--out runs/reproduce/twin-estimated-outages
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.server_rate=0.5 --seeds 10 \
 		--out runs/reproduce/twin-bias-server_rate-0.5
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.server_rate=1.5 --seeds 10 \
@@ -137,14 +133,12 @@ reproduce: setup
 	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup reference-services \
 		sensitivity-random-load11 sensitivity-random-load25 reference-baselines reference-dt-oracle reference-dt-k3 \
 		reference-offline-variants sensitivity-online-load11 reference-offline-from-outages reference-dt-k1-scored \
-		twin-estimated twin-estimated-window25 twin-bias-server_rate-0.5 twin-bias-server_rate-1.5 \
+		twin-estimated twin-bias-server_rate-0.5 twin-bias-server_rate-1.5 \
 		twin-bias-arrival_rate-0.5 twin-bias-arrival_rate-1.5; do \
 		rm -rf results/$$extra && $(BIN)/twinloop keep runs/reproduce/$$extra results/$$extra --against $(BASE) \
 		|| exit 1; done
 	rm -rf results/paper-baselines && $(BIN)/twinloop keep runs/reproduce/paper-baselines results/paper-baselines \
 		--against results/paper-inprocess
-	rm -rf results/twin-estimated-outages && $(BIN)/twinloop keep runs/reproduce/twin-estimated-outages \
-		results/twin-estimated-outages --against results/outages-inprocess
 	$(MAKE) report
 
 # docs/RESULTS.md and its figures from results/ alone (seconds).

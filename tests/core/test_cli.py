@@ -114,7 +114,7 @@ def test_every_experiment_of_make_reproduce_names_valid_methods_and_overrides(tm
     monkeypatch.chdir(tmp_path)
     for argv in commands:
         assert cli.main(argv) == 0, argv
-    assert len(asked) == 27 and len({out for *_, out, _ in asked}) == 27
+    assert len(asked) == 25 and len({out for *_, out, _ in asked}) == 25
     table_i = [m.name for m in parse_methods("all")]
     assert ("reference", table_i, 1, "reference-services", {}) in asked and engines.count("services") == 1
     assert ("reference", [*table_i, "offline-reference"], 10, "reference", {}) in asked
@@ -126,8 +126,8 @@ def test_every_experiment_of_make_reproduce_names_valid_methods_and_overrides(tm
     assert ("spider", ["random", "online", "dt-k1", "greedy-oracle"], 10, "spider", {}) in asked
     assert {key for *_, overrides in asked for key in overrides} == {
         "vehicles.newcomer_init", "twin.sync_carries", "twin.physical_while_training", "twin.speedup",
-        "phases.0.arrival_mean_s", "twin.trigger_offsets_s", "twin.knowledge", "twin.estimate_window_s",
-        "twin.bias.server_rate", "twin.bias.arrival_rate"}
+        "phases.0.arrival_mean_s", "twin.trigger_offsets_s", "twin.knowledge", "twin.bias.server_rate",
+        "twin.bias.arrival_rate"}
 
 
 def test_whatif_asks_a_finished_runs_replay_and_refuses_what_the_run_cannot_mean(tmp_path: Path, capsys) -> None:
