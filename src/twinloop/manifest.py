@@ -35,7 +35,8 @@ RANDOM_STREAMS = {
     "derivation": "numpy SeedSequence([seed, stream, *key]) -> 63-bit seed (twinloop.world.stream_seed)",
     "streams": {"sumo": STREAM_SUMO, "vehicle (local rate + tasks), key = vehicle number": STREAM_VEHICLE,
                 "agent (init, Boltzmann, replay), key = vehicle number": STREAM_AGENT,
-                "twin, key = trigger / scenario": STREAM_TWIN, "newcomer mentor": STREAM_MENTOR,
+                "twin, key = trigger / scenario (a job's prediction: 2^16; a what-if: 2^16 + 1)": STREAM_TWIN,
+                "newcomer mentor": STREAM_MENTOR,
                 "unannounced RSU outages": STREAM_OUTAGE},
 }
 
