@@ -1,14 +1,15 @@
 """What-if queries: the twin's answer to "what if this changed now?" from a snapshot Phi, without touching the
 physical side.
 
-A change (`WhatIf`) names RSUs out of service (failing as the scenario's outages do) or at another rate, vehicles more or fewer, heavier or lighter
-tasks, and a horizon. The twin's world is what it knows at Phi (`twinloop.twin.twin_knowledge`: the true
-parameters or its estimates, times any `twin.bias`) with the change applied (`changed`); `what_if` plays it for
-the horizon with Phi's agents going on as the physical side's do (their own temperatures, learning online where
-the run's agents learn) and, if asked, with agents first
+A change (`WhatIf`) names RSUs out of service (failing as the scenario's outages do) or at another rate, vehicles
+more or fewer, heavier or lighter tasks, and a horizon. The twin's world is what it knows at Phi
+(`twinloop.twin.twin_knowledge`: the true parameters or its estimates, times any `twin.bias`) with the change
+applied (`changed`); `what_if` plays it for the horizon with Phi's agents going on as the physical side's do
+(their own temperatures, learning online where the run's agents learn) and, if asked, with agents first
 retrained in that changed world for T_DT (`train_in_twin`, one scenario) and synced as a sync would (each agent
-keeps its own temperature). The answer is the predicted mean, P90
-and P99 latency over the horizon and each RSU's backlog over time. Bounded: the horizon, the change's size.
+keeps its own temperature). The answer is the predicted mean, P90 and P99 latency over the horizon and each RSU's
+backlog over time. Bounded: the horizon, the change's size. `reality_check` makes a what-if of failing RSUs real
+in a second run of the same seed (scenario `failures`) and measures it.
 """
 
 from __future__ import annotations
