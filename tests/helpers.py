@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from services.launcher import StackConfig
     from twinloop.inprocess import MethodResult
     from twinloop.mobility import SumoMobility
+    from twinloop.world import Snapshot
 
 
 def http(port: int, path: str, body: dict | None = None, token: str | None = None) -> tuple[int, dict]:
@@ -84,6 +85,18 @@ def grid_scenario(scale: float = 1.0, small_agent: bool = False, base: str = "re
         data["agent"].update(SMALL_AGENT)
     data.update(top)
     return parse_scenario(data)
+
+
+def snapshot_at(sc: Scenario, seed: int, t_s: float, **engine) -> Snapshot:
+    """Phi of an in-process run of `sc` (Engine keywords: policy, learning) at the first tick boundary from t_s."""
+    from twinloop.engine import Engine
+
+    run = Engine(sc, seed, **engine)
+    try:
+        run.run_until(t_s)
+        return run.snapshot()
+    finally:
+        run.close()
 
 
 # ---- SUMO (tests/core/test_mobility.py; a subprocess imports it too) -------------------------------------

@@ -7,9 +7,8 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import grid_scenario
+from helpers import grid_scenario, snapshot_at
 
-from twinloop.engine import Engine
 from twinloop.estimate import ObservationWindow, ObservedTotals, estimate_world, server_work
 from twinloop.scenario import with_overrides
 from twinloop.twin import twin_knowledge, twin_world
@@ -22,12 +21,7 @@ def observed_run():
     """A Random run (it offloads, so RSUs work) with an estimated twin's window, to the middle of phase 1."""
     sc = with_overrides(grid_scenario(0.1, small_agent=True), {"twin.knowledge": "estimated",
                                                                "twin.estimate_window_s": 40.0})
-    engine = Engine(sc, 3, policy="random", learning=False)
-    try:
-        engine.run_until(sc.phases[1].start_s + 45.0)
-        return sc, engine.snapshot()
-    finally:
-        engine.close()
+    return sc, snapshot_at(sc, 3, sc.phases[1].start_s + 45.0, policy="random", learning=False)
 
 
 def test_the_window_holds_the_last_window_s_of_ticks_only(observed_run) -> None:

@@ -5,10 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from helpers import grid_scenario
+from helpers import grid_scenario, snapshot_at
 from pydantic import ValidationError
 
-from twinloop.engine import Engine
 from twinloop.whatif import MAX_HORIZON_S, WhatIf, WhatIfError, reality_check, what_if
 
 torch.set_num_threads(1)  # tiny matmuls; the machine is shared
@@ -18,12 +17,7 @@ torch.set_num_threads(1)  # tiny matmuls; the machine is shared
 def phi():
     """Learning agents in phase 1 (they offload: RSUs have work), and Phi there."""
     sc = grid_scenario(0.1, small_agent=True)
-    engine = Engine(sc, 3)
-    try:
-        engine.run_until(sc.phases[1].start_s + 20.0)
-        return sc, engine.snapshot()
-    finally:
-        engine.close()
+    return sc, snapshot_at(sc, 3, sc.phases[1].start_s + 20.0)
 
 
 def test_rsus_out_of_service_raise_the_predicted_latency_and_phi_is_left_as_it_was(phi) -> None:
