@@ -128,6 +128,10 @@ reproduce: setup
 		--out runs/reproduce/twin-bias-arrival_rate-0.5
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.arrival_rate=1.5 --seeds 10 \
 		--out runs/reproduce/twin-bias-arrival_rate-1.5
+	$(EXPERIMENT) --scenario paper --methods dt-k1 --set twin.knowledge=estimated --seeds 10 \
+		--out runs/reproduce/paper-estimated
+	$(EXPERIMENT) --scenario outages --methods dt-k1 --set twin.knowledge=estimated --seeds 6 \
+		--out runs/reproduce/outages-estimated
 	for grid in reference:reference-inprocess paper:paper-inprocess outages:outages-inprocess spider:spider-inprocess; do \
 		rm -rf results/$${grid#*:} && $(BIN)/twinloop keep runs/reproduce/$${grid%%:*} results/$${grid#*:} || exit 1; done
 	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup reference-services \
@@ -137,8 +141,9 @@ reproduce: setup
 		twin-bias-arrival_rate-0.5 twin-bias-arrival_rate-1.5; do \
 		rm -rf results/$$extra && $(BIN)/twinloop keep runs/reproduce/$$extra results/$$extra --against $(BASE) \
 		|| exit 1; done
-	rm -rf results/paper-baselines && $(BIN)/twinloop keep runs/reproduce/paper-baselines results/paper-baselines \
-		--against results/paper-inprocess
+	for extra in paper-baselines:paper-inprocess paper-estimated:paper-inprocess outages-estimated:outages-inprocess; do \
+		rm -rf results/$${extra%%:*} && $(BIN)/twinloop keep runs/reproduce/$${extra%%:*} results/$${extra%%:*} \
+		--against results/$${extra#*:} || exit 1; done
 	$(MAKE) report
 
 # docs/RESULTS.md and its figures from results/ alone (seconds).

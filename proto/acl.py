@@ -95,7 +95,8 @@ RULES: tuple[Rule, ...] = (
     # the twin: snapshots and syncs
     Rule("twin", ("query",), ("pt/scenario", "pt/snapshot", "rsu/*/status", "agent/*/state"),
          "Phi: the world, the RSUs, every agent (GET), and the sync (SET)"),
-    Rule("twin", SERVE, ("twin/snapshot", "twin/train", "twin/sync", "twin/cancel", "twin/status"), "its jobs"),
+    Rule("twin", SERVE, ("twin/snapshot", "twin/train", "twin/sync", "twin/cancel", "twin/status", "twin/whatif",
+                         "twin/whatif_result", "twin/whatif_cancel"), "its jobs and what-if queries"),
     Rule("twin", PUBLISH, ("twin/progress",), "training progress"),
     Rule("twin", ("liveliness_token",), ("alive/twin/twin",), "its presence"),
     # the orchestrator: drives the PT's holds and the twin's jobs, records the run

@@ -7,6 +7,8 @@ from typing import Annotated, ClassVar, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
+from twinloop.whatif import WhatIf
+
 
 def _finite(x: float) -> float:
     if not math.isfinite(x):
@@ -496,8 +498,55 @@ class TwinJobRequest(Message):
     job_id: str
 
 
+# ---- what-if queries (twinloop.whatif) ---------------------------------------------------------------
+SnapshotChoice = Literal["latest", "fresh"]  # Phi of the twin's last job, or one taken for the question
+
+
+class WhatIfAsk(Message):
+    """twin/whatif: answer `change` from Phi (`snapshot`), the agents learning over the horizon where `learning`."""
+
+    whatif_id: JobId
+    change: WhatIf
+    snapshot: SnapshotChoice = "fresh"
+    learning: bool = True
+
+
+class WhatIfRequest(Message):
+    """twin/whatif_result, twin/whatif_cancel: the what-if asked about."""
+
+    whatif_id: JobId
+
+
+class WhatIfOutcome(Message):
+    """One play of the horizon (twinloop.whatif.Outcome): latency (NaN without a task), each RSU's backlog."""
+
+    tasks: int = Field(ge=0)
+    mean: float
+    p90: float
+    p99: float
+    load_t_s: Annotated[list[NonNeg], Field(max_length=2**16)] = []
+    rsu_load_cycles: Annotated[list[list[NonNeg]], Field(max_length=2**16)] = []  # [sample][rsu]
+
+
+class WhatIfRun(Message):
+    """The twin's record of a what-if: in twin/status without its outcomes, whole from twin/whatif_result."""
+
+    max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
+    whatif_id: JobId
+    state: Literal["running", "answered", "failed"]
+    snapshot: SnapshotChoice
+    snapshot_t: NonNeg | None = None
+    work_s: NonNeg = 0.0  # the simulated seconds answering it plays (twinloop.whatif.WhatIf.work_s)
+    progress_sim_s: NonNeg = 0.0
+    wall_s: NonNeg = 0.0
+    current: WhatIfOutcome | None = None  # Phi's agents as they are
+    retrained: WhatIfOutcome | None = None  # agents retrained in the changed world first (the change's `retrain`)
+    error: str = ""
+
+
 class TwinStatus(Message):
     max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     busy: bool
     jobs: list[TwinJob]
     rejected_payloads: dict[str, int] = {}  # the twin's own count of refused requests and replies, per key
+    whatif: WhatIfRun | None = None  # the last what-if, without its outcomes

@@ -7,12 +7,15 @@ Keys in:
                                  multi-scenario) in a background thread; progress on twin/progress
   twin/sync (TwinJobRequest)     push every trained agent back (agent/<vid>/state with a blob); each agent
                                  validates and applies it whole, then acknowledges
-  twin/status                    the jobs
+  twin/whatif (WhatIfAsk)        answer a what-if (twinloop.whatif) from the last job's Phi or a fresh one, in a child
+                                 process (services.digital_twin.whatif); a job's snapshot preempts it
+  twin/whatif_result, twin/whatif_cancel (WhatIfRequest)   the what-if's record with its outcomes; stop it
+  twin/status                    the jobs, the last what-if (without its outcomes)
 The twin's SUMO runs in this process (libsumo: one simulation per process); one training at a time. The seed
 of the n-th job and what a sync carries are the core's rules (`twinloop.schedule`), as in the in-process
 methods; n is the orchestrator's schedule's count (`TwinTrigger.trigger_index`), so a restarted twin, or a trigger
-undone by a resumed PT, trains as the undisturbed run would. `DigitalTwin` holds no Zenoh: it reaches the PT, the RSUs and the agents through a `TwinTransport`
-(`ZenohTwinTransport`, or a fake in the unit tests).
+undone by a resumed PT, trains as the undisturbed run would. `DigitalTwin` holds no Zenoh: it reaches the PT, the
+RSUs and the agents through a `TwinTransport` (`ZenohTwinTransport`, or a fake in the unit tests).
 """
 
 from __future__ import annotations
@@ -40,9 +43,13 @@ from proto.messages import (
     TwinScenario,
     TwinStatus,
     TwinTrigger,
+    WhatIfAsk,
+    WhatIfRequest,
+    WhatIfRun,
     WorldSnapshot,
 )
 from services.common import RemoteError, Service, fetch_run_info, query_payload, setup_logging
+from services.digital_twin.whatif import WhatIfRunner
 from services.settings import ServiceSettings
 from twinloop.curves import write_tensorboard
 from twinloop.estimate import ObservedTotals
@@ -50,6 +57,7 @@ from twinloop.policies import DEFAULT_POLICY, AgentStateError, load_policy
 from twinloop.scenario import Scenario
 from twinloop.schedule import twin_seed
 from twinloop.twin import TwinResult, train_in_twin
+from twinloop.whatif import WhatIfError
 from twinloop.world import Snapshot, VehicleSnapshot
 
 log = logging.getLogger("twinloop.twin")
@@ -214,6 +222,10 @@ class DigitalTwin:
         self.results: dict[str, TwinResult] = {}
         self.training: threading.Thread | None = None
         self.lock = threading.Lock()
+        self.latest: Snapshot | None = None  # the last job's Phi, kept for what-ifs (one more Phi held)
+        self.whatifs = WhatIfRunner(sc, seed, policy)
+        self.whatif_lock = threading.Lock()  # a what-if starts, or a job preempts it: one at a time
+        self.jobs_started = 0
 
     def _update(self, job_id: str, **changes) -> TwinJob:
         with self.lock:
@@ -227,6 +239,25 @@ class DigitalTwin:
             raise ProtoError(f"job {trig.job_id} exists")
         if len(self.snapshots) + len(self.results) >= MAX_HELD_JOBS:  # each holds every agent's full state
             raise ProtoError(f"the twin holds {MAX_HELD_JOBS} jobs' agent states already: sync or cancel one first")
+        with self.whatif_lock:  # a what-if never delays a job: stopped before Phi is taken
+            self.jobs_started += 1
+            if self.whatifs.running:
+                self.whatifs.cancel(f"preempted: twin job {trig.job_id} started")
+        snap, acquired = self._acquire(trig.job_id)
+        t_dt = trig.t_dt_s if trig.t_dt_s is not None else self.sc.twin.t_dt_s
+        job = TwinJob(job_id=trig.job_id, trigger_index=trig.trigger_index, state="snapshotted", reason=trig.reason,
+                      snapshot_t=snap.time_s, vehicles=len(snap.agents), t_dt_s=t_dt, multi=trig.multi, **acquired)
+        with self.lock:
+            self.jobs[trig.job_id] = job
+            for old in [j for j, v in self.jobs.items() if v.state in ("synced", "failed")][:-MAX_JOB_RECORDS]:
+                del self.jobs[old]  # the records of ended jobs, the newest kept
+        self.snapshots[trig.job_id] = snap
+        self.latest = snap
+        return job
+
+    def _acquire(self, purpose: str) -> tuple[Snapshot, dict]:
+        """Phi over the transport: the PT's world, the RSUs' cross-check, every agent's state (decoded as each
+        arrives); and how long it took and how large it was (a job's record)."""
         t0 = time.perf_counter()
         world = self.transport.world()
         if len(world.server_rate_hz) != self.sc.n_servers or len(world.server_load_cycles) != self.sc.n_servers:
@@ -234,8 +265,7 @@ class DigitalTwin:
                              f"{len(world.server_load_cycles)} backlogs for {self.sc.n_servers} servers")
         # Phi's servers are the PT's (its mirror is the authority); the RSUs' own answers only cross-check it
         if differing := self.transport.check_servers(world):
-            log.warning("job %s: RSU(s) %s did not confirm the PT's snapshot of their queues (counted)",
-                        trig.job_id, differing)
+            log.warning("%s: RSU(s) %s did not confirm the PT's snapshot of their queues (counted)", purpose, differing)
         t_world = time.perf_counter()
         agents, snapshot_bytes, decoding_s = {}, 0, 0.0
         for vid, blob in self.transport.agent_blobs([v.vid for v in world.vehicles]):  # decoded as each arrives
@@ -256,19 +286,10 @@ class DigitalTwin:
             speed_factor=world.speed_factor, agents=agents,
             observed=ObservedTotals(**world.observed.model_dump()) if world.observed is not None else None,
         )  # fmt: skip
-        t_dt = trig.t_dt_s if trig.t_dt_s is not None else self.sc.twin.t_dt_s
-        job = TwinJob(job_id=trig.job_id, trigger_index=trig.trigger_index, state="snapshotted", reason=trig.reason,
-                      snapshot_t=world.time_s, vehicles=len(agents), t_dt_s=t_dt, multi=trig.multi,
-                      snapshot_wall_s=time.perf_counter() - t0, snapshot_bytes=snapshot_bytes)
-        with self.lock:
-            self.jobs[trig.job_id] = job
-            for old in [j for j, v in self.jobs.items() if v.state in ("synced", "failed")][:-MAX_JOB_RECORDS]:
-                del self.jobs[old]  # the records of ended jobs, the newest kept
-        self.snapshots[trig.job_id] = snap
-        log.info("job %s: snapshot at t=%g s, %d agents, %.3f s (world and RSUs %.3f s, agent states %.3f s of "
-                 "which decoding %.3f s)", trig.job_id, world.time_s, len(agents), time.perf_counter() - t0,
-                 t_world - t0, time.perf_counter() - t_world, decoding_s, extra={"job": job.job_id})
-        return job
+        log.info("%s: snapshot at t=%g s, %d agents, %.3f s (world and RSUs %.3f s, agent states %.3f s of "
+                 "which decoding %.3f s)", purpose, world.time_s, len(agents), time.perf_counter() - t0,
+                 t_world - t0, time.perf_counter() - t_world, decoding_s, extra={"job": purpose})
+        return snap, {"snapshot_wall_s": time.perf_counter() - t0, "snapshot_bytes": snapshot_bytes}
 
     # ---- stage 2 --------------------------------------------------------------------------------
     def train(self, req: TwinJobRequest) -> TwinJob:
@@ -359,6 +380,45 @@ class DigitalTwin:
         for vid, state in result.agents.items():
             yield vid, encode_agent_blob(vid, 0, self.policy.sync_content(state, self.sc.twin.sync_carries))
 
+    # ---- what-if queries ----------------------------------------------------------------------------
+    def whatif(self, ask: WhatIfAsk) -> WhatIfRun:
+        """Start answering `ask` (services.digital_twin.whatif) from the last job's Phi or a fresh one, taken
+        without a hold (its agents' states may be a few ticks newer than its world). Refused while another runs,
+        while a job is open, or when the change does not fit the run; a job that starts meanwhile wins."""
+        if self.whatifs.running:
+            raise ProtoError(f"what-if {self.whatifs.record.whatif_id} runs: one at a time")
+        if open_job := self._open_job():
+            raise ProtoError(f"the twin is busy with job {open_job}: a what-if waits for its sync")
+        started = self.jobs_started
+        if ask.snapshot == "latest":
+            if self.latest is None:
+                raise ProtoError("the twin has no snapshot yet: ask for a fresh one")
+            snap = self.latest
+        else:
+            snap = self._acquire(f"what-if {ask.whatif_id}")[0]
+        try:
+            ask.change.check(self.sc, len(snap.vehicles))
+        except WhatIfError as exc:
+            raise ProtoError(str(exc)) from None
+        with self.whatif_lock:
+            if self.jobs_started != started or self._open_job():
+                raise ProtoError("a twin job started while the what-if's snapshot was taken: ask again after it")
+            return self.whatifs.start(ask, snap)
+
+    def _open_job(self) -> str | None:
+        with self.lock:
+            return next((j.job_id for j in self.jobs.values() if j.state not in ("synced", "failed")), None)
+
+    def whatif_result(self, req: WhatIfRequest) -> WhatIfRun:
+        record = self.whatifs.record
+        if record is None or record.whatif_id != req.whatif_id:
+            raise ProtoError(f"no what-if {req.whatif_id} (the twin keeps its last one only)")
+        return record
+
+    def whatif_cancel(self, req: WhatIfRequest) -> WhatIfRun:
+        self.whatif_result(req)  # refuses another id
+        return self.whatifs.cancel("cancelled")
+
     # ---- cancel -----------------------------------------------------------------------------------
     def cancel(self, req: TwinJobRequest) -> TwinJob:
         """Stop a job that is no longer wanted and free what it holds (Phi, trained agents): its training stops at
@@ -385,8 +445,10 @@ class DigitalTwin:
 
     def status(self, rejected_payloads: dict[str, int] | None = None) -> TwinStatus:
         busy = self.training is not None and self.training.is_alive()
+        last = self.whatifs.record
         with self.lock:
-            return TwinStatus(busy=busy, jobs=list(self.jobs.values()), rejected_payloads=rejected_payloads or {})
+            return TwinStatus(busy=busy, jobs=list(self.jobs.values()), rejected_payloads=rejected_payloads or {},
+                              whatif=last.model_copy(update={"current": None, "retrained": None}) if last else None)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -405,10 +467,14 @@ def main(argv: list[str] | None = None) -> int:
     svc.serve(k.twin("train"), lambda q: encode(twin.train(decode(query_payload(q), TwinJobRequest))))
     svc.serve(k.twin("sync"), lambda q: encode(twin.sync(decode(query_payload(q), TwinJobRequest))))
     svc.serve(k.twin("cancel"), lambda q: encode(twin.cancel(decode(query_payload(q), TwinJobRequest))))
+    svc.serve(k.twin("whatif"), lambda q: encode(twin.whatif(decode(query_payload(q), WhatIfAsk))))
+    svc.serve(k.twin("whatif_result"), lambda q: encode(twin.whatif_result(decode(query_payload(q), WhatIfRequest))))
+    svc.serve(k.twin("whatif_cancel"), lambda q: encode(twin.whatif_cancel(decode(query_payload(q), WhatIfRequest))))
     svc.serve(k.twin("status"), lambda q: encode(twin.status(dict(svc.rejects.counts))), inline=True)
     svc.token(k.alive("twin", "twin"))
     svc.ready()
     log.info("digital twin ready")
     svc.stop.wait()
+    twin.whatifs.close()
     svc.close()
     return 0

@@ -85,6 +85,8 @@ from services.orchestrator.views import (
     synced_twin_jobs,
     trigger_request,
 )
+from services.orchestrator.whatifs import WhatIfDesk
+from services.orchestrator.whatifs import routes as whatif_routes
 from twinloop import curves, report
 from twinloop.detector import ChangeDetector
 from twinloop.manifest import ServicesRecord, one_run
@@ -254,6 +256,8 @@ class Orchestrator:
         self.holds_seen = 0  # holds taken from the queue (the fault point counts them)
         self._lease_failing = False  # the last renewal failed (logged once per streak)
         self.bus_view: BusView | None = None  # what /api/v1/status shows of the PT, twin and RSUs (status thread)
+        self.whatifs = WhatIfDesk(link, self.sc, self.spec.learning, self.twin_free, self.vehicles_now,
+                                  settings.whatif_deadline_s, settings.whatif_poll_s)
         self._write_lock = threading.Lock()
 
     # ---- Zenoh callbacks: decode and store only -------------------------------------------------
@@ -421,6 +425,15 @@ class Orchestrator:
         with self.lock:
             self.events.append(event)
         self.ledger.add_event(event.record())
+
+    def twin_free(self) -> bool:
+        """No twin job is open here: a what-if may start (services.orchestrator.whatifs)."""
+        return self.schedule.busy is None and not self.armed and self.requests.empty() and self.done is None
+
+    def vehicles_now(self) -> int | None:
+        """The fleet's size as the status thread last saw it (None before its first answer)."""
+        bus = self.bus_view
+        return len(bus.pt.vehicles) if bus is not None and bus.pt is not None else None
 
     def _dashboard_state(self) -> DashboardState:
         events = [EventMark(method=self.spec.name, kind=e.kind, time_s=e.time_s, job=e.job) for e in self.event_list()]
@@ -822,6 +835,7 @@ class Orchestrator:
             waiting.append(self.requests.get()[0])
         for job_id in waiting:
             self._move(job_id, "fail", error=f"{ended} before its trigger")
+        self.whatifs.end(ended)
         self.write_outputs()
 
     # ---- records and outputs ------------------------------------------------------------------
@@ -952,6 +966,7 @@ def make_app(orch: Orchestrator) -> FastAPI:
         per host, RSU backlogs and rates, twin job times and sizes, rejected payloads per key and reason."""
         return Response(orch.metrics.render(), media_type=CONTENT_TYPE)
 
+    app.include_router(whatif_routes(orch.whatifs, require_token))
     dashboard.mount(app, orch.sc, orch.dashboard_state, live=lambda: not orch.outputs_written)
     return app
 
@@ -985,6 +1000,7 @@ def main(argv: list[str] | None = None) -> int:
     controller.start()
     threading.Thread(target=orch.keep_lease, args=(controller,), name="lease", daemon=True).start()
     threading.Thread(target=orch.refresh_status_until_stopped, name="status", daemon=True).start()
+    threading.Thread(target=orch.whatifs.run, args=(orch.stop,), name="whatif", daemon=True).start()
     server.run()  # handles SIGTERM/SIGINT itself
     orch.stop.set()
     svc.stop.set()

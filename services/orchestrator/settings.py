@@ -97,6 +97,10 @@ class OrchestratorSettings(ServiceSettings):
     """the status thread's question to the PT: a PT busy longer keeps its last answer shown"""
     resume_retry_s: NonNegativeFloat = 1.0
     """a resume that did not reach the PT (a cut link) is asked again this often"""
+    whatif_deadline_s: PositiveFloat = 600.0
+    """wall seconds a what-if may run at the twin; past it the twin stops it and it fails"""
+    whatif_poll_s: PositiveFloat = 0.5
+    """how often the what-if thread looks at the twin's what-if (and starts a queued one)"""
     max_queued_jobs: int = Field(32, ge=1)
     """REST and detector jobs waiting for the twin; a trigger past it gets 429"""
     pt_lost_after_s: PositiveFloat = 15.0

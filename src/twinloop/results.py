@@ -487,6 +487,35 @@ def sensitivity_lines(by_name: dict[str, tuple[dict, dict]], figure: Path) -> li
     return lines
 
 
+KNOWLEDGE_KEY = "twin.knowledge"
+
+
+def estimated_lines(by_name: dict[str, tuple[dict, dict]]) -> list[str]:
+    """Per grid with a folder kept against it whose only override is `twin.knowledge=estimated` (on its engine and
+    seeds, running DT k=1): the estimated twin's DT k=1 against the grid's Online and its oracle DT k=1, seed by seed,
+    per phase (mean latency). No such folder: nothing."""
+    head = ["grid", "folder", "seeds", "phase", "estimated − Online (s)", "estimated − oracle (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = 0
+    for name, (stats, meta) in by_name.items():
+        grid = meta["kept"].get("against")
+        if meta.get("overrides") != {KNOWLEDGE_KEY: "estimated"} or grid not in by_name:
+            continue
+        base_stats, base = by_name[grid]
+        if (SENSITIVE[0] not in (m["name"] for m in meta["methods"]) or base["engine"] != meta["engine"]
+                or base["seeds"] != meta["seeds"] or not set(SENSITIVE) <= {m["name"] for m in base["methods"]}):
+            continue
+        for phase in base["kept"]["phase_names"][1:]:
+            cells = []
+            for other in SENSITIVE[1], SENSITIVE[0]:
+                v = _vs(stats, SENSITIVE[0], base_stats, other, phase, "mean")
+                word = {claims.HOLDS: " **lower**", claims.FAILS: " **higher**"}.get(v.verdict, "")
+                cells.append(f"{v.diff_mean:+.2f} ± {v.diff_ci95:.2f} ({100 * v.relative:+.0f} %){word}")
+            lines.append("| " + " | ".join([grid, name, str(len(meta["seeds"])), phase, *cells]) + " |")
+            rows += 1
+    return lines if rows else []
+
+
 @dataclass(frozen=True)
 class Scored:
     """One twin job's prediction and what the physical side then measured over the same window."""
@@ -787,6 +816,11 @@ def write_results_md(root: Path, out: Path, reference_dir: Path | None = None) -
                   "it is kept against; factor 1 is that grid's own DT k=1. A negative difference: the twin helps.", "",
                   *found, f"![twin bias sensitivity]({sensitivity.relative_to(out.parent)})", ""]
         written.append(sensitivity)
+    if found := estimated_lines(by_name):
+        lines += ["## The estimated twin on each grid (`twin.knowledge=estimated`)", "",
+                  "DT k=1 with a twin that estimates the world from what the physical side emits (twinloop.estimate; "
+                  "docs/model.md), paired seed by seed with the Online and the oracle DT k=1 of the grid it is kept "
+                  "against. **lower**: the whole 95 % interval (unadjusted) below 0.", "", *found, ""]
     calibration = figures / "twin-calibration.png"
     labels_of = {(f, m["name"]): m["label"] for f, (_, meta) in by_name.items() for m in meta["methods"]}
     if found := calibration_lines(scored_jobs(by_name, tasks_of), labels_of, calibration):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,11 +65,12 @@ PREDICTION_STREAM = 2**16  # the prediction's world: stream_seed(seed, STREAM_TW
 
 
 def play(world: Scenario, snap: Snapshot, seed: int, policy: str, synced: dict[str, AgentState] | None = None,
-         sample_every_s: float | None = None, learning: bool = True) -> tuple[list[TaskRecord],
-                                                                             list[tuple[float, list[float]]]]:
+         sample_every_s: float | None = None, learning: bool = True, progress: Callable[[float], None] | None = None,
+         ) -> tuple[list[TaskRecord], list[tuple[float, list[float]]]]:
     """`world` from Phi for its whole length, Phi's agents going on as the physical side's do (at their own
     temperatures, learning online where `learning`) after `synced` (each a state the twin syncs, applied as a host
-    applies it: `Policy.apply_sync`); its tasks and, every `sample_every_s`, each RSU's backlog."""
+    applies it: `Policy.apply_sync`); its tasks and, every `sample_every_s`, each RSU's backlog. `progress`: as
+    `Engine.run_until`'s."""
     start = Snapshot(**{**snap.__dict__, "server_rate_hz": np.array([s.rate_hz for s in world.servers])})
     engine = Engine(world, seed, policy, learning=learning, initial=start)
     for vid, state in (synced or {}).items():
@@ -80,7 +82,7 @@ def play(world: Scenario, snap: Snapshot, seed: int, policy: str, synced: dict[s
         engine.after_tick.append(lambda e, _: samples.append((e.t, e.world.server_load.tolist()))
                                  if e.tick % every == 0 else None)
     try:
-        engine.run_until(world.duration_s)
+        engine.run_until(world.duration_s, progress)
     finally:
         engine.close()
     return engine.records, samples

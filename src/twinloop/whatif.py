@@ -17,11 +17,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_serializer
 
 from twinloop.engine import STREAM_TWIN, Snapshot, stream_seed
 from twinloop.errors import InputError
@@ -48,24 +50,31 @@ class WhatIf(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     rsus_out: list[int] = Field([], max_length=64, description="RSUs out of service (their indices)")
-    rsu_rate_hz: dict[int, float] = Field({}, max_length=64, description="RSU index -> its new service rate")
+    rsu_rate_hz: dict[int, Annotated[float, Field(gt=0, le=1e12)]] = Field(
+        {}, max_length=64, description="RSU index -> its new service rate (Hz; one also out of service fails at it)",
+        json_schema_extra={"propertyNames": {"pattern": "^[0-9]{1,5}$"}})  # JSON's keys: an index in digits
     vehicles: int = Field(0, ge=-MAX_VEHICLE_CHANGE, le=MAX_VEHICLE_CHANGE, description="vehicles more (or fewer)")
     cycles: float = Field(1.0, gt=0, le=10, description="each task's CPU cycles, times this")
     data: float = Field(1.0, gt=0, le=10, description="each task's input size, times this")
     horizon_s: float = Field(gt=0, le=MAX_HORIZON_S, description="simulated seconds to look ahead")
     retrain: bool = Field(False, description="also answer for agents retrained in the changed world for T_DT")
 
-    def check(self, sc: Scenario, vehicles_now: int) -> None:
-        """Refuse what this scenario cannot mean, before anything runs."""
+    @field_serializer("rsu_rate_hz")
+    def _rsu_names(self, rates: dict[int, float]) -> dict[str, float]:  # msgpack's and JSON's keys are strings
+        return {str(j): r for j, r in rates.items()}
+
+    def check(self, sc: Scenario, vehicles_now: int | None) -> None:
+        """Refuse what this scenario cannot mean, before anything runs (the fleet's change only where its size is
+        known)."""
         named = [*self.rsus_out, *self.rsu_rate_hz]
         if bad := sorted({j for j in named if not 0 <= j < sc.n_servers}):
             raise WhatIfError(f"RSU(s) {bad} do not exist: the scenario has RSUs 0-{sc.n_servers - 1}")
-        if both := sorted(set(self.rsus_out) & set(self.rsu_rate_hz)):
-            raise WhatIfError(f"RSU(s) {both} are both out of service and given a rate")
-        if bad := sorted(j for j, r in self.rsu_rate_hz.items() if not 0 < r <= 1e12):
-            raise WhatIfError(f"RSU(s) {bad}: a rate must be in (0, 1e12] Hz")
-        if vehicles_now + self.vehicles < 1:
+        if vehicles_now is not None and vehicles_now + self.vehicles < 1:
             raise WhatIfError(f"{self.vehicles:+d} vehicles leaves none of the {vehicles_now} present")
+
+    def work_s(self, t_dt_s: float) -> float:
+        """The simulated seconds answering it plays: the horizon, and with `retrain` T_DT and the horizon again."""
+        return self.horizon_s + (t_dt_s + self.horizon_s if self.retrain else 0.0)
 
 
 @dataclass
@@ -99,39 +108,45 @@ def changed(sc: Scenario, known: WorldParameters, change: WhatIf, vehicles_now: 
     as the scenario's outages do (`outages.rate_factor`; without outages FAILURE_RATE_FACTOR, a `failures` entry's
     default): it still accepts the offloads its agents send it (they do not know) and serves them slowly."""
     rates = list(known.server_rate_hz)
+    for j, rate in change.rsu_rate_hz.items():
+        rates[j] = rate
     factor = sc.outages.rate_factor if sc.outages is not None else FAILURE_RATE_FACTOR
     for j in change.rsus_out:
         rates[j] = rates[j] * factor
-    for j, rate in change.rsu_rate_hz.items():
-        rates[j] = rate
     return dataclasses.replace(known, server_rate_hz=rates, demand_multiplier=known.demand_multiplier * change.cycles,
                                data_multiplier=known.data_multiplier * change.data), vehicles_now + change.vehicles
 
 
 def what_if(sc: Scenario, snap: Snapshot, change: WhatIf, seed: int, policy: str = DEFAULT_POLICY,
-            learning: bool = True) -> WhatIfAnswer:
+            learning: bool = True, progress: Callable[[float], None] | None = None) -> WhatIfAnswer:
     """The twin's answer to `change` at Phi (module docstring), the agents learning on over the horizon where the
-    physical side's do (`learning`); Phi is left as it is."""
+    physical side's do (`learning`); Phi is left as it is. `progress` is told the simulated seconds played so far
+    (of `change.work_s`)."""
     wall = time.perf_counter()
     change.check(sc, len(snap.vehicles))
     known, vehicles = changed(sc, twin_knowledge(sc, snap), change, len(snap.vehicles))
     world = twin_world(sc, snap, change.horizon_s, {"speed": 1.0, "demand": 1.0, "data": 1.0}, known, vehicles)
     world_seed = stream_seed(seed, STREAM_TWIN, WHATIF_STREAM)
-    current = _outcome(world, snap, world_seed, policy, learning=learning)
+
+    def after(done_s: float) -> Callable[[float], None] | None:  # progress counted on from what is done
+        return None if progress is None else lambda t: progress(done_s + t)
+
+    current = _outcome(world, snap, world_seed, policy, learning=learning, progress=after(0.0))
     retrained = None
     if change.retrain:  # the retrained agents as a sync would leave them (each keeps its own temperature)
-        trained = train_in_twin(sc, snap, seed, multi=False, t_dt_s=sc.twin.t_dt_s, policy=policy,
-                                known=known, vehicles=vehicles, predicting=False)
+        t_dt = sc.twin.t_dt_s
+        trained = train_in_twin(sc, snap, seed, multi=False, t_dt_s=t_dt, progress=after(change.horizon_s),
+                                policy=policy, known=known, vehicles=vehicles, predicting=False)
         carried = {vid: load_policy(policy).sync_content(state, sc.twin.sync_carries)
                    for vid, state in trained.agents.items()}
-        retrained = _outcome(world, snap, world_seed, policy, carried, learning)
+        retrained = _outcome(world, snap, world_seed, policy, carried, learning, after(change.horizon_s + t_dt))
     return WhatIfAnswer(change, snap.time_s, current, retrained, time.perf_counter() - wall)
 
 
 def _outcome(world: Scenario, snap: Snapshot, seed: int, policy: str, synced: dict[str, AgentState] | None = None,
-             learning: bool = True) -> Outcome:
+             learning: bool = True, progress: Callable[[float], None] | None = None) -> Outcome:
     """The horizon played (twinloop.twin.play) and summarised."""
-    records, samples = play(world, snap, seed, policy, synced, LOAD_SAMPLE_S, learning)
+    records, samples = play(world, snap, seed, policy, synced, LOAD_SAMPLE_S, learning, progress)
     lat = np.array([r.latency_s for r in records])
     lat = lat[np.isfinite(lat)]
     return Outcome(len(lat), **latency_stats(lat), load_t_s=[t for t, _ in samples],

@@ -238,6 +238,22 @@ def test_twin_bias_folders_make_a_sensitivity_curve_of_dt_k1_against_the_grids_o
     assert (tmp_path / "results" / "twin-bias-sensitivity.png") in written
 
 
+def test_an_estimated_twin_kept_against_a_grid_is_a_row_against_its_online_and_its_oracle(
+        experiment: Path, tmp_path: Path) -> None:
+    root = tmp_path / "results"
+    keep([experiment], root / "reference-inprocess")  # DT k=1 is 1 s below Online in phase 1 on every seed
+    run = _experiment(tmp_path / "est", [1, 2, 3], methods="dt-k1", shifts={"dt-k1": -0.5},
+                      overrides={"twin.knowledge": "estimated"})
+    keep([run], root / "twin-estimated", against=root / "reference-inprocess")
+    out = tmp_path / "RESULTS.md"
+    write_results_md(root, out)
+    section = out.read_text().split("## The estimated twin on each grid")[1].split("\n## ")[0]
+    row = next(line.split(" | ") for line in section.splitlines() if "| phase1 |" in line)
+    assert row[:4] == ["| reference-inprocess", "twin-estimated", "3", "phase1"]
+    assert row[4].startswith("-0.50 ± 0.00") and "**lower**" in row[4]  # it still helps, by half as much
+    assert row[5].startswith("+0.50 ± 0.00") and "**higher**" in row[5]
+
+
 def test_each_twin_jobs_prediction_is_scored_against_the_window_after_its_sync(experiment: Path,
                                                                               tmp_path: Path) -> None:
     root = tmp_path / "results"

@@ -49,8 +49,7 @@ def test_more_vehicles_and_heavier_tasks_are_predicted_slower_and_retraining_is_
 
 @pytest.mark.parametrize(("change", "why"), [
     (dict(rsus_out=[16]), r"RSU\(s\) \[16\] do not exist: the scenario has RSUs 0-15"),
-    (dict(rsus_out=[2], rsu_rate_hz={2: 1e9}), r"RSU\(s\) \[2\] are both out of service and given a rate"),
-    (dict(rsu_rate_hz={3: -1.0}), r"RSU\(s\) \[3\]: a rate must be in"),
+    (dict(rsu_rate_hz={16: 1e9}), r"RSU\(s\) \[16\] do not exist"),
     (dict(vehicles=-1000), r"-1000 vehicles leaves none"),
 ])
 def test_a_change_the_scenario_cannot_mean_is_refused_before_anything_runs(phi, change: dict, why: str) -> None:
@@ -62,6 +61,7 @@ def test_a_change_the_scenario_cannot_mean_is_refused_before_anything_runs(phi, 
 def test_the_horizon_and_the_changes_size_are_bounded() -> None:
     for bad in (dict(horizon_s=MAX_HORIZON_S + 1), dict(horizon_s=0.0), dict(horizon_s=10.0, cycles=0.0),
                 dict(horizon_s=10.0, vehicles=5000), dict(horizon_s=10.0, rsus_out=list(range(65))),
+                dict(horizon_s=10.0, rsu_rate_hz={3: -1.0}), dict(horizon_s=10.0, rsu_rate_hz={3: 2e12}),
                 dict(horizon_s=10.0, surprise=1)):
         with pytest.raises(ValidationError):
             WhatIf(**bad)

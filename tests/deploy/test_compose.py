@@ -229,11 +229,13 @@ def test_rest_trigger_syncs_every_vehicle(deployment: Deployment) -> None:
     assert job["state"] == "synced", job
     synced_at = job["synced_agents"]
     assert synced_at > 10
-    versions = deployment.versions()
+    # every vehicle of the fleet has its agent: read both until they are of one moment (the fleet grows and shrinks,
+    # and the status is the orchestrator's last view, up to status_refresh_s old)
+    versions = wait_for(lambda: (v := deployment.versions()) and set(v) == set(status(port).get("vehicles", {}))
+                        and v, 60, "the agents read to be those of the fleet the status shows")
     fresh = {v for v, (ver, _) in versions.items() if ver < 1}
     # vehicles that joined after the sync start fresh (version 0); every other one took the twin's weights
-    s = status(port)
-    assert len(versions) - len(fresh) >= synced_at - 5 and len(versions) == len(s["vehicles"])
+    assert len(versions) - len(fresh) >= synced_at - 5
 
 
 def test_scale_up_and_down_keeps_agent_state(deployment: Deployment) -> None:

@@ -2,7 +2,8 @@
 // The TwinLoop dashboard. One EventSource stream of DashboardState (services/orchestrator/dashboard.py) drives
 // every panel; the road network is fetched once per connection. Plotly comes from the orchestrator itself.
 
-const seen = { updates: 0, vehicles: 0, latencyPoints: 0, learningPoints: 0, phaseMarks: 0, eventMarks: 0, jobs: [] };
+const seen = { updates: 0, vehicles: 0, latencyPoints: 0, learningPoints: 0, phaseMarks: 0, eventMarks: 0, jobs: [],
+               whatif: null };
 window.twinloopDashboard = seen; // what the browser test reads
 
 const $ = (id) => document.getElementById(id);
@@ -245,6 +246,8 @@ function drawTwin(state) {
     id: j.job_id, state: j.state, predicted: predictedMean(j), realised: state.twin.realised_mean_s[j.job_id] ?? null,
   }));
   $("trigger-form").classList.toggle("hidden", !state.live || state.done);
+  $("whatif-form").classList.toggle("hidden", !state.live || state.done);
+  $("whatif-panel").hidden = !state.live && !seen.whatif; // a finished run's view has no twin to ask
 }
 
 // A job's prediction of the window after its sync (mean / P99, s), and an estimated twin's errors at its snapshot.
@@ -312,23 +315,95 @@ function connect() {
 
 async function trigger(event) {
   event.preventDefault();
-  const headers = { "Content-Type": "application/json" };
-  const token = $("token").value.trim();
-  if (token) headers.Authorization = `Bearer ${token}`;
   const tdt = $("t-dt").value;
   const body = { t_dt_s: tdt ? Number(tdt) : null, scenarios: Number($("scenarios").value || 1),
                  exploit: $("exploit").checked, reason: "dashboard" };
   const out = $("trigger-result");
   out.textContent = "…";
   try {
-    const reply = await fetch("/api/v1/twin/trigger", { method: "POST", headers, body: JSON.stringify(body) });
+    const reply = await fetch("/api/v1/twin/trigger", { method: "POST", headers: tokenHeaders(), body: JSON.stringify(body) });
     const answer = await reply.json();
-    out.textContent = reply.ok ? `job ${answer.job_id} ${answer.state}`
-      : `refused (${reply.status}): ${typeof answer.detail === "string" ? answer.detail : JSON.stringify(answer.detail)}`;
+    out.textContent = reply.ok ? `job ${answer.job_id} ${answer.state}` : refusal(reply, answer);
   } catch (err) {
     out.textContent = `no answer: ${err}`;
   }
 }
 
+// ---- what-if queries ------------------------------------------------------------------------------
+const WHATIF_POLL_MS = 1000;
+const WHATIF_WAIT_MS = 15 * 60 * 1000; // the page stops following a what-if after this long (the twin's deadline)
+
+function tokenHeaders() {
+  const headers = { "Content-Type": "application/json" };
+  const token = $("token").value.trim();
+  if (token) headers.Authorization = `Bearer ${token}`;
+  return headers;
+}
+
+function refusal(reply, answer) {
+  return `refused (${reply.status}): ${typeof answer.detail === "string" ? answer.detail : JSON.stringify(answer.detail)}`;
+}
+
+async function askWhatIf(event) {
+  event.preventDefault();
+  const out = $("whatif-result");
+  const rsusOut = $("wi-rsus-out").value.split(/[\s,]+/).filter(Boolean).map(Number);
+  const body = { rsus_out: rsusOut, vehicles: Number($("wi-vehicles").value || 0),
+                 cycles: Number($("wi-cycles").value || 1), horizon_s: Number($("wi-horizon").value),
+                 snapshot: $("wi-snapshot").value, retrain: $("wi-retrain").checked };
+  out.textContent = "…";
+  try {
+    const reply = await fetch("/api/v1/whatif", { method: "POST", headers: tokenHeaders(), body: JSON.stringify(body) });
+    const answer = await reply.json();
+    if (!reply.ok) {
+      out.textContent = refusal(reply, answer);
+      return;
+    }
+    out.textContent = `${answer.whatif_id} ${answer.state}`;
+    followWhatIf(answer.whatif_id, Date.now() + WHATIF_WAIT_MS);
+  } catch (err) {
+    out.textContent = `no answer: ${err}`;
+  }
+}
+
+async function followWhatIf(id, until) {
+  let view = null;
+  try {
+    const reply = await fetch(`/api/v1/whatif/${encodeURIComponent(id)}`);
+    if (reply.ok) view = await reply.json();
+  } catch (err) { /* the orchestrator restarts: asked again */ }
+  if (view) {
+    const share = view.work_s ? ` · ${Math.round((100 * view.progress_sim_s) / view.work_s)} %` : "";
+    $("whatif-result").textContent = `${id}: ${view.state}${view.state === "running" ? share : ""}` +
+      (view.error ? `: ${view.error}` : "");
+    seen.whatif = { id, state: view.state, mean: view.current ? view.current.mean : null, traces: 0 };
+    if (!["queued", "running"].includes(view.state)) {
+      drawWhatIf(view);
+      return;
+    }
+  }
+  if (Date.now() < until) setTimeout(() => followWhatIf(id, until), WHATIF_POLL_MS);
+}
+
+function drawWhatIf(view) {
+  const q = view.question;
+  const outcomes = [["as they are", view.current], ["retrained in the twin", view.retrained]].filter(([, o]) => o);
+  fillTable("whatif-table", outcomes.map(([who, o]) => [
+    who, `${q.horizon_s} s from t = ${fmt(view.snapshot_t, 1)}`, o.tasks, fmt(o.mean, 2), fmt(o.p90, 2), fmt(o.p99, 1)]));
+  const current = view.current;
+  if (!current || !current.load_t_s.length) return;
+  const n = current.rsu_load_cycles[0].length;
+  const out = new Set(q.rsus_out);
+  const traces = [...Array(n).keys()].map((j) => ({
+    x: current.load_t_s.map((t) => view.snapshot_t + t), y: current.rsu_load_cycles.map((row) => row[j] / 1e9),
+    name: `RSU ${j}${out.has(j) ? " (out)" : ""}`, mode: "lines",
+    line: { color: hue(j, n), width: out.has(j) ? 3 : 1.2, dash: out.has(j) ? "dot" : "solid" } }));
+  Plotly.react("whatif-chart", traces, { margin: { t: 10, r: 10, b: 40, l: 55 }, showlegend: false,
+    xaxis: { title: { text: "simulated time (s)" } }, yaxis: { title: { text: "predicted backlog (Gcycles)" } } },
+  PLOT_CONFIG);
+  seen.whatif.traces = traces.length;
+}
+
 $("trigger-form").addEventListener("submit", trigger);
+$("whatif-form").addEventListener("submit", askWhatIf);
 connect();

@@ -13,7 +13,16 @@ from helpers import grid_scenario
 
 from proto import ProtoError, RejectCounter, decode_agent_blob, encode_agent_blob
 from proto.keys import Keys
-from proto.messages import Ack, TwinJob, TwinJobRequest, TwinTrigger, VehicleState, WorldSnapshot
+from proto.messages import (
+    Ack,
+    TwinJob,
+    TwinJobRequest,
+    TwinTrigger,
+    VehicleState,
+    WhatIfAsk,
+    WhatIfRequest,
+    WorldSnapshot,
+)
 from services.common import RemoteError, Repliers
 from services.digital_twin.service import DigitalTwin, TwinSettings, ZenohTwinTransport
 from twinloop.engine import Engine, Snapshot
@@ -22,6 +31,7 @@ from twinloop.policies import OPTIMIZER_KEYS, REPLAY_KEYS
 from twinloop.scenario import Scenario, parse_scenario
 from twinloop.schedule import twin_seed
 from twinloop.twin import TwinResult, train_in_twin
+from twinloop.whatif import WhatIf
 
 torch.set_num_threads(1)
 SEED = 11
@@ -343,3 +353,35 @@ def test_a_snapshot_asks_again_for_an_agent_whose_host_was_not_yet_reachable(pai
         late.cancel()
     assert got == [("v1", b"blob-of-v1")]
     assert client.rejects.counts == {k.agent_state("v2"): 1}  # never answered: left out of Phi, counted
+
+
+@pytest.mark.slow
+def test_a_twin_job_preempts_a_running_what_if_and_none_starts_while_a_job_is_open(phi) -> None:
+    sc, snap = phi
+    twin = DigitalTwin(FakeTransport(sc, snap), sc, SEED)
+    twin.whatif(WhatIfAsk(whatif_id="w1", change=WhatIf(horizon_s=3600.0), snapshot="fresh"))
+    with pytest.raises(ProtoError, match="what-if w1 runs: one at a time"):
+        twin.whatif(WhatIfAsk(whatif_id="w2", change=WhatIf(horizon_s=5.0)))
+    proc = twin.whatifs._proc
+    job = twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0, t_dt_s=T_DT))
+    assert job.state == "snapshotted" and not proc.is_alive()
+    record = twin.whatif_result(WhatIfRequest(whatif_id="w1"))
+    assert (record.state, record.error, record.snapshot_t) == ("failed", "preempted: twin job j0 started", snap.time_s)
+    assert twin.status().whatif == record
+    with pytest.raises(ProtoError, match="busy with job j0"):
+        twin.whatif(WhatIfAsk(whatif_id="w2", change=WhatIf(horizon_s=5.0), snapshot="latest"))
+    assert twin.latest is twin.snapshots["j0"]  # the next what-if may ask from this job's Phi
+
+
+def test_a_what_if_that_cannot_be_asked_is_refused_and_nothing_starts(phi) -> None:
+    sc, snap = phi
+    twin = DigitalTwin(FakeTransport(sc, snap), sc, SEED)
+    with pytest.raises(ProtoError, match="no snapshot yet"):
+        twin.whatif(WhatIfAsk(whatif_id="w1", change=WhatIf(horizon_s=5.0), snapshot="latest"))
+    with pytest.raises(ProtoError, match=r"RSU\(s\) \[99\] do not exist"):
+        twin.whatif(WhatIfAsk(whatif_id="w1", change=WhatIf(rsus_out=[99], horizon_s=5.0)))
+    with pytest.raises(ProtoError, match="leaves none of the 5"):
+        twin.whatif(WhatIfAsk(whatif_id="w1", change=WhatIf(vehicles=-5, horizon_s=5.0)))
+    with pytest.raises(ProtoError, match="no what-if w1"):
+        twin.whatif_result(WhatIfRequest(whatif_id="w1"))
+    assert twin.whatifs.record is None and twin.whatifs._proc is None and twin.jobs == {}

@@ -85,8 +85,8 @@ def _severe(driver) -> list[dict]:
 
 def test_the_dashboard_shows_a_live_run_and_triggers_the_twin_in_a_real_browser(tmp_path, browser) -> None:
     """A realtime run (reference at 1/20 length, 3x): the page loads with no console error and no request off the
-    machine, the map shows the PT's vehicles, the latency chart gains points with the phase boundaries marked, the
-    trigger button starts a twin job that reaches `synced`, /docs renders its operations, and the page reconnects
+    machine, the map shows the PT's vehicles, the latency chart gains points with the phase boundaries marked, a
+    what-if asked on the page is answered and drawn, the trigger button starts a twin job that reaches `synced`, /docs renders its operations, and the page reconnects
     by itself after the orchestrator is restarted."""
     port, cfg = manual_stack(tmp_path, "it-browser", clock="realtime", speed=3.0, vehicle_hosts=2)
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
@@ -102,6 +102,19 @@ def test_the_dashboard_shows_a_live_run_and_triggers_the_twin_in_a_real_browser(
         assert _seen(browser)["phaseMarks"] == 3  # the reference's four phases: three boundaries
         points = _seen(browser)["latencyPoints"]
         wait_for(lambda: _seen(browser)["latencyPoints"] > points, 30, "the latency chart to gain points")
+
+        # ask the twin what RSUs 3 and 7 out of service would do over the next 20 simulated s: drawn when answered
+        browser.find_element("id", "wi-rsus-out").send_keys("3, 7")
+        horizon = browser.find_element("id", "wi-horizon")
+        horizon.clear()
+        horizon.send_keys("20")
+        browser.find_element("id", "whatif").click()
+        ended = wait_for(lambda: (w := _seen(browser)["whatif"]) and w["state"] not in ("queued", "running") and w,
+                         120, "the what-if to end on the page")
+        assert ended["state"] == "answered", browser.find_element("id", "whatif-result").text
+        answer = stack.rest(f"/api/v1/whatif/{ended['id']}")
+        assert ended["mean"] == answer["current"]["mean"] > 0 and ended["traces"] == 16  # every RSU's load drawn
+        assert answer["snapshot_t"] > 8 and "as they are" in browser.find_element("id", "whatif-table").text
 
         browser.find_element("id", "t-dt").send_keys("10")
         browser.find_element("id", "trigger").click()

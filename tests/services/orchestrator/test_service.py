@@ -967,6 +967,10 @@ def test_openapi_documents_every_response(api) -> None:
         ("get", "/api/v1/events"): {"200"},
         ("get", "/api/v1/dashboard/network"): {"200"},
         ("get", "/api/v1/dashboard/state"): {"200"},
+        ("post", "/api/v1/whatif"): {"202", "400", "401", "409", "422"},  # 400: not JSON
+        ("get", "/api/v1/whatifs"): {"200"},
+        ("get", "/api/v1/whatif/{whatif_id}"): {"200", "404", "422"},
+        ("post", "/api/v1/whatif/{whatif_id}/cancel"): {"200", "401", "404", "422"},
     }
     streams = {("get", "/metrics"), ("get", "/api/v1/dashboard/stream")}
     assert {(m, p) for p, ops in paths.items() for m in ops} == set(expected) | streams
