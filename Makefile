@@ -122,6 +122,10 @@ reproduce: setup
 		--out runs/reproduce/twin-estimated
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.server_rate=0.5 --seeds 10 \
 		--out runs/reproduce/twin-bias-server_rate-0.5
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.server_rate=0.75 --seeds 10 \
+		--out runs/reproduce/twin-bias-server_rate-0.75
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.server_rate=1.25 --seeds 10 \
+		--out runs/reproduce/twin-bias-server_rate-1.25
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.server_rate=1.5 --seeds 10 \
 		--out runs/reproduce/twin-bias-server_rate-1.5
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.arrival_rate=0.5 --seeds 10 \
@@ -137,7 +141,8 @@ reproduce: setup
 	for extra in reference-detect ablation-clone ablation-weights ablation-paused ablation-speedup reference-services \
 		sensitivity-random-load11 sensitivity-random-load25 reference-baselines reference-dt-oracle reference-dt-k3 \
 		reference-offline-variants sensitivity-online-load11 reference-offline-from-outages reference-dt-k1-scored \
-		twin-estimated twin-bias-server_rate-0.5 twin-bias-server_rate-1.5 \
+		twin-estimated twin-bias-server_rate-0.5 twin-bias-server_rate-0.75 twin-bias-server_rate-1.25 \
+		twin-bias-server_rate-1.5 \
 		twin-bias-arrival_rate-0.5 twin-bias-arrival_rate-1.5; do \
 		rm -rf results/$$extra && $(BIN)/twinloop keep runs/reproduce/$$extra results/$$extra --against $(BASE) \
 		|| exit 1; done

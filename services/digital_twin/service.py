@@ -24,7 +24,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import ClassVar, NoReturn, Protocol
 
@@ -255,9 +255,10 @@ class DigitalTwin:
         self.latest = snap
         return job
 
-    def _acquire(self, purpose: str) -> tuple[Snapshot, dict]:
+    def _acquire(self, purpose: str, abandon: Callable[[], bool] = lambda: False) -> tuple[Snapshot, dict]:
         """Phi over the transport: the PT's world, the RSUs' cross-check, every agent's state (decoded as each
-        arrives); and how long it took and how large it was (a job's record)."""
+        arrives); and how long it took and how large it was (a job's record). Given up (ProtoError) as soon as
+        `abandon` says so, between two agents."""
         t0 = time.perf_counter()
         world = self.transport.world()
         if len(world.server_rate_hz) != self.sc.n_servers or len(world.server_load_cycles) != self.sc.n_servers:
@@ -269,6 +270,8 @@ class DigitalTwin:
         t_world = time.perf_counter()
         agents, snapshot_bytes, decoding_s = {}, 0, 0.0
         for vid, blob in self.transport.agent_blobs([v.vid for v in world.vehicles]):  # decoded as each arrives
+            if abandon():
+                raise ProtoError(f"{purpose}: given up after {len(agents)} agents")
             t_decode = time.perf_counter()
             snapshot_bytes += len(blob)
             try:
@@ -394,8 +397,8 @@ class DigitalTwin:
             if self.latest is None:
                 raise ProtoError("the twin has no snapshot yet: ask for a fresh one")
             snap = self.latest
-        else:
-            snap = self._acquire(f"what-if {ask.whatif_id}")[0]
+        else:  # a job that starts meanwhile takes the bandwidth: this snapshot stops at once
+            snap = self._acquire(f"what-if {ask.whatif_id}", lambda: self.jobs_started != started)[0]
         try:
             ask.change.check(self.sc, len(snap.vehicles))
         except WhatIfError as exc:

@@ -385,3 +385,21 @@ def test_a_what_if_that_cannot_be_asked_is_refused_and_nothing_starts(phi) -> No
     with pytest.raises(ProtoError, match="no what-if w1"):
         twin.whatif_result(WhatIfRequest(whatif_id="w1"))
     assert twin.whatifs.record is None and twin.whatifs._proc is None and twin.jobs == {}
+
+
+def test_a_fresh_what_if_snapshot_stops_at_once_when_a_job_starts_meanwhile(phi) -> None:
+    sc, snap = phi
+    fake = FakeTransport(sc, snap)
+    twin = DigitalTwin(fake, sc, SEED)
+    blobs = fake.agent_blobs
+
+    def a_job_starts_after_the_first(vids):
+        for i, item in enumerate(blobs(vids)):
+            if i == 1:
+                twin.jobs_started += 1  # what DigitalTwin.snapshot does first
+            yield item
+
+    fake.agent_blobs = a_job_starts_after_the_first
+    with pytest.raises(ProtoError, match="what-if w1: given up after 1 agents"):
+        twin.whatif(WhatIfAsk(whatif_id="w1", change=WhatIf(horizon_s=5.0)))
+    assert twin.whatifs.record is None and twin.whatifs._proc is None
