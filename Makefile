@@ -130,6 +130,10 @@ reproduce: setup
 		--out runs/reproduce/twin-bias-server_rate-1.5
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.arrival_rate=0.5 --seeds 10 \
 		--out runs/reproduce/twin-bias-arrival_rate-0.5
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.arrival_rate=0.75 --seeds 10 \
+		--out runs/reproduce/twin-bias-arrival_rate-0.75
+	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.arrival_rate=1.25 --seeds 10 \
+		--out runs/reproduce/twin-bias-arrival_rate-1.25
 	$(EXPERIMENT) --scenario reference --methods dt-k1 --set twin.bias.arrival_rate=1.5 --seeds 10 \
 		--out runs/reproduce/twin-bias-arrival_rate-1.5
 	$(EXPERIMENT) --scenario paper --methods dt-k1 --set twin.knowledge=estimated --seeds 10 \
@@ -143,7 +147,8 @@ reproduce: setup
 		reference-offline-variants sensitivity-online-load11 reference-offline-from-outages reference-dt-k1-scored \
 		twin-estimated twin-bias-server_rate-0.5 twin-bias-server_rate-0.75 twin-bias-server_rate-1.25 \
 		twin-bias-server_rate-1.5 \
-		twin-bias-arrival_rate-0.5 twin-bias-arrival_rate-1.5; do \
+		twin-bias-arrival_rate-0.5 twin-bias-arrival_rate-0.75 twin-bias-arrival_rate-1.25 \
+		twin-bias-arrival_rate-1.5; do \
 		rm -rf results/$$extra && $(BIN)/twinloop keep runs/reproduce/$$extra results/$$extra --against $(BASE) \
 		|| exit 1; done
 	for extra in paper-baselines:paper-inprocess paper-estimated:paper-inprocess outages-estimated:outages-inprocess; do \

@@ -114,7 +114,7 @@ def test_every_experiment_of_make_reproduce_names_valid_methods_and_overrides(tm
     monkeypatch.chdir(tmp_path)
     for argv in commands:
         assert cli.main(argv) == 0, argv
-    assert len(asked) == 29 and len({out for *_, out, _ in asked}) == 29
+    assert len(asked) == 31 and len({out for *_, out, _ in asked}) == 31
     table_i = [m.name for m in parse_methods("all")]
     assert ("reference", table_i, 1, "reference-services", {}) in asked and engines.count("services") == 1
     assert ("reference", [*table_i, "offline-reference"], 10, "reference", {}) in asked
