@@ -54,6 +54,7 @@ class WhatIfRunner:
         self.sc, self.seed, self.policy = sc, seed, policy
         self.record: WhatIfRun | None = None  # the last what-if, with its outcomes once answered
         self._proc: mp.process.BaseProcess | None = None
+        self._follower: threading.Thread | None = None  # the one thread that reads and reaps the child
         self._lock = threading.Lock()
 
     @property
@@ -72,8 +73,9 @@ class WhatIfRunner:
             self._proc = proc
         proc.start()
         child.close()
-        threading.Thread(target=self._follow, args=(ask.whatif_id, proc, conn, time.monotonic()),
-                         name="twin-whatif", daemon=True).start()
+        self._follower = threading.Thread(target=self._follow, args=(ask.whatif_id, proc, conn, time.monotonic()),
+                                          name="twin-whatif", daemon=True)
+        self._follower.start()
         log.info("what-if %s: asked at t=%g s (%s snapshot)", ask.whatif_id, snap.time_s, ask.snapshot)
         return self.record
 
@@ -115,16 +117,19 @@ class WhatIfRunner:
                      f" ({self.record.error})" if self.record.error else "")
 
     def cancel(self, why: str) -> WhatIfRun | None:
-        """Stop the running what-if at once (its record fails with `why`); the last record, whatever it is."""
+        """Stop the running what-if at once (its record fails with `why`); the last record, whatever it is. Its
+        follower reaps the child (one thread only: two that wait for one process race for its exit status)."""
         with self._lock:
-            proc, record = self._proc, self.record
+            proc, follower, record = self._proc, self._follower, self.record
             if record is not None and record.state == "running":
                 self.record = record.model_copy(update={"state": "failed", "error": why})
-        if proc is not None and proc.is_alive():
-            proc.terminate()
-            proc.join(KILL_WAIT_S)
-            if proc.is_alive():
-                proc.kill()
+        if proc is None or follower is None or not follower.is_alive():
+            return self.record
+        proc.terminate()
+        follower.join(KILL_WAIT_S)
+        if follower.is_alive():  # the child ignored SIGTERM
+            proc.kill()
+            follower.join(KILL_WAIT_S)
         return self.record
 
     def close(self) -> None:
