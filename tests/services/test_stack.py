@@ -140,9 +140,11 @@ def test_stack_triggers_sync_and_midrun_host(tmp_path: Path) -> None:
     stack.start()
     try:
         wait_for(lambda: http(port, "/healthz")[0] == 200, 60, "the REST API")
-        now = wait_for(lambda: (s := status(port)) and s["clock"]["t"] > 5 and s, 90,
-                          "the run to start")
-        assert now["rsus"] == 16 and now["hosts"] == ["host0"]
+        # the RSU count is the status thread's last liveliness query (2 s bound): one pass of a loaded machine may
+        # have come back empty, the next one counts them
+        now = wait_for(lambda: (s := status(port)) and s["clock"]["t"] > 5 and s["rsus"] == 16 and s, 90,
+                       "the run to start with its 16 RSUs counted")
+        assert now["hosts"] == ["host0"]
         # bad input: 422 with a message, and nothing queued
         code, body = http(port, "/api/v1/twin/trigger", {"t_dt_s": -5})
         assert code == 422 and "t_dt_s" in json.dumps(body)
