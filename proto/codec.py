@@ -38,8 +38,8 @@ PROTO_VERSION = 12  # 2: RunInfo.run_id, TickMetrics.generated_total (the task l
 # a resume, renewed by their holder: Control.holder, hold_ids; ControlReply.held_ids); 9: TwinJob.scenarios (what
 # a job trained on, run.json's twin record in both engines); 10: policies as plug-ins (RunInfo.policy any registered
 # name; AgentBlob paths are the policy's own state, not D3QN's layers); 11: an estimated twin's observations
-# (WorldSnapshot.observed) and estimates (TwinJob.estimates, estimate_priors), each job's prediction (TwinJob.prediction); 12: what-if queries (twin/whatif, whatif_result, whatif_cancel;
-# TwinStatus.whatif)
+# (WorldSnapshot.observed) and estimates (TwinJob.estimates, estimate_priors), each job's prediction
+# (TwinJob.prediction); 12: what-if queries (twin/whatif, whatif_result, whatif_cancel; TwinStatus.whatif)
 AGENT_BLOB_BYTES = 512 * 2**20  # an agent's whole state (nets, Adam, replay), the largest payload of all
 _LIMITS = {"max_bin_len": AGENT_BLOB_BYTES, "max_str_len": 2**20, "max_array_len": 2**20, "max_map_len": 2**16}
 log = logging.getLogger("twinloop.proto")

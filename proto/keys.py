@@ -123,7 +123,7 @@ class Keys:
         return f"{self.root}/agent/*/state"
 
     # --- digital twin ---------------------------------------------------------------------------
-    def twin(self, op: str) -> str:  # queryables: snapshot, train, sync, cancel, status, whatif, whatif_result, whatif_cancel
+    def twin(self, op: str) -> str:  # queryables: snapshot, train, sync, cancel, status; whatif(_result, _cancel)
         return f"{self.root}/twin/{op}"
 
     @property

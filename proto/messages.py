@@ -533,7 +533,7 @@ class WhatIfRun(Message):
 
     max_bytes: ClassVar[int] = FLEET_MESSAGE_BYTES
     whatif_id: JobId
-    state: Literal["running", "answered", "failed"]
+    state: Literal["running", "answered", "preempted", "failed"]  # preempted: a twin job started and stopped it
     snapshot: SnapshotChoice
     snapshot_t: NonNeg | None = None
     work_s: NonNeg = 0.0  # the simulated seconds answering it plays (twinloop.whatif.WhatIf.work_s)

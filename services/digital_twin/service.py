@@ -242,7 +242,7 @@ class DigitalTwin:
         with self.whatif_lock:  # a what-if never delays a job: stopped before Phi is taken
             self.jobs_started += 1
             if self.whatifs.running:
-                self.whatifs.cancel(f"preempted: twin job {trig.job_id} started")
+                self.whatifs.cancel(f"preempted: twin job {trig.job_id} started", "preempted")
         snap, acquired = self._acquire(trig.job_id)
         t_dt = trig.t_dt_s if trig.t_dt_s is not None else self.sc.twin.t_dt_s
         job = TwinJob(job_id=trig.job_id, trigger_index=trig.trigger_index, state="snapshotted", reason=trig.reason,

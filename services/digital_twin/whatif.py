@@ -13,6 +13,7 @@ import logging
 import multiprocessing as mp
 import threading
 import time
+from typing import Literal
 
 from proto.messages import WhatIfAsk, WhatIfOutcome, WhatIfRun
 from twinloop.lifetime import die_with_parent
@@ -116,13 +117,14 @@ class WhatIfRunner:
             log.info("what-if %s: %s%s", whatif_id, self.record.state,
                      f" ({self.record.error})" if self.record.error else "")
 
-    def cancel(self, why: str) -> WhatIfRun | None:
-        """Stop the running what-if at once (its record fails with `why`); the last record, whatever it is. Its
-        follower reaps the child (one thread only: two that wait for one process race for its exit status)."""
+    def cancel(self, why: str, state: Literal["failed", "preempted"] = "failed") -> WhatIfRun | None:
+        """Stop the running what-if at once (its record ends in `state`, with `why`); the last record, whatever it
+        is. Its follower reaps the child (one thread only: two that wait for one process race for its exit
+        status)."""
         with self._lock:
             proc, follower, record = self._proc, self._follower, self.record
             if record is not None and record.state == "running":
-                self.record = record.model_copy(update={"state": "failed", "error": why})
+                self.record = record.model_copy(update={"state": state, "error": why})
         if proc is None or follower is None or not follower.is_alive():
             return self.record
         proc.terminate()

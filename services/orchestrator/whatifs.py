@@ -47,7 +47,6 @@ TRANSITIONS: dict[tuple[WhatIfState, WhatIfEvent], WhatIfState] = {
 }
 OPEN: tuple[WhatIfState, ...] = ("queued", "running")
 MAX_RECORDS = 100  # ended what-ifs kept (the newest), each with its outcomes
-PREEMPTED = "preempted:"  # how the twin's record of a what-if a job stopped begins
 
 
 class WhatIfTransitionError(ValueError):
@@ -193,8 +192,8 @@ class WhatIfDesk:
             whole = self.link.twin("whatif_result", WhatIfRequest(whatif_id=view.whatif_id), WhatIfRun)
             self._move(view.whatif_id, "answer", **self._progress(whole), current=OutcomeView.of(whole.current),
                        retrained=OutcomeView.of(whole.retrained))
-        elif run.state == "failed":
-            self._move(view.whatif_id, "preempt" if run.error.startswith(PREEMPTED) else "fail", **self._progress(run),
+        elif run.state in ("preempted", "failed"):
+            self._move(view.whatif_id, "preempt" if run.state == "preempted" else "fail", **self._progress(run),
                        error=run.error)
         elif time.monotonic() - self.started_at.get(view.whatif_id, math.inf) > self.deadline_s:
             self._tell_twin("whatif_cancel", view.whatif_id)
@@ -237,6 +236,7 @@ class WhatIfDesk:
                 raise WhatIfTransitionError(f"a what-if that is {current.state} cannot {event}") from None
             self.whatifs[whatif_id] = current.model_copy(update={**changes, "state": state})
         if state not in OPEN:
+            self.started_at.pop(whatif_id, None)
             log.info("what-if %s: %s%s", whatif_id, state, f" ({changes['error']})" if changes.get("error") else "")
 
 

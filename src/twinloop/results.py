@@ -423,6 +423,13 @@ BIAS_KEY = "twin.bias."  # a folder whose one override is a twin.bias factor is 
 SENSITIVE = ("dt-k1", "online")  # the gain a sensitivity curve follows: DT k=1 against Online, seed by seed
 
 
+def _pairs_with_its_grid(meta: dict, base: dict) -> bool:
+    """Whether a folder's DT k=1 pairs seed by seed with the SENSITIVE methods of the grid it is kept against (the
+    same engine and seeds; the grid runs both)."""
+    return (SENSITIVE[0] in (m["name"] for m in meta["methods"]) and base["engine"] == meta["engine"]
+            and base["seeds"] == meta["seeds"] and set(SENSITIVE) <= {m["name"] for m in base["methods"]})
+
+
 def bias_points(by_name: dict[str, tuple[dict, dict]]) -> dict[tuple[str, str], list[tuple[float, str]]]:
     """(grid, parameter) -> [(factor, folder)] in factor order, factor 1 the grid itself: every folder kept
     against a grid (that runs both SENSITIVE methods) on its engine and seeds whose only override is one twin.bias
@@ -432,9 +439,7 @@ def bias_points(by_name: dict[str, tuple[dict, dict]]) -> dict[tuple[str, str], 
         overrides, grid = meta.get("overrides", {}), meta["kept"].get("against")
         if len(overrides) != 1 or not next(iter(overrides)).startswith(BIAS_KEY) or grid not in by_name:
             continue
-        base = by_name[grid][1]
-        if (SENSITIVE[0] not in (m["name"] for m in meta["methods"]) or base["engine"] != meta["engine"]
-                or base["seeds"] != meta["seeds"] or not set(SENSITIVE) <= {m["name"] for m in base["methods"]}):
+        if not _pairs_with_its_grid(meta, by_name[grid][1]):
             continue
         key, factor = next(iter(overrides.items()))
         points.setdefault((grid, key.removeprefix(BIAS_KEY)), [(1.0, grid)]).append((float(factor), name))
@@ -502,8 +507,7 @@ def estimated_lines(by_name: dict[str, tuple[dict, dict]]) -> list[str]:
         if meta.get("overrides") != {KNOWLEDGE_KEY: "estimated"} or grid not in by_name:
             continue
         base_stats, base = by_name[grid]
-        if (SENSITIVE[0] not in (m["name"] for m in meta["methods"]) or base["engine"] != meta["engine"]
-                or base["seeds"] != meta["seeds"] or not set(SENSITIVE) <= {m["name"] for m in base["methods"]}):
+        if not _pairs_with_its_grid(meta, base):
             continue
         for phase in base["kept"]["phase_names"][1:]:
             cells = []

@@ -366,7 +366,8 @@ def test_a_twin_job_preempts_a_running_what_if_and_none_starts_while_a_job_is_op
     job = twin.snapshot(TwinTrigger(job_id="j0", trigger_index=0, t_dt_s=T_DT))
     assert job.state == "snapshotted" and not proc.is_alive()
     record = twin.whatif_result(WhatIfRequest(whatif_id="w1"))
-    assert (record.state, record.error, record.snapshot_t) == ("failed", "preempted: twin job j0 started", snap.time_s)
+    assert (record.state, record.error, record.snapshot_t) == ("preempted", "preempted: twin job j0 started",
+                                                               snap.time_s)
     assert twin.status().whatif == record
     with pytest.raises(ProtoError, match="busy with job j0"):
         twin.whatif(WhatIfAsk(whatif_id="w2", change=WhatIf(horizon_s=5.0), snapshot="latest"))

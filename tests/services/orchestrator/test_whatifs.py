@@ -115,7 +115,7 @@ def test_a_job_that_starts_preempts_the_what_if_and_the_next_one_may_be_asked(sc
     desk, twin, _ = _desk(sc)
     view = desk.ask(WhatIfQuestion(horizon_s=10))
     desk.step()
-    twin.progress(state="failed", error="preempted: twin job scheduled-1 started")
+    twin.progress(state="preempted", error="preempted: twin job scheduled-1 started")
     desk.step()
     assert desk.view(view.whatif_id).state == "preempted"
     assert desk.ask(WhatIfQuestion(horizon_s=10)).state == "queued"
